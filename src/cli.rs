@@ -1,0 +1,361 @@
+//! The `koma` command line: argument parsing (clap) and the commands' text and JSON output.
+//!
+//! Owns: turning raw arguments into validated settings, running the library, and printing.
+//! Errors surface as `anyhow` here only; `main` prints them with their causes and exits 1.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use serde_json::json;
+
+use crate::analysis::{analyze, analyze_with_curves, Analysis, KeyParams};
+use crate::bvh::{self, Motion};
+use crate::detect::Rule;
+use crate::plot::{speed_svg, SpeedFigure};
+use crate::signal::{FilterKind, Span, SpeedKind};
+
+#[derive(Parser, Debug)]
+#[command(name = "koma", version, about = "Motion capture to limited animation: key poses, inbetweens, twos and threes")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Key frames (genga) and wall frames of every joint of a BVH file.
+    Keys {
+        file: PathBuf,
+        #[command(flatten)]
+        detect: DetectArgs,
+        /// Only these joints (comma-separated names).
+        #[arg(long, value_delimiter = ',')]
+        joints: Vec<String>,
+        /// Print one JSON document instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The paper's Table 1 for any file: key counts over filter windows and lookaheads.
+    Sweep {
+        file: PathBuf,
+        /// Filter windows to try (frames or durations).
+        #[arg(long, value_delimiter = ',', default_value = "10,20,30")]
+        windows: Vec<Span>,
+        /// Lookaheads K to try (frames or durations).
+        #[arg(long, value_delimiter = ',', default_value = "5,10")]
+        lookaheads: Vec<Span>,
+        #[command(flatten)]
+        detect: DetectArgs,
+        #[arg(long)]
+        json: bool,
+    },
+    /// An SVG figure of one joint: raw and filtered speed, key and wall frames.
+    Plot {
+        file: PathBuf,
+        /// The joint to plot.
+        #[arg(long)]
+        joint: String,
+        /// Output SVG path.
+        #[arg(short, long)]
+        output: PathBuf,
+        #[command(flatten)]
+        detect: DetectArgs,
+    },
+}
+
+/// Detection options shared by the commands.
+#[derive(Args, Debug, Clone)]
+pub struct DetectArgs {
+    /// Filter window: frames (20) or a duration (200ms). Default: 20 frames (paper rule),
+    /// 200ms (koma rule).
+    #[arg(long)]
+    pub window: Option<Span>,
+    /// Lookahead K: frames (10) or a duration (100ms). Default: 10 frames (paper), 150ms (koma).
+    #[arg(long)]
+    pub lookahead: Option<Span>,
+    #[arg(long, value_enum, default_value_t = FilterKind::Centered)]
+    pub filter: FilterKind,
+    #[arg(long, value_enum, default_value_t = SpeedKind::Rotation)]
+    pub speed: SpeedKind,
+    #[arg(long, value_enum, default_value_t = Rule::Koma)]
+    pub rule: Rule,
+    /// Zero tolerance on acceleration (speed units per frame).
+    #[arg(long, default_value_t = 0.0)]
+    pub eps: f64,
+    /// Koma rule: minimum rise of speed within the lookahead (rad/s for rotation speed).
+    #[arg(long, default_value_t = KeyParams::default().min_rise)]
+    pub min_rise: f64,
+    /// Koma rule: minimum rise as a fraction of the joint's recent peak speed.
+    #[arg(long, default_value_t = KeyParams::default().rise_frac)]
+    pub rise_frac: f64,
+    /// Koma rule: minimum gap between two keys of one joint (frames or duration).
+    #[arg(long, default_value = "250ms")]
+    pub min_gap: Span,
+}
+
+impl DetectArgs {
+    pub fn params(&self) -> Result<KeyParams> {
+        if !(self.eps >= 0.0 && self.eps.is_finite()) {
+            bail!("--eps must be a finite number ≥ 0, got {}", self.eps);
+        }
+        if !(self.min_rise >= 0.0 && self.min_rise.is_finite()) {
+            bail!("--min-rise must be a finite number ≥ 0, got {}", self.min_rise);
+        }
+        if !(0.0..=1.0).contains(&self.rise_frac) {
+            bail!("--rise-frac must be in [0, 1], got {}", self.rise_frac);
+        }
+        Ok(KeyParams {
+            rule: self.rule,
+            window: self.window,
+            lookahead: self.lookahead,
+            filter: self.filter,
+            speed: self.speed,
+            eps: self.eps,
+            min_rise: self.min_rise,
+            rise_frac: self.rise_frac,
+            min_gap: self.min_gap,
+        })
+    }
+}
+
+/// Entry point of the binary.
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("koma: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+pub fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Keys {
+            file,
+            detect,
+            joints,
+            json,
+        } => cmd_keys(&file, &detect.params()?, &joints, json),
+        Command::Sweep {
+            file,
+            windows,
+            lookaheads,
+            detect,
+            json,
+        } => cmd_sweep(&file, &detect.params()?, &windows, &lookaheads, json),
+        Command::Plot {
+            file,
+            joint,
+            output,
+            detect,
+        } => cmd_plot(&file, &detect.params()?, &joint, &output),
+    }
+}
+
+/// Reads a BVH file, printing its warnings to stderr.
+pub fn load(file: &Path) -> Result<Motion> {
+    let m = bvh::read_file(file)?;
+    for w in &m.warnings {
+        eprintln!("warning: {w}");
+    }
+    Ok(m)
+}
+
+fn joint_indices(m: &Motion, names: &[String]) -> Result<Option<Vec<usize>>> {
+    if names.is_empty() {
+        return Ok(None);
+    }
+    let mut out = Vec::new();
+    for n in names {
+        match m.skeleton.find(n) {
+            Some(i) if m.skeleton.joints[i].has_rotation() => out.push(i),
+            Some(_) => bail!("joint '{n}' has no rotation channels"),
+            None => {
+                let all: Vec<&str> = m.skeleton.joints.iter().map(|j| j.name.as_str()).collect();
+                bail!("no joint named '{n}'; the joints are: {}", all.join(", "));
+            }
+        }
+    }
+    Ok(Some(out))
+}
+
+fn params_json(p: &KeyParams, a: &Analysis) -> serde_json::Value {
+    let r = &a.resolved;
+    let mut v = json!({
+        "window": r.window_frames,
+        "lookahead": r.detect.lookahead,
+        "filter": p.filter,
+        "speed": p.speed,
+        "rule": p.rule,
+        "eps": p.eps,
+        "window_spec": p.window_or_default().to_string(),
+        "lookahead_spec": p.lookahead_or_default().to_string(),
+        "delay_compensation": r.delay_comp_frames,
+    });
+    if p.rule == Rule::Koma {
+        v["min_rise"] = json!(p.min_rise);
+        v["rise_frac"] = json!(p.rise_frac);
+        v["min_gap"] = json!(r.detect.min_gap);
+        v["min_gap_spec"] = json!(p.min_gap.to_string());
+    }
+    v
+}
+
+/// The `koma keys --json` document.
+pub fn keys_json(file: &Path, p: &KeyParams, a: &Analysis) -> serde_json::Value {
+    json!({
+        "file": file.file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or_default(),
+        "frames": a.frames,
+        "frame_time": a.frame_time,
+        "params": params_json(p, a),
+        "joints": a.joints,
+        "total_keys": a.total_keys(),
+        "union_keys": a.union_keys(),
+    })
+}
+
+fn cmd_keys(file: &Path, p: &KeyParams, joints: &[String], as_json: bool) -> Result<()> {
+    let m = load(file)?;
+    let sel = joint_indices(&m, joints)?;
+    let a = analyze(&m, p, sel.as_deref());
+    if as_json {
+        println!("{}", serde_json::to_string(&keys_json(file, p, &a))?);
+        return Ok(());
+    }
+    let secs = a.frames as f64 * a.frame_time;
+    println!(
+        "{}: {} frames at {:.1} fps ({:.2} s); rule {:?}, {:?} speed, {:?} window {} frames, lookahead {} frames",
+        file.display(),
+        a.frames,
+        1.0 / a.frame_time,
+        secs,
+        p.rule,
+        p.speed,
+        p.filter,
+        a.resolved.window_frames,
+        a.resolved.detect.lookahead
+    );
+    println!("{:<24} {:>6} {:>6} {:>8}  key frames", "joint", "keys", "walls", "keys/s");
+    for j in &a.joints {
+        let list: Vec<String> = j.keys.iter().map(|k| k.to_string()).collect();
+        let mut shown = list.iter().take(12).cloned().collect::<Vec<_>>().join(" ");
+        if list.len() > 12 {
+            shown.push_str(" …");
+        }
+        println!(
+            "{:<24} {:>6} {:>6} {:>8.2}  {}",
+            j.name,
+            j.keys.len(),
+            j.walls.len(),
+            j.keys.len() as f64 / secs.max(1e-9),
+            shown
+        );
+    }
+    println!(
+        "total: {} keys, {} walls, {} distinct key frames, {:.2} keys per joint per second",
+        a.total_keys(),
+        a.total_walls(),
+        a.union_keys().len(),
+        a.total_keys() as f64 / (a.joints.len().max(1) as f64 * secs.max(1e-9))
+    );
+    Ok(())
+}
+
+fn cmd_sweep(
+    file: &Path,
+    base: &KeyParams,
+    windows: &[Span],
+    lookaheads: &[Span],
+    as_json: bool,
+) -> Result<()> {
+    let m = load(file)?;
+    let mut rows = Vec::new();
+    for &w in windows {
+        for &k in lookaheads {
+            let p = KeyParams {
+                window: Some(w),
+                lookahead: Some(k),
+                ..base.clone()
+            };
+            let a = analyze(&m, &p, None);
+            rows.push(json!({
+                "window": a.resolved.window_frames,
+                "lookahead": a.resolved.detect.lookahead,
+                "window_spec": w.to_string(),
+                "lookahead_spec": k.to_string(),
+                "total_keys": a.total_keys(),
+                "distinct_key_frames": a.union_keys().len(),
+            }));
+        }
+    }
+    if as_json {
+        let doc = json!({
+            "file": file.file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or_default(),
+            "frames": m.frames(),
+            "frame_time": m.frame_time,
+            "rule": base.rule,
+            "rows": rows,
+        });
+        println!("{}", serde_json::to_string(&doc)?);
+        return Ok(());
+    }
+    println!(
+        "{}: {} frames at {:.1} fps, rule {:?}",
+        file.display(),
+        m.frames(),
+        m.fps(),
+        base.rule
+    );
+    println!("{:>7} {:>10} {:>11} {:>20}", "window", "lookahead", "total keys", "distinct key frames");
+    for r in &rows {
+        println!(
+            "{:>7} {:>10} {:>11} {:>20}",
+            r["window"], r["lookahead"], r["total_keys"], r["distinct_key_frames"]
+        );
+    }
+    Ok(())
+}
+
+fn cmd_plot(file: &Path, p: &KeyParams, joint: &str, out: &Path) -> Result<()> {
+    let m = load(file)?;
+    let j = joint_indices(&m, &[joint.to_string()])?.unwrap()[0];
+    let (a, curves) = analyze_with_curves(&m, p, j);
+    let jk = &a.joints[0];
+    let unit = match p.speed {
+        SpeedKind::Rotation => "rad/s",
+        SpeedKind::Position => "units/s",
+        SpeedKind::Combined => "mixed",
+    };
+    let title = format!(
+        "{} — {}: {:?} rule, window {} frames, K = {}",
+        file.file_name().map(|f| f.to_string_lossy()).unwrap_or_default(),
+        jk.name,
+        p.rule,
+        a.resolved.window_frames,
+        a.resolved.detect.lookahead
+    );
+    speed_svg(
+        out,
+        &SpeedFigure {
+            title,
+            frame_time: m.frame_time,
+            unit,
+            raw: &curves.raw,
+            filtered: &curves.filtered,
+            keys: &jk.keys,
+            walls: &jk.walls,
+        },
+    )
+    .with_context(|| format!("writing {}", out.display()))?;
+    eprintln!(
+        "wrote {} ({} keys, {} walls)",
+        out.display(),
+        jk.keys.len(),
+        jk.walls.len()
+    );
+    Ok(())
+}

@@ -1,0 +1,362 @@
+//! Skeletons and poses: joint names, parents, offsets and channel layout, and the
+//! BVH rotation convention (channels apply in file order, intrinsic).
+//!
+//! Owns: [`Skeleton`], [`Joint`], [`Channel`], [`Pose`], Euler → quaternion conversion and
+//! forward kinematics. Pure and allocation-light; knows nothing of files or sockets.
+//!
+//! Invariants: joints are stored in file (depth-first) order, so a parent always comes
+//! before its children; `Joint::first_channel` indexes the joint's values in a frame.
+//! Everything is f64: per-frame rotation angles at 100–120 Hz are tiny, and the speed
+//! estimate needs the precision.
+
+use glam::{DMat4, DQuat, DVec3};
+
+/// One BVH channel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Channel {
+    Xposition,
+    Yposition,
+    Zposition,
+    Xrotation,
+    Yrotation,
+    Zrotation,
+}
+
+impl Channel {
+    /// Parses a channel name exactly as BVH spells it (case-insensitive, as some exporters
+    /// write `XPOSITION`).
+    pub fn parse(s: &str) -> Option<Channel> {
+        Some(match s.to_ascii_lowercase().as_str() {
+            "xposition" => Channel::Xposition,
+            "yposition" => Channel::Yposition,
+            "zposition" => Channel::Zposition,
+            "xrotation" => Channel::Xrotation,
+            "yrotation" => Channel::Yrotation,
+            "zrotation" => Channel::Zrotation,
+            _ => return None,
+        })
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Channel::Xposition => "Xposition",
+            Channel::Yposition => "Yposition",
+            Channel::Zposition => "Zposition",
+            Channel::Xrotation => "Xrotation",
+            Channel::Yrotation => "Yrotation",
+            Channel::Zrotation => "Zrotation",
+        }
+    }
+
+    pub fn is_rotation(self) -> bool {
+        matches!(
+            self,
+            Channel::Xrotation | Channel::Yrotation | Channel::Zrotation
+        )
+    }
+
+    /// 0, 1 or 2 for the X, Y or Z axis.
+    pub fn axis(self) -> usize {
+        match self {
+            Channel::Xposition | Channel::Xrotation => 0,
+            Channel::Yposition | Channel::Yrotation => 1,
+            Channel::Zposition | Channel::Zrotation => 2,
+        }
+    }
+}
+
+/// One joint of a skeleton (ROOT or JOINT; End Sites are kept on their parent).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Joint {
+    pub name: String,
+    pub parent: Option<usize>,
+    pub offset: DVec3,
+    pub channels: Vec<Channel>,
+    /// Index of this joint's first value in a frame line.
+    pub first_channel: usize,
+    /// The End Site offset, when the joint has one.
+    pub end_site: Option<DVec3>,
+}
+
+impl Joint {
+    pub fn has_rotation(&self) -> bool {
+        self.channels.iter().any(|c| c.is_rotation())
+    }
+    pub fn has_position(&self) -> bool {
+        self.channels.iter().any(|c| !c.is_rotation())
+    }
+}
+
+/// A hierarchy of joints in depth-first file order.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Skeleton {
+    pub joints: Vec<Joint>,
+}
+
+impl Skeleton {
+    /// Values on one frame line.
+    pub fn channel_count(&self) -> usize {
+        self.joints.iter().map(|j| j.channels.len()).sum()
+    }
+
+    pub fn find(&self, name: &str) -> Option<usize> {
+        self.joints.iter().position(|j| j.name == name)
+    }
+
+    /// Indices of the joints that carry rotation channels, in file order.
+    pub fn rotating_joints(&self) -> Vec<usize> {
+        (0..self.joints.len())
+            .filter(|&i| self.joints[i].has_rotation())
+            .collect()
+    }
+
+    /// The largest distance from the root to any joint or end site in the rest pose
+    /// (offsets only): a body-size scale in file units.
+    pub fn rest_extent(&self) -> f64 {
+        let mut world = vec![DVec3::ZERO; self.joints.len()];
+        let mut extent: f64 = 0.0;
+        for (i, j) in self.joints.iter().enumerate() {
+            let base = j.parent.map_or(DVec3::ZERO, |p| world[p]);
+            world[i] = if j.parent.is_some() { base + j.offset } else { DVec3::ZERO };
+            extent = extent.max(world[i].length());
+            if let Some(e) = j.end_site {
+                extent = extent.max((world[i] + e).length());
+            }
+        }
+        extent
+    }
+
+    /// Decodes one frame line into a pose.
+    pub fn pose(&self, values: &[f64]) -> Pose {
+        let mut pose = Pose::default();
+        self.pose_into(values, &mut pose);
+        pose
+    }
+
+    /// Decodes one frame line into `pose`, reusing its storage.
+    pub fn pose_into(&self, values: &[f64], pose: &mut Pose) {
+        pose.translations.clear();
+        pose.rotations.clear();
+        for j in &self.joints {
+            let v = &values[j.first_channel..j.first_channel + j.channels.len()];
+            let (t, r) = joint_transform(j, v);
+            pose.translations.push(t);
+            pose.rotations.push(r);
+        }
+    }
+
+    /// Encodes a pose back into channel values (degrees for rotations), in the skeleton's
+    /// channel layout. Joints without position channels keep their OFFSET.
+    pub fn values_from_pose(&self, pose: &Pose, out: &mut Vec<f64>) {
+        out.clear();
+        for (i, j) in self.joints.iter().enumerate() {
+            let rot_order: Vec<usize> = j
+                .channels
+                .iter()
+                .filter(|c| c.is_rotation())
+                .map(|c| c.axis())
+                .collect();
+            let angles = quat_to_euler(pose.rotations[i], &rot_order);
+            let mut k = 0;
+            for c in &j.channels {
+                if c.is_rotation() {
+                    out.push(angles[k].to_degrees());
+                    k += 1;
+                } else {
+                    out.push(pose.translations[i][c.axis()]);
+                }
+            }
+        }
+    }
+
+    /// World positions of every joint (forward kinematics):
+    /// `world = parent_world · T(translation) · R(rotation)`.
+    pub fn world_positions(&self, pose: &Pose, out: &mut Vec<DVec3>) {
+        let mut mats: Vec<DMat4> = Vec::with_capacity(self.joints.len());
+        out.clear();
+        for (i, j) in self.joints.iter().enumerate() {
+            let local =
+                DMat4::from_rotation_translation(pose.rotations[i], pose.translations[i]);
+            let m = match j.parent {
+                Some(p) => mats[p] * local,
+                None => local,
+            };
+            out.push(m.w_axis.truncate());
+            mats.push(m);
+        }
+    }
+}
+
+/// The local translation and rotation of one joint from its channel values.
+/// A joint with position channels takes its translation from them (missing axes 0),
+/// replacing its OFFSET, as Blender's importer reads them.
+pub fn joint_transform(j: &Joint, v: &[f64]) -> (DVec3, DQuat) {
+    let mut t = if j.has_position() { DVec3::ZERO } else { j.offset };
+    let mut r = DQuat::IDENTITY;
+    for (c, &x) in j.channels.iter().zip(v) {
+        if c.is_rotation() {
+            r *= axis_rotation(c.axis(), x.to_radians());
+        } else {
+            t[c.axis()] = x;
+        }
+    }
+    (t, r)
+}
+
+/// The rotation by `angle` radians about axis 0 (X), 1 (Y) or 2 (Z).
+pub fn axis_rotation(axis: usize, angle: f64) -> DQuat {
+    let (s, c) = (angle * 0.5).sin_cos();
+    match axis {
+        0 => DQuat::from_xyzw(s, 0.0, 0.0, c),
+        1 => DQuat::from_xyzw(0.0, s, 0.0, c),
+        _ => DQuat::from_xyzw(0.0, 0.0, s, c),
+    }
+}
+
+/// Euler angles (radians) applied in the listed axis order, intrinsic:
+/// order `[2, 0, 1]` (`Zrotation Xrotation Yrotation`) gives R = Rz·Rx·Ry.
+pub fn euler_to_quat(order: &[usize], angles: &[f64]) -> DQuat {
+    order
+        .iter()
+        .zip(angles)
+        .fold(DQuat::IDENTITY, |q, (&a, &x)| q * axis_rotation(a, x))
+}
+
+/// The inverse of [`euler_to_quat`] for a full three-axis order (each axis once); for
+/// fewer rotation channels the angles are recovered exactly only if the rotation lies in
+/// the span of those axes. Angles in radians.
+pub fn quat_to_euler(q: DQuat, order: &[usize]) -> Vec<f64> {
+    match order.len() {
+        0 => Vec::new(),
+        1 => vec![2.0 * q.xyz()[order[0]].atan2(q.w)],
+        3 if order[0] != order[1] && order[1] != order[2] && order[0] != order[2] => {
+            euler3(q, [order[0], order[1], order[2]])
+        }
+        _ => {
+            // Unusual layouts (two axes, repeated axes): least surprise is to recover the
+            // first three distinct axes and give the rest zero.
+            let mut out = vec![0.0; order.len()];
+            if order.len() >= 2 {
+                let rest = (0..3).find(|a| *a != order[0] && *a != order[1]).unwrap_or(0);
+                let e = euler3(q, [order[0], order[1], rest]);
+                out[0] = e[0];
+                out[1] = e[1];
+            }
+            out
+        }
+    }
+}
+
+/// Intrinsic Tait–Bryan decomposition R = R_i(a)·R_j(b)·R_k(c) for distinct axes i, j, k.
+fn euler3(q: DQuat, [i, j, k]: [usize; 3]) -> Vec<f64> {
+    let m = glam::DMat3::from_quat(q);
+    // m.col(c)[r] is element (r, c).
+    let e = |r: usize, c: usize| m.col(c)[r];
+    // Parity: +1 for cyclic (XYZ, YZX, ZXY), −1 otherwise.
+    let sign = if (j + 3 - i) % 3 == 1 { 1.0 } else { -1.0 };
+    let sb = (sign * e(i, k)).clamp(-1.0, 1.0);
+    let b = sb.asin();
+    let (a, c);
+    if sb.abs() < 1.0 - 1e-12 {
+        a = (-sign * e(j, k)).atan2(e(k, k));
+        c = (-sign * e(i, j)).atan2(e(i, i));
+    } else {
+        // Gimbal lock: put the whole remaining rotation into the first angle.
+        a = (sign * e(k, j)).atan2(e(j, j));
+        c = 0.0;
+    }
+    vec![a, b, c]
+}
+
+/// A pose: the local translation and rotation of every joint, in skeleton order.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Pose {
+    pub translations: Vec<DVec3>,
+    pub rotations: Vec<DQuat>,
+}
+
+impl Pose {
+    /// Interpolates two poses of the same skeleton: slerp for rotations, lerp for
+    /// translations.
+    pub fn lerp(&self, other: &Pose, t: f64, out: &mut Pose) {
+        out.translations.clear();
+        out.rotations.clear();
+        for i in 0..self.rotations.len() {
+            out.translations
+                .push(self.translations[i].lerp(other.translations[i], t));
+            out.rotations.push(self.rotations[i].slerp(other.rotations[i], t));
+        }
+    }
+}
+
+/// The angle in radians of the rotation taking `a` to `b`, computed stably for tiny angles
+/// (`2·atan2(|xyz|, |w|)` of `a⁻¹·b`).
+pub fn rotation_angle(a: DQuat, b: DQuat) -> f64 {
+    let d = a.conjugate() * b;
+    2.0 * d.xyz().length().atan2(d.w.abs())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::DMat3;
+
+    fn rx(a: f64) -> DMat3 {
+        let (s, c) = a.sin_cos();
+        DMat3::from_cols_array(&[1.0, 0.0, 0.0, 0.0, c, s, 0.0, -s, c])
+    }
+    fn ry(a: f64) -> DMat3 {
+        let (s, c) = a.sin_cos();
+        DMat3::from_cols_array(&[c, 0.0, -s, 0.0, 1.0, 0.0, s, 0.0, c])
+    }
+    fn rz(a: f64) -> DMat3 {
+        let (s, c) = a.sin_cos();
+        DMat3::from_cols_array(&[c, s, 0.0, -s, c, 0.0, 0.0, 0.0, 1.0])
+    }
+    fn close(a: DMat3, b: DMat3) -> bool {
+        a.to_cols_array()
+            .iter()
+            .zip(b.to_cols_array())
+            .all(|(x, y)| (x - y).abs() < 1e-12)
+    }
+
+    #[test]
+    fn zxy_is_rz_rx_ry_intrinsic() {
+        let (z, x, y) = (0.3, -1.1, 2.0);
+        let q = euler_to_quat(&[2, 0, 1], &[z, x, y]);
+        assert!(close(DMat3::from_quat(q), rz(z) * rx(x) * ry(y)));
+    }
+
+    #[test]
+    fn every_order_matches_independent_matrices() {
+        let mats = [rx as fn(f64) -> DMat3, ry, rz];
+        let angles = [0.7, -0.4, 1.3];
+        for i in 0..3 {
+            for j in 0..3 {
+                for k in 0..3 {
+                    if i == j || j == k || i == k {
+                        continue;
+                    }
+                    let q = euler_to_quat(&[i, j, k], &angles);
+                    let m = mats[i](angles[0]) * mats[j](angles[1]) * mats[k](angles[2]);
+                    assert!(close(DMat3::from_quat(q), m), "order {i}{j}{k}");
+                    let back = quat_to_euler(q, &[i, j, k]);
+                    for (a, b) in back.iter().zip(angles) {
+                        assert!((a - b).abs() < 1e-9, "order {i}{j}{k}: {back:?}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn rotation_angle_is_accurate_for_tiny_steps() {
+        let a = euler_to_quat(&[2, 0, 1], &[0.5, 0.2, -0.3]);
+        let step = 1e-6;
+        let b = a * axis_rotation(0, step);
+        let got = rotation_angle(a, b);
+        assert!((got - step).abs() < 1e-12, "{got}");
+        // Double cover: q and -q are the same rotation.
+        assert!(rotation_angle(a, -a) < 1e-12);
+    }
+}

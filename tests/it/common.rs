@@ -1,0 +1,41 @@
+//! Shared helpers: where the corpus lives, loading files, comparing lists.
+
+use std::path::PathBuf;
+
+use koma::bvh::{self, Motion};
+
+/// `../shared/data` beside the repository.
+pub fn shared_data() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data")
+}
+
+/// Every BVH file of the shared corpus, sorted. Panics with a clear message when the corpus
+/// is not beside the repository, since then the tests cannot say anything.
+pub fn corpus() -> Vec<PathBuf> {
+    let dir = shared_data().join("bvh");
+    let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap_or_else(|e| panic!("the corpus must be at {}: {e}", dir.display()))
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "bvh"))
+        .collect();
+    v.sort();
+    assert!(v.len() >= 12, "expected the 12-file corpus in {}", dir.display());
+    v
+}
+
+pub fn load(name: &str) -> Motion {
+    let p = shared_data().join("bvh").join(name);
+    bvh::read_file(&p).unwrap_or_else(|e| panic!("{e}"))
+}
+
+pub fn bundled() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/cmu_131_01.bvh")
+}
+
+/// Items of `a` with no item of `b` within `tol`.
+pub fn unmatched(a: &[usize], b: &[usize], tol: usize) -> Vec<usize> {
+    a.iter()
+        .copied()
+        .filter(|&x| !b.iter().any(|&y| x.abs_diff(y) <= tol))
+        .collect()
+}

@@ -1,0 +1,8 @@
+//! koma's integration tests: one test binary, a module per area.
+
+mod cli;
+mod common;
+mod corpus;
+mod detect_props;
+mod expected;
+mod malformed;
