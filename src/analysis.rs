@@ -135,7 +135,11 @@ impl Analysis {
     }
     /// Every frame that is a key of some joint, ascending.
     pub fn union_keys(&self) -> Vec<usize> {
-        let mut u: Vec<usize> = self.joints.iter().flat_map(|j| j.keys.iter().copied()).collect();
+        let mut u: Vec<usize> = self
+            .joints
+            .iter()
+            .flat_map(|j| j.keys.iter().copied())
+            .collect();
         u.sort_unstable();
         u.dedup();
         u
@@ -155,7 +159,11 @@ pub fn analyze(motion: &Motion, params: &KeyParams, joints: Option<&[usize]>) ->
 }
 
 /// Like [`analyze`] for one joint, keeping its raw and filtered speed.
-pub fn analyze_with_curves(motion: &Motion, params: &KeyParams, joint: usize) -> (Analysis, Curves) {
+pub fn analyze_with_curves(
+    motion: &Motion,
+    params: &KeyParams,
+    joint: usize,
+) -> (Analysis, Curves) {
     let mut curves = Curves {
         raw: Vec::with_capacity(motion.frames()),
         filtered: Vec::with_capacity(motion.frames()),

@@ -54,12 +54,10 @@ pub struct Motion {
 
 impl Motion {
     pub fn frames(&self) -> usize {
-        let n = self.skeleton.channel_count();
-        if n == 0 {
-            0
-        } else {
-            self.values.len() / n
-        }
+        self.values
+            .len()
+            .checked_div(self.skeleton.channel_count())
+            .unwrap_or(0)
     }
 
     /// The values of frame `i`.
@@ -86,8 +84,12 @@ pub fn read_file(path: impl AsRef<Path>) -> Result<Motion, BvhError> {
 
 /// Parses BVH bytes; `file` names the source in errors.
 pub fn parse_bytes(bytes: &[u8], file: &str) -> Result<Motion, BvhError> {
-    let text = String::from_utf8_lossy(bytes);
-    parse(&text, file)
+    // Strict validation is much faster than the lossy walk; garbage takes the slow path and
+    // then fails with a syntax error naming its line.
+    match std::str::from_utf8(bytes) {
+        Ok(text) => parse(text, file),
+        Err(_) => parse(&String::from_utf8_lossy(bytes), file),
+    }
 }
 
 /// Parses BVH text; `file` names the source in errors.
@@ -110,7 +112,10 @@ pub fn parse(text: &str, file: &str) -> Result<Motion, BvhError> {
     // Some exporters write further ROOTs; we keep one skeleton per file.
     let (line, tok) = p.token("'MOTION'")?;
     if tok.eq_ignore_ascii_case("ROOT") {
-        return Err(p.err_at(line, "a second ROOT is not supported (one skeleton per file)"));
+        return Err(p.err_at(
+            line,
+            "a second ROOT is not supported (one skeleton per file)",
+        ));
     }
     if !tok.eq_ignore_ascii_case("MOTION") {
         return Err(p.err_at(line, format!("expected 'MOTION' or '}}', found '{}'", tok)));
@@ -147,7 +152,11 @@ pub fn parse(text: &str, file: &str) -> Result<Motion, BvhError> {
                     return Err(syntax(
                         file,
                         p.line_no,
-                        format!("expected a number in frame {}, found '{}'", present, clip(tok)),
+                        format!(
+                            "expected a number in frame {}, found '{}'",
+                            present,
+                            clip(tok)
+                        ),
                     ))
                 }
             }
@@ -271,9 +280,8 @@ impl<'a, I: Iterator<Item = &'a str>> Parser<'a, I> {
 
     fn number(&mut self, what: &str) -> Result<f64, BvhError> {
         let (line, t) = self.token(what)?;
-        parse_number(t).ok_or_else(|| {
-            self.err_at(line, format!("expected {what}, found '{}'", clip(t)))
-        })
+        parse_number(t)
+            .ok_or_else(|| self.err_at(line, format!("expected {what}, found '{}'", clip(t))))
     }
 
     fn offset(&mut self, owner: &str) -> Result<DVec3, BvhError> {
@@ -394,22 +402,40 @@ impl<'a, I: Iterator<Item = &'a str>> Parser<'a, I> {
             } else if t.eq_ignore_ascii_case("End") {
                 let (l2, site) = self.token("'Site'")?;
                 if !site.eq_ignore_ascii_case("Site") {
-                    return Err(self.err_at(l2, format!("expected 'Site' after 'End', found '{}'", clip(site))));
+                    return Err(self.err_at(
+                        l2,
+                        format!("expected 'Site' after 'End', found '{}'", clip(site)),
+                    ));
                 }
                 let (l3, b) = self.token("'{'")?;
                 if b != "{" {
-                    return Err(self.err_at(l3, format!("expected '{{' after End Site, found '{}'", clip(b))));
+                    return Err(self.err_at(
+                        l3,
+                        format!("expected '{{' after End Site, found '{}'", clip(b)),
+                    ));
                 }
                 let o = self.offset("End Site")?;
                 let (l4, c) = self.token("'}'")?;
                 if c != "}" {
-                    return Err(self.err_at(l4, format!("expected '}}' to close End Site, found '{}'", clip(c))));
+                    return Err(self.err_at(
+                        l4,
+                        format!("expected '}}' to close End Site, found '{}'", clip(c)),
+                    ));
                 }
                 sk.joints[index].end_site = Some(o);
             } else if t.eq_ignore_ascii_case("MOTION") {
-                return Err(self.err_at(l, format!("expected '}}' to close joint '{}' before MOTION", sk.joints[index].name)));
+                return Err(self.err_at(
+                    l,
+                    format!(
+                        "expected '}}' to close joint '{}' before MOTION",
+                        sk.joints[index].name
+                    ),
+                ));
             } else {
-                return Err(self.err_at(l, format!("expected 'JOINT', 'End Site' or '}}', found '{}'", clip(t))));
+                return Err(self.err_at(
+                    l,
+                    format!("expected 'JOINT', 'End Site' or '}}', found '{}'", clip(t)),
+                ));
             }
         }
     }
@@ -454,7 +480,11 @@ pub fn write_header(
         let kw = if j.parent.is_none() { "ROOT" } else { "JOINT" };
         let _ = writeln!(s, "{ind}{kw} {}", j.name);
         let _ = writeln!(s, "{ind}{{");
-        let _ = writeln!(s, "{ind}\tOFFSET {} {} {}", j.offset.x, j.offset.y, j.offset.z);
+        let _ = writeln!(
+            s,
+            "{ind}\tOFFSET {} {} {}",
+            j.offset.x, j.offset.y, j.offset.z
+        );
         if !j.channels.is_empty() {
             let names: Vec<&str> = j.channels.iter().map(|c| c.name()).collect();
             let _ = writeln!(s, "{ind}\tCHANNELS {} {}", names.len(), names.join(" "));
@@ -463,7 +493,11 @@ pub fn write_header(
             rec(s, sk, c, depth + 1, children);
         }
         if let Some(e) = j.end_site {
-            let _ = writeln!(s, "{ind}\tEnd Site\n{ind}\t{{\n{ind}\t\tOFFSET {} {} {}\n{ind}\t}}", e.x, e.y, e.z);
+            let _ = writeln!(
+                s,
+                "{ind}\tEnd Site\n{ind}\t{{\n{ind}\t\tOFFSET {} {} {}\n{ind}\t}}",
+                e.x, e.y, e.z
+            );
         }
         let _ = writeln!(s, "{ind}}}");
     }
@@ -523,7 +557,11 @@ pub fn write(out: &mut impl Write, motion: &Motion, opts: WriteOptions) -> io::R
 
 /// Writes a motion to a file through a temporary file renamed into place, so a reader
 /// never sees half a file.
-pub fn write_file(path: impl AsRef<Path>, motion: &Motion, opts: WriteOptions) -> Result<(), BvhError> {
+pub fn write_file(
+    path: impl AsRef<Path>,
+    motion: &Motion,
+    opts: WriteOptions,
+) -> Result<(), BvhError> {
     let path = path.as_ref();
     let io_err = |source| BvhError::Io {
         path: path.display().to_string(),
@@ -551,7 +589,10 @@ mod tests {
         assert_eq!(m.skeleton.joints.len(), 2);
         assert_eq!(m.skeleton.joints[1].name, "mixamorig:Spine");
         assert_eq!(m.skeleton.joints[1].offset, DVec3::new(0.0, 15.0, 0.0));
-        assert_eq!(m.skeleton.joints[1].end_site, Some(DVec3::new(0.0, 5.0, 0.0)));
+        assert_eq!(
+            m.skeleton.joints[1].end_site,
+            Some(DVec3::new(0.0, 5.0, 0.0))
+        );
         assert_eq!(m.frames(), 2);
         assert_eq!(m.frame_time, 0.0083333);
         assert_eq!(m.frame(1)[6], 1e-3);
@@ -580,13 +621,20 @@ mod tests {
     fn errors_name_the_line() {
         let s = SMALL.replace("mixamorig:Spine\n{", "mixamorig:Spine\nOFFSET");
         let e = parse(&s, "take.bvh").unwrap_err().to_string();
-        assert_eq!(e, "take.bvh:7: expected '{' after JOINT name, found 'OFFSET'");
+        assert_eq!(
+            e,
+            "take.bvh:7: expected '{' after JOINT name, found 'OFFSET'"
+        );
     }
 
     #[test]
     fn decimals_trim() {
         let mut l = String::new();
-        format_frame(&mut l, &[1.5, -0.0000001, 2.0, 1.23456789], WriteOptions { decimals: Some(6) });
+        format_frame(
+            &mut l,
+            &[1.5, -0.0000001, 2.0, 1.23456789],
+            WriteOptions { decimals: Some(6) },
+        );
         assert_eq!(l, "1.5 0 2 1.234568\n");
     }
 }

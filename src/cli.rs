@@ -17,7 +17,11 @@ use crate::plot::{speed_svg, SpeedFigure};
 use crate::signal::{FilterKind, Span, SpeedKind};
 
 #[derive(Parser, Debug)]
-#[command(name = "koma", version, about = "Motion capture to limited animation: key poses, inbetweens, twos and threes")]
+#[command(
+    name = "koma",
+    version,
+    about = "Motion capture to limited animation: key poses, inbetweens, twos and threes"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -101,7 +105,10 @@ impl DetectArgs {
             bail!("--eps must be a finite number ≥ 0, got {}", self.eps);
         }
         if !(self.min_rise >= 0.0 && self.min_rise.is_finite()) {
-            bail!("--min-rise must be a finite number ≥ 0, got {}", self.min_rise);
+            bail!(
+                "--min-rise must be a finite number ≥ 0, got {}",
+                self.min_rise
+            );
         }
         if !(0.0..=1.0).contains(&self.rise_frac) {
             bail!("--rise-frac must be in [0, 1], got {}", self.rise_frac);
@@ -239,7 +246,10 @@ fn cmd_keys(file: &Path, p: &KeyParams, joints: &[String], as_json: bool) -> Res
         a.resolved.window_frames,
         a.resolved.detect.lookahead
     );
-    println!("{:<24} {:>6} {:>6} {:>8}  key frames", "joint", "keys", "walls", "keys/s");
+    println!(
+        "{:<24} {:>6} {:>6} {:>8}  key frames",
+        "joint", "keys", "walls", "keys/s"
+    );
     for j in &a.joints {
         let list: Vec<String> = j.keys.iter().map(|k| k.to_string()).collect();
         let mut shown = list.iter().take(12).cloned().collect::<Vec<_>>().join(" ");
@@ -310,11 +320,17 @@ fn cmd_sweep(
         m.fps(),
         base.rule
     );
-    println!("{:>7} {:>10} {:>11} {:>20}", "window", "lookahead", "total keys", "distinct key frames");
+    println!(
+        "{:>7} {:>10} {:>11} {:>20}",
+        "window", "lookahead", "total keys", "distinct key frames"
+    );
     for r in &rows {
         println!(
             "{:>7} {:>10} {:>11} {:>20}",
-            r["window"], r["lookahead"], r["total_keys"], r["distinct_key_frames"]
+            r["window"].as_u64().unwrap_or(0),
+            r["lookahead"].as_u64().unwrap_or(0),
+            r["total_keys"].as_u64().unwrap_or(0),
+            r["distinct_key_frames"].as_u64().unwrap_or(0)
         );
     }
     Ok(())
@@ -332,7 +348,9 @@ fn cmd_plot(file: &Path, p: &KeyParams, joint: &str, out: &Path) -> Result<()> {
     };
     let title = format!(
         "{} — {}: {:?} rule, window {} frames, K = {}",
-        file.file_name().map(|f| f.to_string_lossy()).unwrap_or_default(),
+        file.file_name()
+            .map(|f| f.to_string_lossy())
+            .unwrap_or_default(),
         jk.name,
         p.rule,
         a.resolved.window_frames,

@@ -20,9 +20,6 @@
 //!
 //! Frames are indices of the filtered signal; the caller subtracts the filter's delay.
 
-use ringbuf::traits::{Consumer, RingBuffer};
-use ringbuf::LocalRb;
-use ringbuf::storage::Heap;
 use serde::Serialize;
 
 /// Which detection rule.
@@ -88,6 +85,22 @@ pub struct Event {
     pub speed: f64,
 }
 
+/// The paper's key pattern on accelerations `a0 = a[t]`, `a1 = a[t+1]`: decelerating →
+/// accelerating, constant → accelerating, decelerating → constant. Written as the rule
+/// reads, not minimised.
+#[allow(clippy::nonminimal_bool)]
+#[inline]
+pub fn key_shape(a0: f64, a1: f64, e: f64) -> bool {
+    (a0 < -e && a1 > e) || (a0.abs() <= e && a1 > e) || (a0 < -e && a1.abs() <= e)
+}
+
+/// The wall pattern: accelerating → decelerating, accelerating → constant.
+#[allow(clippy::nonminimal_bool)]
+#[inline]
+pub fn wall_shape(a0: f64, a1: f64, e: f64) -> bool {
+    (a0 > e && a1 < -e) || (a0 > e && a1.abs() <= e)
+}
+
 /// Holds back an event until no slower (key) / faster (wall) one can replace it.
 #[derive(Debug, Clone, Default)]
 struct Gap {
@@ -107,7 +120,11 @@ impl Gap {
         out: &mut Vec<Event>,
     ) {
         if gap == 0 {
-            out.push(Event { kind, frame: t, speed: y });
+            out.push(Event {
+                kind,
+                frame: t,
+                speed: y,
+            });
             return;
         }
         self.release(t, gap, kind, out);
@@ -126,7 +143,11 @@ impl Gap {
     fn release(&mut self, now: usize, gap: usize, kind: EventKind, out: &mut Vec<Event>) {
         if let Some((p, py)) = self.pending {
             if now >= p + gap {
-                out.push(Event { kind, frame: p, speed: py });
+                out.push(Event {
+                    kind,
+                    frame: p,
+                    speed: py,
+                });
                 self.last = Some(p);
                 self.pending = None;
             }
@@ -135,7 +156,11 @@ impl Gap {
 
     fn finish(&mut self, kind: EventKind, out: &mut Vec<Event>) {
         if let Some((p, py)) = self.pending.take() {
-            out.push(Event { kind, frame: p, speed: py });
+            out.push(Event {
+                kind,
+                frame: p,
+                speed: py,
+            });
             self.last = Some(p);
         }
     }
@@ -144,8 +169,9 @@ impl Gap {
 /// The streaming detector for one joint.
 pub struct Detector {
     p: DetectParams,
-    /// y[t-1], y[t], …, y[t+K] once full.
-    ring: LocalRb<Heap<f64>>,
+    /// The last `K + 2` values, y[t-1], y[t], …, y[t+K] once full; `head` is the oldest.
+    ring: Box<[f64]>,
+    head: usize,
     /// Index of the next value pushed.
     next: usize,
     envelope: f64,
@@ -160,7 +186,8 @@ impl Detector {
             ..p
         };
         Detector {
-            ring: LocalRb::new(p.lookahead + 2),
+            ring: vec![0.0; p.lookahead + 2].into_boxed_slice(),
+            head: 0,
             p,
             next: 0,
             envelope: 0.0,
@@ -175,7 +202,18 @@ impl Detector {
 
     /// Feeds filtered speed `y` of the next frame; appends decided events to `out`.
     pub fn push(&mut self, y: f64, out: &mut Vec<Event>) {
-        self.ring.push_overwrite(y);
+        // Overwrite the oldest slot; until the ring is full the oldest is slot 0.
+        let cap = self.ring.len();
+        if self.next < cap {
+            self.ring[self.next] = y;
+        } else {
+            self.ring[self.head] = y;
+            self.head = if self.head + 1 == cap {
+                0
+            } else {
+                self.head + 1
+            };
+        }
         self.envelope = y.max(self.envelope * self.p.envelope_decay);
         self.next += 1;
         let k = self.p.lookahead;
@@ -183,14 +221,16 @@ impl Detector {
             return;
         }
         let t = self.next - 1 - k;
-        let (a, b) = self.ring.as_slices();
-        let at = |i: usize| if i < a.len() { a[i] } else { b[i - a.len()] };
+        let (ring, head) = (&self.ring, self.head);
+        let at = |i: usize| {
+            let j = head + i;
+            ring[if j >= cap { j - cap } else { j }]
+        };
         let (ym, y0, y1) = (at(0), at(1), at(2));
         let e = self.p.eps;
         let (a0, a1) = (y0 - ym, y1 - y0);
-        let key_shape =
-            (a0 < -e && a1 > e) || (a0.abs() <= e && a1 > e) || (a0 < -e && a1.abs() <= e);
-        let wall_shape = (a0 > e && a1 < -e) || (a0 > e && a1.abs() <= e);
+        let key_shape = key_shape(a0, a1, e);
+        let wall_shape = wall_shape(a0, a1, e);
         let need = self.p.min_rise.max(self.p.rise_frac * self.envelope);
         if key_shape {
             let mut lo = f64::INFINITY;
@@ -230,7 +270,7 @@ impl Detector {
 
     /// Forgets everything (a stream restart).
     pub fn reset(&mut self) {
-        self.ring.clear();
+        self.head = 0;
         self.next = 0;
         self.envelope = 0.0;
         self.keys = Gap::default();
@@ -259,9 +299,8 @@ pub fn detect_batch(y: &[f64], p: &DetectParams) -> (Vec<usize>, Vec<usize>) {
         let need = p.min_rise.max(p.rise_frac * env[t + k]);
         let lo = ahead.iter().cloned().fold(f64::INFINITY, f64::min);
         let hi = ahead.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-        let key_shape =
-            (a0 < -e && a1 > e) || (a0.abs() <= e && a1 > e) || (a0 < -e && a1.abs() <= e);
-        let wall_shape = (a0 > e && a1 < -e) || (a0 > e && a1.abs() <= e);
+        let key_shape = key_shape(a0, a1, e);
+        let wall_shape = wall_shape(a0, a1, e);
         if key_shape && lo > y[t] && hi - y[t] >= need {
             key_cands.push(t);
         }
@@ -289,7 +328,11 @@ pub fn detect_batch(y: &[f64], p: &DetectParams) -> (Vec<usize>, Vec<usize>) {
             }
             pending = match pending {
                 Some(pd) => {
-                    let better = if slower_wins { y[t] < y[pd] } else { y[t] > y[pd] };
+                    let better = if slower_wins {
+                        y[t] < y[pd]
+                    } else {
+                        y[t] > y[pd]
+                    };
                     Some(if better { t } else { pd })
                 }
                 None => Some(t),
@@ -312,15 +355,25 @@ mod tests {
             d.push(v, &mut ev);
         }
         d.finish(&mut ev);
-        let keys = ev.iter().filter(|e| e.kind == EventKind::Key).map(|e| e.frame).collect();
-        let walls = ev.iter().filter(|e| e.kind == EventKind::Wall).map(|e| e.frame).collect();
+        let keys = ev
+            .iter()
+            .filter(|e| e.kind == EventKind::Key)
+            .map(|e| e.frame)
+            .collect();
+        let walls = ev
+            .iter()
+            .filter(|e| e.kind == EventKind::Wall)
+            .map(|e| e.frame)
+            .collect();
         (keys, walls)
     }
 
     #[test]
     fn finds_a_minimum_and_a_peak() {
         // Slows to a stop at 3, speeds up to a peak at 8, slows again.
-        let y = [5.0, 4.0, 2.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 5.0, 4.0, 3.0, 2.0, 1.5, 1.2];
+        let y = [
+            5.0, 4.0, 2.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 5.0, 4.0, 3.0, 2.0, 1.5, 1.2,
+        ];
         let (k, w) = stream(&y, DetectParams::paper(3, 0.0));
         assert_eq!(k, vec![3]);
         assert_eq!(w, vec![8]);
@@ -335,7 +388,9 @@ mod tests {
 
     #[test]
     fn gap_keeps_the_slower_key() {
-        let y = [5.0, 3.0, 1.0, 3.0, 4.0, 5.0, 0.5, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0];
+        let y = [
+            5.0, 3.0, 1.0, 3.0, 4.0, 5.0, 0.5, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0,
+        ];
         let mut p = DetectParams::paper(2, 0.0);
         p.min_gap = 6;
         let (k, _) = stream(&y, p);

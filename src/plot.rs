@@ -70,9 +70,11 @@ pub fn speed_svg(path: &Path, fig: &SpeedFigure) -> anyhow::Result<()> {
         .label(format!("key frames ({})", fig.keys.len()))
         .legend(|(x, y)| Circle::new((x + 10, y), 5, RED.filled()));
     chart
-        .draw_series(fig.walls.iter().map(|&w| {
-            TriangleMarker::new((t(w), at(w)), 6, RGBColor(0, 150, 0).filled())
-        }))?
+        .draw_series(
+            fig.walls
+                .iter()
+                .map(|&w| TriangleMarker::new((t(w), at(w)), 6, RGBColor(0, 150, 0).filled())),
+        )?
         .label(format!("wall frames ({})", fig.walls.len()))
         .legend(|(x, y)| TriangleMarker::new((x + 10, y), 6, RGBColor(0, 150, 0).filled()));
     chart

@@ -288,7 +288,10 @@ impl Filter for MovingAverage {
         }
         self.ring[self.head] = x;
         self.sum += x;
-        self.head = (self.head + 1) % cap;
+        self.head += 1;
+        if self.head == cap {
+            self.head = 0;
+        }
         self.pushes += 1;
         self.flush_frame = self.pushes.saturating_sub(self.after);
         // A running sum drifts; re-add the window once per lap to keep it exact.
@@ -425,7 +428,9 @@ mod tests {
 
     #[test]
     fn centred_matches_definition() {
-        let x: Vec<f64> = (0..57).map(|i| ((i * 37) % 11) as f64 * 0.3 + i as f64).collect();
+        let x: Vec<f64> = (0..57)
+            .map(|i| ((i * 37) % 11) as f64 * 0.3 + i as f64)
+            .collect();
         for n in [1, 2, 3, 4, 5, 10, 20, 30, 80] {
             let got = filter_all(&mut MovingAverage::centered(n), &x);
             let want = centred_reference(&x, n);

@@ -117,7 +117,11 @@ impl Skeleton {
         let mut extent: f64 = 0.0;
         for (i, j) in self.joints.iter().enumerate() {
             let base = j.parent.map_or(DVec3::ZERO, |p| world[p]);
-            world[i] = if j.parent.is_some() { base + j.offset } else { DVec3::ZERO };
+            world[i] = if j.parent.is_some() {
+                base + j.offset
+            } else {
+                DVec3::ZERO
+            };
             extent = extent.max(world[i].length());
             if let Some(e) = j.end_site {
                 extent = extent.max((world[i] + e).length());
@@ -175,8 +179,7 @@ impl Skeleton {
         let mut mats: Vec<DMat4> = Vec::with_capacity(self.joints.len());
         out.clear();
         for (i, j) in self.joints.iter().enumerate() {
-            let local =
-                DMat4::from_rotation_translation(pose.rotations[i], pose.translations[i]);
+            let local = DMat4::from_rotation_translation(pose.rotations[i], pose.translations[i]);
             let m = match j.parent {
                 Some(p) => mats[p] * local,
                 None => local,
@@ -191,7 +194,11 @@ impl Skeleton {
 /// A joint with position channels takes its translation from them (missing axes 0),
 /// replacing its OFFSET, as Blender's importer reads them.
 pub fn joint_transform(j: &Joint, v: &[f64]) -> (DVec3, DQuat) {
-    let mut t = if j.has_position() { DVec3::ZERO } else { j.offset };
+    let mut t = if j.has_position() {
+        DVec3::ZERO
+    } else {
+        j.offset
+    };
     let mut r = DQuat::IDENTITY;
     for (c, &x) in j.channels.iter().zip(v) {
         if c.is_rotation() {
@@ -237,7 +244,9 @@ pub fn quat_to_euler(q: DQuat, order: &[usize]) -> Vec<f64> {
             // first three distinct axes and give the rest zero.
             let mut out = vec![0.0; order.len()];
             if order.len() >= 2 {
-                let rest = (0..3).find(|a| *a != order[0] && *a != order[1]).unwrap_or(0);
+                let rest = (0..3)
+                    .find(|a| *a != order[0] && *a != order[1])
+                    .unwrap_or(0);
                 let e = euler3(q, [order[0], order[1], rest]);
                 out[0] = e[0];
                 out[1] = e[1];
@@ -284,7 +293,8 @@ impl Pose {
         for i in 0..self.rotations.len() {
             out.translations
                 .push(self.translations[i].lerp(other.translations[i], t));
-            out.rotations.push(self.rotations[i].slerp(other.rotations[i], t));
+            out.rotations
+                .push(self.rotations[i].slerp(other.rotations[i], t));
         }
     }
 }

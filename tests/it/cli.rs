@@ -11,8 +11,16 @@ fn koma() -> Command {
 
 #[test]
 fn keys_json_has_the_documented_shape() {
-    let out = koma().args(["keys", "--json"]).arg(bundled()).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = koma()
+        .args(["keys", "--json"])
+        .arg(bundled())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["file"], "cmu_131_01.bvh");
     assert_eq!(v["frames"], 994);
@@ -23,7 +31,10 @@ fn keys_json_has_the_documented_shape() {
     let joints = v["joints"].as_array().unwrap();
     assert_eq!(joints.len(), 31);
     assert_eq!(joints[0]["name"], "Hips");
-    let total: usize = joints.iter().map(|j| j["keys"].as_array().unwrap().len()).sum();
+    let total: usize = joints
+        .iter()
+        .map(|j| j["keys"].as_array().unwrap().len())
+        .sum();
     assert_eq!(v["total_keys"].as_u64().unwrap() as usize, total);
     assert!(total > 0);
     assert!(!v["union_keys"].as_array().unwrap().is_empty());
@@ -33,13 +44,25 @@ fn keys_json_has_the_documented_shape() {
 fn keys_paper_rule_matches_reference_totals() {
     let f = shared_data().join("bvh/bandai_dataset-1_kick_normal_001.bvh");
     let out = koma()
-        .args(["keys", "--rule", "paper", "--window", "10", "--lookahead", "5", "--json"])
+        .args([
+            "keys",
+            "--rule",
+            "paper",
+            "--window",
+            "10",
+            "--lookahead",
+            "5",
+            "--json",
+        ])
         .arg(f)
         .output()
         .unwrap();
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
     let exp: Value = serde_json::from_str(
-        &std::fs::read_to_string(shared_data().join("expected/bandai_dataset-1_kick_normal_001.keys-paper-w10-k5.json")).unwrap(),
+        &std::fs::read_to_string(
+            shared_data().join("expected/bandai_dataset-1_kick_normal_001.keys-paper-w10-k5.json"),
+        )
+        .unwrap(),
     )
     .unwrap();
     assert_eq!(v["total_keys"], exp["total_keys"]);
@@ -47,11 +70,22 @@ fn keys_paper_rule_matches_reference_totals() {
 
 #[test]
 fn keys_joint_selection_and_text_output() {
-    let out = koma().args(["keys", "--joints", "LeftWrist,RightWrist"]).arg(bundled()).output().unwrap();
+    let out = koma()
+        .args(["keys", "--joints", "LeftWrist,RightWrist"])
+        .arg(bundled())
+        .output()
+        .unwrap();
     assert!(out.status.success());
     let text = String::from_utf8(out.stdout).unwrap();
-    assert!(text.contains("LeftWrist") && text.contains("RightWrist") && !text.contains("Head"), "{text}");
-    let out = koma().args(["keys", "--joints", "Nope"]).arg(bundled()).output().unwrap();
+    assert!(
+        text.contains("LeftWrist") && text.contains("RightWrist") && !text.contains("Head"),
+        "{text}"
+    );
+    let out = koma()
+        .args(["keys", "--joints", "Nope"])
+        .arg(bundled())
+        .output()
+        .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("no joint named 'Nope'"));
 }
@@ -64,15 +98,31 @@ fn bad_input_exits_non_zero_with_the_line() {
     let out = koma().arg("keys").arg(&p).output().unwrap();
     assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("bad.bvh:4: unexpected end of file, expected the OFFSET z value"), "{err}");
-    let out = koma().args(["keys", "--window", "fast"]).arg(&p).output().unwrap();
+    assert!(
+        err.contains("bad.bvh:4: unexpected end of file, expected the OFFSET z value"),
+        "{err}"
+    );
+    let out = koma()
+        .args(["keys", "--window", "fast"])
+        .arg(&p)
+        .output()
+        .unwrap();
     assert!(!out.status.success());
 }
 
 #[test]
 fn sweep_prints_a_table_and_json() {
     let out = koma()
-        .args(["sweep", "--rule", "paper", "--windows", "10,20", "--lookaheads", "5,10", "--json"])
+        .args([
+            "sweep",
+            "--rule",
+            "paper",
+            "--windows",
+            "10,20",
+            "--lookaheads",
+            "5,10",
+            "--json",
+        ])
         .arg(bundled())
         .output()
         .unwrap();
@@ -81,7 +131,11 @@ fn sweep_prints_a_table_and_json() {
     let rows = v["rows"].as_array().unwrap();
     assert_eq!(rows.len(), 4);
     assert!(rows[0]["total_keys"].as_u64().unwrap() > rows[3]["total_keys"].as_u64().unwrap());
-    let out = koma().args(["sweep", "--windows", "100ms,200ms"]).arg(bundled()).output().unwrap();
+    let out = koma()
+        .args(["sweep", "--windows", "100ms,200ms"])
+        .arg(bundled())
+        .output()
+        .unwrap();
     let text = String::from_utf8(out.stdout).unwrap();
     assert!(text.contains("distinct key frames"), "{text}");
     assert_eq!(text.lines().count(), 2 + 4);
@@ -91,8 +145,17 @@ fn sweep_prints_a_table_and_json() {
 fn plot_writes_an_svg() {
     let dir = tempfile::tempdir().unwrap();
     let svg = dir.path().join("wrist.svg");
-    let out = koma().args(["plot", "--joint", "LeftWrist", "-o"]).arg(&svg).arg(bundled()).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = koma()
+        .args(["plot", "--joint", "LeftWrist", "-o"])
+        .arg(&svg)
+        .arg(bundled())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let s = std::fs::read_to_string(&svg).unwrap();
     assert!(s.starts_with("<svg"));
     assert!(s.contains("filtered speed") && s.contains("key frames"));

@@ -19,7 +19,11 @@ pub fn corpus() -> Vec<PathBuf> {
         .filter(|p| p.extension().is_some_and(|x| x == "bvh"))
         .collect();
     v.sort();
-    assert!(v.len() >= 12, "expected the 12-file corpus in {}", dir.display());
+    assert!(
+        v.len() >= 12,
+        "expected the 12-file corpus in {}",
+        dir.display()
+    );
     v
 }
 

@@ -31,7 +31,12 @@ fn every_file_parses_with_the_frames_present() {
         assert_eq!(m.frames(), frames, "{name}");
         assert_eq!(m.skeleton.rotating_joints().len(), joints, "{name}");
         // Only Boxing_Toes has a header that disagrees with its lines.
-        assert_eq!(m.warnings.len(), usize::from(name == "assimp_Boxing_Toes.bvh"), "{name}: {:?}", m.warnings);
+        assert_eq!(
+            m.warnings.len(),
+            usize::from(name == "assimp_Boxing_Toes.bvh"),
+            "{name}: {:?}",
+            m.warnings
+        );
     }
 }
 
@@ -40,7 +45,11 @@ fn mixed_rotation_orders_are_kept_per_joint() {
     let m = load("cmu_131_01.bvh");
     let order = |n: &str| {
         let j = &m.skeleton.joints[m.skeleton.find(n).unwrap()];
-        j.channels.iter().map(|c| c.name()).collect::<Vec<_>>().join(" ")
+        j.channels
+            .iter()
+            .map(|c| c.name())
+            .collect::<Vec<_>>()
+            .join(" ")
     };
     assert_eq!(order("LeftElbow"), "Zrotation Xrotation Yrotation");
     assert_eq!(order("LeftKnee"), "Zrotation Yrotation Xrotation");
@@ -59,12 +68,21 @@ fn every_file_round_trips() {
         let back = round_trip(&m, WriteOptions::default());
         assert_eq!(back.skeleton, m.skeleton, "{}", path.display());
         assert_eq!(back.frame_time, m.frame_time);
-        assert_eq!(back.values, m.values, "{}: shortest text reads back exactly", path.display());
+        assert_eq!(
+            back.values,
+            m.values,
+            "{}: shortest text reads back exactly",
+            path.display()
+        );
         assert!(back.warnings.is_empty());
         let six = round_trip(&m, WriteOptions { decimals: Some(6) });
         assert_eq!(six.skeleton, m.skeleton);
         for (a, b) in six.values.iter().zip(&m.values) {
-            assert!((a - b).abs() <= 5e-7 + 1e-12 * b.abs(), "{}: {a} vs {b}", path.display());
+            assert!(
+                (a - b).abs() <= 5e-7 + 1e-12 * b.abs(),
+                "{}: {a} vs {b}",
+                path.display()
+            );
         }
     }
 }
@@ -86,8 +104,18 @@ fn every_file_gets_keys_and_koma_extras_only_filter() {
         assert!(koma.total_keys() < paper.total_keys(), "{}", path.display());
         for (jp, jk) in paper.joints.iter().zip(&koma.joints) {
             assert!(jk.keys.windows(2).all(|w| w[0] < w[1]));
-            assert!(jk.keys.iter().all(|k| jp.keys.contains(k)), "{} {}", path.display(), jk.name);
-            assert!(jk.walls.iter().all(|k| jp.walls.contains(k)), "{} {}", path.display(), jk.name);
+            assert!(
+                jk.keys.iter().all(|k| jp.keys.contains(k)),
+                "{} {}",
+                path.display(),
+                jk.name
+            );
+            assert!(
+                jk.walls.iter().all(|k| jp.walls.contains(k)),
+                "{} {}",
+                path.display(),
+                jk.name
+            );
             assert!(jk.keys.iter().all(|&k| k < m.frames()));
         }
     }
@@ -121,10 +149,16 @@ fn koma_rule_gives_animator_rates_and_paper_rule_over_detects() {
     ] {
         let m = load(name);
         let koma = rate_per_moving_joint(&m, &KeyParams::default());
-        assert!((0.7..=3.0).contains(&koma), "{name}: koma rule {koma:.2} keys/s per moving joint");
+        assert!(
+            (0.7..=3.0).contains(&koma),
+            "{name}: koma rule {koma:.2} keys/s per moving joint"
+        );
         if m.fps() > 90.0 {
             let paper = rate_per_moving_joint(&m, &KeyParams::paper());
-            assert!(paper > 1.5 * koma, "{name}: paper {paper:.2} vs koma {koma:.2}");
+            assert!(
+                paper > 1.5 * koma,
+                "{name}: paper {paper:.2} vs koma {koma:.2}"
+            );
         }
     }
 }
@@ -151,8 +185,14 @@ fn durations_behave_alike_across_capture_rates() {
     let count = |m: &Motion, p: &KeyParams| analyze(m, p, None).total_keys() as f64;
     let koma = count(&m120, &KeyParams::default()) / count(&m30, &KeyParams::default());
     let paper = count(&m120, &KeyParams::paper()) / count(&m30, &KeyParams::paper());
-    assert!((0.75..=1.33).contains(&koma), "koma rule 120/30 fps key ratio {koma:.2}");
-    assert!(paper > 2.0, "frame-count settings differ across rates: {paper:.2}");
+    assert!(
+        (0.75..=1.33).contains(&koma),
+        "koma rule 120/30 fps key ratio {koma:.2}"
+    );
+    assert!(
+        paper > 2.0,
+        "frame-count settings differ across rates: {paper:.2}"
+    );
 }
 
 #[test]
@@ -169,17 +209,25 @@ fn sweep_counts_fall_as_window_and_lookahead_grow() {
             };
             analyze(&m, &p, None).total_keys()
         };
-        let t: Vec<Vec<usize>> = [10, 20, 30].iter().map(|&w| vec![count(w, 5), count(w, 10)]).collect();
+        let t: Vec<Vec<usize>> = [10, 20, 30]
+            .iter()
+            .map(|&w| vec![count(w, 5), count(w, 10)])
+            .collect();
         for row in &t {
             all += 1;
             ok += usize::from(row[1] <= row[0]);
         }
-        for k in 0..2 {
-            all += 2;
-            ok += usize::from(t[1][k] <= t[0][k]) + usize::from(t[2][k] <= t[1][k]);
+        for pair in t.windows(2) {
+            for (wider, narrower) in pair[1].iter().zip(&pair[0]) {
+                all += 1;
+                ok += usize::from(wider <= narrower);
+            }
         }
     }
-    assert!(ok * 10 >= all * 9, "counts fell in only {ok} of {all} steps");
+    assert!(
+        ok * 10 >= all * 9,
+        "counts fell in only {ok} of {all} steps"
+    );
 }
 
 #[test]
@@ -187,7 +235,14 @@ fn causal_filter_keys_are_reported_where_the_motion_is() {
     let m = load("assimp_Boxing_Toes.bvh");
     let centred = analyze(&m, &KeyParams::default(), None);
     for filter in [FilterKind::Causal, FilterKind::Butter] {
-        let live = analyze(&m, &KeyParams { filter, ..KeyParams::default() }, None);
+        let live = analyze(
+            &m,
+            &KeyParams {
+                filter,
+                ..KeyParams::default()
+            },
+            None,
+        );
         let mut offsets: Vec<i64> = Vec::new();
         for (c, l) in centred.joints.iter().zip(&live.joints) {
             for &k in &c.keys {
@@ -200,7 +255,11 @@ fn causal_filter_keys_are_reported_where_the_motion_is() {
         }
         offsets.sort_unstable();
         let median = offsets[offsets.len() / 2];
-        assert!(median.abs() <= 2, "{filter:?}: median offset {median} frames over {} keys", offsets.len());
+        assert!(
+            median.abs() <= 2,
+            "{filter:?}: median offset {median} frames over {} keys",
+            offsets.len()
+        );
     }
 }
 
@@ -208,5 +267,11 @@ fn causal_filter_keys_are_reported_where_the_motion_is() {
 fn bundled_capture_is_the_corpus_file() {
     let a = bvh::read_file(bundled()).unwrap();
     let b = load("cmu_131_01.bvh");
-    assert_eq!(a, Motion { warnings: a.warnings.clone(), ..b });
+    assert_eq!(
+        a,
+        Motion {
+            warnings: a.warnings.clone(),
+            ..b
+        }
+    );
 }

@@ -20,15 +20,24 @@ fn stream(y: &[f64], p: DetectParams) -> (Vec<usize>, Vec<usize>) {
 }
 
 fn params() -> impl Strategy<Value = DetectParams> {
-    (1usize..12, prop_oneof![Just(0.0), 0.0..0.3f64], 0.0..1.0f64, 0.0..0.3f64, 0usize..15, 0.9..1.0f64)
-        .prop_map(|(lookahead, eps, min_rise, rise_frac, min_gap, envelope_decay)| DetectParams {
-            lookahead,
-            eps,
-            min_rise,
-            rise_frac,
-            min_gap,
-            envelope_decay,
-        })
+    (
+        1usize..12,
+        prop_oneof![Just(0.0), 0.0..0.3f64],
+        0.0..1.0f64,
+        0.0..0.3f64,
+        0usize..15,
+        0.9..1.0f64,
+    )
+        .prop_map(
+            |(lookahead, eps, min_rise, rise_frac, min_gap, envelope_decay)| DetectParams {
+                lookahead,
+                eps,
+                min_rise,
+                rise_frac,
+                min_gap,
+                envelope_decay,
+            },
+        )
 }
 
 /// Speeds with plateaus (exact ties) as well as noise, as real filtered curves have.

@@ -32,7 +32,11 @@ fn check_keys(bvh: &str, window: usize, lookahead: usize) {
     let got_names: Vec<&str> = a.joints.iter().map(|j| j.name.as_str()).collect();
     assert_eq!(got_names, names, "joints listed, in file order");
     let list = |v: &Value| -> Vec<usize> {
-        v.as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as usize).collect()
+        v.as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_u64().unwrap() as usize)
+            .collect()
     };
     let mut problems = Vec::new();
     for (e, g) in ej.iter().zip(&a.joints) {
@@ -41,11 +45,18 @@ fn check_keys(bvh: &str, window: usize, lookahead: usize) {
             let missing = unmatched(&want, got, 1);
             let extra = unmatched(got, &want, 1);
             if !missing.is_empty() || !extra.is_empty() {
-                problems.push(format!("{} {kind}: missing {missing:?}, extra {extra:?}", g.name));
+                problems.push(format!(
+                    "{} {kind}: missing {missing:?}, extra {extra:?}",
+                    g.name
+                ));
             }
         }
     }
-    assert!(problems.is_empty(), "{bvh} w{window} k{lookahead}:\n{}", problems.join("\n"));
+    assert!(
+        problems.is_empty(),
+        "{bvh} w{window} k{lookahead}:\n{}",
+        problems.join("\n")
+    );
 }
 
 #[test]
@@ -74,10 +85,17 @@ fn forward_kinematics_matches_reference() {
     for entry in std::fs::read_dir(shared_data().join("expected")).unwrap() {
         let path = entry.unwrap().path();
         let name = path.file_name().unwrap().to_string_lossy().to_string();
-        let Some(stem) = name.strip_suffix(".fk.json") else { continue };
+        let Some(stem) = name.strip_suffix(".fk.json") else {
+            continue;
+        };
         let exp = expected(&name);
         let m = load(&format!("{stem}.bvh"));
-        let names: Vec<&str> = exp["joints"].as_array().unwrap().iter().map(|j| j.as_str().unwrap()).collect();
+        let names: Vec<&str> = exp["joints"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|j| j.as_str().unwrap())
+            .collect();
         let frames = exp["frames"].as_array().unwrap();
         let wp = exp["world_positions"].as_array().unwrap();
         let mut world = Vec::new();
@@ -86,7 +104,10 @@ fn forward_kinematics_matches_reference() {
             let pose = m.skeleton.pose(m.frame(f));
             m.skeleton.world_positions(&pose, &mut world);
             for (ji, jn) in names.iter().enumerate() {
-                let j = m.skeleton.find(jn).unwrap_or_else(|| panic!("{stem}: no joint {jn}"));
+                let j = m
+                    .skeleton
+                    .find(jn)
+                    .unwrap_or_else(|| panic!("{stem}: no joint {jn}"));
                 let want = wp[fi][ji].as_array().unwrap();
                 for axis in 0..3 {
                     let w = want[axis].as_f64().unwrap();
@@ -100,5 +121,8 @@ fn forward_kinematics_matches_reference() {
         }
         checked += 1;
     }
-    assert!(checked >= 4, "expected at least 4 fk reference files, found {checked}");
+    assert!(
+        checked >= 4,
+        "expected at least 4 fk reference files, found {checked}"
+    );
 }

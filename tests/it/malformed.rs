@@ -14,13 +14,19 @@ fn good() -> String {
 
 #[test]
 fn empty_file() {
-    assert_eq!(err(b""), "take.bvh:1: unexpected end of file, expected 'HIERARCHY'");
+    assert_eq!(
+        err(b""),
+        "take.bvh:1: unexpected end of file, expected 'HIERARCHY'"
+    );
 }
 
 #[test]
 fn binary_garbage() {
     let e = err(&[0x00, 0xff, 0x13, 0x37, 0xde, 0xad, 0xbe, 0xef, b'\n', 0x01]);
-    assert!(e.starts_with("take.bvh:1: expected 'HIERARCHY', found"), "{e}");
+    assert!(
+        e.starts_with("take.bvh:1: expected 'HIERARCHY', found"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -47,28 +53,43 @@ fn missing_brace() {
     let g = good().replacen("JOINT LeftHip\r\n\t\t{", "JOINT LeftHip\r\n", 1);
     assert!(g.len() < good().len(), "the fixture must change");
     let e = err(g.as_bytes());
-    assert!(e.contains("expected '{' after JOINT name, found 'OFFSET'"), "{e}");
+    assert!(
+        e.contains("expected '{' after JOINT name, found 'OFFSET'"),
+        "{e}"
+    );
     assert!(e.starts_with("take.bvh:"), "{e}");
 }
 
 #[test]
 fn unclosed_joint_before_motion() {
     let text = "HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS 3 Xrotation Yrotation Zrotation\nMOTION\nFrames: 0\nFrame Time: 0.1\n";
-    assert_eq!(err(text.as_bytes()), "take.bvh:6: expected '}' to close joint 'a' before MOTION");
+    assert_eq!(
+        err(text.as_bytes()),
+        "take.bvh:6: expected '}' to close joint 'a' before MOTION"
+    );
 }
 
 #[test]
 fn wrong_value_count() {
     let text = "HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS 3 Zrotation Xrotation Yrotation\n}\nMOTION\nFrames: 2\nFrame Time: 0.01\n1 2 3\n1 2\n";
-    assert_eq!(err(text.as_bytes()), "take.bvh:11: frame 1 has 2 values, expected 3 (one per channel)");
+    assert_eq!(
+        err(text.as_bytes()),
+        "take.bvh:11: frame 1 has 2 values, expected 3 (one per channel)"
+    );
 }
 
 #[test]
 fn non_numeric_value() {
     let text = "HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS 3 Zrotation Xrotation Yrotation\n}\nMOTION\nFrames: 1\nFrame Time: 0.01\n1 x2 3\n";
-    assert_eq!(err(text.as_bytes()), "take.bvh:10: expected a number in frame 0, found 'x2'");
+    assert_eq!(
+        err(text.as_bytes()),
+        "take.bvh:10: expected a number in frame 0, found 'x2'"
+    );
     let text = text.replace("x2", "nan");
-    assert_eq!(err(text.as_bytes()), "take.bvh:10: non-finite value 'nan' in frame 0");
+    assert_eq!(
+        err(text.as_bytes()),
+        "take.bvh:10: non-finite value 'nan' in frame 0"
+    );
 }
 
 #[test]
@@ -79,12 +100,17 @@ fn bad_channel_and_frame_time() {
         "take.bvh:5: expected a channel name (Xposition … Zrotation), found 'Wrotation'"
     );
     let text = "HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS 1 Zrotation\n}\nMOTION\nFrames: 1\nFrame Time: 0\n1\n";
-    assert_eq!(err(text.as_bytes()), "take.bvh:9: the frame time must be positive, found 0");
+    assert_eq!(
+        err(text.as_bytes()),
+        "take.bvh:9: the frame time must be positive, found 0"
+    );
 }
 
 #[test]
 fn read_file_names_a_missing_path() {
-    let e = bvh::read_file("/nonexistent/take.bvh").unwrap_err().to_string();
+    let e = bvh::read_file("/nonexistent/take.bvh")
+        .unwrap_err()
+        .to_string();
     assert!(e.starts_with("/nonexistent/take.bvh: "), "{e}");
 }
 
