@@ -8,8 +8,9 @@
 use serde::Serialize;
 
 use crate::bvh::Motion;
-use crate::detect::{DetectParams, Detector, Event, EventKind, Rule};
-use crate::signal::{Filter, FilterKind, FilterSpec, Span, SpeedKind, SpeedMeter};
+use crate::detect::{DetectParams, EventKind, Rule};
+use crate::pipeline::JointKeyer;
+use crate::signal::{FilterKind, FilterSpec, Span, SpeedKind, SpeedMeter};
 use crate::skeleton::Pose;
 
 /// Key-detection settings as a user gives them.
@@ -29,6 +30,8 @@ pub struct KeyParams {
     pub rise_frac: f64,
     /// Koma rule: minimum gap between two keys of one joint.
     pub min_gap: Span,
+    /// Koma rule: also key where a motion settles into a hold.
+    pub settle: bool,
 }
 
 impl Default for KeyParams {
@@ -43,6 +46,7 @@ impl Default for KeyParams {
             min_rise: 0.2,
             rise_frac: 0.1,
             min_gap: Span::Millis(250.0),
+            settle: true,
         }
     }
 }
@@ -91,6 +95,7 @@ impl KeyParams {
                 rise_frac: self.rise_frac,
                 min_gap: self.min_gap.frames(frame_time, 0),
                 envelope_decay: (-frame_time / 1.0).exp(),
+                settle: self.settle,
             },
         };
         let spec = FilterSpec {
@@ -172,33 +177,6 @@ pub fn analyze_with_curves(
     (a, curves)
 }
 
-struct Lane {
-    joint: usize,
-    filter: Box<dyn Filter>,
-    detector: Detector,
-    pushed: usize,
-    events: Vec<Event>,
-}
-
-impl Lane {
-    fn feed(&mut self, x: f64, curves: &mut Option<&mut Curves>) {
-        let y = self.filter.push(x);
-        if let Some(c) = curves.as_deref_mut() {
-            c.raw.push(x);
-        }
-        if self.pushed >= self.filter.lag() {
-            self.emit(y, curves);
-        }
-        self.pushed += 1;
-    }
-    fn emit(&mut self, y: f64, curves: &mut Option<&mut Curves>) {
-        if let Some(c) = curves.as_deref_mut() {
-            c.filtered.push(y);
-        }
-        self.detector.push(y, &mut self.events);
-    }
-}
-
 fn run(
     motion: &Motion,
     params: &KeyParams,
@@ -206,67 +184,59 @@ fn run(
     mut curves: Option<&mut Curves>,
 ) -> Analysis {
     let sk = &motion.skeleton;
-    let resolved = params.resolve(motion.frame_time);
-    let spec = FilterSpec {
-        kind: resolved.filter,
-        window_frames: resolved.window_frames,
-    };
     let selected: Vec<usize> = match joints {
         Some(j) => j.to_vec(),
         None => sk.rotating_joints(),
     };
-    let mut lanes: Vec<Lane> = selected
-        .iter()
-        .map(|&joint| Lane {
-            joint,
-            filter: spec.build(),
-            detector: Detector::new(resolved.detect),
-            pushed: 0,
-            events: Vec::new(),
-        })
-        .collect();
-    let mut meter = SpeedMeter::new(sk, params.speed, motion.frame_time);
+    let mut keyer = JointKeyer::new(sk, motion.frame_time, params, selected.clone());
+    let mut raw_meter = curves
+        .as_ref()
+        .map(|_| SpeedMeter::new(sk, params.speed, motion.frame_time));
+    let mut events = Vec::new();
     let mut pose = Pose::default();
     let frames = motion.frames();
+    let keep_curves = |keyer: &JointKeyer, curves: &mut Option<&mut Curves>| {
+        if let Some(c) = curves.as_deref_mut() {
+            let (_, rows) = keyer.filtered();
+            c.filtered
+                .extend(rows.iter().step_by(selected.len().max(1)));
+        }
+    };
     for f in 0..frames {
         sk.pose_into(motion.frame(f), &mut pose);
-        let ready = meter.push(sk, &pose);
-        for _ in 0..ready {
-            for lane in lanes.iter_mut() {
-                let x = meter.speeds()[lane.joint];
-                lane.feed(x, &mut curves);
+        keyer.push(sk, &pose, &mut events);
+        keep_curves(&keyer, &mut curves);
+        if let (Some(m), Some(c)) = (raw_meter.as_mut(), curves.as_deref_mut()) {
+            let ready = m.push(sk, &pose);
+            for _ in 0..ready {
+                c.raw.push(m.speeds()[selected[0]]);
             }
         }
     }
-    if meter.finish() == 1 {
-        for lane in lanes.iter_mut() {
-            lane.feed(0.0, &mut curves);
+    keyer.finish(&mut events);
+    keep_curves(&keyer, &mut curves);
+    if let (Some(m), Some(c)) = (raw_meter.as_mut(), curves) {
+        if m.finish() == 1 {
+            c.raw.push(0.0);
         }
     }
-    for lane in lanes.iter_mut() {
-        while let Some(y) = lane.filter.flush() {
-            lane.emit(y, &mut curves);
-        }
-        lane.detector.finish(&mut lane.events);
-    }
-    let comp = resolved.delay_comp_frames;
-    let joints = lanes
-        .into_iter()
-        .map(|lane| {
+    let joints = selected
+        .iter()
+        .enumerate()
+        .map(|(lane, &joint)| {
             let pick = |kind: EventKind| {
-                let mut v: Vec<usize> = lane
-                    .events
+                let mut v: Vec<usize> = events
                     .iter()
-                    .filter(|e| e.kind == kind)
-                    .map(|e| e.frame.saturating_sub(comp))
+                    .filter(|e| e.lane == lane && e.kind == kind)
+                    .map(|e| e.frame)
                     .collect();
                 v.sort_unstable();
                 v.dedup();
                 v
             };
             JointKeys {
-                name: sk.joints[lane.joint].name.clone(),
-                joint: lane.joint,
+                name: sk.joints[joint].name.clone(),
+                joint,
                 keys: pick(EventKind::Key),
                 walls: pick(EventKind::Wall),
             }
@@ -275,7 +245,7 @@ fn run(
     Analysis {
         frames,
         frame_time: motion.frame_time,
-        resolved,
+        resolved: *keyer.resolved(),
         joints,
     }
 }

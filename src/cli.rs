@@ -11,10 +11,14 @@ use clap::{Args, Parser, Subcommand};
 use serde_json::json;
 
 use crate::analysis::{analyze, analyze_with_curves, Analysis, KeyParams};
+use crate::bake::{bake, BakeOptions, OutRate};
 use crate::bvh::{self, Motion};
 use crate::detect::Rule;
+use crate::pipeline::{PartsFile, PipelineConfig, TimingEntry};
 use crate::plot::{speed_svg, SpeedFigure};
+use crate::plot::{timing_svg, TimingFigure};
 use crate::signal::{FilterKind, Span, SpeedKind};
+use crate::timing::Inbetweens;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -55,7 +59,8 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// An SVG figure of one joint: raw and filtered speed, key and wall frames.
+    /// An SVG figure of one joint: raw and filtered speed, key and wall frames; with
+    /// `--view timing`, the baked drawings and a timing-chart strip.
     Plot {
         file: PathBuf,
         /// The joint to plot.
@@ -64,9 +69,88 @@ pub enum Command {
         /// Output SVG path.
         #[arg(short, long)]
         output: PathBuf,
+        /// `speed` (keys and walls) or `timing` (drawings by kind, timing chart).
+        #[arg(long, value_enum, default_value_t = View::Speed)]
+        view: View,
+        #[command(flatten)]
+        timing: TimingArgs,
         #[command(flatten)]
         detect: DetectArgs,
     },
+    /// Bakes a capture into limited animation: held drawings on a twos/threes grid, every
+    /// key pose exact, inbetweens eased toward the keys.
+    Bake {
+        file: PathBuf,
+        /// Output BVH path.
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Output frame rate: `source` (same rate and frame count, held poses repeated) or a
+        /// number (`24`: one frame per grid frame).
+        #[arg(long, default_value = "source")]
+        out_fps: String,
+        /// Write the drawing report (JSON) here.
+        #[arg(long)]
+        report: Option<PathBuf>,
+        #[command(flatten)]
+        timing: TimingArgs,
+        #[command(flatten)]
+        detect: DetectArgs,
+    },
+}
+
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum View {
+    Speed,
+    Timing,
+}
+
+/// Drawing-grid and spacing options.
+#[derive(Args, Debug, Clone)]
+pub struct TimingArgs {
+    /// Output time base, grid frames per second.
+    #[arg(long, default_value_t = 24.0)]
+    pub grid_fps: f64,
+    /// Exposure: 3 = on threes (8 drawings/s at 24 fps), 2 = on twos (12), 1 = on ones.
+    #[arg(long, default_value_t = 3)]
+    pub on: u32,
+    /// `auto` fills the exposure grid; a number places that many inbetweens between keys.
+    #[arg(long, default_value = "auto")]
+    pub inbetweens: String,
+    /// Spacing weight of every key in [0, 1]: 0 = even spacing, 1 = strongly bunched
+    /// toward the keys (slow in / slow out).
+    #[arg(long, default_value_t = 0.5)]
+    pub ease: f64,
+    /// Per-key overrides: a JSON list of {"frame", "weight"} / {"frame", "hold"}.
+    #[arg(long)]
+    pub timing: Option<PathBuf>,
+    /// Per-part animation: a TOML file of [[part]] tables (see config/parts.toml).
+    #[arg(long)]
+    pub parts: Option<PathBuf>,
+}
+
+impl TimingArgs {
+    pub fn config(&self, keys: KeyParams) -> Result<PipelineConfig> {
+        let inbetweens = match self.inbetweens.as_str() {
+            "auto" => Inbetweens::Auto,
+            n => Inbetweens::Count(n.parse().map_err(|_| {
+                anyhow::anyhow!("--inbetweens: expected 'auto' or a number, found '{n}'")
+            })?),
+        };
+        Ok(PipelineConfig {
+            keys,
+            grid_fps: self.grid_fps,
+            on: self.on,
+            inbetweens,
+            ease: self.ease,
+            parts: self.parts.as_deref().map(PartsFile::load).transpose()?,
+            timing: self
+                .timing
+                .as_deref()
+                .map(TimingEntry::load)
+                .transpose()?
+                .unwrap_or_default(),
+        })
+    }
 }
 
 /// Detection options shared by the commands.
@@ -97,6 +181,9 @@ pub struct DetectArgs {
     /// Koma rule: minimum gap between two keys of one joint (frames or duration).
     #[arg(long, default_value = "250ms")]
     pub min_gap: Span,
+    /// Koma rule: do not key the frames where a motion settles into a hold.
+    #[arg(long)]
+    pub no_settle: bool,
 }
 
 impl DetectArgs {
@@ -123,6 +210,7 @@ impl DetectArgs {
             min_rise: self.min_rise,
             rise_frac: self.rise_frac,
             min_gap: self.min_gap,
+            settle: !self.no_settle,
         })
     }
 }
@@ -158,8 +246,29 @@ pub fn run(cli: Cli) -> Result<()> {
             file,
             joint,
             output,
+            view,
+            timing,
             detect,
-        } => cmd_plot(&file, &detect.params()?, &joint, &output),
+        } => match view {
+            View::Speed => cmd_plot(&file, &detect.params()?, &joint, &output),
+            View::Timing => {
+                cmd_plot_timing(&file, &timing.config(detect.params()?)?, &joint, &output)
+            }
+        },
+        Command::Bake {
+            file,
+            output,
+            out_fps,
+            report,
+            timing,
+            detect,
+        } => cmd_bake(
+            &file,
+            &output,
+            &out_fps,
+            report.as_deref(),
+            &timing.config(detect.params()?)?,
+        ),
     }
 }
 
@@ -208,6 +317,7 @@ fn params_json(p: &KeyParams, a: &Analysis) -> serde_json::Value {
         v["rise_frac"] = json!(p.rise_frac);
         v["min_gap"] = json!(r.detect.min_gap);
         v["min_gap_spec"] = json!(p.min_gap.to_string());
+        v["settle"] = json!(p.settle);
     }
     v
 }
@@ -375,5 +485,120 @@ fn cmd_plot(file: &Path, p: &KeyParams, joint: &str, out: &Path) -> Result<()> {
         jk.keys.len(),
         jk.walls.len()
     );
+    Ok(())
+}
+
+fn cmd_bake(
+    file: &Path,
+    output: &Path,
+    out_fps: &str,
+    report: Option<&Path>,
+    cfg: &PipelineConfig,
+) -> Result<()> {
+    let m = load(file)?;
+    let out = match out_fps {
+        "source" => OutRate::Source,
+        "grid" => OutRate::Fps(cfg.grid_fps),
+        v => match v.parse::<f64>() {
+            Ok(f) if f > 0.0 && f.is_finite() => OutRate::Fps(f),
+            _ => bail!("--out-fps: expected 'source', 'grid' or a positive number, found '{v}'"),
+        },
+    };
+    let b = bake(
+        &m,
+        &BakeOptions {
+            pipeline: cfg.clone(),
+            out,
+        },
+    )?;
+    bvh::write_file(output, &b.motion, bvh::WriteOptions { decimals: Some(6) })?;
+    let name = file
+        .file_name()
+        .map(|f| f.to_string_lossy().to_string())
+        .unwrap_or_default();
+    let r = b.report(&m, &name);
+    println!(
+        "{}: {:.2} s → {} drawings, {:.2} drawings/s (grid {} fps)",
+        file.display(),
+        r.source_seconds,
+        b.drawings.len(),
+        r.drawings_per_second,
+        r.grid_fps
+    );
+    for p in &r.parts {
+        let hist: Vec<String> = p
+            .hold_histogram
+            .iter()
+            .map(|(h, n)| format!("{h}:{n}"))
+            .collect();
+        println!(
+            "  part {:<8} on {}  {:>4} drawings ({} keys)  {:.2}/s  holds {}",
+            p.part,
+            p.on,
+            p.drawings,
+            p.keys,
+            p.drawings_per_second,
+            hist.join(" ")
+        );
+    }
+    let (k, n) = (&r.key_pose_error, &r.naive_key_pose_error);
+    println!(
+        "  key poses ({} keys), best drawing within ±1 grid frame: koma {:.3} units / {:.2}°, naive stepping {:.3} units / {:.2}° (body extent {:.1})",
+        k.keys, k.mean_position_error, k.mean_rotation_error_deg, n.mean_position_error, n.mean_rotation_error_deg, k.body_extent
+    );
+    if let Some(rp) = report {
+        std::fs::write(rp, serde_json::to_string_pretty(&r)?)
+            .with_context(|| format!("writing {}", rp.display()))?;
+        println!("wrote {}", rp.display());
+    }
+    println!(
+        "wrote {} ({} frames at {:.3} s)",
+        output.display(),
+        b.motion.frames(),
+        b.motion.frame_time
+    );
+    Ok(())
+}
+
+fn cmd_plot_timing(file: &Path, cfg: &PipelineConfig, joint: &str, out: &Path) -> Result<()> {
+    let m = load(file)?;
+    let j = joint_indices(&m, &[joint.to_string()])?.unwrap()[0];
+    let (_, curves) = analyze_with_curves(&m, &cfg.keys, j);
+    let b = bake(
+        &m,
+        &BakeOptions {
+            pipeline: cfg.clone(),
+            out: OutRate::Source,
+        },
+    )?;
+    let part = b.parts.of_joint[j];
+    let drawings: Vec<_> = b
+        .drawings
+        .iter()
+        .filter(|d| d.part == part)
+        .copied()
+        .collect();
+    let title = format!(
+        "{} — {} (part {}): drawings on {}s at {} fps",
+        file.file_name()
+            .map(|f| f.to_string_lossy())
+            .unwrap_or_default(),
+        m.skeleton.joints[j].name,
+        b.parts.names[part],
+        b.parts.on[part],
+        cfg.grid_fps
+    );
+    timing_svg(
+        out,
+        &TimingFigure {
+            title,
+            frame_time: m.frame_time,
+            grid_fps: cfg.grid_fps,
+            filtered: &curves.filtered,
+            drawings: &drawings,
+        },
+    )
+    .with_context(|| format!("writing {}", out.display()))?;
+    eprintln!("wrote {} ({} drawings)", out.display(), drawings.len());
     Ok(())
 }

@@ -48,6 +48,10 @@ pub struct DetectParams {
     pub min_gap: usize,
     /// Per-frame decay of the peak envelope (`exp(-frame_time / 1 s)`).
     pub envelope_decay: f64,
+    /// Koma rule: also key the frame where a motion settles into a hold (decelerating into
+    /// the lookahead's minimum, then flat), once per hold: after any key the joint must
+    /// speed up by the minimum rise again before it can settle again.
+    pub settle: bool,
 }
 
 impl DetectParams {
@@ -60,6 +64,7 @@ impl DetectParams {
             rise_frac: 0.0,
             min_gap: 0,
             envelope_decay: 0.0,
+            settle: false,
         }
     }
 
@@ -177,6 +182,10 @@ pub struct Detector {
     envelope: f64,
     keys: Gap,
     walls: Gap,
+    /// Settle keys are armed until a key is offered, and re-armed when the speed rises
+    /// `need` above that key's speed.
+    armed: bool,
+    last_key_speed: f64,
 }
 
 impl Detector {
@@ -193,6 +202,8 @@ impl Detector {
             envelope: 0.0,
             keys: Gap::default(),
             walls: Gap::default(),
+            armed: true,
+            last_key_speed: 0.0,
         }
     }
 
@@ -232,31 +243,34 @@ impl Detector {
         let key_shape = key_shape(a0, a1, e);
         let wall_shape = wall_shape(a0, a1, e);
         let need = self.p.min_rise.max(self.p.rise_frac * self.envelope);
-        if key_shape {
-            let mut lo = f64::INFINITY;
-            let mut hi = f64::NEG_INFINITY;
-            for i in 2..k + 2 {
-                let v = at(i);
-                lo = lo.min(v);
-                hi = hi.max(v);
-            }
-            if lo > y0 && hi - y0 >= need {
-                self.keys
-                    .offer(t, y0, self.p.min_gap, |a, b| a < b, EventKind::Key, out);
-            }
+        if !self.armed && y0 >= self.last_key_speed + need {
+            self.armed = true;
         }
-        if wall_shape {
-            let mut lo = f64::INFINITY;
-            let mut hi = f64::NEG_INFINITY;
-            for i in 2..k + 2 {
-                let v = at(i);
-                lo = lo.min(v);
-                hi = hi.max(v);
-            }
-            if hi < y0 && y0 - lo >= need {
-                self.walls
-                    .offer(t, y0, self.p.min_gap, |a, b| a > b, EventKind::Wall, out);
-            }
+        let maybe_settle = self.p.settle && self.armed && a0 < -e;
+        if !(key_shape || wall_shape || maybe_settle) {
+            self.keys.release(t, self.p.min_gap, EventKind::Key, out);
+            self.walls.release(t, self.p.min_gap, EventKind::Wall, out);
+            return;
+        }
+        let mut lo = f64::INFINITY;
+        let mut hi = f64::NEG_INFINITY;
+        for i in 2..k + 2 {
+            let v = at(i);
+            lo = lo.min(v);
+            hi = hi.max(v);
+        }
+        let key = key_shape && lo > y0 && hi - y0 >= need;
+        let settle =
+            !key && maybe_settle && lo >= y0 && hi - y0 < need && self.envelope - y0 >= need;
+        if key || settle {
+            self.armed = false;
+            self.last_key_speed = y0;
+            self.keys
+                .offer(t, y0, self.p.min_gap, |a, b| a < b, EventKind::Key, out);
+        }
+        if wall_shape && hi < y0 && y0 - lo >= need {
+            self.walls
+                .offer(t, y0, self.p.min_gap, |a, b| a > b, EventKind::Wall, out);
         }
         self.keys.release(t, self.p.min_gap, EventKind::Key, out);
         self.walls.release(t, self.p.min_gap, EventKind::Wall, out);
@@ -275,6 +289,8 @@ impl Detector {
         self.envelope = 0.0;
         self.keys = Gap::default();
         self.walls = Gap::default();
+        self.armed = true;
+        self.last_key_speed = 0.0;
     }
 }
 
@@ -290,6 +306,7 @@ pub fn detect_batch(y: &[f64], p: &DetectParams) -> (Vec<usize>, Vec<usize>) {
     }
     let mut key_cands = Vec::new();
     let mut wall_cands = Vec::new();
+    let (mut armed, mut last_key_speed) = (true, 0.0);
     for t in 1..y.len() {
         if t + k >= y.len() {
             break;
@@ -299,12 +316,23 @@ pub fn detect_batch(y: &[f64], p: &DetectParams) -> (Vec<usize>, Vec<usize>) {
         let need = p.min_rise.max(p.rise_frac * env[t + k]);
         let lo = ahead.iter().cloned().fold(f64::INFINITY, f64::min);
         let hi = ahead.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-        let key_shape = key_shape(a0, a1, e);
-        let wall_shape = wall_shape(a0, a1, e);
-        if key_shape && lo > y[t] && hi - y[t] >= need {
+        if !armed && y[t] >= last_key_speed + need {
+            armed = true;
+        }
+        let key = key_shape(a0, a1, e) && lo > y[t] && hi - y[t] >= need;
+        let settle = p.settle
+            && armed
+            && !key
+            && a0 < -e
+            && lo >= y[t]
+            && hi - y[t] < need
+            && env[t + k] - y[t] >= need;
+        if key || settle {
+            armed = false;
+            last_key_speed = y[t];
             key_cands.push(t);
         }
-        if wall_shape && hi < y[t] && y[t] - lo >= need {
+        if wall_shape(a0, a1, e) && hi < y[t] && y[t] - lo >= need {
             wall_cands.push(t);
         }
     }

@@ -15,9 +15,12 @@
 //! deterministic, with no sockets and no clocks: time is data carried by frames.
 
 pub mod analysis;
+pub mod bake;
 pub mod bvh;
 pub mod cli;
 pub mod detect;
+pub mod pipeline;
 pub mod plot;
 pub mod signal;
 pub mod skeleton;
+pub mod timing;

@@ -8,6 +8,8 @@ use std::path::Path;
 
 use plotters::prelude::*;
 
+use crate::timing::{Drawing, DrawingKind};
+
 /// What one speed figure shows.
 pub struct SpeedFigure<'a> {
     pub title: String,
@@ -82,6 +84,129 @@ pub fn speed_svg(path: &Path, fig: &SpeedFigure) -> anyhow::Result<()> {
         .background_style(WHITE.mix(0.8))
         .border_style(BLACK)
         .draw()?;
+    root.present()?;
+    Ok(())
+}
+
+/// What the timing view shows: one part's drawings over the speed curve, and a timing chart.
+pub struct TimingFigure<'a> {
+    pub title: String,
+    pub frame_time: f64,
+    pub grid_fps: f64,
+    pub filtered: &'a [f64],
+    pub drawings: &'a [Drawing],
+}
+
+fn kind_style(k: DrawingKind) -> (RGBColor, &'static str) {
+    match k {
+        DrawingKind::Key => (RGBColor(220, 30, 30), "key (genga)"),
+        DrawingKind::Inbetween => (RGBColor(30, 90, 220), "inbetween (nakawari)"),
+        DrawingKind::First => (RGBColor(0, 0, 0), "first"),
+        DrawingKind::Last => (RGBColor(0, 0, 0), "last"),
+    }
+}
+
+/// Writes the timing view: the speed curve with each drawing's source time marked by kind
+/// (as the paper's figure 6), and under it a timing-chart strip — one cell per grid frame,
+/// a mark where the drawing changes, as on an animator's exposure sheet.
+pub fn timing_svg(path: &Path, fig: &TimingFigure) -> anyhow::Result<()> {
+    let root = SVGBackend::new(path, (1200, 620)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let (upper, lower) = root.split_vertically(450);
+    let n = fig.filtered.len().max(2);
+    let t_end = (n - 1) as f64 * fig.frame_time;
+    let y_max = fig
+        .filtered
+        .iter()
+        .cloned()
+        .filter(|v| v.is_finite())
+        .fold(0.0f64, f64::max)
+        .max(1e-6)
+        * 1.1;
+    let mut chart = ChartBuilder::on(&upper)
+        .caption(&fig.title, ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0.0..t_end, 0.0..y_max)?;
+    chart
+        .configure_mesh()
+        .x_desc("source time (s)")
+        .y_desc("filtered speed (rad/s)")
+        .draw()?;
+    chart
+        .draw_series(LineSeries::new(
+            fig.filtered
+                .iter()
+                .enumerate()
+                .map(|(i, &v)| (i as f64 * fig.frame_time, v)),
+            RGBColor(120, 120, 120).stroke_width(1),
+        ))?
+        .label("filtered speed")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RGBColor(120, 120, 120)));
+    let at = |t: f64| {
+        let i = ((t / fig.frame_time).round() as usize).min(fig.filtered.len().saturating_sub(1));
+        fig.filtered.get(i).copied().unwrap_or(0.0)
+    };
+    for kind in [
+        DrawingKind::Key,
+        DrawingKind::Inbetween,
+        DrawingKind::First,
+        DrawingKind::Last,
+    ] {
+        let (color, label) = kind_style(kind);
+        let pts: Vec<(f64, f64)> = fig
+            .drawings
+            .iter()
+            .filter(|d| d.kind == kind)
+            .map(|d| (d.source_time, at(d.source_time)))
+            .collect();
+        if pts.is_empty() {
+            continue;
+        }
+        let size = if kind == DrawingKind::Key { 6 } else { 3 };
+        let s = chart.draw_series(pts.iter().map(|&p| Circle::new(p, size, color.filled())))?;
+        if kind != DrawingKind::Last {
+            s.label(format!("{label} ({})", pts.len()))
+                .legend(move |(x, y)| Circle::new((x + 10, y), size, color.filled()));
+        }
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
+
+    let g_end = (t_end * fig.grid_fps).floor() + 1.0;
+    let mut strip = ChartBuilder::on(&lower)
+        .caption(
+            "timing chart: one cell per grid frame; a bar where the drawing changes",
+            ("sans-serif", 15),
+        )
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0.0..g_end, 0.0..1.0)?;
+    strip
+        .configure_mesh()
+        .disable_y_mesh()
+        .disable_y_axis()
+        .x_desc("grid frame")
+        .draw()?;
+    strip.draw_series((0..g_end as u64).map(|g| {
+        Rectangle::new(
+            [(g as f64, 0.0), (g as f64 + 1.0, 0.15)],
+            RGBColor(200, 200, 200).stroke_width(1),
+        )
+    }))?;
+    strip.draw_series(fig.drawings.iter().map(|d| {
+        let (color, _) = kind_style(d.kind);
+        let h = if d.kind == DrawingKind::Key { 1.0 } else { 0.6 };
+        Rectangle::new(
+            [(d.grid_frame as f64, 0.0), (d.grid_frame as f64 + 0.8, h)],
+            color.filled(),
+        )
+    }))?;
     root.present()?;
     Ok(())
 }

@@ -91,9 +91,21 @@ fn every_file_round_trips() {
 fn every_file_gets_keys_and_koma_extras_only_filter() {
     for path in corpus() {
         let m = bvh::read_file(&path).unwrap();
-        let koma = analyze(&m, &KeyParams::default(), None);
-        assert!(koma.total_keys() > 0, "{}", path.display());
-        // With the same window and lookahead, the koma rule keeps a subset of the paper's keys.
+        assert!(
+            analyze(&m, &KeyParams::default(), None).total_keys() > 0,
+            "{}",
+            path.display()
+        );
+        // With the same window and lookahead and no settle keys, the koma rule keeps a
+        // subset of the paper's keys.
+        let koma = analyze(
+            &m,
+            &KeyParams {
+                settle: false,
+                ..KeyParams::default()
+            },
+            None,
+        );
         let same = KeyParams {
             rule: Rule::Paper,
             window: Some(KeyParams::default().window_or_default()),
@@ -273,5 +285,52 @@ fn bundled_capture_is_the_corpus_file() {
             warnings: a.warnings.clone(),
             ..b
         }
+    );
+}
+
+#[test]
+fn settle_keys_mark_where_a_swing_stops() {
+    // tests/fixtures/swing.bvh: swings 0.5–1.2 s and 2.0–2.6 s at 30 fps, still between.
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/swing.bvh");
+    let m = bvh::read_file(path).unwrap();
+    let a = analyze(&m, &KeyParams::default(), None);
+    let shoulder = a.joints.iter().find(|j| j.name == "Shoulder").unwrap();
+    let want = [15, 36, 60, 78];
+    assert_eq!(shoulder.keys.len(), 4, "{:?}", shoulder.keys);
+    for (k, w) in shoulder.keys.iter().zip(want) {
+        assert!(
+            k.abs_diff(w) <= 4,
+            "key {k} should be near {w}: {:?}",
+            shoulder.keys
+        );
+    }
+    let no_settle = analyze(
+        &m,
+        &KeyParams {
+            settle: false,
+            ..KeyParams::default()
+        },
+        None,
+    );
+    let s2 = no_settle
+        .joints
+        .iter()
+        .find(|j| j.name == "Shoulder")
+        .unwrap();
+    assert_eq!(
+        s2.keys.len(),
+        2,
+        "only the starts without settle keys: {:?}",
+        s2.keys
+    );
+    // The paper's rule cannot key a stop into a perfectly still hold.
+    let paper = analyze(&m, &KeyParams::paper(), None);
+    let s3 = paper.joints.iter().find(|j| j.name == "Shoulder").unwrap();
+    assert!(
+        s3.keys
+            .iter()
+            .all(|k| k.abs_diff(36) > 4 && k.abs_diff(78) > 4),
+        "{:?}",
+        s3.keys
     );
 }

@@ -27,15 +27,17 @@ fn params() -> impl Strategy<Value = DetectParams> {
         0.0..0.3f64,
         0usize..15,
         0.9..1.0f64,
+        any::<bool>(),
     )
         .prop_map(
-            |(lookahead, eps, min_rise, rise_frac, min_gap, envelope_decay)| DetectParams {
+            |(lookahead, eps, min_rise, rise_frac, min_gap, envelope_decay, settle)| DetectParams {
                 lookahead,
                 eps,
                 min_rise,
                 rise_frac,
                 min_gap,
                 envelope_decay,
+                settle,
             },
         )
 }

@@ -1,0 +1,770 @@
+//! One performer's state machine: `push(frame) → events` — per-joint keys, part keys and
+//! drawings — with no sockets and no clocks. The offline commands and the live daemon are
+//! two drivers of this one type.
+//!
+//! Owns: [`JointKeyer`] (speed → filter → detector for every joint, frame by frame),
+//! [`Parts`] (per-part animation, 部分アニメ: which joints move together and at which exposure),
+//! the part-key merge (joints' keys within one exposure become one part key, at the frame
+//! where the part as a whole moves slowest), timing overrides, and [`Pipeline`].
+//!
+//! Invariants: every buffer is bounded by the settings (window, lookahead, gap, exposure),
+//! never by the stream's length; source time is `frame index × frame_time`.
+
+use std::collections::VecDeque;
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+
+use crate::analysis::{KeyParams, Resolved};
+use crate::detect::{Detector, Event, EventKind};
+use crate::signal::{Filter, FilterSpec, SpeedMeter};
+use crate::skeleton::{Pose, Skeleton};
+use crate::timing::{Drawing, Grid, Inbetweens, PlanKey, Planner};
+
+/// A key or wall of one joint, at its (delay-compensated) source frame.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct JointEvent {
+    /// Index into [`JointKeyer::joints`].
+    pub lane: usize,
+    pub kind: EventKind,
+    pub frame: usize,
+}
+
+struct Lane {
+    filter: Box<dyn Filter>,
+    detector: Detector,
+    pushed: usize,
+    events: Vec<Event>,
+}
+
+/// Speed → filter → detector for a set of joints, one frame at a time.
+pub struct JointKeyer {
+    joints: Vec<usize>,
+    lanes: Vec<Lane>,
+    meter: SpeedMeter,
+    resolved: Resolved,
+    /// Filtered speeds produced by the last push: `rows × joints`, the first row for
+    /// filtered index `first_row`.
+    filtered: Vec<f64>,
+    first_row: usize,
+    /// Filtered values produced so far (per lane; all lanes move together).
+    produced: usize,
+    frames_in: usize,
+    finished: bool,
+}
+
+impl JointKeyer {
+    pub fn new(
+        skeleton: &Skeleton,
+        frame_time: f64,
+        params: &KeyParams,
+        joints: Vec<usize>,
+    ) -> JointKeyer {
+        let resolved = params.resolve(frame_time);
+        let spec = FilterSpec {
+            kind: resolved.filter,
+            window_frames: resolved.window_frames,
+        };
+        let lanes = joints
+            .iter()
+            .map(|_| Lane {
+                filter: spec.build(),
+                detector: Detector::new(resolved.detect),
+                pushed: 0,
+                events: Vec::new(),
+            })
+            .collect();
+        JointKeyer {
+            lanes,
+            meter: SpeedMeter::new(skeleton, params.speed, frame_time),
+            resolved,
+            joints,
+            filtered: Vec::new(),
+            first_row: 0,
+            produced: 0,
+            frames_in: 0,
+            finished: false,
+        }
+    }
+
+    pub fn joints(&self) -> &[usize] {
+        &self.joints
+    }
+
+    pub fn resolved(&self) -> &Resolved {
+        &self.resolved
+    }
+
+    /// Frames pushed so far.
+    pub fn frames_in(&self) -> usize {
+        self.frames_in
+    }
+
+    /// Filtered rows from the last push or finish: (first filtered index, rows × joints).
+    pub fn filtered(&self) -> (usize, &[f64]) {
+        (self.first_row, &self.filtered)
+    }
+
+    /// Source frames up to which (inclusive) every event is final; `None` before any.
+    pub fn horizon(&self) -> Option<usize> {
+        if self.finished {
+            return Some(usize::MAX);
+        }
+        let d = &self.resolved.detect;
+        let behind = d.lookahead + d.min_gap + self.resolved.delay_comp_frames + 1;
+        self.produced.checked_sub(behind)
+    }
+
+    /// Source-frame delay from a frame's arrival until its events are final.
+    pub fn latency_frames(&self) -> usize {
+        let d = &self.resolved.detect;
+        let lag = self.lanes.first().map_or(0, |l| l.filter.lag());
+        lag + d.lookahead + d.min_gap + self.resolved.delay_comp_frames
+    }
+
+    /// Feeds one pose; appends final-or-not events (each exactly once) to `out`.
+    pub fn push(&mut self, skeleton: &Skeleton, pose: &Pose, out: &mut Vec<JointEvent>) {
+        self.filtered.clear();
+        self.first_row = self.produced;
+        self.frames_in += 1;
+        let ready = self.meter.push(skeleton, pose);
+        for _ in 0..ready {
+            self.feed_speeds(None, out);
+        }
+    }
+
+    fn feed_speeds(&mut self, zero: Option<()>, out: &mut Vec<JointEvent>) {
+        let mut any = false;
+        for (li, lane) in self.lanes.iter_mut().enumerate() {
+            let x = if zero.is_some() {
+                0.0
+            } else {
+                self.meter.speeds()[self.joints[li]]
+            };
+            let y = lane.filter.push(x);
+            if lane.pushed >= lane.filter.lag() {
+                self.filtered.push(y);
+                lane.detector.push(y, &mut lane.events);
+                any = true;
+            }
+            lane.pushed += 1;
+        }
+        if any {
+            self.produced += 1;
+        }
+        self.drain(out);
+    }
+
+    fn drain(&mut self, out: &mut Vec<JointEvent>) {
+        let comp = self.resolved.delay_comp_frames;
+        for (li, lane) in self.lanes.iter_mut().enumerate() {
+            for e in lane.events.drain(..) {
+                out.push(JointEvent {
+                    lane: li,
+                    kind: e.kind,
+                    frame: e.frame.saturating_sub(comp),
+                });
+            }
+        }
+    }
+
+    /// The stream ended: flushes filters and detectors.
+    pub fn finish(&mut self, out: &mut Vec<JointEvent>) {
+        if self.finished {
+            return;
+        }
+        self.filtered.clear();
+        self.first_row = self.produced;
+        if self.meter.finish() == 1 {
+            self.feed_speeds(Some(()), out);
+        }
+        loop {
+            let mut any = false;
+            let start = self.filtered.len();
+            for lane in self.lanes.iter_mut() {
+                if let Some(y) = lane.filter.flush() {
+                    self.filtered.push(y);
+                    lane.detector.push(y, &mut lane.events);
+                    any = true;
+                }
+            }
+            if !any {
+                self.filtered.truncate(start);
+                break;
+            }
+            self.produced += 1;
+        }
+        for lane in self.lanes.iter_mut() {
+            lane.detector.finish(&mut lane.events);
+        }
+        self.drain(out);
+        self.finished = true;
+    }
+}
+
+/// One part as configured: a name, joint-name patterns, an optional exposure.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct PartSpec {
+    /// The part's name (`head`, `arms`, …).
+    pub name: String,
+    /// Joint names or patterns (`*` = any run of characters), case-insensitive. A joint goes
+    /// to the first part with a matching pattern.
+    #[serde(default)]
+    pub joints: Vec<String>,
+    /// This part's exposure (2 = twos, 3 = threes); default the global `--on`.
+    #[serde(default)]
+    pub on: Option<u32>,
+    /// Joints that no part matches go to the part marked `rest = true` (or the last part).
+    #[serde(default)]
+    pub rest: bool,
+}
+
+/// The `--parts` file.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct PartsFile {
+    pub part: Vec<PartSpec>,
+}
+
+impl PartsFile {
+    pub fn load(path: &std::path::Path) -> Result<PartsFile> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let f: PartsFile = toml::from_str(&text).with_context(|| format!("{}", path.display()))?;
+        if f.part.is_empty() {
+            bail!("{}: no [[part]] tables", path.display());
+        }
+        for (i, p) in f.part.iter().enumerate() {
+            if let Some(on) = p.on {
+                if !(1..=8).contains(&on) {
+                    bail!(
+                        "{}: part[{i}].on: expected 1 to 8, found {on}",
+                        path.display()
+                    );
+                }
+            }
+        }
+        Ok(f)
+    }
+}
+
+/// Case-insensitive match with `*` wildcards.
+pub fn name_matches(pattern: &str, name: &str) -> bool {
+    let p: Vec<char> = pattern.to_lowercase().chars().collect();
+    let n: Vec<char> = name.to_lowercase().chars().collect();
+    let (mut pi, mut ni) = (0, 0);
+    let (mut star, mut mark) = (None, 0);
+    while ni < n.len() {
+        if pi < p.len() && p[pi] != '*' && p[pi] == n[ni] {
+            pi += 1;
+            ni += 1;
+        } else if pi < p.len() && p[pi] == '*' {
+            star = Some(pi);
+            mark = ni;
+            pi += 1;
+        } else if let Some(s) = star {
+            pi = s + 1;
+            mark += 1;
+            ni = mark;
+        } else {
+            return false;
+        }
+    }
+    while pi < p.len() && p[pi] == '*' {
+        pi += 1;
+    }
+    pi == p.len()
+}
+
+/// Parts resolved against one skeleton.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Parts {
+    pub names: Vec<String>,
+    /// Part index of every joint (skeleton order).
+    pub of_joint: Vec<usize>,
+    /// Exposure per part.
+    pub on: Vec<u32>,
+}
+
+impl Parts {
+    /// One part, the whole body.
+    pub fn whole(skeleton: &Skeleton, on: u32) -> Parts {
+        Parts {
+            names: vec!["body".into()],
+            of_joint: vec![0; skeleton.joints.len()],
+            on: vec![on],
+        }
+    }
+
+    pub fn resolve(file: &PartsFile, skeleton: &Skeleton, default_on: u32) -> Parts {
+        let rest = file
+            .part
+            .iter()
+            .position(|p| p.rest)
+            .unwrap_or(file.part.len() - 1);
+        let of_joint = skeleton
+            .joints
+            .iter()
+            .map(|j| {
+                file.part
+                    .iter()
+                    .position(|p| p.joints.iter().any(|pat| name_matches(pat, &j.name)))
+                    .unwrap_or(rest)
+            })
+            .collect();
+        Parts {
+            names: file.part.iter().map(|p| p.name.clone()).collect(),
+            of_joint,
+            on: file
+                .part
+                .iter()
+                .map(|p| p.on.unwrap_or(default_on))
+                .collect(),
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.names.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.names.is_empty()
+    }
+
+    /// Joints of part `p`, skeleton order.
+    pub fn joints(&self, p: usize) -> Vec<usize> {
+        (0..self.of_joint.len())
+            .filter(|&j| self.of_joint[j] == p)
+            .collect()
+    }
+}
+
+/// Per-key timing overrides (`--timing FILE.json`): a list of `{"frame", "weight"}` and
+/// `{"frame", "hold"}` entries, optionally with `"part"`.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct TimingEntry {
+    /// Source frame (0-based).
+    pub frame: usize,
+    /// Spacing weight for the key at (or nearest, within one exposure) this frame.
+    #[serde(default)]
+    pub weight: Option<f64>,
+    /// Forces a key at this frame, held at least this many grid frames.
+    #[serde(default)]
+    pub hold: Option<u64>,
+    /// Only for this part (name); default every part.
+    #[serde(default)]
+    pub part: Option<String>,
+}
+
+impl TimingEntry {
+    pub fn load(path: &std::path::Path) -> Result<Vec<TimingEntry>> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let v: Vec<TimingEntry> =
+            serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
+        for (i, e) in v.iter().enumerate() {
+            if let Some(w) = e.weight {
+                if !(0.0..=1.0).contains(&w) {
+                    bail!(
+                        "{}: [{i}].weight: expected 0 to 1, found {w}",
+                        path.display()
+                    );
+                }
+            }
+            if e.weight.is_none() && e.hold.is_none() {
+                bail!("{}: [{i}]: needs \"weight\" or \"hold\"", path.display());
+            }
+        }
+        Ok(v)
+    }
+}
+
+/// Everything a pipeline needs besides the skeleton.
+#[derive(Debug, Clone)]
+pub struct PipelineConfig {
+    pub keys: KeyParams,
+    pub grid_fps: f64,
+    pub on: u32,
+    pub inbetweens: Inbetweens,
+    /// Default spacing weight of every key.
+    pub ease: f64,
+    pub parts: Option<PartsFile>,
+    pub timing: Vec<TimingEntry>,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        PipelineConfig {
+            keys: KeyParams::default(),
+            grid_fps: 24.0,
+            on: 3,
+            inbetweens: Inbetweens::Auto,
+            ease: 0.5,
+            parts: None,
+            timing: Vec::new(),
+        }
+    }
+}
+
+/// A key of a whole part.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct PartKey {
+    pub part: usize,
+    pub frame: usize,
+    pub time: f64,
+    pub weight: f64,
+    pub forced: bool,
+}
+
+/// What a push produced.
+#[derive(Debug, Clone, Default)]
+pub struct Output {
+    pub joint_events: Vec<JointEvent>,
+    pub part_keys: Vec<PartKey>,
+    pub drawings: Vec<Drawing>,
+}
+
+impl Output {
+    pub fn clear(&mut self) {
+        self.joint_events.clear();
+        self.part_keys.clear();
+        self.drawings.clear();
+    }
+}
+
+struct PartState {
+    /// Lanes (indices into the keyer's joints) of this part.
+    lanes: Vec<usize>,
+    exposure_frames: usize,
+    pending: Vec<usize>,
+    walls: Vec<(usize, f64)>,
+    last_key: Option<usize>,
+    forced: Vec<(usize, u64)>,
+    weights: Vec<(usize, f64)>,
+    planner: Planner,
+}
+
+/// One performer: frames in, drawings out.
+pub struct Pipeline {
+    keyer: JointKeyer,
+    parts: Parts,
+    states: Vec<PartState>,
+    frame_time: f64,
+    ease: f64,
+    /// Part speed (sum of the part's joints' filtered speed) by filtered index, per part;
+    /// `speed_base` is the filtered index of the front.
+    speeds: Vec<VecDeque<f64>>,
+    speed_base: usize,
+    events: Vec<JointEvent>,
+}
+
+impl Pipeline {
+    pub fn new(skeleton: &Skeleton, frame_time: f64, cfg: &PipelineConfig) -> Result<Pipeline> {
+        if !(cfg.grid_fps > 0.0 && cfg.grid_fps.is_finite()) {
+            bail!("grid fps must be positive, got {}", cfg.grid_fps);
+        }
+        if !(1..=8).contains(&cfg.on) {
+            bail!("exposure must be 1 to 8 grid frames, got {}", cfg.on);
+        }
+        if !(0.0..=1.0).contains(&cfg.ease) {
+            bail!("ease weight must be in [0, 1], got {}", cfg.ease);
+        }
+        let joints = skeleton.rotating_joints();
+        let keyer = JointKeyer::new(skeleton, frame_time, &cfg.keys, joints.clone());
+        let parts = match &cfg.parts {
+            Some(f) => Parts::resolve(f, skeleton, cfg.on),
+            None => Parts::whole(skeleton, cfg.on),
+        };
+        let mut states = Vec::new();
+        for p in 0..parts.len() {
+            let lanes: Vec<usize> = (0..joints.len())
+                .filter(|&l| parts.of_joint[joints[l]] == p)
+                .collect();
+            let grid = Grid {
+                fps: cfg.grid_fps,
+                on: parts.on[p],
+            };
+            let exposure_frames = ((grid.exposure_s() / frame_time).round() as usize).max(1);
+            let applies = |e: &TimingEntry| e.part.as_ref().is_none_or(|n| *n == parts.names[p]);
+            let mut forced: Vec<(usize, u64)> = cfg
+                .timing
+                .iter()
+                .filter(|e| applies(e))
+                .filter_map(|e| e.hold.map(|h| (e.frame, h)))
+                .collect();
+            forced.sort_unstable();
+            let weights = cfg
+                .timing
+                .iter()
+                .filter(|e| applies(e))
+                .filter_map(|e| e.weight.map(|w| (e.frame, w)))
+                .collect();
+            states.push(PartState {
+                lanes,
+                exposure_frames,
+                pending: Vec::new(),
+                walls: Vec::new(),
+                last_key: None,
+                forced,
+                weights,
+                planner: Planner::new(p, grid, cfg.inbetweens, cfg.ease),
+            });
+        }
+        let r = keyer.resolved();
+        let max_exposure = states.iter().map(|s| s.exposure_frames).max().unwrap_or(1);
+        let speed_cap =
+            max_exposure + r.detect.lookahead + r.detect.min_gap + r.delay_comp_frames + 8;
+        Ok(Pipeline {
+            speeds: vec![VecDeque::with_capacity(speed_cap); parts.len()],
+            keyer,
+            parts,
+            states,
+            frame_time,
+            ease: cfg.ease,
+            speed_base: 0,
+            events: Vec::new(),
+        })
+    }
+
+    pub fn parts(&self) -> &Parts {
+        &self.parts
+    }
+
+    pub fn keyer(&self) -> &JointKeyer {
+        &self.keyer
+    }
+
+    pub fn frame_time(&self) -> f64 {
+        self.frame_time
+    }
+
+    /// Source frames between a frame's arrival and the moment every drawing up to it is
+    /// decided (keys final plus half an exposure of the slowest part).
+    pub fn latency_frames(&self) -> usize {
+        let max_exp = self
+            .states
+            .iter()
+            .map(|s| s.exposure_frames)
+            .max()
+            .unwrap_or(1);
+        self.keyer.latency_frames() + max_exp
+    }
+
+    /// Live control: a new exposure for a part (or every part), from the next undecided grid frame.
+    pub fn set_exposure(&mut self, part: Option<usize>, on: u32) {
+        for (i, s) in self.states.iter_mut().enumerate() {
+            if part.is_none_or(|p| p == i) {
+                s.planner.set_exposure(on);
+                s.exposure_frames =
+                    ((s.planner.grid().exposure_s() / self.frame_time).round() as usize).max(1);
+            }
+        }
+    }
+
+    /// Live control: the default spacing weight for keys found from now on.
+    pub fn set_ease(&mut self, w: f64) {
+        self.ease = w.clamp(0.0, 1.0);
+    }
+
+    /// Feeds the next frame's pose.
+    pub fn push(&mut self, skeleton: &Skeleton, pose: &Pose, out: &mut Output) {
+        self.events.clear();
+        self.keyer.push(skeleton, pose, &mut self.events);
+        self.after_keyer(out, false);
+    }
+
+    /// The stream ended: flushes everything, down to the last drawing.
+    pub fn finish(&mut self, out: &mut Output) {
+        self.events.clear();
+        self.keyer.finish(&mut self.events);
+        self.after_keyer(out, true);
+        let frames = self.keyer.frames_in();
+        if frames > 0 {
+            let last_t = (frames - 1) as f64 * self.frame_time;
+            for s in self.states.iter_mut() {
+                s.planner.finish(last_t, &mut out.drawings);
+            }
+        }
+    }
+
+    fn after_keyer(&mut self, out: &mut Output, finishing: bool) {
+        // Part speeds for the new filtered rows.
+        let (first, rows) = self.keyer.filtered();
+        let n = self.keyer.joints().len().max(1);
+        for (ri, row) in rows.chunks(n).enumerate() {
+            debug_assert_eq!(
+                first + ri,
+                self.speed_base + self.speeds.first().map_or(0, |q| q.len())
+            );
+            for (p, s) in self.states.iter().enumerate() {
+                let v: f64 = s.lanes.iter().map(|&l| row[l]).sum();
+                self.speeds[p].push_back(v);
+            }
+        }
+        let comp = self.keyer.resolved().delay_comp_frames;
+        // Route joint events to parts.
+        for e in &self.events {
+            let joint = self.keyer.joints()[e.lane];
+            let p = self.parts.of_joint[joint];
+            match e.kind {
+                EventKind::Key => {
+                    let pend = &mut self.states[p].pending;
+                    let at = pend.partition_point(|&f| f <= e.frame);
+                    pend.insert(at, e.frame);
+                }
+                EventKind::Wall => {
+                    let sp = speed_at(&self.speeds[p], self.speed_base, e.frame + comp);
+                    self.states[p].walls.push((e.frame, sp));
+                }
+            }
+        }
+        out.joint_events.extend_from_slice(&self.events);
+        let horizon = self.keyer.horizon();
+        for p in 0..self.states.len() {
+            self.merge_part(p, horizon, finishing, out);
+        }
+        // Planners: keys are final up to the horizon.
+        let frames = self.keyer.frames_in();
+        if !finishing && frames > 0 {
+            let now = (frames - 1) as f64 * self.frame_time;
+            for s in self.states.iter_mut() {
+                // Part keys are final up to the horizon, except where a cluster is still
+                // open: its key can land anywhere from its first joint key on.
+                let open = [s.pending.first(), s.forced.first().map(|f| &f.0)]
+                    .into_iter()
+                    .flatten()
+                    .min()
+                    .copied();
+                let known = match (horizon, open) {
+                    (None, _) => -1.0,
+                    (Some(h), None) => h as f64 * self.frame_time,
+                    (Some(h), Some(f0)) => (h.min(f0) as f64 - 1.0) * self.frame_time,
+                };
+                s.planner.advance(known, now, &mut out.drawings);
+            }
+        }
+        // Trim part-speed history: events not yet seen lie after the horizon, and pending
+        // keys are consumed within one exposure of it, so this stays bounded.
+        if let Some(h) = horizon.filter(|&h| h != usize::MAX) {
+            let oldest = self
+                .states
+                .iter()
+                .filter_map(|s| s.pending.first().copied())
+                .min()
+                .unwrap_or(h + 1)
+                .min(h + 1);
+            let len = self.speeds.first().map_or(0, |q| q.len());
+            let drop = (oldest + comp).saturating_sub(self.speed_base).min(len);
+            for q in self.speeds.iter_mut() {
+                q.drain(..drop);
+            }
+            self.speed_base += drop;
+        }
+    }
+
+    fn merge_part(&mut self, p: usize, horizon: Option<usize>, finishing: bool, out: &mut Output) {
+        let Some(h) = horizon else { return };
+        let comp = self.keyer.resolved().delay_comp_frames;
+        loop {
+            let s = &mut self.states[p];
+            // Forced keys (timing holds) join the stream once the horizon passes them.
+            let next_forced = s.forced.first().copied();
+            let f0 = match (s.pending.first().copied(), next_forced) {
+                (Some(a), Some((b, _))) => a.min(b),
+                (Some(a), None) => a,
+                (None, Some((b, _))) => b,
+                (None, None) => return,
+            };
+            let x = s.exposure_frames;
+            if !finishing && f0 + x > h {
+                return;
+            }
+            let end = f0 + x;
+            let cluster_end = s
+                .pending
+                .iter()
+                .copied()
+                .filter(|&f| f <= end)
+                .max()
+                .unwrap_or(f0);
+            let forced_here = s.forced.iter().copied().find(|&(f, _)| f <= end);
+            let (frame, hold, forced) = match forced_here {
+                Some((f, hold)) => (f, hold, true),
+                None => {
+                    // The frame in the cluster's span where the part moves slowest.
+                    let q = &self.speeds[p];
+                    let best = (f0..=cluster_end)
+                        .min_by(|&a, &b| {
+                            speed_at(q, self.speed_base, a + comp).total_cmp(&speed_at(
+                                q,
+                                self.speed_base,
+                                b + comp,
+                            ))
+                        })
+                        .unwrap_or(f0);
+                    (best, 0, false)
+                }
+            };
+            let s = &mut self.states[p];
+            s.pending.retain(|&f| f > end);
+            s.forced.retain(|&(f, _)| f > end);
+            if s.last_key.is_some_and(|l| frame <= l) {
+                continue;
+            }
+            let weight = s
+                .weights
+                .iter()
+                .filter(|(f, _)| f.abs_diff(frame) <= x)
+                .min_by_key(|(f, _)| f.abs_diff(frame))
+                .map_or(self.ease, |&(_, w)| w);
+            let prev = s.last_key.unwrap_or(0);
+            let wall = s
+                .walls
+                .iter()
+                .filter(|&&(f, _)| f > prev && f < frame)
+                .max_by(|a, b| a.1.total_cmp(&b.1))
+                .map(|&(f, _)| f as f64 * self.frame_time);
+            s.walls.retain(|&(f, _)| f > frame);
+            s.last_key = Some(frame);
+            let time = frame as f64 * self.frame_time;
+            s.planner.push_key(PlanKey {
+                time,
+                weight,
+                hold,
+                wall_before: wall,
+            });
+            out.part_keys.push(PartKey {
+                part: p,
+                frame,
+                time,
+                weight,
+                forced,
+            });
+        }
+    }
+}
+
+fn speed_at(q: &VecDeque<f64>, base: usize, idx: usize) -> f64 {
+    match idx.checked_sub(base) {
+        Some(i) if i < q.len() => q[i],
+        Some(_) => q.back().copied().unwrap_or(f64::INFINITY),
+        None => q.front().copied().unwrap_or(f64::INFINITY),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn patterns() {
+        assert!(name_matches("*arm*", "LeftForeArm"));
+        assert!(name_matches("lefthip", "LeftHip"));
+        assert!(!name_matches("*hip", "Hips"));
+        assert!(name_matches("*", ""));
+        assert!(name_matches("a*b*c", "aXXbYc"));
+        assert!(!name_matches("a*b*c", "aXXbY"));
+    }
+}
