@@ -149,6 +149,7 @@ impl TimingArgs {
                 .map(TimingEntry::load)
                 .transpose()?
                 .unwrap_or_default(),
+            output_delay_s: None,
         })
     }
 }

@@ -392,6 +392,10 @@ pub struct PipelineConfig {
     pub ease: f64,
     pub parts: Option<PartsFile>,
     pub timing: Vec<TimingEntry>,
+    /// Live: drawings for source time `t` are decided once the source reaches `t + delay`
+    /// (so inbetweens can ease toward a next key already known). `None` = offline: decided
+    /// at `finish`, every key known.
+    pub output_delay_s: Option<f64>,
 }
 
 impl Default for PipelineConfig {
@@ -404,6 +408,7 @@ impl Default for PipelineConfig {
             ease: 0.5,
             parts: None,
             timing: Vec::new(),
+            output_delay_s: None,
         }
     }
 }
@@ -453,6 +458,7 @@ pub struct Pipeline {
     states: Vec<PartState>,
     frame_time: f64,
     ease: f64,
+    output_delay_s: Option<f64>,
     /// Part speed (sum of the part's joints' filtered speed) by filtered index, per part;
     /// `speed_base` is the filtered index of the front.
     speeds: Vec<VecDeque<f64>>,
@@ -523,6 +529,7 @@ impl Pipeline {
             states,
             frame_time,
             ease: cfg.ease,
+            output_delay_s: cfg.output_delay_s,
             speed_base: 0,
             events: Vec::new(),
         })
@@ -627,8 +634,8 @@ impl Pipeline {
         }
         // Planners: keys are final up to the horizon.
         let frames = self.keyer.frames_in();
-        if !finishing && frames > 0 {
-            let now = (frames - 1) as f64 * self.frame_time;
+        if let (false, true, Some(delay)) = (finishing, frames > 0, self.output_delay_s) {
+            let now = (frames - 1) as f64 * self.frame_time - delay;
             for s in self.states.iter_mut() {
                 // Part keys are final up to the horizon, except where a cluster is still
                 // open: its key can land anywhere from its first joint key on.
@@ -678,10 +685,15 @@ impl Pipeline {
                 (None, None) => return,
             };
             let x = s.exposure_frames;
-            if !finishing && f0 + x > h {
+            let mut end = f0 + x;
+            // A forced hold absorbs the joints' keys inside it.
+            if let Some((f, hold)) = s.forced.first().copied().filter(|&(f, _)| f <= end) {
+                let hold_s = hold as f64 / s.planner.grid().fps;
+                end = end.max(f + (hold_s / self.frame_time).ceil() as usize);
+            }
+            if !finishing && end > h {
                 return;
             }
-            let end = f0 + x;
             let cluster_end = s
                 .pending
                 .iter()

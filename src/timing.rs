@@ -179,12 +179,31 @@ impl Planner {
     /// Tells the planner a key (times must not decrease). Keys at or before the first
     /// drawing's time still get their own grid frame (the one after).
     pub fn push_key(&mut self, key: PlanKey) {
-        let mut g = self.grid.nearest(key.time).max(1);
-        if let Some(last) = self.last_key_g {
-            g = g.max(last + 1);
-        }
         // A key can never land on a grid frame already decided.
-        g = g.max(self.next_g);
+        let mut g = self.grid.nearest(key.time).max(1).max(self.next_g);
+        if let Some(last) = self.last_key_g {
+            if g <= last {
+                // Crowded: this key goes after the last one, or the last one (if still
+                // undecided, with room before it) steps back — whichever keeps both keys
+                // nearer their times; either way neither moves more than one grid frame.
+                g = last + 1;
+                let before = if self.queue.len() >= 2 {
+                    self.queue[self.queue.len() - 2].0
+                } else {
+                    self.anchor.map_or(0, |a| a.g)
+                };
+                let room = last >= 2 && last - 1 >= self.next_g && last - 1 > before;
+                if let (true, Some(back)) = (room, self.queue.back_mut()) {
+                    let dev = |g: u64, t: f64| (g as f64 / self.grid.fps - t).abs();
+                    let stay = dev(last, back.1.time).max(dev(last + 1, key.time));
+                    let step = dev(last - 1, back.1.time).max(dev(last, key.time));
+                    if step < stay {
+                        back.0 = last - 1;
+                        g = last;
+                    }
+                }
+            }
+        }
         self.last_key_g = Some(g);
         self.queue.push_back((g, key));
     }

@@ -1,5 +1,6 @@
 //! koma's integration tests: one test binary, a module per area.
 
+mod bake;
 mod cli;
 mod common;
 mod corpus;
