@@ -75,6 +75,7 @@ struct Row {
     keys_s: f64,
     paper_s: f64,
     hwm: u64,
+    bake_s: f64,
 }
 
 /// Parse + analyse in this process; prints one machine-readable line for the parent.
@@ -88,9 +89,12 @@ fn child(path: &Path) {
     let t2 = Instant::now();
     let b = analyze(&m, &KeyParams::paper(), None);
     let paper_s = t2.elapsed().as_secs_f64();
-    std::hint::black_box((a.total_keys(), b.total_keys()));
+    let t3 = Instant::now();
+    let baked = koma::bake::bake(&m, &koma::bake::BakeOptions::default()).unwrap();
+    let bake_s = t3.elapsed().as_secs_f64();
+    std::hint::black_box((a.total_keys(), b.total_keys(), baked.drawings.len()));
     println!(
-        "ROW {} {} {} {parse_s} {keys_s} {paper_s} {}",
+        "ROW {} {} {} {parse_s} {keys_s} {paper_s} {} {bake_s}",
         m.frames(),
         m.skeleton.rotating_joints().len(),
         std::fs::metadata(path).unwrap().len(),
@@ -120,6 +124,7 @@ fn measure(path: &Path) -> Row {
         keys_s: v[5].parse().unwrap(),
         paper_s: v[6].parse().unwrap(),
         hwm: v[7].parse().unwrap(),
+        bake_s: v[8].parse().unwrap(),
     }
 }
 
@@ -163,7 +168,7 @@ fn main() {
         let r = measure(&f);
         let mb = r.bytes as f64 / 1e6;
         println!(
-            "{:<34} {:>9.1} {:>7} {:>6} {:>11.1} {:>16.0} {:>16.0} {:>13.2}×",
+            "{:<34} {:>9.1} {:>7} {:>6} {:>11.1} {:>16.0} {:>16.0} {:>12.0} {:>13.2}×",
             r.name,
             mb,
             r.frames,
@@ -171,6 +176,7 @@ fn main() {
             mb / r.parse_s,
             r.frames as f64 / r.keys_s,
             r.frames as f64 / r.paper_s,
+            r.frames as f64 / r.bake_s,
             r.hwm as f64 / r.bytes as f64
         );
     }

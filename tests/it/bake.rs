@@ -38,9 +38,19 @@ fn assert_keys_exact(m: &Motion, b: &Baked, label: &str) {
             .drawings
             .iter()
             .find(|d| d.part == k.part && d.kind == DrawingKind::Key && d.source_time == k.time)
-            .unwrap_or_else(|| panic!("{label}: no drawing for the key of {name} at frame {}", k.frame));
+            .unwrap_or_else(|| {
+                panic!(
+                    "{label}: no drawing for the key of {name} at frame {}",
+                    k.frame
+                )
+            });
         let tg = d.grid_frame as f64 / b.grid_fps;
-        assert!((tg - k.time).abs() <= 1.0 / b.grid_fps + 1e-9, "{label}: key of {name} at {:.3} s drawn at grid frame {} ({tg:.3} s)", k.time, d.grid_frame);
+        assert!(
+            (tg - k.time).abs() <= 1.0 / b.grid_fps + 1e-9,
+            "{label}: key of {name} at {:.3} s drawn at grid frame {} ({tg:.3} s)",
+            k.time,
+            d.grid_frame
+        );
         // The first output frame on or after the drawing's grid time.
         let j = ((tg / out.frame_time) - 1e-9).ceil() as usize;
         if j >= out.frames() {
@@ -48,8 +58,15 @@ fn assert_keys_exact(m: &Motion, b: &Baked, label: &str) {
         }
         let src = m.frame(k.frame);
         for &ji in &b.parts.joints(k.part) {
-            let r = sk.joints[ji].first_channel..sk.joints[ji].first_channel + sk.joints[ji].channels.len();
-            assert_eq!(&out.frame(j)[r.clone()], &src[r], "{label}: key of {name} at frame {}: joint {} at output frame {j}", k.frame, sk.joints[ji].name);
+            let r = sk.joints[ji].first_channel
+                ..sk.joints[ji].first_channel + sk.joints[ji].channels.len();
+            assert_eq!(
+                &out.frame(j)[r.clone()],
+                &src[r],
+                "{label}: key of {name} at frame {}: joint {} at output frame {j}",
+                k.frame,
+                sk.joints[ji].name
+            );
         }
     }
 }
@@ -63,7 +80,11 @@ fn every_key_pose_appears_exactly_on_every_corpus_file() {
             assert!(!b.part_keys.is_empty(), "{}", path.display());
             assert_keys_exact(&m, &b, &format!("{} on {on} parts {parts}", path.display()));
             // Every key became a key drawing.
-            let key_drawings = b.drawings.iter().filter(|d| d.kind == DrawingKind::Key).count();
+            let key_drawings = b
+                .drawings
+                .iter()
+                .filter(|d| d.kind == DrawingKind::Key)
+                .count();
             assert_eq!(key_drawings, b.part_keys.len(), "{}", path.display());
         }
     }
@@ -95,7 +116,11 @@ fn drawings_change_only_on_grid_frames() {
     let grid = |j: usize| ((j as f64 * out.frame_time) * 24.0 + 1e-9).floor() as u64;
     for j in 1..out.frames() {
         if out.frame(j) != out.frame(j - 1) {
-            assert!(grid(j) > grid(j - 1), "pose changed inside grid frame {} at output frame {j}", grid(j));
+            assert!(
+                grid(j) > grid(j - 1),
+                "pose changed inside grid frame {} at output frame {j}",
+                grid(j)
+            );
         }
     }
 }
@@ -109,7 +134,12 @@ fn parts_get_their_own_exposure() {
     assert_eq!(names, ["head", "arms", "legs", "torso"]);
     for p in &r.parts {
         let want = 24.0 / p.on as f64;
-        assert!((p.drawings_per_second - want).abs() <= 0.25 * want, "{}: {:.2}/s", p.part, p.drawings_per_second);
+        assert!(
+            (p.drawings_per_second - want).abs() <= 0.25 * want,
+            "{}: {:.2}/s",
+            p.part,
+            p.drawings_per_second
+        );
     }
     let sk = &m.skeleton;
     let part_of = |n: &str| b.parts.names[b.parts.of_joint[sk.find(n).unwrap()]].clone();
@@ -120,18 +150,30 @@ fn parts_get_their_own_exposure() {
     // Each part's channels change only when that part has a drawing.
     let grid = |j: usize| ((j as f64 * b.motion.frame_time) * 24.0 + 1e-9).floor() as u64;
     for (pi, name) in b.parts.names.iter().enumerate() {
-        let frames: std::collections::HashSet<u64> =
-            b.drawings.iter().filter(|d| d.part == pi).map(|d| d.grid_frame).collect();
+        let frames: std::collections::HashSet<u64> = b
+            .drawings
+            .iter()
+            .filter(|d| d.part == pi)
+            .map(|d| d.grid_frame)
+            .collect();
         let chans: Vec<usize> = b
             .parts
             .joints(pi)
             .iter()
-            .flat_map(|&j| sk.joints[j].first_channel..sk.joints[j].first_channel + sk.joints[j].channels.len())
+            .flat_map(|&j| {
+                sk.joints[j].first_channel..sk.joints[j].first_channel + sk.joints[j].channels.len()
+            })
             .collect();
         for j in 1..b.motion.frames() {
-            let changed = chans.iter().any(|&c| b.motion.frame(j)[c] != b.motion.frame(j - 1)[c]);
+            let changed = chans
+                .iter()
+                .any(|&c| b.motion.frame(j)[c] != b.motion.frame(j - 1)[c]);
             if changed {
-                assert!(frames.contains(&grid(j)), "part {name} changed at grid frame {} without a drawing", grid(j));
+                assert!(
+                    frames.contains(&grid(j)),
+                    "part {name} changed at grid frame {} without a drawing",
+                    grid(j)
+                );
             }
         }
     }
@@ -143,11 +185,21 @@ fn output_reads_back_at_source_and_grid_rate() {
     for name in ["cmu_131_01.bvh", "bandai_dataset-1_kick_normal_001.bvh"] {
         let m = load(name);
         for out in [OutRate::Source, OutRate::Fps(24.0)] {
-            let b = bake(&m, &BakeOptions { out, ..opts(3, false) }).unwrap();
+            let b = bake(
+                &m,
+                &BakeOptions {
+                    out,
+                    ..opts(3, false)
+                },
+            )
+            .unwrap();
             let p = dir.path().join("out.bvh");
             bvh::write_file(&p, &b.motion, WriteOptions { decimals: Some(6) }).unwrap();
             let back = bvh::read_file(&p).unwrap();
-            assert_eq!(back.skeleton, m.skeleton, "{name}: same hierarchy and channel layout");
+            assert_eq!(
+                back.skeleton, m.skeleton,
+                "{name}: same hierarchy and channel layout"
+            );
             assert!(back.warnings.is_empty());
             match out {
                 OutRate::Source => {
@@ -169,13 +221,25 @@ fn output_reads_back_at_source_and_grid_rate() {
 
 #[test]
 fn koma_is_exact_at_key_poses_where_naive_stepping_is_not() {
-    for name in ["assimp_Boxing_Toes.bvh", "bandai_dataset-1_kick_normal_001.bvh", "cmu_01_01.bvh"] {
+    for name in [
+        "assimp_Boxing_Toes.bvh",
+        "bandai_dataset-1_kick_normal_001.bvh",
+        "cmu_01_01.bvh",
+    ] {
         let m = load(name);
         let b = bake(&m, &opts(3, false)).unwrap();
         let r = b.report(&m, name);
         assert!(r.key_pose_error.keys > 10);
-        assert!(r.key_pose_error.max_position_error < 1e-9, "{name}: {:?}", r.key_pose_error);
-        assert!(r.naive_key_pose_error.mean_position_error > 0.005 * r.naive_key_pose_error.body_extent, "{name}: {:?}", r.naive_key_pose_error);
+        assert!(
+            r.key_pose_error.max_position_error < 1e-9,
+            "{name}: {:?}",
+            r.key_pose_error
+        );
+        assert!(
+            r.naive_key_pose_error.mean_position_error > 0.005 * r.naive_key_pose_error.body_extent,
+            "{name}: {:?}",
+            r.naive_key_pose_error
+        );
     }
 }
 
@@ -216,12 +280,19 @@ fn weight_zero_is_even_and_weight_one_bunches_toward_keys() {
         d.sort_by_key(|d| d.grid_frame);
         // Distance of each inbetween's source time from its even-spacing place, as a
         // fraction of the span between the drawings around it that are not inbetweens.
-        let anchors: Vec<_> = d.iter().filter(|x| x.kind != DrawingKind::Inbetween).collect();
+        let anchors: Vec<_> = d
+            .iter()
+            .filter(|x| x.kind != DrawingKind::Inbetween)
+            .collect();
         let mut sum = 0.0;
         let mut n = 0;
         for w in anchors.windows(2) {
             let (a, z) = (w[0], w[1]);
-            for x in d.iter().filter(|x| x.kind == DrawingKind::Inbetween && x.grid_frame > a.grid_frame && x.grid_frame < z.grid_frame) {
+            for x in d.iter().filter(|x| {
+                x.kind == DrawingKind::Inbetween
+                    && x.grid_frame > a.grid_frame
+                    && x.grid_frame < z.grid_frame
+            }) {
                 let u = (x.grid_frame - a.grid_frame) as f64 / (z.grid_frame - a.grid_frame) as f64;
                 let f = (x.source_time - a.source_time) / (z.source_time - a.source_time);
                 sum += (f - u).abs();
@@ -233,7 +304,10 @@ fn weight_zero_is_even_and_weight_one_bunches_toward_keys() {
     let even = mean_offset(0.0);
     let eased = mean_offset(1.0);
     assert!(even < 0.02, "weight 0 should be even spacing: {even}");
-    assert!(eased > 0.05, "weight 1 should bunch the inbetweens: {eased}");
+    assert!(
+        eased > 0.05,
+        "weight 1 should bunch the inbetweens: {eased}"
+    );
 }
 
 #[test]
@@ -241,14 +315,27 @@ fn timing_file_forces_and_holds_a_key() {
     let m = load("cmu_131_01.bvh");
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("timing.json");
-    std::fs::write(&path, r#"[{"frame": 500, "hold": 12}, {"frame": 200, "weight": 0.0}]"#).unwrap();
+    std::fs::write(
+        &path,
+        r#"[{"frame": 500, "hold": 12}, {"frame": 200, "weight": 0.0}]"#,
+    )
+    .unwrap();
     let mut o = opts(3, false);
     o.pipeline.timing = TimingEntry::load(&path).unwrap();
     let b = bake(&m, &o).unwrap();
     let forced = b.part_keys.iter().find(|k| k.forced).expect("a forced key");
     assert_eq!(forced.frame, 500);
-    let d = b.drawings.iter().find(|d| d.kind == DrawingKind::Key && (d.source_time - 500.0 * m.frame_time).abs() < 1e-9).unwrap();
-    assert!(!b.drawings.iter().any(|x| x.grid_frame > d.grid_frame && x.grid_frame < d.grid_frame + 12), "held 12 grid frames");
+    let d = b
+        .drawings
+        .iter()
+        .find(|d| d.kind == DrawingKind::Key && (d.source_time - 500.0 * m.frame_time).abs() < 1e-9)
+        .unwrap();
+    assert!(
+        !b.drawings
+            .iter()
+            .any(|x| x.grid_frame > d.grid_frame && x.grid_frame < d.grid_frame + 12),
+        "held 12 grid frames"
+    );
     assert_keys_exact(&m, &b, "forced");
     std::fs::write(&path, r#"[{"frame": 5, "weight": 3}]"#).unwrap();
     let e = TimingEntry::load(&path).unwrap_err().to_string();
@@ -260,14 +347,23 @@ fn golden_swing_bake() {
     // A small hand-made fixture and its baked output, checked in (tools/make_fixtures.py
     // makes the input; the output was inspected: keys at the swings' starts and stops).
     let m = bvh::read_file(manifest("tests/fixtures/swing.bvh")).unwrap();
-    let b = bake(&m, &BakeOptions { out: OutRate::Fps(24.0), ..opts(3, false) }).unwrap();
+    let b = bake(
+        &m,
+        &BakeOptions {
+            out: OutRate::Fps(24.0),
+            ..opts(3, false)
+        },
+    )
+    .unwrap();
     let mut got = Vec::new();
     bvh::write(&mut got, &b.motion, WriteOptions { decimals: Some(6) }).unwrap();
     let got = String::from_utf8(got).unwrap();
     let summary: Vec<String> = {
         let mut d = b.drawings.clone();
         d.sort_by_key(|d| d.grid_frame);
-        d.iter().map(|d| format!("{} {:?} {:.4}", d.grid_frame, d.kind, d.source_time)).collect()
+        d.iter()
+            .map(|d| format!("{} {:?} {:.4}", d.grid_frame, d.kind, d.source_time))
+            .collect()
     };
     let golden = manifest("tests/fixtures/swing.baked24.bvh");
     let golden_d = manifest("tests/fixtures/swing.drawings.txt");
@@ -276,8 +372,18 @@ fn golden_swing_bake() {
         std::fs::write(&golden_d, summary.join("\n") + "\n").unwrap();
     }
     let want_d = std::fs::read_to_string(&golden_d).unwrap();
-    assert_eq!(summary.join("\n") + "\n", want_d, "drawings differ from {}", golden_d.display());
-    assert_eq!(got, std::fs::read_to_string(&golden).unwrap(), "output differs from {}", golden.display());
+    assert_eq!(
+        summary.join("\n") + "\n",
+        want_d,
+        "drawings differ from {}",
+        golden_d.display()
+    );
+    assert_eq!(
+        got,
+        std::fs::read_to_string(&golden).unwrap(),
+        "output differs from {}",
+        golden.display()
+    );
 }
 
 proptest! {
