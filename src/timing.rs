@@ -192,7 +192,7 @@ impl Planner {
                 } else {
                     self.anchor.map_or(0, |a| a.g)
                 };
-                let room = last >= 2 && last - 1 >= self.next_g && last - 1 > before;
+                let room = last >= 2 && last > self.next_g && last - 1 > before;
                 if let (true, Some(back)) = (room, self.queue.back_mut()) {
                     let dev = |g: u64, t: f64| (g as f64 / self.grid.fps - t).abs();
                     let stay = dev(last, back.1.time).max(dev(last + 1, key.time));
