@@ -3,6 +3,7 @@
 //! Owns: turning raw arguments into validated settings, running the library, and printing.
 //! Errors surface as `anyhow` here only; `main` prints them with their causes and exits 1.
 
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
@@ -76,6 +77,39 @@ pub enum Command {
         timing: TimingArgs,
         #[command(flatten)]
         detect: DetectArgs,
+    },
+    /// Runs the live daemon: OSC/UDP in (VMC, koma), limited animation out.
+    Run {
+        /// Configuration file; default: the shipped config/koma.toml.
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// Checks a daemon configuration and reports every error at once.
+    CheckConfig { file: PathBuf },
+    /// Sends a BVH file as a paced live stream (koma native format).
+    Replay {
+        file: PathBuf,
+        /// Where to send (the daemon's koma input).
+        #[arg(long, default_value = "127.0.0.1:39543")]
+        to: SocketAddr,
+        /// `koma` (lossless, any skeleton).
+        #[arg(long, default_value = "koma")]
+        format: String,
+        /// Multiple of real time; 0 = as fast as possible.
+        #[arg(long, default_value_t = 1.0)]
+        speed: f64,
+        /// Start again at the end until stopped.
+        #[arg(long = "loop")]
+        looped: bool,
+        /// First frame to send.
+        #[arg(long, default_value_t = 0)]
+        start: usize,
+        /// How many frames to send.
+        #[arg(long)]
+        frames: Option<usize>,
+        /// Stream id (default: the file name).
+        #[arg(long)]
+        stream: Option<String>,
     },
     /// Bakes a capture into limited animation: held drawings on a twos/threes grid, every
     /// key pose exact, inbetweens eased toward the keys.
@@ -256,6 +290,11 @@ pub fn run(cli: Cli) -> Result<()> {
                 cmd_plot_timing(&file, &timing.config(detect.params()?)?, &joint, &output)
             }
         },
+        Command::Run { config } => cmd_run(config.as_deref()),
+        Command::CheckConfig { file } => cmd_check_config(&file),
+        Command::Replay { file, to, format, speed, looped, start, frames, stream } => {
+            cmd_replay(&file, to, &format, speed, looped, start, frames, stream)
+        }
         Command::Bake {
             file,
             output,
@@ -601,5 +640,118 @@ fn cmd_plot_timing(file: &Path, cfg: &PipelineConfig, joint: &str, out: &Path) -
     )
     .with_context(|| format!("writing {}", out.display()))?;
     eprintln!("wrote {} ({} drawings)", out.display(), drawings.len());
+    Ok(())
+}
+
+fn load_config(path: Option<&Path>) -> Result<crate::config::Config> {
+    match path {
+        None => Ok(crate::config::Config::default_config()),
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            crate::config::Config::from_toml(&text).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))
+        }
+    }
+}
+
+fn cmd_check_config(file: &Path) -> Result<()> {
+    let c = load_config(Some(file))?;
+    println!(
+        "{}: ok — {} input(s), {} output(s), delay {} ms",
+        file.display(),
+        c.inputs.len(),
+        c.outputs.len(),
+        c.pipeline.delay_ms
+    );
+    Ok(())
+}
+
+fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_env("KOMA_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?)
+}
+
+/// Cancels `token` on SIGINT or SIGTERM.
+pub fn cancel_on_signals(token: tokio_util::sync::CancellationToken) {
+    tokio::spawn(async move {
+        #[cfg(unix)]
+        {
+            let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                Ok(s) => s,
+                Err(_) => {
+                    let _ = tokio::signal::ctrl_c().await;
+                    token.cancel();
+                    return;
+                }
+            };
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+        }
+        #[cfg(not(unix))]
+        let _ = tokio::signal::ctrl_c().await;
+        token.cancel();
+    });
+}
+
+fn cmd_run(config: Option<&Path>) -> Result<()> {
+    init_tracing();
+    let cfg = load_config(config)?;
+    let rt = runtime()?;
+    rt.block_on(async move {
+        let sockets = crate::daemon::bind(&cfg)?;
+        for (i, s) in sockets.inputs.iter().enumerate() {
+            tracing::info!(input = i, kind = ?cfg.inputs[i].kind, bind = %s.local_addr()?, "listening");
+        }
+        for o in &cfg.outputs {
+            tracing::info!(output = ?o, "output");
+        }
+        let token = tokio_util::sync::CancellationToken::new();
+        cancel_on_signals(token.clone());
+        let counters = crate::daemon::run(cfg, sockets, token).await?;
+        let summary: Vec<String> = counters.snapshot().into_iter().filter(|(_, v)| *v > 0).map(|(k, v)| format!("{k}={v}")).collect();
+        eprintln!("koma: stopped; {}", summary.join(" "));
+        if let (Some(p50), Some(p99)) = (counters.latency_quantile_us(0.5), counters.latency_quantile_us(0.99)) {
+            eprintln!("koma: added latency beyond the delay: p50 < {p50} µs, p99 < {p99} µs");
+        }
+        Ok(())
+    })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn cmd_replay(
+    file: &Path,
+    to: SocketAddr,
+    format: &str,
+    speed: f64,
+    looped: bool,
+    start: usize,
+    frames: Option<usize>,
+    stream: Option<String>,
+) -> Result<()> {
+    if format != "koma" {
+        bail!("--format: only 'koma' is supported so far, found '{format}'");
+    }
+    let m = load(file)?;
+    let stream = stream.unwrap_or_else(|| file.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "replay".into()));
+    let opts = crate::replay::ReplayOptions { target: to, stream, speed, looped, start, frames };
+    let rt = runtime()?;
+    let sent = rt.block_on(async {
+        let token = tokio_util::sync::CancellationToken::new();
+        cancel_on_signals(token.clone());
+        crate::replay::replay(&m, &opts, token, |p| {
+            use std::io::Write;
+            let total = if p.total == usize::MAX { "∞".to_string() } else { p.total.to_string() };
+            eprint!("\r{} → {}: {}/{} frames, {:.1} s   ", opts.stream, opts.target, p.sent, total, p.elapsed.as_secs_f64());
+            let _ = std::io::stderr().flush();
+        })
+        .await
+    })?;
+    eprintln!();
+    println!("sent {sent} frames");
     Ok(())
 }

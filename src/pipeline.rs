@@ -547,6 +547,16 @@ impl Pipeline {
         self.frame_time
     }
 
+    /// The first grid frame (on the finest grid of the parts) for which some part's drawing
+    /// is not decided yet.
+    pub fn undecided_grid(&self) -> u64 {
+        self.states.iter().map(|s| s.planner.undecided()).min().unwrap_or(u64::MAX)
+    }
+
+    pub fn grid_fps(&self) -> f64 {
+        self.states.first().map_or(24.0, |s| s.planner.grid().fps)
+    }
+
     /// Source frames between a frame's arrival and the moment every drawing up to it is
     /// decided (keys final plus half an exposure of the slowest part).
     pub fn latency_frames(&self) -> usize {

@@ -167,6 +167,15 @@ impl Planner {
         self.grid
     }
 
+    /// The first grid frame not yet decided: every drawing before it has been emitted.
+    pub fn undecided(&self) -> u64 {
+        if self.finished {
+            u64::MAX
+        } else {
+            self.next_g
+        }
+    }
+
     /// Changes the exposure from the next undecided grid frame on (live control).
     pub fn set_exposure(&mut self, on: u32) {
         self.grid.on = on.max(1);

@@ -1,0 +1,472 @@
+//! The daemon's configuration: typed sections, the documented default (`config/koma.toml`,
+//! embedded), and validation that reports every error at once, each naming its key.
+//!
+//! Owns: TOML → [`Config`]. Checked as a whole before anything starts: unknown keys, wrong
+//! types, bad addresses, out-of-range values, and an output delay too small for the filter
+//! and lookahead are all collected, then reported together.
+
+use std::net::{IpAddr, SocketAddr};
+use std::path::PathBuf;
+
+use serde::Serialize;
+use toml::Value;
+
+use crate::analysis::KeyParams;
+use crate::detect::Rule;
+use crate::signal::{FilterKind, FilterSpec, Span, SpeedKind};
+
+/// The default configuration, as shipped in `config/koma.toml`.
+pub const DEFAULT_TOML: &str = include_str!("../config/koma.toml");
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Config {
+    pub pipeline: PipelineSection,
+    pub limits: Limits,
+    pub control: Control,
+    pub inputs: Vec<Input>,
+    pub outputs: Vec<Output>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PipelineSection {
+    pub keys: KeyParams,
+    pub grid_fps: f64,
+    pub on: u32,
+    pub ease: f64,
+    pub delay_ms: f64,
+    pub parts: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Limits {
+    pub max_streams: usize,
+    pub idle_timeout_ms: f64,
+    pub max_joints: usize,
+    pub max_datagram: usize,
+    pub max_messages: usize,
+    pub queue: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Control {
+    pub enabled: bool,
+    pub bind: SocketAddr,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InputKind {
+    Vmc,
+    Koma,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Input {
+    pub kind: InputKind,
+    pub bind: SocketAddr,
+    pub allow: Vec<IpAddr>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub enum SendMode {
+    Change,
+    EveryFrame,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub enum Output {
+    /// Held poses as VMC.
+    Vmc {
+        target: SocketAddr,
+        bundle_bytes: usize,
+        send: SendMode,
+        passthrough: bool,
+    },
+    /// `/koma/drawing` and `/koma/key` events.
+    Events { target: SocketAddr },
+    /// BVH recordings of each stream: raw input and/or limited output.
+    Bvh { dir: PathBuf, raw: bool, limited: bool },
+    /// JSON lines of events, to a file or `-` (stdout).
+    Jsonl { path: String },
+}
+
+/// Every problem found, each `key: message`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ConfigErrors(pub Vec<String>);
+
+impl std::fmt::Display for ConfigErrors {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} error{} in the configuration:", self.0.len(), if self.0.len() == 1 { "" } else { "s" })?;
+        for e in &self.0 {
+            write!(f, "\n  {e}")?;
+        }
+        Ok(())
+    }
+}
+
+impl std::error::Error for ConfigErrors {}
+
+struct Ctx {
+    errors: Vec<String>,
+}
+
+type Table = toml::map::Map<String, Value>;
+
+impl Ctx {
+    fn err(&mut self, key: &str, msg: impl std::fmt::Display) {
+        self.errors.push(format!("{key}: {msg}"));
+    }
+
+    fn known(&mut self, t: &Table, path: &str, keys: &[&str]) {
+        for k in t.keys() {
+            if !keys.contains(&k.as_str()) {
+                self.err(&join(path, k), format!("unknown key (expected one of: {})", keys.join(", ")));
+            }
+        }
+    }
+
+    fn table<'a>(&mut self, t: &'a Table, path: &str, key: &str) -> Option<&'a Table> {
+        match t.get(key) {
+            None => None,
+            Some(Value::Table(x)) => Some(x),
+            Some(v) => {
+                self.err(&join(path, key), format!("expected a table, found {}", v.type_str()));
+                None
+            }
+        }
+    }
+
+    fn str<'a>(&mut self, t: &'a Table, path: &str, key: &str, default: &'a str) -> &'a str {
+        match t.get(key) {
+            None => default,
+            Some(Value::String(s)) => s,
+            Some(v) => {
+                self.err(&join(path, key), format!("expected a string, found {}", v.type_str()));
+                default
+            }
+        }
+    }
+
+    fn bool(&mut self, t: &Table, path: &str, key: &str, default: bool) -> bool {
+        match t.get(key) {
+            None => default,
+            Some(Value::Boolean(b)) => *b,
+            Some(v) => {
+                self.err(&join(path, key), format!("expected true or false, found {}", v.type_str()));
+                default
+            }
+        }
+    }
+
+    fn num(&mut self, t: &Table, path: &str, key: &str, default: f64, lo: f64, hi: f64) -> f64 {
+        let v = match t.get(key) {
+            None => return default,
+            Some(Value::Integer(i)) => *i as f64,
+            Some(Value::Float(f)) => *f,
+            Some(v) => {
+                self.err(&join(path, key), format!("expected a number, found {}", v.type_str()));
+                return default;
+            }
+        };
+        if !(lo..=hi).contains(&v) {
+            self.err(&join(path, key), format!("expected {lo} to {hi}, found {v}"));
+            return default;
+        }
+        v
+    }
+
+    fn span(&mut self, t: &Table, path: &str, key: &str, default: Span) -> Span {
+        match t.get(key) {
+            None => default,
+            Some(Value::Integer(i)) if *i >= 0 => Span::Frames(*i as usize),
+            Some(Value::String(s)) => s.parse().unwrap_or_else(|e: String| {
+                self.err(&join(path, key), e);
+                default
+            }),
+            Some(v) => {
+                self.err(&join(path, key), format!("expected a duration (\"200ms\") or frames, found {v}"));
+                default
+            }
+        }
+    }
+
+    fn addr(&mut self, t: &Table, path: &str, key: &str, default: &str) -> SocketAddr {
+        let s = self.str(t, path, key, default).to_string();
+        s.parse().unwrap_or_else(|_| {
+            self.err(&join(path, key), format!("not a socket address: {s:?}"));
+            default.parse().expect("defaults are valid")
+        })
+    }
+
+    fn choice<T: Copy>(&mut self, t: &Table, path: &str, key: &str, default: T, options: &[(&str, T)]) -> T {
+        let Some(v) = t.get(key) else { return default };
+        let Value::String(s) = v else {
+            self.err(&join(path, key), format!("expected a string, found {}", v.type_str()));
+            return default;
+        };
+        match options.iter().find(|(n, _)| n == s) {
+            Some(&(_, x)) => x,
+            None => {
+                let names: Vec<&str> = options.iter().map(|(n, _)| *n).collect();
+                self.err(&join(path, key), format!("expected one of {}, found {s:?}", names.join(", ")));
+                default
+            }
+        }
+    }
+
+    fn array<'a>(&mut self, t: &'a Table, path: &str, key: &str) -> Option<&'a Vec<Value>> {
+        match t.get(key) {
+            None => None,
+            Some(Value::Array(a)) => Some(a),
+            Some(v) => {
+                self.err(&join(path, key), format!("expected an array, found {}", v.type_str()));
+                None
+            }
+        }
+    }
+}
+
+fn join(path: &str, key: &str) -> String {
+    if path.is_empty() {
+        key.to_string()
+    } else {
+        format!("{path}.{key}")
+    }
+}
+
+impl Config {
+    /// The shipped default.
+    pub fn default_config() -> Config {
+        Config::from_toml(DEFAULT_TOML).expect("the shipped default configuration is valid")
+    }
+
+    /// Parses and validates; every error is reported.
+    pub fn from_toml(text: &str) -> Result<Config, ConfigErrors> {
+        let root: Table = toml::from_str(text).map_err(|e| ConfigErrors(vec![format!("syntax: {}", e.message())]))?;
+        let defaults: Table = toml::from_str(DEFAULT_TOML).expect("valid default");
+        let mut c = Ctx { errors: Vec::new() };
+        c.known(&root, "", &["pipeline", "limits", "control", "inputs", "outputs"]);
+
+        let empty = Table::new();
+        let p = c.table(&root, "", "pipeline").unwrap_or(&empty);
+        c.known(p, "pipeline", &["rule", "window", "lookahead", "filter", "speed", "min_rise", "rise_frac", "min_gap", "settle", "grid_fps", "on", "ease", "delay", "parts"]);
+        let path = "pipeline";
+        let d = KeyParams::default();
+        let rule = c.choice(p, path, "rule", Rule::Koma, &[("koma", Rule::Koma), ("paper", Rule::Paper)]);
+        let filter = c.choice(
+            p,
+            path,
+            "filter",
+            FilterKind::Causal,
+            &[("causal", FilterKind::Causal), ("butter", FilterKind::Butter), ("none", FilterKind::None), ("centered", FilterKind::Centered)],
+        );
+        if filter == FilterKind::Centered {
+            c.err("pipeline.filter", "\"centered\" looks ahead; live filters must be causal (\"causal\" or \"butter\")");
+        }
+        let keys = KeyParams {
+            rule,
+            window: Some(c.span(p, path, "window", Span::Millis(200.0))),
+            lookahead: Some(c.span(p, path, "lookahead", Span::Millis(150.0))),
+            filter,
+            speed: c.choice(p, path, "speed", SpeedKind::Rotation, &[("rotation", SpeedKind::Rotation), ("position", SpeedKind::Position), ("combined", SpeedKind::Combined)]),
+            eps: 0.0,
+            min_rise: c.num(p, path, "min_rise", d.min_rise, 0.0, 1e6),
+            rise_frac: c.num(p, path, "rise_frac", d.rise_frac, 0.0, 1.0),
+            min_gap: c.span(p, path, "min_gap", d.min_gap),
+            settle: c.bool(p, path, "settle", true),
+        };
+        let delay = c.span(p, path, "delay", Span::Millis(600.0));
+        let delay_ms = match delay {
+            Span::Millis(ms) => ms,
+            Span::Frames(_) => {
+                c.err("pipeline.delay", "give the output delay as a duration (\"600ms\")");
+                600.0
+            }
+        };
+        let parts = c.str(p, path, "parts", "");
+        let pipeline = PipelineSection {
+            grid_fps: c.num(p, path, "grid_fps", 24.0, 1.0, 240.0),
+            on: c.num(p, path, "on", 3.0, 1.0, 8.0) as u32,
+            ease: c.num(p, path, "ease", 0.5, 0.0, 1.0),
+            delay_ms,
+            parts: (!parts.is_empty()).then(|| PathBuf::from(parts)),
+            keys,
+        };
+        if let Some(need) = pipeline.min_delay_ms() {
+            if pipeline.delay_ms < need.0 {
+                c.err("pipeline.delay", format!("{}ms is less than {}", pipeline.delay_ms, need.1));
+            }
+        }
+
+        let l = c.table(&root, "", "limits").unwrap_or(&empty);
+        c.known(l, "limits", &["max_streams", "idle_timeout", "max_joints", "max_datagram", "max_messages", "queue"]);
+        let idle = c.span(l, "limits", "idle_timeout", Span::Millis(2000.0));
+        let limits = Limits {
+            max_streams: c.num(l, "limits", "max_streams", 64.0, 1.0, 100_000.0) as usize,
+            idle_timeout_ms: match idle {
+                Span::Millis(ms) if ms > 0.0 => ms,
+                _ => {
+                    c.err("limits.idle_timeout", "expected a positive duration (\"2s\")");
+                    2000.0
+                }
+            },
+            max_joints: c.num(l, "limits", "max_joints", 256.0, 1.0, 4096.0) as usize,
+            max_datagram: c.num(l, "limits", "max_datagram", 65536.0, 512.0, 65536.0) as usize,
+            max_messages: c.num(l, "limits", "max_messages", 4096.0, 1.0, 1e6) as usize,
+            queue: c.num(l, "limits", "queue", 4096.0, 1.0, 1e7) as usize,
+        };
+
+        let ct = c.table(&root, "", "control").unwrap_or(&empty);
+        c.known(ct, "control", &["enabled", "bind"]);
+        let control = Control {
+            enabled: c.bool(ct, "control", "enabled", true),
+            bind: c.addr(ct, "control", "bind", "127.0.0.1:39542"),
+        };
+
+        let inputs_v = match c.array(&root, "", "inputs") {
+            Some(a) => a.clone(),
+            None => defaults["inputs"].as_array().cloned().unwrap_or_default(),
+        };
+        let mut inputs = Vec::new();
+        for (i, v) in inputs_v.iter().enumerate() {
+            let path = format!("inputs[{i}]");
+            let Value::Table(t) = v else {
+                c.err(&path, "expected a table");
+                continue;
+            };
+            c.known(t, &path, &["type", "bind", "allow"]);
+            let kind = c.choice(t, &path, "type", InputKind::Vmc, &[("vmc", InputKind::Vmc), ("koma", InputKind::Koma)]);
+            if !t.contains_key("type") {
+                c.err(&join(&path, "type"), "missing (\"vmc\" or \"koma\")");
+            }
+            let default_bind = if kind == InputKind::Vmc { "127.0.0.1:39541" } else { "127.0.0.1:39543" };
+            let bind = c.addr(t, &path, "bind", default_bind);
+            let mut allow = Vec::new();
+            if let Some(a) = c.array(t, &path, "allow") {
+                for (k, x) in a.iter().enumerate() {
+                    match x.as_str().and_then(|s| s.parse::<IpAddr>().ok()) {
+                        Some(ip) => allow.push(ip),
+                        None => c.err(&format!("{path}.allow[{k}]"), format!("not an IP address: {x}")),
+                    }
+                }
+            }
+            inputs.push(Input { kind, bind, allow });
+        }
+
+        let outputs_v = match c.array(&root, "", "outputs") {
+            Some(a) => a.clone(),
+            None => defaults["outputs"].as_array().cloned().unwrap_or_default(),
+        };
+        let mut outputs = Vec::new();
+        for (i, v) in outputs_v.iter().enumerate() {
+            let path = format!("outputs[{i}]");
+            let Value::Table(t) = v else {
+                c.err(&path, "expected a table");
+                continue;
+            };
+            let kind = c.str(t, &path, "type", "").to_string();
+            match kind.as_str() {
+                "vmc" => {
+                    c.known(t, &path, &["type", "target", "bundle_bytes", "send", "passthrough"]);
+                    outputs.push(Output::Vmc {
+                        target: c.addr(t, &path, "target", "127.0.0.1:39539"),
+                        bundle_bytes: c.num(t, &path, "bundle_bytes", 1200.0, 0.0, 65000.0) as usize,
+                        send: c.choice(t, &path, "send", SendMode::EveryFrame, &[("change", SendMode::Change), ("every-frame", SendMode::EveryFrame)]),
+                        passthrough: c.bool(t, &path, "passthrough", true),
+                    });
+                }
+                "events" => {
+                    c.known(t, &path, &["type", "target"]);
+                    outputs.push(Output::Events { target: c.addr(t, &path, "target", "127.0.0.1:39544") });
+                }
+                "bvh" => {
+                    c.known(t, &path, &["type", "dir", "raw", "limited"]);
+                    let dir = PathBuf::from(c.str(t, &path, "dir", "koma-recordings"));
+                    let raw = c.bool(t, &path, "raw", true);
+                    let limited = c.bool(t, &path, "limited", true);
+                    if !raw && !limited {
+                        c.err(&join(&path, "raw"), "a bvh output records raw input, limited output or both");
+                    }
+                    outputs.push(Output::Bvh { dir, raw, limited });
+                }
+                "jsonl" => {
+                    c.known(t, &path, &["type", "path"]);
+                    outputs.push(Output::Jsonl { path: c.str(t, &path, "path", "-").to_string() });
+                }
+                "" => c.err(&join(&path, "type"), "missing (\"vmc\", \"events\", \"bvh\" or \"jsonl\")"),
+                other => c.err(&join(&path, "type"), format!("expected vmc, events, bvh or jsonl, found {other:?}")),
+            }
+        }
+        if c.errors.is_empty() {
+            Ok(Config { pipeline, limits, control, inputs, outputs })
+        } else {
+            Err(ConfigErrors(c.errors))
+        }
+    }
+}
+
+impl PipelineSection {
+    /// The smallest output delay that covers the filter delay, the lookahead and (koma rule)
+    /// the key gap, in ms, with the sentence saying so. Frame-valued settings are converted
+    /// at 30 fps, the slowest common capture rate, where frames last longest.
+    pub fn min_delay_ms(&self) -> Option<(f64, String)> {
+        let ms = |s: Span| match s {
+            Span::Millis(m) => m,
+            Span::Frames(n) => n as f64 * 1000.0 / 30.0,
+        };
+        let window = self.keys.window_or_default();
+        let ft = match window {
+            Span::Millis(_) => 0.01,
+            Span::Frames(_) => 1.0 / 30.0,
+        };
+        let spec = FilterSpec { kind: self.keys.filter, window_frames: window.frames(ft, 1) };
+        let filter_ms = spec.group_delay() * ft * 1000.0;
+        let look = ms(self.keys.lookahead_or_default());
+        let gap = if self.keys.rule == Rule::Koma { ms(self.keys.min_gap) } else { 0.0 };
+        let need = filter_ms + look + gap;
+        Some((
+            need,
+            format!(
+                "the filter delay ({filter_ms:.0}ms) plus the lookahead ({look:.0}ms){}: at least {need:.0}ms",
+                if gap > 0.0 { format!(" plus the minimum key gap ({gap:.0}ms)") } else { String::new() }
+            ),
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_is_valid() {
+        let c = Config::default_config();
+        assert_eq!(c.inputs.len(), 2);
+        assert_eq!(c.outputs.len(), 1);
+        assert_eq!(c.pipeline.delay_ms, 600.0);
+    }
+
+    #[test]
+    fn errors_are_collected_and_named() {
+        let e = Config::from_toml(
+            r#"
+            bogus = 1
+            [pipeline]
+            delay = "100ms"
+            colour = "red"
+            [[outputs]]
+            type = "vmc"
+            [[outputs]]
+            type = "vmc"
+            target = "localhost:abc"
+            "#,
+        )
+        .unwrap_err();
+        let all = e.0.join("\n");
+        assert!(all.contains("bogus: unknown key"), "{all}");
+        assert!(all.contains("pipeline.colour: unknown key"), "{all}");
+        assert!(all.contains("outputs[1].target: not a socket address: \"localhost:abc\""), "{all}");
+        assert!(all.contains("pipeline.delay: 100ms is less than the filter delay"), "{all}");
+        assert_eq!(e.0.len(), 4, "{all}");
+    }
+}

@@ -1,0 +1,1226 @@
+//! The live daemon: tokio wiring of UDP inputs → one [`StreamCore`] per performer → outputs.
+//!
+//! Owns: sockets, tasks, queues, counters and shutdown. Layout:
+//! - one task per input socket (`UdpFramed` + [`DatagramCodec`]: the datagram is consumed
+//!   whole, then walked without allocating). The task owns its streams outright — no locks on
+//!   the hot path — and runs their pipelines inline;
+//! - one task per network output (VMC poses, koma events, JSON lines) behind a bounded queue;
+//!   the BVH recorder is a thread behind a crossbeam channel (file I/O blocks). A full queue
+//!   drops the event and counts it: a slow or dead output never stalls an input;
+//! - a control task for live parameter changes, broadcast to the input tasks;
+//! - [`run`] takes already-bound sockets and a cancellation token, so tests bind port 0 and
+//!   pass them in; on cancel every stream is finished (pipelines flushed, recordings closed)
+//!   and every task drained before `run` returns.
+
+use std::collections::HashMap;
+use std::net::{IpAddr, SocketAddr};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use bytes::Bytes;
+use futures_util::StreamExt;
+use glam::{Quat, Vec3};
+use serde::Serialize;
+use tokio::net::UdpSocket;
+use tokio::sync::{broadcast, mpsc};
+use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
+use tokio_util::udp::UdpFramed;
+
+use crate::config::{Config, Input, InputKind, Output, SendMode};
+use crate::detect::EventKind;
+use crate::native::{self, NativeMsg};
+use crate::osc::{self, walk, DatagramCodec, Message, Visitor};
+use crate::pipeline::{PartsFile, PipelineConfig};
+use crate::signal::Span;
+use crate::skeleton::{quat_to_euler, Channel, Joint, Skeleton};
+use crate::stream::StreamCore;
+use crate::timing::DrawingKind;
+use crate::vmc::{self, Assembler, Handled};
+
+/// Daemon-wide counters (also answered on `/koma/status`).
+#[derive(Debug, Default)]
+pub struct Counters {
+    pub datagrams: AtomicU64,
+    pub bytes: AtomicU64,
+    pub malformed: AtomicU64,
+    pub unknown_address: AtomicU64,
+    pub denied_senders: AtomicU64,
+    pub frames_in: AtomicU64,
+    pub frames_lost: AtomicU64,
+    pub frames_out_of_order: AtomicU64,
+    pub frames_without_skeleton: AtomicU64,
+    pub drawings_out: AtomicU64,
+    pub keys_out: AtomicU64,
+    pub streams_started: AtomicU64,
+    pub streams_ended: AtomicU64,
+    pub streams_timed_out: AtomicU64,
+    pub streams_refused: AtomicU64,
+    pub joints_refused: AtomicU64,
+    pub messages_over_limit: AtomicU64,
+    pub skeleton_changes: AtomicU64,
+    pub output_dropped: AtomicU64,
+    pub output_errors: AtomicU64,
+    pub datagrams_sent: AtomicU64,
+    pub control_applied: AtomicU64,
+    pub control_rejected: AtomicU64,
+    pub recorder_errors: AtomicU64,
+    /// Time from a datagram's arrival to the send of the VMC pose it completed, µs: counts
+    /// per power-of-two bucket (bucket k holds [2^k, 2^(k+1)) µs).
+    pub latency_us: [AtomicU64; 24],
+}
+
+impl Counters {
+    pub fn snapshot(&self) -> Vec<(&'static str, u64)> {
+        macro_rules! all {
+            ($($f:ident),*) => { vec![$((stringify!($f), self.$f.load(Relaxed))),*] };
+        }
+        all!(
+            datagrams, bytes, malformed, unknown_address, denied_senders, frames_in, frames_lost, frames_out_of_order,
+            frames_without_skeleton, drawings_out, keys_out, streams_started, streams_ended, streams_timed_out, streams_refused,
+            joints_refused, messages_over_limit, skeleton_changes, output_dropped, output_errors, datagrams_sent,
+            control_applied, control_rejected, recorder_errors
+        )
+    }
+
+    fn record_latency(&self, d: Duration) {
+        let us = d.as_micros().max(1) as u64;
+        let k = (63 - us.leading_zeros() as usize).min(23);
+        self.latency_us[k].fetch_add(1, Relaxed);
+    }
+
+    /// The latency quantile `q` (0..1) as the upper edge of its bucket, µs.
+    pub fn latency_quantile_us(&self, q: f64) -> Option<u64> {
+        let counts: Vec<u64> = self.latency_us.iter().map(|c| c.load(Relaxed)).collect();
+        let total: u64 = counts.iter().sum();
+        if total == 0 {
+            return None;
+        }
+        let want = (q * total as f64).ceil() as u64;
+        let mut acc = 0;
+        for (k, c) in counts.iter().enumerate() {
+            acc += c;
+            if acc >= want {
+                return Some(1u64 << (k + 1));
+            }
+        }
+        None
+    }
+}
+
+/// What inputs hand to outputs.
+#[derive(Debug, Clone)]
+pub enum OutEvent {
+    StreamStart { stream: Arc<str>, skeleton: Arc<Skeleton>, frame_time: f64 },
+    StreamEnd { stream: Arc<str>, reason: &'static str },
+    /// One input frame, as received (for raw recordings).
+    Raw { stream: Arc<str>, values: Arc<[f64]> },
+    /// One frame of the limited animation (held drawings), aligned to source frame `frame`.
+    Limited { stream: Arc<str>, frame: usize, values: Arc<[f64]>, changed: bool, skeleton: Arc<Skeleton>, arrived: Instant },
+    Drawing { stream: Arc<str>, part: Arc<str>, kind: DrawingKind, grid_frame: u64, source_time: f64 },
+    Key { stream: Arc<str>, part: Arc<str>, joint: Arc<str>, source_time: f64 },
+    /// A VMC message that is not a bone transform, passed through unchanged.
+    Passthrough(Bytes),
+}
+
+#[derive(Clone)]
+struct OutHandle {
+    tx: OutTx,
+    poses: bool,
+    passthrough: bool,
+    events: bool,
+    raw: bool,
+    limited: bool,
+}
+
+#[derive(Clone)]
+enum OutTx {
+    Async(mpsc::Sender<OutEvent>),
+    Thread(crossbeam_channel::Sender<OutEvent>),
+}
+
+/// Live control, broadcast to every input.
+#[derive(Debug, Clone)]
+pub enum ControlCmd {
+    Exposure { stream: Option<String>, part: Option<String>, on: u32 },
+    Ease { stream: Option<String>, weight: f64 },
+    Window { stream: Option<String>, span: Span },
+    Lookahead { stream: Option<String>, span: Span },
+    Rule { stream: Option<String>, rule: crate::detect::Rule },
+}
+
+/// Sockets bound before the daemon starts (tests bind port 0 and pass them in).
+pub struct Sockets {
+    pub inputs: Vec<std::net::UdpSocket>,
+    pub control: Option<std::net::UdpSocket>,
+}
+
+fn bind_udp(addr: SocketAddr) -> Result<std::net::UdpSocket> {
+    use socket2::{Domain, Protocol, Socket, Type};
+    let s = Socket::new(Domain::for_address(addr), Type::DGRAM, Some(Protocol::UDP))?;
+    // A burst of 55-bone frames from many senders must not overflow the kernel's queue.
+    let _ = s.set_recv_buffer_size(8 << 20);
+    s.bind(&addr.into()).with_context(|| format!("binding {addr}"))?;
+    s.set_nonblocking(true)?;
+    Ok(s.into())
+}
+
+/// Binds every socket the configuration names; warns about non-loopback binds.
+pub fn bind(cfg: &Config) -> Result<Sockets> {
+    let mut inputs = Vec::new();
+    for (i, inp) in cfg.inputs.iter().enumerate() {
+        if !inp.bind.ip().is_loopback() {
+            tracing::warn!(input = i, bind = %inp.bind, "input bound beyond loopback: any host that can reach it can drive koma");
+        }
+        inputs.push(bind_udp(inp.bind).with_context(|| format!("inputs[{i}]"))?);
+    }
+    let control = if cfg.control.enabled {
+        if !cfg.control.bind.ip().is_loopback() {
+            tracing::warn!(bind = %cfg.control.bind, "control port bound beyond loopback");
+        }
+        Some(bind_udp(cfg.control.bind).context("control")?)
+    } else {
+        None
+    };
+    Ok(Sockets { inputs, control })
+}
+
+/// Runs the daemon until `shutdown` is cancelled; returns its counters.
+pub async fn run(cfg: Config, sockets: Sockets, shutdown: CancellationToken) -> Result<Arc<Counters>> {
+    let counters = Arc::new(Counters::default());
+    let tracker = TaskTracker::new();
+    let mut pcfg = PipelineConfig {
+        keys: cfg.pipeline.keys.clone(),
+        grid_fps: cfg.pipeline.grid_fps,
+        on: cfg.pipeline.on,
+        ease: cfg.pipeline.ease,
+        output_delay_s: Some(cfg.pipeline.delay_ms / 1000.0),
+        ..PipelineConfig::default()
+    };
+    if let Some(p) = &cfg.pipeline.parts {
+        pcfg.parts = Some(PartsFile::load(p)?);
+    }
+    let mut outs = Vec::new();
+    let mut recorder_threads = Vec::new();
+    for o in &cfg.outputs {
+        match o.clone() {
+            Output::Vmc { target, bundle_bytes, send, passthrough } => {
+                let (tx, rx) = mpsc::channel(cfg.limits.queue);
+                let sock = UdpSocket::bind(local_for(target)).await?;
+                tracker.spawn(vmc_output(rx, sock, target, bundle_bytes, send, counters.clone()));
+                outs.push(OutHandle { tx: OutTx::Async(tx), poses: true, passthrough, events: false, raw: false, limited: false });
+            }
+            Output::Events { target } => {
+                let (tx, rx) = mpsc::channel(cfg.limits.queue);
+                let sock = UdpSocket::bind(local_for(target)).await?;
+                tracker.spawn(events_output(rx, sock, target, counters.clone()));
+                outs.push(OutHandle { tx: OutTx::Async(tx), poses: false, passthrough: false, events: true, raw: false, limited: false });
+            }
+            Output::Jsonl { path } => {
+                let (tx, rx) = mpsc::channel(cfg.limits.queue);
+                tracker.spawn(jsonl_output(rx, path, counters.clone()));
+                outs.push(OutHandle { tx: OutTx::Async(tx), poses: false, passthrough: false, events: true, raw: false, limited: false });
+            }
+            Output::Bvh { dir, raw, limited } => {
+                let (tx, rx) = crossbeam_channel::bounded(cfg.limits.queue.max(1024));
+                let c = counters.clone();
+                recorder_threads.push(std::thread::spawn(move || recorder(rx, dir, c)));
+                outs.push(OutHandle { tx: OutTx::Thread(tx), poses: false, passthrough: false, events: false, raw, limited });
+            }
+        }
+    }
+    let outs = Arc::new(outs);
+    let (ctl_tx, _) = broadcast::channel(64);
+    for (i, sock) in sockets.inputs.into_iter().enumerate() {
+        let sock = UdpSocket::from_std(sock)?;
+        let input = cfg.inputs.get(i).cloned().unwrap_or(Input { kind: InputKind::Vmc, bind: sock.local_addr()?, allow: vec![] });
+        let task = InputTask {
+            input,
+            limits: cfg.limits.clone(),
+            pcfg: pcfg.clone(),
+            outs: outs.clone(),
+            counters: counters.clone(),
+            streams: HashMap::new(),
+            refused_logged: false,
+        };
+        tracker.spawn(task.run(sock, ctl_tx.subscribe(), shutdown.clone()));
+    }
+    if let Some(sock) = sockets.control {
+        let sock = UdpSocket::from_std(sock)?;
+        tracker.spawn(control_task(sock, ctl_tx.clone(), counters.clone(), shutdown.clone()));
+    }
+    drop(ctl_tx);
+    drop(outs);
+    tracker.close();
+    tracker.wait().await;
+    for t in recorder_threads {
+        let _ = t.join();
+    }
+    Ok(counters)
+}
+
+fn local_for(target: SocketAddr) -> SocketAddr {
+    match target.ip() {
+        IpAddr::V4(ip) if ip.is_loopback() => "127.0.0.1:0".parse().unwrap(),
+        IpAddr::V4(_) => "0.0.0.0:0".parse().unwrap(),
+        IpAddr::V6(ip) if ip.is_loopback() => "[::1]:0".parse().unwrap(),
+        IpAddr::V6(_) => "[::]:0".parse().unwrap(),
+    }
+}
+
+fn send_out(outs: &[OutHandle], counters: &Counters, ev: OutEvent) {
+    let wants = |o: &OutHandle| match &ev {
+        OutEvent::StreamStart { .. } | OutEvent::StreamEnd { .. } => true,
+        OutEvent::Raw { .. } => o.raw,
+        OutEvent::Limited { .. } => o.poses || o.limited,
+        OutEvent::Drawing { .. } | OutEvent::Key { .. } => o.events,
+        OutEvent::Passthrough(_) => o.passthrough,
+    };
+    for o in outs.iter().filter(|o| wants(o)) {
+        let ok = match &o.tx {
+            OutTx::Async(tx) => match tx.try_send(ev.clone()) {
+                Ok(()) => true,
+                Err(mpsc::error::TrySendError::Full(_)) => false,
+                Err(mpsc::error::TrySendError::Closed(_)) => true,
+            },
+            OutTx::Thread(tx) => !matches!(tx.try_send(ev.clone()), Err(crossbeam_channel::TrySendError::Full(_))),
+        };
+        if !ok {
+            counters.output_dropped.fetch_add(1, Relaxed);
+        }
+    }
+}
+
+/// A VMC stream's joints: "Root" with every bone as its child, each carrying position and
+/// rotation channels (ZXY), so its frames record as BVH losslessly.
+pub fn vmc_skeleton(names: &[String]) -> Skeleton {
+    let channels = vec![
+        Channel::Xposition,
+        Channel::Yposition,
+        Channel::Zposition,
+        Channel::Zrotation,
+        Channel::Xrotation,
+        Channel::Yrotation,
+    ];
+    Skeleton {
+        joints: names
+            .iter()
+            .enumerate()
+            .map(|(i, n)| Joint {
+                name: n.clone(),
+                parent: if i == 0 { None } else { Some(0) },
+                offset: glam::DVec3::ZERO,
+                channels: channels.clone(),
+                first_channel: i * 6,
+                end_site: None,
+            })
+            .collect(),
+    }
+}
+
+fn vmc_values(asm: &Assembler, out: &mut Vec<f64>) {
+    out.clear();
+    for (p, q) in asm.pos.iter().zip(&asm.rot) {
+        let e = quat_to_euler(q.as_dquat(), &[2, 0, 1]);
+        out.extend_from_slice(&[p.x as f64, p.y as f64, p.z as f64, e[0].to_degrees(), e[1].to_degrees(), e[2].to_degrees()]);
+    }
+}
+
+enum Kind {
+    Vmc { asm: Assembler, warmup: Vec<(Instant, Vec<f64>)>, joints: usize },
+    Koma { hierarchy: String, next_seq: Option<i32> },
+}
+
+struct Stream {
+    id: Arc<str>,
+    kind: Kind,
+    core: Option<StreamCore>,
+    skeleton: Arc<Skeleton>,
+    part_names: Vec<Arc<str>>,
+    joint_names: Vec<Arc<str>>,
+    pcfg: PipelineConfig,
+    last_seen: Instant,
+    last_limited: Option<Arc<[f64]>>,
+    frames_in: u64,
+    drawings: u64,
+    malformed: u64,
+}
+
+struct InputTask {
+    input: Input,
+    limits: crate::config::Limits,
+    pcfg: PipelineConfig,
+    outs: Arc<Vec<OutHandle>>,
+    counters: Arc<Counters>,
+    streams: HashMap<String, Stream>,
+    refused_logged: bool,
+}
+
+impl InputTask {
+    async fn run(mut self, sock: UdpSocket, mut ctl: broadcast::Receiver<ControlCmd>, shutdown: CancellationToken) {
+        let mut framed = UdpFramed::new(sock, DatagramCodec);
+        let mut tick = tokio::time::interval(Duration::from_millis(100));
+        let mut last_report = Instant::now();
+        loop {
+            tokio::select! {
+                _ = shutdown.cancelled() => break,
+                r = framed.next() => match r {
+                    Some(Ok((osc::Datagram(bytes), from))) => self.datagram(bytes, from, Instant::now()),
+                    Some(Err(e)) => {
+                        self.counters.malformed.fetch_add(1, Relaxed);
+                        tracing::trace!(error = %e, "receive error");
+                    }
+                    None => break,
+                },
+                c = ctl.recv() => match c {
+                    Ok(c) => self.control(c),
+                    Err(broadcast::error::RecvError::Lagged(_)) => {}
+                    Err(broadcast::error::RecvError::Closed) => {}
+                },
+                _ = tick.tick() => {
+                    self.expire(Instant::now());
+                    if last_report.elapsed() >= Duration::from_secs(5) {
+                        last_report = Instant::now();
+                        for s in self.streams.values() {
+                            tracing::info!(stream = %s.id, frames_in = s.frames_in, drawings_out = s.drawings, malformed = s.malformed, "stream counters");
+                        }
+                    }
+                }
+            }
+        }
+        let ids: Vec<String> = self.streams.keys().cloned().collect();
+        for id in ids {
+            self.end_stream(&id, "shutdown");
+        }
+    }
+
+    fn datagram(&mut self, bytes: Bytes, from: SocketAddr, now: Instant) {
+        self.counters.datagrams.fetch_add(1, Relaxed);
+        self.counters.bytes.fetch_add(bytes.len() as u64, Relaxed);
+        if !self.input.allow.is_empty() && !self.input.allow.contains(&from.ip()) {
+            self.counters.denied_senders.fetch_add(1, Relaxed);
+            return;
+        }
+        if bytes.is_empty() {
+            self.counters.malformed.fetch_add(1, Relaxed);
+            return;
+        }
+        match self.input.kind {
+            InputKind::Vmc => self.vmc_datagram(&bytes, from, now),
+            InputKind::Koma => self.koma_datagram(&bytes, from, now),
+        }
+    }
+
+    fn admit(&mut self, key: &str) -> bool {
+        if self.streams.contains_key(key) {
+            return true;
+        }
+        if self.streams.len() >= self.limits.max_streams {
+            self.counters.streams_refused.fetch_add(1, Relaxed);
+            if !self.refused_logged {
+                self.refused_logged = true;
+                tracing::warn!(limit = self.limits.max_streams, sender = key, "stream limit reached; refusing new streams (logged once)");
+            }
+            return false;
+        }
+        true
+    }
+
+    fn vmc_datagram(&mut self, bytes: &Bytes, from: SocketAddr, now: Instant) {
+        let key = from.to_string();
+        if !self.admit(&key) {
+            return;
+        }
+        let max_joints = self.limits.max_joints;
+        let pcfg = self.pcfg.clone();
+        let stream = self.streams.entry(key.clone()).or_insert_with(|| new_stream(&key, Kind::Vmc { asm: Assembler::new(max_joints), warmup: Vec::new(), joints: 0 }, pcfg));
+        stream.last_seen = now;
+        struct V<'s> {
+            stream: &'s mut Stream,
+            outs: &'s [OutHandle],
+            counters: &'s Counters,
+            bytes: &'s Bytes,
+            now: Instant,
+            messages: usize,
+            max_messages: usize,
+        }
+        impl<'a, 's> Visitor<'a> for V<'s> {
+            fn message(&mut self, m: Message<'a>) {
+                self.messages += 1;
+                if self.messages > self.max_messages {
+                    self.counters.messages_over_limit.fetch_add(1, Relaxed);
+                    return;
+                }
+                let Kind::Vmc { asm, .. } = &mut self.stream.kind else { return };
+                let mut frame = None;
+                let h = asm.message(&m, &mut |a| {
+                    let mut v = Vec::new();
+                    vmc_values(a, &mut v);
+                    frame = Some((a.names.len(), v));
+                });
+                if let Some((n, v)) = frame {
+                    vmc_frame(self.stream, n, v, self.now, self.outs, self.counters);
+                }
+                match h {
+                    Handled::Malformed => {
+                        self.counters.malformed.fetch_add(1, Relaxed);
+                        self.stream.malformed += 1;
+                    }
+                    Handled::TooManyJoints => {
+                        self.counters.joints_refused.fetch_add(1, Relaxed);
+                    }
+                    Handled::Unknown => {
+                        self.counters.unknown_address.fetch_add(1, Relaxed);
+                    }
+                    Handled::Other => send_out(self.outs, self.counters, OutEvent::Passthrough(self.bytes.slice_ref(m.raw))),
+                    Handled::Transform | Handled::Boundary => {}
+                }
+            }
+            fn bundle_end(&mut self, depth: usize) {
+                if depth != 0 {
+                    return;
+                }
+                let Kind::Vmc { asm, .. } = &mut self.stream.kind else { return };
+                let mut frame = None;
+                asm.bundle_end(&mut |a| {
+                    let mut v = Vec::new();
+                    vmc_values(a, &mut v);
+                    frame = Some((a.names.len(), v));
+                });
+                if let Some((n, v)) = frame {
+                    vmc_frame(self.stream, n, v, self.now, self.outs, self.counters);
+                }
+            }
+            fn malformed(&mut self, _why: &'static str) {
+                self.counters.malformed.fetch_add(1, Relaxed);
+                self.stream.malformed += 1;
+            }
+        }
+        let mut v = V { stream, outs: &self.outs, counters: &self.counters, bytes, now, messages: 0, max_messages: self.limits.max_messages };
+        walk(bytes, &mut v);
+    }
+
+    fn koma_datagram(&mut self, bytes: &Bytes, from: SocketAddr, now: Instant) {
+        struct V<'s> {
+            task: &'s mut InputTask,
+            from: SocketAddr,
+            now: Instant,
+            values: Vec<f64>,
+            messages: usize,
+        }
+        impl<'a, 's> Visitor<'a> for V<'s> {
+            fn message(&mut self, m: Message<'a>) {
+                self.messages += 1;
+                if self.messages > self.task.limits.max_messages {
+                    self.task.counters.messages_over_limit.fetch_add(1, Relaxed);
+                    return;
+                }
+                match native::decode(&m) {
+                    Ok(msg) => self.task.koma_message(msg, self.from, self.now, &mut self.values),
+                    Err(native::NativeError::UnknownAddress) => {
+                        self.task.counters.unknown_address.fetch_add(1, Relaxed);
+                    }
+                    Err(native::NativeError::WrongTypes) => {
+                        self.task.counters.malformed.fetch_add(1, Relaxed);
+                    }
+                }
+            }
+            fn malformed(&mut self, _why: &'static str) {
+                self.task.counters.malformed.fetch_add(1, Relaxed);
+            }
+        }
+        let mut v = V { task: self, from, now, values: Vec::new(), messages: 0 };
+        walk(bytes, &mut v);
+    }
+
+    fn koma_message(&mut self, msg: NativeMsg, from: SocketAddr, now: Instant, values: &mut Vec<f64>) {
+        match msg {
+            NativeMsg::Skeleton { stream, frame_time, hierarchy } => {
+                if !(1e-4..=1.0).contains(&frame_time) {
+                    self.counters.malformed.fetch_add(1, Relaxed);
+                    return;
+                }
+                if let Some(s) = self.streams.get(stream) {
+                    if matches!(&s.kind, Kind::Koma { hierarchy: h, .. } if h == hierarchy) {
+                        return;
+                    }
+                    // A new skeleton mid-stream: finish the old one, start again.
+                    self.counters.skeleton_changes.fetch_add(1, Relaxed);
+                    self.end_stream(stream, "skeleton changed");
+                }
+                if !self.admit(stream) {
+                    return;
+                }
+                let sk = match native::parse_hierarchy(hierarchy, &format!("{from} stream {stream}")) {
+                    Ok(sk) if sk.joints.len() <= self.limits.max_joints => sk,
+                    Ok(_) => {
+                        self.counters.joints_refused.fetch_add(1, Relaxed);
+                        return;
+                    }
+                    Err(e) => {
+                        self.counters.malformed.fetch_add(1, Relaxed);
+                        tracing::debug!(error = %e, "bad skeleton message");
+                        return;
+                    }
+                };
+                let mut s = new_stream(stream, Kind::Koma { hierarchy: hierarchy.to_string(), next_seq: None }, self.pcfg.clone());
+                s.last_seen = now;
+                start_core(&mut s, sk, frame_time, &self.outs, &self.counters);
+                self.streams.insert(stream.to_string(), s);
+            }
+            NativeMsg::Frame { stream, seq, values: blob, .. } => {
+                let Some(s) = self.streams.get_mut(stream) else {
+                    self.counters.frames_without_skeleton.fetch_add(1, Relaxed);
+                    return;
+                };
+                s.last_seen = now;
+                let n = s.skeleton.channel_count();
+                if !native::read_values(blob, n, values) {
+                    self.counters.malformed.fetch_add(1, Relaxed);
+                    s.malformed += 1;
+                    return;
+                }
+                let Kind::Koma { next_seq, .. } = &mut s.kind else { return };
+                if let Some(want) = *next_seq {
+                    if seq < want {
+                        if want - seq > 100 {
+                            // The sender restarted: a new take on the same skeleton.
+                            let id = s.id.to_string();
+                            let sk = (*s.skeleton).clone();
+                            let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
+                            let kind = Kind::Koma { hierarchy: match &s.kind { Kind::Koma { hierarchy, .. } => hierarchy.clone(), _ => String::new() }, next_seq: None };
+                            self.end_stream(&id, "sender restarted");
+                            let mut s2 = new_stream(&id, kind, self.pcfg.clone());
+                            s2.last_seen = now;
+                            start_core(&mut s2, sk, ft, &self.outs, &self.counters);
+                            self.streams.insert(id.clone(), s2);
+                            let s = self.streams.get_mut(&id).expect("just inserted");
+                            if let Kind::Koma { next_seq, .. } = &mut s.kind {
+                                *next_seq = Some(seq.wrapping_add(1));
+                            }
+                            push_frame(s, values, now, &self.outs, &self.counters);
+                            return;
+                        }
+                        self.counters.frames_out_of_order.fetch_add(1, Relaxed);
+                        return;
+                    }
+                    let lost = (seq - want) as u64;
+                    if lost > 0 {
+                        self.counters.frames_lost.fetch_add(lost, Relaxed);
+                    }
+                }
+                *next_seq = Some(seq.wrapping_add(1));
+                push_frame(s, values, now, &self.outs, &self.counters);
+            }
+            NativeMsg::End { stream } => {
+                if self.streams.contains_key(stream) {
+                    self.end_stream(stream, "end of stream");
+                }
+            }
+        }
+    }
+
+    fn expire(&mut self, now: Instant) {
+        let timeout = Duration::from_secs_f64(self.limits.idle_timeout_ms / 1000.0);
+        let idle: Vec<String> = self.streams.iter().filter(|(_, s)| now.duration_since(s.last_seen) > timeout).map(|(k, _)| k.clone()).collect();
+        for id in idle {
+            self.counters.streams_timed_out.fetch_add(1, Relaxed);
+            self.end_stream(&id, "idle timeout");
+        }
+    }
+
+    fn end_stream(&mut self, id: &str, reason: &'static str) {
+        let Some(mut s) = self.streams.remove(id) else { return };
+        if let Kind::Vmc { asm, .. } = &mut s.kind {
+            let mut frame = None;
+            asm.flush(&mut |a| {
+                let mut v = Vec::new();
+                vmc_values(a, &mut v);
+                frame = Some((a.names.len(), v));
+            });
+            if let Some((n, v)) = frame {
+                vmc_frame(&mut s, n, v, Instant::now(), &self.outs, &self.counters);
+            }
+        }
+        if let Kind::Vmc { warmup, .. } = &mut s.kind {
+            if s.core.is_none() && !warmup.is_empty() {
+                let w = std::mem::take(warmup);
+                build_vmc_core(&mut s, w, &self.outs, &self.counters);
+            }
+        }
+        finish_core(&mut s, &self.outs, &self.counters);
+        if s.core.is_some() || s.frames_in > 0 {
+            self.counters.streams_ended.fetch_add(1, Relaxed);
+            send_out(&self.outs, &self.counters, OutEvent::StreamEnd { stream: s.id.clone(), reason });
+        }
+        tracing::info!(stream = %s.id, reason, frames_in = s.frames_in, drawings_out = s.drawings, "stream ended");
+    }
+
+    fn control(&mut self, c: ControlCmd) {
+        let matches = |sel: &Option<String>, id: &str| sel.as_deref().is_none_or(|x| x == "*" || x == id);
+        let ids: Vec<String> = self.streams.keys().cloned().collect();
+        for id in ids {
+            let Some(s) = self.streams.get_mut(&id) else { continue };
+            let mut rebuild = false;
+            match &c {
+                ControlCmd::Exposure { stream, part, on } if matches(stream, &id) => {
+                    s.pcfg.on = *on;
+                    if let Some(core) = s.core.as_mut() {
+                        let p = part.as_ref().and_then(|n| core.parts().names.iter().position(|x| x == n));
+                        if part.is_some() && p.is_none() {
+                            continue;
+                        }
+                        core.pipeline_mut().set_exposure(p, *on);
+                    }
+                }
+                ControlCmd::Ease { stream, weight } if matches(stream, &id) => {
+                    s.pcfg.ease = *weight;
+                    if let Some(core) = s.core.as_mut() {
+                        core.pipeline_mut().set_ease(*weight);
+                    }
+                }
+                ControlCmd::Window { stream, span } if matches(stream, &id) => {
+                    s.pcfg.keys.window = Some(*span);
+                    rebuild = true;
+                }
+                ControlCmd::Lookahead { stream, span } if matches(stream, &id) => {
+                    s.pcfg.keys.lookahead = Some(*span);
+                    rebuild = true;
+                }
+                ControlCmd::Rule { stream, rule } if matches(stream, &id) => {
+                    s.pcfg.keys.rule = *rule;
+                    rebuild = true;
+                }
+                _ => {}
+            }
+            if rebuild && s.core.is_some() {
+                // Detection settings shape the filter and lookahead: restart the pipeline
+                // (the drawings so far stay sent).
+                finish_core(s, &self.outs, &self.counters);
+                let sk = (*s.skeleton).clone();
+                let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
+                s.core = None;
+                start_core(s, sk, ft, &self.outs, &self.counters);
+            }
+        }
+        // New streams take the new defaults too.
+        match c {
+            ControlCmd::Exposure { stream: None, part: None, on } => self.pcfg.on = on,
+            ControlCmd::Ease { stream: None, weight } => self.pcfg.ease = weight,
+            ControlCmd::Window { stream: None, span } => self.pcfg.keys.window = Some(span),
+            ControlCmd::Lookahead { stream: None, span } => self.pcfg.keys.lookahead = Some(span),
+            ControlCmd::Rule { stream: None, rule } => self.pcfg.keys.rule = rule,
+            _ => {}
+        }
+    }
+}
+
+fn new_stream(id: &str, kind: Kind, pcfg: PipelineConfig) -> Stream {
+    Stream {
+        id: Arc::from(id),
+        kind,
+        core: None,
+        skeleton: Arc::new(Skeleton::default()),
+        part_names: Vec::new(),
+        joint_names: Vec::new(),
+        pcfg,
+        last_seen: Instant::now(),
+        last_limited: None,
+        frames_in: 0,
+        drawings: 0,
+        malformed: 0,
+    }
+}
+
+fn start_core(s: &mut Stream, sk: Skeleton, frame_time: f64, outs: &[OutHandle], counters: &Counters) {
+    match StreamCore::new(sk.clone(), frame_time, &s.pcfg) {
+        Ok(core) => {
+            s.part_names = core.parts().names.iter().map(|n| Arc::from(n.as_str())).collect();
+            s.joint_names = sk.joints.iter().map(|j| Arc::from(j.name.as_str())).collect();
+            s.skeleton = Arc::new(sk);
+            s.core = Some(core);
+            s.last_limited = None;
+            counters.streams_started.fetch_add(1, Relaxed);
+            send_out(outs, counters, OutEvent::StreamStart { stream: s.id.clone(), skeleton: s.skeleton.clone(), frame_time });
+            tracing::info!(stream = %s.id, joints = s.skeleton.joints.len(), fps = 1.0 / frame_time, "stream started");
+        }
+        Err(e) => tracing::warn!(stream = %s.id, error = %e, "cannot start the stream's pipeline"),
+    }
+}
+
+/// A VMC frame: the first few are buffered to measure the sender's frame rate.
+fn vmc_frame(s: &mut Stream, joints: usize, values: Vec<f64>, now: Instant, outs: &[OutHandle], counters: &Counters) {
+    const WARMUP: usize = 8;
+    let Kind::Vmc { joints: built, .. } = &mut s.kind else { return };
+    if s.core.is_some() && joints != *built {
+        // New bones appeared: a new skeleton for this stream.
+        counters.skeleton_changes.fetch_add(1, Relaxed);
+        finish_core(s, outs, counters);
+        send_out(outs, counters, OutEvent::StreamEnd { stream: s.id.clone(), reason: "skeleton changed" });
+        s.core = None;
+    }
+    let Kind::Vmc { warmup, .. } = &mut s.kind else { return };
+    if s.core.is_none() {
+        warmup.push((now, values));
+        if warmup.len() >= WARMUP {
+            let w = std::mem::take(warmup);
+            build_vmc_core(s, w, outs, counters);
+        }
+        return;
+    }
+    let _ = warmup;
+    push_frame(s, &values, now, outs, counters);
+}
+
+fn build_vmc_core(s: &mut Stream, warmup: Vec<(Instant, Vec<f64>)>, outs: &[OutHandle], counters: &Counters) {
+    let Kind::Vmc { asm, joints, .. } = &mut s.kind else { return };
+    let mut dts: Vec<f64> = warmup.windows(2).map(|w| w[1].0.duration_since(w[0].0).as_secs_f64()).filter(|d| *d > 0.0).collect();
+    dts.sort_by(|a, b| a.total_cmp(b));
+    let ft = dts.get(dts.len() / 2).copied().unwrap_or(1.0 / 60.0).clamp(1.0 / 240.0, 1.0 / 15.0);
+    *joints = asm.names.len();
+    let sk = vmc_skeleton(&asm.names);
+    let n = sk.channel_count();
+    start_core(s, sk, ft, outs, counters);
+    for (t, mut v) in warmup {
+        // Frames from before a bone appeared lack its channels: hold them at rest.
+        v.resize(n, 0.0);
+        push_frame(s, &v, t, outs, counters);
+    }
+}
+
+fn push_frame(s: &mut Stream, values: &[f64], arrived: Instant, outs: &[OutHandle], counters: &Counters) {
+    let Some(core) = s.core.as_mut() else { return };
+    if values.len() != core.skeleton.channel_count() {
+        counters.malformed.fetch_add(1, Relaxed);
+        return;
+    }
+    s.frames_in += 1;
+    counters.frames_in.fetch_add(1, Relaxed);
+    if outs.iter().any(|o| o.raw) {
+        send_out(outs, counters, OutEvent::Raw { stream: s.id.clone(), values: Arc::from(values) });
+    }
+    let taken = step_take(core.push(values));
+    emit(s, taken, arrived, outs, counters);
+}
+
+fn finish_core(s: &mut Stream, outs: &[OutHandle], counters: &Counters) {
+    let Some(core) = s.core.as_mut() else { return };
+    let taken = step_take(core.finish());
+    emit(s, taken, Instant::now(), outs, counters);
+}
+
+struct Taken {
+    drawings: Vec<crate::timing::Drawing>,
+    keys: Vec<crate::pipeline::JointEvent>,
+    limited: Vec<(usize, Vec<f64>)>,
+}
+
+fn step_take(step: &crate::stream::Step) -> Taken {
+    Taken {
+        drawings: step.events.drawings.clone(),
+        keys: step.events.joint_events.iter().filter(|e| e.kind == EventKind::Key).copied().collect(),
+        limited: step.limited.clone(),
+    }
+}
+
+fn emit(s: &mut Stream, t: Taken, arrived: Instant, outs: &[OutHandle], counters: &Counters) {
+    let Some(core) = s.core.as_ref() else { return };
+    let ft = core.frame_time;
+    for d in &t.drawings {
+        s.drawings += 1;
+        counters.drawings_out.fetch_add(1, Relaxed);
+        send_out(outs, counters, OutEvent::Drawing { stream: s.id.clone(), part: s.part_names[d.part].clone(), kind: d.kind, grid_frame: d.grid_frame, source_time: d.source_time });
+    }
+    let joints = core.pipeline().keyer().joints().to_vec();
+    for k in &t.keys {
+        counters.keys_out.fetch_add(1, Relaxed);
+        let j = joints[k.lane];
+        let part = core.parts().of_joint[j];
+        send_out(outs, counters, OutEvent::Key { stream: s.id.clone(), part: s.part_names[part].clone(), joint: s.joint_names[j].clone(), source_time: k.frame as f64 * ft });
+    }
+    for (frame, values) in t.limited {
+        let values: Arc<[f64]> = Arc::from(values);
+        let changed = s.last_limited.as_ref().is_none_or(|p| **p != *values);
+        s.last_limited = Some(values.clone());
+        send_out(outs, counters, OutEvent::Limited { stream: s.id.clone(), frame, values, changed, skeleton: s.skeleton.clone(), arrived });
+    }
+}
+
+async fn vmc_output(mut rx: mpsc::Receiver<OutEvent>, sock: UdpSocket, target: SocketAddr, bundle_bytes: usize, mode: SendMode, counters: Arc<Counters>) {
+    let (mut scratch, mut msg) = (Vec::new(), Vec::new());
+    let mut dgrams: Vec<Vec<u8>> = Vec::new();
+    let start = Instant::now();
+    let mut names: Vec<String> = Vec::new();
+    let (mut pos, mut rot) = (Vec::<Vec3>::new(), Vec::<Quat>::new());
+    while let Some(ev) = rx.recv().await {
+        match ev {
+            OutEvent::Limited { values, changed, skeleton, arrived, .. } => {
+                if mode == SendMode::Change && !changed {
+                    continue;
+                }
+                let pose = skeleton.pose(&values);
+                names.clear();
+                names.extend(skeleton.joints.iter().map(|j| j.name.clone()));
+                pos.clear();
+                rot.clear();
+                pos.extend(pose.translations.iter().map(|t| t.as_vec3()));
+                rot.extend(pose.rotations.iter().map(|q| q.as_quat()));
+                dgrams.clear();
+                let t = start.elapsed().as_secs_f32();
+                vmc::encode_pose(&names, &pos, &rot, t, bundle_bytes, &mut scratch, &mut msg, &mut |d| dgrams.push(d.to_vec()));
+                for d in &dgrams {
+                    match sock.send_to(d, target).await {
+                        Ok(_) => counters.datagrams_sent.fetch_add(1, Relaxed),
+                        Err(_) => counters.output_errors.fetch_add(1, Relaxed),
+                    };
+                }
+                counters.record_latency(arrived.elapsed());
+            }
+            OutEvent::Passthrough(b) => {
+                match sock.send_to(&b, target).await {
+                    Ok(_) => counters.datagrams_sent.fetch_add(1, Relaxed),
+                    Err(_) => counters.output_errors.fetch_add(1, Relaxed),
+                };
+            }
+            _ => {}
+        }
+    }
+}
+
+async fn events_output(mut rx: mpsc::Receiver<OutEvent>, sock: UdpSocket, target: SocketAddr, counters: Arc<Counters>) {
+    use rosc::{OscMessage, OscPacket, OscType};
+    let mut buf = Vec::new();
+    while let Some(ev) = rx.recv().await {
+        let p = match ev {
+            OutEvent::Drawing { stream, part, kind, grid_frame, source_time } => OscMessage {
+                addr: native::DRAWING.into(),
+                args: vec![
+                    OscType::String(stream.to_string()),
+                    OscType::String(part.to_string()),
+                    OscType::String(kind_name(kind).into()),
+                    OscType::Int(grid_frame as i32),
+                    OscType::Double(source_time),
+                ],
+            },
+            OutEvent::Key { stream, part, joint, source_time } => OscMessage {
+                addr: native::KEY.into(),
+                args: vec![OscType::String(stream.to_string()), OscType::String(part.to_string()), OscType::String(joint.to_string()), OscType::Double(source_time)],
+            },
+            OutEvent::StreamEnd { stream, reason } => OscMessage {
+                addr: "/koma/stream/end".into(),
+                args: vec![OscType::String(stream.to_string()), OscType::String(reason.into())],
+            },
+            _ => continue,
+        };
+        osc::encode_rosc(&OscPacket::Message(p), &mut buf);
+        match sock.send_to(&buf, target).await {
+            Ok(_) => counters.datagrams_sent.fetch_add(1, Relaxed),
+            Err(_) => counters.output_errors.fetch_add(1, Relaxed),
+        };
+    }
+}
+
+fn kind_name(k: DrawingKind) -> &'static str {
+    match k {
+        DrawingKind::First => "first",
+        DrawingKind::Key => "key",
+        DrawingKind::Inbetween => "inbetween",
+        DrawingKind::Last => "last",
+    }
+}
+
+#[derive(Serialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+enum JsonEvent<'a> {
+    StreamStart { stream: &'a str, joints: usize, fps: f64 },
+    StreamEnd { stream: &'a str, reason: &'a str },
+    Drawing { stream: &'a str, part: &'a str, kind: DrawingKind, grid_frame: u64, source_time: f64 },
+    Key { stream: &'a str, part: &'a str, joint: &'a str, source_time: f64 },
+}
+
+async fn jsonl_output(mut rx: mpsc::Receiver<OutEvent>, path: String, counters: Arc<Counters>) {
+    use tokio::io::AsyncWriteExt;
+    let mut w: Box<dyn tokio::io::AsyncWrite + Unpin + Send> = if path == "-" {
+        Box::new(tokio::io::stdout())
+    } else {
+        match tokio::fs::File::create(&path).await {
+            Ok(f) => Box::new(f),
+            Err(e) => {
+                tracing::error!(path, error = %e, "cannot open the JSON-lines output");
+                counters.output_errors.fetch_add(1, Relaxed);
+                while rx.recv().await.is_some() {}
+                return;
+            }
+        }
+    };
+    let mut line = Vec::new();
+    while let Some(ev) = rx.recv().await {
+        let j = match &ev {
+            OutEvent::StreamStart { stream, skeleton, frame_time } => JsonEvent::StreamStart { stream, joints: skeleton.joints.len(), fps: 1.0 / frame_time },
+            OutEvent::StreamEnd { stream, reason } => JsonEvent::StreamEnd { stream, reason },
+            OutEvent::Drawing { stream, part, kind, grid_frame, source_time } => {
+                JsonEvent::Drawing { stream, part, kind: *kind, grid_frame: *grid_frame, source_time: *source_time }
+            }
+            OutEvent::Key { stream, part, joint, source_time } => JsonEvent::Key { stream, part, joint, source_time: *source_time },
+            _ => continue,
+        };
+        line.clear();
+        if serde_json::to_writer(&mut line, &j).is_ok() {
+            line.push(b'\n');
+            if w.write_all(&line).await.is_err() {
+                counters.output_errors.fetch_add(1, Relaxed);
+            }
+        }
+        if rx.is_empty() {
+            let _ = w.flush().await;
+        }
+    }
+    let _ = w.flush().await;
+}
+
+/// One BVH file being recorded. The header carries a fixed-width frame count patched in
+/// place as frames land, and frames are written whole lines at a time, so the file is a
+/// valid BVH of every frame written even if koma is killed (at worst the count trails the
+/// lines, which BVH readers — koma's too — accept).
+struct Recording {
+    path: PathBuf,
+    file: Option<std::fs::File>,
+    count_at: u64,
+    frames: usize,
+    buf: Vec<u8>,
+    line: String,
+}
+
+const COUNT_WIDTH: usize = 12;
+
+impl Recording {
+    fn create(path: PathBuf, sk: &Skeleton, frame_time: f64) -> std::io::Result<Recording> {
+        use std::io::Write;
+        let mut head = Vec::new();
+        crate::bvh::write_header(&mut head, sk, 0, frame_time)?;
+        let text = String::from_utf8_lossy(&head).to_string();
+        let at = text.find("Frames: ").map(|i| i + "Frames: ".len()).unwrap_or(0);
+        let fixed = format!("{}{:<w$}{}", &text[..at], 0, &text[text[at..].find('\n').map_or(text.len(), |i| at + i)..], w = COUNT_WIDTH);
+        let mut f = std::fs::File::create(&path)?;
+        f.write_all(fixed.as_bytes())?;
+        Ok(Recording { path, file: Some(f), count_at: at as u64, frames: 0, buf: Vec::new(), line: String::new() })
+    }
+
+    fn push(&mut self, values: &[f64], counters: &Counters) {
+        crate::bvh::format_frame(&mut self.line, values, crate::bvh::WriteOptions { decimals: Some(6) });
+        self.buf.extend_from_slice(self.line.as_bytes());
+        self.frames += 1;
+        if self.buf.len() > 64 * 1024 {
+            self.flush(counters);
+        }
+    }
+
+    fn flush(&mut self, counters: &Counters) {
+        use std::io::{Seek, SeekFrom, Write};
+        let Some(f) = self.file.as_mut() else {
+            self.buf.clear();
+            return;
+        };
+        let lines = self.buf.iter().filter(|&&b| b == b'\n').count();
+        let written = self.frames - lines;
+        let r = (|| -> std::io::Result<()> {
+            f.write_all(&self.buf)?;
+            let end = f.stream_position()?;
+            f.seek(SeekFrom::Start(self.count_at))?;
+            f.write_all(format!("{:<w$}", self.frames, w = COUNT_WIDTH).as_bytes())?;
+            f.seek(SeekFrom::Start(end))?;
+            Ok(())
+        })();
+        self.buf.clear();
+        if let Err(e) = r {
+            // A full disk or a lost device: keep what is there valid and stop writing.
+            counters.recorder_errors.fetch_add(1, Relaxed);
+            tracing::error!(path = %self.path.display(), error = %e, frames = written, "recording stopped");
+            let pos = f.stream_position().unwrap_or(0);
+            let _ = f.set_len(pos);
+            let _ = f.seek(SeekFrom::Start(self.count_at));
+            let _ = f.write_all(format!("{:<w$}", written, w = COUNT_WIDTH).as_bytes());
+            self.file = None;
+            self.frames = written;
+        }
+    }
+
+    fn finish(mut self, counters: &Counters) {
+        self.flush(counters);
+        if let Some(f) = self.file.take() {
+            let _ = f.sync_all();
+        }
+        tracing::info!(path = %self.path.display(), frames = self.frames, "recording finished");
+    }
+}
+
+fn sanitize(s: &str) -> String {
+    s.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect()
+}
+
+fn recorder(rx: crossbeam_channel::Receiver<OutEvent>, dir: PathBuf, counters: Arc<Counters>) {
+    let _ = std::fs::create_dir_all(&dir);
+    let mut files: HashMap<Arc<str>, (Option<Recording>, Option<Recording>)> = HashMap::new();
+    let mut takes: HashMap<Arc<str>, usize> = HashMap::new();
+    for ev in rx.iter() {
+        match ev {
+            OutEvent::StreamStart { stream, skeleton, frame_time } => {
+                if let Some((a, b)) = files.remove(&stream) {
+                    a.map(|r| r.finish(&counters));
+                    b.map(|r| r.finish(&counters));
+                }
+                let n = takes.entry(stream.clone()).or_insert(0);
+                *n += 1;
+                let base = format!("{}-{}", sanitize(&stream), n);
+                let open = |suffix: &str| match Recording::create(dir.join(format!("{base}.{suffix}.bvh")), &skeleton, frame_time) {
+                    Ok(r) => Some(r),
+                    Err(e) => {
+                        counters.recorder_errors.fetch_add(1, Relaxed);
+                        tracing::error!(dir = %dir.display(), error = %e, "cannot create a recording");
+                        None
+                    }
+                };
+                files.insert(stream, (open("raw"), open("limited")));
+            }
+            OutEvent::Raw { stream, values } => {
+                if let Some((Some(r), _)) = files.get_mut(&stream) {
+                    r.push(&values, &counters);
+                }
+            }
+            OutEvent::Limited { stream, values, .. } => {
+                if let Some((_, Some(r))) = files.get_mut(&stream) {
+                    r.push(&values, &counters);
+                }
+            }
+            OutEvent::StreamEnd { stream, .. } => {
+                if let Some((a, b)) = files.remove(&stream) {
+                    a.map(|r| r.finish(&counters));
+                    b.map(|r| r.finish(&counters));
+                }
+            }
+            _ => {}
+        }
+    }
+    for (_, (a, b)) in files {
+        a.map(|r| r.finish(&counters));
+        b.map(|r| r.finish(&counters));
+    }
+}
+
+/// Parses one control message into a command (or a status request).
+pub fn parse_control(m: &Message) -> Result<Option<ControlCmd>, String> {
+    let mut args = Vec::new();
+    if !m.args_into(&mut args) {
+        return Err("malformed arguments".into());
+    }
+    use osc::Arg;
+    fn stream_and<'x>(args: &[osc::Arg<'x>]) -> (Option<String>, Vec<osc::Arg<'x>>) {
+        match args.first() {
+            Some(Arg::Str(s)) if args.len() >= 2 => (Some(s.to_string()), args[1..].to_vec()),
+            _ => (None, args.to_vec()),
+        }
+    }
+    let span = |a: &Arg| -> Result<Span, String> {
+        match a {
+            Arg::Int(i) if *i > 0 => Ok(Span::Frames(*i as usize)),
+            Arg::Str(s) => s.parse::<Span>(),
+            _ => Err("expected frames (int) or a duration (\"200ms\")".into()),
+        }
+    };
+    match m.addr {
+        "/koma/status" => Ok(None),
+        "/koma/set/exposure" => {
+            let (stream, rest) = stream_and(&args);
+            let on = match rest.first() {
+                Some(Arg::Int(i)) if (1..=8).contains(i) => *i as u32,
+                Some(Arg::Float(f)) if (1.0..=8.0).contains(f) && f.fract() == 0.0 => *f as u32,
+                _ => return Err("exposure: expected an int from 1 to 8".into()),
+            };
+            let part = match rest.get(1) {
+                Some(Arg::Str(p)) => Some(p.to_string()),
+                None => None,
+                _ => return Err("exposure: the part must be a string".into()),
+            };
+            Ok(Some(ControlCmd::Exposure { stream, part, on }))
+        }
+        "/koma/set/ease" => {
+            let (stream, rest) = stream_and(&args);
+            match rest.first() {
+                Some(Arg::Float(f)) if (0.0..=1.0).contains(f) => Ok(Some(ControlCmd::Ease { stream, weight: *f as f64 })),
+                Some(Arg::Double(f)) if (0.0..=1.0).contains(f) => Ok(Some(ControlCmd::Ease { stream, weight: *f })),
+                _ => Err("ease: expected a float from 0 to 1".into()),
+            }
+        }
+        "/koma/set/window" | "/koma/set/lookahead" => {
+            let (stream, rest) = stream_and(&args);
+            let s = span(rest.first().ok_or("expected a value")?)?;
+            if matches!(s, Span::Millis(ms) if ms <= 0.0) {
+                return Err("must be positive".into());
+            }
+            Ok(Some(if m.addr.ends_with("window") { ControlCmd::Window { stream, span: s } } else { ControlCmd::Lookahead { stream, span: s } }))
+        }
+        "/koma/set/rule" => {
+            let (stream, rest) = stream_and(&args);
+            let rule = match rest.first() {
+                Some(Arg::Str("koma")) => crate::detect::Rule::Koma,
+                Some(Arg::Str("paper")) => crate::detect::Rule::Paper,
+                _ => return Err("rule: expected \"koma\" or \"paper\"".into()),
+            };
+            Ok(Some(ControlCmd::Rule { stream, rule }))
+        }
+        _ => Err("unknown control address".into()),
+    }
+}
+
+async fn control_task(sock: UdpSocket, tx: broadcast::Sender<ControlCmd>, counters: Arc<Counters>, shutdown: CancellationToken) {
+    let mut buf = vec![0u8; osc::MAX_DATAGRAM];
+    let mut reply = Vec::new();
+    loop {
+        let (n, from) = tokio::select! {
+            _ = shutdown.cancelled() => break,
+            r = sock.recv_from(&mut buf) => match r { Ok(x) => x, Err(_) => continue },
+        };
+        struct V(Vec<Result<Option<ControlCmd>, (String, String)>>);
+        impl<'a> Visitor<'a> for V {
+            fn message(&mut self, m: Message<'a>) {
+                self.0.push(parse_control(&m).map_err(|e| (m.addr.to_string(), e)));
+            }
+            fn malformed(&mut self, why: &'static str) {
+                self.0.push(Err(("?".into(), why.into())));
+            }
+        }
+        let mut v = V(Vec::new());
+        walk(&buf[..n], &mut v);
+        for r in v.0 {
+            match r {
+                Ok(Some(cmd)) => {
+                    counters.control_applied.fetch_add(1, Relaxed);
+                    tracing::info!(?cmd, from = %from, "control");
+                    let _ = tx.send(cmd);
+                }
+                Ok(None) => {
+                    // Status replies go only to loopback senders: never to an address learnt
+                    // from the network beyond this machine.
+                    if !from.ip().is_loopback() {
+                        counters.control_rejected.fetch_add(1, Relaxed);
+                        continue;
+                    }
+                    let mut args = Vec::new();
+                    for (k, v) in counters.snapshot() {
+                        args.push(rosc::OscType::String(k.into()));
+                        args.push(rosc::OscType::Long(v as i64));
+                    }
+                    osc::encode_rosc(&rosc::OscPacket::Message(rosc::OscMessage { addr: "/koma/status/reply".into(), args }), &mut reply);
+                    let _ = sock.send_to(&reply, from).await;
+                }
+                Err((addr, e)) => {
+                    counters.control_rejected.fetch_add(1, Relaxed);
+                    tracing::warn!(address = %addr, from = %from, error = %e, "control message rejected");
+                }
+            }
+        }
+    }
+}

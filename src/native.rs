@@ -1,0 +1,164 @@
+//! koma's own OSC addresses: a lossless stream of any skeleton (for non-humanoid rigs and BVH
+//! replay), end-of-stream, and the event messages koma sends.
+//!
+//! Owns: encoding and decoding of
+//! - `/koma/skeleton s:stream d:frame_time s:hierarchy` — the BVH `HIERARCHY` section as text
+//!   (joint names, parents, offsets, channel layout); senders repeat it about once a second so
+//!   a receiver that starts late can join;
+//! - `/koma/frame s:stream i:seq d:source_time b:values` — one frame's channel values in the
+//!   skeleton's layout, as little-endian f64 (lossless);
+//! - `/koma/end s:stream` — the stream is over (recordings are closed, pipelines flushed);
+//! - `/koma/drawing s:stream s:part s:kind i:grid_frame d:source_time` and
+//!   `/koma/key s:stream s:part s:joint d:source_time` — events koma sends.
+
+use crate::bvh;
+use crate::osc::{Arg, Message, Writer};
+use crate::skeleton::Skeleton;
+
+pub const SKELETON: &str = "/koma/skeleton";
+pub const FRAME: &str = "/koma/frame";
+pub const END: &str = "/koma/end";
+pub const DRAWING: &str = "/koma/drawing";
+pub const KEY: &str = "/koma/key";
+
+/// A decoded koma message.
+#[derive(Debug, Clone, PartialEq)]
+pub enum NativeMsg<'a> {
+    Skeleton { stream: &'a str, frame_time: f64, hierarchy: &'a str },
+    Frame { stream: &'a str, seq: i32, source_time: f64, values: &'a [u8] },
+    End { stream: &'a str },
+}
+
+/// Why a message was not a koma message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NativeError {
+    UnknownAddress,
+    WrongTypes,
+}
+
+pub fn decode<'a>(m: &Message<'a>) -> Result<NativeMsg<'a>, NativeError> {
+    let mut it = m.args();
+    let mut next = || it.next().flatten();
+    match m.addr {
+        SKELETON if m.tags == "sds" => match (next(), next(), next()) {
+            (Some(Arg::Str(stream)), Some(Arg::Double(frame_time)), Some(Arg::Str(hierarchy))) => {
+                Ok(NativeMsg::Skeleton { stream, frame_time, hierarchy })
+            }
+            _ => Err(NativeError::WrongTypes),
+        },
+        FRAME if m.tags == "sidb" => match (next(), next(), next(), next()) {
+            (Some(Arg::Str(stream)), Some(Arg::Int(seq)), Some(Arg::Double(source_time)), Some(Arg::Blob(values))) => {
+                Ok(NativeMsg::Frame { stream, seq, source_time, values })
+            }
+            _ => Err(NativeError::WrongTypes),
+        },
+        END if m.tags == "s" => match next() {
+            Some(Arg::Str(stream)) => Ok(NativeMsg::End { stream }),
+            _ => Err(NativeError::WrongTypes),
+        },
+        SKELETON | FRAME | END => Err(NativeError::WrongTypes),
+        _ => Err(NativeError::UnknownAddress),
+    }
+}
+
+/// Parses the hierarchy text of a skeleton message.
+pub fn parse_hierarchy(text: &str, origin: &str) -> Result<Skeleton, bvh::BvhError> {
+    let full = format!("{text}\nMOTION\nFrames: 0\nFrame Time: 1\n");
+    bvh::parse(&full, origin).map(|m| m.skeleton)
+}
+
+/// The HIERARCHY section of a skeleton, as the skeleton message carries it.
+pub fn hierarchy_text(sk: &Skeleton) -> String {
+    let mut v = Vec::new();
+    let _ = bvh::write_header(&mut v, sk, 0, 1.0);
+    let s = String::from_utf8_lossy(&v).to_string();
+    s[..s.find("MOTION").unwrap_or(s.len())].trim_end().to_string()
+}
+
+/// Reads little-endian f64 values from a frame blob into `out`; false if the length is off.
+pub fn read_values(blob: &[u8], expected: usize, out: &mut Vec<f64>) -> bool {
+    out.clear();
+    if blob.len() != expected * 8 {
+        return false;
+    }
+    out.extend(blob.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8]))));
+    out.iter().all(|v| v.is_finite())
+}
+
+pub fn encode_skeleton(buf: &mut Vec<u8>, stream: &str, frame_time: f64, hierarchy: &str) {
+    buf.clear();
+    let mut w = Writer::new(buf);
+    w.str(SKELETON);
+    w.str(",sds");
+    w.str(stream);
+    w.f64(frame_time);
+    w.str(hierarchy);
+}
+
+pub fn encode_frame(buf: &mut Vec<u8>, stream: &str, seq: i32, source_time: f64, values: &[f64]) {
+    buf.clear();
+    let mut w = Writer::new(buf);
+    w.str(FRAME);
+    w.str(",sidb");
+    w.str(stream);
+    w.i32(seq);
+    w.f64(source_time);
+    w.i32((values.len() * 8) as i32);
+    for v in values {
+        w.buf.extend_from_slice(&v.to_le_bytes());
+    }
+}
+
+pub fn encode_end(buf: &mut Vec<u8>, stream: &str) {
+    buf.clear();
+    let mut w = Writer::new(buf);
+    w.str(END);
+    w.str(",s");
+    w.str(stream);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::osc::parse_message;
+
+    #[test]
+    fn frame_round_trips_and_matches_rosc() {
+        let mut buf = Vec::new();
+        encode_frame(&mut buf, "take", 7, 0.25, &[1.0, -2.5, 1e-9]);
+        let m = parse_message(&buf).unwrap();
+        let NativeMsg::Frame { stream, seq, source_time, values } = decode(&m).unwrap() else { panic!() };
+        assert_eq!((stream, seq, source_time), ("take", 7, 0.25));
+        let mut v = Vec::new();
+        assert!(read_values(values, 3, &mut v));
+        assert_eq!(v, vec![1.0, -2.5, 1e-9]);
+        // Byte for byte what rosc encodes for the same message.
+        let blob: Vec<u8> = [1.0f64, -2.5, 1e-9].iter().flat_map(|v| v.to_le_bytes()).collect();
+        let p = rosc::OscPacket::Message(rosc::OscMessage {
+            addr: FRAME.into(),
+            args: vec![
+                rosc::OscType::String("take".into()),
+                rosc::OscType::Int(7),
+                rosc::OscType::Double(0.25),
+                rosc::OscType::Blob(blob),
+            ],
+        });
+        assert_eq!(rosc::encoder::encode(&p).unwrap(), buf);
+    }
+
+    #[test]
+    fn skeleton_round_trips() {
+        let m = crate::bvh::parse(
+            "HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\nJOINT b\n{\nOFFSET 0 1 0\nCHANNELS 3 Zrotation Xrotation Yrotation\nEnd Site\n{\nOFFSET 0 1 0\n}\n}\n}\nMOTION\nFrames: 0\nFrame Time: 0.01\n",
+            "t",
+        )
+        .unwrap();
+        let text = hierarchy_text(&m.skeleton);
+        let mut buf = Vec::new();
+        encode_skeleton(&mut buf, "s1", 0.01, &text);
+        let msg = parse_message(&buf).unwrap();
+        let NativeMsg::Skeleton { hierarchy, frame_time, .. } = decode(&msg).unwrap() else { panic!() };
+        assert_eq!(frame_time, 0.01);
+        assert_eq!(parse_hierarchy(hierarchy, "x").unwrap(), m.skeleton);
+    }
+}

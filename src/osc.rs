@@ -1,0 +1,375 @@
+//! OSC 1.0 on the wire: a borrowed, allocation-free reader for the hot path, a small writer
+//! into a caller-owned buffer, and the tokio-util codec for `UdpFramed`.
+//!
+//! Owns: bytes ↔ OSC messages. It knows nothing of VMC or koma addresses.
+//!
+//! Invariants: [`walk`] never panics and never allocates; a malformed element is reported
+//! once through the visitor and the walk goes on with the next element of the enclosing
+//! bundle (so one bad message never drops the rest of a frame). The codec consumes the whole
+//! datagram before anything parses it: `UdpFramed` re-feeds bytes a decoder leaves behind, so
+//! a decoder that failed without consuming would see the same bad datagram forever. rosc is
+//! used for everything off the hot path (events, control, status) and as the reference the
+//! tests hold the fast paths to.
+
+use bytes::{Bytes, BytesMut};
+use tokio_util::codec::{Decoder, Encoder};
+
+/// Largest datagram koma reads (a 55-bone VMC bundle is ~4.6 KB; rosc's MTU of 1536 is
+/// too small and silently truncates).
+pub const MAX_DATAGRAM: usize = 65536;
+
+/// One OSC argument, borrowed from the datagram.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Arg<'a> {
+    Int(i32),
+    Float(f32),
+    Str(&'a str),
+    Blob(&'a [u8]),
+    Long(i64),
+    Double(f64),
+    Time(u64),
+    Bool(bool),
+    Nil,
+    Other(char),
+}
+
+/// One message: address, type tags (without the comma) and the raw argument bytes.
+#[derive(Debug, Clone, Copy)]
+pub struct Message<'a> {
+    pub addr: &'a str,
+    pub tags: &'a str,
+    args: &'a [u8],
+    /// The whole message as received (for passing it through unchanged).
+    pub raw: &'a [u8],
+}
+
+impl<'a> Message<'a> {
+    /// The arguments, decoded lazily. Yields `None` once where the bytes run out or a tag is
+    /// unknown, then stops.
+    pub fn args(&self) -> ArgIter<'a> {
+        ArgIter {
+            tags: self.tags.as_bytes(),
+            data: self.args,
+            failed: false,
+        }
+    }
+
+    /// Decodes all arguments into `out` (cleared); false if any is malformed.
+    pub fn args_into(&self, out: &mut Vec<Arg<'a>>) -> bool {
+        out.clear();
+        for a in self.args() {
+            match a {
+                Some(a) => out.push(a),
+                None => return false,
+            }
+        }
+        true
+    }
+}
+
+pub struct ArgIter<'a> {
+    tags: &'a [u8],
+    data: &'a [u8],
+    failed: bool,
+}
+
+impl<'a> Iterator for ArgIter<'a> {
+    type Item = Option<Arg<'a>>;
+    fn next(&mut self) -> Option<Self::Item> {
+        if self.failed {
+            return None;
+        }
+        let (&t, rest) = self.tags.split_first()?;
+        self.tags = rest;
+        let r = read_arg(t, &mut self.data);
+        if r.is_none() {
+            self.failed = true;
+        }
+        Some(r)
+    }
+}
+
+fn take<'a>(d: &mut &'a [u8], n: usize) -> Option<&'a [u8]> {
+    if d.len() < n {
+        return None;
+    }
+    let (a, b) = d.split_at(n);
+    *d = b;
+    Some(a)
+}
+
+fn read_u32(d: &mut &[u8]) -> Option<u32> {
+    take(d, 4).map(|b| u32::from_be_bytes([b[0], b[1], b[2], b[3]]))
+}
+
+fn read_u64(d: &mut &[u8]) -> Option<u64> {
+    take(d, 8).map(|b| u64::from_be_bytes(b.try_into().unwrap_or([0; 8])))
+}
+
+/// A NUL-terminated, 4-byte padded OSC string.
+fn read_str<'a>(d: &mut &'a [u8]) -> Option<&'a str> {
+    let end = d.iter().position(|&b| b == 0)?;
+    let s = std::str::from_utf8(&d[..end]).ok()?;
+    let padded = (end + 4) & !3;
+    take(d, padded.min(d.len()).max(end + 1))?;
+    Some(s)
+}
+
+fn read_arg<'a>(t: u8, d: &mut &'a [u8]) -> Option<Arg<'a>> {
+    Some(match t {
+        b'i' => Arg::Int(read_u32(d)? as i32),
+        b'f' => Arg::Float(f32::from_bits(read_u32(d)?)),
+        b's' | b'S' => Arg::Str(read_str(d)?),
+        b'b' => {
+            let n = read_u32(d)? as usize;
+            let blob = take(d, n)?;
+            let pad = (4 - n % 4) % 4;
+            take(d, pad.min(d.len()))?;
+            Arg::Blob(blob)
+        }
+        b'h' => Arg::Long(read_u64(d)? as i64),
+        b'd' => Arg::Double(f64::from_bits(read_u64(d)?)),
+        b't' => Arg::Time(read_u64(d)?),
+        b'c' | b'r' | b'm' => {
+            read_u32(d)?;
+            Arg::Other(t as char)
+        }
+        b'T' => Arg::Bool(true),
+        b'F' => Arg::Bool(false),
+        b'N' | b'I' | b'[' | b']' => Arg::Nil,
+        _ => return None,
+    })
+}
+
+/// What the walk reports.
+pub trait Visitor<'a> {
+    fn message(&mut self, msg: Message<'a>);
+    /// A bundle closed; `depth` 0 is a top-level bundle (a frame boundary for VMC).
+    fn bundle_end(&mut self, _depth: usize) {}
+    /// An element could not be parsed; `why` is static text.
+    fn malformed(&mut self, why: &'static str);
+}
+
+/// Bundles nested deeper than this are reported malformed (bounds the recursion).
+pub const MAX_DEPTH: usize = 8;
+
+/// Walks one datagram: a message or a (nested) bundle.
+pub fn walk<'a>(data: &'a [u8], v: &mut impl Visitor<'a>) {
+    walk_at(data, v, 0)
+}
+
+fn walk_at<'a>(data: &'a [u8], v: &mut impl Visitor<'a>, depth: usize) {
+    if data.starts_with(b"#bundle\0") {
+        if depth >= MAX_DEPTH {
+            v.malformed("bundles nested too deep");
+            return;
+        }
+        let mut d = &data[8..];
+        if take(&mut d, 8).is_none() {
+            v.malformed("bundle without a time tag");
+            return;
+        }
+        while !d.is_empty() {
+            let Some(n) = read_u32(&mut d) else {
+                v.malformed("truncated bundle element size");
+                break;
+            };
+            let n = n as usize;
+            if n > d.len() || n % 4 != 0 {
+                v.malformed("bundle element overruns the datagram");
+                break;
+            }
+            let (elem, rest) = d.split_at(n);
+            walk_at(elem, v, depth + 1);
+            d = rest;
+        }
+        v.bundle_end(depth);
+    } else {
+        match parse_message(data) {
+            Some(m) => v.message(m),
+            None => v.malformed("not an OSC message"),
+        }
+    }
+}
+
+/// Parses one message (no bundle).
+pub fn parse_message(data: &[u8]) -> Option<Message<'_>> {
+    if data.first() != Some(&b'/') {
+        return None;
+    }
+    let mut d = data;
+    let addr = read_str(&mut d)?;
+    if d.is_empty() {
+        // OSC 1.0 allows a message without a type tag string (old senders).
+        return Some(Message { addr, tags: "", args: d, raw: data });
+    }
+    let tags = read_str(&mut d)?;
+    let tags = tags.strip_prefix(',')?;
+    Some(Message { addr, tags, args: d, raw: data })
+}
+
+/// Writes OSC into a caller-owned buffer without allocating per message.
+pub struct Writer<'b> {
+    pub buf: &'b mut Vec<u8>,
+}
+
+impl<'b> Writer<'b> {
+    pub fn new(buf: &'b mut Vec<u8>) -> Self {
+        Writer { buf }
+    }
+    pub fn str(&mut self, s: &str) {
+        self.buf.extend_from_slice(s.as_bytes());
+        let pad = 4 - s.len() % 4;
+        self.buf.extend(std::iter::repeat_n(0u8, pad));
+    }
+    pub fn i32(&mut self, v: i32) {
+        self.buf.extend_from_slice(&v.to_be_bytes());
+    }
+    pub fn f32(&mut self, v: f32) {
+        self.buf.extend_from_slice(&v.to_bits().to_be_bytes());
+    }
+    pub fn f64(&mut self, v: f64) {
+        self.buf.extend_from_slice(&v.to_bits().to_be_bytes());
+    }
+    pub fn blob(&mut self, b: &[u8]) {
+        self.i32(b.len() as i32);
+        self.buf.extend_from_slice(b);
+        self.buf.extend(std::iter::repeat_n(0u8, (4 - b.len() % 4) % 4));
+    }
+    /// Starts a bundle with the "immediately" time tag.
+    pub fn bundle_start(&mut self) {
+        self.buf.extend_from_slice(b"#bundle\0");
+        self.buf.extend_from_slice(&1u64.to_be_bytes());
+    }
+    /// Starts a bundle element; returns the place of its size, for [`Self::element_end`].
+    pub fn element_start(&mut self) -> usize {
+        let at = self.buf.len();
+        self.buf.extend_from_slice(&[0; 4]);
+        at
+    }
+    pub fn element_end(&mut self, at: usize) {
+        let n = (self.buf.len() - at - 4) as u32;
+        self.buf[at..at + 4].copy_from_slice(&n.to_be_bytes());
+    }
+}
+
+/// One received datagram, whole.
+#[derive(Debug, Clone)]
+pub struct Datagram(pub Bytes);
+
+/// The `UdpFramed` codec: every datagram becomes one [`Datagram`], consumed whole; parsing
+/// happens afterwards, so a bad datagram can never be handed back again.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct DatagramCodec;
+
+impl Decoder for DatagramCodec {
+    type Item = Datagram;
+    type Error = std::io::Error;
+    fn decode(&mut self, src: &mut BytesMut) -> Result<Option<Datagram>, std::io::Error> {
+        if src.is_empty() {
+            // Nothing left of this datagram (or a 0-byte one): ask for the next.
+            return Ok(None);
+        }
+        let all = src.split_to(src.len());
+        Ok(Some(Datagram(all.freeze())))
+    }
+}
+
+impl Encoder<Bytes> for DatagramCodec {
+    type Error = std::io::Error;
+    fn encode(&mut self, item: Bytes, dst: &mut BytesMut) -> Result<(), std::io::Error> {
+        dst.extend_from_slice(&item);
+        Ok(())
+    }
+}
+
+/// Encodes a rosc packet into `buf` (cleared first): the path for everything but VMC frames.
+pub fn encode_rosc(p: &rosc::OscPacket, buf: &mut Vec<u8>) {
+    buf.clear();
+    // Writing into a Vec cannot fail.
+    let _ = rosc::encoder::encode_into(p, buf);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rosc::{OscBundle, OscMessage, OscPacket, OscTime, OscType};
+
+    struct Collect(Vec<(String, String, Vec<String>)>, usize, usize);
+    impl<'a> Visitor<'a> for Collect {
+        fn message(&mut self, m: Message<'a>) {
+            let args = m.args().map(|a| format!("{a:?}")).collect();
+            self.0.push((m.addr.to_string(), m.tags.to_string(), args));
+        }
+        fn bundle_end(&mut self, _: usize) {
+            self.1 += 1;
+        }
+        fn malformed(&mut self, _: &'static str) {
+            self.2 += 1;
+        }
+    }
+
+    fn bone(name: &str, v: f32) -> OscPacket {
+        OscPacket::Message(OscMessage {
+            addr: "/VMC/Ext/Bone/Pos".into(),
+            args: vec![OscType::String(name.into()), OscType::Float(v), OscType::Float(-v)],
+        })
+    }
+
+    #[test]
+    fn walks_what_rosc_encodes_nested() {
+        let inner = OscPacket::Bundle(OscBundle { timetag: OscTime::from((0, 1)), content: vec![bone("Head", 2.0)] });
+        let p = OscPacket::Bundle(OscBundle {
+            timetag: OscTime::from((0, 1)),
+            content: vec![bone("Hips", 1.0), inner, bone("Chest", 3.5)],
+        });
+        let bytes = rosc::encoder::encode(&p).unwrap();
+        let mut c = Collect(Vec::new(), 0, 0);
+        walk(&bytes, &mut c);
+        assert_eq!(c.0.len(), 3);
+        assert_eq!(c.0[1].2, vec!["Some(Str(\"Head\"))", "Some(Float(2.0))", "Some(Float(-2.0))"]);
+        assert_eq!((c.1, c.2), (2, 0));
+    }
+
+    #[test]
+    fn writer_matches_rosc_bytes() {
+        let p = OscPacket::Message(OscMessage {
+            addr: "/koma/x".into(),
+            args: vec![OscType::String("abcd".into()), OscType::Int(-7), OscType::Float(1.5), OscType::Double(2.25), OscType::Blob(vec![1, 2, 3])],
+        });
+        let want = rosc::encoder::encode(&p).unwrap();
+        let mut buf = Vec::new();
+        let mut w = Writer::new(&mut buf);
+        w.str("/koma/x");
+        w.str(",sifdb");
+        w.str("abcd");
+        w.i32(-7);
+        w.f32(1.5);
+        w.f64(2.25);
+        w.blob(&[1, 2, 3]);
+        assert_eq!(buf, want);
+    }
+
+    #[test]
+    fn truncated_bundle_keeps_the_good_part() {
+        let p = OscPacket::Bundle(OscBundle { timetag: OscTime::from((0, 1)), content: vec![bone("Hips", 1.0), bone("Spine", 2.0)] });
+        let bytes = rosc::encoder::encode(&p).unwrap();
+        let cut = &bytes[..bytes.len() - 6];
+        let mut c = Collect(Vec::new(), 0, 0);
+        walk(cut, &mut c);
+        assert_eq!(c.0.len(), 1);
+        assert_eq!(c.2, 1);
+    }
+
+    #[test]
+    fn garbage_never_panics() {
+        let mut c = Collect(Vec::new(), 0, 0);
+        for n in 0..64usize {
+            let junk: Vec<u8> = (0..n).map(|i| (i * 37 + n) as u8).collect();
+            walk(&junk, &mut c);
+            let mut b = b"#bundle\0\0\0\0\0\0\0\0\x01\xff\xff\xff\xff".to_vec();
+            b.extend_from_slice(&junk);
+            walk(&b, &mut c);
+        }
+    }
+}

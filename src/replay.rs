@@ -1,0 +1,101 @@
+//! BVH replay: a file sent as a paced live stream, so tests and demos need no capture
+//! hardware.
+//!
+//! Owns: pacing (the file's own frame time × speed, measured against a monotonic clock so
+//! sleeps never accumulate drift; speed 0 = as fast as possible), the koma native framing
+//! (skeleton message first and about once a second, then one frame message per frame, then
+//! `/koma/end`), looping and ranges.
+
+use std::net::SocketAddr;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Result};
+use tokio::net::UdpSocket;
+use tokio_util::sync::CancellationToken;
+
+use crate::bvh::Motion;
+use crate::native;
+
+#[derive(Debug, Clone)]
+pub struct ReplayOptions {
+    pub target: SocketAddr,
+    pub stream: String,
+    /// Multiple of real time; 0 = as fast as possible.
+    pub speed: f64,
+    pub looped: bool,
+    pub start: usize,
+    pub frames: Option<usize>,
+}
+
+/// Progress, reported about ten times a second.
+#[derive(Debug, Clone, Copy)]
+pub struct Progress {
+    pub sent: usize,
+    pub total: usize,
+    pub elapsed: Duration,
+}
+
+/// Sends the motion; returns frames sent. Stops cleanly (with `/koma/end`) on cancel.
+pub async fn replay(m: &Motion, o: &ReplayOptions, cancel: CancellationToken, mut progress: impl FnMut(Progress)) -> Result<usize> {
+    if m.frames() == 0 {
+        bail!("the file has no frames to replay");
+    }
+    if o.start >= m.frames() {
+        bail!("--start {} is past the last frame ({})", o.start, m.frames() - 1);
+    }
+    if !(o.speed >= 0.0 && o.speed.is_finite()) {
+        bail!("--speed must be ≥ 0, got {}", o.speed);
+    }
+    let end = o.frames.map_or(m.frames(), |n| (o.start + n).min(m.frames()));
+    let local: SocketAddr = if o.target.is_ipv4() { "0.0.0.0:0".parse()? } else { "[::]:0".parse()? };
+    let sock = UdpSocket::bind(local).await?;
+    let hierarchy = native::hierarchy_text(&m.skeleton);
+    let mut buf = Vec::new();
+    native::encode_skeleton(&mut buf, &o.stream, m.frame_time, &hierarchy);
+    sock.send_to(&buf, o.target).await?;
+    let t0 = Instant::now();
+    let mut last_skeleton = t0;
+    let mut last_progress = t0;
+    let mut sent = 0usize;
+    let mut seq: i32 = 0;
+    let total = if o.looped { usize::MAX } else { end - o.start };
+    'outer: loop {
+        for f in o.start..end {
+            if cancel.is_cancelled() {
+                break 'outer;
+            }
+            if o.speed > 0.0 {
+                let due = t0 + Duration::from_secs_f64(sent as f64 * m.frame_time / o.speed);
+                let now = Instant::now();
+                if due > now {
+                    tokio::select! {
+                        _ = tokio::time::sleep(due - now) => {}
+                        _ = cancel.cancelled() => break 'outer,
+                    }
+                }
+            } else if sent % 256 == 255 {
+                tokio::task::yield_now().await;
+            }
+            if last_skeleton.elapsed() >= Duration::from_secs(1) {
+                native::encode_skeleton(&mut buf, &o.stream, m.frame_time, &hierarchy);
+                sock.send_to(&buf, o.target).await?;
+                last_skeleton = Instant::now();
+            }
+            native::encode_frame(&mut buf, &o.stream, seq, sent as f64 * m.frame_time, m.frame(f));
+            sock.send_to(&buf, o.target).await?;
+            seq = seq.wrapping_add(1);
+            sent += 1;
+            if last_progress.elapsed() >= Duration::from_millis(100) {
+                last_progress = Instant::now();
+                progress(Progress { sent, total, elapsed: t0.elapsed() });
+            }
+        }
+        if !o.looped {
+            break;
+        }
+    }
+    native::encode_end(&mut buf, &o.stream);
+    sock.send_to(&buf, o.target).await?;
+    progress(Progress { sent, total, elapsed: t0.elapsed() });
+    Ok(sent)
+}

@@ -1,0 +1,336 @@
+//! The VMC protocol (Virtual Motion Capture, OSC over UDP): turning a sender's messages into
+//! frames, and held poses back into VMC bundles.
+//!
+//! Owns: the VMC addresses koma reads and writes, [`Assembler`] (one sender's bones → frames)
+//! and [`encode_pose`] (a pose → datagrams of at most N bytes, `/VMC/Ext/T` and
+//! `/VMC/Ext/OK` last, as VRM4U and others commit a frame on seeing them).
+//!
+//! Frame boundaries: a sender that uses `/VMC/Ext/T` or `/VMC/Ext/OK` (the reference sender
+//! splits a 55-bone frame into several ≤ 1200-byte bundles and ends with them) has its frames
+//! end there; a sender that never does has each top-level bundle be a frame. Bone names are
+//! not restricted to Unity's HumanBodyBones: any name is a joint of that stream. Unity
+//! coordinates are kept as sent (left-handed, Y up, metres, quaternion x y z w).
+
+use std::collections::HashMap;
+
+use glam::{Quat, Vec3};
+
+use crate::osc::{Arg, Message, Writer};
+
+pub const ROOT_POS: &str = "/VMC/Ext/Root/Pos";
+pub const BONE_POS: &str = "/VMC/Ext/Bone/Pos";
+pub const TIME: &str = "/VMC/Ext/T";
+pub const OK: &str = "/VMC/Ext/OK";
+
+/// What one message meant.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Handled {
+    /// A bone or root transform, stored.
+    Transform,
+    /// A frame terminator (`/VMC/Ext/T`, `/VMC/Ext/OK`) or a bundle end.
+    Boundary,
+    /// Another VMC message: pass it through.
+    Other,
+    /// Right address, wrong arguments: ignored and counted.
+    Malformed,
+    /// The joint limit refused a new bone name.
+    TooManyJoints,
+    /// Not VMC at all.
+    Unknown,
+}
+
+/// One sender's frame in the making. Joint 0 is the root (`/VMC/Ext/Root/Pos`).
+#[derive(Debug, Clone)]
+pub struct Assembler {
+    index: HashMap<String, usize>,
+    pub names: Vec<String>,
+    pub pos: Vec<Vec3>,
+    pub rot: Vec<Quat>,
+    /// Joints seen since the last frame end.
+    touched: usize,
+    mode: Mode,
+    /// A bundle closed while the mode was unknown: it ends the frame if the next message
+    /// starts a new one (a root transform).
+    pending_end: bool,
+    confirmed_bundle_frames: u32,
+    max_joints: usize,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Mode {
+    /// Not yet known whether frames end with bundles or with terminators.
+    Unknown,
+    /// Every top-level bundle is a frame.
+    Bundles,
+    /// Frames end with `/VMC/Ext/T` or `/VMC/Ext/OK`.
+    Terminators,
+}
+
+impl Assembler {
+    pub fn new(max_joints: usize) -> Assembler {
+        Assembler {
+            index: HashMap::new(),
+            names: vec!["Root".to_string()],
+            pos: vec![Vec3::ZERO],
+            rot: vec![Quat::IDENTITY],
+            touched: 0,
+            mode: Mode::Unknown,
+            pending_end: false,
+            confirmed_bundle_frames: 0,
+            max_joints: max_joints.max(1),
+        }
+    }
+
+    fn transform(args: &mut crate::osc::ArgIter) -> Option<(Vec3, Quat)> {
+        let mut f = [0f32; 7];
+        for x in f.iter_mut() {
+            match args.next()?? {
+                Arg::Float(v) if v.is_finite() => *x = v,
+                _ => return None,
+            }
+        }
+        let q = Quat::from_xyzw(f[3], f[4], f[5], f[6]);
+        let len = q.length();
+        if !(len > 1e-6 && len.is_finite()) || f[..3].iter().any(|v| v.abs() > 1e6) {
+            return None;
+        }
+        Some((Vec3::new(f[0], f[1], f[2]), q / len))
+    }
+
+    /// Handles one message of this sender; `on_frame` sees the assembled frame whenever one
+    /// ends (before this message's values are stored, when this message starts the next).
+    pub fn message(&mut self, m: &Message, on_frame: &mut dyn FnMut(&Assembler)) -> Handled {
+        match m.addr {
+            ROOT_POS | BONE_POS => {
+                if !m.tags.starts_with("sfffffff") {
+                    return Handled::Malformed;
+                }
+                let mut args = m.args();
+                let Some(Some(Arg::Str(name))) = args.next() else { return Handled::Malformed };
+                let Some((p, q)) = Self::transform(&mut args) else { return Handled::Malformed };
+                if self.pending_end {
+                    self.pending_end = false;
+                    if m.addr == ROOT_POS {
+                        // The previous bundle was a whole frame.
+                        self.confirmed_bundle_frames += 1;
+                        if self.confirmed_bundle_frames >= 2 {
+                            self.mode = Mode::Bundles;
+                        }
+                        self.end(on_frame);
+                    }
+                }
+                let i = if m.addr == ROOT_POS {
+                    0
+                } else {
+                    match self.index.get(name) {
+                        Some(&i) => i,
+                        None => {
+                            if self.names.len() >= self.max_joints {
+                                return Handled::TooManyJoints;
+                            }
+                            let i = self.names.len();
+                            self.index.insert(name.to_string(), i);
+                            self.names.push(name.to_string());
+                            self.pos.push(Vec3::ZERO);
+                            self.rot.push(Quat::IDENTITY);
+                            i
+                        }
+                    }
+                };
+                self.pos[i] = p;
+                self.rot[i] = q;
+                self.touched += 1;
+                Handled::Transform
+            }
+            TIME | OK => {
+                self.mode = Mode::Terminators;
+                self.pending_end = false;
+                self.end(on_frame);
+                Handled::Boundary
+            }
+            a if a.starts_with("/VMC/") => Handled::Other,
+            _ => Handled::Unknown,
+        }
+    }
+
+    /// A top-level bundle closed.
+    pub fn bundle_end(&mut self, on_frame: &mut dyn FnMut(&Assembler)) -> Handled {
+        match self.mode {
+            Mode::Terminators => {}
+            Mode::Bundles => self.end(on_frame),
+            Mode::Unknown => self.pending_end = self.touched > 0,
+        }
+        Handled::Boundary
+    }
+
+    /// The sender went quiet or the stream ends: a frame still pending is complete.
+    pub fn flush(&mut self, on_frame: &mut dyn FnMut(&Assembler)) {
+        if self.pending_end {
+            self.pending_end = false;
+            self.end(on_frame);
+        }
+    }
+
+    fn end(&mut self, on_frame: &mut dyn FnMut(&Assembler)) {
+        if self.touched > 0 {
+            self.touched = 0;
+            on_frame(self);
+        }
+    }
+}
+
+fn write_transform(w: &mut Writer, addr: &str, name: &str, p: Vec3, q: Quat) {
+    w.str(addr);
+    w.str(",sfffffff");
+    w.str(name);
+    for v in [p.x, p.y, p.z, q.x, q.y, q.z, q.w] {
+        w.f32(v);
+    }
+}
+
+/// Encodes a pose as VMC into datagrams, calling `send` for each: `/VMC/Ext/Root/Pos`, one
+/// `/VMC/Ext/Bone/Pos` per bone (joint 0 is the root), then `/VMC/Ext/T` (seconds) and
+/// `/VMC/Ext/OK 1`. With `bundle_bytes` > 0 the messages are packed into bundles of at most
+/// that many bytes; with 0 each message is its own datagram. `scratch` and `msg` are reused.
+pub fn encode_pose(
+    names: &[String],
+    pos: &[Vec3],
+    rot: &[Quat],
+    time_s: f32,
+    bundle_bytes: usize,
+    scratch: &mut Vec<u8>,
+    msg: &mut Vec<u8>,
+    send: &mut dyn FnMut(&[u8]),
+) {
+    scratch.clear();
+    let mut count = 0usize;
+    let n = names.len().min(pos.len()).min(rot.len());
+    for i in 0..n + 2 {
+        msg.clear();
+        {
+            let mut w = Writer::new(msg);
+            if i == 0 {
+                write_transform(&mut w, ROOT_POS, &names[0], pos[0], rot[0]);
+            } else if i < n {
+                write_transform(&mut w, BONE_POS, &names[i], pos[i], rot[i]);
+            } else if i == n {
+                w.str(TIME);
+                w.str(",f");
+                w.f32(time_s);
+            } else {
+                w.str(OK);
+                w.str(",i");
+                w.i32(1);
+            }
+        }
+        if bundle_bytes == 0 {
+            send(msg);
+            continue;
+        }
+        if count > 0 && scratch.len() + 4 + msg.len() > bundle_bytes {
+            send(scratch);
+            scratch.clear();
+            count = 0;
+        }
+        if count == 0 {
+            Writer::new(scratch).bundle_start();
+        }
+        let mut w = Writer::new(scratch);
+        let at = w.element_start();
+        w.buf.extend_from_slice(msg);
+        w.element_end(at);
+        count += 1;
+    }
+    if count > 0 {
+        send(scratch);
+    }
+}
+
+/// Wraps raw messages (passed-through VMC traffic) into one bundle.
+pub fn bundle_raw(messages: &[&[u8]], out: &mut Vec<u8>) {
+    out.clear();
+    let mut w = Writer::new(out);
+    w.bundle_start();
+    for m in messages {
+        let at = w.element_start();
+        w.buf.extend_from_slice(m);
+        w.element_end(at);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::osc::{walk, Visitor};
+
+    struct Feed<'s>(&'s mut Assembler, usize, usize);
+    impl<'a, 's> Visitor<'a> for Feed<'s> {
+        fn message(&mut self, m: Message<'a>) {
+            let mut n = 0;
+            self.0.message(&m, &mut |_| n += 1);
+            self.1 += n;
+        }
+        fn bundle_end(&mut self, _: usize) {
+            let mut n = 0;
+            self.0.bundle_end(&mut |_| n += 1);
+            self.1 += n;
+        }
+        fn malformed(&mut self, _: &'static str) {
+            self.2 += 1;
+        }
+    }
+
+    fn pose(n: usize) -> (Vec<String>, Vec<Vec3>, Vec<Quat>) {
+        let names = (0..n).map(|i| if i == 0 { "Root".to_string() } else { format!("Bone{i}") }).collect();
+        let pos = (0..n).map(|i| Vec3::new(i as f32, 0.5, -1.0)).collect();
+        let rot = (0..n).map(|i| Quat::from_rotation_y(i as f32 * 0.01)).collect();
+        (names, pos, rot)
+    }
+
+    #[test]
+    fn a_55_bone_frame_arrives_whole_bundled_or_split() {
+        let (names, pos, rot) = pose(56);
+        for limit in [0usize, 1200, 65000] {
+            let mut dgrams: Vec<Vec<u8>> = Vec::new();
+            let (mut a, mut b) = (Vec::new(), Vec::new());
+            encode_pose(&names, &pos, &rot, 1.5, limit, &mut a, &mut b, &mut |d| dgrams.push(d.to_vec()));
+            if limit == 1200 {
+                assert!(dgrams.len() > 3 && dgrams.iter().all(|d| d.len() <= 1200));
+            }
+            if limit == 65000 {
+                assert_eq!(dgrams.len(), 1);
+                assert!(dgrams[0].len() > 4000, "{}", dgrams[0].len());
+            }
+            let mut asm = Assembler::new(256);
+            let mut f = Feed(&mut asm, 0, 0);
+            // Three frames in a row, so a sender without terminators is learnt too.
+            for _ in 0..3 {
+                for d in &dgrams {
+                    walk(d, &mut f);
+                }
+            }
+            f.0.flush(&mut |_| f.1 += 1);
+            assert_eq!((f.1, f.2), (3, 0), "limit {limit}: three whole frames, nothing malformed");
+            assert_eq!(asm.names.len(), 56);
+            assert_eq!(asm.names[55], "Bone55");
+            assert!((asm.pos[3] - pos[3]).length() < 1e-6);
+            assert!(asm.rot[10].abs_diff_eq(rot[10], 1e-6));
+        }
+    }
+
+    #[test]
+    fn decodes_what_rosc_encodes_and_rejects_wrong_types() {
+        use rosc::{OscMessage, OscPacket, OscType};
+        let good = OscPacket::Message(OscMessage {
+            addr: BONE_POS.into(),
+            args: std::iter::once(OscType::String("Head".into())).chain((0..7).map(|i| OscType::Float(if i == 6 { 1.0 } else { 0.0 }))).collect(),
+        });
+        let bad = OscPacket::Message(OscMessage { addr: BONE_POS.into(), args: vec![OscType::String("Head".into()), OscType::Int(3)] });
+        let mut asm = Assembler::new(8);
+        for (p, want) in [(good, Handled::Transform), (bad, Handled::Malformed)] {
+            let bytes = rosc::encoder::encode(&p).unwrap();
+            let m = crate::osc::parse_message(&bytes).unwrap();
+            assert_eq!(asm.message(&m, &mut |_| {}), want);
+        }
+    }
+}
