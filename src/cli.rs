@@ -292,9 +292,16 @@ pub fn run(cli: Cli) -> Result<()> {
         },
         Command::Run { config } => cmd_run(config.as_deref()),
         Command::CheckConfig { file } => cmd_check_config(&file),
-        Command::Replay { file, to, format, speed, looped, start, frames, stream } => {
-            cmd_replay(&file, to, &format, speed, looped, start, frames, stream)
-        }
+        Command::Replay {
+            file,
+            to,
+            format,
+            speed,
+            looped,
+            start,
+            frames,
+            stream,
+        } => cmd_replay(&file, to, &format, speed, looped, start, frames, stream),
         Command::Bake {
             file,
             output,
@@ -647,8 +654,10 @@ fn load_config(path: Option<&Path>) -> Result<crate::config::Config> {
     match path {
         None => Ok(crate::config::Config::default_config()),
         Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-            crate::config::Config::from_toml(&text).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            crate::config::Config::from_toml(&text)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))
         }
     }
 }
@@ -666,12 +675,21 @@ fn cmd_check_config(file: &Path) -> Result<()> {
 }
 
 fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_env("KOMA_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+    let filter = tracing_subscriber::EnvFilter::try_from_env("KOMA_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    use std::io::IsTerminal;
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none())
+        .try_init();
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime> {
-    Ok(tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?)
+    Ok(tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?)
 }
 
 /// Cancels `token` on SIGINT or SIGTERM.
@@ -679,14 +697,15 @@ pub fn cancel_on_signals(token: tokio_util::sync::CancellationToken) {
     tokio::spawn(async move {
         #[cfg(unix)]
         {
-            let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-                Ok(s) => s,
-                Err(_) => {
-                    let _ = tokio::signal::ctrl_c().await;
-                    token.cancel();
-                    return;
-                }
-            };
+            let mut term =
+                match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                    Ok(s) => s,
+                    Err(_) => {
+                        let _ = tokio::signal::ctrl_c().await;
+                        token.cancel();
+                        return;
+                    }
+                };
             tokio::select! {
                 _ = tokio::signal::ctrl_c() => {}
                 _ = term.recv() => {}
@@ -737,16 +756,39 @@ fn cmd_replay(
         bail!("--format: only 'koma' is supported so far, found '{format}'");
     }
     let m = load(file)?;
-    let stream = stream.unwrap_or_else(|| file.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "replay".into()));
-    let opts = crate::replay::ReplayOptions { target: to, stream, speed, looped, start, frames };
+    let stream = stream.unwrap_or_else(|| {
+        file.file_stem()
+            .map(|s| s.to_string_lossy().to_string())
+            .unwrap_or_else(|| "replay".into())
+    });
+    let opts = crate::replay::ReplayOptions {
+        target: to,
+        stream,
+        speed,
+        looped,
+        start,
+        frames,
+        end: true,
+    };
     let rt = runtime()?;
     let sent = rt.block_on(async {
         let token = tokio_util::sync::CancellationToken::new();
         cancel_on_signals(token.clone());
         crate::replay::replay(&m, &opts, token, |p| {
             use std::io::Write;
-            let total = if p.total == usize::MAX { "∞".to_string() } else { p.total.to_string() };
-            eprint!("\r{} → {}: {}/{} frames, {:.1} s   ", opts.stream, opts.target, p.sent, total, p.elapsed.as_secs_f64());
+            let total = if p.total == usize::MAX {
+                "∞".to_string()
+            } else {
+                p.total.to_string()
+            };
+            eprint!(
+                "\r{} → {}: {}/{} frames, {:.1} s   ",
+                opts.stream,
+                opts.target,
+                p.sent,
+                total,
+                p.elapsed.as_secs_f64()
+            );
             let _ = std::io::stderr().flush();
         })
         .await

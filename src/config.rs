@@ -85,7 +85,11 @@ pub enum Output {
     /// `/koma/drawing` and `/koma/key` events.
     Events { target: SocketAddr },
     /// BVH recordings of each stream: raw input and/or limited output.
-    Bvh { dir: PathBuf, raw: bool, limited: bool },
+    Bvh {
+        dir: PathBuf,
+        raw: bool,
+        limited: bool,
+    },
     /// JSON lines of events, to a file or `-` (stdout).
     Jsonl { path: String },
 }
@@ -96,7 +100,12 @@ pub struct ConfigErrors(pub Vec<String>);
 
 impl std::fmt::Display for ConfigErrors {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{} error{} in the configuration:", self.0.len(), if self.0.len() == 1 { "" } else { "s" })?;
+        write!(
+            f,
+            "{} error{} in the configuration:",
+            self.0.len(),
+            if self.0.len() == 1 { "" } else { "s" }
+        )?;
         for e in &self.0 {
             write!(f, "\n  {e}")?;
         }
@@ -120,7 +129,10 @@ impl Ctx {
     fn known(&mut self, t: &Table, path: &str, keys: &[&str]) {
         for k in t.keys() {
             if !keys.contains(&k.as_str()) {
-                self.err(&join(path, k), format!("unknown key (expected one of: {})", keys.join(", ")));
+                self.err(
+                    &join(path, k),
+                    format!("unknown key (expected one of: {})", keys.join(", ")),
+                );
             }
         }
     }
@@ -130,7 +142,10 @@ impl Ctx {
             None => None,
             Some(Value::Table(x)) => Some(x),
             Some(v) => {
-                self.err(&join(path, key), format!("expected a table, found {}", v.type_str()));
+                self.err(
+                    &join(path, key),
+                    format!("expected a table, found {}", v.type_str()),
+                );
                 None
             }
         }
@@ -141,7 +156,10 @@ impl Ctx {
             None => default,
             Some(Value::String(s)) => s,
             Some(v) => {
-                self.err(&join(path, key), format!("expected a string, found {}", v.type_str()));
+                self.err(
+                    &join(path, key),
+                    format!("expected a string, found {}", v.type_str()),
+                );
                 default
             }
         }
@@ -152,7 +170,10 @@ impl Ctx {
             None => default,
             Some(Value::Boolean(b)) => *b,
             Some(v) => {
-                self.err(&join(path, key), format!("expected true or false, found {}", v.type_str()));
+                self.err(
+                    &join(path, key),
+                    format!("expected true or false, found {}", v.type_str()),
+                );
                 default
             }
         }
@@ -164,12 +185,18 @@ impl Ctx {
             Some(Value::Integer(i)) => *i as f64,
             Some(Value::Float(f)) => *f,
             Some(v) => {
-                self.err(&join(path, key), format!("expected a number, found {}", v.type_str()));
+                self.err(
+                    &join(path, key),
+                    format!("expected a number, found {}", v.type_str()),
+                );
                 return default;
             }
         };
         if !(lo..=hi).contains(&v) {
-            self.err(&join(path, key), format!("expected {lo} to {hi}, found {v}"));
+            self.err(
+                &join(path, key),
+                format!("expected {lo} to {hi}, found {v}"),
+            );
             return default;
         }
         v
@@ -184,7 +211,10 @@ impl Ctx {
                 default
             }),
             Some(v) => {
-                self.err(&join(path, key), format!("expected a duration (\"200ms\") or frames, found {v}"));
+                self.err(
+                    &join(path, key),
+                    format!("expected a duration (\"200ms\") or frames, found {v}"),
+                );
                 default
             }
         }
@@ -198,17 +228,30 @@ impl Ctx {
         })
     }
 
-    fn choice<T: Copy>(&mut self, t: &Table, path: &str, key: &str, default: T, options: &[(&str, T)]) -> T {
+    fn choice<T: Copy>(
+        &mut self,
+        t: &Table,
+        path: &str,
+        key: &str,
+        default: T,
+        options: &[(&str, T)],
+    ) -> T {
         let Some(v) = t.get(key) else { return default };
         let Value::String(s) = v else {
-            self.err(&join(path, key), format!("expected a string, found {}", v.type_str()));
+            self.err(
+                &join(path, key),
+                format!("expected a string, found {}", v.type_str()),
+            );
             return default;
         };
         match options.iter().find(|(n, _)| n == s) {
             Some(&(_, x)) => x,
             None => {
                 let names: Vec<&str> = options.iter().map(|(n, _)| *n).collect();
-                self.err(&join(path, key), format!("expected one of {}, found {s:?}", names.join(", ")));
+                self.err(
+                    &join(path, key),
+                    format!("expected one of {}, found {s:?}", names.join(", ")),
+                );
                 default
             }
         }
@@ -219,7 +262,10 @@ impl Ctx {
             None => None,
             Some(Value::Array(a)) => Some(a),
             Some(v) => {
-                self.err(&join(path, key), format!("expected an array, found {}", v.type_str()));
+                self.err(
+                    &join(path, key),
+                    format!("expected an array, found {}", v.type_str()),
+                );
                 None
             }
         }
@@ -242,33 +288,81 @@ impl Config {
 
     /// Parses and validates; every error is reported.
     pub fn from_toml(text: &str) -> Result<Config, ConfigErrors> {
-        let root: Table = toml::from_str(text).map_err(|e| ConfigErrors(vec![format!("syntax: {}", e.message())]))?;
+        let root: Table = toml::from_str(text)
+            .map_err(|e| ConfigErrors(vec![format!("syntax: {}", e.message())]))?;
         let defaults: Table = toml::from_str(DEFAULT_TOML).expect("valid default");
         let mut c = Ctx { errors: Vec::new() };
-        c.known(&root, "", &["pipeline", "limits", "control", "inputs", "outputs"]);
+        c.known(
+            &root,
+            "",
+            &["pipeline", "limits", "control", "inputs", "outputs"],
+        );
 
         let empty = Table::new();
         let p = c.table(&root, "", "pipeline").unwrap_or(&empty);
-        c.known(p, "pipeline", &["rule", "window", "lookahead", "filter", "speed", "min_rise", "rise_frac", "min_gap", "settle", "grid_fps", "on", "ease", "delay", "parts"]);
+        c.known(
+            p,
+            "pipeline",
+            &[
+                "rule",
+                "window",
+                "lookahead",
+                "filter",
+                "speed",
+                "min_rise",
+                "rise_frac",
+                "min_gap",
+                "settle",
+                "grid_fps",
+                "on",
+                "ease",
+                "delay",
+                "parts",
+            ],
+        );
         let path = "pipeline";
         let d = KeyParams::default();
-        let rule = c.choice(p, path, "rule", Rule::Koma, &[("koma", Rule::Koma), ("paper", Rule::Paper)]);
+        let rule = c.choice(
+            p,
+            path,
+            "rule",
+            Rule::Koma,
+            &[("koma", Rule::Koma), ("paper", Rule::Paper)],
+        );
         let filter = c.choice(
             p,
             path,
             "filter",
             FilterKind::Causal,
-            &[("causal", FilterKind::Causal), ("butter", FilterKind::Butter), ("none", FilterKind::None), ("centered", FilterKind::Centered)],
+            &[
+                ("causal", FilterKind::Causal),
+                ("butter", FilterKind::Butter),
+                ("none", FilterKind::None),
+                ("centered", FilterKind::Centered),
+            ],
         );
         if filter == FilterKind::Centered {
-            c.err("pipeline.filter", "\"centered\" looks ahead; live filters must be causal (\"causal\" or \"butter\")");
+            c.err(
+                "pipeline.filter",
+                "\"centered\" looks ahead; live filters must be causal (\"causal\" or \"butter\")",
+            );
         }
         let keys = KeyParams {
             rule,
             window: Some(c.span(p, path, "window", Span::Millis(200.0))),
             lookahead: Some(c.span(p, path, "lookahead", Span::Millis(150.0))),
             filter,
-            speed: c.choice(p, path, "speed", SpeedKind::Rotation, &[("rotation", SpeedKind::Rotation), ("position", SpeedKind::Position), ("combined", SpeedKind::Combined)]),
+            speed: c.choice(
+                p,
+                path,
+                "speed",
+                SpeedKind::Rotation,
+                &[
+                    ("rotation", SpeedKind::Rotation),
+                    ("position", SpeedKind::Position),
+                    ("combined", SpeedKind::Combined),
+                ],
+            ),
             eps: 0.0,
             min_rise: c.num(p, path, "min_rise", d.min_rise, 0.0, 1e6),
             rise_frac: c.num(p, path, "rise_frac", d.rise_frac, 0.0, 1.0),
@@ -279,7 +373,10 @@ impl Config {
         let delay_ms = match delay {
             Span::Millis(ms) => ms,
             Span::Frames(_) => {
-                c.err("pipeline.delay", "give the output delay as a duration (\"600ms\")");
+                c.err(
+                    "pipeline.delay",
+                    "give the output delay as a duration (\"600ms\")",
+                );
                 600.0
             }
         };
@@ -294,19 +391,36 @@ impl Config {
         };
         if let Some(need) = pipeline.min_delay_ms() {
             if pipeline.delay_ms < need.0 {
-                c.err("pipeline.delay", format!("{}ms is less than {}", pipeline.delay_ms, need.1));
+                c.err(
+                    "pipeline.delay",
+                    format!("{}ms is less than {}", pipeline.delay_ms, need.1),
+                );
             }
         }
 
         let l = c.table(&root, "", "limits").unwrap_or(&empty);
-        c.known(l, "limits", &["max_streams", "idle_timeout", "max_joints", "max_datagram", "max_messages", "queue"]);
+        c.known(
+            l,
+            "limits",
+            &[
+                "max_streams",
+                "idle_timeout",
+                "max_joints",
+                "max_datagram",
+                "max_messages",
+                "queue",
+            ],
+        );
         let idle = c.span(l, "limits", "idle_timeout", Span::Millis(2000.0));
         let limits = Limits {
             max_streams: c.num(l, "limits", "max_streams", 64.0, 1.0, 100_000.0) as usize,
             idle_timeout_ms: match idle {
                 Span::Millis(ms) if ms > 0.0 => ms,
                 _ => {
-                    c.err("limits.idle_timeout", "expected a positive duration (\"2s\")");
+                    c.err(
+                        "limits.idle_timeout",
+                        "expected a positive duration (\"2s\")",
+                    );
                     2000.0
                 }
             },
@@ -335,18 +449,31 @@ impl Config {
                 continue;
             };
             c.known(t, &path, &["type", "bind", "allow"]);
-            let kind = c.choice(t, &path, "type", InputKind::Vmc, &[("vmc", InputKind::Vmc), ("koma", InputKind::Koma)]);
+            let kind = c.choice(
+                t,
+                &path,
+                "type",
+                InputKind::Vmc,
+                &[("vmc", InputKind::Vmc), ("koma", InputKind::Koma)],
+            );
             if !t.contains_key("type") {
                 c.err(&join(&path, "type"), "missing (\"vmc\" or \"koma\")");
             }
-            let default_bind = if kind == InputKind::Vmc { "127.0.0.1:39541" } else { "127.0.0.1:39543" };
+            let default_bind = if kind == InputKind::Vmc {
+                "127.0.0.1:39541"
+            } else {
+                "127.0.0.1:39543"
+            };
             let bind = c.addr(t, &path, "bind", default_bind);
             let mut allow = Vec::new();
             if let Some(a) = c.array(t, &path, "allow") {
                 for (k, x) in a.iter().enumerate() {
                     match x.as_str().and_then(|s| s.parse::<IpAddr>().ok()) {
                         Some(ip) => allow.push(ip),
-                        None => c.err(&format!("{path}.allow[{k}]"), format!("not an IP address: {x}")),
+                        None => c.err(
+                            &format!("{path}.allow[{k}]"),
+                            format!("not an IP address: {x}"),
+                        ),
                     }
                 }
             }
@@ -367,17 +494,33 @@ impl Config {
             let kind = c.str(t, &path, "type", "").to_string();
             match kind.as_str() {
                 "vmc" => {
-                    c.known(t, &path, &["type", "target", "bundle_bytes", "send", "passthrough"]);
+                    c.known(
+                        t,
+                        &path,
+                        &["type", "target", "bundle_bytes", "send", "passthrough"],
+                    );
                     outputs.push(Output::Vmc {
                         target: c.addr(t, &path, "target", "127.0.0.1:39539"),
-                        bundle_bytes: c.num(t, &path, "bundle_bytes", 1200.0, 0.0, 65000.0) as usize,
-                        send: c.choice(t, &path, "send", SendMode::EveryFrame, &[("change", SendMode::Change), ("every-frame", SendMode::EveryFrame)]),
+                        bundle_bytes: c.num(t, &path, "bundle_bytes", 1200.0, 0.0, 65000.0)
+                            as usize,
+                        send: c.choice(
+                            t,
+                            &path,
+                            "send",
+                            SendMode::EveryFrame,
+                            &[
+                                ("change", SendMode::Change),
+                                ("every-frame", SendMode::EveryFrame),
+                            ],
+                        ),
                         passthrough: c.bool(t, &path, "passthrough", true),
                     });
                 }
                 "events" => {
                     c.known(t, &path, &["type", "target"]);
-                    outputs.push(Output::Events { target: c.addr(t, &path, "target", "127.0.0.1:39544") });
+                    outputs.push(Output::Events {
+                        target: c.addr(t, &path, "target", "127.0.0.1:39544"),
+                    });
                 }
                 "bvh" => {
                     c.known(t, &path, &["type", "dir", "raw", "limited"]);
@@ -385,20 +528,37 @@ impl Config {
                     let raw = c.bool(t, &path, "raw", true);
                     let limited = c.bool(t, &path, "limited", true);
                     if !raw && !limited {
-                        c.err(&join(&path, "raw"), "a bvh output records raw input, limited output or both");
+                        c.err(
+                            &join(&path, "raw"),
+                            "a bvh output records raw input, limited output or both",
+                        );
                     }
                     outputs.push(Output::Bvh { dir, raw, limited });
                 }
                 "jsonl" => {
                     c.known(t, &path, &["type", "path"]);
-                    outputs.push(Output::Jsonl { path: c.str(t, &path, "path", "-").to_string() });
+                    outputs.push(Output::Jsonl {
+                        path: c.str(t, &path, "path", "-").to_string(),
+                    });
                 }
-                "" => c.err(&join(&path, "type"), "missing (\"vmc\", \"events\", \"bvh\" or \"jsonl\")"),
-                other => c.err(&join(&path, "type"), format!("expected vmc, events, bvh or jsonl, found {other:?}")),
+                "" => c.err(
+                    &join(&path, "type"),
+                    "missing (\"vmc\", \"events\", \"bvh\" or \"jsonl\")",
+                ),
+                other => c.err(
+                    &join(&path, "type"),
+                    format!("expected vmc, events, bvh or jsonl, found {other:?}"),
+                ),
             }
         }
         if c.errors.is_empty() {
-            Ok(Config { pipeline, limits, control, inputs, outputs })
+            Ok(Config {
+                pipeline,
+                limits,
+                control,
+                inputs,
+                outputs,
+            })
         } else {
             Err(ConfigErrors(c.errors))
         }
@@ -419,10 +579,17 @@ impl PipelineSection {
             Span::Millis(_) => 0.01,
             Span::Frames(_) => 1.0 / 30.0,
         };
-        let spec = FilterSpec { kind: self.keys.filter, window_frames: window.frames(ft, 1) };
+        let spec = FilterSpec {
+            kind: self.keys.filter,
+            window_frames: window.frames(ft, 1),
+        };
         let filter_ms = spec.group_delay() * ft * 1000.0;
         let look = ms(self.keys.lookahead_or_default());
-        let gap = if self.keys.rule == Rule::Koma { ms(self.keys.min_gap) } else { 0.0 };
+        let gap = if self.keys.rule == Rule::Koma {
+            ms(self.keys.min_gap)
+        } else {
+            0.0
+        };
         let need = filter_ms + look + gap;
         Some((
             need,
@@ -465,8 +632,14 @@ mod tests {
         let all = e.0.join("\n");
         assert!(all.contains("bogus: unknown key"), "{all}");
         assert!(all.contains("pipeline.colour: unknown key"), "{all}");
-        assert!(all.contains("outputs[1].target: not a socket address: \"localhost:abc\""), "{all}");
-        assert!(all.contains("pipeline.delay: 100ms is less than the filter delay"), "{all}");
+        assert!(
+            all.contains("outputs[1].target: not a socket address: \"localhost:abc\""),
+            "{all}"
+        );
+        assert!(
+            all.contains("pipeline.delay: 100ms is less than the filter delay"),
+            "{all}"
+        );
         assert_eq!(e.0.len(), 4, "{all}");
     }
 }

@@ -79,10 +79,30 @@ impl Counters {
             ($($f:ident),*) => { vec![$((stringify!($f), self.$f.load(Relaxed))),*] };
         }
         all!(
-            datagrams, bytes, malformed, unknown_address, denied_senders, frames_in, frames_lost, frames_out_of_order,
-            frames_without_skeleton, drawings_out, keys_out, streams_started, streams_ended, streams_timed_out, streams_refused,
-            joints_refused, messages_over_limit, skeleton_changes, output_dropped, output_errors, datagrams_sent,
-            control_applied, control_rejected, recorder_errors
+            datagrams,
+            bytes,
+            malformed,
+            unknown_address,
+            denied_senders,
+            frames_in,
+            frames_lost,
+            frames_out_of_order,
+            frames_without_skeleton,
+            drawings_out,
+            keys_out,
+            streams_started,
+            streams_ended,
+            streams_timed_out,
+            streams_refused,
+            joints_refused,
+            messages_over_limit,
+            skeleton_changes,
+            output_dropped,
+            output_errors,
+            datagrams_sent,
+            control_applied,
+            control_rejected,
+            recorder_errors
         )
     }
 
@@ -114,14 +134,42 @@ impl Counters {
 /// What inputs hand to outputs.
 #[derive(Debug, Clone)]
 pub enum OutEvent {
-    StreamStart { stream: Arc<str>, skeleton: Arc<Skeleton>, frame_time: f64 },
-    StreamEnd { stream: Arc<str>, reason: &'static str },
+    StreamStart {
+        stream: Arc<str>,
+        skeleton: Arc<Skeleton>,
+        frame_time: f64,
+    },
+    StreamEnd {
+        stream: Arc<str>,
+        reason: &'static str,
+    },
     /// One input frame, as received (for raw recordings).
-    Raw { stream: Arc<str>, values: Arc<[f64]> },
+    Raw {
+        stream: Arc<str>,
+        values: Arc<[f64]>,
+    },
     /// One frame of the limited animation (held drawings), aligned to source frame `frame`.
-    Limited { stream: Arc<str>, frame: usize, values: Arc<[f64]>, changed: bool, skeleton: Arc<Skeleton>, arrived: Instant },
-    Drawing { stream: Arc<str>, part: Arc<str>, kind: DrawingKind, grid_frame: u64, source_time: f64 },
-    Key { stream: Arc<str>, part: Arc<str>, joint: Arc<str>, source_time: f64 },
+    Limited {
+        stream: Arc<str>,
+        frame: usize,
+        values: Arc<[f64]>,
+        changed: bool,
+        skeleton: Arc<Skeleton>,
+        arrived: Instant,
+    },
+    Drawing {
+        stream: Arc<str>,
+        part: Arc<str>,
+        kind: DrawingKind,
+        grid_frame: u64,
+        source_time: f64,
+    },
+    Key {
+        stream: Arc<str>,
+        part: Arc<str>,
+        joint: Arc<str>,
+        source_time: f64,
+    },
     /// A VMC message that is not a bone transform, passed through unchanged.
     Passthrough(Bytes),
 }
@@ -145,11 +193,27 @@ enum OutTx {
 /// Live control, broadcast to every input.
 #[derive(Debug, Clone)]
 pub enum ControlCmd {
-    Exposure { stream: Option<String>, part: Option<String>, on: u32 },
-    Ease { stream: Option<String>, weight: f64 },
-    Window { stream: Option<String>, span: Span },
-    Lookahead { stream: Option<String>, span: Span },
-    Rule { stream: Option<String>, rule: crate::detect::Rule },
+    Exposure {
+        stream: Option<String>,
+        part: Option<String>,
+        on: u32,
+    },
+    Ease {
+        stream: Option<String>,
+        weight: f64,
+    },
+    Window {
+        stream: Option<String>,
+        span: Span,
+    },
+    Lookahead {
+        stream: Option<String>,
+        span: Span,
+    },
+    Rule {
+        stream: Option<String>,
+        rule: crate::detect::Rule,
+    },
 }
 
 /// Sockets bound before the daemon starts (tests bind port 0 and pass them in).
@@ -158,12 +222,14 @@ pub struct Sockets {
     pub control: Option<std::net::UdpSocket>,
 }
 
-fn bind_udp(addr: SocketAddr) -> Result<std::net::UdpSocket> {
+/// Binds a non-blocking UDP socket with a large receive buffer (8 MiB requested).
+pub fn bind_udp(addr: SocketAddr) -> Result<std::net::UdpSocket> {
     use socket2::{Domain, Protocol, Socket, Type};
     let s = Socket::new(Domain::for_address(addr), Type::DGRAM, Some(Protocol::UDP))?;
     // A burst of 55-bone frames from many senders must not overflow the kernel's queue.
     let _ = s.set_recv_buffer_size(8 << 20);
-    s.bind(&addr.into()).with_context(|| format!("binding {addr}"))?;
+    s.bind(&addr.into())
+        .with_context(|| format!("binding {addr}"))?;
     s.set_nonblocking(true)?;
     Ok(s.into())
 }
@@ -189,7 +255,11 @@ pub fn bind(cfg: &Config) -> Result<Sockets> {
 }
 
 /// Runs the daemon until `shutdown` is cancelled; returns its counters.
-pub async fn run(cfg: Config, sockets: Sockets, shutdown: CancellationToken) -> Result<Arc<Counters>> {
+pub async fn run(
+    cfg: Config,
+    sockets: Sockets,
+    shutdown: CancellationToken,
+) -> Result<Arc<Counters>> {
     let counters = Arc::new(Counters::default());
     let tracker = TaskTracker::new();
     let mut pcfg = PipelineConfig {
@@ -207,36 +277,81 @@ pub async fn run(cfg: Config, sockets: Sockets, shutdown: CancellationToken) -> 
     let mut recorder_threads = Vec::new();
     for o in &cfg.outputs {
         match o.clone() {
-            Output::Vmc { target, bundle_bytes, send, passthrough } => {
+            Output::Vmc {
+                target,
+                bundle_bytes,
+                send,
+                passthrough,
+            } => {
                 let (tx, rx) = mpsc::channel(cfg.limits.queue);
                 let sock = UdpSocket::bind(local_for(target)).await?;
-                tracker.spawn(vmc_output(rx, sock, target, bundle_bytes, send, counters.clone()));
-                outs.push(OutHandle { tx: OutTx::Async(tx), poses: true, passthrough, events: false, raw: false, limited: false });
+                tracker.spawn(vmc_output(
+                    rx,
+                    sock,
+                    target,
+                    bundle_bytes,
+                    send,
+                    counters.clone(),
+                ));
+                outs.push(OutHandle {
+                    tx: OutTx::Async(tx),
+                    poses: true,
+                    passthrough,
+                    events: false,
+                    raw: false,
+                    limited: false,
+                });
             }
             Output::Events { target } => {
                 let (tx, rx) = mpsc::channel(cfg.limits.queue);
                 let sock = UdpSocket::bind(local_for(target)).await?;
                 tracker.spawn(events_output(rx, sock, target, counters.clone()));
-                outs.push(OutHandle { tx: OutTx::Async(tx), poses: false, passthrough: false, events: true, raw: false, limited: false });
+                outs.push(OutHandle {
+                    tx: OutTx::Async(tx),
+                    poses: false,
+                    passthrough: false,
+                    events: true,
+                    raw: false,
+                    limited: false,
+                });
             }
             Output::Jsonl { path } => {
                 let (tx, rx) = mpsc::channel(cfg.limits.queue);
                 tracker.spawn(jsonl_output(rx, path, counters.clone()));
-                outs.push(OutHandle { tx: OutTx::Async(tx), poses: false, passthrough: false, events: true, raw: false, limited: false });
+                outs.push(OutHandle {
+                    tx: OutTx::Async(tx),
+                    poses: false,
+                    passthrough: false,
+                    events: true,
+                    raw: false,
+                    limited: false,
+                });
             }
             Output::Bvh { dir, raw, limited } => {
                 let (tx, rx) = crossbeam_channel::bounded(cfg.limits.queue.max(1024));
                 let c = counters.clone();
                 recorder_threads.push(std::thread::spawn(move || recorder(rx, dir, c)));
-                outs.push(OutHandle { tx: OutTx::Thread(tx), poses: false, passthrough: false, events: false, raw, limited });
+                outs.push(OutHandle {
+                    tx: OutTx::Thread(tx),
+                    poses: false,
+                    passthrough: false,
+                    events: false,
+                    raw,
+                    limited,
+                });
             }
         }
     }
     let outs = Arc::new(outs);
     let (ctl_tx, _) = broadcast::channel(64);
     for (i, sock) in sockets.inputs.into_iter().enumerate() {
+        sock.set_nonblocking(true)?;
         let sock = UdpSocket::from_std(sock)?;
-        let input = cfg.inputs.get(i).cloned().unwrap_or(Input { kind: InputKind::Vmc, bind: sock.local_addr()?, allow: vec![] });
+        let input = cfg.inputs.get(i).cloned().unwrap_or(Input {
+            kind: InputKind::Vmc,
+            bind: sock.local_addr()?,
+            allow: vec![],
+        });
         let task = InputTask {
             input,
             limits: cfg.limits.clone(),
@@ -249,8 +364,14 @@ pub async fn run(cfg: Config, sockets: Sockets, shutdown: CancellationToken) -> 
         tracker.spawn(task.run(sock, ctl_tx.subscribe(), shutdown.clone()));
     }
     if let Some(sock) = sockets.control {
+        sock.set_nonblocking(true)?;
         let sock = UdpSocket::from_std(sock)?;
-        tracker.spawn(control_task(sock, ctl_tx.clone(), counters.clone(), shutdown.clone()));
+        tracker.spawn(control_task(
+            sock,
+            ctl_tx.clone(),
+            counters.clone(),
+            shutdown.clone(),
+        ));
     }
     drop(ctl_tx);
     drop(outs);
@@ -286,7 +407,10 @@ fn send_out(outs: &[OutHandle], counters: &Counters, ev: OutEvent) {
                 Err(mpsc::error::TrySendError::Full(_)) => false,
                 Err(mpsc::error::TrySendError::Closed(_)) => true,
             },
-            OutTx::Thread(tx) => !matches!(tx.try_send(ev.clone()), Err(crossbeam_channel::TrySendError::Full(_))),
+            OutTx::Thread(tx) => !matches!(
+                tx.try_send(ev.clone()),
+                Err(crossbeam_channel::TrySendError::Full(_))
+            ),
         };
         if !ok {
             counters.output_dropped.fetch_add(1, Relaxed);
@@ -325,13 +449,27 @@ fn vmc_values(asm: &Assembler, out: &mut Vec<f64>) {
     out.clear();
     for (p, q) in asm.pos.iter().zip(&asm.rot) {
         let e = quat_to_euler(q.as_dquat(), &[2, 0, 1]);
-        out.extend_from_slice(&[p.x as f64, p.y as f64, p.z as f64, e[0].to_degrees(), e[1].to_degrees(), e[2].to_degrees()]);
+        out.extend_from_slice(&[
+            p.x as f64,
+            p.y as f64,
+            p.z as f64,
+            e[0].to_degrees(),
+            e[1].to_degrees(),
+            e[2].to_degrees(),
+        ]);
     }
 }
 
 enum Kind {
-    Vmc { asm: Assembler, warmup: Vec<(Instant, Vec<f64>)>, joints: usize },
-    Koma { hierarchy: String, next_seq: Option<i32> },
+    Vmc {
+        asm: Assembler,
+        warmup: Vec<(Instant, Vec<f64>)>,
+        joints: usize,
+    },
+    Koma {
+        hierarchy: String,
+        next_seq: Option<i32>,
+    },
 }
 
 struct Stream {
@@ -360,7 +498,12 @@ struct InputTask {
 }
 
 impl InputTask {
-    async fn run(mut self, sock: UdpSocket, mut ctl: broadcast::Receiver<ControlCmd>, shutdown: CancellationToken) {
+    async fn run(
+        mut self,
+        sock: UdpSocket,
+        mut ctl: broadcast::Receiver<ControlCmd>,
+        shutdown: CancellationToken,
+    ) {
         let mut framed = UdpFramed::new(sock, DatagramCodec);
         let mut tick = tokio::time::interval(Duration::from_millis(100));
         let mut last_report = Instant::now();
@@ -422,7 +565,11 @@ impl InputTask {
             self.counters.streams_refused.fetch_add(1, Relaxed);
             if !self.refused_logged {
                 self.refused_logged = true;
-                tracing::warn!(limit = self.limits.max_streams, sender = key, "stream limit reached; refusing new streams (logged once)");
+                tracing::warn!(
+                    limit = self.limits.max_streams,
+                    sender = key,
+                    "stream limit reached; refusing new streams (logged once)"
+                );
             }
             return false;
         }
@@ -436,7 +583,17 @@ impl InputTask {
         }
         let max_joints = self.limits.max_joints;
         let pcfg = self.pcfg.clone();
-        let stream = self.streams.entry(key.clone()).or_insert_with(|| new_stream(&key, Kind::Vmc { asm: Assembler::new(max_joints), warmup: Vec::new(), joints: 0 }, pcfg));
+        let stream = self.streams.entry(key.clone()).or_insert_with(|| {
+            new_stream(
+                &key,
+                Kind::Vmc {
+                    asm: Assembler::new(max_joints),
+                    warmup: Vec::new(),
+                    joints: 0,
+                },
+                pcfg,
+            )
+        });
         stream.last_seen = now;
         struct V<'s> {
             stream: &'s mut Stream,
@@ -454,7 +611,9 @@ impl InputTask {
                     self.counters.messages_over_limit.fetch_add(1, Relaxed);
                     return;
                 }
-                let Kind::Vmc { asm, .. } = &mut self.stream.kind else { return };
+                let Kind::Vmc { asm, .. } = &mut self.stream.kind else {
+                    return;
+                };
                 let mut frame = None;
                 let h = asm.message(&m, &mut |a| {
                     let mut v = Vec::new();
@@ -475,7 +634,11 @@ impl InputTask {
                     Handled::Unknown => {
                         self.counters.unknown_address.fetch_add(1, Relaxed);
                     }
-                    Handled::Other => send_out(self.outs, self.counters, OutEvent::Passthrough(self.bytes.slice_ref(m.raw))),
+                    Handled::Other => send_out(
+                        self.outs,
+                        self.counters,
+                        OutEvent::Passthrough(self.bytes.slice_ref(m.raw)),
+                    ),
                     Handled::Transform | Handled::Boundary => {}
                 }
             }
@@ -483,7 +646,9 @@ impl InputTask {
                 if depth != 0 {
                     return;
                 }
-                let Kind::Vmc { asm, .. } = &mut self.stream.kind else { return };
+                let Kind::Vmc { asm, .. } = &mut self.stream.kind else {
+                    return;
+                };
                 let mut frame = None;
                 asm.bundle_end(&mut |a| {
                     let mut v = Vec::new();
@@ -499,7 +664,15 @@ impl InputTask {
                 self.stream.malformed += 1;
             }
         }
-        let mut v = V { stream, outs: &self.outs, counters: &self.counters, bytes, now, messages: 0, max_messages: self.limits.max_messages };
+        let mut v = V {
+            stream,
+            outs: &self.outs,
+            counters: &self.counters,
+            bytes,
+            now,
+            messages: 0,
+            max_messages: self.limits.max_messages,
+        };
         walk(bytes, &mut v);
     }
 
@@ -519,7 +692,9 @@ impl InputTask {
                     return;
                 }
                 match native::decode(&m) {
-                    Ok(msg) => self.task.koma_message(msg, self.from, self.now, &mut self.values),
+                    Ok(msg) => self
+                        .task
+                        .koma_message(msg, self.from, self.now, &mut self.values),
                     Err(native::NativeError::UnknownAddress) => {
                         self.task.counters.unknown_address.fetch_add(1, Relaxed);
                     }
@@ -532,13 +707,29 @@ impl InputTask {
                 self.task.counters.malformed.fetch_add(1, Relaxed);
             }
         }
-        let mut v = V { task: self, from, now, values: Vec::new(), messages: 0 };
+        let mut v = V {
+            task: self,
+            from,
+            now,
+            values: Vec::new(),
+            messages: 0,
+        };
         walk(bytes, &mut v);
     }
 
-    fn koma_message(&mut self, msg: NativeMsg, from: SocketAddr, now: Instant, values: &mut Vec<f64>) {
+    fn koma_message(
+        &mut self,
+        msg: NativeMsg,
+        from: SocketAddr,
+        now: Instant,
+        values: &mut Vec<f64>,
+    ) {
         match msg {
-            NativeMsg::Skeleton { stream, frame_time, hierarchy } => {
+            NativeMsg::Skeleton {
+                stream,
+                frame_time,
+                hierarchy,
+            } => {
                 if !(1e-4..=1.0).contains(&frame_time) {
                     self.counters.malformed.fetch_add(1, Relaxed);
                     return;
@@ -554,24 +745,37 @@ impl InputTask {
                 if !self.admit(stream) {
                     return;
                 }
-                let sk = match native::parse_hierarchy(hierarchy, &format!("{from} stream {stream}")) {
-                    Ok(sk) if sk.joints.len() <= self.limits.max_joints => sk,
-                    Ok(_) => {
-                        self.counters.joints_refused.fetch_add(1, Relaxed);
-                        return;
-                    }
-                    Err(e) => {
-                        self.counters.malformed.fetch_add(1, Relaxed);
-                        tracing::debug!(error = %e, "bad skeleton message");
-                        return;
-                    }
-                };
-                let mut s = new_stream(stream, Kind::Koma { hierarchy: hierarchy.to_string(), next_seq: None }, self.pcfg.clone());
+                let sk =
+                    match native::parse_hierarchy(hierarchy, &format!("{from} stream {stream}")) {
+                        Ok(sk) if sk.joints.len() <= self.limits.max_joints => sk,
+                        Ok(_) => {
+                            self.counters.joints_refused.fetch_add(1, Relaxed);
+                            return;
+                        }
+                        Err(e) => {
+                            self.counters.malformed.fetch_add(1, Relaxed);
+                            tracing::debug!(error = %e, "bad skeleton message");
+                            return;
+                        }
+                    };
+                let mut s = new_stream(
+                    stream,
+                    Kind::Koma {
+                        hierarchy: hierarchy.to_string(),
+                        next_seq: None,
+                    },
+                    self.pcfg.clone(),
+                );
                 s.last_seen = now;
                 start_core(&mut s, sk, frame_time, &self.outs, &self.counters);
                 self.streams.insert(stream.to_string(), s);
             }
-            NativeMsg::Frame { stream, seq, values: blob, .. } => {
+            NativeMsg::Frame {
+                stream,
+                seq,
+                values: blob,
+                ..
+            } => {
                 let Some(s) = self.streams.get_mut(stream) else {
                     self.counters.frames_without_skeleton.fetch_add(1, Relaxed);
                     return;
@@ -583,7 +787,9 @@ impl InputTask {
                     s.malformed += 1;
                     return;
                 }
-                let Kind::Koma { next_seq, .. } = &mut s.kind else { return };
+                let Kind::Koma { next_seq, .. } = &mut s.kind else {
+                    return;
+                };
                 if let Some(want) = *next_seq {
                     if seq < want {
                         if want - seq > 100 {
@@ -591,7 +797,13 @@ impl InputTask {
                             let id = s.id.to_string();
                             let sk = (*s.skeleton).clone();
                             let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
-                            let kind = Kind::Koma { hierarchy: match &s.kind { Kind::Koma { hierarchy, .. } => hierarchy.clone(), _ => String::new() }, next_seq: None };
+                            let kind = Kind::Koma {
+                                hierarchy: match &s.kind {
+                                    Kind::Koma { hierarchy, .. } => hierarchy.clone(),
+                                    _ => String::new(),
+                                },
+                                next_seq: None,
+                            };
                             self.end_stream(&id, "sender restarted");
                             let mut s2 = new_stream(&id, kind, self.pcfg.clone());
                             s2.last_seen = now;
@@ -625,7 +837,12 @@ impl InputTask {
 
     fn expire(&mut self, now: Instant) {
         let timeout = Duration::from_secs_f64(self.limits.idle_timeout_ms / 1000.0);
-        let idle: Vec<String> = self.streams.iter().filter(|(_, s)| now.duration_since(s.last_seen) > timeout).map(|(k, _)| k.clone()).collect();
+        let idle: Vec<String> = self
+            .streams
+            .iter()
+            .filter(|(_, s)| now.duration_since(s.last_seen) > timeout)
+            .map(|(k, _)| k.clone())
+            .collect();
         for id in idle {
             self.counters.streams_timed_out.fetch_add(1, Relaxed);
             self.end_stream(&id, "idle timeout");
@@ -633,7 +850,9 @@ impl InputTask {
     }
 
     fn end_stream(&mut self, id: &str, reason: &'static str) {
-        let Some(mut s) = self.streams.remove(id) else { return };
+        let Some(mut s) = self.streams.remove(id) else {
+            return;
+        };
         if let Kind::Vmc { asm, .. } = &mut s.kind {
             let mut frame = None;
             asm.flush(&mut |a| {
@@ -654,22 +873,34 @@ impl InputTask {
         finish_core(&mut s, &self.outs, &self.counters);
         if s.core.is_some() || s.frames_in > 0 {
             self.counters.streams_ended.fetch_add(1, Relaxed);
-            send_out(&self.outs, &self.counters, OutEvent::StreamEnd { stream: s.id.clone(), reason });
+            send_out(
+                &self.outs,
+                &self.counters,
+                OutEvent::StreamEnd {
+                    stream: s.id.clone(),
+                    reason,
+                },
+            );
         }
         tracing::info!(stream = %s.id, reason, frames_in = s.frames_in, drawings_out = s.drawings, "stream ended");
     }
 
     fn control(&mut self, c: ControlCmd) {
-        let matches = |sel: &Option<String>, id: &str| sel.as_deref().is_none_or(|x| x == "*" || x == id);
+        let matches =
+            |sel: &Option<String>, id: &str| sel.as_deref().is_none_or(|x| x == "*" || x == id);
         let ids: Vec<String> = self.streams.keys().cloned().collect();
         for id in ids {
-            let Some(s) = self.streams.get_mut(&id) else { continue };
+            let Some(s) = self.streams.get_mut(&id) else {
+                continue;
+            };
             let mut rebuild = false;
             match &c {
                 ControlCmd::Exposure { stream, part, on } if matches(stream, &id) => {
                     s.pcfg.on = *on;
                     if let Some(core) = s.core.as_mut() {
-                        let p = part.as_ref().and_then(|n| core.parts().names.iter().position(|x| x == n));
+                        let p = part
+                            .as_ref()
+                            .and_then(|n| core.parts().names.iter().position(|x| x == n));
                         if part.is_some() && p.is_none() {
                             continue;
                         }
@@ -708,8 +939,15 @@ impl InputTask {
         }
         // New streams take the new defaults too.
         match c {
-            ControlCmd::Exposure { stream: None, part: None, on } => self.pcfg.on = on,
-            ControlCmd::Ease { stream: None, weight } => self.pcfg.ease = weight,
+            ControlCmd::Exposure {
+                stream: None,
+                part: None,
+                on,
+            } => self.pcfg.on = on,
+            ControlCmd::Ease {
+                stream: None,
+                weight,
+            } => self.pcfg.ease = weight,
             ControlCmd::Window { stream: None, span } => self.pcfg.keys.window = Some(span),
             ControlCmd::Lookahead { stream: None, span } => self.pcfg.keys.lookahead = Some(span),
             ControlCmd::Rule { stream: None, rule } => self.pcfg.keys.rule = rule,
@@ -735,16 +973,39 @@ fn new_stream(id: &str, kind: Kind, pcfg: PipelineConfig) -> Stream {
     }
 }
 
-fn start_core(s: &mut Stream, sk: Skeleton, frame_time: f64, outs: &[OutHandle], counters: &Counters) {
+fn start_core(
+    s: &mut Stream,
+    sk: Skeleton,
+    frame_time: f64,
+    outs: &[OutHandle],
+    counters: &Counters,
+) {
     match StreamCore::new(sk.clone(), frame_time, &s.pcfg) {
         Ok(core) => {
-            s.part_names = core.parts().names.iter().map(|n| Arc::from(n.as_str())).collect();
-            s.joint_names = sk.joints.iter().map(|j| Arc::from(j.name.as_str())).collect();
+            s.part_names = core
+                .parts()
+                .names
+                .iter()
+                .map(|n| Arc::from(n.as_str()))
+                .collect();
+            s.joint_names = sk
+                .joints
+                .iter()
+                .map(|j| Arc::from(j.name.as_str()))
+                .collect();
             s.skeleton = Arc::new(sk);
             s.core = Some(core);
             s.last_limited = None;
             counters.streams_started.fetch_add(1, Relaxed);
-            send_out(outs, counters, OutEvent::StreamStart { stream: s.id.clone(), skeleton: s.skeleton.clone(), frame_time });
+            send_out(
+                outs,
+                counters,
+                OutEvent::StreamStart {
+                    stream: s.id.clone(),
+                    skeleton: s.skeleton.clone(),
+                    frame_time,
+                },
+            );
             tracing::info!(stream = %s.id, joints = s.skeleton.joints.len(), fps = 1.0 / frame_time, "stream started");
         }
         Err(e) => tracing::warn!(stream = %s.id, error = %e, "cannot start the stream's pipeline"),
@@ -752,17 +1013,35 @@ fn start_core(s: &mut Stream, sk: Skeleton, frame_time: f64, outs: &[OutHandle],
 }
 
 /// A VMC frame: the first few are buffered to measure the sender's frame rate.
-fn vmc_frame(s: &mut Stream, joints: usize, values: Vec<f64>, now: Instant, outs: &[OutHandle], counters: &Counters) {
+fn vmc_frame(
+    s: &mut Stream,
+    joints: usize,
+    values: Vec<f64>,
+    now: Instant,
+    outs: &[OutHandle],
+    counters: &Counters,
+) {
     const WARMUP: usize = 8;
-    let Kind::Vmc { joints: built, .. } = &mut s.kind else { return };
+    let Kind::Vmc { joints: built, .. } = &mut s.kind else {
+        return;
+    };
     if s.core.is_some() && joints != *built {
         // New bones appeared: a new skeleton for this stream.
         counters.skeleton_changes.fetch_add(1, Relaxed);
         finish_core(s, outs, counters);
-        send_out(outs, counters, OutEvent::StreamEnd { stream: s.id.clone(), reason: "skeleton changed" });
+        send_out(
+            outs,
+            counters,
+            OutEvent::StreamEnd {
+                stream: s.id.clone(),
+                reason: "skeleton changed",
+            },
+        );
         s.core = None;
     }
-    let Kind::Vmc { warmup, .. } = &mut s.kind else { return };
+    let Kind::Vmc { warmup, .. } = &mut s.kind else {
+        return;
+    };
     if s.core.is_none() {
         warmup.push((now, values));
         if warmup.len() >= WARMUP {
@@ -775,11 +1054,26 @@ fn vmc_frame(s: &mut Stream, joints: usize, values: Vec<f64>, now: Instant, outs
     push_frame(s, &values, now, outs, counters);
 }
 
-fn build_vmc_core(s: &mut Stream, warmup: Vec<(Instant, Vec<f64>)>, outs: &[OutHandle], counters: &Counters) {
-    let Kind::Vmc { asm, joints, .. } = &mut s.kind else { return };
-    let mut dts: Vec<f64> = warmup.windows(2).map(|w| w[1].0.duration_since(w[0].0).as_secs_f64()).filter(|d| *d > 0.0).collect();
+fn build_vmc_core(
+    s: &mut Stream,
+    warmup: Vec<(Instant, Vec<f64>)>,
+    outs: &[OutHandle],
+    counters: &Counters,
+) {
+    let Kind::Vmc { asm, joints, .. } = &mut s.kind else {
+        return;
+    };
+    let mut dts: Vec<f64> = warmup
+        .windows(2)
+        .map(|w| w[1].0.duration_since(w[0].0).as_secs_f64())
+        .filter(|d| *d > 0.0)
+        .collect();
     dts.sort_by(|a, b| a.total_cmp(b));
-    let ft = dts.get(dts.len() / 2).copied().unwrap_or(1.0 / 60.0).clamp(1.0 / 240.0, 1.0 / 15.0);
+    let ft = dts
+        .get(dts.len() / 2)
+        .copied()
+        .unwrap_or(1.0 / 60.0)
+        .clamp(1.0 / 240.0, 1.0 / 15.0);
     *joints = asm.names.len();
     let sk = vmc_skeleton(&asm.names);
     let n = sk.channel_count();
@@ -791,7 +1085,13 @@ fn build_vmc_core(s: &mut Stream, warmup: Vec<(Instant, Vec<f64>)>, outs: &[OutH
     }
 }
 
-fn push_frame(s: &mut Stream, values: &[f64], arrived: Instant, outs: &[OutHandle], counters: &Counters) {
+fn push_frame(
+    s: &mut Stream,
+    values: &[f64],
+    arrived: Instant,
+    outs: &[OutHandle],
+    counters: &Counters,
+) {
     let Some(core) = s.core.as_mut() else { return };
     if values.len() != core.skeleton.channel_count() {
         counters.malformed.fetch_add(1, Relaxed);
@@ -800,7 +1100,14 @@ fn push_frame(s: &mut Stream, values: &[f64], arrived: Instant, outs: &[OutHandl
     s.frames_in += 1;
     counters.frames_in.fetch_add(1, Relaxed);
     if outs.iter().any(|o| o.raw) {
-        send_out(outs, counters, OutEvent::Raw { stream: s.id.clone(), values: Arc::from(values) });
+        send_out(
+            outs,
+            counters,
+            OutEvent::Raw {
+                stream: s.id.clone(),
+                values: Arc::from(values),
+            },
+        );
     }
     let taken = step_take(core.push(values));
     emit(s, taken, arrived, outs, counters);
@@ -821,7 +1128,13 @@ struct Taken {
 fn step_take(step: &crate::stream::Step) -> Taken {
     Taken {
         drawings: step.events.drawings.clone(),
-        keys: step.events.joint_events.iter().filter(|e| e.kind == EventKind::Key).copied().collect(),
+        keys: step
+            .events
+            .joint_events
+            .iter()
+            .filter(|e| e.kind == EventKind::Key)
+            .copied()
+            .collect(),
         limited: step.limited.clone(),
     }
 }
@@ -832,32 +1145,75 @@ fn emit(s: &mut Stream, t: Taken, arrived: Instant, outs: &[OutHandle], counters
     for d in &t.drawings {
         s.drawings += 1;
         counters.drawings_out.fetch_add(1, Relaxed);
-        send_out(outs, counters, OutEvent::Drawing { stream: s.id.clone(), part: s.part_names[d.part].clone(), kind: d.kind, grid_frame: d.grid_frame, source_time: d.source_time });
+        send_out(
+            outs,
+            counters,
+            OutEvent::Drawing {
+                stream: s.id.clone(),
+                part: s.part_names[d.part].clone(),
+                kind: d.kind,
+                grid_frame: d.grid_frame,
+                source_time: d.source_time,
+            },
+        );
     }
     let joints = core.pipeline().keyer().joints().to_vec();
     for k in &t.keys {
         counters.keys_out.fetch_add(1, Relaxed);
         let j = joints[k.lane];
         let part = core.parts().of_joint[j];
-        send_out(outs, counters, OutEvent::Key { stream: s.id.clone(), part: s.part_names[part].clone(), joint: s.joint_names[j].clone(), source_time: k.frame as f64 * ft });
+        send_out(
+            outs,
+            counters,
+            OutEvent::Key {
+                stream: s.id.clone(),
+                part: s.part_names[part].clone(),
+                joint: s.joint_names[j].clone(),
+                source_time: k.frame as f64 * ft,
+            },
+        );
     }
     for (frame, values) in t.limited {
         let values: Arc<[f64]> = Arc::from(values);
         let changed = s.last_limited.as_ref().is_none_or(|p| **p != *values);
         s.last_limited = Some(values.clone());
-        send_out(outs, counters, OutEvent::Limited { stream: s.id.clone(), frame, values, changed, skeleton: s.skeleton.clone(), arrived });
+        send_out(
+            outs,
+            counters,
+            OutEvent::Limited {
+                stream: s.id.clone(),
+                frame,
+                values,
+                changed,
+                skeleton: s.skeleton.clone(),
+                arrived,
+            },
+        );
     }
 }
 
-async fn vmc_output(mut rx: mpsc::Receiver<OutEvent>, sock: UdpSocket, target: SocketAddr, bundle_bytes: usize, mode: SendMode, counters: Arc<Counters>) {
-    let (mut scratch, mut msg) = (Vec::new(), Vec::new());
+async fn vmc_output(
+    mut rx: mpsc::Receiver<OutEvent>,
+    sock: UdpSocket,
+    target: SocketAddr,
+    bundle_bytes: usize,
+    mode: SendMode,
+    counters: Arc<Counters>,
+) {
+    let mut enc = vmc::Encoder::default();
     let mut dgrams: Vec<Vec<u8>> = Vec::new();
     let start = Instant::now();
     let mut names: Vec<String> = Vec::new();
     let (mut pos, mut rot) = (Vec::<Vec3>::new(), Vec::<Quat>::new());
     while let Some(ev) = rx.recv().await {
         match ev {
-            OutEvent::Limited { values, changed, skeleton, arrived, .. } => {
+            OutEvent::Limited {
+                values,
+                changed,
+                skeleton,
+                arrived,
+                ..
+            } => {
                 if mode == SendMode::Change && !changed {
                     continue;
                 }
@@ -870,7 +1226,9 @@ async fn vmc_output(mut rx: mpsc::Receiver<OutEvent>, sock: UdpSocket, target: S
                 rot.extend(pose.rotations.iter().map(|q| q.as_quat()));
                 dgrams.clear();
                 let t = start.elapsed().as_secs_f32();
-                vmc::encode_pose(&names, &pos, &rot, t, bundle_bytes, &mut scratch, &mut msg, &mut |d| dgrams.push(d.to_vec()));
+                enc.encode(&names, &pos, &rot, t, bundle_bytes, &mut |d| {
+                    dgrams.push(d.to_vec())
+                });
                 for d in &dgrams {
                     match sock.send_to(d, target).await {
                         Ok(_) => counters.datagrams_sent.fetch_add(1, Relaxed),
@@ -890,12 +1248,23 @@ async fn vmc_output(mut rx: mpsc::Receiver<OutEvent>, sock: UdpSocket, target: S
     }
 }
 
-async fn events_output(mut rx: mpsc::Receiver<OutEvent>, sock: UdpSocket, target: SocketAddr, counters: Arc<Counters>) {
+async fn events_output(
+    mut rx: mpsc::Receiver<OutEvent>,
+    sock: UdpSocket,
+    target: SocketAddr,
+    counters: Arc<Counters>,
+) {
     use rosc::{OscMessage, OscPacket, OscType};
     let mut buf = Vec::new();
     while let Some(ev) = rx.recv().await {
         let p = match ev {
-            OutEvent::Drawing { stream, part, kind, grid_frame, source_time } => OscMessage {
+            OutEvent::Drawing {
+                stream,
+                part,
+                kind,
+                grid_frame,
+                source_time,
+            } => OscMessage {
                 addr: native::DRAWING.into(),
                 args: vec![
                     OscType::String(stream.to_string()),
@@ -905,13 +1274,26 @@ async fn events_output(mut rx: mpsc::Receiver<OutEvent>, sock: UdpSocket, target
                     OscType::Double(source_time),
                 ],
             },
-            OutEvent::Key { stream, part, joint, source_time } => OscMessage {
+            OutEvent::Key {
+                stream,
+                part,
+                joint,
+                source_time,
+            } => OscMessage {
                 addr: native::KEY.into(),
-                args: vec![OscType::String(stream.to_string()), OscType::String(part.to_string()), OscType::String(joint.to_string()), OscType::Double(source_time)],
+                args: vec![
+                    OscType::String(stream.to_string()),
+                    OscType::String(part.to_string()),
+                    OscType::String(joint.to_string()),
+                    OscType::Double(source_time),
+                ],
             },
             OutEvent::StreamEnd { stream, reason } => OscMessage {
                 addr: "/koma/stream/end".into(),
-                args: vec![OscType::String(stream.to_string()), OscType::String(reason.into())],
+                args: vec![
+                    OscType::String(stream.to_string()),
+                    OscType::String(reason.into()),
+                ],
             },
             _ => continue,
         };
@@ -935,10 +1317,28 @@ fn kind_name(k: DrawingKind) -> &'static str {
 #[derive(Serialize)]
 #[serde(tag = "event", rename_all = "snake_case")]
 enum JsonEvent<'a> {
-    StreamStart { stream: &'a str, joints: usize, fps: f64 },
-    StreamEnd { stream: &'a str, reason: &'a str },
-    Drawing { stream: &'a str, part: &'a str, kind: DrawingKind, grid_frame: u64, source_time: f64 },
-    Key { stream: &'a str, part: &'a str, joint: &'a str, source_time: f64 },
+    StreamStart {
+        stream: &'a str,
+        joints: usize,
+        fps: f64,
+    },
+    StreamEnd {
+        stream: &'a str,
+        reason: &'a str,
+    },
+    Drawing {
+        stream: &'a str,
+        part: &'a str,
+        kind: DrawingKind,
+        grid_frame: u64,
+        source_time: f64,
+    },
+    Key {
+        stream: &'a str,
+        part: &'a str,
+        joint: &'a str,
+        source_time: f64,
+    },
 }
 
 async fn jsonl_output(mut rx: mpsc::Receiver<OutEvent>, path: String, counters: Arc<Counters>) {
@@ -959,12 +1359,40 @@ async fn jsonl_output(mut rx: mpsc::Receiver<OutEvent>, path: String, counters: 
     let mut line = Vec::new();
     while let Some(ev) = rx.recv().await {
         let j = match &ev {
-            OutEvent::StreamStart { stream, skeleton, frame_time } => JsonEvent::StreamStart { stream, joints: skeleton.joints.len(), fps: 1.0 / frame_time },
+            OutEvent::StreamStart {
+                stream,
+                skeleton,
+                frame_time,
+            } => JsonEvent::StreamStart {
+                stream,
+                joints: skeleton.joints.len(),
+                fps: 1.0 / frame_time,
+            },
             OutEvent::StreamEnd { stream, reason } => JsonEvent::StreamEnd { stream, reason },
-            OutEvent::Drawing { stream, part, kind, grid_frame, source_time } => {
-                JsonEvent::Drawing { stream, part, kind: *kind, grid_frame: *grid_frame, source_time: *source_time }
-            }
-            OutEvent::Key { stream, part, joint, source_time } => JsonEvent::Key { stream, part, joint, source_time: *source_time },
+            OutEvent::Drawing {
+                stream,
+                part,
+                kind,
+                grid_frame,
+                source_time,
+            } => JsonEvent::Drawing {
+                stream,
+                part,
+                kind: *kind,
+                grid_frame: *grid_frame,
+                source_time: *source_time,
+            },
+            OutEvent::Key {
+                stream,
+                part,
+                joint,
+                source_time,
+            } => JsonEvent::Key {
+                stream,
+                part,
+                joint,
+                source_time: *source_time,
+            },
             _ => continue,
         };
         line.clear();
@@ -1002,15 +1430,35 @@ impl Recording {
         let mut head = Vec::new();
         crate::bvh::write_header(&mut head, sk, 0, frame_time)?;
         let text = String::from_utf8_lossy(&head).to_string();
-        let at = text.find("Frames: ").map(|i| i + "Frames: ".len()).unwrap_or(0);
-        let fixed = format!("{}{:<w$}{}", &text[..at], 0, &text[text[at..].find('\n').map_or(text.len(), |i| at + i)..], w = COUNT_WIDTH);
+        let at = text
+            .find("Frames: ")
+            .map(|i| i + "Frames: ".len())
+            .unwrap_or(0);
+        let fixed = format!(
+            "{}{:<w$}{}",
+            &text[..at],
+            0,
+            &text[text[at..].find('\n').map_or(text.len(), |i| at + i)..],
+            w = COUNT_WIDTH
+        );
         let mut f = std::fs::File::create(&path)?;
         f.write_all(fixed.as_bytes())?;
-        Ok(Recording { path, file: Some(f), count_at: at as u64, frames: 0, buf: Vec::new(), line: String::new() })
+        Ok(Recording {
+            path,
+            file: Some(f),
+            count_at: at as u64,
+            frames: 0,
+            buf: Vec::new(),
+            line: String::new(),
+        })
     }
 
     fn push(&mut self, values: &[f64], counters: &Counters) {
-        crate::bvh::format_frame(&mut self.line, values, crate::bvh::WriteOptions { decimals: Some(6) });
+        crate::bvh::format_frame(
+            &mut self.line,
+            values,
+            crate::bvh::WriteOptions { decimals: Some(6) },
+        );
         self.buf.extend_from_slice(self.line.as_bytes());
         self.frames += 1;
         if self.buf.len() > 64 * 1024 {
@@ -1057,8 +1505,22 @@ impl Recording {
     }
 }
 
+fn close_pair(a: Option<Recording>, b: Option<Recording>, counters: &Counters) {
+    for r in [a, b].into_iter().flatten() {
+        r.finish(counters);
+    }
+}
+
 fn sanitize(s: &str) -> String {
-    s.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect()
+    s.chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect()
 }
 
 fn recorder(rx: crossbeam_channel::Receiver<OutEvent>, dir: PathBuf, counters: Arc<Counters>) {
@@ -1067,15 +1529,22 @@ fn recorder(rx: crossbeam_channel::Receiver<OutEvent>, dir: PathBuf, counters: A
     let mut takes: HashMap<Arc<str>, usize> = HashMap::new();
     for ev in rx.iter() {
         match ev {
-            OutEvent::StreamStart { stream, skeleton, frame_time } => {
+            OutEvent::StreamStart {
+                stream,
+                skeleton,
+                frame_time,
+            } => {
                 if let Some((a, b)) = files.remove(&stream) {
-                    a.map(|r| r.finish(&counters));
-                    b.map(|r| r.finish(&counters));
+                    close_pair(a, b, &counters);
                 }
                 let n = takes.entry(stream.clone()).or_insert(0);
                 *n += 1;
                 let base = format!("{}-{}", sanitize(&stream), n);
-                let open = |suffix: &str| match Recording::create(dir.join(format!("{base}.{suffix}.bvh")), &skeleton, frame_time) {
+                let open = |suffix: &str| match Recording::create(
+                    dir.join(format!("{base}.{suffix}.bvh")),
+                    &skeleton,
+                    frame_time,
+                ) {
                     Ok(r) => Some(r),
                     Err(e) => {
                         counters.recorder_errors.fetch_add(1, Relaxed);
@@ -1097,16 +1566,14 @@ fn recorder(rx: crossbeam_channel::Receiver<OutEvent>, dir: PathBuf, counters: A
             }
             OutEvent::StreamEnd { stream, .. } => {
                 if let Some((a, b)) = files.remove(&stream) {
-                    a.map(|r| r.finish(&counters));
-                    b.map(|r| r.finish(&counters));
+                    close_pair(a, b, &counters);
                 }
             }
             _ => {}
         }
     }
     for (_, (a, b)) in files {
-        a.map(|r| r.finish(&counters));
-        b.map(|r| r.finish(&counters));
+        close_pair(a, b, &counters);
     }
 }
 
@@ -1149,8 +1616,13 @@ pub fn parse_control(m: &Message) -> Result<Option<ControlCmd>, String> {
         "/koma/set/ease" => {
             let (stream, rest) = stream_and(&args);
             match rest.first() {
-                Some(Arg::Float(f)) if (0.0..=1.0).contains(f) => Ok(Some(ControlCmd::Ease { stream, weight: *f as f64 })),
-                Some(Arg::Double(f)) if (0.0..=1.0).contains(f) => Ok(Some(ControlCmd::Ease { stream, weight: *f })),
+                Some(Arg::Float(f)) if (0.0..=1.0).contains(f) => Ok(Some(ControlCmd::Ease {
+                    stream,
+                    weight: *f as f64,
+                })),
+                Some(Arg::Double(f)) if (0.0..=1.0).contains(f) => {
+                    Ok(Some(ControlCmd::Ease { stream, weight: *f }))
+                }
                 _ => Err("ease: expected a float from 0 to 1".into()),
             }
         }
@@ -1160,7 +1632,11 @@ pub fn parse_control(m: &Message) -> Result<Option<ControlCmd>, String> {
             if matches!(s, Span::Millis(ms) if ms <= 0.0) {
                 return Err("must be positive".into());
             }
-            Ok(Some(if m.addr.ends_with("window") { ControlCmd::Window { stream, span: s } } else { ControlCmd::Lookahead { stream, span: s } }))
+            Ok(Some(if m.addr.ends_with("window") {
+                ControlCmd::Window { stream, span: s }
+            } else {
+                ControlCmd::Lookahead { stream, span: s }
+            }))
         }
         "/koma/set/rule" => {
             let (stream, rest) = stream_and(&args);
@@ -1175,7 +1651,12 @@ pub fn parse_control(m: &Message) -> Result<Option<ControlCmd>, String> {
     }
 }
 
-async fn control_task(sock: UdpSocket, tx: broadcast::Sender<ControlCmd>, counters: Arc<Counters>, shutdown: CancellationToken) {
+async fn control_task(
+    sock: UdpSocket,
+    tx: broadcast::Sender<ControlCmd>,
+    counters: Arc<Counters>,
+    shutdown: CancellationToken,
+) {
     let mut buf = vec![0u8; osc::MAX_DATAGRAM];
     let mut reply = Vec::new();
     loop {
@@ -1186,7 +1667,8 @@ async fn control_task(sock: UdpSocket, tx: broadcast::Sender<ControlCmd>, counte
         struct V(Vec<Result<Option<ControlCmd>, (String, String)>>);
         impl<'a> Visitor<'a> for V {
             fn message(&mut self, m: Message<'a>) {
-                self.0.push(parse_control(&m).map_err(|e| (m.addr.to_string(), e)));
+                self.0
+                    .push(parse_control(&m).map_err(|e| (m.addr.to_string(), e)));
             }
             fn malformed(&mut self, why: &'static str) {
                 self.0.push(Err(("?".into(), why.into())));
@@ -1213,7 +1695,13 @@ async fn control_task(sock: UdpSocket, tx: broadcast::Sender<ControlCmd>, counte
                         args.push(rosc::OscType::String(k.into()));
                         args.push(rosc::OscType::Long(v as i64));
                     }
-                    osc::encode_rosc(&rosc::OscPacket::Message(rosc::OscMessage { addr: "/koma/status/reply".into(), args }), &mut reply);
+                    osc::encode_rosc(
+                        &rosc::OscPacket::Message(rosc::OscMessage {
+                            addr: "/koma/status/reply".into(),
+                            args,
+                        }),
+                        &mut reply,
+                    );
                     let _ = sock.send_to(&reply, from).await;
                 }
                 Err((addr, e)) => {

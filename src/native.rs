@@ -24,9 +24,20 @@ pub const KEY: &str = "/koma/key";
 /// A decoded koma message.
 #[derive(Debug, Clone, PartialEq)]
 pub enum NativeMsg<'a> {
-    Skeleton { stream: &'a str, frame_time: f64, hierarchy: &'a str },
-    Frame { stream: &'a str, seq: i32, source_time: f64, values: &'a [u8] },
-    End { stream: &'a str },
+    Skeleton {
+        stream: &'a str,
+        frame_time: f64,
+        hierarchy: &'a str,
+    },
+    Frame {
+        stream: &'a str,
+        seq: i32,
+        source_time: f64,
+        values: &'a [u8],
+    },
+    End {
+        stream: &'a str,
+    },
 }
 
 /// Why a message was not a koma message.
@@ -42,14 +53,26 @@ pub fn decode<'a>(m: &Message<'a>) -> Result<NativeMsg<'a>, NativeError> {
     match m.addr {
         SKELETON if m.tags == "sds" => match (next(), next(), next()) {
             (Some(Arg::Str(stream)), Some(Arg::Double(frame_time)), Some(Arg::Str(hierarchy))) => {
-                Ok(NativeMsg::Skeleton { stream, frame_time, hierarchy })
+                Ok(NativeMsg::Skeleton {
+                    stream,
+                    frame_time,
+                    hierarchy,
+                })
             }
             _ => Err(NativeError::WrongTypes),
         },
         FRAME if m.tags == "sidb" => match (next(), next(), next(), next()) {
-            (Some(Arg::Str(stream)), Some(Arg::Int(seq)), Some(Arg::Double(source_time)), Some(Arg::Blob(values))) => {
-                Ok(NativeMsg::Frame { stream, seq, source_time, values })
-            }
+            (
+                Some(Arg::Str(stream)),
+                Some(Arg::Int(seq)),
+                Some(Arg::Double(source_time)),
+                Some(Arg::Blob(values)),
+            ) => Ok(NativeMsg::Frame {
+                stream,
+                seq,
+                source_time,
+                values,
+            }),
             _ => Err(NativeError::WrongTypes),
         },
         END if m.tags == "s" => match next() {
@@ -72,7 +95,9 @@ pub fn hierarchy_text(sk: &Skeleton) -> String {
     let mut v = Vec::new();
     let _ = bvh::write_header(&mut v, sk, 0, 1.0);
     let s = String::from_utf8_lossy(&v).to_string();
-    s[..s.find("MOTION").unwrap_or(s.len())].trim_end().to_string()
+    s[..s.find("MOTION").unwrap_or(s.len())]
+        .trim_end()
+        .to_string()
 }
 
 /// Reads little-endian f64 values from a frame blob into `out`; false if the length is off.
@@ -81,7 +106,10 @@ pub fn read_values(blob: &[u8], expected: usize, out: &mut Vec<f64>) -> bool {
     if blob.len() != expected * 8 {
         return false;
     }
-    out.extend(blob.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8]))));
+    out.extend(
+        blob.chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8]))),
+    );
     out.iter().all(|v| v.is_finite())
 }
 
@@ -127,13 +155,24 @@ mod tests {
         let mut buf = Vec::new();
         encode_frame(&mut buf, "take", 7, 0.25, &[1.0, -2.5, 1e-9]);
         let m = parse_message(&buf).unwrap();
-        let NativeMsg::Frame { stream, seq, source_time, values } = decode(&m).unwrap() else { panic!() };
+        let NativeMsg::Frame {
+            stream,
+            seq,
+            source_time,
+            values,
+        } = decode(&m).unwrap()
+        else {
+            panic!()
+        };
         assert_eq!((stream, seq, source_time), ("take", 7, 0.25));
         let mut v = Vec::new();
         assert!(read_values(values, 3, &mut v));
         assert_eq!(v, vec![1.0, -2.5, 1e-9]);
         // Byte for byte what rosc encodes for the same message.
-        let blob: Vec<u8> = [1.0f64, -2.5, 1e-9].iter().flat_map(|v| v.to_le_bytes()).collect();
+        let blob: Vec<u8> = [1.0f64, -2.5, 1e-9]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
         let p = rosc::OscPacket::Message(rosc::OscMessage {
             addr: FRAME.into(),
             args: vec![
@@ -157,7 +196,14 @@ mod tests {
         let mut buf = Vec::new();
         encode_skeleton(&mut buf, "s1", 0.01, &text);
         let msg = parse_message(&buf).unwrap();
-        let NativeMsg::Skeleton { hierarchy, frame_time, .. } = decode(&msg).unwrap() else { panic!() };
+        let NativeMsg::Skeleton {
+            hierarchy,
+            frame_time,
+            ..
+        } = decode(&msg).unwrap()
+        else {
+            panic!()
+        };
         assert_eq!(frame_time, 0.01);
         assert_eq!(parse_hierarchy(hierarchy, "x").unwrap(), m.skeleton);
     }

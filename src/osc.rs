@@ -175,7 +175,7 @@ fn walk_at<'a>(data: &'a [u8], v: &mut impl Visitor<'a>, depth: usize) {
                 break;
             };
             let n = n as usize;
-            if n > d.len() || n % 4 != 0 {
+            if n > d.len() || !n.is_multiple_of(4) {
                 v.malformed("bundle element overruns the datagram");
                 break;
             }
@@ -201,11 +201,21 @@ pub fn parse_message(data: &[u8]) -> Option<Message<'_>> {
     let addr = read_str(&mut d)?;
     if d.is_empty() {
         // OSC 1.0 allows a message without a type tag string (old senders).
-        return Some(Message { addr, tags: "", args: d, raw: data });
+        return Some(Message {
+            addr,
+            tags: "",
+            args: d,
+            raw: data,
+        });
     }
     let tags = read_str(&mut d)?;
     let tags = tags.strip_prefix(',')?;
-    Some(Message { addr, tags, args: d, raw: data })
+    Some(Message {
+        addr,
+        tags,
+        args: d,
+        raw: data,
+    })
 }
 
 /// Writes OSC into a caller-owned buffer without allocating per message.
@@ -234,7 +244,8 @@ impl<'b> Writer<'b> {
     pub fn blob(&mut self, b: &[u8]) {
         self.i32(b.len() as i32);
         self.buf.extend_from_slice(b);
-        self.buf.extend(std::iter::repeat_n(0u8, (4 - b.len() % 4) % 4));
+        self.buf
+            .extend(std::iter::repeat_n(0u8, (4 - b.len() % 4) % 4));
     }
     /// Starts a bundle with the "immediately" time tag.
     pub fn bundle_start(&mut self) {
@@ -312,13 +323,20 @@ mod tests {
     fn bone(name: &str, v: f32) -> OscPacket {
         OscPacket::Message(OscMessage {
             addr: "/VMC/Ext/Bone/Pos".into(),
-            args: vec![OscType::String(name.into()), OscType::Float(v), OscType::Float(-v)],
+            args: vec![
+                OscType::String(name.into()),
+                OscType::Float(v),
+                OscType::Float(-v),
+            ],
         })
     }
 
     #[test]
     fn walks_what_rosc_encodes_nested() {
-        let inner = OscPacket::Bundle(OscBundle { timetag: OscTime::from((0, 1)), content: vec![bone("Head", 2.0)] });
+        let inner = OscPacket::Bundle(OscBundle {
+            timetag: OscTime::from((0, 1)),
+            content: vec![bone("Head", 2.0)],
+        });
         let p = OscPacket::Bundle(OscBundle {
             timetag: OscTime::from((0, 1)),
             content: vec![bone("Hips", 1.0), inner, bone("Chest", 3.5)],
@@ -327,7 +345,14 @@ mod tests {
         let mut c = Collect(Vec::new(), 0, 0);
         walk(&bytes, &mut c);
         assert_eq!(c.0.len(), 3);
-        assert_eq!(c.0[1].2, vec!["Some(Str(\"Head\"))", "Some(Float(2.0))", "Some(Float(-2.0))"]);
+        assert_eq!(
+            c.0[1].2,
+            vec![
+                "Some(Str(\"Head\"))",
+                "Some(Float(2.0))",
+                "Some(Float(-2.0))"
+            ]
+        );
         assert_eq!((c.1, c.2), (2, 0));
     }
 
@@ -335,7 +360,13 @@ mod tests {
     fn writer_matches_rosc_bytes() {
         let p = OscPacket::Message(OscMessage {
             addr: "/koma/x".into(),
-            args: vec![OscType::String("abcd".into()), OscType::Int(-7), OscType::Float(1.5), OscType::Double(2.25), OscType::Blob(vec![1, 2, 3])],
+            args: vec![
+                OscType::String("abcd".into()),
+                OscType::Int(-7),
+                OscType::Float(1.5),
+                OscType::Double(2.25),
+                OscType::Blob(vec![1, 2, 3]),
+            ],
         });
         let want = rosc::encoder::encode(&p).unwrap();
         let mut buf = Vec::new();
@@ -352,7 +383,10 @@ mod tests {
 
     #[test]
     fn truncated_bundle_keeps_the_good_part() {
-        let p = OscPacket::Bundle(OscBundle { timetag: OscTime::from((0, 1)), content: vec![bone("Hips", 1.0), bone("Spine", 2.0)] });
+        let p = OscPacket::Bundle(OscBundle {
+            timetag: OscTime::from((0, 1)),
+            content: vec![bone("Hips", 1.0), bone("Spine", 2.0)],
+        });
         let bytes = rosc::encoder::encode(&p).unwrap();
         let cut = &bytes[..bytes.len() - 6];
         let mut c = Collect(Vec::new(), 0, 0);

@@ -550,7 +550,11 @@ impl Pipeline {
     /// The first grid frame (on the finest grid of the parts) for which some part's drawing
     /// is not decided yet.
     pub fn undecided_grid(&self) -> u64 {
-        self.states.iter().map(|s| s.planner.undecided()).min().unwrap_or(u64::MAX)
+        self.states
+            .iter()
+            .map(|s| s.planner.undecided())
+            .min()
+            .unwrap_or(u64::MAX)
     }
 
     pub fn grid_fps(&self) -> f64 {

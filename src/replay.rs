@@ -25,6 +25,9 @@ pub struct ReplayOptions {
     pub looped: bool,
     pub start: usize,
     pub frames: Option<usize>,
+    /// Send `/koma/end` after the last frame (the stream is finished at once rather than
+    /// by the receiver's idle timeout).
+    pub end: bool,
 }
 
 /// Progress, reported about ten times a second.
@@ -36,18 +39,33 @@ pub struct Progress {
 }
 
 /// Sends the motion; returns frames sent. Stops cleanly (with `/koma/end`) on cancel.
-pub async fn replay(m: &Motion, o: &ReplayOptions, cancel: CancellationToken, mut progress: impl FnMut(Progress)) -> Result<usize> {
+pub async fn replay(
+    m: &Motion,
+    o: &ReplayOptions,
+    cancel: CancellationToken,
+    mut progress: impl FnMut(Progress),
+) -> Result<usize> {
     if m.frames() == 0 {
         bail!("the file has no frames to replay");
     }
     if o.start >= m.frames() {
-        bail!("--start {} is past the last frame ({})", o.start, m.frames() - 1);
+        bail!(
+            "--start {} is past the last frame ({})",
+            o.start,
+            m.frames() - 1
+        );
     }
     if !(o.speed >= 0.0 && o.speed.is_finite()) {
         bail!("--speed must be ≥ 0, got {}", o.speed);
     }
-    let end = o.frames.map_or(m.frames(), |n| (o.start + n).min(m.frames()));
-    let local: SocketAddr = if o.target.is_ipv4() { "0.0.0.0:0".parse()? } else { "[::]:0".parse()? };
+    let end = o
+        .frames
+        .map_or(m.frames(), |n| (o.start + n).min(m.frames()));
+    let local: SocketAddr = if o.target.is_ipv4() {
+        "0.0.0.0:0".parse()?
+    } else {
+        "[::]:0".parse()?
+    };
     let sock = UdpSocket::bind(local).await?;
     let hierarchy = native::hierarchy_text(&m.skeleton);
     let mut buf = Vec::new();
@@ -81,21 +99,37 @@ pub async fn replay(m: &Motion, o: &ReplayOptions, cancel: CancellationToken, mu
                 sock.send_to(&buf, o.target).await?;
                 last_skeleton = Instant::now();
             }
-            native::encode_frame(&mut buf, &o.stream, seq, sent as f64 * m.frame_time, m.frame(f));
+            native::encode_frame(
+                &mut buf,
+                &o.stream,
+                seq,
+                sent as f64 * m.frame_time,
+                m.frame(f),
+            );
             sock.send_to(&buf, o.target).await?;
             seq = seq.wrapping_add(1);
             sent += 1;
             if last_progress.elapsed() >= Duration::from_millis(100) {
                 last_progress = Instant::now();
-                progress(Progress { sent, total, elapsed: t0.elapsed() });
+                progress(Progress {
+                    sent,
+                    total,
+                    elapsed: t0.elapsed(),
+                });
             }
         }
         if !o.looped {
             break;
         }
     }
-    native::encode_end(&mut buf, &o.stream);
-    sock.send_to(&buf, o.target).await?;
-    progress(Progress { sent, total, elapsed: t0.elapsed() });
+    if o.end {
+        native::encode_end(&mut buf, &o.stream);
+        sock.send_to(&buf, o.target).await?;
+    }
+    progress(Progress {
+        sent,
+        total,
+        elapsed: t0.elapsed(),
+    });
     Ok(sent)
 }

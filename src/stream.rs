@@ -63,12 +63,25 @@ impl History {
         let (a, b) = self.ring.as_slices();
         let base = (k - self.first) * self.channels;
         out.clear();
-        out.extend((base..base + self.channels).map(|j| if j < a.len() { a[j] } else { b[j - a.len()] }));
+        out.extend((base..base + self.channels).map(|j| {
+            if j < a.len() {
+                a[j]
+            } else {
+                b[j - a.len()]
+            }
+        }));
     }
 
     /// Values at source time `t`: the frame when `t` is on one, else slerp/lerp between the
     /// two around it (clamped to what the ring still holds).
-    pub fn sample(&self, sk: &Skeleton, frame_time: f64, t: f64, out: &mut Vec<f64>, scratch: &mut Vec<f64>) {
+    pub fn sample(
+        &self,
+        sk: &Skeleton,
+        frame_time: f64,
+        t: f64,
+        out: &mut Vec<f64>,
+        scratch: &mut Vec<f64>,
+    ) {
         if self.len == 0 {
             out.clear();
             return;
@@ -120,11 +133,16 @@ impl StreamCore {
         // The ring covers the output delay and the pipeline's own latency, plus two seconds
         // of look-back for inbetweens between keys far apart.
         let delay_frames = cfg.output_delay_s.unwrap_or(0.0) / frame_time;
-        let cap = delay_frames.ceil() as usize + pipeline.latency_frames() + (2.0 / frame_time).ceil() as usize;
+        let cap = delay_frames.ceil() as usize
+            + pipeline.latency_frames()
+            + (2.0 / frame_time).ceil() as usize;
         let n = skeleton.channel_count();
         Ok(StreamCore {
             drawings: vec![VecDeque::new(); pipeline.parts().len()],
-            grid: Grid { fps: pipeline.grid_fps(), on: 1 },
+            grid: Grid {
+                fps: pipeline.grid_fps(),
+                on: 1,
+            },
             history: History::new(n, cap),
             pipeline,
             skeleton,
@@ -159,7 +177,8 @@ impl StreamCore {
         self.step.limited.clear();
         self.history.push(values);
         self.skeleton.pose_into(values, &mut self.pose);
-        self.pipeline.push(&self.skeleton, &self.pose, &mut self.step.events);
+        self.pipeline
+            .push(&self.skeleton, &self.pose, &mut self.step.events);
         self.after();
         &self.step
     }
@@ -179,7 +198,13 @@ impl StreamCore {
     fn after(&mut self) {
         let mut vals = Vec::new();
         for d in &self.step.events.drawings {
-            self.history.sample(&self.skeleton, self.frame_time, d.source_time, &mut vals, &mut self.scratch);
+            self.history.sample(
+                &self.skeleton,
+                self.frame_time,
+                d.source_time,
+                &mut vals,
+                &mut self.scratch,
+            );
             self.drawings[d.part].push_back((d.grid_frame, std::mem::take(&mut vals)));
         }
         let decided = self.pipeline.undecided_grid();
@@ -195,7 +220,9 @@ impl StreamCore {
                 while list.len() > 1 && list[1].0 <= g {
                     list.pop_front();
                 }
-                let Some((_, src)) = list.front() else { continue };
+                let Some((_, src)) = list.front() else {
+                    continue;
+                };
                 for (ji, joint) in self.skeleton.joints.iter().enumerate() {
                     if parts.of_joint[ji] != p {
                         continue;
@@ -220,11 +247,22 @@ mod tests {
     /// same (causal, delayed) settings.
     #[test]
     fn live_stream_equals_offline_bake() {
-        let m = crate::bvh::read_file(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/cmu_131_01.bvh")).unwrap();
+        let m = crate::bvh::read_file(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/data/cmu_131_01.bvh"
+        ))
+        .unwrap();
         let mut cfg = PipelineConfig::default();
         cfg.keys.filter = FilterKind::Causal;
         cfg.output_delay_s = Some(0.6);
-        let offline = bake(&m, &BakeOptions { pipeline: cfg.clone(), out: OutRate::Source }).unwrap();
+        let offline = bake(
+            &m,
+            &BakeOptions {
+                pipeline: cfg.clone(),
+                out: OutRate::Source,
+            },
+        )
+        .unwrap();
         let mut s = StreamCore::new(m.skeleton.clone(), m.frame_time, &cfg).unwrap();
         let mut live = Vec::new();
         let mut drawings = Vec::new();

@@ -2,7 +2,7 @@
 //! frames, and held poses back into VMC bundles.
 //!
 //! Owns: the VMC addresses koma reads and writes, [`Assembler`] (one sender's bones → frames)
-//! and [`encode_pose`] (a pose → datagrams of at most N bytes, `/VMC/Ext/T` and
+//! and [`Encoder`] (a pose → datagrams of at most N bytes, `/VMC/Ext/T` and
 //! `/VMC/Ext/OK` last, as VRM4U and others commit a frame on seeing them).
 //!
 //! Frame boundaries: a sender that uses `/VMC/Ext/T` or `/VMC/Ext/OK` (the reference sender
@@ -106,8 +106,12 @@ impl Assembler {
                     return Handled::Malformed;
                 }
                 let mut args = m.args();
-                let Some(Some(Arg::Str(name))) = args.next() else { return Handled::Malformed };
-                let Some((p, q)) = Self::transform(&mut args) else { return Handled::Malformed };
+                let Some(Some(Arg::Str(name))) = args.next() else {
+                    return Handled::Malformed;
+                };
+                let Some((p, q)) = Self::transform(&mut args) else {
+                    return Handled::Malformed;
+                };
                 if self.pending_end {
                     self.pending_end = false;
                     if m.addr == ROOT_POS {
@@ -188,61 +192,70 @@ fn write_transform(w: &mut Writer, addr: &str, name: &str, p: Vec3, q: Quat) {
     }
 }
 
-/// Encodes a pose as VMC into datagrams, calling `send` for each: `/VMC/Ext/Root/Pos`, one
-/// `/VMC/Ext/Bone/Pos` per bone (joint 0 is the root), then `/VMC/Ext/T` (seconds) and
-/// `/VMC/Ext/OK 1`. With `bundle_bytes` > 0 the messages are packed into bundles of at most
-/// that many bytes; with 0 each message is its own datagram. `scratch` and `msg` are reused.
-pub fn encode_pose(
-    names: &[String],
-    pos: &[Vec3],
-    rot: &[Quat],
-    time_s: f32,
-    bundle_bytes: usize,
-    scratch: &mut Vec<u8>,
-    msg: &mut Vec<u8>,
-    send: &mut dyn FnMut(&[u8]),
-) {
-    scratch.clear();
-    let mut count = 0usize;
-    let n = names.len().min(pos.len()).min(rot.len());
-    for i in 0..n + 2 {
-        msg.clear();
-        {
-            let mut w = Writer::new(msg);
-            if i == 0 {
-                write_transform(&mut w, ROOT_POS, &names[0], pos[0], rot[0]);
-            } else if i < n {
-                write_transform(&mut w, BONE_POS, &names[i], pos[i], rot[i]);
-            } else if i == n {
-                w.str(TIME);
-                w.str(",f");
-                w.f32(time_s);
-            } else {
-                w.str(OK);
-                w.str(",i");
-                w.i32(1);
+/// Encodes poses as VMC, reusing its buffers (nothing is allocated per frame).
+#[derive(Debug, Default)]
+pub struct Encoder {
+    scratch: Vec<u8>,
+    msg: Vec<u8>,
+}
+
+impl Encoder {
+    /// Encodes a pose into datagrams, calling `send` for each: `/VMC/Ext/Root/Pos`, one
+    /// `/VMC/Ext/Bone/Pos` per bone (joint 0 is the root), then `/VMC/Ext/T` (seconds) and
+    /// `/VMC/Ext/OK 1`. With `bundle_bytes` > 0 the messages are packed into bundles of at
+    /// most that many bytes; with 0 each message is its own datagram.
+    pub fn encode(
+        &mut self,
+        names: &[String],
+        pos: &[Vec3],
+        rot: &[Quat],
+        time_s: f32,
+        bundle_bytes: usize,
+        send: &mut dyn FnMut(&[u8]),
+    ) {
+        let (scratch, msg) = (&mut self.scratch, &mut self.msg);
+        scratch.clear();
+        let mut count = 0usize;
+        let n = names.len().min(pos.len()).min(rot.len());
+        for i in 0..n + 2 {
+            msg.clear();
+            {
+                let mut w = Writer::new(msg);
+                if i == 0 {
+                    write_transform(&mut w, ROOT_POS, &names[0], pos[0], rot[0]);
+                } else if i < n {
+                    write_transform(&mut w, BONE_POS, &names[i], pos[i], rot[i]);
+                } else if i == n {
+                    w.str(TIME);
+                    w.str(",f");
+                    w.f32(time_s);
+                } else {
+                    w.str(OK);
+                    w.str(",i");
+                    w.i32(1);
+                }
             }
+            if bundle_bytes == 0 {
+                send(msg);
+                continue;
+            }
+            if count > 0 && scratch.len() + 4 + msg.len() > bundle_bytes {
+                send(scratch);
+                scratch.clear();
+                count = 0;
+            }
+            if count == 0 {
+                Writer::new(scratch).bundle_start();
+            }
+            let mut w = Writer::new(scratch);
+            let at = w.element_start();
+            w.buf.extend_from_slice(msg);
+            w.element_end(at);
+            count += 1;
         }
-        if bundle_bytes == 0 {
-            send(msg);
-            continue;
-        }
-        if count > 0 && scratch.len() + 4 + msg.len() > bundle_bytes {
+        if count > 0 {
             send(scratch);
-            scratch.clear();
-            count = 0;
         }
-        if count == 0 {
-            Writer::new(scratch).bundle_start();
-        }
-        let mut w = Writer::new(scratch);
-        let at = w.element_start();
-        w.buf.extend_from_slice(msg);
-        w.element_end(at);
-        count += 1;
-    }
-    if count > 0 {
-        send(scratch);
     }
 }
 
@@ -281,9 +294,19 @@ mod tests {
     }
 
     fn pose(n: usize) -> (Vec<String>, Vec<Vec3>, Vec<Quat>) {
-        let names = (0..n).map(|i| if i == 0 { "Root".to_string() } else { format!("Bone{i}") }).collect();
+        let names = (0..n)
+            .map(|i| {
+                if i == 0 {
+                    "Root".to_string()
+                } else {
+                    format!("Bone{i}")
+                }
+            })
+            .collect();
         let pos = (0..n).map(|i| Vec3::new(i as f32, 0.5, -1.0)).collect();
-        let rot = (0..n).map(|i| Quat::from_rotation_y(i as f32 * 0.01)).collect();
+        let rot = (0..n)
+            .map(|i| Quat::from_rotation_y(i as f32 * 0.01))
+            .collect();
         (names, pos, rot)
     }
 
@@ -292,8 +315,9 @@ mod tests {
         let (names, pos, rot) = pose(56);
         for limit in [0usize, 1200, 65000] {
             let mut dgrams: Vec<Vec<u8>> = Vec::new();
-            let (mut a, mut b) = (Vec::new(), Vec::new());
-            encode_pose(&names, &pos, &rot, 1.5, limit, &mut a, &mut b, &mut |d| dgrams.push(d.to_vec()));
+            Encoder::default().encode(&names, &pos, &rot, 1.5, limit, &mut |d| {
+                dgrams.push(d.to_vec())
+            });
             if limit == 1200 {
                 assert!(dgrams.len() > 3 && dgrams.iter().all(|d| d.len() <= 1200));
             }
@@ -310,7 +334,11 @@ mod tests {
                 }
             }
             f.0.flush(&mut |_| f.1 += 1);
-            assert_eq!((f.1, f.2), (3, 0), "limit {limit}: three whole frames, nothing malformed");
+            assert_eq!(
+                (f.1, f.2),
+                (3, 0),
+                "limit {limit}: three whole frames, nothing malformed"
+            );
             assert_eq!(asm.names.len(), 56);
             assert_eq!(asm.names[55], "Bone55");
             assert!((asm.pos[3] - pos[3]).length() < 1e-6);
@@ -323,9 +351,14 @@ mod tests {
         use rosc::{OscMessage, OscPacket, OscType};
         let good = OscPacket::Message(OscMessage {
             addr: BONE_POS.into(),
-            args: std::iter::once(OscType::String("Head".into())).chain((0..7).map(|i| OscType::Float(if i == 6 { 1.0 } else { 0.0 }))).collect(),
+            args: std::iter::once(OscType::String("Head".into()))
+                .chain((0..7).map(|i| OscType::Float(if i == 6 { 1.0 } else { 0.0 })))
+                .collect(),
         });
-        let bad = OscPacket::Message(OscMessage { addr: BONE_POS.into(), args: vec![OscType::String("Head".into()), OscType::Int(3)] });
+        let bad = OscPacket::Message(OscMessage {
+            addr: BONE_POS.into(),
+            args: vec![OscType::String("Head".into()), OscType::Int(3)],
+        });
         let mut asm = Assembler::new(8);
         for (p, want) in [(good, Handled::Transform), (bad, Handled::Malformed)] {
             let bytes = rosc::encoder::encode(&p).unwrap();

@@ -5,6 +5,7 @@ mod blender;
 mod cli;
 mod common;
 mod corpus;
+mod daemon;
 mod detect_props;
 mod expected;
 mod malformed;

@@ -1,0 +1,425 @@
+//! The live daemon on real loopback sockets (bound on port 0 by the tests and passed in):
+//! parity with the in-process pipeline, VMC frames bundled and split, hostile input,
+//! SIGINT during a recording, configuration errors.
+
+use std::net::SocketAddr;
+use std::sync::atomic::Ordering::Relaxed;
+use std::time::Duration;
+
+use koma::bvh::{self, Motion};
+use koma::config::Config;
+use koma::daemon::{self, Counters, Sockets};
+use koma::osc::{walk, Arg, Message, Visitor};
+use koma::pipeline::PipelineConfig;
+use koma::replay::{replay, ReplayOptions};
+use koma::stream::StreamCore;
+use koma::timing::Drawing;
+use tokio::net::UdpSocket;
+use tokio_util::sync::CancellationToken;
+
+use crate::common::bundled;
+
+/// An input socket as the daemon binds its own: port 0, a receive buffer that holds a whole
+/// take, so a test never depends on the scheduler draining it in time.
+fn udp() -> std::net::UdpSocket {
+    daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap()
+}
+
+/// The drawings the in-process causal pipeline gives for `m` under `cfg`'s pipeline settings.
+fn in_process(m: &Motion, cfg: &Config) -> Vec<(String, u64, String, f64)> {
+    let pcfg = PipelineConfig {
+        keys: cfg.pipeline.keys.clone(),
+        grid_fps: cfg.pipeline.grid_fps,
+        on: cfg.pipeline.on,
+        ease: cfg.pipeline.ease,
+        output_delay_s: Some(cfg.pipeline.delay_ms / 1000.0),
+        ..PipelineConfig::default()
+    };
+    let mut s = StreamCore::new(m.skeleton.clone(), m.frame_time, &pcfg).unwrap();
+    let mut d: Vec<Drawing> = Vec::new();
+    for f in 0..m.frames() {
+        d.extend_from_slice(&s.push(m.frame(f)).events.drawings);
+    }
+    d.extend_from_slice(&s.finish().events.drawings);
+    d.iter()
+        .map(|x| {
+            (
+                "body".to_string(),
+                x.grid_frame,
+                format!("{:?}", x.kind).to_lowercase(),
+                x.source_time,
+            )
+        })
+        .collect()
+}
+
+/// Receives `/koma/drawing` events until `/koma/stream/end` for `stream`.
+async fn collect_drawings(sock: &UdpSocket, stream: &str) -> Vec<(String, u64, String, f64)> {
+    let mut buf = vec![0u8; 65536];
+    let mut out = Vec::new();
+    loop {
+        let n = tokio::time::timeout(Duration::from_secs(20), sock.recv(&mut buf))
+            .await
+            .expect("events stopped arriving")
+            .unwrap();
+        let m = koma::osc::parse_message(&buf[..n]).unwrap();
+        let mut args = Vec::new();
+        assert!(m.args_into(&mut args));
+        match (m.addr, args.as_slice()) {
+            (
+                "/koma/drawing",
+                [Arg::Str(s), Arg::Str(part), Arg::Str(kind), Arg::Int(g), Arg::Double(t)],
+            ) if *s == stream => out.push((part.to_string(), *g as u64, kind.to_string(), *t)),
+            ("/koma/stream/end", [Arg::Str(s), Arg::Str(why)]) if *s == stream => {
+                assert_eq!(*why, "end of stream");
+                return out;
+            }
+            _ => {}
+        }
+    }
+}
+
+fn config(text: &str) -> Config {
+    Config::from_toml(text).unwrap_or_else(|e| panic!("{e}"))
+}
+
+async fn start(
+    cfg: Config,
+    inputs: Vec<std::net::UdpSocket>,
+) -> (
+    CancellationToken,
+    tokio::task::JoinHandle<std::sync::Arc<Counters>>,
+) {
+    let token = CancellationToken::new();
+    let t = token.clone();
+    let h = tokio::spawn(async move {
+        daemon::run(
+            cfg,
+            Sockets {
+                inputs,
+                control: None,
+            },
+            t,
+        )
+        .await
+        .unwrap()
+    });
+    (token, h)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn replay_through_the_daemon_gives_the_in_process_drawings() {
+    let m = bvh::read_file(bundled()).unwrap();
+    let input = udp();
+    let target = input.local_addr().unwrap();
+    let events = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let cfg = config(&format!(
+        "[[inputs]]\ntype = \"koma\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"events\"\ntarget = \"{}\"\n",
+        events.local_addr().unwrap()
+    ));
+    let want = in_process(&m, &cfg);
+    let (token, handle) = start(cfg, vec![input]).await;
+    // Hostile traffic from another sender at the same time: garbage, a truncated bundle,
+    // unknown addresses, wrong types. It must not disturb the good stream.
+    let noise = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let noise_task = tokio::spawn(async move {
+        let mut frame = Vec::new();
+        koma::native::encode_frame(&mut frame, "cmu_131_01", 5, 0.0, &[1.0; 3]);
+        let junk: Vec<Vec<u8>> = vec![
+            vec![0xff; 40],
+            b"#bundle\0\0\0\0\0\0\0\0\x01\x00\x00\x00\x40/koma/frame\0".to_vec(),
+            b"/not/koma\0\0\0,i\0\0\0\0\0\x01".to_vec(),
+            b"/koma/frame\0,i\0\0\0\0\0\x01".to_vec(),
+            frame,
+        ];
+        for i in 0..std::env::var("NOISE").map_or(300, |v| v.parse().unwrap()) {
+            noise.send_to(&junk[i % junk.len()], target).await.unwrap();
+            tokio::task::yield_now().await;
+        }
+    });
+    let opts = ReplayOptions {
+        target,
+        stream: "cmu_131_01".into(),
+        speed: 8.0,
+        looped: false,
+        start: 0,
+        frames: None,
+        end: true,
+    };
+    let (sent, got) = tokio::join!(
+        replay(&m, &opts, CancellationToken::new(), |_| {}),
+        collect_drawings(&events, "cmu_131_01")
+    );
+    assert_eq!(sent.unwrap(), m.frames());
+    noise_task.await.unwrap();
+    token.cancel();
+    let c = handle.await.unwrap();
+    assert_eq!(
+        c.frames_in.load(Relaxed),
+        m.frames() as u64,
+        "every frame arrived"
+    );
+    assert_eq!(c.frames_lost.load(Relaxed), 0);
+    assert!(
+        c.malformed.load(Relaxed) > 0 && c.unknown_address.load(Relaxed) > 0,
+        "{:?}",
+        c.snapshot()
+    );
+    assert_eq!(got.len(), want.len(), "drawing count");
+    assert_eq!(got, want);
+}
+
+/// Sends `frames` VMC frames of 55 bones, bundled up to `limit` bytes (0 = unbundled).
+async fn send_vmc(sock: &UdpSocket, target: SocketAddr, frames: usize, limit: usize) {
+    let names: Vec<String> = std::iter::once("Root".to_string())
+        .chain((1..=55).map(|i| format!("Bone{i:02}")))
+        .collect();
+    let pos: Vec<glam::Vec3> = (0..56)
+        .map(|i| glam::Vec3::new(0.0, i as f32 * 0.1, 0.0))
+        .collect();
+    let mut enc = koma::vmc::Encoder::default();
+    let mut interval = tokio::time::interval(Duration::from_millis(5));
+    for f in 0..frames {
+        interval.tick().await;
+        let rot: Vec<glam::Quat> = (0..56)
+            .map(|i| glam::Quat::from_rotation_x((f as f32 * 0.05 + i as f32).sin()))
+            .collect();
+        let mut dgrams = Vec::new();
+        enc.encode(&names, &pos, &rot, f as f32 / 60.0, limit, &mut |d| {
+            dgrams.push(d.to_vec())
+        });
+        for d in dgrams {
+            sock.send_to(&d, target).await.unwrap();
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn vmc_frames_of_55_bones_arrive_whole_bundled_or_split() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = udp();
+    let target = input.local_addr().unwrap();
+    let out = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let events = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let cfg = config(&format!(
+        "[limits]\nidle_timeout = \"300ms\"\n[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"bvh\"\ndir = \"{}\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"{}\"\nsend = \"change\"\n[[outputs]]\ntype = \"events\"\ntarget = \"{}\"\n",
+        dir.path().display(),
+        out.local_addr().unwrap(),
+        events.local_addr().unwrap()
+    ));
+    let (token, handle) = start(cfg, vec![input]).await;
+    let (one, split) = (
+        UdpSocket::bind("127.0.0.1:0").await.unwrap(),
+        UdpSocket::bind("127.0.0.1:0").await.unwrap(),
+    );
+    let frames = 200;
+    tokio::join!(
+        send_vmc(&one, target, frames, 65000),
+        send_vmc(&split, target, frames, 1200)
+    );
+    // The receiver sees koma's poses: 55 bones and a root per frame, T and OK last.
+    let mut buf = vec![0u8; 65536];
+    struct Count(Vec<String>);
+    impl<'a> Visitor<'a> for Count {
+        fn message(&mut self, m: Message<'a>) {
+            self.0.push(m.addr.to_string());
+        }
+        fn malformed(&mut self, w: &'static str) {
+            panic!("koma sent malformed OSC: {w}");
+        }
+    }
+    let mut c = Count(Vec::new());
+    while c.0.iter().filter(|a| *a == "/VMC/Ext/OK").count() < 2 {
+        let n = tokio::time::timeout(Duration::from_secs(10), out.recv(&mut buf))
+            .await
+            .expect("no VMC output")
+            .unwrap();
+        assert!(n <= 1200, "bundles of at most 1200 bytes");
+        walk(&buf[..n], &mut c);
+    }
+    let first_ok = c.0.iter().position(|a| a == "/VMC/Ext/OK").unwrap();
+    let frame = &c.0[..=first_ok];
+    assert_eq!(frame[0], "/VMC/Ext/Root/Pos");
+    assert_eq!(
+        frame.iter().filter(|a| *a == "/VMC/Ext/Bone/Pos").count(),
+        55
+    );
+    assert_eq!(&frame[frame.len() - 2..], ["/VMC/Ext/T", "/VMC/Ext/OK"]);
+    // Both streams end by the idle timeout once the senders stop.
+    let mut ended = 0;
+    while ended < 2 {
+        let n = tokio::time::timeout(Duration::from_secs(10), events.recv(&mut buf))
+            .await
+            .expect("streams did not time out")
+            .unwrap();
+        let m = koma::osc::parse_message(&buf[..n]).unwrap();
+        if m.addr == "/koma/stream/end" {
+            let mut args = Vec::new();
+            m.args_into(&mut args);
+            assert_eq!(args[1], Arg::Str("idle timeout"));
+            ended += 1;
+        }
+    }
+    token.cancel();
+    let counters = handle.await.unwrap();
+    assert_eq!(
+        counters.frames_in.load(Relaxed),
+        2 * frames as u64,
+        "{:?}",
+        counters.snapshot()
+    );
+    assert_eq!(counters.malformed.load(Relaxed), 0);
+    let mut raws: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.to_string_lossy().ends_with(".raw.bvh"))
+        .collect();
+    raws.sort();
+    assert_eq!(raws.len(), 2, "one recording per sender");
+    for p in raws {
+        let m = bvh::read_file(&p).unwrap();
+        assert_eq!(m.skeleton.joints.len(), 56, "{}", p.display());
+        assert_eq!(m.frames(), frames, "{}", p.display());
+        assert!(m.warnings.is_empty(), "{:?}", m.warnings);
+    }
+}
+
+#[test]
+fn sigint_during_a_recording_leaves_a_valid_bvh_with_every_frame() {
+    use std::io::{BufRead, BufReader};
+    let dir = tempfile::tempdir().unwrap();
+    let cfg_path = dir.path().join("koma.toml");
+    let rec = dir.path().join("rec");
+    std::fs::write(
+        &cfg_path,
+        format!("[control]\nenabled = false\n[[inputs]]\ntype = \"koma\"\nbind = \"127.0.0.1:0\"\n[[outputs]]\ntype = \"bvh\"\ndir = \"{}\"\n", rec.display()),
+    )
+    .unwrap();
+    let mut child = std::process::Command::new(assert_cmd::cargo::cargo_bin("koma"))
+        .args(["run", "--config"])
+        .arg(&cfg_path)
+        .env("KOMA_LOG", "info")
+        .env("NO_COLOR", "1")
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    // Wait for the daemon to say where it listens (no sleeping).
+    let addr: SocketAddr = loop {
+        let l = lines.next().expect("daemon exited").unwrap();
+        if let Some(i) = l.find("bind=") {
+            if l.contains("listening") {
+                break l[i + 5..]
+                    .split_whitespace()
+                    .next()
+                    .unwrap()
+                    .trim_matches('"')
+                    .parse()
+                    .unwrap();
+            }
+        }
+    };
+    let m = bvh::read_file(bundled()).unwrap();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    // Send part of the take without ending the stream, then interrupt the daemon.
+    let opts = ReplayOptions {
+        target: addr,
+        stream: "take".into(),
+        speed: 10.0,
+        looped: false,
+        start: 0,
+        frames: Some(300),
+        end: false,
+    };
+    let sent = rt
+        .block_on(replay(&m, &opts, CancellationToken::new(), |_| {}))
+        .unwrap();
+    assert_eq!(sent, 300);
+    let pid = child.id().to_string();
+    assert!(std::process::Command::new("kill")
+        .args(["-INT", &pid])
+        .status()
+        .unwrap()
+        .success());
+    let mut stopped = String::new();
+    for l in lines {
+        let l = l.unwrap();
+        if l.contains("koma: stopped") {
+            stopped = l;
+        }
+    }
+    let status = child.wait().unwrap();
+    assert!(status.success(), "daemon exit: {status}");
+    let frames_in: usize = stopped
+        .split_whitespace()
+        .find_map(|w| w.strip_prefix("frames_in="))
+        .expect(&stopped)
+        .parse()
+        .unwrap();
+    assert!(frames_in > 50, "{stopped}");
+    let raw = std::fs::read_dir(&rec)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.to_string_lossy().ends_with(".raw.bvh"))
+        .unwrap();
+    let got = bvh::read_file(&raw).unwrap();
+    assert_eq!(
+        got.frames(),
+        frames_in,
+        "every frame received is in the recording"
+    );
+    assert!(
+        got.warnings.is_empty(),
+        "the header's frame count is right: {:?}",
+        got.warnings
+    );
+    for f in 0..frames_in {
+        for (a, b) in got.frame(f).iter().zip(m.frame(f)) {
+            assert!((a - b).abs() < 1e-6);
+        }
+    }
+    let limited = std::fs::read_dir(&rec)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.to_string_lossy().ends_with(".limited.bvh"))
+        .unwrap();
+    let lim = bvh::read_file(&limited).unwrap();
+    assert_eq!(
+        lim.frames(),
+        frames_in,
+        "the limited recording is finished to the last frame too"
+    );
+}
+
+#[test]
+fn config_errors_are_reported_together() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("bad.toml");
+    std::fs::write(&p, "[pipeline]\ndelay = \"100ms\"\nwobble = 2\n[[outputs]]\ntype = \"vmc\"\ntarget = \"localhost:abc\"\n").unwrap();
+    let out = assert_cmd::Command::cargo_bin("koma")
+        .unwrap()
+        .arg("check-config")
+        .arg(&p)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("3 errors"), "{err}");
+    assert!(err.contains("pipeline.wobble: unknown key"), "{err}");
+    assert!(
+        err.contains("outputs[0].target: not a socket address: \"localhost:abc\""),
+        "{err}"
+    );
+    assert!(err.contains("pipeline.delay: 100ms is less than"), "{err}");
+    let ok = assert_cmd::Command::cargo_bin("koma")
+        .unwrap()
+        .arg("check-config")
+        .arg(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/koma.toml"))
+        .output()
+        .unwrap();
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+}
