@@ -41,6 +41,23 @@ use crate::stream::StreamCore;
 use crate::timing::DrawingKind;
 use crate::vmc::{self, Assembler, Handled};
 
+/// Counts per log bucket (see [`Counters::latency_us`]).
+#[derive(Debug)]
+pub struct Histogram(pub Vec<AtomicU64>);
+
+impl Default for Histogram {
+    fn default() -> Self {
+        Histogram((0..96).map(|_| AtomicU64::new(0)).collect())
+    }
+}
+
+impl std::ops::Deref for Histogram {
+    type Target = [AtomicU64];
+    fn deref(&self) -> &[AtomicU64] {
+        &self.0
+    }
+}
+
 /// Daemon-wide counters (also answered on `/koma/status`).
 #[derive(Debug, Default)]
 pub struct Counters {
@@ -68,9 +85,9 @@ pub struct Counters {
     pub control_applied: AtomicU64,
     pub control_rejected: AtomicU64,
     pub recorder_errors: AtomicU64,
-    /// Time from a datagram's arrival to the send of the VMC pose it completed, µs: counts
-    /// per power-of-two bucket (bucket k holds [2^k, 2^(k+1)) µs).
-    pub latency_us: [AtomicU64; 24],
+    /// Time from a datagram's arrival to the send of the VMC pose it completed, µs: a
+    /// log histogram with four buckets per power of two (±12 % resolution).
+    pub latency_us: Histogram,
 }
 
 impl Counters {
@@ -107,9 +124,8 @@ impl Counters {
     }
 
     fn record_latency(&self, d: Duration) {
-        let us = d.as_micros().max(1) as u64;
-        let k = (63 - us.leading_zeros() as usize).min(23);
-        self.latency_us[k].fetch_add(1, Relaxed);
+        let us = (d.as_micros() as u64).max(1);
+        self.latency_us[latency_bucket(us)].fetch_add(1, Relaxed);
     }
 
     /// The latency quantile `q` (0..1) as the upper edge of its bucket, µs.
@@ -119,15 +135,39 @@ impl Counters {
         if total == 0 {
             return None;
         }
-        let want = (q * total as f64).ceil() as u64;
+        let want = ((q * total as f64).ceil() as u64).max(1);
         let mut acc = 0;
         for (k, c) in counts.iter().enumerate() {
             acc += c;
             if acc >= want {
-                return Some(1u64 << (k + 1));
+                return Some(bucket_upper_us(k));
             }
         }
         None
+    }
+
+    /// Sends timed so far.
+    pub fn latency_samples(&self) -> u64 {
+        self.latency_us.iter().map(|c| c.load(Relaxed)).sum()
+    }
+}
+
+fn latency_bucket(us: u64) -> usize {
+    let e = 63 - us.leading_zeros() as usize;
+    let sub = if e >= 2 {
+        ((us >> (e - 2)) & 3) as usize
+    } else {
+        0
+    };
+    (4 * e + sub).min(95)
+}
+
+fn bucket_upper_us(k: usize) -> u64 {
+    let (e, sub) = (k / 4, (k % 4) as u64);
+    if e >= 2 {
+        (4 + sub + 1) << (e - 2)
+    } else {
+        2u64 << e
     }
 }
 
@@ -155,7 +195,9 @@ pub enum OutEvent {
         values: Arc<[f64]>,
         changed: bool,
         skeleton: Arc<Skeleton>,
-        arrived: Instant,
+        /// Arrival of the datagram that completed this frame (`None` for the end-of-stream
+        /// flush, which is not live).
+        arrived: Option<Instant>,
     },
     Drawing {
         stream: Arc<str>,
@@ -1110,13 +1152,13 @@ fn push_frame(
         );
     }
     let taken = step_take(core.push(values));
-    emit(s, taken, arrived, outs, counters);
+    emit(s, taken, Some(arrived), outs, counters);
 }
 
 fn finish_core(s: &mut Stream, outs: &[OutHandle], counters: &Counters) {
     let Some(core) = s.core.as_mut() else { return };
     let taken = step_take(core.finish());
-    emit(s, taken, Instant::now(), outs, counters);
+    emit(s, taken, None, outs, counters);
 }
 
 struct Taken {
@@ -1139,7 +1181,13 @@ fn step_take(step: &crate::stream::Step) -> Taken {
     }
 }
 
-fn emit(s: &mut Stream, t: Taken, arrived: Instant, outs: &[OutHandle], counters: &Counters) {
+fn emit(
+    s: &mut Stream,
+    t: Taken,
+    arrived: Option<Instant>,
+    outs: &[OutHandle],
+    counters: &Counters,
+) {
     let Some(core) = s.core.as_ref() else { return };
     let ft = core.frame_time;
     for d in &t.drawings {
@@ -1235,7 +1283,9 @@ async fn vmc_output(
                         Err(_) => counters.output_errors.fetch_add(1, Relaxed),
                     };
                 }
-                counters.record_latency(arrived.elapsed());
+                if let Some(a) = arrived {
+                    counters.record_latency(a.elapsed());
+                }
             }
             OutEvent::Passthrough(b) => {
                 match sock.send_to(&b, target).await {

@@ -423,3 +423,136 @@ fn config_errors_are_reported_together() {
         String::from_utf8_lossy(&ok.stderr)
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn live_control_changes_exposure_rejects_bad_values_and_answers_status() {
+    let m = bvh::read_file(bundled()).unwrap();
+    let input = udp();
+    let target = input.local_addr().unwrap();
+    let control = udp();
+    let control_addr = control.local_addr().unwrap();
+    let events = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let cfg = config(&format!(
+        "[[inputs]]\ntype = \"koma\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"events\"\ntarget = \"{}\"\n",
+        events.local_addr().unwrap()
+    ));
+    let token = CancellationToken::new();
+    let t = token.clone();
+    let handle = tokio::spawn(async move {
+        daemon::run(
+            cfg,
+            Sockets {
+                inputs: vec![input],
+                control: Some(control),
+            },
+            t,
+        )
+        .await
+        .unwrap()
+    });
+    let ctl = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let send = |addr: &str, args: Vec<rosc::OscType>| {
+        rosc::encoder::encode(&rosc::OscPacket::Message(rosc::OscMessage {
+            addr: addr.into(),
+            args,
+        }))
+        .unwrap()
+    };
+    // Status is answered (and proves the control task is up before we go on).
+    ctl.send_to(&send("/koma/status", vec![]), control_addr)
+        .await
+        .unwrap();
+    let mut buf = vec![0u8; 65536];
+    let n = tokio::time::timeout(Duration::from_secs(5), ctl.recv(&mut buf))
+        .await
+        .unwrap()
+        .unwrap();
+    let reply = koma::osc::parse_message(&buf[..n]).unwrap();
+    assert_eq!(reply.addr, "/koma/status/reply");
+    // Out-of-range and unknown messages are rejected; on twos for every stream is applied.
+    ctl.send_to(
+        &send("/koma/set/exposure", vec![rosc::OscType::Int(9)]),
+        control_addr,
+    )
+    .await
+    .unwrap();
+    ctl.send_to(&send("/koma/set/nonsense", vec![]), control_addr)
+        .await
+        .unwrap();
+    ctl.send_to(
+        &send("/koma/set/exposure", vec![rosc::OscType::Int(2)]),
+        control_addr,
+    )
+    .await
+    .unwrap();
+    ctl.send_to(&send("/koma/status", vec![]), control_addr)
+        .await
+        .unwrap();
+    let n = tokio::time::timeout(Duration::from_secs(5), ctl.recv(&mut buf))
+        .await
+        .unwrap()
+        .unwrap();
+    let reply = koma::osc::parse_message(&buf[..n]).unwrap();
+    let mut args = Vec::new();
+    assert!(reply.args_into(&mut args));
+    let get = |name: &str| {
+        args.chunks(2).find_map(|kv| match kv {
+            [Arg::Str(k), Arg::Long(v)] if *k == name => Some(*v),
+            _ => None,
+        })
+    };
+    assert_eq!(get("control_rejected"), Some(2));
+    assert_eq!(get("control_applied"), Some(1));
+    // A stream started after the change is drawn on twos: about 12 drawings a second.
+    let opts = ReplayOptions {
+        target,
+        stream: "twos".into(),
+        speed: 8.0,
+        looped: false,
+        start: 0,
+        frames: None,
+        end: true,
+    };
+    let (_, got) = tokio::join!(
+        replay(&m, &opts, CancellationToken::new(), |_| {}),
+        collect_drawings(&events, "twos")
+    );
+    token.cancel();
+    handle.await.unwrap();
+    let secs = (m.frames() - 1) as f64 * m.frame_time;
+    let rate = got.len() as f64 / secs;
+    assert!((rate - 12.0).abs() < 3.0, "{rate:.1} drawings/s on twos");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn other_vmc_traffic_passes_through_unchanged() {
+    let input = udp();
+    let target = input.local_addr().unwrap();
+    let out = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let cfg = config(&format!("[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"{}\"\n", out.local_addr().unwrap()));
+    let (token, handle) = start(cfg, vec![input]).await;
+    let blend = rosc::encoder::encode(&rosc::OscPacket::Message(rosc::OscMessage {
+        addr: "/VMC/Ext/Blend/Val".into(),
+        args: vec![
+            rosc::OscType::String("Joy".into()),
+            rosc::OscType::Float(0.75),
+        ],
+    }))
+    .unwrap();
+    let bundle = rosc::encoder::encode(&rosc::OscPacket::Bundle(rosc::OscBundle {
+        timetag: (0, 1).into(),
+        content: vec![rosc::decoder::decode_udp(&blend).unwrap().1],
+    }))
+    .unwrap();
+    let sender = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    sender.send_to(&bundle, target).await.unwrap();
+    let mut buf = vec![0u8; 65536];
+    let n = tokio::time::timeout(Duration::from_secs(5), out.recv(&mut buf))
+        .await
+        .expect("passthrough")
+        .unwrap();
+    assert_eq!(&buf[..n], blend.as_slice(), "the message, byte for byte");
+    token.cancel();
+    let c = handle.await.unwrap();
+    assert_eq!(c.unknown_address.load(Relaxed), 0);
+}
