@@ -78,11 +78,30 @@ pub enum Command {
         #[command(flatten)]
         detect: DetectArgs,
     },
+    /// The whole live path on a bundled capture: daemon in-process, replay, results in ./koma-demo/.
+    Demo {
+        /// Where to leave the results.
+        #[arg(long, default_value = "koma-demo")]
+        dir: PathBuf,
+        /// Replay speed (1 = real time).
+        #[arg(long, default_value_t = 1.0)]
+        speed: f64,
+    },
     /// Runs the live daemon: OSC/UDP in (VMC, koma), limited animation out.
     Run {
         /// Configuration file; default: the shipped config/koma.toml.
         #[arg(long)]
         config: Option<PathBuf>,
+    },
+    /// Prints what arrives on a UDP port: VMC frames per second, bones per frame and bytes per
+    /// second for each sender (a VMC monitor).
+    Monitor {
+        /// Where to listen (a VMC receiver's usual port).
+        #[arg(long, default_value = "127.0.0.1:39539")]
+        bind: SocketAddr,
+        /// Stop after this many seconds (default: until Ctrl-C).
+        #[arg(long)]
+        seconds: Option<f64>,
     },
     /// Checks a daemon configuration and reports every error at once.
     CheckConfig { file: PathBuf },
@@ -92,9 +111,15 @@ pub enum Command {
         /// Where to send (the daemon's koma input).
         #[arg(long, default_value = "127.0.0.1:39543")]
         to: SocketAddr,
-        /// `koma` (lossless, any skeleton).
+        /// `koma` (lossless, any skeleton) or `vmc` (Unity bones and coordinates).
         #[arg(long, default_value = "koma")]
         format: String,
+        /// VMC: a bone map file (default: detected from the joint names; see config/bonemaps/).
+        #[arg(long)]
+        bonemap: Option<PathBuf>,
+        /// VMC: bundle size limit in bytes (0 = unbundled).
+        #[arg(long, default_value_t = 1200)]
+        bundle_bytes: usize,
         /// Multiple of real time; 0 = as fast as possible.
         #[arg(long, default_value_t = 1.0)]
         speed: f64,
@@ -291,17 +316,45 @@ pub fn run(cli: Cli) -> Result<()> {
             }
         },
         Command::Run { config } => cmd_run(config.as_deref()),
+        Command::Demo { dir, speed } => crate::demo::run(&crate::demo::DemoOptions {
+            dir,
+            speed,
+            quiet: false,
+        }),
         Command::CheckConfig { file } => cmd_check_config(&file),
+        Command::Monitor { bind, seconds } => cmd_monitor(bind, seconds),
         Command::Replay {
             file,
             to,
             format,
+            bonemap,
+            bundle_bytes,
             speed,
             looped,
             start,
             frames,
             stream,
-        } => cmd_replay(&file, to, &format, speed, looped, start, frames, stream),
+        } => {
+            let format = match format.as_str() {
+                "koma" => crate::replay::Format::Koma,
+                "vmc" => crate::replay::Format::Vmc { bundle_bytes },
+                f => bail!("--format: expected 'koma' or 'vmc', found '{f}'"),
+            };
+            let bonemap = match bonemap {
+                Some(p) => {
+                    let text = std::fs::read_to_string(&p)
+                        .with_context(|| format!("reading {}", p.display()))?;
+                    Some(crate::retarget::BoneMap::parse(
+                        &text,
+                        &p.display().to_string(),
+                    )?)
+                }
+                None => None,
+            };
+            cmd_replay(
+                &file, to, format, bonemap, speed, looped, start, frames, stream,
+            )
+        }
         Command::Bake {
             file,
             output,
@@ -745,16 +798,14 @@ fn cmd_run(config: Option<&Path>) -> Result<()> {
 fn cmd_replay(
     file: &Path,
     to: SocketAddr,
-    format: &str,
+    format: crate::replay::Format,
+    bonemap: Option<crate::retarget::BoneMap>,
     speed: f64,
     looped: bool,
     start: usize,
     frames: Option<usize>,
     stream: Option<String>,
 ) -> Result<()> {
-    if format != "koma" {
-        bail!("--format: only 'koma' is supported so far, found '{format}'");
-    }
     let m = load(file)?;
     let stream = stream.unwrap_or_else(|| {
         file.file_stem()
@@ -762,6 +813,7 @@ fn cmd_replay(
             .unwrap_or_else(|| "replay".into())
     });
     let opts = crate::replay::ReplayOptions {
+        format,
         target: to,
         stream,
         speed,
@@ -774,7 +826,7 @@ fn cmd_replay(
     let sent = rt.block_on(async {
         let token = tokio_util::sync::CancellationToken::new();
         cancel_on_signals(token.clone());
-        crate::replay::replay(&m, &opts, token, |p| {
+        crate::replay::replay_with(&m, &opts, bonemap.as_ref(), token, |p| {
             use std::io::Write;
             let total = if p.total == usize::MAX {
                 "∞".to_string()
@@ -795,5 +847,97 @@ fn cmd_replay(
     })?;
     eprintln!();
     println!("sent {sent} frames");
+    Ok(())
+}
+
+fn cmd_monitor(bind: SocketAddr, seconds: Option<f64>) -> Result<()> {
+    use std::collections::BTreeMap;
+    use std::time::{Duration, Instant};
+    let sock = std::net::UdpSocket::bind(bind).with_context(|| format!("binding {bind}"))?;
+    sock.set_read_timeout(Some(Duration::from_millis(100)))?;
+    eprintln!("koma monitor: listening on {bind}; one line per sender per second");
+    #[derive(Default)]
+    struct Seen {
+        frames: u64,
+        datagrams: u64,
+        bytes: u64,
+        bones: usize,
+        other: u64,
+        malformed: u64,
+    }
+    let mut by_sender: BTreeMap<SocketAddr, (crate::vmc::Assembler, Seen)> = BTreeMap::new();
+    let mut buf = vec![0u8; crate::osc::MAX_DATAGRAM];
+    let start = Instant::now();
+    let mut tick = Instant::now();
+    loop {
+        if seconds.is_some_and(|s| start.elapsed().as_secs_f64() >= s) {
+            break;
+        }
+        if let Ok((n, from)) = sock.recv_from(&mut buf) {
+            let (asm, seen) = by_sender
+                .entry(from)
+                .or_insert_with(|| (crate::vmc::Assembler::new(4096), Seen::default()));
+            seen.datagrams += 1;
+            seen.bytes += n as u64;
+            struct V<'s>(&'s mut crate::vmc::Assembler, &'s mut Seen);
+            impl<'a> crate::osc::Visitor<'a> for V<'_> {
+                fn message(&mut self, m: crate::osc::Message<'a>) {
+                    let mut frames = 0;
+                    let mut bones = 0;
+                    let h = self.0.message(&m, &mut |a| {
+                        frames += 1;
+                        bones = a.names.len() - 1;
+                    });
+                    if matches!(h, crate::vmc::Handled::Other | crate::vmc::Handled::Unknown) {
+                        self.1.other += 1;
+                    }
+                    if frames > 0 {
+                        self.1.frames += frames;
+                        self.1.bones = bones;
+                    }
+                }
+                fn bundle_end(&mut self, depth: usize) {
+                    if depth == 0 {
+                        let mut frames = 0;
+                        let mut bones = 0;
+                        self.0.bundle_end(&mut |a| {
+                            frames += 1;
+                            bones = a.names.len() - 1;
+                        });
+                        if frames > 0 {
+                            self.1.frames += frames;
+                            self.1.bones = bones;
+                        }
+                    }
+                }
+                fn malformed(&mut self, _: &'static str) {
+                    self.1.malformed += 1;
+                }
+            }
+            crate::osc::walk(&buf[..n], &mut V(asm, seen));
+        }
+        if tick.elapsed() >= Duration::from_secs(1) {
+            let dt = tick.elapsed().as_secs_f64();
+            tick = Instant::now();
+            for (from, (_, s)) in by_sender.iter_mut() {
+                if s.datagrams == 0 {
+                    continue;
+                }
+                println!(
+                    "{from}: {:6.1} frames/s  {:3} bones  {:6.1} datagrams/s  {:8.1} KB/s  other {}  malformed {}",
+                    s.frames as f64 / dt,
+                    s.bones,
+                    s.datagrams as f64 / dt,
+                    s.bytes as f64 / dt / 1000.0,
+                    s.other,
+                    s.malformed
+                );
+                *s = Seen {
+                    bones: s.bones,
+                    ..Seen::default()
+                };
+            }
+        }
+    }
     Ok(())
 }

@@ -302,7 +302,16 @@ pub async fn run(
     sockets: Sockets,
     shutdown: CancellationToken,
 ) -> Result<Arc<Counters>> {
-    let counters = Arc::new(Counters::default());
+    run_with(cfg, sockets, shutdown, Arc::new(Counters::default())).await
+}
+
+/// [`run`] with counters the caller can watch while it runs.
+pub async fn run_with(
+    cfg: Config,
+    sockets: Sockets,
+    shutdown: CancellationToken,
+    counters: Arc<Counters>,
+) -> Result<Arc<Counters>> {
     let tracker = TaskTracker::new();
     let mut pcfg = PipelineConfig {
         keys: cfg.pipeline.keys.clone(),

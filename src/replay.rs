@@ -15,9 +15,21 @@ use tokio_util::sync::CancellationToken;
 
 use crate::bvh::Motion;
 use crate::native;
+use crate::retarget::{BoneMap, Retarget};
+use crate::skeleton::Pose;
+
+/// What goes on the wire.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    /// koma's native skeleton + frame messages: lossless, any skeleton.
+    Koma,
+    /// VMC: Unity HumanBodyBones, Unity coordinates, T-pose-relative rotations.
+    Vmc { bundle_bytes: usize },
+}
 
 #[derive(Debug, Clone)]
 pub struct ReplayOptions {
+    pub format: Format,
     pub target: SocketAddr,
     pub stream: String,
     /// Multiple of real time; 0 = as fast as possible.
@@ -42,6 +54,17 @@ pub struct Progress {
 pub async fn replay(
     m: &Motion,
     o: &ReplayOptions,
+    cancel: CancellationToken,
+    progress: impl FnMut(Progress),
+) -> Result<usize> {
+    replay_with(m, o, None, cancel, progress).await
+}
+
+/// [`replay`] with a bone map for VMC (default: detected from the joint names).
+pub async fn replay_with(
+    m: &Motion,
+    o: &ReplayOptions,
+    bonemap: Option<&BoneMap>,
     cancel: CancellationToken,
     mut progress: impl FnMut(Progress),
 ) -> Result<usize> {
@@ -69,8 +92,41 @@ pub async fn replay(
     let sock = UdpSocket::bind(local).await?;
     let hierarchy = native::hierarchy_text(&m.skeleton);
     let mut buf = Vec::new();
-    native::encode_skeleton(&mut buf, &o.stream, m.frame_time, &hierarchy);
-    sock.send_to(&buf, o.target).await?;
+    let mut vmc = match o.format {
+        Format::Koma => {
+            native::encode_skeleton(&mut buf, &o.stream, m.frame_time, &hierarchy);
+            sock.send_to(&buf, o.target).await?;
+            None
+        }
+        Format::Vmc { bundle_bytes } => {
+            let map = match bonemap {
+                Some(b) => b.clone(),
+                None => BoneMap::detect(&m.skeleton)?,
+            };
+            let rt = Retarget::new(&m.skeleton, &map)?;
+            if !rt.unmapped.is_empty() {
+                tracing::warn!(family = %rt.family, joints = ?rt.unmapped, "joints with no Unity bone are not sent");
+                eprintln!(
+                    "koma replay: bone map '{}'; not sent (no Unity bone): {}",
+                    rt.family,
+                    rt.unmapped.join(", ")
+                );
+            }
+            let names: Vec<String> = std::iter::once("root".to_string())
+                .chain(rt.names().map(str::to_string))
+                .collect();
+            Some(VmcState {
+                rt,
+                names,
+                bundle_bytes,
+                enc: crate::vmc::Encoder::default(),
+                pose: Pose::default(),
+                pos: Vec::new(),
+                rot: Vec::new(),
+                dgrams: Vec::new(),
+            })
+        }
+    };
     let t0 = Instant::now();
     let mut last_skeleton = t0;
     let mut last_progress = t0;
@@ -94,19 +150,29 @@ pub async fn replay(
             } else if sent % 256 == 255 {
                 tokio::task::yield_now().await;
             }
-            if last_skeleton.elapsed() >= Duration::from_secs(1) {
-                native::encode_skeleton(&mut buf, &o.stream, m.frame_time, &hierarchy);
-                sock.send_to(&buf, o.target).await?;
-                last_skeleton = Instant::now();
+            match vmc.as_mut() {
+                None => {
+                    if last_skeleton.elapsed() >= Duration::from_secs(1) {
+                        native::encode_skeleton(&mut buf, &o.stream, m.frame_time, &hierarchy);
+                        sock.send_to(&buf, o.target).await?;
+                        last_skeleton = Instant::now();
+                    }
+                    native::encode_frame(
+                        &mut buf,
+                        &o.stream,
+                        seq,
+                        sent as f64 * m.frame_time,
+                        m.frame(f),
+                    );
+                    sock.send_to(&buf, o.target).await?;
+                }
+                Some(v) => {
+                    v.frame(m, f, sent as f64 * m.frame_time);
+                    for d in &v.dgrams {
+                        sock.send_to(d, o.target).await?;
+                    }
+                }
             }
-            native::encode_frame(
-                &mut buf,
-                &o.stream,
-                seq,
-                sent as f64 * m.frame_time,
-                m.frame(f),
-            );
-            sock.send_to(&buf, o.target).await?;
             seq = seq.wrapping_add(1);
             sent += 1;
             if last_progress.elapsed() >= Duration::from_millis(100) {
@@ -122,7 +188,7 @@ pub async fn replay(
             break;
         }
     }
-    if o.end {
+    if o.end && vmc.is_none() {
         native::encode_end(&mut buf, &o.stream);
         sock.send_to(&buf, o.target).await?;
     }
@@ -132,4 +198,37 @@ pub async fn replay(
         elapsed: t0.elapsed(),
     });
     Ok(sent)
+}
+
+struct VmcState {
+    rt: Retarget,
+    names: Vec<String>,
+    bundle_bytes: usize,
+    enc: crate::vmc::Encoder,
+    pose: Pose,
+    pos: Vec<glam::Vec3>,
+    rot: Vec<glam::Quat>,
+    dgrams: Vec<Vec<u8>>,
+}
+
+impl VmcState {
+    fn frame(&mut self, m: &Motion, f: usize, t: f64) {
+        m.skeleton.pose_into(m.frame(f), &mut self.pose);
+        let (mut pos, mut rot) = (std::mem::take(&mut self.pos), std::mem::take(&mut self.rot));
+        self.rt.convert(&m.skeleton, &self.pose, &mut pos, &mut rot);
+        pos.insert(0, glam::Vec3::ZERO);
+        rot.insert(0, glam::Quat::IDENTITY);
+        self.dgrams.clear();
+        let dg = &mut self.dgrams;
+        self.enc.encode(
+            &self.names,
+            &pos,
+            &rot,
+            t as f32,
+            self.bundle_bytes,
+            &mut |d| dg.push(d.to_vec()),
+        );
+        self.pos = pos;
+        self.rot = rot;
+    }
 }

@@ -161,3 +161,43 @@ fn plot_writes_an_svg() {
     assert!(s.contains("filtered speed") && s.contains("key frames"));
     assert!(s.contains("time (s)"));
 }
+
+#[test]
+fn demo_runs_from_any_folder_and_leaves_its_results() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = koma()
+        .current_dir(dir.path())
+        .args(["demo", "--speed", "8"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    for f in [
+        "cmu_131_01.bvh",
+        "cmu_131_01.limited.bvh",
+        "cmu_131_01.live-raw.bvh",
+        "report.json",
+        "speed-LeftWrist.svg",
+        "timing.svg",
+    ] {
+        let p = dir.path().join("koma-demo").join(f);
+        assert!(p.exists(), "{} missing; stdout:\n{text}", p.display());
+    }
+    assert!(
+        text.contains("koma replay koma-demo/cmu_131_01.bvh --format vmc --to 127.0.0.1:39541"),
+        "{text}"
+    );
+    // The live recording is the limited animation of every frame.
+    let lim = koma::bvh::read_file(dir.path().join("koma-demo/cmu_131_01.limited.bvh")).unwrap();
+    assert_eq!(lim.frames(), 994);
+    let report: Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("koma-demo/report.json")).unwrap(),
+    )
+    .unwrap();
+    let rate = report["drawings_per_second"].as_f64().unwrap();
+    assert!((6.0..10.0).contains(&rate), "{rate}");
+}

@@ -138,6 +138,7 @@ async fn replay_through_the_daemon_gives_the_in_process_drawings() {
         }
     });
     let opts = ReplayOptions {
+        format: koma::replay::Format::Koma,
         target,
         stream: "cmu_131_01".into(),
         speed: 8.0,
@@ -323,6 +324,7 @@ fn sigint_during_a_recording_leaves_a_valid_bvh_with_every_frame() {
     let rt = tokio::runtime::Runtime::new().unwrap();
     // Send part of the take without ending the stream, then interrupt the daemon.
     let opts = ReplayOptions {
+        format: koma::replay::Format::Koma,
         target: addr,
         stream: "take".into(),
         speed: 10.0,
@@ -505,6 +507,7 @@ async fn live_control_changes_exposure_rejects_bad_values_and_answers_status() {
     assert_eq!(get("control_applied"), Some(1));
     // A stream started after the change is drawn on twos: about 12 drawings a second.
     let opts = ReplayOptions {
+        format: koma::replay::Format::Koma,
         target,
         stream: "twos".into(),
         speed: 8.0,

@@ -8,4 +8,6 @@ mod corpus;
 mod daemon;
 mod detect_props;
 mod expected;
+mod interop;
 mod malformed;
+mod retarget;

@@ -1,0 +1,225 @@
+//! `koma demo`: the whole live path on a bundled capture, no hardware and no arguments.
+//!
+//! Owns: the demo's choreography — the daemon started in-process with the shipped
+//! configuration (inputs on ephemeral loopback ports), the bundled CMU capture (embedded in
+//! the binary, so it works from any folder) replayed into it in real time with a progress
+//! line, and the artefacts left in `./koma-demo/`: the live raw and limited recordings, the
+//! report and SVG plots of the same take baked offline with the live settings.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering::Relaxed;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use tokio_util::sync::CancellationToken;
+
+use crate::bake::{bake, BakeOptions, OutRate};
+use crate::bvh;
+use crate::config::{Config, InputKind, Output};
+use crate::daemon::{self, Counters};
+use crate::pipeline::PipelineConfig;
+use crate::plot;
+use crate::replay::{replay, ReplayOptions};
+
+/// CMU 131_01 "Start Walk Stop" (see tests/data/CREDITS.md).
+pub const BUNDLED: &[u8] = include_bytes!("../tests/data/cmu_131_01.bvh");
+pub const BUNDLED_NAME: &str = "cmu_131_01.bvh";
+
+pub struct DemoOptions {
+    pub dir: PathBuf,
+    /// Replay speed (1 = real time).
+    pub speed: f64,
+    pub quiet: bool,
+}
+
+pub fn run(o: &DemoOptions) -> Result<()> {
+    std::fs::create_dir_all(&o.dir).with_context(|| format!("creating {}", o.dir.display()))?;
+    let source = o.dir.join(BUNDLED_NAME);
+    std::fs::write(&source, BUNDLED).with_context(|| format!("writing {}", source.display()))?;
+    let m = bvh::parse_bytes(BUNDLED, BUNDLED_NAME)?;
+
+    let mut cfg = Config::default_config();
+    for i in cfg.inputs.iter_mut() {
+        i.bind = "127.0.0.1:0".parse().expect("valid");
+    }
+    cfg.control.enabled = false;
+    let rec = o.dir.join("live");
+    let _ = std::fs::remove_dir_all(&rec);
+    cfg.outputs.push(Output::Bvh {
+        dir: rec.clone(),
+        raw: true,
+        limited: true,
+    });
+    let koma_in = cfg
+        .inputs
+        .iter()
+        .position(|i| i.kind == InputKind::Koma)
+        .context("the default config has a koma input")?;
+    let sockets = daemon::bind(&cfg)?;
+    let target = sockets.inputs[koma_in].local_addr()?;
+    let vmc_out = cfg.outputs.iter().find_map(|o| match o {
+        Output::Vmc { target, .. } => Some(*target),
+        _ => None,
+    });
+    let pcfg = PipelineConfig {
+        keys: cfg.pipeline.keys.clone(),
+        grid_fps: cfg.pipeline.grid_fps,
+        on: cfg.pipeline.on,
+        ease: cfg.pipeline.ease,
+        output_delay_s: Some(cfg.pipeline.delay_ms / 1000.0),
+        ..PipelineConfig::default()
+    };
+    if !o.quiet {
+        eprintln!(
+            "koma demo: daemon up (koma input {target}{}); replaying {BUNDLED_NAME} ({} frames, {:.1} s at {:.0} fps)",
+            vmc_out.map_or(String::new(), |t| format!(", VMC out to {t}")),
+            m.frames(),
+            m.frames() as f64 * m.frame_time,
+            m.fps()
+        );
+    }
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    let counters = Arc::new(Counters::default());
+    rt.block_on(async {
+        let token = CancellationToken::new();
+        crate::cli::cancel_on_signals(token.clone());
+        let daemon = tokio::spawn(daemon::run_with(
+            cfg,
+            sockets,
+            token.clone(),
+            counters.clone(),
+        ));
+        let frame_time = m.frame_time;
+        let c = counters.clone();
+        let quiet = o.quiet;
+        let opts = ReplayOptions {
+            format: crate::replay::Format::Koma,
+            target,
+            stream: "demo".into(),
+            speed: o.speed,
+            looped: false,
+            start: 0,
+            frames: None,
+            end: true,
+        };
+        let sent = replay(&m, &opts, token.clone(), |p| {
+            if !quiet {
+                use std::io::Write;
+                // Drawings per second of the take (not of the wall clock, at --speed ≠ 1).
+                let secs = (p.sent as f64 * frame_time).max(1e-3);
+                eprint!(
+                    "\r  {:>4}/{} frames   {:>4} keys   {:>4} drawings ({:.1}/s)   ",
+                    p.sent,
+                    p.total,
+                    c.keys_out.load(Relaxed),
+                    c.drawings_out.load(Relaxed),
+                    c.drawings_out.load(Relaxed) as f64 / secs
+                );
+                let _ = std::io::stderr().flush();
+            }
+        })
+        .await?;
+        // The stream ends when its /koma/end is processed; then stop the daemon.
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while counters.streams_ended.load(Relaxed) == 0
+            && Instant::now() < deadline
+            && !token.is_cancelled()
+        {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        token.cancel();
+        daemon.await??;
+        if !quiet {
+            eprintln!(
+                "\r  {sent}/{sent} frames   {} keys   {} drawings — stream finished{}",
+                counters.keys_out.load(Relaxed),
+                counters.drawings_out.load(Relaxed),
+                " ".repeat(20)
+            );
+        }
+        anyhow::Ok(())
+    })?;
+
+    // Live recordings, under plain names.
+    let mut outputs = Vec::new();
+    for (suffix, name) in [
+        ("raw", "cmu_131_01.live-raw.bvh"),
+        ("limited", "cmu_131_01.limited.bvh"),
+    ] {
+        if let Some(p) = std::fs::read_dir(&rec)?
+            .filter_map(|e| e.ok())
+            .map(|e| e.path())
+            .find(|p| p.to_string_lossy().ends_with(&format!(".{suffix}.bvh")))
+        {
+            let dest = o.dir.join(name);
+            std::fs::rename(&p, &dest)?;
+            outputs.push(dest);
+        }
+    }
+    let _ = std::fs::remove_dir_all(&rec);
+    // The same take baked offline with the live settings: the report and the plots.
+    let b = bake(
+        &m,
+        &BakeOptions {
+            pipeline: pcfg.clone(),
+            out: OutRate::Source,
+        },
+    )?;
+    let report = b.report(&m, BUNDLED_NAME);
+    let report_path = o.dir.join("report.json");
+    std::fs::write(&report_path, serde_json::to_string_pretty(&report)?)?;
+    let joint = m.skeleton.find("LeftWrist").unwrap_or(1);
+    let (a, curves) = crate::analysis::analyze_with_curves(&m, &pcfg.keys, joint);
+    let speed_svg = o.dir.join("speed-LeftWrist.svg");
+    plot::speed_svg(
+        &speed_svg,
+        &plot::SpeedFigure {
+            title: format!("{BUNDLED_NAME} — LeftWrist: keys and walls (live settings)"),
+            frame_time: m.frame_time,
+            unit: "rad/s",
+            raw: &curves.raw,
+            filtered: &curves.filtered,
+            keys: &a.joints[0].keys,
+            walls: &a.joints[0].walls,
+        },
+    )?;
+    let timing_svg = o.dir.join("timing.svg");
+    let drawings: Vec<_> = b.drawings.iter().filter(|d| d.part == 0).copied().collect();
+    plot::timing_svg(
+        &timing_svg,
+        &plot::TimingFigure {
+            title: format!("{BUNDLED_NAME}: drawings on threes at 24 fps"),
+            frame_time: m.frame_time,
+            grid_fps: pcfg.grid_fps,
+            filtered: &curves.filtered,
+            drawings: &drawings,
+        },
+    )?;
+    outputs.extend([report_path, speed_svg, timing_svg]);
+    if !o.quiet {
+        println!(
+            "koma demo: {:.1} drawings/s; at the key poses koma is {:.3} units off, naive stepping {:.3}",
+            report.drawings_per_second, report.key_pose_error.mean_position_error, report.naive_key_pose_error.mean_position_error
+        );
+        println!("wrote:");
+        for p in &outputs {
+            println!("  {}", p.display());
+        }
+        println!(
+            "to send the stream to a VMC receiver (VSeeFace, Warudo, EVMC4U…) on 127.0.0.1:39539 instead:\n  koma run & koma replay {} --format vmc --to 127.0.0.1:39541",
+            rel(&source).display()
+        );
+    }
+    Ok(())
+}
+
+fn rel(p: &Path) -> PathBuf {
+    std::env::current_dir()
+        .ok()
+        .and_then(|d| p.strip_prefix(&d).ok().map(Path::to_path_buf))
+        .unwrap_or_else(|| p.to_path_buf())
+}
