@@ -152,9 +152,9 @@ fn main() {
     let mut files = vec![root.join("../shared/data/bvh/assimp_Boxing_Toes.bvh")];
     files.retain(|p| p.exists());
     files.push(generated);
-    println!("koma core benchmark — one thread; targets: parse ≥ 150 MB/s, keys ≥ 2 M frames/s (30 joints), peak memory ≤ 3× file");
+    println!("koma core benchmark — one thread; targets: parse ≥ 150 MB/s, keys ≥ 2 M frames/s (30 joints), bake ≥ 1 M frames/s, peak memory ≤ 3× file");
     println!(
-        "{:<34} {:>9} {:>7} {:>6} {:>11} {:>16} {:>16} {:>14}",
+        "{:<34} {:>9} {:>7} {:>6} {:>11} {:>16} {:>16} {:>12} {:>14}",
         "file",
         "MB",
         "frames",
@@ -162,6 +162,7 @@ fn main() {
         "parse MB/s",
         "keys(koma) fr/s",
         "keys(paper) fr/s",
+        "bake fr/s",
         "peak mem/file"
     );
     for f in files {
