@@ -78,6 +78,7 @@ pub struct Counters {
     pub streams_refused: AtomicU64,
     pub joints_refused: AtomicU64,
     pub messages_over_limit: AtomicU64,
+    pub oversize_datagrams: AtomicU64,
     pub skeleton_changes: AtomicU64,
     pub output_dropped: AtomicU64,
     pub output_errors: AtomicU64,
@@ -113,6 +114,7 @@ impl Counters {
             streams_refused,
             joints_refused,
             messages_over_limit,
+            oversize_datagrams,
             skeleton_changes,
             output_dropped,
             output_errors,
@@ -411,6 +413,7 @@ pub async fn run_with(
             counters: counters.clone(),
             streams: HashMap::new(),
             refused_logged: false,
+            limit_logged: [false; 4],
         };
         tracker.spawn(task.run(sock, ctl_tx.subscribe(), shutdown.clone()));
     }
@@ -533,6 +536,8 @@ struct Stream {
     pcfg: PipelineConfig,
     last_seen: Instant,
     last_limited: Option<Arc<[f64]>>,
+    /// The last frame received (held through short gaps).
+    last_input: Option<Vec<f64>>,
     frames_in: u64,
     drawings: u64,
     malformed: u64,
@@ -546,6 +551,8 @@ struct InputTask {
     counters: Arc<Counters>,
     streams: HashMap<String, Stream>,
     refused_logged: bool,
+    /// Which limits have been logged (each is logged once, counted always).
+    limit_logged: [bool; 4],
 }
 
 impl InputTask {
@@ -602,9 +609,24 @@ impl InputTask {
             self.counters.malformed.fetch_add(1, Relaxed);
             return;
         }
+        if bytes.len() > self.limits.max_datagram {
+            self.counters.oversize_datagrams.fetch_add(1, Relaxed);
+            self.log_once(
+                1,
+                "datagram larger than limits.max_datagram dropped (logged once)",
+            );
+            return;
+        }
         match self.input.kind {
             InputKind::Vmc => self.vmc_datagram(&bytes, from, now),
             InputKind::Koma => self.koma_datagram(&bytes, from, now),
+        }
+    }
+
+    fn log_once(&mut self, which: usize, what: &'static str) {
+        if !self.limit_logged[which] {
+            self.limit_logged[which] = true;
+            tracing::warn!(input = %self.input.bind, "{what}");
         }
     }
 
@@ -725,6 +747,16 @@ impl InputTask {
             max_messages: self.limits.max_messages,
         };
         walk(bytes, &mut v);
+        let over = v.messages > v.max_messages;
+        if over {
+            self.log_once(
+                2,
+                "messages beyond limits.max_messages in one datagram dropped (logged once)",
+            );
+        }
+        if self.counters.joints_refused.load(Relaxed) > 0 {
+            self.log_once(3, "bones beyond limits.max_joints refused (logged once)");
+        }
     }
 
     fn koma_datagram(&mut self, bytes: &Bytes, from: SocketAddr, now: Instant) {
@@ -740,6 +772,10 @@ impl InputTask {
                 self.messages += 1;
                 if self.messages > self.task.limits.max_messages {
                     self.task.counters.messages_over_limit.fetch_add(1, Relaxed);
+                    self.task.log_once(
+                        2,
+                        "messages beyond limits.max_messages in one datagram dropped (logged once)",
+                    );
                     return;
                 }
                 match native::decode(&m) {
@@ -870,11 +906,23 @@ impl InputTask {
                         self.counters.frames_out_of_order.fetch_add(1, Relaxed);
                         return;
                     }
-                    let lost = (seq - want) as u64;
+                    let lost = (seq as i64 - want as i64) as u64;
                     if lost > 0 {
                         self.counters.frames_lost.fetch_add(lost, Relaxed);
+                        // Hold the last pose through a short gap so the stream's timeline
+                        // (frame index × frame time) stays true; a long one is not filled.
+                        let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
+                        let fill = (lost as usize).min(((0.5 / ft).ceil() as usize).max(30));
+                        if let Some(last) = s.last_input.clone() {
+                            for _ in 0..fill {
+                                push_frame(s, &last, now, &self.outs, &self.counters);
+                            }
+                        }
                     }
                 }
+                let Kind::Koma { next_seq, .. } = &mut s.kind else {
+                    return;
+                };
                 *next_seq = Some(seq.wrapping_add(1));
                 push_frame(s, values, now, &self.outs, &self.counters);
             }
@@ -1018,6 +1066,7 @@ fn new_stream(id: &str, kind: Kind, pcfg: PipelineConfig) -> Stream {
         pcfg,
         last_seen: Instant::now(),
         last_limited: None,
+        last_input: None,
         frames_in: 0,
         drawings: 0,
         malformed: 0,
@@ -1150,6 +1199,12 @@ fn push_frame(
     }
     s.frames_in += 1;
     counters.frames_in.fetch_add(1, Relaxed);
+    if matches!(s.kind, Kind::Koma { .. }) {
+        match s.last_input.as_mut() {
+            Some(v) => v.copy_from_slice(values),
+            None => s.last_input = Some(values.to_vec()),
+        }
+    }
     if outs.iter().any(|o| o.raw) {
         send_out(
             outs,
@@ -1479,6 +1534,11 @@ struct Recording {
     frames: usize,
     buf: Vec<u8>,
     line: String,
+    /// File length and frame count after the last successful flush.
+    committed_len: u64,
+    committed_frames: usize,
+    /// Tests: pretend the disk fills up at this file length.
+    disk_limit: Option<u64>,
 }
 
 const COUNT_WIDTH: usize = 12;
@@ -1509,6 +1569,9 @@ impl Recording {
             frames: 0,
             buf: Vec::new(),
             line: String::new(),
+            committed_len: fixed.len() as u64,
+            committed_frames: 0,
+            disk_limit: None,
         })
     }
 
@@ -1531,28 +1594,47 @@ impl Recording {
             self.buf.clear();
             return;
         };
-        let lines = self.buf.iter().filter(|&&b| b == b'\n').count();
-        let written = self.frames - lines;
+        let limit = self.disk_limit;
+        let (buf, committed_len, count_at, frames) =
+            (&self.buf, self.committed_len, self.count_at, self.frames);
         let r = (|| -> std::io::Result<()> {
-            f.write_all(&self.buf)?;
-            let end = f.stream_position()?;
-            f.seek(SeekFrom::Start(self.count_at))?;
-            f.write_all(format!("{:<w$}", self.frames, w = COUNT_WIDTH).as_bytes())?;
-            f.seek(SeekFrom::Start(end))?;
+            if let Some(limit) = limit {
+                if committed_len + buf.len() as u64 > limit {
+                    let room = limit.saturating_sub(committed_len) as usize;
+                    f.write_all(&buf[..room.min(buf.len())])?;
+                    return Err(std::io::Error::new(
+                        std::io::ErrorKind::StorageFull,
+                        "No space left on device (simulated)",
+                    ));
+                }
+            }
+            f.write_all(buf)?;
+            f.seek(SeekFrom::Start(count_at))?;
+            f.write_all(format!("{:<w$}", frames, w = COUNT_WIDTH).as_bytes())?;
+            f.seek(SeekFrom::End(0))?;
             Ok(())
         })();
-        self.buf.clear();
-        if let Err(e) = r {
-            // A full disk or a lost device: keep what is there valid and stop writing.
-            counters.recorder_errors.fetch_add(1, Relaxed);
-            tracing::error!(path = %self.path.display(), error = %e, frames = written, "recording stopped");
-            let pos = f.stream_position().unwrap_or(0);
-            let _ = f.set_len(pos);
-            let _ = f.seek(SeekFrom::Start(self.count_at));
-            let _ = f.write_all(format!("{:<w$}", written, w = COUNT_WIDTH).as_bytes());
-            self.file = None;
-            self.frames = written;
+        match r {
+            Ok(()) => {
+                self.committed_len += self.buf.len() as u64;
+                self.committed_frames = self.frames;
+            }
+            Err(e) => {
+                // A full disk or a lost device: cut the file back to the last whole frame,
+                // set the count to the frames on disk, and stop writing this file.
+                counters.recorder_errors.fetch_add(1, Relaxed);
+                tracing::error!(path = %self.path.display(), error = %e, frames = self.committed_frames, "recording stopped");
+                let _ = f.set_len(self.committed_len);
+                let _ = f.seek(SeekFrom::Start(self.count_at));
+                let _ = f.write_all(
+                    format!("{:<w$}", self.committed_frames, w = COUNT_WIDTH).as_bytes(),
+                );
+                let _ = f.sync_all();
+                self.file = None;
+                self.frames = self.committed_frames;
+            }
         }
+        self.buf.clear();
     }
 
     fn finish(mut self, counters: &Counters) {
@@ -1769,5 +1851,63 @@ async fn control_task(
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod recording_tests {
+    use super::*;
+
+    #[test]
+    fn a_full_disk_leaves_a_valid_file_of_the_frames_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let m = crate::bvh::read_file(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/data/cmu_131_01.bvh"
+        ))
+        .unwrap();
+        let path = dir.path().join("full.bvh");
+        let mut r = Recording::create(path.clone(), &m.skeleton, m.frame_time).unwrap();
+        r.disk_limit = Some(200_000);
+        let counters = Counters::default();
+        for f in 0..m.frames() {
+            r.push(m.frame(f), &counters);
+        }
+        r.finish(&counters);
+        assert_eq!(counters.recorder_errors.load(Relaxed), 1);
+        let back = crate::bvh::read_file(&path).unwrap();
+        assert!(back.warnings.is_empty(), "{:?}", back.warnings);
+        assert!(
+            back.frames() > 100 && back.frames() < m.frames(),
+            "{}",
+            back.frames()
+        );
+        assert!(std::fs::metadata(&path).unwrap().len() <= 200_000);
+        for f in 0..back.frames() {
+            for (a, b) in back.frame(f).iter().zip(m.frame(f)) {
+                assert!((a - b).abs() < 1e-6);
+            }
+        }
+    }
+
+    #[test]
+    fn an_unfinished_recording_is_still_valid() {
+        // As after a kill: frames flushed so far are on disk and the count matches them.
+        let dir = tempfile::tempdir().unwrap();
+        let m = crate::bvh::read_file(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/data/cmu_131_01.bvh"
+        ))
+        .unwrap();
+        let path = dir.path().join("killed.bvh");
+        let mut r = Recording::create(path.clone(), &m.skeleton, m.frame_time).unwrap();
+        let counters = Counters::default();
+        for f in 0..300 {
+            r.push(m.frame(f), &counters);
+        }
+        std::mem::forget(r);
+        let back = crate::bvh::read_file(&path).unwrap();
+        assert!(back.warnings.is_empty(), "{:?}", back.warnings);
+        assert!(back.frames() > 0 && back.frames() <= 300);
     }
 }

@@ -22,6 +22,7 @@ pub mod config;
 pub mod daemon;
 pub mod demo;
 pub mod detect;
+pub mod faults;
 pub mod native;
 pub mod osc;
 pub mod pipeline;

@@ -100,7 +100,12 @@ pub fn hierarchy_text(sk: &Skeleton) -> String {
         .to_string()
 }
 
-/// Reads little-endian f64 values from a frame blob into `out`; false if the length is off.
+/// Largest magnitude accepted for a channel value: positions beyond 1000 km or angles of a
+/// million degrees are corrupt data, and would overflow downstream (f32 for VMC).
+pub const MAX_VALUE: f64 = 1e6;
+
+/// Reads little-endian f64 values from a frame blob into `out`; false if the length is off or
+/// a value is NaN, infinite or beyond [`MAX_VALUE`].
 pub fn read_values(blob: &[u8], expected: usize, out: &mut Vec<f64>) -> bool {
     out.clear();
     if blob.len() != expected * 8 {
@@ -110,7 +115,7 @@ pub fn read_values(blob: &[u8], expected: usize, out: &mut Vec<f64>) -> bool {
         blob.chunks_exact(8)
             .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8]))),
     );
-    out.iter().all(|v| v.is_finite())
+    out.iter().all(|v| v.is_finite() && v.abs() <= MAX_VALUE)
 }
 
 pub fn encode_skeleton(buf: &mut Vec<u8>, stream: &str, frame_time: f64, hierarchy: &str) {

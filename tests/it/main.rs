@@ -8,6 +8,8 @@ mod corpus;
 mod daemon;
 mod detect_props;
 mod expected;
+mod faults;
 mod interop;
 mod malformed;
 mod retarget;
+mod robust;
