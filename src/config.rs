@@ -13,6 +13,7 @@ use toml::Value;
 
 use crate::analysis::KeyParams;
 use crate::detect::Rule;
+use crate::pipeline::PipelineConfig;
 use crate::signal::{FilterKind, FilterSpec, Span, SpeedKind};
 
 /// The default configuration, as shipped in `config/koma.toml`.
@@ -566,6 +567,18 @@ impl Config {
 }
 
 impl PipelineSection {
+    /// The live pipeline these settings describe (parts, if any, are loaded by the caller).
+    pub fn pipeline_config(&self) -> PipelineConfig {
+        PipelineConfig {
+            keys: self.keys.clone(),
+            grid_fps: self.grid_fps,
+            on: self.on,
+            ease: self.ease,
+            output_delay_s: Some(self.delay_ms / 1000.0),
+            ..PipelineConfig::default()
+        }
+    }
+
     /// The smallest output delay that covers the filter delay, the lookahead and (koma rule)
     /// the key gap, in ms, with the sentence saying so. Frame-valued settings are converted
     /// at 30 fps, the slowest common capture rate, where frames last longest.

@@ -315,14 +315,7 @@ pub async fn run_with(
     counters: Arc<Counters>,
 ) -> Result<Arc<Counters>> {
     let tracker = TaskTracker::new();
-    let mut pcfg = PipelineConfig {
-        keys: cfg.pipeline.keys.clone(),
-        grid_fps: cfg.pipeline.grid_fps,
-        on: cfg.pipeline.on,
-        ease: cfg.pipeline.ease,
-        output_delay_s: Some(cfg.pipeline.delay_ms / 1000.0),
-        ..PipelineConfig::default()
-    };
+    let mut pcfg = cfg.pipeline.pipeline_config();
     if let Some(p) = &cfg.pipeline.parts {
         pcfg.parts = Some(PartsFile::load(p)?);
     }
@@ -497,6 +490,13 @@ pub fn vmc_skeleton(names: &[String]) -> Skeleton {
             })
             .collect(),
     }
+}
+
+/// The assembled frame as (joints, channel values of the VMC skeleton).
+fn assembled(a: &Assembler) -> (usize, Vec<f64>) {
+    let mut v = Vec::with_capacity(a.names.len() * 6);
+    vmc_values(a, &mut v);
+    (a.names.len(), v)
 }
 
 fn vmc_values(asm: &Assembler, out: &mut Vec<f64>) {
@@ -688,11 +688,7 @@ impl InputTask {
                     return;
                 };
                 let mut frame = None;
-                let h = asm.message(&m, &mut |a| {
-                    let mut v = Vec::new();
-                    vmc_values(a, &mut v);
-                    frame = Some((a.names.len(), v));
-                });
+                let h = asm.message(&m, &mut |a| frame = Some(assembled(a)));
                 if let Some((n, v)) = frame {
                     vmc_frame(self.stream, n, v, self.now, self.outs, self.counters);
                 }
@@ -723,11 +719,7 @@ impl InputTask {
                     return;
                 };
                 let mut frame = None;
-                asm.bundle_end(&mut |a| {
-                    let mut v = Vec::new();
-                    vmc_values(a, &mut v);
-                    frame = Some((a.names.len(), v));
-                });
+                asm.bundle_end(&mut |a| frame = Some(assembled(a)));
                 if let Some((n, v)) = frame {
                     vmc_frame(self.stream, n, v, self.now, self.outs, self.counters);
                 }
@@ -954,11 +946,7 @@ impl InputTask {
         };
         if let Kind::Vmc { asm, .. } = &mut s.kind {
             let mut frame = None;
-            asm.flush(&mut |a| {
-                let mut v = Vec::new();
-                vmc_values(a, &mut v);
-                frame = Some((a.names.len(), v));
-            });
+            asm.flush(&mut |a| frame = Some(assembled(a)));
             if let Some((n, v)) = frame {
                 vmc_frame(&mut s, n, v, Instant::now(), &self.outs, &self.counters);
             }

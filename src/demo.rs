@@ -18,7 +18,6 @@ use crate::bake::{bake, BakeOptions, OutRate};
 use crate::bvh;
 use crate::config::{Config, InputKind, Output};
 use crate::daemon::{self, Counters};
-use crate::pipeline::PipelineConfig;
 use crate::plot;
 use crate::replay::{replay, ReplayOptions};
 
@@ -62,14 +61,7 @@ pub fn run(o: &DemoOptions) -> Result<()> {
         Output::Vmc { target, .. } => Some(*target),
         _ => None,
     });
-    let pcfg = PipelineConfig {
-        keys: cfg.pipeline.keys.clone(),
-        grid_fps: cfg.pipeline.grid_fps,
-        on: cfg.pipeline.on,
-        ease: cfg.pipeline.ease,
-        output_delay_s: Some(cfg.pipeline.delay_ms / 1000.0),
-        ..PipelineConfig::default()
-    };
+    let pcfg = cfg.pipeline.pipeline_config();
     if !o.quiet {
         eprintln!(
             "koma demo: daemon up (koma input {target}{}); replaying {BUNDLED_NAME} ({} frames, {:.1} s at {:.0} fps)",

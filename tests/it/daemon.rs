@@ -27,14 +27,7 @@ fn udp() -> std::net::UdpSocket {
 
 /// The drawings the in-process causal pipeline gives for `m` under `cfg`'s pipeline settings.
 fn in_process(m: &Motion, cfg: &Config) -> Vec<(String, u64, String, f64)> {
-    let pcfg = PipelineConfig {
-        keys: cfg.pipeline.keys.clone(),
-        grid_fps: cfg.pipeline.grid_fps,
-        on: cfg.pipeline.on,
-        ease: cfg.pipeline.ease,
-        output_delay_s: Some(cfg.pipeline.delay_ms / 1000.0),
-        ..PipelineConfig::default()
-    };
+    let pcfg = cfg.pipeline.pipeline_config();
     let mut s = StreamCore::new(m.skeleton.clone(), m.frame_time, &pcfg).unwrap();
     let mut d: Vec<Drawing> = Vec::new();
     for f in 0..m.frames() {
