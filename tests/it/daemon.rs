@@ -10,7 +10,6 @@ use koma::bvh::{self, Motion};
 use koma::config::Config;
 use koma::daemon::{self, Counters, Sockets};
 use koma::osc::{walk, Arg, Message, Visitor};
-use koma::pipeline::PipelineConfig;
 use koma::replay::{replay, ReplayOptions};
 use koma::stream::StreamCore;
 use koma::timing::Drawing;
