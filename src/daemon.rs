@@ -565,6 +565,7 @@ impl InputTask {
         let mut framed = UdpFramed::new(sock, DatagramCodec);
         let mut tick = tokio::time::interval(Duration::from_millis(100));
         let mut last_report = Instant::now();
+        let mut control_closed = false;
         loop {
             tokio::select! {
                 _ = shutdown.cancelled() => break,
@@ -576,10 +577,12 @@ impl InputTask {
                     }
                     None => break,
                 },
-                c = ctl.recv() => match c {
+                // With no control task the channel is closed: stop polling it (a closed
+                // broadcast receiver is always ready and would spin this loop).
+                c = ctl.recv(), if !control_closed => match c {
                     Ok(c) => self.control(c),
                     Err(broadcast::error::RecvError::Lagged(_)) => {}
-                    Err(broadcast::error::RecvError::Closed) => {}
+                    Err(broadcast::error::RecvError::Closed) => control_closed = true,
                 },
                 _ = tick.tick() => {
                     self.expire(Instant::now());
@@ -892,7 +895,7 @@ impl InputTask {
                             if let Kind::Koma { next_seq, .. } = &mut s.kind {
                                 *next_seq = Some(seq.wrapping_add(1));
                             }
-                            push_frame(s, values, now, &self.outs, &self.counters);
+                            push_frame(s, values, Some(now), &self.outs, &self.counters);
                             return;
                         }
                         self.counters.frames_out_of_order.fetch_add(1, Relaxed);
@@ -907,7 +910,7 @@ impl InputTask {
                         let fill = (lost as usize).min(((0.5 / ft).ceil() as usize).max(30));
                         if let Some(last) = s.last_input.clone() {
                             for _ in 0..fill {
-                                push_frame(s, &last, now, &self.outs, &self.counters);
+                                push_frame(s, &last, Some(now), &self.outs, &self.counters);
                             }
                         }
                     }
@@ -916,7 +919,7 @@ impl InputTask {
                     return;
                 };
                 *next_seq = Some(seq.wrapping_add(1));
-                push_frame(s, values, now, &self.outs, &self.counters);
+                push_frame(s, values, Some(now), &self.outs, &self.counters);
             }
             NativeMsg::End { stream } => {
                 if self.streams.contains_key(stream) {
@@ -1139,7 +1142,7 @@ fn vmc_frame(
         return;
     }
     let _ = warmup;
-    push_frame(s, &values, now, outs, counters);
+    push_frame(s, &values, Some(now), outs, counters);
 }
 
 fn build_vmc_core(
@@ -1166,17 +1169,18 @@ fn build_vmc_core(
     let sk = vmc_skeleton(&asm.names);
     let n = sk.channel_count();
     start_core(s, sk, ft, outs, counters);
-    for (t, mut v) in warmup {
+    for (_, mut v) in warmup {
         // Frames from before a bone appeared lack its channels: hold them at rest.
         v.resize(n, 0.0);
-        push_frame(s, &v, t, outs, counters);
+        // Warm-up frames waited for the rate estimate: not live latency.
+        push_frame(s, &v, None, outs, counters);
     }
 }
 
 fn push_frame(
     s: &mut Stream,
     values: &[f64],
-    arrived: Instant,
+    arrived: Option<Instant>,
     outs: &[OutHandle],
     counters: &Counters,
 ) {
@@ -1204,7 +1208,7 @@ fn push_frame(
         );
     }
     let taken = step_take(core.push(values));
-    emit(s, taken, Some(arrived), outs, counters);
+    emit(s, taken, arrived, outs, counters);
 }
 
 fn finish_core(s: &mut Stream, outs: &[OutHandle], counters: &Counters) {

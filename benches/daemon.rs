@@ -1,0 +1,265 @@
+//! Live benchmarks (print numbers, assert nothing): the pipeline per frame for 23- and 55-joint
+//! skeletons, the daemon on loopback with N VMC senders at 100 Hz, added latency, memory per
+//! stream, a bare receive loop for the same datagrams, and BVH parsing against bvhio.
+//! Run: `cargo bench --bench daemon` (or `tools/bench`). `KOMA_BENCH_STREAMS=1,10,100`.
+
+use std::sync::atomic::Ordering::Relaxed;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use glam::{Quat, Vec3};
+use koma::config::Config;
+use koma::daemon::{self, Counters, Sockets};
+use koma::pipeline::PipelineConfig;
+use koma::stream::StreamCore;
+use tokio::net::UdpSocket;
+use tokio_util::sync::CancellationToken;
+
+fn status_kb(key: &str) -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with(key))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse().ok())
+        })
+        .unwrap_or(0)
+}
+
+/// User + system CPU seconds of this process.
+fn cpu_s() -> f64 {
+    let s = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let f: Vec<&str> = s
+        .rsplit(')')
+        .next()
+        .unwrap_or("")
+        .split_whitespace()
+        .collect();
+    let tick = 100.0;
+    (f.get(11).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0)
+        + f.get(12).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0))
+        / tick
+}
+
+fn core_bench(joints: usize) -> f64 {
+    let names: Vec<String> = (0..joints)
+        .map(|i| {
+            if i == 0 {
+                "Root".into()
+            } else {
+                format!("B{i}")
+            }
+        })
+        .collect();
+    let sk = daemon::vmc_skeleton(&names);
+    let frames = 200_000 / joints.max(1) * 23;
+    let cfg = PipelineConfig {
+        output_delay_s: Some(0.6),
+        ..Config::default_config().pipeline.pipeline_config()
+    };
+    let mut s = StreamCore::new(sk.clone(), 0.01, &cfg).unwrap();
+    let mut v = vec![0.0; sk.channel_count()];
+    let t = Instant::now();
+    for f in 0..frames {
+        for j in 0..joints {
+            let x = f as f64 * 0.01;
+            v[j * 6 + 3] = 30.0 * (x * (0.7 + j as f64 * 0.05)).sin();
+            v[j * 6 + 4] = 20.0 * (x * 1.3 + j as f64).sin();
+        }
+        std::hint::black_box(s.push(&v));
+    }
+    frames as f64 / t.elapsed().as_secs_f64()
+}
+
+fn vmc_frame(names: &[String], f: usize) -> Vec<Vec<u8>> {
+    let pos = vec![Vec3::new(0.0, 0.1, 0.0); names.len()];
+    let rot: Vec<Quat> = (0..names.len())
+        .map(|i| Quat::from_rotation_x((f as f32 * 0.02 + i as f32).sin() * 0.5))
+        .collect();
+    let mut out = Vec::new();
+    koma::vmc::Encoder::default().encode(names, &pos, &rot, f as f32 / 100.0, 65000, &mut |d| {
+        out.push(d.to_vec())
+    });
+    out
+}
+
+async fn daemon_run(
+    streams: usize,
+    secs: f64,
+    names: &[String],
+) -> (u64, u64, f64, Arc<Counters>, u64, u64) {
+    let input = daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap();
+    let target = input.local_addr().unwrap();
+    let sink = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let cfg = Config::from_toml(&format!(
+        "[limits]\nmax_streams = 5000\nqueue = 100000\n[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"{}\"\nsend = \"change\"\n",
+        sink.local_addr().unwrap()
+    ))
+    .unwrap();
+    tokio::spawn(async move {
+        let mut buf = vec![0u8; 65536];
+        while sink.recv(&mut buf).await.is_ok() {}
+    });
+    let counters = Arc::new(Counters::default());
+    let token = CancellationToken::new();
+    let rss0 = status_kb("VmRSS:");
+    let d = tokio::spawn(daemon::run_with(
+        cfg,
+        Sockets {
+            inputs: vec![input],
+            control: None,
+        },
+        token.clone(),
+        counters.clone(),
+    ));
+    // Pre-encoded frames (100 of them, cycled) so the senders cost little.
+    let frames: Arc<Vec<Vec<u8>>> =
+        Arc::new((0..100).map(|f| vmc_frame(names, f).remove(0)).collect());
+    let cpu0 = cpu_s();
+    let t0 = Instant::now();
+    let mut tasks = Vec::new();
+    // Senders share sockets (one per 10 streams would merge them into one stream), so each
+    // stream is its own socket.
+    for _ in 0..streams {
+        let frames = frames.clone();
+        tasks.push(tokio::spawn(async move {
+            let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+            let mut tick = tokio::time::interval(Duration::from_millis(10));
+            let mut sent = 0u64;
+            while t0.elapsed().as_secs_f64() < secs {
+                tick.tick().await;
+                let _ = sock
+                    .send_to(&frames[sent as usize % frames.len()], target)
+                    .await;
+                sent += 1;
+            }
+            sent
+        }));
+    }
+    let mut sent = 0;
+    for t in tasks {
+        sent += t.await.unwrap();
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let rss1 = status_kb("VmRSS:");
+    let cpu = cpu_s() - cpu0;
+    token.cancel();
+    let c = d.await.unwrap().unwrap();
+    let frames_in = c.frames_in.load(Relaxed);
+    (sent, frames_in, cpu, c, rss0, rss1)
+}
+
+fn bare_receive(datagram: &[u8], secs: f64) -> f64 {
+    let rx = daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap();
+    rx.set_nonblocking(false).unwrap();
+    rx.set_read_timeout(Some(Duration::from_millis(200)))
+        .unwrap();
+    let addr = rx.local_addr().unwrap();
+    let d = datagram.to_vec();
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let s2 = stop.clone();
+    let tx = std::thread::spawn(move || {
+        let s = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        while !s2.load(Relaxed) {
+            let _ = s.send_to(&d, addr);
+        }
+    });
+    let mut buf = vec![0u8; 65536];
+    let t = Instant::now();
+    let mut n = 0u64;
+    while t.elapsed().as_secs_f64() < secs {
+        if rx.recv(&mut buf).is_ok() {
+            n += 1;
+        }
+    }
+    stop.store(true, Relaxed);
+    let _ = tx.join();
+    n as f64 / t.elapsed().as_secs_f64()
+}
+
+fn main() {
+    let rss_start = status_kb("VmRSS:");
+    println!("koma live benchmark");
+    println!(
+        "1. core pipeline (speed, causal filter, detector, timing, limited output), one thread:"
+    );
+    for j in [23usize, 55] {
+        println!(
+            "   {j:>3} joints: {:>10.0} frames/s   (target ≥ 1 M frames/s for 23 joints)",
+            core_bench(j)
+        );
+    }
+    let names: Vec<String> = std::iter::once("Root".to_string())
+        .chain((1..=55).map(|i| format!("Bone{i:02}")))
+        .collect();
+    let one = vmc_frame(&names, 0).remove(0);
+    println!("2. daemon on loopback: N VMC senders at 100 Hz, 55 bones, one {}-byte bundle a frame → koma → a receiver (5 s each)", one.len());
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let list: Vec<usize> = std::env::var("KOMA_BENCH_STREAMS")
+        .ok()
+        .map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect())
+        .unwrap_or(vec![1, 10, 100, 1000]);
+    println!(
+        "   {:>5} {:>9} {:>9} {:>7} {:>14} {:>10} {:>10} {:>10} {:>13}",
+        "N",
+        "sent",
+        "frames in",
+        "lost %",
+        "CPU ms/s/strm",
+        "lat p50",
+        "lat p99",
+        "lat p99.9",
+        "RSS/stream"
+    );
+    for n in list {
+        let (sent, got, cpu, c, rss0, rss1) = rt.block_on(daemon_run(n, 5.0, &names));
+        // Frames are counted after the 8-frame warm-up that measures each sender's rate.
+        let lost = sent.saturating_sub(got) as f64 / sent.max(1) as f64 * 100.0;
+        let q = |p: f64| {
+            c.latency_quantile_us(p)
+                .map_or("-".to_string(), |u| format!("<{u}µs"))
+        };
+        println!(
+            "   {n:>5} {sent:>9} {got:>9} {lost:>6.2}% {:>14.3} {:>10} {:>10} {:>10} {:>10} KiB",
+            cpu * 1000.0 / 5.0 / n as f64,
+            q(0.5),
+            q(0.99),
+            q(0.999),
+            (rss1.saturating_sub(rss0)) / n as u64
+        );
+    }
+    println!("   (CPU is the whole process: senders, daemon and receiver on the same 2 cores)");
+    println!(
+        "3. bare receive loop (one blocking recv per datagram, same bundle): {:.0} datagrams/s",
+        bare_receive(&one, 2.0)
+    );
+    println!("4. memory: {rss_start} KiB RSS at start (the whole bench binary, before any stream); per stream see the table (55 bones, K = 150 ms, window 200 ms)");
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/data/bvh/assimp_Boxing_Toes.bvh");
+    if root.exists() {
+        let t = Instant::now();
+        let reps = 20;
+        for _ in 0..reps {
+            std::hint::black_box(koma::bvh::read_file(&root).unwrap());
+        }
+        let koma_ms = t.elapsed().as_secs_f64() * 1000.0 / reps as f64;
+        let py = std::process::Command::new("python3")
+            .args(["-c", "import bvhio,sys,time\nt=time.perf_counter()\nfor _ in range(3): bvhio.readAsBvh(sys.argv[1])\nprint((time.perf_counter()-t)/3*1000)"])
+            .arg(&root)
+            .output();
+        let py_ms = py.ok().filter(|o| o.status.success()).and_then(|o| {
+            String::from_utf8_lossy(&o.stdout)
+                .trim()
+                .parse::<f64>()
+                .ok()
+        });
+        match py_ms {
+            Some(p) => println!("5. parse assimp_Boxing_Toes.bvh: koma {koma_ms:.1} ms, bvhio (Python) {p:.0} ms — {:.0}×", p / koma_ms),
+            None => println!("5. parse assimp_Boxing_Toes.bvh: koma {koma_ms:.1} ms (bvhio not installed)"),
+        }
+    }
+}
