@@ -204,7 +204,7 @@ fn main() {
         .map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect())
         .unwrap_or(vec![1, 10, 100, 1000]);
     println!(
-        "   {:>5} {:>9} {:>9} {:>7} {:>14} {:>10} {:>10} {:>10} {:>13}",
+        "   {:>5} {:>9} {:>9} {:>7} {:>14} {:>10} {:>10} {:>10} {:>10} {:>10} {:>13}",
         "N",
         "sent",
         "frames in",
@@ -213,6 +213,8 @@ fn main() {
         "lat p50",
         "lat p99",
         "lat p99.9",
+        "send±p50",
+        "send±p99",
         "RSS/stream"
     );
     for n in list {
@@ -223,16 +225,22 @@ fn main() {
             c.latency_quantile_us(p)
                 .map_or("-".to_string(), |u| format!("<{u}µs"))
         };
+        let j = |p: f64| {
+            c.jitter_quantile_us(p)
+                .map_or("-".to_string(), |u| format!("<{u}µs"))
+        };
         println!(
-            "   {n:>5} {sent:>9} {got:>9} {lost:>6.2}% {:>14.3} {:>10} {:>10} {:>10} {:>10} KiB",
+            "   {n:>5} {sent:>9} {got:>9} {lost:>6.2}% {:>14.3} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} KiB",
             cpu * 1000.0 / 5.0 / n as f64,
             q(0.5),
             q(0.99),
             q(0.999),
+            j(0.5),
+            j(0.99),
             (rss1.saturating_sub(rss0)) / n as u64
         );
     }
-    println!("   (CPU is the whole process: senders, daemon and receiver on the same 2 cores)");
+    println!("   (CPU is the whole process: senders, daemon and receiver on the same 2 cores; lat = koma's own time from a pose ready to sent; send± = send time against the ideal grid)");
     println!(
         "3. bare receive loop (one blocking recv per datagram, same bundle): {:.0} datagrams/s",
         bare_receive(&one, 2.0)

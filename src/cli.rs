@@ -790,6 +790,9 @@ fn cmd_run(config: Option<&Path>) -> Result<()> {
         if let (Some(p50), Some(p99)) = (counters.latency_quantile_us(0.5), counters.latency_quantile_us(0.99)) {
             eprintln!("koma: added latency beyond the delay: p50 < {p50} µs, p99 < {p99} µs");
         }
+        if let (Some(p50), Some(p99)) = (counters.jitter_quantile_us(0.5), counters.jitter_quantile_us(0.99)) {
+            eprintln!("koma: send time against the ideal grid (± error): p50 < {p50} µs, p99 < {p99} µs");
+        }
         Ok(())
     })
 }

@@ -370,15 +370,15 @@ impl Config {
             min_gap: c.span(p, path, "min_gap", d.min_gap),
             settle: c.bool(p, path, "settle", true),
         };
-        let delay = c.span(p, path, "delay", Span::Millis(600.0));
+        let delay = c.span(p, path, "delay", Span::Millis(750.0));
         let delay_ms = match delay {
             Span::Millis(ms) => ms,
             Span::Frames(_) => {
                 c.err(
                     "pipeline.delay",
-                    "give the output delay as a duration (\"600ms\")",
+                    "give the output delay as a duration (\"750ms\")",
                 );
-                600.0
+                750.0
             }
         };
         let parts = c.str(p, path, "parts", "");
@@ -579,8 +579,9 @@ impl PipelineSection {
         }
     }
 
-    /// The smallest output delay that covers the filter delay, the lookahead and (koma rule)
-    /// the key gap, in ms, with the sentence saying so. Frame-valued settings are converted
+    /// The smallest output delay that covers the filter delay, the lookahead, (koma rule) the
+    /// key gap and the part-key merge and slot decision (1.5 exposures), in ms, with the
+    /// sentence saying so; a parts file with a longer exposure needs more. Frame-valued settings are converted
     /// at 30 fps, the slowest common capture rate, where frames last longest.
     pub fn min_delay_ms(&self) -> Option<(f64, String)> {
         let ms = |s: Span| match s {
@@ -603,11 +604,14 @@ impl PipelineSection {
         } else {
             0.0
         };
-        let need = filter_ms + look + gap;
+        // Joint keys within one exposure merge into a part key, and a slot is decided once
+        // keys half an exposure past it are final: one and a half exposures more.
+        let exposure = 1.5 * self.on as f64 / self.grid_fps * 1000.0;
+        let need = filter_ms + look + gap + exposure;
         Some((
             need,
             format!(
-                "the filter delay ({filter_ms:.0}ms) plus the lookahead ({look:.0}ms){}: at least {need:.0}ms",
+                "the filter delay ({filter_ms:.0}ms) plus the lookahead ({look:.0}ms){} plus 1.5 exposures ({exposure:.0}ms): at least {need:.0}ms",
                 if gap > 0.0 { format!(" plus the minimum key gap ({gap:.0}ms)") } else { String::new() }
             ),
         ))
@@ -623,7 +627,7 @@ mod tests {
         let c = Config::default_config();
         assert_eq!(c.inputs.len(), 2);
         assert_eq!(c.outputs.len(), 1);
-        assert_eq!(c.pipeline.delay_ms, 600.0);
+        assert_eq!(c.pipeline.delay_ms, 750.0);
     }
 
     #[test]

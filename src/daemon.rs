@@ -89,6 +89,9 @@ pub struct Counters {
     /// Time from a datagram's arrival to the send of the VMC pose it completed, µs: a
     /// log histogram with four buckets per power of two (±12 % resolution).
     pub latency_us: Histogram,
+    /// How far each live VMC send was from its ideal time (stream start + source time of its
+    /// grid frame + D), early or late, µs, same buckets.
+    pub jitter_us: Histogram,
 }
 
 impl Counters {
@@ -130,28 +133,37 @@ impl Counters {
         self.latency_us[latency_bucket(us)].fetch_add(1, Relaxed);
     }
 
-    /// The latency quantile `q` (0..1) as the upper edge of its bucket, µs.
-    pub fn latency_quantile_us(&self, q: f64) -> Option<u64> {
-        let counts: Vec<u64> = self.latency_us.iter().map(|c| c.load(Relaxed)).collect();
-        let total: u64 = counts.iter().sum();
-        if total == 0 {
-            return None;
-        }
-        let want = ((q * total as f64).ceil() as u64).max(1);
-        let mut acc = 0;
-        for (k, c) in counts.iter().enumerate() {
-            acc += c;
-            if acc >= want {
-                return Some(bucket_upper_us(k));
-            }
-        }
-        None
+    fn record_jitter(&self, d: Duration) {
+        let us = (d.as_micros() as u64).max(1);
+        self.jitter_us[latency_bucket(us)].fetch_add(1, Relaxed);
     }
 
-    /// Sends timed so far.
-    pub fn latency_samples(&self) -> u64 {
-        self.latency_us.iter().map(|c| c.load(Relaxed)).sum()
+    /// The latency quantile `q` (0..1) as the upper edge of its bucket, µs.
+    pub fn latency_quantile_us(&self, q: f64) -> Option<u64> {
+        quantile(&self.latency_us, q)
     }
+
+    /// The quantile `q` of send-time error against the ideal grid (early or late), µs.
+    pub fn jitter_quantile_us(&self, q: f64) -> Option<u64> {
+        quantile(&self.jitter_us, q)
+    }
+}
+
+fn quantile(h: &Histogram, q: f64) -> Option<u64> {
+    let counts: Vec<u64> = h.iter().map(|c| c.load(Relaxed)).collect();
+    let total: u64 = counts.iter().sum();
+    if total == 0 {
+        return None;
+    }
+    let want = ((q * total as f64).ceil() as u64).max(1);
+    let mut acc = 0;
+    for (k, c) in counts.iter().enumerate() {
+        acc += c;
+        if acc >= want {
+            return Some(bucket_upper_us(k));
+        }
+    }
+    None
 }
 
 fn latency_bucket(us: u64) -> usize {
@@ -200,6 +212,11 @@ pub enum OutEvent {
         /// Arrival of the datagram that completed this frame (`None` for the end-of-stream
         /// flush, which is not live).
         arrived: Option<Instant>,
+        /// When this frame is due on the wire: the stream's start + its source time + D
+        /// (`due`), and the same for the grid frame holding it (`due_grid`, when its drawing
+        /// first shows). `None` when not live.
+        due: Option<Instant>,
+        due_grid: Option<Instant>,
     },
     Drawing {
         stream: Arc<str>,
@@ -538,6 +555,10 @@ struct Stream {
     last_limited: Option<Arc<[f64]>>,
     /// The last frame received (held through short gaps).
     last_input: Option<Vec<f64>>,
+    /// Estimated arrival instant of frame 0: follows the earliest `arrival − k·frame_time`
+    /// down at once and up slowly, so one delayed datagram does not move it but a sender's
+    /// clock drift does.
+    t0: Option<Instant>,
     frames_in: u64,
     drawings: u64,
     malformed: u64,
@@ -910,7 +931,7 @@ impl InputTask {
                         let fill = (lost as usize).min(((0.5 / ft).ceil() as usize).max(30));
                         if let Some(last) = s.last_input.clone() {
                             for _ in 0..fill {
-                                push_frame(s, &last, Some(now), &self.outs, &self.counters);
+                                push_frame(s, &last, None, &self.outs, &self.counters);
                             }
                         }
                     }
@@ -1058,6 +1079,7 @@ fn new_stream(id: &str, kind: Kind, pcfg: PipelineConfig) -> Stream {
         last_seen: Instant::now(),
         last_limited: None,
         last_input: None,
+        t0: None,
         frames_in: 0,
         drawings: 0,
         malformed: 0,
@@ -1207,6 +1229,17 @@ fn push_frame(
             },
         );
     }
+    if let Some(a) = arrived {
+        let k = core.frames_in() as f64;
+        let ft = core.frame_time;
+        if let Some(cand) = a.checked_sub(Duration::from_secs_f64(k * ft)) {
+            s.t0 = Some(match s.t0 {
+                None => cand,
+                Some(t0) if cand < t0 => cand,
+                Some(t0) => t0 + (cand - t0) / 100,
+            });
+        }
+    }
     let taken = step_take(core.push(values));
     emit(s, taken, arrived, outs, counters);
 }
@@ -1277,10 +1310,16 @@ fn emit(
             },
         );
     }
+    let delay = s.pcfg.output_delay_s.unwrap_or(0.0);
+    let grid_fps = s.pcfg.grid_fps;
     for (frame, values) in t.limited {
         let values: Arc<[f64]> = Arc::from(values);
         let changed = s.last_limited.as_ref().is_none_or(|p| **p != *values);
         s.last_limited = Some(values.clone());
+        let live = arrived.and(s.t0);
+        let at = |secs: f64| live.map(|t0| t0 + Duration::from_secs_f64(secs.max(0.0) + delay));
+        let src = frame as f64 * ft;
+        let grid_t = ((src * grid_fps + 1e-9).floor() / grid_fps).min(src);
         send_out(
             outs,
             counters,
@@ -1291,8 +1330,38 @@ fn emit(
                 changed,
                 skeleton: s.skeleton.clone(),
                 arrived,
+                due: at(src),
+                due_grid: at(grid_t),
             },
         );
+    }
+}
+
+/// How early a due send may go (see `vmc_output`).
+const EARLY: Duration = Duration::from_micros(800);
+
+/// One send waiting for its time.
+struct Due {
+    at: Instant,
+    seq: u64,
+    ev: OutEvent,
+}
+
+impl PartialEq for Due {
+    fn eq(&self, o: &Self) -> bool {
+        (self.at, self.seq) == (o.at, o.seq)
+    }
+}
+impl Eq for Due {}
+impl PartialOrd for Due {
+    fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for Due {
+    fn cmp(&self, o: &Self) -> std::cmp::Ordering {
+        // Earliest first out of a max-heap.
+        (o.at, o.seq).cmp(&(self.at, self.seq))
     }
 }
 
@@ -1304,43 +1373,114 @@ async fn vmc_output(
     mode: SendMode,
     counters: Arc<Counters>,
 ) {
-    let mut enc = vmc::Encoder::default();
-    let mut dgrams: Vec<Vec<u8>> = Vec::new();
-    let start = Instant::now();
-    let mut names: Vec<String> = Vec::new();
-    let (mut pos, mut rot) = (Vec::<Vec3>::new(), Vec::<Quat>::new());
-    while let Some(ev) = rx.recv().await {
-        match ev {
+    let mut w = VmcWriter {
+        enc: vmc::Encoder::default(),
+        dgrams: Vec::new(),
+        start: Instant::now(),
+        names: Vec::new(),
+        pos: Vec::new(),
+        rot: Vec::new(),
+    };
+    // Poses are released at their due time (decided a little ahead by the pipeline), from a
+    // heap ordered by due time so streams interleave correctly.
+    let mut heap = std::collections::BinaryHeap::<Due>::new();
+    let mut seq = 0u64;
+    let mut open = true;
+    while open || !heap.is_empty() {
+        let next = heap.peek().map(|d| d.at);
+        tokio::select! {
+            ev = rx.recv(), if open => match ev {
+                Some(ev) => {
+                    let at = match &ev {
+                        OutEvent::Limited { changed, due, due_grid, .. } => {
+                            if mode == SendMode::Change && !changed {
+                                continue;
+                            }
+                            let d = if mode == SendMode::Change { *due_grid } else { *due };
+                            d.unwrap_or_else(Instant::now)
+                        }
+                        OutEvent::Passthrough(_) => Instant::now(),
+                        _ => continue,
+                    };
+                    seq += 1;
+                    heap.push(Due { at, seq, ev });
+                }
+                None => open = false,
+            },
+            // tokio's timer ticks in whole milliseconds: wake up to EARLY before the due time
+            // so sends land within about a millisecond either side of it.
+            _ = tokio::time::sleep_until(next.map_or_else(Instant::now, |t| t.checked_sub(EARLY).unwrap_or(t)).into()), if next.is_some() => {
+                let now = Instant::now() + EARLY;
+                while heap.peek().is_some_and(|d| d.at <= now || !open) {
+                    let d = heap.pop().expect("peeked");
+                    w.send(d, &sock, target, bundle_bytes, &counters).await;
+                }
+            }
+        }
+    }
+}
+
+struct VmcWriter {
+    enc: vmc::Encoder,
+    dgrams: Vec<Vec<u8>>,
+    start: Instant,
+    names: Vec<String>,
+    pos: Vec<Vec3>,
+    rot: Vec<Quat>,
+}
+
+impl VmcWriter {
+    async fn send(
+        &mut self,
+        d: Due,
+        sock: &UdpSocket,
+        target: SocketAddr,
+        bundle_bytes: usize,
+        counters: &Counters,
+    ) {
+        match d.ev {
             OutEvent::Limited {
                 values,
-                changed,
                 skeleton,
                 arrived,
                 ..
             } => {
-                if mode == SendMode::Change && !changed {
-                    continue;
-                }
                 let pose = skeleton.pose(&values);
-                names.clear();
-                names.extend(skeleton.joints.iter().map(|j| j.name.clone()));
-                pos.clear();
-                rot.clear();
-                pos.extend(pose.translations.iter().map(|t| t.as_vec3()));
-                rot.extend(pose.rotations.iter().map(|q| q.as_quat()));
-                dgrams.clear();
-                let t = start.elapsed().as_secs_f32();
-                enc.encode(&names, &pos, &rot, t, bundle_bytes, &mut |d| {
-                    dgrams.push(d.to_vec())
-                });
-                for d in &dgrams {
-                    match sock.send_to(d, target).await {
+                self.names.clear();
+                self.names
+                    .extend(skeleton.joints.iter().map(|j| j.name.clone()));
+                self.pos.clear();
+                self.rot.clear();
+                self.pos
+                    .extend(pose.translations.iter().map(|t| t.as_vec3()));
+                self.rot.extend(pose.rotations.iter().map(|q| q.as_quat()));
+                self.dgrams.clear();
+                let t = self.start.elapsed().as_secs_f32();
+                let dg = &mut self.dgrams;
+                self.enc.encode(
+                    &self.names,
+                    &self.pos,
+                    &self.rot,
+                    t,
+                    bundle_bytes,
+                    &mut |x| dg.push(x.to_vec()),
+                );
+                for x in &self.dgrams {
+                    match sock.send_to(x, target).await {
                         Ok(_) => counters.datagrams_sent.fetch_add(1, Relaxed),
                         Err(_) => counters.output_errors.fetch_add(1, Relaxed),
                     };
                 }
                 if let Some(a) = arrived {
-                    counters.record_latency(a.elapsed());
+                    // koma's own share: from when the pose could go (arrived and due) to sent.
+                    let done = Instant::now();
+                    counters.record_latency(done.saturating_duration_since(a.max(d.at)));
+                    let off = if done > d.at {
+                        done - d.at
+                    } else {
+                        d.at - done
+                    };
+                    counters.record_jitter(off);
                 }
             }
             OutEvent::Passthrough(b) => {

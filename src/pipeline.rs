@@ -381,6 +381,9 @@ impl TimingEntry {
     }
 }
 
+/// Live: drawings are decided this many source frames before they are due (`t + delay`).
+pub const DECISION_LEAD_FRAMES: f64 = 2.0;
+
 /// Everything a pipeline needs besides the skeleton.
 #[derive(Debug, Clone)]
 pub struct PipelineConfig {
@@ -649,7 +652,10 @@ impl Pipeline {
         // Planners: keys are final up to the horizon.
         let frames = self.keyer.frames_in();
         if let (false, true, Some(delay)) = (finishing, frames > 0, self.output_delay_s) {
-            let now = (frames - 1) as f64 * self.frame_time - delay;
+            // Decide DECISION_LEAD_FRAMES before the drawings are due, so a sender can
+            // release them at their exact time rather than on the next input frame.
+            let now = (frames - 1) as f64 * self.frame_time - delay
+                + DECISION_LEAD_FRAMES * self.frame_time;
             for s in self.states.iter_mut() {
                 // Part keys are final up to the horizon, except where a cluster is still
                 // open: its key can land anywhere from its first joint key on.
