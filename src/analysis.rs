@@ -1,5 +1,6 @@
 //! The offline driver of the key-frame core: a whole [`Motion`] pushed frame by frame through
-//! [`SpeedMeter`] → [`Filter`] → [`Detector`], exactly as the live path pushes frames.
+//! [`SpeedMeter`] → [`crate::signal::Filter`] → [`crate::detect::Detector`] (through
+//! [`JointKeyer`]), exactly as the live path pushes frames.
 //!
 //! Owns: [`KeyParams`] (what a user sets, in frames or durations) and their resolution into
 //! per-stream frames ([`Resolved`]), and [`analyze`] with its [`Analysis`] result.

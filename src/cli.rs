@@ -182,7 +182,7 @@ pub struct TimingArgs {
     /// Per-key overrides: a JSON list of {"frame", "weight"} / {"frame", "hold"}.
     #[arg(long)]
     pub timing: Option<PathBuf>,
-    /// Per-part animation: a TOML file of [[part]] tables (see config/parts.toml).
+    /// Per-part animation: a TOML file of `[[part]]` tables (see config/parts.toml).
     #[arg(long)]
     pub parts: Option<PathBuf>,
 }
