@@ -149,6 +149,58 @@ async fn daemon_run(
     (sent, frames_in, cpu, c, rss0, rss1)
 }
 
+/// The same N-sender load against the Python peer (python-osc + numpy); returns (sent,
+/// processed) or None when python-osc/numpy are missing.
+async fn python_peer(streams: usize, secs: f64, names: &[String]) -> Option<(u64, u64)> {
+    use tokio::io::AsyncBufReadExt;
+    let script =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/interop/peer_receiver.py");
+    let mut child = tokio::process::Command::new("python3")
+        .arg(script)
+        .arg("1.5")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .ok()?;
+    let mut lines = tokio::io::BufReader::new(child.stdout.take()?).lines();
+    let port: u16 = lines
+        .next_line()
+        .await
+        .ok()??
+        .strip_prefix("PORT ")?
+        .parse()
+        .ok()?;
+    let target: std::net::SocketAddr = format!("127.0.0.1:{port}").parse().ok()?;
+    let frames: Arc<Vec<Vec<u8>>> =
+        Arc::new((0..100).map(|f| vmc_frame(names, f).remove(0)).collect());
+    let t0 = Instant::now();
+    let mut tasks = Vec::new();
+    for _ in 0..streams {
+        let frames = frames.clone();
+        tasks.push(tokio::spawn(async move {
+            let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+            let mut tick = tokio::time::interval(Duration::from_millis(10));
+            let mut sent = 0u64;
+            while t0.elapsed().as_secs_f64() < secs {
+                tick.tick().await;
+                let _ = sock
+                    .send_to(&frames[sent as usize % frames.len()], target)
+                    .await;
+                sent += 1;
+            }
+            sent
+        }));
+    }
+    let mut sent = 0;
+    for t in tasks {
+        sent += t.await.ok()?;
+    }
+    let line = lines.next_line().await.ok()??;
+    let _ = child.wait().await;
+    let v: serde_json::Value = serde_json::from_str(&line).ok()?;
+    Some((sent, v["frames"].as_u64()?))
+}
+
 fn bare_receive(datagram: &[u8], secs: f64) -> f64 {
     let rx = daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap();
     rx.set_nonblocking(false).unwrap();
@@ -241,11 +293,24 @@ fn main() {
         );
     }
     println!("   (CPU is the whole process: senders, daemon and receiver on the same 2 cores; lat = koma's own time from a pose ready to sent; send± = send time against the ideal grid)");
+    println!("3. the peer a user would otherwise write (python-osc + numpy: speed, causal average, paper rule, hold), same senders:");
+    for n in [1usize, 10, 100] {
+        match rt.block_on(python_peer(n, 5.0, &names)) {
+            Some((sent, got)) => println!(
+                "   {n:>5} senders: sent {sent}, processed {got}, lost {:.1} %  (koma above: 0 % up to 100)",
+                sent.saturating_sub(got) as f64 / sent.max(1) as f64 * 100.0
+            ),
+            None => {
+                println!("   python-osc or numpy missing (pip install python-osc numpy)");
+                break;
+            }
+        }
+    }
     println!(
-        "3. bare receive loop (one blocking recv per datagram, same bundle): {:.0} datagrams/s",
+        "4. bare receive loop (one blocking recv per datagram, same bundle): {:.0} datagrams/s",
         bare_receive(&one, 2.0)
     );
-    println!("4. memory: {rss_start} KiB RSS at start (the whole bench binary, before any stream); per stream see the table (55 bones, K = 150 ms, window 200 ms)");
+    println!("5. memory: {rss_start} KiB RSS at start (the whole bench binary, before any stream); per stream see the table (55 bones, K = 150 ms, window 200 ms)");
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../shared/data/bvh/assimp_Boxing_Toes.bvh");
     if root.exists() {
@@ -266,8 +331,8 @@ fn main() {
                 .ok()
         });
         match py_ms {
-            Some(p) => println!("5. parse assimp_Boxing_Toes.bvh: koma {koma_ms:.1} ms, bvhio (Python) {p:.0} ms — {:.0}×", p / koma_ms),
-            None => println!("5. parse assimp_Boxing_Toes.bvh: koma {koma_ms:.1} ms (bvhio not installed)"),
+            Some(p) => println!("6. parse assimp_Boxing_Toes.bvh: koma {koma_ms:.1} ms, bvhio (Python) {p:.0} ms — {:.0}×", p / koma_ms),
+            None => println!("6. parse assimp_Boxing_Toes.bvh: koma {koma_ms:.1} ms (bvhio not installed)"),
         }
     }
 }
