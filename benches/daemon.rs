@@ -83,6 +83,39 @@ fn vmc_frame(names: &[String], f: usize) -> Vec<Vec<u8>> {
     out
 }
 
+/// `streams` senders, each its own socket (one sender address = one stream), sending the
+/// pre-encoded frames in turn at 100 Hz for `secs`; returns datagrams sent.
+async fn send_load(
+    streams: usize,
+    secs: f64,
+    target: std::net::SocketAddr,
+    frames: Arc<Vec<Vec<u8>>>,
+) -> u64 {
+    let t0 = Instant::now();
+    let mut tasks = Vec::new();
+    for _ in 0..streams {
+        let frames = frames.clone();
+        tasks.push(tokio::spawn(async move {
+            let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+            let mut tick = tokio::time::interval(Duration::from_millis(10));
+            let mut sent = 0u64;
+            while t0.elapsed().as_secs_f64() < secs {
+                tick.tick().await;
+                let _ = sock
+                    .send_to(&frames[sent as usize % frames.len()], target)
+                    .await;
+                sent += 1;
+            }
+            sent
+        }));
+    }
+    let mut sent = 0;
+    for t in tasks {
+        sent += t.await.unwrap_or(0);
+    }
+    sent
+}
+
 async fn daemon_run(
     streams: usize,
     secs: f64,
@@ -116,30 +149,7 @@ async fn daemon_run(
     let frames: Arc<Vec<Vec<u8>>> =
         Arc::new((0..100).map(|f| vmc_frame(names, f).remove(0)).collect());
     let cpu0 = cpu_s();
-    let t0 = Instant::now();
-    let mut tasks = Vec::new();
-    // Senders share sockets (one per 10 streams would merge them into one stream), so each
-    // stream is its own socket.
-    for _ in 0..streams {
-        let frames = frames.clone();
-        tasks.push(tokio::spawn(async move {
-            let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
-            let mut tick = tokio::time::interval(Duration::from_millis(10));
-            let mut sent = 0u64;
-            while t0.elapsed().as_secs_f64() < secs {
-                tick.tick().await;
-                let _ = sock
-                    .send_to(&frames[sent as usize % frames.len()], target)
-                    .await;
-                sent += 1;
-            }
-            sent
-        }));
-    }
-    let mut sent = 0;
-    for t in tasks {
-        sent += t.await.unwrap();
-    }
+    let sent = send_load(streams, secs, target, frames).await;
     tokio::time::sleep(Duration::from_millis(300)).await;
     let rss1 = status_kb("VmRSS:");
     let cpu = cpu_s() - cpu0;
@@ -173,28 +183,7 @@ async fn python_peer(streams: usize, secs: f64, names: &[String]) -> Option<(u64
     let target: std::net::SocketAddr = format!("127.0.0.1:{port}").parse().ok()?;
     let frames: Arc<Vec<Vec<u8>>> =
         Arc::new((0..100).map(|f| vmc_frame(names, f).remove(0)).collect());
-    let t0 = Instant::now();
-    let mut tasks = Vec::new();
-    for _ in 0..streams {
-        let frames = frames.clone();
-        tasks.push(tokio::spawn(async move {
-            let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
-            let mut tick = tokio::time::interval(Duration::from_millis(10));
-            let mut sent = 0u64;
-            while t0.elapsed().as_secs_f64() < secs {
-                tick.tick().await;
-                let _ = sock
-                    .send_to(&frames[sent as usize % frames.len()], target)
-                    .await;
-                sent += 1;
-            }
-            sent
-        }));
-    }
-    let mut sent = 0;
-    for t in tasks {
-        sent += t.await.ok()?;
-    }
+    let sent = send_load(streams, secs, target, frames).await;
     let line = lines.next_line().await.ok()??;
     let _ = child.wait().await;
     let v: serde_json::Value = serde_json::from_str(&line).ok()?;

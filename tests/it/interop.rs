@@ -48,6 +48,26 @@ fn python_module(m: &str) -> bool {
     )
 }
 
+/// Starts the python-osc VMC receiver; returns it, its stdout lines and its port.
+fn vmc_receiver(
+    idle_s: &str,
+) -> (
+    std::process::Child,
+    std::io::Lines<BufReader<std::process::ChildStdout>>,
+    u16,
+) {
+    let mut rx = Command::new("python3")
+        .arg(script("vmc_receiver.py"))
+        .arg(idle_s)
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(rx.stdout.take().unwrap()).lines();
+    let first = lines.next().unwrap().unwrap();
+    let port: u16 = first.strip_prefix("PORT ").expect(&first).parse().unwrap();
+    (rx, lines, port)
+}
+
 fn udp() -> std::net::UdpSocket {
     daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap()
 }
@@ -57,15 +77,7 @@ fn python_osc_sends_vmc_into_koma_and_reads_koma_vmc_back() {
     if !python_module("pythonosc") {
         return;
     }
-    let mut rx = Command::new("python3")
-        .arg(script("vmc_receiver.py"))
-        .arg("1.5")
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut lines = BufReader::new(rx.stdout.take().unwrap()).lines();
-    let first = lines.next().unwrap().unwrap();
-    let port: u16 = first.strip_prefix("PORT ").expect(&first).parse().unwrap();
+    let (mut rx, mut lines, port) = vmc_receiver("1.5");
     let input = udp();
     let input_port = input.local_addr().unwrap().port();
     let cfg = Config::from_toml(&format!(
@@ -126,15 +138,7 @@ fn koma_replay_as_vmc_reads_back_in_python_osc_with_unity_bones() {
     if !python_module("pythonosc") {
         return;
     }
-    let mut rx = Command::new("python3")
-        .arg(script("vmc_receiver.py"))
-        .arg("1.0")
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut lines = BufReader::new(rx.stdout.take().unwrap()).lines();
-    let first = lines.next().unwrap().unwrap();
-    let port: u16 = first.strip_prefix("PORT ").expect(&first).parse().unwrap();
+    let (mut rx, mut lines, port) = vmc_receiver("1.0");
     let m = load("bandai_dataset-1_kick_normal_001.bvh");
     let rt = tokio::runtime::Runtime::new().unwrap();
     let opts = ReplayOptions {
