@@ -71,11 +71,15 @@ pub fn sample_values(m: &Motion, t: f64, out: &mut Vec<f64>) {
         out.extend_from_slice(m.frame(i + 1));
         return;
     }
-    let sk = &m.skeleton;
-    let (a, b) = (sk.pose(m.frame(i)), sk.pose(m.frame(i + 1)));
+    interpolate_values(&m.skeleton, m.frame(i), m.frame(i + 1), frac, out);
+}
+
+/// Channel values `frac` of the way from frame values `a` to `b`: rotations slerped,
+/// translations lerped, angles unwrapped toward `a`.
+pub fn interpolate_values(sk: &Skeleton, a: &[f64], b: &[f64], frac: f64, out: &mut Vec<f64>) {
     let mut p = Pose::default();
-    a.lerp(&b, frac, &mut p);
-    values_near(sk, &p, m.frame(i), out);
+    sk.pose(a).lerp(&sk.pose(b), frac, &mut p);
+    values_near(sk, &p, a, out);
 }
 
 /// Encodes a pose in the skeleton's channel layout, each angle unwrapped toward `reference`.
@@ -353,8 +357,6 @@ pub fn key_pose_error(
         on: 1,
     };
     let mut world_key = Vec::new();
-    let mut world_d = Vec::new();
-    let mut vals = Vec::new();
     let (mut sum_pos, mut max_pos, mut sum_rot, mut count) = (0.0, 0.0f64, 0.0, 0usize);
     for k in keys {
         let joints = parts.joints(k.part);
@@ -369,26 +371,15 @@ pub fn key_pose_error(
             .iter()
             .filter(|d| d.part == k.part && (d.grid_frame as i64 - gk).abs() <= 1)
         {
-            sample_values(m, d.source_time, &mut vals);
-            let pose = sk.pose(&vals);
-            sk.world_positions(&pose, &mut world_d);
-            let pos: f64 = joints
-                .iter()
-                .map(|&j| (world_d[j] - world_key[j]).length())
-                .sum::<f64>()
-                / joints.len() as f64;
-            let rot: f64 = joints
-                .iter()
-                .map(|&j| rotation_angle(pose.rotations[j], key_pose.rotations[j]).to_degrees())
-                .sum::<f64>()
-                / joints.len() as f64;
+            let (pos, rot) = drawing_error(m, d.source_time, &key_pose, &world_key, &joints);
             if best.is_none_or(|(bp, _)| pos < bp) {
                 best = Some((pos, rot));
             }
         }
         // No drawing near the key at all: what is on screen then is the measure.
-        let (pos, rot) =
-            best.unwrap_or_else(|| on_screen_error(m, k, drawings, &joints, grid_fps, &world_key));
+        let (pos, rot) = best.unwrap_or_else(|| {
+            on_screen_error(m, k, drawings, &joints, grid_fps, &key_pose, &world_key)
+        });
         sum_pos += pos;
         sum_rot += rot;
         max_pos = max_pos.max(pos);
@@ -410,34 +401,48 @@ fn on_screen_error(
     drawings: &[Drawing],
     joints: &[usize],
     grid_fps: f64,
+    key_pose: &Pose,
     world_key: &[DVec3],
 ) -> (f64, f64) {
-    let sk = &m.skeleton;
     let g = Grid {
         fps: grid_fps,
         on: 1,
     }
     .floor(k.time);
-    let shown = drawings
+    drawings
         .iter()
         .filter(|d| d.part == k.part && d.grid_frame <= g)
-        .max_by_key(|d| d.grid_frame);
-    let Some(d) = shown else { return (0.0, 0.0) };
+        .max_by_key(|d| d.grid_frame)
+        .map_or((0.0, 0.0), |d| {
+            drawing_error(m, d.source_time, key_pose, world_key, joints)
+        })
+}
+
+/// How far the pose at `source_time` is from a key pose, over `joints`: mean world-position
+/// distance (file units) and mean rotation angle (degrees).
+fn drawing_error(
+    m: &Motion,
+    source_time: f64,
+    key_pose: &Pose,
+    world_key: &[DVec3],
+    joints: &[usize],
+) -> (f64, f64) {
+    let sk = &m.skeleton;
     let mut vals = Vec::new();
-    sample_values(m, d.source_time, &mut vals);
+    sample_values(m, source_time, &mut vals);
     let pose = sk.pose(&vals);
-    let key_pose = sk.pose(m.frame(k.frame));
-    let mut w = Vec::new();
-    sk.world_positions(&pose, &mut w);
+    let mut world = Vec::new();
+    sk.world_positions(&pose, &mut world);
+    let n = joints.len() as f64;
     let pos = joints
         .iter()
-        .map(|&j| (w[j] - world_key[j]).length())
+        .map(|&j| (world[j] - world_key[j]).length())
         .sum::<f64>()
-        / joints.len() as f64;
+        / n;
     let rot = joints
         .iter()
         .map(|&j| rotation_angle(pose.rotations[j], key_pose.rotations[j]).to_degrees())
         .sum::<f64>()
-        / joints.len() as f64;
+        / n;
     (pos, rot)
 }

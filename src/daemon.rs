@@ -1256,9 +1256,10 @@ struct Taken {
     limited: Vec<(usize, Vec<f64>)>,
 }
 
-fn step_take(step: &crate::stream::Step) -> Taken {
+/// Moves what a step produced out of the stream core (no copies on the per-frame path).
+fn step_take(step: &mut crate::stream::Step) -> Taken {
     Taken {
-        drawings: step.events.drawings.clone(),
+        drawings: std::mem::take(&mut step.events.drawings),
         keys: step
             .events
             .joint_events
@@ -1266,7 +1267,7 @@ fn step_take(step: &crate::stream::Step) -> Taken {
             .filter(|e| e.kind == EventKind::Key)
             .copied()
             .collect(),
-        limited: step.limited.clone(),
+        limited: std::mem::take(&mut step.limited),
     }
 }
 
@@ -1294,7 +1295,7 @@ fn emit(
             },
         );
     }
-    let joints = core.pipeline().keyer().joints().to_vec();
+    let joints = core.pipeline().keyer().joints();
     for k in &t.keys {
         counters.keys_out.fetch_add(1, Relaxed);
         let j = joints[k.lane];

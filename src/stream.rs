@@ -80,7 +80,7 @@ impl History {
         frame_time: f64,
         t: f64,
         out: &mut Vec<f64>,
-        scratch: &mut Vec<f64>,
+        scratch: &mut (Vec<f64>, Vec<f64>),
     ) {
         if self.len == 0 {
             out.clear();
@@ -93,13 +93,9 @@ impl History {
             self.frame_into(if frac > 1.0 - 1e-9 { i + 1 } else { i }, out);
             return;
         }
-        self.frame_into(i, out);
-        self.frame_into(i + 1, scratch);
-        let (a, b) = (sk.pose(out), sk.pose(scratch));
-        let mut p = Pose::default();
-        a.lerp(&b, frac, &mut p);
-        let reference = out.clone();
-        crate::bake::values_near(sk, &p, &reference, out);
+        self.frame_into(i, &mut scratch.0);
+        self.frame_into(i + 1, &mut scratch.1);
+        crate::bake::interpolate_values(sk, &scratch.0, &scratch.1, frac, out);
     }
 }
 
@@ -122,7 +118,7 @@ pub struct StreamCore {
     grid: Grid,
     limited_next: usize,
     pose: Pose,
-    scratch: Vec<f64>,
+    scratch: (Vec<f64>, Vec<f64>),
     step: Step,
     finished: bool,
 }
@@ -149,7 +145,7 @@ impl StreamCore {
             frame_time,
             limited_next: 0,
             pose: Pose::default(),
-            scratch: Vec::new(),
+            scratch: (Vec::new(), Vec::new()),
             step: Step::default(),
             finished: false,
         })
@@ -172,7 +168,7 @@ impl StreamCore {
     }
 
     /// Feeds the next frame's channel values.
-    pub fn push(&mut self, values: &[f64]) -> &Step {
+    pub fn push(&mut self, values: &[f64]) -> &mut Step {
         self.step.events.clear();
         self.step.limited.clear();
         self.history.push(values);
@@ -180,11 +176,11 @@ impl StreamCore {
         self.pipeline
             .push(&self.skeleton, &self.pose, &mut self.step.events);
         self.after();
-        &self.step
+        &mut self.step
     }
 
     /// The stream ended: everything left is decided and emitted.
-    pub fn finish(&mut self) -> &Step {
+    pub fn finish(&mut self) -> &mut Step {
         self.step.events.clear();
         self.step.limited.clear();
         if !self.finished {
@@ -192,7 +188,7 @@ impl StreamCore {
             self.pipeline.finish(&mut self.step.events);
             self.after();
         }
-        &self.step
+        &mut self.step
     }
 
     fn after(&mut self) {
