@@ -89,13 +89,26 @@ pub fn values_near(sk: &Skeleton, pose: &Pose, reference: &[f64], out: &mut Vec<
         let order: Vec<usize> = j
             .channels
             .iter()
-            .filter(|c| c.is_rotation())
+            .filter(|c| c.is_rotation() && !c.is_quat())
             .map(|c| c.axis())
             .collect();
         let angles = quat_to_euler(pose.rotations[ji], &order);
+        // Quaternion components take the sign nearest the reference's (q and −q are one
+        // rotation; the nearer keeps the curves continuous).
+        let q = pose.rotations[ji].to_array();
+        let dot: f64 = j
+            .channels
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| c.is_quat())
+            .map(|(ci, c)| q[c.axis()] * reference[j.first_channel + ci])
+            .sum();
+        let sign = if dot < 0.0 { -1.0 } else { 1.0 };
         let mut k = 0;
         for (ci, c) in j.channels.iter().enumerate() {
-            if c.is_rotation() {
+            if c.is_quat() {
+                out.push(sign * q[c.axis()]);
+            } else if c.is_rotation() {
                 let deg = angles[k].to_degrees();
                 let r = reference[j.first_channel + ci];
                 out.push(deg + 360.0 * ((r - deg) / 360.0).round());

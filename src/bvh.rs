@@ -459,6 +459,12 @@ pub fn write_header(
     frames: usize,
     frame_time: f64,
 ) -> io::Result<()> {
+    if skeleton.joints.iter().any(|j| j.has_quat()) {
+        return Err(io::Error::new(
+            io::ErrorKind::InvalidInput,
+            "quaternion channels cannot be written to BVH: write Skeleton::bvh_layout()",
+        ));
+    }
     let mut s = String::from("HIERARCHY\n");
     let children = |i: usize| {
         skeleton

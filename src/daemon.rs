@@ -36,8 +36,8 @@ use crate::native::{self, NativeMsg};
 use crate::osc::{self, walk, DatagramCodec, Message, Visitor};
 use crate::pipeline::{PartsFile, PipelineConfig};
 use crate::signal::Span;
-use crate::skeleton::{quat_to_euler, Channel, Joint, Skeleton};
-use crate::stream::StreamCore;
+use crate::skeleton::{Joint, Skeleton, POSITION_QUAT};
+use crate::stream::{Precision, StreamCore};
 use crate::timing::DrawingKind;
 use crate::vmc::{self, Assembler, Handled};
 
@@ -482,17 +482,10 @@ fn send_out(outs: &[OutHandle], counters: &Counters, ev: OutEvent) {
     }
 }
 
-/// A VMC stream's joints: "Root" with every bone as its child, each carrying position and
-/// rotation channels (ZXY), so its frames record as BVH losslessly.
+/// A VMC stream's joints: "Root" with every bone as its child, each carrying its position
+/// and its quaternion as received ([`POSITION_QUAT`]); recordings write the quaternions as
+/// ZXY Euler angles.
 pub fn vmc_skeleton(names: &[String]) -> Skeleton {
-    let channels = vec![
-        Channel::Xposition,
-        Channel::Yposition,
-        Channel::Zposition,
-        Channel::Zrotation,
-        Channel::Xrotation,
-        Channel::Yrotation,
-    ];
     Skeleton {
         joints: names
             .iter()
@@ -501,8 +494,8 @@ pub fn vmc_skeleton(names: &[String]) -> Skeleton {
                 name: n.clone(),
                 parent: if i == 0 { None } else { Some(0) },
                 offset: glam::DVec3::ZERO,
-                channels: channels.clone(),
-                first_channel: i * 6,
+                channels: POSITION_QUAT.to_vec(),
+                first_channel: i * POSITION_QUAT.len(),
                 end_site: None,
             })
             .collect(),
@@ -511,22 +504,18 @@ pub fn vmc_skeleton(names: &[String]) -> Skeleton {
 
 /// The assembled frame as (joints, channel values of the VMC skeleton).
 fn assembled(a: &Assembler) -> (usize, Vec<f64>) {
-    let mut v = Vec::with_capacity(a.names.len() * 6);
+    let mut v = Vec::with_capacity(a.names.len() * POSITION_QUAT.len());
     vmc_values(a, &mut v);
     (a.names.len(), v)
 }
 
+/// The bones as channel values of [`vmc_skeleton`]: position and quaternion as received
+/// (f32 widened, so nothing is lost and no trigonometry is spent).
 fn vmc_values(asm: &Assembler, out: &mut Vec<f64>) {
     out.clear();
     for (p, q) in asm.pos.iter().zip(&asm.rot) {
-        let e = quat_to_euler(q.as_dquat(), &[2, 0, 1]);
         out.extend_from_slice(&[
-            p.x as f64,
-            p.y as f64,
-            p.z as f64,
-            e[0].to_degrees(),
-            e[1].to_degrees(),
-            e[2].to_degrees(),
+            p.x as f64, p.y as f64, p.z as f64, q.x as f64, q.y as f64, q.z as f64, q.w as f64,
         ]);
     }
 }
@@ -1093,7 +1082,12 @@ fn start_core(
     outs: &[OutHandle],
     counters: &Counters,
 ) {
-    match StreamCore::new(sk.clone(), frame_time, &s.pcfg) {
+    // VMC values are f32 on the wire: the history keeps them so, exactly.
+    let precision = match s.kind {
+        Kind::Vmc { .. } => Precision::F32,
+        Kind::Koma { .. } => Precision::F64,
+    };
+    match StreamCore::with_precision(sk.clone(), frame_time, &s.pcfg, precision) {
         Ok(core) => {
             s.part_names = core
                 .parts()
@@ -1193,7 +1187,10 @@ fn build_vmc_core(
     start_core(s, sk, ft, outs, counters);
     for (_, mut v) in warmup {
         // Frames from before a bone appeared lack its channels: hold them at rest.
-        v.resize(n, 0.0);
+        while v.len() < n {
+            v.extend_from_slice(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+        }
+        v.truncate(n);
         // Warm-up frames waited for the rate estimate: not live latency.
         push_frame(s, &v, None, outs, counters);
     }
@@ -1662,6 +1659,10 @@ async fn jsonl_output(mut rx: mpsc::Receiver<OutEvent>, path: String, counters: 
 /// lines, which BVH readers — koma's too — accept).
 struct Recording {
     path: PathBuf,
+    /// The stream's skeleton, and the one written (quaternion joints as Euler angles).
+    skeleton: Arc<Skeleton>,
+    bvh: Option<Skeleton>,
+    converted: Vec<f64>,
     file: Option<std::fs::File>,
     count_at: u64,
     frames: usize,
@@ -1677,10 +1678,15 @@ struct Recording {
 const COUNT_WIDTH: usize = 12;
 
 impl Recording {
-    fn create(path: PathBuf, sk: &Skeleton, frame_time: f64) -> std::io::Result<Recording> {
+    fn create(path: PathBuf, sk: &Arc<Skeleton>, frame_time: f64) -> std::io::Result<Recording> {
         use std::io::Write;
+        let bvh = sk
+            .joints
+            .iter()
+            .any(|j| j.has_quat())
+            .then(|| sk.bvh_layout());
         let mut head = Vec::new();
-        crate::bvh::write_header(&mut head, sk, 0, frame_time)?;
+        crate::bvh::write_header(&mut head, bvh.as_ref().unwrap_or(sk), 0, frame_time)?;
         let text = String::from_utf8_lossy(&head).to_string();
         let at = text
             .find("Frames: ")
@@ -1697,6 +1703,9 @@ impl Recording {
         f.write_all(fixed.as_bytes())?;
         Ok(Recording {
             path,
+            skeleton: sk.clone(),
+            bvh,
+            converted: Vec::new(),
             file: Some(f),
             count_at: at as u64,
             frames: 0,
@@ -1709,6 +1718,13 @@ impl Recording {
     }
 
     fn push(&mut self, values: &[f64], counters: &Counters) {
+        let values = match &self.bvh {
+            Some(bvh) => {
+                self.skeleton.bvh_values(bvh, values, &mut self.converted);
+                &self.converted
+            }
+            None => values,
+        };
         crate::bvh::format_frame(
             &mut self.line,
             values,
@@ -2000,7 +2016,8 @@ mod recording_tests {
         ))
         .unwrap();
         let path = dir.path().join("full.bvh");
-        let mut r = Recording::create(path.clone(), &m.skeleton, m.frame_time).unwrap();
+        let mut r =
+            Recording::create(path.clone(), &Arc::new(m.skeleton.clone()), m.frame_time).unwrap();
         r.disk_limit = Some(200_000);
         let counters = Counters::default();
         for f in 0..m.frames() {
@@ -2033,7 +2050,8 @@ mod recording_tests {
         ))
         .unwrap();
         let path = dir.path().join("killed.bvh");
-        let mut r = Recording::create(path.clone(), &m.skeleton, m.frame_time).unwrap();
+        let mut r =
+            Recording::create(path.clone(), &Arc::new(m.skeleton.clone()), m.frame_time).unwrap();
         let counters = Counters::default();
         for f in 0..300 {
             r.push(m.frame(f), &counters);

@@ -119,16 +119,27 @@ impl SpeedMeter {
         }
         if self.seen > 0 {
             let inv_dt = 1.0 / self.frame_time;
-            for i in 0..self.speeds.len() {
-                let rot = rotation_angle(self.prev_rot[i], pose.rotations[i]) * inv_dt;
-                self.speeds[i] = match self.kind {
-                    SpeedKind::Rotation => rot,
-                    SpeedKind::Position => (self.pos[i] - self.prev_pos[i]).length() * inv_dt,
-                    SpeedKind::Combined => {
-                        let p = (self.pos[i] - self.prev_pos[i]).length() * inv_dt;
-                        0.5 * (rot + p / self.extent)
+            let n = self.speeds.len();
+            let (prev, rot, speeds) = (&self.prev_rot[..n], &pose.rotations[..n], &mut self.speeds);
+            let (pos, prev_pos) = (&self.pos, &self.prev_pos);
+            match self.kind {
+                SpeedKind::Rotation => {
+                    for i in 0..n {
+                        speeds[i] = rotation_angle(prev[i], rot[i]) * inv_dt;
                     }
-                };
+                }
+                SpeedKind::Position => {
+                    for i in 0..n {
+                        speeds[i] = (pos[i] - prev_pos[i]).length() * inv_dt;
+                    }
+                }
+                SpeedKind::Combined => {
+                    for i in 0..n {
+                        let r = rotation_angle(prev[i], rot[i]) * inv_dt;
+                        let p = (pos[i] - prev_pos[i]).length() * inv_dt;
+                        speeds[i] = 0.5 * (r + p / self.extent);
+                    }
+                }
             }
         }
         self.prev_rot.copy_from_slice(&pose.rotations);
@@ -271,9 +282,16 @@ impl MovingAverage {
     }
 
     fn resum(&mut self) {
+        // Oldest to newest, as a plain sum over the window would add them.
         let start = self.oldest();
+        let end = start + self.len;
         let cap = self.ring.len();
-        self.sum = (0..self.len).map(|k| self.ring[(start + k) % cap]).sum();
+        let (a, b) = if end <= cap {
+            (&self.ring[start..end], &self.ring[..0])
+        } else {
+            (&self.ring[start..], &self.ring[..end - cap])
+        };
+        self.sum = a.iter().chain(b).sum();
         self.since_resum = 0;
     }
 }

@@ -11,7 +11,10 @@
 
 use glam::{DMat4, DQuat, DVec3};
 
-/// One BVH channel.
+/// One channel of a frame: the six BVH channels, and the four components of a unit
+/// quaternion (`QuatX QuatY QuatZ QuatW`, in that order), which BVH cannot spell — live VMC
+/// streams carry rotations as quaternions, and keeping them so costs no trigonometry and
+/// loses nothing. Such a skeleton is written to BVH through [`Skeleton::bvh_layout`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Channel {
     Xposition,
@@ -20,6 +23,10 @@ pub enum Channel {
     Xrotation,
     Yrotation,
     Zrotation,
+    QuatX,
+    QuatY,
+    QuatZ,
+    QuatW,
 }
 
 impl Channel {
@@ -45,25 +52,53 @@ impl Channel {
             Channel::Xrotation => "Xrotation",
             Channel::Yrotation => "Yrotation",
             Channel::Zrotation => "Zrotation",
+            Channel::QuatX => "QuatX",
+            Channel::QuatY => "QuatY",
+            Channel::QuatZ => "QuatZ",
+            Channel::QuatW => "QuatW",
         }
     }
 
+    /// A rotation channel: an Euler angle or a quaternion component.
     pub fn is_rotation(self) -> bool {
-        matches!(
+        !matches!(
             self,
-            Channel::Xrotation | Channel::Yrotation | Channel::Zrotation
+            Channel::Xposition | Channel::Yposition | Channel::Zposition
         )
     }
 
-    /// 0, 1 or 2 for the X, Y or Z axis.
+    /// A quaternion component.
+    pub fn is_quat(self) -> bool {
+        matches!(
+            self,
+            Channel::QuatX | Channel::QuatY | Channel::QuatZ | Channel::QuatW
+        )
+    }
+
+    /// 0, 1 or 2 for the X, Y or Z axis; 3 for a quaternion's W.
     pub fn axis(self) -> usize {
         match self {
-            Channel::Xposition | Channel::Xrotation => 0,
-            Channel::Yposition | Channel::Yrotation => 1,
-            Channel::Zposition | Channel::Zrotation => 2,
+            Channel::Xposition | Channel::Xrotation | Channel::QuatX => 0,
+            Channel::Yposition | Channel::Yrotation | Channel::QuatY => 1,
+            Channel::Zposition | Channel::Zrotation | Channel::QuatZ => 2,
+            Channel::QuatW => 3,
         }
     }
 }
+
+/// The channels of a joint that carries its position and a quaternion.
+pub const POSITION_QUAT: [Channel; 7] = [
+    Channel::Xposition,
+    Channel::Yposition,
+    Channel::Zposition,
+    Channel::QuatX,
+    Channel::QuatY,
+    Channel::QuatZ,
+    Channel::QuatW,
+];
+
+/// The Euler order a quaternion joint is written to BVH in (`Zrotation Xrotation Yrotation`).
+const QUAT_AS_EULER: [Channel; 3] = [Channel::Zrotation, Channel::Xrotation, Channel::Yrotation];
 
 /// One joint of a skeleton (ROOT or JOINT; End Sites are kept on their parent).
 #[derive(Debug, Clone, PartialEq)]
@@ -84,6 +119,9 @@ impl Joint {
     }
     pub fn has_position(&self) -> bool {
         self.channels.iter().any(|c| !c.is_rotation())
+    }
+    pub fn has_quat(&self) -> bool {
+        self.channels.iter().any(|c| c.is_quat())
     }
 }
 
@@ -130,6 +168,45 @@ impl Skeleton {
         extent
     }
 
+    /// This skeleton as BVH can write it: each quaternion joint's four components become
+    /// `Zrotation Xrotation Yrotation` (the skeleton itself when it has none); frames are
+    /// converted with [`Skeleton::bvh_values`].
+    pub fn bvh_layout(&self) -> Skeleton {
+        let mut first = 0;
+        Skeleton {
+            joints: self
+                .joints
+                .iter()
+                .map(|j| {
+                    let mut j = j.clone();
+                    if j.has_quat() {
+                        let mut ch: Vec<Channel> = j
+                            .channels
+                            .iter()
+                            .copied()
+                            .filter(|c| !c.is_rotation())
+                            .collect();
+                        ch.extend_from_slice(&QUAT_AS_EULER);
+                        j.channels = ch;
+                    }
+                    j.first_channel = first;
+                    first += j.channels.len();
+                    j
+                })
+                .collect(),
+        }
+    }
+
+    /// One frame of this skeleton's values in `bvh`'s layout (from [`Skeleton::bvh_layout`]).
+    pub fn bvh_values(&self, bvh: &Skeleton, values: &[f64], out: &mut Vec<f64>) {
+        if !self.joints.iter().any(|j| j.has_quat()) {
+            out.clear();
+            out.extend_from_slice(values);
+            return;
+        }
+        bvh.values_from_pose(&self.pose(values), out);
+    }
+
     /// Decodes one frame line into a pose.
     pub fn pose(&self, values: &[f64]) -> Pose {
         let mut pose = Pose::default();
@@ -143,6 +220,12 @@ impl Skeleton {
         pose.rotations.clear();
         for j in &self.joints {
             let v = &values[j.first_channel..j.first_channel + j.channels.len()];
+            // The live VMC layout, as received: no trigonometry, only a normalisation.
+            if j.channels == POSITION_QUAT {
+                pose.translations.push(DVec3::new(v[0], v[1], v[2]));
+                pose.rotations.push(unit_quat(v[3], v[4], v[5], v[6]));
+                continue;
+            }
             let (t, r) = joint_transform(j, v);
             pose.translations.push(t);
             pose.rotations.push(r);
@@ -157,13 +240,15 @@ impl Skeleton {
             let rot_order: Vec<usize> = j
                 .channels
                 .iter()
-                .filter(|c| c.is_rotation())
+                .filter(|c| c.is_rotation() && !c.is_quat())
                 .map(|c| c.axis())
                 .collect();
             let angles = quat_to_euler(pose.rotations[i], &rot_order);
             let mut k = 0;
             for c in &j.channels {
-                if c.is_rotation() {
+                if c.is_quat() {
+                    out.push(pose.rotations[i].to_array()[c.axis()]);
+                } else if c.is_rotation() {
                     out.push(angles[k].to_degrees());
                     k += 1;
                 } else {
@@ -200,14 +285,37 @@ pub fn joint_transform(j: &Joint, v: &[f64]) -> (DVec3, DQuat) {
         j.offset
     };
     let mut r = DQuat::IDENTITY;
+    let mut q = [0.0; 4];
+    let mut quat = false;
     for (c, &x) in j.channels.iter().zip(v) {
-        if c.is_rotation() {
+        if c.is_quat() {
+            q[c.axis()] = x;
+            quat = true;
+        } else if c.is_rotation() {
             r *= axis_rotation(c.axis(), x.to_radians());
         } else {
             t[c.axis()] = x;
         }
     }
+    if quat {
+        r = unit_quat(q[0], q[1], q[2], q[3]);
+    }
     (t, r)
+}
+
+/// A received quaternion as a unit one: kept exactly when it is unit to f32 precision (as
+/// senders send them), normalised otherwise; zero or non-finite is the rest pose.
+#[inline]
+fn unit_quat(x: f64, y: f64, z: f64, w: f64) -> DQuat {
+    let q = DQuat::from_xyzw(x, y, z, w);
+    let len2 = q.length_squared();
+    if (len2 - 1.0).abs() < 1e-6 {
+        q
+    } else if len2 > 1e-12 && len2.is_finite() {
+        q * (1.0 / len2.sqrt())
+    } else {
+        DQuat::IDENTITY
+    }
 }
 
 /// The rotation by `angle` radians about axis 0 (X), 1 (Y) or 2 (Z).
@@ -301,6 +409,7 @@ impl Pose {
 
 /// The angle in radians of the rotation taking `a` to `b`, computed stably for tiny angles
 /// (`2·atan2(|xyz|, |w|)` of `a⁻¹·b`).
+#[inline(always)]
 pub fn rotation_angle(a: DQuat, b: DQuat) -> f64 {
     let d = a.conjugate() * b;
     2.0 * d.xyz().length().atan2(d.w.abs())

@@ -21,9 +21,22 @@ use crate::pipeline::{Output, Parts, Pipeline, PipelineConfig};
 use crate::skeleton::{Pose, Skeleton};
 use crate::timing::Grid;
 
+/// How the history stores values. VMC senders send f32, so their frames are kept as f32 —
+/// exactly, in half the memory; everything else keeps f64.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Precision {
+    F64,
+    F32,
+}
+
+enum Store {
+    F64(LocalRb<Heap<f64>>),
+    F32(LocalRb<Heap<f32>>),
+}
+
 /// Recent frames' channel values.
 pub struct History {
-    ring: LocalRb<Heap<f64>>,
+    ring: Store,
     channels: usize,
     /// Index of the oldest frame held.
     first: usize,
@@ -32,10 +45,14 @@ pub struct History {
 }
 
 impl History {
-    pub fn new(channels: usize, cap_frames: usize) -> History {
+    pub fn new(channels: usize, cap_frames: usize, precision: Precision) -> History {
         let cap = cap_frames.max(2);
+        let n = (channels * cap).max(1);
         History {
-            ring: LocalRb::new((channels * cap).max(1)),
+            ring: match precision {
+                Precision::F64 => Store::F64(LocalRb::new(n)),
+                Precision::F32 => Store::F32(LocalRb::new(n)),
+            },
             channels,
             first: 0,
             len: 0,
@@ -44,13 +61,35 @@ impl History {
     }
 
     pub fn push(&mut self, values: &[f64]) {
-        if self.len == self.cap {
-            self.ring.skip(self.channels);
+        let full = self.len == self.cap;
+        if full {
             self.first += 1;
             self.len -= 1;
         }
-        self.ring.push_slice_overwrite(values);
+        match &mut self.ring {
+            Store::F64(r) => {
+                if full {
+                    r.skip(self.channels);
+                }
+                r.push_slice_overwrite(values);
+            }
+            Store::F32(r) => {
+                if full {
+                    r.skip(self.channels);
+                }
+                r.push_iter_overwrite(values.iter().map(|&x| x as f32));
+            }
+        }
         self.len += 1;
+    }
+
+    /// Bytes of values the ring holds when full.
+    pub fn capacity_bytes(&self) -> usize {
+        let each = match self.ring {
+            Store::F64(_) => 8,
+            Store::F32(_) => 4,
+        };
+        self.cap * self.channels * each
     }
 
     /// Frames pushed so far.
@@ -60,16 +99,19 @@ impl History {
 
     fn frame_into(&self, k: usize, out: &mut Vec<f64>) {
         let k = k.clamp(self.first, self.end().saturating_sub(1));
-        let (a, b) = self.ring.as_slices();
         let base = (k - self.first) * self.channels;
+        let range = base..base + self.channels;
         out.clear();
-        out.extend((base..base + self.channels).map(|j| {
-            if j < a.len() {
-                a[j]
-            } else {
-                b[j - a.len()]
+        match &self.ring {
+            Store::F64(r) => {
+                let (a, b) = r.as_slices();
+                copy_range(a, b, range, out, |x| x);
             }
-        }));
+            Store::F32(r) => {
+                let (a, b) = r.as_slices();
+                copy_range(a, b, range, out, |x| x as f64);
+            }
+        }
     }
 
     /// Values at source time `t`: the frame when `t` is on one, else slerp/lerp between the
@@ -99,6 +141,23 @@ impl History {
     }
 }
 
+/// Appends `range` of the ring seen as the concatenation of `a` and `b`.
+fn copy_range<T: Copy>(
+    a: &[T],
+    b: &[T],
+    range: std::ops::Range<usize>,
+    out: &mut Vec<f64>,
+    f: impl Fn(T) -> f64,
+) {
+    let (s, e, la) = (range.start, range.end, a.len());
+    if s < la {
+        out.extend(a[s..e.min(la)].iter().map(|&x| f(x)));
+    }
+    if e > la {
+        out.extend(b[s.max(la) - la..e - la].iter().map(|&x| f(x)));
+    }
+}
+
 /// What one frame produced.
 #[derive(Debug, Default)]
 pub struct Step {
@@ -106,6 +165,9 @@ pub struct Step {
     /// Limited frames now complete: (source frame index, values in the skeleton's layout).
     pub limited: Vec<(usize, Vec<f64>)>,
 }
+
+/// How far before a drawing's grid time its source pose may lie and still be held.
+pub const LOOKBACK_S: f64 = 1.0;
 
 /// One stream.
 pub struct StreamCore {
@@ -125,13 +187,27 @@ pub struct StreamCore {
 
 impl StreamCore {
     pub fn new(skeleton: Skeleton, frame_time: f64, cfg: &PipelineConfig) -> Result<StreamCore> {
+        StreamCore::with_precision(skeleton, frame_time, cfg, Precision::F64)
+    }
+
+    /// A stream whose history keeps values at `precision` (f32 for VMC senders, whose
+    /// values are f32 to begin with).
+    pub fn with_precision(
+        skeleton: Skeleton,
+        frame_time: f64,
+        cfg: &PipelineConfig,
+        precision: Precision,
+    ) -> Result<StreamCore> {
         let pipeline = Pipeline::new(&skeleton, frame_time, cfg)?;
-        // The ring covers the output delay and the pipeline's own latency, plus two seconds
-        // of look-back for inbetweens between keys far apart.
-        let delay_frames = cfg.output_delay_s.unwrap_or(0.0) / frame_time;
-        let cap = delay_frames.ceil() as usize
-            + pipeline.latency_frames()
-            + (2.0 / frame_time).ceil() as usize;
+        // A drawing is decided once the source is the delay (or, if longer, the pipeline's
+        // own latency) past its grid time, and its source pose lies at most 0.385 of its key
+        // interval before that grid time (an eased inbetween, ease 1; 0.25 at the default
+        // 0.5). `LOOKBACK_S` of look-back so holds key intervals up to 2.6 s (4 s at the
+        // default ease) exactly; longer ones show the oldest frame held.
+        let delay_frames = (cfg.output_delay_s.unwrap_or(0.0) / frame_time).ceil() as usize;
+        let cap = delay_frames.max(pipeline.latency_frames())
+            + (LOOKBACK_S / frame_time).ceil() as usize
+            + 2;
         let n = skeleton.channel_count();
         Ok(StreamCore {
             drawings: vec![VecDeque::new(); pipeline.parts().len()],
@@ -139,7 +215,7 @@ impl StreamCore {
                 fps: pipeline.grid_fps(),
                 on: 1,
             },
-            history: History::new(n, cap),
+            history: History::new(n, cap, precision),
             pipeline,
             skeleton,
             frame_time,
@@ -161,6 +237,11 @@ impl StreamCore {
 
     pub fn pipeline_mut(&mut self) -> &mut Pipeline {
         &mut self.pipeline
+    }
+
+    /// Bytes the pose history holds when full (the bulk of a stream's memory).
+    pub fn history_bytes(&self) -> usize {
+        self.history.capacity_bytes()
     }
 
     pub fn frames_in(&self) -> usize {
@@ -238,6 +319,32 @@ mod tests {
     use super::*;
     use crate::bake::{bake, BakeOptions, OutRate};
     use crate::signal::FilterKind;
+
+    /// Both precisions hold the same frames through the ring's wrap, f32 exactly when the
+    /// values are f32 to begin with.
+    #[test]
+    fn history_f32_and_f64_agree_across_the_wrap() {
+        let ch = 7;
+        let mut h64 = History::new(ch, 5, Precision::F64);
+        let mut h32 = History::new(ch, 5, Precision::F32);
+        let frame = |k: usize| -> Vec<f64> {
+            (0..ch)
+                .map(|c| ((k * ch + c) as f32 * 0.37).sin() as f64)
+                .collect()
+        };
+        for k in 0..23 {
+            h64.push(&frame(k));
+            h32.push(&frame(k));
+            for back in 0..5.min(k + 1) {
+                let (mut a, mut b) = (Vec::new(), Vec::new());
+                h64.frame_into(k - back, &mut a);
+                h32.frame_into(k - back, &mut b);
+                assert_eq!(a, frame(k - back));
+                assert_eq!(b, frame(k - back));
+            }
+        }
+        assert_eq!(h32.capacity_bytes() * 2, h64.capacity_bytes());
+    }
 
     /// A live stream fed frame by frame writes exactly what the offline bake writes with the
     /// same (causal, delayed) settings.
