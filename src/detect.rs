@@ -252,12 +252,21 @@ impl Detector {
             self.walls.release(t, self.p.min_gap, EventKind::Wall, out);
             return;
         }
+        // min and max of y[t+1..=t+K]: ring positions 2..K+2 from the oldest, as at most two
+        // contiguous runs. (NaN is skipped, as `f64::min`/`max` would.)
+        let (start, end) = (head + 2, head + k + 2);
+        let (a, b) = if start >= cap {
+            (&ring[start - cap..end - cap], &ring[..0])
+        } else if end <= cap {
+            (&ring[start..end], &ring[..0])
+        } else {
+            (&ring[start..], &ring[..end - cap])
+        };
         let mut lo = f64::INFINITY;
         let mut hi = f64::NEG_INFINITY;
-        for i in 2..k + 2 {
-            let v = at(i);
-            lo = lo.min(v);
-            hi = hi.max(v);
+        for &v in a.iter().chain(b) {
+            lo = if v < lo { v } else { lo };
+            hi = if v > hi { v } else { hi };
         }
         let key = key_shape && lo > y0 && hi - y0 >= need;
         let settle =
