@@ -204,43 +204,104 @@ fn vmc_frame(names: &[String], f: usize) -> Vec<Vec<u8>> {
     out
 }
 
-/// `streams` senders, each its own socket (one sender address = one stream), sending the
-/// pre-encoded frames in turn at 100 Hz for `secs`; returns datagrams sent.
-async fn send_load(
-    streams: usize,
-    secs: f64,
-    target: std::net::SocketAddr,
-    frames: Arc<Vec<Vec<u8>>>,
-) -> u64 {
-    let t0 = Instant::now();
-    let mut tasks = Vec::new();
-    for _ in 0..streams {
-        let frames = frames.clone();
-        tasks.push(tokio::spawn(async move {
-            let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
-            let mut tick = tokio::time::interval(Duration::from_millis(10));
-            let mut sent = 0u64;
-            while t0.elapsed().as_secs_f64() < secs {
-                tick.tick().await;
-                let _ = sock
-                    .send_to(&frames[sent as usize % frames.len()], target)
-                    .await;
-                sent += 1;
+/// How the load generator paces its senders.
+#[derive(Clone, Copy, PartialEq, Debug)]
+enum Pace {
+    /// 100 Hz each, phases spread evenly over the 10 ms frame, as independent performers.
+    Staggered,
+    /// 100 Hz each, all in the same instant (the worst case for bursts).
+    Aligned,
+    /// As fast as the sender can, round robin over its sockets.
+    Blast,
+}
+
+/// The load generator, in a child process (this binary again, `KOMA_BENCH_SENDER` set) so
+/// its CPU is not koma's: `streams` sockets (one sender address = one stream) sending the
+/// pre-encoded frames in turn for `secs`. Returns datagrams sent.
+fn send_load(streams: usize, secs: f64, target: std::net::SocketAddr, pace: Pace) -> u64 {
+    let out = std::process::Command::new(std::env::current_exe().unwrap())
+        .env(
+            "KOMA_BENCH_SENDER",
+            format!("{target} {streams} {secs} {pace:?}"),
+        )
+        .stderr(std::process::Stdio::inherit())
+        .output()
+        .expect("the load generator runs");
+    String::from_utf8_lossy(&out.stdout)
+        .trim()
+        .parse()
+        .unwrap_or(0)
+}
+
+/// The child side of [`send_load`].
+fn sender_main(spec: &str) {
+    let f: Vec<&str> = spec.split_whitespace().collect();
+    let target: std::net::SocketAddr = f[0].parse().unwrap();
+    let streams: usize = f[1].parse().unwrap();
+    let secs: f64 = f[2].parse().unwrap();
+    let pace = match f[3] {
+        "Aligned" => Pace::Aligned,
+        "Blast" => Pace::Blast,
+        _ => Pace::Staggered,
+    };
+    let frames: Vec<Vec<u8>> = (0..100)
+        .map(|f| vmc_frame(&bench_names(), f).remove(0))
+        .collect();
+    let socks: Vec<std::net::UdpSocket> = (0..streams)
+        .map(|_| std::net::UdpSocket::bind("127.0.0.1:0").unwrap())
+        .collect();
+    // SAFETY: PR_SET_TIMERSLACK takes one integer and affects only this thread.
+    unsafe {
+        libc::prctl(libc::PR_SET_TIMERSLACK, 1000 as libc::c_ulong, 0, 0, 0);
+    }
+    let start = Instant::now() + Duration::from_millis(20);
+    let end = start + Duration::from_secs_f64(secs);
+    let mut sent = 0u64;
+    if pace == Pace::Blast {
+        let mut k = 0;
+        while Instant::now() < end {
+            for s in &socks {
+                if s.send_to(&frames[k % frames.len()], target).is_ok() {
+                    sent += 1;
+                }
             }
-            sent
-        }));
+            k += 1;
+        }
+    } else {
+        let period = Duration::from_millis(10);
+        let total = (secs * 100.0) as u32;
+        for k in 0..total {
+            for (i, s) in socks.iter().enumerate() {
+                let phase = match pace {
+                    Pace::Staggered => period * i as u32 / streams as u32,
+                    _ => Duration::ZERO,
+                };
+                let at = start + period * k + phase;
+                let now = Instant::now();
+                if at > now + Duration::from_micros(50) {
+                    std::thread::sleep(at - now);
+                }
+                if s.send_to(&frames[k as usize % frames.len()], target)
+                    .is_ok()
+                {
+                    sent += 1;
+                }
+            }
+        }
     }
-    let mut sent = 0;
-    for t in tasks {
-        sent += t.await.unwrap_or(0);
-    }
-    sent
+    println!("{sent}");
+}
+
+fn bench_names() -> Vec<String> {
+    std::iter::once("Root".to_string())
+        .chain((1..=55).map(|i| format!("Bone{i:02}")))
+        .collect()
 }
 
 async fn daemon_run(
     streams: usize,
     secs: f64,
-    names: &[String],
+    pace: Pace,
 ) -> (u64, u64, f64, Arc<Counters>, u64, u64) {
     let input = daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap();
     let target = input.local_addr().unwrap();
@@ -266,11 +327,10 @@ async fn daemon_run(
         token.clone(),
         counters.clone(),
     ));
-    // Pre-encoded frames (100 of them, cycled) so the senders cost little.
-    let frames: Arc<Vec<Vec<u8>>> =
-        Arc::new((0..100).map(|f| vmc_frame(names, f).remove(0)).collect());
     let cpu0 = cpu_s();
-    let sent = send_load(streams, secs, target, frames).await;
+    let sent = tokio::task::spawn_blocking(move || send_load(streams, secs, target, pace))
+        .await
+        .unwrap();
     tokio::time::sleep(Duration::from_millis(300)).await;
     let rss1 = status_kb("VmRSS:");
     let cpu = cpu_s() - cpu0;
@@ -282,7 +342,7 @@ async fn daemon_run(
 
 /// The same N-sender load against the Python peer (python-osc + numpy); returns (sent,
 /// processed) or None when python-osc/numpy are missing.
-async fn python_peer(streams: usize, secs: f64, names: &[String]) -> Option<(u64, u64)> {
+async fn python_peer(streams: usize, secs: f64) -> Option<(u64, u64)> {
     use tokio::io::AsyncBufReadExt;
     let script =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/interop/peer_receiver.py");
@@ -302,44 +362,89 @@ async fn python_peer(streams: usize, secs: f64, names: &[String]) -> Option<(u64
         .parse()
         .ok()?;
     let target: std::net::SocketAddr = format!("127.0.0.1:{port}").parse().ok()?;
-    let frames: Arc<Vec<Vec<u8>>> =
-        Arc::new((0..100).map(|f| vmc_frame(names, f).remove(0)).collect());
-    let sent = send_load(streams, secs, target, frames).await;
+    let sent =
+        tokio::task::spawn_blocking(move || send_load(streams, secs, target, Pace::Staggered))
+            .await
+            .ok()?;
     let line = lines.next_line().await.ok()??;
     let _ = child.wait().await;
     let v: serde_json::Value = serde_json::from_str(&line).ok()?;
     Some((sent, v["frames"].as_u64()?))
 }
 
-fn bare_receive(datagram: &[u8], secs: f64) -> f64 {
+/// CPU seconds this thread has used.
+fn thread_cpu_s() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes one timespec.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
+/// The physical limit: a bare receive loop draining the same datagrams from the blasting
+/// load generator (other process), with `recvmmsg` (64 per call) or one `recv` per
+/// datagram. Returns (datagrams/s on the wall clock, datagrams per CPU-second of the loop).
+fn bare_receive(secs: f64, mmsg: bool) -> (f64, f64) {
+    use std::os::fd::AsRawFd;
     let rx = daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap();
     rx.set_nonblocking(false).unwrap();
     rx.set_read_timeout(Some(Duration::from_millis(200)))
         .unwrap();
     let addr = rx.local_addr().unwrap();
-    let d = datagram.to_vec();
-    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let s2 = stop.clone();
-    let tx = std::thread::spawn(move || {
-        let s = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
-        while !s2.load(Relaxed) {
-            let _ = s.send_to(&d, addr);
-        }
-    });
-    let mut buf = vec![0u8; 65536];
-    let t = Instant::now();
+    let tx = std::thread::spawn(move || send_load(4, secs, addr, Pace::Blast));
+    const B: usize = 64;
+    let mut bufs = vec![[0u8; 8192]; B];
     let mut n = 0u64;
-    while t.elapsed().as_secs_f64() < secs {
-        if rx.recv(&mut buf).is_ok() {
+    // Wait for the first datagram, then time.
+    let _ = rx.recv(&mut bufs[0]);
+    let (t, c0) = (Instant::now(), thread_cpu_s());
+    while t.elapsed().as_secs_f64() < secs - 0.1 {
+        if mmsg {
+            let mut iov: Vec<libc::iovec> = bufs
+                .iter_mut()
+                .map(|b| libc::iovec {
+                    iov_base: b.as_mut_ptr().cast(),
+                    iov_len: b.len(),
+                })
+                .collect();
+            // SAFETY: zeroed mmsghdr is valid; each points at one iovec of a live buffer.
+            let mut hdrs: Vec<libc::mmsghdr> = iov
+                .iter_mut()
+                .map(|v| {
+                    let mut h: libc::mmsghdr = unsafe { std::mem::zeroed() };
+                    h.msg_hdr.msg_iov = v;
+                    h.msg_hdr.msg_iovlen = 1;
+                    h
+                })
+                .collect();
+            // SAFETY: hdrs holds B headers over live buffers; the socket is open.
+            let got = unsafe {
+                libc::recvmmsg(
+                    rx.as_raw_fd(),
+                    hdrs.as_mut_ptr(),
+                    B as libc::c_uint,
+                    libc::MSG_WAITFORONE,
+                    std::ptr::null_mut(),
+                )
+            };
+            if got > 0 {
+                n += got as u64;
+            }
+        } else if rx.recv(&mut bufs[0]).is_ok() {
             n += 1;
         }
     }
-    stop.store(true, Relaxed);
+    let (wall, cpu) = (t.elapsed().as_secs_f64(), thread_cpu_s() - c0);
     let _ = tx.join();
-    n as f64 / t.elapsed().as_secs_f64()
+    (n as f64 / wall, n as f64 / cpu.max(1e-9))
 }
 
 fn main() {
+    if let Ok(spec) = std::env::var("KOMA_BENCH_SENDER") {
+        return sender_main(&spec);
+    }
     let rss_start = status_kb("VmRSS:");
     println!("koma live benchmark");
     println!(
@@ -354,11 +459,9 @@ fn main() {
     if std::env::var("KOMA_BENCH_ONLY").is_ok_and(|v| v == "core") {
         return;
     }
-    let names: Vec<String> = std::iter::once("Root".to_string())
-        .chain((1..=55).map(|i| format!("Bone{i:02}")))
-        .collect();
+    let names = bench_names();
     let one = vmc_frame(&names, 0).remove(0);
-    println!("2. daemon on loopback: N VMC senders at 100 Hz, 55 bones, one {}-byte bundle a frame → koma → a receiver (5 s each)", one.len());
+    println!("2. daemon on loopback: N VMC senders at 100 Hz, 55 bones, one {}-byte bundle a frame (a separate process, phases spread over the frame) → koma (2 tokio workers, VMC sender thread) → a receiver; window 30, K = 10, D = 750 ms; 5 s each", one.len());
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -369,12 +472,13 @@ fn main() {
         .map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect())
         .unwrap_or(vec![1, 10, 100, 1000]);
     println!(
-        "   {:>5} {:>9} {:>9} {:>7} {:>14} {:>10} {:>10} {:>10} {:>10} {:>10} {:>13}",
+        "   {:>5} {:>9} {:>9} {:>7} {:>10} {:>13} {:>10} {:>10} {:>10} {:>10} {:>10} {:>11}",
         "N",
         "sent",
         "frames in",
         "lost %",
-        "CPU ms/s/strm",
+        "koma CPU",
+        "CPU/stream",
         "lat p50",
         "lat p99",
         "lat p99.9",
@@ -382,8 +486,9 @@ fn main() {
         "send±p99",
         "RSS/stream"
     );
-    for n in list {
-        let (sent, got, cpu, c, rss0, rss1) = rt.block_on(daemon_run(n, 5.0, &names));
+    let row = |label: String, n: usize, pace: Pace| {
+        let secs = 5.0;
+        let (sent, got, cpu, c, rss0, rss1) = rt.block_on(daemon_run(n, secs, pace));
         // Frames are counted after the 8-frame warm-up that measures each sender's rate.
         let lost = sent.saturating_sub(got) as f64 / sent.max(1) as f64 * 100.0;
         let q = |p: f64| {
@@ -395,8 +500,9 @@ fn main() {
                 .map_or("-".to_string(), |u| format!("<{u}µs"))
         };
         println!(
-            "   {n:>5} {sent:>9} {got:>9} {lost:>6.2}% {:>14.3} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} KiB",
-            cpu * 1000.0 / 5.0 / n as f64,
+            "   {label:>5} {sent:>9} {got:>9} {lost:>6.2}% {:>6.1} % {:>8.3} ms/s {:>10} {:>10} {:>10} {:>10} {:>10} {:>7} KiB",
+            cpu / secs * 100.0,
+            cpu * 1000.0 / secs / n as f64,
             q(0.5),
             q(0.99),
             q(0.999),
@@ -404,13 +510,55 @@ fn main() {
             j(0.99),
             (rss1.saturating_sub(rss0)) / n as u64
         );
+    };
+    let only_sat = std::env::var("KOMA_BENCH_ONLY").is_ok_and(|v| v == "saturation");
+    for &n in list.iter().filter(|_| !only_sat) {
+        row(n.to_string(), n, Pace::Staggered);
     }
-    println!("   (CPU is the whole process: senders, daemon and receiver on the same 2 cores; lat = koma's own time from a pose ready to sent; send± = send time against the ideal grid)");
+    if list.contains(&100) && !only_sat {
+        row("100*".into(), 100, Pace::Aligned);
+    }
+    println!("   (koma CPU = this process — daemon and the receiver — in % of one core; lat = koma's own time from a pose ready (arrived and due) to sent; send± = send time against the ideal grid; * = all senders in the same instant, so 100 poses fall due at once)");
+    if std::env::var("KOMA_BENCH_ONLY").is_ok_and(|v| v == "rows") {
+        return;
+    }
+    // Saturation: senders as fast as they go.
+    let (sent, got, cpu, c, _, _) = rt.block_on(daemon_run(100, 3.0, Pace::Blast));
+    let ns = |v: &std::sync::atomic::AtomicU64| v.load(Relaxed) as f64 * 1e-9;
+    let (input, pipe, out) = (ns(&c.input_ns), ns(&c.pipeline_ns), ns(&c.vmc_out_ns));
+    let koma_rate = got as f64 / 3.0;
+    let per_cpu = got as f64 / cpu.max(1e-9);
+    println!(
+        "   saturation (100 senders blasting, 3 s): sent {:.0}/s, koma took {koma_rate:.0} frames/s ({:.1} % of sent) on {:.0} % CPU = {per_cpu:.0} frames per CPU-second",
+        sent as f64 / 3.0,
+        got as f64 / sent.max(1) as f64 * 100.0,
+        cpu / 3.0 * 100.0
+    );
+    println!(
+        "   where koma's CPU went: OSC decode + frame assembly {:.0} %, pipeline {:.0} %, VMC encode + send {:.0} %, the rest (receive syscalls, runtime, receiver) {:.0} %",
+        (input - pipe) / cpu * 100.0,
+        pipe / cpu * 100.0,
+        out / cpu * 100.0,
+        (cpu - input - out).max(0.0) / cpu * 100.0
+    );
+    let (mm_wall, mm_cpu) = bare_receive(3.0, true);
+    let (r_wall, r_cpu) = bare_receive(3.0, false);
+    println!(
+        "   bare receive loop, same datagrams from the same blasting sender: recvmmsg {mm_wall:.0}/s ({mm_cpu:.0} per CPU-second), recv {r_wall:.0}/s ({r_cpu:.0} per CPU-second)"
+    );
+    println!(
+        "   koma / recvmmsg: {:.0} % on the wall clock, {:.0} % per CPU-second (target ≥ 50 %)",
+        koma_rate / mm_wall * 100.0,
+        per_cpu / mm_cpu * 100.0
+    );
+    if only_sat {
+        return;
+    }
     println!("3. the peer a user would otherwise write (python-osc + numpy: speed, causal average, paper rule, hold), same senders:");
     for n in [1usize, 10, 100] {
-        match rt.block_on(python_peer(n, 5.0, &names)) {
+        match rt.block_on(python_peer(n, 5.0)) {
             Some((sent, got)) => println!(
-                "   {n:>5} senders: sent {sent}, processed {got}, lost {:.1} %  (koma above: 0 % up to 100)",
+                "   {n:>5} senders: sent {sent}, processed {got}, lost {:.1} %",
                 sent.saturating_sub(got) as f64 / sent.max(1) as f64 * 100.0
             ),
             None => {
@@ -419,14 +567,10 @@ fn main() {
             }
         }
     }
-    println!(
-        "4. bare receive loop (one blocking recv per datagram, same bundle): {:.0} datagrams/s",
-        bare_receive(&one, 2.0)
-    );
     let (per, heap, hist) = memory_per_stream(300);
     match koma_start_rss_kib() {
-        Some(kb) => println!("5. memory: `koma run` (shipped config) {:.1} MB RSS at start (target ≤ 20 MB); this bench binary {rss_start} KiB", kb as f64 / 1024.0),
-        None => println!("5. memory: `koma run` not built (cargo build --release); this bench binary {rss_start} KiB RSS at start"),
+        Some(kb) => println!("4. memory: `koma run` (shipped config) {:.1} MB RSS at start (target ≤ 20 MB); this bench binary {rss_start} KiB", kb as f64 / 1024.0),
+        None => println!("4. memory: `koma run` not built (cargo build --release); this bench binary {rss_start} KiB RSS at start"),
     }
     println!("   per stream, 300 stream cores in-process (55 bones, window 30, K = 10, D = 750 ms, 6 s each): {per:.0} KiB RSS each; live heap {heap:.0} KiB, of which the pose history {:.0} KiB (target ≤ 256 KiB)", hist as f64 / 1024.0);
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -449,8 +593,8 @@ fn main() {
                 .ok()
         });
         match py_ms {
-            Some(p) => println!("6. parse assimp_Boxing_Toes.bvh: koma {koma_ms:.1} ms, bvhio (Python) {p:.0} ms — {:.0}×", p / koma_ms),
-            None => println!("6. parse assimp_Boxing_Toes.bvh: koma {koma_ms:.1} ms (bvhio not installed)"),
+            Some(p) => println!("5. parse assimp_Boxing_Toes.bvh: koma {koma_ms:.1} ms, bvhio (Python) {p:.0} ms — {:.0}×", p / koma_ms),
+            None => println!("5. parse assimp_Boxing_Toes.bvh: koma {koma_ms:.1} ms (bvhio not installed)"),
         }
     }
 }

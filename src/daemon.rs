@@ -86,6 +86,12 @@ pub struct Counters {
     pub control_applied: AtomicU64,
     pub control_rejected: AtomicU64,
     pub recorder_errors: AtomicU64,
+    /// Where the daemon's time goes, ns: handling input datagrams (OSC decode and frame
+    /// assembly, the pipeline included), the pipeline alone (stream cores), and the VMC
+    /// outputs' encode-and-send.
+    pub input_ns: AtomicU64,
+    pub pipeline_ns: AtomicU64,
+    pub vmc_out_ns: AtomicU64,
     /// Time from a datagram's arrival to the send of the VMC pose it completed, µs: a
     /// log histogram with four buckets per power of two (±12 % resolution).
     pub latency_us: Histogram,
@@ -124,7 +130,10 @@ impl Counters {
             datagrams_sent,
             control_applied,
             control_rejected,
-            recorder_errors
+            recorder_errors,
+            input_ns,
+            pipeline_ns,
+            vmc_out_ns
         )
     }
 
@@ -337,7 +346,8 @@ pub async fn run_with(
         pcfg.parts = Some(PartsFile::load(p)?);
     }
     let mut outs = Vec::new();
-    let mut recorder_threads = Vec::new();
+    // Threads of the outputs that block (recorders) or keep time (VMC senders).
+    let mut threads = Vec::new();
     for o in &cfg.outputs {
         match o.clone() {
             Output::Vmc {
@@ -346,18 +356,16 @@ pub async fn run_with(
                 send,
                 passthrough,
             } => {
-                let (tx, rx) = mpsc::channel(cfg.limits.queue);
-                let sock = UdpSocket::bind(local_for(target)).await?;
-                tracker.spawn(vmc_output(
-                    rx,
-                    sock,
-                    target,
-                    bundle_bytes,
-                    send,
-                    counters.clone(),
-                ));
+                let (tx, rx) = crossbeam_channel::bounded(cfg.limits.queue.max(1));
+                let sock = std::net::UdpSocket::bind(local_for(target))?;
+                let c = counters.clone();
+                threads.push(
+                    std::thread::Builder::new()
+                        .name("koma-vmc-out".into())
+                        .spawn(move || vmc_sender(rx, sock, target, bundle_bytes, send, c))?,
+                );
                 outs.push(OutHandle {
-                    tx: OutTx::Async(tx),
+                    tx: OutTx::Thread(tx),
                     poses: true,
                     passthrough,
                     events: false,
@@ -393,7 +401,7 @@ pub async fn run_with(
             Output::Bvh { dir, raw, limited } => {
                 let (tx, rx) = crossbeam_channel::bounded(cfg.limits.queue.max(1024));
                 let c = counters.clone();
-                recorder_threads.push(std::thread::spawn(move || recorder(rx, dir, c)));
+                threads.push(std::thread::spawn(move || recorder(rx, dir, c)));
                 outs.push(OutHandle {
                     tx: OutTx::Thread(tx),
                     poses: false,
@@ -441,7 +449,7 @@ pub async fn run_with(
     drop(outs);
     tracker.close();
     tracker.wait().await;
-    for t in recorder_threads {
+    for t in threads {
         let _ = t.join();
     }
     Ok(counters)
@@ -630,10 +638,14 @@ impl InputTask {
             );
             return;
         }
+        let t = Instant::now();
         match self.input.kind {
             InputKind::Vmc => self.vmc_datagram(&bytes, from, now),
             InputKind::Koma => self.koma_datagram(&bytes, from, now),
         }
+        self.counters
+            .input_ns
+            .fetch_add(t.elapsed().as_nanos() as u64, Relaxed);
     }
 
     fn log_once(&mut self, which: usize, what: &'static str) {
@@ -668,7 +680,7 @@ impl InputTask {
             return;
         }
         let max_joints = self.limits.max_joints;
-        let pcfg = self.pcfg.clone();
+        let pcfg = &self.pcfg;
         let stream = self.streams.entry(key.clone()).or_insert_with(|| {
             new_stream(
                 &key,
@@ -677,7 +689,7 @@ impl InputTask {
                     warmup: Vec::new(),
                     joints: 0,
                 },
-                pcfg,
+                pcfg.clone(),
             )
         });
         stream.last_seen = now;
@@ -1237,7 +1249,11 @@ fn push_frame(
             });
         }
     }
+    let t = Instant::now();
     let taken = step_take(core.push(values));
+    counters
+        .pipeline_ns
+        .fetch_add(t.elapsed().as_nanos() as u64, Relaxed);
     emit(s, taken, arrived, outs, counters);
 }
 
@@ -1335,8 +1351,8 @@ fn emit(
     }
 }
 
-/// How early a due send may go (see `vmc_output`).
-const EARLY: Duration = Duration::from_micros(800);
+/// How long before a due send the VMC sender stops sleeping and spins.
+const SPIN_AHEAD: Duration = Duration::from_micros(150);
 
 /// One send waiting for its time.
 struct Due {
@@ -1363,79 +1379,142 @@ impl Ord for Due {
     }
 }
 
-async fn vmc_output(
-    mut rx: mpsc::Receiver<OutEvent>,
-    sock: UdpSocket,
+/// The VMC output's own thread. Poses are released at their due time (decided a little ahead
+/// by the pipeline) from a heap ordered by due time, so streams interleave correctly. It
+/// keeps time itself rather than on tokio's timer, which ticks in whole milliseconds: it
+/// sleeps in the channel's `recv_deadline` (a futex wait to the nanosecond) with the
+/// thread's timer slack cut from the default 50 µs, and sends on a blocking socket, each
+/// datagram straight from the encoder's buffer.
+fn vmc_sender(
+    rx: crossbeam_channel::Receiver<OutEvent>,
+    sock: std::net::UdpSocket,
     target: SocketAddr,
     bundle_bytes: usize,
     mode: SendMode,
     counters: Arc<Counters>,
 ) {
+    use crossbeam_channel::RecvTimeoutError;
+    set_timer_slack_ns(1_000);
+    raise_priority();
     let mut w = VmcWriter {
         enc: vmc::Encoder::default(),
-        dgrams: Vec::new(),
         start: Instant::now(),
+        skeleton: None,
         names: Vec::new(),
         pos: Vec::new(),
         rot: Vec::new(),
     };
-    // Poses are released at their due time (decided a little ahead by the pipeline), from a
-    // heap ordered by due time so streams interleave correctly.
     let mut heap = std::collections::BinaryHeap::<Due>::new();
     let mut seq = 0u64;
     let mut open = true;
     while open || !heap.is_empty() {
-        let next = heap.peek().map(|d| d.at);
-        tokio::select! {
-            ev = rx.recv(), if open => match ev {
-                Some(ev) => {
-                    let at = match &ev {
-                        OutEvent::Limited { changed, due, due_grid, .. } => {
-                            if mode == SendMode::Change && !changed {
-                                continue;
-                            }
-                            let d = if mode == SendMode::Change { *due_grid } else { *due };
-                            d.unwrap_or_else(Instant::now)
-                        }
-                        OutEvent::Passthrough(_) => Instant::now(),
-                        _ => continue,
-                    };
-                    seq += 1;
-                    heap.push(Due { at, seq, ev });
-                }
-                None => open = false,
-            },
-            // tokio's timer ticks in whole milliseconds: wake up to EARLY before the due time
-            // so sends land within about a millisecond either side of it.
-            _ = tokio::time::sleep_until(next.map_or_else(Instant::now, |t| t.checked_sub(EARLY).unwrap_or(t)).into()), if next.is_some() => {
-                let now = Instant::now() + EARLY;
-                while heap.peek().is_some_and(|d| d.at <= now || !open) {
-                    let d = heap.pop().expect("peeked");
-                    w.send(d, &sock, target, bundle_bytes, &counters).await;
+        // Sleep to SPIN_AHEAD before the next due send, then spin the rest: a sleeping
+        // (virtual) CPU can take longer than that to wake.
+        if let Some(at) = heap.peek().map(|d| d.at) {
+            let now = Instant::now();
+            if open && at > now && at - now <= SPIN_AHEAD {
+                while Instant::now() < at {
+                    std::hint::spin_loop();
                 }
             }
+        }
+        let now = Instant::now();
+        while heap.peek().is_some_and(|d| d.at <= now || !open) {
+            let d = heap.pop().expect("peeked");
+            w.send(d, &sock, target, bundle_bytes, &counters);
+        }
+        if !open {
+            continue;
+        }
+        let got = match heap.peek() {
+            Some(d) => rx.recv_deadline(d.at.checked_sub(SPIN_AHEAD).unwrap_or(d.at)),
+            None => rx.recv().map_err(|_| RecvTimeoutError::Disconnected),
+        };
+        let ev = match got {
+            Ok(ev) => ev,
+            Err(RecvTimeoutError::Timeout) => continue,
+            Err(RecvTimeoutError::Disconnected) => {
+                open = false;
+                continue;
+            }
+        };
+        let at = match &ev {
+            OutEvent::Limited {
+                changed,
+                due,
+                due_grid,
+                ..
+            } => {
+                if mode == SendMode::Change && !changed {
+                    continue;
+                }
+                let d = if mode == SendMode::Change {
+                    *due_grid
+                } else {
+                    *due
+                };
+                d.unwrap_or_else(Instant::now)
+            }
+            OutEvent::Passthrough(_) => Instant::now(),
+            _ => continue,
+        };
+        seq += 1;
+        heap.push(Due { at, seq, ev });
+    }
+}
+
+/// Asks for this thread to run first when it wakes: on a busy machine a due send otherwise
+/// waits behind the input workers for a scheduler slice (milliseconds). Linux: nice −10 for
+/// this thread (allowed to root or with CAP_SYS_NICE; otherwise it stays at the default and
+/// says so once at debug level). The thread sleeps between sends and does bounded work.
+fn raise_priority() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: gettid and setpriority take plain integers and affect only this thread.
+    unsafe {
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        if libc::setpriority(libc::PRIO_PROCESS, tid, -10) != 0 {
+            tracing::debug!("VMC sender thread keeps the default priority (no CAP_SYS_NICE)");
         }
     }
 }
 
+/// Asks Linux to wake this thread's timed sleeps within `ns` of their deadline (the default
+/// slack is 50 µs). Elsewhere a no-op.
+fn set_timer_slack_ns(ns: u64) {
+    #[cfg(target_os = "linux")]
+    // SAFETY: PR_SET_TIMERSLACK takes one integer argument and only affects this thread.
+    unsafe {
+        libc::prctl(libc::PR_SET_TIMERSLACK, ns as libc::c_ulong, 0, 0, 0);
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = ns;
+}
+
 struct VmcWriter {
     enc: vmc::Encoder,
-    dgrams: Vec<Vec<u8>>,
     start: Instant,
+    /// The skeleton `names` was filled from (so names are copied once per stream, not per
+    /// frame).
+    skeleton: Option<Arc<Skeleton>>,
     names: Vec<String>,
     pos: Vec<Vec3>,
     rot: Vec<Quat>,
 }
 
 impl VmcWriter {
-    async fn send(
+    fn send(
         &mut self,
         d: Due,
-        sock: &UdpSocket,
+        sock: &std::net::UdpSocket,
         target: SocketAddr,
         bundle_bytes: usize,
         counters: &Counters,
     ) {
+        let t = Instant::now();
+        let send = |x: &[u8]| match sock.send_to(x, target) {
+            Ok(_) => counters.datagrams_sent.fetch_add(1, Relaxed),
+            Err(_) => counters.output_errors.fetch_add(1, Relaxed),
+        };
         match d.ev {
             OutEvent::Limited {
                 values,
@@ -1444,31 +1523,32 @@ impl VmcWriter {
                 ..
             } => {
                 let pose = skeleton.pose(&values);
-                self.names.clear();
-                self.names
-                    .extend(skeleton.joints.iter().map(|j| j.name.clone()));
+                if !self
+                    .skeleton
+                    .as_ref()
+                    .is_some_and(|s| Arc::ptr_eq(s, &skeleton))
+                {
+                    self.names.clear();
+                    self.names
+                        .extend(skeleton.joints.iter().map(|j| j.name.clone()));
+                    self.skeleton = Some(skeleton);
+                }
                 self.pos.clear();
                 self.rot.clear();
                 self.pos
                     .extend(pose.translations.iter().map(|t| t.as_vec3()));
                 self.rot.extend(pose.rotations.iter().map(|q| q.as_quat()));
-                self.dgrams.clear();
                 let t = self.start.elapsed().as_secs_f32();
-                let dg = &mut self.dgrams;
                 self.enc.encode(
                     &self.names,
                     &self.pos,
                     &self.rot,
                     t,
                     bundle_bytes,
-                    &mut |x| dg.push(x.to_vec()),
+                    &mut |x| {
+                        send(x);
+                    },
                 );
-                for x in &self.dgrams {
-                    match sock.send_to(x, target).await {
-                        Ok(_) => counters.datagrams_sent.fetch_add(1, Relaxed),
-                        Err(_) => counters.output_errors.fetch_add(1, Relaxed),
-                    };
-                }
                 if let Some(a) = arrived {
                     // koma's own share: from when the pose could go (arrived and due) to sent.
                     let done = Instant::now();
@@ -1482,13 +1562,13 @@ impl VmcWriter {
                 }
             }
             OutEvent::Passthrough(b) => {
-                match sock.send_to(&b, target).await {
-                    Ok(_) => counters.datagrams_sent.fetch_add(1, Relaxed),
-                    Err(_) => counters.output_errors.fetch_add(1, Relaxed),
-                };
+                send(&b);
             }
             _ => {}
         }
+        counters
+            .vmc_out_ns
+            .fetch_add(t.elapsed().as_nanos() as u64, Relaxed);
     }
 }
 
