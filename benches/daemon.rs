@@ -192,6 +192,48 @@ fn koma_start_rss_kib() -> Option<u64> {
     kb
 }
 
+/// VMC decode alone, one thread, hot: OSC walk + frame assembly of one 56-bone bundle, frames/s.
+fn decode_bench() -> f64 {
+    use koma::osc::{walk, Message, Visitor};
+    use koma::vmc::Assembler;
+    struct V<'s> {
+        asm: &'s mut Assembler,
+        frames: usize,
+    }
+    impl<'a> Visitor<'a> for V<'_> {
+        fn message(&mut self, m: Message<'a>) {
+            let f = &mut self.frames;
+            self.asm.message(&m, &mut |_| *f += 1);
+        }
+        fn bundle_end(&mut self, depth: usize) {
+            if depth == 0 {
+                let f = &mut self.frames;
+                self.asm.bundle_end(&mut |_| *f += 1);
+            }
+        }
+        fn malformed(&mut self, _: &'static str) {}
+    }
+    let frames: Vec<Vec<u8>> = (0..100)
+        .map(|f| vmc_frame(&bench_names(), f).remove(0))
+        .collect();
+    let mut asm = Assembler::new(256);
+    let n = 100_000;
+    let mut best: f64 = 0.0;
+    for _ in 0..3 {
+        let t = Instant::now();
+        let mut v = V {
+            asm: &mut asm,
+            frames: 0,
+        };
+        for i in 0..n {
+            walk(&frames[i % frames.len()], &mut v);
+        }
+        std::hint::black_box(v.frames);
+        best = best.max(n as f64 / t.elapsed().as_secs_f64());
+    }
+    best
+}
+
 fn vmc_frame(names: &[String], f: usize) -> Vec<Vec<u8>> {
     let pos = vec![Vec3::new(0.0, 0.1, 0.0); names.len()];
     let rot: Vec<Quat> = (0..names.len())
@@ -456,6 +498,10 @@ fn main() {
             core_bench(j)
         );
     }
+    println!(
+        "   VMC decode (OSC walk + frame assembly, 56 bones): {:>10.0} frames/s",
+        decode_bench()
+    );
     if std::env::var("KOMA_BENCH_ONLY").is_ok_and(|v| v == "core") {
         return;
     }
@@ -472,7 +518,7 @@ fn main() {
         .map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect())
         .unwrap_or(vec![1, 10, 100, 1000]);
     println!(
-        "   {:>5} {:>9} {:>9} {:>7} {:>10} {:>13} {:>10} {:>10} {:>10} {:>10} {:>10} {:>11}",
+        "   {:>5} {:>9} {:>9} {:>7} {:>10} {:>13} {:>10} {:>10} {:>10} {:>10} {:>10} {:>11}  {}",
         "N",
         "sent",
         "frames in",
@@ -484,8 +530,10 @@ fn main() {
         "lat p99.9",
         "send±p50",
         "send±p99",
-        "RSS/stream"
+        "RSS/stream",
+        "µs/frame: decode pipeline out"
     );
+    let us = |v: &std::sync::atomic::AtomicU64| v.load(Relaxed) as f64 * 1e-3;
     let row = |label: String, n: usize, pace: Pace| {
         let secs = 5.0;
         let (sent, got, cpu, c, rss0, rss1) = rt.block_on(daemon_run(n, secs, pace));
@@ -500,7 +548,7 @@ fn main() {
                 .map_or("-".to_string(), |u| format!("<{u}µs"))
         };
         println!(
-            "   {label:>5} {sent:>9} {got:>9} {lost:>6.2}% {:>6.1} % {:>8.3} ms/s {:>10} {:>10} {:>10} {:>10} {:>10} {:>7} KiB",
+            "   {label:>5} {sent:>9} {got:>9} {lost:>6.2}% {:>6.1} % {:>8.3} ms/s {:>10} {:>10} {:>10} {:>10} {:>10} {:>7} KiB {:>6.1} {:>6.1} {:>6.1}",
             cpu / secs * 100.0,
             cpu * 1000.0 / secs / n as f64,
             q(0.5),
@@ -508,7 +556,10 @@ fn main() {
             q(0.999),
             j(0.5),
             j(0.99),
-            (rss1.saturating_sub(rss0)) / n as u64
+            (rss1.saturating_sub(rss0)) / n as u64,
+            (us(&c.input_ns) - us(&c.pipeline_ns)) / got.max(1) as f64,
+            us(&c.pipeline_ns) / got.max(1) as f64,
+            us(&c.vmc_out_ns) / got.max(1) as f64,
         );
     };
     let only_sat = std::env::var("KOMA_BENCH_ONLY").is_ok_and(|v| v == "saturation");

@@ -54,6 +54,16 @@ impl<'a> Message<'a> {
         }
     }
 
+    /// When the type tags start `s` and `N` × `f` (VMC's bone transforms): that string and
+    /// those floats, read in one pass without the per-argument iterator.
+    pub fn str_and_floats<const N: usize>(&self) -> Option<(&'a str, [f32; N])> {
+        let t = self.tags.as_bytes();
+        if t.first() != Some(&b's') || t.len() < N + 1 || t[1..=N].iter().any(|&c| c != b'f') {
+            return None;
+        }
+        str_and_floats(self.args)
+    }
+
     /// Decodes all arguments into `out` (cleared); false if any is malformed.
     pub fn args_into(&self, out: &mut Vec<Arg<'a>>) -> bool {
         out.clear();
@@ -104,6 +114,18 @@ fn read_u32(d: &mut &[u8]) -> Option<u32> {
 
 fn read_u64(d: &mut &[u8]) -> Option<u64> {
     take(d, 8).map(|b| u64::from_be_bytes(b.try_into().unwrap_or([0; 8])))
+}
+
+/// Arguments of type tags `s` then `N` × `f` (VMC's bone transforms), read in one pass
+/// (the caller has checked the tags).
+fn str_and_floats<const N: usize>(mut args: &[u8]) -> Option<(&str, [f32; N])> {
+    let s = read_str(&mut args)?;
+    let raw = args.get(..4 * N)?;
+    let mut f = [0f32; N];
+    for (x, b) in f.iter_mut().zip(raw.chunks_exact(4)) {
+        *x = f32::from_be_bytes([b[0], b[1], b[2], b[3]]);
+    }
+    Some((s, f))
 }
 
 /// A NUL-terminated, 4-byte padded OSC string.

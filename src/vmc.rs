@@ -15,7 +15,7 @@ use std::collections::HashMap;
 
 use glam::{Quat, Vec3};
 
-use crate::osc::{Arg, Message, Writer};
+use crate::osc::{Message, Writer};
 
 pub const ROOT_POS: &str = "/VMC/Ext/Root/Pos";
 pub const BONE_POS: &str = "/VMC/Ext/Bone/Pos";
@@ -54,6 +54,9 @@ pub struct Assembler {
     pending_end: bool,
     confirmed_bundle_frames: u32,
     max_joints: usize,
+    /// The joint expected next: senders send their bones in the same order every frame, so
+    /// one string compare usually replaces the hash lookup.
+    next_guess: usize,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -78,16 +81,13 @@ impl Assembler {
             pending_end: false,
             confirmed_bundle_frames: 0,
             max_joints: max_joints.max(1),
+            next_guess: 1,
         }
     }
 
-    fn transform(args: &mut crate::osc::ArgIter) -> Option<(Vec3, Quat)> {
-        let mut f = [0f32; 7];
-        for x in f.iter_mut() {
-            match args.next()?? {
-                Arg::Float(v) if v.is_finite() => *x = v,
-                _ => return None,
-            }
+    fn transform(f: [f32; 7]) -> Option<(Vec3, Quat)> {
+        if !f.iter().all(|v| v.is_finite()) {
+            return None;
         }
         let q = Quat::from_xyzw(f[3], f[4], f[5], f[6]);
         let len = q.length();
@@ -105,11 +105,10 @@ impl Assembler {
                 if !m.tags.starts_with("sfffffff") {
                     return Handled::Malformed;
                 }
-                let mut args = m.args();
-                let Some(Some(Arg::Str(name))) = args.next() else {
+                let Some((name, f)) = m.str_and_floats::<7>() else {
                     return Handled::Malformed;
                 };
-                let Some((p, q)) = Self::transform(&mut args) else {
+                let Some((p, q)) = Self::transform(f) else {
                     return Handled::Malformed;
                 };
                 if self.pending_end {
@@ -125,6 +124,8 @@ impl Assembler {
                 }
                 let i = if m.addr == ROOT_POS {
                     0
+                } else if self.names.get(self.next_guess).is_some_and(|n| n == name) {
+                    self.next_guess
                 } else {
                     match self.index.get(name) {
                         Some(&i) => i,
@@ -143,6 +144,7 @@ impl Assembler {
                 };
                 self.pos[i] = p;
                 self.rot[i] = q;
+                self.next_guess = i + 1;
                 self.touched += 1;
                 Handled::Transform
             }
@@ -344,6 +346,53 @@ mod tests {
             assert!((asm.pos[3] - pos[3]).length() < 1e-6);
             assert!(asm.rot[10].abs_diff_eq(rot[10], 1e-6));
         }
+    }
+
+    /// Bones keep their joint slots whatever order a sender sends them in (the next-bone
+    /// guess must fall back to the name index), and a truncated transform is malformed.
+    #[test]
+    fn bone_order_may_change_between_frames() {
+        let (names, pos, rot) = pose(12);
+        let mut asm = Assembler::new(64);
+        let mut got = Vec::new();
+        let orders: [Vec<usize>; 3] = [
+            (0..12).collect(),
+            std::iter::once(0).chain((1..12).rev()).collect(),
+            vec![0, 5, 1, 11, 2, 3, 10, 4, 6, 9, 7, 8],
+        ];
+        for order in &orders {
+            let pick = |v: &[Vec3]| order.iter().map(|&i| v[i]).collect::<Vec<_>>();
+            let n: Vec<String> = order.iter().map(|&i| names[i].clone()).collect();
+            let r: Vec<Quat> = order.iter().map(|&i| rot[i]).collect();
+            let mut dg = Vec::new();
+            Encoder::default().encode(&n, &pick(&pos), &r, 0.0, 65000, &mut |d| dg = d.to_vec());
+            let mut f = Feed(&mut asm, 0, 0);
+            walk(&dg, &mut f);
+            assert_eq!(
+                (f.1, f.2),
+                (1, 0),
+                "one whole frame (it ends at /VMC/Ext/T)"
+            );
+            got.push((asm.names.clone(), asm.pos.clone(), asm.rot.clone()));
+        }
+        assert_eq!(got.len(), 3);
+        for (n, p, r) in &got {
+            assert_eq!(n, &names);
+            assert_eq!(p, &pos);
+            for (a, b) in r.iter().zip(&rot) {
+                assert!(a.abs_diff_eq(*b, 1e-6));
+            }
+        }
+        let mut dg = Vec::new();
+        Encoder::default().encode(&names[..2], &pos[..2], &rot[..2], 0.0, 0, &mut |d| {
+            dg.push(d.to_vec())
+        });
+        let bone = dg
+            .iter()
+            .find(|d| d.starts_with(BONE_POS.as_bytes()))
+            .unwrap();
+        let m = crate::osc::parse_message(&bone[..bone.len() - 4]).unwrap();
+        assert_eq!(asm.message(&m, &mut |_| {}), Handled::Malformed);
     }
 
     #[test]
