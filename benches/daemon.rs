@@ -518,7 +518,7 @@ fn main() {
         .map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect())
         .unwrap_or(vec![1, 10, 100, 1000]);
     println!(
-        "   {:>5} {:>9} {:>9} {:>7} {:>10} {:>13} {:>10} {:>10} {:>10} {:>10} {:>10} {:>11}  {}",
+        "   {:>5} {:>9} {:>9} {:>7} {:>10} {:>13} {:>10} {:>10} {:>10} {:>10} {:>10} {:>11}  µs/frame: decode pipeline out",
         "N",
         "sent",
         "frames in",
@@ -531,7 +531,6 @@ fn main() {
         "send±p50",
         "send±p99",
         "RSS/stream",
-        "µs/frame: decode pipeline out"
     );
     let us = |v: &std::sync::atomic::AtomicU64| v.load(Relaxed) as f64 * 1e-3;
     let row = |label: String, n: usize, pace: Pace| {
