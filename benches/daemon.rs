@@ -62,7 +62,10 @@ fn cpu_s() -> f64 {
         / tick
 }
 
-fn core_bench(joints: usize) -> f64 {
+/// Frames/s through `streams` stream cores of `joints` joints fed in turn (one frame each,
+/// round robin), as the daemon does with many senders: with many streams their state no
+/// longer fits in cache.
+fn core_bench(joints: usize, streams: usize) -> f64 {
     let names: Vec<String> = (0..joints)
         .map(|i| {
             if i == 0 {
@@ -78,7 +81,9 @@ fn core_bench(joints: usize) -> f64 {
         output_delay_s: Some(0.6),
         ..Config::default_config().pipeline.pipeline_config()
     };
-    let mut s = StreamCore::new(sk.clone(), 0.01, &cfg).unwrap();
+    let mut cores: Vec<StreamCore> = (0..streams)
+        .map(|_| StreamCore::with_precision(sk.clone(), 0.01, &cfg, Precision::F32).unwrap())
+        .collect();
     // A 10 s cycle generated before the clock starts, so only koma is timed.
     let cycle: Vec<Vec<f64>> = (0..1000)
         .map(|f| {
@@ -100,11 +105,14 @@ fn core_bench(joints: usize) -> f64 {
     let mut f = 0;
     for _ in 0..3 {
         let t = Instant::now();
-        for _ in 0..frames {
-            std::hint::black_box(s.push(&cycle[f % cycle.len()]));
+        for _ in 0..frames / streams {
+            let v = &cycle[f % cycle.len()];
+            for s in cores.iter_mut() {
+                std::hint::black_box(s.push(v));
+            }
             f += 1;
         }
-        best = best.max(frames as f64 / t.elapsed().as_secs_f64());
+        best = best.max((frames / streams * streams) as f64 / t.elapsed().as_secs_f64());
     }
     best
 }
@@ -495,9 +503,13 @@ fn main() {
     for j in [23usize, 55] {
         println!(
             "   {j:>3} joints: {:>10.0} frames/s   (target ≥ 1 M frames/s for 23 joints)",
-            core_bench(j)
+            core_bench(j, 1)
         );
     }
+    println!(
+        "    55 joints, 100 streams in turn: {:>10.0} frames/s   (state out of cache, as in the daemon)",
+        core_bench(55, 100)
+    );
     println!(
         "   VMC decode (OSC walk + frame assembly, 56 bones): {:>10.0} frames/s",
         decode_bench()

@@ -31,7 +31,8 @@ pub enum Precision {
 
 enum Store {
     F64(LocalRb<Heap<f64>>),
-    F32(LocalRb<Heap<f32>>),
+    /// The ring, and a frame converted before it is copied in.
+    F32(LocalRb<Heap<f32>>, Vec<f32>),
 }
 
 /// Recent frames' channel values.
@@ -51,7 +52,7 @@ impl History {
         History {
             ring: match precision {
                 Precision::F64 => Store::F64(LocalRb::new(n)),
-                Precision::F32 => Store::F32(LocalRb::new(n)),
+                Precision::F32 => Store::F32(LocalRb::new(n), Vec::with_capacity(channels)),
             },
             channels,
             first: 0,
@@ -73,11 +74,13 @@ impl History {
                 }
                 r.push_slice_overwrite(values);
             }
-            Store::F32(r) => {
+            Store::F32(r, scratch) => {
                 if full {
                     r.skip(self.channels);
                 }
-                r.push_iter_overwrite(values.iter().map(|&x| x as f32));
+                scratch.clear();
+                scratch.extend(values.iter().map(|&x| x as f32));
+                r.push_slice_overwrite(scratch);
             }
         }
         self.len += 1;
@@ -87,7 +90,7 @@ impl History {
     pub fn capacity_bytes(&self) -> usize {
         let each = match self.ring {
             Store::F64(_) => 8,
-            Store::F32(_) => 4,
+            Store::F32(..) => 4,
         };
         self.cap * self.channels * each
     }
@@ -107,7 +110,7 @@ impl History {
                 let (a, b) = r.as_slices();
                 copy_range(a, b, range, out, |x| x);
             }
-            Store::F32(r) => {
+            Store::F32(r, _) => {
                 let (a, b) = r.as_slices();
                 copy_range(a, b, range, out, |x| x as f64);
             }
