@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::analysis::{KeyParams, Resolved};
 use crate::detect::{Detector, Event, EventKind};
-use crate::signal::{Filter, FilterSpec, SpeedMeter};
+use crate::signal::{AnyFilter, Filter, FilterSpec, SpeedMeter};
 use crate::skeleton::{Pose, Skeleton};
 use crate::timing::{Drawing, Grid, Inbetweens, PlanKey, Planner};
 
@@ -31,7 +31,7 @@ pub struct JointEvent {
 }
 
 struct Lane {
-    filter: Box<dyn Filter>,
+    filter: AnyFilter,
     detector: Detector,
     pushed: usize,
     events: Vec<Event>,

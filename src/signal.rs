@@ -209,13 +209,15 @@ pub struct FilterSpec {
 }
 
 impl FilterSpec {
-    pub fn build(&self) -> Box<dyn Filter> {
+    pub fn build(&self) -> AnyFilter {
         let n = self.window_frames.max(1);
         match self.kind {
-            FilterKind::Centered => Box::new(MovingAverage::centered(n)),
-            FilterKind::Causal => Box::new(MovingAverage::causal(n)),
-            FilterKind::Butter => Box::new(Biquad::butterworth_lowpass(1.0 / n.max(3) as f64)),
-            FilterKind::None => Box::new(MovingAverage::causal(1)),
+            FilterKind::Centered => AnyFilter::Average(MovingAverage::centered(n)),
+            FilterKind::Causal => AnyFilter::Average(MovingAverage::causal(n)),
+            FilterKind::Butter => {
+                AnyFilter::Biquad(Biquad::butterworth_lowpass(1.0 / n.max(3) as f64))
+            }
+            FilterKind::None => AnyFilter::Average(MovingAverage::causal(1)),
         }
     }
 
@@ -406,6 +408,42 @@ impl Filter for Biquad {
         let sb = self.b[0] + self.b[1] + self.b[2];
         let sa = 1.0 + self.a[0] + self.a[1];
         (self.b[1] + 2.0 * self.b[2]) / sb - (self.a[0] + 2.0 * self.a[1]) / sa
+    }
+}
+
+/// Any of koma's filters, dispatched statically (one per joint lane, stored inline; the
+/// per-frame push is the inner loop of the pipeline).
+pub enum AnyFilter {
+    Average(MovingAverage),
+    Biquad(Biquad),
+}
+
+impl Filter for AnyFilter {
+    #[inline]
+    fn push(&mut self, x: f64) -> f64 {
+        match self {
+            AnyFilter::Average(f) => f.push(x),
+            AnyFilter::Biquad(f) => f.push(x),
+        }
+    }
+    #[inline]
+    fn lag(&self) -> usize {
+        match self {
+            AnyFilter::Average(f) => f.lag(),
+            AnyFilter::Biquad(f) => f.lag(),
+        }
+    }
+    fn group_delay(&self) -> f64 {
+        match self {
+            AnyFilter::Average(f) => f.group_delay(),
+            AnyFilter::Biquad(f) => f.group_delay(),
+        }
+    }
+    fn flush(&mut self) -> Option<f64> {
+        match self {
+            AnyFilter::Average(f) => f.flush(),
+            AnyFilter::Biquad(f) => f.flush(),
+        }
     }
 }
 
