@@ -420,6 +420,52 @@ mod tests {
     use super::*;
     use glam::DMat3;
 
+    /// A quaternion skeleton (live VMC layout) decodes its quaternions as sent, and writes to
+    /// BVH as Euler channels that decode to the same rotations.
+    #[test]
+    fn quaternion_joints_decode_as_sent_and_write_as_euler() {
+        let joint = |name: &str, parent, first| Joint {
+            name: name.into(),
+            parent,
+            offset: DVec3::ZERO,
+            channels: POSITION_QUAT.to_vec(),
+            first_channel: first,
+            end_site: None,
+        };
+        let sk = Skeleton {
+            joints: vec![joint("Root", None, 0), joint("Head", Some(0), 7)],
+        };
+        let q = euler_to_quat(&[2, 0, 1], &[0.3, -1.1, 2.0]);
+        let values = [
+            1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 1.0, // root: rest
+            0.5, 0.0, 0.0, q.x, q.y, q.z, q.w,
+        ];
+        let pose = sk.pose(&values);
+        assert_eq!(pose.rotations[1], q, "a unit quaternion is kept exactly");
+        assert_eq!(pose.translations[0], DVec3::new(1.0, 2.0, 3.0));
+        // Not unit, zero: normalised, rest.
+        let mut v2 = values;
+        v2[10..14].copy_from_slice(&[0.0, 0.0, 0.0, 2.0]);
+        v2[3..7].copy_from_slice(&[0.0; 4]);
+        let p2 = sk.pose(&v2);
+        assert_eq!(
+            (p2.rotations[0], p2.rotations[1]),
+            (DQuat::IDENTITY, DQuat::IDENTITY)
+        );
+
+        let bvh = sk.bvh_layout();
+        assert_eq!(bvh.channel_count(), 12);
+        assert!(bvh.joints.iter().all(|j| !j.has_quat()));
+        let mut out = Vec::new();
+        sk.bvh_values(&bvh, &values, &mut out);
+        let back = bvh.pose(&out);
+        assert!(rotation_angle(back.rotations[1], q) < 1e-9);
+        assert_eq!(back.translations[1], DVec3::new(0.5, 0.0, 0.0));
+        let mut text = Vec::new();
+        assert!(crate::bvh::write_header(&mut text, &sk, 0, 0.01).is_err());
+        assert!(crate::bvh::write_header(&mut text, &bvh, 0, 0.01).is_ok());
+    }
+
     fn rx(a: f64) -> DMat3 {
         let (s, c) = a.sin_cos();
         DMat3::from_cols_array(&[1.0, 0.0, 0.0, 0.0, c, s, 0.0, -s, c])

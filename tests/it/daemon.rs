@@ -274,6 +274,16 @@ async fn vmc_frames_of_55_bones_arrive_whole_bundled_or_split() {
         assert_eq!(m.skeleton.joints.len(), 56, "{}", p.display());
         assert_eq!(m.frames(), frames, "{}", p.display());
         assert!(m.warnings.is_empty(), "{:?}", m.warnings);
+        // The quaternions as sent, written as Euler angles (6 decimals of a degree).
+        for f in [0, 77, frames - 1] {
+            let pose = m.skeleton.pose(m.frame(f));
+            for i in [1usize, 30, 55] {
+                let sent = glam::Quat::from_rotation_x((f as f32 * 0.05 + i as f32).sin());
+                let angle = koma::skeleton::rotation_angle(pose.rotations[i], sent.as_dquat());
+                assert!(angle < 1e-5, "frame {f} bone {i}: {angle} rad off");
+                assert!((pose.translations[i].y - i as f64 * 0.1).abs() < 1e-6);
+            }
+        }
     }
 }
 
