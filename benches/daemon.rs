@@ -1,7 +1,15 @@
-//! Live benchmarks (print numbers, assert nothing): the pipeline per frame for 23- and 55-joint
-//! skeletons, the daemon on loopback with N VMC senders at 100 Hz, added latency, memory per
-//! stream, a bare receive loop for the same datagrams, and BVH parsing against bvhio.
-//! Run: `cargo bench --bench daemon` (or `tools/bench`). `KOMA_BENCH_STREAMS=1,10,100`.
+//! Live benchmarks (print numbers, assert nothing), one table per run:
+//! 1. the pipeline per frame for 23- and 55-joint skeletons (one stream hot, and 100 streams
+//!    in turn), and VMC decode alone;
+//! 2. the daemon on loopback with N VMC senders at 100 Hz (a load generator in a separate
+//!    process — this binary again — so its CPU is not koma's): loss, koma's CPU, added latency,
+//!    send time against the ideal grid, memory; a saturation run with where koma's CPU goes;
+//!    the bare receive loop (recvmmsg and recv) for the same datagrams;
+//! 3. the receiver a user would otherwise write (python-osc + numpy), same harness and load;
+//! 4. memory at start (`koma run`) and per stream (the settings);
+//! 5. BVH parsing against bvhio.
+//! Run: `cargo bench --bench daemon` (or `tools/bench`). `KOMA_BENCH_STREAMS=1,10,100`;
+//! `KOMA_BENCH_ONLY=core|rows|saturation` stops after that part.
 
 use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
@@ -528,7 +536,7 @@ fn main() {
     let list: Vec<usize> = std::env::var("KOMA_BENCH_STREAMS")
         .ok()
         .map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect())
-        .unwrap_or(vec![1, 10, 100, 1000]);
+        .unwrap_or(vec![1, 10, 100, 300, 1000]);
     println!(
         "   {:>5} {:>9} {:>9} {:>7} {:>10} {:>13} {:>10} {:>10} {:>10} {:>10} {:>10} {:>11}  µs/frame: decode pipeline out",
         "N",
@@ -617,12 +625,22 @@ fn main() {
         return;
     }
     println!("3. the peer a user would otherwise write (python-osc + numpy: speed, causal average, paper rule, hold), same senders:");
+    let mut py_rate: f64 = 0.0;
     for n in [1usize, 10, 100] {
         match rt.block_on(python_peer(n, 5.0)) {
-            Some((sent, got)) => println!(
-                "   {n:>5} senders: sent {sent}, processed {got}, lost {:.1} %",
-                sent.saturating_sub(got) as f64 / sent.max(1) as f64 * 100.0
-            ),
+            Some((sent, got)) => {
+                py_rate = py_rate.max(got as f64 / 5.0);
+                println!(
+                    "   {n:>5} senders: sent {sent}, processed {got}, lost {:.1} %",
+                    sent.saturating_sub(got) as f64 / sent.max(1) as f64 * 100.0
+                );
+                if n == 100 {
+                    println!(
+                        "   ratio: the peer tops out at {py_rate:.0} frames/s; koma took {koma_rate:.0} frames/s at saturation ({:.0}×) and every frame of 100 senders (10,000 frames/s) above",
+                        koma_rate / py_rate.max(1.0)
+                    );
+                }
+            }
             None => {
                 println!("   python-osc or numpy missing (pip install python-osc numpy)");
                 break;
