@@ -248,6 +248,9 @@ pub enum OutEvent {
 struct OutHandle {
     tx: OutTx,
     poses: bool,
+    /// Poses only when the held pose changed (a VMC output in `send = "change"` mode): the
+    /// others are not queued at all, so its thread wakes only for what it sends.
+    changes_only: bool,
     passthrough: bool,
     events: bool,
     raw: bool,
@@ -367,6 +370,7 @@ pub async fn run_with(
                 outs.push(OutHandle {
                     tx: OutTx::Thread(tx),
                     poses: true,
+                    changes_only: send == SendMode::Change,
                     passthrough,
                     events: false,
                     raw: false,
@@ -380,6 +384,7 @@ pub async fn run_with(
                 outs.push(OutHandle {
                     tx: OutTx::Async(tx),
                     poses: false,
+                    changes_only: false,
                     passthrough: false,
                     events: true,
                     raw: false,
@@ -392,6 +397,7 @@ pub async fn run_with(
                 outs.push(OutHandle {
                     tx: OutTx::Async(tx),
                     poses: false,
+                    changes_only: false,
                     passthrough: false,
                     events: true,
                     raw: false,
@@ -405,6 +411,7 @@ pub async fn run_with(
                 outs.push(OutHandle {
                     tx: OutTx::Thread(tx),
                     poses: false,
+                    changes_only: false,
                     passthrough: false,
                     events: false,
                     raw,
@@ -468,7 +475,9 @@ fn send_out(outs: &[OutHandle], counters: &Counters, ev: OutEvent) {
     let wants = |o: &OutHandle| match &ev {
         OutEvent::StreamStart { .. } | OutEvent::StreamEnd { .. } => true,
         OutEvent::Raw { .. } => o.raw,
-        OutEvent::Limited { .. } => o.poses || o.limited,
+        OutEvent::Limited { changed, .. } => {
+            (o.poses && (*changed || !o.changes_only)) || o.limited
+        }
         OutEvent::Drawing { .. } | OutEvent::Key { .. } => o.events,
         OutEvent::Passthrough(_) => o.passthrough,
     };
