@@ -31,68 +31,170 @@ pub enum Precision {
 
 enum Store {
     F64(LocalRb<Heap<f64>>),
-    /// The ring, and a frame converted before it is copied in.
-    F32(LocalRb<Heap<f32>>, Vec<f32>),
+    F32(LocalRb<Heap<f32>>),
 }
 
-/// Recent frames' channel values.
-pub struct History {
-    ring: Store,
-    channels: usize,
-    /// Index of the oldest frame held.
-    first: usize,
-    len: usize,
-    cap: usize,
-}
-
-impl History {
-    pub fn new(channels: usize, cap_frames: usize, precision: Precision) -> History {
-        let cap = cap_frames.max(2);
-        let n = (channels * cap).max(1);
-        History {
-            ring: match precision {
-                Precision::F64 => Store::F64(LocalRb::new(n)),
-                Precision::F32 => Store::F32(LocalRb::new(n), Vec::with_capacity(channels)),
-            },
-            channels,
-            first: 0,
-            len: 0,
-            cap,
+impl Store {
+    fn new(precision: Precision, n: usize) -> Store {
+        match precision {
+            Precision::F64 => Store::F64(LocalRb::new(n.max(1))),
+            Precision::F32 => Store::F32(LocalRb::new(n.max(1))),
         }
     }
 
-    pub fn push(&mut self, values: &[f64]) {
-        let full = self.len == self.cap;
-        if full {
-            self.first += 1;
-            self.len -= 1;
-        }
-        match &mut self.ring {
+    fn skip(&mut self, n: usize) {
+        match self {
             Store::F64(r) => {
-                if full {
-                    r.skip(self.channels);
-                }
+                r.skip(n);
+            }
+            Store::F32(r) => {
+                r.skip(n);
+            }
+        }
+    }
+
+    /// Appends `values` (as many as the ring's frame width), converted to its precision.
+    fn push(&mut self, values: &[f64], scratch: &mut Vec<f32>) {
+        match self {
+            Store::F64(r) => {
                 r.push_slice_overwrite(values);
             }
-            Store::F32(r, scratch) => {
-                if full {
-                    r.skip(self.channels);
-                }
+            Store::F32(r) => {
                 scratch.clear();
                 scratch.extend(values.iter().map(|&x| x as f32));
                 r.push_slice_overwrite(scratch);
             }
         }
+    }
+
+    /// `f(j, value)` for the values at `range` of the ring.
+    fn each(&self, range: std::ops::Range<usize>, mut f: impl FnMut(usize, f64)) {
+        fn go<T: Copy>(a: &[T], b: &[T], r: std::ops::Range<usize>, mut f: impl FnMut(T)) {
+            let (s, e, la) = (r.start, r.end, a.len());
+            if s < la {
+                a[s..e.min(la)].iter().for_each(|&x| f(x));
+            }
+            if e > la {
+                b[s.max(la) - la..e - la].iter().for_each(|&x| f(x));
+            }
+        }
+        let mut j = 0;
+        match self {
+            Store::F64(r) => {
+                let (a, b) = r.as_slices();
+                go(a, b, range, |x| {
+                    f(j, x);
+                    j += 1;
+                });
+            }
+            Store::F32(r) => {
+                let (a, b) = r.as_slices();
+                go(a, b, range, |x| {
+                    f(j, x as f64);
+                    j += 1;
+                });
+            }
+        }
+    }
+
+    /// Whether `x` stores as the same value as `y` at this precision.
+    fn same(&self, x: f64, y: f64) -> bool {
+        match self {
+            Store::F64(_) => x.to_bits() == y.to_bits(),
+            Store::F32(_) => (x as f32).to_bits() == (y as f32).to_bits(),
+        }
+    }
+}
+
+/// Recent frames' channel values. Only channels that have changed since the stream's first
+/// frame are kept per frame; the rest are kept once. (A VMC sender sends every bone's local
+/// position each frame, but they are its fixed bone offsets: 3 of a bone's 7 values.)
+/// When a channel first changes, the ring is rebuilt one channel wider, the frames before
+/// holding its first value — so every frame held reads back exactly as pushed.
+pub struct History {
+    ring: Store,
+    precision: Precision,
+    channels: usize,
+    /// Channels stored per frame, ascending.
+    varying: Vec<usize>,
+    is_varying: Vec<bool>,
+    /// Every channel's value in the first frame (the value of a channel not varying).
+    fixed: Vec<f64>,
+    /// Index of the oldest frame held.
+    first: usize,
+    len: usize,
+    cap: usize,
+    gather: Vec<f64>,
+    scratch: Vec<f32>,
+}
+
+impl History {
+    pub fn new(channels: usize, cap_frames: usize, precision: Precision) -> History {
+        History {
+            ring: Store::new(precision, 0),
+            precision,
+            channels,
+            varying: Vec::new(),
+            is_varying: vec![false; channels],
+            fixed: Vec::new(),
+            first: 0,
+            len: 0,
+            cap: cap_frames.max(2),
+            gather: Vec::new(),
+            scratch: Vec::new(),
+        }
+    }
+
+    pub fn push(&mut self, values: &[f64]) {
+        if self.fixed.is_empty() && self.len == 0 && self.first == 0 {
+            self.fixed = values.to_vec();
+        }
+        let newly: Vec<usize> = (0..self.channels.min(values.len()))
+            .filter(|&c| !self.is_varying[c] && !self.ring.same(values[c], self.fixed[c]))
+            .collect();
+        if !newly.is_empty() {
+            self.widen(&newly);
+        }
+        let w = self.varying.len();
+        if self.len == self.cap {
+            self.first += 1;
+            self.len -= 1;
+            self.ring.skip(w);
+        }
+        self.gather.clear();
+        self.gather.extend(self.varying.iter().map(|&c| values[c]));
+        self.ring.push(&self.gather, &mut self.scratch);
         self.len += 1;
+    }
+
+    /// Makes `newly` varying: a wider ring, every held frame copied over.
+    fn widen(&mut self, newly: &[usize]) {
+        let mut varying = self.varying.clone();
+        varying.extend_from_slice(newly);
+        varying.sort_unstable();
+        let mut ring = Store::new(self.precision, varying.len() * self.cap);
+        let mut full = Vec::new();
+        let mut row = Vec::with_capacity(varying.len());
+        for k in self.first..self.end() {
+            self.frame_into(k, &mut full);
+            row.clear();
+            row.extend(varying.iter().map(|&c| full[c]));
+            ring.push(&row, &mut self.scratch);
+        }
+        for &c in newly {
+            self.is_varying[c] = true;
+        }
+        self.varying = varying;
+        self.ring = ring;
     }
 
     /// Bytes of values the ring holds when full.
     pub fn capacity_bytes(&self) -> usize {
-        let each = match self.ring {
-            Store::F64(_) => 8,
-            Store::F32(..) => 4,
+        let each = match self.precision {
+            Precision::F64 => 8,
+            Precision::F32 => 4,
         };
-        self.cap * self.channels * each
+        self.cap * self.varying.len() * each + self.fixed.len() * 8
     }
 
     /// Frames pushed so far.
@@ -102,19 +204,12 @@ impl History {
 
     fn frame_into(&self, k: usize, out: &mut Vec<f64>) {
         let k = k.clamp(self.first, self.end().saturating_sub(1));
-        let base = (k - self.first) * self.channels;
-        let range = base..base + self.channels;
         out.clear();
-        match &self.ring {
-            Store::F64(r) => {
-                let (a, b) = r.as_slices();
-                copy_range(a, b, range, out, |x| x);
-            }
-            Store::F32(r, _) => {
-                let (a, b) = r.as_slices();
-                copy_range(a, b, range, out, |x| x as f64);
-            }
-        }
+        out.extend_from_slice(&self.fixed);
+        let w = self.varying.len();
+        let base = (k - self.first) * w;
+        let varying = &self.varying;
+        self.ring.each(base..base + w, |j, x| out[varying[j]] = x);
     }
 
     /// Values at source time `t`: the frame when `t` is on one, else slerp/lerp between the
@@ -141,23 +236,6 @@ impl History {
         self.frame_into(i, &mut scratch.0);
         self.frame_into(i + 1, &mut scratch.1);
         crate::bake::interpolate_values(sk, &scratch.0, &scratch.1, frac, out);
-    }
-}
-
-/// Appends `range` of the ring seen as the concatenation of `a` and `b`.
-fn copy_range<T: Copy>(
-    a: &[T],
-    b: &[T],
-    range: std::ops::Range<usize>,
-    out: &mut Vec<f64>,
-    f: impl Fn(T) -> f64,
-) {
-    let (s, e, la) = (range.start, range.end, a.len());
-    if s < la {
-        out.extend(a[s..e.min(la)].iter().map(|&x| f(x)));
-    }
-    if e > la {
-        out.extend(b[s.max(la) - la..e - la].iter().map(|&x| f(x)));
     }
 }
 
@@ -323,30 +401,43 @@ mod tests {
     use crate::bake::{bake, BakeOptions, OutRate};
     use crate::signal::FilterKind;
 
-    /// Both precisions hold the same frames through the ring's wrap, f32 exactly when the
-    /// values are f32 to begin with.
+    /// Both precisions hold the same frames through the ring's wrap — f32 exactly when the
+    /// values are f32 to begin with — while channels start changing at different frames
+    /// (some never): every frame held reads back as pushed, and only changing channels
+    /// take room per frame.
     #[test]
-    fn history_f32_and_f64_agree_across_the_wrap() {
+    fn history_reads_back_every_frame_as_pushed() {
         let ch = 7;
-        let mut h64 = History::new(ch, 5, Precision::F64);
-        let mut h32 = History::new(ch, 5, Precision::F32);
+        let cap = 5;
+        let mut h64 = History::new(ch, cap, Precision::F64);
+        let mut h32 = History::new(ch, cap, Precision::F32);
+        // Channel c is constant until frame 3·c, then changes every frame; channel 6 never.
         let frame = |k: usize| -> Vec<f64> {
             (0..ch)
-                .map(|c| ((k * ch + c) as f32 * 0.37).sin() as f64)
+                .map(|c| {
+                    if c == 6 || k < 3 * c {
+                        c as f64 * 0.25
+                    } else {
+                        ((k * ch + c) as f32 * 0.37).sin() as f64
+                    }
+                })
                 .collect()
         };
         for k in 0..23 {
             h64.push(&frame(k));
             h32.push(&frame(k));
-            for back in 0..5.min(k + 1) {
+            for back in 0..cap.min(k + 1) {
                 let (mut a, mut b) = (Vec::new(), Vec::new());
                 h64.frame_into(k - back, &mut a);
                 h32.frame_into(k - back, &mut b);
-                assert_eq!(a, frame(k - back));
-                assert_eq!(b, frame(k - back));
+                assert_eq!(a, frame(k - back), "f64, frame {} at {k}", k - back);
+                assert_eq!(b, frame(k - back), "f32, frame {} at {k}", k - back);
             }
         }
-        assert_eq!(h32.capacity_bytes() * 2, h64.capacity_bytes());
+        // Six channels vary; the seventh is held once.
+        assert_eq!(h64.varying.len(), 6);
+        assert_eq!(h32.capacity_bytes(), cap * 6 * 4 + ch * 8);
+        assert_eq!(h64.capacity_bytes(), cap * 6 * 8 + ch * 8);
     }
 
     /// A live stream fed frame by frame writes exactly what the offline bake writes with the
