@@ -8,6 +8,7 @@
 //! 3. the receiver a user would otherwise write (python-osc + numpy), same harness and load;
 //! 4. memory at start (`koma run`) and per stream (the settings);
 //! 5. BVH parsing against bvhio.
+//!
 //! Run: `cargo bench --bench daemon` (or `tools/bench`). `KOMA_BENCH_STREAMS=1,10,100`;
 //! `KOMA_BENCH_ONLY=core|rows|saturation` stops after that part.
 
