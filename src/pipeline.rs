@@ -32,6 +32,8 @@ pub struct JointEvent {
 
 struct Lane {
     filter: AnyFilter,
+    /// `filter.lag()`, constant.
+    lag: usize,
     detector: Detector,
     pushed: usize,
     events: Vec<Event>,
@@ -68,6 +70,7 @@ impl JointKeyer {
         let lanes = joints
             .iter()
             .map(|_| Lane {
+                lag: spec.build().lag(),
                 filter: spec.build(),
                 detector: Detector::new(resolved.detect),
                 pushed: 0,
@@ -142,7 +145,7 @@ impl JointKeyer {
                 self.meter.speeds()[self.joints[li]]
             };
             let y = lane.filter.push(x);
-            if lane.pushed >= lane.filter.lag() {
+            if lane.pushed >= lane.lag {
                 self.filtered.push(y);
                 lane.detector.push(y, &mut lane.events);
                 any = true;

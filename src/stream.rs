@@ -117,7 +117,8 @@ pub struct History {
     channels: usize,
     /// Channels stored per frame, ascending.
     varying: Vec<usize>,
-    is_varying: Vec<bool>,
+    /// The others, ascending.
+    constant: Vec<usize>,
     /// Every channel's value in the first frame (the value of a channel not varying).
     fixed: Vec<f64>,
     /// Index of the oldest frame held.
@@ -135,7 +136,7 @@ impl History {
             precision,
             channels,
             varying: Vec::new(),
-            is_varying: vec![false; channels],
+            constant: (0..channels).collect(),
             fixed: Vec::new(),
             first: 0,
             len: 0,
@@ -145,14 +146,28 @@ impl History {
         }
     }
 
+    /// Appends one frame (`channels` values; the stream checks the count).
     pub fn push(&mut self, values: &[f64]) {
+        debug_assert_eq!(values.len(), self.channels);
         if self.fixed.is_empty() && self.len == 0 && self.first == 0 {
             self.fixed = values.to_vec();
         }
-        let newly: Vec<usize> = (0..self.channels.min(values.len()))
-            .filter(|&c| !self.is_varying[c] && !self.ring.same(values[c], self.fixed[c]))
-            .collect();
-        if !newly.is_empty() {
+        // Fast path: no held-once channel changed (compared as stored, bit for bit).
+        let (fixed, constant) = (&self.fixed, &self.constant);
+        let any = match self.precision {
+            Precision::F64 => constant
+                .iter()
+                .any(|&c| values[c].to_bits() != fixed[c].to_bits()),
+            Precision::F32 => constant
+                .iter()
+                .any(|&c| (values[c] as f32).to_bits() != (fixed[c] as f32).to_bits()),
+        };
+        if any {
+            let newly: Vec<usize> = constant
+                .iter()
+                .copied()
+                .filter(|&c| !self.ring.same(values[c], fixed[c]))
+                .collect();
             self.widen(&newly);
         }
         let w = self.varying.len();
@@ -181,9 +196,7 @@ impl History {
             row.extend(varying.iter().map(|&c| full[c]));
             ring.push(&row, &mut self.scratch);
         }
-        for &c in newly {
-            self.is_varying[c] = true;
-        }
+        self.constant.retain(|c| !newly.contains(c));
         self.varying = varying;
         self.ring = ring;
     }
