@@ -85,7 +85,12 @@ fn core_bench(joints: usize, streams: usize) -> f64 {
         })
         .collect();
     let sk = daemon::vmc_skeleton(&names);
-    let frames = 200_000 / joints.max(1) * 23;
+    // KOMA_BENCH_CORE_FRAMES: a shorter run, e.g. under `valgrind --tool=callgrind`, whose
+    // instruction counts repeat where this VM's timings do not.
+    let frames = std::env::var("KOMA_BENCH_CORE_FRAMES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(200_000 / joints.max(1) * 23);
     let cfg = PipelineConfig {
         output_delay_s: Some(0.6),
         ..Config::default_config().pipeline.pipeline_config()
@@ -234,7 +239,10 @@ fn decode_bench() -> f64 {
         .map(|f| vmc_frame(&bench_names(), f).remove(0))
         .collect();
     let mut asm = Assembler::new(256);
-    let n = 100_000;
+    let n = std::env::var("KOMA_BENCH_CORE_FRAMES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(100_000);
     let mut best: f64 = 0.0;
     for _ in 0..3 {
         let t = Instant::now();

@@ -252,8 +252,11 @@ impl Detector {
             self.walls.release(t, self.p.min_gap, EventKind::Wall, out);
             return;
         }
-        // min and max of y[t+1..=t+K]: ring positions 2..K+2 from the oldest, as at most two
-        // contiguous runs. (NaN is skipped, as `f64::min`/`max` would.)
+        // Scan y[t+1..=t+K] (ring positions 2..K+2, at most two contiguous runs) only as far
+        // as some test is still open: `key` needs every value above y0, `settle` every value
+        // in [y0, y0 + need), `wall` every value below y0. (NaN is skipped by all three, as
+        // `f64::min`/`max` would skip it.) A test still open after the scan saw every value,
+        // so its `lo`/`hi` are the run's.
         let (start, end) = (head + 2, head + k + 2);
         let (a, b) = if start >= cap {
             (&ring[start - cap..end - cap], &ring[..0])
@@ -262,22 +265,30 @@ impl Detector {
         } else {
             (&ring[start..], &ring[..end - cap])
         };
+        let mut key_open = key_shape;
+        let mut settle_open = maybe_settle && self.envelope - y0 >= need;
+        let mut wall_open = wall_shape;
         let mut lo = f64::INFINITY;
         let mut hi = f64::NEG_INFINITY;
         for &v in a.iter().chain(b) {
+            if !(key_open || settle_open || wall_open) {
+                break;
+            }
             lo = if v < lo { v } else { lo };
             hi = if v > hi { v } else { hi };
+            key_open &= v > y0 || v.is_nan();
+            settle_open &= !(v < y0 || v - y0 >= need);
+            wall_open &= v < y0 || v.is_nan();
         }
-        let key = key_shape && lo > y0 && hi - y0 >= need;
-        let settle =
-            !key && maybe_settle && lo >= y0 && hi - y0 < need && self.envelope - y0 >= need;
+        let key = key_open && hi - y0 >= need;
+        let settle = !key && settle_open;
         if key || settle {
             self.armed = false;
             self.last_key_speed = y0;
             self.keys
                 .offer(t, y0, self.p.min_gap, |a, b| a < b, EventKind::Key, out);
         }
-        if wall_shape && hi < y0 && y0 - lo >= need {
+        if wall_open && y0 - lo >= need {
             self.walls
                 .offer(t, y0, self.p.min_gap, |a, b| a > b, EventKind::Wall, out);
         }

@@ -131,7 +131,16 @@ fn str_and_floats<const N: usize>(mut args: &[u8]) -> Option<(&str, [f32; N])> {
 /// A NUL-terminated, 4-byte padded OSC string.
 fn read_str<'a>(d: &mut &'a [u8]) -> Option<&'a str> {
     let end = d.iter().position(|&b| b == 0)?;
-    let s = std::str::from_utf8(&d[..end]).ok()?;
+    let b = &d[..end];
+    // OSC addresses, type tags and VMC bone names are ASCII: checking that is a word-at-a-time
+    // scan, where full UTF-8 validation of short strings goes byte by byte (it was a quarter
+    // of VMC decoding under callgrind).
+    let s = if b.is_ascii() {
+        // SAFETY: every ASCII byte string is valid UTF-8.
+        unsafe { std::str::from_utf8_unchecked(b) }
+    } else {
+        std::str::from_utf8(b).ok()?
+    };
     let padded = (end + 4) & !3;
     take(d, padded.min(d.len()).max(end + 1))?;
     Some(s)

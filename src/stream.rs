@@ -385,21 +385,20 @@ impl StreamCore {
             if g >= decided {
                 break;
             }
-            let mut out = vec![0.0; self.skeleton.channel_count()];
-            let parts = self.pipeline.parts();
-            for (p, list) in self.drawings.iter_mut().enumerate() {
+            for list in self.drawings.iter_mut() {
                 while list.len() > 1 && list[1].0 <= g {
                     list.pop_front();
                 }
-                let Some((_, src)) = list.front() else {
-                    continue;
-                };
-                for (ji, joint) in self.skeleton.joints.iter().enumerate() {
-                    if parts.of_joint[ji] != p {
-                        continue;
-                    }
-                    let r = joint.first_channel..joint.first_channel + joint.channels.len();
-                    out[r.clone()].copy_from_slice(&src[r]);
+            }
+            // Each joint shows its part's drawing (rest values before the part's first).
+            let parts = self.pipeline.parts();
+            let mut out = Vec::with_capacity(self.skeleton.channel_count());
+            for (ji, joint) in self.skeleton.joints.iter().enumerate() {
+                let r = joint.first_channel..joint.first_channel + joint.channels.len();
+                debug_assert_eq!(out.len(), r.start, "joints' channels are in joint order");
+                match self.drawings[parts.of_joint[ji]].front() {
+                    Some((_, src)) => out.extend_from_slice(&src[r]),
+                    None => out.resize(r.end, 0.0),
                 }
             }
             self.step.limited.push((j, out));
