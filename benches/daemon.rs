@@ -369,13 +369,15 @@ async fn daemon_run(
     streams: usize,
     secs: f64,
     pace: Pace,
+    send: &str,
 ) -> (u64, u64, f64, Arc<Counters>, u64, u64) {
     let input = daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap();
     let target = input.local_addr().unwrap();
     let sink = UdpSocket::bind("127.0.0.1:0").await.unwrap();
     let cfg = Config::from_toml(&format!(
-        "{ISSUE_PIPELINE}[limits]\nmax_streams = 5000\nqueue = 100000\n[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"{}\"\nsend = \"change\"\n",
-        sink.local_addr().unwrap()
+        "{ISSUE_PIPELINE}[limits]\nmax_streams = 5000\nqueue = 100000\n[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"{}\"\nsend = \"{}\"\n",
+        sink.local_addr().unwrap(),
+        send
     ))
     .unwrap();
     tokio::spawn(async move {
@@ -562,9 +564,9 @@ fn main() {
         "RSS/stream",
     );
     let us = |v: &std::sync::atomic::AtomicU64| v.load(Relaxed) as f64 * 1e-3;
-    let row = |label: String, n: usize, pace: Pace| {
+    let row = |label: String, n: usize, pace: Pace, send: &str| {
         let secs = 5.0;
-        let (sent, got, cpu, c, rss0, rss1) = rt.block_on(daemon_run(n, secs, pace));
+        let (sent, got, cpu, c, rss0, rss1) = rt.block_on(daemon_run(n, secs, pace, send));
         // Frames are counted after the 8-frame warm-up that measures each sender's rate.
         let lost = sent.saturating_sub(got) as f64 / sent.max(1) as f64 * 100.0;
         let q = |p: f64| {
@@ -592,17 +594,25 @@ fn main() {
     };
     let only_sat = std::env::var("KOMA_BENCH_ONLY").is_ok_and(|v| v == "saturation");
     for &n in list.iter().filter(|_| !only_sat) {
-        row(n.to_string(), n, Pace::Staggered);
+        row(n.to_string(), n, Pace::Staggered, "change");
     }
     if list.contains(&100) && !only_sat {
-        row("100*".into(), 100, Pace::Aligned);
+        row("100*".into(), 100, Pace::Aligned, "change");
     }
-    println!("   (koma CPU = this process — daemon and the receiver — in % of one core; lat = koma's own time from a pose ready (arrived and due) to sent; send± = send time against the ideal grid; * = all senders in the same instant, so 100 poses fall due at once)");
+    // The shipped default sends the held pose every source frame: ten times the samples.
+    for &n in list
+        .iter()
+        .filter(|&&n| n == 1 || n == 100)
+        .filter(|_| !only_sat)
+    {
+        row(format!("{n}e"), n, Pace::Staggered, "every-frame");
+    }
+    println!("   (koma CPU = this process — daemon and the receiver — in % of one core; lat = koma's own time from a pose ready (arrived and due) to sent; send± = send time against the ideal grid; VMC out sends each new drawing (`send = \"change\"`) except e = every frame (the shipped default); * = all senders in the same instant, so 100 poses fall due at once)");
     if std::env::var("KOMA_BENCH_ONLY").is_ok_and(|v| v == "rows") {
         return;
     }
     // Saturation: senders as fast as they go.
-    let (sent, got, cpu, c, _, _) = rt.block_on(daemon_run(100, 3.0, Pace::Blast));
+    let (sent, got, cpu, c, _, _) = rt.block_on(daemon_run(100, 3.0, Pace::Blast, "change"));
     let ns = |v: &std::sync::atomic::AtomicU64| v.load(Relaxed) as f64 * 1e-9;
     let (input, pipe, out) = (ns(&c.input_ns), ns(&c.pipeline_ns), ns(&c.vmc_out_ns));
     let koma_rate = got as f64 / 3.0;
