@@ -591,10 +591,14 @@ fn main() {
             us(&c.pipeline_ns) / got.max(1) as f64,
             us(&c.vmc_out_ns) / got.max(1) as f64,
         );
+        sent > 0 && got == sent
     };
     let only_sat = std::env::var("KOMA_BENCH_ONLY").is_ok_and(|v| v == "saturation");
+    let mut held = None;
     for &n in list.iter().filter(|_| !only_sat) {
-        row(n.to_string(), n, Pace::Staggered, "change");
+        if row(n.to_string(), n, Pace::Staggered, "change") && held.is_none_or(|h| n > h) {
+            held = Some(n);
+        }
     }
     if list.contains(&100) && !only_sat {
         row("100*".into(), 100, Pace::Aligned, "change");
@@ -606,6 +610,9 @@ fn main() {
         .filter(|_| !only_sat)
     {
         row(format!("{n}e"), n, Pace::Staggered, "every-frame");
+    }
+    if let Some(h) = held {
+        println!("   largest N held with zero loss: {h} (target: 1000)");
     }
     println!("   (koma CPU = this process — daemon and the receiver — in % of one core; lat = koma's own time from a pose ready (arrived and due) to sent; send± = send time against the ideal grid; VMC out sends each new drawing (`send = \"change\"`) except e = every frame (the shipped default); * = all senders in the same instant, so 100 poses fall due at once)");
     if std::env::var("KOMA_BENCH_ONLY").is_ok_and(|v| v == "rows") {
