@@ -1360,8 +1360,45 @@ fn emit(
     }
 }
 
-/// How long before a due send the VMC sender stops sleeping and spins.
+/// How long before a due send the VMC sender stops sleeping and spins: a sleeping (virtual)
+/// CPU can take longer than that to wake.
 const SPIN_AHEAD: Duration = Duration::from_micros(150);
+
+/// Spinning is rationed to this share of one core (refilled with wall time, at most
+/// `SPIN_BURST` banked); past it the sender sleeps to the deadline itself. Every-frame output
+/// of 100 streams would otherwise spin most of the time.
+const SPIN_SHARE: f64 = 0.1;
+const SPIN_BURST: Duration = Duration::from_millis(20);
+
+struct SpinBudget {
+    left: Duration,
+    last: Instant,
+}
+
+impl SpinBudget {
+    fn new() -> SpinBudget {
+        SpinBudget {
+            left: SPIN_BURST,
+            last: Instant::now(),
+        }
+    }
+
+    /// Whether a spin of `d` is allowed now (and if so, it is spent).
+    fn take(&mut self, now: Instant, d: Duration) -> bool {
+        self.left = (self.left + (now - self.last).mul_f64(SPIN_SHARE)).min(SPIN_BURST);
+        self.last = now;
+        if self.left >= d {
+            self.left -= d;
+            true
+        } else {
+            false
+        }
+    }
+
+    fn can(&self) -> bool {
+        self.left >= SPIN_AHEAD
+    }
+}
 
 /// One send waiting for its time.
 struct Due {
@@ -1416,12 +1453,13 @@ fn vmc_sender(
     let mut heap = std::collections::BinaryHeap::<Due>::new();
     let mut seq = 0u64;
     let mut open = true;
+    let mut spin = SpinBudget::new();
     while open || !heap.is_empty() {
-        // Sleep to SPIN_AHEAD before the next due send, then spin the rest: a sleeping
-        // (virtual) CPU can take longer than that to wake.
+        // Sleep to SPIN_AHEAD before the next due send, then spin the rest (while the
+        // budget lasts).
         if let Some(at) = heap.peek().map(|d| d.at) {
             let now = Instant::now();
-            if open && at > now && at - now <= SPIN_AHEAD {
+            if open && at > now && at - now <= SPIN_AHEAD && spin.take(now, at - now) {
                 while Instant::now() < at {
                     std::hint::spin_loop();
                 }
@@ -1436,7 +1474,8 @@ fn vmc_sender(
             continue;
         }
         let got = match heap.peek() {
-            Some(d) => rx.recv_deadline(d.at.checked_sub(SPIN_AHEAD).unwrap_or(d.at)),
+            Some(d) if spin.can() => rx.recv_deadline(d.at.checked_sub(SPIN_AHEAD).unwrap_or(d.at)),
+            Some(d) => rx.recv_deadline(d.at),
             None => rx.recv().map_err(|_| RecvTimeoutError::Disconnected),
         };
         let ev = match got {
@@ -2149,5 +2188,32 @@ mod recording_tests {
         let back = crate::bvh::read_file(&path).unwrap();
         assert!(back.warnings.is_empty(), "{:?}", back.warnings);
         assert!(back.frames() > 0 && back.frames() <= 300);
+    }
+}
+
+#[cfg(test)]
+mod spin_tests {
+    use super::*;
+
+    /// The VMC sender spins at most `SPIN_SHARE` of the wall time, with `SPIN_BURST` banked.
+    #[test]
+    fn spinning_is_rationed() {
+        let mut b = SpinBudget::new();
+        let t0 = b.last;
+        let us = Duration::from_micros;
+        // The banked burst: 20 ms of spins at once, then no more.
+        let mut spent = Duration::ZERO;
+        while b.take(t0, us(150)) {
+            spent += us(150);
+        }
+        assert!(spent <= SPIN_BURST && spent > SPIN_BURST - us(150));
+        assert!(!b.can());
+        // One second later: a tenth of it is spendable, never more than the burst.
+        let t1 = t0 + Duration::from_secs(1);
+        assert!(b.take(t1, SPIN_BURST));
+        assert!(!b.take(t1, us(1)));
+        let t2 = t1 + Duration::from_millis(1);
+        assert!(b.take(t2, us(99)));
+        assert!(!b.take(t2, us(2)));
     }
 }
