@@ -22,6 +22,8 @@
 
 use serde::Serialize;
 
+use crate::signal::ring_runs;
+
 /// Which detection rule.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -257,14 +259,7 @@ impl Detector {
         // in [y0, y0 + need), `wall` every value below y0. (NaN is skipped by all three, as
         // `f64::min`/`max` would skip it.) A test still open after the scan saw every value,
         // so its `lo`/`hi` are the run's.
-        let (start, end) = (head + 2, head + k + 2);
-        let (a, b) = if start >= cap {
-            (&ring[start - cap..end - cap], &ring[..0])
-        } else if end <= cap {
-            (&ring[start..end], &ring[..0])
-        } else {
-            (&ring[start..], &ring[..end - cap])
-        };
+        let (a, b) = ring_runs(&ring[head..], &ring[..head], 2..k + 2);
         let mut key_open = key_shape;
         let mut settle_open = maybe_settle && self.envelope - y0 >= need;
         let mut wall_open = wall_shape;

@@ -12,6 +12,7 @@
 //! the frame index and the frame time.
 
 use std::fmt;
+use std::ops::Range;
 use std::str::FromStr;
 
 use glam::{DQuat, DVec3};
@@ -286,13 +287,7 @@ impl MovingAverage {
     fn resum(&mut self) {
         // Oldest to newest, as a plain sum over the window would add them.
         let start = self.oldest();
-        let end = start + self.len;
-        let cap = self.ring.len();
-        let (a, b) = if end <= cap {
-            (&self.ring[start..end], &self.ring[..0])
-        } else {
-            (&self.ring[start..], &self.ring[..end - cap])
-        };
+        let (a, b) = ring_runs(&self.ring[start..], &self.ring[..start], 0..self.len);
         self.sum = a.iter().chain(b).sum();
         self.since_resum = 0;
     }
@@ -409,6 +404,13 @@ impl Filter for Biquad {
         let sa = 1.0 + self.a[0] + self.a[1];
         (self.b[1] + 2.0 * self.b[2]) / sb - (self.a[0] + 2.0 * self.a[1]) / sa
     }
+}
+
+/// Positions `range` of the sequence `a` then `b` — a ring buffer read from its oldest value
+/// (`ring[oldest..]`, `ring[..oldest]`) — as at most two contiguous runs.
+pub fn ring_runs<'r, T>(a: &'r [T], b: &'r [T], range: Range<usize>) -> (&'r [T], &'r [T]) {
+    let (s, e, la) = (range.start, range.end, a.len());
+    (&a[s.min(la)..e.min(la)], &b[s.max(la) - la..e.max(la) - la])
 }
 
 /// Any of koma's filters, dispatched statically (one per joint lane, stored inline; the

@@ -18,6 +18,7 @@ use ringbuf::traits::{Consumer, RingBuffer};
 use ringbuf::LocalRb;
 
 use crate::pipeline::{Output, Parts, Pipeline, PipelineConfig};
+use crate::signal::ring_runs;
 use crate::skeleton::{Pose, Skeleton};
 use crate::timing::Grid;
 
@@ -69,30 +70,19 @@ impl Store {
 
     /// `f(j, value)` for the values at `range` of the ring.
     fn each(&self, range: std::ops::Range<usize>, mut f: impl FnMut(usize, f64)) {
-        fn go<T: Copy>(a: &[T], b: &[T], r: std::ops::Range<usize>, mut f: impl FnMut(T)) {
-            let (s, e, la) = (r.start, r.end, a.len());
-            if s < la {
-                a[s..e.min(la)].iter().for_each(|&x| f(x));
-            }
-            if e > la {
-                b[s.max(la) - la..e - la].iter().for_each(|&x| f(x));
-            }
-        }
-        let mut j = 0;
         match self {
             Store::F64(r) => {
                 let (a, b) = r.as_slices();
-                go(a, b, range, |x| {
-                    f(j, x);
-                    j += 1;
-                });
+                let (a, b) = ring_runs(a, b, range);
+                a.iter().chain(b).enumerate().for_each(|(j, &x)| f(j, x));
             }
             Store::F32(r) => {
                 let (a, b) = r.as_slices();
-                go(a, b, range, |x| {
-                    f(j, x as f64);
-                    j += 1;
-                });
+                let (a, b) = ring_runs(a, b, range);
+                a.iter()
+                    .chain(b)
+                    .enumerate()
+                    .for_each(|(j, &x)| f(j, x as f64));
             }
         }
     }
