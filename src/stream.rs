@@ -30,40 +30,50 @@ pub enum Precision {
     F32,
 }
 
+/// The ring, and the frame being converted into it.
 enum Store {
-    F64(LocalRb<Heap<f64>>),
-    F32(LocalRb<Heap<f32>>),
+    F64(LocalRb<Heap<f64>>, Vec<f64>),
+    F32(LocalRb<Heap<f32>>, Vec<f32>),
 }
 
 impl Store {
     fn new(precision: Precision, n: usize) -> Store {
         match precision {
-            Precision::F64 => Store::F64(LocalRb::new(n.max(1))),
-            Precision::F32 => Store::F32(LocalRb::new(n.max(1))),
+            Precision::F64 => Store::F64(LocalRb::new(n.max(1)), Vec::new()),
+            Precision::F32 => Store::F32(LocalRb::new(n.max(1)), Vec::new()),
+        }
+    }
+
+    fn precision(&self) -> Precision {
+        match self {
+            Store::F64(..) => Precision::F64,
+            Store::F32(..) => Precision::F32,
         }
     }
 
     fn skip(&mut self, n: usize) {
         match self {
-            Store::F64(r) => {
+            Store::F64(r, _) => {
                 r.skip(n);
             }
-            Store::F32(r) => {
+            Store::F32(r, _) => {
                 r.skip(n);
             }
         }
     }
 
-    /// Appends `values` (as many as the ring's frame width), converted to its precision.
-    fn push(&mut self, values: &[f64], scratch: &mut Vec<f32>) {
+    /// Appends `values[c]` for each of `channels`, at the ring's precision.
+    fn push(&mut self, values: &[f64], channels: &[usize]) {
         match self {
-            Store::F64(r) => {
-                r.push_slice_overwrite(values);
+            Store::F64(r, row) => {
+                row.clear();
+                row.extend(channels.iter().map(|&c| values[c]));
+                r.push_slice_overwrite(row);
             }
-            Store::F32(r) => {
-                scratch.clear();
-                scratch.extend(values.iter().map(|&x| x as f32));
-                r.push_slice_overwrite(scratch);
+            Store::F32(r, row) => {
+                row.clear();
+                row.extend(channels.iter().map(|&c| values[c] as f32));
+                r.push_slice_overwrite(row);
             }
         }
     }
@@ -71,12 +81,12 @@ impl Store {
     /// `f(j, value)` for the values at `range` of the ring.
     fn each(&self, range: std::ops::Range<usize>, mut f: impl FnMut(usize, f64)) {
         match self {
-            Store::F64(r) => {
+            Store::F64(r, _) => {
                 let (a, b) = r.as_slices();
                 let (a, b) = ring_runs(a, b, range);
                 a.iter().chain(b).enumerate().for_each(|(j, &x)| f(j, x));
             }
-            Store::F32(r) => {
+            Store::F32(r, _) => {
                 let (a, b) = r.as_slices();
                 let (a, b) = ring_runs(a, b, range);
                 a.iter()
@@ -84,14 +94,6 @@ impl Store {
                     .enumerate()
                     .for_each(|(j, &x)| f(j, x as f64));
             }
-        }
-    }
-
-    /// Whether `x` stores as the same value as `y` at this precision.
-    fn same(&self, x: f64, y: f64) -> bool {
-        match self {
-            Store::F64(_) => x.to_bits() == y.to_bits(),
-            Store::F32(_) => (x as f32).to_bits() == (y as f32).to_bits(),
         }
     }
 }
@@ -103,7 +105,6 @@ impl Store {
 /// holding its first value — so every frame held reads back exactly as pushed.
 pub struct History {
     ring: Store,
-    precision: Precision,
     channels: usize,
     /// Channels stored per frame, ascending.
     varying: Vec<usize>,
@@ -115,15 +116,12 @@ pub struct History {
     first: usize,
     len: usize,
     cap: usize,
-    gather: Vec<f64>,
-    scratch: Vec<f32>,
 }
 
 impl History {
     pub fn new(channels: usize, cap_frames: usize, precision: Precision) -> History {
         History {
             ring: Store::new(precision, 0),
-            precision,
             channels,
             varying: Vec::new(),
             constant: (0..channels).collect(),
@@ -131,44 +129,39 @@ impl History {
             first: 0,
             len: 0,
             cap: cap_frames.max(2),
-            gather: Vec::new(),
-            scratch: Vec::new(),
         }
     }
 
     /// Appends one frame (`channels` values; the stream checks the count).
     pub fn push(&mut self, values: &[f64]) {
         debug_assert_eq!(values.len(), self.channels);
-        if self.fixed.is_empty() && self.len == 0 && self.first == 0 {
+        if self.fixed.is_empty() {
             self.fixed = values.to_vec();
         }
-        // Fast path: no held-once channel changed (compared as stored, bit for bit).
+        // Held-once channels that changed, compared as stored, bit for bit (usually none:
+        // an empty Vec does not allocate).
         let (fixed, constant) = (&self.fixed, &self.constant);
-        let any = match self.precision {
+        let newly: Vec<usize> = match self.ring.precision() {
             Precision::F64 => constant
                 .iter()
-                .any(|&c| values[c].to_bits() != fixed[c].to_bits()),
+                .copied()
+                .filter(|&c| values[c].to_bits() != fixed[c].to_bits())
+                .collect(),
             Precision::F32 => constant
                 .iter()
-                .any(|&c| (values[c] as f32).to_bits() != (fixed[c] as f32).to_bits()),
-        };
-        if any {
-            let newly: Vec<usize> = constant
-                .iter()
                 .copied()
-                .filter(|&c| !self.ring.same(values[c], fixed[c]))
-                .collect();
+                .filter(|&c| (values[c] as f32).to_bits() != (fixed[c] as f32).to_bits())
+                .collect(),
+        };
+        if !newly.is_empty() {
             self.widen(&newly);
         }
-        let w = self.varying.len();
         if self.len == self.cap {
             self.first += 1;
             self.len -= 1;
-            self.ring.skip(w);
+            self.ring.skip(self.varying.len());
         }
-        self.gather.clear();
-        self.gather.extend(self.varying.iter().map(|&c| values[c]));
-        self.ring.push(&self.gather, &mut self.scratch);
+        self.ring.push(values, &self.varying);
         self.len += 1;
     }
 
@@ -177,14 +170,11 @@ impl History {
         let mut varying = self.varying.clone();
         varying.extend_from_slice(newly);
         varying.sort_unstable();
-        let mut ring = Store::new(self.precision, varying.len() * self.cap);
+        let mut ring = Store::new(self.ring.precision(), varying.len() * self.cap);
         let mut full = Vec::new();
-        let mut row = Vec::with_capacity(varying.len());
         for k in self.first..self.end() {
             self.frame_into(k, &mut full);
-            row.clear();
-            row.extend(varying.iter().map(|&c| full[c]));
-            ring.push(&row, &mut self.scratch);
+            ring.push(&full, &varying);
         }
         self.constant.retain(|c| !newly.contains(c));
         self.varying = varying;
@@ -193,7 +183,7 @@ impl History {
 
     /// Bytes of values the ring holds when full.
     pub fn capacity_bytes(&self) -> usize {
-        let each = match self.precision {
+        let each = match self.ring.precision() {
             Precision::F64 => 8,
             Precision::F32 => 4,
         };
