@@ -14,7 +14,7 @@ use serde::Serialize;
 
 use crate::bvh::Motion;
 use crate::pipeline::{Output, PartKey, Parts, Pipeline, PipelineConfig};
-use crate::skeleton::{quat_to_euler, rotation_angle, Pose, Skeleton};
+use crate::skeleton::{rotation_angle, Pose, Skeleton};
 use crate::timing::{Drawing, DrawingKind, Grid};
 
 /// Output frame rate.
@@ -79,45 +79,7 @@ pub fn sample_values(m: &Motion, t: f64, out: &mut Vec<f64>) {
 pub fn interpolate_values(sk: &Skeleton, a: &[f64], b: &[f64], frac: f64, out: &mut Vec<f64>) {
     let mut p = Pose::default();
     sk.pose(a).lerp(&sk.pose(b), frac, &mut p);
-    values_near(sk, &p, a, out);
-}
-
-/// Encodes a pose in the skeleton's channel layout, each angle unwrapped toward `reference`.
-pub fn values_near(sk: &Skeleton, pose: &Pose, reference: &[f64], out: &mut Vec<f64>) {
-    out.clear();
-    for (ji, j) in sk.joints.iter().enumerate() {
-        let order: Vec<usize> = j
-            .channels
-            .iter()
-            .filter(|c| c.is_rotation() && !c.is_quat())
-            .map(|c| c.axis())
-            .collect();
-        let angles = quat_to_euler(pose.rotations[ji], &order);
-        // Quaternion components take the sign nearest the reference's (q and −q are one
-        // rotation; the nearer keeps the curves continuous).
-        let q = pose.rotations[ji].to_array();
-        let dot: f64 = j
-            .channels
-            .iter()
-            .enumerate()
-            .filter(|(_, c)| c.is_quat())
-            .map(|(ci, c)| q[c.axis()] * reference[j.first_channel + ci])
-            .sum();
-        let sign = if dot < 0.0 { -1.0 } else { 1.0 };
-        let mut k = 0;
-        for (ci, c) in j.channels.iter().enumerate() {
-            if c.is_quat() {
-                out.push(sign * q[c.axis()]);
-            } else if c.is_rotation() {
-                let deg = angles[k].to_degrees();
-                let r = reference[j.first_channel + ci];
-                out.push(deg + 360.0 * ((r - deg) / 360.0).round());
-                k += 1;
-            } else {
-                out.push(pose.translations[ji][c.axis()]);
-            }
-        }
-    }
+    sk.values_from_pose(&p, Some(a), out);
 }
 
 /// Runs the pipeline over every frame and composes the output motion.

@@ -459,7 +459,7 @@ pub fn write_header(
     frames: usize,
     frame_time: f64,
 ) -> io::Result<()> {
-    if skeleton.joints.iter().any(|j| j.has_quat()) {
+    if skeleton.has_quat() {
         return Err(io::Error::new(
             io::ErrorKind::InvalidInput,
             "quaternion channels cannot be written to BVH: write Skeleton::bvh_layout()",

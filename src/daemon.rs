@@ -1808,11 +1808,7 @@ const COUNT_WIDTH: usize = 12;
 impl Recording {
     fn create(path: PathBuf, sk: &Arc<Skeleton>, frame_time: f64) -> std::io::Result<Recording> {
         use std::io::Write;
-        let bvh = sk
-            .joints
-            .iter()
-            .any(|j| j.has_quat())
-            .then(|| sk.bvh_layout());
+        let bvh = sk.has_quat().then(|| sk.bvh_layout());
         let mut head = Vec::new();
         crate::bvh::write_header(&mut head, bvh.as_ref().unwrap_or(sk), 0, frame_time)?;
         let text = String::from_utf8_lossy(&head).to_string();

@@ -199,12 +199,13 @@ impl Skeleton {
 
     /// One frame of this skeleton's values in `bvh`'s layout (from [`Skeleton::bvh_layout`]).
     pub fn bvh_values(&self, bvh: &Skeleton, values: &[f64], out: &mut Vec<f64>) {
-        if !self.joints.iter().any(|j| j.has_quat()) {
-            out.clear();
-            out.extend_from_slice(values);
-            return;
-        }
-        bvh.values_from_pose(&self.pose(values), out);
+        bvh.values_from_pose(&self.pose(values), None, out);
+    }
+
+    /// Whether any joint carries quaternion channels (and so needs [`Skeleton::bvh_layout`]
+    /// to be written as BVH).
+    pub fn has_quat(&self) -> bool {
+        self.joints.iter().any(|j| j.has_quat())
     }
 
     /// Decodes one frame line into a pose.
@@ -220,21 +221,17 @@ impl Skeleton {
         pose.rotations.clear();
         for j in &self.joints {
             let v = &values[j.first_channel..j.first_channel + j.channels.len()];
-            // The live VMC layout, as received: no trigonometry, only a normalisation.
-            if j.channels == POSITION_QUAT {
-                pose.translations.push(DVec3::new(v[0], v[1], v[2]));
-                pose.rotations.push(unit_quat(v[3], v[4], v[5], v[6]));
-                continue;
-            }
             let (t, r) = joint_transform(j, v);
             pose.translations.push(t);
             pose.rotations.push(r);
         }
     }
 
-    /// Encodes a pose back into channel values (degrees for rotations), in the skeleton's
-    /// channel layout. Joints without position channels keep their OFFSET.
-    pub fn values_from_pose(&self, pose: &Pose, out: &mut Vec<f64>) {
+    /// Encodes a pose into channel values in the skeleton's layout (degrees for Euler
+    /// angles). With a `reference` frame, each angle is unwrapped toward the reference's
+    /// (±360°) and each quaternion takes the sign nearer the reference's (q and −q are one
+    /// rotation; the nearer keeps the curves continuous).
+    pub fn values_from_pose(&self, pose: &Pose, reference: Option<&[f64]>, out: &mut Vec<f64>) {
         out.clear();
         for (i, j) in self.joints.iter().enumerate() {
             let rot_order: Vec<usize> = j
@@ -244,13 +241,27 @@ impl Skeleton {
                 .map(|c| c.axis())
                 .collect();
             let angles = quat_to_euler(pose.rotations[i], &rot_order);
+            let q = pose.rotations[i].to_array();
+            let near = |ci: usize| reference.map(|r| r[j.first_channel + ci]);
+            let dot: f64 = j
+                .channels
+                .iter()
+                .enumerate()
+                .filter(|(_, c)| c.is_quat())
+                .filter_map(|(ci, c)| near(ci).map(|r| q[c.axis()] * r))
+                .sum();
+            let sign = if dot < 0.0 { -1.0 } else { 1.0 };
             let mut k = 0;
-            for c in &j.channels {
+            for (ci, c) in j.channels.iter().enumerate() {
                 if c.is_quat() {
-                    out.push(pose.rotations[i].to_array()[c.axis()]);
+                    out.push(sign * q[c.axis()]);
                 } else if c.is_rotation() {
-                    out.push(angles[k].to_degrees());
+                    let deg = angles[k].to_degrees();
                     k += 1;
+                    out.push(match near(ci) {
+                        Some(r) => deg + 360.0 * ((r - deg) / 360.0).round(),
+                        None => deg,
+                    });
                 } else {
                     out.push(pose.translations[i][c.axis()]);
                 }
@@ -278,7 +289,15 @@ impl Skeleton {
 /// The local translation and rotation of one joint from its channel values.
 /// A joint with position channels takes its translation from them (missing axes 0),
 /// replacing its OFFSET, as Blender's importer reads them.
+#[inline]
 pub fn joint_transform(j: &Joint, v: &[f64]) -> (DVec3, DQuat) {
+    // The live VMC layout, as received: no channel walk, no trigonometry.
+    if j.channels == POSITION_QUAT {
+        return (
+            DVec3::new(v[0], v[1], v[2]),
+            unit_quat(v[3], v[4], v[5], v[6]),
+        );
+    }
     let mut t = if j.has_position() {
         DVec3::ZERO
     } else {
