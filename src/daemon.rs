@@ -1493,9 +1493,8 @@ fn vmc_sender(
                 due_grid,
                 ..
             } => {
-                if mode == SendMode::Change && !changed {
-                    continue;
-                }
+                // (In change mode `send_out` queues changed poses only.)
+                debug_assert!(mode != SendMode::Change || *changed);
                 let d = if mode == SendMode::Change {
                     *due_grid
                 } else {
@@ -1787,10 +1786,9 @@ async fn jsonl_output(mut rx: mpsc::Receiver<OutEvent>, path: String, counters: 
 /// lines, which BVH readers — koma's too — accept).
 struct Recording {
     path: PathBuf,
-    /// The stream's skeleton, and the one written (quaternion joints as Euler angles).
-    skeleton: Arc<Skeleton>,
-    bvh: Option<Skeleton>,
-    converted: Vec<f64>,
+    /// For a skeleton with quaternion joints: it, and the one written (those joints as
+    /// Euler angles), and a converted frame.
+    to_euler: Option<(Skeleton, Skeleton, Vec<f64>)>,
     file: Option<std::fs::File>,
     count_at: u64,
     frames: usize,
@@ -1806,11 +1804,14 @@ struct Recording {
 const COUNT_WIDTH: usize = 12;
 
 impl Recording {
-    fn create(path: PathBuf, sk: &Arc<Skeleton>, frame_time: f64) -> std::io::Result<Recording> {
+    fn create(path: PathBuf, sk: &Skeleton, frame_time: f64) -> std::io::Result<Recording> {
         use std::io::Write;
-        let bvh = sk.has_quat().then(|| sk.bvh_layout());
+        let to_euler = sk
+            .has_quat()
+            .then(|| (sk.clone(), sk.bvh_layout(), Vec::new()));
         let mut head = Vec::new();
-        crate::bvh::write_header(&mut head, bvh.as_ref().unwrap_or(sk), 0, frame_time)?;
+        let written = to_euler.as_ref().map_or(sk, |(_, bvh, _)| bvh);
+        crate::bvh::write_header(&mut head, written, 0, frame_time)?;
         let text = String::from_utf8_lossy(&head).to_string();
         let at = text
             .find("Frames: ")
@@ -1827,9 +1828,7 @@ impl Recording {
         f.write_all(fixed.as_bytes())?;
         Ok(Recording {
             path,
-            skeleton: sk.clone(),
-            bvh,
-            converted: Vec::new(),
+            to_euler,
             file: Some(f),
             count_at: at as u64,
             frames: 0,
@@ -1842,10 +1841,10 @@ impl Recording {
     }
 
     fn push(&mut self, values: &[f64], counters: &Counters) {
-        let values = match &self.bvh {
-            Some(bvh) => {
-                self.skeleton.bvh_values(bvh, values, &mut self.converted);
-                &self.converted
+        let values = match &mut self.to_euler {
+            Some((sk, bvh, converted)) => {
+                sk.bvh_values(bvh, values, converted);
+                &converted[..]
             }
             None => values,
         };
@@ -2131,17 +2130,20 @@ async fn control_task(
 mod recording_tests {
     use super::*;
 
-    #[test]
-    fn a_full_disk_leaves_a_valid_file_of_the_frames_written() {
-        let dir = tempfile::tempdir().unwrap();
-        let m = crate::bvh::read_file(concat!(
+    fn cmu() -> crate::bvh::Motion {
+        crate::bvh::read_file(concat!(
             env!("CARGO_MANIFEST_DIR"),
             "/tests/data/cmu_131_01.bvh"
         ))
-        .unwrap();
+        .unwrap()
+    }
+
+    #[test]
+    fn a_full_disk_leaves_a_valid_file_of_the_frames_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let m = cmu();
         let path = dir.path().join("full.bvh");
-        let mut r =
-            Recording::create(path.clone(), &Arc::new(m.skeleton.clone()), m.frame_time).unwrap();
+        let mut r = Recording::create(path.clone(), &m.skeleton, m.frame_time).unwrap();
         r.disk_limit = Some(200_000);
         let counters = Counters::default();
         for f in 0..m.frames() {
@@ -2168,14 +2170,9 @@ mod recording_tests {
     fn an_unfinished_recording_is_still_valid() {
         // As after a kill: frames flushed so far are on disk and the count matches them.
         let dir = tempfile::tempdir().unwrap();
-        let m = crate::bvh::read_file(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/tests/data/cmu_131_01.bvh"
-        ))
-        .unwrap();
+        let m = cmu();
         let path = dir.path().join("killed.bvh");
-        let mut r =
-            Recording::create(path.clone(), &Arc::new(m.skeleton.clone()), m.frame_time).unwrap();
+        let mut r = Recording::create(path.clone(), &m.skeleton, m.frame_time).unwrap();
         let counters = Counters::default();
         for f in 0..300 {
             r.push(m.frame(f), &counters);
