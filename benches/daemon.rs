@@ -45,15 +45,59 @@ unsafe impl std::alloc::GlobalAlloc for Counting {
 #[global_allocator]
 static ALLOC: Counting = Counting;
 
-fn status_kb(key: &str) -> u64 {
-    std::fs::read_to_string("/proc/self/status")
+/// A `/proc/PID/status` field in KiB (`pid` "self" for this process).
+fn proc_status_kb(pid: &str, key: &str) -> Option<u64> {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .ok()?
+        .lines()
+        .find(|l| l.starts_with(key))?
+        .split_whitespace()
+        .nth(1)?
+        .parse()
         .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with(key))
-                .and_then(|l| l.split_whitespace().nth(1)?.parse().ok())
+}
+
+fn status_kb(key: &str) -> u64 {
+    proc_status_kb("self", key).unwrap_or(0)
+}
+
+/// `KOMA_BENCH_CORE_FRAMES`, or `default`: a shorter run, e.g. under
+/// `valgrind --tool=callgrind`, whose instruction counts repeat where this VM's timings do not.
+fn core_frames(default: usize) -> usize {
+    std::env::var("KOMA_BENCH_CORE_FRAMES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+/// "Root" and `bones` bones, as a VMC sender names them.
+fn bone_names(bones: usize) -> Vec<String> {
+    std::iter::once("Root".to_string())
+        .chain((1..=bones).map(|i| format!("Bone{i:02}")))
+        .collect()
+}
+
+fn bench_names() -> Vec<String> {
+    bone_names(55)
+}
+
+/// `frames` frames at 100 Hz of `joints` VMC joints as the daemon holds them (position and the
+/// f32 quaternion as sent), generated before any clock starts.
+fn vmc_value_cycle(joints: usize, frames: usize) -> Vec<Vec<f64>> {
+    (0..frames)
+        .map(|f| {
+            let mut v = Vec::with_capacity(joints * 7);
+            for j in 0..joints {
+                let x = f as f64 * 0.01;
+                let z = (30.0 * (x * (0.7 + j as f64 * 0.05)).sin()).to_radians();
+                let y = (20.0 * (x * 1.3 + j as f64).sin()).to_radians();
+                let q = koma::skeleton::euler_to_quat(&[2, 0, 1], &[z, 0.0, y]).as_quat();
+                v.extend_from_slice(&[0.0, 0.0, 0.0]);
+                v.extend(q.to_array().iter().map(|c| *c as f64));
+            }
+            v
         })
-        .unwrap_or(0)
+        .collect()
 }
 
 /// User + system CPU seconds of this process.
@@ -75,22 +119,8 @@ fn cpu_s() -> f64 {
 /// round robin), as the daemon does with many senders: with many streams their state no
 /// longer fits in cache.
 fn core_bench(joints: usize, streams: usize) -> f64 {
-    let names: Vec<String> = (0..joints)
-        .map(|i| {
-            if i == 0 {
-                "Root".into()
-            } else {
-                format!("B{i}")
-            }
-        })
-        .collect();
-    let sk = daemon::vmc_skeleton(&names);
-    // KOMA_BENCH_CORE_FRAMES: a shorter run, e.g. under `valgrind --tool=callgrind`, whose
-    // instruction counts repeat where this VM's timings do not.
-    let frames = std::env::var("KOMA_BENCH_CORE_FRAMES")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(200_000 / joints.max(1) * 23);
+    let sk = daemon::vmc_skeleton(&bone_names(joints - 1));
+    let frames = core_frames(200_000 / joints.max(1) * 23);
     let cfg = PipelineConfig {
         output_delay_s: Some(0.6),
         ..Config::default_config().pipeline.pipeline_config()
@@ -99,21 +129,7 @@ fn core_bench(joints: usize, streams: usize) -> f64 {
         .map(|_| StreamCore::with_precision(sk.clone(), 0.01, &cfg, Precision::F32).unwrap())
         .collect();
     // A 10 s cycle generated before the clock starts, so only koma is timed.
-    let cycle: Vec<Vec<f64>> = (0..1000)
-        .map(|f| {
-            let mut v = Vec::with_capacity(sk.channel_count());
-            for j in 0..joints {
-                let x = f as f64 * 0.01;
-                let z = (30.0 * (x * (0.7 + j as f64 * 0.05)).sin()).to_radians();
-                let y = (20.0 * (x * 1.3 + j as f64).sin()).to_radians();
-                // As a VMC sender sends it: position and an f32 quaternion.
-                let q = koma::skeleton::euler_to_quat(&[2, 0, 1], &[z, 0.0, y]).as_quat();
-                v.extend_from_slice(&[0.0, 0.0, 0.0]);
-                v.extend(q.to_array().iter().map(|c| *c as f64));
-            }
-            v
-        })
-        .collect();
+    let cycle = vmc_value_cycle(joints, 1000);
     // Best of three runs: this machine is a VM shared with others.
     let mut best: f64 = 0.0;
     let mut f = 0;
@@ -141,26 +157,12 @@ const ISSUE_PIPELINE: &str =
 /// the issue's settings) each fed 6 s at 100 Hz so every ring has wrapped. Returns
 /// (RSS KiB per stream, live heap KiB per stream, history bytes per stream).
 fn memory_per_stream(n: usize) -> (f64, f64, usize) {
-    let names: Vec<String> = std::iter::once("Root".to_string())
-        .chain((1..=55).map(|i| format!("Bone{i:02}")))
-        .collect();
-    let sk = daemon::vmc_skeleton(&names);
+    let sk = daemon::vmc_skeleton(&bench_names());
     let cfg = Config::from_toml(ISSUE_PIPELINE)
         .unwrap()
         .pipeline
         .pipeline_config();
-    let frame = |f: usize| -> Vec<f64> {
-        let mut v = Vec::with_capacity(sk.channel_count());
-        for j in 0..names.len() {
-            let x = f as f64 * 0.01;
-            let z = (30.0 * (x * (0.7 + j as f64 * 0.05)).sin()).to_radians();
-            let q = koma::skeleton::euler_to_quat(&[2, 0, 1], &[z, 0.0, 0.1]).as_quat();
-            v.extend_from_slice(&[0.0, 0.0, 0.0]);
-            v.extend(q.to_array().iter().map(|c| *c as f64));
-        }
-        v
-    };
-    let cycle: Vec<Vec<f64>> = (0..600).map(frame).collect();
+    let cycle = vmc_value_cycle(sk.joints.len(), 600);
     let rss0 = status_kb("VmRSS:");
     let heap0 = LIVE.load(Relaxed);
     let mut cores: Vec<StreamCore> = (0..n)
@@ -202,13 +204,7 @@ fn koma_start_rss_kib() -> Option<u64> {
         .spawn()
         .ok()?;
     std::thread::sleep(Duration::from_secs(1));
-    let kb = std::fs::read_to_string(format!("/proc/{}/status", child.id()))
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmRSS:"))
-                .and_then(|l| l.split_whitespace().nth(1)?.parse().ok())
-        });
+    let kb = proc_status_kb(&child.id().to_string(), "VmRSS:");
     let _ = child.kill();
     let _ = child.wait();
     kb
@@ -239,10 +235,7 @@ fn decode_bench() -> f64 {
         .map(|f| vmc_frame(&bench_names(), f).remove(0))
         .collect();
     let mut asm = Assembler::new(256);
-    let n = std::env::var("KOMA_BENCH_CORE_FRAMES")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(100_000);
+    let n = core_frames(100_000);
     let mut best: f64 = 0.0;
     for _ in 0..3 {
         let t = Instant::now();
@@ -357,12 +350,6 @@ fn sender_main(spec: &str) {
         }
     }
     println!("{sent}");
-}
-
-fn bench_names() -> Vec<String> {
-    std::iter::once("Root".to_string())
-        .chain((1..=55).map(|i| format!("Bone{i:02}")))
-        .collect()
 }
 
 async fn daemon_run(
