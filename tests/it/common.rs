@@ -1,8 +1,12 @@
-//! Shared helpers: where the corpus lives, loading files, comparing lists.
+//! Shared helpers: where the corpus lives, loading files, comparing lists, running the daemon.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 
 use koma::bvh::{self, Motion};
+use koma::config::Config;
+use koma::daemon::{self, Counters, Sockets};
+use tokio_util::sync::CancellationToken;
 
 /// `../shared/data` beside the repository.
 pub fn shared_data() -> PathBuf {
@@ -42,4 +46,21 @@ pub fn unmatched(a: &[usize], b: &[usize], tol: usize) -> Vec<usize> {
         .copied()
         .filter(|&x| !b.iter().any(|&y| x.abs_diff(y) <= tol))
         .collect()
+}
+
+/// Runs the daemon on `inputs` (and a control socket) in the current tokio runtime; cancel
+/// the token to stop it, and the handle gives its counters.
+pub async fn start(
+    cfg: Config,
+    inputs: Vec<std::net::UdpSocket>,
+    control: Option<std::net::UdpSocket>,
+) -> (CancellationToken, tokio::task::JoinHandle<Arc<Counters>>) {
+    let token = CancellationToken::new();
+    let t = token.clone();
+    let h = tokio::spawn(async move {
+        daemon::run(cfg, Sockets { inputs, control }, t)
+            .await
+            .unwrap()
+    });
+    (token, h)
 }

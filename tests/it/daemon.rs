@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use koma::bvh::{self, Motion};
 use koma::config::Config;
-use koma::daemon::{self, Counters, Sockets};
+use koma::daemon;
 use koma::osc::{walk, Arg, Message, Visitor};
 use koma::replay::{replay, ReplayOptions};
 use koma::stream::StreamCore;
@@ -16,7 +16,7 @@ use koma::timing::Drawing;
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
-use crate::common::bundled;
+use crate::common::{bundled, start};
 
 /// An input socket as the daemon binds its own: port 0, a receive buffer that holds a whole
 /// take, so a test never depends on the scheduler draining it in time.
@@ -75,30 +75,6 @@ fn config(text: &str) -> Config {
     Config::from_toml(text).unwrap_or_else(|e| panic!("{e}"))
 }
 
-async fn start(
-    cfg: Config,
-    inputs: Vec<std::net::UdpSocket>,
-) -> (
-    CancellationToken,
-    tokio::task::JoinHandle<std::sync::Arc<Counters>>,
-) {
-    let token = CancellationToken::new();
-    let t = token.clone();
-    let h = tokio::spawn(async move {
-        daemon::run(
-            cfg,
-            Sockets {
-                inputs,
-                control: None,
-            },
-            t,
-        )
-        .await
-        .unwrap()
-    });
-    (token, h)
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn replay_through_the_daemon_gives_the_in_process_drawings() {
     let m = bvh::read_file(bundled()).unwrap();
@@ -110,7 +86,7 @@ async fn replay_through_the_daemon_gives_the_in_process_drawings() {
         events.local_addr().unwrap()
     ));
     let want = in_process(&m, &cfg);
-    let (token, handle) = start(cfg, vec![input]).await;
+    let (token, handle) = start(cfg, vec![input], None).await;
     // Hostile traffic from another sender at the same time: garbage, a truncated bundle,
     // unknown addresses, wrong types. It must not disturb the good stream.
     let noise = UdpSocket::bind("127.0.0.1:0").await.unwrap();
@@ -200,7 +176,7 @@ async fn vmc_frames_of_55_bones_arrive_whole_bundled_or_split() {
         out.local_addr().unwrap(),
         events.local_addr().unwrap()
     ));
-    let (token, handle) = start(cfg, vec![input]).await;
+    let (token, handle) = start(cfg, vec![input], None).await;
     let (one, split) = (
         UdpSocket::bind("127.0.0.1:0").await.unwrap(),
         UdpSocket::bind("127.0.0.1:0").await.unwrap(),
@@ -440,20 +416,7 @@ async fn live_control_changes_exposure_rejects_bad_values_and_answers_status() {
         "[[inputs]]\ntype = \"koma\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"events\"\ntarget = \"{}\"\n",
         events.local_addr().unwrap()
     ));
-    let token = CancellationToken::new();
-    let t = token.clone();
-    let handle = tokio::spawn(async move {
-        daemon::run(
-            cfg,
-            Sockets {
-                inputs: vec![input],
-                control: Some(control),
-            },
-            t,
-        )
-        .await
-        .unwrap()
-    });
+    let (token, handle) = start(cfg, vec![input], Some(control)).await;
     let ctl = UdpSocket::bind("127.0.0.1:0").await.unwrap();
     let send = |addr: &str, args: Vec<rosc::OscType>| {
         rosc::encoder::encode(&rosc::OscPacket::Message(rosc::OscMessage {
@@ -535,7 +498,7 @@ async fn other_vmc_traffic_passes_through_unchanged() {
     let target = input.local_addr().unwrap();
     let out = UdpSocket::bind("127.0.0.1:0").await.unwrap();
     let cfg = config(&format!("[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"{}\"\n", out.local_addr().unwrap()));
-    let (token, handle) = start(cfg, vec![input]).await;
+    let (token, handle) = start(cfg, vec![input], None).await;
     let blend = rosc::encoder::encode(&rosc::OscPacket::Message(rosc::OscMessage {
         addr: "/VMC/Ext/Blend/Val".into(),
         args: vec![

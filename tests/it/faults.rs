@@ -15,7 +15,7 @@ use koma::osc::{walk, Arg, Message, Visitor};
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
-use crate::common::bundled;
+use crate::common::{bundled, start};
 
 fn take(
     m: &Motion,
@@ -82,20 +82,7 @@ async fn the_good_stream_survives_a_hostile_network() {
         events.local_addr().unwrap()
     ))
     .unwrap();
-    let token = CancellationToken::new();
-    let t = token.clone();
-    let daemon = tokio::spawn(async move {
-        daemon::run(
-            cfg,
-            Sockets {
-                inputs: vec![input],
-                control: None,
-            },
-            t,
-        )
-        .await
-        .unwrap()
-    });
+    let (token, daemon) = start(cfg, vec![input], None).await;
 
     // Stream "good": the whole take through the faults, with NaN, Inf and huge values in
     // a few frames; then the sender restarts (sequence back to 0) for 300 more frames.

@@ -11,12 +11,12 @@ use std::time::Duration;
 use koma::bake::{bake, BakeOptions};
 use koma::bvh::{self, WriteOptions};
 use koma::config::Config;
-use koma::daemon::{self, Sockets};
+use koma::daemon;
 use koma::replay::{replay, Format, ReplayOptions};
 use serde_json::Value;
 use tokio_util::sync::CancellationToken;
 
-use crate::common::{bundled, load};
+use crate::common::{bundled, load, start};
 
 fn script(name: &str) -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -85,20 +85,7 @@ fn python_osc_sends_vmc_into_koma_and_reads_koma_vmc_back() {
     ))
     .unwrap();
     let rt = tokio::runtime::Runtime::new().unwrap();
-    let token = CancellationToken::new();
-    let t = token.clone();
-    let daemon = rt.spawn(async move {
-        daemon::run(
-            cfg,
-            Sockets {
-                inputs: vec![input],
-                control: None,
-            },
-            t,
-        )
-        .await
-        .unwrap()
-    });
+    let (token, daemon) = rt.block_on(start(cfg, vec![input], None));
     let frames = 150;
     let sent = Command::new("python3")
         .arg(script("vmc_sender.py"))
@@ -232,20 +219,7 @@ fn liblo_controls_koma_and_dumps_its_events() {
     ))
     .unwrap();
     let rt = tokio::runtime::Runtime::new().unwrap();
-    let token = CancellationToken::new();
-    let t = token.clone();
-    let daemon = rt.spawn(async move {
-        daemon::run(
-            cfg,
-            Sockets {
-                inputs: vec![input],
-                control: Some(control),
-            },
-            t,
-        )
-        .await
-        .unwrap()
-    });
+    let (token, daemon) = rt.block_on(start(cfg, vec![input], Some(control)));
     // On twos, by liblo's oscsend; then a bad value that koma must reject.
     for args in [vec!["i", "2"], vec!["i", "0"]] {
         let st = Command::new("oscsend")
