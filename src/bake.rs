@@ -143,8 +143,7 @@ pub fn compose(
     for v in per_part.iter_mut() {
         v.sort_by_key(|x| x.0);
     }
-    let n = sk.channel_count();
-    let mut values = Vec::with_capacity(frames * n);
+    let mut values = Vec::with_capacity(frames * sk.channel_count());
     let mut cursor = vec![0usize; parts.len()];
     for j in 0..frames {
         let g = grid.floor(j as f64 * frame_time);
@@ -153,22 +152,41 @@ pub fn compose(
                 cursor[p] += 1;
             }
         }
-        let start = values.len();
-        values.resize(start + n, 0.0);
-        for (ji, joint) in sk.joints.iter().enumerate() {
-            let p = parts.of_joint[ji];
-            let Some((_, src)) = per_part[p].get(cursor[p]) else {
-                continue;
-            };
-            let r = joint.first_channel..joint.first_channel + joint.channels.len();
-            values[start + r.start..start + r.end].copy_from_slice(&src[r]);
-        }
+        append_held(
+            sk,
+            parts,
+            |p| per_part[p].get(cursor[p]).map(|(_, v)| &v[..]),
+            &mut values,
+        );
     }
     Motion {
         skeleton: sk.clone(),
         frame_time,
         values,
         warnings: Vec::new(),
+    }
+}
+
+/// Appends one output frame: each joint's channels from the drawing its part holds
+/// (`held(part)`, channel values of the whole skeleton), zeros before a part's first drawing.
+pub fn append_held<'v>(
+    sk: &Skeleton,
+    parts: &Parts,
+    held: impl Fn(usize) -> Option<&'v [f64]>,
+    out: &mut Vec<f64>,
+) {
+    let start = out.len();
+    for (ji, joint) in sk.joints.iter().enumerate() {
+        let r = joint.first_channel..joint.first_channel + joint.channels.len();
+        debug_assert_eq!(
+            out.len() - start,
+            r.start,
+            "joints' channels are in joint order"
+        );
+        match held(parts.of_joint[ji]) {
+            Some(src) => out.extend_from_slice(&src[r]),
+            None => out.resize(start + r.end, 0.0),
+        }
     }
 }
 

@@ -370,17 +370,14 @@ impl StreamCore {
                     list.pop_front();
                 }
             }
-            // Each joint shows its part's drawing (rest values before the part's first).
-            let parts = self.pipeline.parts();
             let mut out = Vec::with_capacity(self.skeleton.channel_count());
-            for (ji, joint) in self.skeleton.joints.iter().enumerate() {
-                let r = joint.first_channel..joint.first_channel + joint.channels.len();
-                debug_assert_eq!(out.len(), r.start, "joints' channels are in joint order");
-                match self.drawings[parts.of_joint[ji]].front() {
-                    Some((_, src)) => out.extend_from_slice(&src[r]),
-                    None => out.resize(r.end, 0.0),
-                }
-            }
+            let drawings = &self.drawings;
+            crate::bake::append_held(
+                &self.skeleton,
+                self.pipeline.parts(),
+                |p| drawings[p].front().map(|(_, v)| &v[..]),
+                &mut out,
+            );
             self.step.limited.push((j, out));
             self.limited_next += 1;
         }
