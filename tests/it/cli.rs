@@ -14,13 +14,10 @@ fn keys_json_has_the_documented_shape() {
     let out = koma()
         .args(["keys", "--json"])
         .arg(bundled())
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+        .assert()
+        .success()
+        .get_output()
+        .clone();
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["file"], "cmu_131_01.bvh");
     assert_eq!(v["frames"], 994);
@@ -145,17 +142,12 @@ fn sweep_prints_a_table_and_json() {
 fn plot_writes_an_svg() {
     let dir = tempfile::tempdir().unwrap();
     let svg = dir.path().join("wrist.svg");
-    let out = koma()
+    koma()
         .args(["plot", "--joint", "LeftWrist", "-o"])
         .arg(&svg)
         .arg(bundled())
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+        .assert()
+        .success();
     let s = std::fs::read_to_string(&svg).unwrap();
     assert!(s.starts_with("<svg"));
     assert!(s.contains("filtered speed") && s.contains("key frames"));
@@ -168,13 +160,10 @@ fn demo_runs_from_any_folder_and_leaves_its_results() {
     let out = koma()
         .current_dir(dir.path())
         .args(["demo", "--speed", "8"])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+        .assert()
+        .success()
+        .get_output()
+        .clone();
     let text = String::from_utf8_lossy(&out.stdout);
     for f in [
         "cmu_131_01.bvh",
