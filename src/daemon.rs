@@ -257,6 +257,21 @@ struct OutHandle {
     limited: bool,
 }
 
+impl OutHandle {
+    /// An output that wants nothing yet: set what it takes with struct update syntax.
+    fn new(tx: OutTx) -> OutHandle {
+        OutHandle {
+            tx,
+            poses: false,
+            changes_only: false,
+            passthrough: false,
+            events: false,
+            raw: false,
+            limited: false,
+        }
+    }
+}
+
 #[derive(Clone)]
 enum OutTx {
     Async(mpsc::Sender<OutEvent>),
@@ -368,13 +383,10 @@ pub async fn run_with(
                         .spawn(move || vmc_sender(rx, sock, target, bundle_bytes, send, c))?,
                 );
                 outs.push(OutHandle {
-                    tx: OutTx::Thread(tx),
                     poses: true,
                     changes_only: send == SendMode::Change,
                     passthrough,
-                    events: false,
-                    raw: false,
-                    limited: false,
+                    ..OutHandle::new(OutTx::Thread(tx))
                 });
             }
             Output::Events { target } => {
@@ -382,26 +394,16 @@ pub async fn run_with(
                 let sock = UdpSocket::bind(local_for(target)).await?;
                 tracker.spawn(events_output(rx, sock, target, counters.clone()));
                 outs.push(OutHandle {
-                    tx: OutTx::Async(tx),
-                    poses: false,
-                    changes_only: false,
-                    passthrough: false,
                     events: true,
-                    raw: false,
-                    limited: false,
+                    ..OutHandle::new(OutTx::Async(tx))
                 });
             }
             Output::Jsonl { path } => {
                 let (tx, rx) = mpsc::channel(cfg.limits.queue);
                 tracker.spawn(jsonl_output(rx, path, counters.clone()));
                 outs.push(OutHandle {
-                    tx: OutTx::Async(tx),
-                    poses: false,
-                    changes_only: false,
-                    passthrough: false,
                     events: true,
-                    raw: false,
-                    limited: false,
+                    ..OutHandle::new(OutTx::Async(tx))
                 });
             }
             Output::Bvh { dir, raw, limited } => {
@@ -409,13 +411,9 @@ pub async fn run_with(
                 let c = counters.clone();
                 threads.push(std::thread::spawn(move || recorder(rx, dir, c)));
                 outs.push(OutHandle {
-                    tx: OutTx::Thread(tx),
-                    poses: false,
-                    changes_only: false,
-                    passthrough: false,
-                    events: false,
                     raw,
                     limited,
+                    ..OutHandle::new(OutTx::Thread(tx))
                 });
             }
         }
