@@ -15,7 +15,7 @@ use crate::analysis::{analyze, analyze_with_curves, Analysis, KeyParams};
 use crate::bake::{bake, BakeOptions, OutRate};
 use crate::bvh::{self, Motion};
 use crate::detect::Rule;
-use crate::pipeline::{PartsFile, PipelineConfig, TimingEntry};
+use crate::pipeline::{PartKeySource, PartsFile, PipelineConfig, TimingEntry};
 use crate::plot::{speed_svg, SpeedFigure};
 use crate::plot::{timing_svg, TimingFigure};
 use crate::signal::{FilterKind, Span, SpeedKind};
@@ -136,6 +136,26 @@ pub enum Command {
         #[arg(long)]
         stream: Option<String>,
     },
+    /// Rates a limited animation against its source and against naive stepping: the error
+    /// at the body's stops (both views, 50–200 ms scales), drawings/s and mean error.
+    Score {
+        /// The source capture.
+        source: PathBuf,
+        /// The limited animation of it (same hierarchy and frame count).
+        limited: PathBuf,
+        /// Naive stepping's exposure (grid frames per drawing).
+        #[arg(long, default_value_t = 3)]
+        on: u32,
+        /// Grid frames per second (one film frame is the window a stop may be shown in).
+        #[arg(long, default_value_t = 24.0)]
+        grid_fps: f64,
+        /// Score each part of this parts file (as `bake --parts`); default the whole body.
+        #[arg(long)]
+        parts: Option<PathBuf>,
+        /// Print one JSON document instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
     /// Bakes a capture into limited animation: held drawings on a twos/threes grid, every
     /// key pose exact, inbetweens eased toward the keys.
     Bake {
@@ -185,6 +205,10 @@ pub struct TimingArgs {
     /// Per-part animation: a TOML file of `[[part]]` tables (see config/parts.toml).
     #[arg(long)]
     pub parts: Option<PathBuf>,
+    /// Where a part's keys come from: `stops` (where the part stops, in both views, at
+    /// every scale from 50 to 200 ms) or `joints` (its joints' keys merged per exposure).
+    #[arg(long, value_enum, default_value_t = PartKeySource::Stops)]
+    pub part_keys: PartKeySource,
 }
 
 impl TimingArgs {
@@ -196,6 +220,8 @@ impl TimingArgs {
             })?),
         };
         Ok(PipelineConfig {
+            part_keys: self.part_keys,
+            stop_lookahead_s: crate::stops::REACH_S,
             keys,
             grid_fps: self.grid_fps,
             on: self.on,
@@ -355,6 +381,14 @@ pub fn run(cli: Cli) -> Result<()> {
                 &file, to, format, bonemap, speed, looped, start, frames, stream,
             )
         }
+        Command::Score {
+            source,
+            limited,
+            on,
+            grid_fps,
+            parts,
+            json,
+        } => cmd_score(&source, &limited, on, grid_fps, parts.as_deref(), json),
         Command::Bake {
             file,
             output,
@@ -370,6 +404,31 @@ pub fn run(cli: Cli) -> Result<()> {
             &timing.config(detect.params()?)?,
         ),
     }
+}
+
+fn cmd_score(
+    source: &Path,
+    limited: &Path,
+    on: u32,
+    grid_fps: f64,
+    parts: Option<&Path>,
+    json: bool,
+) -> Result<()> {
+    let src = load(source)?;
+    let lim = load(limited)?;
+    let opts = crate::score::ScoreOptions {
+        grid_fps,
+        on,
+        parts: parts.map(PartsFile::load).transpose()?,
+    };
+    let s = crate::score::score(&src, &lim, &opts)
+        .with_context(|| format!("{} against {}", limited.display(), source.display()))?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+    } else {
+        print!("{}: {}", limited.display(), s.table());
+    }
+    Ok(())
 }
 
 /// Reads a BVH file, printing its warnings to stderr.

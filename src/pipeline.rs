@@ -19,6 +19,7 @@ use crate::analysis::{KeyParams, Resolved};
 use crate::detect::{Detector, Event, EventKind};
 use crate::signal::{AnyFilter, Filter, FilterSpec, SpeedMeter};
 use crate::skeleton::{Pose, Skeleton};
+use crate::stops::{Stop, StopKeyer, View, REACH_S};
 use crate::timing::{Drawing, Grid, Inbetweens, PlanKey, Planner};
 
 /// A key or wall of one joint, at its (delay-compensated) source frame.
@@ -387,9 +388,31 @@ impl TimingEntry {
 /// Live: drawings are decided this many source frames before they are due (`t + delay`).
 pub const DECISION_LEAD_FRAMES: f64 = 2.0;
 
+/// Where a part's keys come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum PartKeySource {
+    /// The part's stops (see [`crate::stops`]): prominent minima of how fast the part moves,
+    /// in both views, at every scale from 50 to 200 ms, each keyed at its own frame.
+    #[default]
+    Stops,
+    /// Its joints' keys merged within one exposure, at the frame where the part is slowest
+    /// (the paper's per-joint keys as raw material; koma before the stop finder).
+    Joints,
+}
+
+/// Stops of one part within this (seconds) of each other are one key: the same stop seen
+/// at several scales or in both views, a frame or two apart at 100–120 fps.
+pub const STOP_MERGE_S: f64 = 0.015;
+
 /// Everything a pipeline needs besides the skeleton.
 #[derive(Debug, Clone)]
 pub struct PipelineConfig {
+    /// Where part keys come from.
+    pub part_keys: PartKeySource,
+    /// How long after a stop the finder waits for the speed to rise (at most
+    /// [`REACH_S`]; live, what the delay allows).
+    pub stop_lookahead_s: f64,
     pub keys: KeyParams,
     pub grid_fps: f64,
     pub on: u32,
@@ -407,6 +430,8 @@ pub struct PipelineConfig {
 impl Default for PipelineConfig {
     fn default() -> Self {
         PipelineConfig {
+            part_keys: PartKeySource::Stops,
+            stop_lookahead_s: REACH_S,
             keys: KeyParams::default(),
             grid_fps: 24.0,
             on: 3,
@@ -450,6 +475,8 @@ struct PartState {
     lanes: Vec<usize>,
     exposure_frames: usize,
     pending: Vec<usize>,
+    /// Stops not yet keyed, by frame.
+    stops: Vec<(usize, View, usize)>,
     walls: Vec<(usize, f64)>,
     last_key: Option<usize>,
     forced: Vec<(usize, u64)>,
@@ -460,6 +487,10 @@ struct PartState {
 /// One performer: frames in, drawings out.
 pub struct Pipeline {
     keyer: JointKeyer,
+    /// Part keys from stops (`None`: from the joints' keys).
+    stop_keyer: Option<StopKeyer>,
+    stop_buf: Vec<Stop>,
+    merge_frames: usize,
     parts: Parts,
     states: Vec<PartState>,
     frame_time: f64,
@@ -517,6 +548,7 @@ impl Pipeline {
                 lanes,
                 exposure_frames,
                 pending: Vec::new(),
+                stops: Vec::new(),
                 walls: Vec::new(),
                 last_key: None,
                 forced,
@@ -528,7 +560,22 @@ impl Pipeline {
         let max_exposure = states.iter().map(|s| s.exposure_frames).max().unwrap_or(1);
         let speed_cap =
             max_exposure + r.detect.lookahead + r.detect.min_gap + r.delay_comp_frames + 8;
+        let stop_keyer = match cfg.part_keys {
+            PartKeySource::Stops => {
+                let lists: Vec<Vec<usize>> = (0..parts.len()).map(|p| parts.joints(p)).collect();
+                Some(StopKeyer::new(
+                    skeleton,
+                    frame_time,
+                    &lists,
+                    cfg.stop_lookahead_s,
+                ))
+            }
+            PartKeySource::Joints => None,
+        };
         Ok(Pipeline {
+            stop_keyer,
+            stop_buf: Vec::new(),
+            merge_frames: (STOP_MERGE_S / frame_time).round() as usize,
             speeds: vec![VecDeque::with_capacity(speed_cap); parts.len()],
             keyer,
             parts,
@@ -576,7 +623,11 @@ impl Pipeline {
             .map(|s| s.exposure_frames)
             .max()
             .unwrap_or(1);
-        self.keyer.latency_frames() + max_exp
+        let stops = self
+            .stop_keyer
+            .as_ref()
+            .map_or(0, |k| k.latency_frames() + self.merge_frames);
+        self.keyer.latency_frames().max(stops) + max_exp
     }
 
     /// Live control: a new exposure for a part (or every part), from the next undecided grid frame.
@@ -599,6 +650,10 @@ impl Pipeline {
     pub fn push(&mut self, skeleton: &Skeleton, pose: &Pose, out: &mut Output) {
         self.events.clear();
         self.keyer.push(skeleton, pose, &mut self.events);
+        self.stop_buf.clear();
+        if let Some(k) = &mut self.stop_keyer {
+            k.push(skeleton, pose, &mut self.stop_buf);
+        }
         self.after_keyer(out, false);
     }
 
@@ -606,6 +661,10 @@ impl Pipeline {
     pub fn finish(&mut self, out: &mut Output) {
         self.events.clear();
         self.keyer.finish(&mut self.events);
+        self.stop_buf.clear();
+        if let Some(k) = &mut self.stop_keyer {
+            k.finish(&mut self.stop_buf);
+        }
         self.after_keyer(out, true);
         let frames = self.keyer.frames_in();
         if frames > 0 {
@@ -636,6 +695,7 @@ impl Pipeline {
             let joint = self.keyer.joints()[e.lane];
             let p = self.parts.of_joint[joint];
             match e.kind {
+                EventKind::Key if self.stop_keyer.is_some() => {}
                 EventKind::Key => {
                     let pend = &mut self.states[p].pending;
                     let at = pend.partition_point(|&f| f <= e.frame);
@@ -648,9 +708,22 @@ impl Pipeline {
             }
         }
         out.joint_events.extend_from_slice(&self.events);
-        let horizon = self.keyer.horizon();
+        for st in &self.stop_buf {
+            let list = &mut self.states[st.part].stops;
+            let at = list.partition_point(|x| x.0 <= st.frame);
+            list.insert(at, (st.frame, st.view, st.scale));
+        }
+        let horizon = match &self.stop_keyer {
+            // Walls come from the joints: a key waits for the walls before it too.
+            Some(k) => k.horizon().min(self.keyer.horizon()),
+            None => self.keyer.horizon(),
+        };
         for p in 0..self.states.len() {
-            self.merge_part(p, horizon, finishing, out);
+            if self.stop_keyer.is_some() {
+                self.merge_stops(p, horizon, finishing, out);
+            } else {
+                self.merge_part(p, horizon, finishing, out);
+            }
         }
         // Planners: keys are final up to the horizon.
         let frames = self.keyer.frames_in();
@@ -662,8 +735,12 @@ impl Pipeline {
             for s in self.states.iter_mut() {
                 // Part keys are final up to the horizon, except where a cluster is still
                 // open: its key can land anywhere from its first joint key on.
-                let open = [s.pending.first(), s.forced.first().map(|f| &f.0)]
-                    .into_iter()
+                let open = [
+                    s.pending.first(),
+                    s.stops.first().map(|x| &x.0),
+                    s.forced.first().map(|f| &f.0),
+                ]
+                .into_iter()
                     .flatten()
                     .min()
                     .copied();
@@ -745,8 +822,58 @@ impl Pipeline {
             let s = &mut self.states[p];
             s.pending.retain(|&f| f > end);
             s.forced.retain(|&(f, _)| f > end);
-            if s.last_key.is_some_and(|l| frame <= l) {
+            self.emit_key(p, frame, hold, forced, out);
+        }
+    }
+
+    /// Part keys from the part's stops, each at its own frame: stops within
+    /// [`STOP_MERGE_S`] of the first of a group (the same stop seen at several scales or in
+    /// both views) are one key, at the frame its finest scale found — where the part is
+    /// actually slowest. A forced hold takes precedence and absorbs the stops inside it.
+    fn merge_stops(&mut self, p: usize, horizon: Option<usize>, finishing: bool, out: &mut Output) {
+        let Some(h) = horizon else { return };
+        let tol = self.merge_frames;
+        loop {
+            let s = &mut self.states[p];
+            let group_end = s.stops.first().map(|&(f0, _, _)| f0 + tol);
+            let forced = s
+                .forced
+                .first()
+                .copied()
+                .filter(|&(f, _)| group_end.is_none_or(|e| f <= e));
+            if let Some((f, hold)) = forced {
+                let hold_s = hold as f64 / s.planner.grid().fps;
+                let end = f + (hold_s / self.frame_time).ceil() as usize;
+                if !finishing && end > h {
+                    return;
+                }
+                s.stops.retain(|x| x.0 > end);
+                s.forced.remove(0);
+                self.emit_key(p, f, hold, true, out);
                 continue;
+            }
+            let Some(end) = group_end else { return };
+            if !finishing && end >= h {
+                return;
+            }
+            let n = s.stops.partition_point(|x| x.0 <= end);
+            let frame = s.stops[..n]
+                .iter()
+                .min_by_key(|x| (x.2, x.1 as usize, x.0))
+                .map(|x| x.0)
+                .expect("a group holds its first stop");
+            s.stops.drain(..n);
+            self.emit_key(p, frame, 0, false, out);
+        }
+    }
+
+    /// Tells part `p`'s planner a key at `frame` (skipped unless after its last key).
+    fn emit_key(&mut self, p: usize, frame: usize, hold: u64, forced: bool, out: &mut Output) {
+        let x = self.states[p].exposure_frames;
+        {
+            let s = &mut self.states[p];
+            if s.last_key.is_some_and(|l| frame <= l) {
+                return;
             }
             let weight = s
                 .weights

@@ -66,14 +66,43 @@ impl Grid {
 /// position of a wall frame between the keys. Monotone, `warp(0) = 0`, `warp(1) = 1`,
 /// `warp(c) = c`.
 pub fn warp(u: f64, c: f64, wa: f64, wb: f64) -> f64 {
+    zoned_warp(u, c, wa, wb, 1.0)
+}
+
+/// How far (seconds) from a key its spacing reaches: inbetweens within this of a key are
+/// bunched toward it; further out, a long move between two far keys is spaced evenly, as it
+/// happens (an ease spread over two seconds would show the middle of the move far from
+/// where it is).
+pub const EASE_REACH_S: f64 = 0.25;
+
+/// [`warp`] for keys `span_s` seconds apart: each side eases only within
+/// [`EASE_REACH_S`] of its key and is even beyond. The same as [`warp`] when the keys are
+/// close enough that each side lies within the reach.
+pub fn eased(u: f64, c: f64, wa: f64, wb: f64, span_s: f64) -> f64 {
+    let reach = if span_s > 0.0 {
+        EASE_REACH_S / span_s
+    } else {
+        1.0
+    };
+    zoned_warp(u, c, wa, wb, reach)
+}
+
+/// The spacing curve with each side's ease confined to `zone` (a fraction of the interval)
+/// next to its key: `c·(u/c)^p` becomes `z·(u/z)^p` on `[0, z]`, `z = min(c, zone)`, and
+/// the identity between the two zones. Continuous and monotone.
+fn zoned_warp(u: f64, c: f64, wa: f64, wb: f64, zone: f64) -> f64 {
     let u = u.clamp(0.0, 1.0);
     let c = c.clamp(1e-6, 1.0 - 1e-6);
     let pa = 1.0 + 2.0 * wa.clamp(0.0, 1.0);
     let pb = 1.0 + 2.0 * wb.clamp(0.0, 1.0);
-    if u <= c {
-        c * (u / c).powf(pa)
+    let za = c.min(zone);
+    let zb = (1.0 - c).min(zone);
+    if u <= za {
+        za * (u / za).powf(pa)
+    } else if u >= 1.0 - zb {
+        1.0 - zb * ((1.0 - u) / zb).powf(pb)
     } else {
-        1.0 - (1.0 - c) * ((1.0 - u) / (1.0 - c)).powf(pb)
+        u
     }
 }
 
@@ -373,7 +402,7 @@ impl Planner {
         let c = wall
             .filter(|&w| w > a.time && w < tb)
             .map_or(0.5, |w| (w - a.time) / (tb - a.time));
-        a.time + warp(u, c, a.weight, wb) * (tb - a.time)
+        a.time + eased(u, c, a.weight, wb, tb - a.time) * (tb - a.time)
     }
 }
 

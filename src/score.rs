@@ -1,0 +1,397 @@
+//! `koma score`: how well a limited animation shows the poses that matter, against naive
+//! stepping of the same source at the same exposure.
+//!
+//! Owns: [`score`] and its result [`Score`]. For every part (default: the whole body), in
+//! both [`View`]s and at every scale of [`SCALES_S`], the source's stops are found with
+//! [`stops_batch`]; at each stop the error is that of the best limited pose shown within one
+//! film frame (1 / grid fps) of it — the mean joint-angle difference (rotation view, degrees)
+//! or the mean distance of the joints' positions relative to the reference joint (shape view,
+//! % of the body's rest extent). Naive stepping (the source sampled every `on`-th grid frame
+//! and held) is measured the same way; the ratio of the mean errors is 1 for naive and 0 when
+//! every stop is shown exactly. Also: drawings per second and the mean error over every
+//! frame, for both.
+//!
+//! Works on any limited animation of the same hierarchy and frame count — made by koma, by
+//! Blender's Stepped modifier or by hand. Pure: no I/O.
+
+use serde::Serialize;
+
+use crate::bake::sample_values;
+use crate::bvh::Motion;
+use crate::pipeline::{Parts, PartsFile};
+use crate::skeleton::{rotation_angle, Pose, Skeleton};
+use crate::stops::{
+    scale_frames, smooth, stops_batch, BodyShape, PartMeter, ShapeSolver, StopRule, View,
+    SCALES_S,
+};
+use crate::timing::Grid;
+
+/// Why two takes cannot be compared.
+#[derive(Debug, thiserror::Error)]
+pub enum ScoreError {
+    #[error("the limited animation has {limited} frames, the source {source_frames}: they must be the same take at the same rate (bake with --out-fps source)")]
+    FrameCount { source_frames: usize, limited: usize },
+    #[error("the limited animation's hierarchy differs from the source's ({0})")]
+    Hierarchy(String),
+    #[error("--on: expected 1 to 8, found {0}")]
+    Exposure(u32),
+}
+
+/// What to compare against.
+#[derive(Debug, Clone)]
+pub struct ScoreOptions {
+    pub grid_fps: f64,
+    /// Naive stepping's exposure (parts with their own exposure use theirs).
+    pub on: u32,
+    pub parts: Option<PartsFile>,
+}
+
+impl Default for ScoreOptions {
+    fn default() -> Self {
+        ScoreOptions {
+            grid_fps: 24.0,
+            on: 3,
+            parts: None,
+        }
+    }
+}
+
+/// Errors of one view: joint angles (degrees) or joint positions (% of rest extent).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct ViewErrors {
+    pub rotation_deg: f64,
+    pub shape_pct: f64,
+}
+
+/// One view at one scale.
+#[derive(Debug, Clone, Serialize)]
+pub struct ScaleScore {
+    pub view: View,
+    pub scale_ms: f64,
+    /// Stops found (over every part).
+    pub stops: usize,
+    /// Mean error at the stops, the limited animation's and naive stepping's (degrees for the
+    /// rotation view, % of the rest extent for the shape view).
+    pub error: f64,
+    pub naive_error: f64,
+    /// `error / naive_error` (1 = naive, 0 = every stop shown exactly).
+    pub ratio: f64,
+}
+
+/// The score of one limited animation.
+#[derive(Debug, Clone, Serialize)]
+pub struct Score {
+    pub frames: usize,
+    pub seconds: f64,
+    pub parts: Vec<String>,
+    pub grid_fps: f64,
+    pub on: u32,
+    pub scales: Vec<ScaleScore>,
+    /// Mean of the ratios over views and scales (those with stops).
+    pub ratio: f64,
+    pub stops_per_second: f64,
+    pub drawings_per_second: f64,
+    pub naive_drawings_per_second: f64,
+    /// Mean error over every frame.
+    pub mean_error: ViewErrors,
+    pub naive_mean_error: ViewErrors,
+}
+
+/// Per frame: local rotations and the body's shape.
+struct Frames {
+    rot: Vec<Vec<glam::DQuat>>,
+    shape: Vec<BodyShape>,
+}
+
+fn frames_of(sk: &Skeleton, values: impl Iterator<Item = Vec<f64>>) -> Frames {
+    let mut solver = ShapeSolver::new(sk);
+    let (mut rot, mut shape) = (Vec::new(), Vec::new());
+    let mut pose = Pose::default();
+    for v in values {
+        sk.pose_into(&v, &mut pose);
+        let mut s = BodyShape::default();
+        solver.shape(sk, &pose, &mut s);
+        rot.push(pose.rotations.clone());
+        shape.push(s);
+    }
+    Frames { rot, shape }
+}
+
+/// One part's joints: all (shape view) and those with rotation channels (rotation view).
+struct PartJoints {
+    all: Vec<usize>,
+    rot: Vec<usize>,
+}
+
+fn error(a: &Frames, i: usize, b: &Frames, j: usize, p: &PartJoints) -> [f64; 2] {
+    let r = if p.rot.is_empty() {
+        0.0
+    } else {
+        p.rot
+            .iter()
+            .map(|&k| rotation_angle(a.rot[i][k], b.rot[j][k]).to_degrees())
+            .sum::<f64>()
+            / p.rot.len() as f64
+    };
+    let s = if p.all.is_empty() {
+        0.0
+    } else {
+        p.all
+            .iter()
+            .map(|&k| (a.shape[i].rel[k] - b.shape[j].rel[k]).length() * 100.0)
+            .sum::<f64>()
+            / p.all.len() as f64
+    };
+    [r, s]
+}
+
+fn same_hierarchy(a: &Skeleton, b: &Skeleton) -> Result<(), ScoreError> {
+    if a.joints.len() != b.joints.len() {
+        return Err(ScoreError::Hierarchy(format!(
+            "{} joints against {}",
+            b.joints.len(),
+            a.joints.len()
+        )));
+    }
+    for (x, y) in a.joints.iter().zip(&b.joints) {
+        if x.name != y.name || x.parent != y.parent || x.channels != y.channels {
+            return Err(ScoreError::Hierarchy(format!("joint {}", y.name)));
+        }
+    }
+    Ok(())
+}
+
+/// Scores `limited` against `source` and against naive stepping of `source`.
+pub fn score(source: &Motion, limited: &Motion, opts: &ScoreOptions) -> Result<Score, ScoreError> {
+    if !(1..=8).contains(&opts.on) {
+        return Err(ScoreError::Exposure(opts.on));
+    }
+    let n = source.frames();
+    if limited.frames() != n {
+        return Err(ScoreError::FrameCount {
+            source_frames: n,
+            limited: limited.frames(),
+        });
+    }
+    same_hierarchy(&source.skeleton, &limited.skeleton)?;
+    let sk = &source.skeleton;
+    let ft = source.frame_time;
+    let parts = match &opts.parts {
+        Some(f) => Parts::resolve(f, sk, opts.on),
+        None => Parts::whole(sk, opts.on),
+    };
+    let joints: Vec<PartJoints> = (0..parts.len())
+        .map(|p| {
+            let all = parts.joints(p);
+            let rot = all
+                .iter()
+                .copied()
+                .filter(|&j| sk.joints[j].has_rotation())
+                .collect();
+            PartJoints { all, rot }
+        })
+        .collect();
+    let seconds = n.saturating_sub(1) as f64 * ft;
+    let src = frames_of(sk, (0..n).map(|i| source.frame(i).to_vec()));
+    let out = frames_of(sk, (0..n).map(|i| limited.frame(i).to_vec()));
+    // Naive stepping per exposure: the source sampled at every exposure's start.
+    let mut naive: Vec<(u32, Frames)> = Vec::new();
+    let mut buf = Vec::new();
+    for &on in &parts.on {
+        if naive.iter().any(|(o, _)| *o == on) {
+            continue;
+        }
+        let grid = Grid {
+            fps: opts.grid_fps,
+            on,
+        };
+        let count = (seconds / grid.exposure_s() + 1e-9).floor() as usize + 1;
+        let f = frames_of(
+            sk,
+            (0..count).map(|s| {
+                sample_values(source, s as f64 * grid.exposure_s(), &mut buf);
+                buf.clone()
+            }),
+        );
+        naive.push((on, f));
+    }
+    let naive_of = |p: usize| -> &Frames {
+        &naive
+            .iter()
+            .find(|(o, _)| *o == parts.on[p])
+            .expect("every exposure sampled")
+            .1
+    };
+    let naive_index = |p: usize, j: usize| -> usize {
+        let grid = Grid {
+            fps: opts.grid_fps,
+            on: parts.on[p],
+        };
+        ((j as f64 * ft) / grid.exposure_s() + 1e-9).floor() as usize
+    };
+
+    // Raw per-frame speed of every part in both views (speed[0] = speed[1]).
+    let part_lists: Vec<Vec<usize>> = joints.iter().map(|p| p.all.clone()).collect();
+    let mut meter = PartMeter::new(sk, ft, &part_lists);
+    let mut speeds = vec![vec![Vec::with_capacity(n); 2]; parts.len()];
+    let mut row = vec![[0.0; 2]; parts.len()];
+    let mut pose = Pose::default();
+    for i in 0..n {
+        sk.pose_into(source.frame(i), &mut pose);
+        if meter.push(sk, &pose, &mut row) {
+            for (p, r) in row.iter().enumerate() {
+                for v in 0..2 {
+                    if speeds[p][v].is_empty() {
+                        speeds[p][v].push(r[v]);
+                    }
+                    speeds[p][v].push(r[v]);
+                }
+            }
+        }
+    }
+
+    let film = 1.0 / opts.grid_fps + 1e-9;
+    let reach = (film / ft).floor() as usize;
+    let mut scales = Vec::new();
+    let mut total_stops = 0;
+    for (vi, view) in View::ALL.into_iter().enumerate() {
+        for &scale in &SCALES_S {
+            let w = scale_frames(scale, ft);
+            let (mut count, mut err, mut nerr) = (0usize, 0.0, 0.0);
+            for (p, pj) in joints.iter().enumerate() {
+                let y = smooth(&speeds[p][vi], w);
+                let rule = StopRule::new(
+                    view,
+                    match view {
+                        View::Rotation => pj.rot.len(),
+                        View::Shape => pj.all.len(),
+                    },
+                    ft,
+                );
+                let nf = naive_of(p);
+                for i in stops_batch(&y, &rule) {
+                    let window = i.saturating_sub(reach)..(i + reach + 1).min(n);
+                    let best = window
+                        .clone()
+                        .map(|j| error(&src, i, &out, j, pj)[vi])
+                        .fold(f64::INFINITY, f64::min);
+                    let nbest = window
+                        .map(|j| error(&src, i, nf, naive_index(p, j), pj)[vi])
+                        .fold(f64::INFINITY, f64::min);
+                    count += 1;
+                    err += best;
+                    nerr += nbest;
+                }
+            }
+            if view == View::Rotation && scale == SCALES_S[0] {
+                total_stops = count;
+            }
+            let c = count.max(1) as f64;
+            scales.push(ScaleScore {
+                view,
+                scale_ms: (scale * 1000.0).round(),
+                stops: count,
+                error: err / c,
+                naive_error: nerr / c,
+                ratio: if nerr > 0.0 { err / nerr } else { 0.0 },
+            });
+        }
+    }
+    let rated: Vec<f64> = scales
+        .iter()
+        .filter(|s| s.stops > 0 && s.naive_error > 0.0)
+        .map(|s| s.ratio)
+        .collect();
+    let ratio = if rated.is_empty() {
+        0.0
+    } else {
+        rated.iter().sum::<f64>() / rated.len() as f64
+    };
+
+    // Mean error over every frame, and drawings per second (pose changes per part).
+    let (mut me, mut ne) = ([0.0; 2], [0.0; 2]);
+    let mut changes = 0usize;
+    let mut naive_changes = 0usize;
+    for (p, pj) in joints.iter().enumerate() {
+        let nf = naive_of(p);
+        for j in 0..n {
+            let e = error(&src, j, &out, j, pj);
+            let f = error(&src, j, nf, naive_index(p, j), pj);
+            for v in 0..2 {
+                me[v] += e[v];
+                ne[v] += f[v];
+            }
+            if j == 0 || part_changed(sk, &pj.all, limited.frame(j - 1), limited.frame(j)) {
+                changes += 1;
+            }
+        }
+        naive_changes += naive_index(p, n.saturating_sub(1)) + 1;
+    }
+    let denom = (n * parts.len()).max(1) as f64;
+    let per_s = |c: usize| c as f64 / parts.len().max(1) as f64 / seconds.max(ft);
+    Ok(Score {
+        frames: n,
+        seconds,
+        parts: parts.names.clone(),
+        grid_fps: opts.grid_fps,
+        on: opts.on,
+        scales,
+        ratio,
+        stops_per_second: total_stops as f64 / parts.len().max(1) as f64 / seconds.max(ft),
+        drawings_per_second: per_s(changes),
+        naive_drawings_per_second: per_s(naive_changes),
+        mean_error: ViewErrors {
+            rotation_deg: me[0] / denom,
+            shape_pct: me[1] / denom,
+        },
+        naive_mean_error: ViewErrors {
+            rotation_deg: ne[0] / denom,
+            shape_pct: ne[1] / denom,
+        },
+    })
+}
+
+fn part_changed(sk: &Skeleton, joints: &[usize], a: &[f64], b: &[f64]) -> bool {
+    joints.iter().any(|&j| {
+        let jt = &sk.joints[j];
+        let r = jt.first_channel..jt.first_channel + jt.channels.len();
+        a[r.clone()] != b[r]
+    })
+}
+
+impl Score {
+    /// The table `koma score` prints.
+    pub fn table(&self) -> String {
+        let mut s = String::new();
+        s.push_str(&format!(
+            "{:.2} s, {} frames; stop ratio {:.3} (1 = naive stepping, 0 = every stop exact)\n",
+            self.seconds, self.frames, self.ratio
+        ));
+        s.push_str("  view      scale  stops   error   naive   ratio\n");
+        for x in &self.scales {
+            let unit = match x.view {
+                View::Rotation => "°",
+                View::Shape => "%",
+            };
+            s.push_str(&format!(
+                "  {:<8} {:>4.0}ms {:>6} {:>6.2}{unit} {:>6.2}{unit} {:>7.3}\n",
+                x.view.name(),
+                x.scale_ms,
+                x.stops,
+                x.error,
+                x.naive_error,
+                x.ratio
+            ));
+        }
+        s.push_str(&format!(
+            "  drawings/s {:.2} (naive {:.2}); mean error {:.2}° / {:.2}% (naive {:.2}° / {:.2}%)\n",
+            self.drawings_per_second,
+            self.naive_drawings_per_second,
+            self.mean_error.rotation_deg,
+            self.mean_error.shape_pct,
+            self.naive_mean_error.rotation_deg,
+            self.naive_mean_error.shape_pct
+        ));
+        s
+    }
+}

@@ -1,0 +1,554 @@
+//! Where a part of the body stops: the poses that must be drawn.
+//!
+//! Owns: the two views of how fast a part moves ([`View`]: its joints' rotation, the paper's
+//! speed; and its *shape*, joint positions by forward kinematics relative to the body's
+//! reference joint, in that joint's rotating frame), the time scales a stop is judged at
+//! ([`SCALES_S`], 50–200 ms: a quick move stops at 50 ms where a 200 ms filter sees nothing,
+//! and the reverse), the definition of a stop ([`StopRule`]: a prominent local minimum of a
+//! view's speed smoothed at one scale), its batch form [`stops_batch`] (the judge of
+//! `koma score`) and its streaming form [`StopFinder`] (what the pipeline keys on, live and
+//! offline). The two agree exactly when the finder's lookahead covers the rule's reach; a
+//! property test holds them to it.
+//!
+//! Pure: no I/O, no clocks; source time is frame index × frame time.
+
+use glam::{DQuat, DVec3};
+use serde::Serialize;
+
+use crate::signal::{filter_all, Filter, MovingAverage};
+use crate::skeleton::{rotation_angle, Pose, Skeleton};
+
+/// The time scales (seconds of centred smoothing) at which stops are judged and found.
+pub const SCALES_S: [f64; 4] = [0.05, 0.1, 0.15, 0.2];
+
+/// How far (seconds) a stop's prominence looks on each side for the speed it rises to.
+pub const REACH_S: f64 = 0.5;
+
+/// A stop must dip at least this fraction below the lower of the peaks around it.
+pub const MIN_DIP: f64 = 0.25;
+
+/// How a part's motion is seen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum View {
+    /// Sum over the part's joints of their local angular speed (rad/s).
+    Rotation,
+    /// Sum over the part's joints of the speed of their position relative to the reference
+    /// joint, in its frame (body extents/s).
+    Shape,
+}
+
+impl View {
+    pub const ALL: [View; 2] = [View::Rotation, View::Shape];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            View::Rotation => "rotation",
+            View::Shape => "shape",
+        }
+    }
+}
+
+/// Smoothing width in frames for a scale: odd (so the centred window has a centre), ≥ 1.
+pub fn scale_frames(scale_s: f64, frame_time: f64) -> usize {
+    let w = (scale_s / frame_time).round().max(1.0) as usize;
+    w | 1
+}
+
+/// The reference joint of the shape view: the first joint with position channels (the one
+/// that travels: Hips, root), else the first joint.
+pub fn reference_joint(sk: &Skeleton) -> usize {
+    sk.joints.iter().position(|j| j.has_position()).unwrap_or(0)
+}
+
+/// Joint positions relative to the reference joint, in its frame, in body extents; and the
+/// local rotations — what both views and the score's errors are measured on.
+#[derive(Debug, Clone, Default)]
+pub struct BodyShape {
+    /// Per joint, `R_ref⁻¹ · (p_j − p_ref) / extent`.
+    pub rel: Vec<DVec3>,
+}
+
+/// Computes [`BodyShape`]s from poses.
+pub struct ShapeSolver {
+    reference: usize,
+    inv_extent: f64,
+    world: Vec<DVec3>,
+    world_rot: Vec<DQuat>,
+}
+
+impl ShapeSolver {
+    pub fn new(sk: &Skeleton) -> ShapeSolver {
+        ShapeSolver {
+            reference: reference_joint(sk),
+            inv_extent: 1.0 / sk.rest_extent().max(1e-9),
+            world: Vec::with_capacity(sk.joints.len()),
+            world_rot: Vec::with_capacity(sk.joints.len()),
+        }
+    }
+
+    /// Fills `out` with the shape of `pose`.
+    pub fn shape(&mut self, sk: &Skeleton, pose: &Pose, out: &mut BodyShape) {
+        self.world.clear();
+        self.world_rot.clear();
+        for (i, j) in sk.joints.iter().enumerate() {
+            let (t, r) = (pose.translations[i], pose.rotations[i]);
+            let (p, q) = match j.parent {
+                Some(pa) => (
+                    self.world[pa] + self.world_rot[pa] * t,
+                    self.world_rot[pa] * r,
+                ),
+                None => (t, r),
+            };
+            self.world.push(p);
+            self.world_rot.push(q);
+        }
+        let (p0, q0) = (self.world[self.reference], self.world_rot[self.reference]);
+        let inv = q0.conjugate();
+        out.rel.clear();
+        out.rel.extend(
+            self.world
+                .iter()
+                .map(|&p| inv * (p - p0) * self.inv_extent),
+        );
+    }
+}
+
+/// Per-frame raw speed of one part in both views, frame by frame.
+pub struct PartMeter {
+    /// Per part: its joints (all of them, for the shape view) and its rotating joints.
+    parts: Vec<(Vec<usize>, Vec<usize>)>,
+    solver: ShapeSolver,
+    prev: Option<(Vec<DQuat>, BodyShape)>,
+    cur: BodyShape,
+    inv_dt: f64,
+}
+
+impl PartMeter {
+    /// `parts[p]` = the joints of part `p` (skeleton indices).
+    pub fn new(sk: &Skeleton, frame_time: f64, parts: &[Vec<usize>]) -> PartMeter {
+        PartMeter {
+            parts: parts
+                .iter()
+                .map(|js| {
+                    let rot = js
+                        .iter()
+                        .copied()
+                        .filter(|&j| sk.joints[j].has_rotation())
+                        .collect();
+                    (js.clone(), rot)
+                })
+                .collect(),
+            solver: ShapeSolver::new(sk),
+            prev: None,
+            cur: BodyShape::default(),
+            inv_dt: 1.0 / frame_time,
+        }
+    }
+
+    /// Feeds one pose; writes `[rotation, shape]` speed of every part into `out`
+    /// (`out[p]`). The first frame has no speed: `false` and `out` untouched.
+    pub fn push(&mut self, sk: &Skeleton, pose: &Pose, out: &mut [[f64; 2]]) -> bool {
+        self.solver.shape(sk, pose, &mut self.cur);
+        let had = match &mut self.prev {
+            Some((rots, shape)) => {
+                for (p, (all, rot)) in self.parts.iter().enumerate() {
+                    let r: f64 = rot
+                        .iter()
+                        .map(|&j| rotation_angle(rots[j], pose.rotations[j]))
+                        .sum();
+                    let s: f64 = all
+                        .iter()
+                        .map(|&j| (self.cur.rel[j] - shape.rel[j]).length())
+                        .sum();
+                    out[p] = [r * self.inv_dt, s * self.inv_dt];
+                }
+                rots.copy_from_slice(&pose.rotations);
+                std::mem::swap(shape, &mut self.cur);
+                true
+            }
+            None => {
+                self.prev = Some((pose.rotations.clone(), std::mem::take(&mut self.cur)));
+                false
+            }
+        };
+        had
+    }
+}
+
+/// What makes a local minimum of smoothed speed a stop.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct StopRule {
+    /// The speed must rise, on both sides within `reach_frames`, to at least
+    /// `value / (1 − min_dip)` (a dip of `min_dip` below the lower of the two peaks).
+    pub min_dip: f64,
+    /// …and by at least this much (the view's units): noise in a still hold is not a stop.
+    pub min_rise: f64,
+    /// How far each side is searched, in frames.
+    pub reach_frames: usize,
+}
+
+impl StopRule {
+    /// The rule at a frame time, with a floor for the part's size (`joints` in it).
+    pub fn new(view: View, joints: usize, frame_time: f64) -> StopRule {
+        // 0.05 rad/s per joint (3°/s) or 0.005 extents/s per joint: far below any visible
+        // motion, above the jitter left after the smallest smoothing.
+        let per_joint = match view {
+            View::Rotation => 0.05,
+            View::Shape => 0.005,
+        };
+        StopRule {
+            min_dip: MIN_DIP,
+            min_rise: per_joint * joints.max(1) as f64,
+            reach_frames: ((REACH_S / frame_time).round() as usize).max(1),
+        }
+    }
+
+    /// The speed a side must reach for a minimum of `v` to be a stop.
+    fn needed(&self, v: f64) -> f64 {
+        (v / (1.0 - self.min_dip)).max(v + self.min_rise)
+    }
+}
+
+/// Centred moving average of width `w` (odd), truncated at the ends — the same filter the
+/// streaming keyer runs.
+pub fn smooth(x: &[f64], w: usize) -> Vec<f64> {
+    filter_all(&mut MovingAverage::centered(w), x)
+}
+
+/// The stops of a smoothed speed curve: frames `i` (not the first or last) where `y[i]` is a
+/// local minimum (`y[i-1] > y[i] ≤ y[i+1]`; on a flat bottom the first frame of it) from
+/// which, on each side within `reach_frames` and before any lower value, the curve rises to
+/// [`StopRule::needed`].
+pub fn stops_batch(y: &[f64], rule: &StopRule) -> Vec<usize> {
+    let n = y.len();
+    let mut out = Vec::new();
+    for i in 1..n.saturating_sub(1) {
+        let v = y[i];
+        if !(y[i - 1] > v && y[i + 1] >= v) {
+            continue;
+        }
+        let need = rule.needed(v);
+        let side = |it: &mut dyn Iterator<Item = usize>| {
+            for k in it {
+                if y[k] < v {
+                    return false;
+                }
+                if y[k] >= need {
+                    return true;
+                }
+            }
+            false
+        };
+        let left = side(&mut (i.saturating_sub(rule.reach_frames)..i).rev());
+        let right = side(&mut (i + 1..(i + 1 + rule.reach_frames).min(n)));
+        if left && right {
+            out.push(i);
+        }
+    }
+    out
+}
+
+/// One candidate the finder is watching: a local minimum whose right side is still open.
+#[derive(Debug, Clone, Copy)]
+struct Candidate {
+    frame: usize,
+    value: f64,
+}
+
+/// The streaming form of [`stops_batch`] for one curve: values in frame order; a stop is
+/// reported once the curve has risen enough after it, at most `reach_frames` later (so a
+/// finder's latency is bounded by the rule's reach). Memory: a ring of `reach_frames` values.
+#[derive(Debug, Clone)]
+pub struct StopFinder {
+    rule: StopRule,
+    /// Frames after a candidate within which it must be confirmed (≤ the rule's reach).
+    lookahead: usize,
+    /// The last `reach_frames + 1` values, oldest first; `base` is the frame of the front.
+    recent: std::collections::VecDeque<f64>,
+    base: usize,
+    open: Vec<Candidate>,
+}
+
+impl StopFinder {
+    pub fn new(rule: StopRule) -> StopFinder {
+        Self::with_lookahead(rule, rule.reach_frames)
+    }
+
+    /// A finder that gives up on a candidate `lookahead` frames after it (live: what the
+    /// delay allows); the same as [`stops_batch`] when `lookahead ≥ reach_frames`.
+    pub fn with_lookahead(rule: StopRule, lookahead: usize) -> StopFinder {
+        StopFinder {
+            lookahead: lookahead.min(rule.reach_frames),
+            rule,
+            recent: std::collections::VecDeque::with_capacity(rule.reach_frames + 2),
+            base: 0,
+            open: Vec::new(),
+        }
+    }
+
+    pub fn rule(&self) -> &StopRule {
+        &self.rule
+    }
+
+    /// Frames after a stop before it is surely reported.
+    pub fn latency_frames(&self) -> usize {
+        self.lookahead
+    }
+
+    /// Feeds the next value; appends the frames of stops now confirmed to `out`.
+    pub fn push(&mut self, y: f64, out: &mut Vec<usize>) {
+        let i = self.base + self.recent.len();
+        // Open candidates: a lower value ends them; a high enough one confirms them.
+        let (rule, lookahead) = (self.rule, self.lookahead);
+        self.open.retain(|c| {
+            if y < c.value || i - c.frame > lookahead {
+                return false;
+            }
+            if y >= rule.needed(c.value) {
+                out.push(c.frame);
+                return false;
+            }
+            true
+        });
+        // The previous value is a local minimum now that its right neighbour is known.
+        let len = self.recent.len();
+        if len >= 2 {
+            let (a, v) = (self.recent[len - 2], self.recent[len - 1]);
+            if a > v && y >= v && self.left_ok(len - 1, v) {
+                if y >= rule.needed(v) {
+                    out.push(i - 1);
+                } else {
+                    self.open.push(Candidate {
+                        frame: i - 1,
+                        value: v,
+                    });
+                }
+            }
+        }
+        self.recent.push_back(y);
+        if self.recent.len() > self.rule.reach_frames + 1 {
+            self.recent.pop_front();
+            self.base += 1;
+        }
+    }
+
+    /// Whether, looking back from `recent[at]` (value `v`) within the reach, the curve rose
+    /// to the needed speed before any lower value.
+    fn left_ok(&self, at: usize, v: f64) -> bool {
+        let need = self.rule.needed(v);
+        let lo = at.saturating_sub(self.rule.reach_frames);
+        for k in (lo..at).rev() {
+            let x = self.recent[k];
+            if x < v {
+                return false;
+            }
+            if x >= need {
+                return true;
+            }
+        }
+        false
+    }
+
+    /// The curve ended: open candidates can no longer be confirmed (the last frame is not a
+    /// stop, as in [`stops_batch`]).
+    pub fn finish(&mut self) {
+        self.open.clear();
+    }
+}
+
+/// A stop found by the [`StopKeyer`]: which part, at which source frame, seen in which view
+/// at which scale (index into [`SCALES_S`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct Stop {
+    pub part: usize,
+    pub frame: usize,
+    pub view: View,
+    pub scale: usize,
+}
+
+/// One smoothed curve of one part: view × scale.
+struct Curve {
+    part: usize,
+    view: View,
+    scale: usize,
+    filter: MovingAverage,
+    lag: usize,
+    pushed: usize,
+    /// Smoothed values produced (the frame of the next one).
+    produced: usize,
+    finder: StopFinder,
+}
+
+impl Curve {
+    fn feed(&mut self, y: f64, found: &mut Vec<usize>, out: &mut Vec<Stop>) {
+        found.clear();
+        self.finder.push(y, found);
+        self.produced += 1;
+        out.extend(found.iter().map(|&frame| Stop {
+            part: self.part,
+            frame,
+            view: self.view,
+            scale: self.scale,
+        }));
+    }
+}
+
+/// Every part's stops, in both views at every scale, frame by frame: [`PartMeter`] → a
+/// centred moving average per scale (exact: it waits half its window) → a [`StopFinder`].
+/// Offline and live drive it the same way; only the finder's lookahead differs.
+pub struct StopKeyer {
+    meter: PartMeter,
+    curves: Vec<Curve>,
+    row: Vec<[f64; 2]>,
+    frames_in: usize,
+    lookahead: usize,
+    max_lag: usize,
+    found: Vec<usize>,
+    finished: bool,
+}
+
+impl StopKeyer {
+    /// `parts[p]` = the joints of part `p`; `lookahead_s` = how long after a stop the speed
+    /// may take to rise enough (≤ [`REACH_S`]; the judge's rule uses [`REACH_S`]).
+    pub fn new(sk: &Skeleton, frame_time: f64, parts: &[Vec<usize>], lookahead_s: f64) -> Self {
+        let lookahead = ((lookahead_s.min(REACH_S) / frame_time).round() as usize).max(1);
+        let mut curves = Vec::new();
+        for (p, joints) in parts.iter().enumerate() {
+            for view in View::ALL {
+                let rot = joints.iter().filter(|&&j| sk.joints[j].has_rotation());
+                let n = match view {
+                    View::Rotation => rot.count(),
+                    View::Shape => joints.len(),
+                };
+                let rule = StopRule::new(view, n, frame_time);
+                for (si, &scale) in SCALES_S.iter().enumerate() {
+                    let filter = MovingAverage::centered(scale_frames(scale, frame_time));
+                    curves.push(Curve {
+                        part: p,
+                        view,
+                        scale: si,
+                        lag: filter.lag(),
+                        filter,
+                        pushed: 0,
+                        produced: 0,
+                        finder: StopFinder::with_lookahead(rule, lookahead),
+                    });
+                }
+            }
+        }
+        StopKeyer {
+            meter: PartMeter::new(sk, frame_time, parts),
+            max_lag: curves.iter().map(|c| c.lag).max().unwrap_or(0),
+            curves,
+            row: vec![[0.0; 2]; parts.len()],
+            frames_in: 0,
+            lookahead,
+            found: Vec::new(),
+            finished: false,
+        }
+    }
+
+    /// Frames from a stop until it is surely reported.
+    pub fn latency_frames(&self) -> usize {
+        self.max_lag + self.lookahead + 1
+    }
+
+    /// Source frames up to which (inclusive) every stop has been reported; `None` before.
+    pub fn horizon(&self) -> Option<usize> {
+        if self.finished {
+            return Some(usize::MAX);
+        }
+        self.frames_in.checked_sub(self.latency_frames() + 1)
+    }
+
+    /// Feeds one pose; appends the stops now confirmed (any order) to `out`.
+    pub fn push(&mut self, sk: &Skeleton, pose: &Pose, out: &mut Vec<Stop>) {
+        self.frames_in += 1;
+        if !self.meter.push(sk, pose, &mut self.row) {
+            return;
+        }
+        // speed[0] = speed[1]: the second frame feeds two values.
+        let times = if self.frames_in == 2 { 2 } else { 1 };
+        for _ in 0..times {
+            for c in self.curves.iter_mut() {
+                let x = self.row[c.part][c.view as usize];
+                let y = c.filter.push(x);
+                c.pushed += 1;
+                if c.pushed > c.lag {
+                    c.feed(y, &mut self.found, out);
+                }
+            }
+        }
+    }
+
+    /// The stream ended: the filters' last values, then the finders close.
+    pub fn finish(&mut self, out: &mut Vec<Stop>) {
+        if self.finished {
+            return;
+        }
+        for c in self.curves.iter_mut() {
+            while let Some(y) = c.filter.flush() {
+                c.feed(y, &mut self.found, out);
+            }
+            c.finder.finish();
+        }
+        self.finished = true;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn stream(y: &[f64], rule: StopRule) -> Vec<usize> {
+        let mut f = StopFinder::new(rule);
+        let mut out = Vec::new();
+        for &v in y {
+            f.push(v, &mut out);
+        }
+        f.finish();
+        out.sort_unstable();
+        out
+    }
+
+    #[test]
+    fn a_dip_between_two_moves_is_a_stop() {
+        let y = [5.0, 4.0, 3.0, 1.0, 0.5, 1.0, 3.0, 5.0, 6.0];
+        let rule = StopRule {
+            min_dip: 0.25,
+            min_rise: 0.1,
+            reach_frames: 4,
+        };
+        assert_eq!(stops_batch(&y, &rule), vec![4]);
+        assert_eq!(stream(&y, rule), vec![4]);
+        // Too shallow: 4.0 is not 25 % below 5.0.
+        let y = [5.0, 4.5, 4.0, 4.5, 5.0];
+        assert!(stops_batch(&y, &rule).is_empty());
+    }
+
+    #[test]
+    fn still_curve_has_no_stop() {
+        let rule = StopRule {
+            min_dip: 0.25,
+            min_rise: 0.1,
+            reach_frames: 4,
+        };
+        assert!(stops_batch(&[0.0; 50], &rule).is_empty());
+        assert!(stream(&[0.0; 50], rule).is_empty());
+    }
+
+    proptest! {
+        #[test]
+        fn streaming_equals_batch(
+            y in prop::collection::vec(0u8..8, 0..200),
+            reach in 1usize..12,
+            dip in 0.0f64..0.9,
+        ) {
+            let y: Vec<f64> = y.into_iter().map(f64::from).collect();
+            let rule = StopRule { min_dip: dip, min_rise: 0.5, reach_frames: reach };
+            prop_assert_eq!(stream(&y, rule), stops_batch(&y, &rule));
+        }
+    }
+}
