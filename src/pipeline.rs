@@ -863,7 +863,11 @@ impl Pipeline {
                 .map(|x| x.0)
                 .expect("a group holds its first stop");
             s.stops.drain(..n);
-            self.emit_key(p, frame, 0, false, out);
+            // A stop crowded onto the drawings of the one before (both within a grid frame)
+            // is shown by that one's drawing.
+            if s.planner.fits(frame as f64 * self.frame_time) {
+                self.emit_key(p, frame, 0, false, out);
+            }
         }
     }
 

@@ -219,7 +219,8 @@ pub fn smooth(x: &[f64], w: usize) -> Vec<f64> {
 /// The stops of a smoothed speed curve: frames `i` (not the first or last) where `y[i]` is a
 /// local minimum (`y[i-1] > y[i] ≤ y[i+1]`; on a flat bottom the first frame of it) from
 /// which, on each side within `reach_frames` and before any lower value, the curve rises to
-/// [`StopRule::needed`].
+/// [`StopRule::needed`] — or, after it, settles: nothing lower for the whole reach (a move
+/// that comes to rest in a hold stops where it settles).
 pub fn stops_batch(y: &[f64], rule: &StopRule) -> Vec<usize> {
     let n = y.len();
     let mut out = Vec::new();
@@ -241,7 +242,10 @@ pub fn stops_batch(y: &[f64], rule: &StopRule) -> Vec<usize> {
             false
         };
         let left = side(&mut (i.saturating_sub(rule.reach_frames)..i).rev());
-        let right = side(&mut (i + 1..(i + 1 + rule.reach_frames).min(n)));
+        let right_end = i + 1 + rule.reach_frames;
+        // Settling into a hold: nothing lower for the whole reach after it.
+        let settles = right_end <= n && y[i + 1..right_end].iter().all(|&x| x >= v);
+        let right = side(&mut (i + 1..right_end.min(n))) || settles;
         if left && right {
             out.push(i);
         }
@@ -275,8 +279,9 @@ impl StopFinder {
         Self::with_lookahead(rule, rule.reach_frames)
     }
 
-    /// A finder that gives up on a candidate `lookahead` frames after it (live: what the
-    /// delay allows); the same as [`stops_batch`] when `lookahead ≥ reach_frames`.
+    /// A finder that decides a candidate at most `lookahead` frames after it (live: what the
+    /// delay allows): a minimum with nothing lower for `lookahead` frames has settled. The
+    /// same as [`stops_batch`] when `lookahead ≥ reach_frames`.
     pub fn with_lookahead(rule: StopRule, lookahead: usize) -> StopFinder {
         StopFinder {
             lookahead: lookahead.min(rule.reach_frames),
@@ -302,21 +307,22 @@ impl StopFinder {
         // Open candidates: a lower value ends them; a high enough one confirms them.
         let (rule, lookahead) = (self.rule, self.lookahead);
         self.open.retain(|c| {
-            if y < c.value || i - c.frame > lookahead {
+            if y < c.value {
                 return false;
             }
-            if y >= rule.needed(c.value) {
+            // Risen enough, or settled: nothing lower for the whole reach.
+            if y >= rule.needed(c.value) || i - c.frame == lookahead {
                 out.push(c.frame);
                 return false;
             }
-            true
+            i - c.frame < lookahead
         });
         // The previous value is a local minimum now that its right neighbour is known.
         let len = self.recent.len();
         if len >= 2 {
             let (a, v) = (self.recent[len - 2], self.recent[len - 1]);
             if a > v && y >= v && self.left_ok(len - 1, v) {
-                if y >= rule.needed(v) {
+                if y >= rule.needed(v) || self.lookahead == 1 {
                     out.push(i - 1);
                 } else {
                     self.open.push(Candidate {

@@ -214,6 +214,13 @@ impl Planner {
         self.first_weight = w;
     }
 
+    /// Whether a key at `time` would be drawn within one grid frame of it (keys crowding
+    /// closer than that push each other further).
+    pub fn fits(&self, time: f64) -> bool {
+        let g = self.grid.nearest(time).max(1).max(self.next_g);
+        g <= self.grid.nearest(time) + 1 && self.last_key_g.is_none_or(|l| l <= g)
+    }
+
     /// Tells the planner a key (times must not decrease). Keys at or before the first
     /// drawing's time still get their own grid frame (the one after).
     pub fn push_key(&mut self, key: PlanKey) {
@@ -402,7 +409,13 @@ impl Planner {
         let c = wall
             .filter(|&w| w > a.time && w < tb)
             .map_or(0.5, |w| (w - a.time) / (tb - a.time));
-        a.time + eased(u, c, a.weight, wb, tb - a.time) * (tb - a.time)
+        // Filling the grid, the ease reaches a quarter second from each key; an animator's
+        // counted inbetweens are spaced over the whole interval, as the paper does.
+        let f = match self.inbetweens {
+            Inbetweens::Auto => eased(u, c, a.weight, wb, tb - a.time),
+            Inbetweens::Count(_) => warp(u, c, a.weight, wb),
+        };
+        a.time + f * (tb - a.time)
     }
 }
 
