@@ -27,6 +27,12 @@ pub const REACH_S: f64 = 0.5;
 /// A stop must dip at least this fraction below the lower of the peaks around it.
 pub const MIN_DIP: f64 = 0.25;
 
+/// …and the speed must rise from it by at least this fraction of the part's recent peak.
+pub const RISE_FRAC: f64 = 0.15;
+
+/// The time constant (seconds) of that recent peak's decay.
+pub const ENVELOPE_S: f64 = 1.0;
+
 /// How a part's motion is seen.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -182,8 +188,12 @@ pub struct StopRule {
     /// The speed must rise, on both sides within `reach_frames`, to at least
     /// `value / (1 − min_dip)` (a dip of `min_dip` below the lower of the two peaks).
     pub min_dip: f64,
-    /// …and by at least this much (the view's units): noise in a still hold is not a stop.
+    /// …and by at least this much (the view's units): noise in a still hold is not a stop…
     pub min_rise: f64,
+    /// …nor by less than this fraction of the curve's recent peak (an envelope that decays
+    /// by `decay` per frame): a part's small wiggles between its real moves are not stops.
+    pub rise_frac: f64,
+    pub decay: f64,
     /// How far each side is searched, in frames.
     pub reach_frames: usize,
 }
@@ -200,13 +210,21 @@ impl StopRule {
         StopRule {
             min_dip: MIN_DIP,
             min_rise: per_joint * joints.max(1) as f64,
+            rise_frac: RISE_FRAC,
+            decay: (-frame_time / ENVELOPE_S).exp(),
             reach_frames: ((REACH_S / frame_time).round() as usize).max(1),
         }
     }
 
-    /// The speed a side must reach for a minimum of `v` to be a stop.
-    fn needed(&self, v: f64) -> f64 {
-        (v / (1.0 - self.min_dip)).max(v + self.min_rise)
+    /// The speed a side must reach for a minimum of `v` to be a stop, with the curve's
+    /// envelope `env` at the minimum.
+    fn needed(&self, v: f64, env: f64) -> f64 {
+        (v / (1.0 - self.min_dip)).max(v + self.min_rise.max(self.rise_frac * env))
+    }
+
+    /// The envelope after `y`, from the one before it.
+    fn envelope(&self, before: f64, y: f64) -> f64 {
+        y.max(before * self.decay)
     }
 }
 
@@ -224,12 +242,16 @@ pub fn smooth(x: &[f64], w: usize) -> Vec<f64> {
 pub fn stops_batch(y: &[f64], rule: &StopRule) -> Vec<usize> {
     let n = y.len();
     let mut out = Vec::new();
+    let mut env = Vec::with_capacity(n);
+    for (i, &x) in y.iter().enumerate() {
+        env.push(rule.envelope(if i == 0 { 0.0 } else { env[i - 1] }, x));
+    }
     for i in 1..n.saturating_sub(1) {
         let v = y[i];
         if !(y[i - 1] > v && y[i + 1] >= v) {
             continue;
         }
-        let need = rule.needed(v);
+        let need = rule.needed(v, env[i]);
         let side = |it: &mut dyn Iterator<Item = usize>| {
             for k in it {
                 if y[k] < v {
@@ -258,6 +280,8 @@ pub fn stops_batch(y: &[f64], rule: &StopRule) -> Vec<usize> {
 struct Candidate {
     frame: usize,
     value: f64,
+    /// The speed that confirms it.
+    need: f64,
 }
 
 /// The streaming form of [`stops_batch`] for one curve: values in frame order; a stop is
@@ -272,6 +296,8 @@ pub struct StopFinder {
     recent: std::collections::VecDeque<f64>,
     base: usize,
     open: Vec<Candidate>,
+    /// The envelope up to the newest value.
+    env: f64,
 }
 
 impl StopFinder {
@@ -289,6 +315,7 @@ impl StopFinder {
             recent: std::collections::VecDeque::with_capacity(rule.reach_frames + 2),
             base: 0,
             open: Vec::new(),
+            env: 0.0,
         }
     }
 
@@ -305,13 +332,13 @@ impl StopFinder {
     pub fn push(&mut self, y: f64, out: &mut Vec<usize>) {
         let i = self.base + self.recent.len();
         // Open candidates: a lower value ends them; a high enough one confirms them.
-        let (rule, lookahead) = (self.rule, self.lookahead);
+        let lookahead = self.lookahead;
         self.open.retain(|c| {
             if y < c.value {
                 return false;
             }
             // Risen enough, or settled: nothing lower for the whole reach.
-            if y >= rule.needed(c.value) || i - c.frame == lookahead {
+            if y >= c.need || i - c.frame == lookahead {
                 out.push(c.frame);
                 return false;
             }
@@ -321,17 +348,20 @@ impl StopFinder {
         let len = self.recent.len();
         if len >= 2 {
             let (a, v) = (self.recent[len - 2], self.recent[len - 1]);
-            if a > v && y >= v && self.left_ok(len - 1, v) {
-                if y >= rule.needed(v) || self.lookahead == 1 {
+            let need = self.rule.needed(v, self.env);
+            if a > v && y >= v && self.left_ok(len - 1, v, need) {
+                if y >= need || self.lookahead == 1 {
                     out.push(i - 1);
                 } else {
                     self.open.push(Candidate {
                         frame: i - 1,
                         value: v,
+                        need,
                     });
                 }
             }
         }
+        self.env = self.rule.envelope(self.env, y);
         self.recent.push_back(y);
         if self.recent.len() > self.rule.reach_frames + 1 {
             self.recent.pop_front();
@@ -341,8 +371,7 @@ impl StopFinder {
 
     /// Whether, looking back from `recent[at]` (value `v`) within the reach, the curve rose
     /// to the needed speed before any lower value.
-    fn left_ok(&self, at: usize, v: f64) -> bool {
-        let need = self.rule.needed(v);
+    fn left_ok(&self, at: usize, v: f64, need: f64) -> bool {
         let lo = at.saturating_sub(self.rule.reach_frames);
         for k in (lo..at).rev() {
             let x = self.recent[k];
@@ -525,6 +554,8 @@ mod tests {
         let rule = StopRule {
             min_dip: 0.25,
             min_rise: 0.1,
+            rise_frac: 0.1,
+            decay: 0.9,
             reach_frames: 4,
         };
         assert_eq!(stops_batch(&y, &rule), vec![4]);
@@ -539,6 +570,8 @@ mod tests {
         let rule = StopRule {
             min_dip: 0.25,
             min_rise: 0.1,
+            rise_frac: 0.1,
+            decay: 0.9,
             reach_frames: 4,
         };
         assert!(stops_batch(&[0.0; 50], &rule).is_empty());
@@ -551,9 +584,10 @@ mod tests {
             y in prop::collection::vec(0u8..8, 0..200),
             reach in 1usize..12,
             dip in 0.0f64..0.9,
+            frac in 0.0f64..0.5,
         ) {
             let y: Vec<f64> = y.into_iter().map(f64::from).collect();
-            let rule = StopRule { min_dip: dip, min_rise: 0.5, reach_frames: reach };
+            let rule = StopRule { min_dip: dip, min_rise: 0.5, rise_frac: frac, decay: 0.8, reach_frames: reach };
             prop_assert_eq!(stream(&y, rule), stops_batch(&y, &rule));
         }
     }

@@ -217,8 +217,11 @@ impl Planner {
     /// Whether a key at `time` would be drawn within one grid frame of it (keys crowding
     /// closer than that push each other further).
     pub fn fits(&self, time: f64) -> bool {
-        let g = self.grid.nearest(time).max(1).max(self.next_g);
-        g <= self.grid.nearest(time) + 1 && self.last_key_g.is_none_or(|l| l <= g)
+        let mut g = self.grid.nearest(time).max(1).max(self.next_g);
+        if let Some(l) = self.last_key_g {
+            g = g.max(l + 1);
+        }
+        (self.grid.time(g) - time).abs() <= 1.0 / self.grid.fps + 1e-9
     }
 
     /// Tells the planner a key (times must not decrease). Keys at or before the first
