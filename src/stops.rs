@@ -15,7 +15,6 @@
 use glam::{DQuat, DVec3};
 use serde::Serialize;
 
-use crate::signal::{filter_all, Filter, MovingAverage};
 use crate::skeleton::{rotation_angle, Pose, Skeleton};
 
 /// The time scales (seconds of centred smoothing) at which stops are judged and found.
@@ -228,17 +227,127 @@ impl StopRule {
     }
 }
 
-/// Centred moving average of width `w` (odd), truncated at the ends — the same filter the
-/// streaming keyer runs.
+/// Centred mean of width `w` (odd), truncated at the ends, each value summed afresh over its
+/// window (oldest first) so that a still hold smooths to exactly 0 — a running sum would
+/// leave residue that moves a settle's minimum into the hold. [`CentredMean`] computes the
+/// same values, bit for bit, as a stream.
 pub fn smooth(x: &[f64], w: usize) -> Vec<f64> {
-    filter_all(&mut MovingAverage::centered(w), x)
+    let h = w / 2;
+    let n = x.len();
+    (0..n)
+        .map(|t| {
+            let (lo, hi) = (t.saturating_sub(h), (t + h + 1).min(n));
+            window_mean(x[lo..hi].iter().copied(), hi - lo)
+        })
+        .collect()
 }
 
-/// The stops of a smoothed speed curve: frames `i` (not the first or last) where `y[i]` is a
-/// local minimum (`y[i-1] > y[i] ≤ y[i+1]`; on a flat bottom the first frame of it) from
-/// which, on each side within `reach_frames` and before any lower value, the curve rises to
-/// [`StopRule::needed`] — or, after it, settles: nothing lower for the whole reach (a move
-/// that comes to rest in a hold stops where it settles).
+fn window_mean(xs: impl Iterator<Item = f64>, n: usize) -> f64 {
+    xs.fold(0.0, |a, x| a + x) / n as f64
+}
+
+/// The streaming form of [`smooth`]: `push(x[s])` returns the value for frame `s − w/2`
+/// once it exists; `flush` the last ones.
+#[derive(Debug, Clone)]
+pub struct CentredMean {
+    half: usize,
+    /// The last `2·half + 1` inputs, oldest first; `first` is the frame of the front.
+    ring: std::collections::VecDeque<f64>,
+    first: usize,
+    pushed: usize,
+    next_out: usize,
+}
+
+impl CentredMean {
+    pub fn new(w: usize) -> CentredMean {
+        let half = w / 2;
+        CentredMean {
+            half,
+            ring: std::collections::VecDeque::with_capacity(2 * half + 2),
+            first: 0,
+            pushed: 0,
+            next_out: 0,
+        }
+    }
+
+    /// Frames between an input and the output for the same frame.
+    pub fn lag(&self) -> usize {
+        self.half
+    }
+
+    fn mean_for(&self, t: usize) -> f64 {
+        let lo = t.saturating_sub(self.half).max(self.first);
+        let hi = (t + self.half + 1).min(self.pushed);
+        let xs = self.ring.range(lo - self.first..hi - self.first).copied();
+        window_mean(xs, hi - lo)
+    }
+
+    pub fn push(&mut self, x: f64) -> Option<f64> {
+        self.ring.push_back(x);
+        self.pushed += 1;
+        if self.ring.len() > 2 * self.half + 1 {
+            self.ring.pop_front();
+            self.first += 1;
+        }
+        if self.pushed > self.next_out + self.half {
+            let y = self.mean_for(self.next_out);
+            self.next_out += 1;
+            Some(y)
+        } else {
+            None
+        }
+    }
+
+    pub fn flush(&mut self) -> Option<f64> {
+        if self.next_out >= self.pushed {
+            return None;
+        }
+        let y = self.mean_for(self.next_out);
+        self.next_out += 1;
+        Some(y)
+    }
+}
+
+/// Whether `y[i]` is a bottom of the curve: a strict local minimum, or the first or the last
+/// frame of a flat bottom (where a move settles into a hold, and where the next one starts).
+fn is_bottom(before: f64, v: f64, after: f64) -> bool {
+    (before > v && after >= v) || (before >= v && after > v)
+}
+
+/// How one side of a bottom `v` looks: `Rises` to the needed speed before anything lower;
+/// `Flat`: nothing lower and not risen enough within the reach (or to the end of the
+/// take); `Lower`: something lower comes first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Side {
+    Rises,
+    Flat,
+    Lower,
+}
+
+fn side(values: impl Iterator<Item = f64>, v: f64, need: f64) -> Side {
+    for x in values {
+        if x < v {
+            return Side::Lower;
+        }
+        if x >= need {
+            return Side::Rises;
+        }
+    }
+    Side::Flat
+}
+
+/// Both sides make a stop when one rises and the other rises or is flat: a dip between two
+/// moves, a move that comes to rest (flat after), a move that starts from rest (flat before).
+fn is_stop(left: Side, right: Side) -> bool {
+    matches!(
+        (left, right),
+        (Side::Rises, Side::Rises) | (Side::Rises, Side::Flat) | (Side::Flat, Side::Rises)
+    )
+}
+
+/// The stops of a smoothed speed curve: bottoms `i` (not the first or last frame) where,
+/// looking `reach_frames` each way, one side rises to [`StopRule::needed`] before anything
+/// lower and the other does too or stays flat (nothing lower; to the take's end at most).
 pub fn stops_batch(y: &[f64], rule: &StopRule) -> Vec<usize> {
     let n = y.len();
     let mut out = Vec::new();
@@ -246,51 +355,39 @@ pub fn stops_batch(y: &[f64], rule: &StopRule) -> Vec<usize> {
     for (i, &x) in y.iter().enumerate() {
         env.push(rule.envelope(if i == 0 { 0.0 } else { env[i - 1] }, x));
     }
+    let r = rule.reach_frames;
     for i in 1..n.saturating_sub(1) {
         let v = y[i];
-        if !(y[i - 1] > v && y[i + 1] >= v) {
+        if !is_bottom(y[i - 1], v, y[i + 1]) {
             continue;
         }
         let need = rule.needed(v, env[i]);
-        let side = |it: &mut dyn Iterator<Item = usize>| {
-            for k in it {
-                if y[k] < v {
-                    return false;
-                }
-                if y[k] >= need {
-                    return true;
-                }
-            }
-            false
-        };
-        let left = side(&mut (i.saturating_sub(rule.reach_frames)..i).rev());
-        let right_end = i + 1 + rule.reach_frames;
-        // Settling into a hold: nothing lower for the whole reach after it.
-        let settles = right_end <= n && y[i + 1..right_end].iter().all(|&x| x >= v);
-        let right = side(&mut (i + 1..right_end.min(n))) || settles;
-        if left && right {
+        let left = side(y[i.saturating_sub(r)..i].iter().rev().copied(), v, need);
+        let right = side(y[i + 1..(i + 1 + r).min(n)].iter().copied(), v, need);
+        if is_stop(left, right) {
             out.push(i);
         }
     }
     out
 }
 
-/// One candidate the finder is watching: a local minimum whose right side is still open.
+/// One candidate the finder is watching: a bottom whose right side is still open.
 #[derive(Debug, Clone, Copy)]
 struct Candidate {
     frame: usize,
     value: f64,
     /// The speed that confirms it.
     need: f64,
+    left: Side,
 }
 
 /// The streaming form of [`stops_batch`] for one curve: values in frame order; a stop is
-/// reported once the curve has risen enough after it, at most `reach_frames` later (so a
-/// finder's latency is bounded by the rule's reach). Memory: a ring of `reach_frames` values.
+/// reported once its right side has risen enough, or stayed flat for the finder's lookahead
+/// (so its latency is bounded). Memory: a ring of `reach_frames` values.
 #[derive(Debug, Clone)]
 pub struct StopFinder {
     rule: StopRule,
-    /// Frames after a candidate within which it must be confirmed (≤ the rule's reach).
+    /// Frames after a candidate within which it is decided (≤ the rule's reach).
     lookahead: usize,
     /// The last `reach_frames + 1` values, oldest first; `base` is the frame of the front.
     recent: std::collections::VecDeque<f64>,
@@ -306,11 +403,11 @@ impl StopFinder {
     }
 
     /// A finder that decides a candidate at most `lookahead` frames after it (live: what the
-    /// delay allows): a minimum with nothing lower for `lookahead` frames has settled. The
-    /// same as [`stops_batch`] when `lookahead ≥ reach_frames`.
+    /// delay allows; a right side flat for `lookahead` frames counts as flat). The same as
+    /// [`stops_batch`] when `lookahead ≥ reach_frames`.
     pub fn with_lookahead(rule: StopRule, lookahead: usize) -> StopFinder {
         StopFinder {
-            lookahead: lookahead.min(rule.reach_frames),
+            lookahead: lookahead.clamp(1, rule.reach_frames.max(1)),
             rule,
             recent: std::collections::VecDeque::with_capacity(rule.reach_frames + 2),
             base: 0,
@@ -331,33 +428,49 @@ impl StopFinder {
     /// Feeds the next value; appends the frames of stops now confirmed to `out`.
     pub fn push(&mut self, y: f64, out: &mut Vec<usize>) {
         let i = self.base + self.recent.len();
-        // Open candidates: a lower value ends them; a high enough one confirms them.
         let lookahead = self.lookahead;
         self.open.retain(|c| {
-            if y < c.value {
-                return false;
-            }
-            // Risen enough, or settled: nothing lower for the whole reach.
-            if y >= c.need || i - c.frame == lookahead {
+            let right = if y < c.value {
+                Side::Lower
+            } else if y >= c.need {
+                Side::Rises
+            } else if i - c.frame == lookahead {
+                Side::Flat
+            } else {
+                return true;
+            };
+            if is_stop(c.left, right) {
                 out.push(c.frame);
-                return false;
             }
-            i - c.frame < lookahead
+            false
         });
-        // The previous value is a local minimum now that its right neighbour is known.
+        // The newest value is a bottom now that its right neighbour is known.
         let len = self.recent.len();
         if len >= 2 {
             let (a, v) = (self.recent[len - 2], self.recent[len - 1]);
-            let need = self.rule.needed(v, self.env);
-            if a > v && y >= v && self.left_ok(len - 1, v, need) {
-                if y >= need || self.lookahead == 1 {
-                    out.push(i - 1);
-                } else {
-                    self.open.push(Candidate {
+            if is_bottom(a, v, y) {
+                let need = self.rule.needed(v, self.env);
+                let lo = (len - 1).saturating_sub(self.rule.reach_frames);
+                let left = side(self.recent.range(lo..len - 1).rev().copied(), v, need);
+                if left != Side::Lower {
+                    let c = Candidate {
                         frame: i - 1,
                         value: v,
                         need,
-                    });
+                        left,
+                    };
+                    let right = if y >= need {
+                        Some(Side::Rises)
+                    } else if lookahead == 1 {
+                        Some(Side::Flat)
+                    } else {
+                        None
+                    };
+                    match right {
+                        Some(r) if is_stop(left, r) => out.push(c.frame),
+                        Some(_) => {}
+                        None => self.open.push(c),
+                    }
                 }
             }
         }
@@ -369,26 +482,14 @@ impl StopFinder {
         }
     }
 
-    /// Whether, looking back from `recent[at]` (value `v`) within the reach, the curve rose
-    /// to the needed speed before any lower value.
-    fn left_ok(&self, at: usize, v: f64, need: f64) -> bool {
-        let lo = at.saturating_sub(self.rule.reach_frames);
-        for k in (lo..at).rev() {
-            let x = self.recent[k];
-            if x < v {
-                return false;
-            }
-            if x >= need {
-                return true;
+    /// The curve ended: open candidates have a flat right side (nothing lower to the end;
+    /// the last frame itself is never a stop, as in [`stops_batch`]).
+    pub fn finish(&mut self, out: &mut Vec<usize>) {
+        for c in self.open.drain(..) {
+            if is_stop(c.left, Side::Flat) {
+                out.push(c.frame);
             }
         }
-        false
-    }
-
-    /// The curve ended: open candidates can no longer be confirmed (the last frame is not a
-    /// stop, as in [`stops_batch`]).
-    pub fn finish(&mut self) {
-        self.open.clear();
     }
 }
 
@@ -407,11 +508,7 @@ struct Curve {
     part: usize,
     view: View,
     scale: usize,
-    filter: MovingAverage,
-    lag: usize,
-    pushed: usize,
-    /// Smoothed values produced (the frame of the next one).
-    produced: usize,
+    filter: CentredMean,
     finder: StopFinder,
 }
 
@@ -419,7 +516,10 @@ impl Curve {
     fn feed(&mut self, y: f64, found: &mut Vec<usize>, out: &mut Vec<Stop>) {
         found.clear();
         self.finder.push(y, found);
-        self.produced += 1;
+        self.report(found, out);
+    }
+
+    fn report(&self, found: &[usize], out: &mut Vec<Stop>) {
         out.extend(found.iter().map(|&frame| Stop {
             part: self.part,
             frame,
@@ -458,15 +558,11 @@ impl StopKeyer {
                 };
                 let rule = StopRule::new(view, n, frame_time);
                 for (si, &scale) in SCALES_S.iter().enumerate() {
-                    let filter = MovingAverage::centered(scale_frames(scale, frame_time));
                     curves.push(Curve {
                         part: p,
                         view,
                         scale: si,
-                        lag: filter.lag(),
-                        filter,
-                        pushed: 0,
-                        produced: 0,
+                        filter: CentredMean::new(scale_frames(scale, frame_time)),
                         finder: StopFinder::with_lookahead(rule, lookahead),
                     });
                 }
@@ -474,7 +570,7 @@ impl StopKeyer {
         }
         StopKeyer {
             meter: PartMeter::new(sk, frame_time, parts),
-            max_lag: curves.iter().map(|c| c.lag).max().unwrap_or(0),
+            max_lag: curves.iter().map(|c| c.filter.lag()).max().unwrap_or(0),
             curves,
             row: vec![[0.0; 2]; parts.len()],
             frames_in: 0,
@@ -508,9 +604,7 @@ impl StopKeyer {
         for _ in 0..times {
             for c in self.curves.iter_mut() {
                 let x = self.row[c.part][c.view as usize];
-                let y = c.filter.push(x);
-                c.pushed += 1;
-                if c.pushed > c.lag {
+                if let Some(y) = c.filter.push(x) {
                     c.feed(y, &mut self.found, out);
                 }
             }
@@ -526,7 +620,9 @@ impl StopKeyer {
             while let Some(y) = c.filter.flush() {
                 c.feed(y, &mut self.found, out);
             }
-            c.finder.finish();
+            self.found.clear();
+            c.finder.finish(&mut self.found);
+            c.report(&self.found, out);
         }
         self.finished = true;
     }
@@ -543,7 +639,7 @@ mod tests {
         for &v in y {
             f.push(v, &mut out);
         }
-        f.finish();
+        f.finish(&mut out);
         out.sort_unstable();
         out
     }
@@ -576,6 +672,37 @@ mod tests {
         };
         assert!(stops_batch(&[0.0; 50], &rule).is_empty());
         assert!(stream(&[0.0; 50], rule).is_empty());
+    }
+
+    #[test]
+    fn a_move_stops_where_it_settles_and_starts_where_it_leaves() {
+        let rule = StopRule {
+            min_dip: 0.25,
+            min_rise: 0.1,
+            rise_frac: 0.1,
+            decay: 0.9,
+            reach_frames: 4,
+        };
+        // Moving, at rest from frame 3 to 9, moving again.
+        let y = [3.0, 2.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 2.0, 3.0];
+        assert_eq!(stops_batch(&y, &rule), vec![3, 9]);
+        assert_eq!(stream(&y, rule), vec![3, 9]);
+    }
+
+    #[test]
+    fn centred_mean_streams_the_batch_values() {
+        let x: Vec<f64> = (0..40).map(|i| ((i * 7919) % 13) as f64 * 0.1).collect();
+        for w in [1, 3, 5, 11] {
+            let mut m = CentredMean::new(w);
+            let mut got: Vec<f64> = x.iter().filter_map(|&v| m.push(v)).collect();
+            while let Some(y) = m.flush() {
+                got.push(y);
+            }
+            assert_eq!(got, smooth(&x, w), "w={w}");
+        }
+        // A still stretch is exactly still.
+        let y = smooth(&[1.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], 3);
+        assert_eq!(&y[3..7], &[0.0; 4]);
     }
 
     proptest! {

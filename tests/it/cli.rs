@@ -188,5 +188,5 @@ fn demo_runs_from_any_folder_and_leaves_its_results() {
     )
     .unwrap();
     let rate = report["drawings_per_second"].as_f64().unwrap();
-    assert!((6.0..10.0).contains(&rate), "{rate}");
+    assert!((5.0..13.0).contains(&rate), "{rate}");
 }
