@@ -401,6 +401,11 @@ pub enum PartKeySource {
     Joints,
 }
 
+/// A part that has turned less than this (radians, mean over its joints) since its last key
+/// shows the same drawing: a stop there is not a new key (0.006°: a hold, give or take the
+/// file's printed precision).
+pub const SAME_POSE_RAD: f64 = 1e-4;
+
 /// Stops of one part within this (seconds) of each other are one key: the same stop seen
 /// at several scales or in both views, a frame or two apart at 100–120 fps.
 pub const STOP_MERGE_S: f64 = 0.015;
@@ -477,6 +482,8 @@ struct PartState {
     pending: Vec<usize>,
     /// Stops not yet keyed, by frame.
     stops: Vec<(usize, View, usize)>,
+    /// How far the part had travelled at its last key (see [`StopKeyer::travelled`]).
+    last_key_travel: Option<f64>,
     walls: Vec<(usize, f64)>,
     last_key: Option<usize>,
     forced: Vec<(usize, u64)>,
@@ -549,6 +556,7 @@ impl Pipeline {
                 exposure_frames,
                 pending: Vec::new(),
                 stops: Vec::new(),
+                last_key_travel: None,
                 walls: Vec::new(),
                 last_key: None,
                 forced,
@@ -849,6 +857,7 @@ impl Pipeline {
                 }
                 s.stops.retain(|x| x.0 > end);
                 s.forced.remove(0);
+                s.last_key_travel = self.stop_keyer.as_ref().and_then(|k| k.travelled(p, f));
                 self.emit_key(p, f, hold, true, out);
                 continue;
             }
@@ -864,8 +873,16 @@ impl Pipeline {
                 .expect("a group holds its first stop");
             s.stops.drain(..n);
             // A stop crowded onto the drawings of the one before (both within a grid frame)
-            // is shown by that one's drawing.
-            if s.planner.fits(frame as f64 * self.frame_time) {
+            // is shown by that one's drawing, and so is one the part has not moved from
+            // since (the two ends of a hold seen at several scales).
+            let travel = self.stop_keyer.as_ref().and_then(|k| k.travelled(p, frame));
+            let moved = match (s.last_key_travel, travel) {
+                (Some(a), Some(b)) => (b - a).abs() >= SAME_POSE_RAD,
+                _ => true,
+            };
+            let end = finishing.then(|| self.keyer.frames_in().saturating_sub(1) as f64 * self.frame_time);
+            if moved && s.planner.fits(frame as f64 * self.frame_time, end) {
+                s.last_key_travel = travel;
                 self.emit_key(p, frame, 0, false, out);
             }
         }

@@ -534,6 +534,12 @@ impl Curve {
 /// Offline and live drive it the same way; only the finder's lookahead differs.
 pub struct StopKeyer {
     meter: PartMeter,
+    /// Per part: the mean rotation its joints have travelled since the first frame (radians),
+    /// for the frames from `travel_base` on (bounded by the latency).
+    travel: Vec<std::collections::VecDeque<f64>>,
+    travel_base: usize,
+    rot_joints: Vec<usize>,
+    frame_time: f64,
     curves: Vec<Curve>,
     row: Vec<[f64; 2]>,
     frames_in: usize,
@@ -569,6 +575,13 @@ impl StopKeyer {
             }
         }
         StopKeyer {
+            travel: vec![std::collections::VecDeque::from([0.0]); parts.len()],
+            travel_base: 0,
+            rot_joints: parts
+                .iter()
+                .map(|js| js.iter().filter(|&&j| sk.joints[j].has_rotation()).count())
+                .collect(),
+            frame_time,
             meter: PartMeter::new(sk, frame_time, parts),
             max_lag: curves.iter().map(|c| c.filter.lag()).max().unwrap_or(0),
             curves,
@@ -593,11 +606,30 @@ impl StopKeyer {
         self.frames_in.checked_sub(self.latency_frames() + 1)
     }
 
+    /// The mean rotation (radians per joint) part `p` has travelled from the first frame to
+    /// `frame`, while the frame is recent enough to be held.
+    pub fn travelled(&self, p: usize, frame: usize) -> Option<f64> {
+        let i = frame.checked_sub(self.travel_base)?;
+        self.travel[p].get(i).copied()
+    }
+
     /// Feeds one pose; appends the stops now confirmed (any order) to `out`.
     pub fn push(&mut self, sk: &Skeleton, pose: &Pose, out: &mut Vec<Stop>) {
         self.frames_in += 1;
         if !self.meter.push(sk, pose, &mut self.row) {
             return;
+        }
+        let cap = 2 * self.latency_frames() + 4;
+        for (p, t) in self.travel.iter_mut().enumerate() {
+            let last = t.back().copied().unwrap_or(0.0);
+            let n = self.rot_joints[p].max(1) as f64;
+            t.push_back(last + self.row[p][0] * self.frame_time / n);
+            if t.len() > cap {
+                t.pop_front();
+                if p == 0 {
+                    self.travel_base += 1;
+                }
+            }
         }
         // speed[0] = speed[1]: the second frame feeds two values.
         let times = if self.frames_in == 2 { 2 } else { 1 };

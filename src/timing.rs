@@ -216,12 +216,14 @@ impl Planner {
 
     /// Whether a key at `time` would be drawn within one grid frame of it (keys crowding
     /// closer than that push each other further).
-    pub fn fits(&self, time: f64) -> bool {
+    /// A take ending at `end_time` (when known) has no grid frame after its last.
+    pub fn fits(&self, time: f64, end_time: Option<f64>) -> bool {
         let mut g = self.grid.nearest(time).max(1).max(self.next_g);
         if let Some(l) = self.last_key_g {
             g = g.max(l + 1);
         }
         (self.grid.time(g) - time).abs() <= 1.0 / self.grid.fps + 1e-9
+            && end_time.is_none_or(|t| g <= self.grid.floor(t))
     }
 
     /// Tells the planner a key (times must not decrease). Keys at or before the first
