@@ -47,6 +47,8 @@ pub struct Baked {
     pub drawings: Vec<Drawing>,
     pub part_keys: Vec<PartKey>,
     pub parts: Parts,
+    /// The parts file the parts came from (so the report scores each part).
+    pub parts_file: Option<crate::pipeline::PartsFile>,
     pub grid_fps: f64,
     pub source_seconds: f64,
 }
@@ -109,6 +111,7 @@ pub fn bake(m: &Motion, opts: &BakeOptions) -> Result<Baked> {
         drawings,
         part_keys,
         parts,
+        parts_file: opts.pipeline.parts.clone(),
         grid_fps,
         source_seconds: m.frames().saturating_sub(1) as f64 * m.frame_time,
     })
@@ -239,6 +242,8 @@ pub struct Report {
     pub key_pose_error: KeyPoseError,
     /// Naive stepping (sample and hold every `on`-th grid frame) measured the same way.
     pub naive_key_pose_error: KeyPoseError,
+    /// `koma score` of what was written (when written at the source's rate).
+    pub score: Option<crate::score::Score>,
     pub drawings: Vec<ReportDrawing>,
 }
 
@@ -303,6 +308,20 @@ impl Baked {
                 &self.parts,
                 self.grid_fps,
             ),
+            score: (self.motion.frames() == source.frames())
+                .then(|| {
+                    crate::score::score(
+                        source,
+                        &self.motion,
+                        &crate::score::ScoreOptions {
+                            grid_fps: self.grid_fps,
+                            on: self.parts.on.first().copied().unwrap_or(3),
+                            parts: self.parts_file.clone(),
+                        },
+                    )
+                    .ok()
+                })
+                .flatten(),
             parts,
             drawings,
         }

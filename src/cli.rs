@@ -705,6 +705,12 @@ fn cmd_bake(
         "  key poses ({} keys), best drawing within ±1 grid frame: koma {:.3} units / {:.2}°, naive stepping {:.3} units / {:.2}° (body extent {:.1})",
         k.keys, k.mean_position_error, k.mean_rotation_error_deg, n.mean_position_error, n.mean_rotation_error_deg, k.body_extent
     );
+    if let Some(s) = &r.score {
+        println!(
+            "  stops: ratio {:.3} against naive stepping (1 = naive, 0 = every stop exact; koma score for the table)",
+            s.ratio
+        );
+    }
     if let Some(rp) = report {
         std::fs::write(rp, serde_json::to_string_pretty(&r)?)
             .with_context(|| format!("writing {}", rp.display()))?;

@@ -575,8 +575,18 @@ impl PipelineSection {
             on: self.on,
             ease: self.ease,
             output_delay_s: Some(self.delay_ms / 1000.0),
+            stop_lookahead_s: self.stop_lookahead_s(),
             ..PipelineConfig::default()
         }
+    }
+
+    /// How long the live stop finder may wait for the speed to rise after a stop: what the
+    /// delay leaves after the slowest scale's half window and 1.5 exposures (the slot
+    /// decision), between 50 ms and [`crate::stops::REACH_S`].
+    pub fn stop_lookahead_s(&self) -> f64 {
+        let half_window = crate::stops::SCALES_S[crate::stops::SCALES_S.len() - 1] / 2.0;
+        let exposure = 1.5 * self.on as f64 / self.grid_fps;
+        (self.delay_ms / 1000.0 - half_window - exposure).clamp(0.05, crate::stops::REACH_S)
     }
 
     /// The smallest output delay that covers the filter delay, the lookahead, (koma rule) the

@@ -749,9 +749,9 @@ impl Pipeline {
                     s.forced.first().map(|f| &f.0),
                 ]
                 .into_iter()
-                    .flatten()
-                    .min()
-                    .copied();
+                .flatten()
+                .min()
+                .copied();
                 let known = match (horizon, open) {
                     (None, _) => -1.0,
                     (Some(h), None) => h as f64 * self.frame_time,
@@ -872,6 +872,7 @@ impl Pipeline {
                 .map(|x| x.0)
                 .expect("a group holds its first stop");
             s.stops.drain(..n);
+
             // A stop crowded onto the drawings of the one before (both within a grid frame)
             // is shown by that one's drawing, and so is one the part has not moved from
             // since (the two ends of a hold seen at several scales).
@@ -880,7 +881,8 @@ impl Pipeline {
                 (Some(a), Some(b)) => (b - a).abs() >= SAME_POSE_RAD,
                 _ => true,
             };
-            let end = finishing.then(|| self.keyer.frames_in().saturating_sub(1) as f64 * self.frame_time);
+            let end = finishing
+                .then(|| self.keyer.frames_in().saturating_sub(1) as f64 * self.frame_time);
             if moved && s.planner.fits(frame as f64 * self.frame_time, end) {
                 s.last_key_travel = travel;
                 self.emit_key(p, frame, 0, false, out);

@@ -21,8 +21,7 @@ use crate::bvh::Motion;
 use crate::pipeline::{Parts, PartsFile};
 use crate::skeleton::{rotation_angle, Pose, Skeleton};
 use crate::stops::{
-    scale_frames, smooth, stops_batch, BodyShape, PartMeter, ShapeSolver, StopRule, View,
-    SCALES_S,
+    scale_frames, smooth, stops_batch, BodyShape, PartMeter, ShapeSolver, StopRule, View, SCALES_S,
 };
 use crate::timing::Grid;
 
@@ -30,7 +29,10 @@ use crate::timing::Grid;
 #[derive(Debug, thiserror::Error)]
 pub enum ScoreError {
     #[error("the limited animation has {limited} frames, the source {source_frames}: they must be the same take at the same rate (bake with --out-fps source)")]
-    FrameCount { source_frames: usize, limited: usize },
+    FrameCount {
+        source_frames: usize,
+        limited: usize,
+    },
     #[error("the limited animation's hierarchy differs from the source's ({0})")]
     Hierarchy(String),
     #[error("--on: expected 1 to 8, found {0}")]

@@ -111,11 +111,8 @@ impl ShapeSolver {
         let (p0, q0) = (self.world[self.reference], self.world_rot[self.reference]);
         let inv = q0.conjugate();
         out.rel.clear();
-        out.rel.extend(
-            self.world
-                .iter()
-                .map(|&p| inv * (p - p0) * self.inv_extent),
-        );
+        out.rel
+            .extend(self.world.iter().map(|&p| inv * (p - p0) * self.inv_extent));
     }
 }
 
@@ -716,7 +713,9 @@ mod tests {
             reach_frames: 4,
         };
         // Moving, at rest from frame 3 to 9, moving again.
-        let y = [3.0, 2.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 2.0, 3.0];
+        let y = [
+            3.0, 2.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 2.0, 3.0,
+        ];
         assert_eq!(stops_batch(&y, &rule), vec![3, 9]);
         assert_eq!(stream(&y, rule), vec![3, 9]);
     }

@@ -13,3 +13,4 @@ mod interop;
 mod malformed;
 mod retarget;
 mod robust;
+mod stops;
