@@ -235,7 +235,7 @@ pub fn score(source: &Motion, limited: &Motion, opts: &ScoreOptions) -> Result<S
     // Raw per-frame speed of every part in both views (speed[0] = speed[1]).
     let part_lists: Vec<Vec<usize>> = joints.iter().map(|p| p.all.clone()).collect();
     let mut meter = PartMeter::new(sk, ft, &part_lists);
-    let mut speeds = vec![vec![Vec::with_capacity(n); 2]; parts.len()];
+    let mut speeds = vec![vec![Vec::new(); 2]; parts.len()];
     let mut row = vec![[0.0; 2]; parts.len()];
     let mut pose = Pose::default();
     for i in 0..n {

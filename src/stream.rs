@@ -222,7 +222,7 @@ impl History {
         let x = (t / frame_time).max(0.0);
         let i = x.floor() as usize;
         let frac = x - i as f64;
-        if frac < 1e-9 || frac > 1.0 - 1e-9 || i + 1 >= self.end() || i < self.first {
+        if !(1e-9..=1.0 - 1e-9).contains(&frac) || i + 1 >= self.end() || i < self.first {
             self.frame_into(if frac > 1.0 - 1e-9 { i + 1 } else { i }, out);
             return;
         }
