@@ -343,7 +343,7 @@ fn is_stop(left: Side, right: Side) -> bool {
 }
 
 /// The stops of a smoothed speed curve: bottoms `i` (not the first or last frame) where,
-/// looking `reach_frames` each way, one side rises to [`StopRule::needed`] before anything
+/// looking `reach_frames` each way, one side rises to the rule's needed speed before anything
 /// lower and the other does too or stays flat (nothing lower; to the take's end at most).
 pub fn stops_batch(y: &[f64], rule: &StopRule) -> Vec<usize> {
     let n = y.len();
