@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::analysis::{KeyParams, Resolved};
 use crate::detect::{Detector, Event, EventKind};
-use crate::signal::{AnyFilter, Filter, FilterSpec, SpeedMeter};
+use crate::signal::{AnyFilter, Filter, FilterSpec, SpeedKind, SpeedMeter};
 use crate::skeleton::{Pose, Skeleton};
 use crate::stops::{Stop, StopKeyer, View, REACH_S};
 use crate::timing::{Drawing, Grid, Inbetweens, PlanKey, Planner};
@@ -45,6 +45,7 @@ pub struct JointKeyer {
     joints: Vec<usize>,
     lanes: Vec<Lane>,
     meter: SpeedMeter,
+    speed_kind: SpeedKind,
     resolved: Resolved,
     /// Filtered speeds produced by the last push: `rows × joints`, the first row for
     /// filtered index `first_row`.
@@ -81,6 +82,7 @@ impl JointKeyer {
         JointKeyer {
             lanes,
             meter: SpeedMeter::new(skeleton, params.speed, frame_time),
+            speed_kind: params.speed,
             resolved,
             joints,
             filtered: Vec::new(),
@@ -97,6 +99,12 @@ impl JointKeyer {
 
     pub fn resolved(&self) -> &Resolved {
         &self.resolved
+    }
+
+    /// Every joint's rotation speed on the last frame pushed (skeleton order), when this
+    /// keyer measures rotation speed.
+    pub fn rotation_speeds(&self) -> Option<&[f64]> {
+        (self.speed_kind == SpeedKind::Rotation).then(|| self.meter.speeds())
     }
 
     /// Frames pushed so far.
@@ -660,7 +668,12 @@ impl Pipeline {
         self.keyer.push(skeleton, pose, &mut self.events);
         self.stop_buf.clear();
         if let Some(k) = &mut self.stop_keyer {
-            k.push(skeleton, pose, &mut self.stop_buf);
+            k.push(
+                skeleton,
+                pose,
+                self.keyer.rotation_speeds(),
+                &mut self.stop_buf,
+            );
         }
         self.after_keyer(out, false);
     }

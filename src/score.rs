@@ -240,7 +240,7 @@ pub fn score(source: &Motion, limited: &Motion, opts: &ScoreOptions) -> Result<S
     let mut pose = Pose::default();
     for i in 0..n {
         sk.pose_into(source.frame(i), &mut pose);
-        if meter.push(sk, &pose, &mut row) {
+        if meter.push(sk, &pose, None, &mut row) {
             for (p, r) in row.iter().enumerate() {
                 for v in 0..2 {
                     if speeds[p][v].is_empty() {

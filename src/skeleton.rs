@@ -311,7 +311,7 @@ pub fn joint_transform(j: &Joint, v: &[f64]) -> (DVec3, DQuat) {
             q[c.axis()] = x;
             quat = true;
         } else if c.is_rotation() {
-            r *= axis_rotation(c.axis(), x.to_radians());
+            r = then_axis(r, c.axis(), x.to_radians());
         } else {
             t[c.axis()] = x;
         }
@@ -339,12 +339,84 @@ fn unit_quat(x: f64, y: f64, z: f64, w: f64) -> DQuat {
 
 /// The rotation by `angle` radians about axis 0 (X), 1 (Y) or 2 (Z).
 pub fn axis_rotation(axis: usize, angle: f64) -> DQuat {
-    let (s, c) = (angle * 0.5).sin_cos();
+    let (s, c) = sin_cos(angle * 0.5);
     match axis {
         0 => DQuat::from_xyzw(s, 0.0, 0.0, c),
         1 => DQuat::from_xyzw(0.0, s, 0.0, c),
         _ => DQuat::from_xyzw(0.0, 0.0, s, c),
     }
+}
+
+/// `q · axis_rotation(axis, angle)` without multiplying by the rotation's three zeros (each
+/// component is the same two products and one rounding as the full product).
+#[inline(always)]
+fn then_axis(q: DQuat, axis: usize, angle: f64) -> DQuat {
+    let (s, c) = sin_cos(angle * 0.5);
+    let (x, y, z, w) = (q.x, q.y, q.z, q.w);
+    match axis {
+        0 => DQuat::from_xyzw(w * s + x * c, y * c + z * s, z * c - y * s, w * c - x * s),
+        1 => DQuat::from_xyzw(x * c - z * s, w * s + y * c, z * c + x * s, w * c - y * s),
+        _ => DQuat::from_xyzw(x * c + y * s, y * c - x * s, w * s + z * c, w * c - z * s),
+    }
+}
+
+/// `x.sin_cos()` within 2 ulp of libm for |x| ≤ 1e5 (libm beyond): Cephes' `sin`/`cos` —
+/// reduction by π/4 in three parts, then degree-6/7 polynomials — inlined. Every Euler
+/// channel of every frame goes through here, three per joint (callgrind: libm's took ~80
+/// instructions a call).
+#[inline(always)]
+pub fn sin_cos(x: f64) -> (f64, f64) {
+    const S: [f64; 6] = [
+        1.589_623_015_765_465_7e-10,
+        -2.505_074_776_285_780_7e-8,
+        2.755_731_362_138_572_4e-6,
+        -1.984_126_982_958_953_7e-4,
+        8.333_333_333_322_118e-3,
+        -1.666_666_666_666_663e-1,
+    ];
+    const C: [f64; 6] = [
+        -1.135_853_652_138_768_2e-11,
+        2.087_570_084_197_473_3e-9,
+        -2.755_731_417_929_673_6e-7,
+        2.480_158_728_885_171e-5,
+        -1.388_888_888_887_305_6e-3,
+        4.166_666_666_666_659e-2,
+    ];
+    const DP1: f64 = 7.853_981_554_508_209e-1;
+    const DP2: f64 = 7.946_627_356_147_928e-9;
+    const DP3: f64 = 3.061_616_997_868_383e-17;
+    let a = x.abs();
+    if a.is_nan() || a > 1e5 {
+        return x.sin_cos();
+    }
+    // Octant: j = round-down-to-even of a / (π/4).
+    let mut j = (a * std::f64::consts::FRAC_2_PI * 2.0) as u64;
+    let mut y = j as f64;
+    if j & 1 == 1 {
+        j += 1;
+        y += 1.0;
+    }
+    let j = j & 7;
+    let z = ((a - y * DP1) - y * DP2) - y * DP3;
+    let zz = z * z;
+    let sp =
+        z + z * zz * (((((S[0] * zz + S[1]) * zz + S[2]) * zz + S[3]) * zz + S[4]) * zz + S[5]);
+    let cp = 1.0 - 0.5 * zz
+        + zz * zz * (((((C[0] * zz + C[1]) * zz + C[2]) * zz + C[3]) * zz + C[4]) * zz + C[5]);
+    let (mut s, mut c) = match j {
+        0 => (sp, cp),
+        2 => (cp, -sp),
+        4 => (-sp, -cp),
+        _ => (-cp, sp),
+    };
+    if x < 0.0 {
+        s = -s;
+    }
+    if s == 0.0 {
+        s = 0.0 * x.signum();
+    }
+    c += 0.0;
+    (s, c)
 }
 
 /// Euler angles (radians) applied in the listed axis order, intrinsic:
@@ -479,6 +551,56 @@ pub fn atan2_nonneg(y: f64, x: f64) -> f64 {
 mod tests {
     use super::*;
     use glam::DMat3;
+
+    #[test]
+    fn sin_cos_matches_libm() {
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut rnd = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let ulp = |a: f64, b: f64| (a - b).abs() / f64::EPSILON / b.abs().max(f64::MIN_POSITIVE);
+        let mut worst: f64 = 0.0;
+        for i in 0..400_000 {
+            // Half angles of Euler channels (±720°), small ones, and a few large.
+            let x = match i % 4 {
+                0 => (rnd() - 0.5) * 4.0 * std::f64::consts::PI,
+                1 => (rnd() - 0.5) * 1e-3,
+                2 => (rnd() - 0.5) * 2e3,
+                _ => (rnd() - 0.5) * 1e5,
+            };
+            let (s, c) = sin_cos(x);
+            let (ws, wc) = x.sin_cos();
+            // Relative to the larger of the pair: what a rotation's components see.
+            let scale = ws.abs().max(wc.abs());
+            worst = worst.max(ulp(s, ws) * ws.abs().max(f64::MIN_POSITIVE) / scale);
+            worst = worst.max(ulp(c, wc) * wc.abs().max(f64::MIN_POSITIVE) / scale);
+        }
+        assert!(worst <= 2.0, "worst {worst} ulp");
+        for x in [0.0, -0.0, 1e300, f64::NAN, f64::INFINITY] {
+            let (s, c) = sin_cos(x);
+            let (ws, wc) = x.sin_cos();
+            assert!(
+                s.to_bits() == ws.to_bits() || (s.is_nan() && ws.is_nan()),
+                "{x}"
+            );
+            assert!(c == wc || (c.is_nan() && wc.is_nan()), "{x}");
+        }
+    }
+
+    #[test]
+    fn then_axis_is_the_full_product() {
+        let q = DQuat::from_xyzw(0.3, -0.5, 0.2, 0.78).normalize();
+        for axis in 0..3 {
+            for a in [-2.0, -0.3, 0.0, 0.7, 3.0] {
+                let want = q * axis_rotation(axis, a);
+                let got = then_axis(q, axis, a);
+                assert!((got - want).length() < 1e-15, "{axis} {a}: {got} vs {want}");
+            }
+        }
+    }
 
     #[test]
     fn atan2_nonneg_matches_libm() {

@@ -12,7 +12,7 @@
 //!
 //! Pure: no I/O, no clocks; source time is frame index × frame time.
 
-use glam::{DQuat, DVec3};
+use glam::{DMat3, DQuat, DVec3};
 use serde::Serialize;
 
 use crate::skeleton::{rotation_angle, Pose, Skeleton};
@@ -109,10 +109,12 @@ impl ShapeSolver {
             self.world_rot.push(q);
         }
         let (p0, q0) = (self.world[self.reference], self.world_rot[self.reference]);
-        let inv = q0.conjugate();
-        out.rel.clear();
-        out.rel
-            .extend(self.world.iter().map(|&p| inv * (p - p0) * self.inv_extent));
+        // One matrix for the inverse rotation and the scale: 15 flops a joint, not ~30.
+        let m = DMat3::from_quat(q0.conjugate()) * self.inv_extent;
+        out.rel.resize(self.world.len(), DVec3::ZERO);
+        for (r, &p) in out.rel.iter_mut().zip(&self.world) {
+            *r = m * (p - p0);
+        }
     }
 }
 
@@ -150,20 +152,34 @@ impl PartMeter {
 
     /// Feeds one pose; writes `[rotation, shape]` speed of every part into `out`
     /// (`out[p]`). The first frame has no speed: `false` and `out` untouched.
-    pub fn push(&mut self, sk: &Skeleton, pose: &Pose, out: &mut [[f64; 2]]) -> bool {
+    ///
+    /// `rotation_speeds`, when the caller has them (the joint keyer's, skeleton order), are
+    /// each joint's `angle(q[t-1]⁻¹ q[t]) / frame_time` for this frame: the same values this
+    /// meter would compute, not computed twice.
+    pub fn push(
+        &mut self,
+        sk: &Skeleton,
+        pose: &Pose,
+        rotation_speeds: Option<&[f64]>,
+        out: &mut [[f64; 2]],
+    ) -> bool {
         self.solver.shape(sk, pose, &mut self.cur);
+        let inv_dt = self.inv_dt;
         let had = match &mut self.prev {
             Some((rots, shape)) => {
                 for (p, (all, rot)) in self.parts.iter().enumerate() {
-                    let r: f64 = rot
-                        .iter()
-                        .map(|&j| rotation_angle(rots[j], pose.rotations[j]))
-                        .sum();
+                    let r: f64 = match rotation_speeds {
+                        Some(v) => rot.iter().map(|&j| v[j]).sum(),
+                        None => rot
+                            .iter()
+                            .map(|&j| rotation_angle(rots[j], pose.rotations[j]) * inv_dt)
+                            .sum(),
+                    };
                     let s: f64 = all
                         .iter()
                         .map(|&j| (self.cur.rel[j] - shape.rel[j]).length())
                         .sum();
-                    out[p] = [r * self.inv_dt, s * self.inv_dt];
+                    out[p] = [r, s * inv_dt];
                 }
                 rots.copy_from_slice(&pose.rotations);
                 std::mem::swap(shape, &mut self.cur);
@@ -224,27 +240,21 @@ impl StopRule {
     }
 }
 
-/// Centred mean of width `w` (odd), truncated at the ends, each value summed afresh over its
-/// window (oldest first) so that a still hold smooths to exactly 0 — a running sum would
-/// leave residue that moves a settle's minimum into the hold. [`CentredMean`] computes the
-/// same values, bit for bit, as a stream.
+/// Centred mean of width `w` (odd), truncated at the ends: [`CentredMean`] run over the
+/// whole curve, so the judge and the streaming finder see the same values bit for bit.
 pub fn smooth(x: &[f64], w: usize) -> Vec<f64> {
-    let h = w / 2;
-    let n = x.len();
-    (0..n)
-        .map(|t| {
-            let (lo, hi) = (t.saturating_sub(h), (t + h + 1).min(n));
-            window_mean(x[lo..hi].iter().copied(), hi - lo)
-        })
-        .collect()
+    let mut m = CentredMean::new(w);
+    let mut out: Vec<f64> = x.iter().filter_map(|&v| m.push(v)).collect();
+    while let Some(y) = m.flush() {
+        out.push(y);
+    }
+    out
 }
 
-fn window_mean(xs: impl Iterator<Item = f64>, n: usize) -> f64 {
-    xs.fold(0.0, |a, x| a + x) / n as f64
-}
-
-/// The streaming form of [`smooth`]: `push(x[s])` returns the value for frame `s − w/2`
-/// once it exists; `flush` the last ones.
+/// A centred mean as a stream: `push(x[s])` returns the value for frame `s − w/2` once it
+/// exists; `flush` the last ones. A running sum, re-added from scratch once per lap so it
+/// cannot drift, and exactly 0 over a window of zeros: a still hold smooths to exactly 0 (a
+/// residue would move a settle's minimum into the hold).
 #[derive(Debug, Clone)]
 pub struct CentredMean {
     half: usize,
@@ -253,6 +263,12 @@ pub struct CentredMean {
     first: usize,
     pushed: usize,
     next_out: usize,
+    /// Sum and count of nonzero values of `ring[lo..hi]`, the window last output.
+    sum: f64,
+    nonzero: usize,
+    lo: usize,
+    hi: usize,
+    since_resum: usize,
 }
 
 impl CentredMean {
@@ -264,6 +280,11 @@ impl CentredMean {
             first: 0,
             pushed: 0,
             next_out: 0,
+            sum: 0.0,
+            nonzero: 0,
+            lo: 0,
+            hi: 0,
+            since_resum: 0,
         }
     }
 
@@ -272,27 +293,52 @@ impl CentredMean {
         self.half
     }
 
-    fn mean_for(&self, t: usize) -> f64 {
-        let lo = t.saturating_sub(self.half).max(self.first);
+    fn at(&self, frame: usize) -> f64 {
+        self.ring[frame - self.first]
+    }
+
+    /// The mean over frames `[t − half, t + half]` that exist, moving the window there.
+    fn mean_for(&mut self, t: usize) -> f64 {
+        let lo = t.saturating_sub(self.half);
         let hi = (t + self.half + 1).min(self.pushed);
-        let xs = self.ring.range(lo - self.first..hi - self.first).copied();
-        window_mean(xs, hi - lo)
+        while self.hi < hi {
+            let x = self.at(self.hi);
+            self.sum += x;
+            self.nonzero += usize::from(x != 0.0);
+            self.hi += 1;
+        }
+        while self.lo < lo {
+            let x = self.at(self.lo);
+            self.sum -= x;
+            self.nonzero -= usize::from(x != 0.0);
+            self.lo += 1;
+        }
+        self.since_resum += 1;
+        if self.since_resum > 2 * self.half {
+            self.sum = (self.lo..self.hi).map(|k| self.at(k)).sum();
+            self.since_resum = 0;
+        }
+        if self.nonzero == 0 {
+            0.0
+        } else {
+            self.sum / (hi - lo) as f64
+        }
     }
 
     pub fn push(&mut self, x: f64) -> Option<f64> {
         self.ring.push_back(x);
         self.pushed += 1;
-        if self.ring.len() > 2 * self.half + 1 {
+        let out = (self.pushed > self.next_out + self.half).then(|| {
+            let y = self.mean_for(self.next_out);
+            self.next_out += 1;
+            y
+        });
+        // Keep what the next window needs: from `next_out − half` on.
+        while self.first < self.lo {
             self.ring.pop_front();
             self.first += 1;
         }
-        if self.pushed > self.next_out + self.half {
-            let y = self.mean_for(self.next_out);
-            self.next_out += 1;
-            Some(y)
-        } else {
-            None
-        }
+        out
     }
 
     pub fn flush(&mut self) -> Option<f64> {
@@ -610,10 +656,17 @@ impl StopKeyer {
         self.travel[p].get(i).copied()
     }
 
-    /// Feeds one pose; appends the stops now confirmed (any order) to `out`.
-    pub fn push(&mut self, sk: &Skeleton, pose: &Pose, out: &mut Vec<Stop>) {
+    /// Feeds one pose (with the joints' rotation speeds, if known: see [`PartMeter::push`]);
+    /// appends the stops now confirmed (any order) to `out`.
+    pub fn push(
+        &mut self,
+        sk: &Skeleton,
+        pose: &Pose,
+        rotation_speeds: Option<&[f64]>,
+        out: &mut Vec<Stop>,
+    ) {
         self.frames_in += 1;
-        if !self.meter.push(sk, pose, &mut self.row) {
+        if !self.meter.push(sk, pose, rotation_speeds, &mut self.row) {
             return;
         }
         let cap = 2 * self.latency_frames() + 4;
@@ -724,12 +777,14 @@ mod tests {
     fn centred_mean_streams_the_batch_values() {
         let x: Vec<f64> = (0..40).map(|i| ((i * 7919) % 13) as f64 * 0.1).collect();
         for w in [1, 3, 5, 11] {
-            let mut m = CentredMean::new(w);
-            let mut got: Vec<f64> = x.iter().filter_map(|&v| m.push(v)).collect();
-            while let Some(y) = m.flush() {
-                got.push(y);
+            let got = smooth(&x, w);
+            assert_eq!(got.len(), x.len());
+            let h = w / 2;
+            for (t, g) in got.iter().enumerate() {
+                let (lo, hi) = (t.saturating_sub(h), (t + h + 1).min(x.len()));
+                let want = x[lo..hi].iter().sum::<f64>() / (hi - lo) as f64;
+                assert!((g - want).abs() < 1e-12, "w={w} t={t}: {g} vs {want}");
             }
-            assert_eq!(got, smooth(&x, w), "w={w}");
         }
         // A still stretch is exactly still.
         let y = smooth(&[1.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], 3);

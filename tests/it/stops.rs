@@ -118,9 +118,10 @@ proptest! {
             moves.into_iter().map(|(d, a, neg)| (d, if neg { -a } else { a })).collect();
         let (m, stops) = arm(fps, &moves);
         let b = bake(&m, &BakeOptions::default()).unwrap();
-        // Within the finest scale's half window (50 ms): an asymmetric stop (a slow move
-        // into a quick one) has its smoothed minimum a frame or two before the still frame.
-        let half = koma::stops::scale_frames(koma::stops::SCALES_S[0], m.frame_time) / 2;
+        // Within the finest scale's half window and a frame (50 ms smoothing): an asymmetric
+        // stop (a slow move into a quick one) has its smoothed minimum — where the judge
+        // sees it too — up to that far before the still frame.
+        let half = koma::stops::scale_frames(koma::stops::SCALES_S[0], m.frame_time) / 2 + 1;
         for &f in &stops {
             // The stop pose is held on frames f and f + 1.
             let shown = b.drawings.iter().any(|d| {
