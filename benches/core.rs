@@ -9,8 +9,8 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use koma::analysis::{analyze, KeyParams};
 use koma::bvh;
+use koma::offline::analysis::{analyze, KeyParams};
 
 fn vm_hwm_bytes() -> Option<u64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
@@ -90,7 +90,8 @@ fn child(path: &Path) {
     let b = analyze(&m, &KeyParams::paper(), None);
     let paper_s = t2.elapsed().as_secs_f64();
     let t3 = Instant::now();
-    let baked = koma::bake::bake(&m, &koma::bake::BakeOptions::default()).unwrap();
+    let baked =
+        koma::offline::bake::bake(&m, &koma::offline::bake::BakeOptions::default()).unwrap();
     let bake_s = t3.elapsed().as_secs_f64();
     std::hint::black_box((a.total_keys(), b.total_keys(), baked.drawings.len()));
     println!(

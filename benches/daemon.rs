@@ -17,10 +17,10 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use glam::{Quat, Vec3};
-use koma::config::Config;
+use koma::core::pipeline::PipelineConfig;
+use koma::core::stream::{Precision, StreamCore};
+use koma::daemon::config::Config;
 use koma::daemon::{self, Counters, Sockets};
-use koma::pipeline::PipelineConfig;
-use koma::stream::{Precision, StreamCore};
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
@@ -91,7 +91,7 @@ fn vmc_value_cycle(joints: usize, frames: usize) -> Vec<Vec<f64>> {
                 let x = f as f64 * 0.01;
                 let z = (30.0 * (x * (0.7 + j as f64 * 0.05)).sin()).to_radians();
                 let y = (20.0 * (x * 1.3 + j as f64).sin()).to_radians();
-                let q = koma::skeleton::euler_to_quat(&[2, 0, 1], &[z, 0.0, y]).as_quat();
+                let q = koma::core::skeleton::euler_to_quat(&[2, 0, 1], &[z, 0.0, y]).as_quat();
                 v.extend_from_slice(&[0.0, 0.0, 0.0]);
                 v.extend(q.to_array().iter().map(|c| *c as f64));
             }
@@ -190,7 +190,7 @@ fn koma_start_rss_kib() -> Option<u64> {
     let dir = std::env::temp_dir().join("koma-bench-rss");
     let _ = std::fs::create_dir_all(&dir);
     // The shipped config with its ports moved to ephemeral ones.
-    let text = koma::config::DEFAULT_TOML
+    let text = koma::daemon::config::DEFAULT_TOML
         .replace("127.0.0.1:39541", "127.0.0.1:0")
         .replace("127.0.0.1:39542", "127.0.0.1:0")
         .replace("127.0.0.1:39543", "127.0.0.1:0");
@@ -212,8 +212,8 @@ fn koma_start_rss_kib() -> Option<u64> {
 
 /// VMC decode alone, one thread, hot: OSC walk + frame assembly of one 56-bone bundle, frames/s.
 fn decode_bench() -> f64 {
-    use koma::osc::{walk, Message, Visitor};
-    use koma::vmc::Assembler;
+    use koma::protocol::osc::{walk, Message, Visitor};
+    use koma::protocol::vmc::Assembler;
     struct V<'s> {
         asm: &'s mut Assembler,
         frames: usize,
@@ -258,9 +258,14 @@ fn vmc_frame(names: &[String], f: usize) -> Vec<Vec<u8>> {
         .map(|i| Quat::from_rotation_x((f as f32 * 0.02 + i as f32).sin() * 0.5))
         .collect();
     let mut out = Vec::new();
-    koma::vmc::Encoder::default().encode(names, &pos, &rot, f as f32 / 100.0, 65000, &mut |d| {
-        out.push(d.to_vec())
-    });
+    koma::protocol::vmc::Encoder::default().encode(
+        names,
+        &pos,
+        &rot,
+        f as f32 / 100.0,
+        65000,
+        &mut |d| out.push(d.to_vec()),
+    );
     out
 }
 

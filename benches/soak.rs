@@ -6,10 +6,10 @@ use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use koma::config::Config;
+use koma::daemon::config::Config;
 use koma::daemon::{self, Counters, Sockets};
-use koma::faults::{mangle, FaultPlan};
-use koma::native;
+use koma::protocol::native;
+use koma::tools::faults::{mangle, FaultPlan};
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
@@ -33,7 +33,8 @@ fn main() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(100);
-    let m = koma::bvh::parse_bytes(koma::demo::BUNDLED, koma::demo::BUNDLED_NAME).unwrap();
+    let m = koma::bvh::parse_bytes(koma::tools::demo::BUNDLED, koma::tools::demo::BUNDLED_NAME)
+        .unwrap();
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()

@@ -3,46 +3,29 @@
 //! (tsume), and emits held poses on a twos/threes drawing grid.
 //!
 //! # Layout
-//! The core — synchronous, deterministic, no sockets and no clocks (time is data carried by
-//! frames):
-//! - [`skeleton`]: joints, channel layout, poses, Euler ↔ quaternion, forward kinematics.
-//! - [`bvh`]: reading and writing BVH files, with errors that name the line.
-//! - [`signal`]: per-joint speed and the low-pass filters behind one small trait.
-//! - [`detect`]: the streaming key/wall detector over a lookahead ring buffer.
-//! - [`timing`]: the drawing grid, spacing (tsume) and the streaming slot planner.
-//! - [`pipeline`]: one performer's state machine — frames in; joint keys, part keys and
-//!   drawings out — with per-part animation and timing overrides.
-//! - [`stream`]: a live stream's core — pose history and the limited output, frame by frame.
-//! - [`analysis`], [`bake`]: the offline drivers (keys of a file; a file baked to limited
-//!   animation, its report and the comparison with naive stepping).
-//! - [`retarget`]: BVH → Unity humanoid (bone maps, coordinates, T-pose-relative rotations).
-//!
-//! The edge — protocols and I/O:
-//! - [`osc`]: allocation-free OSC reader/writer and the `UdpFramed` codec; [`vmc`] and
-//!   [`native`]: the VMC protocol and koma's own addresses.
-//! - [`config`]: the daemon's configuration, validated as a whole.
-//! - [`daemon`]: tokio wiring of inputs → streams → outputs, bounded queues, shutdown.
-//! - [`replay`], [`demo`]: a BVH file as a paced live stream; the no-hardware demo.
-//! - [`faults`]: a deterministic fault injector for tests and the soak tool.
-//! - [`plot`]: SVG figures; [`cli`]: the `koma` command line (the binary is a thin wrapper).
+//! Each folder is a layer; a layer uses the ones above it in this list, never those below.
+//! - [`core`]: the kernel — synchronous, deterministic, no sockets, no clocks, no files
+//!   (time is data carried by frames): skeleton, signal, detection, key parameters, timing,
+//!   the per-performer pipeline and a live stream's core.
+//! - [`bvh`]: the BVH file format (reader with errors that name the line, writer) and the
+//!   retargeting of a BVH skeleton to the Unity humanoid.
+//! - [`protocol`]: sans-io wire formats — bytes in, values out: OSC, VMC, koma's own OSC
+//!   messages and the live control messages.
+//! - [`offline`]: drivers over a whole file: key analysis, the bake and its report, SVG plots.
+//! - [`daemon`]: the tokio edge: its TOML configuration, sockets, input sessions, stream
+//!   lifecycle, the output bus and its sinks, live control, counters.
+//! - [`tools`]: stand-ins for hardware: a BVH file replayed as a live sender, the demo, a
+//!   fault injector.
+//! - [`runtime`]: the tokio runtime, tracing and signal handling shared by the command line
+//!   and the demo.
+//! - [`cli`]: the `koma` command line, one file per command group (the binary is a thin
+//!   wrapper).
 
-pub mod analysis;
-pub mod bake;
 pub mod bvh;
 pub mod cli;
-pub mod config;
+pub mod core;
 pub mod daemon;
-pub mod demo;
-pub mod detect;
-pub mod faults;
-pub mod native;
-pub mod osc;
-pub mod pipeline;
-pub mod plot;
-pub mod replay;
-pub mod retarget;
-pub mod signal;
-pub mod skeleton;
-pub mod stream;
-pub mod timing;
-pub mod vmc;
+pub mod offline;
+pub mod protocol;
+pub mod runtime;
+pub mod tools;

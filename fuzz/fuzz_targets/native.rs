@@ -1,7 +1,7 @@
 //! Fuzzes the koma native decoder: messages, skeleton text and frame values.
 #![no_main]
-use koma::native::{decode, parse_hierarchy, read_values, NativeMsg};
-use koma::osc::{walk, Message, Visitor};
+use koma::protocol::native::{decode, parse_hierarchy, read_values, NativeMsg};
+use koma::protocol::osc::{walk, Message, Visitor};
 use libfuzzer_sys::fuzz_target;
 
 struct V;

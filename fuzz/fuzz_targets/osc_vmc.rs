@@ -1,7 +1,7 @@
 //! Fuzzes the OSC walker and the VMC assembler: never a panic, frames only of finite values.
 #![no_main]
-use koma::osc::{walk, Message, Visitor};
-use koma::vmc::Assembler;
+use koma::protocol::osc::{walk, Message, Visitor};
+use koma::protocol::vmc::Assembler;
 use libfuzzer_sys::fuzz_target;
 
 struct V(Assembler);

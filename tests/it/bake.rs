@@ -1,9 +1,9 @@
 //! The bake: key poses exact on the grid, drawing rate, spacing, parts, overrides, output.
 
-use koma::bake::{bake, BakeOptions, Baked, OutRate};
 use koma::bvh::{self, Motion, WriteOptions};
-use koma::pipeline::{PartsFile, PipelineConfig, TimingEntry};
-use koma::timing::{warp, DrawingKind, Inbetweens};
+use koma::core::pipeline::{PartsFile, PipelineConfig, TimingEntry};
+use koma::core::timing::{warp, DrawingKind, Inbetweens};
+use koma::offline::bake::{bake, BakeOptions, Baked, OutRate};
 use proptest::prelude::*;
 
 use crate::common::{corpus, load};

@@ -4,8 +4,8 @@
 
 use std::process::Command;
 
-use koma::bake::{bake, BakeOptions};
 use koma::bvh::{self, WriteOptions};
+use koma::offline::bake::{bake, BakeOptions};
 
 use crate::common::load;
 

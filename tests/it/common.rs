@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use koma::bvh::{self, Motion};
-use koma::config::Config;
+use koma::daemon::config::Config;
 use koma::daemon::{self, Counters, Sockets};
 use tokio_util::sync::CancellationToken;
 

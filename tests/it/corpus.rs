@@ -1,10 +1,10 @@
 //! Every real capture of the shared corpus: parse, round trip, keys, sweep trends, and the
 //! koma rule's behaviour across capture rates.
 
-use koma::analysis::{analyze, KeyParams};
 use koma::bvh::{self, Motion, WriteOptions};
-use koma::detect::Rule;
-use koma::signal::{FilterKind, Span};
+use koma::core::detect::Rule;
+use koma::core::signal::{FilterKind, Span};
+use koma::offline::analysis::{analyze, KeyParams};
 
 use crate::common::{bundled, corpus, load};
 

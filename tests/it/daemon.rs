@@ -7,12 +7,12 @@ use std::sync::atomic::Ordering::Relaxed;
 use std::time::Duration;
 
 use koma::bvh::{self, Motion};
-use koma::config::Config;
+use koma::core::stream::StreamCore;
+use koma::core::timing::Drawing;
 use koma::daemon;
-use koma::osc::{walk, Arg, Message, Visitor};
-use koma::replay::{replay, ReplayOptions};
-use koma::stream::StreamCore;
-use koma::timing::Drawing;
+use koma::daemon::config::Config;
+use koma::protocol::osc::{walk, Arg, Message, Visitor};
+use koma::tools::replay::{replay, ReplayOptions};
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
@@ -54,7 +54,7 @@ async fn collect_drawings(sock: &UdpSocket, stream: &str) -> Vec<(String, u64, S
             .await
             .expect("events stopped arriving")
             .unwrap();
-        let m = koma::osc::parse_message(&buf[..n]).unwrap();
+        let m = koma::protocol::osc::parse_message(&buf[..n]).unwrap();
         let mut args = Vec::new();
         assert!(m.args_into(&mut args));
         match (m.addr, args.as_slice()) {
@@ -92,7 +92,7 @@ async fn replay_through_the_daemon_gives_the_in_process_drawings() {
     let noise = UdpSocket::bind("127.0.0.1:0").await.unwrap();
     let noise_task = tokio::spawn(async move {
         let mut frame = Vec::new();
-        koma::native::encode_frame(&mut frame, "cmu_131_01", 5, 0.0, &[1.0; 3]);
+        koma::protocol::native::encode_frame(&mut frame, "cmu_131_01", 5, 0.0, &[1.0; 3]);
         let junk: Vec<Vec<u8>> = vec![
             vec![0xff; 40],
             b"#bundle\0\0\0\0\0\0\0\0\x01\x00\x00\x00\x40/koma/frame\0".to_vec(),
@@ -106,7 +106,7 @@ async fn replay_through_the_daemon_gives_the_in_process_drawings() {
         }
     });
     let opts = ReplayOptions {
-        format: koma::replay::Format::Koma,
+        format: koma::tools::replay::Format::Koma,
         target,
         stream: "cmu_131_01".into(),
         speed: 8.0,
@@ -146,7 +146,7 @@ async fn send_vmc(sock: &UdpSocket, target: SocketAddr, frames: usize, limit: us
     let pos: Vec<glam::Vec3> = (0..56)
         .map(|i| glam::Vec3::new(0.0, i as f32 * 0.1, 0.0))
         .collect();
-    let mut enc = koma::vmc::Encoder::default();
+    let mut enc = koma::protocol::vmc::Encoder::default();
     let mut interval = tokio::time::interval(Duration::from_millis(5));
     for f in 0..frames {
         interval.tick().await;
@@ -221,7 +221,7 @@ async fn vmc_frames_of_55_bones_arrive_whole_bundled_or_split() {
             .await
             .expect("streams did not time out")
             .unwrap();
-        let m = koma::osc::parse_message(&buf[..n]).unwrap();
+        let m = koma::protocol::osc::parse_message(&buf[..n]).unwrap();
         if m.addr == "/koma/stream/end" {
             let mut args = Vec::new();
             m.args_into(&mut args);
@@ -255,7 +255,8 @@ async fn vmc_frames_of_55_bones_arrive_whole_bundled_or_split() {
             let pose = m.skeleton.pose(m.frame(f));
             for i in [1usize, 30, 55] {
                 let sent = glam::Quat::from_rotation_x((f as f32 * 0.05 + i as f32).sin());
-                let angle = koma::skeleton::rotation_angle(pose.rotations[i], sent.as_dquat());
+                let angle =
+                    koma::core::skeleton::rotation_angle(pose.rotations[i], sent.as_dquat());
                 assert!(angle < 1e-5, "frame {f} bone {i}: {angle} rad off");
                 assert!((pose.translations[i].y - i as f64 * 0.1).abs() < 1e-6);
             }
@@ -302,7 +303,7 @@ fn sigint_during_a_recording_leaves_a_valid_bvh_with_every_frame() {
     let rt = tokio::runtime::Runtime::new().unwrap();
     // Send part of the take without ending the stream, then interrupt the daemon.
     let opts = ReplayOptions {
-        format: koma::replay::Format::Koma,
+        format: koma::tools::replay::Format::Koma,
         target: addr,
         stream: "take".into(),
         speed: 10.0,
@@ -434,7 +435,7 @@ async fn live_control_changes_exposure_rejects_bad_values_and_answers_status() {
         .await
         .unwrap()
         .unwrap();
-    let reply = koma::osc::parse_message(&buf[..n]).unwrap();
+    let reply = koma::protocol::osc::parse_message(&buf[..n]).unwrap();
     assert_eq!(reply.addr, "/koma/status/reply");
     // Out-of-range and unknown messages are rejected; on twos for every stream is applied.
     ctl.send_to(
@@ -459,7 +460,7 @@ async fn live_control_changes_exposure_rejects_bad_values_and_answers_status() {
         .await
         .unwrap()
         .unwrap();
-    let reply = koma::osc::parse_message(&buf[..n]).unwrap();
+    let reply = koma::protocol::osc::parse_message(&buf[..n]).unwrap();
     let mut args = Vec::new();
     assert!(reply.args_into(&mut args));
     let get = |name: &str| {
@@ -472,7 +473,7 @@ async fn live_control_changes_exposure_rejects_bad_values_and_answers_status() {
     assert_eq!(get("control_applied"), Some(1));
     // A stream started after the change is drawn on twos: about 12 drawings a second.
     let opts = ReplayOptions {
-        format: koma::replay::Format::Koma,
+        format: koma::tools::replay::Format::Koma,
         target,
         stream: "twos".into(),
         speed: 8.0,

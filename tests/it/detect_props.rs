@@ -1,7 +1,7 @@
 //! Property tests: the streaming detector fed frame by frame equals the rule applied to the
 //! whole array; filters and the parser never panic.
 
-use koma::detect::{detect_batch, DetectParams, Detector, EventKind};
+use koma::core::detect::{detect_batch, DetectParams, Detector, EventKind};
 use proptest::prelude::*;
 
 fn stream(y: &[f64], p: DetectParams) -> (Vec<usize>, Vec<usize>) {

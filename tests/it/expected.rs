@@ -1,9 +1,9 @@
 //! Results computed independently (Python, numpy/scipy) in `../shared/data/expected/`:
 //! the paper rule's keys and walls, and forward-kinematics world positions.
 
-use koma::analysis::{analyze, KeyParams};
-use koma::detect::Rule;
-use koma::signal::Span;
+use koma::core::detect::Rule;
+use koma::core::signal::Span;
+use koma::offline::analysis::{analyze, KeyParams};
 use serde_json::Value;
 
 use crate::common::{load, shared_data, unmatched};

@@ -7,11 +7,11 @@ use std::sync::atomic::Ordering::Relaxed;
 use std::time::Duration;
 
 use koma::bvh::{self, Motion};
-use koma::config::Config;
+use koma::daemon::config::Config;
 use koma::daemon::{self, Sockets};
-use koma::faults::{mangle, FaultPlan};
-use koma::native;
-use koma::osc::{walk, Arg, Message, Visitor};
+use koma::protocol::native;
+use koma::protocol::osc::{walk, Arg, Message, Visitor};
+use koma::tools::faults::{mangle, FaultPlan};
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
@@ -111,7 +111,7 @@ async fn the_good_stream_survives_a_hostile_network() {
                 .await
                 .expect("streams did not end")
                 .unwrap();
-            let msg = koma::osc::parse_message(&buf[..n]).unwrap();
+            let msg = koma::protocol::osc::parse_message(&buf[..n]).unwrap();
             let mut args = Vec::new();
             msg.args_into(&mut args);
             match (msg.addr, args.first()) {
@@ -219,7 +219,7 @@ async fn limits_and_the_allowlist_hold() {
         .await
         .unwrap()
     });
-    let mut enc = koma::vmc::Encoder::default();
+    let mut enc = koma::protocol::vmc::Encoder::default();
     let names: Vec<String> = (0..12)
         .map(|i| {
             if i == 0 {

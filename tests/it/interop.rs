@@ -8,11 +8,11 @@ use std::process::{Command, Stdio};
 use std::sync::atomic::Ordering::Relaxed;
 use std::time::Duration;
 
-use koma::bake::{bake, BakeOptions};
 use koma::bvh::{self, WriteOptions};
-use koma::config::Config;
 use koma::daemon;
-use koma::replay::{replay, Format, ReplayOptions};
+use koma::daemon::config::Config;
+use koma::offline::bake::{bake, BakeOptions};
+use koma::tools::replay::{replay, Format, ReplayOptions};
 use serde_json::Value;
 use tokio_util::sync::CancellationToken;
 

@@ -120,6 +120,6 @@ fn leaf_without_end_site_and_zero_frames_are_fine() {
     let m = bvh::parse(text, "t.bvh").unwrap();
     assert_eq!(m.frames(), 0);
     assert_eq!(m.skeleton.joints.len(), 2);
-    let a = koma::analysis::analyze(&m, &Default::default(), None);
+    let a = koma::offline::analysis::analyze(&m, &Default::default(), None);
     assert_eq!(a.total_keys(), 0);
 }

@@ -1,8 +1,8 @@
 //! BVH → VMC: families detected, rotations T-pose relative in Unity coordinates.
 
 use glam::{Quat, Vec3};
-use koma::retarget::{canonical, BoneMap, Retarget};
-use koma::skeleton::Pose;
+use koma::bvh::retarget::{canonical, BoneMap, Retarget};
+use koma::core::skeleton::Pose;
 
 use crate::common::load;
 

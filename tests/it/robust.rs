@@ -2,9 +2,9 @@
 //! koma native decoders (the BVH reader's are in `detect_props`), a differential check of
 //! the allocation-free OSC reader against rosc, and the fuzz regressions.
 
-use koma::native;
-use koma::osc::{walk, Arg, Message, Visitor};
-use koma::vmc::Assembler;
+use koma::protocol::native;
+use koma::protocol::osc::{walk, Arg, Message, Visitor};
+use koma::protocol::vmc::Assembler;
 use proptest::prelude::*;
 
 struct All(Assembler, usize);
@@ -77,7 +77,7 @@ proptest! {
     fn the_fast_reader_agrees_with_rosc(addr in "/[a-zA-Z]{1,8}(/[a-zA-Z]{1,8}){0,3}", args in prop::collection::vec(osc_arg(), 0..10)) {
         let msg = rosc::OscMessage { addr: addr.clone(), args: args.clone() };
         let bytes = rosc::encoder::encode(&rosc::OscPacket::Message(msg)).unwrap();
-        let m = koma::osc::parse_message(&bytes).unwrap();
+        let m = koma::protocol::osc::parse_message(&bytes).unwrap();
         prop_assert_eq!(m.addr, addr.as_str());
         let mut got = Vec::new();
         prop_assert!(m.args_into(&mut got));
@@ -99,7 +99,7 @@ proptest! {
 
     #[test]
     fn mangled_vmc_and_koma_messages_never_panic(cut in 0usize..200, flip in 0usize..200, byte in any::<u8>()) {
-        let mut enc = koma::vmc::Encoder::default();
+        let mut enc = koma::protocol::vmc::Encoder::default();
         let names: Vec<String> = (0..6).map(|i| format!("B{i}")).collect();
         let pos = vec![glam::Vec3::ONE; 6];
         let rot = vec![glam::Quat::IDENTITY; 6];

@@ -1,5 +1,5 @@
 //! The offline driver of the key-frame core: a whole [`Motion`] pushed frame by frame through
-//! [`SpeedMeter`] → [`crate::signal::Filter`] → [`crate::detect::Detector`] (through
+//! [`SpeedMeter`] → [`crate::core::signal::Filter`] → [`crate::core::detect::Detector`] (through
 //! [`JointKeyer`]), exactly as the live path pushes frames.
 //!
 //! Owns: [`KeyParams`] (what a user sets, in frames or durations) and their resolution into
@@ -9,10 +9,10 @@
 use serde::Serialize;
 
 use crate::bvh::Motion;
-use crate::detect::{DetectParams, EventKind, Rule};
-use crate::pipeline::JointKeyer;
-use crate::signal::{FilterKind, FilterSpec, Span, SpeedKind, SpeedMeter};
-use crate::skeleton::Pose;
+use crate::core::detect::{DetectParams, EventKind, Rule};
+use crate::core::pipeline::JointKeyer;
+use crate::core::signal::{FilterKind, FilterSpec, Span, SpeedKind, SpeedMeter};
+use crate::core::skeleton::Pose;
 
 /// Key-detection settings as a user gives them.
 #[derive(Debug, Clone, PartialEq, Serialize)]

@@ -15,7 +15,7 @@ use std::collections::HashMap;
 
 use glam::{Quat, Vec3};
 
-use crate::osc::{Message, Writer};
+use crate::protocol::osc::{Message, Writer};
 
 pub const ROOT_POS: &str = "/VMC/Ext/Root/Pos";
 pub const BONE_POS: &str = "/VMC/Ext/Bone/Pos";
@@ -276,7 +276,7 @@ pub fn bundle_raw(messages: &[&[u8]], out: &mut Vec<u8>) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::osc::{walk, Visitor};
+    use crate::protocol::osc::{walk, Visitor};
 
     struct Feed<'s>(&'s mut Assembler, usize, usize);
     impl<'a, 's> Visitor<'a> for Feed<'s> {
@@ -391,7 +391,7 @@ mod tests {
             .iter()
             .find(|d| d.starts_with(BONE_POS.as_bytes()))
             .unwrap();
-        let m = crate::osc::parse_message(&bone[..bone.len() - 4]).unwrap();
+        let m = crate::protocol::osc::parse_message(&bone[..bone.len() - 4]).unwrap();
         assert_eq!(asm.message(&m, &mut |_| {}), Handled::Malformed);
     }
 
@@ -411,7 +411,7 @@ mod tests {
         let mut asm = Assembler::new(8);
         for (p, want) in [(good, Handled::Transform), (bad, Handled::Malformed)] {
             let bytes = rosc::encoder::encode(&p).unwrap();
-            let m = crate::osc::parse_message(&bytes).unwrap();
+            let m = crate::protocol::osc::parse_message(&bytes).unwrap();
             assert_eq!(asm.message(&m, &mut |_| {}), want);
         }
     }

@@ -8,7 +8,7 @@ use std::path::Path;
 
 use plotters::prelude::*;
 
-use crate::timing::{Drawing, DrawingKind};
+use crate::core::timing::{Drawing, DrawingKind};
 
 /// What one speed figure shows.
 pub struct SpeedFigure<'a> {

@@ -15,11 +15,11 @@ use std::collections::VecDeque;
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
-use crate::analysis::{KeyParams, Resolved};
-use crate::detect::{Detector, Event, EventKind};
-use crate::signal::{AnyFilter, Filter, FilterSpec, SpeedMeter};
-use crate::skeleton::{Pose, Skeleton};
-use crate::timing::{Drawing, Grid, Inbetweens, PlanKey, Planner};
+use crate::core::detect::{Detector, Event, EventKind};
+use crate::core::signal::{AnyFilter, Filter, FilterSpec, SpeedMeter};
+use crate::core::skeleton::{Pose, Skeleton};
+use crate::core::timing::{Drawing, Grid, Inbetweens, PlanKey, Planner};
+use crate::offline::analysis::{KeyParams, Resolved};
 
 /// A key or wall of one joint, at its (delay-compensated) source frame.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]

@@ -13,9 +13,9 @@ use glam::DVec3;
 use serde::Serialize;
 
 use crate::bvh::Motion;
-use crate::pipeline::{Output, PartKey, Parts, Pipeline, PipelineConfig};
-use crate::skeleton::{rotation_angle, Pose, Skeleton};
-use crate::timing::{Drawing, DrawingKind, Grid};
+use crate::core::pipeline::{Output, PartKey, Parts, Pipeline, PipelineConfig};
+use crate::core::skeleton::{rotation_angle, Pose, Skeleton};
+use crate::core::timing::{Drawing, DrawingKind, Grid};
 
 /// Output frame rate.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]

@@ -11,13 +11,13 @@ use std::path::PathBuf;
 use serde::Serialize;
 use toml::Value;
 
-use crate::analysis::KeyParams;
-use crate::detect::Rule;
-use crate::pipeline::PipelineConfig;
-use crate::signal::{FilterKind, FilterSpec, Span, SpeedKind};
+use crate::core::detect::Rule;
+use crate::core::pipeline::PipelineConfig;
+use crate::core::signal::{FilterKind, FilterSpec, Span, SpeedKind};
+use crate::offline::analysis::KeyParams;
 
 /// The default configuration, as shipped in `config/koma.toml`.
-pub const DEFAULT_TOML: &str = include_str!("../config/koma.toml");
+pub const DEFAULT_TOML: &str = include_str!("../../config/koma.toml");
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Config {

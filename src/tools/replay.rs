@@ -13,10 +13,10 @@ use anyhow::{bail, Result};
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
+use crate::bvh::retarget::{BoneMap, Retarget};
 use crate::bvh::Motion;
-use crate::native;
-use crate::retarget::{BoneMap, Retarget};
-use crate::skeleton::Pose;
+use crate::core::skeleton::Pose;
+use crate::protocol::native;
 
 /// What goes on the wire.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -119,7 +119,7 @@ pub async fn replay_with(
                 rt,
                 names,
                 bundle_bytes,
-                enc: crate::vmc::Encoder::default(),
+                enc: crate::protocol::vmc::Encoder::default(),
                 pose: Pose::default(),
                 pos: Vec::new(),
                 rot: Vec::new(),
@@ -204,7 +204,7 @@ struct VmcState {
     rt: Retarget,
     names: Vec<String>,
     bundle_bytes: usize,
-    enc: crate::vmc::Encoder,
+    enc: crate::protocol::vmc::Encoder,
     pose: Pose,
     pos: Vec<glam::Vec3>,
     rot: Vec<glam::Quat>,

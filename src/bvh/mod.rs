@@ -10,6 +10,8 @@
 //! Invariants: no input panics; every error names the file, the 1-based line and what was
 //! expected. Values are kept as f64 exactly as parsed; the writer prints the shortest text
 //! that reads back to the same f64 unless asked for fewer decimals.
+//!
+//! [`retarget`]: a BVH skeleton's motion as Unity humanoid bones (for VMC receivers).
 
 use std::fmt::Write as _;
 use std::io::{self, Write};
@@ -18,7 +20,9 @@ use std::path::Path;
 use glam::DVec3;
 use thiserror::Error;
 
-use crate::skeleton::{Channel, Joint, Skeleton};
+use crate::core::skeleton::{Channel, Joint, Skeleton};
+
+pub mod retarget;
 
 /// Joints one file may declare; far above any real rig, low enough to bound memory.
 pub const MAX_JOINTS: usize = 4096;

@@ -18,7 +18,7 @@ use std::str::FromStr;
 use glam::{DQuat, DVec3};
 use serde::Serialize;
 
-use crate::skeleton::{rotation_angle, Pose, Skeleton};
+use crate::core::skeleton::{rotation_angle, Pose, Skeleton};
 
 /// A length in frames (`20`) or as a duration (`200ms`, `0.2s`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]

@@ -12,6 +12,8 @@
 //!   pass them in; on cancel every stream is finished (pipelines flushed, recordings closed)
 //!   and every task drained before `run` returns.
 
+pub mod config;
+
 use std::collections::HashMap;
 use std::net::{IpAddr, SocketAddr};
 use std::path::PathBuf;
@@ -30,16 +32,16 @@ use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 use tokio_util::udp::UdpFramed;
 
-use crate::config::{Config, Input, InputKind, Output, SendMode};
-use crate::detect::EventKind;
-use crate::native::{self, NativeMsg};
-use crate::osc::{self, walk, DatagramCodec, Message, Visitor};
-use crate::pipeline::{PartsFile, PipelineConfig};
-use crate::signal::Span;
-use crate::skeleton::{Joint, Skeleton, POSITION_QUAT};
-use crate::stream::{Precision, StreamCore};
-use crate::timing::DrawingKind;
-use crate::vmc::{self, Assembler, Handled};
+use crate::core::detect::EventKind;
+use crate::core::pipeline::{PartsFile, PipelineConfig};
+use crate::core::signal::Span;
+use crate::core::skeleton::{Joint, Skeleton, POSITION_QUAT};
+use crate::core::stream::{Precision, StreamCore};
+use crate::core::timing::DrawingKind;
+use crate::daemon::config::{Config, Input, InputKind, Output, SendMode};
+use crate::protocol::native::{self, NativeMsg};
+use crate::protocol::osc::{self, walk, DatagramCodec, Message, Visitor};
+use crate::protocol::vmc::{self, Assembler, Handled};
 
 /// Counts per log bucket (see [`Counters::latency_us`]).
 #[derive(Debug)]
@@ -300,7 +302,7 @@ pub enum ControlCmd {
     },
     Rule {
         stream: Option<String>,
-        rule: crate::detect::Rule,
+        rule: crate::core::detect::Rule,
     },
 }
 
@@ -570,7 +572,7 @@ struct Stream {
 
 struct InputTask {
     input: Input,
-    limits: crate::config::Limits,
+    limits: crate::daemon::config::Limits,
     pcfg: PipelineConfig,
     outs: Arc<Vec<OutHandle>>,
     counters: Arc<Counters>,
@@ -1271,13 +1273,13 @@ fn finish_core(s: &mut Stream, outs: &[OutHandle], counters: &Counters) {
 }
 
 struct Taken {
-    drawings: Vec<crate::timing::Drawing>,
-    keys: Vec<crate::pipeline::JointEvent>,
+    drawings: Vec<crate::core::timing::Drawing>,
+    keys: Vec<crate::core::pipeline::JointEvent>,
     limited: Vec<(usize, Vec<f64>)>,
 }
 
 /// Moves what a step produced out of the stream core (no copies on the per-frame path).
-fn step_take(step: &mut crate::stream::Step) -> Taken {
+fn step_take(step: &mut crate::core::stream::Step) -> Taken {
     Taken {
         drawings: std::mem::take(&mut step.events.drawings),
         keys: step
@@ -2052,8 +2054,8 @@ pub fn parse_control(m: &Message) -> Result<Option<ControlCmd>, String> {
         "/koma/set/rule" => {
             let (stream, rest) = stream_and(&args);
             let rule = match rest.first() {
-                Some(Arg::Str("koma")) => crate::detect::Rule::Koma,
-                Some(Arg::Str("paper")) => crate::detect::Rule::Paper,
+                Some(Arg::Str("koma")) => crate::core::detect::Rule::Koma,
+                Some(Arg::Str("paper")) => crate::core::detect::Rule::Paper,
                 _ => return Err("rule: expected \"koma\" or \"paper\"".into()),
             };
             Ok(Some(ControlCmd::Rule { stream, rule }))

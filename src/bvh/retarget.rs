@@ -24,21 +24,24 @@ use anyhow::{bail, Context, Result};
 use glam::{DQuat, DVec3, Quat, Vec3};
 use serde::Deserialize;
 
-use crate::skeleton::{Pose, Skeleton};
+use crate::core::skeleton::{Pose, Skeleton};
 
 /// The shipped bone maps.
 pub const BONEMAPS: &[(&str, &str)] = &[
-    ("cmu", include_str!("../config/bonemaps/cmu.toml")),
+    ("cmu", include_str!("../../config/bonemaps/cmu.toml")),
     (
         "cmu-3dsmax",
-        include_str!("../config/bonemaps/cmu-3dsmax.toml"),
+        include_str!("../../config/bonemaps/cmu-3dsmax.toml"),
     ),
     (
         "biovision",
-        include_str!("../config/bonemaps/biovision.toml"),
+        include_str!("../../config/bonemaps/biovision.toml"),
     ),
-    ("humanik", include_str!("../config/bonemaps/humanik.toml")),
-    ("bandai", include_str!("../config/bonemaps/bandai.toml")),
+    (
+        "humanik",
+        include_str!("../../config/bonemaps/humanik.toml"),
+    ),
+    ("bandai", include_str!("../../config/bonemaps/bandai.toml")),
 ];
 
 #[derive(Debug, Clone, Deserialize)]

@@ -17,10 +17,10 @@ use ringbuf::storage::Heap;
 use ringbuf::traits::{Consumer, RingBuffer};
 use ringbuf::LocalRb;
 
-use crate::pipeline::{Output, Parts, Pipeline, PipelineConfig};
-use crate::signal::ring_runs;
-use crate::skeleton::{Pose, Skeleton};
-use crate::timing::Grid;
+use crate::core::pipeline::{Output, Parts, Pipeline, PipelineConfig};
+use crate::core::signal::ring_runs;
+use crate::core::skeleton::{Pose, Skeleton};
+use crate::core::timing::Grid;
 
 /// How the history stores values. VMC senders send f32, so their frames are kept as f32 —
 /// exactly, in half the memory; everything else keeps f64.
@@ -228,7 +228,7 @@ impl History {
         }
         self.frame_into(i, &mut scratch.0);
         self.frame_into(i + 1, &mut scratch.1);
-        crate::bake::interpolate_values(sk, &scratch.0, &scratch.1, frac, out);
+        crate::offline::bake::interpolate_values(sk, &scratch.0, &scratch.1, frac, out);
     }
 }
 
@@ -372,7 +372,7 @@ impl StreamCore {
             }
             let mut out = Vec::with_capacity(self.skeleton.channel_count());
             let drawings = &self.drawings;
-            crate::bake::append_held(
+            crate::offline::bake::append_held(
                 &self.skeleton,
                 self.pipeline.parts(),
                 |p| drawings[p].front().map(|(_, v)| &v[..]),
@@ -387,8 +387,8 @@ impl StreamCore {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::bake::{bake, BakeOptions, OutRate};
-    use crate::signal::FilterKind;
+    use crate::core::signal::FilterKind;
+    use crate::offline::bake::{bake, BakeOptions, OutRate};
 
     /// Both precisions hold the same frames through the ring's wrap — f32 exactly when the
     /// values are f32 to begin with — while channels start changing at different frames

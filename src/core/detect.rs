@@ -22,7 +22,7 @@
 
 use serde::Serialize;
 
-use crate::signal::ring_runs;
+use crate::core::signal::ring_runs;
 
 /// Which detection rule.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default, clap::ValueEnum)]

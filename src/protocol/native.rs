@@ -12,8 +12,8 @@
 //!   `/koma/key s:stream s:part s:joint d:source_time` — events koma sends.
 
 use crate::bvh;
-use crate::osc::{Arg, Message, Writer};
-use crate::skeleton::Skeleton;
+use crate::core::skeleton::Skeleton;
+use crate::protocol::osc::{Arg, Message, Writer};
 
 pub const SKELETON: &str = "/koma/skeleton";
 pub const FRAME: &str = "/koma/frame";
@@ -153,7 +153,7 @@ pub fn encode_end(buf: &mut Vec<u8>, stream: &str) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::osc::parse_message;
+    use crate::protocol::osc::parse_message;
 
     #[test]
     fn frame_round_trips_and_matches_rosc() {

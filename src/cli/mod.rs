@@ -11,15 +11,16 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use serde_json::json;
 
-use crate::analysis::{analyze, analyze_with_curves, Analysis, KeyParams};
-use crate::bake::{bake, BakeOptions, OutRate};
 use crate::bvh::{self, Motion};
-use crate::detect::Rule;
-use crate::pipeline::{PartsFile, PipelineConfig, TimingEntry};
-use crate::plot::{speed_svg, SpeedFigure};
-use crate::plot::{timing_svg, TimingFigure};
-use crate::signal::{FilterKind, Span, SpeedKind};
-use crate::timing::Inbetweens;
+use crate::core::detect::Rule;
+use crate::core::pipeline::{PartsFile, PipelineConfig, TimingEntry};
+use crate::core::signal::{FilterKind, Span, SpeedKind};
+use crate::core::timing::Inbetweens;
+use crate::offline::analysis::{analyze, analyze_with_curves, Analysis, KeyParams};
+use crate::offline::bake::{bake, BakeOptions, OutRate};
+use crate::offline::plot::{speed_svg, SpeedFigure};
+use crate::offline::plot::{timing_svg, TimingFigure};
+use crate::runtime::{cancel_on_signals, init_tracing, runtime};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -316,7 +317,7 @@ pub fn run(cli: Cli) -> Result<()> {
             }
         },
         Command::Run { config } => cmd_run(config.as_deref()),
-        Command::Demo { dir, speed } => crate::demo::run(&crate::demo::DemoOptions {
+        Command::Demo { dir, speed } => crate::tools::demo::run(&crate::tools::demo::DemoOptions {
             dir,
             speed,
             quiet: false,
@@ -336,15 +337,15 @@ pub fn run(cli: Cli) -> Result<()> {
             stream,
         } => {
             let format = match format.as_str() {
-                "koma" => crate::replay::Format::Koma,
-                "vmc" => crate::replay::Format::Vmc { bundle_bytes },
+                "koma" => crate::tools::replay::Format::Koma,
+                "vmc" => crate::tools::replay::Format::Vmc { bundle_bytes },
                 f => bail!("--format: expected 'koma' or 'vmc', found '{f}'"),
             };
             let bonemap = match bonemap {
                 Some(p) => {
                     let text = std::fs::read_to_string(&p)
                         .with_context(|| format!("reading {}", p.display()))?;
-                    Some(crate::retarget::BoneMap::parse(
+                    Some(crate::bvh::retarget::BoneMap::parse(
                         &text,
                         &p.display().to_string(),
                     )?)
@@ -703,13 +704,13 @@ fn cmd_plot_timing(file: &Path, cfg: &PipelineConfig, joint: &str, out: &Path) -
     Ok(())
 }
 
-fn load_config(path: Option<&Path>) -> Result<crate::config::Config> {
+fn load_config(path: Option<&Path>) -> Result<crate::daemon::config::Config> {
     match path {
-        None => Ok(crate::config::Config::default_config()),
+        None => Ok(crate::daemon::config::Config::default_config()),
         Some(p) => {
             let text =
                 std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-            crate::config::Config::from_toml(&text)
+            crate::daemon::config::Config::from_toml(&text)
                 .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))
         }
     }
@@ -725,49 +726,6 @@ fn cmd_check_config(file: &Path) -> Result<()> {
         c.pipeline.delay_ms
     );
     Ok(())
-}
-
-fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_env("KOMA_LOG")
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    use std::io::IsTerminal;
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none())
-        .try_init();
-}
-
-fn runtime() -> Result<tokio::runtime::Runtime> {
-    Ok(tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()?)
-}
-
-/// Cancels `token` on SIGINT or SIGTERM.
-pub fn cancel_on_signals(token: tokio_util::sync::CancellationToken) {
-    tokio::spawn(async move {
-        #[cfg(unix)]
-        {
-            let mut term =
-                match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-                    Ok(s) => s,
-                    Err(_) => {
-                        let _ = tokio::signal::ctrl_c().await;
-                        token.cancel();
-                        return;
-                    }
-                };
-            tokio::select! {
-                _ = tokio::signal::ctrl_c() => {}
-                _ = term.recv() => {}
-            }
-        }
-        #[cfg(not(unix))]
-        let _ = tokio::signal::ctrl_c().await;
-        token.cancel();
-    });
 }
 
 fn cmd_run(config: Option<&Path>) -> Result<()> {
@@ -801,8 +759,8 @@ fn cmd_run(config: Option<&Path>) -> Result<()> {
 fn cmd_replay(
     file: &Path,
     to: SocketAddr,
-    format: crate::replay::Format,
-    bonemap: Option<crate::retarget::BoneMap>,
+    format: crate::tools::replay::Format,
+    bonemap: Option<crate::bvh::retarget::BoneMap>,
     speed: f64,
     looped: bool,
     start: usize,
@@ -815,7 +773,7 @@ fn cmd_replay(
             .map(|s| s.to_string_lossy().to_string())
             .unwrap_or_else(|| "replay".into())
     });
-    let opts = crate::replay::ReplayOptions {
+    let opts = crate::tools::replay::ReplayOptions {
         format,
         target: to,
         stream,
@@ -829,7 +787,7 @@ fn cmd_replay(
     let sent = rt.block_on(async {
         let token = tokio_util::sync::CancellationToken::new();
         cancel_on_signals(token.clone());
-        crate::replay::replay_with(&m, &opts, bonemap.as_ref(), token, |p| {
+        crate::tools::replay::replay_with(&m, &opts, bonemap.as_ref(), token, |p| {
             use std::io::Write;
             let total = if p.total == usize::MAX {
                 "∞".to_string()
@@ -868,8 +826,9 @@ fn cmd_monitor(bind: SocketAddr, seconds: Option<f64>) -> Result<()> {
         other: u64,
         malformed: u64,
     }
-    let mut by_sender: BTreeMap<SocketAddr, (crate::vmc::Assembler, Seen)> = BTreeMap::new();
-    let mut buf = vec![0u8; crate::osc::MAX_DATAGRAM];
+    let mut by_sender: BTreeMap<SocketAddr, (crate::protocol::vmc::Assembler, Seen)> =
+        BTreeMap::new();
+    let mut buf = vec![0u8; crate::protocol::osc::MAX_DATAGRAM];
     let start = Instant::now();
     let mut tick = Instant::now();
     loop {
@@ -879,19 +838,23 @@ fn cmd_monitor(bind: SocketAddr, seconds: Option<f64>) -> Result<()> {
         if let Ok((n, from)) = sock.recv_from(&mut buf) {
             let (asm, seen) = by_sender
                 .entry(from)
-                .or_insert_with(|| (crate::vmc::Assembler::new(4096), Seen::default()));
+                .or_insert_with(|| (crate::protocol::vmc::Assembler::new(4096), Seen::default()));
             seen.datagrams += 1;
             seen.bytes += n as u64;
-            struct V<'s>(&'s mut crate::vmc::Assembler, &'s mut Seen);
-            impl<'a> crate::osc::Visitor<'a> for V<'_> {
-                fn message(&mut self, m: crate::osc::Message<'a>) {
+            struct V<'s>(&'s mut crate::protocol::vmc::Assembler, &'s mut Seen);
+            impl<'a> crate::protocol::osc::Visitor<'a> for V<'_> {
+                fn message(&mut self, m: crate::protocol::osc::Message<'a>) {
                     let mut frames = 0;
                     let mut bones = 0;
                     let h = self.0.message(&m, &mut |a| {
                         frames += 1;
                         bones = a.names.len() - 1;
                     });
-                    if matches!(h, crate::vmc::Handled::Other | crate::vmc::Handled::Unknown) {
+                    if matches!(
+                        h,
+                        crate::protocol::vmc::Handled::Other
+                            | crate::protocol::vmc::Handled::Unknown
+                    ) {
                         self.1.other += 1;
                     }
                     if frames > 0 {
@@ -917,7 +880,7 @@ fn cmd_monitor(bind: SocketAddr, seconds: Option<f64>) -> Result<()> {
                     self.1.malformed += 1;
                 }
             }
-            crate::osc::walk(&buf[..n], &mut V(asm, seen));
+            crate::protocol::osc::walk(&buf[..n], &mut V(asm, seen));
         }
         if tick.elapsed() >= Duration::from_secs(1) {
             let dt = tick.elapsed().as_secs_f64();

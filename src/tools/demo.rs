@@ -14,15 +14,15 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use tokio_util::sync::CancellationToken;
 
-use crate::bake::{bake, BakeOptions, OutRate};
 use crate::bvh;
-use crate::config::{Config, InputKind, Output};
+use crate::daemon::config::{Config, InputKind, Output};
 use crate::daemon::{self, Counters};
-use crate::plot;
-use crate::replay::{replay, ReplayOptions};
+use crate::offline::bake::{bake, BakeOptions, OutRate};
+use crate::offline::plot;
+use crate::tools::replay::{replay, ReplayOptions};
 
 /// CMU 131_01 "Start Walk Stop" (see tests/data/CREDITS.md).
-pub const BUNDLED: &[u8] = include_bytes!("../tests/data/cmu_131_01.bvh");
+pub const BUNDLED: &[u8] = include_bytes!("../../tests/data/cmu_131_01.bvh");
 pub const BUNDLED_NAME: &str = "cmu_131_01.bvh";
 
 pub struct DemoOptions {
@@ -71,14 +71,11 @@ pub fn run(o: &DemoOptions) -> Result<()> {
             m.fps()
         );
     }
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()?;
+    let rt = crate::runtime::runtime()?;
     let counters = Arc::new(Counters::default());
     rt.block_on(async {
         let token = CancellationToken::new();
-        crate::cli::cancel_on_signals(token.clone());
+        crate::runtime::cancel_on_signals(token.clone());
         let daemon = tokio::spawn(daemon::run_with(
             cfg,
             sockets,
@@ -89,7 +86,7 @@ pub fn run(o: &DemoOptions) -> Result<()> {
         let c = counters.clone();
         let quiet = o.quiet;
         let opts = ReplayOptions {
-            format: crate::replay::Format::Koma,
+            format: crate::tools::replay::Format::Koma,
             target,
             stream: "demo".into(),
             speed: o.speed,
@@ -165,7 +162,7 @@ pub fn run(o: &DemoOptions) -> Result<()> {
     let report_path = o.dir.join("report.json");
     std::fs::write(&report_path, serde_json::to_string_pretty(&report)?)?;
     let joint = m.skeleton.find("LeftWrist").unwrap_or(1);
-    let (a, curves) = crate::analysis::analyze_with_curves(&m, &pcfg.keys, joint);
+    let (a, curves) = crate::offline::analysis::analyze_with_curves(&m, &pcfg.keys, joint);
     let speed_svg = o.dir.join("speed-LeftWrist.svg");
     plot::speed_svg(
         &speed_svg,

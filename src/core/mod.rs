@@ -1,0 +1,17 @@
+//! The kernel: synchronous, deterministic, no sockets, no clocks and no files (time is data
+//! carried by frames). Nothing here depends on a driver (`offline`, `daemon`, `cli`).
+//!
+//! - [`skeleton`]: joints, channel layout, poses, Euler ↔ quaternion, forward kinematics.
+//! - [`signal`]: per-joint speed and the low-pass filters behind one small trait.
+//! - [`detect`]: the streaming key/wall detector over a lookahead ring buffer.
+//! - [`timing`]: the drawing grid, spacing (tsume) and the streaming slot planner.
+//! - [`pipeline`]: one performer's state machine — frames in; joint keys, part keys and
+//!   drawings out — with per-part animation and timing overrides.
+//! - [`stream`]: a live stream's core — pose history and the limited output, frame by frame.
+
+pub mod detect;
+pub mod pipeline;
+pub mod signal;
+pub mod skeleton;
+pub mod stream;
+pub mod timing;

@@ -1,0 +1,11 @@
+//! Drivers over a whole file, with no sockets: they push a [`Motion`](crate::bvh::Motion)
+//! through the core and collect what comes out.
+//!
+//! - [`analysis`]: the keys of a file (and the speed curves behind them).
+//! - [`bake`]: a file baked to limited animation, its report and the comparison with naive
+//!   stepping.
+//! - [`plot`]: SVG figures of speed curves and timing.
+
+pub mod analysis;
+pub mod bake;
+pub mod plot;

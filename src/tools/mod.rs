@@ -1,0 +1,9 @@
+//! Stand-ins for hardware, for tests, the demo and the soak tool.
+//!
+//! - [`replay`]: a BVH file as a paced live stream (koma's OSC messages or VMC).
+//! - [`demo`]: the no-hardware demo — daemon, replay and bake in one command.
+//! - [`faults`]: a deterministic fault injector (loss, duplication, reordering, bursts).
+
+pub mod demo;
+pub mod faults;
+pub mod replay;
