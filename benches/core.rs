@@ -10,7 +10,8 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use koma::bvh;
-use koma::offline::analysis::{analyze, KeyParams};
+use koma::core::keys::KeyParams;
+use koma::offline::analysis::analyze;
 
 fn vm_hwm_bytes() -> Option<u64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;

@@ -20,6 +20,7 @@ use std::path::Path;
 use glam::DVec3;
 use thiserror::Error;
 
+use crate::core::sampling::{values_at, FrameSource, SampleScratch};
 use crate::core::skeleton::{Channel, Joint, Skeleton};
 
 pub mod retarget;
@@ -72,6 +73,23 @@ impl Motion {
 
     pub fn fps(&self) -> f64 {
         1.0 / self.frame_time
+    }
+
+    /// Channel values at source time `t` (seconds), as [`values_at`] samples them.
+    pub fn values_at(&self, t: f64, out: &mut Vec<f64>) {
+        let mut scratch = SampleScratch::default();
+        values_at(self, &self.skeleton, self.frame_time, t, out, &mut scratch);
+    }
+}
+
+impl FrameSource for Motion {
+    fn available(&self) -> std::ops::Range<usize> {
+        0..self.frames()
+    }
+
+    fn frame_into(&self, k: usize, out: &mut Vec<f64>) {
+        out.clear();
+        out.extend_from_slice(self.frame(k.min(self.frames().saturating_sub(1))));
     }
 }
 

@@ -13,10 +13,11 @@ use serde_json::json;
 
 use crate::bvh::{self, Motion};
 use crate::core::detect::Rule;
+use crate::core::keys::KeyParams;
 use crate::core::pipeline::{PartsFile, PipelineConfig, TimingEntry};
 use crate::core::signal::{FilterKind, Span, SpeedKind};
 use crate::core::timing::Inbetweens;
-use crate::offline::analysis::{analyze, analyze_with_curves, Analysis, KeyParams};
+use crate::offline::analysis::{analyze, analyze_with_curves, Analysis};
 use crate::offline::bake::{bake, BakeOptions, OutRate};
 use crate::offline::plot::{speed_svg, SpeedFigure};
 use crate::offline::plot::{timing_svg, TimingFigure};

@@ -4,13 +4,18 @@
 //! - [`skeleton`]: joints, channel layout, poses, Euler ↔ quaternion, forward kinematics.
 //! - [`signal`]: per-joint speed and the low-pass filters behind one small trait.
 //! - [`detect`]: the streaming key/wall detector over a lookahead ring buffer.
+//! - [`keys`]: key-detection settings and their resolution for one stream's frame time.
 //! - [`timing`]: the drawing grid, spacing (tsume) and the streaming slot planner.
 //! - [`pipeline`]: one performer's state machine — frames in; joint keys, part keys and
 //!   drawings out — with per-part animation and timing overrides.
+//! - [`sampling`]: the pose at a source time over any frame source, and the frames that
+//!   held drawings make (one implementation for the bake and the live stream).
 //! - [`stream`]: a live stream's core — pose history and the limited output, frame by frame.
 
 pub mod detect;
+pub mod keys;
 pub mod pipeline;
+pub mod sampling;
 pub mod signal;
 pub mod skeleton;
 pub mod stream;

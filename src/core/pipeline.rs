@@ -16,10 +16,10 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
 use crate::core::detect::{Detector, Event, EventKind};
+use crate::core::keys::{KeyParams, Resolved};
 use crate::core::signal::{AnyFilter, Filter, FilterSpec, SpeedMeter};
 use crate::core::skeleton::{Pose, Skeleton};
 use crate::core::timing::{Drawing, Grid, Inbetweens, PlanKey, Planner};
-use crate::offline::analysis::{KeyParams, Resolved};
 
 /// A key or wall of one joint, at its (delay-compensated) source frame.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]

@@ -10,7 +10,7 @@
 //! Invariants: memory is bounded by the settings (delay, window, lookahead), not by how long
 //! the stream runs.
 
-use std::collections::VecDeque;
+use std::ops::Range;
 
 use anyhow::Result;
 use ringbuf::storage::Heap;
@@ -18,6 +18,7 @@ use ringbuf::traits::{Consumer, RingBuffer};
 use ringbuf::LocalRb;
 
 use crate::core::pipeline::{Output, Parts, Pipeline, PipelineConfig};
+use crate::core::sampling::{values_at, FrameSource, HeldDrawings, SampleScratch};
 use crate::core::signal::ring_runs;
 use crate::core::skeleton::{Pose, Skeleton};
 use crate::core::timing::Grid;
@@ -204,31 +205,15 @@ impl History {
         let varying = &self.varying;
         self.ring.each(base..base + w, |j, x| out[varying[j]] = x);
     }
+}
 
-    /// Values at source time `t`: the frame when `t` is on one, else slerp/lerp between the
-    /// two around it (clamped to what the ring still holds).
-    pub fn sample(
-        &self,
-        sk: &Skeleton,
-        frame_time: f64,
-        t: f64,
-        out: &mut Vec<f64>,
-        scratch: &mut (Vec<f64>, Vec<f64>),
-    ) {
-        if self.len == 0 {
-            out.clear();
-            return;
-        }
-        let x = (t / frame_time).max(0.0);
-        let i = x.floor() as usize;
-        let frac = x - i as f64;
-        if frac < 1e-9 || i + 1 >= self.end() || i < self.first {
-            self.frame_into(if frac > 1.0 - 1e-9 { i + 1 } else { i }, out);
-            return;
-        }
-        self.frame_into(i, &mut scratch.0);
-        self.frame_into(i + 1, &mut scratch.1);
-        crate::offline::bake::interpolate_values(sk, &scratch.0, &scratch.1, frac, out);
+impl FrameSource for History {
+    fn available(&self) -> Range<usize> {
+        self.first..self.end()
+    }
+
+    fn frame_into(&self, k: usize, out: &mut Vec<f64>) {
+        History::frame_into(self, k, out)
     }
 }
 
@@ -249,12 +234,12 @@ pub struct StreamCore {
     pub frame_time: f64,
     pipeline: Pipeline,
     history: History,
-    /// Per part: drawings not yet superseded for the limited output, (grid frame, values).
-    drawings: Vec<VecDeque<(u64, Vec<f64>)>>,
+    /// Per part: drawings not yet superseded for the limited output.
+    drawings: HeldDrawings,
     grid: Grid,
     limited_next: usize,
     pose: Pose,
-    scratch: (Vec<f64>, Vec<f64>),
+    scratch: SampleScratch,
     step: Step,
     finished: bool,
 }
@@ -284,7 +269,7 @@ impl StreamCore {
             + 2;
         let n = skeleton.channel_count();
         Ok(StreamCore {
-            drawings: vec![VecDeque::new(); pipeline.parts().len()],
+            drawings: HeldDrawings::new(pipeline.parts().len()),
             grid: Grid {
                 fps: pipeline.grid_fps(),
                 on: 1,
@@ -295,7 +280,7 @@ impl StreamCore {
             frame_time,
             limited_next: 0,
             pose: Pose::default(),
-            scratch: (Vec::new(), Vec::new()),
+            scratch: SampleScratch::default(),
             step: Step::default(),
             finished: false,
         })
@@ -349,14 +334,16 @@ impl StreamCore {
     fn after(&mut self) {
         let mut vals = Vec::new();
         for d in &self.step.events.drawings {
-            self.history.sample(
+            values_at(
+                &self.history,
                 &self.skeleton,
                 self.frame_time,
                 d.source_time,
                 &mut vals,
                 &mut self.scratch,
             );
-            self.drawings[d.part].push_back((d.grid_frame, std::mem::take(&mut vals)));
+            self.drawings
+                .push(d.part, d.grid_frame, std::mem::take(&mut vals));
         }
         let decided = self.pipeline.undecided_grid();
         while self.limited_next < self.history.end() {
@@ -365,19 +352,10 @@ impl StreamCore {
             if g >= decided {
                 break;
             }
-            for list in self.drawings.iter_mut() {
-                while list.len() > 1 && list[1].0 <= g {
-                    list.pop_front();
-                }
-            }
+            self.drawings.advance_to(g);
             let mut out = Vec::with_capacity(self.skeleton.channel_count());
-            let drawings = &self.drawings;
-            crate::offline::bake::append_held(
-                &self.skeleton,
-                self.pipeline.parts(),
-                |p| drawings[p].front().map(|(_, v)| &v[..]),
-                &mut out,
-            );
+            self.drawings
+                .compose(&self.skeleton, self.pipeline.parts(), &mut out);
             self.step.limited.push((j, out));
             self.limited_next += 1;
         }

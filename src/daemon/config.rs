@@ -12,9 +12,9 @@ use serde::Serialize;
 use toml::Value;
 
 use crate::core::detect::Rule;
+use crate::core::keys::KeyParams;
 use crate::core::pipeline::PipelineConfig;
 use crate::core::signal::{FilterKind, FilterSpec, Span, SpeedKind};
-use crate::offline::analysis::KeyParams;
 
 /// The default configuration, as shipped in `config/koma.toml`.
 pub const DEFAULT_TOML: &str = include_str!("../../config/koma.toml");

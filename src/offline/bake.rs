@@ -2,9 +2,9 @@
 //! animation — held drawings on the grid, every key pose exact — plus its report and the
 //! comparison with naive stepping.
 //!
-//! Owns: sampling poses at a source time (copy when on a frame, slerp/lerp between frames,
-//! Euler angles unwrapped toward the source so curves stay continuous in a DCC), composing
-//! per-part drawings into output frames, [`Report`], and [`KeyPoseError`].
+//! Owns: [`bake`], [`compose`] (the output motion, from the drawings through
+//! [`HeldDrawings`]; poses sampled by [`values_at`](crate::core::sampling::values_at)),
+//! [`Report`], and [`KeyPoseError`].
 
 use std::collections::BTreeMap;
 
@@ -14,7 +14,8 @@ use serde::Serialize;
 
 use crate::bvh::Motion;
 use crate::core::pipeline::{Output, PartKey, Parts, Pipeline, PipelineConfig};
-use crate::core::skeleton::{rotation_angle, Pose, Skeleton};
+use crate::core::sampling::HeldDrawings;
+use crate::core::skeleton::{rotation_angle, Pose};
 use crate::core::timing::{Drawing, DrawingKind, Grid};
 
 /// Output frame rate.
@@ -49,37 +50,6 @@ pub struct Baked {
     pub parts: Parts,
     pub grid_fps: f64,
     pub source_seconds: f64,
-}
-
-/// Channel values of the source at source time `t` (seconds): the frame itself when `t` is
-/// on a frame, else rotations slerped and translations lerped between the two frames around
-/// it, with each Euler angle unwrapped to lie within 180° of the earlier frame's value.
-pub fn sample_values(m: &Motion, t: f64, out: &mut Vec<f64>) {
-    let n = m.frames();
-    out.clear();
-    if n == 0 {
-        return;
-    }
-    let x = (t / m.frame_time).clamp(0.0, (n - 1) as f64);
-    let i = x.floor() as usize;
-    let frac = x - i as f64;
-    if frac < 1e-9 || i + 1 >= n {
-        out.extend_from_slice(m.frame(i));
-        return;
-    }
-    if frac > 1.0 - 1e-9 {
-        out.extend_from_slice(m.frame(i + 1));
-        return;
-    }
-    interpolate_values(&m.skeleton, m.frame(i), m.frame(i + 1), frac, out);
-}
-
-/// Channel values `frac` of the way from frame values `a` to `b`: rotations slerped,
-/// translations lerped, angles unwrapped toward `a`.
-pub fn interpolate_values(sk: &Skeleton, a: &[f64], b: &[f64], frac: f64, out: &mut Vec<f64>) {
-    let mut p = Pose::default();
-    sk.pose(a).lerp(&sk.pose(b), frac, &mut p);
-    sk.values_from_pose(&p, Some(a), out);
 }
 
 /// Runs the pipeline over every frame and composes the output motion.
@@ -134,59 +104,23 @@ pub fn compose(
         OutRate::Fps(fps) => (1.0 / fps, (last_t * fps + 1e-9).floor() as usize + 1),
     };
     // Per part: its drawings in grid order, each with its channel values computed once.
-    let mut per_part: Vec<Vec<(u64, Vec<f64>)>> = vec![Vec::new(); parts.len()];
-    let mut buf = Vec::new();
+    let mut held = HeldDrawings::new(parts.len());
     for d in drawings {
-        sample_values(m, d.source_time, &mut buf);
-        per_part[d.part].push((d.grid_frame, buf.clone()));
+        let mut buf = Vec::new();
+        m.values_at(d.source_time, &mut buf);
+        held.push(d.part, d.grid_frame, buf);
     }
-    for v in per_part.iter_mut() {
-        v.sort_by_key(|x| x.0);
-    }
+    held.sort();
     let mut values = Vec::with_capacity(frames * sk.channel_count());
-    let mut cursor = vec![0usize; parts.len()];
     for j in 0..frames {
-        let g = grid.floor(j as f64 * frame_time);
-        for (p, list) in per_part.iter().enumerate() {
-            while cursor[p] + 1 < list.len() && list[cursor[p] + 1].0 <= g {
-                cursor[p] += 1;
-            }
-        }
-        append_held(
-            sk,
-            parts,
-            |p| per_part[p].get(cursor[p]).map(|(_, v)| &v[..]),
-            &mut values,
-        );
+        held.advance_to(grid.floor(j as f64 * frame_time));
+        held.compose(sk, parts, &mut values);
     }
     Motion {
         skeleton: sk.clone(),
         frame_time,
         values,
         warnings: Vec::new(),
-    }
-}
-
-/// Appends one output frame: each joint's channels from the drawing its part holds
-/// (`held(part)`, channel values of the whole skeleton), zeros before a part's first drawing.
-pub fn append_held<'v>(
-    sk: &Skeleton,
-    parts: &Parts,
-    held: impl Fn(usize) -> Option<&'v [f64]>,
-    out: &mut Vec<f64>,
-) {
-    let start = out.len();
-    for (ji, joint) in sk.joints.iter().enumerate() {
-        let r = joint.first_channel..joint.first_channel + joint.channels.len();
-        debug_assert_eq!(
-            out.len() - start,
-            r.start,
-            "joints' channels are in joint order"
-        );
-        match held(parts.of_joint[ji]) {
-            Some(src) => out.extend_from_slice(&src[r]),
-            None => out.resize(start + r.end, 0.0),
-        }
     }
 }
 
@@ -422,7 +356,7 @@ fn drawing_error(
 ) -> (f64, f64) {
     let sk = &m.skeleton;
     let mut vals = Vec::new();
-    sample_values(m, source_time, &mut vals);
+    m.values_at(source_time, &mut vals);
     let pose = sk.pose(&vals);
     let mut world = Vec::new();
     sk.world_positions(&pose, &mut world);

@@ -3,8 +3,9 @@
 
 use koma::bvh::{self, Motion, WriteOptions};
 use koma::core::detect::Rule;
+use koma::core::keys::KeyParams;
 use koma::core::signal::{FilterKind, Span};
-use koma::offline::analysis::{analyze, KeyParams};
+use koma::offline::analysis::analyze;
 
 use crate::common::{bundled, corpus, load};
 

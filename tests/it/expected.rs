@@ -2,8 +2,9 @@
 //! the paper rule's keys and walls, and forward-kinematics world positions.
 
 use koma::core::detect::Rule;
+use koma::core::keys::KeyParams;
 use koma::core::signal::Span;
-use koma::offline::analysis::{analyze, KeyParams};
+use koma::offline::analysis::analyze;
 use serde_json::Value;
 
 use crate::common::{load, shared_data, unmatched};
