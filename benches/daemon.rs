@@ -20,7 +20,8 @@ use glam::{Quat, Vec3};
 use koma::core::pipeline::PipelineConfig;
 use koma::core::stream::{Precision, StreamCore};
 use koma::daemon::config::Config;
-use koma::daemon::{self, Counters, Sockets};
+use koma::daemon::metrics::Counters;
+use koma::daemon::{self, Sockets};
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
@@ -119,7 +120,7 @@ fn cpu_s() -> f64 {
 /// round robin), as the daemon does with many senders: with many streams their state no
 /// longer fits in cache.
 fn core_bench(joints: usize, streams: usize) -> f64 {
-    let sk = daemon::vmc_skeleton(&bone_names(joints - 1));
+    let sk = daemon::session::vmc_skeleton(&bone_names(joints - 1));
     let frames = core_frames(200_000 / joints.max(1) * 23);
     let cfg = PipelineConfig {
         output_delay_s: Some(0.6),
@@ -157,7 +158,7 @@ const ISSUE_PIPELINE: &str =
 /// the issue's settings) each fed 6 s at 100 Hz so every ring has wrapped. Returns
 /// (RSS KiB per stream, live heap KiB per stream, history bytes per stream).
 fn memory_per_stream(n: usize) -> (f64, f64, usize) {
-    let sk = daemon::vmc_skeleton(&bench_names());
+    let sk = daemon::session::vmc_skeleton(&bench_names());
     let cfg = Config::from_toml(ISSUE_PIPELINE)
         .unwrap()
         .pipeline

@@ -7,7 +7,8 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use koma::daemon::config::Config;
-use koma::daemon::{self, Counters, Sockets};
+use koma::daemon::metrics::Counters;
+use koma::daemon::{self, Sockets};
 use koma::protocol::native;
 use koma::tools::faults::{mangle, FaultPlan};
 use tokio::net::UdpSocket;

@@ -3,8 +3,10 @@
 //!
 //! - [`osc`]: the allocation-free OSC reader and writer.
 //! - [`vmc`]: the VMC protocol (bone transforms assembled into frames; the encoder).
+//! - [`control`]: the live control messages.
 //! - [`native`]: koma's own OSC messages (any skeleton, lossless; events).
 
+pub mod control;
 pub mod native;
 pub mod osc;
 pub mod vmc;

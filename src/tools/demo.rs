@@ -16,7 +16,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::bvh;
 use crate::daemon::config::{Config, InputKind, Output};
-use crate::daemon::{self, Counters};
+use crate::daemon::{self, metrics::Counters};
 use crate::offline::bake::{bake, BakeOptions, OutRate};
 use crate::offline::plot;
 use crate::tools::replay::{replay, ReplayOptions};

@@ -5,7 +5,8 @@ use std::sync::Arc;
 
 use koma::bvh::{self, Motion};
 use koma::daemon::config::Config;
-use koma::daemon::{self, Counters, Sockets};
+use koma::daemon::metrics::Counters;
+use koma::daemon::{self, Sockets};
 use tokio_util::sync::CancellationToken;
 
 /// `../shared/data` beside the repository.

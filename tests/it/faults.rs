@@ -204,7 +204,7 @@ async fn limits_and_the_allowlist_hold() {
     let denied_addr = denied.local_addr().unwrap();
     let token = CancellationToken::new();
     let t = token.clone();
-    let counters = std::sync::Arc::new(koma::daemon::Counters::default());
+    let counters = std::sync::Arc::new(koma::daemon::metrics::Counters::default());
     let c2 = counters.clone();
     let daemon = tokio::spawn(async move {
         daemon::run_with(

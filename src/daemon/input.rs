@@ -1,0 +1,533 @@
+//! One task per input socket: datagrams in (admission by sender and size, decoding of VMC or
+//! koma's own messages, per-datagram limits), the streams it owns outright (no locks on the
+//! hot path), idle expiry, and live control applied to its streams.
+
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::sync::atomic::Ordering::Relaxed;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use bytes::Bytes;
+use futures_util::StreamExt;
+use tokio::net::UdpSocket;
+use tokio::sync::broadcast;
+use tokio_util::sync::CancellationToken;
+use tokio_util::udp::UdpFramed;
+
+use crate::core::pipeline::PipelineConfig;
+use crate::daemon::bus::{send_out, OutEvent, OutHandle};
+use crate::daemon::config::{Input, InputKind};
+use crate::daemon::metrics::Counters;
+use crate::daemon::session::*;
+use crate::protocol::control::ControlCmd;
+use crate::protocol::native::{self, NativeMsg};
+use crate::protocol::osc::{self, walk, DatagramCodec, Message, Visitor};
+use crate::protocol::vmc::{Assembler, Handled};
+
+pub(crate) struct InputTask {
+    pub(crate) input: Input,
+    pub(crate) limits: crate::daemon::config::Limits,
+    pub(crate) pcfg: PipelineConfig,
+    pub(crate) outs: Arc<Vec<OutHandle>>,
+    pub(crate) counters: Arc<Counters>,
+    pub(crate) streams: HashMap<String, Stream>,
+    pub(crate) refused_logged: bool,
+    /// Which limits have been logged (each is logged once, counted always).
+    pub(crate) limit_logged: [bool; 4],
+}
+
+impl InputTask {
+    pub(crate) async fn run(
+        mut self,
+        sock: UdpSocket,
+        mut ctl: broadcast::Receiver<ControlCmd>,
+        shutdown: CancellationToken,
+    ) {
+        let mut framed = UdpFramed::new(sock, DatagramCodec);
+        let mut tick = tokio::time::interval(Duration::from_millis(100));
+        let mut last_report = Instant::now();
+        let mut control_closed = false;
+        loop {
+            tokio::select! {
+                _ = shutdown.cancelled() => break,
+                r = framed.next() => match r {
+                    Some(Ok((osc::Datagram(bytes), from))) => self.datagram(bytes, from, Instant::now()),
+                    Some(Err(e)) => {
+                        self.counters.malformed.fetch_add(1, Relaxed);
+                        tracing::trace!(error = %e, "receive error");
+                    }
+                    None => break,
+                },
+                // With no control task the channel is closed: stop polling it (a closed
+                // broadcast receiver is always ready and would spin this loop).
+                c = ctl.recv(), if !control_closed => match c {
+                    Ok(c) => self.control(c),
+                    Err(broadcast::error::RecvError::Lagged(_)) => {}
+                    Err(broadcast::error::RecvError::Closed) => control_closed = true,
+                },
+                _ = tick.tick() => {
+                    self.expire(Instant::now());
+                    if last_report.elapsed() >= Duration::from_secs(5) {
+                        last_report = Instant::now();
+                        for s in self.streams.values() {
+                            tracing::info!(stream = %s.id, frames_in = s.frames_in, drawings_out = s.drawings, malformed = s.malformed, "stream counters");
+                        }
+                    }
+                }
+            }
+        }
+        let ids: Vec<String> = self.streams.keys().cloned().collect();
+        for id in ids {
+            self.end_stream(&id, "shutdown");
+        }
+    }
+
+    fn datagram(&mut self, bytes: Bytes, from: SocketAddr, now: Instant) {
+        self.counters.datagrams.fetch_add(1, Relaxed);
+        self.counters.bytes.fetch_add(bytes.len() as u64, Relaxed);
+        if !self.input.allow.is_empty() && !self.input.allow.contains(&from.ip()) {
+            self.counters.denied_senders.fetch_add(1, Relaxed);
+            return;
+        }
+        if bytes.is_empty() {
+            self.counters.malformed.fetch_add(1, Relaxed);
+            return;
+        }
+        if bytes.len() > self.limits.max_datagram {
+            self.counters.oversize_datagrams.fetch_add(1, Relaxed);
+            self.log_once(
+                1,
+                "datagram larger than limits.max_datagram dropped (logged once)",
+            );
+            return;
+        }
+        let t = Instant::now();
+        match self.input.kind {
+            InputKind::Vmc => self.vmc_datagram(&bytes, from, now),
+            InputKind::Koma => self.koma_datagram(&bytes, from, now),
+        }
+        self.counters
+            .input_ns
+            .fetch_add(t.elapsed().as_nanos() as u64, Relaxed);
+    }
+
+    fn log_once(&mut self, which: usize, what: &'static str) {
+        if !self.limit_logged[which] {
+            self.limit_logged[which] = true;
+            tracing::warn!(input = %self.input.bind, "{what}");
+        }
+    }
+
+    fn admit(&mut self, key: &str) -> bool {
+        if self.streams.contains_key(key) {
+            return true;
+        }
+        if self.streams.len() >= self.limits.max_streams {
+            self.counters.streams_refused.fetch_add(1, Relaxed);
+            if !self.refused_logged {
+                self.refused_logged = true;
+                tracing::warn!(
+                    limit = self.limits.max_streams,
+                    sender = key,
+                    "stream limit reached; refusing new streams (logged once)"
+                );
+            }
+            return false;
+        }
+        true
+    }
+
+    fn vmc_datagram(&mut self, bytes: &Bytes, from: SocketAddr, now: Instant) {
+        let key = from.to_string();
+        if !self.admit(&key) {
+            return;
+        }
+        let max_joints = self.limits.max_joints;
+        let pcfg = &self.pcfg;
+        let stream = self.streams.entry(key.clone()).or_insert_with(|| {
+            new_stream(
+                &key,
+                Kind::Vmc {
+                    asm: Assembler::new(max_joints),
+                    warmup: Vec::new(),
+                    joints: 0,
+                },
+                pcfg.clone(),
+            )
+        });
+        stream.last_seen = now;
+        struct V<'s> {
+            stream: &'s mut Stream,
+            outs: &'s [OutHandle],
+            counters: &'s Counters,
+            bytes: &'s Bytes,
+            now: Instant,
+            messages: usize,
+            max_messages: usize,
+        }
+        impl<'a, 's> Visitor<'a> for V<'s> {
+            fn message(&mut self, m: Message<'a>) {
+                self.messages += 1;
+                if self.messages > self.max_messages {
+                    self.counters.messages_over_limit.fetch_add(1, Relaxed);
+                    return;
+                }
+                let Kind::Vmc { asm, .. } = &mut self.stream.kind else {
+                    return;
+                };
+                let mut frame = None;
+                let h = asm.message(&m, &mut |a| frame = Some(assembled(a)));
+                if let Some((n, v)) = frame {
+                    vmc_frame(self.stream, n, v, self.now, self.outs, self.counters);
+                }
+                match h {
+                    Handled::Malformed => {
+                        self.counters.malformed.fetch_add(1, Relaxed);
+                        self.stream.malformed += 1;
+                    }
+                    Handled::TooManyJoints => {
+                        self.counters.joints_refused.fetch_add(1, Relaxed);
+                    }
+                    Handled::Unknown => {
+                        self.counters.unknown_address.fetch_add(1, Relaxed);
+                    }
+                    Handled::Other => send_out(
+                        self.outs,
+                        self.counters,
+                        OutEvent::Passthrough(self.bytes.slice_ref(m.raw)),
+                    ),
+                    Handled::Transform | Handled::Boundary => {}
+                }
+            }
+            fn bundle_end(&mut self, depth: usize) {
+                if depth != 0 {
+                    return;
+                }
+                let Kind::Vmc { asm, .. } = &mut self.stream.kind else {
+                    return;
+                };
+                let mut frame = None;
+                asm.bundle_end(&mut |a| frame = Some(assembled(a)));
+                if let Some((n, v)) = frame {
+                    vmc_frame(self.stream, n, v, self.now, self.outs, self.counters);
+                }
+            }
+            fn malformed(&mut self, _why: &'static str) {
+                self.counters.malformed.fetch_add(1, Relaxed);
+                self.stream.malformed += 1;
+            }
+        }
+        let mut v = V {
+            stream,
+            outs: &self.outs,
+            counters: &self.counters,
+            bytes,
+            now,
+            messages: 0,
+            max_messages: self.limits.max_messages,
+        };
+        walk(bytes, &mut v);
+        let over = v.messages > v.max_messages;
+        if over {
+            self.log_once(
+                2,
+                "messages beyond limits.max_messages in one datagram dropped (logged once)",
+            );
+        }
+        if self.counters.joints_refused.load(Relaxed) > 0 {
+            self.log_once(3, "bones beyond limits.max_joints refused (logged once)");
+        }
+    }
+
+    fn koma_datagram(&mut self, bytes: &Bytes, from: SocketAddr, now: Instant) {
+        struct V<'s> {
+            task: &'s mut InputTask,
+            from: SocketAddr,
+            now: Instant,
+            values: Vec<f64>,
+            messages: usize,
+        }
+        impl<'a, 's> Visitor<'a> for V<'s> {
+            fn message(&mut self, m: Message<'a>) {
+                self.messages += 1;
+                if self.messages > self.task.limits.max_messages {
+                    self.task.counters.messages_over_limit.fetch_add(1, Relaxed);
+                    self.task.log_once(
+                        2,
+                        "messages beyond limits.max_messages in one datagram dropped (logged once)",
+                    );
+                    return;
+                }
+                match native::decode(&m) {
+                    Ok(msg) => self
+                        .task
+                        .koma_message(msg, self.from, self.now, &mut self.values),
+                    Err(native::NativeError::UnknownAddress) => {
+                        self.task.counters.unknown_address.fetch_add(1, Relaxed);
+                    }
+                    Err(native::NativeError::WrongTypes) => {
+                        self.task.counters.malformed.fetch_add(1, Relaxed);
+                    }
+                }
+            }
+            fn malformed(&mut self, _why: &'static str) {
+                self.task.counters.malformed.fetch_add(1, Relaxed);
+            }
+        }
+        let mut v = V {
+            task: self,
+            from,
+            now,
+            values: Vec::new(),
+            messages: 0,
+        };
+        walk(bytes, &mut v);
+    }
+
+    fn koma_message(
+        &mut self,
+        msg: NativeMsg,
+        from: SocketAddr,
+        now: Instant,
+        values: &mut Vec<f64>,
+    ) {
+        match msg {
+            NativeMsg::Skeleton {
+                stream,
+                frame_time,
+                hierarchy,
+            } => {
+                if !(1e-4..=1.0).contains(&frame_time) {
+                    self.counters.malformed.fetch_add(1, Relaxed);
+                    return;
+                }
+                if let Some(s) = self.streams.get(stream) {
+                    if matches!(&s.kind, Kind::Koma { hierarchy: h, .. } if h == hierarchy) {
+                        return;
+                    }
+                    // A new skeleton mid-stream: finish the old one, start again.
+                    self.counters.skeleton_changes.fetch_add(1, Relaxed);
+                    self.end_stream(stream, "skeleton changed");
+                }
+                if !self.admit(stream) {
+                    return;
+                }
+                let sk =
+                    match native::parse_hierarchy(hierarchy, &format!("{from} stream {stream}")) {
+                        Ok(sk) if sk.joints.len() <= self.limits.max_joints => sk,
+                        Ok(_) => {
+                            self.counters.joints_refused.fetch_add(1, Relaxed);
+                            return;
+                        }
+                        Err(e) => {
+                            self.counters.malformed.fetch_add(1, Relaxed);
+                            tracing::debug!(error = %e, "bad skeleton message");
+                            return;
+                        }
+                    };
+                let mut s = new_stream(
+                    stream,
+                    Kind::Koma {
+                        hierarchy: hierarchy.to_string(),
+                        next_seq: None,
+                    },
+                    self.pcfg.clone(),
+                );
+                s.last_seen = now;
+                start_core(&mut s, sk, frame_time, &self.outs, &self.counters);
+                self.streams.insert(stream.to_string(), s);
+            }
+            NativeMsg::Frame {
+                stream,
+                seq,
+                values: blob,
+                ..
+            } => {
+                let Some(s) = self.streams.get_mut(stream) else {
+                    self.counters.frames_without_skeleton.fetch_add(1, Relaxed);
+                    return;
+                };
+                s.last_seen = now;
+                let n = s.skeleton.channel_count();
+                if !native::read_values(blob, n, values) {
+                    self.counters.malformed.fetch_add(1, Relaxed);
+                    s.malformed += 1;
+                    return;
+                }
+                let Kind::Koma { next_seq, .. } = &mut s.kind else {
+                    return;
+                };
+                if let Some(want) = *next_seq {
+                    if seq < want {
+                        if want - seq > 100 {
+                            // The sender restarted: a new take on the same skeleton.
+                            let id = s.id.to_string();
+                            let sk = (*s.skeleton).clone();
+                            let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
+                            let kind = Kind::Koma {
+                                hierarchy: match &s.kind {
+                                    Kind::Koma { hierarchy, .. } => hierarchy.clone(),
+                                    _ => String::new(),
+                                },
+                                next_seq: None,
+                            };
+                            self.end_stream(&id, "sender restarted");
+                            let mut s2 = new_stream(&id, kind, self.pcfg.clone());
+                            s2.last_seen = now;
+                            start_core(&mut s2, sk, ft, &self.outs, &self.counters);
+                            self.streams.insert(id.clone(), s2);
+                            let s = self.streams.get_mut(&id).expect("just inserted");
+                            if let Kind::Koma { next_seq, .. } = &mut s.kind {
+                                *next_seq = Some(seq.wrapping_add(1));
+                            }
+                            push_frame(s, values, Some(now), &self.outs, &self.counters);
+                            return;
+                        }
+                        self.counters.frames_out_of_order.fetch_add(1, Relaxed);
+                        return;
+                    }
+                    let lost = (seq as i64 - want as i64) as u64;
+                    if lost > 0 {
+                        self.counters.frames_lost.fetch_add(lost, Relaxed);
+                        // Hold the last pose through a short gap so the stream's timeline
+                        // (frame index × frame time) stays true; a long one is not filled.
+                        let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
+                        let fill = (lost as usize).min(((0.5 / ft).ceil() as usize).max(30));
+                        if let Some(last) = s.last_input.clone() {
+                            for _ in 0..fill {
+                                push_frame(s, &last, None, &self.outs, &self.counters);
+                            }
+                        }
+                    }
+                }
+                let Kind::Koma { next_seq, .. } = &mut s.kind else {
+                    return;
+                };
+                *next_seq = Some(seq.wrapping_add(1));
+                push_frame(s, values, Some(now), &self.outs, &self.counters);
+            }
+            NativeMsg::End { stream } => {
+                if self.streams.contains_key(stream) {
+                    self.end_stream(stream, "end of stream");
+                }
+            }
+        }
+    }
+
+    fn expire(&mut self, now: Instant) {
+        let timeout = Duration::from_secs_f64(self.limits.idle_timeout_ms / 1000.0);
+        let idle: Vec<String> = self
+            .streams
+            .iter()
+            .filter(|(_, s)| now.duration_since(s.last_seen) > timeout)
+            .map(|(k, _)| k.clone())
+            .collect();
+        for id in idle {
+            self.counters.streams_timed_out.fetch_add(1, Relaxed);
+            self.end_stream(&id, "idle timeout");
+        }
+    }
+
+    fn end_stream(&mut self, id: &str, reason: &'static str) {
+        let Some(mut s) = self.streams.remove(id) else {
+            return;
+        };
+        if let Kind::Vmc { asm, .. } = &mut s.kind {
+            let mut frame = None;
+            asm.flush(&mut |a| frame = Some(assembled(a)));
+            if let Some((n, v)) = frame {
+                vmc_frame(&mut s, n, v, Instant::now(), &self.outs, &self.counters);
+            }
+        }
+        if let Kind::Vmc { warmup, .. } = &mut s.kind {
+            if s.core.is_none() && !warmup.is_empty() {
+                let w = std::mem::take(warmup);
+                build_vmc_core(&mut s, w, &self.outs, &self.counters);
+            }
+        }
+        finish_core(&mut s, &self.outs, &self.counters);
+        if s.core.is_some() || s.frames_in > 0 {
+            self.counters.streams_ended.fetch_add(1, Relaxed);
+            send_out(
+                &self.outs,
+                &self.counters,
+                OutEvent::StreamEnd {
+                    stream: s.id.clone(),
+                    reason,
+                },
+            );
+        }
+        tracing::info!(stream = %s.id, reason, frames_in = s.frames_in, drawings_out = s.drawings, "stream ended");
+    }
+
+    fn control(&mut self, c: ControlCmd) {
+        let matches =
+            |sel: &Option<String>, id: &str| sel.as_deref().is_none_or(|x| x == "*" || x == id);
+        let ids: Vec<String> = self.streams.keys().cloned().collect();
+        for id in ids {
+            let Some(s) = self.streams.get_mut(&id) else {
+                continue;
+            };
+            let mut rebuild = false;
+            match &c {
+                ControlCmd::Exposure { stream, part, on } if matches(stream, &id) => {
+                    s.pcfg.on = *on;
+                    if let Some(core) = s.core.as_mut() {
+                        let p = part
+                            .as_ref()
+                            .and_then(|n| core.parts().names.iter().position(|x| x == n));
+                        if part.is_some() && p.is_none() {
+                            continue;
+                        }
+                        core.pipeline_mut().set_exposure(p, *on);
+                    }
+                }
+                ControlCmd::Ease { stream, weight } if matches(stream, &id) => {
+                    s.pcfg.ease = *weight;
+                    if let Some(core) = s.core.as_mut() {
+                        core.pipeline_mut().set_ease(*weight);
+                    }
+                }
+                ControlCmd::Window { stream, span } if matches(stream, &id) => {
+                    s.pcfg.keys.window = Some(*span);
+                    rebuild = true;
+                }
+                ControlCmd::Lookahead { stream, span } if matches(stream, &id) => {
+                    s.pcfg.keys.lookahead = Some(*span);
+                    rebuild = true;
+                }
+                ControlCmd::Rule { stream, rule } if matches(stream, &id) => {
+                    s.pcfg.keys.rule = *rule;
+                    rebuild = true;
+                }
+                _ => {}
+            }
+            if rebuild && s.core.is_some() {
+                // Detection settings shape the filter and lookahead: restart the pipeline
+                // (the drawings so far stay sent).
+                finish_core(s, &self.outs, &self.counters);
+                let sk = (*s.skeleton).clone();
+                let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
+                s.core = None;
+                start_core(s, sk, ft, &self.outs, &self.counters);
+            }
+        }
+        // New streams take the new defaults too.
+        match c {
+            ControlCmd::Exposure {
+                stream: None,
+                part: None,
+                on,
+            } => self.pcfg.on = on,
+            ControlCmd::Ease {
+                stream: None,
+                weight,
+            } => self.pcfg.ease = weight,
+            ControlCmd::Window { stream: None, span } => self.pcfg.keys.window = Some(span),
+            ControlCmd::Lookahead { stream: None, span } => self.pcfg.keys.lookahead = Some(span),
+            ControlCmd::Rule { stream: None, rule } => self.pcfg.keys.rule = rule,
+            _ => {}
+        }
+    }
+}

@@ -1,0 +1,159 @@
+//! The daemon's counters: one [`Counters`] shared by every task (relaxed atomics, never a
+//! lock), log-bucket histograms of latency and send-time error, and their quantiles. Also
+//! answered on `/koma/status`.
+
+use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
+use std::time::Duration;
+
+/// Counts per log bucket (see [`Counters::latency_us`]).
+#[derive(Debug)]
+pub struct Histogram(pub Vec<AtomicU64>);
+
+impl Default for Histogram {
+    fn default() -> Self {
+        Histogram((0..96).map(|_| AtomicU64::new(0)).collect())
+    }
+}
+
+impl std::ops::Deref for Histogram {
+    type Target = [AtomicU64];
+    fn deref(&self) -> &[AtomicU64] {
+        &self.0
+    }
+}
+
+/// Daemon-wide counters (also answered on `/koma/status`).
+#[derive(Debug, Default)]
+pub struct Counters {
+    pub datagrams: AtomicU64,
+    pub bytes: AtomicU64,
+    pub malformed: AtomicU64,
+    pub unknown_address: AtomicU64,
+    pub denied_senders: AtomicU64,
+    pub frames_in: AtomicU64,
+    pub frames_lost: AtomicU64,
+    pub frames_out_of_order: AtomicU64,
+    pub frames_without_skeleton: AtomicU64,
+    pub drawings_out: AtomicU64,
+    pub keys_out: AtomicU64,
+    pub streams_started: AtomicU64,
+    pub streams_ended: AtomicU64,
+    pub streams_timed_out: AtomicU64,
+    pub streams_refused: AtomicU64,
+    pub joints_refused: AtomicU64,
+    pub messages_over_limit: AtomicU64,
+    pub oversize_datagrams: AtomicU64,
+    pub skeleton_changes: AtomicU64,
+    pub output_dropped: AtomicU64,
+    pub output_errors: AtomicU64,
+    pub datagrams_sent: AtomicU64,
+    pub control_applied: AtomicU64,
+    pub control_rejected: AtomicU64,
+    pub recorder_errors: AtomicU64,
+    /// Where the daemon's time goes, ns: handling input datagrams (OSC decode and frame
+    /// assembly, the pipeline included), the pipeline alone (stream cores), and the VMC
+    /// outputs' encode-and-send.
+    pub input_ns: AtomicU64,
+    pub pipeline_ns: AtomicU64,
+    pub vmc_out_ns: AtomicU64,
+    /// Time from a datagram's arrival to the send of the VMC pose it completed, µs: a
+    /// log histogram with four buckets per power of two (±12 % resolution).
+    pub latency_us: Histogram,
+    /// How far each live VMC send was from its ideal time (stream start + source time of its
+    /// grid frame + D), early or late, µs, same buckets.
+    pub jitter_us: Histogram,
+}
+
+impl Counters {
+    pub fn snapshot(&self) -> Vec<(&'static str, u64)> {
+        macro_rules! all {
+            ($($f:ident),*) => { vec![$((stringify!($f), self.$f.load(Relaxed))),*] };
+        }
+        all!(
+            datagrams,
+            bytes,
+            malformed,
+            unknown_address,
+            denied_senders,
+            frames_in,
+            frames_lost,
+            frames_out_of_order,
+            frames_without_skeleton,
+            drawings_out,
+            keys_out,
+            streams_started,
+            streams_ended,
+            streams_timed_out,
+            streams_refused,
+            joints_refused,
+            messages_over_limit,
+            oversize_datagrams,
+            skeleton_changes,
+            output_dropped,
+            output_errors,
+            datagrams_sent,
+            control_applied,
+            control_rejected,
+            recorder_errors,
+            input_ns,
+            pipeline_ns,
+            vmc_out_ns
+        )
+    }
+
+    pub(crate) fn record_latency(&self, d: Duration) {
+        let us = (d.as_micros() as u64).max(1);
+        self.latency_us[latency_bucket(us)].fetch_add(1, Relaxed);
+    }
+
+    pub(crate) fn record_jitter(&self, d: Duration) {
+        let us = (d.as_micros() as u64).max(1);
+        self.jitter_us[latency_bucket(us)].fetch_add(1, Relaxed);
+    }
+
+    /// The latency quantile `q` (0..1) as the upper edge of its bucket, µs.
+    pub fn latency_quantile_us(&self, q: f64) -> Option<u64> {
+        quantile(&self.latency_us, q)
+    }
+
+    /// The quantile `q` of send-time error against the ideal grid (early or late), µs.
+    pub fn jitter_quantile_us(&self, q: f64) -> Option<u64> {
+        quantile(&self.jitter_us, q)
+    }
+}
+
+fn quantile(h: &Histogram, q: f64) -> Option<u64> {
+    let counts: Vec<u64> = h.iter().map(|c| c.load(Relaxed)).collect();
+    let total: u64 = counts.iter().sum();
+    if total == 0 {
+        return None;
+    }
+    let want = ((q * total as f64).ceil() as u64).max(1);
+    let mut acc = 0;
+    for (k, c) in counts.iter().enumerate() {
+        acc += c;
+        if acc >= want {
+            return Some(bucket_upper_us(k));
+        }
+    }
+    None
+}
+
+fn latency_bucket(us: u64) -> usize {
+    let e = 63 - us.leading_zeros() as usize;
+    let sub = if e >= 2 {
+        ((us >> (e - 2)) & 3) as usize
+    } else {
+        0
+    };
+    (4 * e + sub).min(95)
+}
+
+fn bucket_upper_us(k: usize) -> u64 {
+    let (e, sub) = (k / 4, (k % 4) as u64);
+    if e >= 2 {
+        (4 + sub + 1) << (e - 2)
+    } else {
+        2u64 << e
+    }
+}

@@ -1,0 +1,370 @@
+//! One performer's stream in the daemon, from its first frame to its end: the sender's wire
+//! state (VMC frame assembly and warm-up, or koma's sequence numbers), its
+//! [`StreamCore`], the arrival clock that makes sends due, and the events each frame turns
+//! into on the bus.
+
+use std::sync::atomic::Ordering::Relaxed;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use crate::core::detect::EventKind;
+use crate::core::pipeline::PipelineConfig;
+use crate::core::skeleton::{Joint, Skeleton, POSITION_QUAT};
+use crate::core::stream::{Precision, StreamCore};
+use crate::daemon::bus::{send_out, OutEvent, OutHandle};
+use crate::daemon::metrics::Counters;
+use crate::protocol::vmc::Assembler;
+
+/// A VMC stream's joints: "Root" with every bone as its child, each carrying its position
+/// and its quaternion as received ([`POSITION_QUAT`]); recordings write the quaternions as
+/// ZXY Euler angles.
+pub fn vmc_skeleton(names: &[String]) -> Skeleton {
+    Skeleton {
+        joints: names
+            .iter()
+            .enumerate()
+            .map(|(i, n)| Joint {
+                name: n.clone(),
+                parent: if i == 0 { None } else { Some(0) },
+                offset: glam::DVec3::ZERO,
+                channels: POSITION_QUAT.to_vec(),
+                first_channel: i * POSITION_QUAT.len(),
+                end_site: None,
+            })
+            .collect(),
+    }
+}
+
+/// The assembled frame as (joints, channel values of the VMC skeleton).
+pub(crate) fn assembled(a: &Assembler) -> (usize, Vec<f64>) {
+    let mut v = Vec::with_capacity(a.names.len() * POSITION_QUAT.len());
+    vmc_values(a, &mut v);
+    (a.names.len(), v)
+}
+
+/// The bones as channel values of [`vmc_skeleton`]: position and quaternion as received
+/// (f32 widened, so nothing is lost and no trigonometry is spent).
+pub(crate) fn vmc_values(asm: &Assembler, out: &mut Vec<f64>) {
+    out.clear();
+    for (p, q) in asm.pos.iter().zip(&asm.rot) {
+        out.extend_from_slice(&[
+            p.x as f64, p.y as f64, p.z as f64, q.x as f64, q.y as f64, q.z as f64, q.w as f64,
+        ]);
+    }
+}
+
+pub(crate) enum Kind {
+    Vmc {
+        asm: Assembler,
+        warmup: Vec<(Instant, Vec<f64>)>,
+        joints: usize,
+    },
+    Koma {
+        hierarchy: String,
+        next_seq: Option<i32>,
+    },
+}
+
+pub(crate) struct Stream {
+    pub(crate) id: Arc<str>,
+    pub(crate) kind: Kind,
+    pub(crate) core: Option<StreamCore>,
+    pub(crate) skeleton: Arc<Skeleton>,
+    pub(crate) part_names: Vec<Arc<str>>,
+    pub(crate) joint_names: Vec<Arc<str>>,
+    pub(crate) pcfg: PipelineConfig,
+    pub(crate) last_seen: Instant,
+    pub(crate) last_limited: Option<Arc<[f64]>>,
+    /// The last frame received (held through short gaps).
+    pub(crate) last_input: Option<Vec<f64>>,
+    /// Estimated arrival instant of frame 0: follows the earliest `arrival − k·frame_time`
+    /// down at once and up slowly, so one delayed datagram does not move it but a sender's
+    /// clock drift does.
+    pub(crate) t0: Option<Instant>,
+    pub(crate) frames_in: u64,
+    pub(crate) drawings: u64,
+    pub(crate) malformed: u64,
+}
+
+pub(crate) fn new_stream(id: &str, kind: Kind, pcfg: PipelineConfig) -> Stream {
+    Stream {
+        id: Arc::from(id),
+        kind,
+        core: None,
+        skeleton: Arc::new(Skeleton::default()),
+        part_names: Vec::new(),
+        joint_names: Vec::new(),
+        pcfg,
+        last_seen: Instant::now(),
+        last_limited: None,
+        last_input: None,
+        t0: None,
+        frames_in: 0,
+        drawings: 0,
+        malformed: 0,
+    }
+}
+
+pub(crate) fn start_core(
+    s: &mut Stream,
+    sk: Skeleton,
+    frame_time: f64,
+    outs: &[OutHandle],
+    counters: &Counters,
+) {
+    // VMC values are f32 on the wire: the history keeps them so, exactly.
+    let precision = match s.kind {
+        Kind::Vmc { .. } => Precision::F32,
+        Kind::Koma { .. } => Precision::F64,
+    };
+    match StreamCore::with_precision(sk.clone(), frame_time, &s.pcfg, precision) {
+        Ok(core) => {
+            s.part_names = core
+                .parts()
+                .names
+                .iter()
+                .map(|n| Arc::from(n.as_str()))
+                .collect();
+            s.joint_names = sk
+                .joints
+                .iter()
+                .map(|j| Arc::from(j.name.as_str()))
+                .collect();
+            s.skeleton = Arc::new(sk);
+            s.core = Some(core);
+            s.last_limited = None;
+            counters.streams_started.fetch_add(1, Relaxed);
+            send_out(
+                outs,
+                counters,
+                OutEvent::StreamStart {
+                    stream: s.id.clone(),
+                    skeleton: s.skeleton.clone(),
+                    frame_time,
+                },
+            );
+            tracing::info!(stream = %s.id, joints = s.skeleton.joints.len(), fps = 1.0 / frame_time, "stream started");
+        }
+        Err(e) => tracing::warn!(stream = %s.id, error = %e, "cannot start the stream's pipeline"),
+    }
+}
+
+/// A VMC frame: the first few are buffered to measure the sender's frame rate.
+pub(crate) fn vmc_frame(
+    s: &mut Stream,
+    joints: usize,
+    values: Vec<f64>,
+    now: Instant,
+    outs: &[OutHandle],
+    counters: &Counters,
+) {
+    const WARMUP: usize = 8;
+    let Kind::Vmc { joints: built, .. } = &mut s.kind else {
+        return;
+    };
+    if s.core.is_some() && joints != *built {
+        // New bones appeared: a new skeleton for this stream.
+        counters.skeleton_changes.fetch_add(1, Relaxed);
+        finish_core(s, outs, counters);
+        send_out(
+            outs,
+            counters,
+            OutEvent::StreamEnd {
+                stream: s.id.clone(),
+                reason: "skeleton changed",
+            },
+        );
+        s.core = None;
+    }
+    let Kind::Vmc { warmup, .. } = &mut s.kind else {
+        return;
+    };
+    if s.core.is_none() {
+        warmup.push((now, values));
+        if warmup.len() >= WARMUP {
+            let w = std::mem::take(warmup);
+            build_vmc_core(s, w, outs, counters);
+        }
+        return;
+    }
+    let _ = warmup;
+    push_frame(s, &values, Some(now), outs, counters);
+}
+
+pub(crate) fn build_vmc_core(
+    s: &mut Stream,
+    warmup: Vec<(Instant, Vec<f64>)>,
+    outs: &[OutHandle],
+    counters: &Counters,
+) {
+    let Kind::Vmc { asm, joints, .. } = &mut s.kind else {
+        return;
+    };
+    let mut dts: Vec<f64> = warmup
+        .windows(2)
+        .map(|w| w[1].0.duration_since(w[0].0).as_secs_f64())
+        .filter(|d| *d > 0.0)
+        .collect();
+    dts.sort_by(|a, b| a.total_cmp(b));
+    let ft = dts
+        .get(dts.len() / 2)
+        .copied()
+        .unwrap_or(1.0 / 60.0)
+        .clamp(1.0 / 240.0, 1.0 / 15.0);
+    *joints = asm.names.len();
+    let sk = vmc_skeleton(&asm.names);
+    let n = sk.channel_count();
+    start_core(s, sk, ft, outs, counters);
+    for (_, mut v) in warmup {
+        // Frames from before a bone appeared lack its channels: hold them at rest.
+        while v.len() < n {
+            v.extend_from_slice(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+        }
+        v.truncate(n);
+        // Warm-up frames waited for the rate estimate: not live latency.
+        push_frame(s, &v, None, outs, counters);
+    }
+}
+
+pub(crate) fn push_frame(
+    s: &mut Stream,
+    values: &[f64],
+    arrived: Option<Instant>,
+    outs: &[OutHandle],
+    counters: &Counters,
+) {
+    let Some(core) = s.core.as_mut() else { return };
+    if values.len() != core.skeleton.channel_count() {
+        counters.malformed.fetch_add(1, Relaxed);
+        return;
+    }
+    s.frames_in += 1;
+    counters.frames_in.fetch_add(1, Relaxed);
+    if matches!(s.kind, Kind::Koma { .. }) {
+        match s.last_input.as_mut() {
+            Some(v) => v.copy_from_slice(values),
+            None => s.last_input = Some(values.to_vec()),
+        }
+    }
+    if outs.iter().any(|o| o.raw) {
+        send_out(
+            outs,
+            counters,
+            OutEvent::Raw {
+                stream: s.id.clone(),
+                values: Arc::from(values),
+            },
+        );
+    }
+    if let Some(a) = arrived {
+        let k = core.frames_in() as f64;
+        let ft = core.frame_time;
+        if let Some(cand) = a.checked_sub(Duration::from_secs_f64(k * ft)) {
+            s.t0 = Some(match s.t0 {
+                None => cand,
+                Some(t0) if cand < t0 => cand,
+                Some(t0) => t0 + (cand - t0) / 100,
+            });
+        }
+    }
+    let t = Instant::now();
+    let taken = step_take(core.push(values));
+    counters
+        .pipeline_ns
+        .fetch_add(t.elapsed().as_nanos() as u64, Relaxed);
+    emit(s, taken, arrived, outs, counters);
+}
+
+pub(crate) fn finish_core(s: &mut Stream, outs: &[OutHandle], counters: &Counters) {
+    let Some(core) = s.core.as_mut() else { return };
+    let taken = step_take(core.finish());
+    emit(s, taken, None, outs, counters);
+}
+
+pub(crate) struct Taken {
+    drawings: Vec<crate::core::timing::Drawing>,
+    keys: Vec<crate::core::pipeline::JointEvent>,
+    limited: Vec<(usize, Vec<f64>)>,
+}
+
+/// Moves what a step produced out of the stream core (no copies on the per-frame path).
+pub(crate) fn step_take(step: &mut crate::core::stream::Step) -> Taken {
+    Taken {
+        drawings: std::mem::take(&mut step.events.drawings),
+        keys: step
+            .events
+            .joint_events
+            .iter()
+            .filter(|e| e.kind == EventKind::Key)
+            .copied()
+            .collect(),
+        limited: std::mem::take(&mut step.limited),
+    }
+}
+
+pub(crate) fn emit(
+    s: &mut Stream,
+    t: Taken,
+    arrived: Option<Instant>,
+    outs: &[OutHandle],
+    counters: &Counters,
+) {
+    let Some(core) = s.core.as_ref() else { return };
+    let ft = core.frame_time;
+    for d in &t.drawings {
+        s.drawings += 1;
+        counters.drawings_out.fetch_add(1, Relaxed);
+        send_out(
+            outs,
+            counters,
+            OutEvent::Drawing {
+                stream: s.id.clone(),
+                part: s.part_names[d.part].clone(),
+                kind: d.kind,
+                grid_frame: d.grid_frame,
+                source_time: d.source_time,
+            },
+        );
+    }
+    let joints = core.pipeline().keyer().joints();
+    for k in &t.keys {
+        counters.keys_out.fetch_add(1, Relaxed);
+        let j = joints[k.lane];
+        let part = core.parts().of_joint[j];
+        send_out(
+            outs,
+            counters,
+            OutEvent::Key {
+                stream: s.id.clone(),
+                part: s.part_names[part].clone(),
+                joint: s.joint_names[j].clone(),
+                source_time: k.frame as f64 * ft,
+            },
+        );
+    }
+    let delay = s.pcfg.output_delay_s.unwrap_or(0.0);
+    let grid_fps = s.pcfg.grid_fps;
+    for (frame, values) in t.limited {
+        let values: Arc<[f64]> = Arc::from(values);
+        let changed = s.last_limited.as_ref().is_none_or(|p| **p != *values);
+        s.last_limited = Some(values.clone());
+        let live = arrived.and(s.t0);
+        let at = |secs: f64| live.map(|t0| t0 + Duration::from_secs_f64(secs.max(0.0) + delay));
+        let src = frame as f64 * ft;
+        let grid_t = ((src * grid_fps + 1e-9).floor() / grid_fps).min(src);
+        send_out(
+            outs,
+            counters,
+            OutEvent::Limited {
+                stream: s.id.clone(),
+                frame,
+                values,
+                changed,
+                skeleton: s.skeleton.clone(),
+                arrived,
+                due: at(src),
+                due_grid: at(grid_t),
+            },
+        );
+    }
+}

@@ -1,0 +1,283 @@
+//! The BVH recorder's thread: per stream, a raw and/or a limited recording, each a valid BVH
+//! file of every frame written even if koma is killed or the disk fills up.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::atomic::Ordering::Relaxed;
+use std::sync::Arc;
+
+use crate::core::skeleton::Skeleton;
+use crate::daemon::bus::OutEvent;
+use crate::daemon::metrics::Counters;
+
+/// One BVH file being recorded. The header carries a fixed-width frame count patched in
+/// place as frames land, and frames are written whole lines at a time, so the file is a
+/// valid BVH of every frame written even if koma is killed (at worst the count trails the
+/// lines, which BVH readers — koma's too — accept).
+pub(crate) struct Recording {
+    path: PathBuf,
+    /// For a skeleton with quaternion joints: it, and the one written (those joints as
+    /// Euler angles), and a converted frame.
+    to_euler: Option<(Skeleton, Skeleton, Vec<f64>)>,
+    file: Option<std::fs::File>,
+    count_at: u64,
+    frames: usize,
+    buf: Vec<u8>,
+    line: String,
+    /// File length and frame count after the last successful flush.
+    committed_len: u64,
+    committed_frames: usize,
+    /// Tests: pretend the disk fills up at this file length.
+    disk_limit: Option<u64>,
+}
+
+pub(crate) const COUNT_WIDTH: usize = 12;
+
+impl Recording {
+    fn create(path: PathBuf, sk: &Skeleton, frame_time: f64) -> std::io::Result<Recording> {
+        use std::io::Write;
+        let to_euler = sk
+            .has_quat()
+            .then(|| (sk.clone(), sk.bvh_layout(), Vec::new()));
+        let mut head = Vec::new();
+        let written = to_euler.as_ref().map_or(sk, |(_, bvh, _)| bvh);
+        crate::bvh::write_header(&mut head, written, 0, frame_time)?;
+        let text = String::from_utf8_lossy(&head).to_string();
+        let at = text
+            .find("Frames: ")
+            .map(|i| i + "Frames: ".len())
+            .unwrap_or(0);
+        let fixed = format!(
+            "{}{:<w$}{}",
+            &text[..at],
+            0,
+            &text[text[at..].find('\n').map_or(text.len(), |i| at + i)..],
+            w = COUNT_WIDTH
+        );
+        let mut f = std::fs::File::create(&path)?;
+        f.write_all(fixed.as_bytes())?;
+        Ok(Recording {
+            path,
+            to_euler,
+            file: Some(f),
+            count_at: at as u64,
+            frames: 0,
+            buf: Vec::new(),
+            line: String::new(),
+            committed_len: fixed.len() as u64,
+            committed_frames: 0,
+            disk_limit: None,
+        })
+    }
+
+    fn push(&mut self, values: &[f64], counters: &Counters) {
+        let values = match &mut self.to_euler {
+            Some((sk, bvh, converted)) => {
+                sk.bvh_values(bvh, values, converted);
+                &converted[..]
+            }
+            None => values,
+        };
+        crate::bvh::format_frame(
+            &mut self.line,
+            values,
+            crate::bvh::WriteOptions { decimals: Some(6) },
+        );
+        self.buf.extend_from_slice(self.line.as_bytes());
+        self.frames += 1;
+        if self.buf.len() > 64 * 1024 {
+            self.flush(counters);
+        }
+    }
+
+    fn flush(&mut self, counters: &Counters) {
+        use std::io::{Seek, SeekFrom, Write};
+        let Some(f) = self.file.as_mut() else {
+            self.buf.clear();
+            return;
+        };
+        let limit = self.disk_limit;
+        let (buf, committed_len, count_at, frames) =
+            (&self.buf, self.committed_len, self.count_at, self.frames);
+        let r = (|| -> std::io::Result<()> {
+            if let Some(limit) = limit {
+                if committed_len + buf.len() as u64 > limit {
+                    let room = limit.saturating_sub(committed_len) as usize;
+                    f.write_all(&buf[..room.min(buf.len())])?;
+                    return Err(std::io::Error::new(
+                        std::io::ErrorKind::StorageFull,
+                        "No space left on device (simulated)",
+                    ));
+                }
+            }
+            f.write_all(buf)?;
+            f.seek(SeekFrom::Start(count_at))?;
+            f.write_all(format!("{:<w$}", frames, w = COUNT_WIDTH).as_bytes())?;
+            f.seek(SeekFrom::End(0))?;
+            Ok(())
+        })();
+        match r {
+            Ok(()) => {
+                self.committed_len += self.buf.len() as u64;
+                self.committed_frames = self.frames;
+            }
+            Err(e) => {
+                // A full disk or a lost device: cut the file back to the last whole frame,
+                // set the count to the frames on disk, and stop writing this file.
+                counters.recorder_errors.fetch_add(1, Relaxed);
+                tracing::error!(path = %self.path.display(), error = %e, frames = self.committed_frames, "recording stopped");
+                let _ = f.set_len(self.committed_len);
+                let _ = f.seek(SeekFrom::Start(self.count_at));
+                let _ = f.write_all(
+                    format!("{:<w$}", self.committed_frames, w = COUNT_WIDTH).as_bytes(),
+                );
+                let _ = f.sync_all();
+                self.file = None;
+                self.frames = self.committed_frames;
+            }
+        }
+        self.buf.clear();
+    }
+
+    fn finish(mut self, counters: &Counters) {
+        self.flush(counters);
+        if let Some(f) = self.file.take() {
+            let _ = f.sync_all();
+        }
+        tracing::info!(path = %self.path.display(), frames = self.frames, "recording finished");
+    }
+}
+
+pub(crate) fn close_pair(a: Option<Recording>, b: Option<Recording>, counters: &Counters) {
+    for r in [a, b].into_iter().flatten() {
+        r.finish(counters);
+    }
+}
+
+pub(crate) fn sanitize(s: &str) -> String {
+    s.chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect()
+}
+
+pub(crate) fn recorder(
+    rx: crossbeam_channel::Receiver<OutEvent>,
+    dir: PathBuf,
+    counters: Arc<Counters>,
+) {
+    let _ = std::fs::create_dir_all(&dir);
+    let mut files: HashMap<Arc<str>, (Option<Recording>, Option<Recording>)> = HashMap::new();
+    let mut takes: HashMap<Arc<str>, usize> = HashMap::new();
+    for ev in rx.iter() {
+        match ev {
+            OutEvent::StreamStart {
+                stream,
+                skeleton,
+                frame_time,
+            } => {
+                if let Some((a, b)) = files.remove(&stream) {
+                    close_pair(a, b, &counters);
+                }
+                let n = takes.entry(stream.clone()).or_insert(0);
+                *n += 1;
+                let base = format!("{}-{}", sanitize(&stream), n);
+                let open = |suffix: &str| match Recording::create(
+                    dir.join(format!("{base}.{suffix}.bvh")),
+                    &skeleton,
+                    frame_time,
+                ) {
+                    Ok(r) => Some(r),
+                    Err(e) => {
+                        counters.recorder_errors.fetch_add(1, Relaxed);
+                        tracing::error!(dir = %dir.display(), error = %e, "cannot create a recording");
+                        None
+                    }
+                };
+                files.insert(stream, (open("raw"), open("limited")));
+            }
+            OutEvent::Raw { stream, values } => {
+                if let Some((Some(r), _)) = files.get_mut(&stream) {
+                    r.push(&values, &counters);
+                }
+            }
+            OutEvent::Limited { stream, values, .. } => {
+                if let Some((_, Some(r))) = files.get_mut(&stream) {
+                    r.push(&values, &counters);
+                }
+            }
+            OutEvent::StreamEnd { stream, .. } => {
+                if let Some((a, b)) = files.remove(&stream) {
+                    close_pair(a, b, &counters);
+                }
+            }
+            _ => {}
+        }
+    }
+    for (_, (a, b)) in files {
+        close_pair(a, b, &counters);
+    }
+}
+
+#[cfg(test)]
+mod recording_tests {
+    use super::*;
+
+    fn cmu() -> crate::bvh::Motion {
+        crate::bvh::read_file(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/data/cmu_131_01.bvh"
+        ))
+        .unwrap()
+    }
+
+    #[test]
+    fn a_full_disk_leaves_a_valid_file_of_the_frames_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let m = cmu();
+        let path = dir.path().join("full.bvh");
+        let mut r = Recording::create(path.clone(), &m.skeleton, m.frame_time).unwrap();
+        r.disk_limit = Some(200_000);
+        let counters = Counters::default();
+        for f in 0..m.frames() {
+            r.push(m.frame(f), &counters);
+        }
+        r.finish(&counters);
+        assert_eq!(counters.recorder_errors.load(Relaxed), 1);
+        let back = crate::bvh::read_file(&path).unwrap();
+        assert!(back.warnings.is_empty(), "{:?}", back.warnings);
+        assert!(
+            back.frames() > 100 && back.frames() < m.frames(),
+            "{}",
+            back.frames()
+        );
+        assert!(std::fs::metadata(&path).unwrap().len() <= 200_000);
+        for f in 0..back.frames() {
+            for (a, b) in back.frame(f).iter().zip(m.frame(f)) {
+                assert!((a - b).abs() < 1e-6);
+            }
+        }
+    }
+
+    #[test]
+    fn an_unfinished_recording_is_still_valid() {
+        // As after a kill: frames flushed so far are on disk and the count matches them.
+        let dir = tempfile::tempdir().unwrap();
+        let m = cmu();
+        let path = dir.path().join("killed.bvh");
+        let mut r = Recording::create(path.clone(), &m.skeleton, m.frame_time).unwrap();
+        let counters = Counters::default();
+        for f in 0..300 {
+            r.push(m.frame(f), &counters);
+        }
+        std::mem::forget(r);
+        let back = crate::bvh::read_file(&path).unwrap();
+        assert!(back.warnings.is_empty(), "{:?}", back.warnings);
+        assert!(back.frames() > 0 && back.frames() <= 300);
+    }
+}

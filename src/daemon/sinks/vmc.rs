@@ -1,0 +1,302 @@
+//! The VMC output's thread: poses released at their due time from a heap, the spin budget
+//! that keeps it punctual without burning a core, and the encoder writing datagrams straight
+//! to a blocking socket.
+
+use std::net::SocketAddr;
+use std::sync::atomic::Ordering::Relaxed;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use glam::{Quat, Vec3};
+
+use crate::core::skeleton::Skeleton;
+use crate::daemon::bus::OutEvent;
+use crate::daemon::config::SendMode;
+use crate::daemon::metrics::Counters;
+use crate::protocol::vmc;
+
+/// How long before a due send the VMC sender stops sleeping and spins: a sleeping (virtual)
+/// CPU can take longer than that to wake.
+pub(crate) const SPIN_AHEAD: Duration = Duration::from_micros(150);
+
+/// Spinning is rationed to this share of one core (refilled with wall time, at most
+/// `SPIN_BURST` banked); past it the sender sleeps to the deadline itself. Every-frame output
+/// of 100 streams would otherwise spin most of the time.
+pub(crate) const SPIN_SHARE: f64 = 0.1;
+pub(crate) const SPIN_BURST: Duration = Duration::from_millis(20);
+
+pub(crate) struct SpinBudget {
+    left: Duration,
+    last: Instant,
+}
+
+impl SpinBudget {
+    fn new() -> SpinBudget {
+        SpinBudget {
+            left: SPIN_BURST,
+            last: Instant::now(),
+        }
+    }
+
+    /// Whether a spin of `d` is allowed now (and if so, it is spent).
+    fn take(&mut self, now: Instant, d: Duration) -> bool {
+        self.left = (self.left + (now - self.last).mul_f64(SPIN_SHARE)).min(SPIN_BURST);
+        self.last = now;
+        if self.left >= d {
+            self.left -= d;
+            true
+        } else {
+            false
+        }
+    }
+
+    fn can(&self) -> bool {
+        self.left >= SPIN_AHEAD
+    }
+}
+
+/// One send waiting for its time.
+pub(crate) struct Due {
+    at: Instant,
+    seq: u64,
+    ev: OutEvent,
+}
+
+impl PartialEq for Due {
+    fn eq(&self, o: &Self) -> bool {
+        (self.at, self.seq) == (o.at, o.seq)
+    }
+}
+impl Eq for Due {}
+impl PartialOrd for Due {
+    fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for Due {
+    fn cmp(&self, o: &Self) -> std::cmp::Ordering {
+        // Earliest first out of a max-heap.
+        (o.at, o.seq).cmp(&(self.at, self.seq))
+    }
+}
+
+/// The VMC output's own thread. Poses are released at their due time (decided a little ahead
+/// by the pipeline) from a heap ordered by due time, so streams interleave correctly. It
+/// keeps time itself rather than on tokio's timer, which ticks in whole milliseconds: it
+/// sleeps in the channel's `recv_deadline` (a futex wait to the nanosecond) with the
+/// thread's timer slack cut from the default 50 µs, and sends on a blocking socket, each
+/// datagram straight from the encoder's buffer.
+pub(crate) fn vmc_sender(
+    rx: crossbeam_channel::Receiver<OutEvent>,
+    sock: std::net::UdpSocket,
+    target: SocketAddr,
+    bundle_bytes: usize,
+    mode: SendMode,
+    counters: Arc<Counters>,
+) {
+    use crossbeam_channel::RecvTimeoutError;
+    set_timer_slack_ns(1_000);
+    raise_priority();
+    let mut w = VmcWriter {
+        enc: vmc::Encoder::default(),
+        start: Instant::now(),
+        skeleton: None,
+        names: Vec::new(),
+        pos: Vec::new(),
+        rot: Vec::new(),
+    };
+    let mut heap = std::collections::BinaryHeap::<Due>::new();
+    let mut seq = 0u64;
+    let mut open = true;
+    let mut spin = SpinBudget::new();
+    while open || !heap.is_empty() {
+        // Sleep to SPIN_AHEAD before the next due send, then spin the rest (while the
+        // budget lasts).
+        if let Some(at) = heap.peek().map(|d| d.at) {
+            let now = Instant::now();
+            if open && at > now && at - now <= SPIN_AHEAD && spin.take(now, at - now) {
+                while Instant::now() < at {
+                    std::hint::spin_loop();
+                }
+            }
+        }
+        let now = Instant::now();
+        while heap.peek().is_some_and(|d| d.at <= now || !open) {
+            let d = heap.pop().expect("peeked");
+            w.send(d, &sock, target, bundle_bytes, &counters);
+        }
+        if !open {
+            continue;
+        }
+        let got = match heap.peek() {
+            Some(d) if spin.can() => rx.recv_deadline(d.at.checked_sub(SPIN_AHEAD).unwrap_or(d.at)),
+            Some(d) => rx.recv_deadline(d.at),
+            None => rx.recv().map_err(|_| RecvTimeoutError::Disconnected),
+        };
+        let ev = match got {
+            Ok(ev) => ev,
+            Err(RecvTimeoutError::Timeout) => continue,
+            Err(RecvTimeoutError::Disconnected) => {
+                open = false;
+                continue;
+            }
+        };
+        let at = match &ev {
+            OutEvent::Limited {
+                changed,
+                due,
+                due_grid,
+                ..
+            } => {
+                // (In change mode `send_out` queues changed poses only.)
+                debug_assert!(mode != SendMode::Change || *changed);
+                let d = if mode == SendMode::Change {
+                    *due_grid
+                } else {
+                    *due
+                };
+                d.unwrap_or_else(Instant::now)
+            }
+            OutEvent::Passthrough(_) => Instant::now(),
+            _ => continue,
+        };
+        seq += 1;
+        heap.push(Due { at, seq, ev });
+    }
+}
+
+/// Asks for this thread to run first when it wakes: on a busy machine a due send otherwise
+/// waits behind the input workers for a scheduler slice (milliseconds). Linux: nice −10 for
+/// this thread (allowed to root or with CAP_SYS_NICE; otherwise it stays at the default and
+/// says so once at debug level). The thread sleeps between sends and does bounded work.
+pub(crate) fn raise_priority() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: gettid and setpriority take plain integers and affect only this thread.
+    unsafe {
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        if libc::setpriority(libc::PRIO_PROCESS, tid, -10) != 0 {
+            tracing::debug!("VMC sender thread keeps the default priority (no CAP_SYS_NICE)");
+        }
+    }
+}
+
+/// Asks Linux to wake this thread's timed sleeps within `ns` of their deadline (the default
+/// slack is 50 µs). Elsewhere a no-op.
+pub(crate) fn set_timer_slack_ns(ns: u64) {
+    #[cfg(target_os = "linux")]
+    // SAFETY: PR_SET_TIMERSLACK takes one integer argument and only affects this thread.
+    unsafe {
+        libc::prctl(libc::PR_SET_TIMERSLACK, ns as libc::c_ulong, 0, 0, 0);
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = ns;
+}
+
+pub(crate) struct VmcWriter {
+    enc: vmc::Encoder,
+    start: Instant,
+    /// The skeleton `names` was filled from (so names are copied once per stream, not per
+    /// frame).
+    skeleton: Option<Arc<Skeleton>>,
+    names: Vec<String>,
+    pos: Vec<Vec3>,
+    rot: Vec<Quat>,
+}
+
+impl VmcWriter {
+    fn send(
+        &mut self,
+        d: Due,
+        sock: &std::net::UdpSocket,
+        target: SocketAddr,
+        bundle_bytes: usize,
+        counters: &Counters,
+    ) {
+        let t = Instant::now();
+        let send = |x: &[u8]| match sock.send_to(x, target) {
+            Ok(_) => counters.datagrams_sent.fetch_add(1, Relaxed),
+            Err(_) => counters.output_errors.fetch_add(1, Relaxed),
+        };
+        match d.ev {
+            OutEvent::Limited {
+                values,
+                skeleton,
+                arrived,
+                ..
+            } => {
+                let pose = skeleton.pose(&values);
+                if !self
+                    .skeleton
+                    .as_ref()
+                    .is_some_and(|s| Arc::ptr_eq(s, &skeleton))
+                {
+                    self.names.clear();
+                    self.names
+                        .extend(skeleton.joints.iter().map(|j| j.name.clone()));
+                    self.skeleton = Some(skeleton);
+                }
+                self.pos.clear();
+                self.rot.clear();
+                self.pos
+                    .extend(pose.translations.iter().map(|t| t.as_vec3()));
+                self.rot.extend(pose.rotations.iter().map(|q| q.as_quat()));
+                let t = self.start.elapsed().as_secs_f32();
+                self.enc.encode(
+                    &self.names,
+                    &self.pos,
+                    &self.rot,
+                    t,
+                    bundle_bytes,
+                    &mut |x| {
+                        send(x);
+                    },
+                );
+                if let Some(a) = arrived {
+                    // koma's own share: from when the pose could go (arrived and due) to sent.
+                    let done = Instant::now();
+                    counters.record_latency(done.saturating_duration_since(a.max(d.at)));
+                    let off = if done > d.at {
+                        done - d.at
+                    } else {
+                        d.at - done
+                    };
+                    counters.record_jitter(off);
+                }
+            }
+            OutEvent::Passthrough(b) => {
+                send(&b);
+            }
+            _ => {}
+        }
+        counters
+            .vmc_out_ns
+            .fetch_add(t.elapsed().as_nanos() as u64, Relaxed);
+    }
+}
+
+#[cfg(test)]
+mod spin_tests {
+    use super::*;
+
+    /// The VMC sender spins at most `SPIN_SHARE` of the wall time, with `SPIN_BURST` banked.
+    #[test]
+    fn spinning_is_rationed() {
+        let mut b = SpinBudget::new();
+        let t0 = b.last;
+        let us = Duration::from_micros;
+        // The banked burst: 20 ms of spins at once, then no more.
+        let mut spent = Duration::ZERO;
+        while b.take(t0, us(150)) {
+            spent += us(150);
+        }
+        assert!(spent <= SPIN_BURST && spent > SPIN_BURST - us(150));
+        assert!(!b.can());
+        // One second later: a tenth of it is spendable, never more than the burst.
+        let t1 = t0 + Duration::from_secs(1);
+        assert!(b.take(t1, SPIN_BURST));
+        assert!(!b.take(t1, us(1)));
+        let t2 = t1 + Duration::from_millis(1);
+        assert!(b.take(t2, us(99)));
+        assert!(!b.take(t2, us(2)));
+    }
+}
