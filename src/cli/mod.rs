@@ -15,6 +15,7 @@ use crate::bvh::{self, Motion};
 use crate::core::detect::Rule;
 use crate::core::keys::KeyParams;
 use crate::core::pipeline::{PartsFile, PipelineConfig, TimingEntry};
+use crate::core::settings;
 use crate::core::signal::{FilterKind, Span, SpeedKind};
 use crate::core::timing::Inbetweens;
 use crate::offline::analysis::{analyze, analyze_with_curves, Analysis};
@@ -99,7 +100,7 @@ pub enum Command {
     /// second for each sender (a VMC monitor).
     Monitor {
         /// Where to listen (a VMC receiver's usual port).
-        #[arg(long, default_value = "127.0.0.1:39539")]
+        #[arg(long, default_value = settings::ports::VMC_RECEIVER)]
         bind: SocketAddr,
         /// Stop after this many seconds (default: until Ctrl-C).
         #[arg(long)]
@@ -111,7 +112,7 @@ pub enum Command {
     Replay {
         file: PathBuf,
         /// Where to send (the daemon's koma input).
-        #[arg(long, default_value = "127.0.0.1:39543")]
+        #[arg(long, default_value = settings::ports::KOMA_INPUT)]
         to: SocketAddr,
         /// `koma` (lossless, any skeleton) or `vmc` (Unity bones and coordinates).
         #[arg(long, default_value = "koma")]
@@ -120,7 +121,7 @@ pub enum Command {
         #[arg(long)]
         bonemap: Option<PathBuf>,
         /// VMC: bundle size limit in bytes (0 = unbundled).
-        #[arg(long, default_value_t = 1200)]
+        #[arg(long, default_value_t = settings::BUNDLE_BYTES)]
         bundle_bytes: usize,
         /// Multiple of real time; 0 = as fast as possible.
         #[arg(long, default_value_t = 1.0)]
@@ -169,17 +170,17 @@ pub enum View {
 #[derive(Args, Debug, Clone)]
 pub struct TimingArgs {
     /// Output time base, grid frames per second.
-    #[arg(long, default_value_t = 24.0)]
+    #[arg(long, default_value_t = settings::GRID_FPS)]
     pub grid_fps: f64,
     /// Exposure: 3 = on threes (8 drawings/s at 24 fps), 2 = on twos (12), 1 = on ones.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = settings::EXPOSURE, value_parser = parse_exposure)]
     pub on: u32,
     /// `auto` fills the exposure grid; a number places that many inbetweens between keys.
     #[arg(long, default_value = "auto")]
     pub inbetweens: String,
     /// Spacing weight of every key in [0, 1]: 0 = even spacing, 1 = strongly bunched
     /// toward the keys (slow in / slow out).
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = settings::EASE, value_parser = parse_ease)]
     pub ease: f64,
     /// Per-key overrides: a JSON list of {"frame", "weight"} / {"frame", "hold"}.
     #[arg(long)]
@@ -215,6 +216,18 @@ impl TimingArgs {
     }
 }
 
+/// `--on`: a whole number of grid frames, checked by [`settings::exposure`].
+fn parse_exposure(s: &str) -> Result<u32, String> {
+    let on: u32 = s.parse().map_err(|e| format!("{e}"))?;
+    settings::exposure(on as f64).map_err(|e| e.to_string())
+}
+
+/// `--ease`: a weight, checked by [`settings::ease`].
+fn parse_ease(s: &str) -> Result<f64, String> {
+    let w: f64 = s.parse().map_err(|e| format!("{e}"))?;
+    settings::ease(w).map_err(|e| e.to_string())
+}
+
 /// Detection options shared by the commands.
 #[derive(Args, Debug, Clone)]
 pub struct DetectArgs {
@@ -235,13 +248,13 @@ pub struct DetectArgs {
     #[arg(long, default_value_t = 0.0)]
     pub eps: f64,
     /// Koma rule: minimum rise of speed within the lookahead (rad/s for rotation speed).
-    #[arg(long, default_value_t = KeyParams::default().min_rise)]
+    #[arg(long, default_value_t = settings::MIN_RISE)]
     pub min_rise: f64,
     /// Koma rule: minimum rise as a fraction of the joint's recent peak speed.
-    #[arg(long, default_value_t = KeyParams::default().rise_frac)]
+    #[arg(long, default_value_t = settings::RISE_FRAC)]
     pub rise_frac: f64,
     /// Koma rule: minimum gap between two keys of one joint (frames or duration).
-    #[arg(long, default_value = "250ms")]
+    #[arg(long, default_value_t = settings::MIN_GAP)]
     pub min_gap: Span,
     /// Koma rule: do not key the frames where a motion settles into a hold.
     #[arg(long)]
@@ -259,9 +272,7 @@ impl DetectArgs {
                 self.min_rise
             );
         }
-        if !(0.0..=1.0).contains(&self.rise_frac) {
-            bail!("--rise-frac must be in [0, 1], got {}", self.rise_frac);
-        }
+        settings::rise_frac(self.rise_frac).map_err(|e| anyhow::anyhow!("--rise-frac: {e}"))?;
         Ok(KeyParams {
             rule: self.rule,
             window: self.window,
@@ -719,6 +730,10 @@ fn load_config(path: Option<&Path>) -> Result<crate::daemon::config::Config> {
 
 fn cmd_check_config(file: &Path) -> Result<()> {
     let c = load_config(Some(file))?;
+    // The parts file is part of the configuration: read and check it too.
+    c.pipeline
+        .load()
+        .with_context(|| format!("{}: pipeline.parts", file.display()))?;
     println!(
         "{}: ok — {} input(s), {} output(s), delay {} ms",
         file.display(),

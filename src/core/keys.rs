@@ -7,15 +7,18 @@
 use serde::Serialize;
 
 use crate::core::detect::{DetectParams, Rule};
+use crate::core::settings;
 use crate::core::signal::{FilterKind, FilterSpec, Span, SpeedKind};
 
 /// Key-detection settings as a user gives them.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct KeyParams {
     pub rule: Rule,
-    /// Filter window; `None` = the rule's default (paper: 20 frames; koma: 200 ms).
+    /// Filter window; `None` = the rule's default ([`settings::PAPER_WINDOW`],
+    /// [`settings::WINDOW`]).
     pub window: Option<Span>,
-    /// Lookahead K; `None` = the rule's default (paper: 10 frames; koma: 150 ms).
+    /// Lookahead K; `None` = the rule's default ([`settings::PAPER_LOOKAHEAD`],
+    /// [`settings::LOOKAHEAD`]).
     pub lookahead: Option<Span>,
     pub filter: FilterKind,
     pub speed: SpeedKind,
@@ -39,9 +42,9 @@ impl Default for KeyParams {
             filter: FilterKind::Centered,
             speed: SpeedKind::Rotation,
             eps: 0.0,
-            min_rise: 0.2,
-            rise_frac: 0.1,
-            min_gap: Span::Millis(250.0),
+            min_rise: settings::MIN_RISE,
+            rise_frac: settings::RISE_FRAC,
+            min_gap: settings::MIN_GAP,
             settle: true,
         }
     }
@@ -67,15 +70,15 @@ impl KeyParams {
 
     pub fn window_or_default(&self) -> Span {
         self.window.unwrap_or(match self.rule {
-            Rule::Paper => Span::Frames(20),
-            Rule::Koma => Span::Millis(200.0),
+            Rule::Paper => settings::PAPER_WINDOW,
+            Rule::Koma => settings::WINDOW,
         })
     }
 
     pub fn lookahead_or_default(&self) -> Span {
         self.lookahead.unwrap_or(match self.rule {
-            Rule::Paper => Span::Frames(10),
-            Rule::Koma => Span::Millis(150.0),
+            Rule::Paper => settings::PAPER_LOOKAHEAD,
+            Rule::Koma => settings::LOOKAHEAD,
         })
     }
 

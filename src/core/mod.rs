@@ -10,12 +10,15 @@
 //!   drawings out — with per-part animation and timing overrides.
 //! - [`sampling`]: the pose at a source time over any frame source, and the frames that
 //!   held drawings make (one implementation for the bake and the live stream).
+//! - [`settings`]: every default as a named constant and the one check of each bounded
+//!   value (for the command line, the TOML configuration and live control).
 //! - [`stream`]: a live stream's core — pose history and the limited output, frame by frame.
 
 pub mod detect;
 pub mod keys;
 pub mod pipeline;
 pub mod sampling;
+pub mod settings;
 pub mod signal;
 pub mod skeleton;
 pub mod stream;

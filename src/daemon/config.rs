@@ -13,7 +13,8 @@ use toml::Value;
 
 use crate::core::detect::Rule;
 use crate::core::keys::KeyParams;
-use crate::core::pipeline::PipelineConfig;
+use crate::core::pipeline::{PartsFile, PipelineConfig};
+use crate::core::settings::{self, ports, SettingError};
 use crate::core::signal::{FilterKind, FilterSpec, Span, SpeedKind};
 
 /// The default configuration, as shipped in `config/koma.toml`.
@@ -203,6 +204,28 @@ impl Ctx {
         v
     }
 
+    /// A number checked by one of [`settings`]' validators.
+    fn checked<T>(
+        &mut self,
+        t: &Table,
+        path: &str,
+        key: &str,
+        default: T,
+        check: impl Fn(f64) -> Result<T, SettingError>,
+    ) -> T {
+        if !t.contains_key(key) {
+            return default;
+        }
+        let v = self.num(t, path, key, f64::NAN, f64::NEG_INFINITY, f64::INFINITY);
+        if v.is_nan() {
+            return default;
+        }
+        check(v).unwrap_or_else(|e| {
+            self.err(&join(path, key), e.to_string());
+            default
+        })
+    }
+
     fn span(&mut self, t: &Table, path: &str, key: &str, default: Span) -> Span {
         match t.get(key) {
             None => default,
@@ -350,8 +373,8 @@ impl Config {
         }
         let keys = KeyParams {
             rule,
-            window: Some(c.span(p, path, "window", Span::Millis(200.0))),
-            lookahead: Some(c.span(p, path, "lookahead", Span::Millis(150.0))),
+            window: Some(c.span(p, path, "window", settings::WINDOW)),
+            lookahead: Some(c.span(p, path, "lookahead", settings::LOOKAHEAD)),
             filter,
             speed: c.choice(
                 p,
@@ -366,11 +389,11 @@ impl Config {
             ),
             eps: 0.0,
             min_rise: c.num(p, path, "min_rise", d.min_rise, 0.0, 1e6),
-            rise_frac: c.num(p, path, "rise_frac", d.rise_frac, 0.0, 1.0),
+            rise_frac: c.checked(p, path, "rise_frac", d.rise_frac, settings::rise_frac),
             min_gap: c.span(p, path, "min_gap", d.min_gap),
             settle: c.bool(p, path, "settle", true),
         };
-        let delay = c.span(p, path, "delay", Span::Millis(750.0));
+        let delay = c.span(p, path, "delay", Span::Millis(settings::OUTPUT_DELAY_MS));
         let delay_ms = match delay {
             Span::Millis(ms) => ms,
             Span::Frames(_) => {
@@ -378,14 +401,14 @@ impl Config {
                     "pipeline.delay",
                     "give the output delay as a duration (\"750ms\")",
                 );
-                750.0
+                settings::OUTPUT_DELAY_MS
             }
         };
         let parts = c.str(p, path, "parts", "");
         let pipeline = PipelineSection {
-            grid_fps: c.num(p, path, "grid_fps", 24.0, 1.0, 240.0),
-            on: c.num(p, path, "on", 3.0, 1.0, 8.0) as u32,
-            ease: c.num(p, path, "ease", 0.5, 0.0, 1.0),
+            grid_fps: c.num(p, path, "grid_fps", settings::GRID_FPS, 1.0, 240.0),
+            on: c.checked(p, path, "on", settings::EXPOSURE, settings::exposure),
+            ease: c.checked(p, path, "ease", settings::EASE, settings::ease),
             delay_ms,
             parts: (!parts.is_empty()).then(|| PathBuf::from(parts)),
             keys,
@@ -435,7 +458,7 @@ impl Config {
         c.known(ct, "control", &["enabled", "bind"]);
         let control = Control {
             enabled: c.bool(ct, "control", "enabled", true),
-            bind: c.addr(ct, "control", "bind", "127.0.0.1:39542"),
+            bind: c.addr(ct, "control", "bind", ports::CONTROL),
         };
 
         let inputs_v = match c.array(&root, "", "inputs") {
@@ -461,9 +484,9 @@ impl Config {
                 c.err(&join(&path, "type"), "missing (\"vmc\" or \"koma\")");
             }
             let default_bind = if kind == InputKind::Vmc {
-                "127.0.0.1:39541"
+                ports::VMC_INPUT
             } else {
-                "127.0.0.1:39543"
+                ports::KOMA_INPUT
             };
             let bind = c.addr(t, &path, "bind", default_bind);
             let mut allow = Vec::new();
@@ -501,9 +524,15 @@ impl Config {
                         &["type", "target", "bundle_bytes", "send", "passthrough"],
                     );
                     outputs.push(Output::Vmc {
-                        target: c.addr(t, &path, "target", "127.0.0.1:39539"),
-                        bundle_bytes: c.num(t, &path, "bundle_bytes", 1200.0, 0.0, 65000.0)
-                            as usize,
+                        target: c.addr(t, &path, "target", ports::VMC_RECEIVER),
+                        bundle_bytes: c.num(
+                            t,
+                            &path,
+                            "bundle_bytes",
+                            settings::BUNDLE_BYTES as f64,
+                            0.0,
+                            65000.0,
+                        ) as usize,
                         send: c.choice(
                             t,
                             &path,
@@ -520,7 +549,7 @@ impl Config {
                 "events" => {
                     c.known(t, &path, &["type", "target"]);
                     outputs.push(Output::Events {
-                        target: c.addr(t, &path, "target", "127.0.0.1:39544"),
+                        target: c.addr(t, &path, "target", ports::EVENTS),
                     });
                 }
                 "bvh" => {
@@ -577,6 +606,16 @@ impl PipelineSection {
             output_delay_s: Some(self.delay_ms / 1000.0),
             ..PipelineConfig::default()
         }
+    }
+
+    /// [`pipeline_config`](PipelineSection::pipeline_config) with the parts file, if one is
+    /// named, read and checked: what the daemon runs and what `koma check-config` checks.
+    pub fn load(&self) -> anyhow::Result<PipelineConfig> {
+        let mut pcfg = self.pipeline_config();
+        if let Some(p) = &self.parts {
+            pcfg.parts = Some(PartsFile::load(p)?);
+        }
+        Ok(pcfg)
     }
 
     /// The smallest output delay that covers the filter delay, the lookahead, (koma rule) the

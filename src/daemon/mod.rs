@@ -35,7 +35,6 @@ use tokio::sync::{broadcast, mpsc};
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 
-use crate::core::pipeline::PartsFile;
 use crate::daemon::bus::{OutHandle, OutTx};
 use crate::daemon::config::{Config, Input, InputKind, Output, SendMode};
 use crate::daemon::control::control_task;
@@ -102,10 +101,7 @@ pub async fn run_with(
     counters: Arc<Counters>,
 ) -> Result<Arc<Counters>> {
     let tracker = TaskTracker::new();
-    let mut pcfg = cfg.pipeline.pipeline_config();
-    if let Some(p) = &cfg.pipeline.parts {
-        pcfg.parts = Some(PartsFile::load(p)?);
-    }
+    let pcfg = cfg.pipeline.load()?;
     let mut outs = Vec::new();
     // Threads of the outputs that block (recorders) or keep time (VMC senders).
     let mut threads = Vec::new();

@@ -1,6 +1,7 @@
 //! The live control messages, sans-io: `/koma/set/{exposure,ease,window,lookahead,rule}`
 //! parsed into a [`ControlCmd`], and `/koma/status` (answered by the daemon's control task).
 
+use crate::core::settings;
 use crate::core::signal::Span;
 use crate::protocol::osc::{self, Message};
 
@@ -55,10 +56,11 @@ pub fn parse_control(m: &Message) -> Result<Option<ControlCmd>, String> {
         "/koma/set/exposure" => {
             let (stream, rest) = stream_and(&args);
             let on = match rest.first() {
-                Some(Arg::Int(i)) if (1..=8).contains(i) => *i as u32,
-                Some(Arg::Float(f)) if (1.0..=8.0).contains(f) && f.fract() == 0.0 => *f as u32,
+                Some(Arg::Int(i)) => settings::exposure(*i as f64),
+                Some(Arg::Float(f)) => settings::exposure(*f as f64),
                 _ => return Err("exposure: expected an int from 1 to 8".into()),
-            };
+            }
+            .map_err(|e| format!("exposure: {e}"))?;
             let part = match rest.get(1) {
                 Some(Arg::Str(p)) => Some(p.to_string()),
                 None => None,
@@ -68,16 +70,13 @@ pub fn parse_control(m: &Message) -> Result<Option<ControlCmd>, String> {
         }
         "/koma/set/ease" => {
             let (stream, rest) = stream_and(&args);
-            match rest.first() {
-                Some(Arg::Float(f)) if (0.0..=1.0).contains(f) => Ok(Some(ControlCmd::Ease {
-                    stream,
-                    weight: *f as f64,
-                })),
-                Some(Arg::Double(f)) if (0.0..=1.0).contains(f) => {
-                    Ok(Some(ControlCmd::Ease { stream, weight: *f }))
-                }
-                _ => Err("ease: expected a float from 0 to 1".into()),
+            let weight = match rest.first() {
+                Some(Arg::Float(f)) => settings::ease(*f as f64),
+                Some(Arg::Double(f)) => settings::ease(*f),
+                _ => return Err("ease: expected a float from 0 to 1".into()),
             }
+            .map_err(|e| format!("ease: {e}"))?;
+            Ok(Some(ControlCmd::Ease { stream, weight }))
         }
         "/koma/set/window" | "/koma/set/lookahead" => {
             let (stream, rest) = stream_and(&args);

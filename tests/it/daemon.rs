@@ -405,6 +405,44 @@ fn config_errors_are_reported_together() {
     );
 }
 
+/// `check-config` reads the parts file the configuration names: a bad one fails the check.
+#[test]
+fn check_config_reads_the_parts_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let parts = dir.path().join("parts.toml");
+    std::fs::write(
+        &parts,
+        "[[part]]\nname = \"body\"\njoints = [\"*\"]\non = 9\n",
+    )
+    .unwrap();
+    let cfg = dir.path().join("koma.toml");
+    std::fs::write(
+        &cfg,
+        format!("[pipeline]\nparts = {:?}\n", parts.display().to_string()),
+    )
+    .unwrap();
+    let out = assert_cmd::Command::cargo_bin("koma")
+        .unwrap()
+        .arg("check-config")
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(
+        err.contains("part[0].on: expected 1 to 8, found 9"),
+        "{err}"
+    );
+    std::fs::remove_file(&parts).unwrap();
+    let out = assert_cmd::Command::cargo_bin("koma")
+        .unwrap()
+        .arg("check-config")
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn live_control_changes_exposure_rejects_bad_values_and_answers_status() {
     let m = bvh::read_file(bundled()).unwrap();

@@ -1,0 +1,122 @@
+//! The one source of settings: every default as a named constant, and the one check of each
+//! bounded value, used alike by the command line (clap), the daemon's TOML configuration and
+//! live control.
+//!
+//! Pure: no I/O. Error messages name no key; each caller prefixes its own (`--on`,
+//! `pipeline.on`, `/koma/set/exposure`).
+
+use std::ops::RangeInclusive;
+
+use thiserror::Error;
+
+use crate::core::signal::Span;
+
+/// Grid frames per second of the output time base.
+pub const GRID_FPS: f64 = 24.0;
+/// Exposure, grid frames per drawing: on threes.
+pub const EXPOSURE: u32 = 3;
+/// Exposures koma accepts (on ones to on eights).
+pub const EXPOSURE_RANGE: RangeInclusive<u32> = 1..=8;
+/// Spacing weight of every key: halfway between even spacing and bunched toward the keys.
+pub const EASE: f64 = 0.5;
+/// Spacing weights koma accepts.
+pub const EASE_RANGE: RangeInclusive<f64> = 0.0..=1.0;
+
+/// Filter window and lookahead of the koma rule.
+pub const WINDOW: Span = Span::Millis(200.0);
+pub const LOOKAHEAD: Span = Span::Millis(150.0);
+/// Filter window and lookahead of the paper's rule.
+pub const PAPER_WINDOW: Span = Span::Frames(20);
+pub const PAPER_LOOKAHEAD: Span = Span::Frames(10);
+/// Koma rule: minimum gap between two keys of one joint.
+pub const MIN_GAP: Span = Span::Millis(250.0);
+/// Koma rule: minimum rise of speed within the lookahead (rad/s for rotation speed).
+pub const MIN_RISE: f64 = 0.2;
+/// Koma rule: minimum rise as a fraction of the joint's recent peak speed.
+pub const RISE_FRAC: f64 = 0.1;
+/// Rise fractions koma accepts.
+pub const RISE_FRAC_RANGE: RangeInclusive<f64> = 0.0..=1.0;
+
+/// The live output delay D.
+pub const OUTPUT_DELAY_MS: f64 = 750.0;
+/// VMC bundle size limit, bytes.
+pub const BUNDLE_BYTES: usize = 1200;
+
+/// Default addresses (all loopback).
+pub mod ports {
+    /// Where VMC receivers (VSeeFace, Warudo, EVMC4U…) usually listen.
+    pub const VMC_RECEIVER: &str = "127.0.0.1:39539";
+    /// The daemon's VMC input.
+    pub const VMC_INPUT: &str = "127.0.0.1:39541";
+    /// The daemon's control port.
+    pub const CONTROL: &str = "127.0.0.1:39542";
+    /// The daemon's input for koma's own OSC messages.
+    pub const KOMA_INPUT: &str = "127.0.0.1:39543";
+    /// The events output's target.
+    pub const EVENTS: &str = "127.0.0.1:39544";
+}
+
+/// A value outside what koma accepts.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum SettingError {
+    #[error("expected {} to {}, found {found}", EXPOSURE_RANGE.start(), EXPOSURE_RANGE.end())]
+    Exposure { found: f64 },
+    #[error("expected {} to {}, found {found}", EASE_RANGE.start(), EASE_RANGE.end())]
+    Ease { found: f64 },
+    #[error("expected {} to {}, found {found}", RISE_FRAC_RANGE.start(), RISE_FRAC_RANGE.end())]
+    RiseFrac { found: f64 },
+}
+
+/// An exposure in grid frames: a whole number in [`EXPOSURE_RANGE`].
+pub fn exposure(on: f64) -> Result<u32, SettingError> {
+    let r = *EXPOSURE_RANGE.start() as f64..=*EXPOSURE_RANGE.end() as f64;
+    if r.contains(&on) && on.fract() == 0.0 {
+        Ok(on as u32)
+    } else {
+        Err(SettingError::Exposure { found: on })
+    }
+}
+
+/// A spacing weight in [`EASE_RANGE`].
+pub fn ease(weight: f64) -> Result<f64, SettingError> {
+    if EASE_RANGE.contains(&weight) {
+        Ok(weight)
+    } else {
+        Err(SettingError::Ease { found: weight })
+    }
+}
+
+/// A rise fraction in [`RISE_FRAC_RANGE`].
+pub fn rise_frac(frac: f64) -> Result<f64, SettingError> {
+    if RISE_FRAC_RANGE.contains(&frac) {
+        Ok(frac)
+    } else {
+        Err(SettingError::RiseFrac { found: frac })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::pipeline::PipelineConfig;
+
+    /// The pipeline's own defaults are these constants.
+    #[test]
+    fn pipeline_defaults_are_the_named_constants() {
+        let d = PipelineConfig::default();
+        assert_eq!(d.grid_fps, GRID_FPS);
+        assert_eq!(d.on, EXPOSURE);
+        assert_eq!(d.ease, EASE);
+        assert_eq!(d.keys.min_gap, MIN_GAP);
+    }
+
+    #[test]
+    fn exposure_is_a_whole_number_from_one_to_eight() {
+        assert_eq!(exposure(3.0), Ok(3));
+        assert!(exposure(0.0).is_err() && exposure(9.0).is_err() && exposure(2.5).is_err());
+        assert_eq!(
+            exposure(9.0).unwrap_err().to_string(),
+            "expected 1 to 8, found 9"
+        );
+    }
+}
