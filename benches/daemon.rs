@@ -120,7 +120,7 @@ fn cpu_s() -> f64 {
 /// round robin), as the daemon does with many senders: with many streams their state no
 /// longer fits in cache.
 fn core_bench(joints: usize, streams: usize) -> f64 {
-    let sk = daemon::session::vmc_skeleton(&bone_names(joints - 1));
+    let sk = koma::protocol::vmc::skeleton(&bone_names(joints - 1));
     let frames = core_frames(200_000 / joints.max(1) * 23);
     let cfg = PipelineConfig {
         output_delay_s: Some(0.6),
@@ -158,7 +158,7 @@ const ISSUE_PIPELINE: &str =
 /// the issue's settings) each fed 6 s at 100 Hz so every ring has wrapped. Returns
 /// (RSS KiB per stream, live heap KiB per stream, history bytes per stream).
 fn memory_per_stream(n: usize) -> (f64, f64, usize) {
-    let sk = daemon::session::vmc_skeleton(&bench_names());
+    let sk = koma::protocol::vmc::skeleton(&bench_names());
     let cfg = Config::from_toml(ISSUE_PIPELINE)
         .unwrap()
         .pipeline
@@ -213,25 +213,7 @@ fn koma_start_rss_kib() -> Option<u64> {
 
 /// VMC decode alone, one thread, hot: OSC walk + frame assembly of one 56-bone bundle, frames/s.
 fn decode_bench() -> f64 {
-    use koma::protocol::osc::{walk, Message, Visitor};
-    use koma::protocol::vmc::Assembler;
-    struct V<'s> {
-        asm: &'s mut Assembler,
-        frames: usize,
-    }
-    impl<'a> Visitor<'a> for V<'_> {
-        fn message(&mut self, m: Message<'a>) {
-            let f = &mut self.frames;
-            self.asm.message(&m, &mut |_| *f += 1);
-        }
-        fn bundle_end(&mut self, depth: usize) {
-            if depth == 0 {
-                let f = &mut self.frames;
-                self.asm.bundle_end(&mut |_| *f += 1);
-            }
-        }
-        fn malformed(&mut self, _: &'static str) {}
-    }
+    use koma::protocol::vmc::{Assembled, Assembler};
     let frames: Vec<Vec<u8>> = (0..100)
         .map(|f| vmc_frame(&bench_names(), f).remove(0))
         .collect();
@@ -240,14 +222,15 @@ fn decode_bench() -> f64 {
     let mut best: f64 = 0.0;
     for _ in 0..3 {
         let t = Instant::now();
-        let mut v = V {
-            asm: &mut asm,
-            frames: 0,
-        };
+        let mut count = 0usize;
         for i in 0..n {
-            walk(&frames[i % frames.len()], &mut v);
+            asm.datagram(&frames[i % frames.len()], usize::MAX, &mut |e| {
+                if let Assembled::Frame(_) = e {
+                    count += 1;
+                }
+            });
         }
-        std::hint::black_box(v.frames);
+        std::hint::black_box(count);
         best = best.max(n as f64 / t.elapsed().as_secs_f64());
     }
     best

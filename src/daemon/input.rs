@@ -16,6 +16,7 @@ use tokio_util::sync::CancellationToken;
 use tokio_util::udp::UdpFramed;
 
 use crate::core::pipeline::PipelineConfig;
+use crate::core::skeleton::POSITION_QUAT;
 use crate::daemon::bus::{send_out, OutEvent, OutHandle};
 use crate::daemon::config::{Input, InputKind};
 use crate::daemon::metrics::Counters;
@@ -23,7 +24,7 @@ use crate::daemon::session::*;
 use crate::protocol::control::ControlCmd;
 use crate::protocol::native::{self, NativeMsg};
 use crate::protocol::osc::{self, walk, DatagramCodec, Message, Visitor};
-use crate::protocol::vmc::{Assembler, Handled};
+use crate::protocol::vmc::{Assembled, Assembler, Handled};
 
 pub(crate) struct InputTask {
     pub(crate) input: Input,
@@ -157,78 +158,48 @@ impl InputTask {
             )
         });
         stream.last_seen = now;
-        struct V<'s> {
-            stream: &'s mut Stream,
-            outs: &'s [OutHandle],
-            counters: &'s Counters,
-            bytes: &'s Bytes,
-            now: Instant,
-            messages: usize,
-            max_messages: usize,
-        }
-        impl<'a, 's> Visitor<'a> for V<'s> {
-            fn message(&mut self, m: Message<'a>) {
-                self.messages += 1;
-                if self.messages > self.max_messages {
-                    self.counters.messages_over_limit.fetch_add(1, Relaxed);
-                    return;
-                }
-                let Kind::Vmc { asm, .. } = &mut self.stream.kind else {
-                    return;
-                };
-                let mut frame = None;
-                let h = asm.message(&m, &mut |a| frame = Some(assembled(a)));
-                if let Some((n, v)) = frame {
-                    vmc_frame(self.stream, n, v, self.now, self.outs, self.counters);
-                }
-                match h {
-                    Handled::Malformed => {
-                        self.counters.malformed.fetch_add(1, Relaxed);
-                        self.stream.malformed += 1;
-                    }
-                    Handled::TooManyJoints => {
-                        self.counters.joints_refused.fetch_add(1, Relaxed);
-                    }
-                    Handled::Unknown => {
-                        self.counters.unknown_address.fetch_add(1, Relaxed);
-                    }
-                    Handled::Other => send_out(
-                        self.outs,
-                        self.counters,
-                        OutEvent::Passthrough(self.bytes.slice_ref(m.raw)),
-                    ),
-                    Handled::Transform | Handled::Boundary => {}
-                }
-            }
-            fn bundle_end(&mut self, depth: usize) {
-                if depth != 0 {
-                    return;
-                }
-                let Kind::Vmc { asm, .. } = &mut self.stream.kind else {
-                    return;
-                };
-                let mut frame = None;
-                asm.bundle_end(&mut |a| frame = Some(assembled(a)));
-                if let Some((n, v)) = frame {
-                    vmc_frame(self.stream, n, v, self.now, self.outs, self.counters);
-                }
-            }
-            fn malformed(&mut self, _why: &'static str) {
-                self.counters.malformed.fetch_add(1, Relaxed);
-                self.stream.malformed += 1;
-            }
-        }
-        let mut v = V {
-            stream,
-            outs: &self.outs,
-            counters: &self.counters,
-            bytes,
-            now,
-            messages: 0,
-            max_messages: self.limits.max_messages,
+        let Kind::Vmc { asm, .. } = &mut stream.kind else {
+            return;
         };
-        walk(bytes, &mut v);
-        let over = v.messages > v.max_messages;
+        // Frames and pass-through, in datagram order, go out once the walk is done: the
+        // assembler lives in the stream they go to.
+        let mut pending = Vec::new();
+        let (counters, mut malformed, mut over) = (&*self.counters, 0, false);
+        asm.datagram(bytes, self.limits.max_messages, &mut |e| match e {
+            Assembled::Frame(a) => {
+                let mut v = Vec::with_capacity(a.names.len() * POSITION_QUAT.len());
+                a.frame_values(&mut v);
+                pending.push(VmcPending::Frame(a.names.len(), v));
+            }
+            Assembled::Message { handled, message } => match handled {
+                Handled::Malformed => malformed += 1,
+                Handled::TooManyJoints => {
+                    counters.joints_refused.fetch_add(1, Relaxed);
+                }
+                Handled::Unknown => {
+                    counters.unknown_address.fetch_add(1, Relaxed);
+                }
+                Handled::Other => {
+                    pending.push(VmcPending::Passthrough(bytes.slice_ref(message.raw)))
+                }
+                Handled::Transform | Handled::Boundary => {}
+            },
+            Assembled::OverLimit => {
+                counters.messages_over_limit.fetch_add(1, Relaxed);
+                over = true;
+            }
+            Assembled::Malformed(_) => malformed += 1,
+        });
+        counters.malformed.fetch_add(malformed, Relaxed);
+        stream.malformed += malformed;
+        for p in pending {
+            match p {
+                VmcPending::Frame(n, v) => vmc_frame(stream, n, v, now, &self.outs, counters),
+                VmcPending::Passthrough(b) => {
+                    send_out(&self.outs, counters, OutEvent::Passthrough(b))
+                }
+            }
+        }
         if over {
             self.log_once(
                 2,
@@ -435,15 +406,20 @@ impl InputTask {
         };
         if let Kind::Vmc { asm, .. } = &mut s.kind {
             let mut frame = None;
-            asm.flush(&mut |a| frame = Some(assembled(a)));
+            asm.flush(&mut |a| {
+                let mut v = Vec::new();
+                a.frame_values(&mut v);
+                frame = Some((a.names.len(), v));
+            });
             if let Some((n, v)) = frame {
                 vmc_frame(&mut s, n, v, Instant::now(), &self.outs, &self.counters);
             }
         }
-        if let Kind::Vmc { warmup, .. } = &mut s.kind {
+        if let Kind::Vmc { warmup, asm, .. } = &mut s.kind {
             if s.core.is_none() && !warmup.is_empty() {
                 let w = std::mem::take(warmup);
-                build_vmc_core(&mut s, w, &self.outs, &self.counters);
+                let joints = asm.names.len();
+                build_vmc_core(&mut s, w, joints, &self.outs, &self.counters);
             }
         }
         finish_core(&mut s, &self.outs, &self.counters);
@@ -530,4 +506,12 @@ impl InputTask {
             _ => {}
         }
     }
+}
+
+/// What a VMC datagram hands on once its walk is done.
+enum VmcPending {
+    /// A frame: joints, channel values of the VMC skeleton.
+    Frame(usize, Vec<f64>),
+    /// A VMC message that is not a bone transform.
+    Passthrough(Bytes),
 }

@@ -9,49 +9,11 @@ use std::time::{Duration, Instant};
 
 use crate::core::detect::EventKind;
 use crate::core::pipeline::PipelineConfig;
-use crate::core::skeleton::{Joint, Skeleton, POSITION_QUAT};
+use crate::core::skeleton::Skeleton;
 use crate::core::stream::{Precision, StreamCore};
 use crate::daemon::bus::{send_out, OutEvent, OutHandle};
 use crate::daemon::metrics::Counters;
-use crate::protocol::vmc::Assembler;
-
-/// A VMC stream's joints: "Root" with every bone as its child, each carrying its position
-/// and its quaternion as received ([`POSITION_QUAT`]); recordings write the quaternions as
-/// ZXY Euler angles.
-pub fn vmc_skeleton(names: &[String]) -> Skeleton {
-    Skeleton {
-        joints: names
-            .iter()
-            .enumerate()
-            .map(|(i, n)| Joint {
-                name: n.clone(),
-                parent: if i == 0 { None } else { Some(0) },
-                offset: glam::DVec3::ZERO,
-                channels: POSITION_QUAT.to_vec(),
-                first_channel: i * POSITION_QUAT.len(),
-                end_site: None,
-            })
-            .collect(),
-    }
-}
-
-/// The assembled frame as (joints, channel values of the VMC skeleton).
-pub(crate) fn assembled(a: &Assembler) -> (usize, Vec<f64>) {
-    let mut v = Vec::with_capacity(a.names.len() * POSITION_QUAT.len());
-    vmc_values(a, &mut v);
-    (a.names.len(), v)
-}
-
-/// The bones as channel values of [`vmc_skeleton`]: position and quaternion as received
-/// (f32 widened, so nothing is lost and no trigonometry is spent).
-pub(crate) fn vmc_values(asm: &Assembler, out: &mut Vec<f64>) {
-    out.clear();
-    for (p, q) in asm.pos.iter().zip(&asm.rot) {
-        out.extend_from_slice(&[
-            p.x as f64, p.y as f64, p.z as f64, q.x as f64, q.y as f64, q.z as f64, q.w as f64,
-        ]);
-    }
-}
+use crate::protocol::vmc::{self, Assembler};
 
 pub(crate) enum Kind {
     Vmc {
@@ -183,7 +145,7 @@ pub(crate) fn vmc_frame(
         warmup.push((now, values));
         if warmup.len() >= WARMUP {
             let w = std::mem::take(warmup);
-            build_vmc_core(s, w, outs, counters);
+            build_vmc_core(s, w, joints, outs, counters);
         }
         return;
     }
@@ -194,10 +156,14 @@ pub(crate) fn vmc_frame(
 pub(crate) fn build_vmc_core(
     s: &mut Stream,
     warmup: Vec<(Instant, Vec<f64>)>,
+    joints: usize,
     outs: &[OutHandle],
     counters: &Counters,
 ) {
-    let Kind::Vmc { asm, joints, .. } = &mut s.kind else {
+    let Kind::Vmc {
+        asm, joints: built, ..
+    } = &mut s.kind
+    else {
         return;
     };
     let mut dts: Vec<f64> = warmup
@@ -211,8 +177,9 @@ pub(crate) fn build_vmc_core(
         .copied()
         .unwrap_or(1.0 / 60.0)
         .clamp(1.0 / 240.0, 1.0 / 15.0);
-    *joints = asm.names.len();
-    let sk = vmc_skeleton(&asm.names);
+    // The bones the assembler knew when the last warm-up frame ended (names only grow).
+    *built = joints;
+    let sk = vmc::skeleton(&asm.names[..joints]);
     let n = sk.channel_count();
     start_core(s, sk, ft, outs, counters);
     for (_, mut v) in warmup {

@@ -1,7 +1,8 @@
 //! The VMC protocol (Virtual Motion Capture, OSC over UDP): turning a sender's messages into
 //! frames, and held poses back into VMC bundles.
 //!
-//! Owns: the VMC addresses koma reads and writes, [`Assembler`] (one sender's bones → frames)
+//! Owns: the VMC addresses koma reads and writes, [`Assembler`] (one sender's datagrams →
+//! frames, through [`Assembler::datagram`]), the VMC stream's [`skeleton`]
 //! and [`Encoder`] (a pose → datagrams of at most N bytes, `/VMC/Ext/T` and
 //! `/VMC/Ext/OK` last, as VRM4U and others commit a frame on seeing them).
 //!
@@ -15,7 +16,8 @@ use std::collections::HashMap;
 
 use glam::{Quat, Vec3};
 
-use crate::protocol::osc::{Message, Writer};
+use crate::core::skeleton::{Joint, Skeleton, POSITION_QUAT};
+use crate::protocol::osc::{walk, Message, Visitor, Writer};
 
 pub const ROOT_POS: &str = "/VMC/Ext/Root/Pos";
 pub const BONE_POS: &str = "/VMC/Ext/Bone/Pos";
@@ -185,6 +187,107 @@ impl Assembler {
     }
 }
 
+/// What [`Assembler::datagram`] saw, in datagram order.
+#[derive(Debug)]
+pub enum Assembled<'a, 's> {
+    /// A frame ended: the assembler holds it (see [`Assembler::frame_values`]). Reported
+    /// before the message that ended it.
+    Frame(&'s Assembler),
+    /// One message, within the datagram's message limit, and what it meant.
+    Message {
+        handled: Handled,
+        message: Message<'a>,
+    },
+    /// A message beyond the limit: dropped unread.
+    OverLimit,
+    /// The OSC framing is broken here (the rest of that element is skipped).
+    Malformed(&'static str),
+}
+
+impl Assembler {
+    /// The one entry point for a sender's datagram: walks it (allocation-free), feeds every
+    /// message and top-level bundle end to the assembler and reports, in order, each frame
+    /// that ends, each message, and what was dropped or malformed. At most `max_messages`
+    /// messages are read.
+    pub fn datagram<'a>(
+        &mut self,
+        bytes: &'a [u8],
+        max_messages: usize,
+        on: &mut dyn for<'s> FnMut(Assembled<'a, 's>),
+    ) {
+        struct Walk<'x, 'a> {
+            asm: &'x mut Assembler,
+            on: &'x mut dyn for<'s> FnMut(Assembled<'a, 's>),
+            messages: usize,
+            max_messages: usize,
+        }
+        impl<'a> Visitor<'a> for Walk<'_, 'a> {
+            fn message(&mut self, m: Message<'a>) {
+                self.messages += 1;
+                if self.messages > self.max_messages {
+                    (self.on)(Assembled::OverLimit);
+                    return;
+                }
+                let on = &mut *self.on;
+                let handled = self.asm.message(&m, &mut |a| on(Assembled::Frame(a)));
+                (self.on)(Assembled::Message {
+                    handled,
+                    message: m,
+                });
+            }
+            fn bundle_end(&mut self, depth: usize) {
+                if depth == 0 {
+                    let on = &mut *self.on;
+                    self.asm.bundle_end(&mut |a| on(Assembled::Frame(a)));
+                }
+            }
+            fn malformed(&mut self, why: &'static str) {
+                (self.on)(Assembled::Malformed(why));
+            }
+        }
+        walk(
+            bytes,
+            &mut Walk {
+                asm: self,
+                on,
+                messages: 0,
+                max_messages,
+            },
+        );
+    }
+
+    /// The assembled frame as channel values of [`skeleton`]: per bone, position and
+    /// quaternion as received (f32 widened, so nothing is lost and no trigonometry is spent).
+    pub fn frame_values(&self, out: &mut Vec<f64>) {
+        out.clear();
+        for (p, q) in self.pos.iter().zip(&self.rot) {
+            out.extend_from_slice(&[
+                p.x as f64, p.y as f64, p.z as f64, q.x as f64, q.y as f64, q.z as f64, q.w as f64,
+            ]);
+        }
+    }
+}
+
+/// A VMC stream's joints: "Root" with every bone as its child, each carrying its position
+/// and its quaternion as received ([`POSITION_QUAT`]); recordings write the quaternions as
+/// ZXY Euler angles.
+pub fn skeleton(names: &[String]) -> Skeleton {
+    Skeleton {
+        joints: names
+            .iter()
+            .enumerate()
+            .map(|(i, n)| Joint {
+                name: n.clone(),
+                parent: if i == 0 { None } else { Some(0) },
+                offset: glam::DVec3::ZERO,
+                channels: POSITION_QUAT.to_vec(),
+                first_channel: i * POSITION_QUAT.len(),
+                end_site: None,
+            })
+            .collect(),
+    }
+}
+
 fn write_transform(w: &mut Writer, addr: &str, name: &str, p: Vec3, q: Quat) {
     w.str(addr);
     w.str(",sfffffff");
@@ -276,23 +379,16 @@ pub fn bundle_raw(messages: &[&[u8]], out: &mut Vec<u8>) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::protocol::osc::{walk, Visitor};
 
-    struct Feed<'s>(&'s mut Assembler, usize, usize);
-    impl<'a, 's> Visitor<'a> for Feed<'s> {
-        fn message(&mut self, m: Message<'a>) {
-            let mut n = 0;
-            self.0.message(&m, &mut |_| n += 1);
-            self.1 += n;
-        }
-        fn bundle_end(&mut self, _: usize) {
-            let mut n = 0;
-            self.0.bundle_end(&mut |_| n += 1);
-            self.1 += n;
-        }
-        fn malformed(&mut self, _: &'static str) {
-            self.2 += 1;
-        }
+    /// Feeds one datagram; returns (frames ended, malformed elements).
+    fn feed(asm: &mut Assembler, d: &[u8]) -> (usize, usize) {
+        let (mut frames, mut malformed) = (0, 0);
+        asm.datagram(d, usize::MAX, &mut |e| match e {
+            Assembled::Frame(_) => frames += 1,
+            Assembled::Malformed(_) => malformed += 1,
+            _ => {}
+        });
+        (frames, malformed)
     }
 
     fn pose(n: usize) -> (Vec<String>, Vec<Vec3>, Vec<Quat>) {
@@ -328,16 +424,17 @@ mod tests {
                 assert!(dgrams[0].len() > 4000, "{}", dgrams[0].len());
             }
             let mut asm = Assembler::new(256);
-            let mut f = Feed(&mut asm, 0, 0);
+            let mut f = (0, 0);
             // Three frames in a row, so a sender without terminators is learnt too.
             for _ in 0..3 {
                 for d in &dgrams {
-                    walk(d, &mut f);
+                    let (a, b) = feed(&mut asm, d);
+                    f = (f.0 + a, f.1 + b);
                 }
             }
-            f.0.flush(&mut |_| f.1 += 1);
+            asm.flush(&mut |_| f.0 += 1);
             assert_eq!(
-                (f.1, f.2),
+                f,
                 (3, 0),
                 "limit {limit}: three whole frames, nothing malformed"
             );
@@ -366,10 +463,8 @@ mod tests {
             let r: Vec<Quat> = order.iter().map(|&i| rot[i]).collect();
             let mut dg = Vec::new();
             Encoder::default().encode(&n, &pick(&pos), &r, 0.0, 65000, &mut |d| dg = d.to_vec());
-            let mut f = Feed(&mut asm, 0, 0);
-            walk(&dg, &mut f);
             assert_eq!(
-                (f.1, f.2),
+                feed(&mut asm, &dg),
                 (1, 0),
                 "one whole frame (it ends at /VMC/Ext/T)"
             );

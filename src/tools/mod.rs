@@ -2,8 +2,10 @@
 //!
 //! - [`replay`]: a BVH file as a paced live stream (koma's OSC messages or VMC).
 //! - [`demo`]: the no-hardware demo — daemon, replay and bake in one command.
+//! - [`monitor`]: what arrives on a UDP port, per sender (a VMC monitor).
 //! - [`faults`]: a deterministic fault injector (loss, duplication, reordering, bursts).
 
 pub mod demo;
 pub mod faults;
+pub mod monitor;
 pub mod replay;
