@@ -1,0 +1,143 @@
+//! The option groups several commands share: drawing grid and spacing ([`TimingArgs`]) and
+//! key detection ([`DetectArgs`]). Defaults and checks come from
+//! [`settings`](crate::core::settings), as the TOML configuration's and live control's do.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Result};
+use clap::Args;
+
+use crate::core::detect::Rule;
+use crate::core::keys::KeyParams;
+use crate::core::pipeline::{PartsFile, PipelineConfig, TimingEntry};
+use crate::core::settings;
+use crate::core::signal::{FilterKind, Span, SpeedKind};
+use crate::core::timing::Inbetweens;
+
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum View {
+    Speed,
+    Timing,
+}
+
+/// Drawing-grid and spacing options.
+#[derive(Args, Debug, Clone)]
+pub struct TimingArgs {
+    /// Output time base, grid frames per second.
+    #[arg(long, default_value_t = settings::GRID_FPS)]
+    pub grid_fps: f64,
+    /// Exposure: 3 = on threes (8 drawings/s at 24 fps), 2 = on twos (12), 1 = on ones.
+    #[arg(long, default_value_t = settings::EXPOSURE, value_parser = parse_exposure)]
+    pub on: u32,
+    /// `auto` fills the exposure grid; a number places that many inbetweens between keys.
+    #[arg(long, default_value = "auto")]
+    pub inbetweens: String,
+    /// Spacing weight of every key in [0, 1]: 0 = even spacing, 1 = strongly bunched
+    /// toward the keys (slow in / slow out).
+    #[arg(long, default_value_t = settings::EASE, value_parser = parse_ease)]
+    pub ease: f64,
+    /// Per-key overrides: a JSON list of {"frame", "weight"} / {"frame", "hold"}.
+    #[arg(long)]
+    pub timing: Option<PathBuf>,
+    /// Per-part animation: a TOML file of `[[part]]` tables (see config/parts.toml).
+    #[arg(long)]
+    pub parts: Option<PathBuf>,
+}
+
+impl TimingArgs {
+    pub fn config(&self, keys: KeyParams) -> Result<PipelineConfig> {
+        let inbetweens = match self.inbetweens.as_str() {
+            "auto" => Inbetweens::Auto,
+            n => Inbetweens::Count(n.parse().map_err(|_| {
+                anyhow::anyhow!("--inbetweens: expected 'auto' or a number, found '{n}'")
+            })?),
+        };
+        Ok(PipelineConfig {
+            keys,
+            grid_fps: self.grid_fps,
+            on: self.on,
+            inbetweens,
+            ease: self.ease,
+            parts: self.parts.as_deref().map(PartsFile::load).transpose()?,
+            timing: self
+                .timing
+                .as_deref()
+                .map(TimingEntry::load)
+                .transpose()?
+                .unwrap_or_default(),
+            output_delay_s: None,
+        })
+    }
+}
+
+/// `--on`: a whole number of grid frames, checked by [`settings::exposure`].
+fn parse_exposure(s: &str) -> Result<u32, String> {
+    let on: u32 = s.parse().map_err(|e| format!("{e}"))?;
+    settings::exposure(on as f64).map_err(|e| e.to_string())
+}
+
+/// `--ease`: a weight, checked by [`settings::ease`].
+fn parse_ease(s: &str) -> Result<f64, String> {
+    let w: f64 = s.parse().map_err(|e| format!("{e}"))?;
+    settings::ease(w).map_err(|e| e.to_string())
+}
+
+/// Detection options shared by the commands.
+#[derive(Args, Debug, Clone)]
+pub struct DetectArgs {
+    /// Filter window: frames (20) or a duration (200ms). Default: 20 frames (paper rule),
+    /// 200ms (koma rule).
+    #[arg(long)]
+    pub window: Option<Span>,
+    /// Lookahead K: frames (10) or a duration (100ms). Default: 10 frames (paper), 150ms (koma).
+    #[arg(long)]
+    pub lookahead: Option<Span>,
+    #[arg(long, value_enum, default_value_t = FilterKind::Centered)]
+    pub filter: FilterKind,
+    #[arg(long, value_enum, default_value_t = SpeedKind::Rotation)]
+    pub speed: SpeedKind,
+    #[arg(long, value_enum, default_value_t = Rule::Koma)]
+    pub rule: Rule,
+    /// Zero tolerance on acceleration (speed units per frame).
+    #[arg(long, default_value_t = 0.0)]
+    pub eps: f64,
+    /// Koma rule: minimum rise of speed within the lookahead (rad/s for rotation speed).
+    #[arg(long, default_value_t = settings::MIN_RISE)]
+    pub min_rise: f64,
+    /// Koma rule: minimum rise as a fraction of the joint's recent peak speed.
+    #[arg(long, default_value_t = settings::RISE_FRAC)]
+    pub rise_frac: f64,
+    /// Koma rule: minimum gap between two keys of one joint (frames or duration).
+    #[arg(long, default_value_t = settings::MIN_GAP)]
+    pub min_gap: Span,
+    /// Koma rule: do not key the frames where a motion settles into a hold.
+    #[arg(long)]
+    pub no_settle: bool,
+}
+
+impl DetectArgs {
+    pub fn params(&self) -> Result<KeyParams> {
+        if !(self.eps >= 0.0 && self.eps.is_finite()) {
+            bail!("--eps must be a finite number ≥ 0, got {}", self.eps);
+        }
+        if !(self.min_rise >= 0.0 && self.min_rise.is_finite()) {
+            bail!(
+                "--min-rise must be a finite number ≥ 0, got {}",
+                self.min_rise
+            );
+        }
+        settings::rise_frac(self.rise_frac).map_err(|e| anyhow::anyhow!("--rise-frac: {e}"))?;
+        Ok(KeyParams {
+            rule: self.rule,
+            window: self.window,
+            lookahead: self.lookahead,
+            filter: self.filter,
+            speed: self.speed,
+            eps: self.eps,
+            min_rise: self.min_rise,
+            rise_frac: self.rise_frac,
+            min_gap: self.min_gap,
+            settle: !self.no_settle,
+        })
+    }
+}

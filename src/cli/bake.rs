@@ -1,0 +1,134 @@
+//! `koma bake` and `koma plot --view timing`: a file baked to limited animation, its report,
+//! and the timing figure of its drawings.
+
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+
+use super::analyze::joint_indices;
+use super::load;
+use crate::bvh;
+use crate::core::pipeline::PipelineConfig;
+use crate::offline::analysis::analyze_with_curves;
+use crate::offline::bake::{bake, BakeOptions, OutRate};
+use crate::offline::plot::{timing_svg, TimingFigure};
+
+pub(super) fn cmd_bake(
+    file: &Path,
+    output: &Path,
+    out_fps: &str,
+    report: Option<&Path>,
+    cfg: &PipelineConfig,
+) -> Result<()> {
+    let m = load(file)?;
+    let out = match out_fps {
+        "source" => OutRate::Source,
+        "grid" => OutRate::Fps(cfg.grid_fps),
+        v => match v.parse::<f64>() {
+            Ok(f) if f > 0.0 && f.is_finite() => OutRate::Fps(f),
+            _ => bail!("--out-fps: expected 'source', 'grid' or a positive number, found '{v}'"),
+        },
+    };
+    let b = bake(
+        &m,
+        &BakeOptions {
+            pipeline: cfg.clone(),
+            out,
+        },
+    )?;
+    bvh::write_file(output, &b.motion, bvh::WriteOptions { decimals: Some(6) })?;
+    let name = file
+        .file_name()
+        .map(|f| f.to_string_lossy().to_string())
+        .unwrap_or_default();
+    let r = b.report(&m, &name);
+    println!(
+        "{}: {:.2} s → {} drawings, {:.2} drawings/s (grid {} fps)",
+        file.display(),
+        r.source_seconds,
+        b.drawings.len(),
+        r.drawings_per_second,
+        r.grid_fps
+    );
+    for p in &r.parts {
+        let hist: Vec<String> = p
+            .hold_histogram
+            .iter()
+            .map(|(h, n)| format!("{h}:{n}"))
+            .collect();
+        println!(
+            "  part {:<8} on {}  {:>4} drawings ({} keys)  {:.2}/s  holds {}",
+            p.part,
+            p.on,
+            p.drawings,
+            p.keys,
+            p.drawings_per_second,
+            hist.join(" ")
+        );
+    }
+    let (k, n) = (&r.key_pose_error, &r.naive_key_pose_error);
+    println!(
+        "  key poses ({} keys), best drawing within ±1 grid frame: koma {:.3} units / {:.2}°, naive stepping {:.3} units / {:.2}° (body extent {:.1})",
+        k.keys, k.mean_position_error, k.mean_rotation_error_deg, n.mean_position_error, n.mean_rotation_error_deg, k.body_extent
+    );
+    if let Some(rp) = report {
+        std::fs::write(rp, serde_json::to_string_pretty(&r)?)
+            .with_context(|| format!("writing {}", rp.display()))?;
+        println!("wrote {}", rp.display());
+    }
+    println!(
+        "wrote {} ({} frames at {:.3} s)",
+        output.display(),
+        b.motion.frames(),
+        b.motion.frame_time
+    );
+    Ok(())
+}
+
+pub(super) fn cmd_plot_timing(
+    file: &Path,
+    cfg: &PipelineConfig,
+    joint: &str,
+    out: &Path,
+) -> Result<()> {
+    let m = load(file)?;
+    let j = joint_indices(&m, &[joint.to_string()])?.unwrap()[0];
+    let (_, curves) = analyze_with_curves(&m, &cfg.keys, j);
+    let b = bake(
+        &m,
+        &BakeOptions {
+            pipeline: cfg.clone(),
+            out: OutRate::Source,
+        },
+    )?;
+    let part = b.parts.of_joint[j];
+    let drawings: Vec<_> = b
+        .drawings
+        .iter()
+        .filter(|d| d.part == part)
+        .copied()
+        .collect();
+    let title = format!(
+        "{} — {} (part {}): drawings on {}s at {} fps",
+        file.file_name()
+            .map(|f| f.to_string_lossy())
+            .unwrap_or_default(),
+        m.skeleton.joints[j].name,
+        b.parts.names[part],
+        b.parts.on[part],
+        cfg.grid_fps
+    );
+    timing_svg(
+        out,
+        &TimingFigure {
+            title,
+            frame_time: m.frame_time,
+            grid_fps: cfg.grid_fps,
+            filtered: &curves.filtered,
+            drawings: &drawings,
+        },
+    )
+    .with_context(|| format!("writing {}", out.display()))?;
+    eprintln!("wrote {} ({} drawings)", out.display(), drawings.len());
+    Ok(())
+}

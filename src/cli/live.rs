@@ -1,0 +1,133 @@
+//! `koma run`, `koma check-config`, `koma replay` and `koma monitor`: the live commands, each
+//! on the shared [runtime](crate::runtime).
+
+use std::net::SocketAddr;
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+
+use super::{load, ReplayArgs};
+use crate::bvh::retarget::BoneMap;
+use crate::runtime::{cancel_on_signals, init_tracing, runtime};
+use crate::tools::replay::Format;
+
+pub(super) fn load_config(path: Option<&Path>) -> Result<crate::daemon::config::Config> {
+    match path {
+        None => Ok(crate::daemon::config::Config::default_config()),
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            crate::daemon::config::Config::from_toml(&text)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))
+        }
+    }
+}
+
+pub(super) fn cmd_check_config(file: &Path) -> Result<()> {
+    let c = load_config(Some(file))?;
+    // The parts file is part of the configuration: read and check it too.
+    c.pipeline
+        .load()
+        .with_context(|| format!("{}: pipeline.parts", file.display()))?;
+    println!(
+        "{}: ok — {} input(s), {} output(s), delay {} ms",
+        file.display(),
+        c.inputs.len(),
+        c.outputs.len(),
+        c.pipeline.delay_ms
+    );
+    Ok(())
+}
+
+pub(super) fn cmd_run(config: Option<&Path>) -> Result<()> {
+    init_tracing();
+    let cfg = load_config(config)?;
+    let rt = runtime()?;
+    rt.block_on(async move {
+        let sockets = crate::daemon::bind(&cfg)?;
+        for (i, s) in sockets.inputs.iter().enumerate() {
+            tracing::info!(input = i, kind = ?cfg.inputs[i].kind, bind = %s.local_addr()?, "listening");
+        }
+        for o in &cfg.outputs {
+            tracing::info!(output = ?o, "output");
+        }
+        let token = tokio_util::sync::CancellationToken::new();
+        cancel_on_signals(token.clone());
+        let counters = crate::daemon::run(cfg, sockets, token).await?;
+        let summary: Vec<String> = counters.snapshot().into_iter().filter(|(_, v)| *v > 0).map(|(k, v)| format!("{k}={v}")).collect();
+        eprintln!("koma: stopped; {}", summary.join(" "));
+        if let (Some(p50), Some(p99)) = (counters.latency_quantile_us(0.5), counters.latency_quantile_us(0.99)) {
+            eprintln!("koma: added latency beyond the delay: p50 < {p50} µs, p99 < {p99} µs");
+        }
+        if let (Some(p50), Some(p99)) = (counters.jitter_quantile_us(0.5), counters.jitter_quantile_us(0.99)) {
+            eprintln!("koma: send time against the ideal grid (± error): p50 < {p50} µs, p99 < {p99} µs");
+        }
+        Ok(())
+    })
+}
+
+/// `koma replay`: the format and bone map from the options, then the paced send.
+pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
+    let format = match a.format.as_str() {
+        "koma" => Format::Koma,
+        "vmc" => Format::Vmc {
+            bundle_bytes: a.bundle_bytes,
+        },
+        f => bail!("--format: expected 'koma' or 'vmc', found '{f}'"),
+    };
+    let bonemap = match &a.bonemap {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            Some(BoneMap::parse(&text, &p.display().to_string())?)
+        }
+        None => None,
+    };
+    let file = &a.file;
+    let m = load(file)?;
+    let stream = a.stream.clone().unwrap_or_else(|| {
+        file.file_stem()
+            .map(|s| s.to_string_lossy().to_string())
+            .unwrap_or_else(|| "replay".into())
+    });
+    let opts = crate::tools::replay::ReplayOptions {
+        format,
+        target: a.to,
+        stream,
+        speed: a.speed,
+        looped: a.looped,
+        start: a.start,
+        frames: a.frames,
+        end: true,
+    };
+    let rt = runtime()?;
+    let sent = rt.block_on(async {
+        let token = tokio_util::sync::CancellationToken::new();
+        cancel_on_signals(token.clone());
+        crate::tools::replay::replay_with(&m, &opts, bonemap.as_ref(), token, |p| {
+            use std::io::Write;
+            let total = if p.total == usize::MAX {
+                "∞".to_string()
+            } else {
+                p.total.to_string()
+            };
+            eprint!(
+                "\r{} → {}: {}/{} frames, {:.1} s   ",
+                opts.stream,
+                opts.target,
+                p.sent,
+                total,
+                p.elapsed.as_secs_f64()
+            );
+            let _ = std::io::stderr().flush();
+        })
+        .await
+    })?;
+    eprintln!();
+    println!("sent {sent} frames");
+    Ok(())
+}
+
+pub(super) fn cmd_monitor(bind: SocketAddr, seconds: Option<f64>) -> Result<()> {
+    crate::tools::monitor::run(bind, seconds, &mut std::io::stdout())
+}
