@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use koma::daemon::config::Config;
 use koma::daemon::metrics::Counters;
 use koma::daemon::{self, Sockets};
-use koma::protocol::native;
+use koma::protocol::koma_osc;
 use koma::tools::faults::{mangle, FaultPlan};
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
@@ -62,7 +62,7 @@ fn main() {
         let counters = Arc::new(Counters::default());
         let token = CancellationToken::new();
         let daemon = tokio::spawn(daemon::run_with(cfg, Sockets { inputs: vec![input], control: None }, token.clone(), counters.clone()));
-        let hierarchy = native::hierarchy_text(&m.skeleton);
+        let hierarchy = koma_osc::hierarchy_text(&m.skeleton);
         let t0 = Instant::now();
         let mut rss_start = None;
         let mut senders = Vec::new();
@@ -78,11 +78,11 @@ fn main() {
                 let mut sent = 0u64;
                 while start.elapsed().as_secs_f64() < secs {
                     let mut clean = Vec::with_capacity(m.frames() + 1);
-                    native::encode_skeleton(&mut buf, &id, m.frame_time, &hierarchy);
+                    koma_osc::encode_skeleton(&mut buf, &id, m.frame_time, &hierarchy);
                     clean.push(buf.clone());
                     for f in 0..m.frames() {
                         let seq = (lap as usize * m.frames() + f) as i32;
-                        native::encode_frame(&mut buf, &id, seq, seq as f64 * m.frame_time, m.frame(f));
+                        koma_osc::encode_frame(&mut buf, &id, seq, seq as f64 * m.frame_time, m.frame(f));
                         clean.push(buf.clone());
                     }
                     let plan = FaultPlan { seed: 1 + s as u64 * 7919 + lap, burst_at: 300 + (s * 13) % 500, ..FaultPlan::default() };
@@ -101,7 +101,7 @@ fn main() {
                     lap += 1;
                 }
                 let mut end = Vec::new();
-                native::encode_end(&mut end, &id);
+                koma_osc::encode_end(&mut end, &id);
                 let _ = sock.send_to(&end, target).await;
                 sent
             }));

@@ -69,7 +69,7 @@ pub(super) fn cmd_run(config: Option<&Path>) -> Result<()> {
 /// `koma replay`: the format and bone map from the options, then the paced send.
 pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
     let format = match a.format.as_str() {
-        "koma" => Format::Koma,
+        "koma" => Format::KomaOsc,
         "vmc" => Format::Vmc {
             bundle_bytes: a.bundle_bytes,
         },

@@ -26,7 +26,7 @@ pub struct Config {
     pub limits: Limits,
     pub control: Control,
     pub inputs: Vec<Input>,
-    pub outputs: Vec<Output>,
+    pub outputs: Vec<Sink>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -59,7 +59,9 @@ pub struct Control {
 #[serde(rename_all = "lowercase")]
 pub enum InputKind {
     Vmc,
-    Koma,
+    /// koma's own OSC messages ([`koma_osc`](crate::protocol::koma_osc)); `"koma"` in TOML.
+    #[serde(rename = "koma")]
+    KomaOsc,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -76,7 +78,7 @@ pub enum SendMode {
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
-pub enum Output {
+pub enum Sink {
     /// Held poses as VMC.
     Vmc {
         target: SocketAddr,
@@ -478,7 +480,7 @@ impl Config {
                 &path,
                 "type",
                 InputKind::Vmc,
-                &[("vmc", InputKind::Vmc), ("koma", InputKind::Koma)],
+                &[("vmc", InputKind::Vmc), ("koma", InputKind::KomaOsc)],
             );
             if !t.contains_key("type") {
                 c.err(&join(&path, "type"), "missing (\"vmc\" or \"koma\")");
@@ -523,7 +525,7 @@ impl Config {
                         &path,
                         &["type", "target", "bundle_bytes", "send", "passthrough"],
                     );
-                    outputs.push(Output::Vmc {
+                    outputs.push(Sink::Vmc {
                         target: c.addr(t, &path, "target", ports::VMC_RECEIVER),
                         bundle_bytes: c.num(
                             t,
@@ -548,7 +550,7 @@ impl Config {
                 }
                 "events" => {
                     c.known(t, &path, &["type", "target"]);
-                    outputs.push(Output::Events {
+                    outputs.push(Sink::Events {
                         target: c.addr(t, &path, "target", ports::EVENTS),
                     });
                 }
@@ -563,11 +565,11 @@ impl Config {
                             "a bvh output records raw input, limited output or both",
                         );
                     }
-                    outputs.push(Output::Bvh { dir, raw, limited });
+                    outputs.push(Sink::Bvh { dir, raw, limited });
                 }
                 "jsonl" => {
                     c.known(t, &path, &["type", "path"]);
-                    outputs.push(Output::Jsonl {
+                    outputs.push(Sink::Jsonl {
                         path: c.str(t, &path, "path", "-").to_string(),
                     });
                 }

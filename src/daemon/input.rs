@@ -22,8 +22,8 @@ use crate::daemon::config::{Input, InputKind};
 use crate::daemon::metrics::Counters;
 use crate::daemon::session::*;
 use crate::protocol::control::ControlCmd;
-use crate::protocol::native::{self, NativeMsg};
-use crate::protocol::osc::{self, walk, DatagramCodec, Message, Visitor};
+use crate::protocol::koma_osc::{self, Decoded, KomaMsg, KomaMsgError};
+use crate::protocol::osc::{self, DatagramCodec};
 use crate::protocol::vmc::{Assembled, Assembler, Handled};
 
 pub(crate) struct InputTask {
@@ -106,7 +106,7 @@ impl InputTask {
         let t = Instant::now();
         match self.input.kind {
             InputKind::Vmc => self.vmc_datagram(&bytes, from, now),
-            InputKind::Koma => self.koma_datagram(&bytes, from, now),
+            InputKind::KomaOsc => self.koma_datagram(&bytes, from, now),
         }
         self.counters
             .input_ns
@@ -149,7 +149,7 @@ impl InputTask {
         let stream = self.streams.entry(key.clone()).or_insert_with(|| {
             new_stream(
                 &key,
-                Kind::Vmc {
+                SenderState::Vmc {
                     asm: Assembler::new(max_joints),
                     warmup: Vec::new(),
                     joints: 0,
@@ -158,7 +158,7 @@ impl InputTask {
             )
         });
         stream.last_seen = now;
-        let Kind::Vmc { asm, .. } = &mut stream.kind else {
+        let SenderState::Vmc { asm, .. } = &mut stream.sender else {
             return;
         };
         // Frames and pass-through, in datagram order, go out once the walk is done: the
@@ -212,59 +212,35 @@ impl InputTask {
     }
 
     fn koma_datagram(&mut self, bytes: &Bytes, from: SocketAddr, now: Instant) {
-        struct V<'s> {
-            task: &'s mut InputTask,
-            from: SocketAddr,
-            now: Instant,
-            values: Vec<f64>,
-            messages: usize,
-        }
-        impl<'a, 's> Visitor<'a> for V<'s> {
-            fn message(&mut self, m: Message<'a>) {
-                self.messages += 1;
-                if self.messages > self.task.limits.max_messages {
-                    self.task.counters.messages_over_limit.fetch_add(1, Relaxed);
-                    self.task.log_once(
-                        2,
-                        "messages beyond limits.max_messages in one datagram dropped (logged once)",
-                    );
-                    return;
-                }
-                match native::decode(&m) {
-                    Ok(msg) => self
-                        .task
-                        .koma_message(msg, self.from, self.now, &mut self.values),
-                    Err(native::NativeError::UnknownAddress) => {
-                        self.task.counters.unknown_address.fetch_add(1, Relaxed);
-                    }
-                    Err(native::NativeError::WrongTypes) => {
-                        self.task.counters.malformed.fetch_add(1, Relaxed);
-                    }
-                }
+        let mut values = Vec::new();
+        let max_messages = self.limits.max_messages;
+        koma_osc::datagram(bytes, max_messages, &mut |d| match d {
+            Decoded::Message(msg) => self.koma_message(msg, from, now, &mut values),
+            Decoded::Rejected(KomaMsgError::UnknownAddress) => {
+                self.counters.unknown_address.fetch_add(1, Relaxed);
             }
-            fn malformed(&mut self, _why: &'static str) {
-                self.task.counters.malformed.fetch_add(1, Relaxed);
+            Decoded::Rejected(KomaMsgError::WrongTypes) | Decoded::Malformed(_) => {
+                self.counters.malformed.fetch_add(1, Relaxed);
             }
-        }
-        let mut v = V {
-            task: self,
-            from,
-            now,
-            values: Vec::new(),
-            messages: 0,
-        };
-        walk(bytes, &mut v);
+            Decoded::OverLimit => {
+                self.counters.messages_over_limit.fetch_add(1, Relaxed);
+                self.log_once(
+                    2,
+                    "messages beyond limits.max_messages in one datagram dropped (logged once)",
+                );
+            }
+        });
     }
 
     fn koma_message(
         &mut self,
-        msg: NativeMsg,
+        msg: KomaMsg,
         from: SocketAddr,
         now: Instant,
         values: &mut Vec<f64>,
     ) {
         match msg {
-            NativeMsg::Skeleton {
+            KomaMsg::Skeleton {
                 stream,
                 frame_time,
                 hierarchy,
@@ -274,7 +250,8 @@ impl InputTask {
                     return;
                 }
                 if let Some(s) = self.streams.get(stream) {
-                    if matches!(&s.kind, Kind::Koma { hierarchy: h, .. } if h == hierarchy) {
+                    if matches!(&s.sender, SenderState::KomaOsc { hierarchy: h, .. } if h == hierarchy)
+                    {
                         return;
                     }
                     // A new skeleton mid-stream: finish the old one, start again.
@@ -284,22 +261,24 @@ impl InputTask {
                 if !self.admit(stream) {
                     return;
                 }
-                let sk =
-                    match native::parse_hierarchy(hierarchy, &format!("{from} stream {stream}")) {
-                        Ok(sk) if sk.joints.len() <= self.limits.max_joints => sk,
-                        Ok(_) => {
-                            self.counters.joints_refused.fetch_add(1, Relaxed);
-                            return;
-                        }
-                        Err(e) => {
-                            self.counters.malformed.fetch_add(1, Relaxed);
-                            tracing::debug!(error = %e, "bad skeleton message");
-                            return;
-                        }
-                    };
+                let sk = match koma_osc::parse_hierarchy(
+                    hierarchy,
+                    &format!("{from} stream {stream}"),
+                ) {
+                    Ok(sk) if sk.joints.len() <= self.limits.max_joints => sk,
+                    Ok(_) => {
+                        self.counters.joints_refused.fetch_add(1, Relaxed);
+                        return;
+                    }
+                    Err(e) => {
+                        self.counters.malformed.fetch_add(1, Relaxed);
+                        tracing::debug!(error = %e, "bad skeleton message");
+                        return;
+                    }
+                };
                 let mut s = new_stream(
                     stream,
-                    Kind::Koma {
+                    SenderState::KomaOsc {
                         hierarchy: hierarchy.to_string(),
                         next_seq: None,
                     },
@@ -309,7 +288,7 @@ impl InputTask {
                 start_core(&mut s, sk, frame_time, &self.outs, &self.counters);
                 self.streams.insert(stream.to_string(), s);
             }
-            NativeMsg::Frame {
+            KomaMsg::Frame {
                 stream,
                 seq,
                 values: blob,
@@ -321,12 +300,12 @@ impl InputTask {
                 };
                 s.last_seen = now;
                 let n = s.skeleton.channel_count();
-                if !native::read_values(blob, n, values) {
+                if !koma_osc::read_values(blob, n, values) {
                     self.counters.malformed.fetch_add(1, Relaxed);
                     s.malformed += 1;
                     return;
                 }
-                let Kind::Koma { next_seq, .. } = &mut s.kind else {
+                let SenderState::KomaOsc { next_seq, .. } = &mut s.sender else {
                     return;
                 };
                 if let Some(want) = *next_seq {
@@ -336,9 +315,9 @@ impl InputTask {
                             let id = s.id.to_string();
                             let sk = (*s.skeleton).clone();
                             let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
-                            let kind = Kind::Koma {
-                                hierarchy: match &s.kind {
-                                    Kind::Koma { hierarchy, .. } => hierarchy.clone(),
+                            let kind = SenderState::KomaOsc {
+                                hierarchy: match &s.sender {
+                                    SenderState::KomaOsc { hierarchy, .. } => hierarchy.clone(),
                                     _ => String::new(),
                                 },
                                 next_seq: None,
@@ -349,7 +328,7 @@ impl InputTask {
                             start_core(&mut s2, sk, ft, &self.outs, &self.counters);
                             self.streams.insert(id.clone(), s2);
                             let s = self.streams.get_mut(&id).expect("just inserted");
-                            if let Kind::Koma { next_seq, .. } = &mut s.kind {
+                            if let SenderState::KomaOsc { next_seq, .. } = &mut s.sender {
                                 *next_seq = Some(seq.wrapping_add(1));
                             }
                             push_frame(s, values, Some(now), &self.outs, &self.counters);
@@ -372,13 +351,13 @@ impl InputTask {
                         }
                     }
                 }
-                let Kind::Koma { next_seq, .. } = &mut s.kind else {
+                let SenderState::KomaOsc { next_seq, .. } = &mut s.sender else {
                     return;
                 };
                 *next_seq = Some(seq.wrapping_add(1));
                 push_frame(s, values, Some(now), &self.outs, &self.counters);
             }
-            NativeMsg::End { stream } => {
+            KomaMsg::End { stream } => {
                 if self.streams.contains_key(stream) {
                     self.end_stream(stream, "end of stream");
                 }
@@ -404,7 +383,7 @@ impl InputTask {
         let Some(mut s) = self.streams.remove(id) else {
             return;
         };
-        if let Kind::Vmc { asm, .. } = &mut s.kind {
+        if let SenderState::Vmc { asm, .. } = &mut s.sender {
             let mut frame = None;
             asm.flush(&mut |a| {
                 let mut v = Vec::new();
@@ -415,7 +394,7 @@ impl InputTask {
                 vmc_frame(&mut s, n, v, Instant::now(), &self.outs, &self.counters);
             }
         }
-        if let Kind::Vmc { warmup, asm, .. } = &mut s.kind {
+        if let SenderState::Vmc { warmup, asm, .. } = &mut s.sender {
             if s.core.is_none() && !warmup.is_empty() {
                 let w = std::mem::take(warmup);
                 let joints = asm.names.len();

@@ -36,7 +36,7 @@ use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 
 use crate::daemon::bus::{OutHandle, OutTx};
-use crate::daemon::config::{Config, Input, InputKind, Output, SendMode};
+use crate::daemon::config::{Config, Input, InputKind, SendMode, Sink};
 use crate::daemon::control::control_task;
 use crate::daemon::input::InputTask;
 use crate::daemon::metrics::Counters;
@@ -107,7 +107,7 @@ pub async fn run_with(
     let mut threads = Vec::new();
     for o in &cfg.outputs {
         match o.clone() {
-            Output::Vmc {
+            Sink::Vmc {
                 target,
                 bundle_bytes,
                 send,
@@ -128,7 +128,7 @@ pub async fn run_with(
                     ..OutHandle::new(OutTx::Thread(tx))
                 });
             }
-            Output::Events { target } => {
+            Sink::Events { target } => {
                 let (tx, rx) = mpsc::channel(cfg.limits.queue);
                 let sock = UdpSocket::bind(local_for(target)).await?;
                 tracker.spawn(events_output(rx, sock, target, counters.clone()));
@@ -137,7 +137,7 @@ pub async fn run_with(
                     ..OutHandle::new(OutTx::Async(tx))
                 });
             }
-            Output::Jsonl { path } => {
+            Sink::Jsonl { path } => {
                 let (tx, rx) = mpsc::channel(cfg.limits.queue);
                 tracker.spawn(jsonl_output(rx, path, counters.clone()));
                 outs.push(OutHandle {
@@ -145,7 +145,7 @@ pub async fn run_with(
                     ..OutHandle::new(OutTx::Async(tx))
                 });
             }
-            Output::Bvh { dir, raw, limited } => {
+            Sink::Bvh { dir, raw, limited } => {
                 let (tx, rx) = crossbeam_channel::bounded(cfg.limits.queue.max(1024));
                 let c = counters.clone();
                 threads.push(std::thread::spawn(move || recorder(rx, dir, c)));

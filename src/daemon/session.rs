@@ -15,21 +15,27 @@ use crate::daemon::bus::{send_out, OutEvent, OutHandle};
 use crate::daemon::metrics::Counters;
 use crate::protocol::vmc::{self, Assembler};
 
-pub(crate) enum Kind {
+/// What a stream keeps of its sender's protocol between datagrams.
+pub(crate) enum SenderState {
+    /// VMC: the frame assembler, the first frames (buffered to measure the sender's frame
+    /// rate), and the joints the stream's skeleton was built with.
     Vmc {
         asm: Assembler,
         warmup: Vec<(Instant, Vec<f64>)>,
         joints: usize,
     },
-    Koma {
+    /// koma's own messages: the skeleton's hierarchy text and the sequence number expected
+    /// next.
+    KomaOsc {
         hierarchy: String,
         next_seq: Option<i32>,
     },
 }
 
+/// One performer's stream in an input task.
 pub(crate) struct Stream {
     pub(crate) id: Arc<str>,
-    pub(crate) kind: Kind,
+    pub(crate) sender: SenderState,
     pub(crate) core: Option<StreamCore>,
     pub(crate) skeleton: Arc<Skeleton>,
     pub(crate) part_names: Vec<Arc<str>>,
@@ -48,10 +54,10 @@ pub(crate) struct Stream {
     pub(crate) malformed: u64,
 }
 
-pub(crate) fn new_stream(id: &str, kind: Kind, pcfg: PipelineConfig) -> Stream {
+pub(crate) fn new_stream(id: &str, sender: SenderState, pcfg: PipelineConfig) -> Stream {
     Stream {
         id: Arc::from(id),
-        kind,
+        sender,
         core: None,
         skeleton: Arc::new(Skeleton::default()),
         part_names: Vec::new(),
@@ -75,9 +81,9 @@ pub(crate) fn start_core(
     counters: &Counters,
 ) {
     // VMC values are f32 on the wire: the history keeps them so, exactly.
-    let precision = match s.kind {
-        Kind::Vmc { .. } => Precision::F32,
-        Kind::Koma { .. } => Precision::F64,
+    let precision = match s.sender {
+        SenderState::Vmc { .. } => Precision::F32,
+        SenderState::KomaOsc { .. } => Precision::F64,
     };
     match StreamCore::with_precision(sk.clone(), frame_time, &s.pcfg, precision) {
         Ok(core) => {
@@ -121,7 +127,7 @@ pub(crate) fn vmc_frame(
     counters: &Counters,
 ) {
     const WARMUP: usize = 8;
-    let Kind::Vmc { joints: built, .. } = &mut s.kind else {
+    let SenderState::Vmc { joints: built, .. } = &mut s.sender else {
         return;
     };
     if s.core.is_some() && joints != *built {
@@ -138,7 +144,7 @@ pub(crate) fn vmc_frame(
         );
         s.core = None;
     }
-    let Kind::Vmc { warmup, .. } = &mut s.kind else {
+    let SenderState::Vmc { warmup, .. } = &mut s.sender else {
         return;
     };
     if s.core.is_none() {
@@ -160,9 +166,9 @@ pub(crate) fn build_vmc_core(
     outs: &[OutHandle],
     counters: &Counters,
 ) {
-    let Kind::Vmc {
+    let SenderState::Vmc {
         asm, joints: built, ..
-    } = &mut s.kind
+    } = &mut s.sender
     else {
         return;
     };
@@ -207,7 +213,7 @@ pub(crate) fn push_frame(
     }
     s.frames_in += 1;
     counters.frames_in.fetch_add(1, Relaxed);
-    if matches!(s.kind, Kind::Koma { .. }) {
+    if matches!(s.sender, SenderState::KomaOsc { .. }) {
         match s.last_input.as_mut() {
             Some(v) => v.copy_from_slice(values),
             None => s.last_input = Some(values.to_vec()),
@@ -235,7 +241,7 @@ pub(crate) fn push_frame(
         }
     }
     let t = Instant::now();
-    let taken = step_take(core.push(values));
+    let taken = take_step(core.push(values));
     counters
         .pipeline_ns
         .fetch_add(t.elapsed().as_nanos() as u64, Relaxed);
@@ -244,19 +250,20 @@ pub(crate) fn push_frame(
 
 pub(crate) fn finish_core(s: &mut Stream, outs: &[OutHandle], counters: &Counters) {
     let Some(core) = s.core.as_mut() else { return };
-    let taken = step_take(core.finish());
+    let taken = take_step(core.finish());
     emit(s, taken, None, outs, counters);
 }
 
-pub(crate) struct Taken {
+/// What one step of the stream core produced, moved out of it.
+pub(crate) struct StepEvents {
     drawings: Vec<crate::core::timing::Drawing>,
     keys: Vec<crate::core::pipeline::JointEvent>,
     limited: Vec<(usize, Vec<f64>)>,
 }
 
 /// Moves what a step produced out of the stream core (no copies on the per-frame path).
-pub(crate) fn step_take(step: &mut crate::core::stream::Step) -> Taken {
-    Taken {
+pub(crate) fn take_step(step: &mut crate::core::stream::Step) -> StepEvents {
+    StepEvents {
         drawings: std::mem::take(&mut step.events.drawings),
         keys: step
             .events
@@ -271,7 +278,7 @@ pub(crate) fn step_take(step: &mut crate::core::stream::Step) -> Taken {
 
 pub(crate) fn emit(
     s: &mut Stream,
-    t: Taken,
+    t: StepEvents,
     arrived: Option<Instant>,
     outs: &[OutHandle],
     counters: &Counters,

@@ -1,12 +1,20 @@
 //! The live control messages, sans-io: `/koma/set/{exposure,ease,window,lookahead,rule}`
-//! parsed into a [`ControlCmd`], and `/koma/status` (answered by the daemon's control task).
+//! parsed into a [`ControlCmd`], `/koma/status` recognised, and its reply
+//! (`/koma/status/reply`, the counters as name/value pairs) encoded.
 
-use crate::core::settings;
+use thiserror::Error;
+
+use crate::core::settings::{self, SettingError};
 use crate::core::signal::Span;
-use crate::protocol::osc::{self, Message};
+use crate::protocol::osc::{self, walk, Message, Visitor};
+
+/// Asks for the counters.
+pub const STATUS: &str = "/koma/status";
+/// The answer to [`STATUS`].
+pub const STATUS_REPLY: &str = "/koma/status/reply";
 
 /// Live control, broadcast to every input.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub enum ControlCmd {
     Exposure {
         stream: Option<String>,
@@ -32,10 +40,10 @@ pub enum ControlCmd {
 }
 
 /// Parses one control message into a command (or a status request).
-pub fn parse_control(m: &Message) -> Result<Option<ControlCmd>, String> {
+pub fn parse_control(m: &Message) -> Result<Option<ControlCmd>, ControlError> {
     let mut args = Vec::new();
     if !m.args_into(&mut args) {
-        return Err("malformed arguments".into());
+        return Err(ControlError::MalformedArguments);
     }
     use osc::Arg;
     fn stream_and<'x>(args: &[osc::Arg<'x>]) -> (Option<String>, Vec<osc::Arg<'x>>) {
@@ -44,27 +52,37 @@ pub fn parse_control(m: &Message) -> Result<Option<ControlCmd>, String> {
             _ => (None, args.to_vec()),
         }
     }
-    let span = |a: &Arg| -> Result<Span, String> {
+    let span = |a: &Arg| -> Result<Span, ControlError> {
         match a {
             Arg::Int(i) if *i > 0 => Ok(Span::Frames(*i as usize)),
-            Arg::Str(s) => s.parse::<Span>(),
-            _ => Err("expected frames (int) or a duration (\"200ms\")".into()),
+            Arg::Str(s) => s.parse::<Span>().map_err(ControlError::Span),
+            _ => Err(ControlError::Expected(
+                "expected frames (int) or a duration (\"200ms\")",
+            )),
         }
     };
     match m.addr {
-        "/koma/status" => Ok(None),
+        STATUS => Ok(None),
         "/koma/set/exposure" => {
             let (stream, rest) = stream_and(&args);
             let on = match rest.first() {
                 Some(Arg::Int(i)) => settings::exposure(*i as f64),
                 Some(Arg::Float(f)) => settings::exposure(*f as f64),
-                _ => return Err("exposure: expected an int from 1 to 8".into()),
+                _ => {
+                    return Err(ControlError::Expected(
+                        "exposure: expected an int from 1 to 8",
+                    ))
+                }
             }
-            .map_err(|e| format!("exposure: {e}"))?;
+            .map_err(|e| ControlError::OutOfRange("exposure", e))?;
             let part = match rest.get(1) {
                 Some(Arg::Str(p)) => Some(p.to_string()),
                 None => None,
-                _ => return Err("exposure: the part must be a string".into()),
+                _ => {
+                    return Err(ControlError::Expected(
+                        "exposure: the part must be a string",
+                    ))
+                }
             };
             Ok(Some(ControlCmd::Exposure { stream, part, on }))
         }
@@ -73,16 +91,19 @@ pub fn parse_control(m: &Message) -> Result<Option<ControlCmd>, String> {
             let weight = match rest.first() {
                 Some(Arg::Float(f)) => settings::ease(*f as f64),
                 Some(Arg::Double(f)) => settings::ease(*f),
-                _ => return Err("ease: expected a float from 0 to 1".into()),
+                _ => return Err(ControlError::Expected("ease: expected a float from 0 to 1")),
             }
-            .map_err(|e| format!("ease: {e}"))?;
+            .map_err(|e| ControlError::OutOfRange("ease", e))?;
             Ok(Some(ControlCmd::Ease { stream, weight }))
         }
         "/koma/set/window" | "/koma/set/lookahead" => {
             let (stream, rest) = stream_and(&args);
-            let s = span(rest.first().ok_or("expected a value")?)?;
+            let s = span(
+                rest.first()
+                    .ok_or(ControlError::Expected("expected a value"))?,
+            )?;
             if matches!(s, Span::Millis(ms) if ms <= 0.0) {
-                return Err("must be positive".into());
+                return Err(ControlError::Expected("must be positive"));
             }
             Ok(Some(if m.addr.ends_with("window") {
                 ControlCmd::Window { stream, span: s }
@@ -95,10 +116,91 @@ pub fn parse_control(m: &Message) -> Result<Option<ControlCmd>, String> {
             let rule = match rest.first() {
                 Some(Arg::Str("koma")) => crate::core::detect::Rule::Koma,
                 Some(Arg::Str("paper")) => crate::core::detect::Rule::Paper,
-                _ => return Err("rule: expected \"koma\" or \"paper\"".into()),
+                _ => {
+                    return Err(ControlError::Expected(
+                        "rule: expected \"koma\" or \"paper\"",
+                    ))
+                }
             };
             Ok(Some(ControlCmd::Rule { stream, rule }))
         }
-        _ => Err("unknown control address".into()),
+        _ => Err(ControlError::UnknownAddress),
     }
+}
+
+/// Why a control message was rejected.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum ControlError {
+    #[error("malformed arguments")]
+    MalformedArguments,
+    /// The OSC framing of the datagram is broken.
+    #[error("{0}")]
+    MalformedDatagram(&'static str),
+    #[error("{0}")]
+    Expected(&'static str),
+    #[error("{0}: {1}")]
+    OutOfRange(&'static str, SettingError),
+    #[error("{0}")]
+    Span(String),
+    #[error("unknown control address")]
+    UnknownAddress,
+}
+
+/// One request of a control datagram.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Request {
+    /// A live change for the input tasks.
+    Set(ControlCmd),
+    /// `/koma/status`: send the counters back.
+    Status,
+}
+
+/// A control message koma did not take: its address (`?` when the framing is broken) and
+/// why.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Rejected {
+    pub address: String,
+    pub error: ControlError,
+}
+
+/// Every request of a control datagram, in order.
+pub fn parse_datagram(bytes: &[u8]) -> Vec<Result<Request, Rejected>> {
+    struct Requests(Vec<Result<Request, Rejected>>);
+    impl<'a> Visitor<'a> for Requests {
+        fn message(&mut self, m: Message<'a>) {
+            self.0.push(match parse_control(&m) {
+                Ok(Some(cmd)) => Ok(Request::Set(cmd)),
+                Ok(None) => Ok(Request::Status),
+                Err(error) => Err(Rejected {
+                    address: m.addr.to_string(),
+                    error,
+                }),
+            });
+        }
+        fn malformed(&mut self, why: &'static str) {
+            self.0.push(Err(Rejected {
+                address: "?".into(),
+                error: ControlError::MalformedDatagram(why),
+            }));
+        }
+    }
+    let mut r = Requests(Vec::new());
+    walk(bytes, &mut r);
+    r.0
+}
+
+/// The reply to [`STATUS`]: each counter as a string and an int64, into `buf`.
+pub fn encode_status_reply(counters: &[(&'static str, u64)], buf: &mut Vec<u8>) {
+    let mut args = Vec::new();
+    for (k, v) in counters {
+        args.push(rosc::OscType::String((*k).into()));
+        args.push(rosc::OscType::Long(*v as i64));
+    }
+    osc::encode_rosc(
+        &rosc::OscPacket::Message(rosc::OscMessage {
+            addr: STATUS_REPLY.into(),
+            args,
+        }),
+        buf,
+    );
 }

@@ -4,9 +4,9 @@
 //! - [`osc`]: the allocation-free OSC reader and writer.
 //! - [`vmc`]: the VMC protocol (bone transforms assembled into frames; the encoder).
 //! - [`control`]: the live control messages.
-//! - [`native`]: koma's own OSC messages (any skeleton, lossless; events).
+//! - [`koma_osc`]: koma's own OSC messages, `/koma/...` (any skeleton, lossless; events).
 
 pub mod control;
-pub mod native;
+pub mod koma_osc;
 pub mod osc;
 pub mod vmc;

@@ -15,7 +15,7 @@ use anyhow::{Context, Result};
 use tokio_util::sync::CancellationToken;
 
 use crate::bvh;
-use crate::daemon::config::{Config, InputKind, Output};
+use crate::daemon::config::{Config, InputKind, Sink};
 use crate::daemon::{self, metrics::Counters};
 use crate::offline::bake::{bake, BakeOptions, OutRate};
 use crate::offline::plot;
@@ -45,7 +45,7 @@ pub fn run(o: &DemoOptions) -> Result<()> {
     cfg.control.enabled = false;
     let rec = o.dir.join("live");
     let _ = std::fs::remove_dir_all(&rec);
-    cfg.outputs.push(Output::Bvh {
+    cfg.outputs.push(Sink::Bvh {
         dir: rec.clone(),
         raw: true,
         limited: true,
@@ -53,12 +53,12 @@ pub fn run(o: &DemoOptions) -> Result<()> {
     let koma_in = cfg
         .inputs
         .iter()
-        .position(|i| i.kind == InputKind::Koma)
+        .position(|i| i.kind == InputKind::KomaOsc)
         .context("the default config has a koma input")?;
     let sockets = daemon::bind(&cfg)?;
     let target = sockets.inputs[koma_in].local_addr()?;
     let vmc_out = cfg.outputs.iter().find_map(|o| match o {
-        Output::Vmc { target, .. } => Some(*target),
+        Sink::Vmc { target, .. } => Some(*target),
         _ => None,
     });
     let pcfg = cfg.pipeline.pipeline_config();
@@ -86,7 +86,7 @@ pub fn run(o: &DemoOptions) -> Result<()> {
         let c = counters.clone();
         let quiet = o.quiet;
         let opts = ReplayOptions {
-            format: crate::tools::replay::Format::Koma,
+            format: crate::tools::replay::Format::KomaOsc,
             target,
             stream: "demo".into(),
             speed: o.speed,

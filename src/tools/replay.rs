@@ -2,7 +2,7 @@
 //! hardware.
 //!
 //! Owns: pacing (the file's own frame time × speed, measured against a monotonic clock so
-//! sleeps never accumulate drift; speed 0 = as fast as possible), the koma native framing
+//! sleeps never accumulate drift; speed 0 = as fast as possible), koma's own OSC messages
 //! (skeleton message first and about once a second, then one frame message per frame, then
 //! `/koma/end`), looping and ranges.
 
@@ -16,13 +16,13 @@ use tokio_util::sync::CancellationToken;
 use crate::bvh::retarget::{BoneMap, Retarget};
 use crate::bvh::Motion;
 use crate::core::skeleton::Pose;
-use crate::protocol::native;
+use crate::protocol::koma_osc;
 
 /// What goes on the wire.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Format {
-    /// koma's native skeleton + frame messages: lossless, any skeleton.
-    Koma,
+    /// koma's own OSC messages ([`koma_osc`]): skeleton + frames, lossless, any skeleton.
+    KomaOsc,
     /// VMC: Unity HumanBodyBones, Unity coordinates, T-pose-relative rotations.
     Vmc { bundle_bytes: usize },
 }
@@ -90,11 +90,11 @@ pub async fn replay_with(
         "[::]:0".parse()?
     };
     let sock = UdpSocket::bind(local).await?;
-    let hierarchy = native::hierarchy_text(&m.skeleton);
+    let hierarchy = koma_osc::hierarchy_text(&m.skeleton);
     let mut buf = Vec::new();
     let mut vmc = match o.format {
-        Format::Koma => {
-            native::encode_skeleton(&mut buf, &o.stream, m.frame_time, &hierarchy);
+        Format::KomaOsc => {
+            koma_osc::encode_skeleton(&mut buf, &o.stream, m.frame_time, &hierarchy);
             sock.send_to(&buf, o.target).await?;
             None
         }
@@ -153,11 +153,11 @@ pub async fn replay_with(
             match vmc.as_mut() {
                 None => {
                     if last_skeleton.elapsed() >= Duration::from_secs(1) {
-                        native::encode_skeleton(&mut buf, &o.stream, m.frame_time, &hierarchy);
+                        koma_osc::encode_skeleton(&mut buf, &o.stream, m.frame_time, &hierarchy);
                         sock.send_to(&buf, o.target).await?;
                         last_skeleton = Instant::now();
                     }
-                    native::encode_frame(
+                    koma_osc::encode_frame(
                         &mut buf,
                         &o.stream,
                         seq,
@@ -189,7 +189,7 @@ pub async fn replay_with(
         }
     }
     if o.end && vmc.is_none() {
-        native::encode_end(&mut buf, &o.stream);
+        koma_osc::encode_end(&mut buf, &o.stream);
         sock.send_to(&buf, o.target).await?;
     }
     progress(Progress {

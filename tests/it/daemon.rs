@@ -92,7 +92,7 @@ async fn replay_through_the_daemon_gives_the_in_process_drawings() {
     let noise = UdpSocket::bind("127.0.0.1:0").await.unwrap();
     let noise_task = tokio::spawn(async move {
         let mut frame = Vec::new();
-        koma::protocol::native::encode_frame(&mut frame, "cmu_131_01", 5, 0.0, &[1.0; 3]);
+        koma::protocol::koma_osc::encode_frame(&mut frame, "cmu_131_01", 5, 0.0, &[1.0; 3]);
         let junk: Vec<Vec<u8>> = vec![
             vec![0xff; 40],
             b"#bundle\0\0\0\0\0\0\0\0\x01\x00\x00\x00\x40/koma/frame\0".to_vec(),
@@ -106,7 +106,7 @@ async fn replay_through_the_daemon_gives_the_in_process_drawings() {
         }
     });
     let opts = ReplayOptions {
-        format: koma::tools::replay::Format::Koma,
+        format: koma::tools::replay::Format::KomaOsc,
         target,
         stream: "cmu_131_01".into(),
         speed: 8.0,
@@ -303,7 +303,7 @@ fn sigint_during_a_recording_leaves_a_valid_bvh_with_every_frame() {
     let rt = tokio::runtime::Runtime::new().unwrap();
     // Send part of the take without ending the stream, then interrupt the daemon.
     let opts = ReplayOptions {
-        format: koma::tools::replay::Format::Koma,
+        format: koma::tools::replay::Format::KomaOsc,
         target: addr,
         stream: "take".into(),
         speed: 10.0,
@@ -511,7 +511,7 @@ async fn live_control_changes_exposure_rejects_bad_values_and_answers_status() {
     assert_eq!(get("control_applied"), Some(1));
     // A stream started after the change is drawn on twos: about 12 drawings a second.
     let opts = ReplayOptions {
-        format: koma::tools::replay::Format::Koma,
+        format: koma::tools::replay::Format::KomaOsc,
         target,
         stream: "twos".into(),
         speed: 8.0,

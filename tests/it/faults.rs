@@ -9,7 +9,7 @@ use std::time::Duration;
 use koma::bvh::{self, Motion};
 use koma::daemon::config::Config;
 use koma::daemon::{self, Sockets};
-use koma::protocol::native;
+use koma::protocol::koma_osc;
 use koma::protocol::osc::{walk, Arg, Message, Visitor};
 use koma::tools::faults::{mangle, FaultPlan};
 use tokio::net::UdpSocket;
@@ -26,11 +26,11 @@ fn take(
 ) -> Vec<Vec<u8>> {
     let mut v = Vec::new();
     let mut buf = Vec::new();
-    native::encode_skeleton(
+    koma_osc::encode_skeleton(
         &mut buf,
         stream,
         m.frame_time,
-        &native::hierarchy_text(&m.skeleton),
+        &koma_osc::hierarchy_text(&m.skeleton),
     );
     v.push(buf.clone());
     for (k, f) in frames.enumerate() {
@@ -38,7 +38,7 @@ fn take(
         if let Some(&(_, x)) = poison.iter().find(|(p, _)| *p == f) {
             vals[4] = x;
         }
-        native::encode_frame(
+        koma_osc::encode_frame(
             &mut buf,
             stream,
             first_seq + k as i32,
@@ -93,13 +93,13 @@ async fn the_good_stream_survives_a_hostile_network() {
     plan.burst = 0;
     wire.extend(mangle(&take(&m, "good", 0, 0..300, &[]), &plan));
     let mut end = Vec::new();
-    native::encode_end(&mut end, "good");
+    koma_osc::encode_end(&mut end, "good");
     // Stream "morph": changes its skeleton mid-stream.
     let mut morph = take(&m, "morph", 0, 0..200, &[]);
     morph.extend(take(&swing, "morph", 200, 0..swing.frames(), &[]));
-    native::encode_end(&mut end.clone(), "morph");
+    koma_osc::encode_end(&mut end.clone(), "morph");
     let mut end_morph = Vec::new();
-    native::encode_end(&mut end_morph, "morph");
+    koma_osc::encode_end(&mut end_morph, "morph");
     morph.push(end_morph);
 
     // Receivers run while the sender sends, so nothing waits in a socket buffer.

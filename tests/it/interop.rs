@@ -231,7 +231,7 @@ fn liblo_controls_koma_and_dumps_its_events() {
     }
     let m = bvh::read_file(bundled()).unwrap();
     let opts = ReplayOptions {
-        format: Format::Koma,
+        format: Format::KomaOsc,
         target,
         stream: "liblo".into(),
         speed: 8.0,

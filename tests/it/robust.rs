@@ -1,8 +1,8 @@
 //! Any input gives a value or an error, never a panic: property tests over the OSC/VMC and
-//! koma native decoders (the BVH reader's are in `detect_props`), a differential check of
+//! koma_osc decoders (the BVH reader's are in `detect_props`), a differential check of
 //! the allocation-free OSC reader against rosc, and the fuzz regressions.
 
-use koma::protocol::native;
+use koma::protocol::koma_osc;
 use koma::protocol::osc::{walk, Arg, Message, Visitor};
 use koma::protocol::vmc::Assembler;
 use proptest::prelude::*;
@@ -12,7 +12,7 @@ struct All(Assembler, usize);
 impl<'a> Visitor<'a> for All {
     fn message(&mut self, m: Message<'a>) {
         self.1 += m.args().count();
-        let _ = native::decode(&m);
+        let _ = koma_osc::decode(&m);
         self.0.message(&m, &mut |a| {
             assert!(a.pos.iter().all(|p| p.is_finite()) && a.rot.iter().all(|q| q.is_finite()));
         });
@@ -106,9 +106,9 @@ proptest! {
         let mut dgrams = Vec::new();
         enc.encode(&names, &pos, &rot, 0.5, 65000, &mut |d| dgrams.push(d.to_vec()));
         let mut buf = Vec::new();
-        native::encode_frame(&mut buf, "s", 1, 0.1, &[1.0, 2.0, 3.0]);
+        koma_osc::encode_frame(&mut buf, "s", 1, 0.1, &[1.0, 2.0, 3.0]);
         dgrams.push(buf.clone());
-        native::encode_skeleton(&mut buf, "s", 0.01, "HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS 1 Zrotation\n}");
+        koma_osc::encode_skeleton(&mut buf, "s", 0.01, "HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS 1 Zrotation\n}");
         dgrams.push(buf);
         for mut d in dgrams {
             if flip < d.len() { d[flip] = byte; }

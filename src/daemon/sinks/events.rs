@@ -10,7 +10,7 @@ use tokio::sync::mpsc;
 use crate::core::timing::DrawingKind;
 use crate::daemon::bus::OutEvent;
 use crate::daemon::metrics::Counters;
-use crate::protocol::native;
+use crate::protocol::koma_osc;
 use crate::protocol::osc;
 
 pub(crate) async fn events_output(
@@ -30,7 +30,7 @@ pub(crate) async fn events_output(
                 grid_frame,
                 source_time,
             } => OscMessage {
-                addr: native::DRAWING.into(),
+                addr: koma_osc::DRAWING.into(),
                 args: vec![
                     OscType::String(stream.to_string()),
                     OscType::String(part.to_string()),
@@ -45,7 +45,7 @@ pub(crate) async fn events_output(
                 joint,
                 source_time,
             } => OscMessage {
-                addr: native::KEY.into(),
+                addr: koma_osc::KEY.into(),
                 args: vec![
                     OscType::String(stream.to_string()),
                     OscType::String(part.to_string()),

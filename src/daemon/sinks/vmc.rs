@@ -56,24 +56,24 @@ impl SpinBudget {
 }
 
 /// One send waiting for its time.
-pub(crate) struct Due {
+pub(crate) struct ScheduledSend {
     at: Instant,
     seq: u64,
     ev: OutEvent,
 }
 
-impl PartialEq for Due {
+impl PartialEq for ScheduledSend {
     fn eq(&self, o: &Self) -> bool {
         (self.at, self.seq) == (o.at, o.seq)
     }
 }
-impl Eq for Due {}
-impl PartialOrd for Due {
+impl Eq for ScheduledSend {}
+impl PartialOrd for ScheduledSend {
     fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
         Some(self.cmp(o))
     }
 }
-impl Ord for Due {
+impl Ord for ScheduledSend {
     fn cmp(&self, o: &Self) -> std::cmp::Ordering {
         // Earliest first out of a max-heap.
         (o.at, o.seq).cmp(&(self.at, self.seq))
@@ -105,7 +105,7 @@ pub(crate) fn vmc_sender(
         pos: Vec::new(),
         rot: Vec::new(),
     };
-    let mut heap = std::collections::BinaryHeap::<Due>::new();
+    let mut heap = std::collections::BinaryHeap::<ScheduledSend>::new();
     let mut seq = 0u64;
     let mut open = true;
     let mut spin = SpinBudget::new();
@@ -161,7 +161,7 @@ pub(crate) fn vmc_sender(
             _ => continue,
         };
         seq += 1;
-        heap.push(Due { at, seq, ev });
+        heap.push(ScheduledSend { at, seq, ev });
     }
 }
 
@@ -206,7 +206,7 @@ pub(crate) struct VmcWriter {
 impl VmcWriter {
     fn send(
         &mut self,
-        d: Due,
+        d: ScheduledSend,
         sock: &std::net::UdpSocket,
         target: SocketAddr,
         bundle_bytes: usize,

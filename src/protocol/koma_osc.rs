@@ -13,7 +13,7 @@
 
 use crate::bvh;
 use crate::core::skeleton::Skeleton;
-use crate::protocol::osc::{Arg, Message, Writer};
+use crate::protocol::osc::{walk, Arg, Message, Visitor, Writer};
 
 pub const SKELETON: &str = "/koma/skeleton";
 pub const FRAME: &str = "/koma/frame";
@@ -23,7 +23,7 @@ pub const KEY: &str = "/koma/key";
 
 /// A decoded koma message.
 #[derive(Debug, Clone, PartialEq)]
-pub enum NativeMsg<'a> {
+pub enum KomaMsg<'a> {
     Skeleton {
         stream: &'a str,
         frame_time: f64,
@@ -41,25 +41,27 @@ pub enum NativeMsg<'a> {
 }
 
 /// Why a message was not a koma message.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum NativeError {
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum KomaMsgError {
+    #[error("not a koma address")]
     UnknownAddress,
+    #[error("a koma address with the wrong argument types")]
     WrongTypes,
 }
 
-pub fn decode<'a>(m: &Message<'a>) -> Result<NativeMsg<'a>, NativeError> {
+pub fn decode<'a>(m: &Message<'a>) -> Result<KomaMsg<'a>, KomaMsgError> {
     let mut it = m.args();
     let mut next = || it.next().flatten();
     match m.addr {
         SKELETON if m.tags == "sds" => match (next(), next(), next()) {
             (Some(Arg::Str(stream)), Some(Arg::Double(frame_time)), Some(Arg::Str(hierarchy))) => {
-                Ok(NativeMsg::Skeleton {
+                Ok(KomaMsg::Skeleton {
                     stream,
                     frame_time,
                     hierarchy,
                 })
             }
-            _ => Err(NativeError::WrongTypes),
+            _ => Err(KomaMsgError::WrongTypes),
         },
         FRAME if m.tags == "sidb" => match (next(), next(), next(), next()) {
             (
@@ -67,21 +69,66 @@ pub fn decode<'a>(m: &Message<'a>) -> Result<NativeMsg<'a>, NativeError> {
                 Some(Arg::Int(seq)),
                 Some(Arg::Double(source_time)),
                 Some(Arg::Blob(values)),
-            ) => Ok(NativeMsg::Frame {
+            ) => Ok(KomaMsg::Frame {
                 stream,
                 seq,
                 source_time,
                 values,
             }),
-            _ => Err(NativeError::WrongTypes),
+            _ => Err(KomaMsgError::WrongTypes),
         },
         END if m.tags == "s" => match next() {
-            Some(Arg::Str(stream)) => Ok(NativeMsg::End { stream }),
-            _ => Err(NativeError::WrongTypes),
+            Some(Arg::Str(stream)) => Ok(KomaMsg::End { stream }),
+            _ => Err(KomaMsgError::WrongTypes),
         },
-        SKELETON | FRAME | END => Err(NativeError::WrongTypes),
-        _ => Err(NativeError::UnknownAddress),
+        SKELETON | FRAME | END => Err(KomaMsgError::WrongTypes),
+        _ => Err(KomaMsgError::UnknownAddress),
     }
+}
+
+/// What [`datagram`] found, in datagram order.
+#[derive(Debug)]
+pub enum Decoded<'a> {
+    Message(KomaMsg<'a>),
+    /// A message that is not a koma message.
+    Rejected(KomaMsgError),
+    /// A message beyond the datagram's message limit: dropped unread.
+    OverLimit,
+    /// The OSC framing is broken here (the rest of that element is skipped).
+    Malformed(&'static str),
+}
+
+/// Walks one datagram (allocation-free) and decodes at most `max_messages` messages.
+pub fn datagram<'a>(bytes: &'a [u8], max_messages: usize, on: &mut dyn FnMut(Decoded<'a>)) {
+    struct Walk<'x, 'a> {
+        on: &'x mut dyn FnMut(Decoded<'a>),
+        messages: usize,
+        max_messages: usize,
+    }
+    impl<'a> Visitor<'a> for Walk<'_, 'a> {
+        fn message(&mut self, m: Message<'a>) {
+            self.messages += 1;
+            if self.messages > self.max_messages {
+                (self.on)(Decoded::OverLimit);
+                return;
+            }
+            (self.on)(match decode(&m) {
+                Ok(msg) => Decoded::Message(msg),
+                Err(e) => Decoded::Rejected(e),
+            });
+        }
+        fn malformed(&mut self, why: &'static str) {
+            (self.on)(Decoded::Malformed(why));
+        }
+    }
+    walk(
+        bytes,
+        &mut Walk {
+            on,
+            messages: 0,
+            max_messages,
+        },
+    );
 }
 
 /// Parses the hierarchy text of a skeleton message.
@@ -160,7 +207,7 @@ mod tests {
         let mut buf = Vec::new();
         encode_frame(&mut buf, "take", 7, 0.25, &[1.0, -2.5, 1e-9]);
         let m = parse_message(&buf).unwrap();
-        let NativeMsg::Frame {
+        let KomaMsg::Frame {
             stream,
             seq,
             source_time,
@@ -201,7 +248,7 @@ mod tests {
         let mut buf = Vec::new();
         encode_skeleton(&mut buf, "s1", 0.01, &text);
         let msg = parse_message(&buf).unwrap();
-        let NativeMsg::Skeleton {
+        let KomaMsg::Skeleton {
             hierarchy,
             frame_time,
             ..
