@@ -18,12 +18,12 @@ use tokio_util::udp::UdpFramed;
 use crate::core::pipeline::PipelineConfig;
 use crate::core::skeleton::POSITION_QUAT;
 use crate::daemon::bus::{send_out, OutEvent, OutHandle};
+use crate::daemon::codec::{Datagram, DatagramCodec};
 use crate::daemon::config::{Input, InputKind};
 use crate::daemon::metrics::Counters;
 use crate::daemon::session::*;
 use crate::protocol::control::ControlCmd;
 use crate::protocol::koma_osc::{self, Decoded, KomaMsg, KomaMsgError};
-use crate::protocol::osc::{self, DatagramCodec};
 use crate::protocol::vmc::{Assembled, Assembler, Handled};
 
 pub(crate) struct InputTask {
@@ -53,7 +53,7 @@ impl InputTask {
             tokio::select! {
                 _ = shutdown.cancelled() => break,
                 r = framed.next() => match r {
-                    Some(Ok((osc::Datagram(bytes), from))) => self.datagram(bytes, from, Instant::now()),
+                    Some(Ok((Datagram(bytes), from))) => self.datagram(bytes, from, Instant::now()),
                     Some(Err(e)) => {
                         self.counters.malformed.fetch_add(1, Relaxed);
                         tracing::trace!(error = %e, "receive error");

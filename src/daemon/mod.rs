@@ -1,7 +1,7 @@
 //! The live daemon: tokio wiring of UDP inputs → one [`StreamCore`] per performer → outputs.
 //!
 //! Owns: sockets, tasks, queues, counters and shutdown. Layout:
-//! - one task per input socket (`UdpFramed` + [`DatagramCodec`]: the datagram is consumed
+//! - one task per input socket (`UdpFramed` + [`DatagramCodec`](codec::DatagramCodec): the datagram is consumed
 //!   whole, then walked without allocating). The task owns its streams outright — no locks on
 //!   the hot path — and runs their pipelines inline;
 //! - one task per network output (VMC poses, koma events, JSON lines) behind a bounded queue;
@@ -13,11 +13,12 @@
 //!   and every task drained before `run` returns.
 
 //!
-//! Rooms: [`config`] (the TOML configuration), [`metrics`] (counters), [`bus`] (events
+//! Rooms: [`config`] (the TOML configuration), [`codec`] (datagrams off the socket), [`metrics`] (counters), [`bus`] (events
 //! from inputs to outputs), [`input`] (one task per input socket), [`session`] (one
 //! stream's lifecycle), [`sinks`] (the outputs), [`control`] (the control task).
 
 pub mod bus;
+pub mod codec;
 pub mod config;
 pub mod control;
 pub mod input;

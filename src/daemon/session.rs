@@ -11,6 +11,7 @@ use crate::core::detect::EventKind;
 use crate::core::pipeline::PipelineConfig;
 use crate::core::skeleton::Skeleton;
 use crate::core::stream::{Precision, StreamCore};
+use crate::core::timing::Grid;
 use crate::daemon::bus::{send_out, OutEvent, OutHandle};
 use crate::daemon::metrics::Counters;
 use crate::protocol::vmc::{self, Assembler};
@@ -317,7 +318,10 @@ pub(crate) fn emit(
         );
     }
     let delay = s.pcfg.output_delay_s.unwrap_or(0.0);
-    let grid_fps = s.pcfg.grid_fps;
+    let grid = Grid {
+        fps: s.pcfg.grid_fps,
+        on: 1,
+    };
     for (frame, values) in t.limited {
         let values: Arc<[f64]> = Arc::from(values);
         let changed = s.last_limited.as_ref().is_none_or(|p| **p != *values);
@@ -325,7 +329,7 @@ pub(crate) fn emit(
         let live = arrived.and(s.t0);
         let at = |secs: f64| live.map(|t0| t0 + Duration::from_secs_f64(secs.max(0.0) + delay));
         let src = frame as f64 * ft;
-        let grid_t = ((src * grid_fps + 1e-9).floor() / grid_fps).min(src);
+        let grid_t = grid.time(grid.floor(src)).min(src);
         send_out(
             outs,
             counters,

@@ -1,18 +1,14 @@
-//! OSC 1.0 on the wire: a borrowed, allocation-free reader for the hot path, a small writer
-//! into a caller-owned buffer, and the tokio-util codec for `UdpFramed`.
+//! OSC 1.0 on the wire: a borrowed, allocation-free reader for the hot path and a small
+//! writer into a caller-owned buffer (the tokio-util codec for `UdpFramed` is the daemon's,
+//! in `daemon::codec`).
 //!
 //! Owns: bytes ↔ OSC messages. It knows nothing of VMC or koma addresses.
 //!
 //! Invariants: [`walk`] never panics and never allocates; a malformed element is reported
 //! once through the visitor and the walk goes on with the next element of the enclosing
-//! bundle (so one bad message never drops the rest of a frame). The codec consumes the whole
-//! datagram before anything parses it: `UdpFramed` re-feeds bytes a decoder leaves behind, so
-//! a decoder that failed without consuming would see the same bad datagram forever. rosc is
+//! bundle (so one bad message never drops the rest of a frame). rosc is
 //! used for everything off the hot path (events, control, status) and as the reference the
 //! tests hold the fast paths to.
-
-use bytes::{Bytes, BytesMut};
-use tokio_util::codec::{Decoder, Encoder};
 
 /// Largest datagram koma reads (a 55-bone VMC bundle is ~4.6 KB; rosc's MTU of 1536 is
 /// too small and silently truncates).
@@ -292,36 +288,6 @@ impl<'b> Writer<'b> {
     pub fn element_end(&mut self, at: usize) {
         let n = (self.buf.len() - at - 4) as u32;
         self.buf[at..at + 4].copy_from_slice(&n.to_be_bytes());
-    }
-}
-
-/// One received datagram, whole.
-#[derive(Debug, Clone)]
-pub struct Datagram(pub Bytes);
-
-/// The `UdpFramed` codec: every datagram becomes one [`Datagram`], consumed whole; parsing
-/// happens afterwards, so a bad datagram can never be handed back again.
-#[derive(Debug, Default, Clone, Copy)]
-pub struct DatagramCodec;
-
-impl Decoder for DatagramCodec {
-    type Item = Datagram;
-    type Error = std::io::Error;
-    fn decode(&mut self, src: &mut BytesMut) -> Result<Option<Datagram>, std::io::Error> {
-        if src.is_empty() {
-            // Nothing left of this datagram (or a 0-byte one): ask for the next.
-            return Ok(None);
-        }
-        let all = src.split_to(src.len());
-        Ok(Some(Datagram(all.freeze())))
-    }
-}
-
-impl Encoder<Bytes> for DatagramCodec {
-    type Error = std::io::Error;
-    fn encode(&mut self, item: Bytes, dst: &mut BytesMut) -> Result<(), std::io::Error> {
-        dst.extend_from_slice(&item);
-        Ok(())
     }
 }
 
