@@ -9,8 +9,8 @@ use std::time::{Duration, Instant};
 use koma::daemon::config::Config;
 use koma::daemon::metrics::Counters;
 use koma::daemon::{self, Sockets};
+use koma::peers::faults::{mangle, FaultPlan};
 use koma::protocol::koma_osc;
-use koma::tools::faults::{mangle, FaultPlan};
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
@@ -34,7 +34,7 @@ fn main() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(100);
-    let m = koma::bvh::parse_bytes(koma::tools::demo::BUNDLED, koma::tools::demo::BUNDLED_NAME)
+    let m = koma::bvh::parse_bytes(koma::peers::demo::BUNDLED, koma::peers::demo::BUNDLED_NAME)
         .unwrap();
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

@@ -3,21 +3,24 @@
 //! (tsume), and emits held poses on a twos/threes drawing grid.
 //!
 //! # Layout
-//! Each folder is a layer; a layer uses the ones above it in this list, never those below.
+//! Each folder is a layer; a layer uses only the layers listed before it (the core uses
+//! nothing else of koma).
 //! - [`core`]: the kernel — synchronous, deterministic, no sockets, no clocks, no files
-//!   (time is data carried by frames): skeleton, signal, detection, key parameters, timing,
-//!   the per-performer pipeline and a live stream's core.
+//!   (time is data carried by frames): skeleton, signal, detection, key parameters,
+//!   settings (defaults and checks), timing, the per-performer pipeline, sampling, and a live
+//!   stream's core.
 //! - [`bvh`]: the BVH file format (reader with errors that name the line, writer) and the
 //!   retargeting of a BVH skeleton to the Unity humanoid.
-//! - [`protocol`]: sans-io wire formats — bytes in, values out: OSC, VMC, koma's own OSC
-//!   messages and the live control messages.
+//! - [`protocol`]: sans-io wire formats — bytes in, values out: OSC, VMC (the frame
+//!   assembler), koma's own OSC messages, and the live control messages.
 //! - [`offline`]: drivers over a whole file: key analysis, the bake and its report, SVG plots.
-//! - [`daemon`]: the tokio edge: its TOML configuration, sockets, input sessions, stream
-//!   lifecycle, the output bus and its sinks, live control, counters.
-//! - [`tools`]: stand-ins for hardware: a BVH file replayed as a live sender, the demo, a
-//!   fault injector.
-//! - [`runtime`]: the tokio runtime, tracing and signal handling shared by the command line
+//! - [`daemon`]: the tokio edge: its TOML configuration, the datagram codec, input tasks,
+//!   stream lifecycle, the output bus and its sinks (VMC, events, JSON lines, recorder),
+//!   live control, counters.
+//! - [`runtime`]: the tokio runtime, tracing and signal handling, shared by the command line
 //!   and the demo.
+//! - [`peers`]: the daemon's peers without hardware: replay (a BVH file as a live sender),
+//!   monitor (a receiver that counts), faults (a hostile network), the demo.
 //! - [`cli`]: the `koma` command line, one file per command group (the binary is a thin
 //!   wrapper).
 
@@ -26,6 +29,6 @@ pub mod cli;
 pub mod core;
 pub mod daemon;
 pub mod offline;
+pub mod peers;
 pub mod protocol;
 pub mod runtime;
-pub mod tools;

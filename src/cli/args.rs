@@ -1,6 +1,6 @@
 //! The option groups several commands share: drawing grid and spacing ([`TimingArgs`]) and
 //! key detection ([`DetectArgs`]). Defaults and checks come from
-//! [`settings`](crate::core::settings), as the TOML configuration's and live control's do.
+//! [`settings`], as the TOML configuration's and live control's do.
 
 use std::path::PathBuf;
 

@@ -8,8 +8,8 @@ use anyhow::{bail, Context, Result};
 
 use super::{load, ReplayArgs};
 use crate::bvh::retarget::BoneMap;
+use crate::peers::replay::Format;
 use crate::runtime::{cancel_on_signals, init_tracing, runtime};
-use crate::tools::replay::Format;
 
 pub(super) fn load_config(path: Option<&Path>) -> Result<crate::daemon::config::Config> {
     match path {
@@ -90,7 +90,7 @@ pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
             .map(|s| s.to_string_lossy().to_string())
             .unwrap_or_else(|| "replay".into())
     });
-    let opts = crate::tools::replay::ReplayOptions {
+    let opts = crate::peers::replay::ReplayOptions {
         format,
         target: a.to,
         stream,
@@ -104,7 +104,7 @@ pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
     let sent = rt.block_on(async {
         let token = tokio_util::sync::CancellationToken::new();
         cancel_on_signals(token.clone());
-        crate::tools::replay::replay_with(&m, &opts, bonemap.as_ref(), token, |p| {
+        crate::peers::replay::replay_with(&m, &opts, bonemap.as_ref(), token, |p| {
             use std::io::Write;
             let total = if p.total == usize::MAX {
                 "∞".to_string()
@@ -129,5 +129,5 @@ pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
 }
 
 pub(super) fn cmd_monitor(bind: SocketAddr, seconds: Option<f64>) -> Result<()> {
-    crate::tools::monitor::run(bind, seconds, &mut std::io::stdout())
+    crate::peers::monitor::run(bind, seconds, &mut std::io::stdout())
 }

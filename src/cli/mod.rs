@@ -2,7 +2,7 @@
 //! group. Thin: each command reads its input, calls the library and prints.
 //!
 //! - [`args`]: the option groups shared by commands (timing, detection), checked through
-//!   [`settings`](crate::core::settings);
+//!   [`settings`];
 //! - `analyze`: `keys`, `sweep`, `plot` (speed view);
 //! - `bake`: `bake`, `plot --view timing`;
 //! - `live`: `run`, `check-config`, `replay`, `monitor`.
@@ -209,7 +209,7 @@ pub fn run(cli: Cli) -> Result<()> {
             }
         },
         Command::Run { config } => live::cmd_run(config.as_deref()),
-        Command::Demo { dir, speed } => crate::tools::demo::run(&crate::tools::demo::DemoOptions {
+        Command::Demo { dir, speed } => crate::peers::demo::run(&crate::peers::demo::DemoOptions {
             dir,
             speed,
             quiet: false,

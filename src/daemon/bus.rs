@@ -1,5 +1,5 @@
 //! The output bus: what inputs hand to outputs ([`OutEvent`]), each output's queue and what it
-//! takes ([`OutHandle`]), and [`send_out`], which offers an event to every output that wants
+//! takes (`OutHandle`), and `send_out`, which offers an event to every output that wants
 //! it without waiting — a full queue drops the event and counts it, so a slow or dead output
 //! never stalls an input.
 

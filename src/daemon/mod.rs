@@ -1,4 +1,4 @@
-//! The live daemon: tokio wiring of UDP inputs → one [`StreamCore`] per performer → outputs.
+//! The live daemon: tokio wiring of UDP inputs → one [`StreamCore`](crate::core::stream::StreamCore) per performer → outputs.
 //!
 //! Owns: sockets, tasks, queues, counters and shutdown. Layout:
 //! - one task per input socket (`UdpFramed` + [`DatagramCodec`](codec::DatagramCodec): the datagram is consumed

@@ -3,7 +3,7 @@
 //! [`JointKeyer`]), exactly as the live path pushes frames.
 //!
 //! Owns: [`analyze`] with its [`Analysis`] result (the settings are
-//! [`KeyParams`](crate::core::keys::KeyParams), in the core).
+//! [`KeyParams`], in the core).
 //! Pure: no I/O, no clocks.
 
 use serde::Serialize;

@@ -11,8 +11,8 @@ use koma::core::stream::StreamCore;
 use koma::core::timing::Drawing;
 use koma::daemon;
 use koma::daemon::config::Config;
+use koma::peers::replay::{replay, ReplayOptions};
 use koma::protocol::osc::{walk, Arg, Message, Visitor};
-use koma::tools::replay::{replay, ReplayOptions};
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
@@ -106,7 +106,7 @@ async fn replay_through_the_daemon_gives_the_in_process_drawings() {
         }
     });
     let opts = ReplayOptions {
-        format: koma::tools::replay::Format::KomaOsc,
+        format: koma::peers::replay::Format::KomaOsc,
         target,
         stream: "cmu_131_01".into(),
         speed: 8.0,
@@ -303,7 +303,7 @@ fn sigint_during_a_recording_leaves_a_valid_bvh_with_every_frame() {
     let rt = tokio::runtime::Runtime::new().unwrap();
     // Send part of the take without ending the stream, then interrupt the daemon.
     let opts = ReplayOptions {
-        format: koma::tools::replay::Format::KomaOsc,
+        format: koma::peers::replay::Format::KomaOsc,
         target: addr,
         stream: "take".into(),
         speed: 10.0,
@@ -511,7 +511,7 @@ async fn live_control_changes_exposure_rejects_bad_values_and_answers_status() {
     assert_eq!(get("control_applied"), Some(1));
     // A stream started after the change is drawn on twos: about 12 drawings a second.
     let opts = ReplayOptions {
-        format: koma::tools::replay::Format::KomaOsc,
+        format: koma::peers::replay::Format::KomaOsc,
         target,
         stream: "twos".into(),
         speed: 8.0,

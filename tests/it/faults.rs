@@ -9,9 +9,9 @@ use std::time::Duration;
 use koma::bvh::{self, Motion};
 use koma::daemon::config::Config;
 use koma::daemon::{self, Sockets};
+use koma::peers::faults::{mangle, FaultPlan};
 use koma::protocol::koma_osc;
 use koma::protocol::osc::{walk, Arg, Message, Visitor};
-use koma::tools::faults::{mangle, FaultPlan};
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 

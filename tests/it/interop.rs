@@ -12,7 +12,7 @@ use koma::bvh::{self, WriteOptions};
 use koma::daemon;
 use koma::daemon::config::Config;
 use koma::offline::bake::{bake, BakeOptions};
-use koma::tools::replay::{replay, Format, ReplayOptions};
+use koma::peers::replay::{replay, Format, ReplayOptions};
 use serde_json::Value;
 use tokio_util::sync::CancellationToken;
 

@@ -1,4 +1,5 @@
-//! Stand-ins for hardware, for tests, the demo and the soak tool.
+//! The daemon's peers, without hardware: a sender, a receiver, a hostile network and the
+//! demo that wires them up — for the command line, the tests and the soak tool.
 //!
 //! - [`replay`]: a BVH file as a paced live stream (koma's OSC messages or VMC).
 //! - [`demo`]: the no-hardware demo — daemon, replay and bake in one command.

@@ -19,7 +19,7 @@ use crate::daemon::config::{Config, InputKind, Sink};
 use crate::daemon::{self, metrics::Counters};
 use crate::offline::bake::{bake, BakeOptions, OutRate};
 use crate::offline::plot;
-use crate::tools::replay::{replay, ReplayOptions};
+use crate::peers::replay::{replay, ReplayOptions};
 
 /// CMU 131_01 "Start Walk Stop" (see tests/data/CREDITS.md).
 pub const BUNDLED: &[u8] = include_bytes!("../../tests/data/cmu_131_01.bvh");
@@ -86,7 +86,7 @@ pub fn run(o: &DemoOptions) -> Result<()> {
         let c = counters.clone();
         let quiet = o.quiet;
         let opts = ReplayOptions {
-            format: crate::tools::replay::Format::KomaOsc,
+            format: crate::peers::replay::Format::KomaOsc,
             target,
             stream: "demo".into(),
             speed: o.speed,
