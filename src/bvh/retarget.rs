@@ -20,9 +20,9 @@
 
 use std::collections::BTreeMap;
 
-use anyhow::{bail, Context, Result};
 use glam::{DQuat, DVec3, Quat, Vec3};
 use serde::Deserialize;
+use thiserror::Error;
 
 use crate::core::skeleton::{Pose, Skeleton};
 
@@ -52,12 +52,45 @@ pub struct BoneMap {
     pub bones: BTreeMap<String, String>,
 }
 
+/// Why a bone map or a retarget could not be made.
+#[derive(Debug, Error)]
+pub enum RetargetError {
+    #[error("{origin}")]
+    Toml {
+        origin: String,
+        #[source]
+        source: toml::de::Error,
+    },
+    #[error("{origin}: bones.{key}: unknown Unity bone {bone:?}")]
+    UnknownBone {
+        origin: String,
+        key: String,
+        bone: String,
+    },
+    #[error("no bone map fits this skeleton (best: {best} knows {known} of {joints} joints); give one with --bonemap (shipped: {shipped})")]
+    NoMapFits {
+        best: String,
+        known: usize,
+        joints: usize,
+        shipped: String,
+    },
+    #[error("the bone map gives no Hips for this skeleton")]
+    NoHips,
+}
+
 impl BoneMap {
-    pub fn parse(text: &str, origin: &str) -> Result<BoneMap> {
-        let m: BoneMap = toml::from_str(text).with_context(|| origin.to_string())?;
+    pub fn parse(text: &str, origin: &str) -> Result<BoneMap, RetargetError> {
+        let m: BoneMap = toml::from_str(text).map_err(|source| RetargetError::Toml {
+            origin: origin.to_string(),
+            source,
+        })?;
         for (k, v) in &m.bones {
             if !v.is_empty() && canonical(v).is_none() {
-                bail!("{origin}: bones.{k}: unknown Unity bone {v:?}");
+                return Err(RetargetError::UnknownBone {
+                    origin: origin.to_string(),
+                    key: k.clone(),
+                    bone: v.clone(),
+                });
             }
         }
         Ok(m)
@@ -79,7 +112,7 @@ impl BoneMap {
     }
 
     /// The shipped map that knows most of the skeleton's joints (at least half of them).
-    pub fn detect(sk: &Skeleton) -> Result<BoneMap> {
+    pub fn detect(sk: &Skeleton) -> Result<BoneMap, RetargetError> {
         let maps = Self::shipped();
         let best = maps
             .into_iter()
@@ -88,12 +121,12 @@ impl BoneMap {
         let s = best.score(sk);
         if s * 2 < sk.joints.len() || s < 5 {
             let names: Vec<&str> = BONEMAPS.iter().map(|(n, _)| *n).collect();
-            bail!(
-                "no bone map fits this skeleton (best: {} knows {s} of {} joints); give one with --bonemap (shipped: {})",
-                best.family,
-                sk.joints.len(),
-                names.join(", ")
-            );
+            return Err(RetargetError::NoMapFits {
+                best: best.family,
+                known: s,
+                joints: sk.joints.len(),
+                shipped: names.join(", "),
+            });
         }
         Ok(best)
     }
@@ -135,7 +168,7 @@ pub struct Retarget {
 }
 
 impl Retarget {
-    pub fn new(sk: &Skeleton, map: &BoneMap) -> Result<Retarget> {
+    pub fn new(sk: &Skeleton, map: &BoneMap) -> Result<Retarget, RetargetError> {
         // Rest world positions from the OFFSETs (position channels replace them only in
         // frames; the OFFSETs are the rest geometry).
         let mut rest = vec![DVec3::ZERO; sk.joints.len()];
@@ -184,7 +217,7 @@ impl Retarget {
             }
         }
         let Some(hips_slot) = bones.iter().position(|b| b.1 == "Hips") else {
-            bail!("the bone map gives no Hips for this skeleton");
+            return Err(RetargetError::NoHips);
         };
         // Rest corrections: rest direction (to the nearest mapped descendant, else the first
         // child or end site) → T-pose direction.
