@@ -13,7 +13,7 @@
 
 use crate::bvh;
 use crate::core::skeleton::Skeleton;
-use crate::protocol::osc::{walk, Arg, Message, Visitor, Writer};
+use crate::protocol::osc::{walk_limited, Arg, Element, Message, Writer};
 
 pub const SKELETON: &str = "/koma/skeleton";
 pub const FRAME: &str = "/koma/frame";
@@ -100,35 +100,15 @@ pub enum Decoded<'a> {
 
 /// Walks one datagram (allocation-free) and decodes at most `max_messages` messages.
 pub fn datagram<'a>(bytes: &'a [u8], max_messages: usize, on: &mut dyn FnMut(Decoded<'a>)) {
-    struct Walk<'x, 'a> {
-        on: &'x mut dyn FnMut(Decoded<'a>),
-        messages: usize,
-        max_messages: usize,
-    }
-    impl<'a> Visitor<'a> for Walk<'_, 'a> {
-        fn message(&mut self, m: Message<'a>) {
-            self.messages += 1;
-            if self.messages > self.max_messages {
-                (self.on)(Decoded::OverLimit);
-                return;
-            }
-            (self.on)(match decode(&m) {
-                Ok(msg) => Decoded::Message(msg),
-                Err(e) => Decoded::Rejected(e),
-            });
-        }
-        fn malformed(&mut self, why: &'static str) {
-            (self.on)(Decoded::Malformed(why));
-        }
-    }
-    walk(
-        bytes,
-        &mut Walk {
-            on,
-            messages: 0,
-            max_messages,
-        },
-    );
+    walk_limited(bytes, max_messages, &mut |e| match e {
+        Element::Message(m) => on(match decode(&m) {
+            Ok(msg) => Decoded::Message(msg),
+            Err(e) => Decoded::Rejected(e),
+        }),
+        Element::BundleEnd(_) => {}
+        Element::OverLimit => on(Decoded::OverLimit),
+        Element::Malformed(why) => on(Decoded::Malformed(why)),
+    });
 }
 
 /// Parses the hierarchy text of a skeleton message.

@@ -185,6 +185,53 @@ pub fn walk<'a>(data: &'a [u8], v: &mut impl Visitor<'a>) {
     walk_at(data, v, 0)
 }
 
+/// What [`walk_limited`] reports, in datagram order.
+#[derive(Debug, Clone, Copy)]
+pub enum Element<'a> {
+    /// A message within the limit.
+    Message(Message<'a>),
+    /// A bundle closed at this depth (0 = top level).
+    BundleEnd(usize),
+    /// A message beyond the limit: dropped unread.
+    OverLimit,
+    /// The framing is broken here (the rest of that element is skipped).
+    Malformed(&'static str),
+}
+
+/// [`walk`] through one callback, reading at most `max_messages` messages of the datagram
+/// (the protocols' entry points are built on it).
+pub fn walk_limited<'a>(data: &'a [u8], max_messages: usize, on: &mut dyn FnMut(Element<'a>)) {
+    struct Limited<'x, 'a> {
+        on: &'x mut dyn FnMut(Element<'a>),
+        messages: usize,
+        max_messages: usize,
+    }
+    impl<'a> Visitor<'a> for Limited<'_, 'a> {
+        fn message(&mut self, m: Message<'a>) {
+            self.messages += 1;
+            (self.on)(if self.messages > self.max_messages {
+                Element::OverLimit
+            } else {
+                Element::Message(m)
+            });
+        }
+        fn bundle_end(&mut self, depth: usize) {
+            (self.on)(Element::BundleEnd(depth));
+        }
+        fn malformed(&mut self, why: &'static str) {
+            (self.on)(Element::Malformed(why));
+        }
+    }
+    walk(
+        data,
+        &mut Limited {
+            on,
+            messages: 0,
+            max_messages,
+        },
+    );
+}
+
 fn walk_at<'a>(data: &'a [u8], v: &mut impl Visitor<'a>, depth: usize) {
     if data.starts_with(b"#bundle\0") {
         if depth >= MAX_DEPTH {

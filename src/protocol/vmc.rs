@@ -17,7 +17,7 @@ use std::collections::HashMap;
 use glam::{Quat, Vec3};
 
 use crate::core::skeleton::{Joint, Skeleton, POSITION_QUAT};
-use crate::protocol::osc::{walk, Message, Visitor, Writer};
+use crate::protocol::osc::{walk_limited, Element, Message, Writer};
 
 pub const ROOT_POS: &str = "/VMC/Ext/Root/Pos";
 pub const BONE_POS: &str = "/VMC/Ext/Bone/Pos";
@@ -215,45 +215,21 @@ impl Assembler {
         max_messages: usize,
         on: &mut dyn for<'s> FnMut(Assembled<'a, 's>),
     ) {
-        struct Walk<'x, 'a> {
-            asm: &'x mut Assembler,
-            on: &'x mut dyn for<'s> FnMut(Assembled<'a, 's>),
-            messages: usize,
-            max_messages: usize,
-        }
-        impl<'a> Visitor<'a> for Walk<'_, 'a> {
-            fn message(&mut self, m: Message<'a>) {
-                self.messages += 1;
-                if self.messages > self.max_messages {
-                    (self.on)(Assembled::OverLimit);
-                    return;
-                }
-                let on = &mut *self.on;
-                let handled = self.asm.message(&m, &mut |a| on(Assembled::Frame(a)));
-                (self.on)(Assembled::Message {
+        walk_limited(bytes, max_messages, &mut |e| match e {
+            Element::Message(m) => {
+                let handled = self.message(&m, &mut |a| on(Assembled::Frame(a)));
+                on(Assembled::Message {
                     handled,
                     message: m,
                 });
             }
-            fn bundle_end(&mut self, depth: usize) {
-                if depth == 0 {
-                    let on = &mut *self.on;
-                    self.asm.bundle_end(&mut |a| on(Assembled::Frame(a)));
-                }
+            Element::BundleEnd(0) => {
+                self.bundle_end(&mut |a| on(Assembled::Frame(a)));
             }
-            fn malformed(&mut self, why: &'static str) {
-                (self.on)(Assembled::Malformed(why));
-            }
-        }
-        walk(
-            bytes,
-            &mut Walk {
-                asm: self,
-                on,
-                messages: 0,
-                max_messages,
-            },
-        );
+            Element::BundleEnd(_) => {}
+            Element::OverLimit => on(Assembled::OverLimit),
+            Element::Malformed(why) => on(Assembled::Malformed(why)),
+        });
     }
 
     /// The assembled frame as channel values of [`skeleton`]: per bone, position and

@@ -421,26 +421,25 @@ fn check_config_reads_the_parts_file() {
         format!("[pipeline]\nparts = {:?}\n", parts.display().to_string()),
     )
     .unwrap();
-    let out = assert_cmd::Command::cargo_bin("koma")
-        .unwrap()
-        .arg("check-config")
-        .arg(&cfg)
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "{err}");
+    let check = || {
+        let out = assert_cmd::Command::cargo_bin("koma")
+            .unwrap()
+            .arg("check-config")
+            .arg(&cfg)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr).to_string();
+        (out.status.success(), err)
+    };
+    let (ok, err) = check();
+    assert!(!ok, "{err}");
     assert!(
         err.contains("part[0].on: expected 1 to 8, found 9"),
         "{err}"
     );
     std::fs::remove_file(&parts).unwrap();
-    let out = assert_cmd::Command::cargo_bin("koma")
-        .unwrap()
-        .arg("check-config")
-        .arg(&cfg)
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
+    let (ok, err) = check();
+    assert!(!ok && err.contains("parts.toml"), "{err}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
