@@ -407,6 +407,33 @@ mod tests {
         assert_eq!(h64.capacity_bytes(), cap * 6 * 8 + ch * 8);
     }
 
+    /// The live history and a whole motion are one frame source to the one sampler: the
+    /// same pose at every time the history still holds, on frames, between them and within
+    /// a hair of a frame.
+    #[test]
+    fn history_and_motion_sample_alike() {
+        let m = crate::bvh::read_file(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/data/cmu_131_01.bvh"
+        ))
+        .unwrap();
+        let n = 40;
+        let mut h = History::new(m.skeleton.channel_count(), n, Precision::F64);
+        for f in 0..n {
+            h.push(m.frame(f));
+        }
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        let mut scratch = SampleScratch::default();
+        for k in 0..(n - 1) * 4 {
+            for eps in [0.0, 1e-12, -1e-12] {
+                let t = (k as f64 / 4.0 + eps) * m.frame_time;
+                m.values_at(t, &mut a);
+                values_at(&h, &m.skeleton, m.frame_time, t, &mut b, &mut scratch);
+                assert_eq!(a, b, "t = {t}");
+            }
+        }
+    }
+
     /// A live stream fed frame by frame writes exactly what the offline bake writes with the
     /// same (causal, delayed) settings.
     #[test]
