@@ -36,6 +36,8 @@ pub(crate) struct InputTask {
     pub(crate) refused_logged: bool,
     /// Which limits have been logged (each is logged once, counted always).
     pub(crate) limit_logged: [bool; 4],
+    /// What a VMC datagram hands on after its walk (kept to reuse its buffer).
+    pub(crate) vmc_pending: Vec<VmcPending>,
 }
 
 impl InputTask {
@@ -163,7 +165,7 @@ impl InputTask {
         };
         // Frames and pass-through, in datagram order, go out once the walk is done: the
         // assembler lives in the stream they go to.
-        let mut pending = Vec::new();
+        let mut pending = std::mem::take(&mut self.vmc_pending);
         let (counters, mut malformed, mut over) = (&*self.counters, 0, false);
         asm.datagram(bytes, self.limits.max_messages, &mut |e| match e {
             Assembled::Frame(a) => {
@@ -190,9 +192,11 @@ impl InputTask {
             }
             Assembled::Malformed(_) => malformed += 1,
         });
-        counters.malformed.fetch_add(malformed, Relaxed);
+        if malformed > 0 {
+            counters.malformed.fetch_add(malformed, Relaxed);
+        }
         stream.malformed += malformed;
-        for p in pending {
+        for p in pending.drain(..) {
             match p {
                 VmcPending::Frame(n, v) => vmc_frame(stream, n, v, now, &self.outs, counters),
                 VmcPending::Passthrough(b) => {
@@ -200,6 +204,7 @@ impl InputTask {
                 }
             }
         }
+        self.vmc_pending = pending;
         if over {
             self.log_once(
                 2,
@@ -488,7 +493,7 @@ impl InputTask {
 }
 
 /// What a VMC datagram hands on once its walk is done.
-enum VmcPending {
+pub(crate) enum VmcPending {
     /// A frame: joints, channel values of the VMC skeleton.
     Frame(usize, Vec<f64>),
     /// A VMC message that is not a bone transform.
