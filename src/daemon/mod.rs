@@ -1,9 +1,10 @@
-//! The live daemon: tokio wiring of UDP inputs → one [`StreamCore`](crate::core::stream::StreamCore) per performer → outputs.
+//! The live daemon: tokio wiring of UDP inputs → one
+//! [`StreamCore`](crate::core::stream::StreamCore) per performer → outputs.
 //!
 //! Owns: sockets, tasks, queues, counters and shutdown. Layout:
-//! - one task per input socket (`UdpFramed` + [`DatagramCodec`](codec::DatagramCodec): the datagram is consumed
-//!   whole, then walked without allocating). The task owns its streams outright — no locks on
-//!   the hot path — and runs their pipelines inline;
+//! - one task per input socket (`UdpFramed` + [`DatagramCodec`](codec::DatagramCodec): the
+//!   datagram is consumed whole, then walked without allocating). The task owns its streams
+//!   outright — no locks on the hot path — and runs their pipelines inline;
 //! - one task per network output (VMC poses, koma events, JSON lines) behind a bounded queue;
 //!   the BVH recorder is a thread behind a crossbeam channel (file I/O blocks). A full queue
 //!   drops the event and counts it: a slow or dead output never stalls an input;
@@ -11,11 +12,11 @@
 //! - [`run`] takes already-bound sockets and a cancellation token, so tests bind port 0 and
 //!   pass them in; on cancel every stream is finished (pipelines flushed, recordings closed)
 //!   and every task drained before `run` returns.
-
 //!
-//! Rooms: [`config`] (the TOML configuration), [`codec`] (datagrams off the socket), [`metrics`] (counters), [`bus`] (events
-//! from inputs to outputs), [`input`] (one task per input socket), [`session`] (one
-//! stream's lifecycle), [`sinks`] (the outputs), [`control`] (the control task).
+//! Rooms: [`config`] (the TOML configuration), [`codec`] (datagrams off the socket),
+//! [`metrics`] (counters), [`bus`] (events from inputs to outputs), [`input`] (one task per
+//! input socket), [`session`] (one stream's lifecycle), [`sinks`] (the outputs), [`control`]
+//! (the control task). This file binds the sockets and runs the whole.
 
 pub mod bus;
 pub mod codec;

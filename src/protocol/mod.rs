@@ -1,5 +1,5 @@
 //! Wire formats, sans-io: bytes in, values out, and values in, bytes out. No sockets and no
-//! tasks here; the daemon and the tools do the I/O.
+//! tasks here; the daemon and the peers do the I/O.
 //!
 //! - [`osc`]: the allocation-free OSC reader and writer.
 //! - [`vmc`]: the VMC protocol (bone transforms assembled into frames; the encoder).
