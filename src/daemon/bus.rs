@@ -98,6 +98,24 @@ pub(crate) enum OutTx {
     Thread(crossbeam_channel::Sender<OutEvent>),
 }
 
+/// The bus as a session sees it: send an event to whoever wants it, and the counters.
+pub(crate) struct Bus {
+    pub(crate) outs: Arc<Vec<OutHandle>>,
+    pub(crate) counters: Arc<Counters>,
+}
+
+impl Bus {
+    /// Offers `ev` to every output that wants it (see [`send_out`]).
+    pub(crate) fn send(&self, ev: OutEvent) {
+        send_out(&self.outs, &self.counters, ev)
+    }
+
+    /// Whether any output records the raw input frames (they are copied only then).
+    pub(crate) fn wants_raw(&self) -> bool {
+        self.outs.iter().any(|o| o.raw)
+    }
+}
+
 pub(crate) fn send_out(outs: &[OutHandle], counters: &Counters, ev: OutEvent) {
     let wants = |o: &OutHandle| match &ev {
         OutEvent::StreamStart { .. } | OutEvent::StreamEnd { .. } => true,

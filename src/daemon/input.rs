@@ -5,7 +5,6 @@
 use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::sync::atomic::Ordering::Relaxed;
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use bytes::Bytes;
@@ -17,10 +16,9 @@ use tokio_util::udp::UdpFramed;
 
 use crate::core::pipeline::PipelineConfig;
 use crate::core::skeleton::POSITION_QUAT;
-use crate::daemon::bus::{send_out, OutEvent, OutHandle};
+use crate::daemon::bus::{Bus, OutEvent};
 use crate::daemon::codec::{Datagram, DatagramCodec};
 use crate::daemon::config::{Input, InputKind};
-use crate::daemon::metrics::Counters;
 use crate::daemon::session::*;
 use crate::protocol::control::ControlCmd;
 use crate::protocol::koma_osc::{self, Decoded, KomaMsg, KomaMsgError};
@@ -30,8 +28,7 @@ pub(crate) struct InputTask {
     pub(crate) input: Input,
     pub(crate) limits: crate::daemon::config::Limits,
     pub(crate) pcfg: PipelineConfig,
-    pub(crate) outs: Arc<Vec<OutHandle>>,
-    pub(crate) counters: Arc<Counters>,
+    pub(crate) bus: Bus,
     pub(crate) streams: HashMap<String, Stream>,
     pub(crate) refused_logged: bool,
     /// Which limits have been logged (each is logged once, counted always).
@@ -57,7 +54,7 @@ impl InputTask {
                 r = framed.next() => match r {
                     Some(Ok((Datagram(bytes), from))) => self.datagram(bytes, from, Instant::now()),
                     Some(Err(e)) => {
-                        self.counters.malformed.fetch_add(1, Relaxed);
+                        self.bus.counters.malformed.fetch_add(1, Relaxed);
                         tracing::trace!(error = %e, "receive error");
                     }
                     None => break,
@@ -87,18 +84,21 @@ impl InputTask {
     }
 
     fn datagram(&mut self, bytes: Bytes, from: SocketAddr, now: Instant) {
-        self.counters.datagrams.fetch_add(1, Relaxed);
-        self.counters.bytes.fetch_add(bytes.len() as u64, Relaxed);
+        self.bus.counters.datagrams.fetch_add(1, Relaxed);
+        self.bus
+            .counters
+            .bytes
+            .fetch_add(bytes.len() as u64, Relaxed);
         if !self.input.allow.is_empty() && !self.input.allow.contains(&from.ip()) {
-            self.counters.denied_senders.fetch_add(1, Relaxed);
+            self.bus.counters.denied_senders.fetch_add(1, Relaxed);
             return;
         }
         if bytes.is_empty() {
-            self.counters.malformed.fetch_add(1, Relaxed);
+            self.bus.counters.malformed.fetch_add(1, Relaxed);
             return;
         }
         if bytes.len() > self.limits.max_datagram {
-            self.counters.oversize_datagrams.fetch_add(1, Relaxed);
+            self.bus.counters.oversize_datagrams.fetch_add(1, Relaxed);
             self.log_once(
                 1,
                 "datagram larger than limits.max_datagram dropped (logged once)",
@@ -110,7 +110,8 @@ impl InputTask {
             InputKind::Vmc => self.vmc_datagram(&bytes, from, now),
             InputKind::KomaOsc => self.koma_datagram(&bytes, from, now),
         }
-        self.counters
+        self.bus
+            .counters
             .input_ns
             .fetch_add(t.elapsed().as_nanos() as u64, Relaxed);
     }
@@ -127,7 +128,7 @@ impl InputTask {
             return true;
         }
         if self.streams.len() >= self.limits.max_streams {
-            self.counters.streams_refused.fetch_add(1, Relaxed);
+            self.bus.counters.streams_refused.fetch_add(1, Relaxed);
             if !self.refused_logged {
                 self.refused_logged = true;
                 tracing::warn!(
@@ -166,7 +167,7 @@ impl InputTask {
         // Frames and pass-through, in datagram order, go out once the walk is done: the
         // assembler lives in the stream they go to.
         let mut pending = std::mem::take(&mut self.vmc_pending);
-        let (counters, mut malformed, mut over) = (&*self.counters, 0, false);
+        let (counters, mut malformed, mut over) = (&*self.bus.counters, 0, false);
         asm.datagram(bytes, self.limits.max_messages, &mut |e| match e {
             Assembled::Frame(a) => {
                 let mut v = Vec::with_capacity(a.names.len() * POSITION_QUAT.len());
@@ -198,10 +199,8 @@ impl InputTask {
         stream.malformed += malformed;
         for p in pending.drain(..) {
             match p {
-                VmcPending::Frame(n, v) => vmc_frame(stream, n, v, now, &self.outs, counters),
-                VmcPending::Passthrough(b) => {
-                    send_out(&self.outs, counters, OutEvent::Passthrough(b))
-                }
+                VmcPending::Frame(n, v) => vmc_frame(stream, n, v, now, &self.bus),
+                VmcPending::Passthrough(b) => self.bus.send(OutEvent::Passthrough(b)),
             }
         }
         self.vmc_pending = pending;
@@ -211,7 +210,7 @@ impl InputTask {
                 "messages beyond limits.max_messages in one datagram dropped (logged once)",
             );
         }
-        if self.counters.joints_refused.load(Relaxed) > 0 {
+        if self.bus.counters.joints_refused.load(Relaxed) > 0 {
             self.log_once(3, "bones beyond limits.max_joints refused (logged once)");
         }
     }
@@ -222,13 +221,13 @@ impl InputTask {
         koma_osc::datagram(bytes, max_messages, &mut |d| match d {
             Decoded::Message(msg) => self.koma_message(msg, from, now, &mut values),
             Decoded::Rejected(KomaMsgError::UnknownAddress) => {
-                self.counters.unknown_address.fetch_add(1, Relaxed);
+                self.bus.counters.unknown_address.fetch_add(1, Relaxed);
             }
             Decoded::Rejected(KomaMsgError::WrongTypes) | Decoded::Malformed(_) => {
-                self.counters.malformed.fetch_add(1, Relaxed);
+                self.bus.counters.malformed.fetch_add(1, Relaxed);
             }
             Decoded::OverLimit => {
-                self.counters.messages_over_limit.fetch_add(1, Relaxed);
+                self.bus.counters.messages_over_limit.fetch_add(1, Relaxed);
                 self.log_once(
                     2,
                     "messages beyond limits.max_messages in one datagram dropped (logged once)",
@@ -251,7 +250,7 @@ impl InputTask {
                 hierarchy,
             } => {
                 if !(1e-4..=1.0).contains(&frame_time) {
-                    self.counters.malformed.fetch_add(1, Relaxed);
+                    self.bus.counters.malformed.fetch_add(1, Relaxed);
                     return;
                 }
                 if let Some(s) = self.streams.get(stream) {
@@ -260,7 +259,7 @@ impl InputTask {
                         return;
                     }
                     // A new skeleton mid-stream: finish the old one, start again.
-                    self.counters.skeleton_changes.fetch_add(1, Relaxed);
+                    self.bus.counters.skeleton_changes.fetch_add(1, Relaxed);
                     self.end_stream(stream, "skeleton changed");
                 }
                 if !self.admit(stream) {
@@ -272,11 +271,11 @@ impl InputTask {
                 ) {
                     Ok(sk) if sk.joints.len() <= self.limits.max_joints => sk,
                     Ok(_) => {
-                        self.counters.joints_refused.fetch_add(1, Relaxed);
+                        self.bus.counters.joints_refused.fetch_add(1, Relaxed);
                         return;
                     }
                     Err(e) => {
-                        self.counters.malformed.fetch_add(1, Relaxed);
+                        self.bus.counters.malformed.fetch_add(1, Relaxed);
                         tracing::debug!(error = %e, "bad skeleton message");
                         return;
                     }
@@ -290,7 +289,7 @@ impl InputTask {
                     self.pcfg.clone(),
                 );
                 s.last_seen = now;
-                start_core(&mut s, sk, frame_time, &self.outs, &self.counters);
+                start_core(&mut s, sk, frame_time, &self.bus);
                 self.streams.insert(stream.to_string(), s);
             }
             KomaMsg::Frame {
@@ -300,13 +299,16 @@ impl InputTask {
                 ..
             } => {
                 let Some(s) = self.streams.get_mut(stream) else {
-                    self.counters.frames_without_skeleton.fetch_add(1, Relaxed);
+                    self.bus
+                        .counters
+                        .frames_without_skeleton
+                        .fetch_add(1, Relaxed);
                     return;
                 };
                 s.last_seen = now;
                 let n = s.skeleton.channel_count();
                 if !koma_osc::read_values(blob, n, values) {
-                    self.counters.malformed.fetch_add(1, Relaxed);
+                    self.bus.counters.malformed.fetch_add(1, Relaxed);
                     s.malformed += 1;
                     return;
                 }
@@ -330,28 +332,28 @@ impl InputTask {
                             self.end_stream(&id, "sender restarted");
                             let mut s2 = new_stream(&id, kind, self.pcfg.clone());
                             s2.last_seen = now;
-                            start_core(&mut s2, sk, ft, &self.outs, &self.counters);
+                            start_core(&mut s2, sk, ft, &self.bus);
                             self.streams.insert(id.clone(), s2);
                             let s = self.streams.get_mut(&id).expect("just inserted");
                             if let SenderState::KomaOsc { next_seq, .. } = &mut s.sender {
                                 *next_seq = Some(seq.wrapping_add(1));
                             }
-                            push_frame(s, values, Some(now), &self.outs, &self.counters);
+                            push_frame(s, values, Some(now), &self.bus);
                             return;
                         }
-                        self.counters.frames_out_of_order.fetch_add(1, Relaxed);
+                        self.bus.counters.frames_out_of_order.fetch_add(1, Relaxed);
                         return;
                     }
                     let lost = (seq as i64 - want as i64) as u64;
                     if lost > 0 {
-                        self.counters.frames_lost.fetch_add(lost, Relaxed);
+                        self.bus.counters.frames_lost.fetch_add(lost, Relaxed);
                         // Hold the last pose through a short gap so the stream's timeline
                         // (frame index × frame time) stays true; a long one is not filled.
                         let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
                         let fill = (lost as usize).min(((0.5 / ft).ceil() as usize).max(30));
                         if let Some(last) = s.last_input.clone() {
                             for _ in 0..fill {
-                                push_frame(s, &last, None, &self.outs, &self.counters);
+                                push_frame(s, &last, None, &self.bus);
                             }
                         }
                     }
@@ -360,7 +362,7 @@ impl InputTask {
                     return;
                 };
                 *next_seq = Some(seq.wrapping_add(1));
-                push_frame(s, values, Some(now), &self.outs, &self.counters);
+                push_frame(s, values, Some(now), &self.bus);
             }
             KomaMsg::End { stream } => {
                 if self.streams.contains_key(stream) {
@@ -379,7 +381,7 @@ impl InputTask {
             .map(|(k, _)| k.clone())
             .collect();
         for id in idle {
-            self.counters.streams_timed_out.fetch_add(1, Relaxed);
+            self.bus.counters.streams_timed_out.fetch_add(1, Relaxed);
             self.end_stream(&id, "idle timeout");
         }
     }
@@ -396,27 +398,23 @@ impl InputTask {
                 frame = Some((a.names.len(), v));
             });
             if let Some((n, v)) = frame {
-                vmc_frame(&mut s, n, v, Instant::now(), &self.outs, &self.counters);
+                vmc_frame(&mut s, n, v, Instant::now(), &self.bus);
             }
         }
         if let SenderState::Vmc { warmup, asm, .. } = &mut s.sender {
             if s.core.is_none() && !warmup.is_empty() {
                 let w = std::mem::take(warmup);
                 let joints = asm.names.len();
-                build_vmc_core(&mut s, w, joints, &self.outs, &self.counters);
+                build_vmc_core(&mut s, w, joints, &self.bus);
             }
         }
-        finish_core(&mut s, &self.outs, &self.counters);
+        finish_core(&mut s, &self.bus);
         if s.core.is_some() || s.frames_in > 0 {
-            self.counters.streams_ended.fetch_add(1, Relaxed);
-            send_out(
-                &self.outs,
-                &self.counters,
-                OutEvent::StreamEnd {
-                    stream: s.id.clone(),
-                    reason,
-                },
-            );
+            self.bus.counters.streams_ended.fetch_add(1, Relaxed);
+            self.bus.send(OutEvent::StreamEnd {
+                stream: s.id.clone(),
+                reason,
+            });
         }
         tracing::info!(stream = %s.id, reason, frames_in = s.frames_in, drawings_out = s.drawings, "stream ended");
     }
@@ -466,11 +464,11 @@ impl InputTask {
             if rebuild && s.core.is_some() {
                 // Detection settings shape the filter and lookahead: restart the pipeline
                 // (the drawings so far stay sent).
-                finish_core(s, &self.outs, &self.counters);
+                finish_core(s, &self.bus);
                 let sk = (*s.skeleton).clone();
                 let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
                 s.core = None;
-                start_core(s, sk, ft, &self.outs, &self.counters);
+                start_core(s, sk, ft, &self.bus);
             }
         }
         // New streams take the new defaults too.

@@ -37,7 +37,7 @@ use tokio::sync::{broadcast, mpsc};
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 
-use crate::daemon::bus::{OutHandle, OutTx};
+use crate::daemon::bus::{Bus, OutHandle, OutTx};
 use crate::daemon::config::{Config, Input, InputKind, SendMode, Sink};
 use crate::daemon::control::control_task;
 use crate::daemon::input::InputTask;
@@ -173,8 +173,10 @@ pub async fn run_with(
             input,
             limits: cfg.limits.clone(),
             pcfg: pcfg.clone(),
-            outs: outs.clone(),
-            counters: counters.clone(),
+            bus: Bus {
+                outs: outs.clone(),
+                counters: counters.clone(),
+            },
             streams: HashMap::new(),
             refused_logged: false,
             limit_logged: [false; 4],

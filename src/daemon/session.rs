@@ -12,8 +12,7 @@ use crate::core::pipeline::PipelineConfig;
 use crate::core::skeleton::Skeleton;
 use crate::core::stream::{Precision, StreamCore};
 use crate::core::timing::Grid;
-use crate::daemon::bus::{send_out, OutEvent, OutHandle};
-use crate::daemon::metrics::Counters;
+use crate::daemon::bus::{Bus, OutEvent};
 use crate::protocol::vmc::{self, Assembler};
 
 /// What a stream keeps of its sender's protocol between datagrams.
@@ -74,13 +73,7 @@ pub(crate) fn new_stream(id: &str, sender: SenderState, pcfg: PipelineConfig) ->
     }
 }
 
-pub(crate) fn start_core(
-    s: &mut Stream,
-    sk: Skeleton,
-    frame_time: f64,
-    outs: &[OutHandle],
-    counters: &Counters,
-) {
+pub(crate) fn start_core(s: &mut Stream, sk: Skeleton, frame_time: f64, bus: &Bus) {
     // VMC values are f32 on the wire: the history keeps them so, exactly.
     let precision = match s.sender {
         SenderState::Vmc { .. } => Precision::F32,
@@ -102,16 +95,12 @@ pub(crate) fn start_core(
             s.skeleton = Arc::new(sk);
             s.core = Some(core);
             s.last_limited = None;
-            counters.streams_started.fetch_add(1, Relaxed);
-            send_out(
-                outs,
-                counters,
-                OutEvent::StreamStart {
-                    stream: s.id.clone(),
-                    skeleton: s.skeleton.clone(),
-                    frame_time,
-                },
-            );
+            bus.counters.streams_started.fetch_add(1, Relaxed);
+            bus.send(OutEvent::StreamStart {
+                stream: s.id.clone(),
+                skeleton: s.skeleton.clone(),
+                frame_time,
+            });
             tracing::info!(stream = %s.id, joints = s.skeleton.joints.len(), fps = 1.0 / frame_time, "stream started");
         }
         Err(e) => tracing::warn!(stream = %s.id, error = %e, "cannot start the stream's pipeline"),
@@ -119,30 +108,19 @@ pub(crate) fn start_core(
 }
 
 /// A VMC frame: the first few are buffered to measure the sender's frame rate.
-pub(crate) fn vmc_frame(
-    s: &mut Stream,
-    joints: usize,
-    values: Vec<f64>,
-    now: Instant,
-    outs: &[OutHandle],
-    counters: &Counters,
-) {
+pub(crate) fn vmc_frame(s: &mut Stream, joints: usize, values: Vec<f64>, now: Instant, bus: &Bus) {
     const WARMUP: usize = 8;
     let SenderState::Vmc { joints: built, .. } = &mut s.sender else {
         return;
     };
     if s.core.is_some() && joints != *built {
         // New bones appeared: a new skeleton for this stream.
-        counters.skeleton_changes.fetch_add(1, Relaxed);
-        finish_core(s, outs, counters);
-        send_out(
-            outs,
-            counters,
-            OutEvent::StreamEnd {
-                stream: s.id.clone(),
-                reason: "skeleton changed",
-            },
-        );
+        bus.counters.skeleton_changes.fetch_add(1, Relaxed);
+        finish_core(s, bus);
+        bus.send(OutEvent::StreamEnd {
+            stream: s.id.clone(),
+            reason: "skeleton changed",
+        });
         s.core = None;
     }
     let SenderState::Vmc { warmup, .. } = &mut s.sender else {
@@ -152,20 +130,19 @@ pub(crate) fn vmc_frame(
         warmup.push((now, values));
         if warmup.len() >= WARMUP {
             let w = std::mem::take(warmup);
-            build_vmc_core(s, w, joints, outs, counters);
+            build_vmc_core(s, w, joints, bus);
         }
         return;
     }
     let _ = warmup;
-    push_frame(s, &values, Some(now), outs, counters);
+    push_frame(s, &values, Some(now), bus);
 }
 
 pub(crate) fn build_vmc_core(
     s: &mut Stream,
     warmup: Vec<(Instant, Vec<f64>)>,
     joints: usize,
-    outs: &[OutHandle],
-    counters: &Counters,
+    bus: &Bus,
 ) {
     let SenderState::Vmc {
         asm, joints: built, ..
@@ -188,7 +165,7 @@ pub(crate) fn build_vmc_core(
     *built = joints;
     let sk = vmc::skeleton(&asm.names[..joints]);
     let n = sk.channel_count();
-    start_core(s, sk, ft, outs, counters);
+    start_core(s, sk, ft, bus);
     for (_, mut v) in warmup {
         // Frames from before a bone appeared lack its channels: hold them at rest.
         while v.len() < n {
@@ -196,39 +173,29 @@ pub(crate) fn build_vmc_core(
         }
         v.truncate(n);
         // Warm-up frames waited for the rate estimate: not live latency.
-        push_frame(s, &v, None, outs, counters);
+        push_frame(s, &v, None, bus);
     }
 }
 
-pub(crate) fn push_frame(
-    s: &mut Stream,
-    values: &[f64],
-    arrived: Option<Instant>,
-    outs: &[OutHandle],
-    counters: &Counters,
-) {
+pub(crate) fn push_frame(s: &mut Stream, values: &[f64], arrived: Option<Instant>, bus: &Bus) {
     let Some(core) = s.core.as_mut() else { return };
     if values.len() != core.skeleton.channel_count() {
-        counters.malformed.fetch_add(1, Relaxed);
+        bus.counters.malformed.fetch_add(1, Relaxed);
         return;
     }
     s.frames_in += 1;
-    counters.frames_in.fetch_add(1, Relaxed);
+    bus.counters.frames_in.fetch_add(1, Relaxed);
     if matches!(s.sender, SenderState::KomaOsc { .. }) {
         match s.last_input.as_mut() {
             Some(v) => v.copy_from_slice(values),
             None => s.last_input = Some(values.to_vec()),
         }
     }
-    if outs.iter().any(|o| o.raw) {
-        send_out(
-            outs,
-            counters,
-            OutEvent::Raw {
-                stream: s.id.clone(),
-                values: Arc::from(values),
-            },
-        );
+    if bus.wants_raw() {
+        bus.send(OutEvent::Raw {
+            stream: s.id.clone(),
+            values: Arc::from(values),
+        });
     }
     if let Some(a) = arrived {
         let k = core.frames_in() as f64;
@@ -243,16 +210,16 @@ pub(crate) fn push_frame(
     }
     let t = Instant::now();
     let taken = take_step(core.push(values));
-    counters
+    bus.counters
         .pipeline_ns
         .fetch_add(t.elapsed().as_nanos() as u64, Relaxed);
-    emit(s, taken, arrived, outs, counters);
+    emit(s, taken, arrived, bus);
 }
 
-pub(crate) fn finish_core(s: &mut Stream, outs: &[OutHandle], counters: &Counters) {
+pub(crate) fn finish_core(s: &mut Stream, bus: &Bus) {
     let Some(core) = s.core.as_mut() else { return };
     let taken = take_step(core.finish());
-    emit(s, taken, None, outs, counters);
+    emit(s, taken, None, bus);
 }
 
 /// What one step of the stream core produced, moved out of it.
@@ -277,45 +244,31 @@ pub(crate) fn take_step(step: &mut crate::core::stream::Step) -> StepEvents {
     }
 }
 
-pub(crate) fn emit(
-    s: &mut Stream,
-    t: StepEvents,
-    arrived: Option<Instant>,
-    outs: &[OutHandle],
-    counters: &Counters,
-) {
+pub(crate) fn emit(s: &mut Stream, t: StepEvents, arrived: Option<Instant>, bus: &Bus) {
     let Some(core) = s.core.as_ref() else { return };
     let ft = core.frame_time;
     for d in &t.drawings {
         s.drawings += 1;
-        counters.drawings_out.fetch_add(1, Relaxed);
-        send_out(
-            outs,
-            counters,
-            OutEvent::Drawing {
-                stream: s.id.clone(),
-                part: s.part_names[d.part].clone(),
-                kind: d.kind,
-                grid_frame: d.grid_frame,
-                source_time: d.source_time,
-            },
-        );
+        bus.counters.drawings_out.fetch_add(1, Relaxed);
+        bus.send(OutEvent::Drawing {
+            stream: s.id.clone(),
+            part: s.part_names[d.part].clone(),
+            kind: d.kind,
+            grid_frame: d.grid_frame,
+            source_time: d.source_time,
+        });
     }
     let joints = core.pipeline().keyer().joints();
     for k in &t.keys {
-        counters.keys_out.fetch_add(1, Relaxed);
+        bus.counters.keys_out.fetch_add(1, Relaxed);
         let j = joints[k.lane];
         let part = core.parts().of_joint[j];
-        send_out(
-            outs,
-            counters,
-            OutEvent::Key {
-                stream: s.id.clone(),
-                part: s.part_names[part].clone(),
-                joint: s.joint_names[j].clone(),
-                source_time: k.frame as f64 * ft,
-            },
-        );
+        bus.send(OutEvent::Key {
+            stream: s.id.clone(),
+            part: s.part_names[part].clone(),
+            joint: s.joint_names[j].clone(),
+            source_time: k.frame as f64 * ft,
+        });
     }
     let delay = s.pcfg.output_delay_s.unwrap_or(0.0);
     let grid = Grid {
@@ -330,19 +283,15 @@ pub(crate) fn emit(
         let at = |secs: f64| live.map(|t0| t0 + Duration::from_secs_f64(secs.max(0.0) + delay));
         let src = frame as f64 * ft;
         let grid_t = grid.time(grid.floor(src)).min(src);
-        send_out(
-            outs,
-            counters,
-            OutEvent::Limited {
-                stream: s.id.clone(),
-                frame,
-                values,
-                changed,
-                skeleton: s.skeleton.clone(),
-                arrived,
-                due: at(src),
-                due_grid: at(grid_t),
-            },
-        );
+        bus.send(OutEvent::Limited {
+            stream: s.id.clone(),
+            frame,
+            values,
+            changed,
+            skeleton: s.skeleton.clone(),
+            arrived,
+            due: at(src),
+            due_grid: at(grid_t),
+        });
     }
 }
