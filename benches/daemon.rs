@@ -17,10 +17,11 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use glam::{Quat, Vec3};
-use koma::config::Config;
-use koma::daemon::{self, Counters, Sockets};
-use koma::pipeline::PipelineConfig;
-use koma::stream::{Precision, StreamCore};
+use koma::core::pipeline::PipelineConfig;
+use koma::core::stream::{Precision, StreamCore};
+use koma::daemon::config::Config;
+use koma::daemon::metrics::Counters;
+use koma::daemon::{self, Sockets};
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
@@ -91,7 +92,7 @@ fn vmc_value_cycle(joints: usize, frames: usize) -> Vec<Vec<f64>> {
                 let x = f as f64 * 0.01;
                 let z = (30.0 * (x * (0.7 + j as f64 * 0.05)).sin()).to_radians();
                 let y = (20.0 * (x * 1.3 + j as f64).sin()).to_radians();
-                let q = koma::skeleton::euler_to_quat(&[2, 0, 1], &[z, 0.0, y]).as_quat();
+                let q = koma::core::skeleton::euler_to_quat(&[2, 0, 1], &[z, 0.0, y]).as_quat();
                 v.extend_from_slice(&[0.0, 0.0, 0.0]);
                 v.extend(q.to_array().iter().map(|c| *c as f64));
             }
@@ -119,7 +120,7 @@ fn cpu_s() -> f64 {
 /// round robin), as the daemon does with many senders: with many streams their state no
 /// longer fits in cache.
 fn core_bench(joints: usize, streams: usize) -> f64 {
-    let sk = daemon::vmc_skeleton(&bone_names(joints - 1));
+    let sk = koma::protocol::vmc::skeleton(&bone_names(joints - 1));
     let frames = core_frames(200_000 / joints.max(1) * 23);
     let cfg = PipelineConfig {
         output_delay_s: Some(0.6),
@@ -157,7 +158,7 @@ const ISSUE_PIPELINE: &str =
 /// the issue's settings) each fed 6 s at 100 Hz so every ring has wrapped. Returns
 /// (RSS KiB per stream, live heap KiB per stream, history bytes per stream).
 fn memory_per_stream(n: usize) -> (f64, f64, usize) {
-    let sk = daemon::vmc_skeleton(&bench_names());
+    let sk = koma::protocol::vmc::skeleton(&bench_names());
     let cfg = Config::from_toml(ISSUE_PIPELINE)
         .unwrap()
         .pipeline
@@ -190,7 +191,7 @@ fn koma_start_rss_kib() -> Option<u64> {
     let dir = std::env::temp_dir().join("koma-bench-rss");
     let _ = std::fs::create_dir_all(&dir);
     // The shipped config with its ports moved to ephemeral ones.
-    let text = koma::config::DEFAULT_TOML
+    let text = koma::daemon::config::DEFAULT_TOML
         .replace("127.0.0.1:39541", "127.0.0.1:0")
         .replace("127.0.0.1:39542", "127.0.0.1:0")
         .replace("127.0.0.1:39543", "127.0.0.1:0");
@@ -212,25 +213,7 @@ fn koma_start_rss_kib() -> Option<u64> {
 
 /// VMC decode alone, one thread, hot: OSC walk + frame assembly of one 56-bone bundle, frames/s.
 fn decode_bench() -> f64 {
-    use koma::osc::{walk, Message, Visitor};
-    use koma::vmc::Assembler;
-    struct V<'s> {
-        asm: &'s mut Assembler,
-        frames: usize,
-    }
-    impl<'a> Visitor<'a> for V<'_> {
-        fn message(&mut self, m: Message<'a>) {
-            let f = &mut self.frames;
-            self.asm.message(&m, &mut |_| *f += 1);
-        }
-        fn bundle_end(&mut self, depth: usize) {
-            if depth == 0 {
-                let f = &mut self.frames;
-                self.asm.bundle_end(&mut |_| *f += 1);
-            }
-        }
-        fn malformed(&mut self, _: &'static str) {}
-    }
+    use koma::protocol::vmc::{Assembled, Assembler};
     let frames: Vec<Vec<u8>> = (0..100)
         .map(|f| vmc_frame(&bench_names(), f).remove(0))
         .collect();
@@ -239,14 +222,15 @@ fn decode_bench() -> f64 {
     let mut best: f64 = 0.0;
     for _ in 0..3 {
         let t = Instant::now();
-        let mut v = V {
-            asm: &mut asm,
-            frames: 0,
-        };
+        let mut count = 0usize;
         for i in 0..n {
-            walk(&frames[i % frames.len()], &mut v);
+            asm.datagram(&frames[i % frames.len()], usize::MAX, &mut |e| {
+                if let Assembled::Frame(_) = e {
+                    count += 1;
+                }
+            });
         }
-        std::hint::black_box(v.frames);
+        std::hint::black_box(count);
         best = best.max(n as f64 / t.elapsed().as_secs_f64());
     }
     best
@@ -258,9 +242,14 @@ fn vmc_frame(names: &[String], f: usize) -> Vec<Vec<u8>> {
         .map(|i| Quat::from_rotation_x((f as f32 * 0.02 + i as f32).sin() * 0.5))
         .collect();
     let mut out = Vec::new();
-    koma::vmc::Encoder::default().encode(names, &pos, &rot, f as f32 / 100.0, 65000, &mut |d| {
-        out.push(d.to_vec())
-    });
+    koma::protocol::vmc::Encoder::default().encode(
+        names,
+        &pos,
+        &rot,
+        f as f32 / 100.0,
+        65000,
+        &mut |d| out.push(d.to_vec()),
+    );
     out
 }
 

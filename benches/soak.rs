@@ -6,10 +6,11 @@ use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use koma::config::Config;
-use koma::daemon::{self, Counters, Sockets};
-use koma::faults::{mangle, FaultPlan};
-use koma::native;
+use koma::daemon::config::Config;
+use koma::daemon::metrics::Counters;
+use koma::daemon::{self, Sockets};
+use koma::peers::faults::{mangle, FaultPlan};
+use koma::protocol::koma_osc;
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
@@ -33,7 +34,8 @@ fn main() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(100);
-    let m = koma::bvh::parse_bytes(koma::demo::BUNDLED, koma::demo::BUNDLED_NAME).unwrap();
+    let m = koma::bvh::parse_bytes(koma::peers::demo::BUNDLED, koma::peers::demo::BUNDLED_NAME)
+        .unwrap();
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -60,7 +62,7 @@ fn main() {
         let counters = Arc::new(Counters::default());
         let token = CancellationToken::new();
         let daemon = tokio::spawn(daemon::run_with(cfg, Sockets { inputs: vec![input], control: None }, token.clone(), counters.clone()));
-        let hierarchy = native::hierarchy_text(&m.skeleton);
+        let hierarchy = koma_osc::hierarchy_text(&m.skeleton);
         let t0 = Instant::now();
         let mut rss_start = None;
         let mut senders = Vec::new();
@@ -76,11 +78,11 @@ fn main() {
                 let mut sent = 0u64;
                 while start.elapsed().as_secs_f64() < secs {
                     let mut clean = Vec::with_capacity(m.frames() + 1);
-                    native::encode_skeleton(&mut buf, &id, m.frame_time, &hierarchy);
+                    koma_osc::encode_skeleton(&mut buf, &id, m.frame_time, &hierarchy);
                     clean.push(buf.clone());
                     for f in 0..m.frames() {
                         let seq = (lap as usize * m.frames() + f) as i32;
-                        native::encode_frame(&mut buf, &id, seq, seq as f64 * m.frame_time, m.frame(f));
+                        koma_osc::encode_frame(&mut buf, &id, seq, seq as f64 * m.frame_time, m.frame(f));
                         clean.push(buf.clone());
                     }
                     let plan = FaultPlan { seed: 1 + s as u64 * 7919 + lap, burst_at: 300 + (s * 13) % 500, ..FaultPlan::default() };
@@ -99,7 +101,7 @@ fn main() {
                     lap += 1;
                 }
                 let mut end = Vec::new();
-                native::encode_end(&mut end, &id);
+                koma_osc::encode_end(&mut end, &id);
                 let _ = sock.send_to(&end, target).await;
                 sent
             }));

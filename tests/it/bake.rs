@@ -1,9 +1,9 @@
 //! The bake: key poses exact on the grid, drawing rate, spacing, parts, overrides, output.
 
-use koma::bake::{bake, BakeOptions, Baked, OutRate};
 use koma::bvh::{self, Motion, WriteOptions};
-use koma::pipeline::{PartsFile, PipelineConfig, TimingEntry};
-use koma::timing::{warp, DrawingKind, Inbetweens};
+use koma::core::pipeline::{PartsFile, PipelineConfig, TimingEntry};
+use koma::core::timing::{warp, DrawingKind, Inbetweens};
+use koma::offline::bake::{bake, BakeOptions, Baked, OutRate};
 use proptest::prelude::*;
 
 use crate::common::{corpus, load};
@@ -293,7 +293,7 @@ fn weight_zero_is_even_and_weight_one_bunches_toward_keys() {
         // Between keys close enough that the ease spans the whole interval.
         for w in anchors.windows(2) {
             let (a, z) = (w[0], w[1]);
-            if z.source_time - a.source_time > 2.0 * koma::timing::EASE_REACH_S {
+            if z.source_time - a.source_time > 2.0 * koma::core::timing::EASE_REACH_S {
                 continue;
             }
             for x in d.iter().filter(|x| {

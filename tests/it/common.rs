@@ -4,8 +4,9 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use koma::bvh::{self, Motion};
-use koma::config::Config;
-use koma::daemon::{self, Counters, Sockets};
+use koma::daemon::config::Config;
+use koma::daemon::metrics::Counters;
+use koma::daemon::{self, Sockets};
 use tokio_util::sync::CancellationToken;
 
 /// `../shared/data` beside the repository.

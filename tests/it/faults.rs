@@ -7,11 +7,11 @@ use std::sync::atomic::Ordering::Relaxed;
 use std::time::Duration;
 
 use koma::bvh::{self, Motion};
-use koma::config::Config;
+use koma::daemon::config::Config;
 use koma::daemon::{self, Sockets};
-use koma::faults::{mangle, FaultPlan};
-use koma::native;
-use koma::osc::{walk, Arg, Message, Visitor};
+use koma::peers::faults::{mangle, FaultPlan};
+use koma::protocol::koma_osc;
+use koma::protocol::osc::{walk, Arg, Message, Visitor};
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
@@ -26,11 +26,11 @@ fn take(
 ) -> Vec<Vec<u8>> {
     let mut v = Vec::new();
     let mut buf = Vec::new();
-    native::encode_skeleton(
+    koma_osc::encode_skeleton(
         &mut buf,
         stream,
         m.frame_time,
-        &native::hierarchy_text(&m.skeleton),
+        &koma_osc::hierarchy_text(&m.skeleton),
     );
     v.push(buf.clone());
     for (k, f) in frames.enumerate() {
@@ -38,7 +38,7 @@ fn take(
         if let Some(&(_, x)) = poison.iter().find(|(p, _)| *p == f) {
             vals[4] = x;
         }
-        native::encode_frame(
+        koma_osc::encode_frame(
             &mut buf,
             stream,
             first_seq + k as i32,
@@ -93,13 +93,13 @@ async fn the_good_stream_survives_a_hostile_network() {
     plan.burst = 0;
     wire.extend(mangle(&take(&m, "good", 0, 0..300, &[]), &plan));
     let mut end = Vec::new();
-    native::encode_end(&mut end, "good");
+    koma_osc::encode_end(&mut end, "good");
     // Stream "morph": changes its skeleton mid-stream.
     let mut morph = take(&m, "morph", 0, 0..200, &[]);
     morph.extend(take(&swing, "morph", 200, 0..swing.frames(), &[]));
-    native::encode_end(&mut end.clone(), "morph");
+    koma_osc::encode_end(&mut end.clone(), "morph");
     let mut end_morph = Vec::new();
-    native::encode_end(&mut end_morph, "morph");
+    koma_osc::encode_end(&mut end_morph, "morph");
     morph.push(end_morph);
 
     // Receivers run while the sender sends, so nothing waits in a socket buffer.
@@ -111,7 +111,7 @@ async fn the_good_stream_survives_a_hostile_network() {
                 .await
                 .expect("streams did not end")
                 .unwrap();
-            let msg = koma::osc::parse_message(&buf[..n]).unwrap();
+            let msg = koma::protocol::osc::parse_message(&buf[..n]).unwrap();
             let mut args = Vec::new();
             msg.args_into(&mut args);
             match (msg.addr, args.first()) {
@@ -204,7 +204,7 @@ async fn limits_and_the_allowlist_hold() {
     let denied_addr = denied.local_addr().unwrap();
     let token = CancellationToken::new();
     let t = token.clone();
-    let counters = std::sync::Arc::new(koma::daemon::Counters::default());
+    let counters = std::sync::Arc::new(koma::daemon::metrics::Counters::default());
     let c2 = counters.clone();
     let daemon = tokio::spawn(async move {
         daemon::run_with(
@@ -219,7 +219,7 @@ async fn limits_and_the_allowlist_hold() {
         .await
         .unwrap()
     });
-    let mut enc = koma::vmc::Encoder::default();
+    let mut enc = koma::protocol::vmc::Encoder::default();
     let names: Vec<String> = (0..12)
         .map(|i| {
             if i == 0 {

@@ -8,11 +8,11 @@ use std::process::{Command, Stdio};
 use std::sync::atomic::Ordering::Relaxed;
 use std::time::Duration;
 
-use koma::bake::{bake, BakeOptions};
 use koma::bvh::{self, WriteOptions};
-use koma::config::Config;
 use koma::daemon;
-use koma::replay::{replay, Format, ReplayOptions};
+use koma::daemon::config::Config;
+use koma::offline::bake::{bake, BakeOptions};
+use koma::peers::replay::{replay, Format, ReplayOptions};
 use serde_json::Value;
 use tokio_util::sync::CancellationToken;
 
@@ -231,7 +231,7 @@ fn liblo_controls_koma_and_dumps_its_events() {
     }
     let m = bvh::read_file(bundled()).unwrap();
     let opts = ReplayOptions {
-        format: Format::Koma,
+        format: Format::KomaOsc,
         target,
         stream: "liblo".into(),
         speed: 8.0,

@@ -1,10 +1,10 @@
 //! Any input gives a value or an error, never a panic: property tests over the OSC/VMC and
-//! koma native decoders (the BVH reader's are in `detect_props`), a differential check of
+//! koma_osc decoders (the BVH reader's are in `detect_props`), a differential check of
 //! the allocation-free OSC reader against rosc, and the fuzz regressions.
 
-use koma::native;
-use koma::osc::{walk, Arg, Message, Visitor};
-use koma::vmc::Assembler;
+use koma::protocol::koma_osc;
+use koma::protocol::osc::{walk, Arg, Message, Visitor};
+use koma::protocol::vmc::Assembler;
 use proptest::prelude::*;
 
 struct All(Assembler, usize);
@@ -12,7 +12,7 @@ struct All(Assembler, usize);
 impl<'a> Visitor<'a> for All {
     fn message(&mut self, m: Message<'a>) {
         self.1 += m.args().count();
-        let _ = native::decode(&m);
+        let _ = koma_osc::decode(&m);
         self.0.message(&m, &mut |a| {
             assert!(a.pos.iter().all(|p| p.is_finite()) && a.rot.iter().all(|q| q.is_finite()));
         });
@@ -77,7 +77,7 @@ proptest! {
     fn the_fast_reader_agrees_with_rosc(addr in "/[a-zA-Z]{1,8}(/[a-zA-Z]{1,8}){0,3}", args in prop::collection::vec(osc_arg(), 0..10)) {
         let msg = rosc::OscMessage { addr: addr.clone(), args: args.clone() };
         let bytes = rosc::encoder::encode(&rosc::OscPacket::Message(msg)).unwrap();
-        let m = koma::osc::parse_message(&bytes).unwrap();
+        let m = koma::protocol::osc::parse_message(&bytes).unwrap();
         prop_assert_eq!(m.addr, addr.as_str());
         let mut got = Vec::new();
         prop_assert!(m.args_into(&mut got));
@@ -99,16 +99,16 @@ proptest! {
 
     #[test]
     fn mangled_vmc_and_koma_messages_never_panic(cut in 0usize..200, flip in 0usize..200, byte in any::<u8>()) {
-        let mut enc = koma::vmc::Encoder::default();
+        let mut enc = koma::protocol::vmc::Encoder::default();
         let names: Vec<String> = (0..6).map(|i| format!("B{i}")).collect();
         let pos = vec![glam::Vec3::ONE; 6];
         let rot = vec![glam::Quat::IDENTITY; 6];
         let mut dgrams = Vec::new();
         enc.encode(&names, &pos, &rot, 0.5, 65000, &mut |d| dgrams.push(d.to_vec()));
         let mut buf = Vec::new();
-        native::encode_frame(&mut buf, "s", 1, 0.1, &[1.0, 2.0, 3.0]);
+        koma_osc::encode_frame(&mut buf, "s", 1, 0.1, &[1.0, 2.0, 3.0]);
         dgrams.push(buf.clone());
-        native::encode_skeleton(&mut buf, "s", 0.01, "HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS 1 Zrotation\n}");
+        koma_osc::encode_skeleton(&mut buf, "s", 0.01, "HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS 1 Zrotation\n}");
         dgrams.push(buf);
         for mut d in dgrams {
             if flip < d.len() { d[flip] = byte; }

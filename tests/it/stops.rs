@@ -1,13 +1,13 @@
 //! Key poses at the stops: `koma score` as the judge, on every corpus file, on synthetic moves
 //! whose stops are known, and live against offline.
 
-use koma::bake::{bake, naive_drawings, BakeOptions, OutRate};
 use koma::bvh::{self, Motion};
-use koma::config::Config;
-use koma::pipeline::{Parts, PipelineConfig};
-use koma::score::{score, ScoreOptions};
-use koma::stream::StreamCore;
-use koma::timing::DrawingKind;
+use koma::core::pipeline::{Parts, PipelineConfig};
+use koma::core::stream::StreamCore;
+use koma::core::timing::DrawingKind;
+use koma::daemon::config::Config;
+use koma::offline::bake::{bake, naive_drawings, BakeOptions, OutRate};
+use koma::offline::score::{score, ScoreOptions};
 use proptest::prelude::*;
 
 use crate::common::{bundled, corpus};
@@ -48,7 +48,7 @@ fn the_judge_reads_naive_as_one_and_the_source_as_zero() {
     let m = bvh::read_file(bundled()).unwrap();
     let parts = Parts::whole(&m.skeleton, 3);
     let seconds = (m.frames() - 1) as f64 * m.frame_time;
-    let naive = koma::bake::compose(
+    let naive = koma::offline::bake::compose(
         &m,
         &naive_drawings(&parts, 24.0, seconds),
         &parts,
@@ -121,7 +121,7 @@ proptest! {
         // Within the finest scale's half window and a frame (50 ms smoothing): an asymmetric
         // stop (a slow move into a quick one) has its smoothed minimum — where the judge
         // sees it too — up to that far before the still frame.
-        let half = koma::stops::scale_frames(koma::stops::SCALES_S[0], m.frame_time) / 2 + 1;
+        let half = koma::core::stops::scale_frames(koma::core::stops::SCALES_S[0], m.frame_time) / 2 + 1;
         for &f in &stops {
             // The stop pose is held on frames f and f + 1.
             let shown = b.drawings.iter().any(|d| {

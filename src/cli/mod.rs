@@ -1,0 +1,272 @@
+//! The `koma` command line: argument parsing (clap) and dispatch to one file per command
+//! group. Thin: each command reads its input, calls the library and prints.
+//!
+//! - [`args`]: the option groups shared by commands (timing, detection), checked through
+//!   [`settings`];
+//! - `analyze`: `keys`, `sweep`, `plot` (speed view);
+//! - `bake`: `bake`, `plot --view timing`;
+//! - `live`: `run`, `check-config`, `replay`, `monitor`.
+//!
+//! Errors surface as `anyhow` here only; `main` prints them with their causes and exits 1.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::Result;
+use clap::{Args, Parser, Subcommand};
+
+use crate::bvh::{self, Motion};
+use crate::core::settings;
+use crate::core::signal::Span;
+
+mod analyze;
+pub mod args;
+mod bake;
+mod live;
+
+pub use analyze::keys_json;
+use args::{DetectArgs, TimingArgs, View};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "koma",
+    version,
+    about = "Motion capture to limited animation: key poses, inbetweens, twos and threes"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Key frames (genga) and wall frames of every joint of a BVH file.
+    Keys {
+        file: PathBuf,
+        #[command(flatten)]
+        detect: DetectArgs,
+        /// Only these joints (comma-separated names).
+        #[arg(long, value_delimiter = ',')]
+        joints: Vec<String>,
+        /// Print one JSON document instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The paper's Table 1 for any file: key counts over filter windows and lookaheads.
+    Sweep {
+        file: PathBuf,
+        /// Filter windows to try (frames or durations).
+        #[arg(long, value_delimiter = ',', default_value = "10,20,30")]
+        windows: Vec<Span>,
+        /// Lookaheads K to try (frames or durations).
+        #[arg(long, value_delimiter = ',', default_value = "5,10")]
+        lookaheads: Vec<Span>,
+        #[command(flatten)]
+        detect: DetectArgs,
+        #[arg(long)]
+        json: bool,
+    },
+    /// An SVG figure of one joint: raw and filtered speed, key and wall frames; with
+    /// `--view timing`, the baked drawings and a timing-chart strip.
+    Plot {
+        file: PathBuf,
+        /// The joint to plot.
+        #[arg(long)]
+        joint: String,
+        /// Output SVG path.
+        #[arg(short, long)]
+        output: PathBuf,
+        /// `speed` (keys and walls) or `timing` (drawings by kind, timing chart).
+        #[arg(long, value_enum, default_value_t = View::Speed)]
+        view: View,
+        #[command(flatten)]
+        timing: TimingArgs,
+        #[command(flatten)]
+        detect: DetectArgs,
+    },
+    /// The whole live path on a bundled capture: daemon in-process, replay, results in ./koma-demo/.
+    Demo {
+        /// Where to leave the results.
+        #[arg(long, default_value = "koma-demo")]
+        dir: PathBuf,
+        /// Replay speed (1 = real time).
+        #[arg(long, default_value_t = 1.0)]
+        speed: f64,
+    },
+    /// Runs the live daemon: OSC/UDP in (VMC, koma), limited animation out.
+    Run {
+        /// Configuration file; default: the shipped config/koma.toml.
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// Prints what arrives on a UDP port: VMC frames per second, bones per frame and bytes per
+    /// second for each sender (a VMC monitor).
+    Monitor {
+        /// Where to listen (a VMC receiver's usual port).
+        #[arg(long, default_value = settings::ports::VMC_RECEIVER)]
+        bind: SocketAddr,
+        /// Stop after this many seconds (default: until Ctrl-C).
+        #[arg(long)]
+        seconds: Option<f64>,
+    },
+    /// Checks a daemon configuration and reports every error at once.
+    CheckConfig { file: PathBuf },
+    /// Sends a BVH file as a paced live stream (koma's own messages or VMC).
+    Replay(ReplayArgs),
+    /// Rates a limited animation against its source and against naive stepping: the error
+    /// at the body's stops (both views, 50–200 ms scales), drawings/s and mean error.
+    Score {
+        /// The source capture.
+        source: PathBuf,
+        /// The limited animation of it (same hierarchy and frame count).
+        limited: PathBuf,
+        /// Naive stepping's exposure (grid frames per drawing).
+        #[arg(long, default_value_t = settings::EXPOSURE, value_parser = args::parse_exposure)]
+        on: u32,
+        /// Grid frames per second (one film frame is the window a stop may be shown in).
+        #[arg(long, default_value_t = settings::GRID_FPS)]
+        grid_fps: f64,
+        /// Score each part of this parts file (as `bake --parts`); default the whole body.
+        #[arg(long)]
+        parts: Option<PathBuf>,
+        /// Print one JSON document instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Bakes a capture into limited animation: held drawings on a twos/threes grid, every
+    /// key pose exact, inbetweens eased toward the keys.
+    Bake {
+        file: PathBuf,
+        /// Output BVH path.
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Output frame rate: `source` (same rate and frame count, held poses repeated) or a
+        /// number (`24`: one frame per grid frame).
+        #[arg(long, default_value = "source")]
+        out_fps: String,
+        /// Write the drawing report (JSON) here.
+        #[arg(long)]
+        report: Option<PathBuf>,
+        #[command(flatten)]
+        timing: TimingArgs,
+        #[command(flatten)]
+        detect: DetectArgs,
+    },
+}
+
+/// `koma replay`'s options.
+#[derive(Args, Debug, Clone)]
+pub struct ReplayArgs {
+    pub file: PathBuf,
+    /// Where to send (the daemon's koma input).
+    #[arg(long, default_value = settings::ports::KOMA_INPUT)]
+    pub to: SocketAddr,
+    /// `koma` (lossless, any skeleton) or `vmc` (Unity bones and coordinates).
+    #[arg(long, default_value = "koma")]
+    pub format: String,
+    /// VMC: a bone map file (default: detected from the joint names; see config/bonemaps/).
+    #[arg(long)]
+    pub bonemap: Option<PathBuf>,
+    /// VMC: bundle size limit in bytes (0 = unbundled).
+    #[arg(long, default_value_t = settings::BUNDLE_BYTES)]
+    pub bundle_bytes: usize,
+    /// Multiple of real time; 0 = as fast as possible.
+    #[arg(long, default_value_t = 1.0)]
+    pub speed: f64,
+    /// Start again at the end until stopped.
+    #[arg(long = "loop")]
+    pub looped: bool,
+    /// First frame to send.
+    #[arg(long, default_value_t = 0)]
+    pub start: usize,
+    /// How many frames to send.
+    #[arg(long)]
+    pub frames: Option<usize>,
+    /// Stream id (default: the file name).
+    #[arg(long)]
+    pub stream: Option<String>,
+}
+
+/// Entry point of the binary.
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("koma: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+pub fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Keys {
+            file,
+            detect,
+            joints,
+            json,
+        } => analyze::cmd_keys(&file, &detect.params()?, &joints, json),
+        Command::Sweep {
+            file,
+            windows,
+            lookaheads,
+            detect,
+            json,
+        } => analyze::cmd_sweep(&file, &detect.params()?, &windows, &lookaheads, json),
+        Command::Plot {
+            file,
+            joint,
+            output,
+            view,
+            timing,
+            detect,
+        } => match view {
+            View::Speed => analyze::cmd_plot(&file, &detect.params()?, &joint, &output),
+            View::Timing => {
+                bake::cmd_plot_timing(&file, &timing.config(detect.params()?)?, &joint, &output)
+            }
+        },
+        Command::Run { config } => live::cmd_run(config.as_deref()),
+        Command::Demo { dir, speed } => crate::peers::demo::run(&crate::peers::demo::DemoOptions {
+            dir,
+            speed,
+            quiet: false,
+        }),
+        Command::CheckConfig { file } => live::cmd_check_config(&file),
+        Command::Monitor { bind, seconds } => live::cmd_monitor(bind, seconds),
+        Command::Replay(args) => live::cmd_replay(&args),
+        Command::Score {
+            source,
+            limited,
+            on,
+            grid_fps,
+            parts,
+            json,
+        } => bake::cmd_score(&source, &limited, on, grid_fps, parts.as_deref(), json),
+        Command::Bake {
+            file,
+            output,
+            out_fps,
+            report,
+            timing,
+            detect,
+        } => bake::cmd_bake(
+            &file,
+            &output,
+            &out_fps,
+            report.as_deref(),
+            &timing.config(detect.params()?)?,
+        ),
+    }
+}
+
+/// Reads a BVH file, printing its warnings to stderr.
+pub fn load(file: &Path) -> Result<Motion> {
+    let m = bvh::read_file(file)?;
+    for w in &m.warnings {
+        eprintln!("warning: {w}");
+    }
+    Ok(m)
+}

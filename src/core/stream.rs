@@ -1,0 +1,474 @@
+//! One live stream's core, without sockets or clocks: frames (channel values) in; events and
+//! the limited animation, frame by frame, out. The daemon owns one per performer; tests and
+//! the offline bake can drive it the same way.
+//!
+//! Owns: the pose history (a ring of recent frames, so drawings can show the pose at a
+//! source time in the past), the drawings each part is holding, and the limited output
+//! aligned to the source frames: limited frame `j` is emitted once every part's drawing for
+//! the grid frame holding `j`'s time is decided, so it equals what `koma bake` writes.
+//!
+//! Invariants: memory is bounded by the settings (delay, window, lookahead), not by how long
+//! the stream runs.
+
+use std::ops::Range;
+
+use anyhow::Result;
+use ringbuf::storage::Heap;
+use ringbuf::traits::{Consumer, RingBuffer};
+use ringbuf::LocalRb;
+
+use crate::core::pipeline::{Output, Parts, Pipeline, PipelineConfig};
+use crate::core::sampling::{values_at, FrameSource, HeldDrawings, SampleScratch};
+use crate::core::signal::ring_runs;
+use crate::core::skeleton::{Pose, Skeleton};
+use crate::core::timing::Grid;
+
+/// How the history stores values. VMC senders send f32, so their frames are kept as f32 —
+/// exactly, in half the memory; everything else keeps f64.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Precision {
+    F64,
+    F32,
+}
+
+/// The ring, and the frame being converted into it.
+enum Store {
+    F64(LocalRb<Heap<f64>>, Vec<f64>),
+    F32(LocalRb<Heap<f32>>, Vec<f32>),
+}
+
+impl Store {
+    fn new(precision: Precision, n: usize) -> Store {
+        match precision {
+            Precision::F64 => Store::F64(LocalRb::new(n.max(1)), Vec::new()),
+            Precision::F32 => Store::F32(LocalRb::new(n.max(1)), Vec::new()),
+        }
+    }
+
+    fn precision(&self) -> Precision {
+        match self {
+            Store::F64(..) => Precision::F64,
+            Store::F32(..) => Precision::F32,
+        }
+    }
+
+    fn skip(&mut self, n: usize) {
+        match self {
+            Store::F64(r, _) => {
+                r.skip(n);
+            }
+            Store::F32(r, _) => {
+                r.skip(n);
+            }
+        }
+    }
+
+    /// Appends `values[c]` for each of `channels`, at the ring's precision.
+    fn push(&mut self, values: &[f64], channels: &[usize]) {
+        match self {
+            Store::F64(r, row) => {
+                row.clear();
+                row.extend(channels.iter().map(|&c| values[c]));
+                r.push_slice_overwrite(row);
+            }
+            Store::F32(r, row) => {
+                row.clear();
+                row.extend(channels.iter().map(|&c| values[c] as f32));
+                r.push_slice_overwrite(row);
+            }
+        }
+    }
+
+    /// `f(j, value)` for the values at `range` of the ring.
+    fn each(&self, range: std::ops::Range<usize>, mut f: impl FnMut(usize, f64)) {
+        match self {
+            Store::F64(r, _) => {
+                let (a, b) = r.as_slices();
+                let (a, b) = ring_runs(a, b, range);
+                a.iter().chain(b).enumerate().for_each(|(j, &x)| f(j, x));
+            }
+            Store::F32(r, _) => {
+                let (a, b) = r.as_slices();
+                let (a, b) = ring_runs(a, b, range);
+                a.iter()
+                    .chain(b)
+                    .enumerate()
+                    .for_each(|(j, &x)| f(j, x as f64));
+            }
+        }
+    }
+}
+
+/// Recent frames' channel values. Only channels that have changed since the stream's first
+/// frame are kept per frame; the rest are kept once. (A VMC sender sends every bone's local
+/// position each frame, but they are its fixed bone offsets: 3 of a bone's 7 values.)
+/// When a channel first changes, the ring is rebuilt one channel wider, the frames before
+/// holding its first value — so every frame held reads back exactly as pushed.
+pub struct History {
+    ring: Store,
+    channels: usize,
+    /// Channels stored per frame, ascending.
+    varying: Vec<usize>,
+    /// The others, ascending.
+    constant: Vec<usize>,
+    /// Every channel's value in the first frame (the value of a channel not varying).
+    fixed: Vec<f64>,
+    /// Index of the oldest frame held.
+    first: usize,
+    len: usize,
+    cap: usize,
+}
+
+impl History {
+    pub fn new(channels: usize, cap_frames: usize, precision: Precision) -> History {
+        History {
+            ring: Store::new(precision, 0),
+            channels,
+            varying: Vec::new(),
+            constant: (0..channels).collect(),
+            fixed: Vec::new(),
+            first: 0,
+            len: 0,
+            cap: cap_frames.max(2),
+        }
+    }
+
+    /// Appends one frame (`channels` values; the stream checks the count).
+    pub fn push(&mut self, values: &[f64]) {
+        debug_assert_eq!(values.len(), self.channels);
+        if self.fixed.is_empty() {
+            self.fixed = values.to_vec();
+        }
+        // Held-once channels that changed, compared as stored, bit for bit (usually none:
+        // an empty Vec does not allocate).
+        let (fixed, constant) = (&self.fixed, &self.constant);
+        let newly: Vec<usize> = match self.ring.precision() {
+            Precision::F64 => constant
+                .iter()
+                .copied()
+                .filter(|&c| values[c].to_bits() != fixed[c].to_bits())
+                .collect(),
+            Precision::F32 => constant
+                .iter()
+                .copied()
+                .filter(|&c| (values[c] as f32).to_bits() != (fixed[c] as f32).to_bits())
+                .collect(),
+        };
+        if !newly.is_empty() {
+            self.widen(&newly);
+        }
+        if self.len == self.cap {
+            self.first += 1;
+            self.len -= 1;
+            self.ring.skip(self.varying.len());
+        }
+        self.ring.push(values, &self.varying);
+        self.len += 1;
+    }
+
+    /// Makes `newly` varying: a wider ring, every held frame copied over.
+    fn widen(&mut self, newly: &[usize]) {
+        let mut varying = self.varying.clone();
+        varying.extend_from_slice(newly);
+        varying.sort_unstable();
+        let mut ring = Store::new(self.ring.precision(), varying.len() * self.cap);
+        let mut full = Vec::new();
+        for k in self.first..self.end() {
+            self.frame_into(k, &mut full);
+            ring.push(&full, &varying);
+        }
+        self.constant.retain(|c| !newly.contains(c));
+        self.varying = varying;
+        self.ring = ring;
+    }
+
+    /// Bytes of values the ring holds when full.
+    pub fn capacity_bytes(&self) -> usize {
+        let each = match self.ring.precision() {
+            Precision::F64 => 8,
+            Precision::F32 => 4,
+        };
+        self.cap * self.varying.len() * each + self.fixed.len() * 8
+    }
+
+    /// Frames pushed so far.
+    pub fn end(&self) -> usize {
+        self.first + self.len
+    }
+
+    fn frame_into(&self, k: usize, out: &mut Vec<f64>) {
+        let k = k.clamp(self.first, self.end().saturating_sub(1));
+        out.clear();
+        out.extend_from_slice(&self.fixed);
+        let w = self.varying.len();
+        let base = (k - self.first) * w;
+        let varying = &self.varying;
+        self.ring.each(base..base + w, |j, x| out[varying[j]] = x);
+    }
+}
+
+impl FrameSource for History {
+    fn available(&self) -> Range<usize> {
+        self.first..self.end()
+    }
+
+    fn frame_into(&self, k: usize, out: &mut Vec<f64>) {
+        History::frame_into(self, k, out)
+    }
+}
+
+/// What one frame produced.
+#[derive(Debug, Default)]
+pub struct Step {
+    pub events: Output,
+    /// Limited frames now complete: (source frame index, values in the skeleton's layout).
+    pub limited: Vec<(usize, Vec<f64>)>,
+}
+
+/// How far before a drawing's grid time its source pose may lie and still be held.
+pub const LOOKBACK_S: f64 = 1.0;
+
+/// One stream.
+pub struct StreamCore {
+    pub skeleton: Skeleton,
+    pub frame_time: f64,
+    pipeline: Pipeline,
+    history: History,
+    /// Per part: drawings not yet superseded for the limited output.
+    drawings: HeldDrawings,
+    grid: Grid,
+    limited_next: usize,
+    pose: Pose,
+    scratch: SampleScratch,
+    step: Step,
+    finished: bool,
+}
+
+impl StreamCore {
+    pub fn new(skeleton: Skeleton, frame_time: f64, cfg: &PipelineConfig) -> Result<StreamCore> {
+        StreamCore::with_precision(skeleton, frame_time, cfg, Precision::F64)
+    }
+
+    /// A stream whose history keeps values at `precision` (f32 for VMC senders, whose
+    /// values are f32 to begin with).
+    pub fn with_precision(
+        skeleton: Skeleton,
+        frame_time: f64,
+        cfg: &PipelineConfig,
+        precision: Precision,
+    ) -> Result<StreamCore> {
+        let pipeline = Pipeline::new(&skeleton, frame_time, cfg)?;
+        // A drawing is decided once the source is the delay (or, if longer, the pipeline's
+        // own latency) past its grid time, and its source pose lies at most 0.385 of its key
+        // interval before that grid time (an eased inbetween, ease 1; 0.25 at the default
+        // 0.5). `LOOKBACK_S` of look-back so holds key intervals up to 2.6 s (4 s at the
+        // default ease) exactly; longer ones show the oldest frame held.
+        let delay_frames = (cfg.output_delay_s.unwrap_or(0.0) / frame_time).ceil() as usize;
+        let cap = delay_frames.max(pipeline.latency_frames())
+            + (LOOKBACK_S / frame_time).ceil() as usize
+            + 2;
+        let n = skeleton.channel_count();
+        Ok(StreamCore {
+            drawings: HeldDrawings::new(pipeline.parts().len()),
+            grid: Grid {
+                fps: pipeline.grid_fps(),
+                on: 1,
+            },
+            history: History::new(n, cap, precision),
+            pipeline,
+            skeleton,
+            frame_time,
+            limited_next: 0,
+            pose: Pose::default(),
+            scratch: SampleScratch::default(),
+            step: Step::default(),
+            finished: false,
+        })
+    }
+
+    pub fn parts(&self) -> &Parts {
+        self.pipeline.parts()
+    }
+
+    pub fn pipeline(&self) -> &Pipeline {
+        &self.pipeline
+    }
+
+    pub fn pipeline_mut(&mut self) -> &mut Pipeline {
+        &mut self.pipeline
+    }
+
+    /// Bytes the pose history holds when full (the bulk of a stream's memory).
+    pub fn history_bytes(&self) -> usize {
+        self.history.capacity_bytes()
+    }
+
+    pub fn frames_in(&self) -> usize {
+        self.history.end()
+    }
+
+    /// Feeds the next frame's channel values.
+    pub fn push(&mut self, values: &[f64]) -> &mut Step {
+        self.step.events.clear();
+        self.step.limited.clear();
+        self.history.push(values);
+        self.skeleton.pose_into(values, &mut self.pose);
+        self.pipeline
+            .push(&self.skeleton, &self.pose, &mut self.step.events);
+        self.after();
+        &mut self.step
+    }
+
+    /// The stream ended: everything left is decided and emitted.
+    pub fn finish(&mut self) -> &mut Step {
+        self.step.events.clear();
+        self.step.limited.clear();
+        if !self.finished {
+            self.finished = true;
+            self.pipeline.finish(&mut self.step.events);
+            self.after();
+        }
+        &mut self.step
+    }
+
+    fn after(&mut self) {
+        let mut vals = Vec::new();
+        for d in &self.step.events.drawings {
+            values_at(
+                &self.history,
+                &self.skeleton,
+                self.frame_time,
+                d.source_time,
+                &mut vals,
+                &mut self.scratch,
+            );
+            self.drawings
+                .push(d.part, d.grid_frame, std::mem::take(&mut vals));
+        }
+        let decided = self.pipeline.undecided_grid();
+        while self.limited_next < self.history.end() {
+            let j = self.limited_next;
+            let g = self.grid.floor(j as f64 * self.frame_time);
+            if g >= decided {
+                break;
+            }
+            self.drawings.advance_to(g);
+            let mut out = Vec::with_capacity(self.skeleton.channel_count());
+            self.drawings
+                .compose(&self.skeleton, self.pipeline.parts(), &mut out);
+            self.step.limited.push((j, out));
+            self.limited_next += 1;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::signal::FilterKind;
+    use crate::offline::bake::{bake, BakeOptions, OutRate};
+
+    /// Both precisions hold the same frames through the ring's wrap — f32 exactly when the
+    /// values are f32 to begin with — while channels start changing at different frames
+    /// (some never): every frame held reads back as pushed, and only changing channels
+    /// take room per frame.
+    #[test]
+    fn history_reads_back_every_frame_as_pushed() {
+        let ch = 7;
+        let cap = 5;
+        let mut h64 = History::new(ch, cap, Precision::F64);
+        let mut h32 = History::new(ch, cap, Precision::F32);
+        // Channel c is constant until frame 3·c, then changes every frame; channel 6 never.
+        let frame = |k: usize| -> Vec<f64> {
+            (0..ch)
+                .map(|c| {
+                    if c == 6 || k < 3 * c {
+                        c as f64 * 0.25
+                    } else {
+                        ((k * ch + c) as f32 * 0.37).sin() as f64
+                    }
+                })
+                .collect()
+        };
+        for k in 0..23 {
+            h64.push(&frame(k));
+            h32.push(&frame(k));
+            for back in 0..cap.min(k + 1) {
+                let (mut a, mut b) = (Vec::new(), Vec::new());
+                h64.frame_into(k - back, &mut a);
+                h32.frame_into(k - back, &mut b);
+                assert_eq!(a, frame(k - back), "f64, frame {} at {k}", k - back);
+                assert_eq!(b, frame(k - back), "f32, frame {} at {k}", k - back);
+            }
+        }
+        // Six channels vary; the seventh is held once.
+        assert_eq!(h64.varying.len(), 6);
+        assert_eq!(h32.capacity_bytes(), cap * 6 * 4 + ch * 8);
+        assert_eq!(h64.capacity_bytes(), cap * 6 * 8 + ch * 8);
+    }
+
+    /// The live history and a whole motion are one frame source to the one sampler: the
+    /// same pose at every time the history still holds, on frames, between them and within
+    /// a hair of a frame.
+    #[test]
+    fn history_and_motion_sample_alike() {
+        let m = crate::bvh::read_file(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/data/cmu_131_01.bvh"
+        ))
+        .unwrap();
+        let n = 40;
+        let mut h = History::new(m.skeleton.channel_count(), n, Precision::F64);
+        for f in 0..n {
+            h.push(m.frame(f));
+        }
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        let mut scratch = SampleScratch::default();
+        for k in 0..(n - 1) * 4 {
+            for eps in [0.0, 1e-12, -1e-12] {
+                let t = (k as f64 / 4.0 + eps) * m.frame_time;
+                m.values_at(t, &mut a);
+                values_at(&h, &m.skeleton, m.frame_time, t, &mut b, &mut scratch);
+                assert_eq!(a, b, "t = {t}");
+            }
+        }
+    }
+
+    /// A live stream fed frame by frame writes exactly what the offline bake writes with the
+    /// same (causal, delayed) settings.
+    #[test]
+    fn live_stream_equals_offline_bake() {
+        let m = crate::bvh::read_file(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/data/cmu_131_01.bvh"
+        ))
+        .unwrap();
+        let mut cfg = PipelineConfig::default();
+        cfg.keys.filter = FilterKind::Causal;
+        cfg.output_delay_s = Some(0.6);
+        let offline = bake(
+            &m,
+            &BakeOptions {
+                pipeline: cfg.clone(),
+                out: OutRate::Source,
+            },
+        )
+        .unwrap();
+        let mut s = StreamCore::new(m.skeleton.clone(), m.frame_time, &cfg).unwrap();
+        let mut live = Vec::new();
+        let mut drawings = Vec::new();
+        for f in 0..m.frames() {
+            let step = s.push(m.frame(f));
+            drawings.extend_from_slice(&step.events.drawings);
+            live.extend(step.limited.iter().cloned());
+        }
+        let step = s.finish();
+        drawings.extend_from_slice(&step.events.drawings);
+        live.extend(step.limited.iter().cloned());
+        assert_eq!(drawings, offline.drawings);
+        assert_eq!(live.len(), m.frames());
+        for (j, vals) in &live {
+            assert_eq!(vals.as_slice(), offline.motion.frame(*j), "frame {j}");
+        }
+    }
+}

@@ -1,0 +1,499 @@
+//! One task per input socket: datagrams in (admission by sender and size, decoding of VMC or
+//! koma's own messages, per-datagram limits), the streams it owns outright (no locks on the
+//! hot path), idle expiry, and live control applied to its streams.
+
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::sync::atomic::Ordering::Relaxed;
+use std::time::{Duration, Instant};
+
+use bytes::Bytes;
+use futures_util::StreamExt;
+use tokio::net::UdpSocket;
+use tokio::sync::broadcast;
+use tokio_util::sync::CancellationToken;
+use tokio_util::udp::UdpFramed;
+
+use crate::core::pipeline::PipelineConfig;
+use crate::core::skeleton::POSITION_QUAT;
+use crate::daemon::bus::{Bus, OutEvent};
+use crate::daemon::codec::{Datagram, DatagramCodec};
+use crate::daemon::config::{Input, InputKind};
+use crate::daemon::session::*;
+use crate::protocol::control::ControlCmd;
+use crate::protocol::koma_osc::{self, Decoded, KomaMsg, KomaMsgError};
+use crate::protocol::vmc::{Assembled, Assembler, Handled};
+
+pub(crate) struct InputTask {
+    pub(crate) input: Input,
+    pub(crate) limits: crate::daemon::config::Limits,
+    pub(crate) pcfg: PipelineConfig,
+    pub(crate) bus: Bus,
+    pub(crate) streams: HashMap<String, Stream>,
+    pub(crate) refused_logged: bool,
+    /// Which limits have been logged (each is logged once, counted always).
+    pub(crate) limit_logged: [bool; 4],
+    /// What a VMC datagram hands on after its walk (kept to reuse its buffer).
+    pub(crate) vmc_pending: Vec<VmcPending>,
+}
+
+impl InputTask {
+    pub(crate) async fn run(
+        mut self,
+        sock: UdpSocket,
+        mut ctl: broadcast::Receiver<ControlCmd>,
+        shutdown: CancellationToken,
+    ) {
+        let mut framed = UdpFramed::new(sock, DatagramCodec);
+        let mut tick = tokio::time::interval(Duration::from_millis(100));
+        let mut last_report = Instant::now();
+        let mut control_closed = false;
+        loop {
+            tokio::select! {
+                _ = shutdown.cancelled() => break,
+                r = framed.next() => match r {
+                    Some(Ok((Datagram(bytes), from))) => self.datagram(bytes, from, Instant::now()),
+                    Some(Err(e)) => {
+                        self.bus.counters.malformed.fetch_add(1, Relaxed);
+                        tracing::trace!(error = %e, "receive error");
+                    }
+                    None => break,
+                },
+                // With no control task the channel is closed: stop polling it (a closed
+                // broadcast receiver is always ready and would spin this loop).
+                c = ctl.recv(), if !control_closed => match c {
+                    Ok(c) => self.control(c),
+                    Err(broadcast::error::RecvError::Lagged(_)) => {}
+                    Err(broadcast::error::RecvError::Closed) => control_closed = true,
+                },
+                _ = tick.tick() => {
+                    self.expire(Instant::now());
+                    if last_report.elapsed() >= Duration::from_secs(5) {
+                        last_report = Instant::now();
+                        for s in self.streams.values() {
+                            tracing::info!(stream = %s.id, frames_in = s.frames_in, drawings_out = s.drawings, malformed = s.malformed, "stream counters");
+                        }
+                    }
+                }
+            }
+        }
+        let ids: Vec<String> = self.streams.keys().cloned().collect();
+        for id in ids {
+            self.end_stream(&id, "shutdown");
+        }
+    }
+
+    fn datagram(&mut self, bytes: Bytes, from: SocketAddr, now: Instant) {
+        self.bus.counters.datagrams.fetch_add(1, Relaxed);
+        self.bus
+            .counters
+            .bytes
+            .fetch_add(bytes.len() as u64, Relaxed);
+        if !self.input.allow.is_empty() && !self.input.allow.contains(&from.ip()) {
+            self.bus.counters.denied_senders.fetch_add(1, Relaxed);
+            return;
+        }
+        if bytes.is_empty() {
+            self.bus.counters.malformed.fetch_add(1, Relaxed);
+            return;
+        }
+        if bytes.len() > self.limits.max_datagram {
+            self.bus.counters.oversize_datagrams.fetch_add(1, Relaxed);
+            self.log_once(
+                1,
+                "datagram larger than limits.max_datagram dropped (logged once)",
+            );
+            return;
+        }
+        let t = Instant::now();
+        match self.input.kind {
+            InputKind::Vmc => self.vmc_datagram(&bytes, from, now),
+            InputKind::KomaOsc => self.koma_datagram(&bytes, from, now),
+        }
+        self.bus
+            .counters
+            .input_ns
+            .fetch_add(t.elapsed().as_nanos() as u64, Relaxed);
+    }
+
+    fn log_once(&mut self, which: usize, what: &'static str) {
+        if !self.limit_logged[which] {
+            self.limit_logged[which] = true;
+            tracing::warn!(input = %self.input.bind, "{what}");
+        }
+    }
+
+    fn admit(&mut self, key: &str) -> bool {
+        if self.streams.contains_key(key) {
+            return true;
+        }
+        if self.streams.len() >= self.limits.max_streams {
+            self.bus.counters.streams_refused.fetch_add(1, Relaxed);
+            if !self.refused_logged {
+                self.refused_logged = true;
+                tracing::warn!(
+                    limit = self.limits.max_streams,
+                    sender = key,
+                    "stream limit reached; refusing new streams (logged once)"
+                );
+            }
+            return false;
+        }
+        true
+    }
+
+    fn vmc_datagram(&mut self, bytes: &Bytes, from: SocketAddr, now: Instant) {
+        let key = from.to_string();
+        if !self.admit(&key) {
+            return;
+        }
+        let max_joints = self.limits.max_joints;
+        let pcfg = &self.pcfg;
+        let stream = self.streams.entry(key.clone()).or_insert_with(|| {
+            new_stream(
+                &key,
+                SenderState::Vmc {
+                    asm: Assembler::new(max_joints),
+                    warmup: Vec::new(),
+                    joints: 0,
+                },
+                pcfg.clone(),
+            )
+        });
+        stream.last_seen = now;
+        let SenderState::Vmc { asm, .. } = &mut stream.sender else {
+            return;
+        };
+        // Frames and pass-through, in datagram order, go out once the walk is done: the
+        // assembler lives in the stream they go to.
+        let mut pending = std::mem::take(&mut self.vmc_pending);
+        let (counters, mut malformed, mut over) = (&*self.bus.counters, 0, false);
+        asm.datagram(bytes, self.limits.max_messages, &mut |e| match e {
+            Assembled::Frame(a) => {
+                let mut v = Vec::with_capacity(a.names.len() * POSITION_QUAT.len());
+                a.frame_values(&mut v);
+                pending.push(VmcPending::Frame(a.names.len(), v));
+            }
+            Assembled::Message { handled, message } => match handled {
+                Handled::Malformed => malformed += 1,
+                Handled::TooManyJoints => {
+                    counters.joints_refused.fetch_add(1, Relaxed);
+                }
+                Handled::Unknown => {
+                    counters.unknown_address.fetch_add(1, Relaxed);
+                }
+                Handled::Other => {
+                    pending.push(VmcPending::Passthrough(bytes.slice_ref(message.raw)))
+                }
+                Handled::Transform | Handled::Boundary => {}
+            },
+            Assembled::OverLimit => {
+                counters.messages_over_limit.fetch_add(1, Relaxed);
+                over = true;
+            }
+            Assembled::Malformed(_) => malformed += 1,
+        });
+        if malformed > 0 {
+            counters.malformed.fetch_add(malformed, Relaxed);
+        }
+        stream.malformed += malformed;
+        for p in pending.drain(..) {
+            match p {
+                VmcPending::Frame(n, v) => vmc_frame(stream, n, v, now, &self.bus),
+                VmcPending::Passthrough(b) => self.bus.send(OutEvent::Passthrough(b)),
+            }
+        }
+        self.vmc_pending = pending;
+        if over {
+            self.log_once(
+                2,
+                "messages beyond limits.max_messages in one datagram dropped (logged once)",
+            );
+        }
+        if self.bus.counters.joints_refused.load(Relaxed) > 0 {
+            self.log_once(3, "bones beyond limits.max_joints refused (logged once)");
+        }
+    }
+
+    fn koma_datagram(&mut self, bytes: &Bytes, from: SocketAddr, now: Instant) {
+        let mut values = Vec::new();
+        let max_messages = self.limits.max_messages;
+        koma_osc::datagram(bytes, max_messages, &mut |d| match d {
+            Decoded::Message(msg) => self.koma_message(msg, from, now, &mut values),
+            Decoded::Rejected(KomaMsgError::UnknownAddress) => {
+                self.bus.counters.unknown_address.fetch_add(1, Relaxed);
+            }
+            Decoded::Rejected(KomaMsgError::WrongTypes) | Decoded::Malformed(_) => {
+                self.bus.counters.malformed.fetch_add(1, Relaxed);
+            }
+            Decoded::OverLimit => {
+                self.bus.counters.messages_over_limit.fetch_add(1, Relaxed);
+                self.log_once(
+                    2,
+                    "messages beyond limits.max_messages in one datagram dropped (logged once)",
+                );
+            }
+        });
+    }
+
+    fn koma_message(
+        &mut self,
+        msg: KomaMsg,
+        from: SocketAddr,
+        now: Instant,
+        values: &mut Vec<f64>,
+    ) {
+        match msg {
+            KomaMsg::Skeleton {
+                stream,
+                frame_time,
+                hierarchy,
+            } => {
+                if !(1e-4..=1.0).contains(&frame_time) {
+                    self.bus.counters.malformed.fetch_add(1, Relaxed);
+                    return;
+                }
+                if let Some(s) = self.streams.get(stream) {
+                    if matches!(&s.sender, SenderState::KomaOsc { hierarchy: h, .. } if h == hierarchy)
+                    {
+                        return;
+                    }
+                    // A new skeleton mid-stream: finish the old one, start again.
+                    self.bus.counters.skeleton_changes.fetch_add(1, Relaxed);
+                    self.end_stream(stream, "skeleton changed");
+                }
+                if !self.admit(stream) {
+                    return;
+                }
+                let sk = match koma_osc::parse_hierarchy(
+                    hierarchy,
+                    &format!("{from} stream {stream}"),
+                ) {
+                    Ok(sk) if sk.joints.len() <= self.limits.max_joints => sk,
+                    Ok(_) => {
+                        self.bus.counters.joints_refused.fetch_add(1, Relaxed);
+                        return;
+                    }
+                    Err(e) => {
+                        self.bus.counters.malformed.fetch_add(1, Relaxed);
+                        tracing::debug!(error = %e, "bad skeleton message");
+                        return;
+                    }
+                };
+                let mut s = new_stream(
+                    stream,
+                    SenderState::KomaOsc {
+                        hierarchy: hierarchy.to_string(),
+                        next_seq: None,
+                    },
+                    self.pcfg.clone(),
+                );
+                s.last_seen = now;
+                start_core(&mut s, sk, frame_time, &self.bus);
+                self.streams.insert(stream.to_string(), s);
+            }
+            KomaMsg::Frame {
+                stream,
+                seq,
+                values: blob,
+                ..
+            } => {
+                let Some(s) = self.streams.get_mut(stream) else {
+                    self.bus
+                        .counters
+                        .frames_without_skeleton
+                        .fetch_add(1, Relaxed);
+                    return;
+                };
+                s.last_seen = now;
+                let n = s.skeleton.channel_count();
+                if !koma_osc::read_values(blob, n, values) {
+                    self.bus.counters.malformed.fetch_add(1, Relaxed);
+                    s.malformed += 1;
+                    return;
+                }
+                let SenderState::KomaOsc { next_seq, .. } = &mut s.sender else {
+                    return;
+                };
+                if let Some(want) = *next_seq {
+                    if seq < want {
+                        if want - seq > 100 {
+                            // The sender restarted: a new take on the same skeleton.
+                            let id = s.id.to_string();
+                            let sk = (*s.skeleton).clone();
+                            let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
+                            let kind = SenderState::KomaOsc {
+                                hierarchy: match &s.sender {
+                                    SenderState::KomaOsc { hierarchy, .. } => hierarchy.clone(),
+                                    _ => String::new(),
+                                },
+                                next_seq: None,
+                            };
+                            self.end_stream(&id, "sender restarted");
+                            let mut s2 = new_stream(&id, kind, self.pcfg.clone());
+                            s2.last_seen = now;
+                            start_core(&mut s2, sk, ft, &self.bus);
+                            self.streams.insert(id.clone(), s2);
+                            let s = self.streams.get_mut(&id).expect("just inserted");
+                            if let SenderState::KomaOsc { next_seq, .. } = &mut s.sender {
+                                *next_seq = Some(seq.wrapping_add(1));
+                            }
+                            push_frame(s, values, Some(now), &self.bus);
+                            return;
+                        }
+                        self.bus.counters.frames_out_of_order.fetch_add(1, Relaxed);
+                        return;
+                    }
+                    let lost = (seq as i64 - want as i64) as u64;
+                    if lost > 0 {
+                        self.bus.counters.frames_lost.fetch_add(lost, Relaxed);
+                        // Hold the last pose through a short gap so the stream's timeline
+                        // (frame index × frame time) stays true; a long one is not filled.
+                        let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
+                        let fill = (lost as usize).min(((0.5 / ft).ceil() as usize).max(30));
+                        if let Some(last) = s.last_input.clone() {
+                            for _ in 0..fill {
+                                push_frame(s, &last, None, &self.bus);
+                            }
+                        }
+                    }
+                }
+                let SenderState::KomaOsc { next_seq, .. } = &mut s.sender else {
+                    return;
+                };
+                *next_seq = Some(seq.wrapping_add(1));
+                push_frame(s, values, Some(now), &self.bus);
+            }
+            KomaMsg::End { stream } => {
+                if self.streams.contains_key(stream) {
+                    self.end_stream(stream, "end of stream");
+                }
+            }
+        }
+    }
+
+    fn expire(&mut self, now: Instant) {
+        let timeout = Duration::from_secs_f64(self.limits.idle_timeout_ms / 1000.0);
+        let idle: Vec<String> = self
+            .streams
+            .iter()
+            .filter(|(_, s)| now.duration_since(s.last_seen) > timeout)
+            .map(|(k, _)| k.clone())
+            .collect();
+        for id in idle {
+            self.bus.counters.streams_timed_out.fetch_add(1, Relaxed);
+            self.end_stream(&id, "idle timeout");
+        }
+    }
+
+    fn end_stream(&mut self, id: &str, reason: &'static str) {
+        let Some(mut s) = self.streams.remove(id) else {
+            return;
+        };
+        if let SenderState::Vmc { asm, .. } = &mut s.sender {
+            let mut frame = None;
+            asm.flush(&mut |a| {
+                let mut v = Vec::new();
+                a.frame_values(&mut v);
+                frame = Some((a.names.len(), v));
+            });
+            if let Some((n, v)) = frame {
+                vmc_frame(&mut s, n, v, Instant::now(), &self.bus);
+            }
+        }
+        if let SenderState::Vmc { warmup, asm, .. } = &mut s.sender {
+            if s.core.is_none() && !warmup.is_empty() {
+                let w = std::mem::take(warmup);
+                let joints = asm.names.len();
+                build_vmc_core(&mut s, w, joints, &self.bus);
+            }
+        }
+        finish_core(&mut s, &self.bus);
+        if s.core.is_some() || s.frames_in > 0 {
+            self.bus.counters.streams_ended.fetch_add(1, Relaxed);
+            self.bus.send(OutEvent::StreamEnd {
+                stream: s.id.clone(),
+                reason,
+            });
+        }
+        tracing::info!(stream = %s.id, reason, frames_in = s.frames_in, drawings_out = s.drawings, "stream ended");
+    }
+
+    fn control(&mut self, c: ControlCmd) {
+        let matches =
+            |sel: &Option<String>, id: &str| sel.as_deref().is_none_or(|x| x == "*" || x == id);
+        let ids: Vec<String> = self.streams.keys().cloned().collect();
+        for id in ids {
+            let Some(s) = self.streams.get_mut(&id) else {
+                continue;
+            };
+            let mut rebuild = false;
+            match &c {
+                ControlCmd::Exposure { stream, part, on } if matches(stream, &id) => {
+                    s.pcfg.on = *on;
+                    if let Some(core) = s.core.as_mut() {
+                        let p = part
+                            .as_ref()
+                            .and_then(|n| core.parts().names.iter().position(|x| x == n));
+                        if part.is_some() && p.is_none() {
+                            continue;
+                        }
+                        core.pipeline_mut().set_exposure(p, *on);
+                    }
+                }
+                ControlCmd::Ease { stream, weight } if matches(stream, &id) => {
+                    s.pcfg.ease = *weight;
+                    if let Some(core) = s.core.as_mut() {
+                        core.pipeline_mut().set_ease(*weight);
+                    }
+                }
+                ControlCmd::Window { stream, span } if matches(stream, &id) => {
+                    s.pcfg.keys.window = Some(*span);
+                    rebuild = true;
+                }
+                ControlCmd::Lookahead { stream, span } if matches(stream, &id) => {
+                    s.pcfg.keys.lookahead = Some(*span);
+                    rebuild = true;
+                }
+                ControlCmd::Rule { stream, rule } if matches(stream, &id) => {
+                    s.pcfg.keys.rule = *rule;
+                    rebuild = true;
+                }
+                _ => {}
+            }
+            if rebuild && s.core.is_some() {
+                // Detection settings shape the filter and lookahead: restart the pipeline
+                // (the drawings so far stay sent).
+                finish_core(s, &self.bus);
+                let sk = (*s.skeleton).clone();
+                let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
+                s.core = None;
+                start_core(s, sk, ft, &self.bus);
+            }
+        }
+        // New streams take the new defaults too.
+        match c {
+            ControlCmd::Exposure {
+                stream: None,
+                part: None,
+                on,
+            } => self.pcfg.on = on,
+            ControlCmd::Ease {
+                stream: None,
+                weight,
+            } => self.pcfg.ease = weight,
+            ControlCmd::Window { stream: None, span } => self.pcfg.keys.window = Some(span),
+            ControlCmd::Lookahead { stream: None, span } => self.pcfg.keys.lookahead = Some(span),
+            ControlCmd::Rule { stream: None, rule } => self.pcfg.keys.rule = rule,
+            _ => {}
+        }
+    }
+}
+
+/// What a VMC datagram hands on once its walk is done.
+pub(crate) enum VmcPending {
+    /// A frame: joints, channel values of the VMC skeleton.
+    Frame(usize, Vec<f64>),
+    /// A VMC message that is not a bone transform.
+    Passthrough(Bytes),
+}

@@ -1,0 +1,205 @@
+//! The live daemon: tokio wiring of UDP inputs → one
+//! [`StreamCore`](crate::core::stream::StreamCore) per performer → outputs.
+//!
+//! Owns: sockets, tasks, queues, counters and shutdown. Layout:
+//! - one task per input socket (`UdpFramed` + [`DatagramCodec`](codec::DatagramCodec): the
+//!   datagram is consumed whole, then walked without allocating). The task owns its streams
+//!   outright — no locks on the hot path — and runs their pipelines inline;
+//! - one task per network output (VMC poses, koma events, JSON lines) behind a bounded queue;
+//!   the BVH recorder is a thread behind a crossbeam channel (file I/O blocks). A full queue
+//!   drops the event and counts it: a slow or dead output never stalls an input;
+//! - a control task for live parameter changes, broadcast to the input tasks;
+//! - [`run`] takes already-bound sockets and a cancellation token, so tests bind port 0 and
+//!   pass them in; on cancel every stream is finished (pipelines flushed, recordings closed)
+//!   and every task drained before `run` returns.
+//!
+//! Rooms: [`config`] (the TOML configuration), [`codec`] (datagrams off the socket),
+//! [`metrics`] (counters), [`bus`] (events from inputs to outputs), [`input`] (one task per
+//! input socket), [`session`] (one stream's lifecycle), [`sinks`] (the outputs), [`control`]
+//! (the control task). This file binds the sockets and runs the whole.
+
+pub mod bus;
+pub mod codec;
+pub mod config;
+pub mod control;
+pub mod input;
+pub mod metrics;
+pub mod session;
+pub mod sinks;
+
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use tokio::net::UdpSocket;
+use tokio::sync::{broadcast, mpsc};
+use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
+
+use crate::daemon::bus::{Bus, OutHandle, OutTx};
+use crate::daemon::config::{Config, Input, InputKind, SendMode, Sink};
+use crate::daemon::control::control_task;
+use crate::daemon::input::InputTask;
+use crate::daemon::metrics::Counters;
+use crate::daemon::sinks::events::events_output;
+use crate::daemon::sinks::jsonl::jsonl_output;
+use crate::daemon::sinks::local_for;
+use crate::daemon::sinks::recorder::recorder;
+use crate::daemon::sinks::vmc::vmc_sender;
+
+/// Sockets bound before the daemon starts (tests bind port 0 and pass them in).
+pub struct Sockets {
+    pub inputs: Vec<std::net::UdpSocket>,
+    pub control: Option<std::net::UdpSocket>,
+}
+
+/// Binds a non-blocking UDP socket with a large receive buffer (8 MiB requested).
+pub fn bind_udp(addr: SocketAddr) -> Result<std::net::UdpSocket> {
+    use socket2::{Domain, Protocol, Socket, Type};
+    let s = Socket::new(Domain::for_address(addr), Type::DGRAM, Some(Protocol::UDP))?;
+    // A burst of 55-bone frames from many senders must not overflow the kernel's queue.
+    let _ = s.set_recv_buffer_size(8 << 20);
+    s.bind(&addr.into())
+        .with_context(|| format!("binding {addr}"))?;
+    s.set_nonblocking(true)?;
+    Ok(s.into())
+}
+
+/// Binds every socket the configuration names; warns about non-loopback binds.
+pub fn bind(cfg: &Config) -> Result<Sockets> {
+    let mut inputs = Vec::new();
+    for (i, inp) in cfg.inputs.iter().enumerate() {
+        if !inp.bind.ip().is_loopback() {
+            tracing::warn!(input = i, bind = %inp.bind, "input bound beyond loopback: any host that can reach it can drive koma");
+        }
+        inputs.push(bind_udp(inp.bind).with_context(|| format!("inputs[{i}]"))?);
+    }
+    let control = if cfg.control.enabled {
+        if !cfg.control.bind.ip().is_loopback() {
+            tracing::warn!(bind = %cfg.control.bind, "control port bound beyond loopback");
+        }
+        Some(bind_udp(cfg.control.bind).context("control")?)
+    } else {
+        None
+    };
+    Ok(Sockets { inputs, control })
+}
+
+/// Runs the daemon until `shutdown` is cancelled; returns its counters.
+pub async fn run(
+    cfg: Config,
+    sockets: Sockets,
+    shutdown: CancellationToken,
+) -> Result<Arc<Counters>> {
+    run_with(cfg, sockets, shutdown, Arc::new(Counters::default())).await
+}
+
+/// [`run`] with counters the caller can watch while it runs.
+pub async fn run_with(
+    cfg: Config,
+    sockets: Sockets,
+    shutdown: CancellationToken,
+    counters: Arc<Counters>,
+) -> Result<Arc<Counters>> {
+    let tracker = TaskTracker::new();
+    let pcfg = cfg.pipeline.load()?;
+    let mut outs = Vec::new();
+    // Threads of the outputs that block (recorders) or keep time (VMC senders).
+    let mut threads = Vec::new();
+    for o in &cfg.outputs {
+        match o.clone() {
+            Sink::Vmc {
+                target,
+                bundle_bytes,
+                send,
+                passthrough,
+            } => {
+                let (tx, rx) = crossbeam_channel::bounded(cfg.limits.queue.max(1));
+                let sock = std::net::UdpSocket::bind(local_for(target))?;
+                let c = counters.clone();
+                threads.push(
+                    std::thread::Builder::new()
+                        .name("koma-vmc-out".into())
+                        .spawn(move || vmc_sender(rx, sock, target, bundle_bytes, send, c))?,
+                );
+                outs.push(OutHandle {
+                    poses: true,
+                    changes_only: send == SendMode::Change,
+                    passthrough,
+                    ..OutHandle::new(OutTx::Thread(tx))
+                });
+            }
+            Sink::Events { target } => {
+                let (tx, rx) = mpsc::channel(cfg.limits.queue);
+                let sock = UdpSocket::bind(local_for(target)).await?;
+                tracker.spawn(events_output(rx, sock, target, counters.clone()));
+                outs.push(OutHandle {
+                    events: true,
+                    ..OutHandle::new(OutTx::Async(tx))
+                });
+            }
+            Sink::Jsonl { path } => {
+                let (tx, rx) = mpsc::channel(cfg.limits.queue);
+                tracker.spawn(jsonl_output(rx, path, counters.clone()));
+                outs.push(OutHandle {
+                    events: true,
+                    ..OutHandle::new(OutTx::Async(tx))
+                });
+            }
+            Sink::Bvh { dir, raw, limited } => {
+                let (tx, rx) = crossbeam_channel::bounded(cfg.limits.queue.max(1024));
+                let c = counters.clone();
+                threads.push(std::thread::spawn(move || recorder(rx, dir, c)));
+                outs.push(OutHandle {
+                    raw,
+                    limited,
+                    ..OutHandle::new(OutTx::Thread(tx))
+                });
+            }
+        }
+    }
+    let outs = Arc::new(outs);
+    let (ctl_tx, _) = broadcast::channel(64);
+    for (i, sock) in sockets.inputs.into_iter().enumerate() {
+        sock.set_nonblocking(true)?;
+        let sock = UdpSocket::from_std(sock)?;
+        let input = cfg.inputs.get(i).cloned().unwrap_or(Input {
+            kind: InputKind::Vmc,
+            bind: sock.local_addr()?,
+            allow: vec![],
+        });
+        let task = InputTask {
+            input,
+            limits: cfg.limits.clone(),
+            pcfg: pcfg.clone(),
+            bus: Bus {
+                outs: outs.clone(),
+                counters: counters.clone(),
+            },
+            streams: HashMap::new(),
+            refused_logged: false,
+            limit_logged: [false; 4],
+            vmc_pending: Vec::new(),
+        };
+        tracker.spawn(task.run(sock, ctl_tx.subscribe(), shutdown.clone()));
+    }
+    if let Some(sock) = sockets.control {
+        sock.set_nonblocking(true)?;
+        let sock = UdpSocket::from_std(sock)?;
+        tracker.spawn(control_task(
+            sock,
+            ctl_tx.clone(),
+            counters.clone(),
+            shutdown.clone(),
+        ));
+    }
+    drop(ctl_tx);
+    drop(outs);
+    tracker.close();
+    tracker.wait().await;
+    for t in threads {
+        let _ = t.join();
+    }
+    Ok(counters)
+}

@@ -1,0 +1,14 @@
+//! Drivers over a whole file, with no sockets: they push a [`Motion`](crate::bvh::Motion)
+//! through the core and collect what comes out.
+//!
+//! - [`analysis`]: the keys of a file (and the speed curves behind them).
+//! - [`bake`]: a file baked to limited animation, its report and the comparison with naive
+//!   stepping.
+//! - [`plot`]: SVG figures of speed curves and timing.
+//! - [`score`]: `koma score`, a limited animation rated at the source's stops against naive
+//!   stepping.
+
+pub mod analysis;
+pub mod bake;
+pub mod plot;
+pub mod score;

@@ -1,0 +1,206 @@
+//! The live control messages, sans-io: `/koma/set/{exposure,ease,window,lookahead,rule}`
+//! parsed into a [`ControlCmd`], `/koma/status` recognised, and its reply
+//! (`/koma/status/reply`, the counters as name/value pairs) encoded.
+
+use thiserror::Error;
+
+use crate::core::settings::{self, SettingError};
+use crate::core::signal::Span;
+use crate::protocol::osc::{self, walk, Message, Visitor};
+
+/// Asks for the counters.
+pub const STATUS: &str = "/koma/status";
+/// The answer to [`STATUS`].
+pub const STATUS_REPLY: &str = "/koma/status/reply";
+
+/// Live control, broadcast to every input.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ControlCmd {
+    Exposure {
+        stream: Option<String>,
+        part: Option<String>,
+        on: u32,
+    },
+    Ease {
+        stream: Option<String>,
+        weight: f64,
+    },
+    Window {
+        stream: Option<String>,
+        span: Span,
+    },
+    Lookahead {
+        stream: Option<String>,
+        span: Span,
+    },
+    Rule {
+        stream: Option<String>,
+        rule: crate::core::detect::Rule,
+    },
+}
+
+/// Parses one control message into a command (or a status request).
+pub fn parse_control(m: &Message) -> Result<Option<ControlCmd>, ControlError> {
+    let mut args = Vec::new();
+    if !m.args_into(&mut args) {
+        return Err(ControlError::MalformedArguments);
+    }
+    use osc::Arg;
+    fn stream_and<'x>(args: &[osc::Arg<'x>]) -> (Option<String>, Vec<osc::Arg<'x>>) {
+        match args.first() {
+            Some(Arg::Str(s)) if args.len() >= 2 => (Some(s.to_string()), args[1..].to_vec()),
+            _ => (None, args.to_vec()),
+        }
+    }
+    let span = |a: &Arg| -> Result<Span, ControlError> {
+        match a {
+            Arg::Int(i) if *i > 0 => Ok(Span::Frames(*i as usize)),
+            Arg::Str(s) => s.parse::<Span>().map_err(ControlError::Span),
+            _ => Err(ControlError::Expected(
+                "expected frames (int) or a duration (\"200ms\")",
+            )),
+        }
+    };
+    match m.addr {
+        STATUS => Ok(None),
+        "/koma/set/exposure" => {
+            let (stream, rest) = stream_and(&args);
+            let on = match rest.first() {
+                Some(Arg::Int(i)) => settings::exposure(*i as f64),
+                Some(Arg::Float(f)) => settings::exposure(*f as f64),
+                _ => {
+                    return Err(ControlError::Expected(
+                        "exposure: expected an int from 1 to 8",
+                    ))
+                }
+            }
+            .map_err(|e| ControlError::OutOfRange("exposure", e))?;
+            let part = match rest.get(1) {
+                Some(Arg::Str(p)) => Some(p.to_string()),
+                None => None,
+                _ => {
+                    return Err(ControlError::Expected(
+                        "exposure: the part must be a string",
+                    ))
+                }
+            };
+            Ok(Some(ControlCmd::Exposure { stream, part, on }))
+        }
+        "/koma/set/ease" => {
+            let (stream, rest) = stream_and(&args);
+            let weight = match rest.first() {
+                Some(Arg::Float(f)) => settings::ease(*f as f64),
+                Some(Arg::Double(f)) => settings::ease(*f),
+                _ => return Err(ControlError::Expected("ease: expected a float from 0 to 1")),
+            }
+            .map_err(|e| ControlError::OutOfRange("ease", e))?;
+            Ok(Some(ControlCmd::Ease { stream, weight }))
+        }
+        "/koma/set/window" | "/koma/set/lookahead" => {
+            let (stream, rest) = stream_and(&args);
+            let s = span(
+                rest.first()
+                    .ok_or(ControlError::Expected("expected a value"))?,
+            )?;
+            if matches!(s, Span::Millis(ms) if ms <= 0.0) {
+                return Err(ControlError::Expected("must be positive"));
+            }
+            Ok(Some(if m.addr.ends_with("window") {
+                ControlCmd::Window { stream, span: s }
+            } else {
+                ControlCmd::Lookahead { stream, span: s }
+            }))
+        }
+        "/koma/set/rule" => {
+            let (stream, rest) = stream_and(&args);
+            let rule = match rest.first() {
+                Some(Arg::Str("koma")) => crate::core::detect::Rule::Koma,
+                Some(Arg::Str("paper")) => crate::core::detect::Rule::Paper,
+                _ => {
+                    return Err(ControlError::Expected(
+                        "rule: expected \"koma\" or \"paper\"",
+                    ))
+                }
+            };
+            Ok(Some(ControlCmd::Rule { stream, rule }))
+        }
+        _ => Err(ControlError::UnknownAddress),
+    }
+}
+
+/// Why a control message was rejected.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum ControlError {
+    #[error("malformed arguments")]
+    MalformedArguments,
+    /// The OSC framing of the datagram is broken.
+    #[error("{0}")]
+    MalformedDatagram(&'static str),
+    #[error("{0}")]
+    Expected(&'static str),
+    #[error("{0}: {1}")]
+    OutOfRange(&'static str, SettingError),
+    #[error("{0}")]
+    Span(String),
+    #[error("unknown control address")]
+    UnknownAddress,
+}
+
+/// One request of a control datagram.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Request {
+    /// A live change for the input tasks.
+    Set(ControlCmd),
+    /// `/koma/status`: send the counters back.
+    Status,
+}
+
+/// A control message koma did not take: its address (`?` when the framing is broken) and
+/// why.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Rejected {
+    pub address: String,
+    pub error: ControlError,
+}
+
+/// Every request of a control datagram, in order.
+pub fn parse_datagram(bytes: &[u8]) -> Vec<Result<Request, Rejected>> {
+    struct Requests(Vec<Result<Request, Rejected>>);
+    impl<'a> Visitor<'a> for Requests {
+        fn message(&mut self, m: Message<'a>) {
+            self.0.push(match parse_control(&m) {
+                Ok(Some(cmd)) => Ok(Request::Set(cmd)),
+                Ok(None) => Ok(Request::Status),
+                Err(error) => Err(Rejected {
+                    address: m.addr.to_string(),
+                    error,
+                }),
+            });
+        }
+        fn malformed(&mut self, why: &'static str) {
+            self.0.push(Err(Rejected {
+                address: "?".into(),
+                error: ControlError::MalformedDatagram(why),
+            }));
+        }
+    }
+    let mut r = Requests(Vec::new());
+    walk(bytes, &mut r);
+    r.0
+}
+
+/// The reply to [`STATUS`]: each counter as a string and an int64, into `buf`.
+pub fn encode_status_reply(counters: &[(&'static str, u64)], buf: &mut Vec<u8>) {
+    let mut args = Vec::new();
+    for (k, v) in counters {
+        args.push(rosc::OscType::String((*k).into()));
+        args.push(rosc::OscType::Long(*v as i64));
+    }
+    osc::encode_rosc(
+        &rosc::OscPacket::Message(rosc::OscMessage {
+            addr: STATUS_REPLY.into(),
+            args,
+        }),
+        buf,
+    );
+}

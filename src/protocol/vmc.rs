@@ -1,0 +1,489 @@
+//! The VMC protocol (Virtual Motion Capture, OSC over UDP): turning a sender's messages into
+//! frames, and held poses back into VMC bundles.
+//!
+//! Owns: the VMC addresses koma reads and writes, [`Assembler`] (one sender's datagrams →
+//! frames, through [`Assembler::datagram`]), the VMC stream's [`skeleton`]
+//! and [`Encoder`] (a pose → datagrams of at most N bytes, `/VMC/Ext/T` and
+//! `/VMC/Ext/OK` last, as VRM4U and others commit a frame on seeing them).
+//!
+//! Frame boundaries: a sender that uses `/VMC/Ext/T` or `/VMC/Ext/OK` (the reference sender
+//! splits a 55-bone frame into several ≤ 1200-byte bundles and ends with them) has its frames
+//! end there; a sender that never does has each top-level bundle be a frame. Bone names are
+//! not restricted to Unity's HumanBodyBones: any name is a joint of that stream. Unity
+//! coordinates are kept as sent (left-handed, Y up, metres, quaternion x y z w).
+
+use std::collections::HashMap;
+
+use glam::{Quat, Vec3};
+
+use crate::core::skeleton::{Joint, Skeleton, POSITION_QUAT};
+use crate::protocol::osc::{walk_limited, Element, Message, Writer};
+
+pub const ROOT_POS: &str = "/VMC/Ext/Root/Pos";
+pub const BONE_POS: &str = "/VMC/Ext/Bone/Pos";
+pub const TIME: &str = "/VMC/Ext/T";
+pub const OK: &str = "/VMC/Ext/OK";
+
+/// What one message meant.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Handled {
+    /// A bone or root transform, stored.
+    Transform,
+    /// A frame terminator (`/VMC/Ext/T`, `/VMC/Ext/OK`) or a bundle end.
+    Boundary,
+    /// Another VMC message: pass it through.
+    Other,
+    /// Right address, wrong arguments: ignored and counted.
+    Malformed,
+    /// The joint limit refused a new bone name.
+    TooManyJoints,
+    /// Not VMC at all.
+    Unknown,
+}
+
+/// One sender's frame in the making. Joint 0 is the root (`/VMC/Ext/Root/Pos`).
+#[derive(Debug, Clone)]
+pub struct Assembler {
+    index: HashMap<String, usize>,
+    pub names: Vec<String>,
+    pub pos: Vec<Vec3>,
+    pub rot: Vec<Quat>,
+    /// Joints seen since the last frame end.
+    touched: usize,
+    mode: Mode,
+    /// A bundle closed while the mode was unknown: it ends the frame if the next message
+    /// starts a new one (a root transform).
+    pending_end: bool,
+    confirmed_bundle_frames: u32,
+    max_joints: usize,
+    /// The joint expected next: senders send their bones in the same order every frame, so
+    /// one string compare usually replaces the hash lookup.
+    next_guess: usize,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Mode {
+    /// Not yet known whether frames end with bundles or with terminators.
+    Unknown,
+    /// Every top-level bundle is a frame.
+    Bundles,
+    /// Frames end with `/VMC/Ext/T` or `/VMC/Ext/OK`.
+    Terminators,
+}
+
+impl Assembler {
+    pub fn new(max_joints: usize) -> Assembler {
+        Assembler {
+            index: HashMap::new(),
+            names: vec!["Root".to_string()],
+            pos: vec![Vec3::ZERO],
+            rot: vec![Quat::IDENTITY],
+            touched: 0,
+            mode: Mode::Unknown,
+            pending_end: false,
+            confirmed_bundle_frames: 0,
+            max_joints: max_joints.max(1),
+            next_guess: 1,
+        }
+    }
+
+    fn transform(f: [f32; 7]) -> Option<(Vec3, Quat)> {
+        if !f.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+        let q = Quat::from_xyzw(f[3], f[4], f[5], f[6]);
+        let len = q.length();
+        if !(len > 1e-6 && len.is_finite()) || f[..3].iter().any(|v| v.abs() > 1e6) {
+            return None;
+        }
+        Some((Vec3::new(f[0], f[1], f[2]), q / len))
+    }
+
+    /// Handles one message of this sender; `on_frame` sees the assembled frame whenever one
+    /// ends (before this message's values are stored, when this message starts the next).
+    pub fn message(&mut self, m: &Message, on_frame: &mut dyn FnMut(&Assembler)) -> Handled {
+        match m.addr {
+            ROOT_POS | BONE_POS => {
+                if !m.tags.starts_with("sfffffff") {
+                    return Handled::Malformed;
+                }
+                let Some((name, f)) = m.str_and_floats::<7>() else {
+                    return Handled::Malformed;
+                };
+                let Some((p, q)) = Self::transform(f) else {
+                    return Handled::Malformed;
+                };
+                if self.pending_end {
+                    self.pending_end = false;
+                    if m.addr == ROOT_POS {
+                        // The previous bundle was a whole frame.
+                        self.confirmed_bundle_frames += 1;
+                        if self.confirmed_bundle_frames >= 2 {
+                            self.mode = Mode::Bundles;
+                        }
+                        self.end(on_frame);
+                    }
+                }
+                let i = if m.addr == ROOT_POS {
+                    0
+                } else if self.names.get(self.next_guess).is_some_and(|n| n == name) {
+                    self.next_guess
+                } else {
+                    match self.index.get(name) {
+                        Some(&i) => i,
+                        None => {
+                            if self.names.len() >= self.max_joints {
+                                return Handled::TooManyJoints;
+                            }
+                            let i = self.names.len();
+                            self.index.insert(name.to_string(), i);
+                            self.names.push(name.to_string());
+                            self.pos.push(Vec3::ZERO);
+                            self.rot.push(Quat::IDENTITY);
+                            i
+                        }
+                    }
+                };
+                self.pos[i] = p;
+                self.rot[i] = q;
+                self.next_guess = i + 1;
+                self.touched += 1;
+                Handled::Transform
+            }
+            TIME | OK => {
+                self.mode = Mode::Terminators;
+                self.pending_end = false;
+                self.end(on_frame);
+                Handled::Boundary
+            }
+            a if a.starts_with("/VMC/") => Handled::Other,
+            _ => Handled::Unknown,
+        }
+    }
+
+    /// A top-level bundle closed.
+    pub fn bundle_end(&mut self, on_frame: &mut dyn FnMut(&Assembler)) -> Handled {
+        match self.mode {
+            Mode::Terminators => {}
+            Mode::Bundles => self.end(on_frame),
+            Mode::Unknown => self.pending_end = self.touched > 0,
+        }
+        Handled::Boundary
+    }
+
+    /// The sender went quiet or the stream ends: a frame still pending is complete.
+    pub fn flush(&mut self, on_frame: &mut dyn FnMut(&Assembler)) {
+        if self.pending_end {
+            self.pending_end = false;
+            self.end(on_frame);
+        }
+    }
+
+    fn end(&mut self, on_frame: &mut dyn FnMut(&Assembler)) {
+        if self.touched > 0 {
+            self.touched = 0;
+            on_frame(self);
+        }
+    }
+}
+
+/// What [`Assembler::datagram`] saw, in datagram order.
+#[derive(Debug)]
+pub enum Assembled<'a, 's> {
+    /// A frame ended: the assembler holds it (see [`Assembler::frame_values`]). Reported
+    /// before the message that ended it.
+    Frame(&'s Assembler),
+    /// One message, within the datagram's message limit, and what it meant.
+    Message {
+        handled: Handled,
+        message: Message<'a>,
+    },
+    /// A message beyond the limit: dropped unread.
+    OverLimit,
+    /// The OSC framing is broken here (the rest of that element is skipped).
+    Malformed(&'static str),
+}
+
+impl Assembler {
+    /// The one entry point for a sender's datagram: walks it (allocation-free), feeds every
+    /// message and top-level bundle end to the assembler and reports, in order, each frame
+    /// that ends, each message, and what was dropped or malformed. At most `max_messages`
+    /// messages are read.
+    pub fn datagram<'a>(
+        &mut self,
+        bytes: &'a [u8],
+        max_messages: usize,
+        on: &mut dyn for<'s> FnMut(Assembled<'a, 's>),
+    ) {
+        walk_limited(bytes, max_messages, &mut |e| match e {
+            Element::Message(m) => {
+                let handled = self.message(&m, &mut |a| on(Assembled::Frame(a)));
+                on(Assembled::Message {
+                    handled,
+                    message: m,
+                });
+            }
+            Element::BundleEnd(0) => {
+                self.bundle_end(&mut |a| on(Assembled::Frame(a)));
+            }
+            Element::BundleEnd(_) => {}
+            Element::OverLimit => on(Assembled::OverLimit),
+            Element::Malformed(why) => on(Assembled::Malformed(why)),
+        });
+    }
+
+    /// The assembled frame as channel values of [`skeleton`]: per bone, position and
+    /// quaternion as received (f32 widened, so nothing is lost and no trigonometry is spent).
+    pub fn frame_values(&self, out: &mut Vec<f64>) {
+        out.clear();
+        for (p, q) in self.pos.iter().zip(&self.rot) {
+            out.extend_from_slice(&[
+                p.x as f64, p.y as f64, p.z as f64, q.x as f64, q.y as f64, q.z as f64, q.w as f64,
+            ]);
+        }
+    }
+}
+
+/// A VMC stream's joints: "Root" with every bone as its child, each carrying its position
+/// and its quaternion as received ([`POSITION_QUAT`]); recordings write the quaternions as
+/// ZXY Euler angles.
+pub fn skeleton(names: &[String]) -> Skeleton {
+    Skeleton {
+        joints: names
+            .iter()
+            .enumerate()
+            .map(|(i, n)| Joint {
+                name: n.clone(),
+                parent: if i == 0 { None } else { Some(0) },
+                offset: glam::DVec3::ZERO,
+                channels: POSITION_QUAT.to_vec(),
+                first_channel: i * POSITION_QUAT.len(),
+                end_site: None,
+            })
+            .collect(),
+    }
+}
+
+fn write_transform(w: &mut Writer, addr: &str, name: &str, p: Vec3, q: Quat) {
+    w.str(addr);
+    w.str(",sfffffff");
+    w.str(name);
+    for v in [p.x, p.y, p.z, q.x, q.y, q.z, q.w] {
+        w.f32(v);
+    }
+}
+
+/// Encodes poses as VMC, reusing its buffers (nothing is allocated per frame).
+#[derive(Debug, Default)]
+pub struct Encoder {
+    scratch: Vec<u8>,
+    msg: Vec<u8>,
+}
+
+impl Encoder {
+    /// Encodes a pose into datagrams, calling `send` for each: `/VMC/Ext/Root/Pos`, one
+    /// `/VMC/Ext/Bone/Pos` per bone (joint 0 is the root), then `/VMC/Ext/T` (seconds) and
+    /// `/VMC/Ext/OK 1`. With `bundle_bytes` > 0 the messages are packed into bundles of at
+    /// most that many bytes; with 0 each message is its own datagram.
+    pub fn encode(
+        &mut self,
+        names: &[String],
+        pos: &[Vec3],
+        rot: &[Quat],
+        time_s: f32,
+        bundle_bytes: usize,
+        send: &mut dyn FnMut(&[u8]),
+    ) {
+        let (scratch, msg) = (&mut self.scratch, &mut self.msg);
+        scratch.clear();
+        let mut count = 0usize;
+        let n = names.len().min(pos.len()).min(rot.len());
+        for i in 0..n + 2 {
+            msg.clear();
+            {
+                let mut w = Writer::new(msg);
+                if i == 0 {
+                    write_transform(&mut w, ROOT_POS, &names[0], pos[0], rot[0]);
+                } else if i < n {
+                    write_transform(&mut w, BONE_POS, &names[i], pos[i], rot[i]);
+                } else if i == n {
+                    w.str(TIME);
+                    w.str(",f");
+                    w.f32(time_s);
+                } else {
+                    w.str(OK);
+                    w.str(",i");
+                    w.i32(1);
+                }
+            }
+            if bundle_bytes == 0 {
+                send(msg);
+                continue;
+            }
+            if count > 0 && scratch.len() + 4 + msg.len() > bundle_bytes {
+                send(scratch);
+                scratch.clear();
+                count = 0;
+            }
+            if count == 0 {
+                Writer::new(scratch).bundle_start();
+            }
+            let mut w = Writer::new(scratch);
+            let at = w.element_start();
+            w.buf.extend_from_slice(msg);
+            w.element_end(at);
+            count += 1;
+        }
+        if count > 0 {
+            send(scratch);
+        }
+    }
+}
+
+/// Wraps raw messages (passed-through VMC traffic) into one bundle.
+pub fn bundle_raw(messages: &[&[u8]], out: &mut Vec<u8>) {
+    out.clear();
+    let mut w = Writer::new(out);
+    w.bundle_start();
+    for m in messages {
+        let at = w.element_start();
+        w.buf.extend_from_slice(m);
+        w.element_end(at);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Feeds one datagram; returns (frames ended, malformed elements).
+    fn feed(asm: &mut Assembler, d: &[u8]) -> (usize, usize) {
+        let (mut frames, mut malformed) = (0, 0);
+        asm.datagram(d, usize::MAX, &mut |e| match e {
+            Assembled::Frame(_) => frames += 1,
+            Assembled::Malformed(_) => malformed += 1,
+            _ => {}
+        });
+        (frames, malformed)
+    }
+
+    fn pose(n: usize) -> (Vec<String>, Vec<Vec3>, Vec<Quat>) {
+        let names = (0..n)
+            .map(|i| {
+                if i == 0 {
+                    "Root".to_string()
+                } else {
+                    format!("Bone{i}")
+                }
+            })
+            .collect();
+        let pos = (0..n).map(|i| Vec3::new(i as f32, 0.5, -1.0)).collect();
+        let rot = (0..n)
+            .map(|i| Quat::from_rotation_y(i as f32 * 0.01))
+            .collect();
+        (names, pos, rot)
+    }
+
+    #[test]
+    fn a_55_bone_frame_arrives_whole_bundled_or_split() {
+        let (names, pos, rot) = pose(56);
+        for limit in [0usize, 1200, 65000] {
+            let mut dgrams: Vec<Vec<u8>> = Vec::new();
+            Encoder::default().encode(&names, &pos, &rot, 1.5, limit, &mut |d| {
+                dgrams.push(d.to_vec())
+            });
+            if limit == 1200 {
+                assert!(dgrams.len() > 3 && dgrams.iter().all(|d| d.len() <= 1200));
+            }
+            if limit == 65000 {
+                assert_eq!(dgrams.len(), 1);
+                assert!(dgrams[0].len() > 4000, "{}", dgrams[0].len());
+            }
+            let mut asm = Assembler::new(256);
+            let mut f = (0, 0);
+            // Three frames in a row, so a sender without terminators is learnt too.
+            for _ in 0..3 {
+                for d in &dgrams {
+                    let (a, b) = feed(&mut asm, d);
+                    f = (f.0 + a, f.1 + b);
+                }
+            }
+            asm.flush(&mut |_| f.0 += 1);
+            assert_eq!(
+                f,
+                (3, 0),
+                "limit {limit}: three whole frames, nothing malformed"
+            );
+            assert_eq!(asm.names.len(), 56);
+            assert_eq!(asm.names[55], "Bone55");
+            assert!((asm.pos[3] - pos[3]).length() < 1e-6);
+            assert!(asm.rot[10].abs_diff_eq(rot[10], 1e-6));
+        }
+    }
+
+    /// Bones keep their joint slots whatever order a sender sends them in (the next-bone
+    /// guess must fall back to the name index), and a truncated transform is malformed.
+    #[test]
+    fn bone_order_may_change_between_frames() {
+        let (names, pos, rot) = pose(12);
+        let mut asm = Assembler::new(64);
+        let mut got = Vec::new();
+        let orders: [Vec<usize>; 3] = [
+            (0..12).collect(),
+            std::iter::once(0).chain((1..12).rev()).collect(),
+            vec![0, 5, 1, 11, 2, 3, 10, 4, 6, 9, 7, 8],
+        ];
+        for order in &orders {
+            let pick = |v: &[Vec3]| order.iter().map(|&i| v[i]).collect::<Vec<_>>();
+            let n: Vec<String> = order.iter().map(|&i| names[i].clone()).collect();
+            let r: Vec<Quat> = order.iter().map(|&i| rot[i]).collect();
+            let mut dg = Vec::new();
+            Encoder::default().encode(&n, &pick(&pos), &r, 0.0, 65000, &mut |d| dg = d.to_vec());
+            assert_eq!(
+                feed(&mut asm, &dg),
+                (1, 0),
+                "one whole frame (it ends at /VMC/Ext/T)"
+            );
+            got.push((asm.names.clone(), asm.pos.clone(), asm.rot.clone()));
+        }
+        assert_eq!(got.len(), 3);
+        for (n, p, r) in &got {
+            assert_eq!(n, &names);
+            assert_eq!(p, &pos);
+            for (a, b) in r.iter().zip(&rot) {
+                assert!(a.abs_diff_eq(*b, 1e-6));
+            }
+        }
+        let mut dg = Vec::new();
+        Encoder::default().encode(&names[..2], &pos[..2], &rot[..2], 0.0, 0, &mut |d| {
+            dg.push(d.to_vec())
+        });
+        let bone = dg
+            .iter()
+            .find(|d| d.starts_with(BONE_POS.as_bytes()))
+            .unwrap();
+        let m = crate::protocol::osc::parse_message(&bone[..bone.len() - 4]).unwrap();
+        assert_eq!(asm.message(&m, &mut |_| {}), Handled::Malformed);
+    }
+
+    #[test]
+    fn decodes_what_rosc_encodes_and_rejects_wrong_types() {
+        use rosc::{OscMessage, OscPacket, OscType};
+        let good = OscPacket::Message(OscMessage {
+            addr: BONE_POS.into(),
+            args: std::iter::once(OscType::String("Head".into()))
+                .chain((0..7).map(|i| OscType::Float(if i == 6 { 1.0 } else { 0.0 })))
+                .collect(),
+        });
+        let bad = OscPacket::Message(OscMessage {
+            addr: BONE_POS.into(),
+            args: vec![OscType::String("Head".into()), OscType::Int(3)],
+        });
+        let mut asm = Assembler::new(8);
+        for (p, want) in [(good, Handled::Transform), (bad, Handled::Malformed)] {
+            let bytes = rosc::encoder::encode(&p).unwrap();
+            let m = crate::protocol::osc::parse_message(&bytes).unwrap();
+            assert_eq!(asm.message(&m, &mut |_| {}), want);
+        }
+    }
+}
