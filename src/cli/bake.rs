@@ -10,7 +10,7 @@ use super::load;
 use crate::bvh;
 use crate::core::pipeline::{PartsFile, PipelineConfig};
 use crate::offline::analysis::analyze_with_curves;
-use crate::offline::bake::{bake, BakeOptions, OutRate};
+use crate::offline::bake::{bake, BakeOptions, OutRate, WRITE_OPTIONS};
 use crate::offline::plot::{timing_svg, TimingFigure};
 
 pub(super) fn cmd_bake(
@@ -21,14 +21,7 @@ pub(super) fn cmd_bake(
     cfg: &PipelineConfig,
 ) -> Result<()> {
     let m = load(file)?;
-    let out = match out_fps {
-        "source" => OutRate::Source,
-        "grid" => OutRate::Fps(cfg.grid_fps),
-        v => match v.parse::<f64>() {
-            Ok(f) if f > 0.0 && f.is_finite() => OutRate::Fps(f),
-            _ => bail!("--out-fps: expected 'source', 'grid' or a positive number, found '{v}'"),
-        },
-    };
+    let out = out_rate(out_fps, cfg)?;
     let b = bake(
         &m,
         &BakeOptions {
@@ -36,7 +29,7 @@ pub(super) fn cmd_bake(
             out,
         },
     )?;
-    bvh::write_file(output, &b.motion, bvh::WriteOptions { decimals: Some(6) })?;
+    bvh::write_file(output, &b.motion, WRITE_OPTIONS)?;
     let name = file
         .file_name()
         .map(|f| f.to_string_lossy().to_string())
@@ -89,6 +82,18 @@ pub(super) fn cmd_bake(
         b.motion.frame_time
     );
     Ok(())
+}
+
+/// `--out-fps`: `source`, `grid` or a positive number.
+pub(super) fn out_rate(out_fps: &str, cfg: &PipelineConfig) -> Result<OutRate> {
+    Ok(match out_fps {
+        "source" => OutRate::Source,
+        "grid" => OutRate::Fps(cfg.grid_fps),
+        v => match v.parse::<f64>() {
+            Ok(f) if f > 0.0 && f.is_finite() => OutRate::Fps(f),
+            _ => bail!("--out-fps: expected 'source', 'grid' or a positive number, found '{v}'"),
+        },
+    })
 }
 
 pub(super) fn cmd_plot_timing(

@@ -5,6 +5,7 @@
 //!   [`settings`];
 //! - `analyze`: `keys`, `sweep`, `plot` (speed view);
 //! - `bake`: `bake`, `plot --view timing`;
+//! - `batch`: `bake INPUT… -o OUTDIR` (a library of takes);
 //! - `live`: `run`, `check-config`, `replay`, `monitor`.
 //!
 //! Errors surface as `anyhow` here only; `main` prints them with their causes and exits 1.
@@ -23,6 +24,7 @@ use crate::core::signal::Span;
 mod analyze;
 pub mod args;
 mod bake;
+mod batch;
 mod live;
 
 pub use analyze::keys_json;
@@ -135,19 +137,25 @@ pub enum Command {
         json: bool,
     },
     /// Bakes a capture into limited animation: held drawings on a twos/threes grid, every
-    /// key pose exact, inbetweens eased toward the keys.
+    /// key pose exact, inbetweens eased toward the keys. Several inputs, a folder, a pattern
+    /// or an output folder (existing, or ending in `/`) make a batch: see README "Batch".
     Bake {
-        file: PathBuf,
-        /// Output BVH path.
+        /// A BVH file; for a batch, files, folders (every `*.bvh` under them) or patterns.
+        #[arg(required = true)]
+        inputs: Vec<PathBuf>,
+        /// Output BVH path (a batch: the output folder).
         #[arg(short, long)]
         output: PathBuf,
         /// Output frame rate: `source` (same rate and frame count, held poses repeated) or a
         /// number (`24`: one frame per grid frame).
         #[arg(long, default_value = "source")]
         out_fps: String,
-        /// Write the drawing report (JSON) here.
+        /// Write the drawing report (JSON) here; in a batch, with no path: each take's
+        /// beside its output.
         #[arg(long)]
-        report: Option<PathBuf>,
+        report: Option<Option<PathBuf>>,
+        #[command(flatten)]
+        batch: batch::BatchArgs,
         #[command(flatten)]
         timing: TimingArgs,
         #[command(flatten)]
@@ -246,18 +254,20 @@ pub fn run(cli: Cli) -> Result<()> {
             json,
         } => bake::cmd_score(&source, &limited, on, grid_fps, parts.as_deref(), json),
         Command::Bake {
-            file,
+            inputs,
             output,
             out_fps,
             report,
+            batch: b,
             timing,
             detect,
-        } => bake::cmd_bake(
-            &file,
+        } => batch::cmd_bake_or_batch(
+            &inputs,
             &output,
             &out_fps,
-            report.as_deref(),
+            report,
             &timing.config(detect.params()?)?,
+            &b,
         ),
     }
 }

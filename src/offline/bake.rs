@@ -33,6 +33,10 @@ pub struct BakeOptions {
     pub out: OutRate,
 }
 
+/// How a bake is written: six decimals (the single-file bake and the batch write the same
+/// bytes).
+pub const WRITE_OPTIONS: crate::bvh::WriteOptions = crate::bvh::WriteOptions { decimals: Some(6) };
+
 impl Default for BakeOptions {
     fn default() -> Self {
         BakeOptions {
@@ -182,7 +186,30 @@ pub struct Report {
 }
 
 impl Baked {
+    /// How `koma score` rates this bake: its grid, its first part's exposure, its parts.
+    pub fn score_options(&self) -> crate::offline::score::ScoreOptions {
+        crate::offline::score::ScoreOptions {
+            grid_fps: self.grid_fps,
+            on: self.parts.on.first().copied().unwrap_or(3),
+            parts: self.parts_file.clone(),
+        }
+    }
+
+    /// The report, its score that of the baked motion (when at the source's rate).
     pub fn report(&self, source: &Motion, file: &str) -> Report {
+        let score = (self.motion.frames() == source.frames())
+            .then(|| crate::offline::score::score(source, &self.motion, &self.score_options()).ok())
+            .flatten();
+        self.report_scored(source, file, score)
+    }
+
+    /// The report with a score already computed (the batch scores what it wrote, read back).
+    pub fn report_scored(
+        &self,
+        source: &Motion,
+        file: &str,
+        score: Option<crate::offline::score::Score>,
+    ) -> Report {
         let grid = Grid {
             fps: self.grid_fps,
             on: 1,
@@ -242,20 +269,7 @@ impl Baked {
                 &self.parts,
                 self.grid_fps,
             ),
-            score: (self.motion.frames() == source.frames())
-                .then(|| {
-                    crate::offline::score::score(
-                        source,
-                        &self.motion,
-                        &crate::offline::score::ScoreOptions {
-                            grid_fps: self.grid_fps,
-                            on: self.parts.on.first().copied().unwrap_or(3),
-                            parts: self.parts_file.clone(),
-                        },
-                    )
-                    .ok()
-                })
-                .flatten(),
+            score,
             parts,
             drawings,
         }

@@ -2,6 +2,7 @@
 //! through the core and collect what comes out.
 //!
 //! - [`analysis`]: the keys of a file (and the speed curves behind them).
+//! - [`batch`]: a library of takes baked on a pool of workers, crash-safe, with a summary.
 //! - [`bake`]: a file baked to limited animation, its report and the comparison with naive
 //!   stepping.
 //! - [`plot`]: SVG figures of speed curves and timing.
@@ -10,5 +11,6 @@
 
 pub mod analysis;
 pub mod bake;
+pub mod batch;
 pub mod plot;
 pub mod score;

@@ -1,0 +1,226 @@
+//! `koma bake INPUT… -o OUTDIR`: the batch form of `koma bake` — the rule that tells it from
+//! the single-file form, its options, the progress bar and the summary.
+//!
+//! The driver is [`crate::offline::batch`]; this file only draws (indicatif on a terminal,
+//! an occasional plain line otherwise) and prints.
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+use super::bake::out_rate;
+use crate::core::pipeline::PipelineConfig;
+use crate::offline::bake::BakeOptions;
+use crate::offline::batch::{self, BatchOptions, Status, Summary, TakeRow};
+
+/// `koma bake`'s batch options.
+#[derive(Args, Debug, Clone)]
+pub struct BatchArgs {
+    /// Batch: worker threads (default: one per core).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Batch: leave every take whose output (and report, with `--report`) is already there,
+    /// to resume an interrupted batch.
+    #[arg(long)]
+    pub skip_existing: bool,
+}
+
+/// Whether `koma bake` was asked for a batch: several inputs, a folder or a pattern as the
+/// input, or an output that is a folder (an existing one, or a path ending in `/`).
+/// Otherwise it is the single-file form, `koma bake FILE -o OUT.bvh`.
+pub(super) fn is_batch(inputs: &[PathBuf], output: &Path) -> bool {
+    let one = &inputs[0];
+    inputs.len() > 1
+        || one.is_dir()
+        || (!one.exists() && one.to_string_lossy().contains(['*', '?', '[']))
+        || output
+            .to_string_lossy()
+            .ends_with(std::path::MAIN_SEPARATOR)
+        || output.to_string_lossy().ends_with('/')
+        || output.is_dir()
+}
+
+/// `koma bake`: the batch when [`is_batch`], else the single-file bake as it always was.
+pub(super) fn cmd_bake_or_batch(
+    inputs: &[PathBuf],
+    output: &Path,
+    out_fps: &str,
+    report: Option<Option<PathBuf>>,
+    cfg: &PipelineConfig,
+    args: &BatchArgs,
+) -> Result<()> {
+    if is_batch(inputs, output) {
+        if let Some(Some(p)) = &report {
+            bail!(
+                "--report takes no path in a batch (each take's report goes beside its output), found '{}'",
+                p.display()
+            );
+        }
+        return cmd_batch(inputs, output, out_fps, report.is_some(), cfg, args);
+    }
+    if args.jobs.is_some() || args.skip_existing {
+        bail!("--jobs and --skip-existing are for a batch (several inputs, a folder, or -o DIR/)");
+    }
+    let report = report
+        .map(|r| r.context("--report: expected a path (a batch writes one per take)"))
+        .transpose()?;
+    super::bake::cmd_bake(&inputs[0], output, out_fps, report.as_deref(), cfg)
+}
+
+/// The batch's progress: a bar over the input bytes on a terminal, else a line every few
+/// seconds; a failed take is told at once either way.
+struct Progress {
+    bar: Option<ProgressBar>,
+    start: Instant,
+    total: usize,
+    state: Mutex<Seen>,
+}
+
+struct Seen {
+    done: usize,
+    frames: usize,
+    last_line: Instant,
+}
+
+const LINE_EVERY: Duration = Duration::from_secs(5);
+
+impl Progress {
+    fn new(total: usize, total_bytes: u64) -> Progress {
+        let bar = std::io::stderr().is_terminal().then(|| {
+            let b = ProgressBar::with_draw_target(Some(total_bytes), ProgressDrawTarget::stderr());
+            b.set_style(
+                ProgressStyle::with_template(
+                    "{bar:30.cyan/blue} {msg} [{elapsed_precise}, eta {eta}]",
+                )
+                .expect("a valid template")
+                .progress_chars("=> "),
+            );
+            b.set_message(format!("0/{total} takes"));
+            b.enable_steady_tick(Duration::from_millis(250));
+            b
+        });
+        Progress {
+            bar,
+            start: Instant::now(),
+            total,
+            state: Mutex::new(Seen {
+                done: 0,
+                frames: 0,
+                last_line: Instant::now(),
+            }),
+        }
+    }
+
+    fn done(&self, row: &TakeRow) {
+        let mut s = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        s.done += 1;
+        if row.status == Status::Baked {
+            s.frames += row.frames.unwrap_or(0);
+        }
+        let fps = s.frames as f64 / self.start.elapsed().as_secs_f64().max(1e-9);
+        let msg = format!("{}/{} takes, {:.0} frames/s", s.done, self.total, fps);
+        let failed = (row.status == Status::Failed).then(|| {
+            let e = row.error.as_deref().unwrap_or("");
+            // BVH errors name their file already.
+            if e.starts_with(&row.input) {
+                e.to_string()
+            } else {
+                format!("{}: {e}", row.input)
+            }
+        });
+        match &self.bar {
+            Some(b) => {
+                if let Some(f) = failed {
+                    b.println(format!("failed: {f}"));
+                }
+                b.inc(row.bytes);
+                b.set_message(msg);
+            }
+            None => {
+                if let Some(f) = failed {
+                    eprintln!("failed: {f}");
+                }
+                if s.done == self.total || s.last_line.elapsed() >= LINE_EVERY {
+                    s.last_line = Instant::now();
+                    eprintln!(
+                        "batch: {msg}, {:.1} s elapsed",
+                        self.start.elapsed().as_secs_f64()
+                    );
+                }
+            }
+        }
+    }
+
+    fn finish(&self) {
+        if let Some(b) = &self.bar {
+            b.finish_and_clear();
+        }
+    }
+}
+
+/// `koma bake INPUT… -o OUTDIR`.
+fn cmd_batch(
+    inputs: &[PathBuf],
+    out_dir: &Path,
+    out_fps: &str,
+    reports: bool,
+    cfg: &PipelineConfig,
+    args: &BatchArgs,
+) -> Result<()> {
+    let jobs = match args.jobs {
+        Some(0) => bail!("--jobs: expected at least 1"),
+        Some(j) => j,
+        None => std::thread::available_parallelism().map_or(1, |n| n.get()),
+    };
+    let opts = BatchOptions {
+        bake: BakeOptions {
+            pipeline: cfg.clone(),
+            out: out_rate(out_fps, cfg)?,
+        },
+        jobs,
+        skip_existing: args.skip_existing,
+        reports,
+    };
+    std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+    let takes = match batch::collect(inputs, out_dir) {
+        Ok(t) => t,
+        Err(errors) => {
+            for e in &errors {
+                eprintln!("koma: {e}");
+            }
+            bail!("{} problem(s) with the inputs; nothing baked", errors.len());
+        }
+    };
+    let total_bytes: u64 = takes.iter().map(|t| t.bytes).sum();
+    eprintln!(
+        "baking {} takes ({:.1} MB) on {} worker(s) into {}",
+        takes.len(),
+        total_bytes as f64 / 1e6,
+        jobs.min(takes.len()),
+        out_dir.display()
+    );
+    let progress = Progress::new(takes.len(), total_bytes);
+    let summary: Summary = batch::run(&takes, out_dir, &opts, &|row| progress.done(row));
+    progress.finish();
+    print!("{}", summary.table());
+    println!("{}", summary.headline());
+    summary.write(out_dir)?;
+    println!(
+        "wrote {} and {}",
+        out_dir.join("summary.json").display(),
+        out_dir.join("summary.csv").display()
+    );
+    if summary.failed > 0 {
+        bail!(
+            "{} of {} takes failed (listed above and in summary.json); the others are done",
+            summary.failed,
+            summary.takes
+        );
+    }
+    Ok(())
+}
