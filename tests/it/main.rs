@@ -1,6 +1,7 @@
 //! koma's integration tests: one test binary, a module per area.
 
 mod bake;
+mod batch;
 mod blender;
 mod cli;
 mod common;
