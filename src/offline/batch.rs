@@ -254,6 +254,8 @@ pub struct TakeRow {
     /// Wall time spent on this take (read, bake, write, score).
     pub take_seconds: f64,
     pub error: Option<String>,
+    /// What the BVH reader warned about (a header frame count that disagrees, …).
+    pub warnings: Vec<String>,
     /// The whole `koma score` of the output (JSON only).
     pub score: Option<Score>,
 }
@@ -291,6 +293,7 @@ impl TakeRow {
             naive_mean_error_pct: None,
             take_seconds: 0.0,
             error: None,
+            warnings: Vec::new(),
             score: None,
         }
     }
@@ -330,6 +333,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 
 fn bake_take(take: &Take, out_dir: &Path, opts: &BatchOptions, row: &mut TakeRow) -> Result<()> {
     let m = bvh::read_file(&take.input)?;
+    row.warnings = m.warnings.clone();
     row.frames = Some(m.frames());
     row.seconds = Some(m.frames().saturating_sub(1) as f64 * m.frame_time);
     let b = bake(&m, &opts.bake)?;
@@ -395,8 +399,10 @@ pub fn run_take(take: &Take, out_dir: &Path, opts: &BatchOptions) -> TakeRow {
         )),
     };
     if let Some(e) = error {
+        let warnings = std::mem::take(&mut row.warnings);
         row = TakeRow::new(take, Status::Failed);
         row.error = Some(e);
+        row.warnings = warnings;
     }
     row.take_seconds = start.elapsed().as_secs_f64();
     row
@@ -478,7 +484,7 @@ fn csv_field(s: &str) -> String {
 }
 
 /// The CSV columns, in order.
-pub const CSV_HEADER: &str = "input,output,status,bytes,frames,seconds,keys,drawings_per_second,naive_drawings_per_second,stop_ratio,naive_stop_ratio,rotation_ratio,shape_ratio,stops_per_second,mean_error_deg,naive_mean_error_deg,mean_error_pct,naive_mean_error_pct,take_seconds,error";
+pub const CSV_HEADER: &str = "input,output,status,bytes,frames,seconds,keys,drawings_per_second,naive_drawings_per_second,stop_ratio,naive_stop_ratio,rotation_ratio,shape_ratio,stops_per_second,mean_error_deg,naive_mean_error_deg,mean_error_pct,naive_mean_error_pct,take_seconds,error,warnings";
 
 impl Summary {
     /// One line: counts, frames and throughput.
@@ -547,6 +553,12 @@ impl Summary {
                 )),
             }
         }
+        let warned = self.rows.iter().filter(|r| !r.warnings.is_empty()).count();
+        if warned > 0 {
+            s.push_str(&format!(
+                "{warned} take(s) read with warnings (summary.json, summary.csv)\n"
+            ));
+        }
         s.push_str(
             "ratio: error at the source's stops against naive stepping's (naive = 1, exact = 0), \
              mean of both views (rot, shape) over 50–200 ms; err: mean error over every frame \
@@ -582,6 +594,7 @@ impl Summary {
                 f(r.naive_mean_error_pct),
                 r.take_seconds.to_string(),
                 csv_field(r.error.as_deref().unwrap_or("")),
+                csv_field(&r.warnings.join("; ")),
             ];
             s.push_str(&cells.join(","));
             s.push('\n');

@@ -89,6 +89,22 @@ fn a_malformed_take_is_reported_and_skipped_and_the_others_are_baked() {
         assert!(out.join(format!("{}.report.json", stem(&f))).is_file());
     }
     assert!(!out.join("broken.limited.bvh").exists());
+    let boxing = rows(&s)
+        .iter()
+        .find(|r| {
+            r["input"]
+                .as_str()
+                .unwrap()
+                .ends_with("assimp_Boxing_Toes.bvh")
+        })
+        .unwrap();
+    assert!(
+        boxing["warnings"][0]
+            .as_str()
+            .unwrap()
+            .contains("header says Frames"),
+        "the reader's warnings are kept: {boxing}"
+    );
     assert!(files_ending(&out, ".tmp").is_empty(), "no temporary left");
     let csv = std::fs::read_to_string(out.join("summary.csv")).unwrap();
     assert_eq!(csv.lines().count(), n + 2, "a header and a line per take");
