@@ -5,6 +5,7 @@
 //! - [`signal`]: per-joint speed and the low-pass filters behind one small trait.
 //! - [`detect`]: the streaming key/wall detector over a lookahead ring buffer.
 //! - [`keys`]: key-detection settings and their resolution for one stream's frame time.
+//! - [`parts`]: which joints move together (部分アニメ) and per-key timing overrides.
 //! - [`timing`]: the drawing grid, spacing (tsume) and the streaming slot planner.
 //! - [`pipeline`]: one performer's state machine — frames in; joint keys, part keys and
 //!   drawings out — with per-part animation and timing overrides.
@@ -18,6 +19,7 @@
 
 pub mod detect;
 pub mod keys;
+pub mod parts;
 pub mod pipeline;
 pub mod sampling;
 pub mod settings;

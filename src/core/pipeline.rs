@@ -12,15 +12,18 @@
 
 use std::collections::VecDeque;
 
-use anyhow::{bail, Context, Result};
-use serde::{Deserialize, Serialize};
+use anyhow::{bail, Result};
+use serde::Serialize;
 
 use crate::core::detect::{Detector, Event, EventKind};
 use crate::core::keys::{KeyParams, Resolved};
+use crate::core::settings;
 use crate::core::signal::{AnyFilter, Filter, FilterSpec, SpeedKind, SpeedMeter};
 use crate::core::skeleton::{Pose, Skeleton};
 use crate::core::stops::{Stop, StopKeyer, View, REACH_S};
 use crate::core::timing::{Drawing, Grid, Inbetweens, PlanKey, Planner};
+
+pub use crate::core::parts::{name_matches, PartSpec, Parts, PartsFile, TimingEntry};
 
 /// A key or wall of one joint, at its (delay-compensated) source frame.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -214,185 +217,6 @@ impl JointKeyer {
     }
 }
 
-/// One part as configured: a name, joint-name patterns, an optional exposure.
-#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
-#[serde(deny_unknown_fields)]
-pub struct PartSpec {
-    /// The part's name (`head`, `arms`, …).
-    pub name: String,
-    /// Joint names or patterns (`*` = any run of characters), case-insensitive. A joint goes
-    /// to the first part with a matching pattern.
-    #[serde(default)]
-    pub joints: Vec<String>,
-    /// This part's exposure (2 = twos, 3 = threes); default the global `--on`.
-    #[serde(default)]
-    pub on: Option<u32>,
-    /// Joints that no part matches go to the part marked `rest = true` (or the last part).
-    #[serde(default)]
-    pub rest: bool,
-}
-
-/// The `--parts` file.
-#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
-#[serde(deny_unknown_fields)]
-pub struct PartsFile {
-    pub part: Vec<PartSpec>,
-}
-
-impl PartsFile {
-    pub fn load(path: &std::path::Path) -> Result<PartsFile> {
-        let text =
-            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let f: PartsFile = toml::from_str(&text).with_context(|| format!("{}", path.display()))?;
-        if f.part.is_empty() {
-            bail!("{}: no [[part]] tables", path.display());
-        }
-        for (i, p) in f.part.iter().enumerate() {
-            if let Some(on) = p.on {
-                if !(1..=8).contains(&on) {
-                    bail!(
-                        "{}: part[{i}].on: expected 1 to 8, found {on}",
-                        path.display()
-                    );
-                }
-            }
-        }
-        Ok(f)
-    }
-}
-
-/// Case-insensitive match with `*` wildcards.
-pub fn name_matches(pattern: &str, name: &str) -> bool {
-    let p: Vec<char> = pattern.to_lowercase().chars().collect();
-    let n: Vec<char> = name.to_lowercase().chars().collect();
-    let (mut pi, mut ni) = (0, 0);
-    let (mut star, mut mark) = (None, 0);
-    while ni < n.len() {
-        if pi < p.len() && p[pi] != '*' && p[pi] == n[ni] {
-            pi += 1;
-            ni += 1;
-        } else if pi < p.len() && p[pi] == '*' {
-            star = Some(pi);
-            mark = ni;
-            pi += 1;
-        } else if let Some(s) = star {
-            pi = s + 1;
-            mark += 1;
-            ni = mark;
-        } else {
-            return false;
-        }
-    }
-    while pi < p.len() && p[pi] == '*' {
-        pi += 1;
-    }
-    pi == p.len()
-}
-
-/// Parts resolved against one skeleton.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct Parts {
-    pub names: Vec<String>,
-    /// Part index of every joint (skeleton order).
-    pub of_joint: Vec<usize>,
-    /// Exposure per part.
-    pub on: Vec<u32>,
-}
-
-impl Parts {
-    /// One part, the whole body.
-    pub fn whole(skeleton: &Skeleton, on: u32) -> Parts {
-        Parts {
-            names: vec!["body".into()],
-            of_joint: vec![0; skeleton.joints.len()],
-            on: vec![on],
-        }
-    }
-
-    pub fn resolve(file: &PartsFile, skeleton: &Skeleton, default_on: u32) -> Parts {
-        let rest = file
-            .part
-            .iter()
-            .position(|p| p.rest)
-            .unwrap_or(file.part.len() - 1);
-        let of_joint = skeleton
-            .joints
-            .iter()
-            .map(|j| {
-                file.part
-                    .iter()
-                    .position(|p| p.joints.iter().any(|pat| name_matches(pat, &j.name)))
-                    .unwrap_or(rest)
-            })
-            .collect();
-        Parts {
-            names: file.part.iter().map(|p| p.name.clone()).collect(),
-            of_joint,
-            on: file
-                .part
-                .iter()
-                .map(|p| p.on.unwrap_or(default_on))
-                .collect(),
-        }
-    }
-
-    pub fn len(&self) -> usize {
-        self.names.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.names.is_empty()
-    }
-
-    /// Joints of part `p`, skeleton order.
-    pub fn joints(&self, p: usize) -> Vec<usize> {
-        (0..self.of_joint.len())
-            .filter(|&j| self.of_joint[j] == p)
-            .collect()
-    }
-}
-
-/// Per-key timing overrides (`--timing FILE.json`): a list of `{"frame", "weight"}` and
-/// `{"frame", "hold"}` entries, optionally with `"part"`.
-#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
-#[serde(deny_unknown_fields)]
-pub struct TimingEntry {
-    /// Source frame (0-based).
-    pub frame: usize,
-    /// Spacing weight for the key at (or nearest, within one exposure) this frame.
-    #[serde(default)]
-    pub weight: Option<f64>,
-    /// Forces a key at this frame, held at least this many grid frames.
-    #[serde(default)]
-    pub hold: Option<u64>,
-    /// Only for this part (name); default every part.
-    #[serde(default)]
-    pub part: Option<String>,
-}
-
-impl TimingEntry {
-    pub fn load(path: &std::path::Path) -> Result<Vec<TimingEntry>> {
-        let text =
-            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let v: Vec<TimingEntry> =
-            serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
-        for (i, e) in v.iter().enumerate() {
-            if let Some(w) = e.weight {
-                if !(0.0..=1.0).contains(&w) {
-                    bail!(
-                        "{}: [{i}].weight: expected 0 to 1, found {w}",
-                        path.display()
-                    );
-                }
-            }
-            if e.weight.is_none() && e.hold.is_none() {
-                bail!("{}: [{i}]: needs \"weight\" or \"hold\"", path.display());
-            }
-        }
-        Ok(v)
-    }
-}
-
 /// Live: drawings are decided this many source frames before they are due (`t + delay`).
 pub const DECISION_LEAD_FRAMES: f64 = 2.0;
 
@@ -446,10 +270,10 @@ impl Default for PipelineConfig {
             part_keys: PartKeySource::Stops,
             stop_lookahead_s: REACH_S,
             keys: KeyParams::default(),
-            grid_fps: 24.0,
-            on: 3,
+            grid_fps: settings::GRID_FPS,
+            on: settings::EXPOSURE,
             inbetweens: Inbetweens::Auto,
-            ease: 0.5,
+            ease: settings::EASE,
             parts: None,
             timing: Vec::new(),
             output_delay_s: None,
@@ -523,12 +347,8 @@ impl Pipeline {
         if !(cfg.grid_fps > 0.0 && cfg.grid_fps.is_finite()) {
             bail!("grid fps must be positive, got {}", cfg.grid_fps);
         }
-        if !(1..=8).contains(&cfg.on) {
-            bail!("exposure must be 1 to 8 grid frames, got {}", cfg.on);
-        }
-        if !(0.0..=1.0).contains(&cfg.ease) {
-            bail!("ease weight must be in [0, 1], got {}", cfg.ease);
-        }
+        settings::exposure(cfg.on as f64).map_err(|e| anyhow::anyhow!("exposure: {e}"))?;
+        settings::ease(cfg.ease).map_err(|e| anyhow::anyhow!("ease: {e}"))?;
         let joints = skeleton.rotating_joints();
         let keyer = JointKeyer::new(skeleton, frame_time, &cfg.keys, joints.clone());
         let parts = match &cfg.parts {
@@ -949,20 +769,5 @@ fn speed_at(q: &VecDeque<f64>, base: usize, idx: usize) -> f64 {
         Some(i) if i < q.len() => q[i],
         Some(_) => q.back().copied().unwrap_or(f64::INFINITY),
         None => q.front().copied().unwrap_or(f64::INFINITY),
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn patterns() {
-        assert!(name_matches("*arm*", "LeftForeArm"));
-        assert!(name_matches("lefthip", "LeftHip"));
-        assert!(!name_matches("*hip", "Hips"));
-        assert!(name_matches("*", ""));
-        assert!(name_matches("a*b*c", "aXXbYc"));
-        assert!(!name_matches("a*b*c", "aXXbY"));
     }
 }

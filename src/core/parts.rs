@@ -1,0 +1,202 @@
+//! Which joints move together and at which exposure (部分アニメ), and per-key timing
+//! overrides: the `--parts` TOML file ([`PartsFile`]), its resolution against one skeleton
+//! ([`Parts`]), and the `--timing` JSON entries ([`TimingEntry`]).
+//!
+//! Pure: the files are read by `load`, everything else works on values.
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+
+use crate::core::settings;
+use crate::core::skeleton::Skeleton;
+
+/// One part as configured: a name, joint-name patterns, an optional exposure.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct PartSpec {
+    /// The part's name (`head`, `arms`, …).
+    pub name: String,
+    /// Joint names or patterns (`*` = any run of characters), case-insensitive. A joint goes
+    /// to the first part with a matching pattern.
+    #[serde(default)]
+    pub joints: Vec<String>,
+    /// This part's exposure (2 = twos, 3 = threes); default the global `--on`.
+    #[serde(default)]
+    pub on: Option<u32>,
+    /// Joints that no part matches go to the part marked `rest = true` (or the last part).
+    #[serde(default)]
+    pub rest: bool,
+}
+
+/// The `--parts` file.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct PartsFile {
+    pub part: Vec<PartSpec>,
+}
+
+impl PartsFile {
+    pub fn load(path: &std::path::Path) -> Result<PartsFile> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let f: PartsFile = toml::from_str(&text).with_context(|| format!("{}", path.display()))?;
+        if f.part.is_empty() {
+            bail!("{}: no [[part]] tables", path.display());
+        }
+        for (i, p) in f.part.iter().enumerate() {
+            if let Some(on) = p.on {
+                if let Err(e) = settings::exposure(on as f64) {
+                    bail!("{}: part[{i}].on: {e}", path.display());
+                }
+            }
+        }
+        Ok(f)
+    }
+}
+
+/// Case-insensitive match with `*` wildcards.
+pub fn name_matches(pattern: &str, name: &str) -> bool {
+    let p: Vec<char> = pattern.to_lowercase().chars().collect();
+    let n: Vec<char> = name.to_lowercase().chars().collect();
+    let (mut pi, mut ni) = (0, 0);
+    let (mut star, mut mark) = (None, 0);
+    while ni < n.len() {
+        if pi < p.len() && p[pi] != '*' && p[pi] == n[ni] {
+            pi += 1;
+            ni += 1;
+        } else if pi < p.len() && p[pi] == '*' {
+            star = Some(pi);
+            mark = ni;
+            pi += 1;
+        } else if let Some(s) = star {
+            pi = s + 1;
+            mark += 1;
+            ni = mark;
+        } else {
+            return false;
+        }
+    }
+    while pi < p.len() && p[pi] == '*' {
+        pi += 1;
+    }
+    pi == p.len()
+}
+
+/// Parts resolved against one skeleton.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Parts {
+    pub names: Vec<String>,
+    /// Part index of every joint (skeleton order).
+    pub of_joint: Vec<usize>,
+    /// Exposure per part.
+    pub on: Vec<u32>,
+}
+
+impl Parts {
+    /// One part, the whole body.
+    pub fn whole(skeleton: &Skeleton, on: u32) -> Parts {
+        Parts {
+            names: vec!["body".into()],
+            of_joint: vec![0; skeleton.joints.len()],
+            on: vec![on],
+        }
+    }
+
+    pub fn resolve(file: &PartsFile, skeleton: &Skeleton, default_on: u32) -> Parts {
+        let rest = file
+            .part
+            .iter()
+            .position(|p| p.rest)
+            .unwrap_or(file.part.len() - 1);
+        let of_joint = skeleton
+            .joints
+            .iter()
+            .map(|j| {
+                file.part
+                    .iter()
+                    .position(|p| p.joints.iter().any(|pat| name_matches(pat, &j.name)))
+                    .unwrap_or(rest)
+            })
+            .collect();
+        Parts {
+            names: file.part.iter().map(|p| p.name.clone()).collect(),
+            of_joint,
+            on: file
+                .part
+                .iter()
+                .map(|p| p.on.unwrap_or(default_on))
+                .collect(),
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.names.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.names.is_empty()
+    }
+
+    /// Joints of part `p`, skeleton order.
+    pub fn joints(&self, p: usize) -> Vec<usize> {
+        (0..self.of_joint.len())
+            .filter(|&j| self.of_joint[j] == p)
+            .collect()
+    }
+}
+
+/// Per-key timing overrides (`--timing FILE.json`): a list of `{"frame", "weight"}` and
+/// `{"frame", "hold"}` entries, optionally with `"part"`.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct TimingEntry {
+    /// Source frame (0-based).
+    pub frame: usize,
+    /// Spacing weight for the key at (or nearest, within one exposure) this frame.
+    #[serde(default)]
+    pub weight: Option<f64>,
+    /// Forces a key at this frame, held at least this many grid frames.
+    #[serde(default)]
+    pub hold: Option<u64>,
+    /// Only for this part (name); default every part.
+    #[serde(default)]
+    pub part: Option<String>,
+}
+
+impl TimingEntry {
+    pub fn load(path: &std::path::Path) -> Result<Vec<TimingEntry>> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let v: Vec<TimingEntry> =
+            serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
+        for (i, e) in v.iter().enumerate() {
+            if let Some(w) = e.weight {
+                if !(0.0..=1.0).contains(&w) {
+                    bail!(
+                        "{}: [{i}].weight: expected 0 to 1, found {w}",
+                        path.display()
+                    );
+                }
+            }
+            if e.weight.is_none() && e.hold.is_none() {
+                bail!("{}: [{i}]: needs \"weight\" or \"hold\"", path.display());
+            }
+        }
+        Ok(v)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn patterns() {
+        assert!(name_matches("*arm*", "LeftForeArm"));
+        assert!(name_matches("lefthip", "LeftHip"));
+        assert!(!name_matches("*hip", "Hips"));
+        assert!(name_matches("*", ""));
+        assert!(name_matches("a*b*c", "aXXbYc"));
+        assert!(!name_matches("a*b*c", "aXXbY"));
+    }
+}
