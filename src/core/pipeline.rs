@@ -554,9 +554,10 @@ impl Pipeline {
             let at = list.partition_point(|x| x.0 <= st.frame);
             list.insert(at, (st.frame, st.view, st.scale));
         }
+        // Keys from stops wait for nothing else: the walls (from the joints) known by then
+        // split the spacing, later ones are not waited for.
         let horizon = match &self.stop_keyer {
-            // Walls come from the joints: a key waits for the walls before it too.
-            Some(k) => k.horizon().min(self.keyer.horizon()),
+            Some(k) => k.horizon(),
             None => self.keyer.horizon(),
         };
         for p in 0..self.states.len() {

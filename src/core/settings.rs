@@ -38,7 +38,7 @@ pub const RISE_FRAC: f64 = 0.1;
 pub const RISE_FRAC_RANGE: RangeInclusive<f64> = 0.0..=1.0;
 
 /// The live output delay D.
-pub const OUTPUT_DELAY_MS: f64 = 750.0;
+pub const OUTPUT_DELAY_MS: f64 = 250.0;
 /// VMC bundle size limit, bytes.
 pub const BUNDLE_BYTES: usize = 1200;
 

@@ -303,9 +303,10 @@ impl Planner {
                     break;
                 }
             } else {
-                // A grid frame is decided once no key still unknown could claim it or the
-                // slot it stands for: keys up to half an exposure past it must be final.
-                let need = self.grid.time(g) + self.grid.exposure_s() * 0.5 + 0.5 / self.grid.fps;
+                // A grid frame is decided once no key still unknown could land on it: keys
+                // up to half a grid frame past it must be final. A key found later than the
+                // slot it would have replaced gets a drawing of its own (mixed exposure).
+                let need = self.grid.time(g) + 0.5 / self.grid.fps;
                 if need > known_until || self.grid.time(g) > source_now {
                     break;
                 }

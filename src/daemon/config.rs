@@ -13,9 +13,13 @@ use toml::Value;
 
 use crate::core::detect::Rule;
 use crate::core::keys::KeyParams;
-use crate::core::pipeline::{PartsFile, PipelineConfig};
+use crate::core::pipeline::{PartKeySource, PartsFile, PipelineConfig};
 use crate::core::settings::{self, ports, SettingError};
 use crate::core::signal::{FilterKind, FilterSpec, Span, SpeedKind};
+
+/// The shortest time the live stop finder waits for the speed to rise after a stop (a
+/// minimum flat for this long counts as a stop), which sets the smallest delay.
+pub const STOP_MIN_LOOKAHEAD_S: f64 = 0.05;
 
 /// The default configuration, as shipped in `config/koma.toml`.
 pub const DEFAULT_TOML: &str = include_str!("../../config/koma.toml");
@@ -32,6 +36,8 @@ pub struct Config {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct PipelineSection {
     pub keys: KeyParams,
+    /// Where the parts' keys come from (stops, or the joints' keys).
+    pub part_keys: PartKeySource,
     pub grid_fps: f64,
     pub on: u32,
     pub ease: f64,
@@ -344,6 +350,7 @@ impl Config {
                 "ease",
                 "delay",
                 "parts",
+                "part_keys",
             ],
         );
         let path = "pipeline";
@@ -401,13 +408,24 @@ impl Config {
             Span::Frames(_) => {
                 c.err(
                     "pipeline.delay",
-                    "give the output delay as a duration (\"750ms\")",
+                    "give the output delay as a duration (\"250ms\")",
                 );
                 settings::OUTPUT_DELAY_MS
             }
         };
         let parts = c.str(p, path, "parts", "");
+        let part_keys = c.choice(
+            p,
+            path,
+            "part_keys",
+            PartKeySource::Stops,
+            &[
+                ("stops", PartKeySource::Stops),
+                ("joints", PartKeySource::Joints),
+            ],
+        );
         let pipeline = PipelineSection {
+            part_keys,
             grid_fps: c.num(p, path, "grid_fps", settings::GRID_FPS, 1.0, 240.0),
             on: c.checked(p, path, "on", settings::EXPOSURE, settings::exposure),
             ease: c.checked(p, path, "ease", settings::EASE, settings::ease),
@@ -606,19 +624,26 @@ impl PipelineSection {
             on: self.on,
             ease: self.ease,
             output_delay_s: Some(self.delay_ms / 1000.0),
+            part_keys: self.part_keys,
             stop_lookahead_s: self.stop_lookahead_s(),
             ..PipelineConfig::default()
         }
     }
 
     /// How long the live stop finder may wait for the speed to rise after a stop: what the
-    /// delay leaves after the slowest scale's half window and 1.5 exposures (the slot
-    /// decision), between 50 ms and [`crate::core::stops::REACH_S`].
+    /// delay leaves after the slowest scale's half window, the stop merge and one grid frame
+    /// (see [`PipelineSection::min_delay_ms`]), between [`STOP_MIN_LOOKAHEAD_S`] and
+    /// [`crate::core::stops::REACH_S`].
     pub fn stop_lookahead_s(&self) -> f64 {
-        let half_window =
-            crate::core::stops::SCALES_S[crate::core::stops::SCALES_S.len() - 1] / 2.0;
-        let exposure = 1.5 * self.on as f64 / self.grid_fps;
-        (self.delay_ms / 1000.0 - half_window - exposure).clamp(0.05, crate::core::stops::REACH_S)
+        (self.delay_ms / 1000.0 - self.stop_overhead_s())
+            .clamp(STOP_MIN_LOOKAHEAD_S, crate::core::stops::REACH_S)
+    }
+
+    /// What the stop path takes besides its lookahead: half the slowest scale's window, the
+    /// merge of one stop seen at several scales, and one grid frame to decide a drawing.
+    fn stop_overhead_s(&self) -> f64 {
+        let stops = &crate::core::stops::SCALES_S;
+        stops[stops.len() - 1] / 2.0 + crate::core::pipeline::STOP_MERGE_S + 1.0 / self.grid_fps
     }
 
     /// [`pipeline_config`](PipelineSection::pipeline_config) with the parts file, if one is
@@ -631,11 +656,29 @@ impl PipelineSection {
         Ok(pcfg)
     }
 
-    /// The smallest output delay that covers the filter delay, the lookahead, (koma rule) the
-    /// key gap and the part-key merge and slot decision (1.5 exposures), in ms, with the
-    /// sentence saying so; a parts file with a longer exposure needs more. Frame-valued settings are converted
-    /// at 30 fps, the slowest common capture rate, where frames last longest.
+    /// The smallest output delay D that works, in ms, with the sentence saying why.
+    /// Part keys from stops: half the slowest scale's smoothing window, the shortest stop
+    /// lookahead, the stop merge and one grid frame (a drawing is decided once the keys that
+    /// could sit on its grid frame are known; a key found later replaces the drawing on
+    /// screen at the next grid frame — mixed exposure — rather than waiting). From joints'
+    /// keys: the filter delay, the lookahead, (koma rule) the key gap, one exposure (joints'
+    /// keys within it merge) and one grid frame. Frame-valued settings are converted at
+    /// 30 fps, the slowest common capture rate, where frames last longest.
     pub fn min_delay_ms(&self) -> Option<(f64, String)> {
+        let grid_ms = 1000.0 / self.grid_fps;
+        if self.part_keys == PartKeySource::Stops {
+            let stops = &crate::core::stops::SCALES_S;
+            let half = stops[stops.len() - 1] / 2.0 * 1000.0;
+            let look = STOP_MIN_LOOKAHEAD_S * 1000.0;
+            let merge = crate::core::pipeline::STOP_MERGE_S * 1000.0;
+            let need = half + look + merge + grid_ms;
+            return Some((
+                need,
+                format!(
+                    "half the slowest stop scale ({half:.0}ms) plus the shortest stop lookahead ({look:.0}ms) plus the stop merge ({merge:.0}ms) plus one grid frame ({grid_ms:.0}ms): at least {need:.0}ms"
+                ),
+            ));
+        }
         let ms = |s: Span| match s {
             Span::Millis(m) => m,
             Span::Frames(n) => n as f64 * 1000.0 / 30.0,
@@ -656,14 +699,12 @@ impl PipelineSection {
         } else {
             0.0
         };
-        // Joint keys within one exposure merge into a part key, and a slot is decided once
-        // keys half an exposure past it are final: one and a half exposures more.
-        let exposure = 1.5 * self.on as f64 / self.grid_fps * 1000.0;
-        let need = filter_ms + look + gap + exposure;
+        let exposure = self.on as f64 / self.grid_fps * 1000.0;
+        let need = filter_ms + look + gap + exposure + grid_ms;
         Some((
             need,
             format!(
-                "the filter delay ({filter_ms:.0}ms) plus the lookahead ({look:.0}ms){} plus 1.5 exposures ({exposure:.0}ms): at least {need:.0}ms",
+                "the filter delay ({filter_ms:.0}ms) plus the lookahead ({look:.0}ms){} plus one exposure ({exposure:.0}ms) plus one grid frame ({grid_ms:.0}ms): at least {need:.0}ms",
                 if gap > 0.0 { format!(" plus the minimum key gap ({gap:.0}ms)") } else { String::new() }
             ),
         ))
@@ -679,7 +720,7 @@ mod tests {
         let c = Config::default_config();
         assert_eq!(c.inputs.len(), 2);
         assert_eq!(c.outputs.len(), 1);
-        assert_eq!(c.pipeline.delay_ms, 750.0);
+        assert_eq!(c.pipeline.delay_ms, 250.0);
     }
 
     #[test]
@@ -706,9 +747,18 @@ mod tests {
             "{all}"
         );
         assert!(
-            all.contains("pipeline.delay: 100ms is less than the filter delay"),
+            all.contains("pipeline.delay: 100ms is less than half the slowest stop scale"),
             "{all}"
         );
         assert_eq!(e.0.len(), 4, "{all}");
+        // Keys from the joints need the filter, lookahead, gap and an exposure.
+        let e = Config::from_toml("[pipeline]\npart_keys = \"joints\"\ndelay = \"250ms\"\n")
+            .unwrap_err();
+        assert!(e.0[0].contains("less than the filter delay"), "{:?}", e.0);
+        // The shipped delay leaves the stop finder about 93 ms of lookahead.
+        let c = Config::default_config();
+        let look = c.pipeline.stop_lookahead_s();
+        assert!((look - 0.0933).abs() < 1e-3, "{look}");
+        assert_eq!(c.pipeline.pipeline_config().stop_lookahead_s, look);
     }
 }
