@@ -60,8 +60,10 @@ pub enum OutEvent {
         joint: Arc<str>,
         source_time: f64,
     },
-    /// A VMC message that is not a bone transform, passed through unchanged.
-    Passthrough(Bytes),
+    /// A VMC message that is not a bone transform, passed through unchanged: sent at `due`
+    /// (its arrival + D, in step with the bones it came with) by outputs in `sync` mode, at
+    /// once by the others.
+    Passthrough { bytes: Bytes, due: Instant },
 }
 
 #[derive(Clone)]
@@ -124,7 +126,7 @@ pub(crate) fn send_out(outs: &[OutHandle], counters: &Counters, ev: OutEvent) {
             (o.poses && (*changed || !o.changes_only)) || o.limited
         }
         OutEvent::Drawing { .. } | OutEvent::Key { .. } => o.events,
-        OutEvent::Passthrough(_) => o.passthrough,
+        OutEvent::Passthrough { .. } => o.passthrough,
     };
     for o in outs.iter().filter(|o| wants(o)) {
         let ok = match &o.tx {

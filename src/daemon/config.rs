@@ -83,6 +83,18 @@ pub enum SendMode {
     EveryFrame,
 }
 
+/// What a VMC output does with the sender's other traffic (blend shapes, cameras, …).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Passthrough {
+    /// Not forwarded.
+    Off,
+    /// Forwarded D after it arrived, in step with the bones (the face stays with the body).
+    Sync,
+    /// Forwarded at once (ahead of the bones by D).
+    Immediate,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub enum Sink {
     /// Held poses as VMC.
@@ -90,7 +102,7 @@ pub enum Sink {
         target: SocketAddr,
         bundle_bytes: usize,
         send: SendMode,
-        passthrough: bool,
+        passthrough: Passthrough,
     },
     /// `/koma/drawing` and `/koma/key` events.
     Events { target: SocketAddr },
@@ -563,7 +575,21 @@ impl Config {
                                 ("every-frame", SendMode::EveryFrame),
                             ],
                         ),
-                        passthrough: c.bool(t, &path, "passthrough", true),
+                        passthrough: match t.get("passthrough") {
+                            None | Some(Value::Boolean(true)) => Passthrough::Sync,
+                            Some(Value::Boolean(false)) => Passthrough::Off,
+                            Some(_) => c.choice(
+                                t,
+                                &path,
+                                "passthrough",
+                                Passthrough::Sync,
+                                &[
+                                    ("sync", Passthrough::Sync),
+                                    ("immediate", Passthrough::Immediate),
+                                    ("off", Passthrough::Off),
+                                ],
+                            ),
+                        },
                     });
                 }
                 "events" => {

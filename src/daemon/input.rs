@@ -200,7 +200,10 @@ impl InputTask {
         for p in pending.drain(..) {
             match p {
                 VmcPending::Frame(n, v) => vmc_frame(stream, n, v, now, &self.bus),
-                VmcPending::Passthrough(b) => self.bus.send(OutEvent::Passthrough(b)),
+                VmcPending::Passthrough(b) => self.bus.send(OutEvent::Passthrough {
+                    bytes: b,
+                    due: now + Duration::from_secs_f64(self.pcfg.output_delay_s.unwrap_or(0.0)),
+                }),
             }
         }
         self.vmc_pending = pending;

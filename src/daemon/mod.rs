@@ -38,7 +38,7 @@ use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 
 use crate::daemon::bus::{Bus, OutHandle, OutTx};
-use crate::daemon::config::{Config, Input, InputKind, SendMode, Sink};
+use crate::daemon::config::{Config, Input, InputKind, Passthrough, SendMode, Sink};
 use crate::daemon::control::control_task;
 use crate::daemon::input::InputTask;
 use crate::daemon::metrics::Counters;
@@ -121,12 +121,14 @@ pub async fn run_with(
                 threads.push(
                     std::thread::Builder::new()
                         .name("koma-vmc-out".into())
-                        .spawn(move || vmc_sender(rx, sock, target, bundle_bytes, send, c))?,
+                        .spawn(move || {
+                            vmc_sender(rx, sock, target, bundle_bytes, send, passthrough, c)
+                        })?,
                 );
                 outs.push(OutHandle {
                     poses: true,
                     changes_only: send == SendMode::Change,
-                    passthrough,
+                    passthrough: passthrough != Passthrough::Off,
                     ..OutHandle::new(OutTx::Thread(tx))
                 });
             }

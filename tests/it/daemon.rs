@@ -551,6 +551,7 @@ async fn other_vmc_traffic_passes_through_unchanged() {
     }))
     .unwrap();
     let sender = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let sent = std::time::Instant::now();
     sender.send_to(&bundle, target).await.unwrap();
     let mut buf = vec![0u8; 65536];
     let n = tokio::time::timeout(Duration::from_secs(5), out.recv(&mut buf))
@@ -558,7 +559,26 @@ async fn other_vmc_traffic_passes_through_unchanged() {
         .expect("passthrough")
         .unwrap();
     assert_eq!(&buf[..n], blend.as_slice(), "the message, byte for byte");
+    // In step with the bones: not before D (250 ms) after it arrived.
+    let d = Duration::from_millis(250);
+    assert!(sent.elapsed() >= d - Duration::from_millis(2), "{:?}", sent.elapsed());
     token.cancel();
     let c = handle.await.unwrap();
     assert_eq!(c.unknown_address.load(Relaxed), 0);
+
+    // `passthrough = "immediate"`: at once, ahead of the bones.
+    let input = udp();
+    let target = input.local_addr().unwrap();
+    let cfg = config(&format!("[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"{}\"\npassthrough = \"immediate\"\n", out.local_addr().unwrap()));
+    let (token, handle) = start(cfg, vec![input], None).await;
+    let sent = std::time::Instant::now();
+    sender.send_to(&bundle, target).await.unwrap();
+    let n = tokio::time::timeout(Duration::from_secs(5), out.recv(&mut buf))
+        .await
+        .expect("passthrough")
+        .unwrap();
+    assert_eq!(&buf[..n], blend.as_slice());
+    assert!(sent.elapsed() < d, "{:?}", sent.elapsed());
+    token.cancel();
+    handle.await.unwrap();
 }

@@ -11,7 +11,7 @@ use glam::{Quat, Vec3};
 
 use crate::core::skeleton::Skeleton;
 use crate::daemon::bus::OutEvent;
-use crate::daemon::config::SendMode;
+use crate::daemon::config::{Passthrough, SendMode};
 use crate::daemon::metrics::Counters;
 use crate::protocol::vmc;
 
@@ -92,6 +92,7 @@ pub(crate) fn vmc_sender(
     target: SocketAddr,
     bundle_bytes: usize,
     mode: SendMode,
+    passthrough: Passthrough,
     counters: Arc<Counters>,
 ) {
     use crossbeam_channel::RecvTimeoutError;
@@ -157,7 +158,10 @@ pub(crate) fn vmc_sender(
                 };
                 d.unwrap_or_else(Instant::now)
             }
-            OutEvent::Passthrough(_) => Instant::now(),
+            OutEvent::Passthrough { due, .. } => match passthrough {
+                Passthrough::Sync => *due,
+                _ => Instant::now(),
+            },
             _ => continue,
         };
         seq += 1;
@@ -263,8 +267,8 @@ impl VmcWriter {
                     counters.record_jitter(off);
                 }
             }
-            OutEvent::Passthrough(b) => {
-                send(&b);
+            OutEvent::Passthrough { bytes, .. } => {
+                send(&bytes);
             }
             _ => {}
         }
