@@ -31,6 +31,22 @@ pub struct Config {
     pub control: Control,
     pub inputs: Vec<Input>,
     pub outputs: Vec<Sink>,
+    /// Routing: `outputs[i]` takes the streams of the inputs named in `output_from[i]`
+    /// (`from = "name"` or a list in the TOML); missing or empty = every input.
+    pub output_from: Vec<Vec<String>>,
+}
+
+impl Config {
+    /// Whether output `o` takes the streams of input `i`.
+    pub fn routes(&self, o: usize, i: usize) -> bool {
+        let from = self.output_from.get(o).map_or(&[][..], |v| &v[..]);
+        from.is_empty()
+            || self
+                .inputs
+                .get(i)
+                .and_then(|x| x.name.as_ref())
+                .is_some_and(|n| from.contains(n))
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -72,6 +88,8 @@ pub enum InputKind {
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Input {
+    /// A name outputs can route from (`from = "name"`).
+    pub name: Option<String>,
     pub kind: InputKind,
     pub bind: SocketAddr,
     pub allow: Vec<IpAddr>,
@@ -504,7 +522,18 @@ impl Config {
                 c.err(&path, "expected a table");
                 continue;
             };
-            c.known(t, &path, &["type", "bind", "allow"]);
+            c.known(t, &path, &["type", "bind", "allow", "name"]);
+            let name = c.str(t, &path, "name", "").to_string();
+            let name = (!name.is_empty()).then_some(name);
+            if name
+                .as_ref()
+                .is_some_and(|n| inputs.iter().any(|x: &Input| x.name.as_ref() == Some(n)))
+            {
+                c.err(
+                    &join(&path, "name"),
+                    format!("{name:?} names another input too"),
+                );
+            }
             let kind = c.choice(
                 t,
                 &path,
@@ -533,7 +562,12 @@ impl Config {
                     }
                 }
             }
-            inputs.push(Input { kind, bind, allow });
+            inputs.push(Input {
+                name,
+                kind,
+                bind,
+                allow,
+            });
         }
 
         let outputs_v = match c.array(&root, "", "outputs") {
@@ -541,6 +575,7 @@ impl Config {
             None => defaults["outputs"].as_array().cloned().unwrap_or_default(),
         };
         let mut outputs = Vec::new();
+        let mut output_from = Vec::new();
         for (i, v) in outputs_v.iter().enumerate() {
             let path = format!("outputs[{i}]");
             let Value::Table(t) = v else {
@@ -548,12 +583,42 @@ impl Config {
                 continue;
             };
             let kind = c.str(t, &path, "type", "").to_string();
+            let mut from = Vec::new();
+            match t.get("from") {
+                None => {}
+                Some(Value::String(n)) => from.push(n.clone()),
+                Some(Value::Array(a)) => {
+                    for (k, x) in a.iter().enumerate() {
+                        match x.as_str() {
+                            Some(n) => from.push(n.to_string()),
+                            None => c.err(&format!("{path}.from[{k}]"), "expected an input's name"),
+                        }
+                    }
+                }
+                Some(_) => c.err(
+                    &join(&path, "from"),
+                    "expected an input's name or a list of them",
+                ),
+            }
+            for n in &from {
+                if !inputs.iter().any(|x| x.name.as_ref() == Some(n)) {
+                    c.err(&join(&path, "from"), format!("no input is named {n:?}"));
+                }
+            }
+            output_from.push(from);
             match kind.as_str() {
                 "vmc" => {
                     c.known(
                         t,
                         &path,
-                        &["type", "target", "bundle_bytes", "send", "passthrough"],
+                        &[
+                            "type",
+                            "target",
+                            "bundle_bytes",
+                            "send",
+                            "passthrough",
+                            "from",
+                        ],
                     );
                     outputs.push(Sink::Vmc {
                         target: c.addr(t, &path, "target", ports::VMC_RECEIVER),
@@ -593,13 +658,13 @@ impl Config {
                     });
                 }
                 "events" => {
-                    c.known(t, &path, &["type", "target"]);
+                    c.known(t, &path, &["type", "target", "from"]);
                     outputs.push(Sink::Events {
                         target: c.addr(t, &path, "target", ports::EVENTS),
                     });
                 }
                 "bvh" => {
-                    c.known(t, &path, &["type", "dir", "raw", "limited"]);
+                    c.known(t, &path, &["type", "dir", "raw", "limited", "from"]);
                     let dir = PathBuf::from(c.str(t, &path, "dir", "koma-recordings"));
                     let raw = c.bool(t, &path, "raw", true);
                     let limited = c.bool(t, &path, "limited", true);
@@ -612,7 +677,7 @@ impl Config {
                     outputs.push(Sink::Bvh { dir, raw, limited });
                 }
                 "jsonl" => {
-                    c.known(t, &path, &["type", "path"]);
+                    c.known(t, &path, &["type", "path", "from"]);
                     outputs.push(Sink::Jsonl {
                         path: c.str(t, &path, "path", "-").to_string(),
                     });
@@ -634,6 +699,7 @@ impl Config {
                 control,
                 inputs,
                 outputs,
+                output_from,
             })
         } else {
             Err(ConfigErrors(c.errors))
@@ -740,6 +806,16 @@ impl PipelineSection {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_two_performer_example_routes_each_input_to_its_own_avatar() {
+        let c = Config::from_toml(include_str!("../../config/two-performers.toml")).unwrap();
+        assert_eq!(c.inputs.len(), 2);
+        // outputs 0 and 1 are the avatars, 2 the events of both.
+        assert!(c.routes(0, 0) && !c.routes(0, 1));
+        assert!(!c.routes(1, 0) && c.routes(1, 1));
+        assert!(c.routes(2, 0) && c.routes(2, 1));
+    }
 
     #[test]
     fn default_is_valid() {

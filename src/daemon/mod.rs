@@ -161,12 +161,19 @@ pub async fn run_with(
             }
         }
     }
-    let outs = Arc::new(outs);
     let (ctl_tx, _) = broadcast::channel(64);
     for (i, sock) in sockets.inputs.into_iter().enumerate() {
+        // This input's streams go to the outputs that route from it.
+        let routed: Vec<OutHandle> = outs
+            .iter()
+            .enumerate()
+            .filter(|&(o, _)| cfg.routes(o, i))
+            .map(|(_, h)| h.clone())
+            .collect();
         sock.set_nonblocking(true)?;
         let sock = UdpSocket::from_std(sock)?;
         let input = cfg.inputs.get(i).cloned().unwrap_or(Input {
+            name: None,
             kind: InputKind::Vmc,
             bind: sock.local_addr()?,
             allow: vec![],
@@ -176,7 +183,7 @@ pub async fn run_with(
             limits: cfg.limits.clone(),
             pcfg: pcfg.clone(),
             bus: Bus {
-                outs: outs.clone(),
+                outs: Arc::new(routed),
                 counters: counters.clone(),
             },
             streams: HashMap::new(),

@@ -561,7 +561,11 @@ async fn other_vmc_traffic_passes_through_unchanged() {
     assert_eq!(&buf[..n], blend.as_slice(), "the message, byte for byte");
     // In step with the bones: not before D (250 ms) after it arrived.
     let d = Duration::from_millis(250);
-    assert!(sent.elapsed() >= d - Duration::from_millis(2), "{:?}", sent.elapsed());
+    assert!(
+        sent.elapsed() >= d - Duration::from_millis(2),
+        "{:?}",
+        sent.elapsed()
+    );
     token.cancel();
     let c = handle.await.unwrap();
     assert_eq!(c.unknown_address.load(Relaxed), 0);
@@ -581,4 +585,73 @@ async fn other_vmc_traffic_passes_through_unchanged() {
     assert!(sent.elapsed() < d, "{:?}", sent.elapsed());
     token.cancel();
     handle.await.unwrap();
+}
+
+/// Two performers on one machine: named inputs, each output routed `from` one of them gets
+/// only that performer's stream; a route to a name no input has is a configuration error.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn named_inputs_route_each_performer_to_its_own_output() {
+    let m = bvh::read_file(bundled()).unwrap();
+    let (ia, ib) = (udp(), udp());
+    let (ta, tb) = (ia.local_addr().unwrap(), ib.local_addr().unwrap());
+    let (ea, eb) = (
+        UdpSocket::bind("127.0.0.1:0").await.unwrap(),
+        UdpSocket::bind("127.0.0.1:0").await.unwrap(),
+    );
+    let cfg = config(&format!(
+        "[[inputs]]\ntype = \"koma\"\nname = \"alice\"\nbind = \"{ta}\"\n\
+         [[inputs]]\ntype = \"koma\"\nname = \"bob\"\nbind = \"{tb}\"\n\
+         [[outputs]]\ntype = \"events\"\nfrom = \"alice\"\ntarget = \"{}\"\n\
+         [[outputs]]\ntype = \"events\"\nfrom = [\"bob\"]\ntarget = \"{}\"\n",
+        ea.local_addr().unwrap(),
+        eb.local_addr().unwrap()
+    ));
+    let (token, handle) = start(cfg, vec![ia, ib], None).await;
+    let opts = |target, stream: &str| ReplayOptions {
+        format: koma::peers::replay::Format::KomaOsc,
+        target,
+        stream: stream.into(),
+        speed: 8.0,
+        looped: false,
+        start: 0,
+        frames: Some(300),
+        end: true,
+    };
+    let (oa, ob) = (opts(ta, "take-a"), opts(tb, "take-b"));
+    /// Every stream named in the events until `/koma/stream/end`.
+    async fn streams_seen(sock: &UdpSocket) -> std::collections::BTreeSet<String> {
+        let mut buf = vec![0u8; 65536];
+        let mut seen = std::collections::BTreeSet::new();
+        loop {
+            let n = tokio::time::timeout(Duration::from_secs(20), sock.recv(&mut buf))
+                .await
+                .expect("events stopped arriving")
+                .unwrap();
+            let m = koma::protocol::osc::parse_message(&buf[..n]).unwrap();
+            let mut args = Vec::new();
+            assert!(m.args_into(&mut args));
+            if let Some(Arg::Str(s)) = args.first() {
+                seen.insert(s.to_string());
+            }
+            if m.addr == "/koma/stream/end" {
+                return seen;
+            }
+        }
+    }
+    let (_, _, got_a, got_b) = tokio::join!(
+        replay(&m, &oa, CancellationToken::new(), |_| {}),
+        replay(&m, &ob, CancellationToken::new(), |_| {}),
+        streams_seen(&ea),
+        streams_seen(&eb)
+    );
+    token.cancel();
+    handle.await.unwrap();
+    assert_eq!(got_a.into_iter().collect::<Vec<_>>(), ["take-a"]);
+    assert_eq!(got_b.into_iter().collect::<Vec<_>>(), ["take-b"]);
+    let e = Config::from_toml("[[outputs]]\ntype = \"events\"\nfrom = \"carol\"\n").unwrap_err();
+    assert!(
+        e.0.iter()
+            .any(|x| x.contains("no input is named \"carol\"")),
+        "{e}"
+    );
 }

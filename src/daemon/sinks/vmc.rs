@@ -110,6 +110,9 @@ pub(crate) fn vmc_sender(
     let mut seq = 0u64;
     let mut open = true;
     let mut spin = SpinBudget::new();
+    // A VMC marionette expects one performer: say so once if more than one plays here.
+    let mut playing: Vec<Arc<str>> = Vec::new();
+    let mut warned = false;
     while open || !heap.is_empty() {
         // Sleep to SPIN_AHEAD before the next due send, then spin the rest (while the
         // budget lasts).
@@ -157,6 +160,22 @@ pub(crate) fn vmc_sender(
                     *due
                 };
                 d.unwrap_or_else(Instant::now)
+            }
+            OutEvent::StreamStart { stream, .. } => {
+                playing.push(stream.clone());
+                if playing.len() > 1 && !warned {
+                    warned = true;
+                    tracing::warn!(
+                        %target,
+                        streams = ?playing,
+                        "a VMC output receives more than one performer (their poses interleave); route one input to it with `from`"
+                    );
+                }
+                continue;
+            }
+            OutEvent::StreamEnd { stream, .. } => {
+                playing.retain(|s| s != stream);
+                continue;
             }
             OutEvent::Passthrough { due, .. } => match passthrough {
                 Passthrough::Sync => *due,
