@@ -11,7 +11,7 @@ use glam::{Quat, Vec3};
 
 use crate::core::skeleton::Skeleton;
 use crate::daemon::bus::OutEvent;
-use crate::daemon::config::SendMode;
+use crate::daemon::config::{Passthrough, SendMode};
 use crate::daemon::metrics::Counters;
 use crate::protocol::vmc;
 
@@ -92,6 +92,7 @@ pub(crate) fn vmc_sender(
     target: SocketAddr,
     bundle_bytes: usize,
     mode: SendMode,
+    passthrough: Passthrough,
     counters: Arc<Counters>,
 ) {
     use crossbeam_channel::RecvTimeoutError;
@@ -109,6 +110,9 @@ pub(crate) fn vmc_sender(
     let mut seq = 0u64;
     let mut open = true;
     let mut spin = SpinBudget::new();
+    // A VMC marionette expects one performer: say so once if more than one plays here.
+    let mut playing: Vec<Arc<str>> = Vec::new();
+    let mut warned = false;
     while open || !heap.is_empty() {
         // Sleep to SPIN_AHEAD before the next due send, then spin the rest (while the
         // budget lasts).
@@ -157,7 +161,26 @@ pub(crate) fn vmc_sender(
                 };
                 d.unwrap_or_else(Instant::now)
             }
-            OutEvent::Passthrough(_) => Instant::now(),
+            OutEvent::StreamStart { stream, .. } => {
+                playing.push(stream.clone());
+                if playing.len() > 1 && !warned {
+                    warned = true;
+                    tracing::warn!(
+                        %target,
+                        streams = ?playing,
+                        "a VMC output receives more than one performer (their poses interleave); route one input to it with `from`"
+                    );
+                }
+                continue;
+            }
+            OutEvent::StreamEnd { stream, .. } => {
+                playing.retain(|s| s != stream);
+                continue;
+            }
+            OutEvent::Passthrough { due, .. } => match passthrough {
+                Passthrough::Sync => *due,
+                _ => Instant::now(),
+            },
             _ => continue,
         };
         seq += 1;
@@ -263,8 +286,8 @@ impl VmcWriter {
                     counters.record_jitter(off);
                 }
             }
-            OutEvent::Passthrough(b) => {
-                send(&b);
+            OutEvent::Passthrough { bytes, .. } => {
+                send(&bytes);
             }
             _ => {}
         }
