@@ -13,7 +13,8 @@
 //!   retargeting of a BVH skeleton to the Unity humanoid.
 //! - [`protocol`]: sans-io wire formats — bytes in, values out: OSC, VMC (the frame
 //!   assembler), koma's own OSC messages, and the live control messages.
-//! - [`offline`]: drivers over a whole file: key analysis, the bake and its report, SVG plots.
+//! - [`offline`]: drivers over a whole file: key analysis, the bake and its report, the score,
+//!   the batch bake of a library on a pool of workers, SVG plots.
 //! - [`daemon`]: the tokio edge: its TOML configuration, the datagram codec, input tasks,
 //!   stream lifecycle, the output bus and its sinks (VMC, events, JSON lines, recorder),
 //!   live control, counters.
