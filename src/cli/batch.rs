@@ -6,6 +6,7 @@
 
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
@@ -163,6 +164,43 @@ impl Progress {
     }
 }
 
+/// Set by the first Ctrl-C (or SIGTERM): no new take begins.
+static STOP: AtomicBool = AtomicBool::new(false);
+
+/// The first Ctrl-C or SIGTERM lets the takes in progress finish and the summary be written;
+/// a second quits at once (what is half-written is only `.tmp` files).
+fn stop_on_ctrl_c() {
+    std::thread::spawn(|| {
+        let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+        else {
+            return;
+        };
+        rt.block_on(async {
+            stop_signal().await;
+            STOP.store(true, Ordering::Relaxed);
+            eprintln!("koma: stopping after the takes in progress (again to quit now)");
+            stop_signal().await;
+            std::process::exit(130);
+        });
+    });
+}
+
+/// Ctrl-C or SIGTERM.
+async fn stop_signal() {
+    #[cfg(unix)]
+    if let Ok(mut term) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+    {
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = term.recv() => {}
+        }
+        return;
+    }
+    let _ = tokio::signal::ctrl_c().await;
+}
+
 /// `koma bake INPUT… -o OUTDIR`.
 fn cmd_batch(
     inputs: &[PathBuf],
@@ -204,8 +242,9 @@ fn cmd_batch(
         jobs.min(takes.len()),
         out_dir.display()
     );
+    stop_on_ctrl_c();
     let progress = Progress::new(takes.len(), total_bytes);
-    let summary: Summary = batch::run(&takes, out_dir, &opts, &|row| progress.done(row));
+    let summary: Summary = batch::run(&takes, out_dir, &opts, &STOP, &|row| progress.done(row));
     progress.finish();
     print!("{}", summary.table());
     println!("{}", summary.headline());
@@ -215,6 +254,18 @@ fn cmd_batch(
         out_dir.join("summary.json").display(),
         out_dir.join("summary.csv").display()
     );
+    if summary.not_started > 0 {
+        bail!(
+            "stopped: {} of {} takes not started{}; run the same command with --skip-existing to finish",
+            summary.not_started,
+            summary.takes,
+            if summary.failed > 0 {
+                format!(", {} failed", summary.failed)
+            } else {
+                String::new()
+            }
+        );
+    }
     if summary.failed > 0 {
         bail!(
             "{} of {} takes failed (listed above and in summary.json); the others are done",

@@ -21,7 +21,7 @@
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Mutex;
 use std::time::Instant;
 
@@ -204,12 +204,14 @@ pub struct BatchOptions {
 
 /// What happened to a take.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "snake_case")]
 pub enum Status {
     Baked,
     /// Its output was there already (`skip_existing`): not read, not rated.
     Skipped,
     Failed,
+    /// The batch was stopped before this take's turn.
+    NotStarted,
 }
 
 impl Status {
@@ -218,6 +220,7 @@ impl Status {
             Status::Baked => "baked",
             Status::Skipped => "skipped",
             Status::Failed => "failed",
+            Status::NotStarted => "not_started",
         }
     }
 }
@@ -415,6 +418,8 @@ pub struct Summary {
     pub baked: usize,
     pub skipped: usize,
     pub failed: usize,
+    /// Takes not begun because the batch was stopped.
+    pub not_started: usize,
     pub jobs: usize,
     /// Frames read and baked (skipped takes not counted).
     pub frames: usize,
@@ -424,11 +429,13 @@ pub struct Summary {
 }
 
 /// Bakes every take on `opts.jobs` workers, biggest first; `done` is called (from the worker)
-/// as each take ends. The rows come back in the order of `takes`.
+/// as each take ends. Once `stop` is set no take is begun (those in progress finish) and the
+/// rest are [`Status::NotStarted`]. The rows come back in the order of `takes`.
 pub fn run(
     takes: &[Take],
     out_dir: &Path,
     opts: &BatchOptions,
+    stop: &AtomicBool,
     done: &(dyn Fn(&TakeRow) + Sync),
 ) -> Summary {
     let start = Instant::now();
@@ -440,6 +447,9 @@ pub fn run(
     std::thread::scope(|s| {
         for _ in 0..jobs {
             s.spawn(|| loop {
+                if stop.load(Ordering::Relaxed) {
+                    break;
+                }
                 let k = next.fetch_add(1, Ordering::Relaxed);
                 let Some(&i) = order.get(k) else { break };
                 let row = run_take(&takes[i], out_dir, opts);
@@ -452,7 +462,8 @@ pub fn run(
         .into_inner()
         .unwrap_or_else(|e| e.into_inner())
         .into_iter()
-        .map(|r| r.expect("every take ran"))
+        .zip(takes)
+        .map(|(r, t)| r.unwrap_or_else(|| TakeRow::new(t, Status::NotStarted)))
         .collect();
     let count = |st: Status| rows.iter().filter(|r| r.status == st).count();
     Summary {
@@ -460,6 +471,7 @@ pub fn run(
         baked: count(Status::Baked),
         skipped: count(Status::Skipped),
         failed: count(Status::Failed),
+        not_started: count(Status::NotStarted),
         jobs,
         frames: rows
             .iter()
@@ -489,8 +501,13 @@ pub const CSV_HEADER: &str = "input,output,status,bytes,frames,seconds,keys,draw
 impl Summary {
     /// One line: counts, frames and throughput.
     pub fn headline(&self) -> String {
+        let stopped = if self.not_started > 0 {
+            format!(", {} not started (stopped)", self.not_started)
+        } else {
+            String::new()
+        };
         format!(
-            "{} takes: {} baked, {} skipped, {} failed; {} frames in {:.2} s on {} worker{} ({:.0} frames/s)",
+            "{} takes: {} baked, {} skipped, {} failed{stopped}; {} frames in {:.2} s on {} worker{} ({:.0} frames/s)",
             self.takes,
             self.baked,
             self.skipped,
@@ -536,6 +553,9 @@ impl Summary {
                     r.error.as_deref().unwrap_or("")
                 )),
                 Status::Skipped => s.push_str(&format!("{name:<width$} skipped (already done)\n")),
+                Status::NotStarted => {
+                    s.push_str(&format!("{name:<width$} not started (batch stopped)\n"))
+                }
                 Status::Baked => s.push_str(&format!(
                     "{name:<width$} {:>7} {:>7} {:>5} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>5.2}s\n",
                     r.frames.map_or("-".into(), |f| f.to_string()),

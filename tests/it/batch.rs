@@ -340,3 +340,49 @@ fn missing_inputs_are_all_reported_before_anything_is_baked() {
     assert!(stderr.contains("2 problem(s)"), "{stderr}");
     assert!(files_ending(&out, ".bvh").is_empty(), "nothing baked");
 }
+
+#[test]
+fn a_stopped_batch_finishes_the_take_in_progress_and_lists_the_rest_as_not_started() {
+    use koma::offline::bake::BakeOptions;
+    use koma::offline::batch::{self, BatchOptions, Status};
+    use std::sync::atomic::{AtomicBool, Ordering};
+
+    let tmp = tempfile::tempdir().unwrap();
+    small_library(tmp.path());
+    let lib = tmp.path().join("lib");
+    let out = tmp.path().join("out");
+    let takes = batch::collect(std::slice::from_ref(&lib), &out).unwrap();
+    assert_eq!(takes.len(), 3);
+    let opts = BatchOptions {
+        bake: BakeOptions::default(),
+        jobs: 1,
+        skip_existing: false,
+        reports: false,
+    };
+    // Stopped (as by Ctrl-C) while the first take is in progress.
+    let stop = AtomicBool::new(false);
+    let s = batch::run(&takes, &out, &opts, &stop, &|_| {
+        stop.store(true, Ordering::Relaxed)
+    });
+    assert_eq!((s.baked, s.not_started), (1, 2));
+    let baked = s.rows.iter().find(|r| r.status == Status::Baked).unwrap();
+    assert!(
+        baked.input.ends_with("bandai_dataset-1_run_happy_001.bvh"),
+        "the biggest take goes first"
+    );
+    assert_eq!(files_ending(&out, ".limited.bvh").len(), 1);
+
+    koma()
+        .arg("bake")
+        .arg(&lib)
+        .arg("-o")
+        .arg(&out)
+        .arg("--skip-existing")
+        .assert()
+        .success();
+    let s = summary(&out);
+    assert_eq!(
+        (s["skipped"].as_u64(), s["baked"].as_u64()),
+        (Some(1), Some(2))
+    );
+}
