@@ -13,7 +13,7 @@
 //! Pure: no I/O, no clocks; source time is frame index × frame time.
 
 use glam::{DMat3, DQuat, DVec3};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::core::skeleton::{rotation_angle, Pose, Skeleton};
 
@@ -33,7 +33,7 @@ pub const RISE_FRAC: f64 = 0.15;
 pub const ENVELOPE_S: f64 = 1.0;
 
 /// How a part's motion is seen.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum View {
     /// Sum over the part's joints of their local angular speed (rad/s).

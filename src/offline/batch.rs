@@ -26,7 +26,7 @@ use std::sync::Mutex;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::bvh;
 use crate::core::stops::View;
@@ -203,11 +203,12 @@ pub struct BatchOptions {
 }
 
 /// What happened to a take.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Status {
     Baked,
-    /// Its output was there already (`skip_existing`): not read, not rated.
+    /// Its output was there already (`skip_existing`): not read again; its figures are the
+    /// earlier summary's.
     Skipped,
     Failed,
     /// The batch was stopped before this take's turn.
@@ -226,8 +227,9 @@ impl Status {
 }
 
 /// One take's line of the summary. The figures are `koma score` of the written output (absent
-/// when the take was skipped, failed, or baked at another rate than the source's).
-#[derive(Debug, Clone, Serialize)]
+/// when the take failed or was baked at another rate than the source's; a skipped take keeps
+/// those of the summary that was in the output folder, when it has them).
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TakeRow {
     pub input: String,
     /// Relative to the output folder.
@@ -381,10 +383,27 @@ fn is_done(take: &Take, out_dir: &Path, opts: &BatchOptions) -> bool {
 }
 
 /// Does one take: skipped, baked, or failed with its error (a panic included).
-pub fn run_take(take: &Take, out_dir: &Path, opts: &BatchOptions) -> TakeRow {
+/// `previous` is the take's row in the summary already in the output folder, if any.
+pub fn run_take(
+    take: &Take,
+    out_dir: &Path,
+    opts: &BatchOptions,
+    previous: Option<&TakeRow>,
+) -> TakeRow {
     let start = Instant::now();
     if opts.skip_existing && is_done(take, out_dir, opts) {
-        return TakeRow::new(take, Status::Skipped);
+        return match previous {
+            // The same input as then, rated then: its figures still hold.
+            Some(p) if p.bytes == take.bytes && p.frames.is_some() && p.error.is_none() => {
+                TakeRow {
+                    input: take.input.display().to_string(),
+                    status: Status::Skipped,
+                    take_seconds: 0.0,
+                    ..p.clone()
+                }
+            }
+            _ => TakeRow::new(take, Status::Skipped),
+        };
     }
     let mut row = TakeRow::new(take, Status::Baked);
     let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
@@ -409,6 +428,19 @@ pub fn run_take(take: &Take, out_dir: &Path, opts: &BatchOptions) -> TakeRow {
     }
     row.take_seconds = start.elapsed().as_secs_f64();
     row
+}
+
+/// The rows of the `summary.json` in `out_dir` (none when absent or unreadable), by output.
+pub fn previous_rows(out_dir: &Path) -> HashMap<String, TakeRow> {
+    #[derive(Deserialize)]
+    struct Rows {
+        rows: Vec<TakeRow>,
+    }
+    std::fs::read(out_dir.join("summary.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<Rows>(&b).ok())
+        .map(|r| r.rows.into_iter().map(|r| (r.output.clone(), r)).collect())
+        .unwrap_or_default()
 }
 
 /// The whole batch.
@@ -442,6 +474,11 @@ pub fn run(
     let mut order: Vec<usize> = (0..takes.len()).collect();
     order.sort_by_key(|&i| std::cmp::Reverse(takes[i].bytes));
     let jobs = opts.jobs.clamp(1, takes.len().max(1));
+    let previous = if opts.skip_existing {
+        previous_rows(out_dir)
+    } else {
+        HashMap::new()
+    };
     let next = AtomicUsize::new(0);
     let rows: Mutex<Vec<Option<TakeRow>>> = Mutex::new(vec![None; takes.len()]);
     std::thread::scope(|s| {
@@ -452,7 +489,9 @@ pub fn run(
                 }
                 let k = next.fetch_add(1, Ordering::Relaxed);
                 let Some(&i) = order.get(k) else { break };
-                let row = run_take(&takes[i], out_dir, opts);
+                let take = &takes[i];
+                let before = previous.get(&*take.output.to_string_lossy());
+                let row = run_take(take, out_dir, opts, before);
                 done(&row);
                 rows.lock().unwrap_or_else(|e| e.into_inner())[i] = Some(row);
             });
@@ -552,12 +591,14 @@ impl Summary {
                     "{name:<width$} FAILED: {}\n",
                     r.error.as_deref().unwrap_or("")
                 )),
-                Status::Skipped => s.push_str(&format!("{name:<width$} skipped (already done)\n")),
+                Status::Skipped if r.frames.is_none() => {
+                    s.push_str(&format!("{name:<width$} skipped (already done)\n"))
+                }
                 Status::NotStarted => {
                     s.push_str(&format!("{name:<width$} not started (batch stopped)\n"))
                 }
-                Status::Baked => s.push_str(&format!(
-                    "{name:<width$} {:>7} {:>7} {:>5} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>5.2}s\n",
+                Status::Baked | Status::Skipped => s.push_str(&format!(
+                    "{name:<width$} {:>7} {:>7} {:>5} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6}\n",
                     r.frames.map_or("-".into(), |f| f.to_string()),
                     opt(r.seconds, 2),
                     r.keys.map_or("-".into(), |k| k.to_string()),
@@ -569,7 +610,11 @@ impl Summary {
                     opt(r.naive_mean_error_deg, 2),
                     opt(r.mean_error_pct, 2),
                     opt(r.naive_mean_error_pct, 2),
-                    r.take_seconds
+                    if r.status == Status::Skipped {
+                        "skip".to_string()
+                    } else {
+                        format!("{:.2}s", r.take_seconds)
+                    }
                 )),
             }
         }

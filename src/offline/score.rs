@@ -14,7 +14,7 @@
 //! Works on any limited animation of the same hierarchy and frame count — made by koma, by
 //! Blender's Stepped modifier or by hand. Pure: no I/O.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::bvh::Motion;
 use crate::core::pipeline::{Parts, PartsFile};
@@ -58,14 +58,14 @@ impl Default for ScoreOptions {
 }
 
 /// Errors of one view: joint angles (degrees) or joint positions (% of rest extent).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct ViewErrors {
     pub rotation_deg: f64,
     pub shape_pct: f64,
 }
 
 /// One view at one scale.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ScaleScore {
     pub view: View,
     pub scale_ms: f64,
@@ -80,7 +80,7 @@ pub struct ScaleScore {
 }
 
 /// The score of one limited animation.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Score {
     pub frames: usize,
     pub seconds: f64,

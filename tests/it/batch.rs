@@ -249,6 +249,13 @@ fn resume_skips_complete_takes_and_redoes_one_left_half_written() {
     assert_eq!(s["takes"], lib.len());
     assert_eq!(s["skipped"], 2, "the two complete takes are left alone");
     assert_eq!(s["baked"], 1, "the half-written take is done again");
+    assert!(
+        rows(&s)
+            .iter()
+            .filter(|r| r["status"] == "skipped")
+            .all(|r| r["frames"].is_null()),
+        "no earlier summary: a skipped take has no figures"
+    );
     let redone = rows(&s).iter().find(|r| r["status"] == "baked").unwrap();
     assert!(redone["output"]
         .as_str()
@@ -371,6 +378,8 @@ fn a_stopped_batch_finishes_the_take_in_progress_and_lists_the_rest_as_not_start
         "the biggest take goes first"
     );
     assert_eq!(files_ending(&out, ".limited.bvh").len(), 1);
+    s.write(&out).unwrap();
+    let before = serde_json::to_value(baked).unwrap();
 
     koma()
         .arg("bake")
@@ -385,4 +394,18 @@ fn a_stopped_batch_finishes_the_take_in_progress_and_lists_the_rest_as_not_start
         (s["skipped"].as_u64(), s["baked"].as_u64()),
         (Some(1), Some(2))
     );
+    let skipped = rows(&s).iter().find(|r| r["status"] == "skipped").unwrap();
+    for k in [
+        "frames",
+        "keys",
+        "stop_ratio",
+        "mean_error_deg",
+        "score",
+        "output",
+    ] {
+        assert_eq!(
+            skipped[k], before[k],
+            "{k}: the skipped take keeps the earlier figures"
+        );
+    }
 }
