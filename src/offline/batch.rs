@@ -14,9 +14,12 @@
 //! - memory is one take per worker: a worker reads, bakes, writes and drops its take before it
 //!   takes the next; the biggest takes go first so the last worker does not finish alone;
 //! - a take that fails (unreadable, malformed, even a panic) is a row with its error; the batch
-//!   goes on.
+//!   goes on;
+//! - once the caller's stop flag is set no take begins; those in progress finish; a skipped
+//!   take keeps its row of the summary already in the output folder.
 //!
-//! No tokio, no terminal: progress is a callback the caller draws.
+//! No tokio, no terminal, no signals: progress is a callback the caller draws, stopping a flag
+//! the caller sets.
 
 use std::collections::HashMap;
 use std::io::Write;
