@@ -172,7 +172,7 @@ impl InputTask {
             Assembled::Frame(a) => {
                 let mut v = Vec::with_capacity(a.names.len() * POSITION_QUAT.len());
                 a.frame_values(&mut v);
-                pending.push(VmcPending::Frame(a.names.len(), v));
+                pending.push(VmcPending::Frame(a.names.len(), v, a.sender_time));
             }
             Assembled::Message { handled, message } => match handled {
                 Handled::Malformed => malformed += 1,
@@ -199,7 +199,7 @@ impl InputTask {
         stream.malformed += malformed;
         for p in pending.drain(..) {
             match p {
-                VmcPending::Frame(n, v) => vmc_frame(stream, n, v, now, &self.bus),
+                VmcPending::Frame(n, v, t) => vmc_frame(stream, n, v, now, t, &self.bus),
                 VmcPending::Passthrough(b) => self.bus.send(OutEvent::Passthrough {
                     bytes: b,
                     due: now + Duration::from_secs_f64(self.pcfg.output_delay_s.unwrap_or(0.0)),
@@ -398,10 +398,10 @@ impl InputTask {
             asm.flush(&mut |a| {
                 let mut v = Vec::new();
                 a.frame_values(&mut v);
-                frame = Some((a.names.len(), v));
+                frame = Some((a.names.len(), v, a.sender_time));
             });
-            if let Some((n, v)) = frame {
-                vmc_frame(&mut s, n, v, Instant::now(), &self.bus);
+            if let Some((n, v, t)) = frame {
+                vmc_frame(&mut s, n, v, Instant::now(), t, &self.bus);
             }
         }
         if let SenderState::Vmc { warmup, asm, .. } = &mut s.sender {
@@ -496,7 +496,7 @@ impl InputTask {
 /// What a VMC datagram hands on once its walk is done.
 pub(crate) enum VmcPending {
     /// A frame: joints, channel values of the VMC skeleton.
-    Frame(usize, Vec<f64>),
+    Frame(usize, Vec<f64>, Option<f32>),
     /// A VMC message that is not a bone transform.
     Passthrough(Bytes),
 }

@@ -21,7 +21,7 @@ pub(crate) enum SenderState {
     /// rate), and the joints the stream's skeleton was built with.
     Vmc {
         asm: Assembler,
-        warmup: Vec<(Instant, Vec<f64>)>,
+        warmup: Vec<WarmupFrame>,
         joints: usize,
     },
     /// koma's own messages: the skeleton's hierarchy text and the sequence number expected
@@ -107,9 +107,24 @@ pub(crate) fn start_core(s: &mut Stream, sk: Skeleton, frame_time: f64, bus: &Bu
     }
 }
 
+/// A VMC frame held while the sender's frame rate is measured: when it arrived, the sender's
+/// `/VMC/Ext/T` for it, its values.
+pub(crate) type WarmupFrame = (Instant, Option<f32>, Vec<f64>);
+
+/// Frames measured before a VMC stream starts: about a quarter second at 100 fps, long
+/// enough for the mean interval to be within a fraction of a percent (and snapped), short
+/// enough that they are still due when the stream starts (they keep their arrival times).
+pub(crate) const WARMUP_FRAMES: usize = 24;
+
 /// A VMC frame: the first few are buffered to measure the sender's frame rate.
-pub(crate) fn vmc_frame(s: &mut Stream, joints: usize, values: Vec<f64>, now: Instant, bus: &Bus) {
-    const WARMUP: usize = 8;
+pub(crate) fn vmc_frame(
+    s: &mut Stream,
+    joints: usize,
+    values: Vec<f64>,
+    now: Instant,
+    sender_time: Option<f32>,
+    bus: &Bus,
+) {
     let SenderState::Vmc { joints: built, .. } = &mut s.sender else {
         return;
     };
@@ -127,8 +142,8 @@ pub(crate) fn vmc_frame(s: &mut Stream, joints: usize, values: Vec<f64>, now: In
         return;
     };
     if s.core.is_none() {
-        warmup.push((now, values));
-        if warmup.len() >= WARMUP {
+        warmup.push((now, sender_time, values));
+        if warmup.len() >= WARMUP_FRAMES {
             let w = std::mem::take(warmup);
             build_vmc_core(s, w, joints, bus);
         }
@@ -138,42 +153,33 @@ pub(crate) fn vmc_frame(s: &mut Stream, joints: usize, values: Vec<f64>, now: In
     push_frame(s, &values, Some(now), bus);
 }
 
-pub(crate) fn build_vmc_core(
-    s: &mut Stream,
-    warmup: Vec<(Instant, Vec<f64>)>,
-    joints: usize,
-    bus: &Bus,
-) {
+pub(crate) fn build_vmc_core(s: &mut Stream, warmup: Vec<WarmupFrame>, joints: usize, bus: &Bus) {
     let SenderState::Vmc {
         asm, joints: built, ..
     } = &mut s.sender
     else {
         return;
     };
-    let mut dts: Vec<f64> = warmup
-        .windows(2)
-        .map(|w| w[1].0.duration_since(w[0].0).as_secs_f64())
-        .filter(|d| *d > 0.0)
+    let first = warmup.first().map(|w| w.0);
+    let arrivals: Vec<f64> = warmup
+        .iter()
+        .map(|w| first.map_or(0.0, |f| w.0.duration_since(f).as_secs_f64()))
         .collect();
-    dts.sort_by(|a, b| a.total_cmp(b));
-    let ft = dts
-        .get(dts.len() / 2)
-        .copied()
-        .unwrap_or(1.0 / 60.0)
-        .clamp(1.0 / 240.0, 1.0 / 15.0);
+    let sender: Vec<Option<f32>> = warmup.iter().map(|w| w.1).collect();
+    let ft = vmc::estimate_frame_time(&arrivals, &sender);
     // The bones the assembler knew when the last warm-up frame ended (names only grow).
     *built = joints;
     let sk = vmc::skeleton(&asm.names[..joints]);
     let n = sk.channel_count();
     start_core(s, sk, ft, bus);
-    for (_, mut v) in warmup {
+    for (arrived, _, mut v) in warmup {
         // Frames from before a bone appeared lack its channels: hold them at rest.
         while v.len() < n {
             v.extend_from_slice(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
         }
         v.truncate(n);
-        // Warm-up frames waited for the rate estimate: not live latency.
-        push_frame(s, &v, None, bus);
+        // With their arrival times they go out on the stream's clock, not in a burst.
+        push_frame(s, &v, Some(arrived), bus);
     }
 }
 

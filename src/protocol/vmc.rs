@@ -22,6 +22,56 @@ use crate::protocol::osc::{walk_limited, Element, Message, Writer};
 pub const ROOT_POS: &str = "/VMC/Ext/Root/Pos";
 pub const BONE_POS: &str = "/VMC/Ext/Bone/Pos";
 pub const TIME: &str = "/VMC/Ext/T";
+
+/// Frame rates senders run at: an estimate within [`RATE_SNAP`] of one is taken as it.
+pub const COMMON_RATES: [f64; 13] = [
+    24.0, 25.0, 30.0, 48.0, 50.0, 60.0, 72.0, 90.0, 100.0, 120.0, 144.0, 200.0, 240.0,
+];
+
+/// How close (relative) an estimated rate must be to a common one to be snapped to it.
+pub const RATE_SNAP: f64 = 0.015;
+
+/// A sender's frame time from its first frames: from its own `/VMC/Ext/T` times when it sends
+/// them for every frame (its clock, not the network's), otherwise from the arrival times
+/// (seconds on any monotonic clock) — the mean interval over the whole span, unless a stall
+/// makes it disagree with the median interval by more than 20 % — then snapped to a
+/// [`COMMON_RATES`] rate within [`RATE_SNAP`], and kept within 15–240 fps.
+pub fn estimate_frame_time(arrivals_s: &[f64], sender_s: &[Option<f32>]) -> f64 {
+    let mean_of = |t: &[f64]| -> Option<f64> {
+        let n = t.len();
+        (n >= 2 && t[n - 1] > t[0]).then(|| (t[n - 1] - t[0]) / (n - 1) as f64)
+    };
+    let median_of = |t: &[f64]| -> Option<f64> {
+        let mut d: Vec<f64> = t
+            .windows(2)
+            .map(|w| w[1] - w[0])
+            .filter(|d| *d > 0.0)
+            .collect();
+        d.sort_by(f64::total_cmp);
+        d.get(d.len() / 2).copied()
+    };
+    let robust = |t: &[f64]| -> Option<f64> {
+        match (mean_of(t), median_of(t)) {
+            (Some(a), Some(m)) if (a - m).abs() <= 0.2 * m => Some(a),
+            (_, m) => m,
+        }
+    };
+    let sender: Option<Vec<f64>> = sender_s.iter().map(|t| t.map(f64::from)).collect();
+    let sender_ok = sender
+        .as_ref()
+        .filter(|t| t.len() >= 2 && t.windows(2).all(|w| w[1] > w[0]));
+    let ft = sender_ok
+        .and_then(|t| robust(t))
+        .or_else(|| robust(arrivals_s))
+        .unwrap_or(1.0 / 60.0);
+    let fps = 1.0 / ft;
+    let fps = COMMON_RATES
+        .iter()
+        .copied()
+        .find(|r| ((fps - r) / r).abs() <= RATE_SNAP)
+        .unwrap_or(fps);
+    (1.0 / fps).clamp(1.0 / 240.0, 1.0 / 15.0)
+}
 pub const OK: &str = "/VMC/Ext/OK";
 
 /// What one message meant.
@@ -59,6 +109,9 @@ pub struct Assembler {
     /// The joint expected next: senders send their bones in the same order every frame, so
     /// one string compare usually replaces the hash lookup.
     next_guess: usize,
+    /// The sender's own time (`/VMC/Ext/T`, seconds) of the frame that ended last, if it
+    /// sends one.
+    pub sender_time: Option<f32>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -84,6 +137,7 @@ impl Assembler {
             confirmed_bundle_frames: 0,
             max_joints: max_joints.max(1),
             next_guess: 1,
+            sender_time: None,
         }
     }
 
@@ -151,6 +205,11 @@ impl Assembler {
                 Handled::Transform
             }
             TIME | OK => {
+                if m.addr == TIME {
+                    if let Some(Some(crate::protocol::osc::Arg::Float(t))) = m.args().next() {
+                        self.sender_time = Some(t).filter(|t| t.is_finite());
+                    }
+                }
                 self.mode = Mode::Terminators;
                 self.pending_end = false;
                 self.end(on_frame);
@@ -355,6 +414,37 @@ pub fn bundle_raw(messages: &[&[u8]], out: &mut Vec<u8>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Arrivals jittered by up to ±2 ms (and one 6 ms late) at 30, 100 and 120 fps read as
+    /// those rates exactly; the sender's own times win over arrivals; a stall is not a rate.
+    #[test]
+    fn frame_rate_from_jittered_arrivals_and_sender_times() {
+        let mut seed = 0x1234_5678_9abc_def0u64;
+        let mut jitter = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            ((seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 0.004
+        };
+        for fps in [30.0, 100.0, 120.0] {
+            let mut t: Vec<f64> = (0..24).map(|k| k as f64 / fps + jitter()).collect();
+            t[10] += 0.006;
+            let ft = estimate_frame_time(&t, &vec![None; 24]);
+            assert_eq!(ft, 1.0 / fps, "{fps}");
+        }
+        // Sender times at 100 fps while the network bunched the arrivals.
+        let arrivals: Vec<f64> = (0..24).map(|k| (k / 4) as f64 * 0.04).collect();
+        let sender: Vec<Option<f32>> = (0..24).map(|k| Some(3600.0 + k as f32 * 0.01)).collect();
+        assert_eq!(estimate_frame_time(&arrivals, &sender), 0.01);
+        // A 300 ms stall in the middle of 100 fps arrivals.
+        let t: Vec<f64> = (0..24)
+            .map(|k| k as f64 * 0.01 + if k > 12 { 0.3 } else { 0.0 })
+            .collect();
+        assert_eq!(estimate_frame_time(&t, &vec![None; 24]), 0.01);
+        // An odd rate stays as measured.
+        let t: Vec<f64> = (0..24).map(|k| k as f64 / 83.0).collect();
+        assert!((1.0 / estimate_frame_time(&t, &vec![None; 24]) - 83.0).abs() < 1e-6);
+    }
 
     /// Feeds one datagram; returns (frames ended, malformed elements).
     fn feed(asm: &mut Assembler, d: &[u8]) -> (usize, usize) {

@@ -655,3 +655,57 @@ async fn named_inputs_route_each_performer_to_its_own_output() {
         "{e}"
     );
 }
+
+/// A VMC sender's rate comes from its own `/VMC/Ext/T` (snapped to the common rate): the
+/// recordings of 30, 100 and 120 fps performers say so, however the frames were paced on
+/// the wire.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn vmc_recordings_carry_the_senders_frame_rate() {
+    for fps in [30.0f64, 100.0, 120.0] {
+        let dir = tempfile::tempdir().unwrap();
+        let input = udp();
+        let target = input.local_addr().unwrap();
+        let cfg = config(&format!(
+            "[limits]\nidle_timeout = \"300ms\"\n[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"bvh\"\ndir = \"{}\"\n",
+            dir.path().display(),
+        ));
+        let (token, handle) = start(cfg, vec![input], None).await;
+        let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+        let names: Vec<String> = ["Root", "Hips", "Spine", "Head"].map(String::from).to_vec();
+        let pos = vec![glam::Vec3::ZERO; 4];
+        let mut enc = koma::protocol::vmc::Encoder::default();
+        // Paced every 3 ms, whatever the rate: only the sender's times tell it.
+        let mut interval = tokio::time::interval(Duration::from_millis(3));
+        for f in 0..60 {
+            interval.tick().await;
+            let rot = vec![glam::Quat::from_rotation_y(f as f32 * 0.02); 4];
+            let mut dgrams = Vec::new();
+            enc.encode(
+                &names,
+                &pos,
+                &rot,
+                10.0 + f as f32 / fps as f32,
+                65000,
+                &mut |d| dgrams.push(d.to_vec()),
+            );
+            for d in dgrams {
+                sock.send_to(&d, target).await.unwrap();
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(800)).await;
+        token.cancel();
+        handle.await.unwrap();
+        let raw = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .find(|p| p.to_string_lossy().ends_with(".raw.bvh"))
+            .expect("a raw recording");
+        let m = bvh::read_file(&raw).unwrap();
+        assert!(
+            (m.frame_time - 1.0 / fps).abs() < 1e-6,
+            "{fps} fps: frame time {}",
+            m.frame_time
+        );
+        assert_eq!(m.frames(), 60, "{fps} fps");
+    }
+}
