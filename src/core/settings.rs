@@ -39,6 +39,11 @@ pub const RISE_FRAC_RANGE: RangeInclusive<f64> = 0.0..=1.0;
 
 /// The live output delay D.
 pub const OUTPUT_DELAY_MS: f64 = 250.0;
+
+/// The longest filter window or lookahead live control accepts: as a duration…
+pub const MAX_SPAN_MS: f64 = 2000.0;
+/// …or in frames (2 s at 240 fps).
+pub const MAX_SPAN_FRAMES: usize = 480;
 /// VMC bundle size limit, bytes.
 pub const BUNDLE_BYTES: usize = 1200;
 

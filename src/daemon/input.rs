@@ -433,7 +433,10 @@ impl InputTask {
             let mut rebuild = false;
             match &c {
                 ControlCmd::Exposure { stream, part, on } if matches(stream, &id) => {
-                    s.pcfg.on = *on;
+                    // One part's exposure stays that part's (a restart keeps the others').
+                    if part.is_none() {
+                        s.pcfg.on = *on;
+                    }
                     if let Some(core) = s.core.as_mut() {
                         let p = part
                             .as_ref()

@@ -200,6 +200,7 @@ pub async fn run_with(
             sock,
             ctl_tx.clone(),
             counters.clone(),
+            cfg.pipeline.clone(),
             shutdown.clone(),
         ));
     }

@@ -102,8 +102,15 @@ pub fn parse_control(m: &Message) -> Result<Option<ControlCmd>, ControlError> {
                 rest.first()
                     .ok_or(ControlError::Expected("expected a value"))?,
             )?;
-            if matches!(s, Span::Millis(ms) if ms <= 0.0) {
+            if matches!(s, Span::Millis(ms) if ms <= 0.0) || s == Span::Frames(0) {
                 return Err(ControlError::Expected("must be positive"));
+            }
+            if matches!(s, Span::Millis(ms) if ms > settings::MAX_SPAN_MS)
+                || matches!(s, Span::Frames(n) if n > settings::MAX_SPAN_FRAMES)
+            {
+                return Err(ControlError::Expected(
+                    "at most 2 s (or 480 frames): a longer window or lookahead is not a beat",
+                ));
             }
             Ok(Some(if m.addr.ends_with("window") {
                 ControlCmd::Window { stream, span: s }

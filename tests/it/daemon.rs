@@ -709,3 +709,60 @@ async fn vmc_recordings_carry_the_senders_frame_rate() {
         assert_eq!(m.frames(), 60, "{fps} fps");
     }
 }
+
+/// Live control goes through the same checks as `check-config`: a window that no longer fits
+/// the output delay, or one beyond the bounds, is rejected and counted; one that fits is
+/// applied.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn live_control_must_keep_fitting_the_delay() {
+    let input = udp();
+    let control = udp();
+    let control_addr = control.local_addr().unwrap();
+    // Keys from the joints: D must cover the filter delay (half the window, causal).
+    let cfg = config(&format!(
+        "[pipeline]\npart_keys = \"joints\"\ndelay = \"750ms\"\n[[inputs]]\ntype = \"koma\"\nbind = \"{}\"\n",
+        input.local_addr().unwrap()
+    ));
+    let (token, handle) = start(cfg, vec![input], Some(control)).await;
+    let ctl = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let msg = |addr: &str, args: Vec<rosc::OscType>| {
+        rosc::encoder::encode(&rosc::OscPacket::Message(rosc::OscMessage {
+            addr: addr.into(),
+            args,
+        }))
+        .unwrap()
+    };
+    for w in ["600ms", "1e300ms", "150ms"] {
+        ctl.send_to(
+            &msg("/koma/set/window", vec![rosc::OscType::String(w.into())]),
+            control_addr,
+        )
+        .await
+        .unwrap();
+    }
+    ctl.send_to(&msg("/koma/status", vec![]), control_addr)
+        .await
+        .unwrap();
+    let mut buf = vec![0u8; 65536];
+    let n = tokio::time::timeout(Duration::from_secs(5), ctl.recv(&mut buf))
+        .await
+        .unwrap()
+        .unwrap();
+    let reply = koma::protocol::osc::parse_message(&buf[..n]).unwrap();
+    let mut args = Vec::new();
+    assert!(reply.args_into(&mut args));
+    let get = |name: &str| {
+        args.chunks(2).find_map(|kv| match kv {
+            [Arg::Str(k), Arg::Long(v)] if *k == name => Some(*v),
+            _ => None,
+        })
+    };
+    assert_eq!(
+        get("control_rejected"),
+        Some(2),
+        "600ms does not fit D, 1e300ms is out of bounds"
+    );
+    assert_eq!(get("control_applied"), Some(1));
+    token.cancel();
+    handle.await.unwrap();
+}
