@@ -429,7 +429,7 @@ mod tests {
         for fps in [30.0, 100.0, 120.0] {
             let mut t: Vec<f64> = (0..24).map(|k| k as f64 / fps + jitter()).collect();
             t[10] += 0.006;
-            let ft = estimate_frame_time(&t, &vec![None; 24]);
+            let ft = estimate_frame_time(&t, &[None; 24]);
             assert_eq!(ft, 1.0 / fps, "{fps}");
         }
         // Sender times at 100 fps while the network bunched the arrivals.
@@ -440,10 +440,10 @@ mod tests {
         let t: Vec<f64> = (0..24)
             .map(|k| k as f64 * 0.01 + if k > 12 { 0.3 } else { 0.0 })
             .collect();
-        assert_eq!(estimate_frame_time(&t, &vec![None; 24]), 0.01);
+        assert_eq!(estimate_frame_time(&t, &[None; 24]), 0.01);
         // An odd rate stays as measured.
         let t: Vec<f64> = (0..24).map(|k| k as f64 / 83.0).collect();
-        assert!((1.0 / estimate_frame_time(&t, &vec![None; 24]) - 83.0).abs() < 1e-6);
+        assert!((1.0 / estimate_frame_time(&t, &[None; 24]) - 83.0).abs() < 1e-6);
     }
 
     /// Feeds one datagram; returns (frames ended, malformed elements).
