@@ -47,6 +47,8 @@ pub struct Counters {
     pub output_dropped: AtomicU64,
     pub output_errors: AtomicU64,
     pub datagrams_sent: AtomicU64,
+    /// Held poses re-sent by every-frame VMC outputs while a stream sends nothing new.
+    pub vmc_held_resends: AtomicU64,
     pub control_applied: AtomicU64,
     pub control_rejected: AtomicU64,
     pub recorder_errors: AtomicU64,
@@ -92,6 +94,7 @@ impl Counters {
             output_dropped,
             output_errors,
             datagrams_sent,
+            vmc_held_resends,
             control_applied,
             control_rejected,
             recorder_errors,

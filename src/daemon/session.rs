@@ -281,12 +281,26 @@ pub(crate) fn emit(s: &mut Stream, t: StepEvents, arrived: Option<Instant>, bus:
         fps: s.pcfg.grid_fps,
         on: 1,
     };
+    let now = Instant::now();
+    let first_src = t.limited.first().map_or(0.0, |(f, _)| *f as f64 * ft);
+    let t0 = s.t0;
+    // On the stream's clock: its start + source time + D. At the end of a stream (no
+    // arrival: an idle timeout, a restart) what was left plays out at the stream's own rate
+    // from now — or on its clock, if that is later — never in a burst.
+    let at = |secs: f64| -> Option<Instant> {
+        let clock = t0.map(|t0| t0 + Duration::from_secs_f64(secs.max(0.0) + delay));
+        match arrived {
+            Some(_) => clock,
+            None => {
+                let paced = now + Duration::from_secs_f64((secs - first_src).max(0.0));
+                Some(clock.map_or(paced, |c| c.max(paced)))
+            }
+        }
+    };
     for (frame, values) in t.limited {
         let values: Arc<[f64]> = Arc::from(values);
         let changed = s.last_limited.as_ref().is_none_or(|p| **p != *values);
         s.last_limited = Some(values.clone());
-        let live = arrived.and(s.t0);
-        let at = |secs: f64| live.map(|t0| t0 + Duration::from_secs_f64(secs.max(0.0) + delay));
         let src = frame as f64 * ft;
         let grid_t = grid.time(grid.floor(src)).min(src);
         bus.send(OutEvent::Limited {

@@ -766,3 +766,65 @@ async fn live_control_must_keep_fitting_the_delay() {
     token.cancel();
     handle.await.unwrap();
 }
+
+/// The output keeps time on its own: when the performer stops, every-frame VMC output goes on
+/// at the stream's rate — the last decided pose held, then the rest played out when the
+/// stream ends — with no gap and no burst (it was 20–28 frames within 5 ms at the idle
+/// timeout). Start-up is steady too.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn vmc_output_keeps_time_through_the_end_of_a_stream() {
+    let m = bvh::read_file(bundled()).unwrap();
+    let input = udp();
+    let target = input.local_addr().unwrap();
+    let out = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let cfg = config(&format!(
+        "[limits]\nidle_timeout = \"400ms\"\n[[inputs]]\ntype = \"koma\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"{}\"\nbundle_bytes = 0\nsend = \"every-frame\"\n",
+        out.local_addr().unwrap()
+    ));
+    let (token, handle) = start(cfg, vec![input], None).await;
+    let opts = ReplayOptions {
+        format: koma::peers::replay::Format::KomaOsc,
+        target,
+        stream: "stops".into(),
+        speed: 1.0,
+        looped: false,
+        start: 0,
+        frames: Some(120),
+        end: false,
+    };
+    // Frame ends (`/VMC/Ext/OK`) as they arrive, until the output falls silent.
+    let receive = async {
+        let mut buf = vec![0u8; 65536];
+        let mut ends = Vec::new();
+        loop {
+            let wait = if ends.is_empty() { 5000 } else { 800 };
+            match tokio::time::timeout(Duration::from_millis(wait), out.recv(&mut buf)).await {
+                Ok(Ok(n)) => {
+                    if koma::protocol::osc::parse_message(&buf[..n])
+                        .is_some_and(|m| m.addr == "/VMC/Ext/OK")
+                    {
+                        ends.push(std::time::Instant::now());
+                    }
+                }
+                _ => return ends,
+            }
+        }
+    };
+    let (_, ends) = tokio::join!(replay(&m, &opts, CancellationToken::new(), |_| {}), receive);
+    token.cancel();
+    let c = handle.await.unwrap();
+    assert!(ends.len() >= 120, "{} frames out", ends.len());
+    let gaps: Vec<f64> = ends
+        .windows(2)
+        .map(|w| (w[1] - w[0]).as_secs_f64() * 1000.0)
+        .collect();
+    let worst = gaps.iter().copied().fold(0.0, f64::max);
+    let bunched = gaps.iter().filter(|g| **g < 1.0).count();
+    assert!(worst < 100.0, "a {worst:.0} ms gap in the output");
+    assert!(
+        bunched <= 3,
+        "{bunched} frames within 1 ms of the one before"
+    );
+    // The hold filled the time between the last frame and the idle timeout.
+    assert!(c.vmc_held_resends.load(Relaxed) > 10);
+}

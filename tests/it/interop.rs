@@ -106,7 +106,13 @@ fn python_osc_sends_vmc_into_koma_and_reads_koma_vmc_back() {
         "koma got every frame python-osc sent"
     );
     assert_eq!(c.malformed.load(Relaxed), 0);
-    assert_eq!(summary["frames"], frames, "{summary}");
+    // Every frame, plus the held pose re-sent at the stream's rate between the sender's
+    // last frame and the idle timeout.
+    assert_eq!(
+        summary["frames"],
+        frames as u64 + c.vmc_held_resends.load(Relaxed),
+        "{summary}"
+    );
     assert_eq!(
         summary["bones_per_frame"],
         serde_json::json!([55]),

@@ -56,6 +56,30 @@ impl SpinBudget {
 }
 
 /// One send waiting for its time.
+/// A stream's last pose and when to re-send it (every-frame mode).
+struct Hold {
+    stream: Arc<str>,
+    period: Duration,
+    last: Option<OutEvent>,
+    next: Instant,
+}
+
+/// A pose is being sent: it is the stream's held pose from now on, re-sent one and a half
+/// periods after its due time unless the next one comes first.
+fn hold_after(holds: &mut [Hold], d: &ScheduledSend) {
+    if let OutEvent::Limited { stream, .. } = &d.ev {
+        if let Some(h) = holds.iter_mut().find(|h| h.stream == *stream) {
+            let mut ev = d.ev.clone();
+            if let OutEvent::Limited { arrived, .. } = &mut ev {
+                // A re-send is not a pose becoming ready: no latency sample.
+                *arrived = None;
+            }
+            h.last = Some(ev);
+            h.next = d.at.max(Instant::now()) + h.period.mul_f64(1.5);
+        }
+    }
+}
+
 pub(crate) struct ScheduledSend {
     at: Instant,
     seq: u64,
@@ -113,6 +137,9 @@ pub(crate) fn vmc_sender(
     // A VMC marionette expects one performer: say so once if more than one plays here.
     let mut playing: Vec<Arc<str>> = Vec::new();
     let mut warned = false;
+    // Every-frame mode: each stream's last pose, re-sent at its rate while nothing new is
+    // due (a performer who stops or stalls stays on screen until the stream ends).
+    let mut holds: Vec<Hold> = Vec::new();
     while open || !heap.is_empty() {
         // Sleep to SPIN_AHEAD before the next due send, then spin the rest (while the
         // budget lasts).
@@ -127,14 +154,40 @@ pub(crate) fn vmc_sender(
         let now = Instant::now();
         while heap.peek().is_some_and(|d| d.at <= now || !open) {
             let d = heap.pop().expect("peeked");
+            if mode == SendMode::EveryFrame {
+                hold_after(&mut holds, &d);
+            }
             w.send(d, &sock, target, bundle_bytes, &counters);
         }
         if !open {
             continue;
         }
-        let got = match heap.peek() {
-            Some(d) if spin.can() => rx.recv_deadline(d.at.checked_sub(SPIN_AHEAD).unwrap_or(d.at)),
-            Some(d) => rx.recv_deadline(d.at),
+        for h in holds.iter_mut().filter(|h| h.next <= now) {
+            if let Some(ev) = h.last.clone() {
+                seq += 1;
+                w.send(
+                    ScheduledSend { at: now, seq, ev },
+                    &sock,
+                    target,
+                    bundle_bytes,
+                    &counters,
+                );
+                counters.vmc_held_resends.fetch_add(1, Relaxed);
+            }
+            h.next = now + h.period;
+        }
+        let hold_at = holds
+            .iter()
+            .filter(|h| h.last.is_some())
+            .map(|h| h.next)
+            .min();
+        let next_at = match (heap.peek().map(|d| d.at), hold_at) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        };
+        let got = match next_at {
+            Some(at) if spin.can() => rx.recv_deadline(at.checked_sub(SPIN_AHEAD).unwrap_or(at)),
+            Some(at) => rx.recv_deadline(at),
             None => rx.recv().map_err(|_| RecvTimeoutError::Disconnected),
         };
         let ev = match got {
@@ -161,7 +214,16 @@ pub(crate) fn vmc_sender(
                 };
                 d.unwrap_or_else(Instant::now)
             }
-            OutEvent::StreamStart { stream, .. } => {
+            OutEvent::StreamStart {
+                stream, frame_time, ..
+            } => {
+                holds.retain(|h| h.stream != *stream);
+                holds.push(Hold {
+                    stream: stream.clone(),
+                    period: Duration::from_secs_f64(frame_time.clamp(1e-3, 1.0)),
+                    last: None,
+                    next: Instant::now(),
+                });
                 playing.push(stream.clone());
                 if playing.len() > 1 && !warned {
                     warned = true;
@@ -174,6 +236,7 @@ pub(crate) fn vmc_sender(
                 continue;
             }
             OutEvent::StreamEnd { stream, .. } => {
+                holds.retain(|h| h.stream != *stream);
                 playing.retain(|s| s != stream);
                 continue;
             }
