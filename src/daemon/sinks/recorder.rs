@@ -54,7 +54,7 @@ impl Recording {
             &text[text[at..].find('\n').map_or(text.len(), |i| at + i)..],
             w = COUNT_WIDTH
         );
-        let mut f = std::fs::File::create(&path)?;
+        let mut f = create_new(&path)?;
         f.write_all(fixed.as_bytes())?;
         Ok(Recording {
             path,
@@ -154,16 +154,43 @@ pub(crate) fn close_pair(a: Option<Recording>, b: Option<Recording>, counters: &
     }
 }
 
+/// Opens a new file, never an existing one: not a file of an earlier run (no truncation), not
+/// through a symbolic link planted there, not a FIFO or a device (`O_CREAT | O_EXCL`, and
+/// `O_NOFOLLOW` where there is one).
+fn create_new(path: &std::path::Path) -> std::io::Result<std::fs::File> {
+    let mut o = std::fs::OpenOptions::new();
+    o.write(true).create_new(true);
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::OpenOptionsExt;
+        o.custom_flags(libc::O_NOFOLLOW);
+    }
+    o.open(path)
+}
+
+/// A stream id as a file name, injectively: ASCII letters, digits and `-` stay, every other
+/// byte is `_` and two hex digits (so `cam.1` is `cam_2E1` and `cam_1` is `cam_5F1`).
 pub(crate) fn sanitize(s: &str) -> String {
-    s.chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
-                c
-            } else {
-                '_'
-            }
+    let mut out = String::with_capacity(s.len());
+    for b in s.bytes() {
+        if b.is_ascii_alphanumeric() || b == b'-' {
+            out.push(b as char);
+        } else {
+            out.push_str(&format!("_{b:02X}"));
+        }
+    }
+    out
+}
+
+/// The first take number from `from` on whose raw and limited files both do not exist yet.
+fn free_take(dir: &std::path::Path, stem: &str, from: usize) -> usize {
+    (from..)
+        .find(|n| {
+            ["raw", "limited"].iter().all(|s| {
+                std::fs::symlink_metadata(dir.join(format!("{stem}-{n}.{s}.bvh"))).is_err()
+            })
         })
-        .collect()
+        .expect("an unbounded range has a free number")
 }
 
 pub(crate) fn recorder(
@@ -184,9 +211,11 @@ pub(crate) fn recorder(
                 if let Some((a, b)) = files.remove(&stream) {
                     close_pair(a, b, &counters);
                 }
+                let stem = sanitize(&stream);
                 let n = takes.entry(stream.clone()).or_insert(0);
-                *n += 1;
-                let base = format!("{}-{}", sanitize(&stream), n);
+                // Never a take that is already on disk (a restart counts from 1 again).
+                *n = free_take(&dir, &stem, *n + 1);
+                let base = format!("{stem}-{n}");
                 let open = |suffix: &str| match Recording::create(
                     dir.join(format!("{base}.{suffix}.bvh")),
                     &skeleton,
@@ -262,6 +291,65 @@ mod recording_tests {
                 assert!((a - b).abs() < 1e-6);
             }
         }
+    }
+
+    /// Recordings never collide or destroy: ids that looked alike get their own files, a take
+    /// on disk from an earlier run is not truncated, and a symlink or FIFO planted under the
+    /// next name is neither followed nor opened.
+    #[test]
+    fn recordings_never_collide_truncate_or_follow_links() {
+        let dir = tempfile::tempdir().unwrap();
+        let m = cmu();
+        let sk = Arc::new(m.skeleton.clone());
+        assert_ne!(sanitize("cam.1"), sanitize("cam_1"));
+        assert_ne!(sanitize("127.0.0.1:46994"), sanitize("127_0_0_1_46994"));
+        // An earlier run's take 1 of "cam.1", a planted link at take 2 and a FIFO at take 3.
+        let stem = sanitize("cam.1");
+        let earlier = dir.path().join(format!("{stem}-1.raw.bvh"));
+        std::fs::write(&earlier, "keep me").unwrap();
+        let victim = dir.path().join("victim.txt");
+        std::fs::write(&victim, "untouched").unwrap();
+        std::os::unix::fs::symlink(&victim, dir.path().join(format!("{stem}-2.limited.bvh")))
+            .unwrap();
+        let fifo = dir.path().join(format!("{stem}-3.raw.bvh"));
+        let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+        // SAFETY: mkfifo takes a valid C string and a mode.
+        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o644) }, 0);
+        let (tx, rx) = crossbeam_channel::unbounded();
+        let counters = Arc::new(Counters::default());
+        let d = dir.path().to_path_buf();
+        let c2 = counters.clone();
+        let t = std::thread::spawn(move || recorder(rx, d, c2));
+        for id in ["cam.1", "cam_1"] {
+            let stream: Arc<str> = Arc::from(id);
+            tx.send(OutEvent::StreamStart {
+                stream: stream.clone(),
+                skeleton: sk.clone(),
+                frame_time: m.frame_time,
+            })
+            .unwrap();
+            for f in 0..10 {
+                tx.send(OutEvent::Raw {
+                    stream: stream.clone(),
+                    values: Arc::from(m.frame(f)),
+                })
+                .unwrap();
+            }
+            tx.send(OutEvent::StreamEnd {
+                stream,
+                reason: "test",
+            })
+            .unwrap();
+        }
+        drop(tx);
+        t.join().unwrap();
+        assert_eq!(std::fs::read_to_string(&earlier).unwrap(), "keep me");
+        assert_eq!(std::fs::read_to_string(&victim).unwrap(), "untouched");
+        let a = crate::bvh::read_file(dir.path().join(format!("{stem}-4.raw.bvh"))).unwrap();
+        let b = crate::bvh::read_file(dir.path().join(format!("{}-1.raw.bvh", sanitize("cam_1"))))
+            .unwrap();
+        assert_eq!((a.frames(), b.frames()), (10, 10));
+        assert_eq!(counters.recorder_errors.load(Relaxed), 0);
     }
 
     #[test]
