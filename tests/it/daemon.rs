@@ -655,3 +655,176 @@ async fn named_inputs_route_each_performer_to_its_own_output() {
         "{e}"
     );
 }
+
+/// A VMC sender's rate comes from its own `/VMC/Ext/T` (snapped to the common rate): the
+/// recordings of 30, 100 and 120 fps performers say so, however the frames were paced on
+/// the wire.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn vmc_recordings_carry_the_senders_frame_rate() {
+    for fps in [30.0f64, 100.0, 120.0] {
+        let dir = tempfile::tempdir().unwrap();
+        let input = udp();
+        let target = input.local_addr().unwrap();
+        let cfg = config(&format!(
+            "[limits]\nidle_timeout = \"300ms\"\n[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"bvh\"\ndir = \"{}\"\n",
+            dir.path().display(),
+        ));
+        let (token, handle) = start(cfg, vec![input], None).await;
+        let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+        let names: Vec<String> = ["Root", "Hips", "Spine", "Head"].map(String::from).to_vec();
+        let pos = vec![glam::Vec3::ZERO; 4];
+        let mut enc = koma::protocol::vmc::Encoder::default();
+        // Paced every 3 ms, whatever the rate: only the sender's times tell it.
+        let mut interval = tokio::time::interval(Duration::from_millis(3));
+        for f in 0..60 {
+            interval.tick().await;
+            let rot = vec![glam::Quat::from_rotation_y(f as f32 * 0.02); 4];
+            let mut dgrams = Vec::new();
+            enc.encode(
+                &names,
+                &pos,
+                &rot,
+                10.0 + f as f32 / fps as f32,
+                65000,
+                &mut |d| dgrams.push(d.to_vec()),
+            );
+            for d in dgrams {
+                sock.send_to(&d, target).await.unwrap();
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(800)).await;
+        token.cancel();
+        handle.await.unwrap();
+        let raw = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .find(|p| p.to_string_lossy().ends_with(".raw.bvh"))
+            .expect("a raw recording");
+        let m = bvh::read_file(&raw).unwrap();
+        assert!(
+            (m.frame_time - 1.0 / fps).abs() < 1e-6,
+            "{fps} fps: frame time {}",
+            m.frame_time
+        );
+        assert_eq!(m.frames(), 60, "{fps} fps");
+    }
+}
+
+/// Live control goes through the same checks as `check-config`: a window that no longer fits
+/// the output delay, or one beyond the bounds, is rejected and counted; one that fits is
+/// applied.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn live_control_must_keep_fitting_the_delay() {
+    let input = udp();
+    let control = udp();
+    let control_addr = control.local_addr().unwrap();
+    // Keys from the joints: D must cover the filter delay (half the window, causal).
+    let cfg = config(&format!(
+        "[pipeline]\npart_keys = \"joints\"\ndelay = \"750ms\"\n[[inputs]]\ntype = \"koma\"\nbind = \"{}\"\n",
+        input.local_addr().unwrap()
+    ));
+    let (token, handle) = start(cfg, vec![input], Some(control)).await;
+    let ctl = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let msg = |addr: &str, args: Vec<rosc::OscType>| {
+        rosc::encoder::encode(&rosc::OscPacket::Message(rosc::OscMessage {
+            addr: addr.into(),
+            args,
+        }))
+        .unwrap()
+    };
+    for w in ["600ms", "1e300ms", "150ms"] {
+        ctl.send_to(
+            &msg("/koma/set/window", vec![rosc::OscType::String(w.into())]),
+            control_addr,
+        )
+        .await
+        .unwrap();
+    }
+    ctl.send_to(&msg("/koma/status", vec![]), control_addr)
+        .await
+        .unwrap();
+    let mut buf = vec![0u8; 65536];
+    let n = tokio::time::timeout(Duration::from_secs(5), ctl.recv(&mut buf))
+        .await
+        .unwrap()
+        .unwrap();
+    let reply = koma::protocol::osc::parse_message(&buf[..n]).unwrap();
+    let mut args = Vec::new();
+    assert!(reply.args_into(&mut args));
+    let get = |name: &str| {
+        args.chunks(2).find_map(|kv| match kv {
+            [Arg::Str(k), Arg::Long(v)] if *k == name => Some(*v),
+            _ => None,
+        })
+    };
+    assert_eq!(
+        get("control_rejected"),
+        Some(2),
+        "600ms does not fit D, 1e300ms is out of bounds"
+    );
+    assert_eq!(get("control_applied"), Some(1));
+    token.cancel();
+    handle.await.unwrap();
+}
+
+/// The output keeps time on its own: when the performer stops, every-frame VMC output goes on
+/// at the stream's rate — the last decided pose held, then the rest played out when the
+/// stream ends — with no gap and no burst (it was 20–28 frames within 5 ms at the idle
+/// timeout). Start-up is steady too.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn vmc_output_keeps_time_through_the_end_of_a_stream() {
+    let m = bvh::read_file(bundled()).unwrap();
+    let input = udp();
+    let target = input.local_addr().unwrap();
+    let out = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let cfg = config(&format!(
+        "[limits]\nidle_timeout = \"400ms\"\n[[inputs]]\ntype = \"koma\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"{}\"\nbundle_bytes = 0\nsend = \"every-frame\"\n",
+        out.local_addr().unwrap()
+    ));
+    let (token, handle) = start(cfg, vec![input], None).await;
+    let opts = ReplayOptions {
+        format: koma::peers::replay::Format::KomaOsc,
+        target,
+        stream: "stops".into(),
+        speed: 1.0,
+        looped: false,
+        start: 0,
+        frames: Some(120),
+        end: false,
+    };
+    // Frame ends (`/VMC/Ext/OK`) as they arrive, until the output falls silent.
+    let receive = async {
+        let mut buf = vec![0u8; 65536];
+        let mut ends = Vec::new();
+        loop {
+            let wait = if ends.is_empty() { 5000 } else { 800 };
+            match tokio::time::timeout(Duration::from_millis(wait), out.recv(&mut buf)).await {
+                Ok(Ok(n)) => {
+                    if koma::protocol::osc::parse_message(&buf[..n])
+                        .is_some_and(|m| m.addr == "/VMC/Ext/OK")
+                    {
+                        ends.push(std::time::Instant::now());
+                    }
+                }
+                _ => return ends,
+            }
+        }
+    };
+    let (_, ends) = tokio::join!(replay(&m, &opts, CancellationToken::new(), |_| {}), receive);
+    token.cancel();
+    let c = handle.await.unwrap();
+    assert!(ends.len() >= 120, "{} frames out", ends.len());
+    let gaps: Vec<f64> = ends
+        .windows(2)
+        .map(|w| (w[1] - w[0]).as_secs_f64() * 1000.0)
+        .collect();
+    let worst = gaps.iter().copied().fold(0.0, f64::max);
+    let bunched = gaps.iter().filter(|g| **g < 1.0).count();
+    assert!(worst < 100.0, "a {worst:.0} ms gap in the output");
+    assert!(
+        bunched <= 3,
+        "{bunched} frames within 1 ms of the one before"
+    );
+    // The hold filled the time between the last frame and the idle timeout.
+    assert!(c.vmc_held_resends.load(Relaxed) > 10);
+}
