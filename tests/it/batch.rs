@@ -409,3 +409,38 @@ fn a_stopped_batch_finishes_the_take_in_progress_and_lists_the_rest_as_not_start
         );
     }
 }
+
+#[test]
+fn batch_options_are_refused_where_they_mean_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let f = shared_data()
+        .join("bvh")
+        .join("bandai_dataset-1_dash_chimpira_001.bvh");
+    let run = koma()
+        .arg("bake")
+        .arg(&f)
+        .arg("-o")
+        .arg(tmp.path().join("one.bvh"))
+        .args(["--jobs", "2"])
+        .assert()
+        .failure()
+        .get_output()
+        .clone();
+    assert!(String::from_utf8_lossy(&run.stderr).contains("are for a batch"));
+    let run = koma()
+        .arg("bake")
+        .arg(&f)
+        .arg(&f)
+        .arg("-o")
+        .arg(tmp.path().join("out"))
+        .arg("--report=r.json")
+        .assert()
+        .failure()
+        .get_output()
+        .clone();
+    assert!(String::from_utf8_lossy(&run.stderr).contains("--report takes no path in a batch"));
+    assert!(
+        !tmp.path().join("out").exists(),
+        "refused before anything is made"
+    );
+}
