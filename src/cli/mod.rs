@@ -191,12 +191,26 @@ pub struct ReplayArgs {
 /// Entry point of the binary.
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
+    if !matches!(cli.command, Command::Run { .. }) {
+        quiet_on_closed_pipe();
+    }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("koma: {e:#}");
             ExitCode::FAILURE
         }
+    }
+}
+
+/// `koma keys F | head -1`: a reader that goes away ends the command as it ends `cat` — by
+/// SIGPIPE, silently — rather than by a panic in `println!` (Rust ignores SIGPIPE by default).
+/// Not for `koma run`: the daemon must outlive a closed log pipe.
+fn quiet_on_closed_pipe() {
+    #[cfg(unix)]
+    // SAFETY: restoring the default disposition of one signal, before any thread is started.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
 }
 

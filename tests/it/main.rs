@@ -9,6 +9,7 @@ mod daemon;
 mod detect_props;
 mod expected;
 mod faults;
+mod firstday;
 mod interop;
 mod malformed;
 mod retarget;

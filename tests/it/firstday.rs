@@ -1,0 +1,50 @@
+//! A new user's first day (issue 14): each rough edge they hit, as a regression test named
+//! after what it guards.
+
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+
+use assert_cmd::Command;
+
+use crate::common::bundled;
+
+fn koma() -> Command {
+    Command::cargo_bin("koma").unwrap()
+}
+
+/// A small two-joint file: the root turns, the child (`Still`) never moves.
+fn two_joint_file(dir: &Path, frames: usize) -> PathBuf {
+    let mut s = String::from(
+        "HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0 0\n  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n  JOINT Still\n  {\n    OFFSET 0 10 0\n    CHANNELS 3 Zrotation Xrotation Yrotation\n    End Site\n    {\n      OFFSET 0 5 0\n    }\n  }\n}\nMOTION\n",
+    );
+    s.push_str(&format!("Frames: {frames}\nFrame Time: 0.01\n"));
+    for f in 0..frames {
+        let a = 40.0 * (f as f64 * 0.05).sin();
+        s.push_str(&format!("0 0 0 {a:.4} 0 0 12.5 -3.25 7\n"));
+    }
+    let p = dir.join("two.bvh");
+    std::fs::write(&p, s).unwrap();
+    p
+}
+
+fn stderr_of(o: &std::process::Output) -> String {
+    String::from_utf8_lossy(&o.stderr).to_string()
+}
+
+/// Item 3: a reader that closes the pipe ends the command quietly, not with a panic.
+#[test]
+fn closed_stdout_pipe_exits_quietly() {
+    let bin = assert_cmd::cargo::cargo_bin("koma");
+    let mut child = std::process::Command::new(bin)
+        .arg("keys")
+        .arg(bundled())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let err = stderr_of(&out);
+    assert!(!err.contains("panicked") && !err.contains("Broken pipe"), "{err}");
+    assert_ne!(out.status.code(), Some(101), "{err}");
+}
