@@ -236,12 +236,22 @@ pub fn run(cli: Cli) -> Result<()> {
             view,
             timing,
             detect,
-        } => match view {
-            View::Speed => analyze::cmd_plot(&file, &detect.params()?, &joint, &output),
-            View::Timing => {
-                bake::cmd_plot_timing(&file, &timing.config(detect.params()?)?, &joint, &output)
+        } => {
+            refuse_overwriting(
+                &output,
+                &[
+                    Some(&file),
+                    timing.timing.as_deref(),
+                    timing.parts.as_deref(),
+                ],
+            )?;
+            match view {
+                View::Speed => analyze::cmd_plot(&file, &detect.params()?, &joint, &output),
+                View::Timing => {
+                    bake::cmd_plot_timing(&file, &timing.config(detect.params()?)?, &joint, &output)
+                }
             }
-        },
+        }
         Command::Run { config } => live::cmd_run(config.as_deref()),
         Command::Demo { dir, speed } => crate::peers::demo::run(&crate::peers::demo::DemoOptions {
             dir,
@@ -266,14 +276,54 @@ pub fn run(cli: Cli) -> Result<()> {
             report,
             timing,
             detect,
-        } => bake::cmd_bake(
-            &file,
-            &output,
-            &out_fps,
-            report.as_deref(),
-            &timing.config(detect.params()?)?,
-        ),
+        } => {
+            let inputs = [
+                Some(file.as_path()),
+                timing.timing.as_deref(),
+                timing.parts.as_deref(),
+            ];
+            refuse_overwriting(&output, &inputs)?;
+            if let Some(r) = &report {
+                refuse_overwriting(r, &inputs)?;
+            }
+            bake::cmd_bake(
+                &file,
+                &output,
+                &out_fps,
+                report.as_deref(),
+                &timing.config(detect.params()?)?,
+            )
+        }
     }
+}
+
+/// Refuses to write `output` when it is one of `inputs` (the same file by any path), so
+/// `koma bake take.bvh -o take.bvh` cannot destroy the capture.
+pub(crate) fn refuse_overwriting(output: &Path, inputs: &[Option<&Path>]) -> Result<()> {
+    for input in inputs.iter().flatten() {
+        if same_file(output, input) {
+            anyhow::bail!(
+                "refusing to write {} over the input {}; choose another output",
+                output.display(),
+                input.display()
+            );
+        }
+    }
+    Ok(())
+}
+
+fn same_file(a: &Path, b: &Path) -> bool {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        if let (Ok(x), Ok(y)) = (std::fs::metadata(a), std::fs::metadata(b)) {
+            return x.dev() == y.dev() && x.ino() == y.ino();
+        }
+    }
+    matches!(
+        (std::fs::canonicalize(a), std::fs::canonicalize(b)),
+        (Ok(x), Ok(y)) if x == y
+    )
 }
 
 /// Reads a BVH file, printing its warnings to stderr.

@@ -45,6 +45,50 @@ fn closed_stdout_pipe_exits_quietly() {
     drop(child.stdout.take());
     let out = child.wait_with_output().unwrap();
     let err = stderr_of(&out);
-    assert!(!err.contains("panicked") && !err.contains("Broken pipe"), "{err}");
+    assert!(
+        !err.contains("panicked") && !err.contains("Broken pipe"),
+        "{err}"
+    );
     assert_ne!(out.status.code(), Some(101), "{err}");
+}
+
+/// Item 4: `bake -o` (or `--report`, or `plot -o`) naming an input is refused, and the input
+/// is left as it was.
+#[test]
+fn bake_refuses_to_write_over_its_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("take.bvh");
+    std::fs::copy(bundled(), &src).unwrap();
+    let before = std::fs::read(&src).unwrap();
+    let alias = dir.path().join(".").join("take.bvh");
+    for args in [
+        vec!["-o".as_ref(), alias.as_os_str()],
+        vec![
+            "-o".as_ref(),
+            dir.path().join("x.bvh").as_os_str(),
+            "--report".as_ref(),
+            src.as_os_str(),
+        ],
+    ] {
+        let out = koma().arg("bake").arg(&src).args(&args).output().unwrap();
+        assert_eq!(out.status.code(), Some(1));
+        assert!(
+            stderr_of(&out).contains("refusing to write"),
+            "{}",
+            stderr_of(&out)
+        );
+    }
+    let out = koma()
+        .arg("plot")
+        .arg(&src)
+        .args(["--joint", "LeftHand", "-o"])
+        .arg(&src)
+        .output()
+        .unwrap();
+    assert!(
+        stderr_of(&out).contains("refusing to write"),
+        "{}",
+        stderr_of(&out)
+    );
+    assert_eq!(std::fs::read(&src).unwrap(), before);
 }
