@@ -31,12 +31,10 @@ pub const MAX_JOINTS: usize = 4096;
 #[derive(Debug, Error)]
 #[non_exhaustive]
 pub enum BvhError {
-    #[error("{path}: {source}")]
-    Io {
-        path: String,
-        #[source]
-        source: io::Error,
-    },
+    /// The io error is part of the message and not also a `source`, so an error chain
+    /// (`{:#}`) does not print it twice.
+    #[error("{path}: {error}")]
+    Io { path: String, error: io::Error },
     #[error("{file}:{line}: {message}")]
     Syntax {
         file: String,
@@ -96,9 +94,9 @@ impl FrameSource for Motion {
 /// Reads and parses a BVH file.
 pub fn read_file(path: impl AsRef<Path>) -> Result<Motion, BvhError> {
     let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|source| BvhError::Io {
+    let bytes = std::fs::read(path).map_err(|error| BvhError::Io {
         path: path.display().to_string(),
-        source,
+        error,
     })?;
     let name = path.display().to_string();
     parse_bytes(&bytes, &name)
@@ -591,9 +589,9 @@ pub fn write_file(
     opts: WriteOptions,
 ) -> Result<(), BvhError> {
     let path = path.as_ref();
-    let io_err = |source| BvhError::Io {
+    let io_err = |error| BvhError::Io {
         path: path.display().to_string(),
-        source,
+        error,
     };
     let tmp = path.with_extension("bvh.tmp");
     {

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use serde_json::json;
 
 use super::load;
@@ -30,6 +30,13 @@ pub(super) fn joint_indices(m: &Motion, names: &[String]) -> Result<Option<Vec<u
         }
     }
     Ok(Some(out))
+}
+
+/// A value as the command line spells it (`koma`, `rotation`, `centered`), not its Rust name.
+pub(super) fn word<T: clap::ValueEnum>(v: &T) -> String {
+    v.to_possible_value()
+        .map(|p| p.get_name().to_string())
+        .unwrap_or_default()
 }
 
 pub(super) fn params_json(p: &KeyParams, a: &Analysis) -> serde_json::Value {
@@ -78,14 +85,14 @@ pub(super) fn cmd_keys(file: &Path, p: &KeyParams, joints: &[String], as_json: b
     }
     let secs = a.frames as f64 * a.frame_time;
     println!(
-        "{}: {} frames at {:.1} fps ({:.2} s); rule {:?}, {:?} speed, {:?} window {} frames, lookahead {} frames",
+        "{}: {} frames at {:.1} fps ({:.2} s); --rule {}, --speed {}, --filter {}, window {} frames, lookahead {} frames",
         file.display(),
         a.frames,
         1.0 / a.frame_time,
         secs,
-        p.rule,
-        p.speed,
-        p.filter,
+        word(&p.rule),
+        word(&p.speed),
+        word(&p.filter),
         a.resolved.window_frames,
         a.resolved.detect.lookahead
     );
@@ -157,11 +164,11 @@ pub(super) fn cmd_sweep(
         return Ok(());
     }
     println!(
-        "{}: {} frames at {:.1} fps, rule {:?}",
+        "{}: {} frames at {:.1} fps, --rule {}",
         file.display(),
         m.frames(),
         m.fps(),
-        base.rule
+        word(&base.rule)
     );
     println!(
         "{:>7} {:>10} {:>11} {:>20}",
@@ -190,12 +197,12 @@ pub(super) fn cmd_plot(file: &Path, p: &KeyParams, joint: &str, out: &Path) -> R
         SpeedKind::Combined => "mixed",
     };
     let title = format!(
-        "{} — {}: {:?} rule, window {} frames, K = {}",
+        "{} — {}: {} rule, window {} frames, K = {}",
         file.file_name()
             .map(|f| f.to_string_lossy())
             .unwrap_or_default(),
         jk.name,
-        p.rule,
+        word(&p.rule),
         a.resolved.window_frames,
         a.resolved.detect.lookahead
     );
@@ -210,8 +217,7 @@ pub(super) fn cmd_plot(file: &Path, p: &KeyParams, joint: &str, out: &Path) -> R
             keys: &jk.keys,
             walls: &jk.walls,
         },
-    )
-    .with_context(|| format!("writing {}", out.display()))?;
+    )?;
     eprintln!(
         "wrote {} ({} keys, {} walls)",
         out.display(),

@@ -133,8 +133,7 @@ pub(super) fn cmd_plot_timing(
             filtered: &curves.filtered,
             drawings: &drawings,
         },
-    )
-    .with_context(|| format!("writing {}", out.display()))?;
+    )?;
     eprintln!("wrote {} ({} drawings)", out.display(), drawings.len());
     Ok(())
 }

@@ -44,18 +44,24 @@ pub(super) fn cmd_run(config: Option<&Path>) -> Result<()> {
     let cfg = load_config(config)?;
     let rt = runtime()?;
     rt.block_on(async move {
-        let sockets = crate::daemon::bind(&cfg)?;
-        for (i, s) in sockets.inputs.iter().enumerate() {
-            tracing::info!(input = i, kind = ?cfg.inputs[i].kind, bind = %s.local_addr()?, "listening");
-        }
-        for o in &cfg.outputs {
-            tracing::info!(output = ?o, "output");
-        }
+        // Signals are handled from before "listening", so a Ctrl-C right after it stops
+        // the daemon cleanly.
         let token = tokio_util::sync::CancellationToken::new();
         cancel_on_signals(token.clone());
+        let sockets = crate::daemon::bind(&cfg)?;
+        for (i, s) in sockets.inputs.iter().enumerate() {
+            tracing::info!(input = i, kind = %cfg.inputs[i].kind, bind = %s.local_addr()?, "listening");
+        }
+        for o in &cfg.outputs {
+            tracing::info!(output = %o, "output");
+        }
         let counters = crate::daemon::run(cfg, sockets, token).await?;
         let summary: Vec<String> = counters.snapshot().into_iter().filter(|(_, v)| *v > 0).map(|(k, v)| format!("{k}={v}")).collect();
-        eprintln!("koma: stopped; {}", summary.join(" "));
+        if summary.is_empty() {
+            eprintln!("koma: stopped; nothing arrived");
+        } else {
+            eprintln!("koma: stopped; {}", summary.join(" "));
+        }
         if let (Some(p50), Some(p99)) = (counters.latency_quantile_us(0.5), counters.latency_quantile_us(0.99)) {
             eprintln!("koma: added latency beyond the delay: p50 < {p50} µs, p99 < {p99} µs");
         }

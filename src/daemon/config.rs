@@ -98,6 +98,58 @@ pub enum Sink {
     Jsonl { path: String },
 }
 
+/// As the TOML says it: `vmc`, `koma`.
+impl std::fmt::Display for InputKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            InputKind::Vmc => "vmc",
+            InputKind::KomaOsc => "koma",
+        })
+    }
+}
+
+/// As the TOML says it: `change`, `every-frame`.
+impl std::fmt::Display for SendMode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            SendMode::Change => "change",
+            SendMode::EveryFrame => "every-frame",
+        })
+    }
+}
+
+/// One line for the log, in the TOML's words: `vmc to 127.0.0.1:39539 (send = every-frame, …)`.
+impl std::fmt::Display for Sink {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Sink::Vmc {
+                target,
+                bundle_bytes,
+                send,
+                passthrough,
+            } => write!(
+                f,
+                "vmc to {target} (send = {send}, bundle_bytes = {bundle_bytes}, passthrough = {passthrough})"
+            ),
+            Sink::Events { target } => write!(f, "events to {target}"),
+            Sink::Bvh { dir, raw, limited } => write!(
+                f,
+                "bvh in {} (raw = {raw}, limited = {limited})",
+                dir.display()
+            ),
+            Sink::Jsonl { path } => write!(f, "jsonl to {path}"),
+        }
+    }
+}
+
+/// 1-based line and column (in characters) of a byte offset.
+fn line_column(text: &str, offset: usize) -> (usize, usize) {
+    let before = text.get(..offset).unwrap_or(text);
+    let line = before.matches('\n').count() + 1;
+    let col = before.rsplit('\n').next().unwrap_or("").chars().count() + 1;
+    (line, col)
+}
+
 /// Every problem found, each `key: message`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ConfigErrors(pub Vec<String>);
@@ -314,8 +366,13 @@ impl Config {
 
     /// Parses and validates; every error is reported.
     pub fn from_toml(text: &str) -> Result<Config, ConfigErrors> {
-        let root: Table = toml::from_str(text)
-            .map_err(|e| ConfigErrors(vec![format!("syntax: {}", e.message())]))?;
+        let root: Table = toml::from_str(text).map_err(|e| {
+            let at = e.span().map(|s| line_column(text, s.start));
+            ConfigErrors(vec![match at {
+                Some((line, col)) => format!("line {line}, column {col}: {}", e.message()),
+                None => format!("syntax: {}", e.message()),
+            }])
+        })?;
         let defaults: Table = toml::from_str(DEFAULT_TOML).expect("valid default");
         let mut c = Ctx { errors: Vec::new() };
         c.known(

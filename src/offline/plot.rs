@@ -23,7 +23,19 @@ pub struct SpeedFigure<'a> {
 
 /// Writes the figure as an SVG file.
 pub fn speed_svg(path: &Path, fig: &SpeedFigure) -> anyhow::Result<()> {
-    let root = SVGBackend::new(path, (1200, 480)).into_drawing_area();
+    let mut svg = String::new();
+    draw_speed(&mut svg, fig)?;
+    write_svg(path, &svg)
+}
+
+/// The figure is drawn into memory and written in one step, so a file error reads as one
+/// (`writing out.svg: No such file or directory`), without plotters' stacked prefixes.
+fn write_svg(path: &Path, svg: &str) -> anyhow::Result<()> {
+    std::fs::write(path, svg).map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))
+}
+
+fn draw_speed(svg: &mut String, fig: &SpeedFigure) -> anyhow::Result<()> {
+    let root = SVGBackend::with_string(svg, (1200, 480)).into_drawing_area();
     root.fill(&WHITE)?;
     let n = fig.raw.len().max(fig.filtered.len()).max(2);
     let t_end = (n - 1) as f64 * fig.frame_time;
@@ -110,7 +122,13 @@ fn kind_style(k: DrawingKind) -> (RGBColor, &'static str) {
 /// (as the paper's figure 6), and under it a timing-chart strip — one cell per grid frame,
 /// a mark where the drawing changes, as on an animator's exposure sheet.
 pub fn timing_svg(path: &Path, fig: &TimingFigure) -> anyhow::Result<()> {
-    let root = SVGBackend::new(path, (1200, 620)).into_drawing_area();
+    let mut svg = String::new();
+    draw_timing(&mut svg, fig)?;
+    write_svg(path, &svg)
+}
+
+fn draw_timing(svg: &mut String, fig: &TimingFigure) -> anyhow::Result<()> {
+    let root = SVGBackend::with_string(svg, (1200, 620)).into_drawing_area();
     root.fill(&WHITE)?;
     let (upper, lower) = root.split_vertically(450);
     let n = fig.filtered.len().max(2);

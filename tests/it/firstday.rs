@@ -81,7 +81,7 @@ fn bake_refuses_to_write_over_its_input() {
     let out = koma()
         .arg("plot")
         .arg(&src)
-        .args(["--joint", "LeftHand", "-o"])
+        .args(["--joint", "LeftWrist", "-o"])
         .arg(&src)
         .output()
         .unwrap();
@@ -91,4 +91,85 @@ fn bake_refuses_to_write_over_its_input() {
         stderr_of(&out)
     );
     assert_eq!(std::fs::read(&src).unwrap(), before);
+}
+
+/// Item 9: each message says a thing once, in the command line's words.
+#[test]
+fn messages_say_each_thing_once() {
+    let dir = tempfile::tempdir().unwrap();
+    // The OS error once.
+    let out = koma().args(["keys", "nope.bvh"]).output().unwrap();
+    let err = stderr_of(&out);
+    assert_eq!(err.matches("os error 2").count(), 1, "{err}");
+    assert!(err.starts_with("koma: nope.bvh: "), "{err}");
+    // A plot that cannot be written: one prefix.
+    let out = koma()
+        .arg("plot")
+        .arg(bundled())
+        .args(["--joint", "LeftWrist", "-o"])
+        .arg(dir.path().join("no/such/dir.svg"))
+        .output()
+        .unwrap();
+    let err = stderr_of(&out);
+    assert!(
+        !err.contains("backend error") && err.contains("writing "),
+        "{err}"
+    );
+    assert_eq!(err.matches("os error 2").count(), 1, "{err}");
+    // A TOML syntax error names its line and column.
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, "[pipeline]\non = 3\nease = = 1\n").unwrap();
+    let out = koma().arg("check-config").arg(&bad).output().unwrap();
+    let err = stderr_of(&out);
+    assert!(err.contains("line 3, column 8"), "{err}");
+    // The keys header in the options' words.
+    let out = koma().arg("keys").arg(bundled()).output().unwrap();
+    let head = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .next()
+        .unwrap()
+        .to_string();
+    assert!(
+        head.contains("--rule koma, --speed rotation, --filter centered"),
+        "{head}"
+    );
+}
+
+/// Item 9: the daemon logs its outputs and inputs in the configuration's words, and a run
+/// with no traffic says so instead of ending on a dangling "stopped; ".
+#[test]
+fn run_logs_plain_words_and_an_empty_summary() {
+    use std::io::{BufRead, Read};
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("k.toml");
+    std::fs::write(
+        &cfg,
+        "[control]\nenabled = false\n[[inputs]]\ntype = \"vmc\"\nbind = \"127.0.0.1:0\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"127.0.0.1:9\"\n",
+    )
+    .unwrap();
+    let mut child = std::process::Command::new(assert_cmd::cargo::cargo_bin("koma"))
+        .arg("run")
+        .arg("--config")
+        .arg(&cfg)
+        .env("KOMA_LOG", "info")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut err = std::io::BufReader::new(child.stderr.take().unwrap());
+    let mut log = String::new();
+    while !log.contains("output") {
+        let mut line = String::new();
+        assert!(err.read_line(&mut line).unwrap() > 0, "{log}");
+        log.push_str(&line);
+    }
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    err.read_to_string(&mut log).unwrap();
+    child.wait().unwrap();
+    assert!(
+        log.contains("kind=vmc") && log.contains("vmc to 127.0.0.1:9 (send = every-frame"),
+        "{log}"
+    );
+    assert!(!log.contains("Vmc") && !log.contains("EveryFrame"), "{log}");
+    assert!(log.contains("koma: stopped; nothing arrived"), "{log}");
 }
