@@ -19,7 +19,8 @@ pub(super) fn joint_indices(m: &Motion, names: &[String]) -> Result<Option<Vec<u
         return Ok(None);
     }
     let mut out = Vec::new();
-    for n in names {
+    // `--joints "LeftHand, RightHand"`: the spaces around commas are not part of the names.
+    for n in names.iter().map(|n| n.trim()).filter(|n| !n.is_empty()) {
         match m.skeleton.find(n) {
             Some(i) if m.skeleton.joints[i].has_rotation() => out.push(i),
             Some(_) => bail!("joint '{n}' has no rotation channels"),

@@ -24,17 +24,18 @@ pub enum View {
 #[derive(Args, Debug, Clone)]
 pub struct TimingArgs {
     /// Output time base, grid frames per second.
-    #[arg(long, default_value_t = settings::GRID_FPS)]
+    #[arg(long, default_value_t = settings::GRID_FPS, allow_negative_numbers = true)]
     pub grid_fps: f64,
-    /// Exposure: 3 = on threes (8 drawings/s at 24 fps), 2 = on twos (12), 1 = on ones.
-    #[arg(long, default_value_t = settings::EXPOSURE, value_parser = parse_exposure)]
+    /// Exposure, grid frames per drawing, 1 to 8: 3 = on threes (8 drawings/s at 24 fps),
+    /// 2 = on twos (12), 1 = on ones.
+    #[arg(long, default_value_t = settings::EXPOSURE, value_parser = parse_exposure, allow_negative_numbers = true)]
     pub on: u32,
     /// `auto` fills the exposure grid; a number places that many inbetweens between keys.
     #[arg(long, default_value = "auto")]
     pub inbetweens: String,
     /// Spacing weight of every key in [0, 1]: 0 = even spacing, 1 = strongly bunched
     /// toward the keys (slow in / slow out).
-    #[arg(long, default_value_t = settings::EASE, value_parser = parse_ease)]
+    #[arg(long, default_value_t = settings::EASE, value_parser = parse_ease, allow_negative_numbers = true)]
     pub ease: f64,
     /// Per-key overrides: a JSON list of {"frame", "weight"} / {"frame", "hold"}.
     #[arg(long)]
@@ -78,8 +79,10 @@ impl TimingArgs {
 
 /// `--on`: a whole number of grid frames, checked by [`settings::exposure`].
 pub(crate) fn parse_exposure(s: &str) -> Result<u32, String> {
-    let on: u32 = s.parse().map_err(|e| format!("{e}"))?;
-    settings::exposure(on as f64).map_err(|e| e.to_string())
+    let on: f64 = s
+        .parse()
+        .map_err(|_| format!("expected a whole number, found '{s}'"))?;
+    settings::exposure(on).map_err(|e| e.to_string())
 }
 
 /// `--ease`: a weight, checked by [`settings::ease`].
@@ -105,13 +108,13 @@ pub struct DetectArgs {
     #[arg(long, value_enum, default_value_t = Rule::Koma)]
     pub rule: Rule,
     /// Zero tolerance on acceleration (speed units per frame).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub eps: f64,
     /// Koma rule: minimum rise of speed within the lookahead (rad/s for rotation speed).
-    #[arg(long, default_value_t = settings::MIN_RISE)]
+    #[arg(long, default_value_t = settings::MIN_RISE, allow_negative_numbers = true)]
     pub min_rise: f64,
     /// Koma rule: minimum rise as a fraction of the joint's recent peak speed.
-    #[arg(long, default_value_t = settings::RISE_FRAC)]
+    #[arg(long, default_value_t = settings::RISE_FRAC, allow_negative_numbers = true)]
     pub rise_frac: f64,
     /// Koma rule: minimum gap between two keys of one joint (frames or duration).
     #[arg(long, default_value_t = settings::MIN_GAP)]

@@ -122,10 +122,10 @@ pub enum Command {
         /// The limited animation of it (same hierarchy and frame count).
         limited: PathBuf,
         /// Naive stepping's exposure (grid frames per drawing).
-        #[arg(long, default_value_t = settings::EXPOSURE, value_parser = args::parse_exposure)]
+        #[arg(long, default_value_t = settings::EXPOSURE, value_parser = args::parse_exposure, allow_negative_numbers = true)]
         on: u32,
         /// Grid frames per second (one film frame is the window a stop may be shown in).
-        #[arg(long, default_value_t = settings::GRID_FPS)]
+        #[arg(long, default_value_t = settings::GRID_FPS, allow_negative_numbers = true)]
         grid_fps: f64,
         /// Score each part of this parts file (as `bake --parts`); default the whole body.
         #[arg(long)]

@@ -173,3 +173,35 @@ fn run_logs_plain_words_and_an_empty_summary() {
     assert!(!log.contains("Vmc") && !log.contains("EveryFrame"), "{log}");
     assert!(log.contains("koma: stopped; nothing arrived"), "{log}");
 }
+
+/// Item 10: `--joints "A, B"` takes the names without the spaces; a negative number is a value
+/// out of range, not an unknown argument.
+#[test]
+fn joint_lists_with_spaces_and_negative_values() {
+    let out = koma()
+        .arg("keys")
+        .arg(bundled())
+        .args(["--joints", "LeftWrist, RightWrist", "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", stderr_of(&out));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["joints"].as_array().unwrap().len(), 2);
+    let dir = tempfile::tempdir().unwrap();
+    for (opt, words) in [
+        ("--ease", "expected 0 to 1, found -1"),
+        ("--on", "expected 1 to 8, found -1"),
+    ] {
+        let out = koma()
+            .arg("bake")
+            .arg(bundled())
+            .arg("-o")
+            .arg(dir.path().join("x.bvh"))
+            .args([opt, "-1"])
+            .output()
+            .unwrap();
+        let err = stderr_of(&out);
+        assert!(!out.status.success());
+        assert!(err.contains(words) && !err.contains("-- -1"), "{err}");
+    }
+}
