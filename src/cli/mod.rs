@@ -74,9 +74,10 @@ pub enum Command {
         /// The joint to plot.
         #[arg(long)]
         joint: String,
-        /// Output SVG path.
+        /// Output SVG path; default beside the input: `take.LeftWrist.svg`
+        /// (`take.LeftWrist.timing.svg` for `--view timing`).
         #[arg(short, long)]
-        output: PathBuf,
+        output: Option<PathBuf>,
         /// `speed` (keys and walls) or `timing` (drawings by kind, timing chart).
         #[arg(long, value_enum, default_value_t = View::Speed)]
         view: View,
@@ -138,9 +139,9 @@ pub enum Command {
     /// key pose exact, inbetweens eased toward the keys.
     Bake {
         file: PathBuf,
-        /// Output BVH path.
+        /// Output BVH path; default beside the input: `take.limited.bvh`.
         #[arg(short, long)]
-        output: PathBuf,
+        output: Option<PathBuf>,
         /// Output frame rate: `source` (same rate and frame count, held poses repeated) or a
         /// number (`24`: one frame per grid frame).
         #[arg(long, default_value = "source")]
@@ -237,6 +238,11 @@ pub fn run(cli: Cli) -> Result<()> {
             timing,
             detect,
         } => {
+            let suffix = match view {
+                View::Speed => format!("{}.svg", joint.trim()),
+                View::Timing => format!("{}.timing.svg", joint.trim()),
+            };
+            let output = output.unwrap_or_else(|| beside(&file, &suffix));
             refuse_overwriting(
                 &output,
                 &[
@@ -277,6 +283,7 @@ pub fn run(cli: Cli) -> Result<()> {
             timing,
             detect,
         } => {
+            let output = output.unwrap_or_else(|| beside(&file, "limited.bvh"));
             let inputs = [
                 Some(file.as_path()),
                 timing.timing.as_deref(),
@@ -295,6 +302,15 @@ pub fn run(cli: Cli) -> Result<()> {
             )
         }
     }
+}
+
+/// The default output of a command: `take.bvh` → `take.<suffix>` in the same folder.
+fn beside(input: &Path, suffix: &str) -> PathBuf {
+    let stem = input
+        .file_stem()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or_else(|| "koma".into());
+    input.with_file_name(format!("{stem}.{suffix}"))
 }
 
 /// Refuses to write `output` when it is one of `inputs` (the same file by any path), so

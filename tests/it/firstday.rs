@@ -205,3 +205,35 @@ fn joint_lists_with_spaces_and_negative_values() {
         assert!(err.contains(words) && !err.contains("-- -1"), "{err}");
     }
 }
+
+/// Item 11: without `-o`, bake and plot write beside the input and say where.
+#[test]
+fn outputs_default_beside_the_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("take.bvh");
+    std::fs::copy(bundled(), &src).unwrap();
+    let out = koma().arg("bake").arg(&src).output().unwrap();
+    assert!(out.status.success(), "{}", stderr_of(&out));
+    let baked = dir.path().join("take.limited.bvh");
+    assert!(baked.exists());
+    let said = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        said.contains(&format!("wrote {}", baked.display())),
+        "{said}"
+    );
+    for (view, name) in [
+        ("speed", "take.LeftWrist.svg"),
+        ("timing", "take.LeftWrist.timing.svg"),
+    ] {
+        let out = koma()
+            .arg("plot")
+            .arg(&src)
+            .args(["--joint", "LeftWrist", "--view", view])
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", stderr_of(&out));
+        let p = dir.path().join(name);
+        assert!(p.exists(), "{name}");
+        assert!(stderr_of(&out).contains(&format!("wrote {}", p.display())));
+    }
+}
