@@ -153,13 +153,13 @@ pub struct TimingEntry {
     /// Source frame (0-based).
     pub frame: usize,
     /// Spacing weight for the key at (or nearest, within one exposure) this frame.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub weight: Option<f64>,
     /// Forces a key at this frame, held at least this many grid frames.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub hold: Option<u64>,
     /// Only for this part (name); default every part.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub part: Option<String>,
 }
 
@@ -183,6 +183,49 @@ impl TimingEntry {
             }
         }
         Ok(v)
+    }
+
+    /// Every entry must match something: a part of `parts` (and a parts file at all, when
+    /// it names one — `parts_file`), and a frame of a file of `frames` frames. An entry that
+    /// matches nothing is an error naming it, not an override silently ignored.
+    pub fn check_all(
+        entries: &[TimingEntry],
+        parts: &Parts,
+        parts_file: bool,
+        frames: usize,
+    ) -> Result<()> {
+        for (i, e) in entries.iter().enumerate() {
+            let name = || {
+                format!(
+                    "timing entry [{i}] {}",
+                    serde_json::to_string(e).unwrap_or_default()
+                )
+            };
+            if e.frame >= frames {
+                bail!(
+                    "{}: frame {} is past the end (the file has {frames} frames, 0 to {})",
+                    name(),
+                    e.frame,
+                    frames.saturating_sub(1)
+                );
+            }
+            if let Some(part) = &e.part {
+                if !parts_file {
+                    bail!(
+                        "{}: names part '{part}' but no parts file is given (--parts): the whole body is one part",
+                        name()
+                    );
+                }
+                if !parts.names.iter().any(|n| n == part) {
+                    bail!(
+                        "{}: no part named '{part}'; the parts are: {}",
+                        name(),
+                        parts.names.join(", ")
+                    );
+                }
+            }
+        }
+        Ok(())
     }
 }
 

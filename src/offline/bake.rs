@@ -13,7 +13,7 @@ use glam::DVec3;
 use serde::Serialize;
 
 use crate::bvh::Motion;
-use crate::core::pipeline::{Output, PartKey, Parts, Pipeline, PipelineConfig};
+use crate::core::pipeline::{Output, PartKey, Parts, Pipeline, PipelineConfig, TimingEntry};
 use crate::core::sampling::HeldDrawings;
 use crate::core::skeleton::{rotation_angle, Pose};
 use crate::core::timing::{Drawing, DrawingKind, Grid};
@@ -58,6 +58,12 @@ pub struct Baked {
 pub fn bake(m: &Motion, opts: &BakeOptions) -> Result<Baked> {
     let sk = &m.skeleton;
     let mut pipe = Pipeline::new(sk, m.frame_time, &opts.pipeline)?;
+    TimingEntry::check_all(
+        &opts.pipeline.timing,
+        pipe.parts(),
+        opts.pipeline.parts.is_some(),
+        m.frames(),
+    )?;
     let mut out = Output::default();
     let mut drawings = Vec::new();
     let mut part_keys = Vec::new();

@@ -237,3 +237,43 @@ fn outputs_default_beside_the_input() {
         assert!(stderr_of(&out).contains(&format!("wrote {}", p.display())));
     }
 }
+
+/// Item 5: a `--timing` entry that matches nothing is an error naming the entry.
+#[test]
+fn timing_entries_that_match_nothing_are_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let parts = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config/parts.toml");
+    let cases: [(&str, bool, &str); 3] = [
+        (
+            r#"[{"frame": 10, "weight": 0.9}, {"frame": 99999, "hold": 4}]"#,
+            false,
+            "timing entry [1] {\"frame\":99999,\"hold\":4}: frame 99999 is past the end",
+        ),
+        (
+            r#"[{"frame": 10, "hold": 4, "part": "arms"}]"#,
+            false,
+            "names part 'arms' but no parts file is given",
+        ),
+        (
+            r#"[{"frame": 10, "hold": 4, "part": "tail"}]"#,
+            true,
+            "no part named 'tail'; the parts are: ",
+        ),
+    ];
+    for (json, with_parts, words) in cases {
+        let t = dir.path().join("timing.json");
+        std::fs::write(&t, json).unwrap();
+        let mut cmd = koma();
+        cmd.arg("bake")
+            .arg(bundled())
+            .arg("-o")
+            .arg(dir.path().join("o.bvh"));
+        cmd.arg("--timing").arg(&t);
+        if with_parts {
+            cmd.arg("--parts").arg(&parts);
+        }
+        let out = cmd.output().unwrap();
+        assert_eq!(out.status.code(), Some(1));
+        assert!(stderr_of(&out).contains(words), "{}", stderr_of(&out));
+    }
+}
