@@ -78,6 +78,7 @@ pub fn keys_json(file: &Path, p: &KeyParams, a: &Analysis) -> serde_json::Value 
 
 pub(super) fn cmd_keys(file: &Path, p: &KeyParams, joints: &[String], as_json: bool) -> Result<()> {
     let m = load(file)?;
+    super::warn_long_window(&m, p);
     let sel = joint_indices(&m, joints)?;
     let a = analyze(&m, p, sel.as_deref());
     if as_json {
@@ -142,6 +143,7 @@ pub(super) fn cmd_sweep(
                 lookahead: Some(k),
                 ..base.clone()
             };
+            super::warn_long_window(&m, &p);
             let a = analyze(&m, &p, None);
             rows.push(json!({
                 "window": a.resolved.window_frames,
@@ -189,6 +191,7 @@ pub(super) fn cmd_sweep(
 
 pub(super) fn cmd_plot(file: &Path, p: &KeyParams, joint: &str, out: &Path) -> Result<()> {
     let m = load(file)?;
+    super::warn_long_window(&m, p);
     let j = joint_indices(&m, &[joint.to_string()])?.unwrap()[0];
     let (a, curves) = analyze_with_curves(&m, p, j);
     let jk = &a.joints[0];

@@ -136,6 +136,11 @@ impl DetectArgs {
             );
         }
         settings::rise_frac(self.rise_frac).map_err(|e| anyhow::anyhow!("--rise-frac: {e}"))?;
+        for (name, span) in [("--window", self.window), ("--lookahead", self.lookahead)] {
+            if let Some(s) = span {
+                settings::length(s).map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
+            }
+        }
         Ok(KeyParams {
             rule: self.rule,
             window: self.window,

@@ -8,7 +8,7 @@ use anyhow::{bail, Context, Result};
 use super::analyze::joint_indices;
 use super::load;
 use crate::bvh;
-use crate::core::pipeline::{PartsFile, PipelineConfig};
+use crate::core::pipeline::{PartKeySource, PartsFile, PipelineConfig};
 use crate::offline::analysis::analyze_with_curves;
 use crate::offline::bake::{bake, BakeOptions, OutRate};
 use crate::offline::plot::{timing_svg, TimingFigure};
@@ -21,6 +21,10 @@ pub(super) fn cmd_bake(
     cfg: &PipelineConfig,
 ) -> Result<()> {
     let m = load(file)?;
+    if cfg.part_keys == PartKeySource::Joints {
+        // Stops are found at their own scales (50–200 ms), whatever --window says.
+        super::warn_long_window(&m, &cfg.keys);
+    }
     let out = match out_fps {
         "source" => OutRate::Source,
         "grid" => OutRate::Fps(cfg.grid_fps),
@@ -98,6 +102,10 @@ pub(super) fn cmd_plot_timing(
     out: &Path,
 ) -> Result<()> {
     let m = load(file)?;
+    if cfg.part_keys == PartKeySource::Joints {
+        // Stops are found at their own scales (50–200 ms), whatever --window says.
+        super::warn_long_window(&m, &cfg.keys);
+    }
     let j = joint_indices(&m, &[joint.to_string()])?.unwrap()[0];
     let (_, curves) = analyze_with_curves(&m, &cfg.keys, j);
     let b = bake(

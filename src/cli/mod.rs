@@ -229,7 +229,20 @@ pub fn run(cli: Cli) -> Result<()> {
             lookaheads,
             detect,
             json,
-        } => analyze::cmd_sweep(&file, &detect.params()?, &windows, &lookaheads, json),
+        } => {
+            // What sweep varies it takes as lists; a single value would be ignored.
+            if detect.window.is_some() || detect.lookahead.is_some() {
+                anyhow::bail!(
+                    "sweep varies the window and lookahead: give them as --windows 10,20 and --lookaheads 5,10, not --window/--lookahead"
+                );
+            }
+            for (name, list) in [("--windows", &windows), ("--lookaheads", &lookaheads)] {
+                for &s in list.iter() {
+                    settings::length(s).map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
+                }
+            }
+            analyze::cmd_sweep(&file, &detect.params()?, &windows, &lookaheads, json)
+        }
         Command::Plot {
             file,
             joint,
@@ -340,6 +353,19 @@ fn same_file(a: &Path, b: &Path) -> bool {
         (std::fs::canonicalize(a), std::fs::canonicalize(b)),
         (Ok(x), Ok(y)) if x == y
     )
+}
+
+/// Warns when the filter window is longer than the file: the filtered speed is then nearly
+/// flat, and few or no keys are found.
+pub(crate) fn warn_long_window(m: &Motion, p: &crate::core::keys::KeyParams) {
+    let w = p.resolve(m.frame_time).window_frames;
+    if w > m.frames() {
+        eprintln!(
+            "warning: the filter window ({w} frames, --window {}) is longer than the file ({} frames): expect few or no keys",
+            p.window_or_default(),
+            m.frames()
+        );
+    }
 }
 
 /// Reads a BVH file, printing its warnings to stderr.

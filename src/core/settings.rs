@@ -65,6 +65,18 @@ pub enum SettingError {
     Ease { found: f64 },
     #[error("expected {} to {}, found {found}", RISE_FRAC_RANGE.start(), RISE_FRAC_RANGE.end())]
     RiseFrac { found: f64 },
+    #[error("expected at least 1 frame or a duration above 0, found {found}")]
+    Length { found: Span },
+}
+
+/// A filter window or lookahead: at least one frame (a duration shorter than a frame is
+/// one frame), never zero — `--window 0` would otherwise act as 1 without a word.
+pub fn length(span: Span) -> Result<Span, SettingError> {
+    match span {
+        Span::Frames(0) => Err(SettingError::Length { found: span }),
+        Span::Millis(ms) if ms <= 0.0 => Err(SettingError::Length { found: span }),
+        _ => Ok(span),
+    }
 }
 
 /// An exposure in grid frames: a whole number in [`EXPOSURE_RANGE`].
@@ -108,6 +120,13 @@ mod tests {
         assert_eq!(d.on, EXPOSURE);
         assert_eq!(d.ease, EASE);
         assert_eq!(d.keys.min_gap, MIN_GAP);
+    }
+
+    #[test]
+    fn lengths_are_never_zero() {
+        assert!(length(Span::Frames(0)).is_err() && length(Span::Millis(0.0)).is_err());
+        assert_eq!(length(Span::Frames(1)), Ok(Span::Frames(1)));
+        assert_eq!(length(Span::Millis(0.5)), Ok(Span::Millis(0.5)));
     }
 
     #[test]

@@ -277,3 +277,49 @@ fn timing_entries_that_match_nothing_are_errors() {
         assert!(stderr_of(&out).contains(words), "{}", stderr_of(&out));
     }
 }
+
+/// Item 6: sweep does not take --window/--lookahead (it sweeps them) and says so.
+#[test]
+fn sweep_rejects_a_single_window() {
+    let out = koma()
+        .arg("sweep")
+        .arg(bundled())
+        .args(["--window", "4", "--lookahead", "3"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(
+        stderr_of(&out).contains("--windows 10,20"),
+        "{}",
+        stderr_of(&out)
+    );
+}
+
+/// Item 7: a zero window is refused; a window longer than the file warns.
+#[test]
+fn zero_and_overlong_windows_are_said() {
+    for args in [
+        ["keys", "--window", "0"],
+        ["keys", "--lookahead", "0ms"],
+        ["sweep", "--windows", "0"],
+    ] {
+        let out = koma().args(args).arg(bundled()).output().unwrap();
+        assert_eq!(out.status.code(), Some(1), "{args:?}");
+        assert!(
+            stderr_of(&out).contains("expected at least 1 frame or a duration above 0"),
+            "{}",
+            stderr_of(&out)
+        );
+    }
+    let out = koma()
+        .args(["keys", "--window", "2000"])
+        .arg(bundled())
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    assert!(
+        stderr_of(&out).contains("warning: the filter window (2000 frames, --window 2000) is longer than the file (994 frames)"),
+        "{}",
+        stderr_of(&out)
+    );
+}
