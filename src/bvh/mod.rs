@@ -155,7 +155,8 @@ pub fn parse(text: &str, file: &str) -> Result<Motion, BvhError> {
     let n = skeleton.channel_count();
     let mut values = Vec::with_capacity(header_frames.saturating_mul(n).min(text.len() / 2));
     let mut present = 0usize;
-    for line in p.lines.by_ref() {
+    let mut truncated = None;
+    while let Some(line) = p.lines.next() {
         p.line_no += 1;
         let start = values.len();
         for tok in line.split_ascii_whitespace() {
@@ -185,6 +186,13 @@ pub fn parse(text: &str, file: &str) -> Result<Motion, BvhError> {
         if got == 0 {
             continue;
         }
+        if got < n && p.lines.clone().all(|l| l.trim().is_empty()) {
+            // A last line cut mid-way (a recording killed mid-write, a copy cut short) is
+            // treated like a wrong `Frames:` count: warned about, and the complete frames used.
+            values.truncate(start);
+            truncated = Some((p.line_no, got));
+            break;
+        }
         if got != n {
             return Err(syntax(
                 file,
@@ -198,7 +206,14 @@ pub fn parse(text: &str, file: &str) -> Result<Motion, BvhError> {
         present += 1;
     }
     let mut warnings = Vec::new();
-    if present != header_frames {
+    if let Some((line, got)) = truncated {
+        warnings.push(format!(
+            "{file}:{line}: the last frame line is cut short ({got} of {n} values); using the {present} complete frame{}",
+            if present == 1 { "" } else { "s" }
+        ));
+    }
+    // A cut last line that the header counted is said once, above.
+    if present != header_frames && !(truncated.is_some() && header_frames == present + 1) {
         warnings.push(format!(
             "{file}: header says Frames: {header_frames} but {present} complete frame lines are present; using {present}"
         ));

@@ -46,11 +46,21 @@ pub(super) fn cmd_bake(
         .map(|f| f.to_string_lossy().to_string())
         .unwrap_or_default();
     let r = b.report(&m, &name);
+    if r.source_seconds < 1.0 / r.grid_fps {
+        eprintln!(
+            "warning: {} lasts {:.3} s, less than one grid frame ({:.3} s at {} fps): its frames share one drawing",
+            file.display(),
+            r.source_seconds,
+            1.0 / r.grid_fps,
+            r.grid_fps
+        );
+    }
     println!(
-        "{}: {:.2} s → {} drawings, {:.2} drawings/s (grid {} fps)",
+        "{}: {:.2} s → {} drawing{}, {:.2} drawings/s (grid {} fps)",
         file.display(),
         r.source_seconds,
         b.drawings.len(),
+        if b.drawings.len() == 1 { "" } else { "s" },
         r.drawings_per_second,
         r.grid_fps
     );
@@ -61,10 +71,11 @@ pub(super) fn cmd_bake(
             .map(|(h, n)| format!("{h}:{n}"))
             .collect();
         println!(
-            "  part {:<8} on {}  {:>4} drawings ({} keys)  {:.2}/s  holds {}",
+            "  part {:<8} on {}  {:>4} drawing{} ({} keys)  {:.2}/s  holds {}",
             p.part,
             p.on,
             p.drawings,
+            if p.drawings == 1 { "" } else { "s" },
             p.keys,
             p.drawings_per_second,
             hist.join(" ")

@@ -194,6 +194,9 @@ impl Baked {
             on: 1,
         };
         let end_g = grid.floor(self.source_seconds) + 1;
+        // A drawing is on screen for at least one grid frame: rates are per the longer of the
+        // file and one grid frame, so a 1-frame file is 1 drawing in 1/24 s, not in 0 s.
+        let shown_s = self.source_seconds.max(1.0 / self.grid_fps);
         let mut drawings = Vec::new();
         let mut parts = Vec::new();
         let mut all_hist = BTreeMap::new();
@@ -220,7 +223,7 @@ impl Baked {
                 on: self.parts.on[p],
                 drawings: mine.len(),
                 keys: mine.iter().filter(|d| d.kind == DrawingKind::Key).count(),
-                drawings_per_second: mine.len() as f64 / self.source_seconds.max(1e-9),
+                drawings_per_second: mine.len() as f64 / shown_s,
                 hold_histogram: hist,
             });
         }
@@ -230,9 +233,7 @@ impl Baked {
             file: file.to_string(),
             grid_fps: self.grid_fps,
             source_seconds: self.source_seconds,
-            drawings_per_second: total as f64
-                / self.parts.len().max(1) as f64
-                / self.source_seconds.max(1e-9),
+            drawings_per_second: total as f64 / self.parts.len().max(1) as f64 / shown_s,
             hold_histogram: all_hist,
             key_pose_error: key_pose_error(
                 source,

@@ -323,3 +323,22 @@ fn zero_and_overlong_windows_are_said() {
         stderr_of(&out)
     );
 }
+
+/// Item 8: tiny files give sane rates and words: a 1-frame file is one drawing for one grid
+/// frame, and a file shorter than a grid frame says its frames share one drawing.
+#[test]
+fn tiny_files_report_sane_rates() {
+    let dir = tempfile::tempdir().unwrap();
+    for frames in [1, 2] {
+        let f = two_joint_file(dir.path(), frames);
+        let out = koma().arg("bake").arg(&f).output().unwrap();
+        assert!(out.status.success(), "{}", stderr_of(&out));
+        let said = String::from_utf8_lossy(&out.stdout).to_string();
+        assert!(said.contains("→ 1 drawing, 24.00 drawings/s"), "{said}");
+        assert!(
+            stderr_of(&out).contains("less than one grid frame"),
+            "{}",
+            stderr_of(&out)
+        );
+    }
+}

@@ -38,14 +38,23 @@ fn truncated_in_the_hierarchy() {
     assert!(e.contains("unexpected end of file"), "{e}");
 }
 
+/// A last frame line cut mid-way is treated like a wrong `Frames:` count (issue 14, item 8):
+/// a warning naming the line, and the complete frames.
 #[test]
-fn truncated_in_a_frame_line() {
+fn truncated_in_the_last_frame_line() {
     let g = good();
+    let full = bvh::parse(&g, "take.bvh").unwrap().frames();
     let cut = &g[..g.len() - 200];
     let lines = cut.lines().count();
-    let e = err(cut.as_bytes());
-    assert!(e.starts_with(&format!("take.bvh:{lines}: frame ")), "{e}");
-    assert!(e.contains("values, expected 96"), "{e}");
+    let m = bvh::parse_bytes(cut.as_bytes(), "take.bvh").unwrap();
+    assert_eq!(m.frames(), full - 1);
+    let w = m.warnings.join("\n");
+    assert!(
+        w.contains(&format!(
+            "take.bvh:{lines}: the last frame line is cut short"
+        )),
+        "{w}"
+    );
 }
 
 #[test]
@@ -71,7 +80,9 @@ fn unclosed_joint_before_motion() {
 
 #[test]
 fn wrong_value_count() {
-    let text = "HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS 3 Zrotation Xrotation Yrotation\n}\nMOTION\nFrames: 2\nFrame Time: 0.01\n1 2 3\n1 2\n";
+    // A short line with a frame after it is damage, not a cut: an error (a cut last line
+    // only warns, see above).
+    let text = "HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS 3 Zrotation Xrotation Yrotation\n}\nMOTION\nFrames: 3\nFrame Time: 0.01\n1 2 3\n1 2\n1 2 3\n";
     assert_eq!(
         err(text.as_bytes()),
         "take.bvh:11: frame 1 has 2 values, expected 3 (one per channel)"
