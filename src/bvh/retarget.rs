@@ -42,6 +42,7 @@ pub const BONEMAPS: &[(&str, &str)] = &[
         include_str!("../../config/bonemaps/humanik.toml"),
     ),
     ("bandai", include_str!("../../config/bonemaps/bandai.toml")),
+    ("mixamo", include_str!("../../config/bonemaps/mixamo.toml")),
 ];
 
 #[derive(Debug, Clone, Deserialize)]
@@ -103,6 +104,23 @@ impl BoneMap {
             .collect()
     }
 
+    /// The shipped map of this name (`cmu`, `mixamo`, …; as listed in [`BONEMAPS`]).
+    pub fn named(name: &str) -> Option<BoneMap> {
+        BONEMAPS
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|(n, t)| BoneMap::parse(t, n).expect("shipped bone maps are valid"))
+    }
+
+    /// The names of the shipped maps, comma-separated.
+    pub fn shipped_names() -> String {
+        BONEMAPS
+            .iter()
+            .map(|(n, _)| *n)
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
+
     /// How many of the skeleton's joints this map knows.
     pub fn score(&self, sk: &Skeleton) -> usize {
         sk.joints
@@ -120,12 +138,11 @@ impl BoneMap {
             .expect("maps exist");
         let s = best.score(sk);
         if s * 2 < sk.joints.len() || s < 5 {
-            let names: Vec<&str> = BONEMAPS.iter().map(|(n, _)| *n).collect();
             return Err(RetargetError::NoMapFits {
                 best: best.family,
                 known: s,
                 joints: sk.joints.len(),
-                shipped: names.join(", "),
+                shipped: Self::shipped_names(),
             });
         }
         Ok(best)
@@ -369,7 +386,8 @@ mod tests {
 
     #[test]
     fn shipped_maps_parse() {
-        assert_eq!(BoneMap::shipped().len(), 5);
+        assert_eq!(BoneMap::shipped().len(), 6);
+        assert_eq!(BoneMap::named("mixamo").unwrap().family, "mixamo");
         assert_eq!(canonical("LeftUpperArm"), Some(-Vec3::X));
         assert_eq!(canonical("RightHand"), Some(Vec3::X));
         assert_eq!(canonical("Tail"), None);

@@ -82,9 +82,18 @@ pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
         f => bail!("--format: expected 'koma' or 'vmc', found '{f}'"),
     };
     let bonemap = match &a.bonemap {
+        // A file of that name first; otherwise a shipped map by name (`--bonemap mixamo`).
+        Some(p) if !p.exists() && p.to_str().and_then(BoneMap::named).is_some() => {
+            p.to_str().and_then(BoneMap::named)
+        }
         Some(p) => {
-            let text =
-                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            let text = std::fs::read_to_string(p).with_context(|| {
+                format!(
+                    "--bonemap {}: neither a file nor a shipped map ({})",
+                    p.display(),
+                    BoneMap::shipped_names()
+                )
+            })?;
             Some(BoneMap::parse(&text, &p.display().to_string())?)
         }
         None => None,

@@ -166,7 +166,8 @@ pub struct ReplayArgs {
     /// `koma` (lossless, any skeleton) or `vmc` (Unity bones and coordinates).
     #[arg(long, default_value = "koma")]
     pub format: String,
-    /// VMC: a bone map file (default: detected from the joint names; see config/bonemaps/).
+    /// VMC: a bone map, a shipped one by name (cmu, cmu-3dsmax, biovision, humanik, bandai,
+    /// mixamo) or a file like config/bonemaps/*.toml (default: detected from the joint names).
     #[arg(long)]
     pub bonemap: Option<PathBuf>,
     /// VMC: bundle size limit in bytes (0 = unbundled).

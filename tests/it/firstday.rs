@@ -342,3 +342,75 @@ fn tiny_files_report_sane_rates() {
         );
     }
 }
+
+/// Item 18: `--bonemap` takes the shipped maps by name, and Mixamo's `mixamorig:` names are
+/// detected and retargeted like the HumanIK-like names behind the prefix.
+#[test]
+fn shipped_bone_maps_by_name_and_mixamo() {
+    use koma::bvh::retarget::{BoneMap, Retarget};
+    let dir = tempfile::tempdir().unwrap();
+    let plain = crate::common::shared_data().join("bvh/pymo_AV_8Walk_Meredith_HVHA_Rep1.bvh");
+    let text = std::fs::read_to_string(&plain).unwrap();
+    let mixamo: String = text
+        .lines()
+        .map(|l| {
+            let t = l.trim_start();
+            let indent = &l[..l.len() - t.len()];
+            match t.split_once(' ') {
+                Some((kw @ ("ROOT" | "JOINT"), name)) => {
+                    format!("{indent}{kw} mixamorig:{}\n", name.trim())
+                }
+                _ => format!("{l}\n"),
+            }
+        })
+        .collect();
+    let mix = dir.path().join("mixamo_walk.bvh");
+    std::fs::write(&mix, &mixamo).unwrap();
+    let m = koma::bvh::read_file(&mix).unwrap();
+    assert!(m.skeleton.joints[0].name.starts_with("mixamorig:"));
+    let map = BoneMap::detect(&m.skeleton).unwrap();
+    assert_eq!(map.family, "mixamo");
+    let rt = Retarget::new(&m.skeleton, &map).unwrap();
+    let p = koma::bvh::read_file(&plain).unwrap();
+    let humanik = Retarget::new(&p.skeleton, &BoneMap::detect(&p.skeleton).unwrap()).unwrap();
+    assert_eq!(rt.names().count(), humanik.names().count());
+    assert!(rt.names().count() >= 15);
+
+    let rx = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let to = rx.local_addr().unwrap().to_string();
+    for (file, map) in [
+        (mix.clone(), "mixamo"),
+        (bundled(), "cmu-3dsmax"),
+        (bundled(), "cmu"),
+    ] {
+        let out = koma()
+            .arg("replay")
+            .arg(&file)
+            .args([
+                "--format",
+                "vmc",
+                "--bonemap",
+                map,
+                "--to",
+                &to,
+                "--speed",
+                "0",
+                "--frames",
+                "3",
+            ])
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{map}: {}", stderr_of(&out));
+    }
+    let out = koma()
+        .arg("replay")
+        .arg(bundled())
+        .args(["--format", "vmc", "--bonemap", "nosuch", "--to", &to])
+        .output()
+        .unwrap();
+    assert!(
+        stderr_of(&out).contains("neither a file nor a shipped map (cmu, cmu-3dsmax"),
+        "{}",
+        stderr_of(&out)
+    );
+}
