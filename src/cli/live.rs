@@ -8,6 +8,7 @@ use anyhow::{bail, Context, Result};
 
 use super::{load, ReplayArgs};
 use crate::bvh::retarget::BoneMap;
+use crate::core::settings;
 use crate::peers::replay::Format;
 use crate::runtime::{cancel_on_signals, init_tracing, runtime};
 
@@ -72,6 +73,23 @@ pub(super) fn cmd_run(config: Option<&Path>) -> Result<()> {
     })
 }
 
+/// `host:port` to one address: a host name is looked up, IPv4 preferred (the daemon binds
+/// 127.0.0.1, and `localhost` often resolves to ::1 first).
+pub(super) fn resolve_target(to: &str) -> Result<SocketAddr> {
+    use std::net::ToSocketAddrs;
+    let all: Vec<SocketAddr> = to
+        .to_socket_addrs()
+        .with_context(|| {
+            format!("--to {to}: expected host:port (127.0.0.1:39541, localhost:39541)")
+        })?
+        .collect();
+    all.iter()
+        .find(|a| a.is_ipv4())
+        .or(all.first())
+        .copied()
+        .with_context(|| format!("--to {to}: the name has no address"))
+}
+
 /// `koma replay`: the format and bone map from the options, then the paced send.
 pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
     let format = match a.format.as_str() {
@@ -98,6 +116,10 @@ pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
         }
         None => None,
     };
+    let target = resolve_target(a.to.as_deref().unwrap_or(match format {
+        Format::KomaOsc => settings::ports::KOMA_INPUT,
+        Format::Vmc { .. } => settings::ports::VMC_INPUT,
+    }))?;
     let file = &a.file;
     let m = load(file)?;
     let stream = a.stream.clone().unwrap_or_else(|| {
@@ -107,7 +129,7 @@ pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
     });
     let opts = crate::peers::replay::ReplayOptions {
         format,
-        target: a.to,
+        target,
         stream,
         speed: a.speed,
         looped: a.looped,

@@ -160,9 +160,10 @@ pub enum Command {
 #[derive(Args, Debug, Clone)]
 pub struct ReplayArgs {
     pub file: PathBuf,
-    /// Where to send (the daemon's koma input).
-    #[arg(long, default_value = settings::ports::KOMA_INPUT)]
-    pub to: SocketAddr,
+    /// Where to send, `host:port` (`localhost:39541` works): default the daemon's input for
+    /// the format — koma 127.0.0.1:39543, vmc 127.0.0.1:39541.
+    #[arg(long)]
+    pub to: Option<String>,
     /// `koma` (lossless, any skeleton) or `vmc` (Unity bones and coordinates).
     #[arg(long, default_value = "koma")]
     pub format: String,

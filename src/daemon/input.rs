@@ -31,8 +31,9 @@ pub(crate) struct InputTask {
     pub(crate) bus: Bus,
     pub(crate) streams: HashMap<String, Stream>,
     pub(crate) refused_logged: bool,
-    /// Which limits have been logged (each is logged once, counted always).
-    pub(crate) limit_logged: [bool; 4],
+    /// Which limits have been logged (each is logged once, counted always); the last is the
+    /// wrong protocol's warning.
+    pub(crate) limit_logged: [bool; 5],
     /// What a VMC datagram hands on after its walk (kept to reuse its buffer).
     pub(crate) vmc_pending: Vec<VmcPending>,
 }
@@ -168,6 +169,7 @@ impl InputTask {
         // assembler lives in the stream they go to.
         let mut pending = std::mem::take(&mut self.vmc_pending);
         let (counters, mut malformed, mut over) = (&*self.bus.counters, 0, false);
+        let mut koma_here = false;
         asm.datagram(bytes, self.limits.max_messages, &mut |e| match e {
             Assembled::Frame(a) => {
                 let mut v = Vec::with_capacity(a.names.len() * POSITION_QUAT.len());
@@ -181,6 +183,7 @@ impl InputTask {
                 }
                 Handled::Unknown => {
                     counters.unknown_address.fetch_add(1, Relaxed);
+                    koma_here |= message.addr.starts_with("/koma/");
                 }
                 Handled::Other => {
                     pending.push(VmcPending::Passthrough(bytes.slice_ref(message.raw)))
@@ -213,15 +216,23 @@ impl InputTask {
         if self.bus.counters.joints_refused.load(Relaxed) > 0 {
             self.log_once(3, "bones beyond limits.max_joints refused (logged once)");
         }
+        if koma_here {
+            self.log_once(
+                4,
+                "koma's own messages (/koma/...) arrive on this VMC input and are dropped: send them to a koma input (type = \"koma\", default 127.0.0.1:39543), or replay with --format vmc (logged once)",
+            );
+        }
     }
 
     fn koma_datagram(&mut self, bytes: &Bytes, from: SocketAddr, now: Instant) {
         let mut values = Vec::new();
         let max_messages = self.limits.max_messages;
+        let mut unknown = false;
         koma_osc::datagram(bytes, max_messages, &mut |d| match d {
             Decoded::Message(msg) => self.koma_message(msg, from, now, &mut values),
             Decoded::Rejected(KomaMsgError::UnknownAddress) => {
                 self.bus.counters.unknown_address.fetch_add(1, Relaxed);
+                unknown = true;
             }
             Decoded::Rejected(KomaMsgError::WrongTypes) | Decoded::Malformed(_) => {
                 self.bus.counters.malformed.fetch_add(1, Relaxed);
@@ -234,6 +245,13 @@ impl InputTask {
                 );
             }
         });
+        // Looked for only in a datagram with unknown addresses, until said once.
+        if unknown && !self.limit_logged[4] && bytes.windows(5).any(|w| w == b"/VMC/") {
+            self.log_once(
+                4,
+                "VMC messages (/VMC/...) arrive on this koma input and are dropped: send them to a VMC input (type = \"vmc\", default 127.0.0.1:39541) (logged once)",
+            );
+        }
     }
 
     fn koma_message(

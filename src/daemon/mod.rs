@@ -179,7 +179,7 @@ pub async fn run_with(
             },
             streams: HashMap::new(),
             refused_logged: false,
-            limit_logged: [false; 4],
+            limit_logged: [false; 5],
             vmc_pending: Vec::new(),
         };
         tracker.spawn(task.run(sock, ctl_tx.subscribe(), shutdown.clone()));

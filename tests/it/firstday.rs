@@ -414,3 +414,93 @@ fn shipped_bone_maps_by_name_and_mixamo() {
         stderr_of(&out)
     );
 }
+
+/// Item 12: replay's default target follows the format, `--to` takes host names.
+#[test]
+fn replay_target_follows_the_format_and_takes_host_names() {
+    for (format, port) in [("vmc", "127.0.0.1:39541"), ("koma", "127.0.0.1:39543")] {
+        let out = koma()
+            .arg("replay")
+            .arg(bundled())
+            .args(["--format", format, "--speed", "0", "--frames", "1"])
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", stderr_of(&out));
+        assert!(
+            stderr_of(&out).contains(&format!("→ {port}")),
+            "{}",
+            stderr_of(&out)
+        );
+    }
+    let rx = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    rx.set_read_timeout(Some(std::time::Duration::from_secs(10)))
+        .unwrap();
+    let to = format!("localhost:{}", rx.local_addr().unwrap().port());
+    let out = koma()
+        .arg("replay")
+        .arg(bundled())
+        .args(["--to", &to, "--speed", "0", "--frames", "2"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", stderr_of(&out));
+    let mut buf = [0u8; 65536];
+    assert!(rx.recv(&mut buf).unwrap() > 0);
+}
+
+/// Item 12: the wrong protocol on an input is said once, naming the right port.
+#[test]
+fn wrong_protocol_on_an_input_is_said_once() {
+    use std::io::{BufRead, Read};
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("k.toml");
+    std::fs::write(
+        &cfg,
+        "[control]\nenabled = false\n[[inputs]]\ntype = \"vmc\"\nbind = \"127.0.0.1:0\"\n[[inputs]]\ntype = \"koma\"\nbind = \"127.0.0.1:0\"\n[[outputs]]\ntype = \"events\"\ntarget = \"127.0.0.1:9\"\n",
+    )
+    .unwrap();
+    let mut child = std::process::Command::new(assert_cmd::cargo::cargo_bin("koma"))
+        .arg("run")
+        .arg("--config")
+        .arg(&cfg)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut err = std::io::BufReader::new(child.stderr.take().unwrap());
+    let mut binds = Vec::new();
+    let mut log = String::new();
+    while binds.len() < 2 {
+        let mut line = String::new();
+        assert!(err.read_line(&mut line).unwrap() > 0, "{log}");
+        if let Some(b) = line.split("bind=").nth(1) {
+            binds.push(b.trim().to_string());
+        }
+        log.push_str(&line);
+    }
+    // koma's messages to the VMC input, VMC to the koma input, several frames each.
+    for (format, to) in [("koma", &binds[0]), ("vmc", &binds[1])] {
+        let out = koma()
+            .arg("replay")
+            .arg(bundled())
+            .args([
+                "--format", format, "--to", to, "--speed", "0", "--frames", "20",
+            ])
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", stderr_of(&out));
+    }
+    while !(log.contains("arrive on this VMC input") && log.contains("arrive on this koma input")) {
+        let mut line = String::new();
+        assert!(err.read_line(&mut line).unwrap() > 0, "{log}");
+        log.push_str(&line);
+    }
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    err.read_to_string(&mut log).unwrap();
+    child.wait().unwrap();
+    assert_eq!(log.matches("arrive on this VMC input").count(), 1, "{log}");
+    assert_eq!(log.matches("arrive on this koma input").count(), 1, "{log}");
+    assert!(
+        log.contains("default 127.0.0.1:39543") && log.contains("default 127.0.0.1:39541"),
+        "{log}"
+    );
+}
