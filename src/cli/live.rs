@@ -138,11 +138,13 @@ pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
         end: true,
     };
     let rt = runtime()?;
+    let mut refused = 0usize;
     let sent = rt.block_on(async {
         let token = tokio_util::sync::CancellationToken::new();
         cancel_on_signals(token.clone());
         crate::peers::replay::replay_with(&m, &opts, bonemap.as_ref(), token, |p| {
             use std::io::Write;
+            refused = p.refused;
             let total = if p.total == usize::MAX {
                 "∞".to_string()
             } else {
@@ -161,7 +163,22 @@ pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
         .await
     })?;
     eprintln!();
-    println!("sent {sent} frames");
+    if refused > 0 {
+        eprintln!(
+            "warning: {} refused {refused} datagram{} (ICMP port unreachable): nothing is listening there — is `koma run` running, with an input of this format on that port?",
+            opts.target,
+            if refused == 1 { "" } else { "s" }
+        );
+    }
+    println!(
+        "sent {sent} frames to {} (UDP: delivery is not confirmed{})",
+        opts.target,
+        if refused > 0 {
+            "; refused, see above"
+        } else {
+            ""
+        }
+    );
     Ok(())
 }
 

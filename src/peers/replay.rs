@@ -48,6 +48,8 @@ pub struct Progress {
     pub sent: usize,
     pub total: usize,
     pub elapsed: Duration,
+    /// Datagrams the receiver refused (ICMP port unreachable: nothing listens there).
+    pub refused: usize,
 }
 
 /// Sends the motion; returns frames sent. Stops cleanly (with `/koma/end`) on cancel.
@@ -90,12 +92,16 @@ pub async fn replay_with(
         "[::]:0".parse()?
     };
     let sock = UdpSocket::bind(local).await?;
+    // Connected, so an ICMP "port unreachable" from the target comes back as a refused send
+    // and the user hears that nothing listens there.
+    sock.connect(o.target).await?;
+    let mut refused = 0usize;
     let hierarchy = koma_osc::hierarchy_text(&m.skeleton);
     let mut buf = Vec::new();
     let mut vmc = match o.format {
         Format::KomaOsc => {
             koma_osc::encode_skeleton(&mut buf, &o.stream, m.frame_time, &hierarchy);
-            sock.send_to(&buf, o.target).await?;
+            send(&sock, &buf, &mut refused).await?;
             None
         }
         Format::Vmc { bundle_bytes } => {
@@ -154,7 +160,7 @@ pub async fn replay_with(
                 None => {
                     if last_skeleton.elapsed() >= Duration::from_secs(1) {
                         koma_osc::encode_skeleton(&mut buf, &o.stream, m.frame_time, &hierarchy);
-                        sock.send_to(&buf, o.target).await?;
+                        send(&sock, &buf, &mut refused).await?;
                         last_skeleton = Instant::now();
                     }
                     koma_osc::encode_frame(
@@ -164,12 +170,12 @@ pub async fn replay_with(
                         sent as f64 * m.frame_time,
                         m.frame(f),
                     );
-                    sock.send_to(&buf, o.target).await?;
+                    send(&sock, &buf, &mut refused).await?;
                 }
                 Some(v) => {
                     v.frame(m, f, sent as f64 * m.frame_time);
                     for d in &v.dgrams {
-                        sock.send_to(d, o.target).await?;
+                        send(&sock, d, &mut refused).await?;
                     }
                 }
             }
@@ -181,6 +187,7 @@ pub async fn replay_with(
                     sent,
                     total,
                     elapsed: t0.elapsed(),
+                    refused,
                 });
             }
         }
@@ -190,14 +197,28 @@ pub async fn replay_with(
     }
     if o.end && vmc.is_none() {
         koma_osc::encode_end(&mut buf, &o.stream);
-        sock.send_to(&buf, o.target).await?;
+        send(&sock, &buf, &mut refused).await?;
     }
     progress(Progress {
         sent,
         total,
         elapsed: t0.elapsed(),
+        refused,
     });
     Ok(sent)
+}
+
+/// One datagram to the connected target; a refusal is counted, not an error (the receiver
+/// may start later).
+async fn send(sock: &UdpSocket, bytes: &[u8], refused: &mut usize) -> Result<()> {
+    match sock.send(bytes).await {
+        Ok(_) => Ok(()),
+        Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => {
+            *refused += 1;
+            Ok(())
+        }
+        Err(e) => Err(e.into()),
+    }
 }
 
 struct VmcState {

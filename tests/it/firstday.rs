@@ -504,3 +504,33 @@ fn wrong_protocol_on_an_input_is_said_once() {
         "{log}"
     );
 }
+
+/// Item 13: replay to a port where nothing listens says so.
+#[test]
+fn replay_to_nothing_says_so() {
+    // A port just freed: nothing listens there.
+    let port = std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let out = koma()
+        .arg("replay")
+        .arg(bundled())
+        .args([
+            "--to",
+            &format!("127.0.0.1:{port}"),
+            "--speed",
+            "0",
+            "--frames",
+            "50",
+        ])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", stderr_of(&out));
+    assert!(
+        stderr_of(&out).contains("(ICMP port unreachable): nothing is listening there"),
+        "{}",
+        stderr_of(&out)
+    );
+}
