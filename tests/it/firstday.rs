@@ -534,3 +534,40 @@ fn replay_to_nothing_says_so() {
         stderr_of(&out)
     );
 }
+
+/// Item 14: monitor says silence every few seconds and ends with a summary, and Ctrl-C ends
+/// it cleanly with exit 0, as replay.
+#[test]
+fn monitor_says_silence_and_sums_up() {
+    use std::io::BufRead;
+    let sock = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut out = Vec::new();
+    koma::peers::monitor::listen(
+        sock,
+        Some(0.75),
+        std::time::Duration::from_millis(200),
+        &mut out,
+    )
+    .unwrap();
+    let out = String::from_utf8(out).unwrap();
+    assert!(
+        out.matches("nothing arrived on 127.0.0.1:").count() >= 2,
+        "{out}"
+    );
+    assert!(out.contains("summary: nothing arrived in "), "{out}");
+
+    let mut child = std::process::Command::new(assert_cmd::cargo::cargo_bin("koma"))
+        .args(["monitor", "--bind", "127.0.0.1:0"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut err = std::io::BufReader::new(child.stderr.take().unwrap());
+    let mut line = String::new();
+    err.read_line(&mut line).unwrap();
+    assert!(line.contains("listening on 127.0.0.1:"), "{line}");
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(0));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("summary: nothing arrived"));
+}
