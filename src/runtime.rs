@@ -1,6 +1,6 @@
-//! The process around an async command: the tokio runtime, tracing to stderr, and
-//! cancellation on SIGINT/SIGTERM. Shared by the command line and the demo (neither borrows
-//! it from the other).
+//! The process around an async command: the tokio runtime, tracing to stderr, cancellation
+//! on SIGINT/SIGTERM, and the progress display. Shared by the command line and the demo
+//! (neither borrows it from the other).
 
 use anyhow::Result;
 use tokio_util::sync::CancellationToken;
@@ -50,4 +50,58 @@ pub fn cancel_on_signals(token: CancellationToken) {
         let _ = tokio::signal::ctrl_c().await;
         token.cancel();
     });
+}
+
+/// Progress of a long command on stderr: an indicatif bar redrawn in place when stderr is a
+/// terminal; otherwise (a log file, CI) a plain line every [`PLAIN_EVERY`], so a 12 s replay
+/// writes a couple of lines rather than a hundred.
+pub struct ProgressOut {
+    bar: Option<indicatif::ProgressBar>,
+    last_plain: std::time::Instant,
+}
+
+/// How often a plain progress line is written when stderr is not a terminal.
+pub const PLAIN_EVERY: std::time::Duration = std::time::Duration::from_secs(5);
+
+impl ProgressOut {
+    /// `total`: the length of the bar (`None`: unbounded, a spinner).
+    pub fn new(total: Option<u64>) -> ProgressOut {
+        use std::io::IsTerminal;
+        let bar = std::io::stderr().is_terminal().then(|| {
+            let (bar, template) = match total {
+                Some(n) => (indicatif::ProgressBar::new(n), "{bar:30} {msg}"),
+                None => (indicatif::ProgressBar::new_spinner(), "{spinner} {msg}"),
+            };
+            if let Ok(style) = indicatif::ProgressStyle::with_template(template) {
+                bar.set_style(style);
+            }
+            bar
+        });
+        ProgressOut {
+            bar,
+            last_plain: std::time::Instant::now(),
+        }
+    }
+
+    /// The position and the line describing it.
+    pub fn update(&mut self, position: u64, message: impl FnOnce() -> String) {
+        match &self.bar {
+            Some(bar) => {
+                bar.set_position(position);
+                bar.set_message(message());
+            }
+            None if self.last_plain.elapsed() >= PLAIN_EVERY => {
+                self.last_plain = std::time::Instant::now();
+                eprintln!("{}", message());
+            }
+            None => {}
+        }
+    }
+
+    /// Removes the bar (its final state is for the caller's summary to say).
+    pub fn finish(&self) {
+        if let Some(bar) = &self.bar {
+            bar.finish_and_clear();
+        }
+    }
 }

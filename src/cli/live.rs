@@ -10,7 +10,7 @@ use super::{load, ReplayArgs};
 use crate::bvh::retarget::BoneMap;
 use crate::core::settings;
 use crate::peers::replay::Format;
-use crate::runtime::{cancel_on_signals, init_tracing, runtime};
+use crate::runtime::{cancel_on_signals, init_tracing, runtime, ProgressOut};
 
 pub(super) fn load_config(path: Option<&Path>) -> Result<crate::daemon::config::Config> {
     match path {
@@ -139,30 +139,33 @@ pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
     };
     let rt = runtime()?;
     let mut refused = 0usize;
+    let avail = m.frames().saturating_sub(opts.start);
+    let total = (!opts.looped).then(|| opts.frames.map_or(avail, |n| n.min(avail)) as u64);
+    let mut shown = ProgressOut::new(total);
     let sent = rt.block_on(async {
         let token = tokio_util::sync::CancellationToken::new();
         cancel_on_signals(token.clone());
         crate::peers::replay::replay_with(&m, &opts, bonemap.as_ref(), token, |p| {
-            use std::io::Write;
             refused = p.refused;
-            let total = if p.total == usize::MAX {
-                "∞".to_string()
-            } else {
-                p.total.to_string()
-            };
-            eprint!(
-                "\r{} → {}: {}/{} frames, {:.1} s   ",
-                opts.stream,
-                opts.target,
-                p.sent,
-                total,
-                p.elapsed.as_secs_f64()
-            );
-            let _ = std::io::stderr().flush();
+            shown.update(p.sent as u64, || {
+                let total = if p.total == usize::MAX {
+                    "∞".to_string()
+                } else {
+                    p.total.to_string()
+                };
+                format!(
+                    "{} → {}: {}/{} frames, {:.1} s",
+                    opts.stream,
+                    opts.target,
+                    p.sent,
+                    total,
+                    p.elapsed.as_secs_f64()
+                )
+            });
         })
         .await
     })?;
-    eprintln!();
+    shown.finish();
     if refused > 0 {
         eprintln!(
             "warning: {} refused {refused} datagram{} (ICMP port unreachable): nothing is listening there — is `koma run` running, with an input of this format on that port?",
@@ -171,7 +174,8 @@ pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
         );
     }
     println!(
-        "sent {sent} frames to {} (UDP: delivery is not confirmed{})",
+        "{}: sent {sent} frames to {} (UDP: delivery is not confirmed{})",
+        opts.stream,
         opts.target,
         if refused > 0 {
             "; refused, see above"

@@ -95,23 +95,27 @@ pub fn run(o: &DemoOptions) -> Result<()> {
             frames: None,
             end: true,
         };
+        let mut shown = (!quiet).then(|| crate::runtime::ProgressOut::new(Some(m.frames() as u64)));
         let sent = replay(&m, &opts, token.clone(), |p| {
-            if !quiet {
-                use std::io::Write;
-                // Drawings per second of the take (not of the wall clock, at --speed ≠ 1).
-                let secs = (p.sent as f64 * frame_time).max(1e-3);
-                eprint!(
-                    "\r  {:>4}/{} frames   {:>4} keys   {:>4} drawings ({:.1}/s)   ",
-                    p.sent,
-                    p.total,
-                    c.keys_out.load(Relaxed),
-                    c.drawings_out.load(Relaxed),
-                    c.drawings_out.load(Relaxed) as f64 / secs
-                );
-                let _ = std::io::stderr().flush();
+            if let Some(shown) = shown.as_mut() {
+                shown.update(p.sent as u64, || {
+                    // Drawings per second of the take (not of the wall clock, at --speed ≠ 1).
+                    let secs = (p.sent as f64 * frame_time).max(1e-3);
+                    format!(
+                        "  {:>4}/{} frames   {:>4} keys   {:>4} drawings ({:.1}/s)",
+                        p.sent,
+                        p.total,
+                        c.keys_out.load(Relaxed),
+                        c.drawings_out.load(Relaxed),
+                        c.drawings_out.load(Relaxed) as f64 / secs
+                    )
+                });
             }
         })
         .await?;
+        if let Some(shown) = &shown {
+            shown.finish();
+        }
         // The stream ends when its /koma/end is processed; then stop the daemon.
         let deadline = Instant::now() + Duration::from_secs(5);
         while counters.streams_ended.load(Relaxed) == 0
@@ -124,10 +128,9 @@ pub fn run(o: &DemoOptions) -> Result<()> {
         daemon.await??;
         if !quiet {
             eprintln!(
-                "\r  {sent}/{sent} frames   {} keys   {} drawings — stream finished{}",
+                "  {sent}/{sent} frames   {} keys   {} drawings — stream finished",
                 counters.keys_out.load(Relaxed),
-                counters.drawings_out.load(Relaxed),
-                " ".repeat(20)
+                counters.drawings_out.load(Relaxed)
             );
         }
         anyhow::Ok(())

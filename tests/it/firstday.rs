@@ -426,11 +426,8 @@ fn replay_target_follows_the_format_and_takes_host_names() {
             .output()
             .unwrap();
         assert!(out.status.success(), "{}", stderr_of(&out));
-        assert!(
-            stderr_of(&out).contains(&format!("→ {port}")),
-            "{}",
-            stderr_of(&out)
-        );
+        let said = String::from_utf8_lossy(&out.stdout).to_string();
+        assert!(said.contains(&format!("frames to {port}")), "{said}");
     }
     let rx = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     rx.set_read_timeout(Some(std::time::Duration::from_secs(10)))
@@ -570,4 +567,27 @@ fn monitor_says_silence_and_sums_up() {
     let out = child.wait_with_output().unwrap();
     assert_eq!(out.status.code(), Some(0));
     assert!(String::from_utf8_lossy(&out.stdout).contains("summary: nothing arrived"));
+}
+
+/// Item 15: off a terminal, progress is a plain line now and then, never a stream of `\r`
+/// redraws.
+#[test]
+fn progress_off_a_terminal_is_plain_and_rare() {
+    let rx = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let out = koma()
+        .arg("replay")
+        .arg(bundled())
+        .args([
+            "--to",
+            &rx.local_addr().unwrap().to_string(),
+            "--speed",
+            "8",
+        ])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", stderr_of(&out));
+    let err = stderr_of(&out);
+    assert!(!err.contains('\r'), "{err:?}");
+    assert!(err.lines().count() <= 2, "{err}");
+    assert!(String::from_utf8_lossy(&out.stdout).contains("sent 994 frames"));
 }
