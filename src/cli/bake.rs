@@ -18,6 +18,7 @@ pub(super) fn cmd_bake(
     output: &Path,
     out_fps: &str,
     report: Option<&Path>,
+    json: bool,
     cfg: &PipelineConfig,
 ) -> Result<()> {
     let m = load(file)?;
@@ -46,6 +47,25 @@ pub(super) fn cmd_bake(
         .map(|f| f.to_string_lossy().to_string())
         .unwrap_or_default();
     let r = b.report(&m, &name);
+    if json {
+        if let Some(rp) = report {
+            std::fs::write(rp, serde_json::to_string_pretty(&r)?)
+                .with_context(|| format!("writing {}", rp.display()))?;
+        }
+        let mut v = serde_json::to_value(&r)?;
+        if let Some(o) = v.as_object_mut() {
+            o.remove("drawings");
+            o.insert("output".into(), output.display().to_string().into());
+            o.insert("output_frames".into(), b.motion.frames().into());
+            o.insert("output_frame_time".into(), b.motion.frame_time.into());
+            o.insert(
+                "report".into(),
+                report.map(|p| p.display().to_string()).into(),
+            );
+        }
+        println!("{}", serde_json::to_string(&v)?);
+        return Ok(());
+    }
     if r.source_seconds < 1.0 / r.grid_fps {
         eprintln!(
             "warning: {} lasts {:.3} s, less than one grid frame ({:.3} s at {} fps): its frames share one drawing",

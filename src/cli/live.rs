@@ -173,6 +173,18 @@ pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
             if refused == 1 { "" } else { "s" }
         );
     }
+    if a.json {
+        let v = serde_json::json!({
+            "file": file.display().to_string(),
+            "stream": opts.stream,
+            "target": opts.target.to_string(),
+            "format": a.format,
+            "frames_sent": sent,
+            "refused_datagrams": refused,
+        });
+        println!("{v}");
+        return Ok(());
+    }
     println!(
         "{}: sent {sent} frames to {} (UDP: delivery is not confirmed{})",
         opts.stream,

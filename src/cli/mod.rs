@@ -149,6 +149,10 @@ pub enum Command {
         /// Write the drawing report (JSON) here.
         #[arg(long)]
         report: Option<PathBuf>,
+        /// Print a JSON summary (the report without its drawing list, and the output path)
+        /// instead of the text.
+        #[arg(long)]
+        json: bool,
         #[command(flatten)]
         timing: TimingArgs,
         #[command(flatten)]
@@ -189,6 +193,9 @@ pub struct ReplayArgs {
     /// Stream id (default: the file name).
     #[arg(long)]
     pub stream: Option<String>,
+    /// Print a JSON summary on stdout at the end instead of the text line.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Entry point of the binary.
@@ -295,6 +302,7 @@ pub fn run(cli: Cli) -> Result<()> {
             output,
             out_fps,
             report,
+            json,
             timing,
             detect,
         } => {
@@ -313,6 +321,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 &output,
                 &out_fps,
                 report.as_deref(),
+                json,
                 &timing.config(detect.params()?)?,
             )
         }

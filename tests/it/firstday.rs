@@ -591,3 +591,51 @@ fn progress_off_a_terminal_is_plain_and_rare() {
     assert!(err.lines().count() <= 2, "{err}");
     assert!(String::from_utf8_lossy(&out.stdout).contains("sent 994 frames"));
 }
+
+/// Item 16: bake, replay and score print one JSON document with `--json`.
+#[test]
+fn bake_replay_and_score_print_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let baked = dir.path().join("b.bvh");
+    let out = koma()
+        .arg("bake")
+        .arg(bundled())
+        .arg("-o")
+        .arg(&baked)
+        .arg("--json")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", stderr_of(&out));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["output"], baked.display().to_string());
+    assert!(v["drawings_per_second"].as_f64().unwrap() > 1.0);
+    assert!(v.get("drawings").is_none() && v["parts"].is_array());
+    let out = koma()
+        .arg("score")
+        .arg(bundled())
+        .arg(&baked)
+        .arg("--json")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", stderr_of(&out));
+    let _: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let rx = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let out = koma()
+        .arg("replay")
+        .arg(bundled())
+        .args([
+            "--to",
+            &rx.local_addr().unwrap().to_string(),
+            "--speed",
+            "0",
+            "--frames",
+            "5",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", stderr_of(&out));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["frames_sent"], 5);
+    assert_eq!(v["refused_datagrams"], 0);
+}
