@@ -639,3 +639,16 @@ fn bake_replay_and_score_print_json() {
     assert_eq!(v["frames_sent"], 5);
     assert_eq!(v["refused_datagrams"], 0);
 }
+
+/// Item 21: the README's exit codes — errors 1, a command line that does not parse 2.
+#[test]
+fn exit_codes_are_as_the_readme_says() {
+    let out = koma().args(["keys", "nope.bvh"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let out = koma().args(["keys", "--no-such-option"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let readme =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap();
+    assert!(readme.contains("exits 2") && readme.contains("with exit code 1"));
+    assert!(!readme.contains("(`KOMA_LOG=info`)"));
+}
