@@ -652,3 +652,27 @@ fn exit_codes_are_as_the_readme_says() {
     assert!(readme.contains("exits 2") && readme.contains("with exit code 1"));
     assert!(!readme.contains("(`KOMA_LOG=info`)"));
 }
+
+/// Item 23: every configuration in the README's "Connecting real apps" is valid.
+#[test]
+fn connecting_real_apps_configs_are_valid() {
+    let readme =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap();
+    let sec = readme
+        .split("## Connecting real apps")
+        .nth(1)
+        .unwrap()
+        .split("\n## ")
+        .next()
+        .unwrap();
+    let blocks: Vec<&str> = sec
+        .split("```toml\n")
+        .skip(1)
+        .map(|b| b.split("```").next().unwrap())
+        .collect();
+    assert_eq!(blocks.len(), 4);
+    for b in blocks {
+        let c = koma::daemon::config::Config::from_toml(b).unwrap_or_else(|e| panic!("{e}\n{b}"));
+        assert!(!c.inputs.is_empty() && !c.outputs.is_empty());
+    }
+}
