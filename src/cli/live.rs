@@ -18,8 +18,16 @@ pub(super) fn load_config(path: Option<&Path>) -> Result<crate::daemon::config::
         Some(p) => {
             let text =
                 std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-            crate::daemon::config::Config::from_toml(&text)
-                .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))
+            let mut c = crate::daemon::config::Config::from_toml(&text)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+            // A relative parts path is the config file's neighbour, wherever koma runs from.
+            if let Some(parts) = &c.pipeline.parts {
+                if parts.is_relative() && !crate::core::parts::PartsFile::is_shipped(parts) {
+                    let dir = p.parent().unwrap_or(Path::new(""));
+                    c.pipeline.parts = Some(dir.join(parts));
+                }
+            }
+            Ok(c)
         }
     }
 }
@@ -43,6 +51,9 @@ pub(super) fn cmd_check_config(file: &Path) -> Result<()> {
 pub(super) fn cmd_run(config: Option<&Path>) -> Result<()> {
     init_tracing();
     let cfg = load_config(config)?;
+    // The parts file is read before anything listens, so a missing one stops `koma run`
+    // before it says "listening".
+    cfg.pipeline.load().context("pipeline.parts")?;
     let rt = runtime()?;
     rt.block_on(async move {
         // Signals are handled from before "listening", so a Ctrl-C right after it stops

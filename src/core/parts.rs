@@ -35,10 +35,35 @@ pub struct PartsFile {
     pub part: Vec<PartSpec>,
 }
 
+/// The shipped parts files, by name: `--parts standard` (or `parts = "standard"`) is
+/// config/parts.toml, embedded, so it works from any folder.
+pub const SHIPPED_PARTS: &[(&str, &str)] = &[("standard", include_str!("../../config/parts.toml"))];
+
 impl PartsFile {
+    /// A shipped parts file by name ([`SHIPPED_PARTS`]), or a file.
+    pub fn is_shipped(path: &std::path::Path) -> bool {
+        !path.exists() && SHIPPED_PARTS.iter().any(|(n, _)| path.as_os_str() == *n)
+    }
+
+    /// Reads a parts file: a file of that name first, else a shipped one by name.
     pub fn load(path: &std::path::Path) -> Result<PartsFile> {
-        let text =
-            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let shipped = SHIPPED_PARTS
+            .iter()
+            .find(|(n, _)| path.as_os_str() == *n && !path.exists());
+        let text = match shipped {
+            Some((_, t)) => t.to_string(),
+            None => std::fs::read_to_string(path).with_context(|| {
+                format!(
+                    "reading {} (a parts file, or a shipped one by name: {})",
+                    path.display(),
+                    SHIPPED_PARTS
+                        .iter()
+                        .map(|(n, _)| *n)
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )
+            })?,
+        };
         let f: PartsFile = toml::from_str(&text).with_context(|| format!("{}", path.display()))?;
         if f.part.is_empty() {
             bail!("{}: no [[part]] tables", path.display());

@@ -676,3 +676,47 @@ fn connecting_real_apps_configs_are_valid() {
         assert!(!c.inputs.is_empty() && !c.outputs.is_empty());
     }
 }
+
+/// Item 17: the shipped config documents every output; a parts path is the config file's
+/// neighbour and must exist; the shipped parts file is offered by name.
+#[test]
+fn config_documents_outputs_and_resolves_parts() {
+    let shipped =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/koma.toml")).unwrap();
+    for t in ["\"vmc\"", "\"events\"", "\"bvh\"", "\"jsonl\""] {
+        assert!(shipped.contains(&format!("type = {t}")), "{t}");
+    }
+    for key in ["dir = ", "raw = ", "limited = ", "path = "] {
+        assert!(shipped.contains(key), "{key}");
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let parts = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config/parts.toml");
+    std::fs::copy(&parts, dir.path().join("mine.toml")).unwrap();
+    let elsewhere = tempfile::tempdir().unwrap();
+    for (parts, ok) in [
+        ("mine.toml", true),
+        ("standard", true),
+        ("missing.toml", false),
+    ] {
+        let cfg = dir.path().join("k.toml");
+        std::fs::write(&cfg, format!("[pipeline]\nparts = \"{parts}\"\n")).unwrap();
+        let out = koma()
+            .current_dir(elsewhere.path())
+            .arg("check-config")
+            .arg(&cfg)
+            .output()
+            .unwrap();
+        assert_eq!(out.status.success(), ok, "{parts}: {}", stderr_of(&out));
+    }
+    let out = koma()
+        .current_dir(elsewhere.path())
+        .arg("bake")
+        .arg(bundled())
+        .arg("-o")
+        .arg(dir.path().join("o.bvh"))
+        .args(["--parts", "standard"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", stderr_of(&out));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("part arms"));
+}
