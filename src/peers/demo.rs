@@ -127,17 +127,18 @@ pub fn run(o: &DemoOptions) -> Result<()> {
         token.cancel();
         daemon.await??;
         if !quiet {
+            let drawings = counters.drawings_out.load(Relaxed);
             eprintln!(
-                "  {sent}/{sent} frames   {} keys   {} drawings — stream finished",
+                "  {sent}/{sent} frames   {} keys   {drawings} drawings ({:.1}/s live) — stream finished",
                 counters.keys_out.load(Relaxed),
-                counters.drawings_out.load(Relaxed)
+                drawings as f64 / (sent as f64 * frame_time).max(1e-3)
             );
         }
         anyhow::Ok(())
     })?;
 
     // Live recordings, under plain names.
-    let mut outputs = Vec::new();
+    let mut outputs = vec![source.clone()];
     for (suffix, name) in [
         ("raw", "cmu_131_01.live-raw.bvh"),
         ("limited", "cmu_131_01.limited.bvh"),
@@ -194,19 +195,40 @@ pub fn run(o: &DemoOptions) -> Result<()> {
     outputs.extend([report_path, speed_svg, timing_svg]);
     if !o.quiet {
         println!(
-            "koma demo: {:.1} drawings/s; at the key poses koma is {:.3} units off, naive stepping {:.3}",
+            "koma demo, the take baked offline with the live settings (report.json): {:.1} drawings/s; at the key poses koma is {:.3} units off, naive stepping {:.3}",
             report.drawings_per_second, report.key_pose_error.mean_position_error, report.naive_key_pose_error.mean_position_error
         );
         println!("wrote:");
         for p in &outputs {
             println!("  {}", p.display());
         }
+        let koma = this_koma();
         println!(
-            "to send the stream to a VMC receiver (VSeeFace, Warudo, EVMC4U…) on 127.0.0.1:39539 instead:\n  koma run & koma replay {} --format vmc --to 127.0.0.1:39541",
+            "to send the stream to a VMC receiver (VSeeFace, Warudo, EVMC4U…) on 127.0.0.1:39539 instead, run the daemon in one terminal and the replay in another (Ctrl-C stops each):\n  {koma} run\n  {koma} replay {} --format vmc --to 127.0.0.1:39541",
             rel(&source).display()
         );
     }
     Ok(())
+}
+
+/// How to call this binary again: `koma` when that is what PATH finds, else its path (after
+/// `cargo run`, `target/release/koma`).
+fn this_koma() -> String {
+    let me = std::env::current_exe().ok();
+    let on_path = std::env::var_os("PATH").and_then(|paths| {
+        std::env::split_paths(&paths)
+            .map(|d| d.join("koma"))
+            .find(|p| p.is_file())
+    });
+    match (&me, on_path) {
+        (Some(me), Some(found))
+            if std::fs::canonicalize(me).ok() == std::fs::canonicalize(&found).ok() =>
+        {
+            "koma".into()
+        }
+        (Some(me), _) => rel(me).display().to_string(),
+        (None, _) => "koma".into(),
+    }
 }
 
 fn rel(p: &Path) -> PathBuf {

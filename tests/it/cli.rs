@@ -165,6 +165,12 @@ fn demo_runs_from_any_folder_and_leaves_its_results() {
         .get_output()
         .clone();
     let text = String::from_utf8_lossy(&out.stdout);
+    // Every file it leaves is in its "wrote:" list, the source copy too (issue 14, item 20).
+    let exe = assert_cmd::cargo::cargo_bin("koma");
+    assert!(
+        text.contains(&format!("  {} run\n", exe.display())),
+        "{text}"
+    );
     for f in [
         "cmu_131_01.bvh",
         "cmu_131_01.limited.bvh",
@@ -175,9 +181,13 @@ fn demo_runs_from_any_folder_and_leaves_its_results() {
     ] {
         let p = dir.path().join("koma-demo").join(f);
         assert!(p.exists(), "{} missing; stdout:\n{text}", p.display());
+        assert!(
+            text.contains(&format!("  koma-demo/{f}\n")),
+            "{f} not said; stdout:\n{text}"
+        );
     }
     assert!(
-        text.contains("koma replay koma-demo/cmu_131_01.bvh --format vmc --to 127.0.0.1:39541"),
+        text.contains("replay koma-demo/cmu_131_01.bvh --format vmc --to 127.0.0.1:39541"),
         "{text}"
     );
     // The live recording is the limited animation of every frame.
