@@ -131,6 +131,7 @@ pub(super) fn cmd_plot_timing(
     cfg: &PipelineConfig,
     joint: &str,
     out: &Path,
+    range_s: Option<(f64, f64)>,
 ) -> Result<()> {
     let m = load(file)?;
     if cfg.part_keys == PartKeySource::Joints {
@@ -171,6 +172,7 @@ pub(super) fn cmd_plot_timing(
             grid_fps: cfg.grid_fps,
             filtered: &curves.filtered,
             drawings: &drawings,
+            range_s,
         },
     )?;
     eprintln!("wrote {} ({} drawings)", out.display(), drawings.len());

@@ -81,6 +81,12 @@ pub enum Command {
         /// `speed` (keys and walls) or `timing` (drawings by kind, timing chart).
         #[arg(long, value_enum, default_value_t = View::Speed)]
         view: View,
+        /// Timing view: from this source time, seconds (default the start).
+        #[arg(long)]
+        from: Option<f64>,
+        /// Timing view: to this source time, seconds (default the end).
+        #[arg(long)]
+        to: Option<f64>,
         #[command(flatten)]
         timing: TimingArgs,
         #[command(flatten)]
@@ -257,9 +263,18 @@ pub fn run(cli: Cli) -> Result<()> {
             joint,
             output,
             view,
+            from,
+            to,
             timing,
             detect,
         } => {
+            let range_s = match (from, to) {
+                (None, None) => None,
+                _ if view == View::Speed => {
+                    anyhow::bail!("--from/--to are for --view timing")
+                }
+                (a, b) => Some((a.unwrap_or(0.0), b.unwrap_or(f64::INFINITY))),
+            };
             let suffix = match view {
                 View::Speed => format!("{}.svg", joint.trim()),
                 View::Timing => format!("{}.timing.svg", joint.trim()),
@@ -275,9 +290,13 @@ pub fn run(cli: Cli) -> Result<()> {
             )?;
             match view {
                 View::Speed => analyze::cmd_plot(&file, &detect.params()?, &joint, &output),
-                View::Timing => {
-                    bake::cmd_plot_timing(&file, &timing.config(detect.params()?)?, &joint, &output)
-                }
+                View::Timing => bake::cmd_plot_timing(
+                    &file,
+                    &timing.config(detect.params()?)?,
+                    &joint,
+                    &output,
+                    range_s,
+                ),
             }
         }
         Command::Run { config } => live::cmd_run(config.as_deref()),

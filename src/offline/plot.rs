@@ -107,14 +107,20 @@ pub struct TimingFigure<'a> {
     pub grid_fps: f64,
     pub filtered: &'a [f64],
     pub drawings: &'a [Drawing],
+    /// Only this span of source time, seconds (default the whole file).
+    pub range_s: Option<(f64, f64)>,
 }
+
+/// Pixels per grid-frame cell of the timing strip: the figure widens with the range shown, so
+/// a 30 s take is not 737 cells in 1,100 px (show less with `--from`/`--to`).
+const CELL_PX: f64 = 10.0;
 
 fn kind_style(k: DrawingKind) -> (RGBColor, &'static str) {
     match k {
         DrawingKind::Key => (RGBColor(220, 30, 30), "key (genga)"),
         DrawingKind::Inbetween => (RGBColor(30, 90, 220), "inbetween (nakawari)"),
         DrawingKind::First => (RGBColor(0, 0, 0), "first"),
-        DrawingKind::Last => (RGBColor(0, 0, 0), "last"),
+        DrawingKind::Last => (RGBColor(130, 0, 170), "last"),
     }
 }
 
@@ -128,11 +134,23 @@ pub fn timing_svg(path: &Path, fig: &TimingFigure) -> anyhow::Result<()> {
 }
 
 fn draw_timing(svg: &mut String, fig: &TimingFigure) -> anyhow::Result<()> {
-    let root = SVGBackend::with_string(svg, (1200, 620)).into_drawing_area();
+    let n = fig.filtered.len().max(2);
+    let file_end = (n - 1) as f64 * fig.frame_time;
+    let (t_start, t_end) = match fig.range_s {
+        Some((a, b)) => (a.max(0.0), b.min(file_end)),
+        None => (0.0, file_end),
+    };
+    anyhow::ensure!(
+        t_end > t_start,
+        "--from/--to: an empty range (the file lasts {file_end:.2} s)"
+    );
+    let g_start = (t_start * fig.grid_fps).floor();
+    let g_end = (t_end * fig.grid_fps).floor() + 1.0;
+    let width = ((g_end - g_start) * CELL_PX + 160.0).clamp(1200.0, 16000.0) as u32;
+    let root = SVGBackend::with_string(svg, (width, 620)).into_drawing_area();
     root.fill(&WHITE)?;
     let (upper, lower) = root.split_vertically(450);
-    let n = fig.filtered.len().max(2);
-    let t_end = (n - 1) as f64 * fig.frame_time;
+    let shown = |t: f64| t >= t_start - 1e-9 && t <= t_end + 1e-9;
     let y_max = fig
         .filtered
         .iter()
@@ -140,13 +158,14 @@ fn draw_timing(svg: &mut String, fig: &TimingFigure) -> anyhow::Result<()> {
         .filter(|v| v.is_finite())
         .fold(0.0f64, f64::max)
         .max(1e-6)
-        * 1.1;
+        // Headroom above the curve for the legend, so it covers no data.
+        * 1.45;
     let mut chart = ChartBuilder::on(&upper)
         .caption(&fig.title, ("sans-serif", 20))
         .margin(12)
         .x_label_area_size(36)
         .y_label_area_size(60)
-        .build_cartesian_2d(0.0..t_end, 0.0..y_max)?;
+        .build_cartesian_2d(t_start..t_end, 0.0..y_max)?;
     chart
         .configure_mesh()
         .x_desc("source time (s)")
@@ -157,7 +176,8 @@ fn draw_timing(svg: &mut String, fig: &TimingFigure) -> anyhow::Result<()> {
             fig.filtered
                 .iter()
                 .enumerate()
-                .map(|(i, &v)| (i as f64 * fig.frame_time, v)),
+                .map(|(i, &v)| (i as f64 * fig.frame_time, v))
+                .filter(|&(t, _)| shown(t)),
             RGBColor(120, 120, 120).stroke_width(1),
         ))?
         .label("filtered speed")
@@ -176,26 +196,25 @@ fn draw_timing(svg: &mut String, fig: &TimingFigure) -> anyhow::Result<()> {
         let pts: Vec<(f64, f64)> = fig
             .drawings
             .iter()
-            .filter(|d| d.kind == kind)
+            .filter(|d| d.kind == kind && shown(d.source_time))
             .map(|d| (d.source_time, at(d.source_time)))
             .collect();
         if pts.is_empty() {
             continue;
         }
         let size = if kind == DrawingKind::Key { 6 } else { 3 };
-        let s = chart.draw_series(pts.iter().map(|&p| Circle::new(p, size, color.filled())))?;
-        if kind != DrawingKind::Last {
-            s.label(format!("{label} ({})", pts.len()))
-                .legend(move |(x, y)| Circle::new((x + 10, y), size, color.filled()));
-        }
+        chart
+            .draw_series(pts.iter().map(|&p| Circle::new(p, size, color.filled())))?
+            .label(format!("{label} ({})", pts.len()))
+            .legend(move |(x, y)| Circle::new((x + 10, y), size, color.filled()));
     }
     chart
         .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
         .background_style(WHITE.mix(0.8))
         .border_style(BLACK)
         .draw()?;
 
-    let g_end = (t_end * fig.grid_fps).floor() + 1.0;
     let mut strip = ChartBuilder::on(&lower)
         .caption(
             "timing chart: one cell per grid frame; a bar where the drawing changes",
@@ -204,27 +223,33 @@ fn draw_timing(svg: &mut String, fig: &TimingFigure) -> anyhow::Result<()> {
         .margin(12)
         .x_label_area_size(36)
         .y_label_area_size(60)
-        .build_cartesian_2d(0.0..g_end, 0.0..1.0)?;
+        .build_cartesian_2d(g_start..g_end, 0.0..1.0)?;
     strip
         .configure_mesh()
         .disable_y_mesh()
         .disable_y_axis()
         .x_desc("grid frame")
         .draw()?;
-    strip.draw_series((0..g_end as u64).map(|g| {
+    strip.draw_series((g_start as u64..g_end as u64).map(|g| {
         Rectangle::new(
             [(g as f64, 0.0), (g as f64 + 1.0, 0.15)],
             RGBColor(200, 200, 200).stroke_width(1),
         )
     }))?;
-    strip.draw_series(fig.drawings.iter().map(|d| {
-        let (color, _) = kind_style(d.kind);
-        let h = if d.kind == DrawingKind::Key { 1.0 } else { 0.6 };
-        Rectangle::new(
-            [(d.grid_frame as f64, 0.0), (d.grid_frame as f64 + 0.8, h)],
-            color.filled(),
-        )
-    }))?;
+    let in_strip = |g: f64| g >= g_start && g < g_end;
+    strip.draw_series(
+        fig.drawings
+            .iter()
+            .filter(|d| in_strip(d.grid_frame as f64))
+            .map(|d| {
+                let (color, _) = kind_style(d.kind);
+                let h = if d.kind == DrawingKind::Key { 1.0 } else { 0.6 };
+                Rectangle::new(
+                    [(d.grid_frame as f64, 0.0), (d.grid_frame as f64 + 0.8, h)],
+                    color.filled(),
+                )
+            }),
+    )?;
     root.present()?;
     Ok(())
 }

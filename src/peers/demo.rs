@@ -190,6 +190,7 @@ pub fn run(o: &DemoOptions) -> Result<()> {
             grid_fps: pcfg.grid_fps,
             filtered: &curves.filtered,
             drawings: &drawings,
+            range_s: None,
         },
     )?;
     outputs.extend([report_path, speed_svg, timing_svg]);

@@ -720,3 +720,87 @@ fn config_documents_outputs_and_resolves_parts() {
     assert!(out.status.success(), "{}", stderr_of(&out));
     assert!(String::from_utf8_lossy(&out.stdout).contains("part arms"));
 }
+
+/// Item 19: the timing plot's legend names every kind shown (`last` too), the strip is sized
+/// to the range, and `--from`/`--to` choose the range.
+#[test]
+fn timing_plot_has_a_full_legend_and_a_range() {
+    let dir = tempfile::tempdir().unwrap();
+    let width = |svg: &str| -> u32 {
+        let w = svg.split("width=\"").nth(1).unwrap();
+        w[..w.find('"').unwrap()].parse().unwrap()
+    };
+    let full = dir.path().join("full.svg");
+    let out = koma()
+        .arg("plot")
+        .arg(bundled())
+        .args(["--joint", "LeftWrist", "--view", "timing", "-o"])
+        .arg(&full)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", stderr_of(&out));
+    let svg = std::fs::read_to_string(&full).unwrap();
+    // Every kind the bake has is in the legend, with its count.
+    let report = dir.path().join("r.json");
+    let out = koma()
+        .arg("bake")
+        .arg(bundled())
+        .arg("-o")
+        .arg(dir.path().join("b.bvh"))
+        .arg("--report")
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    for (kind, label) in [
+        ("first", "first"),
+        ("key", "key (genga)"),
+        ("inbetween", "inbetween (nakawari)"),
+        ("last", "last"),
+    ] {
+        let n = r["drawings"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|d| d["kind"] == kind)
+            .count();
+        assert_eq!(
+            n > 0,
+            svg.contains(&format!("{label} ({n})")),
+            "{kind}: {n}"
+        );
+    }
+    // 8.3 s at 24 fps: 199 cells of 10 px.
+    assert!(width(&svg) >= 1990, "{}", width(&svg));
+    let part = dir.path().join("part.svg");
+    let out = koma()
+        .arg("plot")
+        .arg(bundled())
+        .args([
+            "--joint",
+            "LeftWrist",
+            "--view",
+            "timing",
+            "--from",
+            "1",
+            "--to",
+            "3",
+            "-o",
+        ])
+        .arg(&part)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", stderr_of(&out));
+    let svg = std::fs::read_to_string(&part).unwrap();
+    assert_eq!(width(&svg), 1200);
+    assert!(!svg.contains("last (") && !svg.contains("first ("));
+    let out = koma()
+        .arg("plot")
+        .arg(bundled())
+        .args(["--joint", "LeftWrist", "--from", "1"])
+        .output()
+        .unwrap();
+    assert!(stderr_of(&out).contains("--from/--to are for --view timing"));
+}
