@@ -502,6 +502,11 @@ impl Pose {
 /// (`2·atan2(|xyz|, |w|)` of `a⁻¹·b`).
 #[inline(always)]
 pub fn rotation_angle(a: DQuat, b: DQuat) -> f64 {
+    // The same rotation is no motion: exactly 0 (the product below leaves ~1e-18 of rounding,
+    // which a zero-tolerance rule reads as acceleration and keys a joint that never moves).
+    if a == b {
+        return 0.0;
+    }
     let d = a.conjugate() * b;
     2.0 * atan2_nonneg(d.xyz().length(), d.w.abs())
 }

@@ -804,3 +804,68 @@ fn timing_plot_has_a_full_legend_and_a_range() {
         .unwrap();
     assert!(stderr_of(&out).contains("--from/--to are for --view timing"));
 }
+
+/// Item 1: a joint whose channels never change has speed exactly 0 and gets no key or wall,
+/// under every rule and filter (rotation speed; position and combined speed when nothing
+/// above it moves either, since then it does not move in the world).
+#[test]
+fn a_constant_joint_is_never_keyed() {
+    let dir = tempfile::tempdir().unwrap();
+    let moving_root = two_joint_file(dir.path(), 300);
+    let text = std::fs::read_to_string(&moving_root).unwrap();
+    let still: String = text
+        .lines()
+        .map(|l| match l.split_once(' ') {
+            Some((a, rest)) if a == "0" && rest.starts_with("0 0 ") => {
+                "0 0 0 5.5 0 0 12.5 -3.25 7\n".to_string()
+            }
+            _ => format!("{l}\n"),
+        })
+        .collect();
+    let all_still = dir.path().join("still.bvh");
+    std::fs::write(&all_still, still).unwrap();
+    for rule in ["paper", "koma"] {
+        for filter in ["centered", "causal", "butter", "none"] {
+            for (file, speeds) in [
+                (&moving_root, &["rotation"][..]),
+                (&all_still, &["rotation", "position", "combined"][..]),
+            ] {
+                for speed in speeds {
+                    let out = koma()
+                        .arg("keys")
+                        .arg(file)
+                        .args([
+                            "--rule", rule, "--filter", filter, "--speed", speed, "--json",
+                        ])
+                        .output()
+                        .unwrap();
+                    assert!(out.status.success(), "{}", stderr_of(&out));
+                    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+                    for j in v["joints"].as_array().unwrap() {
+                        if j["name"] == "Still" || file == &all_still {
+                            assert!(
+                                j["keys"].as_array().unwrap().is_empty()
+                                    && j["walls"].as_array().unwrap().is_empty(),
+                                "{rule} {filter} {speed} {}: {j}",
+                                file.display()
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+    // And speed exactly 0, not merely small.
+    let m = koma::bvh::read_file(&moving_root).unwrap();
+    let sk = &m.skeleton;
+    let (mut a, mut b) = (
+        koma::core::skeleton::Pose::default(),
+        koma::core::skeleton::Pose::default(),
+    );
+    sk.pose_into(m.frame(10), &mut a);
+    sk.pose_into(m.frame(11), &mut b);
+    assert_eq!(
+        koma::core::skeleton::rotation_angle(a.rotations[1], b.rotations[1]),
+        0.0
+    );
+}
