@@ -159,6 +159,10 @@ pub enum Command {
         /// instead of the text.
         #[arg(long)]
         json: bool,
+        /// Bake as the live daemon does: the causal filter (unless --filter butter) and the
+        /// output delay D (default 750ms), so the result is what `koma run` records.
+        #[arg(long, num_args = 0..=1, default_missing_value = "750ms", value_name = "D")]
+        live: Option<Span>,
         #[command(flatten)]
         timing: TimingArgs,
         #[command(flatten)]
@@ -322,9 +326,26 @@ pub fn run(cli: Cli) -> Result<()> {
             out_fps,
             report,
             json,
+            live,
             timing,
             detect,
         } => {
+            let mut cfg = timing.config(detect.params()?)?;
+            if let Some(d) = live {
+                let Span::Millis(ms) = d else {
+                    anyhow::bail!("--live: the delay is a duration (750ms, 0.75s), found {d}");
+                };
+                if cfg.keys.filter != crate::core::signal::FilterKind::Butter {
+                    cfg.keys.filter = crate::core::signal::FilterKind::Causal;
+                }
+                cfg.output_delay_s = Some(ms / 1000.0);
+                // The live stop finder's reach, as the daemon derives it from D.
+                let mut live_section = crate::daemon::config::Config::default_config().pipeline;
+                live_section.delay_ms = ms;
+                live_section.on = cfg.on;
+                live_section.grid_fps = cfg.grid_fps;
+                cfg.stop_lookahead_s = live_section.stop_lookahead_s();
+            }
             let output = output.unwrap_or_else(|| beside(&file, "limited.bvh"));
             let inputs = [
                 Some(file.as_path()),
@@ -335,14 +356,7 @@ pub fn run(cli: Cli) -> Result<()> {
             if let Some(r) = &report {
                 refuse_overwriting(r, &inputs)?;
             }
-            bake::cmd_bake(
-                &file,
-                &output,
-                &out_fps,
-                report.as_deref(),
-                json,
-                &timing.config(detect.params()?)?,
-            )
+            bake::cmd_bake(&file, &output, &out_fps, report.as_deref(), json, &cfg)
         }
     }
 }

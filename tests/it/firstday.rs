@@ -869,3 +869,44 @@ fn a_constant_joint_is_never_keyed() {
         0.0
     );
 }
+
+/// Item 2: `bake --live` writes what the live daemon records: the demo's live limited
+/// recording equals `bake --live` of its raw recording, frame for frame.
+#[test]
+fn bake_live_equals_the_live_recording() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = koma()
+        .current_dir(dir.path())
+        .args(["demo", "--speed", "8"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", stderr_of(&out));
+    let demo = dir.path().join("koma-demo");
+    let baked = dir.path().join("baked.bvh");
+    let out = koma()
+        .arg("bake")
+        .arg(demo.join("cmu_131_01.live-raw.bvh"))
+        .arg("-o")
+        .arg(&baked)
+        .arg("--live")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", stderr_of(&out));
+    let live = koma::bvh::read_file(demo.join("cmu_131_01.limited.bvh")).unwrap();
+    let baked = koma::bvh::read_file(&baked).unwrap();
+    assert_eq!(live.frames(), baked.frames());
+    let differ: Vec<usize> = (0..live.frames())
+        .filter(|&f| {
+            live.frame(f)
+                .iter()
+                .zip(baked.frame(f))
+                .any(|(a, b)| (a - b).abs() > 1e-3)
+        })
+        .collect();
+    assert!(
+        differ.is_empty(),
+        "{} frames differ: {:?}",
+        differ.len(),
+        &differ[..differ.len().min(10)]
+    );
+}
