@@ -288,6 +288,7 @@ impl InputTask {
                     SenderState::KomaOsc {
                         hierarchy: hierarchy.to_string(),
                         next_seq: None,
+                        suspect: None,
                     },
                     self.pcfg.clone(),
                 );
@@ -315,40 +316,65 @@ impl InputTask {
                     s.malformed += 1;
                     return;
                 }
-                let SenderState::KomaOsc { next_seq, .. } = &mut s.sender else {
+                let SenderState::KomaOsc {
+                    next_seq, suspect, ..
+                } = &mut s.sender
+                else {
                     return;
                 };
-                if let Some(want) = *next_seq {
-                    if seq < want {
-                        if want - seq > 100 {
-                            // The sender restarted: a new take on the same skeleton.
-                            let id = s.id.to_string();
-                            let sk = (*s.skeleton).clone();
-                            let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
-                            let kind = SenderState::KomaOsc {
-                                hierarchy: match &s.sender {
-                                    SenderState::KomaOsc { hierarchy, .. } => hierarchy.clone(),
-                                    _ => String::new(),
-                                },
-                                next_seq: None,
-                            };
-                            self.end_stream(&id, "sender restarted");
-                            let mut s2 = new_stream(&id, kind, self.pcfg.clone());
-                            s2.last_seen = now;
-                            start_core(&mut s2, sk, ft, &self.bus);
-                            self.streams.insert(id.clone(), s2);
-                            let s = self.streams.get_mut(&id).expect("just inserted");
-                            if let SenderState::KomaOsc { next_seq, .. } = &mut s.sender {
-                                *next_seq = Some(seq.wrapping_add(1));
-                            }
-                            push_frame(s, values, Some(now), &self.bus);
+                let verdict = next_seq.map(|want| seq_verdict(want, seq));
+                // A far jump ahead is believed once frames keep following it in order; one
+                // stray (or spoofed) frame does not move the stream's timeline.
+                let believed_jump = match (verdict, *suspect) {
+                    (Some(SeqVerdict::Suspicious), Some((after, n))) if after == seq => {
+                        if n + 1 >= SEQ_BELIEVE {
+                            *suspect = None;
+                            true
+                        } else {
+                            *suspect = Some((seq.wrapping_add(1), n + 1));
+                            self.bus.counters.frames_suspicious.fetch_add(1, Relaxed);
                             return;
                         }
+                    }
+                    (Some(SeqVerdict::Suspicious), _) => {
+                        *suspect = Some((seq.wrapping_add(1), 1));
+                        self.bus.counters.frames_suspicious.fetch_add(1, Relaxed);
+                        return;
+                    }
+                    _ => false,
+                };
+                if believed_jump || verdict == Some(SeqVerdict::Restart) {
+                    // The sender restarted: a new take on the same skeleton.
+                    let id = s.id.to_string();
+                    let sk = (*s.skeleton).clone();
+                    let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
+                    let kind = SenderState::KomaOsc {
+                        hierarchy: match &s.sender {
+                            SenderState::KomaOsc { hierarchy, .. } => hierarchy.clone(),
+                            _ => String::new(),
+                        },
+                        next_seq: None,
+                        suspect: None,
+                    };
+                    self.end_stream(&id, "sender restarted");
+                    let mut s2 = new_stream(&id, kind, self.pcfg.clone());
+                    s2.last_seen = now;
+                    start_core(&mut s2, sk, ft, &self.bus);
+                    self.streams.insert(id.clone(), s2);
+                    let s = self.streams.get_mut(&id).expect("just inserted");
+                    if let SenderState::KomaOsc { next_seq, .. } = &mut s.sender {
+                        *next_seq = Some(seq.wrapping_add(1));
+                    }
+                    push_frame(s, values, Some(now), &self.bus);
+                    return;
+                }
+                match verdict {
+                    Some(SeqVerdict::Old) => {
                         self.bus.counters.frames_out_of_order.fetch_add(1, Relaxed);
                         return;
                     }
-                    let lost = (seq as i64 - want as i64) as u64;
-                    if lost > 0 {
+                    Some(SeqVerdict::InOrder { lost }) if lost > 0 => {
+                        let lost = lost as u64;
                         self.bus.counters.frames_lost.fetch_add(lost, Relaxed);
                         // Hold the last pose through a short gap so the stream's timeline
                         // (frame index × frame time) stays true; a long one is not filled.
@@ -360,6 +386,7 @@ impl InputTask {
                             }
                         }
                     }
+                    _ => {}
                 }
                 let SenderState::KomaOsc { next_seq, .. } = &mut s.sender else {
                     return;

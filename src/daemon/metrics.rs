@@ -33,6 +33,8 @@ pub struct Counters {
     pub frames_in: AtomicU64,
     pub frames_lost: AtomicU64,
     pub frames_out_of_order: AtomicU64,
+    /// koma frames far ahead of their stream's sequence, not (yet) believed.
+    pub frames_suspicious: AtomicU64,
     pub frames_without_skeleton: AtomicU64,
     pub drawings_out: AtomicU64,
     pub keys_out: AtomicU64,
@@ -80,6 +82,7 @@ impl Counters {
             frames_in,
             frames_lost,
             frames_out_of_order,
+            frames_suspicious,
             frames_without_skeleton,
             drawings_out,
             keys_out,

@@ -29,7 +29,44 @@ pub(crate) enum SenderState {
     KomaOsc {
         hierarchy: String,
         next_seq: Option<i32>,
+        /// A far jump forward not yet believed: the sequence expected after it and how many
+        /// frames have followed it in order.
+        suspect: Option<(i32, u8)>,
     },
+}
+
+/// What a koma frame's sequence number says, compared with wrapping (serial-number)
+/// arithmetic so a sender that starts anywhere, or passes the i32 wrap, is in order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum SeqVerdict {
+    /// The next one, or `lost` after a gap.
+    InOrder { lost: u32 },
+    /// Older than expected (reordered or duplicated).
+    Old,
+    /// Far behind: the sender restarted.
+    Restart,
+    /// Far ahead: believed only once a few frames follow it in order.
+    Suspicious,
+}
+
+/// A jump back of more than this is a restarted sender.
+pub(crate) const SEQ_RESTART_BACK: i32 = 100;
+/// A jump forward of more than this (frames: 10 s at 100 fps) is suspicious…
+pub(crate) const SEQ_FAR_AHEAD: i32 = 1000;
+/// …until this many frames have followed it in order.
+pub(crate) const SEQ_BELIEVE: u8 = 3;
+
+pub(crate) fn seq_verdict(want: i32, seq: i32) -> SeqVerdict {
+    let d = seq.wrapping_sub(want);
+    if d < -SEQ_RESTART_BACK {
+        SeqVerdict::Restart
+    } else if d < 0 {
+        SeqVerdict::Old
+    } else if d > SEQ_FAR_AHEAD {
+        SeqVerdict::Suspicious
+    } else {
+        SeqVerdict::InOrder { lost: d as u32 }
+    }
 }
 
 /// One performer's stream in an input task.
@@ -313,5 +350,32 @@ pub(crate) fn emit(s: &mut Stream, t: StepEvents, arrived: Option<Instant>, bus:
             due: at(src),
             due_grid: at(grid_t),
         });
+    }
+}
+
+#[cfg(test)]
+mod seq_tests {
+    use super::*;
+
+    #[test]
+    fn sequences_compare_across_the_wrap_and_far_jumps_are_suspect() {
+        assert_eq!(seq_verdict(5, 5), SeqVerdict::InOrder { lost: 0 });
+        assert_eq!(seq_verdict(5, 8), SeqVerdict::InOrder { lost: 3 });
+        assert_eq!(
+            seq_verdict(i32::MAX.wrapping_add(1), i32::MIN),
+            SeqVerdict::InOrder { lost: 0 }
+        );
+        assert_eq!(
+            seq_verdict(i32::MAX, i32::MIN),
+            SeqVerdict::InOrder { lost: 1 }
+        );
+        assert_eq!(
+            seq_verdict(-2_000_000_000, -1_999_999_999),
+            SeqVerdict::InOrder { lost: 1 }
+        );
+        assert_eq!(seq_verdict(i32::MIN, i32::MAX), SeqVerdict::Old);
+        assert_eq!(seq_verdict(500, 300), SeqVerdict::Restart);
+        assert_eq!(seq_verdict(-5, 2_000_000_000), SeqVerdict::Suspicious);
+        assert_eq!(seq_verdict(10, 1_010), SeqVerdict::InOrder { lost: 1000 });
     }
 }

@@ -828,3 +828,68 @@ async fn vmc_output_keeps_time_through_the_end_of_a_stream() {
     // The hold filled the time between the last frame and the idle timeout.
     assert!(c.vmc_held_resends.load(Relaxed) > 10);
 }
+
+/// koma sequence numbers compare with wrapping arithmetic: a sender near the i32 wrap stays in
+/// order across it, and one stray frame far ahead (a random start, a spoof) is held as
+/// suspicious instead of making every later frame "out of order".
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn koma_sequences_wrap_and_a_stray_far_frame_is_not_believed() {
+    use koma::protocol::koma_osc;
+    let m = bvh::read_file(bundled()).unwrap();
+    let input = udp();
+    let target = input.local_addr().unwrap();
+    let cfg = config(&format!(
+        "[[inputs]]\ntype = \"koma\"\nbind = \"{target}\"\n"
+    ));
+    let (token, handle) = start(cfg, vec![input], None).await;
+    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let mut buf = Vec::new();
+    koma_osc::encode_skeleton(
+        &mut buf,
+        "w",
+        m.frame_time,
+        &koma_osc::hierarchy_text(&m.skeleton),
+    );
+    sock.send_to(&buf, target).await.unwrap();
+    let start_seq = i32::MAX - 9;
+    for k in 0..40i32 {
+        let seq = start_seq.wrapping_add(k);
+        buf.clear();
+        koma_osc::encode_frame(
+            &mut buf,
+            "w",
+            seq,
+            k as f64 * m.frame_time,
+            m.frame(k as usize),
+        );
+        sock.send_to(&buf, target).await.unwrap();
+        if k == 20 {
+            // A stray frame two billion ahead.
+            buf.clear();
+            koma_osc::encode_frame(
+                &mut buf,
+                "w",
+                seq.wrapping_add(2_000_000_000),
+                0.0,
+                m.frame(0),
+            );
+            sock.send_to(&buf, target).await.unwrap();
+        }
+        tokio::time::sleep(Duration::from_millis(1)).await;
+    }
+    buf.clear();
+    koma_osc::encode_end(&mut buf, "w");
+    sock.send_to(&buf, target).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    token.cancel();
+    let c = handle.await.unwrap();
+    assert_eq!(
+        c.frames_in.load(Relaxed),
+        40,
+        "every real frame, across the wrap"
+    );
+    assert_eq!(c.frames_out_of_order.load(Relaxed), 0);
+    assert_eq!(c.frames_lost.load(Relaxed), 0);
+    assert_eq!(c.frames_suspicious.load(Relaxed), 1);
+    assert_eq!(c.streams_started.load(Relaxed), 1, "no restart");
+}
