@@ -75,6 +75,8 @@ pub struct Limits {
 pub struct Control {
     pub enabled: bool,
     pub bind: SocketAddr,
+    /// Senders besides loopback ones whose `/koma/set/*` is applied (IP addresses).
+    pub allow: Vec<IpAddr>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -505,10 +507,23 @@ impl Config {
         };
 
         let ct = c.table(&root, "", "control").unwrap_or(&empty);
-        c.known(ct, "control", &["enabled", "bind"]);
+        c.known(ct, "control", &["enabled", "bind", "allow"]);
+        let mut control_allow = Vec::new();
+        if let Some(a) = c.array(ct, "control", "allow") {
+            for (k, x) in a.iter().enumerate() {
+                match x.as_str().and_then(|s| s.parse::<IpAddr>().ok()) {
+                    Some(ip) => control_allow.push(ip),
+                    None => c.err(
+                        &format!("control.allow[{k}]"),
+                        format!("not an IP address: {x}"),
+                    ),
+                }
+            }
+        }
         let control = Control {
             enabled: c.bool(ct, "control", "enabled", true),
             bind: c.addr(ct, "control", "bind", ports::CONTROL),
+            allow: control_allow,
         };
 
         let inputs_v = match c.array(&root, "", "inputs") {

@@ -1,8 +1,10 @@
 //! The control task: control datagrams in, [`ControlCmd`]s broadcast to every input task,
 //! and `/koma/status` answered with the counters (to loopback senders only).
 
+use std::net::IpAddr;
 use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use tokio::net::UdpSocket;
 use tokio::sync::broadcast;
@@ -40,15 +42,56 @@ fn all_streams(cmd: &ControlCmd) -> bool {
     s.as_deref().is_none_or(|x| x == "*")
 }
 
+/// Whether a sender may change settings: loopback senders, and those the configuration
+/// allows (the same rule as status replies, which only loopback senders get).
+pub(crate) fn may_control(from: IpAddr, allow: &[IpAddr]) -> bool {
+    from.is_loopback() || allow.contains(&from)
+}
+
+/// At most this many pipeline restarts (window, lookahead, rule) a second: each restart
+/// finishes a take and starts another, so a flood of them would flood the outputs too.
+pub(crate) const RESTARTS_PER_S: u32 = 4;
+
+/// Counts restarting commands in one-second windows.
+pub(crate) struct RestartBudget {
+    window_start: Instant,
+    used: u32,
+}
+
+impl RestartBudget {
+    pub(crate) fn new() -> RestartBudget {
+        RestartBudget {
+            window_start: Instant::now(),
+            used: 0,
+        }
+    }
+
+    /// Whether a restart may happen at `now` (and takes it).
+    pub(crate) fn take(&mut self, now: Instant) -> bool {
+        if now.duration_since(self.window_start) >= Duration::from_secs(1) {
+            self.window_start = now;
+            self.used = 0;
+        }
+        if self.used < RESTARTS_PER_S {
+            self.used += 1;
+            true
+        } else {
+            false
+        }
+    }
+}
+
 /// `pipeline`: the configured settings, which live control changes must keep fitting the
-/// output delay D (the same check as `check-config`).
+/// output delay D (the same check as `check-config`); `allow`: senders besides loopback.
 pub(crate) async fn control_task(
     sock: UdpSocket,
     tx: broadcast::Sender<ControlCmd>,
     counters: Arc<Counters>,
     mut pipeline: PipelineSection,
+    allow: Vec<IpAddr>,
     shutdown: CancellationToken,
 ) {
+    let mut restarts = RestartBudget::new();
     let mut buf = vec![0u8; osc::MAX_DATAGRAM];
     let mut reply = Vec::new();
     loop {
@@ -59,6 +102,22 @@ pub(crate) async fn control_task(
         for r in parse_datagram(&buf[..n]) {
             match r {
                 Ok(Request::Set(cmd)) => {
+                    if !may_control(from.ip(), &allow) {
+                        counters.control_rejected.fetch_add(1, Relaxed);
+                        tracing::warn!(from = %from, "control change from a sender that is neither loopback nor in control.allow rejected");
+                        continue;
+                    }
+                    let restarts_pipeline = matches!(
+                        cmd,
+                        ControlCmd::Window { .. }
+                            | ControlCmd::Lookahead { .. }
+                            | ControlCmd::Rule { .. }
+                    );
+                    if restarts_pipeline && !restarts.take(Instant::now()) {
+                        counters.control_rejected.fetch_add(1, Relaxed);
+                        tracing::debug!(?cmd, "control change rejected: more than {RESTARTS_PER_S} pipeline restarts a second");
+                        continue;
+                    }
                     if let Some(next) = with_cmd(&pipeline, &cmd) {
                         if let Some((need, why)) = next.min_delay_ms() {
                             if need > pipeline.delay_ms {
@@ -91,5 +150,28 @@ pub(crate) async fn control_task(
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_loopback_or_allowed_senders_control() {
+        let lan: IpAddr = "192.0.2.7".parse().unwrap();
+        assert!(may_control("127.0.0.1".parse().unwrap(), &[]));
+        assert!(may_control("::1".parse().unwrap(), &[]));
+        assert!(!may_control(lan, &[]));
+        assert!(may_control(lan, &[lan]));
+    }
+
+    #[test]
+    fn restarts_are_rationed_per_second() {
+        let mut b = RestartBudget::new();
+        let t = b.window_start;
+        let taken = (0..100).filter(|_| b.take(t)).count();
+        assert_eq!(taken, RESTARTS_PER_S as usize);
+        assert!(b.take(t + Duration::from_secs(1)));
     }
 }

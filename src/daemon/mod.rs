@@ -201,6 +201,7 @@ pub async fn run_with(
             ctl_tx.clone(),
             counters.clone(),
             cfg.pipeline.clone(),
+            cfg.control.allow.clone(),
             shutdown.clone(),
         ));
     }
