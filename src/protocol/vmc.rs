@@ -23,6 +23,10 @@ pub const ROOT_POS: &str = "/VMC/Ext/Root/Pos";
 pub const BONE_POS: &str = "/VMC/Ext/Bone/Pos";
 pub const TIME: &str = "/VMC/Ext/T";
 
+/// The longest bone name taken (bytes); a longer one is malformed. Humanoid bone names are
+/// under 30 bytes; with the joint limit this bounds a stream's names (256 × 128 = 32 KiB).
+pub const MAX_NAME_BYTES: usize = 128;
+
 /// Frame rates senders run at: an estimate within [`RATE_SNAP`] of one is taken as it.
 pub const COMMON_RATES: [f64; 13] = [
     24.0, 25.0, 30.0, 48.0, 50.0, 60.0, 72.0, 90.0, 100.0, 120.0, 144.0, 200.0, 240.0,
@@ -188,6 +192,10 @@ impl Assembler {
                         None => {
                             if self.names.len() >= self.max_joints {
                                 return Handled::TooManyJoints;
+                            }
+                            // Memory is bounded by the limits: joints × this.
+                            if name.len() > MAX_NAME_BYTES {
+                                return Handled::Malformed;
                             }
                             let i = self.names.len();
                             self.index.insert(name.to_string(), i);
@@ -414,6 +422,32 @@ pub fn bundle_raw(messages: &[&[u8]], out: &mut Vec<u8>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_bone_name_beyond_the_limit_is_malformed() {
+        let mut a = Assembler::new(256);
+        let long = "B".repeat(MAX_NAME_BYTES + 1);
+        let mut buf = Vec::new();
+        let msg = |name: &str, buf: &mut Vec<u8>| {
+            buf.clear();
+            crate::protocol::osc::encode_rosc(
+                &rosc::OscPacket::Message(rosc::OscMessage {
+                    addr: BONE_POS.into(),
+                    args: std::iter::once(rosc::OscType::String(name.into()))
+                        .chain([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0].map(rosc::OscType::Float))
+                        .collect(),
+                }),
+                buf,
+            );
+        };
+        msg(&long, &mut buf);
+        let m = crate::protocol::osc::parse_message(&buf).unwrap();
+        assert_eq!(a.message(&m, &mut |_| {}), Handled::Malformed);
+        msg("Hips", &mut buf);
+        let m = crate::protocol::osc::parse_message(&buf).unwrap();
+        assert_eq!(a.message(&m, &mut |_| {}), Handled::Transform);
+        assert_eq!(a.names.len(), 2);
+    }
 
     /// Arrivals jittered by up to ±2 ms (and one 6 ms late) at 30, 100 and 120 fps read as
     /// those rates exactly; the sender's own times win over arrivals; a stall is not a rate.
