@@ -261,6 +261,10 @@ impl InputTask {
                     {
                         return;
                     }
+                    if matches!(&s.sender, SenderState::KomaOsc { origin, .. } if *origin != from) {
+                        self.bus.counters.foreign_sender.fetch_add(1, Relaxed);
+                        return;
+                    }
                     // A new skeleton mid-stream: finish the old one, start again.
                     self.bus.counters.skeleton_changes.fetch_add(1, Relaxed);
                     self.end_stream(stream, "skeleton changed");
@@ -287,6 +291,7 @@ impl InputTask {
                     stream,
                     SenderState::KomaOsc {
                         hierarchy: hierarchy.to_string(),
+                        origin: from,
                         next_seq: None,
                         suspect: None,
                     },
@@ -353,6 +358,7 @@ impl InputTask {
                             SenderState::KomaOsc { hierarchy, .. } => hierarchy.clone(),
                             _ => String::new(),
                         },
+                        origin: from,
                         next_seq: None,
                         suspect: None,
                     };
@@ -395,6 +401,13 @@ impl InputTask {
                 push_frame(s, values, Some(now), &self.bus);
             }
             KomaMsg::End { stream } => {
+                let foreign = self.streams.get(stream).is_some_and(
+                    |s| matches!(&s.sender, SenderState::KomaOsc { origin, .. } if *origin != from),
+                );
+                if foreign {
+                    self.bus.counters.foreign_sender.fetch_add(1, Relaxed);
+                    return;
+                }
                 if self.streams.contains_key(stream) {
                     self.end_stream(stream, "end of stream");
                 }

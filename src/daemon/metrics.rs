@@ -35,6 +35,9 @@ pub struct Counters {
     pub frames_out_of_order: AtomicU64,
     /// koma frames far ahead of their stream's sequence, not (yet) believed.
     pub frames_suspicious: AtomicU64,
+    /// `/koma/end` or a new skeleton for a stream from another address than it started
+    /// from, ignored.
+    pub foreign_sender: AtomicU64,
     pub frames_without_skeleton: AtomicU64,
     pub drawings_out: AtomicU64,
     pub keys_out: AtomicU64,
@@ -83,6 +86,7 @@ impl Counters {
             frames_lost,
             frames_out_of_order,
             frames_suspicious,
+            foreign_sender,
             frames_without_skeleton,
             drawings_out,
             keys_out,

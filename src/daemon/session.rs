@@ -3,6 +3,7 @@
 //! [`StreamCore`], the arrival clock that makes sends due, and the events each frame turns
 //! into on the bus.
 
+use std::net::SocketAddr;
 use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -28,6 +29,9 @@ pub(crate) enum SenderState {
     /// next.
     KomaOsc {
         hierarchy: String,
+        /// The address the stream started from: only it may end the stream or change its
+        /// skeleton.
+        origin: SocketAddr,
         next_seq: Option<i32>,
         /// A far jump forward not yet believed: the sequence expected after it and how many
         /// frames have followed it in order.

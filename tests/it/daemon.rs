@@ -831,7 +831,8 @@ async fn vmc_output_keeps_time_through_the_end_of_a_stream() {
 
 /// koma sequence numbers compare with wrapping arithmetic: a sender near the i32 wrap stays in
 /// order across it, and one stray frame far ahead (a random start, a spoof) is held as
-/// suspicious instead of making every later frame "out of order".
+/// suspicious instead of making every later frame "out of order"; `/koma/end` and a new
+/// skeleton count only from the address the stream started from.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn koma_sequences_wrap_and_a_stray_far_frame_is_not_believed() {
     use koma::protocol::koma_osc;
@@ -843,6 +844,7 @@ async fn koma_sequences_wrap_and_a_stray_far_frame_is_not_believed() {
     ));
     let (token, handle) = start(cfg, vec![input], None).await;
     let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let spoof = UdpSocket::bind("127.0.0.1:0").await.unwrap();
     let mut buf = Vec::new();
     koma_osc::encode_skeleton(
         &mut buf,
@@ -874,6 +876,14 @@ async fn koma_sequences_wrap_and_a_stray_far_frame_is_not_believed() {
                 m.frame(0),
             );
             sock.send_to(&buf, target).await.unwrap();
+            // A spoofed end and a spoofed skeleton from another address.
+            buf.clear();
+            koma_osc::encode_end(&mut buf, "w");
+            spoof.send_to(&buf, target).await.unwrap();
+            buf.clear();
+            let other = "HIERARCHY\nROOT X\n{\n OFFSET 0 0 0\n CHANNELS 3 Zrotation Xrotation Yrotation\n End Site\n {\n  OFFSET 0 1 0\n }\n}\n";
+            koma_osc::encode_skeleton(&mut buf, "w", 0.01, other);
+            spoof.send_to(&buf, target).await.unwrap();
         }
         tokio::time::sleep(Duration::from_millis(1)).await;
     }
@@ -892,4 +902,10 @@ async fn koma_sequences_wrap_and_a_stray_far_frame_is_not_believed() {
     assert_eq!(c.frames_lost.load(Relaxed), 0);
     assert_eq!(c.frames_suspicious.load(Relaxed), 1);
     assert_eq!(c.streams_started.load(Relaxed), 1, "no restart");
+    assert_eq!(
+        c.foreign_sender.load(Relaxed),
+        2,
+        "the spoofed end and skeleton ignored"
+    );
+    assert_eq!(c.skeleton_changes.load(Relaxed), 0);
 }
