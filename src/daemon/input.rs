@@ -197,13 +197,21 @@ impl InputTask {
             counters.malformed.fetch_add(malformed, Relaxed);
         }
         stream.malformed += malformed;
+        // Pass-through keeps its bundling: the messages of one datagram leave as one bundle
+        // (a single message as itself, byte for byte), never one datagram each.
+        let due = now + Duration::from_secs_f64(self.pcfg.output_delay_s.unwrap_or(0.0));
+        let mut through: Vec<Bytes> = Vec::new();
         for p in pending.drain(..) {
             match p {
                 VmcPending::Frame(n, v, t) => vmc_frame(stream, n, v, now, t, &self.bus),
-                VmcPending::Passthrough(b) => self.bus.send(OutEvent::Passthrough {
-                    bytes: b,
-                    due: now + Duration::from_secs_f64(self.pcfg.output_delay_s.unwrap_or(0.0)),
-                }),
+                VmcPending::Passthrough(b) => through.push(b),
+            }
+        }
+        for bytes in rebundle(&through) {
+            if stream.passthrough.take(now, bytes.len()) {
+                self.bus.send(OutEvent::Passthrough { bytes, due });
+            } else {
+                self.bus.counters.passthrough_dropped.fetch_add(1, Relaxed);
             }
         }
         self.vmc_pending = pending;
@@ -535,6 +543,36 @@ impl InputTask {
         }
     }
 }
+
+/// Pass-through messages of one datagram as datagrams to send: one message as itself, more
+/// as OSC bundles of at most [`PASSTHROUGH_BUNDLE_BYTES`] (a message larger than that alone).
+pub(crate) fn rebundle(messages: &[Bytes]) -> Vec<Bytes> {
+    if messages.len() <= 1 {
+        return messages.to_vec();
+    }
+    let mut out = Vec::new();
+    let mut buf: Vec<u8> = Vec::new();
+    for m in messages {
+        if !buf.is_empty() && buf.len() + 4 + m.len() > PASSTHROUGH_BUNDLE_BYTES {
+            out.push(Bytes::from(std::mem::take(&mut buf)));
+        }
+        let mut w = crate::protocol::osc::Writer::new(&mut buf);
+        if w.buf.is_empty() {
+            w.bundle_start();
+        }
+        let at = w.element_start();
+        w.buf.extend_from_slice(m);
+        w.element_end(at);
+    }
+    if !buf.is_empty() {
+        out.push(Bytes::from(buf));
+    }
+    out
+}
+
+/// The largest bundle pass-through builds (bytes): what one UDP datagram carries on loopback
+/// and most LANs without IP fragmentation trouble for the receivers seen.
+pub(crate) const PASSTHROUGH_BUNDLE_BYTES: usize = 8192;
 
 /// What a VMC datagram hands on once its walk is done.
 pub(crate) enum VmcPending {

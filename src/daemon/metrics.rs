@@ -38,6 +38,8 @@ pub struct Counters {
     /// `/koma/end` or a new skeleton for a stream from another address than it started
     /// from, ignored.
     pub foreign_sender: AtomicU64,
+    /// Pass-through datagrams over a sender's budget, dropped.
+    pub passthrough_dropped: AtomicU64,
     pub frames_without_skeleton: AtomicU64,
     pub drawings_out: AtomicU64,
     pub keys_out: AtomicU64,
@@ -87,6 +89,7 @@ impl Counters {
             frames_out_of_order,
             frames_suspicious,
             foreign_sender,
+            passthrough_dropped,
             frames_without_skeleton,
             drawings_out,
             keys_out,

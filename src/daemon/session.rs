@@ -93,6 +93,46 @@ pub(crate) struct Stream {
     pub(crate) frames_in: u64,
     pub(crate) drawings: u64,
     pub(crate) malformed: u64,
+    /// What this sender may pass through (bytes and datagrams a second).
+    pub(crate) passthrough: PassthroughBudget,
+}
+
+/// Pass-through a sender may send a second: what a face tracker's blend shapes need at
+/// 100 fps many times over, far below a flood.
+pub(crate) const PASSTHROUGH_BYTES_PER_S: usize = 1 << 20;
+pub(crate) const PASSTHROUGH_DATAGRAMS_PER_S: usize = 1000;
+
+/// A one-second window of pass-through bytes and datagrams.
+pub(crate) struct PassthroughBudget {
+    window: Instant,
+    bytes: usize,
+    datagrams: usize,
+}
+
+impl PassthroughBudget {
+    pub(crate) fn new(now: Instant) -> PassthroughBudget {
+        PassthroughBudget {
+            window: now,
+            bytes: 0,
+            datagrams: 0,
+        }
+    }
+
+    /// Whether a datagram of `len` bytes may go out at `now` (and counts it).
+    pub(crate) fn take(&mut self, now: Instant, len: usize) -> bool {
+        if now.duration_since(self.window) >= Duration::from_secs(1) {
+            *self = PassthroughBudget::new(now);
+        }
+        if self.datagrams < PASSTHROUGH_DATAGRAMS_PER_S
+            && self.bytes + len <= PASSTHROUGH_BYTES_PER_S
+        {
+            self.datagrams += 1;
+            self.bytes += len;
+            true
+        } else {
+            false
+        }
+    }
 }
 
 pub(crate) fn new_stream(id: &str, sender: SenderState, pcfg: PipelineConfig) -> Stream {
@@ -111,6 +151,7 @@ pub(crate) fn new_stream(id: &str, sender: SenderState, pcfg: PipelineConfig) ->
         frames_in: 0,
         drawings: 0,
         malformed: 0,
+        passthrough: PassthroughBudget::new(Instant::now()),
     }
 }
 

@@ -909,3 +909,71 @@ async fn koma_sequences_wrap_and_a_stray_far_frame_is_not_believed() {
     );
     assert_eq!(c.skeleton_changes.load(Relaxed), 0);
 }
+
+/// Pass-through is no amplifier: a bundle of 200 blend shapes leaves as one bundle (it was 200
+/// datagrams), and a sender's pass-through is bounded (1000 datagrams a second), the excess
+/// counted.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn passthrough_keeps_bundles_and_is_bounded_per_sender() {
+    let input = udp();
+    let target = input.local_addr().unwrap();
+    let out = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let cfg = config(&format!(
+        "[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"{}\"\npassthrough = \"immediate\"\n",
+        out.local_addr().unwrap()
+    ));
+    let (token, handle) = start(cfg, vec![input], None).await;
+    let blend = |i: usize| {
+        rosc::OscPacket::Message(rosc::OscMessage {
+            addr: "/VMC/Ext/Blend/Val".into(),
+            args: vec![
+                rosc::OscType::String(format!("Shape{i:03}")),
+                rosc::OscType::Float(0.5),
+            ],
+        })
+    };
+    let bundle = rosc::encoder::encode(&rosc::OscPacket::Bundle(rosc::OscBundle {
+        timetag: (0, 1).into(),
+        content: (0..200).map(blend).collect(),
+    }))
+    .unwrap();
+    let sender = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    sender.send_to(&bundle, target).await.unwrap();
+    struct Count(usize);
+    impl<'a> Visitor<'a> for Count {
+        fn message(&mut self, _: Message<'a>) {
+            self.0 += 1;
+        }
+        fn malformed(&mut self, w: &'static str) {
+            panic!("koma passed through malformed OSC: {w}");
+        }
+    }
+    let mut buf = vec![0u8; 65536];
+    let (mut datagrams, mut c) = (0, Count(0));
+    while c.0 < 200 {
+        let n = tokio::time::timeout(Duration::from_secs(5), out.recv(&mut buf))
+            .await
+            .expect("pass-through")
+            .unwrap();
+        datagrams += 1;
+        walk(&buf[..n], &mut c);
+    }
+    assert_eq!(c.0, 200);
+    assert!(
+        datagrams <= 2,
+        "{datagrams} datagrams for one bundle of 200 messages"
+    );
+    // A flood of 1500 single messages in well under a second: at most 1000 go through.
+    let one = rosc::encoder::encode(&blend(0)).unwrap();
+    for _ in 0..1500 {
+        sender.send_to(&one, target).await.unwrap();
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    token.cancel();
+    let c = handle.await.unwrap();
+    assert!(
+        c.passthrough_dropped.load(Relaxed) >= 400,
+        "{}",
+        c.passthrough_dropped.load(Relaxed)
+    );
+}
