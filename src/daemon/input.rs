@@ -156,6 +156,7 @@ impl InputTask {
                     asm: Assembler::new(max_joints),
                     warmup: Vec::new(),
                     joints: 0,
+                    last: None,
                 },
                 pcfg.clone(),
             )

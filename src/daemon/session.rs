@@ -24,6 +24,8 @@ pub(crate) enum SenderState {
         asm: Assembler,
         warmup: Vec<WarmupFrame>,
         joints: usize,
+        /// The last frame's `/VMC/Ext/T` and arrival, to see frames lost on the way.
+        last: Option<(Option<f32>, Instant)>,
     },
     /// koma's own messages: the skeleton's hierarchy text and the sequence number expected
     /// next.
@@ -232,7 +234,41 @@ pub(crate) fn vmc_frame(
         return;
     }
     let _ = warmup;
+    count_vmc_gap(s, sender_time, now, bus);
     push_frame(s, &values, Some(now), bus);
+}
+
+/// VMC has no sequence numbers: frames lost on the way show as a step of the sender's
+/// `/VMC/Ext/T` of more than a frame (or, without it, an arrival gap of more than 2.5
+/// frames); a step back, or none, is a reordered or repeated frame.
+fn count_vmc_gap(s: &mut Stream, sender_time: Option<f32>, now: Instant, bus: &Bus) {
+    let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
+    let SenderState::Vmc { last, .. } = &mut s.sender else {
+        return;
+    };
+    if let Some((t_prev, at_prev)) = *last {
+        let frames = match (sender_time, t_prev) {
+            (Some(t), Some(p)) => Some((t - p) as f64 / ft),
+            _ => {
+                let f = now.duration_since(at_prev).as_secs_f64() / ft;
+                (f > 2.5).then_some(f)
+            }
+        };
+        match frames {
+            // A step back or none: a reordered or repeated frame (only the sender's times
+            // tell; arrivals always move on).
+            Some(f) if f < 0.5 && sender_time.is_some() => {
+                bus.counters.frames_out_of_order.fetch_add(1, Relaxed);
+            }
+            Some(f) if f > 1.5 => {
+                // Bounded: a pause of the sender is not a million frames lost.
+                let lost = (f.round() as u64).saturating_sub(1).min(1000);
+                bus.counters.frames_lost.fetch_add(lost, Relaxed);
+            }
+            _ => {}
+        }
+    }
+    *last = Some((sender_time, now));
 }
 
 pub(crate) fn build_vmc_core(s: &mut Stream, warmup: Vec<WarmupFrame>, joints: usize, bus: &Bus) {

@@ -977,3 +977,45 @@ async fn passthrough_keeps_bundles_and_is_bounded_per_sender() {
         c.passthrough_dropped.load(Relaxed)
     );
 }
+
+/// Loss on a VMC input is visible: frames missing from the sender's `/VMC/Ext/T` sequence are
+/// counted as lost, a repeated one as out of order.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn vmc_frames_lost_on_the_way_are_counted() {
+    let input = udp();
+    let target = input.local_addr().unwrap();
+    let cfg = config(&format!(
+        "[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n"
+    ));
+    let (token, handle) = start(cfg, vec![input], None).await;
+    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let names: Vec<String> = ["Root", "Hips", "Spine"].map(String::from).to_vec();
+    let pos = vec![glam::Vec3::ZERO; 3];
+    let mut enc = koma::protocol::vmc::Encoder::default();
+    let mut send = |f: usize, dgrams: &mut Vec<Vec<u8>>| {
+        let rot = vec![glam::Quat::from_rotation_y(f as f32 * 0.02); 3];
+        enc.encode(&names, &pos, &rot, f as f32 / 100.0, 65000, &mut |d| {
+            dgrams.push(d.to_vec())
+        });
+    };
+    let mut dgrams = Vec::new();
+    // 100 fps, every 10th frame after the warm-up lost, frame 60 sent twice.
+    for f in 0..120 {
+        if f >= 30 && f % 10 == 0 {
+            continue;
+        }
+        send(f, &mut dgrams);
+        if f == 61 {
+            send(61, &mut dgrams);
+        }
+    }
+    for d in &dgrams {
+        sock.send_to(d, target).await.unwrap();
+        tokio::time::sleep(Duration::from_micros(500)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    token.cancel();
+    let c = handle.await.unwrap();
+    assert_eq!(c.frames_lost.load(Relaxed), 9, "frames 30, 40, …, 110");
+    assert_eq!(c.frames_out_of_order.load(Relaxed), 1, "frame 61 twice");
+}
