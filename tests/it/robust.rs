@@ -29,6 +29,24 @@ fn every_decoder(data: &[u8]) {
     let mut v = All(Assembler::new(64), 0);
     walk(data, &mut v);
     let _ = koma::bvh::parse_bytes(data, "input");
+    // Live control: every value it accepts is within the bounds.
+    for r in koma::protocol::control::parse_datagram(data) {
+        if let Ok(koma::protocol::control::Request::Set(cmd)) = r {
+            use koma::core::signal::Span;
+            use koma::protocol::control::ControlCmd;
+            match cmd {
+                ControlCmd::Window { span, .. } | ControlCmd::Lookahead { span, .. } => {
+                    match span {
+                        Span::Millis(ms) => assert!(ms > 0.0 && ms <= 2000.0, "{ms}"),
+                        Span::Frames(n) => assert!((1..=480).contains(&n), "{n}"),
+                    }
+                }
+                ControlCmd::Exposure { on, .. } => assert!((1..=8).contains(&on)),
+                ControlCmd::Ease { weight, .. } => assert!((0.0..=1.0).contains(&weight)),
+                ControlCmd::Rule { .. } => {}
+            }
+        }
+    }
 }
 
 #[test]
