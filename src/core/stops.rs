@@ -118,10 +118,20 @@ impl ShapeSolver {
     }
 }
 
+/// Whether a skeleton has a shape to see: a hierarchy deeper than a root with every other
+/// joint its direct child. A VMC stream is such a flat skeleton (each bone's local transform
+/// under a common root, its real parent unknown), where forward kinematics places nothing
+/// and the shape view would only cost time.
+pub fn has_shape(sk: &Skeleton) -> bool {
+    sk.joints.len() <= 2 || sk.joints.iter().skip(1).any(|j| j.parent != Some(0))
+}
+
 /// Per-frame raw speed of one part in both views, frame by frame.
 pub struct PartMeter {
     /// Per part: its joints (all of them, for the shape view) and its rotating joints.
     parts: Vec<(Vec<usize>, Vec<usize>)>,
+    /// Whether the shape view is measured (see [`has_shape`]); its speed is 0 otherwise.
+    shape: bool,
     solver: ShapeSolver,
     prev: Option<(Vec<DQuat>, BodyShape)>,
     cur: BodyShape,
@@ -143,6 +153,7 @@ impl PartMeter {
                     (js.clone(), rot)
                 })
                 .collect(),
+            shape: has_shape(sk),
             solver: ShapeSolver::new(sk),
             prev: None,
             cur: BodyShape::default(),
@@ -163,8 +174,11 @@ impl PartMeter {
         rotation_speeds: Option<&[f64]>,
         out: &mut [[f64; 2]],
     ) -> bool {
-        self.solver.shape(sk, pose, &mut self.cur);
+        if self.shape {
+            self.solver.shape(sk, pose, &mut self.cur);
+        }
         let inv_dt = self.inv_dt;
+        let shape_on = self.shape;
         let had = match &mut self.prev {
             Some((rots, shape)) => {
                 for (p, (all, rot)) in self.parts.iter().enumerate() {
@@ -175,10 +189,13 @@ impl PartMeter {
                             .map(|&j| rotation_angle(rots[j], pose.rotations[j]) * inv_dt)
                             .sum(),
                     };
-                    let s: f64 = all
-                        .iter()
-                        .map(|&j| (self.cur.rel[j] - shape.rel[j]).length())
-                        .sum();
+                    let s: f64 = if shape_on {
+                        all.iter()
+                            .map(|&j| (self.cur.rel[j] - shape.rel[j]).length())
+                            .sum()
+                    } else {
+                        0.0
+                    };
                     out[p] = [r, s * inv_dt];
                 }
                 rots.copy_from_slice(&pose.rotations);
@@ -598,8 +615,13 @@ impl StopKeyer {
     pub fn new(sk: &Skeleton, frame_time: f64, parts: &[Vec<usize>], lookahead_s: f64) -> Self {
         let lookahead = ((lookahead_s.min(REACH_S) / frame_time).round() as usize).max(1);
         let mut curves = Vec::new();
+        let views: &[View] = if has_shape(sk) {
+            &View::ALL
+        } else {
+            &[View::Rotation]
+        };
         for (p, joints) in parts.iter().enumerate() {
-            for view in View::ALL {
+            for &view in views {
                 let rot = joints.iter().filter(|&&j| sk.joints[j].has_rotation());
                 let n = match view {
                     View::Rotation => rot.count(),
