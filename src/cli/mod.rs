@@ -160,9 +160,10 @@ pub enum Command {
         #[arg(long)]
         json: bool,
         /// Bake as the live daemon does: the causal filter (unless --filter butter) and the
-        /// output delay D (default 750ms), so the result is what `koma run` records.
-        #[arg(long, num_args = 0..=1, default_missing_value = "750ms", value_name = "D")]
-        live: Option<Span>,
+        /// output delay D (default the daemon's, 250ms), so the result is what `koma run`
+        /// records.
+        #[arg(long, num_args = 0..=1, value_name = "D")]
+        live: Option<Option<Span>>,
         #[command(flatten)]
         timing: TimingArgs,
         #[command(flatten)]
@@ -332,6 +333,7 @@ pub fn run(cli: Cli) -> Result<()> {
         } => {
             let mut cfg = timing.config(detect.params()?)?;
             if let Some(d) = live {
+                let d = d.unwrap_or(Span::Millis(settings::OUTPUT_DELAY_MS));
                 let Span::Millis(ms) = d else {
                     anyhow::bail!("--live: the delay is a duration (750ms, 0.75s), found {d}");
                 };

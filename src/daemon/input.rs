@@ -157,6 +157,7 @@ impl InputTask {
                     asm: Assembler::new(max_joints),
                     warmup: Vec::new(),
                     joints: 0,
+                    last: None,
                 },
                 pcfg.clone(),
             )
@@ -174,7 +175,7 @@ impl InputTask {
             Assembled::Frame(a) => {
                 let mut v = Vec::with_capacity(a.names.len() * POSITION_QUAT.len());
                 a.frame_values(&mut v);
-                pending.push(VmcPending::Frame(a.names.len(), v));
+                pending.push(VmcPending::Frame(a.names.len(), v, a.sender_time));
             }
             Assembled::Message { handled, message } => match handled {
                 Handled::Malformed => malformed += 1,
@@ -200,10 +201,21 @@ impl InputTask {
             counters.malformed.fetch_add(malformed, Relaxed);
         }
         stream.malformed += malformed;
+        // Pass-through keeps its bundling: the messages of one datagram leave as one bundle
+        // (a single message as itself, byte for byte), never one datagram each.
+        let due = now + Duration::from_secs_f64(self.pcfg.output_delay_s.unwrap_or(0.0));
+        let mut through: Vec<Bytes> = Vec::new();
         for p in pending.drain(..) {
             match p {
-                VmcPending::Frame(n, v) => vmc_frame(stream, n, v, now, &self.bus),
-                VmcPending::Passthrough(b) => self.bus.send(OutEvent::Passthrough(b)),
+                VmcPending::Frame(n, v, t) => vmc_frame(stream, n, v, now, t, &self.bus),
+                VmcPending::Passthrough(b) => through.push(b),
+            }
+        }
+        for bytes in rebundle(&through) {
+            if stream.passthrough.take(now, bytes.len()) {
+                self.bus.send(OutEvent::Passthrough { bytes, due });
+            } else {
+                self.bus.counters.passthrough_dropped.fetch_add(1, Relaxed);
             }
         }
         self.vmc_pending = pending;
@@ -276,6 +288,10 @@ impl InputTask {
                     {
                         return;
                     }
+                    if matches!(&s.sender, SenderState::KomaOsc { origin, .. } if *origin != from) {
+                        self.bus.counters.foreign_sender.fetch_add(1, Relaxed);
+                        return;
+                    }
                     // A new skeleton mid-stream: finish the old one, start again.
                     self.bus.counters.skeleton_changes.fetch_add(1, Relaxed);
                     self.end_stream(stream, "skeleton changed");
@@ -302,7 +318,9 @@ impl InputTask {
                     stream,
                     SenderState::KomaOsc {
                         hierarchy: hierarchy.to_string(),
+                        origin: from,
                         next_seq: None,
+                        suspect: None,
                     },
                     self.pcfg.clone(),
                 );
@@ -330,40 +348,66 @@ impl InputTask {
                     s.malformed += 1;
                     return;
                 }
-                let SenderState::KomaOsc { next_seq, .. } = &mut s.sender else {
+                let SenderState::KomaOsc {
+                    next_seq, suspect, ..
+                } = &mut s.sender
+                else {
                     return;
                 };
-                if let Some(want) = *next_seq {
-                    if seq < want {
-                        if want - seq > 100 {
-                            // The sender restarted: a new take on the same skeleton.
-                            let id = s.id.to_string();
-                            let sk = (*s.skeleton).clone();
-                            let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
-                            let kind = SenderState::KomaOsc {
-                                hierarchy: match &s.sender {
-                                    SenderState::KomaOsc { hierarchy, .. } => hierarchy.clone(),
-                                    _ => String::new(),
-                                },
-                                next_seq: None,
-                            };
-                            self.end_stream(&id, "sender restarted");
-                            let mut s2 = new_stream(&id, kind, self.pcfg.clone());
-                            s2.last_seen = now;
-                            start_core(&mut s2, sk, ft, &self.bus);
-                            self.streams.insert(id.clone(), s2);
-                            let s = self.streams.get_mut(&id).expect("just inserted");
-                            if let SenderState::KomaOsc { next_seq, .. } = &mut s.sender {
-                                *next_seq = Some(seq.wrapping_add(1));
-                            }
-                            push_frame(s, values, Some(now), &self.bus);
+                let verdict = next_seq.map(|want| seq_verdict(want, seq));
+                // A far jump ahead is believed once frames keep following it in order; one
+                // stray (or spoofed) frame does not move the stream's timeline.
+                let believed_jump = match (verdict, *suspect) {
+                    (Some(SeqVerdict::Suspicious), Some((after, n))) if after == seq => {
+                        if n + 1 >= SEQ_BELIEVE {
+                            *suspect = None;
+                            true
+                        } else {
+                            *suspect = Some((seq.wrapping_add(1), n + 1));
+                            self.bus.counters.frames_suspicious.fetch_add(1, Relaxed);
                             return;
                         }
+                    }
+                    (Some(SeqVerdict::Suspicious), _) => {
+                        *suspect = Some((seq.wrapping_add(1), 1));
+                        self.bus.counters.frames_suspicious.fetch_add(1, Relaxed);
+                        return;
+                    }
+                    _ => false,
+                };
+                if believed_jump || verdict == Some(SeqVerdict::Restart) {
+                    // The sender restarted: a new take on the same skeleton.
+                    let id = s.id.to_string();
+                    let sk = (*s.skeleton).clone();
+                    let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
+                    let kind = SenderState::KomaOsc {
+                        hierarchy: match &s.sender {
+                            SenderState::KomaOsc { hierarchy, .. } => hierarchy.clone(),
+                            _ => String::new(),
+                        },
+                        origin: from,
+                        next_seq: None,
+                        suspect: None,
+                    };
+                    self.end_stream(&id, "sender restarted");
+                    let mut s2 = new_stream(&id, kind, self.pcfg.clone());
+                    s2.last_seen = now;
+                    start_core(&mut s2, sk, ft, &self.bus);
+                    self.streams.insert(id.clone(), s2);
+                    let s = self.streams.get_mut(&id).expect("just inserted");
+                    if let SenderState::KomaOsc { next_seq, .. } = &mut s.sender {
+                        *next_seq = Some(seq.wrapping_add(1));
+                    }
+                    push_frame(s, values, Some(now), &self.bus);
+                    return;
+                }
+                match verdict {
+                    Some(SeqVerdict::Old) => {
                         self.bus.counters.frames_out_of_order.fetch_add(1, Relaxed);
                         return;
                     }
-                    let lost = (seq as i64 - want as i64) as u64;
-                    if lost > 0 {
+                    Some(SeqVerdict::InOrder { lost }) if lost > 0 => {
+                        let lost = lost as u64;
                         self.bus.counters.frames_lost.fetch_add(lost, Relaxed);
                         // Hold the last pose through a short gap so the stream's timeline
                         // (frame index × frame time) stays true; a long one is not filled.
@@ -375,6 +419,7 @@ impl InputTask {
                             }
                         }
                     }
+                    _ => {}
                 }
                 let SenderState::KomaOsc { next_seq, .. } = &mut s.sender else {
                     return;
@@ -383,6 +428,13 @@ impl InputTask {
                 push_frame(s, values, Some(now), &self.bus);
             }
             KomaMsg::End { stream } => {
+                let foreign = self.streams.get(stream).is_some_and(
+                    |s| matches!(&s.sender, SenderState::KomaOsc { origin, .. } if *origin != from),
+                );
+                if foreign {
+                    self.bus.counters.foreign_sender.fetch_add(1, Relaxed);
+                    return;
+                }
                 if self.streams.contains_key(stream) {
                     self.end_stream(stream, "end of stream");
                 }
@@ -413,10 +465,10 @@ impl InputTask {
             asm.flush(&mut |a| {
                 let mut v = Vec::new();
                 a.frame_values(&mut v);
-                frame = Some((a.names.len(), v));
+                frame = Some((a.names.len(), v, a.sender_time));
             });
-            if let Some((n, v)) = frame {
-                vmc_frame(&mut s, n, v, Instant::now(), &self.bus);
+            if let Some((n, v, t)) = frame {
+                vmc_frame(&mut s, n, v, Instant::now(), t, &self.bus);
             }
         }
         if let SenderState::Vmc { warmup, asm, .. } = &mut s.sender {
@@ -448,7 +500,10 @@ impl InputTask {
             let mut rebuild = false;
             match &c {
                 ControlCmd::Exposure { stream, part, on } if matches(stream, &id) => {
-                    s.pcfg.on = *on;
+                    // One part's exposure stays that part's (a restart keeps the others').
+                    if part.is_none() {
+                        s.pcfg.on = *on;
+                    }
                     if let Some(core) = s.core.as_mut() {
                         let p = part
                             .as_ref()
@@ -508,10 +563,40 @@ impl InputTask {
     }
 }
 
+/// Pass-through messages of one datagram as datagrams to send: one message as itself, more
+/// as OSC bundles of at most [`PASSTHROUGH_BUNDLE_BYTES`] (a message larger than that alone).
+pub(crate) fn rebundle(messages: &[Bytes]) -> Vec<Bytes> {
+    if messages.len() <= 1 {
+        return messages.to_vec();
+    }
+    let mut out = Vec::new();
+    let mut buf: Vec<u8> = Vec::new();
+    for m in messages {
+        if !buf.is_empty() && buf.len() + 4 + m.len() > PASSTHROUGH_BUNDLE_BYTES {
+            out.push(Bytes::from(std::mem::take(&mut buf)));
+        }
+        let mut w = crate::protocol::osc::Writer::new(&mut buf);
+        if w.buf.is_empty() {
+            w.bundle_start();
+        }
+        let at = w.element_start();
+        w.buf.extend_from_slice(m);
+        w.element_end(at);
+    }
+    if !buf.is_empty() {
+        out.push(Bytes::from(buf));
+    }
+    out
+}
+
+/// The largest bundle pass-through builds (bytes): what one UDP datagram carries on loopback
+/// and most LANs without IP fragmentation trouble for the receivers seen.
+pub(crate) const PASSTHROUGH_BUNDLE_BYTES: usize = 8192;
+
 /// What a VMC datagram hands on once its walk is done.
 pub(crate) enum VmcPending {
     /// A frame: joints, channel values of the VMC skeleton.
-    Frame(usize, Vec<f64>),
+    Frame(usize, Vec<f64>, Option<f32>),
     /// A VMC message that is not a bone transform.
     Passthrough(Bytes),
 }

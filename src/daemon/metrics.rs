@@ -33,6 +33,13 @@ pub struct Counters {
     pub frames_in: AtomicU64,
     pub frames_lost: AtomicU64,
     pub frames_out_of_order: AtomicU64,
+    /// koma frames far ahead of their stream's sequence, not (yet) believed.
+    pub frames_suspicious: AtomicU64,
+    /// `/koma/end` or a new skeleton for a stream from another address than it started
+    /// from, ignored.
+    pub foreign_sender: AtomicU64,
+    /// Pass-through datagrams over a sender's budget, dropped.
+    pub passthrough_dropped: AtomicU64,
     pub frames_without_skeleton: AtomicU64,
     pub drawings_out: AtomicU64,
     pub keys_out: AtomicU64,
@@ -47,6 +54,8 @@ pub struct Counters {
     pub output_dropped: AtomicU64,
     pub output_errors: AtomicU64,
     pub datagrams_sent: AtomicU64,
+    /// Held poses re-sent by every-frame VMC outputs while a stream sends nothing new.
+    pub vmc_held_resends: AtomicU64,
     pub control_applied: AtomicU64,
     pub control_rejected: AtomicU64,
     pub recorder_errors: AtomicU64,
@@ -78,6 +87,9 @@ impl Counters {
             frames_in,
             frames_lost,
             frames_out_of_order,
+            frames_suspicious,
+            foreign_sender,
+            passthrough_dropped,
             frames_without_skeleton,
             drawings_out,
             keys_out,
@@ -92,6 +104,7 @@ impl Counters {
             output_dropped,
             output_errors,
             datagrams_sent,
+            vmc_held_resends,
             control_applied,
             control_rejected,
             recorder_errors,

@@ -38,7 +38,7 @@ use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 
 use crate::daemon::bus::{Bus, OutHandle, OutTx};
-use crate::daemon::config::{Config, Input, InputKind, SendMode, Sink};
+use crate::daemon::config::{Config, Input, InputKind, Passthrough, SendMode, Sink};
 use crate::daemon::control::control_task;
 use crate::daemon::input::InputTask;
 use crate::daemon::metrics::Counters;
@@ -121,12 +121,14 @@ pub async fn run_with(
                 threads.push(
                     std::thread::Builder::new()
                         .name("koma-vmc-out".into())
-                        .spawn(move || vmc_sender(rx, sock, target, bundle_bytes, send, c))?,
+                        .spawn(move || {
+                            vmc_sender(rx, sock, target, bundle_bytes, send, passthrough, c)
+                        })?,
                 );
                 outs.push(OutHandle {
                     poses: true,
                     changes_only: send == SendMode::Change,
-                    passthrough,
+                    passthrough: passthrough != Passthrough::Off,
                     ..OutHandle::new(OutTx::Thread(tx))
                 });
             }
@@ -159,12 +161,19 @@ pub async fn run_with(
             }
         }
     }
-    let outs = Arc::new(outs);
     let (ctl_tx, _) = broadcast::channel(64);
     for (i, sock) in sockets.inputs.into_iter().enumerate() {
+        // This input's streams go to the outputs that route from it.
+        let routed: Vec<OutHandle> = outs
+            .iter()
+            .enumerate()
+            .filter(|&(o, _)| cfg.routes(o, i))
+            .map(|(_, h)| h.clone())
+            .collect();
         sock.set_nonblocking(true)?;
         let sock = UdpSocket::from_std(sock)?;
         let input = cfg.inputs.get(i).cloned().unwrap_or(Input {
+            name: None,
             kind: InputKind::Vmc,
             bind: sock.local_addr()?,
             allow: vec![],
@@ -174,7 +183,7 @@ pub async fn run_with(
             limits: cfg.limits.clone(),
             pcfg: pcfg.clone(),
             bus: Bus {
-                outs: outs.clone(),
+                outs: Arc::new(routed),
                 counters: counters.clone(),
             },
             streams: HashMap::new(),
@@ -191,6 +200,8 @@ pub async fn run_with(
             sock,
             ctl_tx.clone(),
             counters.clone(),
+            cfg.pipeline.clone(),
+            cfg.control.allow.clone(),
             shutdown.clone(),
         ));
     }

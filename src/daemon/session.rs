@@ -3,6 +3,7 @@
 //! [`StreamCore`], the arrival clock that makes sends due, and the events each frame turns
 //! into on the bus.
 
+use std::net::SocketAddr;
 use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -21,15 +22,57 @@ pub(crate) enum SenderState {
     /// rate), and the joints the stream's skeleton was built with.
     Vmc {
         asm: Assembler,
-        warmup: Vec<(Instant, Vec<f64>)>,
+        warmup: Vec<WarmupFrame>,
         joints: usize,
+        /// The last frame's `/VMC/Ext/T` and arrival, to see frames lost on the way.
+        last: Option<(Option<f32>, Instant)>,
     },
     /// koma's own messages: the skeleton's hierarchy text and the sequence number expected
     /// next.
     KomaOsc {
         hierarchy: String,
+        /// The address the stream started from: only it may end the stream or change its
+        /// skeleton.
+        origin: SocketAddr,
         next_seq: Option<i32>,
+        /// A far jump forward not yet believed: the sequence expected after it and how many
+        /// frames have followed it in order.
+        suspect: Option<(i32, u8)>,
     },
+}
+
+/// What a koma frame's sequence number says, compared with wrapping (serial-number)
+/// arithmetic so a sender that starts anywhere, or passes the i32 wrap, is in order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum SeqVerdict {
+    /// The next one, or `lost` after a gap.
+    InOrder { lost: u32 },
+    /// Older than expected (reordered or duplicated).
+    Old,
+    /// Far behind: the sender restarted.
+    Restart,
+    /// Far ahead: believed only once a few frames follow it in order.
+    Suspicious,
+}
+
+/// A jump back of more than this is a restarted sender.
+pub(crate) const SEQ_RESTART_BACK: i32 = 100;
+/// A jump forward of more than this (frames: 10 s at 100 fps) is suspicious…
+pub(crate) const SEQ_FAR_AHEAD: i32 = 1000;
+/// …until this many frames have followed it in order.
+pub(crate) const SEQ_BELIEVE: u8 = 3;
+
+pub(crate) fn seq_verdict(want: i32, seq: i32) -> SeqVerdict {
+    let d = seq.wrapping_sub(want);
+    if d < -SEQ_RESTART_BACK {
+        SeqVerdict::Restart
+    } else if d < 0 {
+        SeqVerdict::Old
+    } else if d > SEQ_FAR_AHEAD {
+        SeqVerdict::Suspicious
+    } else {
+        SeqVerdict::InOrder { lost: d as u32 }
+    }
 }
 
 /// One performer's stream in an input task.
@@ -52,6 +95,46 @@ pub(crate) struct Stream {
     pub(crate) frames_in: u64,
     pub(crate) drawings: u64,
     pub(crate) malformed: u64,
+    /// What this sender may pass through (bytes and datagrams a second).
+    pub(crate) passthrough: PassthroughBudget,
+}
+
+/// Pass-through a sender may send a second: what a face tracker's blend shapes need at
+/// 100 fps many times over, far below a flood.
+pub(crate) const PASSTHROUGH_BYTES_PER_S: usize = 1 << 20;
+pub(crate) const PASSTHROUGH_DATAGRAMS_PER_S: usize = 1000;
+
+/// A one-second window of pass-through bytes and datagrams.
+pub(crate) struct PassthroughBudget {
+    window: Instant,
+    bytes: usize,
+    datagrams: usize,
+}
+
+impl PassthroughBudget {
+    pub(crate) fn new(now: Instant) -> PassthroughBudget {
+        PassthroughBudget {
+            window: now,
+            bytes: 0,
+            datagrams: 0,
+        }
+    }
+
+    /// Whether a datagram of `len` bytes may go out at `now` (and counts it).
+    pub(crate) fn take(&mut self, now: Instant, len: usize) -> bool {
+        if now.duration_since(self.window) >= Duration::from_secs(1) {
+            *self = PassthroughBudget::new(now);
+        }
+        if self.datagrams < PASSTHROUGH_DATAGRAMS_PER_S
+            && self.bytes + len <= PASSTHROUGH_BYTES_PER_S
+        {
+            self.datagrams += 1;
+            self.bytes += len;
+            true
+        } else {
+            false
+        }
+    }
 }
 
 pub(crate) fn new_stream(id: &str, sender: SenderState, pcfg: PipelineConfig) -> Stream {
@@ -70,6 +153,7 @@ pub(crate) fn new_stream(id: &str, sender: SenderState, pcfg: PipelineConfig) ->
         frames_in: 0,
         drawings: 0,
         malformed: 0,
+        passthrough: PassthroughBudget::new(Instant::now()),
     }
 }
 
@@ -107,9 +191,24 @@ pub(crate) fn start_core(s: &mut Stream, sk: Skeleton, frame_time: f64, bus: &Bu
     }
 }
 
+/// A VMC frame held while the sender's frame rate is measured: when it arrived, the sender's
+/// `/VMC/Ext/T` for it, its values.
+pub(crate) type WarmupFrame = (Instant, Option<f32>, Vec<f64>);
+
+/// Frames measured before a VMC stream starts: about a quarter second at 100 fps, long
+/// enough for the mean interval to be within a fraction of a percent (and snapped), short
+/// enough that they are still due when the stream starts (they keep their arrival times).
+pub(crate) const WARMUP_FRAMES: usize = 24;
+
 /// A VMC frame: the first few are buffered to measure the sender's frame rate.
-pub(crate) fn vmc_frame(s: &mut Stream, joints: usize, values: Vec<f64>, now: Instant, bus: &Bus) {
-    const WARMUP: usize = 8;
+pub(crate) fn vmc_frame(
+    s: &mut Stream,
+    joints: usize,
+    values: Vec<f64>,
+    now: Instant,
+    sender_time: Option<f32>,
+    bus: &Bus,
+) {
     let SenderState::Vmc { joints: built, .. } = &mut s.sender else {
         return;
     };
@@ -127,53 +226,78 @@ pub(crate) fn vmc_frame(s: &mut Stream, joints: usize, values: Vec<f64>, now: In
         return;
     };
     if s.core.is_none() {
-        warmup.push((now, values));
-        if warmup.len() >= WARMUP {
+        warmup.push((now, sender_time, values));
+        if warmup.len() >= WARMUP_FRAMES {
             let w = std::mem::take(warmup);
             build_vmc_core(s, w, joints, bus);
         }
         return;
     }
     let _ = warmup;
+    count_vmc_gap(s, sender_time, now, bus);
     push_frame(s, &values, Some(now), bus);
 }
 
-pub(crate) fn build_vmc_core(
-    s: &mut Stream,
-    warmup: Vec<(Instant, Vec<f64>)>,
-    joints: usize,
-    bus: &Bus,
-) {
+/// VMC has no sequence numbers: frames lost on the way show as a step of the sender's
+/// `/VMC/Ext/T` of more than a frame (or, without it, an arrival gap of more than 2.5
+/// frames); a step back, or none, is a reordered or repeated frame.
+fn count_vmc_gap(s: &mut Stream, sender_time: Option<f32>, now: Instant, bus: &Bus) {
+    let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
+    let SenderState::Vmc { last, .. } = &mut s.sender else {
+        return;
+    };
+    if let Some((t_prev, at_prev)) = *last {
+        let frames = match (sender_time, t_prev) {
+            (Some(t), Some(p)) => Some((t - p) as f64 / ft),
+            _ => {
+                let f = now.duration_since(at_prev).as_secs_f64() / ft;
+                (f > 2.5).then_some(f)
+            }
+        };
+        match frames {
+            // A step back or none: a reordered or repeated frame (only the sender's times
+            // tell; arrivals always move on).
+            Some(f) if f < 0.5 && sender_time.is_some() => {
+                bus.counters.frames_out_of_order.fetch_add(1, Relaxed);
+            }
+            Some(f) if f > 1.5 => {
+                // Bounded: a pause of the sender is not a million frames lost.
+                let lost = (f.round() as u64).saturating_sub(1).min(1000);
+                bus.counters.frames_lost.fetch_add(lost, Relaxed);
+            }
+            _ => {}
+        }
+    }
+    *last = Some((sender_time, now));
+}
+
+pub(crate) fn build_vmc_core(s: &mut Stream, warmup: Vec<WarmupFrame>, joints: usize, bus: &Bus) {
     let SenderState::Vmc {
         asm, joints: built, ..
     } = &mut s.sender
     else {
         return;
     };
-    let mut dts: Vec<f64> = warmup
-        .windows(2)
-        .map(|w| w[1].0.duration_since(w[0].0).as_secs_f64())
-        .filter(|d| *d > 0.0)
+    let first = warmup.first().map(|w| w.0);
+    let arrivals: Vec<f64> = warmup
+        .iter()
+        .map(|w| first.map_or(0.0, |f| w.0.duration_since(f).as_secs_f64()))
         .collect();
-    dts.sort_by(|a, b| a.total_cmp(b));
-    let ft = dts
-        .get(dts.len() / 2)
-        .copied()
-        .unwrap_or(1.0 / 60.0)
-        .clamp(1.0 / 240.0, 1.0 / 15.0);
+    let sender: Vec<Option<f32>> = warmup.iter().map(|w| w.1).collect();
+    let ft = vmc::estimate_frame_time(&arrivals, &sender);
     // The bones the assembler knew when the last warm-up frame ended (names only grow).
     *built = joints;
     let sk = vmc::skeleton(&asm.names[..joints]);
     let n = sk.channel_count();
     start_core(s, sk, ft, bus);
-    for (_, mut v) in warmup {
+    for (arrived, _, mut v) in warmup {
         // Frames from before a bone appeared lack its channels: hold them at rest.
         while v.len() < n {
             v.extend_from_slice(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
         }
         v.truncate(n);
-        // Warm-up frames waited for the rate estimate: not live latency.
-        push_frame(s, &v, None, bus);
+        // With their arrival times they go out on the stream's clock, not in a burst.
+        push_frame(s, &v, Some(arrived), bus);
     }
 }
 
@@ -275,12 +399,26 @@ pub(crate) fn emit(s: &mut Stream, t: StepEvents, arrived: Option<Instant>, bus:
         fps: s.pcfg.grid_fps,
         on: 1,
     };
+    let now = Instant::now();
+    let first_src = t.limited.first().map_or(0.0, |(f, _)| *f as f64 * ft);
+    let t0 = s.t0;
+    // On the stream's clock: its start + source time + D. At the end of a stream (no
+    // arrival: an idle timeout, a restart) what was left plays out at the stream's own rate
+    // from now — or on its clock, if that is later — never in a burst.
+    let at = |secs: f64| -> Option<Instant> {
+        let clock = t0.map(|t0| t0 + Duration::from_secs_f64(secs.max(0.0) + delay));
+        match arrived {
+            Some(_) => clock,
+            None => {
+                let paced = now + Duration::from_secs_f64((secs - first_src).max(0.0));
+                Some(clock.map_or(paced, |c| c.max(paced)))
+            }
+        }
+    };
     for (frame, values) in t.limited {
         let values: Arc<[f64]> = Arc::from(values);
         let changed = s.last_limited.as_ref().is_none_or(|p| **p != *values);
         s.last_limited = Some(values.clone());
-        let live = arrived.and(s.t0);
-        let at = |secs: f64| live.map(|t0| t0 + Duration::from_secs_f64(secs.max(0.0) + delay));
         let src = frame as f64 * ft;
         let grid_t = grid.time(grid.floor(src)).min(src);
         bus.send(OutEvent::Limited {
@@ -293,5 +431,32 @@ pub(crate) fn emit(s: &mut Stream, t: StepEvents, arrived: Option<Instant>, bus:
             due: at(src),
             due_grid: at(grid_t),
         });
+    }
+}
+
+#[cfg(test)]
+mod seq_tests {
+    use super::*;
+
+    #[test]
+    fn sequences_compare_across_the_wrap_and_far_jumps_are_suspect() {
+        assert_eq!(seq_verdict(5, 5), SeqVerdict::InOrder { lost: 0 });
+        assert_eq!(seq_verdict(5, 8), SeqVerdict::InOrder { lost: 3 });
+        assert_eq!(
+            seq_verdict(i32::MAX.wrapping_add(1), i32::MIN),
+            SeqVerdict::InOrder { lost: 0 }
+        );
+        assert_eq!(
+            seq_verdict(i32::MAX, i32::MIN),
+            SeqVerdict::InOrder { lost: 1 }
+        );
+        assert_eq!(
+            seq_verdict(-2_000_000_000, -1_999_999_999),
+            SeqVerdict::InOrder { lost: 1 }
+        );
+        assert_eq!(seq_verdict(i32::MIN, i32::MAX), SeqVerdict::Old);
+        assert_eq!(seq_verdict(500, 300), SeqVerdict::Restart);
+        assert_eq!(seq_verdict(-5, 2_000_000_000), SeqVerdict::Suspicious);
+        assert_eq!(seq_verdict(10, 1_010), SeqVerdict::InOrder { lost: 1000 });
     }
 }

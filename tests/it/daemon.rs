@@ -551,6 +551,7 @@ async fn other_vmc_traffic_passes_through_unchanged() {
     }))
     .unwrap();
     let sender = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let sent = std::time::Instant::now();
     sender.send_to(&bundle, target).await.unwrap();
     let mut buf = vec![0u8; 65536];
     let n = tokio::time::timeout(Duration::from_secs(5), out.recv(&mut buf))
@@ -558,7 +559,463 @@ async fn other_vmc_traffic_passes_through_unchanged() {
         .expect("passthrough")
         .unwrap();
     assert_eq!(&buf[..n], blend.as_slice(), "the message, byte for byte");
+    // In step with the bones: not before D (250 ms) after it arrived.
+    let d = Duration::from_millis(250);
+    assert!(
+        sent.elapsed() >= d - Duration::from_millis(2),
+        "{:?}",
+        sent.elapsed()
+    );
     token.cancel();
     let c = handle.await.unwrap();
     assert_eq!(c.unknown_address.load(Relaxed), 0);
+
+    // `passthrough = "immediate"`: at once, ahead of the bones.
+    let input = udp();
+    let target = input.local_addr().unwrap();
+    let cfg = config(&format!("[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"{}\"\npassthrough = \"immediate\"\n", out.local_addr().unwrap()));
+    let (token, handle) = start(cfg, vec![input], None).await;
+    let sent = std::time::Instant::now();
+    sender.send_to(&bundle, target).await.unwrap();
+    let n = tokio::time::timeout(Duration::from_secs(5), out.recv(&mut buf))
+        .await
+        .expect("passthrough")
+        .unwrap();
+    assert_eq!(&buf[..n], blend.as_slice());
+    assert!(sent.elapsed() < d, "{:?}", sent.elapsed());
+    token.cancel();
+    handle.await.unwrap();
+}
+
+/// Two performers on one machine: named inputs, each output routed `from` one of them gets
+/// only that performer's stream; a route to a name no input has is a configuration error.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn named_inputs_route_each_performer_to_its_own_output() {
+    let m = bvh::read_file(bundled()).unwrap();
+    let (ia, ib) = (udp(), udp());
+    let (ta, tb) = (ia.local_addr().unwrap(), ib.local_addr().unwrap());
+    let (ea, eb) = (
+        UdpSocket::bind("127.0.0.1:0").await.unwrap(),
+        UdpSocket::bind("127.0.0.1:0").await.unwrap(),
+    );
+    let cfg = config(&format!(
+        "[[inputs]]\ntype = \"koma\"\nname = \"alice\"\nbind = \"{ta}\"\n\
+         [[inputs]]\ntype = \"koma\"\nname = \"bob\"\nbind = \"{tb}\"\n\
+         [[outputs]]\ntype = \"events\"\nfrom = \"alice\"\ntarget = \"{}\"\n\
+         [[outputs]]\ntype = \"events\"\nfrom = [\"bob\"]\ntarget = \"{}\"\n",
+        ea.local_addr().unwrap(),
+        eb.local_addr().unwrap()
+    ));
+    let (token, handle) = start(cfg, vec![ia, ib], None).await;
+    let opts = |target, stream: &str| ReplayOptions {
+        format: koma::peers::replay::Format::KomaOsc,
+        target,
+        stream: stream.into(),
+        speed: 8.0,
+        looped: false,
+        start: 0,
+        frames: Some(300),
+        end: true,
+    };
+    let (oa, ob) = (opts(ta, "take-a"), opts(tb, "take-b"));
+    /// Every stream named in the events until `/koma/stream/end`.
+    async fn streams_seen(sock: &UdpSocket) -> std::collections::BTreeSet<String> {
+        let mut buf = vec![0u8; 65536];
+        let mut seen = std::collections::BTreeSet::new();
+        loop {
+            let n = tokio::time::timeout(Duration::from_secs(20), sock.recv(&mut buf))
+                .await
+                .expect("events stopped arriving")
+                .unwrap();
+            let m = koma::protocol::osc::parse_message(&buf[..n]).unwrap();
+            let mut args = Vec::new();
+            assert!(m.args_into(&mut args));
+            if let Some(Arg::Str(s)) = args.first() {
+                seen.insert(s.to_string());
+            }
+            if m.addr == "/koma/stream/end" {
+                return seen;
+            }
+        }
+    }
+    let (_, _, got_a, got_b) = tokio::join!(
+        replay(&m, &oa, CancellationToken::new(), |_| {}),
+        replay(&m, &ob, CancellationToken::new(), |_| {}),
+        streams_seen(&ea),
+        streams_seen(&eb)
+    );
+    token.cancel();
+    handle.await.unwrap();
+    assert_eq!(got_a.into_iter().collect::<Vec<_>>(), ["take-a"]);
+    assert_eq!(got_b.into_iter().collect::<Vec<_>>(), ["take-b"]);
+    let e = Config::from_toml("[[outputs]]\ntype = \"events\"\nfrom = \"carol\"\n").unwrap_err();
+    assert!(
+        e.0.iter()
+            .any(|x| x.contains("no input is named \"carol\"")),
+        "{e}"
+    );
+}
+
+/// A VMC sender's rate comes from its own `/VMC/Ext/T` (snapped to the common rate): the
+/// recordings of 30, 100 and 120 fps performers say so, however the frames were paced on
+/// the wire.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn vmc_recordings_carry_the_senders_frame_rate() {
+    for fps in [30.0f64, 100.0, 120.0] {
+        let dir = tempfile::tempdir().unwrap();
+        let input = udp();
+        let target = input.local_addr().unwrap();
+        let cfg = config(&format!(
+            "[limits]\nidle_timeout = \"300ms\"\n[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"bvh\"\ndir = \"{}\"\n",
+            dir.path().display(),
+        ));
+        let (token, handle) = start(cfg, vec![input], None).await;
+        let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+        let names: Vec<String> = ["Root", "Hips", "Spine", "Head"].map(String::from).to_vec();
+        let pos = vec![glam::Vec3::ZERO; 4];
+        let mut enc = koma::protocol::vmc::Encoder::default();
+        // Paced every 3 ms, whatever the rate: only the sender's times tell it.
+        let mut interval = tokio::time::interval(Duration::from_millis(3));
+        for f in 0..60 {
+            interval.tick().await;
+            let rot = vec![glam::Quat::from_rotation_y(f as f32 * 0.02); 4];
+            let mut dgrams = Vec::new();
+            enc.encode(
+                &names,
+                &pos,
+                &rot,
+                10.0 + f as f32 / fps as f32,
+                65000,
+                &mut |d| dgrams.push(d.to_vec()),
+            );
+            for d in dgrams {
+                sock.send_to(&d, target).await.unwrap();
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(800)).await;
+        token.cancel();
+        handle.await.unwrap();
+        let raw = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .find(|p| p.to_string_lossy().ends_with(".raw.bvh"))
+            .expect("a raw recording");
+        let m = bvh::read_file(&raw).unwrap();
+        assert!(
+            (m.frame_time - 1.0 / fps).abs() < 1e-6,
+            "{fps} fps: frame time {}",
+            m.frame_time
+        );
+        assert_eq!(m.frames(), 60, "{fps} fps");
+    }
+}
+
+/// Live control goes through the same checks as `check-config`: a window that no longer fits
+/// the output delay, or one beyond the bounds, is rejected and counted; one that fits is
+/// applied.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn live_control_must_keep_fitting_the_delay() {
+    let input = udp();
+    let control = udp();
+    let control_addr = control.local_addr().unwrap();
+    // Keys from the joints: D must cover the filter delay (half the window, causal).
+    let cfg = config(&format!(
+        "[pipeline]\npart_keys = \"joints\"\ndelay = \"750ms\"\n[[inputs]]\ntype = \"koma\"\nbind = \"{}\"\n",
+        input.local_addr().unwrap()
+    ));
+    let (token, handle) = start(cfg, vec![input], Some(control)).await;
+    let ctl = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let msg = |addr: &str, args: Vec<rosc::OscType>| {
+        rosc::encoder::encode(&rosc::OscPacket::Message(rosc::OscMessage {
+            addr: addr.into(),
+            args,
+        }))
+        .unwrap()
+    };
+    for w in ["600ms", "1e300ms", "150ms"] {
+        ctl.send_to(
+            &msg("/koma/set/window", vec![rosc::OscType::String(w.into())]),
+            control_addr,
+        )
+        .await
+        .unwrap();
+    }
+    ctl.send_to(&msg("/koma/status", vec![]), control_addr)
+        .await
+        .unwrap();
+    let mut buf = vec![0u8; 65536];
+    let n = tokio::time::timeout(Duration::from_secs(5), ctl.recv(&mut buf))
+        .await
+        .unwrap()
+        .unwrap();
+    let reply = koma::protocol::osc::parse_message(&buf[..n]).unwrap();
+    let mut args = Vec::new();
+    assert!(reply.args_into(&mut args));
+    let get = |name: &str| {
+        args.chunks(2).find_map(|kv| match kv {
+            [Arg::Str(k), Arg::Long(v)] if *k == name => Some(*v),
+            _ => None,
+        })
+    };
+    assert_eq!(
+        get("control_rejected"),
+        Some(2),
+        "600ms does not fit D, 1e300ms is out of bounds"
+    );
+    assert_eq!(get("control_applied"), Some(1));
+    token.cancel();
+    handle.await.unwrap();
+}
+
+/// The output keeps time on its own: when the performer stops, every-frame VMC output goes on
+/// at the stream's rate — the last decided pose held, then the rest played out when the
+/// stream ends — with no gap and no burst (it was 20–28 frames within 5 ms at the idle
+/// timeout). Start-up is steady too.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn vmc_output_keeps_time_through_the_end_of_a_stream() {
+    let m = bvh::read_file(bundled()).unwrap();
+    let input = udp();
+    let target = input.local_addr().unwrap();
+    let out = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let cfg = config(&format!(
+        "[limits]\nidle_timeout = \"400ms\"\n[[inputs]]\ntype = \"koma\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"{}\"\nbundle_bytes = 0\nsend = \"every-frame\"\n",
+        out.local_addr().unwrap()
+    ));
+    let (token, handle) = start(cfg, vec![input], None).await;
+    let opts = ReplayOptions {
+        format: koma::peers::replay::Format::KomaOsc,
+        target,
+        stream: "stops".into(),
+        speed: 1.0,
+        looped: false,
+        start: 0,
+        frames: Some(120),
+        end: false,
+    };
+    // Frame ends (`/VMC/Ext/OK`) as they arrive, until the output falls silent.
+    let receive = async {
+        let mut buf = vec![0u8; 65536];
+        let mut ends = Vec::new();
+        loop {
+            let wait = if ends.is_empty() { 5000 } else { 800 };
+            match tokio::time::timeout(Duration::from_millis(wait), out.recv(&mut buf)).await {
+                Ok(Ok(n)) => {
+                    if koma::protocol::osc::parse_message(&buf[..n])
+                        .is_some_and(|m| m.addr == "/VMC/Ext/OK")
+                    {
+                        ends.push(std::time::Instant::now());
+                    }
+                }
+                _ => return ends,
+            }
+        }
+    };
+    let (_, ends) = tokio::join!(replay(&m, &opts, CancellationToken::new(), |_| {}), receive);
+    token.cancel();
+    let c = handle.await.unwrap();
+    assert!(ends.len() >= 120, "{} frames out", ends.len());
+    let gaps: Vec<f64> = ends
+        .windows(2)
+        .map(|w| (w[1] - w[0]).as_secs_f64() * 1000.0)
+        .collect();
+    let worst = gaps.iter().copied().fold(0.0, f64::max);
+    let bunched = gaps.iter().filter(|g| **g < 1.0).count();
+    assert!(worst < 100.0, "a {worst:.0} ms gap in the output");
+    assert!(
+        bunched <= 3,
+        "{bunched} frames within 1 ms of the one before"
+    );
+    // The hold filled the time between the last frame and the idle timeout.
+    assert!(c.vmc_held_resends.load(Relaxed) > 10);
+}
+
+/// koma sequence numbers compare with wrapping arithmetic: a sender near the i32 wrap stays in
+/// order across it, and one stray frame far ahead (a random start, a spoof) is held as
+/// suspicious instead of making every later frame "out of order"; `/koma/end` and a new
+/// skeleton count only from the address the stream started from.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn koma_sequences_wrap_and_a_stray_far_frame_is_not_believed() {
+    use koma::protocol::koma_osc;
+    let m = bvh::read_file(bundled()).unwrap();
+    let input = udp();
+    let target = input.local_addr().unwrap();
+    let cfg = config(&format!(
+        "[[inputs]]\ntype = \"koma\"\nbind = \"{target}\"\n"
+    ));
+    let (token, handle) = start(cfg, vec![input], None).await;
+    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let spoof = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let mut buf = Vec::new();
+    koma_osc::encode_skeleton(
+        &mut buf,
+        "w",
+        m.frame_time,
+        &koma_osc::hierarchy_text(&m.skeleton),
+    );
+    sock.send_to(&buf, target).await.unwrap();
+    let start_seq = i32::MAX - 9;
+    for k in 0..40i32 {
+        let seq = start_seq.wrapping_add(k);
+        buf.clear();
+        koma_osc::encode_frame(
+            &mut buf,
+            "w",
+            seq,
+            k as f64 * m.frame_time,
+            m.frame(k as usize),
+        );
+        sock.send_to(&buf, target).await.unwrap();
+        if k == 20 {
+            // A stray frame two billion ahead.
+            buf.clear();
+            koma_osc::encode_frame(
+                &mut buf,
+                "w",
+                seq.wrapping_add(2_000_000_000),
+                0.0,
+                m.frame(0),
+            );
+            sock.send_to(&buf, target).await.unwrap();
+            // A spoofed end and a spoofed skeleton from another address.
+            buf.clear();
+            koma_osc::encode_end(&mut buf, "w");
+            spoof.send_to(&buf, target).await.unwrap();
+            buf.clear();
+            let other = "HIERARCHY\nROOT X\n{\n OFFSET 0 0 0\n CHANNELS 3 Zrotation Xrotation Yrotation\n End Site\n {\n  OFFSET 0 1 0\n }\n}\n";
+            koma_osc::encode_skeleton(&mut buf, "w", 0.01, other);
+            spoof.send_to(&buf, target).await.unwrap();
+        }
+        tokio::time::sleep(Duration::from_millis(1)).await;
+    }
+    buf.clear();
+    koma_osc::encode_end(&mut buf, "w");
+    sock.send_to(&buf, target).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    token.cancel();
+    let c = handle.await.unwrap();
+    assert_eq!(
+        c.frames_in.load(Relaxed),
+        40,
+        "every real frame, across the wrap"
+    );
+    assert_eq!(c.frames_out_of_order.load(Relaxed), 0);
+    assert_eq!(c.frames_lost.load(Relaxed), 0);
+    assert_eq!(c.frames_suspicious.load(Relaxed), 1);
+    assert_eq!(c.streams_started.load(Relaxed), 1, "no restart");
+    assert_eq!(
+        c.foreign_sender.load(Relaxed),
+        2,
+        "the spoofed end and skeleton ignored"
+    );
+    assert_eq!(c.skeleton_changes.load(Relaxed), 0);
+}
+
+/// Pass-through is no amplifier: a bundle of 200 blend shapes leaves as one bundle (it was 200
+/// datagrams), and a sender's pass-through is bounded (1000 datagrams a second), the excess
+/// counted.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn passthrough_keeps_bundles_and_is_bounded_per_sender() {
+    let input = udp();
+    let target = input.local_addr().unwrap();
+    let out = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let cfg = config(&format!(
+        "[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"{}\"\npassthrough = \"immediate\"\n",
+        out.local_addr().unwrap()
+    ));
+    let (token, handle) = start(cfg, vec![input], None).await;
+    let blend = |i: usize| {
+        rosc::OscPacket::Message(rosc::OscMessage {
+            addr: "/VMC/Ext/Blend/Val".into(),
+            args: vec![
+                rosc::OscType::String(format!("Shape{i:03}")),
+                rosc::OscType::Float(0.5),
+            ],
+        })
+    };
+    let bundle = rosc::encoder::encode(&rosc::OscPacket::Bundle(rosc::OscBundle {
+        timetag: (0, 1).into(),
+        content: (0..200).map(blend).collect(),
+    }))
+    .unwrap();
+    let sender = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    sender.send_to(&bundle, target).await.unwrap();
+    struct Count(usize);
+    impl<'a> Visitor<'a> for Count {
+        fn message(&mut self, _: Message<'a>) {
+            self.0 += 1;
+        }
+        fn malformed(&mut self, w: &'static str) {
+            panic!("koma passed through malformed OSC: {w}");
+        }
+    }
+    let mut buf = vec![0u8; 65536];
+    let (mut datagrams, mut c) = (0, Count(0));
+    while c.0 < 200 {
+        let n = tokio::time::timeout(Duration::from_secs(5), out.recv(&mut buf))
+            .await
+            .expect("pass-through")
+            .unwrap();
+        datagrams += 1;
+        walk(&buf[..n], &mut c);
+    }
+    assert_eq!(c.0, 200);
+    assert!(
+        datagrams <= 2,
+        "{datagrams} datagrams for one bundle of 200 messages"
+    );
+    // A flood of 1500 single messages in well under a second: at most 1000 go through.
+    let one = rosc::encoder::encode(&blend(0)).unwrap();
+    for _ in 0..1500 {
+        sender.send_to(&one, target).await.unwrap();
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    token.cancel();
+    let c = handle.await.unwrap();
+    assert!(
+        c.passthrough_dropped.load(Relaxed) >= 400,
+        "{}",
+        c.passthrough_dropped.load(Relaxed)
+    );
+}
+
+/// Loss on a VMC input is visible: frames missing from the sender's `/VMC/Ext/T` sequence are
+/// counted as lost, a repeated one as out of order.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn vmc_frames_lost_on_the_way_are_counted() {
+    let input = udp();
+    let target = input.local_addr().unwrap();
+    let cfg = config(&format!(
+        "[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n"
+    ));
+    let (token, handle) = start(cfg, vec![input], None).await;
+    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let names: Vec<String> = ["Root", "Hips", "Spine"].map(String::from).to_vec();
+    let pos = vec![glam::Vec3::ZERO; 3];
+    let mut enc = koma::protocol::vmc::Encoder::default();
+    let mut send = |f: usize, dgrams: &mut Vec<Vec<u8>>| {
+        let rot = vec![glam::Quat::from_rotation_y(f as f32 * 0.02); 3];
+        enc.encode(&names, &pos, &rot, f as f32 / 100.0, 65000, &mut |d| {
+            dgrams.push(d.to_vec())
+        });
+    };
+    let mut dgrams = Vec::new();
+    // 100 fps, every 10th frame after the warm-up lost, frame 60 sent twice.
+    for f in 0..120 {
+        if f >= 30 && f % 10 == 0 {
+            continue;
+        }
+        send(f, &mut dgrams);
+        if f == 61 {
+            send(61, &mut dgrams);
+        }
+    }
+    for d in &dgrams {
+        sock.send_to(d, target).await.unwrap();
+        tokio::time::sleep(Duration::from_micros(500)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    token.cancel();
+    let c = handle.await.unwrap();
+    assert_eq!(c.frames_lost.load(Relaxed), 9, "frames 30, 40, …, 110");
+    assert_eq!(c.frames_out_of_order.load(Relaxed), 1, "frame 61 twice");
 }
