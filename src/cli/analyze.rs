@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use serde_json::json;
 
 use super::load;
@@ -19,7 +19,8 @@ pub(super) fn joint_indices(m: &Motion, names: &[String]) -> Result<Option<Vec<u
         return Ok(None);
     }
     let mut out = Vec::new();
-    for n in names {
+    // `--joints "LeftHand, RightHand"`: the spaces around commas are not part of the names.
+    for n in names.iter().map(|n| n.trim()).filter(|n| !n.is_empty()) {
         match m.skeleton.find(n) {
             Some(i) if m.skeleton.joints[i].has_rotation() => out.push(i),
             Some(_) => bail!("joint '{n}' has no rotation channels"),
@@ -30,6 +31,13 @@ pub(super) fn joint_indices(m: &Motion, names: &[String]) -> Result<Option<Vec<u
         }
     }
     Ok(Some(out))
+}
+
+/// A value as the command line spells it (`koma`, `rotation`, `centered`), not its Rust name.
+pub(super) fn word<T: clap::ValueEnum>(v: &T) -> String {
+    v.to_possible_value()
+        .map(|p| p.get_name().to_string())
+        .unwrap_or_default()
 }
 
 pub(super) fn params_json(p: &KeyParams, a: &Analysis) -> serde_json::Value {
@@ -70,6 +78,7 @@ pub fn keys_json(file: &Path, p: &KeyParams, a: &Analysis) -> serde_json::Value 
 
 pub(super) fn cmd_keys(file: &Path, p: &KeyParams, joints: &[String], as_json: bool) -> Result<()> {
     let m = load(file)?;
+    super::warn_long_window(&m, p);
     let sel = joint_indices(&m, joints)?;
     let a = analyze(&m, p, sel.as_deref());
     if as_json {
@@ -78,14 +87,14 @@ pub(super) fn cmd_keys(file: &Path, p: &KeyParams, joints: &[String], as_json: b
     }
     let secs = a.frames as f64 * a.frame_time;
     println!(
-        "{}: {} frames at {:.1} fps ({:.2} s); rule {:?}, {:?} speed, {:?} window {} frames, lookahead {} frames",
+        "{}: {} frames at {:.1} fps ({:.2} s); --rule {}, --speed {}, --filter {}, window {} frames, lookahead {} frames",
         file.display(),
         a.frames,
         1.0 / a.frame_time,
         secs,
-        p.rule,
-        p.speed,
-        p.filter,
+        word(&p.rule),
+        word(&p.speed),
+        word(&p.filter),
         a.resolved.window_frames,
         a.resolved.detect.lookahead
     );
@@ -134,6 +143,7 @@ pub(super) fn cmd_sweep(
                 lookahead: Some(k),
                 ..base.clone()
             };
+            super::warn_long_window(&m, &p);
             let a = analyze(&m, &p, None);
             rows.push(json!({
                 "window": a.resolved.window_frames,
@@ -157,11 +167,11 @@ pub(super) fn cmd_sweep(
         return Ok(());
     }
     println!(
-        "{}: {} frames at {:.1} fps, rule {:?}",
+        "{}: {} frames at {:.1} fps, --rule {}",
         file.display(),
         m.frames(),
         m.fps(),
-        base.rule
+        word(&base.rule)
     );
     println!(
         "{:>7} {:>10} {:>11} {:>20}",
@@ -181,6 +191,7 @@ pub(super) fn cmd_sweep(
 
 pub(super) fn cmd_plot(file: &Path, p: &KeyParams, joint: &str, out: &Path) -> Result<()> {
     let m = load(file)?;
+    super::warn_long_window(&m, p);
     let j = joint_indices(&m, &[joint.to_string()])?.unwrap()[0];
     let (a, curves) = analyze_with_curves(&m, p, j);
     let jk = &a.joints[0];
@@ -190,12 +201,12 @@ pub(super) fn cmd_plot(file: &Path, p: &KeyParams, joint: &str, out: &Path) -> R
         SpeedKind::Combined => "mixed",
     };
     let title = format!(
-        "{} — {}: {:?} rule, window {} frames, K = {}",
+        "{} — {}: {} rule, window {} frames, K = {}",
         file.file_name()
             .map(|f| f.to_string_lossy())
             .unwrap_or_default(),
         jk.name,
-        p.rule,
+        word(&p.rule),
         a.resolved.window_frames,
         a.resolved.detect.lookahead
     );
@@ -210,8 +221,7 @@ pub(super) fn cmd_plot(file: &Path, p: &KeyParams, joint: &str, out: &Path) -> R
             keys: &jk.keys,
             walls: &jk.walls,
         },
-    )
-    .with_context(|| format!("writing {}", out.display()))?;
+    )?;
     eprintln!(
         "wrote {} ({} keys, {} walls)",
         out.display(),

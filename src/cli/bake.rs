@@ -8,7 +8,7 @@ use anyhow::{bail, Context, Result};
 use super::analyze::joint_indices;
 use super::load;
 use crate::bvh;
-use crate::core::pipeline::{PartsFile, PipelineConfig};
+use crate::core::pipeline::{PartKeySource, PartsFile, PipelineConfig};
 use crate::offline::analysis::analyze_with_curves;
 use crate::offline::bake::{bake, BakeOptions, OutRate, WRITE_OPTIONS};
 use crate::offline::plot::{timing_svg, TimingFigure};
@@ -18,9 +18,14 @@ pub(super) fn cmd_bake(
     output: &Path,
     out_fps: &str,
     report: Option<&Path>,
+    json: bool,
     cfg: &PipelineConfig,
 ) -> Result<()> {
     let m = load(file)?;
+    if cfg.part_keys == PartKeySource::Joints {
+        // Stops are found at their own scales (50–200 ms), whatever --window says.
+        super::warn_long_window(&m, &cfg.keys);
+    }
     let out = out_rate(out_fps, cfg)?;
     let b = bake(
         &m,
@@ -35,11 +40,40 @@ pub(super) fn cmd_bake(
         .map(|f| f.to_string_lossy().to_string())
         .unwrap_or_default();
     let r = b.report(&m, &name);
+    if json {
+        if let Some(rp) = report {
+            std::fs::write(rp, serde_json::to_string_pretty(&r)?)
+                .with_context(|| format!("writing {}", rp.display()))?;
+        }
+        let mut v = serde_json::to_value(&r)?;
+        if let Some(o) = v.as_object_mut() {
+            o.remove("drawings");
+            o.insert("output".into(), output.display().to_string().into());
+            o.insert("output_frames".into(), b.motion.frames().into());
+            o.insert("output_frame_time".into(), b.motion.frame_time.into());
+            o.insert(
+                "report".into(),
+                report.map(|p| p.display().to_string()).into(),
+            );
+        }
+        println!("{}", serde_json::to_string(&v)?);
+        return Ok(());
+    }
+    if r.source_seconds < 1.0 / r.grid_fps {
+        eprintln!(
+            "warning: {} lasts {:.3} s, less than one grid frame ({:.3} s at {} fps): its frames share one drawing",
+            file.display(),
+            r.source_seconds,
+            1.0 / r.grid_fps,
+            r.grid_fps
+        );
+    }
     println!(
-        "{}: {:.2} s → {} drawings, {:.2} drawings/s (grid {} fps)",
+        "{}: {:.2} s → {} drawing{}, {:.2} drawings/s (grid {} fps)",
         file.display(),
         r.source_seconds,
         b.drawings.len(),
+        if b.drawings.len() == 1 { "" } else { "s" },
         r.drawings_per_second,
         r.grid_fps
     );
@@ -50,10 +84,11 @@ pub(super) fn cmd_bake(
             .map(|(h, n)| format!("{h}:{n}"))
             .collect();
         println!(
-            "  part {:<8} on {}  {:>4} drawings ({} keys)  {:.2}/s  holds {}",
+            "  part {:<8} on {}  {:>4} drawing{} ({} keys)  {:.2}/s  holds {}",
             p.part,
             p.on,
             p.drawings,
+            if p.drawings == 1 { "" } else { "s" },
             p.keys,
             p.drawings_per_second,
             hist.join(" ")
@@ -101,8 +136,13 @@ pub(super) fn cmd_plot_timing(
     cfg: &PipelineConfig,
     joint: &str,
     out: &Path,
+    range_s: Option<(f64, f64)>,
 ) -> Result<()> {
     let m = load(file)?;
+    if cfg.part_keys == PartKeySource::Joints {
+        // Stops are found at their own scales (50–200 ms), whatever --window says.
+        super::warn_long_window(&m, &cfg.keys);
+    }
     let j = joint_indices(&m, &[joint.to_string()])?.unwrap()[0];
     let (_, curves) = analyze_with_curves(&m, &cfg.keys, j);
     let b = bake(
@@ -137,9 +177,9 @@ pub(super) fn cmd_plot_timing(
             grid_fps: cfg.grid_fps,
             filtered: &curves.filtered,
             drawings: &drawings,
+            range_s,
         },
-    )
-    .with_context(|| format!("writing {}", out.display()))?;
+    )?;
     eprintln!("wrote {} ({} drawings)", out.display(), drawings.len());
     Ok(())
 }

@@ -34,43 +34,29 @@ pub struct BatchArgs {
 /// Whether `koma bake` was asked for a batch: several inputs, a folder or a pattern as the
 /// input, or an output that is a folder (an existing one, or a path ending in `/`).
 /// Otherwise it is the single-file form, `koma bake FILE -o OUT.bvh`.
-pub(super) fn is_batch(inputs: &[PathBuf], output: &Path) -> bool {
+pub(super) fn is_batch(inputs: &[PathBuf], output: Option<&Path>) -> bool {
     let one = &inputs[0];
     inputs.len() > 1
         || one.is_dir()
         || (!one.exists() && one.to_string_lossy().contains(['*', '?', '[']))
-        || output
-            .to_string_lossy()
-            .ends_with(std::path::MAIN_SEPARATOR)
-        || output.to_string_lossy().ends_with('/')
-        || output.is_dir()
+        || output.is_some_and(|o| {
+            o.to_string_lossy().ends_with(std::path::MAIN_SEPARATOR)
+                || o.to_string_lossy().ends_with('/')
+                || o.is_dir()
+        })
 }
 
-/// `koma bake`: the batch when [`is_batch`], else the single-file bake as it always was.
-pub(super) fn cmd_bake_or_batch(
-    inputs: &[PathBuf],
-    output: &Path,
-    out_fps: &str,
+/// The single-file form's `--report`: a path is needed, and the batch options mean nothing.
+pub(super) fn single_report(
     report: Option<Option<PathBuf>>,
-    cfg: &PipelineConfig,
     args: &BatchArgs,
-) -> Result<()> {
-    if is_batch(inputs, output) {
-        if let Some(Some(p)) = &report {
-            bail!(
-                "--report takes no path in a batch (each take's report goes beside its output), found '{}'",
-                p.display()
-            );
-        }
-        return cmd_batch(inputs, output, out_fps, report.is_some(), cfg, args);
-    }
+) -> Result<Option<PathBuf>> {
     if args.jobs.is_some() || args.skip_existing {
         bail!("--jobs and --skip-existing are for a batch (several inputs, a folder, or -o DIR/)");
     }
-    let report = report
+    report
         .map(|r| r.context("--report: expected a path (a batch writes one per take)"))
-        .transpose()?;
-    super::bake::cmd_bake(&inputs[0], output, out_fps, report.as_deref(), cfg)
+        .transpose()
 }
 
 /// The batch's progress: a bar over the input bytes on a terminal, else a line every few
@@ -201,15 +187,26 @@ async fn stop_signal() {
     let _ = tokio::signal::ctrl_c().await;
 }
 
-/// `koma bake INPUT… -o OUTDIR`.
-fn cmd_batch(
+/// `koma bake INPUT… -o OUTDIR`; `--json` prints the summary as JSON instead of the table.
+pub(super) fn cmd_batch(
     inputs: &[PathBuf],
-    out_dir: &Path,
+    out_dir: Option<&Path>,
     out_fps: &str,
-    reports: bool,
+    report: Option<Option<PathBuf>>,
+    json: bool,
     cfg: &PipelineConfig,
     args: &BatchArgs,
 ) -> Result<()> {
+    let Some(out_dir) = out_dir else {
+        bail!("a batch (several inputs, a folder or a pattern) needs -o OUTDIR");
+    };
+    if let Some(Some(p)) = &report {
+        bail!(
+            "--report takes no path in a batch (each take's report goes beside its output), found '{}'",
+            p.display()
+        );
+    }
+    let reports = report.is_some();
     let jobs = match args.jobs {
         Some(0) => bail!("--jobs: expected at least 1"),
         Some(j) => j,
@@ -246,10 +243,14 @@ fn cmd_batch(
     let progress = Progress::new(takes.len(), total_bytes);
     let summary: Summary = batch::run(&takes, out_dir, &opts, &STOP, &|row| progress.done(row));
     progress.finish();
-    print!("{}", summary.table());
-    println!("{}", summary.headline());
+    if json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        print!("{}", summary.table());
+        println!("{}", summary.headline());
+    }
     summary.write(out_dir)?;
-    println!(
+    eprintln!(
         "wrote {} and {}",
         out_dir.join("summary.json").display(),
         out_dir.join("summary.csv").display()

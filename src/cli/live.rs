@@ -8,8 +8,9 @@ use anyhow::{bail, Context, Result};
 
 use super::{load, ReplayArgs};
 use crate::bvh::retarget::BoneMap;
+use crate::core::settings;
 use crate::peers::replay::Format;
-use crate::runtime::{cancel_on_signals, init_tracing, runtime};
+use crate::runtime::{cancel_on_signals, init_tracing, runtime, ProgressOut};
 
 pub(super) fn load_config(path: Option<&Path>) -> Result<crate::daemon::config::Config> {
     match path {
@@ -17,8 +18,16 @@ pub(super) fn load_config(path: Option<&Path>) -> Result<crate::daemon::config::
         Some(p) => {
             let text =
                 std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-            crate::daemon::config::Config::from_toml(&text)
-                .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))
+            let mut c = crate::daemon::config::Config::from_toml(&text)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+            // A relative parts path is the config file's neighbour, wherever koma runs from.
+            if let Some(parts) = &c.pipeline.parts {
+                if parts.is_relative() && !crate::core::parts::PartsFile::is_shipped(parts) {
+                    let dir = p.parent().unwrap_or(Path::new(""));
+                    c.pipeline.parts = Some(dir.join(parts));
+                }
+            }
+            Ok(c)
         }
     }
 }
@@ -42,20 +51,29 @@ pub(super) fn cmd_check_config(file: &Path) -> Result<()> {
 pub(super) fn cmd_run(config: Option<&Path>) -> Result<()> {
     init_tracing();
     let cfg = load_config(config)?;
+    // The parts file is read before anything listens, so a missing one stops `koma run`
+    // before it says "listening".
+    cfg.pipeline.load().context("pipeline.parts")?;
     let rt = runtime()?;
     rt.block_on(async move {
-        let sockets = crate::daemon::bind(&cfg)?;
-        for (i, s) in sockets.inputs.iter().enumerate() {
-            tracing::info!(input = i, kind = ?cfg.inputs[i].kind, bind = %s.local_addr()?, "listening");
-        }
-        for o in &cfg.outputs {
-            tracing::info!(output = ?o, "output");
-        }
+        // Signals are handled from before "listening", so a Ctrl-C right after it stops
+        // the daemon cleanly.
         let token = tokio_util::sync::CancellationToken::new();
         cancel_on_signals(token.clone());
+        let sockets = crate::daemon::bind(&cfg)?;
+        for (i, s) in sockets.inputs.iter().enumerate() {
+            tracing::info!(input = i, kind = %cfg.inputs[i].kind, bind = %s.local_addr()?, "listening");
+        }
+        for o in &cfg.outputs {
+            tracing::info!(output = %o, "output");
+        }
         let counters = crate::daemon::run(cfg, sockets, token).await?;
         let summary: Vec<String> = counters.snapshot().into_iter().filter(|(_, v)| *v > 0).map(|(k, v)| format!("{k}={v}")).collect();
-        eprintln!("koma: stopped; {}", summary.join(" "));
+        if summary.is_empty() {
+            eprintln!("koma: stopped; nothing arrived");
+        } else {
+            eprintln!("koma: stopped; {}", summary.join(" "));
+        }
         if let (Some(p50), Some(p99)) = (counters.latency_quantile_us(0.5), counters.latency_quantile_us(0.99)) {
             eprintln!("koma: added latency beyond the delay: p50 < {p50} µs, p99 < {p99} µs");
         }
@@ -64,6 +82,23 @@ pub(super) fn cmd_run(config: Option<&Path>) -> Result<()> {
         }
         Ok(())
     })
+}
+
+/// `host:port` to one address: a host name is looked up, IPv4 preferred (the daemon binds
+/// 127.0.0.1, and `localhost` often resolves to ::1 first).
+pub(super) fn resolve_target(to: &str) -> Result<SocketAddr> {
+    use std::net::ToSocketAddrs;
+    let all: Vec<SocketAddr> = to
+        .to_socket_addrs()
+        .with_context(|| {
+            format!("--to {to}: expected host:port (127.0.0.1:39541, localhost:39541)")
+        })?
+        .collect();
+    all.iter()
+        .find(|a| a.is_ipv4())
+        .or(all.first())
+        .copied()
+        .with_context(|| format!("--to {to}: the name has no address"))
 }
 
 /// `koma replay`: the format and bone map from the options, then the paced send.
@@ -76,13 +111,26 @@ pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
         f => bail!("--format: expected 'koma' or 'vmc', found '{f}'"),
     };
     let bonemap = match &a.bonemap {
+        // A file of that name first; otherwise a shipped map by name (`--bonemap mixamo`).
+        Some(p) if !p.exists() && p.to_str().and_then(BoneMap::named).is_some() => {
+            p.to_str().and_then(BoneMap::named)
+        }
         Some(p) => {
-            let text =
-                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            let text = std::fs::read_to_string(p).with_context(|| {
+                format!(
+                    "--bonemap {}: neither a file nor a shipped map ({})",
+                    p.display(),
+                    BoneMap::shipped_names()
+                )
+            })?;
             Some(BoneMap::parse(&text, &p.display().to_string())?)
         }
         None => None,
     };
+    let target = resolve_target(a.to.as_deref().unwrap_or(match format {
+        Format::KomaOsc => settings::ports::KOMA_INPUT,
+        Format::Vmc { .. } => settings::ports::VMC_INPUT,
+    }))?;
     let file = &a.file;
     let m = load(file)?;
     let stream = a.stream.clone().unwrap_or_else(|| {
@@ -92,7 +140,7 @@ pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
     });
     let opts = crate::peers::replay::ReplayOptions {
         format,
-        target: a.to,
+        target,
         stream,
         speed: a.speed,
         looped: a.looped,
@@ -101,30 +149,63 @@ pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
         end: true,
     };
     let rt = runtime()?;
+    let mut refused = 0usize;
+    let avail = m.frames().saturating_sub(opts.start);
+    let total = (!opts.looped).then(|| opts.frames.map_or(avail, |n| n.min(avail)) as u64);
+    let mut shown = ProgressOut::new(total);
     let sent = rt.block_on(async {
         let token = tokio_util::sync::CancellationToken::new();
         cancel_on_signals(token.clone());
         crate::peers::replay::replay_with(&m, &opts, bonemap.as_ref(), token, |p| {
-            use std::io::Write;
-            let total = if p.total == usize::MAX {
-                "∞".to_string()
-            } else {
-                p.total.to_string()
-            };
-            eprint!(
-                "\r{} → {}: {}/{} frames, {:.1} s   ",
-                opts.stream,
-                opts.target,
-                p.sent,
-                total,
-                p.elapsed.as_secs_f64()
-            );
-            let _ = std::io::stderr().flush();
+            refused = p.refused;
+            shown.update(p.sent as u64, || {
+                let total = if p.total == usize::MAX {
+                    "∞".to_string()
+                } else {
+                    p.total.to_string()
+                };
+                format!(
+                    "{} → {}: {}/{} frames, {:.1} s",
+                    opts.stream,
+                    opts.target,
+                    p.sent,
+                    total,
+                    p.elapsed.as_secs_f64()
+                )
+            });
         })
         .await
     })?;
-    eprintln!();
-    println!("sent {sent} frames");
+    shown.finish();
+    if refused > 0 {
+        eprintln!(
+            "warning: {} refused {refused} datagram{} (ICMP port unreachable): nothing is listening there — is `koma run` running, with an input of this format on that port?",
+            opts.target,
+            if refused == 1 { "" } else { "s" }
+        );
+    }
+    if a.json {
+        let v = serde_json::json!({
+            "file": file.display().to_string(),
+            "stream": opts.stream,
+            "target": opts.target.to_string(),
+            "format": a.format,
+            "frames_sent": sent,
+            "refused_datagrams": refused,
+        });
+        println!("{v}");
+        return Ok(());
+    }
+    println!(
+        "{}: sent {sent} frames to {} (UDP: delivery is not confirmed{})",
+        opts.stream,
+        opts.target,
+        if refused > 0 {
+            "; refused, see above"
+        } else {
+            ""
+        }
+    );
     Ok(())
 }
 

@@ -76,12 +76,19 @@ pub enum Command {
         /// The joint to plot.
         #[arg(long)]
         joint: String,
-        /// Output SVG path.
+        /// Output SVG path; default beside the input: `take.LeftWrist.svg`
+        /// (`take.LeftWrist.timing.svg` for `--view timing`).
         #[arg(short, long)]
-        output: PathBuf,
+        output: Option<PathBuf>,
         /// `speed` (keys and walls) or `timing` (drawings by kind, timing chart).
         #[arg(long, value_enum, default_value_t = View::Speed)]
         view: View,
+        /// Timing view: from this source time, seconds (default the start).
+        #[arg(long)]
+        from: Option<f64>,
+        /// Timing view: to this source time, seconds (default the end).
+        #[arg(long)]
+        to: Option<f64>,
         #[command(flatten)]
         timing: TimingArgs,
         #[command(flatten)]
@@ -124,10 +131,10 @@ pub enum Command {
         /// The limited animation of it (same hierarchy and frame count).
         limited: PathBuf,
         /// Naive stepping's exposure (grid frames per drawing).
-        #[arg(long, default_value_t = settings::EXPOSURE, value_parser = args::parse_exposure)]
+        #[arg(long, default_value_t = settings::EXPOSURE, value_parser = args::parse_exposure, allow_negative_numbers = true)]
         on: u32,
         /// Grid frames per second (one film frame is the window a stop may be shown in).
-        #[arg(long, default_value_t = settings::GRID_FPS)]
+        #[arg(long, default_value_t = settings::GRID_FPS, allow_negative_numbers = true)]
         grid_fps: f64,
         /// Score each part of this parts file (as `bake --parts`); default the whole body.
         #[arg(long)]
@@ -143,9 +150,10 @@ pub enum Command {
         /// A BVH file; for a batch, files, folders (every `*.bvh` under them) or patterns.
         #[arg(required = true)]
         inputs: Vec<PathBuf>,
-        /// Output BVH path (a batch: the output folder).
+        /// Output BVH path; default beside the input: `take.limited.bvh` (a batch: the output
+        /// folder, required).
         #[arg(short, long)]
-        output: PathBuf,
+        output: Option<PathBuf>,
         /// Output frame rate: `source` (same rate and frame count, held poses repeated) or a
         /// number (`24`: one frame per grid frame).
         #[arg(long, default_value = "source")]
@@ -156,6 +164,15 @@ pub enum Command {
         report: Option<Option<PathBuf>>,
         #[command(flatten)]
         batch: batch::BatchArgs,
+        /// Print a JSON summary (the report without its drawing list, and the output path)
+        /// instead of the text.
+        #[arg(long)]
+        json: bool,
+        /// Bake as the live daemon does: the causal filter (unless --filter butter) and the
+        /// output delay D (default the daemon's, 250ms), so the result is what `koma run`
+        /// records.
+        #[arg(long, num_args = 0..=1, value_name = "D")]
+        live: Option<Option<Span>>,
         #[command(flatten)]
         timing: TimingArgs,
         #[command(flatten)]
@@ -167,13 +184,15 @@ pub enum Command {
 #[derive(Args, Debug, Clone)]
 pub struct ReplayArgs {
     pub file: PathBuf,
-    /// Where to send (the daemon's koma input).
-    #[arg(long, default_value = settings::ports::KOMA_INPUT)]
-    pub to: SocketAddr,
+    /// Where to send, `host:port` (`localhost:39541` works): default the daemon's input for
+    /// the format — koma 127.0.0.1:39543, vmc 127.0.0.1:39541.
+    #[arg(long)]
+    pub to: Option<String>,
     /// `koma` (lossless, any skeleton) or `vmc` (Unity bones and coordinates).
     #[arg(long, default_value = "koma")]
     pub format: String,
-    /// VMC: a bone map file (default: detected from the joint names; see config/bonemaps/).
+    /// VMC: a bone map, a shipped one by name (cmu, cmu-3dsmax, biovision, humanik, bandai,
+    /// mixamo) or a file like config/bonemaps/*.toml (default: detected from the joint names).
     #[arg(long)]
     pub bonemap: Option<PathBuf>,
     /// VMC: bundle size limit in bytes (0 = unbundled).
@@ -194,17 +213,34 @@ pub struct ReplayArgs {
     /// Stream id (default: the file name).
     #[arg(long)]
     pub stream: Option<String>,
+    /// Print a JSON summary on stdout at the end instead of the text line.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Entry point of the binary.
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
+    if !matches!(cli.command, Command::Run { .. }) {
+        quiet_on_closed_pipe();
+    }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("koma: {e:#}");
             ExitCode::FAILURE
         }
+    }
+}
+
+/// `koma keys F | head -1`: a reader that goes away ends the command as it ends `cat` — by
+/// SIGPIPE, silently — rather than by a panic in `println!` (Rust ignores SIGPIPE by default).
+/// Not for `koma run`: the daemon must outlive a closed log pipe.
+fn quiet_on_closed_pipe() {
+    #[cfg(unix)]
+    // SAFETY: restoring the default disposition of one signal, before any thread is started.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
 }
 
@@ -222,20 +258,61 @@ pub fn run(cli: Cli) -> Result<()> {
             lookaheads,
             detect,
             json,
-        } => analyze::cmd_sweep(&file, &detect.params()?, &windows, &lookaheads, json),
+        } => {
+            // What sweep varies it takes as lists; a single value would be ignored.
+            if detect.window.is_some() || detect.lookahead.is_some() {
+                anyhow::bail!(
+                    "sweep varies the window and lookahead: give them as --windows 10,20 and --lookaheads 5,10, not --window/--lookahead"
+                );
+            }
+            for (name, list) in [("--windows", &windows), ("--lookaheads", &lookaheads)] {
+                for &s in list.iter() {
+                    settings::length(s).map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
+                }
+            }
+            analyze::cmd_sweep(&file, &detect.params()?, &windows, &lookaheads, json)
+        }
         Command::Plot {
             file,
             joint,
             output,
             view,
+            from,
+            to,
             timing,
             detect,
-        } => match view {
-            View::Speed => analyze::cmd_plot(&file, &detect.params()?, &joint, &output),
-            View::Timing => {
-                bake::cmd_plot_timing(&file, &timing.config(detect.params()?)?, &joint, &output)
+        } => {
+            let range_s = match (from, to) {
+                (None, None) => None,
+                _ if view == View::Speed => {
+                    anyhow::bail!("--from/--to are for --view timing")
+                }
+                (a, b) => Some((a.unwrap_or(0.0), b.unwrap_or(f64::INFINITY))),
+            };
+            let suffix = match view {
+                View::Speed => format!("{}.svg", joint.trim()),
+                View::Timing => format!("{}.timing.svg", joint.trim()),
+            };
+            let output = output.unwrap_or_else(|| beside(&file, &suffix));
+            refuse_overwriting(
+                &output,
+                &[
+                    Some(&file),
+                    timing.timing.as_deref(),
+                    timing.parts.as_deref(),
+                ],
+            )?;
+            match view {
+                View::Speed => analyze::cmd_plot(&file, &detect.params()?, &joint, &output),
+                View::Timing => bake::cmd_plot_timing(
+                    &file,
+                    &timing.config(detect.params()?)?,
+                    &joint,
+                    &output,
+                    range_s,
+                ),
             }
-        },
+        }
         Command::Run { config } => live::cmd_run(config.as_deref()),
         Command::Demo { dir, speed } => crate::peers::demo::run(&crate::peers::demo::DemoOptions {
             dir,
@@ -258,17 +335,105 @@ pub fn run(cli: Cli) -> Result<()> {
             output,
             out_fps,
             report,
+            json,
+            live,
             batch: b,
             timing,
             detect,
-        } => batch::cmd_bake_or_batch(
-            &inputs,
-            &output,
-            &out_fps,
-            report,
-            &timing.config(detect.params()?)?,
-            &b,
-        ),
+        } => {
+            let mut cfg = timing.config(detect.params()?)?;
+            if let Some(d) = live {
+                let d = d.unwrap_or(Span::Millis(settings::OUTPUT_DELAY_MS));
+                let Span::Millis(ms) = d else {
+                    anyhow::bail!("--live: the delay is a duration (750ms, 0.75s), found {d}");
+                };
+                if cfg.keys.filter != crate::core::signal::FilterKind::Butter {
+                    cfg.keys.filter = crate::core::signal::FilterKind::Causal;
+                }
+                cfg.output_delay_s = Some(ms / 1000.0);
+                // The live stop finder's reach, as the daemon derives it from D.
+                let mut live_section = crate::daemon::config::Config::default_config().pipeline;
+                live_section.delay_ms = ms;
+                live_section.on = cfg.on;
+                live_section.grid_fps = cfg.grid_fps;
+                cfg.stop_lookahead_s = live_section.stop_lookahead_s();
+            }
+            if batch::is_batch(&inputs, output.as_deref()) {
+                return batch::cmd_batch(
+                    &inputs,
+                    output.as_deref(),
+                    &out_fps,
+                    report,
+                    json,
+                    &cfg,
+                    &b,
+                );
+            }
+            let report = batch::single_report(report, &b)?;
+            let file = &inputs[0];
+            let output = output.unwrap_or_else(|| beside(file, "limited.bvh"));
+            let inputs = [
+                Some(file.as_path()),
+                timing.timing.as_deref(),
+                timing.parts.as_deref(),
+            ];
+            refuse_overwriting(&output, &inputs)?;
+            if let Some(r) = &report {
+                refuse_overwriting(r, &inputs)?;
+            }
+            bake::cmd_bake(file, &output, &out_fps, report.as_deref(), json, &cfg)
+        }
+    }
+}
+
+/// The default output of a command: `take.bvh` → `take.<suffix>` in the same folder.
+fn beside(input: &Path, suffix: &str) -> PathBuf {
+    let stem = input
+        .file_stem()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or_else(|| "koma".into());
+    input.with_file_name(format!("{stem}.{suffix}"))
+}
+
+/// Refuses to write `output` when it is one of `inputs` (the same file by any path), so
+/// `koma bake take.bvh -o take.bvh` cannot destroy the capture.
+pub(crate) fn refuse_overwriting(output: &Path, inputs: &[Option<&Path>]) -> Result<()> {
+    for input in inputs.iter().flatten() {
+        if same_file(output, input) {
+            anyhow::bail!(
+                "refusing to write {} over the input {}; choose another output",
+                output.display(),
+                input.display()
+            );
+        }
+    }
+    Ok(())
+}
+
+fn same_file(a: &Path, b: &Path) -> bool {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        if let (Ok(x), Ok(y)) = (std::fs::metadata(a), std::fs::metadata(b)) {
+            return x.dev() == y.dev() && x.ino() == y.ino();
+        }
+    }
+    matches!(
+        (std::fs::canonicalize(a), std::fs::canonicalize(b)),
+        (Ok(x), Ok(y)) if x == y
+    )
+}
+
+/// Warns when the filter window is longer than the file: the filtered speed is then nearly
+/// flat, and few or no keys are found.
+pub(crate) fn warn_long_window(m: &Motion, p: &crate::core::keys::KeyParams) {
+    let w = p.resolve(m.frame_time).window_frames;
+    if w > m.frames() {
+        eprintln!(
+            "warning: the filter window ({w} frames, --window {}) is longer than the file ({} frames): expect few or no keys",
+            p.window_or_default(),
+            m.frames()
+        );
     }
 }
 

@@ -35,10 +35,35 @@ pub struct PartsFile {
     pub part: Vec<PartSpec>,
 }
 
+/// The shipped parts files, by name: `--parts standard` (or `parts = "standard"`) is
+/// config/parts.toml, embedded, so it works from any folder.
+pub const SHIPPED_PARTS: &[(&str, &str)] = &[("standard", include_str!("../../config/parts.toml"))];
+
 impl PartsFile {
+    /// A shipped parts file by name ([`SHIPPED_PARTS`]), or a file.
+    pub fn is_shipped(path: &std::path::Path) -> bool {
+        !path.exists() && SHIPPED_PARTS.iter().any(|(n, _)| path.as_os_str() == *n)
+    }
+
+    /// Reads a parts file: a file of that name first, else a shipped one by name.
     pub fn load(path: &std::path::Path) -> Result<PartsFile> {
-        let text =
-            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let shipped = SHIPPED_PARTS
+            .iter()
+            .find(|(n, _)| path.as_os_str() == *n && !path.exists());
+        let text = match shipped {
+            Some((_, t)) => t.to_string(),
+            None => std::fs::read_to_string(path).with_context(|| {
+                format!(
+                    "reading {} (a parts file, or a shipped one by name: {})",
+                    path.display(),
+                    SHIPPED_PARTS
+                        .iter()
+                        .map(|(n, _)| *n)
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )
+            })?,
+        };
         let f: PartsFile = toml::from_str(&text).with_context(|| format!("{}", path.display()))?;
         if f.part.is_empty() {
             bail!("{}: no [[part]] tables", path.display());
@@ -153,13 +178,13 @@ pub struct TimingEntry {
     /// Source frame (0-based).
     pub frame: usize,
     /// Spacing weight for the key at (or nearest, within one exposure) this frame.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub weight: Option<f64>,
     /// Forces a key at this frame, held at least this many grid frames.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub hold: Option<u64>,
     /// Only for this part (name); default every part.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub part: Option<String>,
 }
 
@@ -183,6 +208,49 @@ impl TimingEntry {
             }
         }
         Ok(v)
+    }
+
+    /// Every entry must match something: a part of `parts` (and a parts file at all, when
+    /// it names one — `parts_file`), and a frame of a file of `frames` frames. An entry that
+    /// matches nothing is an error naming it, not an override silently ignored.
+    pub fn check_all(
+        entries: &[TimingEntry],
+        parts: &Parts,
+        parts_file: bool,
+        frames: usize,
+    ) -> Result<()> {
+        for (i, e) in entries.iter().enumerate() {
+            let name = || {
+                format!(
+                    "timing entry [{i}] {}",
+                    serde_json::to_string(e).unwrap_or_default()
+                )
+            };
+            if e.frame >= frames {
+                bail!(
+                    "{}: frame {} is past the end (the file has {frames} frames, 0 to {})",
+                    name(),
+                    e.frame,
+                    frames.saturating_sub(1)
+                );
+            }
+            if let Some(part) = &e.part {
+                if !parts_file {
+                    bail!(
+                        "{}: names part '{part}' but no parts file is given (--parts): the whole body is one part",
+                        name()
+                    );
+                }
+                if !parts.names.iter().any(|n| n == part) {
+                    bail!(
+                        "{}: no part named '{part}'; the parts are: {}",
+                        name(),
+                        parts.names.join(", ")
+                    );
+                }
+            }
+        }
+        Ok(())
     }
 }
 

@@ -31,8 +31,9 @@ pub(crate) struct InputTask {
     pub(crate) bus: Bus,
     pub(crate) streams: HashMap<String, Stream>,
     pub(crate) refused_logged: bool,
-    /// Which limits have been logged (each is logged once, counted always).
-    pub(crate) limit_logged: [bool; 4],
+    /// Which limits have been logged (each is logged once, counted always); the last is the
+    /// wrong protocol's warning.
+    pub(crate) limit_logged: [bool; 5],
     /// What a VMC datagram hands on after its walk (kept to reuse its buffer).
     pub(crate) vmc_pending: Vec<VmcPending>,
 }
@@ -156,6 +157,7 @@ impl InputTask {
                     asm: Assembler::new(max_joints),
                     warmup: Vec::new(),
                     joints: 0,
+                    last: None,
                 },
                 pcfg.clone(),
             )
@@ -168,6 +170,7 @@ impl InputTask {
         // assembler lives in the stream they go to.
         let mut pending = std::mem::take(&mut self.vmc_pending);
         let (counters, mut malformed, mut over) = (&*self.bus.counters, 0, false);
+        let mut koma_here = false;
         asm.datagram(bytes, self.limits.max_messages, &mut |e| match e {
             Assembled::Frame(a) => {
                 let mut v = Vec::with_capacity(a.names.len() * POSITION_QUAT.len());
@@ -181,6 +184,7 @@ impl InputTask {
                 }
                 Handled::Unknown => {
                     counters.unknown_address.fetch_add(1, Relaxed);
+                    koma_here |= message.addr.starts_with("/koma/");
                 }
                 Handled::Other => {
                     pending.push(VmcPending::Passthrough(bytes.slice_ref(message.raw)))
@@ -197,13 +201,21 @@ impl InputTask {
             counters.malformed.fetch_add(malformed, Relaxed);
         }
         stream.malformed += malformed;
+        // Pass-through keeps its bundling: the messages of one datagram leave as one bundle
+        // (a single message as itself, byte for byte), never one datagram each.
+        let due = now + Duration::from_secs_f64(self.pcfg.output_delay_s.unwrap_or(0.0));
+        let mut through: Vec<Bytes> = Vec::new();
         for p in pending.drain(..) {
             match p {
                 VmcPending::Frame(n, v, t) => vmc_frame(stream, n, v, now, t, &self.bus),
-                VmcPending::Passthrough(b) => self.bus.send(OutEvent::Passthrough {
-                    bytes: b,
-                    due: now + Duration::from_secs_f64(self.pcfg.output_delay_s.unwrap_or(0.0)),
-                }),
+                VmcPending::Passthrough(b) => through.push(b),
+            }
+        }
+        for bytes in rebundle(&through) {
+            if stream.passthrough.take(now, bytes.len()) {
+                self.bus.send(OutEvent::Passthrough { bytes, due });
+            } else {
+                self.bus.counters.passthrough_dropped.fetch_add(1, Relaxed);
             }
         }
         self.vmc_pending = pending;
@@ -216,15 +228,23 @@ impl InputTask {
         if self.bus.counters.joints_refused.load(Relaxed) > 0 {
             self.log_once(3, "bones beyond limits.max_joints refused (logged once)");
         }
+        if koma_here {
+            self.log_once(
+                4,
+                "koma's own messages (/koma/...) arrive on this VMC input and are dropped: send them to a koma input (type = \"koma\", default 127.0.0.1:39543), or replay with --format vmc (logged once)",
+            );
+        }
     }
 
     fn koma_datagram(&mut self, bytes: &Bytes, from: SocketAddr, now: Instant) {
         let mut values = Vec::new();
         let max_messages = self.limits.max_messages;
+        let mut unknown = false;
         koma_osc::datagram(bytes, max_messages, &mut |d| match d {
             Decoded::Message(msg) => self.koma_message(msg, from, now, &mut values),
             Decoded::Rejected(KomaMsgError::UnknownAddress) => {
                 self.bus.counters.unknown_address.fetch_add(1, Relaxed);
+                unknown = true;
             }
             Decoded::Rejected(KomaMsgError::WrongTypes) | Decoded::Malformed(_) => {
                 self.bus.counters.malformed.fetch_add(1, Relaxed);
@@ -237,6 +257,13 @@ impl InputTask {
                 );
             }
         });
+        // Looked for only in a datagram with unknown addresses, until said once.
+        if unknown && !self.limit_logged[4] && bytes.windows(5).any(|w| w == b"/VMC/") {
+            self.log_once(
+                4,
+                "VMC messages (/VMC/...) arrive on this koma input and are dropped: send them to a VMC input (type = \"vmc\", default 127.0.0.1:39541) (logged once)",
+            );
+        }
     }
 
     fn koma_message(
@@ -259,6 +286,10 @@ impl InputTask {
                 if let Some(s) = self.streams.get(stream) {
                     if matches!(&s.sender, SenderState::KomaOsc { hierarchy: h, .. } if h == hierarchy)
                     {
+                        return;
+                    }
+                    if matches!(&s.sender, SenderState::KomaOsc { origin, .. } if *origin != from) {
+                        self.bus.counters.foreign_sender.fetch_add(1, Relaxed);
                         return;
                     }
                     // A new skeleton mid-stream: finish the old one, start again.
@@ -287,7 +318,9 @@ impl InputTask {
                     stream,
                     SenderState::KomaOsc {
                         hierarchy: hierarchy.to_string(),
+                        origin: from,
                         next_seq: None,
+                        suspect: None,
                     },
                     self.pcfg.clone(),
                 );
@@ -315,40 +348,66 @@ impl InputTask {
                     s.malformed += 1;
                     return;
                 }
-                let SenderState::KomaOsc { next_seq, .. } = &mut s.sender else {
+                let SenderState::KomaOsc {
+                    next_seq, suspect, ..
+                } = &mut s.sender
+                else {
                     return;
                 };
-                if let Some(want) = *next_seq {
-                    if seq < want {
-                        if want - seq > 100 {
-                            // The sender restarted: a new take on the same skeleton.
-                            let id = s.id.to_string();
-                            let sk = (*s.skeleton).clone();
-                            let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
-                            let kind = SenderState::KomaOsc {
-                                hierarchy: match &s.sender {
-                                    SenderState::KomaOsc { hierarchy, .. } => hierarchy.clone(),
-                                    _ => String::new(),
-                                },
-                                next_seq: None,
-                            };
-                            self.end_stream(&id, "sender restarted");
-                            let mut s2 = new_stream(&id, kind, self.pcfg.clone());
-                            s2.last_seen = now;
-                            start_core(&mut s2, sk, ft, &self.bus);
-                            self.streams.insert(id.clone(), s2);
-                            let s = self.streams.get_mut(&id).expect("just inserted");
-                            if let SenderState::KomaOsc { next_seq, .. } = &mut s.sender {
-                                *next_seq = Some(seq.wrapping_add(1));
-                            }
-                            push_frame(s, values, Some(now), &self.bus);
+                let verdict = next_seq.map(|want| seq_verdict(want, seq));
+                // A far jump ahead is believed once frames keep following it in order; one
+                // stray (or spoofed) frame does not move the stream's timeline.
+                let believed_jump = match (verdict, *suspect) {
+                    (Some(SeqVerdict::Suspicious), Some((after, n))) if after == seq => {
+                        if n + 1 >= SEQ_BELIEVE {
+                            *suspect = None;
+                            true
+                        } else {
+                            *suspect = Some((seq.wrapping_add(1), n + 1));
+                            self.bus.counters.frames_suspicious.fetch_add(1, Relaxed);
                             return;
                         }
+                    }
+                    (Some(SeqVerdict::Suspicious), _) => {
+                        *suspect = Some((seq.wrapping_add(1), 1));
+                        self.bus.counters.frames_suspicious.fetch_add(1, Relaxed);
+                        return;
+                    }
+                    _ => false,
+                };
+                if believed_jump || verdict == Some(SeqVerdict::Restart) {
+                    // The sender restarted: a new take on the same skeleton.
+                    let id = s.id.to_string();
+                    let sk = (*s.skeleton).clone();
+                    let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
+                    let kind = SenderState::KomaOsc {
+                        hierarchy: match &s.sender {
+                            SenderState::KomaOsc { hierarchy, .. } => hierarchy.clone(),
+                            _ => String::new(),
+                        },
+                        origin: from,
+                        next_seq: None,
+                        suspect: None,
+                    };
+                    self.end_stream(&id, "sender restarted");
+                    let mut s2 = new_stream(&id, kind, self.pcfg.clone());
+                    s2.last_seen = now;
+                    start_core(&mut s2, sk, ft, &self.bus);
+                    self.streams.insert(id.clone(), s2);
+                    let s = self.streams.get_mut(&id).expect("just inserted");
+                    if let SenderState::KomaOsc { next_seq, .. } = &mut s.sender {
+                        *next_seq = Some(seq.wrapping_add(1));
+                    }
+                    push_frame(s, values, Some(now), &self.bus);
+                    return;
+                }
+                match verdict {
+                    Some(SeqVerdict::Old) => {
                         self.bus.counters.frames_out_of_order.fetch_add(1, Relaxed);
                         return;
                     }
-                    let lost = (seq as i64 - want as i64) as u64;
-                    if lost > 0 {
+                    Some(SeqVerdict::InOrder { lost }) if lost > 0 => {
+                        let lost = lost as u64;
                         self.bus.counters.frames_lost.fetch_add(lost, Relaxed);
                         // Hold the last pose through a short gap so the stream's timeline
                         // (frame index × frame time) stays true; a long one is not filled.
@@ -360,6 +419,7 @@ impl InputTask {
                             }
                         }
                     }
+                    _ => {}
                 }
                 let SenderState::KomaOsc { next_seq, .. } = &mut s.sender else {
                     return;
@@ -368,6 +428,13 @@ impl InputTask {
                 push_frame(s, values, Some(now), &self.bus);
             }
             KomaMsg::End { stream } => {
+                let foreign = self.streams.get(stream).is_some_and(
+                    |s| matches!(&s.sender, SenderState::KomaOsc { origin, .. } if *origin != from),
+                );
+                if foreign {
+                    self.bus.counters.foreign_sender.fetch_add(1, Relaxed);
+                    return;
+                }
                 if self.streams.contains_key(stream) {
                     self.end_stream(stream, "end of stream");
                 }
@@ -495,6 +562,36 @@ impl InputTask {
         }
     }
 }
+
+/// Pass-through messages of one datagram as datagrams to send: one message as itself, more
+/// as OSC bundles of at most [`PASSTHROUGH_BUNDLE_BYTES`] (a message larger than that alone).
+pub(crate) fn rebundle(messages: &[Bytes]) -> Vec<Bytes> {
+    if messages.len() <= 1 {
+        return messages.to_vec();
+    }
+    let mut out = Vec::new();
+    let mut buf: Vec<u8> = Vec::new();
+    for m in messages {
+        if !buf.is_empty() && buf.len() + 4 + m.len() > PASSTHROUGH_BUNDLE_BYTES {
+            out.push(Bytes::from(std::mem::take(&mut buf)));
+        }
+        let mut w = crate::protocol::osc::Writer::new(&mut buf);
+        if w.buf.is_empty() {
+            w.bundle_start();
+        }
+        let at = w.element_start();
+        w.buf.extend_from_slice(m);
+        w.element_end(at);
+    }
+    if !buf.is_empty() {
+        out.push(Bytes::from(buf));
+    }
+    out
+}
+
+/// The largest bundle pass-through builds (bytes): what one UDP datagram carries on loopback
+/// and most LANs without IP fragmentation trouble for the receivers seen.
+pub(crate) const PASSTHROUGH_BUNDLE_BYTES: usize = 8192;
 
 /// What a VMC datagram hands on once its walk is done.
 pub(crate) enum VmcPending {

@@ -3,6 +3,7 @@
 //! [`StreamCore`], the arrival clock that makes sends due, and the events each frame turns
 //! into on the bus.
 
+use std::net::SocketAddr;
 use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -23,13 +24,55 @@ pub(crate) enum SenderState {
         asm: Assembler,
         warmup: Vec<WarmupFrame>,
         joints: usize,
+        /// The last frame's `/VMC/Ext/T` and arrival, to see frames lost on the way.
+        last: Option<(Option<f32>, Instant)>,
     },
     /// koma's own messages: the skeleton's hierarchy text and the sequence number expected
     /// next.
     KomaOsc {
         hierarchy: String,
+        /// The address the stream started from: only it may end the stream or change its
+        /// skeleton.
+        origin: SocketAddr,
         next_seq: Option<i32>,
+        /// A far jump forward not yet believed: the sequence expected after it and how many
+        /// frames have followed it in order.
+        suspect: Option<(i32, u8)>,
     },
+}
+
+/// What a koma frame's sequence number says, compared with wrapping (serial-number)
+/// arithmetic so a sender that starts anywhere, or passes the i32 wrap, is in order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum SeqVerdict {
+    /// The next one, or `lost` after a gap.
+    InOrder { lost: u32 },
+    /// Older than expected (reordered or duplicated).
+    Old,
+    /// Far behind: the sender restarted.
+    Restart,
+    /// Far ahead: believed only once a few frames follow it in order.
+    Suspicious,
+}
+
+/// A jump back of more than this is a restarted sender.
+pub(crate) const SEQ_RESTART_BACK: i32 = 100;
+/// A jump forward of more than this (frames: 10 s at 100 fps) is suspicious…
+pub(crate) const SEQ_FAR_AHEAD: i32 = 1000;
+/// …until this many frames have followed it in order.
+pub(crate) const SEQ_BELIEVE: u8 = 3;
+
+pub(crate) fn seq_verdict(want: i32, seq: i32) -> SeqVerdict {
+    let d = seq.wrapping_sub(want);
+    if d < -SEQ_RESTART_BACK {
+        SeqVerdict::Restart
+    } else if d < 0 {
+        SeqVerdict::Old
+    } else if d > SEQ_FAR_AHEAD {
+        SeqVerdict::Suspicious
+    } else {
+        SeqVerdict::InOrder { lost: d as u32 }
+    }
 }
 
 /// One performer's stream in an input task.
@@ -52,6 +95,46 @@ pub(crate) struct Stream {
     pub(crate) frames_in: u64,
     pub(crate) drawings: u64,
     pub(crate) malformed: u64,
+    /// What this sender may pass through (bytes and datagrams a second).
+    pub(crate) passthrough: PassthroughBudget,
+}
+
+/// Pass-through a sender may send a second: what a face tracker's blend shapes need at
+/// 100 fps many times over, far below a flood.
+pub(crate) const PASSTHROUGH_BYTES_PER_S: usize = 1 << 20;
+pub(crate) const PASSTHROUGH_DATAGRAMS_PER_S: usize = 1000;
+
+/// A one-second window of pass-through bytes and datagrams.
+pub(crate) struct PassthroughBudget {
+    window: Instant,
+    bytes: usize,
+    datagrams: usize,
+}
+
+impl PassthroughBudget {
+    pub(crate) fn new(now: Instant) -> PassthroughBudget {
+        PassthroughBudget {
+            window: now,
+            bytes: 0,
+            datagrams: 0,
+        }
+    }
+
+    /// Whether a datagram of `len` bytes may go out at `now` (and counts it).
+    pub(crate) fn take(&mut self, now: Instant, len: usize) -> bool {
+        if now.duration_since(self.window) >= Duration::from_secs(1) {
+            *self = PassthroughBudget::new(now);
+        }
+        if self.datagrams < PASSTHROUGH_DATAGRAMS_PER_S
+            && self.bytes + len <= PASSTHROUGH_BYTES_PER_S
+        {
+            self.datagrams += 1;
+            self.bytes += len;
+            true
+        } else {
+            false
+        }
+    }
 }
 
 pub(crate) fn new_stream(id: &str, sender: SenderState, pcfg: PipelineConfig) -> Stream {
@@ -70,6 +153,7 @@ pub(crate) fn new_stream(id: &str, sender: SenderState, pcfg: PipelineConfig) ->
         frames_in: 0,
         drawings: 0,
         malformed: 0,
+        passthrough: PassthroughBudget::new(Instant::now()),
     }
 }
 
@@ -150,7 +234,41 @@ pub(crate) fn vmc_frame(
         return;
     }
     let _ = warmup;
+    count_vmc_gap(s, sender_time, now, bus);
     push_frame(s, &values, Some(now), bus);
+}
+
+/// VMC has no sequence numbers: frames lost on the way show as a step of the sender's
+/// `/VMC/Ext/T` of more than a frame (or, without it, an arrival gap of more than 2.5
+/// frames); a step back, or none, is a reordered or repeated frame.
+fn count_vmc_gap(s: &mut Stream, sender_time: Option<f32>, now: Instant, bus: &Bus) {
+    let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
+    let SenderState::Vmc { last, .. } = &mut s.sender else {
+        return;
+    };
+    if let Some((t_prev, at_prev)) = *last {
+        let frames = match (sender_time, t_prev) {
+            (Some(t), Some(p)) => Some((t - p) as f64 / ft),
+            _ => {
+                let f = now.duration_since(at_prev).as_secs_f64() / ft;
+                (f > 2.5).then_some(f)
+            }
+        };
+        match frames {
+            // A step back or none: a reordered or repeated frame (only the sender's times
+            // tell; arrivals always move on).
+            Some(f) if f < 0.5 && sender_time.is_some() => {
+                bus.counters.frames_out_of_order.fetch_add(1, Relaxed);
+            }
+            Some(f) if f > 1.5 => {
+                // Bounded: a pause of the sender is not a million frames lost.
+                let lost = (f.round() as u64).saturating_sub(1).min(1000);
+                bus.counters.frames_lost.fetch_add(lost, Relaxed);
+            }
+            _ => {}
+        }
+    }
+    *last = Some((sender_time, now));
 }
 
 pub(crate) fn build_vmc_core(s: &mut Stream, warmup: Vec<WarmupFrame>, joints: usize, bus: &Bus) {
@@ -313,5 +431,32 @@ pub(crate) fn emit(s: &mut Stream, t: StepEvents, arrived: Option<Instant>, bus:
             due: at(src),
             due_grid: at(grid_t),
         });
+    }
+}
+
+#[cfg(test)]
+mod seq_tests {
+    use super::*;
+
+    #[test]
+    fn sequences_compare_across_the_wrap_and_far_jumps_are_suspect() {
+        assert_eq!(seq_verdict(5, 5), SeqVerdict::InOrder { lost: 0 });
+        assert_eq!(seq_verdict(5, 8), SeqVerdict::InOrder { lost: 3 });
+        assert_eq!(
+            seq_verdict(i32::MAX.wrapping_add(1), i32::MIN),
+            SeqVerdict::InOrder { lost: 0 }
+        );
+        assert_eq!(
+            seq_verdict(i32::MAX, i32::MIN),
+            SeqVerdict::InOrder { lost: 1 }
+        );
+        assert_eq!(
+            seq_verdict(-2_000_000_000, -1_999_999_999),
+            SeqVerdict::InOrder { lost: 1 }
+        );
+        assert_eq!(seq_verdict(i32::MIN, i32::MAX), SeqVerdict::Old);
+        assert_eq!(seq_verdict(500, 300), SeqVerdict::Restart);
+        assert_eq!(seq_verdict(-5, 2_000_000_000), SeqVerdict::Suspicious);
+        assert_eq!(seq_verdict(10, 1_010), SeqVerdict::InOrder { lost: 1000 });
     }
 }

@@ -13,7 +13,7 @@ use glam::DVec3;
 use serde::Serialize;
 
 use crate::bvh::Motion;
-use crate::core::pipeline::{Output, PartKey, Parts, Pipeline, PipelineConfig};
+use crate::core::pipeline::{Output, PartKey, Parts, Pipeline, PipelineConfig, TimingEntry};
 use crate::core::sampling::HeldDrawings;
 use crate::core::skeleton::{rotation_angle, Pose};
 use crate::core::timing::{Drawing, DrawingKind, Grid};
@@ -62,6 +62,12 @@ pub struct Baked {
 pub fn bake(m: &Motion, opts: &BakeOptions) -> Result<Baked> {
     let sk = &m.skeleton;
     let mut pipe = Pipeline::new(sk, m.frame_time, &opts.pipeline)?;
+    TimingEntry::check_all(
+        &opts.pipeline.timing,
+        pipe.parts(),
+        opts.pipeline.parts.is_some(),
+        m.frames(),
+    )?;
     let mut out = Output::default();
     let mut drawings = Vec::new();
     let mut part_keys = Vec::new();
@@ -215,6 +221,9 @@ impl Baked {
             on: 1,
         };
         let end_g = grid.floor(self.source_seconds) + 1;
+        // A drawing is on screen for at least one grid frame: rates are per the longer of the
+        // file and one grid frame, so a 1-frame file is 1 drawing in 1/24 s, not in 0 s.
+        let shown_s = self.source_seconds.max(1.0 / self.grid_fps);
         let mut drawings = Vec::new();
         let mut parts = Vec::new();
         let mut all_hist = BTreeMap::new();
@@ -241,7 +250,7 @@ impl Baked {
                 on: self.parts.on[p],
                 drawings: mine.len(),
                 keys: mine.iter().filter(|d| d.kind == DrawingKind::Key).count(),
-                drawings_per_second: mine.len() as f64 / self.source_seconds.max(1e-9),
+                drawings_per_second: mine.len() as f64 / shown_s,
                 hold_histogram: hist,
             });
         }
@@ -251,9 +260,7 @@ impl Baked {
             file: file.to_string(),
             grid_fps: self.grid_fps,
             source_seconds: self.source_seconds,
-            drawings_per_second: total as f64
-                / self.parts.len().max(1) as f64
-                / self.source_seconds.max(1e-9),
+            drawings_per_second: total as f64 / self.parts.len().max(1) as f64 / shown_s,
             hold_histogram: all_hist,
             key_pose_error: key_pose_error(
                 source,

@@ -95,23 +95,27 @@ pub fn run(o: &DemoOptions) -> Result<()> {
             frames: None,
             end: true,
         };
+        let mut shown = (!quiet).then(|| crate::runtime::ProgressOut::new(Some(m.frames() as u64)));
         let sent = replay(&m, &opts, token.clone(), |p| {
-            if !quiet {
-                use std::io::Write;
-                // Drawings per second of the take (not of the wall clock, at --speed ≠ 1).
-                let secs = (p.sent as f64 * frame_time).max(1e-3);
-                eprint!(
-                    "\r  {:>4}/{} frames   {:>4} keys   {:>4} drawings ({:.1}/s)   ",
-                    p.sent,
-                    p.total,
-                    c.keys_out.load(Relaxed),
-                    c.drawings_out.load(Relaxed),
-                    c.drawings_out.load(Relaxed) as f64 / secs
-                );
-                let _ = std::io::stderr().flush();
+            if let Some(shown) = shown.as_mut() {
+                shown.update(p.sent as u64, || {
+                    // Drawings per second of the take (not of the wall clock, at --speed ≠ 1).
+                    let secs = (p.sent as f64 * frame_time).max(1e-3);
+                    format!(
+                        "  {:>4}/{} frames   {:>4} keys   {:>4} drawings ({:.1}/s)",
+                        p.sent,
+                        p.total,
+                        c.keys_out.load(Relaxed),
+                        c.drawings_out.load(Relaxed),
+                        c.drawings_out.load(Relaxed) as f64 / secs
+                    )
+                });
             }
         })
         .await?;
+        if let Some(shown) = &shown {
+            shown.finish();
+        }
         // The stream ends when its /koma/end is processed; then stop the daemon.
         let deadline = Instant::now() + Duration::from_secs(5);
         while counters.streams_ended.load(Relaxed) == 0
@@ -123,18 +127,18 @@ pub fn run(o: &DemoOptions) -> Result<()> {
         token.cancel();
         daemon.await??;
         if !quiet {
+            let drawings = counters.drawings_out.load(Relaxed);
             eprintln!(
-                "\r  {sent}/{sent} frames   {} keys   {} drawings — stream finished{}",
+                "  {sent}/{sent} frames   {} keys   {drawings} drawings ({:.1}/s live) — stream finished",
                 counters.keys_out.load(Relaxed),
-                counters.drawings_out.load(Relaxed),
-                " ".repeat(20)
+                drawings as f64 / (sent as f64 * frame_time).max(1e-3)
             );
         }
         anyhow::Ok(())
     })?;
 
     // Live recordings, under plain names.
-    let mut outputs = Vec::new();
+    let mut outputs = vec![source.clone()];
     for (suffix, name) in [
         ("raw", "cmu_131_01.live-raw.bvh"),
         ("limited", "cmu_131_01.limited.bvh"),
@@ -186,24 +190,46 @@ pub fn run(o: &DemoOptions) -> Result<()> {
             grid_fps: pcfg.grid_fps,
             filtered: &curves.filtered,
             drawings: &drawings,
+            range_s: None,
         },
     )?;
     outputs.extend([report_path, speed_svg, timing_svg]);
     if !o.quiet {
         println!(
-            "koma demo: {:.1} drawings/s; at the key poses koma is {:.3} units off, naive stepping {:.3}",
+            "koma demo, the take baked offline with the live settings (report.json): {:.1} drawings/s; at the key poses koma is {:.3} units off, naive stepping {:.3}",
             report.drawings_per_second, report.key_pose_error.mean_position_error, report.naive_key_pose_error.mean_position_error
         );
         println!("wrote:");
         for p in &outputs {
             println!("  {}", p.display());
         }
+        let koma = this_koma();
         println!(
-            "to send the stream to a VMC receiver (VSeeFace, Warudo, EVMC4U…) on 127.0.0.1:39539 instead:\n  koma run & koma replay {} --format vmc --to 127.0.0.1:39541",
+            "to send the stream to a VMC receiver (VSeeFace, Warudo, EVMC4U…) on 127.0.0.1:39539 instead, run the daemon in one terminal and the replay in another (Ctrl-C stops each):\n  {koma} run\n  {koma} replay {} --format vmc --to 127.0.0.1:39541",
             rel(&source).display()
         );
     }
     Ok(())
+}
+
+/// How to call this binary again: `koma` when that is what PATH finds, else its path (after
+/// `cargo run`, `target/release/koma`).
+fn this_koma() -> String {
+    let me = std::env::current_exe().ok();
+    let on_path = std::env::var_os("PATH").and_then(|paths| {
+        std::env::split_paths(&paths)
+            .map(|d| d.join("koma"))
+            .find(|p| p.is_file())
+    });
+    match (&me, on_path) {
+        (Some(me), Some(found))
+            if std::fs::canonicalize(me).ok() == std::fs::canonicalize(&found).ok() =>
+        {
+            "koma".into()
+        }
+        (Some(me), _) => rel(me).display().to_string(),
+        (None, _) => "koma".into(),
+    }
 }
 
 fn rel(p: &Path) -> PathBuf {

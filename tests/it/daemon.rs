@@ -828,3 +828,194 @@ async fn vmc_output_keeps_time_through_the_end_of_a_stream() {
     // The hold filled the time between the last frame and the idle timeout.
     assert!(c.vmc_held_resends.load(Relaxed) > 10);
 }
+
+/// koma sequence numbers compare with wrapping arithmetic: a sender near the i32 wrap stays in
+/// order across it, and one stray frame far ahead (a random start, a spoof) is held as
+/// suspicious instead of making every later frame "out of order"; `/koma/end` and a new
+/// skeleton count only from the address the stream started from.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn koma_sequences_wrap_and_a_stray_far_frame_is_not_believed() {
+    use koma::protocol::koma_osc;
+    let m = bvh::read_file(bundled()).unwrap();
+    let input = udp();
+    let target = input.local_addr().unwrap();
+    let cfg = config(&format!(
+        "[[inputs]]\ntype = \"koma\"\nbind = \"{target}\"\n"
+    ));
+    let (token, handle) = start(cfg, vec![input], None).await;
+    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let spoof = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let mut buf = Vec::new();
+    koma_osc::encode_skeleton(
+        &mut buf,
+        "w",
+        m.frame_time,
+        &koma_osc::hierarchy_text(&m.skeleton),
+    );
+    sock.send_to(&buf, target).await.unwrap();
+    let start_seq = i32::MAX - 9;
+    for k in 0..40i32 {
+        let seq = start_seq.wrapping_add(k);
+        buf.clear();
+        koma_osc::encode_frame(
+            &mut buf,
+            "w",
+            seq,
+            k as f64 * m.frame_time,
+            m.frame(k as usize),
+        );
+        sock.send_to(&buf, target).await.unwrap();
+        if k == 20 {
+            // A stray frame two billion ahead.
+            buf.clear();
+            koma_osc::encode_frame(
+                &mut buf,
+                "w",
+                seq.wrapping_add(2_000_000_000),
+                0.0,
+                m.frame(0),
+            );
+            sock.send_to(&buf, target).await.unwrap();
+            // A spoofed end and a spoofed skeleton from another address.
+            buf.clear();
+            koma_osc::encode_end(&mut buf, "w");
+            spoof.send_to(&buf, target).await.unwrap();
+            buf.clear();
+            let other = "HIERARCHY\nROOT X\n{\n OFFSET 0 0 0\n CHANNELS 3 Zrotation Xrotation Yrotation\n End Site\n {\n  OFFSET 0 1 0\n }\n}\n";
+            koma_osc::encode_skeleton(&mut buf, "w", 0.01, other);
+            spoof.send_to(&buf, target).await.unwrap();
+        }
+        tokio::time::sleep(Duration::from_millis(1)).await;
+    }
+    buf.clear();
+    koma_osc::encode_end(&mut buf, "w");
+    sock.send_to(&buf, target).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    token.cancel();
+    let c = handle.await.unwrap();
+    assert_eq!(
+        c.frames_in.load(Relaxed),
+        40,
+        "every real frame, across the wrap"
+    );
+    assert_eq!(c.frames_out_of_order.load(Relaxed), 0);
+    assert_eq!(c.frames_lost.load(Relaxed), 0);
+    assert_eq!(c.frames_suspicious.load(Relaxed), 1);
+    assert_eq!(c.streams_started.load(Relaxed), 1, "no restart");
+    assert_eq!(
+        c.foreign_sender.load(Relaxed),
+        2,
+        "the spoofed end and skeleton ignored"
+    );
+    assert_eq!(c.skeleton_changes.load(Relaxed), 0);
+}
+
+/// Pass-through is no amplifier: a bundle of 200 blend shapes leaves as one bundle (it was 200
+/// datagrams), and a sender's pass-through is bounded (1000 datagrams a second), the excess
+/// counted.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn passthrough_keeps_bundles_and_is_bounded_per_sender() {
+    let input = udp();
+    let target = input.local_addr().unwrap();
+    let out = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let cfg = config(&format!(
+        "[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"{}\"\npassthrough = \"immediate\"\n",
+        out.local_addr().unwrap()
+    ));
+    let (token, handle) = start(cfg, vec![input], None).await;
+    let blend = |i: usize| {
+        rosc::OscPacket::Message(rosc::OscMessage {
+            addr: "/VMC/Ext/Blend/Val".into(),
+            args: vec![
+                rosc::OscType::String(format!("Shape{i:03}")),
+                rosc::OscType::Float(0.5),
+            ],
+        })
+    };
+    let bundle = rosc::encoder::encode(&rosc::OscPacket::Bundle(rosc::OscBundle {
+        timetag: (0, 1).into(),
+        content: (0..200).map(blend).collect(),
+    }))
+    .unwrap();
+    let sender = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    sender.send_to(&bundle, target).await.unwrap();
+    struct Count(usize);
+    impl<'a> Visitor<'a> for Count {
+        fn message(&mut self, _: Message<'a>) {
+            self.0 += 1;
+        }
+        fn malformed(&mut self, w: &'static str) {
+            panic!("koma passed through malformed OSC: {w}");
+        }
+    }
+    let mut buf = vec![0u8; 65536];
+    let (mut datagrams, mut c) = (0, Count(0));
+    while c.0 < 200 {
+        let n = tokio::time::timeout(Duration::from_secs(5), out.recv(&mut buf))
+            .await
+            .expect("pass-through")
+            .unwrap();
+        datagrams += 1;
+        walk(&buf[..n], &mut c);
+    }
+    assert_eq!(c.0, 200);
+    assert!(
+        datagrams <= 2,
+        "{datagrams} datagrams for one bundle of 200 messages"
+    );
+    // A flood of 1500 single messages in well under a second: at most 1000 go through.
+    let one = rosc::encoder::encode(&blend(0)).unwrap();
+    for _ in 0..1500 {
+        sender.send_to(&one, target).await.unwrap();
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    token.cancel();
+    let c = handle.await.unwrap();
+    assert!(
+        c.passthrough_dropped.load(Relaxed) >= 400,
+        "{}",
+        c.passthrough_dropped.load(Relaxed)
+    );
+}
+
+/// Loss on a VMC input is visible: frames missing from the sender's `/VMC/Ext/T` sequence are
+/// counted as lost, a repeated one as out of order.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn vmc_frames_lost_on_the_way_are_counted() {
+    let input = udp();
+    let target = input.local_addr().unwrap();
+    let cfg = config(&format!(
+        "[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n"
+    ));
+    let (token, handle) = start(cfg, vec![input], None).await;
+    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let names: Vec<String> = ["Root", "Hips", "Spine"].map(String::from).to_vec();
+    let pos = vec![glam::Vec3::ZERO; 3];
+    let mut enc = koma::protocol::vmc::Encoder::default();
+    let mut send = |f: usize, dgrams: &mut Vec<Vec<u8>>| {
+        let rot = vec![glam::Quat::from_rotation_y(f as f32 * 0.02); 3];
+        enc.encode(&names, &pos, &rot, f as f32 / 100.0, 65000, &mut |d| {
+            dgrams.push(d.to_vec())
+        });
+    };
+    let mut dgrams = Vec::new();
+    // 100 fps, every 10th frame after the warm-up lost, frame 60 sent twice.
+    for f in 0..120 {
+        if f >= 30 && f % 10 == 0 {
+            continue;
+        }
+        send(f, &mut dgrams);
+        if f == 61 {
+            send(61, &mut dgrams);
+        }
+    }
+    for d in &dgrams {
+        sock.send_to(d, target).await.unwrap();
+        tokio::time::sleep(Duration::from_micros(500)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    token.cancel();
+    let c = handle.await.unwrap();
+    assert_eq!(c.frames_lost.load(Relaxed), 9, "frames 30, 40, …, 110");
+    assert_eq!(c.frames_out_of_order.load(Relaxed), 1, "frame 61 twice");
+}
