@@ -4,7 +4,19 @@
 //!
 //! Pure: the files are read by `load`, everything else works on values.
 
-use anyhow::{bail, Context, Result};
+/// What is wrong with a parts or timing file, or a timing entry: one sentence naming the
+/// file (and the entry).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{0}")]
+pub struct PartsError(pub String);
+
+type Result<T> = std::result::Result<T, PartsError>;
+
+macro_rules! bail {
+    ($($t:tt)*) => {
+        return Err(PartsError(format!($($t)*)))
+    };
+}
 use serde::{Deserialize, Serialize};
 
 use crate::core::settings;
@@ -52,19 +64,20 @@ impl PartsFile {
             .find(|(n, _)| path.as_os_str() == *n && !path.exists());
         let text = match shipped {
             Some((_, t)) => t.to_string(),
-            None => std::fs::read_to_string(path).with_context(|| {
-                format!(
-                    "reading {} (a parts file, or a shipped one by name: {})",
+            None => std::fs::read_to_string(path).map_err(|e| {
+                PartsError(format!(
+                    "reading {} (a parts file, or a shipped one by name: {}): {e}",
                     path.display(),
                     SHIPPED_PARTS
                         .iter()
                         .map(|(n, _)| *n)
                         .collect::<Vec<_>>()
                         .join(", ")
-                )
+                ))
             })?,
         };
-        let f: PartsFile = toml::from_str(&text).with_context(|| format!("{}", path.display()))?;
+        let f: PartsFile =
+            toml::from_str(&text).map_err(|e| PartsError(format!("{}: {e}", path.display())))?;
         if f.part.is_empty() {
             bail!("{}: no [[part]] tables", path.display());
         }
@@ -190,10 +203,10 @@ pub struct TimingEntry {
 
 impl TimingEntry {
     pub fn load(path: &std::path::Path) -> Result<Vec<TimingEntry>> {
-        let text =
-            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let v: Vec<TimingEntry> =
-            serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| PartsError(format!("reading {}: {e}", path.display())))?;
+        let v: Vec<TimingEntry> = serde_json::from_str(&text)
+            .map_err(|e| PartsError(format!("{}: {e}", path.display())))?;
         for (i, e) in v.iter().enumerate() {
             if let Some(w) = e.weight {
                 if !(0.0..=1.0).contains(&w) {

@@ -12,7 +12,14 @@
 
 use std::collections::VecDeque;
 
-use anyhow::{bail, Result};
+/// Settings a pipeline cannot run with.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PipelineError {
+    #[error("grid fps must be positive, got {0}")]
+    GridFps(f64),
+    #[error("{0}: {1}")]
+    Setting(&'static str, settings::SettingError),
+}
 use serde::Serialize;
 
 use crate::core::detect::{Detector, Event, EventKind};
@@ -343,12 +350,16 @@ pub struct Pipeline {
 }
 
 impl Pipeline {
-    pub fn new(skeleton: &Skeleton, frame_time: f64, cfg: &PipelineConfig) -> Result<Pipeline> {
+    pub fn new(
+        skeleton: &Skeleton,
+        frame_time: f64,
+        cfg: &PipelineConfig,
+    ) -> Result<Pipeline, PipelineError> {
         if !(cfg.grid_fps > 0.0 && cfg.grid_fps.is_finite()) {
-            bail!("grid fps must be positive, got {}", cfg.grid_fps);
+            return Err(PipelineError::GridFps(cfg.grid_fps));
         }
-        settings::exposure(cfg.on as f64).map_err(|e| anyhow::anyhow!("exposure: {e}"))?;
-        settings::ease(cfg.ease).map_err(|e| anyhow::anyhow!("ease: {e}"))?;
+        settings::exposure(cfg.on as f64).map_err(|e| PipelineError::Setting("exposure", e))?;
+        settings::ease(cfg.ease).map_err(|e| PipelineError::Setting("ease", e))?;
         let joints = skeleton.rotating_joints();
         let keyer = JointKeyer::new(skeleton, frame_time, &cfg.keys, joints.clone());
         let parts = match &cfg.parts {

@@ -12,12 +12,11 @@
 
 use std::ops::Range;
 
-use anyhow::Result;
 use ringbuf::storage::Heap;
 use ringbuf::traits::{Consumer, RingBuffer};
 use ringbuf::LocalRb;
 
-use crate::core::pipeline::{Output, Parts, Pipeline, PipelineConfig};
+use crate::core::pipeline::{Output, Parts, Pipeline, PipelineConfig, PipelineError};
 use crate::core::sampling::{values_at, FrameSource, HeldDrawings, SampleScratch};
 use crate::core::signal::ring_runs;
 use crate::core::skeleton::{Pose, Skeleton};
@@ -245,7 +244,11 @@ pub struct StreamCore {
 }
 
 impl StreamCore {
-    pub fn new(skeleton: Skeleton, frame_time: f64, cfg: &PipelineConfig) -> Result<StreamCore> {
+    pub fn new(
+        skeleton: Skeleton,
+        frame_time: f64,
+        cfg: &PipelineConfig,
+    ) -> Result<StreamCore, PipelineError> {
         StreamCore::with_precision(skeleton, frame_time, cfg, Precision::F64)
     }
 
@@ -256,7 +259,7 @@ impl StreamCore {
         frame_time: f64,
         cfg: &PipelineConfig,
         precision: Precision,
-    ) -> Result<StreamCore> {
+    ) -> Result<StreamCore, PipelineError> {
         let pipeline = Pipeline::new(&skeleton, frame_time, cfg)?;
         // A drawing is decided once the source is the delay (or, if longer, the pipeline's
         // own latency) past its grid time, and its source pose lies at most 0.385 of its key
