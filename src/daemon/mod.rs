@@ -26,6 +26,7 @@ pub mod input;
 pub mod metrics;
 pub mod session;
 pub mod sinks;
+mod toml_check;
 
 use std::collections::HashMap;
 use std::net::SocketAddr;

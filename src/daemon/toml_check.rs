@@ -1,0 +1,223 @@
+//! Reading a TOML table as the configuration wants it: typed values with defaults, every
+//! problem collected as `key: message` instead of stopping at the first ([`Ctx`]).
+
+use crate::core::settings::SettingError;
+use std::net::SocketAddr;
+
+use toml::Value;
+
+use crate::core::signal::Span;
+
+/// 1-based line and column (in characters) of a byte offset.
+pub(crate) fn line_column(text: &str, offset: usize) -> (usize, usize) {
+    let before = text.get(..offset).unwrap_or(text);
+    let line = before.matches('\n').count() + 1;
+    let col = before.rsplit('\n').next().unwrap_or("").chars().count() + 1;
+    (line, col)
+}
+
+pub(crate) struct Ctx {
+    pub(crate) errors: Vec<String>,
+}
+
+pub(crate) type Table = toml::map::Map<String, Value>;
+
+impl Ctx {
+    pub(crate) fn err(&mut self, key: &str, msg: impl std::fmt::Display) {
+        self.errors.push(format!("{key}: {msg}"));
+    }
+
+    pub(crate) fn known(&mut self, t: &Table, path: &str, keys: &[&str]) {
+        for k in t.keys() {
+            if !keys.contains(&k.as_str()) {
+                self.err(
+                    &join(path, k),
+                    format!("unknown key (expected one of: {})", keys.join(", ")),
+                );
+            }
+        }
+    }
+
+    pub(crate) fn table<'a>(&mut self, t: &'a Table, path: &str, key: &str) -> Option<&'a Table> {
+        match t.get(key) {
+            None => None,
+            Some(Value::Table(x)) => Some(x),
+            Some(v) => {
+                self.err(
+                    &join(path, key),
+                    format!("expected a table, found {}", v.type_str()),
+                );
+                None
+            }
+        }
+    }
+
+    pub(crate) fn str<'a>(
+        &mut self,
+        t: &'a Table,
+        path: &str,
+        key: &str,
+        default: &'a str,
+    ) -> &'a str {
+        match t.get(key) {
+            None => default,
+            Some(Value::String(s)) => s,
+            Some(v) => {
+                self.err(
+                    &join(path, key),
+                    format!("expected a string, found {}", v.type_str()),
+                );
+                default
+            }
+        }
+    }
+
+    pub(crate) fn bool(&mut self, t: &Table, path: &str, key: &str, default: bool) -> bool {
+        match t.get(key) {
+            None => default,
+            Some(Value::Boolean(b)) => *b,
+            Some(v) => {
+                self.err(
+                    &join(path, key),
+                    format!("expected true or false, found {}", v.type_str()),
+                );
+                default
+            }
+        }
+    }
+
+    pub(crate) fn num(
+        &mut self,
+        t: &Table,
+        path: &str,
+        key: &str,
+        default: f64,
+        lo: f64,
+        hi: f64,
+    ) -> f64 {
+        let v = match t.get(key) {
+            None => return default,
+            Some(Value::Integer(i)) => *i as f64,
+            Some(Value::Float(f)) => *f,
+            Some(v) => {
+                self.err(
+                    &join(path, key),
+                    format!("expected a number, found {}", v.type_str()),
+                );
+                return default;
+            }
+        };
+        if !(lo..=hi).contains(&v) {
+            self.err(
+                &join(path, key),
+                format!("expected {lo} to {hi}, found {v}"),
+            );
+            return default;
+        }
+        v
+    }
+
+    /// A number checked by one of [`settings`]' validators.
+    pub(crate) fn checked<T>(
+        &mut self,
+        t: &Table,
+        path: &str,
+        key: &str,
+        default: T,
+        check: impl Fn(f64) -> Result<T, SettingError>,
+    ) -> T {
+        if !t.contains_key(key) {
+            return default;
+        }
+        let v = self.num(t, path, key, f64::NAN, f64::NEG_INFINITY, f64::INFINITY);
+        if v.is_nan() {
+            return default;
+        }
+        check(v).unwrap_or_else(|e| {
+            self.err(&join(path, key), e.to_string());
+            default
+        })
+    }
+
+    pub(crate) fn span(&mut self, t: &Table, path: &str, key: &str, default: Span) -> Span {
+        match t.get(key) {
+            None => default,
+            Some(Value::Integer(i)) if *i >= 0 => Span::Frames(*i as usize),
+            Some(Value::String(s)) => s.parse().unwrap_or_else(|e: String| {
+                self.err(&join(path, key), e);
+                default
+            }),
+            Some(v) => {
+                self.err(
+                    &join(path, key),
+                    format!("expected a duration (\"200ms\") or frames, found {v}"),
+                );
+                default
+            }
+        }
+    }
+
+    pub(crate) fn addr(&mut self, t: &Table, path: &str, key: &str, default: &str) -> SocketAddr {
+        let s = self.str(t, path, key, default).to_string();
+        s.parse().unwrap_or_else(|_| {
+            self.err(&join(path, key), format!("not a socket address: {s:?}"));
+            default.parse().expect("defaults are valid")
+        })
+    }
+
+    pub(crate) fn choice<T: Copy>(
+        &mut self,
+        t: &Table,
+        path: &str,
+        key: &str,
+        default: T,
+        options: &[(&str, T)],
+    ) -> T {
+        let Some(v) = t.get(key) else { return default };
+        let Value::String(s) = v else {
+            self.err(
+                &join(path, key),
+                format!("expected a string, found {}", v.type_str()),
+            );
+            return default;
+        };
+        match options.iter().find(|(n, _)| n == s) {
+            Some(&(_, x)) => x,
+            None => {
+                let names: Vec<&str> = options.iter().map(|(n, _)| *n).collect();
+                self.err(
+                    &join(path, key),
+                    format!("expected one of {}, found {s:?}", names.join(", ")),
+                );
+                default
+            }
+        }
+    }
+
+    pub(crate) fn array<'a>(
+        &mut self,
+        t: &'a Table,
+        path: &str,
+        key: &str,
+    ) -> Option<&'a Vec<Value>> {
+        match t.get(key) {
+            None => None,
+            Some(Value::Array(a)) => Some(a),
+            Some(v) => {
+                self.err(
+                    &join(path, key),
+                    format!("expected an array, found {}", v.type_str()),
+                );
+                None
+            }
+        }
+    }
+}
+
+pub(crate) fn join(path: &str, key: &str) -> String {
+    if path.is_empty() {
+        key.to_string()
+    } else {
+        format!("{path}.{key}")
+    }
+}
