@@ -748,16 +748,21 @@ mod tests {
         out
     }
 
-    #[test]
-    fn a_dip_between_two_moves_is_a_stop() {
-        let y = [5.0, 4.0, 3.0, 1.0, 0.5, 1.0, 3.0, 5.0, 6.0];
-        let rule = StopRule {
+    /// A 25 % dip, 0.1 floor, 10 % of a fast-decaying peak, four frames each way.
+    fn test_rule() -> StopRule {
+        StopRule {
             min_dip: 0.25,
             min_rise: 0.1,
             rise_frac: 0.1,
             decay: 0.9,
             reach_frames: 4,
-        };
+        }
+    }
+
+    #[test]
+    fn a_dip_between_two_moves_is_a_stop() {
+        let y = [5.0, 4.0, 3.0, 1.0, 0.5, 1.0, 3.0, 5.0, 6.0];
+        let rule = test_rule();
         assert_eq!(stops_batch(&y, &rule), vec![4]);
         assert_eq!(stream(&y, rule), vec![4]);
         // Too shallow: 4.0 is not 25 % below 5.0.
@@ -767,26 +772,14 @@ mod tests {
 
     #[test]
     fn still_curve_has_no_stop() {
-        let rule = StopRule {
-            min_dip: 0.25,
-            min_rise: 0.1,
-            rise_frac: 0.1,
-            decay: 0.9,
-            reach_frames: 4,
-        };
+        let rule = test_rule();
         assert!(stops_batch(&[0.0; 50], &rule).is_empty());
         assert!(stream(&[0.0; 50], rule).is_empty());
     }
 
     #[test]
     fn a_move_stops_where_it_settles_and_starts_where_it_leaves() {
-        let rule = StopRule {
-            min_dip: 0.25,
-            min_rise: 0.1,
-            rise_frac: 0.1,
-            decay: 0.9,
-            reach_frames: 4,
-        };
+        let rule = test_rule();
         // Moving, at rest from frame 3 to 9, moving again.
         let y = [
             3.0, 2.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 2.0, 3.0,

@@ -71,6 +71,37 @@ async fn collect_drawings(sock: &UdpSocket, stream: &str) -> Vec<(String, u64, S
     }
 }
 
+/// One OSC message, encoded.
+fn osc(addr: &str, args: Vec<rosc::OscType>) -> Vec<u8> {
+    rosc::encoder::encode(&rosc::OscPacket::Message(rosc::OscMessage {
+        addr: addr.into(),
+        args,
+    }))
+    .unwrap()
+}
+
+/// Asks the control port for `/koma/status`: the reply's counters by name.
+async fn status(ctl: &UdpSocket, control: SocketAddr) -> std::collections::HashMap<String, i64> {
+    ctl.send_to(&osc("/koma/status", vec![]), control)
+        .await
+        .unwrap();
+    let mut buf = vec![0u8; 65536];
+    let n = tokio::time::timeout(Duration::from_secs(5), ctl.recv(&mut buf))
+        .await
+        .unwrap()
+        .unwrap();
+    let reply = koma::protocol::osc::parse_message(&buf[..n]).unwrap();
+    assert_eq!(reply.addr, "/koma/status/reply");
+    let mut args = Vec::new();
+    assert!(reply.args_into(&mut args));
+    args.chunks(2)
+        .filter_map(|kv| match kv {
+            [Arg::Str(k), Arg::Long(v)] => Some((k.to_string(), *v)),
+            _ => None,
+        })
+        .collect()
+}
+
 fn config(text: &str) -> Config {
     Config::from_toml(text).unwrap_or_else(|e| panic!("{e}"))
 }
@@ -456,24 +487,9 @@ async fn live_control_changes_exposure_rejects_bad_values_and_answers_status() {
     ));
     let (token, handle) = start(cfg, vec![input], Some(control)).await;
     let ctl = UdpSocket::bind("127.0.0.1:0").await.unwrap();
-    let send = |addr: &str, args: Vec<rosc::OscType>| {
-        rosc::encoder::encode(&rosc::OscPacket::Message(rosc::OscMessage {
-            addr: addr.into(),
-            args,
-        }))
-        .unwrap()
-    };
+    let send = osc;
     // Status is answered (and proves the control task is up before we go on).
-    ctl.send_to(&send("/koma/status", vec![]), control_addr)
-        .await
-        .unwrap();
-    let mut buf = vec![0u8; 65536];
-    let n = tokio::time::timeout(Duration::from_secs(5), ctl.recv(&mut buf))
-        .await
-        .unwrap()
-        .unwrap();
-    let reply = koma::protocol::osc::parse_message(&buf[..n]).unwrap();
-    assert_eq!(reply.addr, "/koma/status/reply");
+    status(&ctl, control_addr).await;
     // Out-of-range and unknown messages are rejected; on twos for every stream is applied.
     ctl.send_to(
         &send("/koma/set/exposure", vec![rosc::OscType::Int(9)]),
@@ -490,24 +506,9 @@ async fn live_control_changes_exposure_rejects_bad_values_and_answers_status() {
     )
     .await
     .unwrap();
-    ctl.send_to(&send("/koma/status", vec![]), control_addr)
-        .await
-        .unwrap();
-    let n = tokio::time::timeout(Duration::from_secs(5), ctl.recv(&mut buf))
-        .await
-        .unwrap()
-        .unwrap();
-    let reply = koma::protocol::osc::parse_message(&buf[..n]).unwrap();
-    let mut args = Vec::new();
-    assert!(reply.args_into(&mut args));
-    let get = |name: &str| {
-        args.chunks(2).find_map(|kv| match kv {
-            [Arg::Str(k), Arg::Long(v)] if *k == name => Some(*v),
-            _ => None,
-        })
-    };
-    assert_eq!(get("control_rejected"), Some(2));
-    assert_eq!(get("control_applied"), Some(1));
+    let st = status(&ctl, control_addr).await;
+    assert_eq!(st.get("control_rejected"), Some(&2));
+    assert_eq!(st.get("control_applied"), Some(&1));
     // A stream started after the change is drawn on twos: about 12 drawings a second.
     let opts = ReplayOptions {
         format: koma::peers::replay::Format::KomaOsc,
@@ -725,44 +726,21 @@ async fn live_control_must_keep_fitting_the_delay() {
     ));
     let (token, handle) = start(cfg, vec![input], Some(control)).await;
     let ctl = UdpSocket::bind("127.0.0.1:0").await.unwrap();
-    let msg = |addr: &str, args: Vec<rosc::OscType>| {
-        rosc::encoder::encode(&rosc::OscPacket::Message(rosc::OscMessage {
-            addr: addr.into(),
-            args,
-        }))
-        .unwrap()
-    };
     for w in ["600ms", "1e300ms", "150ms"] {
         ctl.send_to(
-            &msg("/koma/set/window", vec![rosc::OscType::String(w.into())]),
+            &osc("/koma/set/window", vec![rosc::OscType::String(w.into())]),
             control_addr,
         )
         .await
         .unwrap();
     }
-    ctl.send_to(&msg("/koma/status", vec![]), control_addr)
-        .await
-        .unwrap();
-    let mut buf = vec![0u8; 65536];
-    let n = tokio::time::timeout(Duration::from_secs(5), ctl.recv(&mut buf))
-        .await
-        .unwrap()
-        .unwrap();
-    let reply = koma::protocol::osc::parse_message(&buf[..n]).unwrap();
-    let mut args = Vec::new();
-    assert!(reply.args_into(&mut args));
-    let get = |name: &str| {
-        args.chunks(2).find_map(|kv| match kv {
-            [Arg::Str(k), Arg::Long(v)] if *k == name => Some(*v),
-            _ => None,
-        })
-    };
+    let st = status(&ctl, control_addr).await;
     assert_eq!(
-        get("control_rejected"),
-        Some(2),
+        st.get("control_rejected"),
+        Some(&2),
         "600ms does not fit D, 1e300ms is out of bounds"
     );
-    assert_eq!(get("control_applied"), Some(1));
+    assert_eq!(st.get("control_applied"), Some(&1));
     token.cancel();
     handle.await.unwrap();
 }
