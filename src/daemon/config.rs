@@ -624,8 +624,18 @@ impl PipelineSection {
     /// What the stop path takes besides its lookahead: half the slowest scale's window, the
     /// merge of one stop seen at several scales, and one grid frame to decide a drawing.
     fn stop_overhead_s(&self) -> f64 {
+        self.stop_terms_s().iter().sum()
+    }
+
+    /// The stop path's fixed terms, seconds: half the slowest scale's window, the stop merge,
+    /// one grid frame.
+    fn stop_terms_s(&self) -> [f64; 3] {
         let stops = &crate::core::stops::SCALES_S;
-        stops[stops.len() - 1] / 2.0 + crate::core::pipeline::STOP_MERGE_S + 1.0 / self.grid_fps
+        [
+            stops[stops.len() - 1] / 2.0,
+            crate::core::pipeline::STOP_MERGE_S,
+            1.0 / self.grid_fps,
+        ]
     }
 
     /// [`pipeline_config`](PipelineSection::pipeline_config) with the parts file, if one is
@@ -649,10 +659,8 @@ impl PipelineSection {
     pub fn min_delay_ms(&self) -> Option<(f64, String)> {
         let grid_ms = 1000.0 / self.grid_fps;
         if self.part_keys == PartKeySource::Stops {
-            let stops = &crate::core::stops::SCALES_S;
-            let half = stops[stops.len() - 1] / 2.0 * 1000.0;
+            let [half, merge, grid_ms] = self.stop_terms_s().map(|t| t * 1000.0);
             let look = STOP_MIN_LOOKAHEAD_S * 1000.0;
-            let merge = crate::core::pipeline::STOP_MERGE_S * 1000.0;
             let need = half + look + merge + grid_ms;
             return Some((
                 need,

@@ -30,18 +30,6 @@ fn with_cmd(p: &PipelineSection, cmd: &ControlCmd) -> Option<PipelineSection> {
     Some(p)
 }
 
-/// Whether every stream is meant (no stream named, or `*`).
-fn all_streams(cmd: &ControlCmd) -> bool {
-    let s = match cmd {
-        ControlCmd::Window { stream, .. }
-        | ControlCmd::Lookahead { stream, .. }
-        | ControlCmd::Rule { stream, .. }
-        | ControlCmd::Exposure { stream, .. }
-        | ControlCmd::Ease { stream, .. } => stream,
-    };
-    s.as_deref().is_none_or(|x| x == "*")
-}
-
 /// Whether a sender may change settings: loopback senders, and those the configuration
 /// allows (the same rule as status replies, which only loopback senders get).
 pub(crate) fn may_control(from: IpAddr, allow: &[IpAddr]) -> bool {
@@ -126,7 +114,7 @@ pub(crate) async fn control_task(
                                 continue;
                             }
                         }
-                        if all_streams(&cmd) {
+                        if cmd.stream().is_none() {
                             pipeline = next;
                         }
                     }

@@ -490,8 +490,6 @@ impl InputTask {
     }
 
     fn control(&mut self, c: ControlCmd) {
-        let matches =
-            |sel: &Option<String>, id: &str| sel.as_deref().is_none_or(|x| x == "*" || x == id);
         let ids: Vec<String> = self.streams.keys().cloned().collect();
         for id in ids {
             let Some(s) = self.streams.get_mut(&id) else {
@@ -499,7 +497,7 @@ impl InputTask {
             };
             let mut rebuild = false;
             match &c {
-                ControlCmd::Exposure { stream, part, on } if matches(stream, &id) => {
+                ControlCmd::Exposure { part, on, .. } if c.applies_to(&id) => {
                     // One part's exposure stays that part's (a restart keeps the others').
                     if part.is_none() {
                         s.pcfg.on = *on;
@@ -514,21 +512,21 @@ impl InputTask {
                         core.pipeline_mut().set_exposure(p, *on);
                     }
                 }
-                ControlCmd::Ease { stream, weight } if matches(stream, &id) => {
+                ControlCmd::Ease { weight, .. } if c.applies_to(&id) => {
                     s.pcfg.ease = *weight;
                     if let Some(core) = s.core.as_mut() {
                         core.pipeline_mut().set_ease(*weight);
                     }
                 }
-                ControlCmd::Window { stream, span } if matches(stream, &id) => {
+                ControlCmd::Window { span, .. } if c.applies_to(&id) => {
                     s.pcfg.keys.window = Some(*span);
                     rebuild = true;
                 }
-                ControlCmd::Lookahead { stream, span } if matches(stream, &id) => {
+                ControlCmd::Lookahead { span, .. } if c.applies_to(&id) => {
                     s.pcfg.keys.lookahead = Some(*span);
                     rebuild = true;
                 }
-                ControlCmd::Rule { stream, rule } if matches(stream, &id) => {
+                ControlCmd::Rule { rule, .. } if c.applies_to(&id) => {
                     s.pcfg.keys.rule = *rule;
                     rebuild = true;
                 }

@@ -39,6 +39,24 @@ pub enum ControlCmd {
     },
 }
 
+impl ControlCmd {
+    /// The stream named (`None`: every stream, as `*` is).
+    pub fn stream(&self) -> Option<&str> {
+        match self {
+            ControlCmd::Window { stream, .. }
+            | ControlCmd::Lookahead { stream, .. }
+            | ControlCmd::Rule { stream, .. }
+            | ControlCmd::Exposure { stream, .. }
+            | ControlCmd::Ease { stream, .. } => stream.as_deref().filter(|s| *s != "*"),
+        }
+    }
+
+    /// Whether the command is meant for stream `id`.
+    pub fn applies_to(&self, id: &str) -> bool {
+        self.stream().is_none_or(|s| s == id)
+    }
+}
+
 /// Parses one control message into a command (or a status request).
 pub fn parse_control(m: &Message) -> Result<Option<ControlCmd>, ControlError> {
     let mut args = Vec::new();
