@@ -227,6 +227,27 @@ impl Skeleton {
         }
     }
 
+    /// Whether every joint has the live VMC layout (`POSITION_QUAT`), so
+    /// [`Skeleton::pose_into_vmc`] may be used.
+    pub fn is_vmc_layout(&self) -> bool {
+        self.joints
+            .iter()
+            .enumerate()
+            .all(|(i, j)| j.channels == POSITION_QUAT && j.first_channel == 7 * i)
+    }
+
+    /// [`Skeleton::pose_into`] for a skeleton whose [`is_vmc_layout`](Skeleton::is_vmc_layout)
+    /// holds: the same pose, by a walk over rows of seven values without looking at channels.
+    pub fn pose_into_vmc(&self, values: &[f64], pose: &mut Pose) {
+        debug_assert!(self.is_vmc_layout());
+        pose.translations.clear();
+        pose.rotations.clear();
+        for v in values.chunks_exact(7).take(self.joints.len()) {
+            pose.translations.push(DVec3::new(v[0], v[1], v[2]));
+            pose.rotations.push(unit_quat(v[3], v[4], v[5], v[6]));
+        }
+    }
+
     /// Encodes a pose into channel values in the skeleton's layout (degrees for Euler
     /// angles). With a `reference` frame, each angle is unwrapped toward the reference's
     /// (±360°) and each quaternion takes the sign nearer the reference's (q and −q are one

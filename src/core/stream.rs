@@ -12,13 +12,8 @@
 
 use std::ops::Range;
 
-use ringbuf::storage::Heap;
-use ringbuf::traits::{Consumer, RingBuffer};
-use ringbuf::LocalRb;
-
 use crate::core::pipeline::{Output, Parts, Pipeline, PipelineConfig, PipelineError};
 use crate::core::sampling::{values_at, FrameSource, HeldDrawings, SampleScratch};
-use crate::core::signal::ring_runs;
 use crate::core::skeleton::{Pose, Skeleton};
 use crate::core::timing::Grid;
 
@@ -30,17 +25,19 @@ pub enum Precision {
     F32,
 }
 
-/// The ring, and the frame being converted into it.
+/// The ring's values: one flat buffer of `cap` rows of the varying channels, at the ring's
+/// precision. Row `k % cap` holds frame `k`; a frame is written once, straight from the
+/// pushed values, and read back as one contiguous row.
 enum Store {
-    F64(LocalRb<Heap<f64>>, Vec<f64>),
-    F32(LocalRb<Heap<f32>>, Vec<f32>),
+    F64(Vec<f64>),
+    F32(Vec<f32>),
 }
 
 impl Store {
     fn new(precision: Precision, n: usize) -> Store {
         match precision {
-            Precision::F64 => Store::F64(LocalRb::new(n.max(1)), Vec::new()),
-            Precision::F32 => Store::F32(LocalRb::new(n.max(1)), Vec::new()),
+            Precision::F64 => Store::F64(vec![0.0; n]),
+            Precision::F32 => Store::F32(vec![0.0; n]),
         }
     }
 
@@ -51,48 +48,47 @@ impl Store {
         }
     }
 
-    fn skip(&mut self, n: usize) {
+    /// A value's bits as this store keeps it (the comparison that decides "changed").
+    #[inline]
+    fn bits(precision: Precision, x: f64) -> u64 {
+        match precision {
+            Precision::F64 => x.to_bits(),
+            Precision::F32 => (x as f32).to_bits() as u64,
+        }
+    }
+
+    /// Writes `values[c]` for each of `channels` into the row at `base`.
+    #[inline]
+    fn write(&mut self, base: usize, values: &[f64], channels: &[usize]) {
         match self {
-            Store::F64(r, _) => {
-                r.skip(n);
+            Store::F64(r) => {
+                let row = &mut r[base..base + channels.len()];
+                for (x, &c) in row.iter_mut().zip(channels) {
+                    *x = values[c];
+                }
             }
-            Store::F32(r, _) => {
-                r.skip(n);
+            Store::F32(r) => {
+                let row = &mut r[base..base + channels.len()];
+                for (x, &c) in row.iter_mut().zip(channels) {
+                    *x = values[c] as f32;
+                }
             }
         }
     }
 
-    /// Appends `values[c]` for each of `channels`, at the ring's precision.
-    fn push(&mut self, values: &[f64], channels: &[usize]) {
+    /// `out[channels[j]] = row[j]` for the row at `base`.
+    #[inline]
+    fn read(&self, base: usize, channels: &[usize], out: &mut [f64]) {
         match self {
-            Store::F64(r, row) => {
-                row.clear();
-                row.extend(channels.iter().map(|&c| values[c]));
-                r.push_slice_overwrite(row);
+            Store::F64(r) => {
+                for (&x, &c) in r[base..base + channels.len()].iter().zip(channels) {
+                    out[c] = x;
+                }
             }
-            Store::F32(r, row) => {
-                row.clear();
-                row.extend(channels.iter().map(|&c| values[c] as f32));
-                r.push_slice_overwrite(row);
-            }
-        }
-    }
-
-    /// `f(j, value)` for the values at `range` of the ring.
-    fn each(&self, range: std::ops::Range<usize>, mut f: impl FnMut(usize, f64)) {
-        match self {
-            Store::F64(r, _) => {
-                let (a, b) = r.as_slices();
-                let (a, b) = ring_runs(a, b, range);
-                a.iter().chain(b).enumerate().for_each(|(j, &x)| f(j, x));
-            }
-            Store::F32(r, _) => {
-                let (a, b) = r.as_slices();
-                let (a, b) = ring_runs(a, b, range);
-                a.iter()
-                    .chain(b)
-                    .enumerate()
-                    .for_each(|(j, &x)| f(j, x as f64));
+            Store::F32(r) => {
+                for (&x, &c) in r[base..base + channels.len()].iter().zip(channels) {
+                    out[c] = x as f64;
+                }
             }
         }
     }
@@ -110,6 +106,9 @@ pub struct History {
     varying: Vec<usize>,
     /// The others, ascending.
     constant: Vec<usize>,
+    /// The bits of each `constant` channel's first value as stored (same order), so a push
+    /// tells "unchanged" by comparing integers.
+    constant_bits: Vec<u64>,
     /// Every channel's value in the first frame (the value of a channel not varying).
     fixed: Vec<f64>,
     /// Index of the oldest frame held.
@@ -125,6 +124,7 @@ impl History {
             channels,
             varying: Vec::new(),
             constant: (0..channels).collect(),
+            constant_bits: Vec::new(),
             fixed: Vec::new(),
             first: 0,
             len: 0,
@@ -135,33 +135,38 @@ impl History {
     /// Appends one frame (`channels` values; the stream checks the count).
     pub fn push(&mut self, values: &[f64]) {
         debug_assert_eq!(values.len(), self.channels);
+        let precision = self.ring.precision();
         if self.fixed.is_empty() {
             self.fixed = values.to_vec();
+            self.constant_bits = self
+                .constant
+                .iter()
+                .map(|&c| Store::bits(precision, values[c]))
+                .collect();
         }
-        // Held-once channels that changed, compared as stored, bit for bit (usually none:
-        // an empty Vec does not allocate).
-        let (fixed, constant) = (&self.fixed, &self.constant);
-        let newly: Vec<usize> = match self.ring.precision() {
-            Precision::F64 => constant
+        // Held-once channels that changed, compared as stored, bit for bit (usually none).
+        let changed = self
+            .constant
+            .iter()
+            .zip(&self.constant_bits)
+            .any(|(&c, &b)| Store::bits(precision, values[c]) != b);
+        if changed {
+            let newly: Vec<usize> = self
+                .constant
                 .iter()
-                .copied()
-                .filter(|&c| values[c].to_bits() != fixed[c].to_bits())
-                .collect(),
-            Precision::F32 => constant
-                .iter()
-                .copied()
-                .filter(|&c| (values[c] as f32).to_bits() != (fixed[c] as f32).to_bits())
-                .collect(),
-        };
-        if !newly.is_empty() {
+                .zip(&self.constant_bits)
+                .filter(|&(&c, &b)| Store::bits(precision, values[c]) != b)
+                .map(|(&c, _)| c)
+                .collect();
             self.widen(&newly);
         }
         if self.len == self.cap {
             self.first += 1;
             self.len -= 1;
-            self.ring.skip(self.varying.len());
         }
-        self.ring.push(values, &self.varying);
+        let k = self.end();
+        let w = self.varying.len();
+        self.ring.write((k % self.cap) * w, values, &self.varying);
         self.len += 1;
     }
 
@@ -174,9 +179,15 @@ impl History {
         let mut full = Vec::new();
         for k in self.first..self.end() {
             self.frame_into(k, &mut full);
-            ring.push(&full, &varying);
+            ring.write((k % self.cap) * varying.len(), &full, &varying);
         }
-        self.constant.retain(|c| !newly.contains(c));
+        (self.constant, self.constant_bits) = self
+            .constant
+            .iter()
+            .zip(&self.constant_bits)
+            .filter(|&(c, _)| !newly.contains(c))
+            .map(|(&c, &b)| (c, b))
+            .unzip();
         self.varying = varying;
         self.ring = ring;
     }
@@ -200,9 +211,7 @@ impl History {
         out.clear();
         out.extend_from_slice(&self.fixed);
         let w = self.varying.len();
-        let base = (k - self.first) * w;
-        let varying = &self.varying;
-        self.ring.each(base..base + w, |j, x| out[varying[j]] = x);
+        self.ring.read((k % self.cap) * w, &self.varying, out);
     }
 }
 
@@ -241,6 +250,8 @@ pub struct StreamCore {
     scratch: SampleScratch,
     step: Step,
     finished: bool,
+    /// Every joint in the VMC layout: poses are read without a channel walk.
+    vmc_layout: bool,
 }
 
 impl StreamCore {
@@ -271,6 +282,7 @@ impl StreamCore {
             + (LOOKBACK_S / frame_time).ceil() as usize
             + 2;
         let n = skeleton.channel_count();
+        let skeleton_vmc = skeleton.is_vmc_layout();
         Ok(StreamCore {
             drawings: HeldDrawings::new(pipeline.parts().len()),
             grid: Grid {
@@ -286,6 +298,7 @@ impl StreamCore {
             scratch: SampleScratch::default(),
             step: Step::default(),
             finished: false,
+            vmc_layout: skeleton_vmc,
         })
     }
 
@@ -315,7 +328,11 @@ impl StreamCore {
         self.step.events.clear();
         self.step.limited.clear();
         self.history.push(values);
-        self.skeleton.pose_into(values, &mut self.pose);
+        if self.vmc_layout {
+            self.skeleton.pose_into_vmc(values, &mut self.pose);
+        } else {
+            self.skeleton.pose_into(values, &mut self.pose);
+        }
         self.pipeline
             .push(&self.skeleton, &self.pose, &mut self.step.events);
         self.after();
@@ -408,6 +425,45 @@ mod tests {
         assert_eq!(h64.varying.len(), 6);
         assert_eq!(h32.capacity_bytes(), cap * 6 * 4 + ch * 8);
         assert_eq!(h64.capacity_bytes(), cap * 6 * 8 + ch * 8);
+    }
+
+    /// The VMC fast path reads the same pose as the channel walk, for unit, non-unit, zero
+    /// and non-finite quaternions; a skeleton in another layout does not take it.
+    #[test]
+    fn vmc_pose_path_equals_channel_walk() {
+        let names: Vec<String> = (0..6).map(|i| format!("B{i}")).collect();
+        let sk = crate::protocol::vmc::skeleton(&names);
+        assert!(sk.is_vmc_layout());
+        let quats = [
+            [0.0, 0.0, 0.0, 1.0],
+            [0.1, 0.2, 0.3, 0.927_361_8],
+            [1.0, 2.0, 3.0, 4.0],
+            [0.0, 0.0, 0.0, 0.0],
+            [f64::NAN, 0.0, 0.0, 1.0],
+            [0.5, -0.5, 0.5, -0.5],
+        ];
+        let mut v = Vec::new();
+        for (i, q) in quats.iter().enumerate() {
+            v.extend_from_slice(&[i as f64 * 0.1, -0.2, 0.3]);
+            v.extend_from_slice(q);
+        }
+        let (mut a, mut b) = (Pose::default(), Pose::default());
+        sk.pose_into(&v, &mut a);
+        sk.pose_into_vmc(&v, &mut b);
+        assert_eq!(a.translations, b.translations);
+        let bits = |p: &Pose| -> Vec<[u64; 4]> {
+            p.rotations
+                .iter()
+                .map(|q| q.to_array().map(f64::to_bits))
+                .collect()
+        };
+        assert_eq!(bits(&a), bits(&b));
+        let m = crate::bvh::read_file(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/data/cmu_131_01.bvh"
+        ))
+        .unwrap();
+        assert!(!m.skeleton.is_vmc_layout());
     }
 
     /// The live history and a whole motion are one frame source to the one sampler: the
