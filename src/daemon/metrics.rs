@@ -52,7 +52,10 @@ pub struct Counters {
     pub oversize_datagrams: AtomicU64,
     pub skeleton_changes: AtomicU64,
     pub output_dropped: AtomicU64,
+    /// Output sends that failed (other than for want of buffer space).
     pub output_errors: AtomicU64,
+    /// Output datagrams the kernel refused for want of buffer space (`ENOBUFS`, `EAGAIN`).
+    pub output_no_buffer: AtomicU64,
     pub datagrams_sent: AtomicU64,
     /// Held poses re-sent by every-frame VMC outputs while a stream sends nothing new.
     pub vmc_held_resends: AtomicU64,
@@ -103,6 +106,7 @@ impl Counters {
             skeleton_changes,
             output_dropped,
             output_errors,
+            output_no_buffer,
             datagrams_sent,
             vmc_held_resends,
             control_applied,

@@ -18,6 +18,7 @@
 //! input socket), [`session`] (one stream's lifecycle), [`sinks`] (the outputs), [`control`]
 //! (the control task). This file binds the sockets and runs the whole.
 
+pub mod batch_io;
 pub mod bus;
 pub mod codec;
 pub mod config;

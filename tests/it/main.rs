@@ -15,4 +15,5 @@ mod interop;
 mod malformed;
 mod retarget;
 mod robust;
+mod scale;
 mod stops;

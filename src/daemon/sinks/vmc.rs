@@ -1,6 +1,6 @@
 //! The VMC output's thread: poses released at their due time from a heap, the spin budget
-//! that keeps it punctual without burning a core, and the encoder writing datagrams straight
-//! to a blocking socket.
+//! that keeps it punctual without burning a core, and the encoder filling one batch of
+//! datagrams per wake-up, sent with one `sendmmsg` on a blocking socket.
 
 use std::net::SocketAddr;
 use std::sync::atomic::Ordering::Relaxed;
@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 use glam::{Quat, Vec3};
 
 use crate::core::skeleton::Skeleton;
+use crate::daemon::batch_io::SendBatch;
 use crate::daemon::bus::OutEvent;
 use crate::daemon::config::{Passthrough, SendMode};
 use crate::daemon::metrics::Counters;
@@ -108,8 +109,8 @@ impl Ord for ScheduledSend {
 /// by the pipeline) from a heap ordered by due time, so streams interleave correctly. It
 /// keeps time itself rather than on tokio's timer, which ticks in whole milliseconds: it
 /// sleeps in the channel's `recv_deadline` (a futex wait to the nanosecond) with the
-/// thread's timer slack cut from the default 50 µs, and sends on a blocking socket, each
-/// datagram straight from the encoder's buffer.
+/// thread's timer slack cut from the default 50 µs, and sends on a blocking socket: every
+/// datagram due at one wake-up (all streams' poses) in one `sendmmsg`.
 pub(crate) fn vmc_sender(
     rx: crossbeam_channel::Receiver<OutEvent>,
     sock: std::net::UdpSocket,
@@ -122,14 +123,7 @@ pub(crate) fn vmc_sender(
     use crossbeam_channel::RecvTimeoutError;
     set_timer_slack_ns(1_000);
     raise_priority();
-    let mut w = VmcWriter {
-        enc: vmc::Encoder::default(),
-        start: Instant::now(),
-        skeleton: None,
-        names: Vec::new(),
-        pos: Vec::new(),
-        rot: Vec::new(),
-    };
+    let mut w = VmcWriter::new();
     let mut heap = std::collections::BinaryHeap::<ScheduledSend>::new();
     let mut seq = 0u64;
     let mut open = true;
@@ -152,29 +146,27 @@ pub(crate) fn vmc_sender(
             }
         }
         let now = Instant::now();
+        // Everything due now is encoded into one batch and leaves in one `sendmmsg`.
         while heap.peek().is_some_and(|d| d.at <= now || !open) {
             let d = heap.pop().expect("peeked");
             if mode == SendMode::EveryFrame {
                 hold_after(&mut holds, &d);
             }
-            w.send(d, &sock, target, bundle_bytes, &counters);
+            w.queue(d, bundle_bytes);
         }
+        if open {
+            for h in holds.iter_mut().filter(|h| h.next <= now) {
+                if let Some(ev) = h.last.clone() {
+                    seq += 1;
+                    w.queue(ScheduledSend { at: now, seq, ev }, bundle_bytes);
+                    counters.vmc_held_resends.fetch_add(1, Relaxed);
+                }
+                h.next = now + h.period;
+            }
+        }
+        w.flush(&sock, target, &counters);
         if !open {
             continue;
-        }
-        for h in holds.iter_mut().filter(|h| h.next <= now) {
-            if let Some(ev) = h.last.clone() {
-                seq += 1;
-                w.send(
-                    ScheduledSend { at: now, seq, ev },
-                    &sock,
-                    target,
-                    bundle_bytes,
-                    &counters,
-                );
-                counters.vmc_held_resends.fetch_add(1, Relaxed);
-            }
-            h.next = now + h.period;
         }
         let hold_at = holds
             .iter()
@@ -287,22 +279,32 @@ pub(crate) struct VmcWriter {
     names: Vec<String>,
     pos: Vec<Vec3>,
     rot: Vec<Quat>,
+    /// Datagrams encoded since the last flush.
+    batch: SendBatch,
+    /// Poses in the batch that carry a latency sample: (arrived, due).
+    samples: Vec<(Instant, Instant)>,
+    /// Encode time since the last flush.
+    encode: Duration,
 }
 
 impl VmcWriter {
-    fn send(
-        &mut self,
-        d: ScheduledSend,
-        sock: &std::net::UdpSocket,
-        target: SocketAddr,
-        bundle_bytes: usize,
-        counters: &Counters,
-    ) {
+    pub(crate) fn new() -> VmcWriter {
+        VmcWriter {
+            enc: vmc::Encoder::default(),
+            start: Instant::now(),
+            skeleton: None,
+            names: Vec::new(),
+            pos: Vec::new(),
+            rot: Vec::new(),
+            batch: SendBatch::default(),
+            samples: Vec::new(),
+            encode: Duration::ZERO,
+        }
+    }
+
+    /// Encodes one send into the batch.
+    fn queue(&mut self, d: ScheduledSend, bundle_bytes: usize) {
         let t = Instant::now();
-        let send = |x: &[u8]| match sock.send_to(x, target) {
-            Ok(_) => counters.datagrams_sent.fetch_add(1, Relaxed),
-            Err(_) => counters.output_errors.fetch_add(1, Relaxed),
-        };
         match d.ev {
             OutEvent::Limited {
                 values,
@@ -326,37 +328,44 @@ impl VmcWriter {
                 self.pos
                     .extend(pose.translations.iter().map(|t| t.as_vec3()));
                 self.rot.extend(pose.rotations.iter().map(|q| q.as_quat()));
-                let t = self.start.elapsed().as_secs_f32();
-                self.enc.encode(
-                    &self.names,
-                    &self.pos,
-                    &self.rot,
-                    t,
-                    bundle_bytes,
-                    &mut |x| {
-                        send(x);
-                    },
-                );
+                let ts = self.start.elapsed().as_secs_f32();
+                let batch = &mut self.batch;
+                self.enc
+                    .encode(&self.names, &self.pos, &self.rot, ts, bundle_bytes, &mut |x| {
+                        batch.push(x)
+                    });
                 if let Some(a) = arrived {
-                    // koma's own share: from when the pose could go (arrived and due) to sent.
-                    let done = Instant::now();
-                    counters.record_latency(done.saturating_duration_since(a.max(d.at)));
-                    let off = if done > d.at {
-                        done - d.at
-                    } else {
-                        d.at - done
-                    };
-                    counters.record_jitter(off);
+                    self.samples.push((a, d.at));
                 }
             }
-            OutEvent::Passthrough { bytes, .. } => {
-                send(&bytes);
-            }
+            OutEvent::Passthrough { bytes, .. } => self.batch.push(&bytes),
             _ => {}
         }
+        self.encode += t.elapsed();
+    }
+
+    /// Sends the batch; counts what was sent and refused, and the latency of each pose in it
+    /// (koma's own share: from when the pose could go — arrived and due — to sent).
+    fn flush(&mut self, sock: &std::net::UdpSocket, target: SocketAddr, counters: &Counters) {
+        if self.batch.is_empty() {
+            return;
+        }
+        let t = Instant::now();
+        let out = self.batch.flush(sock, target);
+        counters.datagrams_sent.fetch_add(out.sent, Relaxed);
+        counters.output_errors.fetch_add(out.errors, Relaxed);
+        counters.output_no_buffer.fetch_add(out.no_buffer, Relaxed);
+        let done = Instant::now();
+        for (arrived, due) in self.samples.drain(..) {
+            counters.record_latency(done.saturating_duration_since(arrived.max(due)));
+            let off = if done > due { done - due } else { due - done };
+            counters.record_jitter(off);
+        }
+        let spent = self.encode + (done - t);
+        self.encode = Duration::ZERO;
         counters
             .vmc_out_ns
-            .fetch_add(t.elapsed().as_nanos() as u64, Relaxed);
+            .fetch_add(spent.as_nanos() as u64, Relaxed);
     }
 }
 

@@ -1,0 +1,211 @@
+//! Batched UDP sends: the datagrams an output has ready at one instant go to its target in
+//! one `sendmmsg` call on Linux (one `send_to` each elsewhere), and each datagram's outcome is
+//! counted: sent, refused for want of buffer space (`ENOBUFS`, `EAGAIN`), or another error.
+//!
+//! Why not a crate: quinn-udp (the well-kept batched-UDP crate) receives with `recvmmsg`,
+//! which the inputs use, but sends a batch as one GSO datagram train, whose segments must all
+//! have one size; a VMC pose is bundles of different sizes. The one `unsafe` call below is
+//! `sendmmsg` over buffers this module owns for the duration of the call.
+
+use std::io;
+use std::net::{SocketAddr, UdpSocket};
+
+/// What one flush did, datagram by datagram.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct SendOutcome {
+    pub sent: u64,
+    /// Refused by the kernel for want of buffer space (`ENOBUFS`, `EAGAIN`/`EWOULDBLOCK`).
+    pub no_buffer: u64,
+    /// Any other send error (unreachable, invalid target, …).
+    pub errors: u64,
+}
+
+impl SendOutcome {
+    fn count(&mut self, e: &io::Error) {
+        if is_no_buffer(e) {
+            self.no_buffer += 1;
+        } else {
+            self.errors += 1;
+        }
+    }
+}
+
+/// Whether a send error means "no room now" rather than a failure of the target.
+pub fn is_no_buffer(e: &io::Error) -> bool {
+    e.kind() == io::ErrorKind::WouldBlock || e.raw_os_error() == Some(libc::ENOBUFS)
+}
+
+/// Datagrams queued for one target, sent together by [`SendBatch::flush`].
+#[derive(Default)]
+pub struct SendBatch {
+    /// The datagrams back to back; `ends[i]` is where datagram `i` ends.
+    buf: Vec<u8>,
+    ends: Vec<usize>,
+}
+
+/// The most datagrams one `sendmmsg` call takes (Linux's `UIO_MAXIOV`).
+const MAX_BATCH: usize = 1024;
+
+impl SendBatch {
+    pub fn push(&mut self, datagram: &[u8]) {
+        self.buf.extend_from_slice(datagram);
+        self.ends.push(self.buf.len());
+    }
+
+    pub fn len(&self) -> usize {
+        self.ends.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.ends.is_empty()
+    }
+
+    fn datagram(&self, i: usize) -> &[u8] {
+        let start = if i == 0 { 0 } else { self.ends[i - 1] };
+        &self.buf[start..self.ends[i]]
+    }
+
+    /// Sends every queued datagram to `target`, in order, and empties the batch. A datagram
+    /// the kernel refuses is counted and skipped; the rest still go.
+    pub fn flush(&mut self, sock: &UdpSocket, target: SocketAddr) -> SendOutcome {
+        let mut out = SendOutcome::default();
+        #[cfg(target_os = "linux")]
+        self.flush_mmsg(sock, target, &mut out);
+        #[cfg(not(target_os = "linux"))]
+        for i in 0..self.len() {
+            match sock.send_to(self.datagram(i), target) {
+                Ok(_) => out.sent += 1,
+                Err(e) => out.count(&e),
+            }
+        }
+        self.buf.clear();
+        self.ends.clear();
+        out
+    }
+
+    #[cfg(target_os = "linux")]
+    fn flush_mmsg(&self, sock: &UdpSocket, target: SocketAddr, out: &mut SendOutcome) {
+        use std::os::fd::AsRawFd;
+        let addr = socket2::SockAddr::from(target);
+        let n = self.len();
+        // One iovec per datagram, pointing into `self.buf`, which is not touched until the
+        // calls below return.
+        let mut iov: Vec<libc::iovec> = (0..n)
+            .map(|i| {
+                let d = self.datagram(i);
+                libc::iovec {
+                    iov_base: d.as_ptr() as *mut libc::c_void,
+                    iov_len: d.len(),
+                }
+            })
+            .collect();
+        let mut msgs: Vec<libc::mmsghdr> = iov
+            .iter_mut()
+            .map(|v| {
+                // SAFETY: mmsghdr is plain data (pointers and integers); all-zero is valid.
+                let mut m: libc::mmsghdr = unsafe { std::mem::zeroed() };
+                m.msg_hdr.msg_name = addr.as_ptr() as *mut libc::c_void;
+                m.msg_hdr.msg_namelen = addr.len();
+                m.msg_hdr.msg_iov = v as *mut libc::iovec;
+                m.msg_hdr.msg_iovlen = 1;
+                m
+            })
+            .collect();
+        let mut at = 0;
+        while at < n {
+            let want = (n - at).min(MAX_BATCH);
+            // SAFETY: `msgs[at..at + want]` are initialised mmsghdrs whose name, iovecs and
+            // buffers (`addr`, `iov`, `self.buf`) all outlive this call; the kernel only
+            // reads them (and writes each `msg_len`).
+            let r = unsafe {
+                libc::sendmmsg(
+                    sock.as_raw_fd(),
+                    msgs[at..].as_mut_ptr(),
+                    want as libc::c_uint,
+                    0,
+                )
+            };
+            if r < 0 {
+                let e = io::Error::last_os_error();
+                if e.kind() == io::ErrorKind::Interrupted {
+                    continue;
+                }
+                // sendmmsg fails only when the first datagram does: count it, go on.
+                out.count(&e);
+                at += 1;
+            } else {
+                // r ≥ 1 sent; a shorter count means datagram `at + r` failed, which the next
+                // call reports.
+                out.sent += r as u64;
+                at += r as usize;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every datagram arrives, whole and in order, from one flush (more than one
+    /// `sendmmsg` call's worth, different sizes).
+    #[test]
+    fn a_batch_arrives_whole_and_in_order() {
+        let rx = UdpSocket::bind("127.0.0.1:0").unwrap();
+        socket2::SockRef::from(&rx)
+            .set_recv_buffer_size(8 << 20)
+            .unwrap();
+        let tx = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let mut b = SendBatch::default();
+        let n = MAX_BATCH + 300;
+        for i in 0..n {
+            b.push(&vec![(i % 251) as u8; 1 + i % 97]);
+        }
+        assert_eq!(b.len(), n);
+        let out = b.flush(&tx, rx.local_addr().unwrap());
+        assert_eq!(
+            out,
+            SendOutcome {
+                sent: n as u64,
+                ..Default::default()
+            }
+        );
+        assert!(b.is_empty());
+        rx.set_read_timeout(Some(std::time::Duration::from_secs(5)))
+            .unwrap();
+        let mut buf = [0u8; 200];
+        for i in 0..n {
+            let (len, _) = rx.recv_from(&mut buf).unwrap();
+            assert_eq!(&buf[..len], &vec![(i % 251) as u8; 1 + i % 97][..], "{i}");
+        }
+    }
+
+    /// A datagram the kernel refuses is counted and the ones after it still go through the
+    /// same loop (port 0 cannot be sent to: every datagram is an error, none is lost from
+    /// the count); the "no room" errors are told from the others.
+    #[test]
+    fn refusals_are_counted_by_kind() {
+        let tx = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let mut b = SendBatch::default();
+        for d in [&b"x"[..], b"yy", b"zzz"] {
+            b.push(d);
+        }
+        let out = b.flush(&tx, "127.0.0.1:0".parse().unwrap());
+        assert_eq!((out.sent, out.errors, out.no_buffer), (0, 3, 0), "{out:?}");
+        assert!(b.is_empty());
+        for (errno, no_room) in [
+            (libc::ENOBUFS, true),
+            (libc::EAGAIN, true),
+            (libc::EWOULDBLOCK, true),
+            (libc::ECONNREFUSED, false),
+            (libc::EINVAL, false),
+            (libc::ENETUNREACH, false),
+        ] {
+            let e = io::Error::from_raw_os_error(errno);
+            assert_eq!(is_no_buffer(&e), no_room, "errno {errno}");
+            let mut o = SendOutcome::default();
+            o.count(&e);
+            assert_eq!((o.no_buffer, o.errors), (no_room as u64, !no_room as u64));
+        }
+    }
+}
