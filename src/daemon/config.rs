@@ -66,6 +66,8 @@ pub struct PipelineSection {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Limits {
     pub max_streams: usize,
+    /// Streams one sender address (IP) may hold at once (default: `max_streams`).
+    pub max_streams_per_address: usize,
     pub idle_timeout_ms: f64,
     pub max_joints: usize,
     pub max_datagram: usize,
@@ -355,6 +357,7 @@ impl Config {
             "limits",
             &[
                 "max_streams",
+                "max_streams_per_address",
                 "idle_timeout",
                 "max_joints",
                 "max_datagram",
@@ -363,8 +366,17 @@ impl Config {
             ],
         );
         let idle = c.span(l, "limits", "idle_timeout", Span::Millis(2000.0));
+        let max_streams = c.num(l, "limits", "max_streams", 64.0, 1.0, 100_000.0) as usize;
         let limits = Limits {
-            max_streams: c.num(l, "limits", "max_streams", 64.0, 1.0, 100_000.0) as usize,
+            max_streams,
+            max_streams_per_address: c.num(
+                l,
+                "limits",
+                "max_streams_per_address",
+                max_streams as f64,
+                1.0,
+                100_000.0,
+            ) as usize,
             idle_timeout_ms: match idle {
                 Span::Millis(ms) if ms > 0.0 => ms,
                 _ => {

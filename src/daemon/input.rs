@@ -2,8 +2,8 @@
 //! koma's own messages, per-datagram limits), the streams it owns outright (no locks on the
 //! hot path), idle expiry, and live control applied to its streams.
 
-use std::collections::HashMap;
-use std::net::SocketAddr;
+use std::collections::{HashMap, HashSet};
+use std::net::{IpAddr, SocketAddr};
 use std::sync::atomic::Ordering::Relaxed;
 use std::time::{Duration, Instant};
 
@@ -30,7 +30,9 @@ pub(crate) struct InputTask {
     pub(crate) pcfg: PipelineConfig,
     pub(crate) bus: Bus,
     pub(crate) streams: HashMap<String, Stream>,
-    pub(crate) refused_logged: bool,
+    /// Senders whose refusal or eviction has been logged (each once; bounded, see
+    /// [`MAX_LOGGED_SENDERS`]).
+    pub(crate) logged_senders: HashSet<(IpAddr, bool)>,
     /// Which limits have been logged (each is logged once, counted always); the last is the
     /// wrong protocol's warning.
     pub(crate) limit_logged: [bool; 5],
@@ -124,28 +126,83 @@ impl InputTask {
         }
     }
 
-    fn admit(&mut self, key: &str) -> bool {
+    /// Whether a datagram for stream `key` from `from` may have a slot: its own if it has
+    /// one; otherwise one within the per-address limit, and a free one or that of a stream
+    /// delivering no frames ([`admission_victim`], evicted); refused and counted if not.
+    fn admit(&mut self, key: &str, from: SocketAddr, now: Instant) -> bool {
         if self.streams.contains_key(key) {
             return true;
         }
-        if self.streams.len() >= self.limits.max_streams {
+        let per_address = self.limits.max_streams_per_address;
+        if per_address < self.limits.max_streams
+            && self
+                .streams
+                .values()
+                .filter(|s| s.origin.ip() == from.ip())
+                .count()
+                >= per_address
+        {
             self.bus.counters.streams_refused.fetch_add(1, Relaxed);
-            if !self.refused_logged {
-                self.refused_logged = true;
-                tracing::warn!(
-                    limit = self.limits.max_streams,
-                    sender = key,
-                    "stream limit reached; refusing new streams (logged once)"
-                );
-            }
+            self.log_sender(
+                from.ip(),
+                false,
+                key,
+                "limits.max_streams_per_address reached",
+            );
             return false;
         }
+        if self.streams.len() < self.limits.max_streams {
+            return true;
+        }
+        let Some(victim) = admission_victim(&self.streams, now).cloned() else {
+            self.bus.counters.streams_refused.fetch_add(1, Relaxed);
+            self.log_sender(
+                from.ip(),
+                false,
+                key,
+                "limits.max_streams reached and every stream is delivering frames",
+            );
+            return false;
+        };
+        self.bus.counters.streams_evicted.fetch_add(1, Relaxed);
+        if let Some(v) = self.streams.get(&victim) {
+            let ip = v.origin.ip();
+            self.log_sender(
+                ip,
+                true,
+                &victim,
+                "evicted: no whole frame for 0.5 s and a new sender needs the slot",
+            );
+        }
+        self.end_stream(&victim, "evicted");
         true
+    }
+
+    /// Logs a refusal (`evicted` false) or an eviction once per sender address; past
+    /// [`MAX_LOGGED_SENDERS`] addresses, once more and then no longer (still counted).
+    fn log_sender(&mut self, ip: IpAddr, evicted: bool, stream: &str, what: &str) {
+        if self.logged_senders.len() > MAX_LOGGED_SENDERS {
+            return;
+        }
+        if self.logged_senders.len() == MAX_LOGGED_SENDERS {
+            self.logged_senders
+                .insert((IpAddr::from([0, 0, 0, 0]), false));
+            tracing::warn!(input = %self.input.bind, "more senders refused or evicted than are logged; see streams_refused and streams_evicted");
+            return;
+        }
+        if self.logged_senders.insert((ip, evicted)) {
+            let action = if evicted {
+                "stream evicted"
+            } else {
+                "stream refused"
+            };
+            tracing::warn!(input = %self.input.bind, sender = %ip, stream, limit = self.limits.max_streams, "{action}: {what} (logged once per sender)");
+        }
     }
 
     fn vmc_datagram(&mut self, bytes: &Bytes, from: SocketAddr, now: Instant) {
         let key = from.to_string();
-        if !self.admit(&key) {
+        if !self.admit(&key, from, now) {
             return;
         }
         let max_joints = self.limits.max_joints;
@@ -153,6 +210,7 @@ impl InputTask {
         let stream = self.streams.entry(key.clone()).or_insert_with(|| {
             new_stream(
                 &key,
+                from,
                 SenderState::Vmc {
                     asm: Assembler::new(max_joints),
                     warmup: Vec::new(),
@@ -160,6 +218,7 @@ impl InputTask {
                     last: None,
                 },
                 pcfg.clone(),
+                now,
             )
         });
         stream.last_seen = now;
@@ -296,7 +355,7 @@ impl InputTask {
                     self.bus.counters.skeleton_changes.fetch_add(1, Relaxed);
                     self.end_stream(stream, "skeleton changed");
                 }
-                if !self.admit(stream) {
+                if !self.admit(stream, from, now) {
                     return;
                 }
                 let sk = match koma_osc::parse_hierarchy(
@@ -316,6 +375,7 @@ impl InputTask {
                 };
                 let mut s = new_stream(
                     stream,
+                    from,
                     SenderState::KomaOsc {
                         hierarchy: hierarchy.to_string(),
                         origin: from,
@@ -323,8 +383,8 @@ impl InputTask {
                         suspect: None,
                     },
                     self.pcfg.clone(),
+                    now,
                 );
-                s.last_seen = now;
                 start_core(&mut s, sk, frame_time, &self.bus);
                 self.streams.insert(stream.to_string(), s);
             }
@@ -348,6 +408,7 @@ impl InputTask {
                     s.malformed += 1;
                     return;
                 }
+                s.last_frame = Some(now);
                 let SenderState::KomaOsc {
                     next_seq, suspect, ..
                 } = &mut s.sender
@@ -390,8 +451,8 @@ impl InputTask {
                         suspect: None,
                     };
                     self.end_stream(&id, "sender restarted");
-                    let mut s2 = new_stream(&id, kind, self.pcfg.clone());
-                    s2.last_seen = now;
+                    let mut s2 = new_stream(&id, from, kind, self.pcfg.clone(), now);
+                    s2.last_frame = Some(now);
                     start_core(&mut s2, sk, ft, &self.bus);
                     self.streams.insert(id.clone(), s2);
                     let s = self.streams.get_mut(&id).expect("just inserted");
@@ -591,10 +652,149 @@ pub(crate) fn rebundle(messages: &[Bytes]) -> Vec<Bytes> {
 /// and most LANs without IP fragmentation trouble for the receivers seen.
 pub(crate) const PASSTHROUGH_BUNDLE_BYTES: usize = 8192;
 
+/// Sender addresses whose refusal or eviction is logged, at most (a flood from many
+/// addresses is counted, not logged line by line).
+pub(crate) const MAX_LOGGED_SENDERS: usize = 1024;
+
 /// What a VMC datagram hands on once its walk is done.
 pub(crate) enum VmcPending {
     /// A frame: joints, channel values of the VMC skeleton.
     Frame(usize, Vec<f64>, Option<f32>),
     /// A VMC message that is not a bone transform.
     Passthrough(Bytes),
+}
+
+#[cfg(test)]
+mod tests {
+    //! Stream admission, driven with made-up arrival instants (no sockets, no clocks).
+    use super::*;
+    use crate::daemon::config::Config;
+    use std::sync::Arc;
+
+    fn task(limits: &str) -> InputTask {
+        let cfg = Config::from_toml(&format!("[limits]\n{limits}\n")).unwrap();
+        InputTask {
+            input: cfg.inputs[0].clone(),
+            limits: cfg.limits.clone(),
+            pcfg: cfg.pipeline.load().unwrap(),
+            bus: Bus {
+                outs: Arc::new(Vec::new()),
+                counters: Default::default(),
+            },
+            streams: HashMap::new(),
+            logged_senders: Default::default(),
+            limit_logged: [false; 5],
+            vmc_pending: Vec::new(),
+        }
+    }
+
+    /// A whole VMC frame (root, one bone, `/VMC/Ext/T`, `/VMC/Ext/OK`) in one bundle.
+    fn frame() -> Bytes {
+        let mut enc = crate::protocol::vmc::Encoder::default();
+        let names = ["Root".to_string(), "Hips".to_string()];
+        let mut out = Vec::new();
+        enc.encode(
+            &names,
+            &[glam::Vec3::ZERO; 2],
+            &[glam::Quat::IDENTITY; 2],
+            0.0,
+            65000,
+            &mut |d| out.push(d.to_vec()),
+        );
+        assert_eq!(out.len(), 1);
+        Bytes::from(out.remove(0))
+    }
+
+    /// One bone message alone, as a squatter sends: never a whole frame.
+    fn lone_bone() -> Bytes {
+        let mut buf = Vec::new();
+        let mut w = crate::protocol::osc::Writer::new(&mut buf);
+        w.str("/VMC/Ext/Bone/Pos");
+        w.str(",sfffffff");
+        w.str("Hips");
+        for f in [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0] {
+            w.f32(f);
+        }
+        Bytes::from(buf)
+    }
+
+    fn addr(port: u16) -> SocketAddr {
+        SocketAddr::from(([127, 0, 0, 1], port))
+    }
+
+    fn get(t: &InputTask, k: &str) -> u64 {
+        t.bus
+            .counters
+            .snapshot()
+            .into_iter()
+            .find(|(n, _)| *n == k)
+            .unwrap()
+            .1
+    }
+
+    #[test]
+    fn squatters_give_their_slots_to_a_performer() {
+        let mut t = task("max_streams = 4");
+        let t0 = Instant::now();
+        let ms = |m: u64| t0 + Duration::from_millis(m);
+        // Six squatters, each a lone bone message every 1.5 s (well within the idle
+        // timeout): they never deliver a frame, so they take each other's slots.
+        for round in 0..3 {
+            for p in 0..6 {
+                t.datagram(
+                    lone_bone(),
+                    addr(2000 + p),
+                    ms(round * 1500 + p as u64 * 10),
+                );
+            }
+        }
+        assert_eq!(t.streams.len(), 4);
+        assert!(get(&t, "streams_evicted") > 0);
+        assert_eq!(get(&t, "streams_refused"), 0);
+        // A performer at 100 Hz for 2 s, squatters still coming: it keeps its slot.
+        for k in 0..200 {
+            let now = ms(5000 + k * 10);
+            t.datagram(frame(), addr(3000), now);
+            if k % 15 == 0 {
+                t.datagram(lone_bone(), addr(2000 + (k % 6) as u16), now);
+            }
+        }
+        let s = &t.streams[&addr(3000).to_string()];
+        assert_eq!(s.frames_in, 200, "every frame in");
+        assert_eq!(get(&t, "streams_started"), 1);
+        assert_eq!(get(&t, "streams_refused"), 0);
+        // Performers delivering frames are never evicted: a full table of them refuses a
+        // newcomer.
+        let mut t = task("max_streams = 2");
+        for k in 0..30 {
+            t.datagram(frame(), addr(4000), ms(k * 10));
+            t.datagram(frame(), addr(4001), ms(k * 10 + 1));
+        }
+        t.datagram(frame(), addr(4002), ms(300));
+        assert_eq!(get(&t, "streams_refused"), 1);
+        assert_eq!(get(&t, "streams_evicted"), 0);
+        // One that stalls for longer than EVICT_AFTER gives its slot up to the newcomer.
+        t.datagram(frame(), addr(4000), ms(900));
+        t.datagram(frame(), addr(4002), ms(950));
+        assert_eq!(get(&t, "streams_evicted"), 1);
+        assert!(t.streams.contains_key(&addr(4002).to_string()));
+        assert!(t.streams.contains_key(&addr(4000).to_string()));
+        assert!(!t.streams.contains_key(&addr(4001).to_string()));
+    }
+
+    #[test]
+    fn one_address_holds_at_most_its_share() {
+        let mut t = task("max_streams = 8\nmax_streams_per_address = 2");
+        let now = Instant::now();
+        for p in 0..3 {
+            t.datagram(frame(), addr(5000 + p), now);
+        }
+        t.datagram(frame(), SocketAddr::from(([127, 0, 0, 2], 5000)), now);
+        assert_eq!(t.streams.len(), 3);
+        assert_eq!(get(&t, "streams_refused"), 1);
+        assert_eq!(t.logged_senders.len(), 1, "the refusal logged once");
+        t.datagram(frame(), addr(5002), now);
+        assert_eq!(get(&t, "streams_refused"), 2);
+        assert_eq!(t.logged_senders.len(), 1);
+    }
 }

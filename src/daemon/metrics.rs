@@ -47,6 +47,10 @@ pub struct Counters {
     pub streams_ended: AtomicU64,
     pub streams_timed_out: AtomicU64,
     pub streams_refused: AtomicU64,
+    /// Streams that gave their slot to a newcomer after delivering no whole frame for
+    /// [`EVICT_AFTER`](crate::daemon::session::EVICT_AFTER) (squatters, or stalled senders
+    /// when the table is full).
+    pub streams_evicted: AtomicU64,
     pub joints_refused: AtomicU64,
     pub messages_over_limit: AtomicU64,
     pub oversize_datagrams: AtomicU64,
@@ -97,6 +101,7 @@ impl Counters {
             streams_ended,
             streams_timed_out,
             streams_refused,
+            streams_evicted,
             joints_refused,
             messages_over_limit,
             oversize_datagrams,

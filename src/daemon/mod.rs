@@ -188,7 +188,7 @@ pub async fn run_with(
                 counters: counters.clone(),
             },
             streams: HashMap::new(),
-            refused_logged: false,
+            logged_senders: Default::default(),
             limit_logged: [false; 5],
             vmc_pending: Vec::new(),
         };

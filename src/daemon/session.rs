@@ -78,6 +78,8 @@ pub(crate) fn seq_verdict(want: i32, seq: i32) -> SeqVerdict {
 /// One performer's stream in an input task.
 pub(crate) struct Stream {
     pub(crate) id: Arc<str>,
+    /// The address the stream's first datagram came from.
+    pub(crate) origin: SocketAddr,
     pub(crate) sender: SenderState,
     pub(crate) core: Option<StreamCore>,
     pub(crate) skeleton: Arc<Skeleton>,
@@ -85,6 +87,10 @@ pub(crate) struct Stream {
     pub(crate) joint_names: Vec<Arc<str>>,
     pub(crate) pcfg: PipelineConfig,
     pub(crate) last_seen: Instant,
+    /// When the stream took its slot, and when it last delivered a whole frame: what
+    /// [`admission_victim`] judges a squatter by.
+    pub(crate) created: Instant,
+    pub(crate) last_frame: Option<Instant>,
     pub(crate) last_limited: Option<Arc<[f64]>>,
     /// The last frame received (held through short gaps).
     pub(crate) last_input: Option<Vec<f64>>,
@@ -137,24 +143,56 @@ impl PassthroughBudget {
     }
 }
 
-pub(crate) fn new_stream(id: &str, sender: SenderState, pcfg: PipelineConfig) -> Stream {
+pub(crate) fn new_stream(
+    id: &str,
+    origin: SocketAddr,
+    sender: SenderState,
+    pcfg: PipelineConfig,
+    now: Instant,
+) -> Stream {
     Stream {
         id: Arc::from(id),
+        origin,
         sender,
         core: None,
         skeleton: Arc::new(Skeleton::default()),
         part_names: Vec::new(),
         joint_names: Vec::new(),
         pcfg,
-        last_seen: Instant::now(),
+        last_seen: now,
+        created: now,
+        last_frame: None,
         last_limited: None,
         last_input: None,
         t0: None,
         frames_in: 0,
         drawings: 0,
         malformed: 0,
-        passthrough: PassthroughBudget::new(Instant::now()),
+        passthrough: PassthroughBudget::new(now),
     }
+}
+
+/// A stream that has delivered no whole frame for this long (or never has) gives its slot up
+/// when the table is full and a new sender needs one: any performer at a plausible rate
+/// (2 frames a second and far more) keeps its slot, a squatter does not.
+pub(crate) const EVICT_AFTER: Duration = Duration::from_millis(500);
+
+/// Which stream a newcomer takes the slot of when the table is full: of the streams without
+/// a whole frame for [`EVICT_AFTER`] (or ever), the one that has gone longest without one
+/// (counted from its start if it never delivered one); `None` when every stream is
+/// delivering frames (the newcomer is refused).
+pub(crate) fn admission_victim<'a, K: 'a>(
+    streams: impl IntoIterator<Item = (&'a K, &'a Stream)>,
+    now: Instant,
+) -> Option<&'a K> {
+    streams
+        .into_iter()
+        .filter_map(|(k, s)| {
+            let since = now.saturating_duration_since(s.last_frame.unwrap_or(s.created));
+            (s.last_frame.is_none() || since >= EVICT_AFTER).then_some((since, k))
+        })
+        .max_by_key(|(since, _)| *since)
+        .map(|(_, k)| k)
 }
 
 pub(crate) fn start_core(s: &mut Stream, sk: Skeleton, frame_time: f64, bus: &Bus) {
@@ -212,6 +250,7 @@ pub(crate) fn vmc_frame(
     let SenderState::Vmc { joints: built, .. } = &mut s.sender else {
         return;
     };
+    s.last_frame = Some(now);
     if s.core.is_some() && joints != *built {
         // New bones appeared: a new skeleton for this stream.
         bus.counters.skeleton_changes.fetch_add(1, Relaxed);

@@ -272,3 +272,85 @@ async fn limits_and_the_allowlist_hold() {
         "bones beyond 8 are refused: {snap:?}"
     );
 }
+
+/// Squatters (one bone message each now and then, never a whole frame) fill the stream
+/// table; a performer who starts still gets a slot and keeps it, and the squatters show in
+/// the counters.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn squatters_cannot_keep_a_performer_out() {
+    let input = daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap();
+    let target = input.local_addr().unwrap();
+    let cfg = Config::from_toml(&format!(
+        "[limits]\nmax_streams = 8\n[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n"
+    ))
+    .unwrap();
+    let token = CancellationToken::new();
+    let t = token.clone();
+    let counters = std::sync::Arc::new(koma::daemon::metrics::Counters::default());
+    let c2 = counters.clone();
+    let daemon = tokio::spawn(async move {
+        daemon::run_with(
+            cfg,
+            Sockets {
+                inputs: vec![input],
+                control: None,
+            },
+            t,
+            c2,
+        )
+        .await
+        .unwrap()
+    });
+    let lone = rosc::encoder::encode(&rosc::OscPacket::Message(rosc::OscMessage {
+        addr: "/VMC/Ext/Bone/Pos".into(),
+        args: std::iter::once(rosc::OscType::String("Hips".into()))
+            .chain([0.0f32, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0].map(rosc::OscType::Float))
+            .collect(),
+    }))
+    .unwrap();
+    let mut squatters = Vec::new();
+    for _ in 0..12 {
+        squatters.push(UdpSocket::bind("127.0.0.1:0").await.unwrap());
+    }
+    for s in &squatters {
+        s.send_to(&lone, target).await.unwrap();
+    }
+    let mut enc = koma::protocol::vmc::Encoder::default();
+    let names = ["Root".to_string(), "Hips".to_string()];
+    let performer = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    for k in 0..60 {
+        let mut dgram = Vec::new();
+        enc.encode(
+            &names,
+            &[glam::Vec3::ZERO; 2],
+            &[glam::Quat::from_rotation_y(k as f32 * 0.01); 2],
+            k as f32 * 0.01,
+            65000,
+            &mut |d| dgram = d.to_vec(),
+        );
+        performer.send_to(&dgram, target).await.unwrap();
+        if k % 5 == 0 {
+            for s in &squatters {
+                s.send_to(&lone, target).await.unwrap();
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while counters.frames_in.load(Relaxed) < 60 {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the performer's frames did not all arrive: {:?}",
+            counters.snapshot()
+        );
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    token.cancel();
+    let c = daemon.await.unwrap();
+    let snap = c.snapshot();
+    let get = |k: &str| snap.iter().find(|(n, _)| *n == k).unwrap().1;
+    assert_eq!(get("frames_in"), 60, "{snap:?}");
+    assert_eq!(get("streams_started"), 1, "{snap:?}");
+    assert!(get("streams_evicted") > 0, "squatters counted: {snap:?}");
+    assert_eq!(get("streams_refused"), 0, "{snap:?}");
+}
