@@ -18,10 +18,12 @@ pub fn init_tracing() {
         .try_init();
 }
 
-/// The runtime every command runs on: two worker threads.
+/// The runtime every command runs on: a worker thread per core (at least two), so the
+/// daemon's input workers run side by side.
 pub fn runtime() -> Result<tokio::runtime::Runtime> {
+    let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
     Ok(tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
+        .worker_threads(cores.clamp(2, 64))
         .enable_all()
         .build()?)
 }

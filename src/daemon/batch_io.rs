@@ -1,14 +1,89 @@
-//! Batched UDP sends: the datagrams an output has ready at one instant go to its target in
-//! one `sendmmsg` call on Linux (one `send_to` each elsewhere), and each datagram's outcome is
-//! counted: sent, refused for want of buffer space (`ENOBUFS`, `EAGAIN`), or another error.
+//! Batched UDP I/O. Receiving: [`BatchReceiver`], quinn-udp's `recvmmsg` (a batch of
+//! datagrams per system call on Linux, GRO trains split back into datagrams) into buffers
+//! reused for the life of the input. Sending: the datagrams an output has ready at one
+//! instant go to its target in one `sendmmsg` call on Linux (one `send_to` each elsewhere),
+//! and each datagram's outcome is counted: sent, refused for want of buffer space
+//! (`ENOBUFS`, `EAGAIN`), or another error.
 //!
-//! Why not a crate: quinn-udp (the well-kept batched-UDP crate) receives with `recvmmsg`,
-//! which the inputs use, but sends a batch as one GSO datagram train, whose segments must all
-//! have one size; a VMC pose is bundles of different sizes. The one `unsafe` call below is
-//! `sendmmsg` over buffers this module owns for the duration of the call.
+//! Why not quinn-udp for sending too: it sends a batch as one GSO datagram train, whose
+//! segments must all have one size; a VMC pose is bundles of different sizes. The one
+//! `unsafe` call here is `sendmmsg` over buffers this module owns for the duration of the
+//! call.
 
 use std::io;
+use std::io::IoSliceMut;
 use std::net::{SocketAddr, UdpSocket};
+
+/// The largest datagram an input can receive whole (UDP's own limit is 65,507 bytes); a GRO
+/// train the kernel coalesces is at most this long too.
+const RECV_BUF: usize = 1 << 16;
+
+/// Receives datagrams in batches (`recvmmsg`) from a non-blocking socket.
+pub struct BatchReceiver {
+    state: quinn_udp::UdpSocketState,
+    /// `quinn_udp::BATCH_SIZE` buffers of [`RECV_BUF`] bytes, back to back.
+    storage: Vec<u8>,
+    meta: Vec<quinn_udp::RecvMeta>,
+    filled: usize,
+}
+
+impl BatchReceiver {
+    /// Sets the socket up for batched receive (quinn-udp turns on GRO and packet info).
+    pub fn new<S>(sock: &S) -> io::Result<BatchReceiver>
+    where
+        for<'s> quinn_udp::UdpSockRef<'s>: From<&'s S>,
+    {
+        let state = quinn_udp::UdpSocketState::new(sock.into())?;
+        Ok(BatchReceiver {
+            state,
+            storage: vec![0; quinn_udp::BATCH_SIZE * RECV_BUF],
+            meta: vec![quinn_udp::RecvMeta::default(); quinn_udp::BATCH_SIZE],
+            filled: 0,
+        })
+    }
+
+    /// One `recvmmsg`: how many buffers were filled (`WouldBlock` when nothing is queued).
+    /// For a tokio socket call it after `readable()`; readiness is cleared by
+    /// [`tokio::net::UdpSocket::try_io`].
+    pub fn recv(&mut self, sock: &tokio::net::UdpSocket) -> io::Result<usize> {
+        self.filled = 0;
+        let (state, storage, meta) = (&self.state, &mut self.storage, &mut self.meta);
+        let n = sock.try_io(tokio::io::Interest::READABLE, || {
+            let mut bufs: Vec<IoSliceMut<'_>> =
+                storage.chunks_mut(RECV_BUF).map(IoSliceMut::new).collect();
+            state.recv(sock.into(), &mut bufs, meta)
+        })?;
+        self.filled = n;
+        Ok(n)
+    }
+
+    /// [`BatchReceiver::recv`] on a blocking std socket (tests, tools).
+    pub fn recv_std(&mut self, sock: &UdpSocket) -> io::Result<usize> {
+        self.filled = 0;
+        let mut bufs: Vec<IoSliceMut<'_>> = self
+            .storage
+            .chunks_mut(RECV_BUF)
+            .map(IoSliceMut::new)
+            .collect();
+        let n = self.state.recv(sock.into(), &mut bufs, &mut self.meta)?;
+        self.filled = n;
+        Ok(n)
+    }
+
+    /// The datagrams of the last batch, in arrival order, with their senders (a GRO buffer is
+    /// several datagrams of `stride` bytes, the last maybe shorter).
+    pub fn datagrams(&self) -> impl Iterator<Item = (&[u8], SocketAddr)> + '_ {
+        self.meta[..self.filled]
+            .iter()
+            .zip(self.storage.chunks(RECV_BUF))
+            .flat_map(|(m, buf)| {
+                let stride = m.stride.max(1);
+                buf[..m.len.min(RECV_BUF)]
+                    .chunks(stride)
+                    .map(move |d| (d, m.addr))
+            })
+    }
+}
 
 /// What one flush did, datagram by datagram.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]

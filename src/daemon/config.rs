@@ -23,6 +23,9 @@ use crate::core::signal::{FilterKind, FilterSpec, Span, SpeedKind};
 /// minimum flat for this long counts as a stop), which sets the smallest delay.
 pub const STOP_MIN_LOOKAHEAD_S: f64 = 0.05;
 
+/// The most receive workers an input may ask for.
+pub const MAX_WORKERS: usize = 64;
+
 /// The default configuration, as shipped in `config/koma.toml`.
 pub const DEFAULT_TOML: &str = include_str!("../../config/koma.toml");
 
@@ -99,6 +102,10 @@ pub struct Input {
     pub kind: InputKind,
     pub bind: SocketAddr,
     pub allow: Vec<IpAddr>,
+    /// Sockets (`SO_REUSEPORT`) and tasks receiving this input; 0 = one per core. The kernel
+    /// keeps each sender on one socket, so a VMC stream (named by its sender's address) stays
+    /// whole on one worker. koma inputs take one.
+    pub workers: usize,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -424,7 +431,7 @@ impl Config {
                 c.err(&path, "expected a table");
                 continue;
             };
-            c.known(t, &path, &["type", "bind", "allow", "name"]);
+            c.known(t, &path, &["type", "bind", "allow", "name", "workers"]);
             let name = c.str(t, &path, "name", "").to_string();
             let name = (!name.is_empty()).then_some(name);
             if name
@@ -464,11 +471,19 @@ impl Config {
                     }
                 }
             }
+            let workers = c.num(t, &path, "workers", 0.0, 0.0, MAX_WORKERS as f64) as usize;
+            if kind == InputKind::KomaOsc && workers > 1 {
+                c.err(
+                    &join(&path, "workers"),
+                    "a koma input takes one worker (its streams are named by stream id, not by sender address)",
+                );
+            }
             inputs.push(Input {
                 name,
                 kind,
                 bind,
                 allow,
+                workers,
             });
         }
 

@@ -1,23 +1,25 @@
-//! One task per input socket: datagrams in (admission by sender and size, decoding of VMC or
-//! koma's own messages, per-datagram limits), the streams it owns outright (no locks on the
-//! hot path), idle expiry, and live control applied to its streams.
+//! One task per input socket (an input's workers each have one): datagrams in, a
+//! `recvmmsg` batch at a time (admission by sender and size, decoding of VMC or koma's own
+//! messages, per-datagram limits), the streams it owns outright (no locks on the hot path;
+//! only a new or ending stream touches the input's shared admission count), idle expiry,
+//! and live control applied to its streams.
 
 use std::collections::{HashMap, HashSet};
 use std::net::{IpAddr, SocketAddr};
 use std::sync::atomic::Ordering::Relaxed;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use bytes::Bytes;
-use futures_util::StreamExt;
 use tokio::net::UdpSocket;
 use tokio::sync::broadcast;
 use tokio_util::sync::CancellationToken;
-use tokio_util::udp::UdpFramed;
 
 use crate::core::pipeline::PipelineConfig;
 use crate::core::skeleton::POSITION_QUAT;
 use crate::daemon::bus::{Bus, OutEvent};
-use crate::daemon::codec::{Datagram, DatagramCodec};
+use crate::daemon::batch_io::BatchReceiver;
+use crate::daemon::workers::Admission;
 use crate::daemon::config::{Input, InputKind};
 use crate::daemon::session::*;
 use crate::protocol::control::ControlCmd;
@@ -30,6 +32,8 @@ pub(crate) struct InputTask {
     pub(crate) pcfg: PipelineConfig,
     pub(crate) bus: Bus,
     pub(crate) streams: HashMap<String, Stream>,
+    /// Streams held by every worker of this input, for admission.
+    pub(crate) admission: Arc<Admission>,
     /// Senders whose refusal or eviction has been logged (each once; bounded, see
     /// [`MAX_LOGGED_SENDERS`]).
     pub(crate) logged_senders: HashSet<(IpAddr, bool)>,
@@ -47,20 +51,42 @@ impl InputTask {
         mut ctl: broadcast::Receiver<ControlCmd>,
         shutdown: CancellationToken,
     ) {
-        let mut framed = UdpFramed::new(sock, DatagramCodec);
+        let mut rx = match BatchReceiver::new(&sock) {
+            Ok(r) => r,
+            Err(e) => {
+                tracing::error!(input = %self.input.bind, error = %e, "input socket refused batched receive");
+                return;
+            }
+        };
         let mut tick = tokio::time::interval(Duration::from_millis(100));
         let mut last_report = Instant::now();
         let mut control_closed = false;
         loop {
             tokio::select! {
                 _ = shutdown.cancelled() => break,
-                r = framed.next() => match r {
-                    Some(Ok((Datagram(bytes), from))) => self.datagram(bytes, from, Instant::now()),
-                    Some(Err(e)) => {
-                        self.bus.counters.malformed.fetch_add(1, Relaxed);
-                        tracing::trace!(error = %e, "receive error");
+                r = sock.readable() => {
+                    if r.is_err() {
+                        break;
                     }
-                    None => break,
+                    // Drain what is queued, a batch (`recvmmsg`) at a time; a bounded number
+                    // of batches per wake-up so control and expiry are not starved.
+                    for _ in 0..MAX_BATCHES_PER_WAKE {
+                        match rx.recv(&sock) {
+                            Ok(0) => break,
+                            Ok(_) => {
+                                let now = Instant::now();
+                                for (d, from) in rx.datagrams() {
+                                    self.datagram(d, from, now);
+                                }
+                            }
+                            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
+                            Err(e) => {
+                                self.bus.counters.malformed.fetch_add(1, Relaxed);
+                                tracing::trace!(error = %e, "receive error");
+                                break;
+                            }
+                        }
+                    }
                 },
                 // With no control task the channel is closed: stop polling it (a closed
                 // broadcast receiver is always ready and would spin this loop).
@@ -86,7 +112,8 @@ impl InputTask {
         }
     }
 
-    fn datagram(&mut self, bytes: Bytes, from: SocketAddr, now: Instant) {
+    fn datagram(&mut self, bytes: impl AsRef<[u8]>, from: SocketAddr, now: Instant) {
+        let bytes = bytes.as_ref();
         self.bus.counters.datagrams.fetch_add(1, Relaxed);
         self.bus
             .counters
@@ -110,8 +137,8 @@ impl InputTask {
         }
         let t = Instant::now();
         match self.input.kind {
-            InputKind::Vmc => self.vmc_datagram(&bytes, from, now),
-            InputKind::KomaOsc => self.koma_datagram(&bytes, from, now),
+            InputKind::Vmc => self.vmc_datagram(bytes, from, now),
+            InputKind::KomaOsc => self.koma_datagram(bytes, from, now),
         }
         self.bus
             .counters
@@ -134,13 +161,8 @@ impl InputTask {
             return true;
         }
         let per_address = self.limits.max_streams_per_address;
-        if per_address < self.limits.max_streams
-            && self
-                .streams
-                .values()
-                .filter(|s| s.origin.ip() == from.ip())
-                .count()
-                >= per_address
+        // Counted over every worker of the input (they share `admission`).
+        if per_address < self.limits.max_streams && self.admission.from_ip(from.ip()) >= per_address
         {
             self.bus.counters.streams_refused.fetch_add(1, Relaxed);
             self.log_sender(
@@ -151,9 +173,11 @@ impl InputTask {
             );
             return false;
         }
-        if self.streams.len() < self.limits.max_streams {
+        if self.admission.total() < self.limits.max_streams {
             return true;
         }
+        // The table is full: a stream of this worker's that delivers no frames gives its slot
+        // up (one on another worker is left to that worker's newcomers).
         let Some(victim) = admission_victim(&self.streams, now).cloned() else {
             self.bus.counters.streams_refused.fetch_add(1, Relaxed);
             self.log_sender(
@@ -200,15 +224,15 @@ impl InputTask {
         }
     }
 
-    fn vmc_datagram(&mut self, bytes: &Bytes, from: SocketAddr, now: Instant) {
+    fn vmc_datagram(&mut self, bytes: &[u8], from: SocketAddr, now: Instant) {
         let key = from.to_string();
         if !self.admit(&key, from, now) {
             return;
         }
         let max_joints = self.limits.max_joints;
         let pcfg = &self.pcfg;
-        let stream = self.streams.entry(key.clone()).or_insert_with(|| {
-            new_stream(
+        if !self.streams.contains_key(&key) {
+            let s = new_stream(
                 &key,
                 from,
                 SenderState::Vmc {
@@ -219,8 +243,10 @@ impl InputTask {
                 },
                 pcfg.clone(),
                 now,
-            )
-        });
+            );
+            self.insert_stream(key.clone(), s);
+        }
+        let stream = self.streams.get_mut(&key).expect("admitted above");
         stream.last_seen = now;
         let SenderState::Vmc { asm, .. } = &mut stream.sender else {
             return;
@@ -246,7 +272,7 @@ impl InputTask {
                     koma_here |= message.addr.starts_with("/koma/");
                 }
                 Handled::Other => {
-                    pending.push(VmcPending::Passthrough(bytes.slice_ref(message.raw)))
+                    pending.push(VmcPending::Passthrough(Bytes::copy_from_slice(message.raw)))
                 }
                 Handled::Transform | Handled::Boundary => {}
             },
@@ -295,7 +321,7 @@ impl InputTask {
         }
     }
 
-    fn koma_datagram(&mut self, bytes: &Bytes, from: SocketAddr, now: Instant) {
+    fn koma_datagram(&mut self, bytes: &[u8], from: SocketAddr, now: Instant) {
         let mut values = Vec::new();
         let max_messages = self.limits.max_messages;
         let mut unknown = false;
@@ -386,7 +412,7 @@ impl InputTask {
                     now,
                 );
                 start_core(&mut s, sk, frame_time, &self.bus);
-                self.streams.insert(stream.to_string(), s);
+                self.insert_stream(stream.to_string(), s);
             }
             KomaMsg::Frame {
                 stream,
@@ -454,7 +480,7 @@ impl InputTask {
                     let mut s2 = new_stream(&id, from, kind, self.pcfg.clone(), now);
                     s2.last_frame = Some(now);
                     start_core(&mut s2, sk, ft, &self.bus);
-                    self.streams.insert(id.clone(), s2);
+                    self.insert_stream(id.clone(), s2);
                     let s = self.streams.get_mut(&id).expect("just inserted");
                     if let SenderState::KomaOsc { next_seq, .. } = &mut s.sender {
                         *next_seq = Some(seq.wrapping_add(1));
@@ -517,10 +543,19 @@ impl InputTask {
         }
     }
 
+    /// A new stream takes its slot in this worker's table and the input's shared count.
+    fn insert_stream(&mut self, key: String, s: Stream) {
+        self.admission.add(s.origin.ip());
+        if let Some(old) = self.streams.insert(key, s) {
+            self.admission.remove(old.origin.ip());
+        }
+    }
+
     fn end_stream(&mut self, id: &str, reason: &'static str) {
         let Some(mut s) = self.streams.remove(id) else {
             return;
         };
+        self.admission.remove(s.origin.ip());
         if let SenderState::Vmc { asm, .. } = &mut s.sender {
             let mut frame = None;
             asm.flush(&mut |a| {
@@ -652,6 +687,9 @@ pub(crate) fn rebundle(messages: &[Bytes]) -> Vec<Bytes> {
 /// and most LANs without IP fragmentation trouble for the receivers seen.
 pub(crate) const PASSTHROUGH_BUNDLE_BYTES: usize = 8192;
 
+/// `recvmmsg` batches an input takes per wake-up before it looks at control and expiry.
+const MAX_BATCHES_PER_WAKE: usize = 16;
+
 /// Sender addresses whose refusal or eviction is logged, at most (a flood from many
 /// addresses is counted, not logged line by line).
 pub(crate) const MAX_LOGGED_SENDERS: usize = 1024;
@@ -669,7 +707,6 @@ mod tests {
     //! Stream admission, driven with made-up arrival instants (no sockets, no clocks).
     use super::*;
     use crate::daemon::config::Config;
-    use std::sync::Arc;
 
     fn task(limits: &str) -> InputTask {
         let cfg = Config::from_toml(&format!("[limits]\n{limits}\n")).unwrap();
@@ -682,6 +719,7 @@ mod tests {
                 counters: Default::default(),
             },
             streams: HashMap::new(),
+            admission: Default::default(),
             logged_senders: Default::default(),
             limit_logged: [false; 5],
             vmc_pending: Vec::new(),

@@ -2,9 +2,11 @@
 //! [`StreamCore`](crate::core::stream::StreamCore) per performer → outputs.
 //!
 //! Owns: sockets, tasks, queues, counters and shutdown. Layout:
-//! - one task per input socket (`UdpFramed` + [`DatagramCodec`](codec::DatagramCodec): the
-//!   datagram is consumed whole, then walked without allocating). The task owns its streams
-//!   outright — no locks on the hot path — and runs their pipelines inline;
+//! - per input, one task per socket of its `SO_REUSEPORT` group ([`workers`]; one per core
+//!   by default, one for koma inputs): datagrams come in batches (`recvmmsg`,
+//!   [`batch_io`]) and are walked without allocating. The kernel keeps each sender on one
+//!   socket, so a task owns its streams outright — no locks on the hot path — and runs
+//!   their pipelines inline; only stream admission is shared;
 //! - one task per network output (VMC poses, koma events, JSON lines) behind a bounded queue;
 //!   the BVH recorder is a thread behind a crossbeam channel (file I/O blocks). A full queue
 //!   drops the event and counts it: a slow or dead output never stalls an input;
@@ -13,14 +15,14 @@
 //!   pass them in; on cancel every stream is finished (pipelines flushed, recordings closed)
 //!   and every task drained before `run` returns.
 //!
-//! Rooms: [`config`] (the TOML configuration), [`codec`] (datagrams off the socket),
-//! [`metrics`] (counters), [`bus`] (events from inputs to outputs), [`input`] (one task per
-//! input socket), [`session`] (one stream's lifecycle), [`sinks`] (the outputs), [`control`]
-//! (the control task). This file binds the sockets and runs the whole.
+//! Rooms: [`config`] (the TOML configuration), [`batch_io`] (batched receive and send),
+//! [`workers`] (an input's socket group and shared admission), [`metrics`] (counters),
+//! [`bus`] (events from inputs to outputs), [`input`] (one task per input socket),
+//! [`session`] (one stream's lifecycle), [`sinks`] (the outputs), [`control`] (the control
+//! task). This file binds the sockets and runs the whole.
 
 pub mod batch_io;
 pub mod bus;
-pub mod codec;
 pub mod config;
 pub mod control;
 pub mod input;
@@ -28,6 +30,7 @@ pub mod metrics;
 pub mod session;
 pub mod sinks;
 mod toml_check;
+pub mod workers;
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
@@ -56,12 +59,17 @@ pub struct Sockets {
     pub control: Option<std::net::UdpSocket>,
 }
 
-/// Binds a non-blocking UDP socket with a large receive buffer (8 MiB requested).
+/// Binds an input socket: non-blocking, a large receive buffer (8 MiB requested), and
+/// `SO_REUSEPORT`, so the input's workers can bind beside it (a port already held elsewhere
+/// is still refused as in use; see [`workers::bind_reuseport`]).
 pub fn bind_udp(addr: SocketAddr) -> Result<std::net::UdpSocket> {
+    workers::bind_reuseport(addr)
+}
+
+/// Binds the control socket: non-blocking, alone on its port.
+fn bind_control(addr: SocketAddr) -> Result<std::net::UdpSocket> {
     use socket2::{Domain, Protocol, Socket, Type};
     let s = Socket::new(Domain::for_address(addr), Type::DGRAM, Some(Protocol::UDP))?;
-    // A burst of 55-bone frames from many senders must not overflow the kernel's queue.
-    let _ = s.set_recv_buffer_size(8 << 20);
     s.bind(&addr.into())
         .with_context(|| format!("binding {addr}"))?;
     s.set_nonblocking(true)?;
@@ -81,7 +89,7 @@ pub fn bind(cfg: &Config) -> Result<Sockets> {
         if !cfg.control.bind.ip().is_loopback() {
             tracing::warn!(bind = %cfg.control.bind, "control port bound beyond loopback");
         }
-        Some(bind_udp(cfg.control.bind).context("control")?)
+        Some(bind_control(cfg.control.bind).context("control")?)
     } else {
         None
     };
@@ -172,28 +180,38 @@ pub async fn run_with(
             .filter(|&(o, _)| cfg.routes(o, i))
             .map(|(_, h)| h.clone())
             .collect();
-        sock.set_nonblocking(true)?;
-        let sock = UdpSocket::from_std(sock)?;
         let input = cfg.inputs.get(i).cloned().unwrap_or(Input {
             name: None,
             kind: InputKind::Vmc,
             bind: sock.local_addr()?,
             allow: vec![],
+            workers: 0,
         });
-        let task = InputTask {
-            input,
-            limits: cfg.limits.clone(),
-            pcfg: pcfg.clone(),
-            bus: Bus {
-                outs: Arc::new(routed),
-                counters: counters.clone(),
-            },
-            streams: HashMap::new(),
-            logged_senders: Default::default(),
-            limit_logged: [false; 5],
-            vmc_pending: Vec::new(),
-        };
-        tracker.spawn(task.run(sock, ctl_tx.subscribe(), shutdown.clone()));
+        // One task per socket of the input's SO_REUSEPORT group, each owning the streams of
+        // the senders the kernel sends it; they share the admission count.
+        let group = workers::group(sock, workers::wanted(&input));
+        tracing::debug!(input = %input.bind, workers = group.len(), "receive workers");
+        let admission = Arc::new(workers::Admission::default());
+        let routed = Arc::new(routed);
+        for sock in group {
+            sock.set_nonblocking(true)?;
+            let sock = UdpSocket::from_std(sock)?;
+            let task = InputTask {
+                input: input.clone(),
+                limits: cfg.limits.clone(),
+                pcfg: pcfg.clone(),
+                bus: Bus {
+                    outs: routed.clone(),
+                    counters: counters.clone(),
+                },
+                streams: HashMap::new(),
+                admission: admission.clone(),
+                logged_senders: Default::default(),
+                limit_logged: [false; 5],
+                vmc_pending: Vec::new(),
+            };
+            tracker.spawn(task.run(sock, ctl_tx.subscribe(), shutdown.clone()));
+        }
     }
     if let Some(sock) = sockets.control {
         sock.set_nonblocking(true)?;

@@ -105,3 +105,54 @@ async fn output_send_errors_are_counted_and_answered() {
     assert_eq!(c.datagrams_sent.load(Relaxed), 0);
     assert_eq!(c.output_no_buffer.load(Relaxed), 0);
 }
+
+/// Forty VMC senders on an input with two workers: every frame of every admitted sender
+/// arrives, none lost or out of order (a sender's frames stay on one worker), and the
+/// stream limit holds for the input as a whole — 30 streams, not 30 per worker.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn workers_share_the_stream_limit_and_keep_each_sender_whole() {
+    let input = udp();
+    let target = input.local_addr().unwrap();
+    let cfg = config(&format!(
+        "[limits]\nmax_streams = 30\n[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\nworkers = 2\n"
+    ));
+    let (token, handle) = start(cfg, vec![input], None).await;
+    let senders: Vec<UdpSocket> = futures_join(40).await;
+    let frames = 40;
+    // Two frames from the first 30 senders (a frame is whole once the next begins), so
+    // they hold the slots, delivering frames, before the other ten start.
+    let mut interval = tokio::time::interval(Duration::from_millis(10));
+    for f in 0..2 {
+        interval.tick().await;
+        for s in &senders[..30] {
+            for d in vmc_frame(10, f) {
+                s.send_to(&d, target).await.unwrap();
+            }
+        }
+    }
+    for f in 2..frames {
+        interval.tick().await;
+        for (k, s) in senders.iter().enumerate() {
+            for d in vmc_frame(10, if k < 30 { f } else { f - 2 }) {
+                s.send_to(&d, target).await.unwrap();
+            }
+        }
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    token.cancel();
+    let c = handle.await.unwrap();
+    assert_eq!(c.streams_started.load(Relaxed), 30, "{:?}", c.snapshot());
+    assert_eq!(c.frames_in.load(Relaxed), 30 * frames as u64);
+    assert_eq!(c.frames_lost.load(Relaxed), 0);
+    assert_eq!(c.frames_out_of_order.load(Relaxed), 0);
+    assert_eq!(c.streams_evicted.load(Relaxed), 0);
+    assert_eq!(c.streams_refused.load(Relaxed), 10 * (frames as u64 - 2));
+}
+
+async fn futures_join(n: usize) -> Vec<UdpSocket> {
+    let mut v = Vec::new();
+    for _ in 0..n {
+        v.push(UdpSocket::bind("127.0.0.1:0").await.unwrap());
+    }
+    v
+}
