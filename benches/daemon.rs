@@ -341,17 +341,26 @@ fn sender_main(spec: &str) {
     println!("{sent}");
 }
 
+/// `KOMA_BENCH_WORKERS`: the VMC input's `workers` (default 0, one per core).
+fn bench_workers() -> usize {
+    std::env::var("KOMA_BENCH_WORKERS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0)
+}
+
 async fn daemon_run(
     streams: usize,
     secs: f64,
     pace: Pace,
     send: &str,
+    workers: usize,
 ) -> (u64, u64, f64, Arc<Counters>, u64, u64) {
     let input = daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap();
     let target = input.local_addr().unwrap();
     let sink = UdpSocket::bind("127.0.0.1:0").await.unwrap();
     let cfg = Config::from_toml(&format!(
-        "{ISSUE_PIPELINE}[limits]\nmax_streams = 5000\nqueue = 100000\n[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"{}\"\nsend = \"{}\"\n",
+        "{ISSUE_PIPELINE}[limits]\nmax_streams = 5000\nqueue = 100000\n[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\nworkers = {workers}\n[[outputs]]\ntype = \"vmc\"\ntarget = \"{}\"\nsend = \"{}\"\n",
         sink.local_addr().unwrap(),
         send
     ))
@@ -514,7 +523,7 @@ fn main() {
     }
     let names = bench_names();
     let one = vmc_frame(&names, 0).remove(0);
-    println!("2. daemon on loopback: N VMC senders at 100 Hz, 55 bones, one {}-byte bundle a frame (a separate process, phases spread over the frame) → koma (2 tokio workers, VMC sender thread) → a receiver; window 30, K = 10, D = 750 ms; 5 s each", one.len());
+    println!("2. daemon on loopback: N VMC senders at 100 Hz, 55 bones, one {}-byte bundle a frame (a separate process, phases spread over the frame) → koma (input workers = {} (0: one per core), tokio a thread per core, VMC sender thread) → a receiver; window 30, K = 10, D = 750 ms; 5 s each", one.len(), bench_workers());
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -523,7 +532,7 @@ fn main() {
     let list: Vec<usize> = std::env::var("KOMA_BENCH_STREAMS")
         .ok()
         .map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect())
-        .unwrap_or(vec![1, 10, 100, 300, 1000]);
+        .unwrap_or(vec![1, 100, 300, 1000, 2000]);
     println!(
         "   {:>5} {:>9} {:>9} {:>7} {:>10} {:>13} {:>10} {:>10} {:>10} {:>10} {:>10} {:>11}  µs/frame: decode pipeline out",
         "N",
@@ -542,7 +551,8 @@ fn main() {
     let us = |v: &std::sync::atomic::AtomicU64| v.load(Relaxed) as f64 * 1e-3;
     let row = |label: String, n: usize, pace: Pace, send: &str| {
         let secs = 5.0;
-        let (sent, got, cpu, c, rss0, rss1) = rt.block_on(daemon_run(n, secs, pace, send));
+        let (sent, got, cpu, c, rss0, rss1) =
+            rt.block_on(daemon_run(n, secs, pace, send, bench_workers()));
         // Frames are counted after the 8-frame warm-up that measures each sender's rate.
         let lost = sent.saturating_sub(got) as f64 / sent.max(1) as f64 * 100.0;
         let q = |p: f64| {
@@ -576,8 +586,9 @@ fn main() {
             held = Some(n);
         }
     }
-    if list.contains(&100) && !only_sat {
-        row("100*".into(), 100, Pace::Aligned, "change");
+    // The same senders all in the same instant: N poses fall due at once.
+    for &n in list.iter().filter(|&&n| n > 1).filter(|_| !only_sat) {
+        row(format!("{n}*"), n, Pace::Aligned, "change");
     }
     // The shipped default sends the held pose every source frame: ten times the samples.
     for &n in list
@@ -590,12 +601,18 @@ fn main() {
     if let Some(h) = held {
         println!("   largest N held with zero loss: {h} (target: 1000)");
     }
-    println!("   (koma CPU = this process — daemon and the receiver — in % of one core; lat = koma's own time from a pose ready (arrived and due) to sent; send± = send time against the ideal grid; VMC out sends each new drawing (`send = \"change\"`) except e = every frame (the shipped default); * = all senders in the same instant, so 100 poses fall due at once)");
+    println!("   (koma CPU = this process — daemon and the receiver — in % of one core; lat = koma's own time from a pose ready (arrived and due) to sent; send± = send time against the ideal grid; VMC out sends each new drawing (`send = \"change\"`) except e = every frame (the shipped default); * = all senders in the same instant, so N poses fall due at once; sent below N × 500 means the one-thread load generator fell behind)");
     if std::env::var("KOMA_BENCH_ONLY").is_ok_and(|v| v == "rows") {
         return;
     }
     // Saturation: senders as fast as they go.
-    let (sent, got, cpu, c, _, _) = rt.block_on(daemon_run(100, 3.0, Pace::Blast, "change"));
+    let (sent, got, cpu, c, _, _) = rt.block_on(daemon_run(
+        100,
+        3.0,
+        Pace::Blast,
+        "change",
+        bench_workers(),
+    ));
     let ns = |v: &std::sync::atomic::AtomicU64| v.load(Relaxed) as f64 * 1e-9;
     let (input, pipe, out) = (ns(&c.input_ns), ns(&c.pipeline_ns), ns(&c.vmc_out_ns));
     let koma_rate = got as f64 / 3.0;
@@ -613,6 +630,16 @@ fn main() {
         out / cpu * 100.0,
         (cpu - input - out).max(0.0) / cpu * 100.0
     );
+    if bench_workers() != 1 {
+        let (s1, g1, cpu1, _, _, _) =
+            rt.block_on(daemon_run(100, 3.0, Pace::Blast, "change", 1));
+        println!(
+            "   the same with one input worker: sent {:.0}/s, koma took {:.0} frames/s on {:.0} % CPU",
+            s1 as f64 / 3.0,
+            g1 as f64 / 3.0,
+            cpu1 / 3.0 * 100.0
+        );
+    }
     let (mm_wall, mm_cpu) = bare_receive(3.0, true);
     let (r_wall, r_cpu) = bare_receive(3.0, false);
     println!(

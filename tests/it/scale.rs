@@ -156,3 +156,139 @@ async fn futures_join(n: usize) -> Vec<UdpSocket> {
     }
     v
 }
+
+/// nginx, or None (skipped) when it or its stream module is missing — a failure instead when
+/// `KOMA_REQUIRE_PEERS` is set (CI installs both).
+fn nginx() -> Option<std::path::PathBuf> {
+    let found = ["/usr/sbin/nginx", "/usr/bin/nginx"]
+        .iter()
+        .map(std::path::PathBuf::from)
+        .find(|p| p.exists())
+        .filter(|_| std::path::Path::new("/usr/lib/nginx/modules/ngx_stream_module.so").exists());
+    if found.is_none() {
+        assert!(
+            std::env::var_os("KOMA_REQUIRE_PEERS").is_none(),
+            "nginx with its stream module is required (KOMA_REQUIRE_PEERS is set) but missing: apt-get install nginx libnginx-mod-stream"
+        );
+        eprintln!("skipped: nginx or libnginx-mod-stream not installed");
+    }
+    found
+}
+
+/// The shipped scale-out example, `config/nginx-scale-out.conf`, run as written except for
+/// its ports: two koma instances behind nginx, 24 performers from 24 loopback addresses.
+/// Every performer lands on exactly one instance (one stream there with all its frames, none
+/// split across the two), and both instances get performers.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn nginx_keeps_each_sender_on_one_instance() {
+    let Some(nginx) = nginx() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (udp(), udp());
+    let (pa, pb) = (a.local_addr().unwrap(), b.local_addr().unwrap());
+    let listen = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let front = listen.local_addr().unwrap();
+    drop(listen);
+    let shipped = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config/nginx-scale-out.conf"
+    ))
+    .unwrap();
+    let conf = shipped
+        .replace("listen 39541 udp", &format!("listen {front} udp"))
+        .replace("127.0.0.1:39641", &pa.to_string())
+        .replace("127.0.0.1:39642", &pb.to_string());
+    assert_ne!(conf, shipped);
+    let conf_path = dir.path().join("nginx.conf");
+    std::fs::write(&conf_path, conf).unwrap();
+    let mut child = std::process::Command::new(&nginx)
+        .arg("-p")
+        .arg(dir.path())
+        .arg("-e")
+        .arg(dir.path().join("error.log"))
+        .arg("-c")
+        .arg(&conf_path)
+        .arg("-g")
+        .arg(format!(
+            "daemon off; master_process off; pid {};",
+            dir.path().join("nginx.pid").display()
+        ))
+        .stdin(std::process::Stdio::null())
+        .spawn()
+        .expect("nginx starts");
+    let kill = KillOnDrop(&mut child);
+    let cfg = |bind: SocketAddr| {
+        config(&format!(
+            "[limits]\nidle_timeout = \"30s\"\n[[inputs]]\ntype = \"vmc\"\nbind = \"{bind}\"\n"
+        ))
+    };
+    let (ta, ha) = start(cfg(pa), vec![a], None).await;
+    let (tb, hb) = start(cfg(pb), vec![b], None).await;
+    // nginx is listening once a datagram to it is not refused: probe until then (bounded).
+    let probe = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    probe.connect(front).unwrap();
+    let mut up = false;
+    for _ in 0..100 {
+        let mut buf = [0u8; 4];
+        probe
+            .set_read_timeout(Some(Duration::from_millis(50)))
+            .unwrap();
+        // An unreachable port answers the send with ECONNREFUSED on the next call.
+        let _ = probe.send(b"");
+        if let Err(e) = probe.recv(&mut buf) {
+            if e.kind() != std::io::ErrorKind::ConnectionRefused {
+                up = true;
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let log = || std::fs::read_to_string(dir.path().join("error.log")).unwrap_or_default();
+    assert!(up, "nginx did not start listening: {}", log());
+    let senders: Vec<UdpSocket> = {
+        let mut v = Vec::new();
+        for k in 0..24 {
+            v.push(
+                UdpSocket::bind(format!("127.0.0.{}:0", 10 + k))
+                    .await
+                    .unwrap(),
+            );
+        }
+        v
+    };
+    let frames = 40;
+    let mut interval = tokio::time::interval(Duration::from_millis(10));
+    for f in 0..frames {
+        interval.tick().await;
+        for s in &senders {
+            for d in vmc_frame(10, f) {
+                s.send_to(&d, front).await.unwrap();
+            }
+        }
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    ta.cancel();
+    tb.cancel();
+    let (ca, cb) = (ha.await.unwrap(), hb.await.unwrap());
+    drop(kill);
+    let started = |c: &koma::daemon::metrics::Counters| c.streams_started.load(Relaxed);
+    let frames_in = |c: &koma::daemon::metrics::Counters| c.frames_in.load(Relaxed);
+    let (sa, sb) = (started(&ca), started(&cb));
+    assert_eq!(sa + sb, 24, "one stream per performer: {sa} + {sb}; {}", log());
+    assert!(sa > 0 && sb > 0, "both instances used: {sa} + {sb}");
+    assert_eq!(
+        frames_in(&ca) + frames_in(&cb),
+        24 * frames as u64,
+        "every frame of every performer, on its one instance"
+    );
+    assert_eq!(frames_in(&ca), sa * frames as u64);
+}
+
+/// Kills a child process when dropped (a failing assertion must not leave nginx running).
+struct KillOnDrop<'a>(&'a mut std::process::Child);
+
+impl Drop for KillOnDrop<'_> {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
