@@ -606,13 +606,8 @@ fn main() {
         return;
     }
     // Saturation: senders as fast as they go.
-    let (sent, got, cpu, c, _, _) = rt.block_on(daemon_run(
-        100,
-        3.0,
-        Pace::Blast,
-        "change",
-        bench_workers(),
-    ));
+    let (sent, got, cpu, c, _, _) =
+        rt.block_on(daemon_run(100, 3.0, Pace::Blast, "change", bench_workers()));
     let ns = |v: &std::sync::atomic::AtomicU64| v.load(Relaxed) as f64 * 1e-9;
     let (input, pipe, out) = (ns(&c.input_ns), ns(&c.pipeline_ns), ns(&c.vmc_out_ns));
     let koma_rate = got as f64 / 3.0;
@@ -631,8 +626,7 @@ fn main() {
         (cpu - input - out).max(0.0) / cpu * 100.0
     );
     if bench_workers() != 1 {
-        let (s1, g1, cpu1, _, _, _) =
-            rt.block_on(daemon_run(100, 3.0, Pace::Blast, "change", 1));
+        let (s1, g1, cpu1, _, _, _) = rt.block_on(daemon_run(100, 3.0, Pace::Blast, "change", 1));
         println!(
             "   the same with one input worker: sent {:.0}/s, koma took {:.0} frames/s on {:.0} % CPU",
             s1 as f64 / 3.0,

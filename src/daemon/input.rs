@@ -17,11 +17,11 @@ use tokio_util::sync::CancellationToken;
 
 use crate::core::pipeline::PipelineConfig;
 use crate::core::skeleton::POSITION_QUAT;
-use crate::daemon::bus::{Bus, OutEvent};
 use crate::daemon::batch_io::BatchReceiver;
-use crate::daemon::workers::Admission;
+use crate::daemon::bus::{Bus, OutEvent};
 use crate::daemon::config::{Input, InputKind};
 use crate::daemon::session::*;
+use crate::daemon::workers::Admission;
 use crate::protocol::control::ControlCmd;
 use crate::protocol::koma_osc::{self, Decoded, KomaMsg, KomaMsgError};
 use crate::protocol::vmc::{Assembled, Assembler, Handled};
@@ -162,7 +162,8 @@ impl InputTask {
         }
         let per_address = self.limits.max_streams_per_address;
         // Counted over every worker of the input (they share `admission`).
-        if per_address < self.limits.max_streams && self.admission.from_ip(from.ip()) >= per_address
+        if per_address < self.limits.max_streams
+            && self.admission.held_from(from.ip()) >= per_address
         {
             self.bus.counters.streams_refused.fetch_add(1, Relaxed);
             self.log_sender(

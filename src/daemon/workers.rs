@@ -39,7 +39,7 @@ impl Admission {
     }
 
     /// Streams held from `ip`.
-    pub(crate) fn from_ip(&self, ip: IpAddr) -> usize {
+    pub(crate) fn held_from(&self, ip: IpAddr) -> usize {
         self.held().per_ip.get(&ip).copied().unwrap_or(0)
     }
 
@@ -127,11 +127,14 @@ mod tests {
         a.add(x);
         a.add(x);
         a.add(y);
-        assert_eq!((a.total(), a.from_ip(x), a.from_ip(y)), (3, 2, 1));
+        assert_eq!((a.total(), a.held_from(x), a.held_from(y)), (3, 2, 1));
         a.remove(x);
         a.remove(y);
-        assert_eq!((a.total(), a.from_ip(x), a.from_ip(y)), (1, 1, 0));
-        assert!(a.held().per_ip.get(&y).is_none(), "no entry kept for a gone address");
+        assert_eq!((a.total(), a.held_from(x), a.held_from(y)), (1, 1, 0));
+        assert!(
+            !a.held().per_ip.contains_key(&y),
+            "no entry kept for a gone address"
+        );
     }
 
     /// A group shares one port; a port held without the group is refused as in use; a
@@ -185,6 +188,9 @@ mod tests {
             assert_eq!(order, (0..10).collect::<Vec<u8>>(), "{from} in order");
         }
         let on_first = landed.values().filter(|d| d[0].0 == 0).count();
-        assert!(on_first > 0 && on_first < 32, "{on_first} of 32 on worker 0");
+        assert!(
+            on_first > 0 && on_first < 32,
+            "{on_first} of 32 on worker 0"
+        );
     }
 }

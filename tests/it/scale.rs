@@ -273,7 +273,12 @@ async fn nginx_keeps_each_sender_on_one_instance() {
     let started = |c: &koma::daemon::metrics::Counters| c.streams_started.load(Relaxed);
     let frames_in = |c: &koma::daemon::metrics::Counters| c.frames_in.load(Relaxed);
     let (sa, sb) = (started(&ca), started(&cb));
-    assert_eq!(sa + sb, 24, "one stream per performer: {sa} + {sb}; {}", log());
+    assert_eq!(
+        sa + sb,
+        24,
+        "one stream per performer: {sa} + {sb}; {}",
+        log()
+    );
     assert!(sa > 0 && sb > 0, "both instances used: {sa} + {sb}");
     assert_eq!(
         frames_in(&ca) + frames_in(&cb),

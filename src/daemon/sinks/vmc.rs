@@ -330,10 +330,14 @@ impl VmcWriter {
                 self.rot.extend(pose.rotations.iter().map(|q| q.as_quat()));
                 let ts = self.start.elapsed().as_secs_f32();
                 let batch = &mut self.batch;
-                self.enc
-                    .encode(&self.names, &self.pos, &self.rot, ts, bundle_bytes, &mut |x| {
-                        batch.push(x)
-                    });
+                self.enc.encode(
+                    &self.names,
+                    &self.pos,
+                    &self.rot,
+                    ts,
+                    bundle_bytes,
+                    &mut |x| batch.push(x),
+                );
                 if let Some(a) = arrived {
                     self.samples.push((a, d.at));
                 }
