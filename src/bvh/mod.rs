@@ -28,6 +28,9 @@ pub mod retarget;
 /// Joints one file may declare; far above any real rig, low enough to bound memory.
 pub const MAX_JOINTS: usize = 4096;
 
+/// Tabs of indentation the writer uses at most (deeper joints are indented as deep as this).
+const MAX_INDENT: usize = 64;
+
 #[derive(Debug, Error)]
 #[non_exhaustive]
 pub enum BvhError {
@@ -114,8 +117,15 @@ pub fn parse_bytes(bytes: &[u8], file: &str) -> Result<Motion, BvhError> {
 
 /// Parses BVH text; `file` names the source in errors.
 pub fn parse(text: &str, file: &str) -> Result<Motion, BvhError> {
+    parse_limited(text, file, MAX_JOINTS)
+}
+
+/// [`parse`] refusing a skeleton of more than `max_joints` joints as soon as it gets there
+/// (a network peer's skeleton is parsed against the daemon's limit, not the file format's).
+pub fn parse_limited(text: &str, file: &str, max_joints: usize) -> Result<Motion, BvhError> {
     let mut p = Parser {
         file,
+        max_joints: max_joints.min(MAX_JOINTS),
         lines: text.split('\n'),
         line_no: 0,
         pending: Vec::new(),
@@ -251,6 +261,8 @@ struct Parser<'a, I: Iterator<Item = &'a str>> {
     pos: usize,
     /// The last line that held a token: where "unexpected end of file" points.
     token_line: usize,
+    /// Joints accepted, at most.
+    max_joints: usize,
 }
 
 impl<'a, I: Iterator<Item = &'a str>> Parser<'a, I> {
@@ -361,79 +373,24 @@ impl<'a, I: Iterator<Item = &'a str>> Parser<'a, I> {
         Ok(v)
     }
 
-    /// Parses a joint after its ROOT/JOINT keyword, with its children.
+    /// Parses a joint after its ROOT/JOINT keyword, with its children: iteratively, so the
+    /// deepest chain the format allows needs no deeper stack than a flat one (a hostile
+    /// skeleton message is parsed on a 2 MiB worker thread).
     fn joint(&mut self, sk: &mut Skeleton, parent: Option<usize>) -> Result<(), BvhError> {
-        let line = self.line_no;
-        let mut parts = self.rest_of_line();
-        let mut brace_on_line = false;
-        if parts.last() == Some(&"{") {
-            parts.pop();
-            brace_on_line = true;
-        }
-        if parts.is_empty() {
-            return Err(self.err_at(line, "expected a joint name after ROOT/JOINT"));
-        }
-        let name = parts.join(" ");
-        if !brace_on_line {
-            let (l, t) = self.token("'{'")?;
-            if t != "{" {
-                return Err(self.err_at(
-                    l,
-                    format!("expected '{{' after JOINT name, found '{}'", clip(t)),
-                ));
-            }
-        }
-        if sk.joints.len() >= MAX_JOINTS {
-            return Err(self.err_at(line, format!("more than {MAX_JOINTS} joints")));
-        }
-        let offset = self.offset(&name)?;
-        let (l, t) = self.token("'CHANNELS'")?;
-        let mut channels = Vec::new();
-        let mut next = None;
-        if t.eq_ignore_ascii_case("CHANNELS") {
-            let count = self.number("the channel count")?;
-            if !(0.0..=6.0).contains(&count) || count.fract() != 0.0 {
-                return Err(self.err_at(
-                    self.line_no,
-                    format!("expected a channel count from 0 to 6, found {count}"),
-                ));
-            }
-            for _ in 0..count as usize {
-                let (l, c) = self.token("a channel name")?;
-                let ch = Channel::parse(c).ok_or_else(|| {
-                    self.err_at(
-                        l,
-                        format!(
-                            "expected a channel name (Xposition … Zrotation), found '{}'",
-                            clip(c)
-                        ),
-                    )
-                })?;
-                channels.push(ch);
-            }
-        } else {
-            // A joint with no CHANNELS line: legal in a few exporters' output.
-            next = Some((l, t));
-        }
-        let first_channel = sk.channel_count();
-        let index = sk.joints.len();
-        sk.joints.push(Joint {
-            name,
-            parent,
-            offset,
-            channels,
-            first_channel,
-            end_site: None,
-        });
-        loop {
-            let (l, t) = match next.take() {
+        let first = self.joint_head(sk, parent)?;
+        // Open joints, innermost last: each one's index and a token already read.
+        let mut open: Vec<(usize, Option<(usize, &'a str)>)> = vec![first];
+        while let Some(top) = open.last_mut() {
+            let index = top.0;
+            let (l, t) = match top.1.take() {
                 Some(x) => x,
                 None => self.token("'JOINT', 'End Site' or '}'")?,
             };
             if t == "}" {
-                return Ok(());
+                open.pop();
             } else if t.eq_ignore_ascii_case("JOINT") {
-                self.joint(sk, Some(index))?;
+                let child = self.joint_head(sk, Some(index))?;
+                open.push(child);
             } else if t.eq_ignore_ascii_case("End") {
                 let (l2, site) = self.token("'Site'")?;
                 if !site.eq_ignore_ascii_case("Site") {
@@ -473,6 +430,84 @@ impl<'a, I: Iterator<Item = &'a str>> Parser<'a, I> {
                 ));
             }
         }
+        Ok(())
+    }
+
+    /// A joint's name, brace, offset and channels (pushed onto `sk`): its index, and the
+    /// token after them if it was read already.
+    #[allow(clippy::type_complexity)]
+    fn joint_head(
+        &mut self,
+        sk: &mut Skeleton,
+        parent: Option<usize>,
+    ) -> Result<(usize, Option<(usize, &'a str)>), BvhError> {
+        let line = self.line_no;
+        let mut parts = self.rest_of_line();
+        let mut brace_on_line = false;
+        if parts.last() == Some(&"{") {
+            parts.pop();
+            brace_on_line = true;
+        }
+        if parts.is_empty() {
+            return Err(self.err_at(line, "expected a joint name after ROOT/JOINT"));
+        }
+        let name = parts.join(" ");
+        if !brace_on_line {
+            let (l, t) = self.token("'{'")?;
+            if t != "{" {
+                return Err(self.err_at(
+                    l,
+                    format!("expected '{{' after JOINT name, found '{}'", clip(t)),
+                ));
+            }
+        }
+        if sk.joints.len() >= self.max_joints {
+            return Err(self.err_at(line, format!("more than {} joints", self.max_joints)));
+        }
+        let offset = self.offset(&name)?;
+        let (l, t) = self.token("'CHANNELS'")?;
+        let mut channels = Vec::new();
+        let mut next = None;
+        if t.eq_ignore_ascii_case("CHANNELS") {
+            let count = self.number("the channel count")?;
+            if !(0.0..=6.0).contains(&count) || count.fract() != 0.0 {
+                return Err(self.err_at(
+                    self.line_no,
+                    format!("expected a channel count from 0 to 6, found {count}"),
+                ));
+            }
+            for _ in 0..count as usize {
+                let (l, c) = self.token("a channel name")?;
+                let ch = Channel::parse(c).ok_or_else(|| {
+                    self.err_at(
+                        l,
+                        format!(
+                            "expected a channel name (Xposition … Zrotation), found '{}'",
+                            clip(c)
+                        ),
+                    )
+                })?;
+                channels.push(ch);
+            }
+        } else {
+            // A joint with no CHANNELS line: legal in a few exporters' output.
+            next = Some((l, t));
+        }
+        // The channel count so far, without summing every joint again (linear parse).
+        let first_channel = sk
+            .joints
+            .last()
+            .map_or(0, |j| j.first_channel + j.channels.len());
+        let index = sk.joints.len();
+        sk.joints.push(Joint {
+            name,
+            parent,
+            offset,
+            channels,
+            first_channel,
+            end_site: None,
+        });
+        Ok((index, next))
     }
 }
 
@@ -501,51 +536,51 @@ pub fn write_header(
         ));
     }
     let mut s = String::from("HIERARCHY\n");
-    let children = |i: usize| {
-        skeleton
-            .joints
-            .iter()
-            .enumerate()
-            .filter(move |(_, j)| j.parent == Some(i))
-            .map(|(k, _)| k)
-    };
-    fn rec(
-        s: &mut String,
-        sk: &Skeleton,
-        i: usize,
-        depth: usize,
-        children: &dyn Fn(usize) -> Vec<usize>,
-    ) {
-        let ind = "\t".repeat(depth);
-        let j = &sk.joints[i];
-        let kw = if j.parent.is_none() { "ROOT" } else { "JOINT" };
-        let _ = writeln!(s, "{ind}{kw} {}", j.name);
-        let _ = writeln!(s, "{ind}{{");
-        let _ = writeln!(
-            s,
-            "{ind}\tOFFSET {} {} {}",
-            j.offset.x, j.offset.y, j.offset.z
-        );
-        if !j.channels.is_empty() {
-            let names: Vec<&str> = j.channels.iter().map(|c| c.name()).collect();
-            let _ = writeln!(s, "{ind}\tCHANNELS {} {}", names.len(), names.join(" "));
+    // Children in file order, found once (linear), and the joints written depth first with
+    // an explicit stack (the deepest chain the format allows needs no deep call stack).
+    let mut children: Vec<Vec<usize>> = vec![Vec::new(); skeleton.joints.len()];
+    for (k, j) in skeleton.joints.iter().enumerate() {
+        if let Some(p) = j.parent.filter(|&p| p < k) {
+            children[p].push(k);
         }
-        for c in children(i) {
-            rec(s, sk, c, depth + 1, children);
+    }
+    // (joint, depth, opening or closing)
+    let mut todo: Vec<(usize, usize, bool)> = Vec::new();
+    for (i, j) in skeleton.joints.iter().enumerate().rev() {
+        if j.parent.is_none() {
+            todo.push((i, 0, true));
         }
-        if let Some(e) = j.end_site {
+    }
+    while let Some((i, depth, opening)) = todo.pop() {
+        // Indentation is capped: a pathological chain does not make the header quadratic.
+        let ind = "\t".repeat(depth.min(MAX_INDENT));
+        let j = &skeleton.joints[i];
+        if opening {
+            let kw = if j.parent.is_none() { "ROOT" } else { "JOINT" };
+            let _ = writeln!(s, "{ind}{kw} {}", j.name);
+            let _ = writeln!(s, "{ind}{{");
             let _ = writeln!(
                 s,
-                "{ind}\tEnd Site\n{ind}\t{{\n{ind}\t\tOFFSET {} {} {}\n{ind}\t}}",
-                e.x, e.y, e.z
+                "{ind}\tOFFSET {} {} {}",
+                j.offset.x, j.offset.y, j.offset.z
             );
-        }
-        let _ = writeln!(s, "{ind}}}");
-    }
-    let ch = |i: usize| children(i).collect::<Vec<_>>();
-    for (i, j) in skeleton.joints.iter().enumerate() {
-        if j.parent.is_none() {
-            rec(&mut s, skeleton, i, 0, &ch);
+            if !j.channels.is_empty() {
+                let names: Vec<&str> = j.channels.iter().map(|c| c.name()).collect();
+                let _ = writeln!(s, "{ind}\tCHANNELS {} {}", names.len(), names.join(" "));
+            }
+            todo.push((i, depth, false));
+            for &c in children[i].iter().rev() {
+                todo.push((c, depth + 1, true));
+            }
+        } else {
+            if let Some(e) = j.end_site {
+                let _ = writeln!(
+                    s,
+                    "{ind}\tEnd Site\n{ind}\t{{\n{ind}\t\tOFFSET {} {} {}\n{ind}\t}}",
+                    e.x, e.y, e.z
+                );
+            }
+            let _ = writeln!(s, "{ind}}}");
         }
     }
     let _ = write!(s, "MOTION\nFrames: {frames}\nFrame Time: {frame_time}\n");

@@ -358,9 +358,12 @@ impl InputTask {
                 if !self.admit(stream, from, now) {
                     return;
                 }
+                // Parsed against the joint limit as it goes (one past it, to tell a large
+                // skeleton from a broken one).
                 let sk = match koma_osc::parse_hierarchy(
                     hierarchy,
                     &format!("{from} stream {stream}"),
+                    self.limits.max_joints + 1,
                 ) {
                     Ok(sk) if sk.joints.len() <= self.limits.max_joints => sk,
                     Ok(_) => {

@@ -112,10 +112,29 @@ pub fn datagram<'a>(bytes: &'a [u8], max_messages: usize, on: &mut dyn FnMut(Dec
 }
 
 /// Parses the hierarchy text of a skeleton message.
-pub fn parse_hierarchy(text: &str, origin: &str) -> Result<Skeleton, bvh::BvhError> {
+pub fn parse_hierarchy(
+    text: &str,
+    origin: &str,
+    max_joints: usize,
+) -> Result<Skeleton, bvh::BvhError> {
     let full = format!("{text}\nMOTION\nFrames: 0\nFrame Time: 1\n");
-    bvh::parse(&full, origin).map(|m| m.skeleton)
+    let sk = bvh::parse_limited(&full, origin, max_joints).map(|m| m.skeleton)?;
+    match sk.joints.iter().find(|j| j.name.len() > MAX_NAME_BYTES) {
+        Some(j) => Err(bvh::BvhError::Syntax {
+            file: origin.to_string(),
+            line: 0,
+            message: format!(
+                "a joint name of {} bytes (at most {MAX_NAME_BYTES})",
+                j.name.len()
+            ),
+        }),
+        None => Ok(sk),
+    }
 }
+
+/// Longest joint name a skeleton message may carry (bytes): the VMC bone name limit
+/// ([`vmc::MAX_NAME_BYTES`](crate::protocol::vmc::MAX_NAME_BYTES)).
+pub const MAX_NAME_BYTES: usize = crate::protocol::vmc::MAX_NAME_BYTES;
 
 /// The HIERARCHY section of a skeleton, as the skeleton message carries it.
 pub fn hierarchy_text(sk: &Skeleton) -> String {
@@ -237,6 +256,74 @@ mod tests {
             panic!()
         };
         assert_eq!(frame_time, 0.01);
-        assert_eq!(parse_hierarchy(hierarchy, "x").unwrap(), m.skeleton);
+        assert_eq!(parse_hierarchy(hierarchy, "x", 4096).unwrap(), m.skeleton);
+    }
+}
+
+#[cfg(test)]
+mod limit_tests {
+    use super::*;
+
+    /// `depth` joints nested in one chain (each the child of the one before), `wide` more
+    /// as children of the root.
+    fn hierarchy(depth: usize, wide: usize) -> String {
+        let mut t = String::from(
+            "HIERARCHY\nROOT j0\n{\nOFFSET 0 0 0\nCHANNELS 3 Zrotation Xrotation Yrotation\n",
+        );
+        for k in 1..wide {
+            t += &format!(
+                "JOINT w{k}\n{{\nOFFSET 0 1 0\nCHANNELS 3 Zrotation Xrotation Yrotation\n}}\n"
+            );
+        }
+        for k in 1..depth {
+            t += &format!(
+                "JOINT j{k}\n{{\nOFFSET 0 1 0\nCHANNELS 3 Zrotation Xrotation Yrotation\n"
+            );
+        }
+        for _ in 0..depth {
+            t += "}\n";
+        }
+        t
+    }
+
+    #[test]
+    fn a_skeleton_message_is_parsed_against_the_limits_as_it_goes() {
+        let text = hierarchy(1, 3000);
+        let sk = parse_hierarchy(&text, "peer", 4096).unwrap();
+        assert_eq!(sk.joints.len(), 3000);
+        assert_eq!(sk.joints[2999].first_channel, 3 * 2999);
+        // Past the limit it stops at the joint over it, naming it.
+        let e = parse_hierarchy(&text, "peer", 10).unwrap_err().to_string();
+        assert!(e.contains("more than 10 joints"), "{e}");
+        assert!(e.starts_with("peer:"), "{e}");
+        // A name over the VMC bound is refused.
+        let long = format!(
+            "HIERARCHY\nROOT {}\n{{\nOFFSET 0 0 0\nCHANNELS 3 Zrotation Xrotation Yrotation\n}}\n",
+            "n".repeat(200)
+        );
+        let e = parse_hierarchy(&long, "peer", 4096)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("200 bytes"), "{e}");
+    }
+
+    #[test]
+    fn a_deep_chain_does_not_overflow_a_worker_stack() {
+        // The daemon parses on tokio worker threads (2 MiB stacks): the deepest skeleton the
+        // format allows must fit.
+        let text = hierarchy(crate::bvh::MAX_JOINTS, 1);
+        let n = std::thread::Builder::new()
+            .stack_size(2 << 20)
+            .spawn(move || {
+                let sk = parse_hierarchy(&text, "peer", 4096).unwrap();
+                // Written back (as recordings do) and read again, the same skeleton.
+                let back = parse_hierarchy(&hierarchy_text(&sk), "back", 4096).unwrap();
+                assert_eq!(back, sk);
+                sk.joints.len()
+            })
+            .unwrap()
+            .join()
+            .unwrap();
+        assert_eq!(n, crate::bvh::MAX_JOINTS);
     }
 }
