@@ -77,13 +77,18 @@ pub(crate) struct OutHandle {
     pub(crate) events: bool,
     pub(crate) raw: bool,
     pub(crate) limited: bool,
+    /// Queue slots only stream starts and ends may take: the queue's capacity is what the
+    /// other events may fill plus this.
+    pub(crate) reserve: usize,
 }
 
 impl OutHandle {
-    /// An output that wants nothing yet: set what it takes with struct update syntax.
-    pub(crate) fn new(tx: OutTx) -> OutHandle {
+    /// An output that wants nothing yet (set what it takes with struct update syntax), whose
+    /// queue keeps `reserve` slots for stream starts and ends.
+    pub(crate) fn new(tx: OutTx, reserve: usize) -> OutHandle {
         OutHandle {
             tx,
+            reserve,
             poses: false,
             changes_only: false,
             passthrough: false,
@@ -128,20 +133,100 @@ pub(crate) fn send_out(outs: &[OutHandle], counters: &Counters, ev: OutEvent) {
         OutEvent::Drawing { .. } | OutEvent::Key { .. } => o.events,
         OutEvent::Passthrough { .. } => o.passthrough,
     };
+    // Stream starts and ends may use the slots kept for them; nothing else may.
+    let lifecycle = matches!(
+        ev,
+        OutEvent::StreamStart { .. } | OutEvent::StreamEnd { .. }
+    );
     for o in outs.iter().filter(|o| wants(o)) {
         let ok = match &o.tx {
-            OutTx::Async(tx) => match tx.try_send(ev.clone()) {
-                Ok(()) => true,
-                Err(mpsc::error::TrySendError::Full(_)) => false,
-                Err(mpsc::error::TrySendError::Closed(_)) => true,
-            },
-            OutTx::Thread(tx) => !matches!(
-                tx.try_send(ev.clone()),
-                Err(crossbeam_channel::TrySendError::Full(_))
-            ),
+            OutTx::Async(tx) => {
+                if !lifecycle && tx.capacity() <= o.reserve {
+                    false
+                } else {
+                    match tx.try_send(ev.clone()) {
+                        Ok(()) => true,
+                        Err(mpsc::error::TrySendError::Full(_)) => false,
+                        Err(mpsc::error::TrySendError::Closed(_)) => true,
+                    }
+                }
+            }
+            OutTx::Thread(tx) => {
+                let cap = tx.capacity().unwrap_or(usize::MAX);
+                if !lifecycle && tx.len() + o.reserve >= cap {
+                    false
+                } else {
+                    !matches!(
+                        tx.try_send(ev.clone()),
+                        Err(crossbeam_channel::TrySendError::Full(_))
+                    )
+                }
+            }
         };
         if !ok {
             counters.output_dropped.fetch_add(1, Relaxed);
+            if lifecycle {
+                counters.lifecycle_dropped.fetch_add(1, Relaxed);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn end(stream: &str) -> OutEvent {
+        OutEvent::StreamEnd {
+            stream: Arc::from(stream),
+            reason: "test",
+        }
+    }
+
+    fn pass() -> OutEvent {
+        OutEvent::Passthrough {
+            bytes: Bytes::from_static(b"x"),
+            due: Instant::now(),
+        }
+    }
+
+    /// A full queue drops frames and pass-through, never a stream's end, until the slots
+    /// kept for ends are gone too (then it is counted as such).
+    #[test]
+    fn a_full_queue_still_takes_stream_ends() {
+        for thread in [true, false] {
+            let (queue, reserve) = (8, 3);
+            let (ttx, trx) = crossbeam_channel::bounded(queue + reserve);
+            let (atx, mut arx) = mpsc::channel(queue + reserve);
+            let tx = if thread {
+                OutTx::Thread(ttx)
+            } else {
+                OutTx::Async(atx)
+            };
+            let outs = vec![OutHandle {
+                passthrough: true,
+                ..OutHandle::new(tx, reserve)
+            }];
+            let c = Counters::default();
+            for _ in 0..20 {
+                send_out(&outs, &c, pass());
+            }
+            assert_eq!(c.output_dropped.load(Relaxed), 12);
+            for k in 0..4 {
+                send_out(&outs, &c, end(&format!("s{k}")));
+            }
+            assert_eq!(c.output_dropped.load(Relaxed), 13);
+            assert_eq!(c.lifecycle_dropped.load(Relaxed), 1);
+            let got: Vec<OutEvent> = if thread {
+                trx.try_iter().collect()
+            } else {
+                std::iter::from_fn(|| arx.try_recv().ok()).collect()
+            };
+            let ends = got
+                .iter()
+                .filter(|e| matches!(e, OutEvent::StreamEnd { .. }))
+                .count();
+            assert_eq!((got.len(), ends), (11, 3));
         }
     }
 }

@@ -342,6 +342,7 @@ impl InputTask {
                     self.bus.counters.malformed.fetch_add(1, Relaxed);
                     return;
                 }
+                let mut changes = (now, 0);
                 if let Some(s) = self.streams.get(stream) {
                     if matches!(&s.sender, SenderState::KomaOsc { hierarchy: h, .. } if h == hierarchy)
                     {
@@ -351,6 +352,22 @@ impl InputTask {
                         self.bus.counters.foreign_sender.fetch_add(1, Relaxed);
                         return;
                     }
+                    // A few new skeletons a second per stream: a sender changing it every
+                    // message does not make a take (and files) of each.
+                    let (since, n) = s.skeleton_changes;
+                    let window = if now.saturating_duration_since(since) >= Duration::from_secs(1) {
+                        (now, 0)
+                    } else {
+                        (since, n)
+                    };
+                    if window.1 >= SKELETON_CHANGES_PER_S {
+                        self.bus
+                            .counters
+                            .skeleton_changes_refused
+                            .fetch_add(1, Relaxed);
+                        return;
+                    }
+                    changes = (window.0, window.1 + 1);
                     // A new skeleton mid-stream: finish the old one, start again.
                     self.bus.counters.skeleton_changes.fetch_add(1, Relaxed);
                     self.end_stream(stream, "skeleton changed");
@@ -388,6 +405,7 @@ impl InputTask {
                     self.pcfg.clone(),
                     now,
                 );
+                s.skeleton_changes = changes;
                 start_core(&mut s, sk, frame_time, &self.bus);
                 self.streams.insert(stream.to_string(), s);
             }
@@ -655,6 +673,9 @@ pub(crate) fn rebundle(messages: &[Bytes]) -> Vec<Bytes> {
 /// and most LANs without IP fragmentation trouble for the receivers seen.
 pub(crate) const PASSTHROUGH_BUNDLE_BYTES: usize = 8192;
 
+/// New skeletons a koma stream may have in a second (more are refused).
+pub(crate) const SKELETON_CHANGES_PER_S: u8 = 4;
+
 /// Sender addresses whose refusal or eviction is logged, at most (a flood from many
 /// addresses is counted, not logged line by line).
 pub(crate) const MAX_LOGGED_SENDERS: usize = 1024;
@@ -783,6 +804,28 @@ mod tests {
         assert!(t.streams.contains_key(&addr(4002).to_string()));
         assert!(t.streams.contains_key(&addr(4000).to_string()));
         assert!(!t.streams.contains_key(&addr(4001).to_string()));
+    }
+
+    #[test]
+    fn a_skeleton_changing_every_message_makes_a_few_takes_a_second() {
+        let mut t = task("");
+        t.input.kind = InputKind::KomaOsc;
+        let t0 = Instant::now();
+        let mut buf = Vec::new();
+        for k in 0..200u64 {
+            // A different skeleton each time (its root's offset), 100 a second.
+            let h = format!("HIERARCHY\nROOT r\n{{\nOFFSET {k} 0 0\nCHANNELS 3 Zrotation Xrotation Yrotation\n}}");
+            crate::protocol::koma_osc::encode_skeleton(&mut buf, "s", 0.01, &h);
+            t.datagram(
+                Bytes::from(buf.clone()),
+                addr(6000),
+                t0 + Duration::from_millis(k * 10),
+            );
+        }
+        // Two seconds: the first take, then four new skeletons in each second.
+        assert_eq!(get(&t, "skeleton_changes"), 8);
+        assert_eq!(get(&t, "streams_started"), 9);
+        assert_eq!(get(&t, "skeleton_changes_refused"), 191);
     }
 
     #[test]

@@ -55,7 +55,12 @@ pub struct Counters {
     pub messages_over_limit: AtomicU64,
     pub oversize_datagrams: AtomicU64,
     pub skeleton_changes: AtomicU64,
+    /// New skeletons for a koma stream sooner than a second after its last one, ignored.
+    pub skeleton_changes_refused: AtomicU64,
     pub output_dropped: AtomicU64,
+    /// Stream starts and ends an output's queue had no room for even in the slots kept for
+    /// them (counted in `output_dropped` too).
+    pub lifecycle_dropped: AtomicU64,
     pub output_errors: AtomicU64,
     pub datagrams_sent: AtomicU64,
     /// Held poses re-sent by every-frame VMC outputs while a stream sends nothing new.
@@ -63,6 +68,8 @@ pub struct Counters {
     pub control_applied: AtomicU64,
     pub control_rejected: AtomicU64,
     pub recorder_errors: AtomicU64,
+    /// Recordings closed because too many were open (their stream's end never came).
+    pub recordings_closed_early: AtomicU64,
     /// Where the daemon's time goes, ns: handling input datagrams (OSC decode and frame
     /// assembly, the pipeline included), the pipeline alone (stream cores), and the VMC
     /// outputs' encode-and-send.
@@ -106,13 +113,16 @@ impl Counters {
             messages_over_limit,
             oversize_datagrams,
             skeleton_changes,
+            skeleton_changes_refused,
             output_dropped,
+            lifecycle_dropped,
             output_errors,
             datagrams_sent,
             vmc_held_resends,
             control_applied,
             control_rejected,
             recorder_errors,
+            recordings_closed_early,
             input_ns,
             pipeline_ns,
             vmc_out_ns

@@ -97,6 +97,15 @@ pub async fn run(
 }
 
 /// [`run`] with counters the caller can watch while it runs.
+/// Queue slots kept per output for stream starts and ends: two per stream slot of every
+/// input, at most [`MAX_LIFECYCLE_RESERVE`].
+fn lifecycle_reserve(cfg: &Config) -> usize {
+    (2 * cfg.limits.max_streams * cfg.inputs.len().max(1)).clamp(16, MAX_LIFECYCLE_RESERVE)
+}
+
+/// The most queue slots kept for stream starts and ends per output.
+pub(crate) const MAX_LIFECYCLE_RESERVE: usize = 65536;
+
 pub async fn run_with(
     cfg: Config,
     sockets: Sockets,
@@ -108,6 +117,10 @@ pub async fn run_with(
     let mut outs = Vec::new();
     // Threads of the outputs that block (recorders) or keep time (VMC senders).
     let mut threads = Vec::new();
+    // Every queue holds `queue` events plus room kept for stream starts and ends, which are
+    // never dropped for frames (a recording or a VMC hold must see its stream end).
+    let reserve = lifecycle_reserve(&cfg);
+    let cap = cfg.limits.queue + reserve;
     for o in &cfg.outputs {
         match o.clone() {
             Sink::Vmc {
@@ -116,7 +129,7 @@ pub async fn run_with(
                 send,
                 passthrough,
             } => {
-                let (tx, rx) = crossbeam_channel::bounded(cfg.limits.queue.max(1));
+                let (tx, rx) = crossbeam_channel::bounded(cap);
                 let sock = std::net::UdpSocket::bind(local_for(target))?;
                 let c = counters.clone();
                 threads.push(
@@ -130,34 +143,35 @@ pub async fn run_with(
                     poses: true,
                     changes_only: send == SendMode::Change,
                     passthrough: passthrough != Passthrough::Off,
-                    ..OutHandle::new(OutTx::Thread(tx))
+                    ..OutHandle::new(OutTx::Thread(tx), reserve)
                 });
             }
             Sink::Events { target } => {
-                let (tx, rx) = mpsc::channel(cfg.limits.queue);
+                let (tx, rx) = mpsc::channel(cap);
                 let sock = UdpSocket::bind(local_for(target)).await?;
                 tracker.spawn(events_output(rx, sock, target, counters.clone()));
                 outs.push(OutHandle {
                     events: true,
-                    ..OutHandle::new(OutTx::Async(tx))
+                    ..OutHandle::new(OutTx::Async(tx), reserve)
                 });
             }
             Sink::Jsonl { path } => {
-                let (tx, rx) = mpsc::channel(cfg.limits.queue);
+                let (tx, rx) = mpsc::channel(cap);
                 tracker.spawn(jsonl_output(rx, path, counters.clone()));
                 outs.push(OutHandle {
                     events: true,
-                    ..OutHandle::new(OutTx::Async(tx))
+                    ..OutHandle::new(OutTx::Async(tx), reserve)
                 });
             }
             Sink::Bvh { dir, raw, limited } => {
-                let (tx, rx) = crossbeam_channel::bounded(cfg.limits.queue.max(1024));
+                let (tx, rx) = crossbeam_channel::bounded(cap.max(1024 + reserve));
                 let c = counters.clone();
-                threads.push(std::thread::spawn(move || recorder(rx, dir, c)));
+                let max_open = cfg.limits.max_streams * cfg.inputs.len().max(1);
+                threads.push(std::thread::spawn(move || recorder(rx, dir, c, max_open)));
                 outs.push(OutHandle {
                     raw,
                     limited,
-                    ..OutHandle::new(OutTx::Thread(tx))
+                    ..OutHandle::new(OutTx::Thread(tx), reserve)
                 });
             }
         }

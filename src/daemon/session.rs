@@ -91,6 +91,9 @@ pub(crate) struct Stream {
     /// [`admission_victim`] judges a squatter by.
     pub(crate) created: Instant,
     pub(crate) last_frame: Option<Instant>,
+    /// New skeletons in the current one-second window: its start and how many (koma streams;
+    /// carried to the stream a change starts).
+    pub(crate) skeleton_changes: (Instant, u8),
     pub(crate) last_limited: Option<Arc<[f64]>>,
     /// The last frame received (held through short gaps).
     pub(crate) last_input: Option<Vec<f64>>,
@@ -162,6 +165,7 @@ pub(crate) fn new_stream(
         last_seen: now,
         created: now,
         last_frame: None,
+        skeleton_changes: (now, 0),
         last_limited: None,
         last_input: None,
         t0: None,

@@ -71,6 +71,10 @@ impl Recording {
     }
 
     fn push(&mut self, values: &[f64], counters: &Counters) {
+        if self.file.is_none() {
+            // Stopped (full disk): the count stays what is on disk.
+            return;
+        }
         let values = match &mut self.to_euler {
             Some((sk, bvh, converted)) => {
                 sk.bvh_values(bvh, values, converted);
@@ -139,18 +143,20 @@ impl Recording {
         self.buf.clear();
     }
 
-    fn finish(mut self, counters: &Counters) {
+    /// Flushes and closes the file; the frames in it.
+    fn finish(mut self, counters: &Counters) -> usize {
         self.flush(counters);
         if let Some(f) = self.file.take() {
             let _ = f.sync_all();
         }
         tracing::info!(path = %self.path.display(), frames = self.frames, "recording finished");
+        self.frames
     }
 }
 
 pub(crate) fn close_pair(a: Option<Recording>, b: Option<Recording>, counters: &Counters) {
     for r in [a, b].into_iter().flatten() {
-        r.finish(counters);
+        let _ = r.finish(counters);
     }
 }
 
@@ -193,64 +199,135 @@ fn free_take(dir: &std::path::Path, stem: &str, from: usize) -> usize {
         .expect("an unbounded range has a free number")
 }
 
+/// A started stream as the recorder holds it: its skeleton until its first frame opens the
+/// files (a stream that never sends a frame leaves none), its recordings (raw, limited), and
+/// the event count when it last had an event (which stream has been quiet longest).
+struct Started {
+    pending: Option<(Arc<Skeleton>, f64)>,
+    raw: Option<Recording>,
+    limited: Option<Recording>,
+    at: u64,
+}
+
+impl Started {
+    fn close(self, counters: &Counters) {
+        close_pair(self.raw, self.limited, counters);
+    }
+}
+
+/// Take numbers remembered per stream id, at most (past it they are found on disk again).
+const MAX_REMEMBERED_TAKES: usize = 4096;
+
+/// Records every stream started on `rx` into `dir`, with at most `max_open` streams' files
+/// open: a stream that starts beyond that closes the recordings of the one quiet longest
+/// (its end was lost, or it has gone silent), so open files stay bounded whatever the queue
+/// dropped.
 pub(crate) fn recorder(
     rx: crossbeam_channel::Receiver<OutEvent>,
     dir: PathBuf,
     counters: Arc<Counters>,
+    max_open: usize,
 ) {
     let _ = std::fs::create_dir_all(&dir);
-    let mut files: HashMap<Arc<str>, (Option<Recording>, Option<Recording>)> = HashMap::new();
+    let mut files: HashMap<Arc<str>, Started> = HashMap::new();
     let mut takes: HashMap<Arc<str>, usize> = HashMap::new();
+    let mut clock = 0u64;
     for ev in rx.iter() {
+        clock += 1;
         match ev {
             OutEvent::StreamStart {
                 stream,
                 skeleton,
                 frame_time,
             } => {
-                if let Some((a, b)) = files.remove(&stream) {
-                    close_pair(a, b, &counters);
+                if let Some(old) = files.remove(&stream) {
+                    old.close(&counters);
                 }
-                let stem = sanitize(&stream);
-                let n = takes.entry(stream.clone()).or_insert(0);
-                // Never a take that is already on disk (a restart counts from 1 again).
-                *n = free_take(&dir, &stem, *n + 1);
-                let base = format!("{stem}-{n}");
-                let open = |suffix: &str| match Recording::create(
-                    dir.join(format!("{base}.{suffix}.bvh")),
-                    &skeleton,
-                    frame_time,
-                ) {
-                    Ok(r) => Some(r),
-                    Err(e) => {
-                        counters.recorder_errors.fetch_add(1, Relaxed);
-                        tracing::error!(dir = %dir.display(), error = %e, "cannot create a recording");
-                        None
+                if files.len() >= max_open.max(1) {
+                    let quiet = files
+                        .iter()
+                        .min_by_key(|(_, p)| p.at)
+                        .map(|(k, _)| k.clone());
+                    if let Some((k, old)) = quiet.and_then(|k| files.remove_entry(&k)) {
+                        counters.recordings_closed_early.fetch_add(1, Relaxed);
+                        tracing::warn!(stream = %k, open = max_open, "too many recordings open: closing the one quiet longest");
+                        old.close(&counters);
                     }
-                };
-                files.insert(stream, (open("raw"), open("limited")));
+                }
+                files.insert(
+                    stream,
+                    Started {
+                        pending: Some((skeleton, frame_time)),
+                        raw: None,
+                        limited: None,
+                        at: clock,
+                    },
+                );
             }
             OutEvent::Raw { stream, values } => {
-                if let Some((Some(r), _)) = files.get_mut(&stream) {
-                    r.push(&values, &counters);
+                if let Some(s) = files.get_mut(&stream) {
+                    s.at = clock;
+                    open_files(s, &stream, &dir, &mut takes, &counters);
+                    if let Some(r) = s.raw.as_mut() {
+                        r.push(&values, &counters);
+                    }
                 }
             }
             OutEvent::Limited { stream, values, .. } => {
-                if let Some((_, Some(r))) = files.get_mut(&stream) {
-                    r.push(&values, &counters);
+                if let Some(s) = files.get_mut(&stream) {
+                    s.at = clock;
+                    open_files(s, &stream, &dir, &mut takes, &counters);
+                    if let Some(r) = s.limited.as_mut() {
+                        r.push(&values, &counters);
+                    }
                 }
             }
             OutEvent::StreamEnd { stream, .. } => {
-                if let Some((a, b)) = files.remove(&stream) {
-                    close_pair(a, b, &counters);
+                if let Some(old) = files.remove(&stream) {
+                    old.close(&counters);
                 }
             }
             _ => {}
         }
     }
-    for (_, (a, b)) in files {
-        close_pair(a, b, &counters);
+    for (_, s) in files {
+        s.close(&counters);
     }
+}
+
+/// At a started stream's first frame: its take's raw and limited files.
+fn open_files(
+    s: &mut Started,
+    stream: &Arc<str>,
+    dir: &std::path::Path,
+    takes: &mut HashMap<Arc<str>, usize>,
+    counters: &Counters,
+) {
+    let Some((skeleton, frame_time)) = s.pending.take() else {
+        return;
+    };
+    let stem = sanitize(stream);
+    if takes.len() >= MAX_REMEMBERED_TAKES && !takes.contains_key(stream) {
+        takes.clear();
+    }
+    let n = takes.entry(stream.clone()).or_insert(0);
+    // Never a take that is already on disk (a restart counts from 1 again).
+    *n = free_take(dir, &stem, *n + 1);
+    let base = format!("{stem}-{n}");
+    let open = |suffix: &str| match Recording::create(
+        dir.join(format!("{base}.{suffix}.bvh")),
+        &skeleton,
+        frame_time,
+    ) {
+        Ok(r) => Some(r),
+        Err(e) => {
+            counters.recorder_errors.fetch_add(1, Relaxed);
+            tracing::error!(dir = %dir.display(), error = %e, "cannot create a recording");
+            None
+        }
+    };
+    s.raw = open("raw");
+    s.limited = open("limited");
 }
 
 #[cfg(test)]
@@ -276,9 +353,13 @@ mod recording_tests {
         for f in 0..m.frames() {
             r.push(m.frame(f), &counters);
         }
-        r.finish(&counters);
+        for f in 0..50 {
+            r.push(m.frame(f), &counters);
+        }
+        let said = r.finish(&counters);
         assert_eq!(counters.recorder_errors.load(Relaxed), 1);
         let back = crate::bvh::read_file(&path).unwrap();
+        assert_eq!(said, back.frames(), "the count logged is the file's");
         assert!(back.warnings.is_empty(), "{:?}", back.warnings);
         assert!(
             back.frames() > 100 && back.frames() < m.frames(),
@@ -319,7 +400,7 @@ mod recording_tests {
         let counters = Arc::new(Counters::default());
         let d = dir.path().to_path_buf();
         let c2 = counters.clone();
-        let t = std::thread::spawn(move || recorder(rx, d, c2));
+        let t = std::thread::spawn(move || recorder(rx, d, c2, 64));
         for id in ["cam.1", "cam_1"] {
             let stream: Arc<str> = Arc::from(id);
             tx.send(OutEvent::StreamStart {
@@ -350,6 +431,74 @@ mod recording_tests {
             .unwrap();
         assert_eq!((a.frames(), b.frames()), (10, 10));
         assert_eq!(counters.recorder_errors.load(Relaxed), 0);
+    }
+
+    /// Streams whose end never reaches the recorder do not keep their files open for good:
+    /// past the bound, the one quiet longest is closed (a valid file of its frames).
+    #[test]
+    fn open_recordings_are_bounded_when_ends_are_lost() {
+        let dir = tempfile::tempdir().unwrap();
+        let m = cmu();
+        let sk = Arc::new(m.skeleton.clone());
+        let (tx, rx) = crossbeam_channel::unbounded();
+        let counters = Arc::new(Counters::default());
+        let (d, c2) = (dir.path().to_path_buf(), counters.clone());
+        let t = std::thread::spawn(move || recorder(rx, d, c2, 2));
+        let raw = |id: &str, f: usize| OutEvent::Raw {
+            stream: Arc::from(id),
+            values: Arc::from(m.frame(f)),
+        };
+        for id in ["a", "b", "c", "d"] {
+            tx.send(OutEvent::StreamStart {
+                stream: Arc::from(id),
+                skeleton: sk.clone(),
+                frame_time: m.frame_time,
+            })
+            .unwrap();
+            for f in 0..5 {
+                tx.send(raw(id, f)).unwrap();
+                // "b" keeps sending while the others start: it is never the quiet one.
+                tx.send(raw("b", f)).unwrap();
+            }
+        }
+        // Open files while the recorder runs: at most two streams' (raw and limited each).
+        let open = || {
+            std::fs::read_dir("/proc/self/fd")
+                .unwrap()
+                .filter_map(|e| std::fs::read_link(e.unwrap().path()).ok())
+                .filter(|p| p.starts_with(dir.path()))
+                .count()
+        };
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+        while counters.recordings_closed_early.load(Relaxed) < 2 {
+            assert!(std::time::Instant::now() < deadline, "nothing was closed");
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        assert!(open() <= 4, "{} recordings open", open());
+        // A stream that never sends a frame (a skeleton message alone) leaves no files.
+        tx.send(OutEvent::StreamStart {
+            stream: Arc::from("e"),
+            skeleton: sk.clone(),
+            frame_time: m.frame_time,
+        })
+        .unwrap();
+        tx.send(end_of("e")).unwrap();
+        drop(tx);
+        t.join().unwrap();
+        for (id, frames) in [("a", 5), ("b", 20), ("c", 5), ("d", 5)] {
+            let r = crate::bvh::read_file(dir.path().join(format!("{id}-1.raw.bvh"))).unwrap();
+            assert_eq!(r.frames(), frames, "{id}");
+            assert!(r.warnings.is_empty(), "{id}: {:?}", r.warnings);
+        }
+        assert!(!dir.path().join("e-1.raw.bvh").exists());
+        assert_eq!(counters.recordings_closed_early.load(Relaxed), 3);
+    }
+
+    fn end_of(id: &str) -> OutEvent {
+        OutEvent::StreamEnd {
+            stream: Arc::from(id),
+            reason: "test",
+        }
     }
 
     #[test]
