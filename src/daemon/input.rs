@@ -38,6 +38,8 @@ pub(crate) struct InputTask {
     pub(crate) limit_logged: [bool; 5],
     /// What a VMC datagram hands on after its walk (kept to reuse its buffer).
     pub(crate) vmc_pending: Vec<VmcPending>,
+    /// A stream ended since the allocator last gave freed memory back.
+    pub(crate) trim_due: bool,
 }
 
 impl InputTask {
@@ -50,6 +52,7 @@ impl InputTask {
         let mut framed = UdpFramed::new(sock, DatagramCodec);
         let mut tick = tokio::time::interval(Duration::from_millis(100));
         let mut last_report = Instant::now();
+        let mut last_trim = Instant::now();
         let mut control_closed = false;
         loop {
             tokio::select! {
@@ -71,6 +74,11 @@ impl InputTask {
                 },
                 _ = tick.tick() => {
                     self.expire(Instant::now());
+                    if self.trim_due && last_trim.elapsed() >= Duration::from_secs(1) {
+                        self.trim_due = false;
+                        last_trim = Instant::now();
+                        release_freed_memory();
+                    }
                     if last_report.elapsed() >= Duration::from_secs(5) {
                         last_report = Instant::now();
                         for s in self.streams.values() {
@@ -542,6 +550,7 @@ impl InputTask {
         let Some(mut s) = self.streams.remove(id) else {
             return;
         };
+        self.trim_due = true;
         if let SenderState::Vmc { asm, .. } = &mut s.sender {
             let mut frame = None;
             asm.flush(&mut |a| {
@@ -673,6 +682,16 @@ pub(crate) fn rebundle(messages: &[Bytes]) -> Vec<Bytes> {
 /// and most LANs without IP fragmentation trouble for the receivers seen.
 pub(crate) const PASSTHROUGH_BUNDLE_BYTES: usize = 8192;
 
+/// Gives the memory of ended streams back to the system (glibc keeps freed memory in its
+/// arenas otherwise: a flood of large skeletons would stay in the RSS after its senders left).
+fn release_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only walks the allocator's own free lists.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}
+
 /// New skeletons a koma stream may have in a second (more are refused).
 pub(crate) const SKELETON_CHANGES_PER_S: u8 = 4;
 
@@ -709,6 +728,7 @@ mod tests {
             logged_senders: Default::default(),
             limit_logged: [false; 5],
             vmc_pending: Vec::new(),
+            trim_due: false,
         }
     }
 
