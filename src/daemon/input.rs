@@ -42,6 +42,8 @@ pub(crate) struct InputTask {
     pub(crate) limit_logged: [bool; 5],
     /// What a VMC datagram hands on after its walk (kept to reuse its buffer).
     pub(crate) vmc_pending: Vec<VmcPending>,
+    /// A stream ended since the allocator last gave freed memory back.
+    pub(crate) trim_due: bool,
 }
 
 impl InputTask {
@@ -60,6 +62,7 @@ impl InputTask {
         };
         let mut tick = tokio::time::interval(Duration::from_millis(100));
         let mut last_report = Instant::now();
+        let mut last_trim = Instant::now();
         let mut control_closed = false;
         loop {
             tokio::select! {
@@ -97,6 +100,11 @@ impl InputTask {
                 },
                 _ = tick.tick() => {
                     self.expire(Instant::now());
+                    if self.trim_due && last_trim.elapsed() >= Duration::from_secs(1) {
+                        self.trim_due = false;
+                        last_trim = Instant::now();
+                        release_freed_memory();
+                    }
                     if last_report.elapsed() >= Duration::from_secs(5) {
                         last_report = Instant::now();
                         for s in self.streams.values() {
@@ -369,6 +377,7 @@ impl InputTask {
                     self.bus.counters.malformed.fetch_add(1, Relaxed);
                     return;
                 }
+                let mut changes = (now, 0);
                 if let Some(s) = self.streams.get(stream) {
                     if matches!(&s.sender, SenderState::KomaOsc { hierarchy: h, .. } if h == hierarchy)
                     {
@@ -378,6 +387,22 @@ impl InputTask {
                         self.bus.counters.foreign_sender.fetch_add(1, Relaxed);
                         return;
                     }
+                    // A few new skeletons a second per stream: a sender changing it every
+                    // message does not make a take (and files) of each.
+                    let (since, n) = s.skeleton_changes;
+                    let window = if now.saturating_duration_since(since) >= Duration::from_secs(1) {
+                        (now, 0)
+                    } else {
+                        (since, n)
+                    };
+                    if window.1 >= SKELETON_CHANGES_PER_S {
+                        self.bus
+                            .counters
+                            .skeleton_changes_refused
+                            .fetch_add(1, Relaxed);
+                        return;
+                    }
+                    changes = (window.0, window.1 + 1);
                     // A new skeleton mid-stream: finish the old one, start again.
                     self.bus.counters.skeleton_changes.fetch_add(1, Relaxed);
                     self.end_stream(stream, "skeleton changed");
@@ -385,9 +410,12 @@ impl InputTask {
                 if !self.admit(stream, from, now) {
                     return;
                 }
+                // Parsed against the joint limit as it goes (one past it, to tell a large
+                // skeleton from a broken one).
                 let sk = match koma_osc::parse_hierarchy(
                     hierarchy,
                     &format!("{from} stream {stream}"),
+                    self.limits.max_joints + 1,
                 ) {
                     Ok(sk) if sk.joints.len() <= self.limits.max_joints => sk,
                     Ok(_) => {
@@ -412,6 +440,7 @@ impl InputTask {
                     self.pcfg.clone(),
                     now,
                 );
+                s.skeleton_changes = changes;
                 start_core(&mut s, sk, frame_time, &self.bus);
                 self.insert_stream(stream.to_string(), s);
             }
@@ -557,6 +586,7 @@ impl InputTask {
             return;
         };
         self.admission.remove(s.origin.ip());
+        self.trim_due = true;
         if let SenderState::Vmc { asm, .. } = &mut s.sender {
             let mut frame = None;
             asm.flush(&mut |a| {
@@ -691,6 +721,19 @@ pub(crate) const PASSTHROUGH_BUNDLE_BYTES: usize = 8192;
 /// `recvmmsg` batches an input takes per wake-up before it looks at control and expiry.
 const MAX_BATCHES_PER_WAKE: usize = 16;
 
+/// Gives the memory of ended streams back to the system (glibc keeps freed memory in its
+/// arenas otherwise: a flood of large skeletons would stay in the RSS after its senders left).
+fn release_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only walks the allocator's own free lists.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}
+
+/// New skeletons a koma stream may have in a second (more are refused).
+pub(crate) const SKELETON_CHANGES_PER_S: u8 = 4;
+
 /// Sender addresses whose refusal or eviction is logged, at most (a flood from many
 /// addresses is counted, not logged line by line).
 pub(crate) const MAX_LOGGED_SENDERS: usize = 1024;
@@ -724,6 +767,7 @@ mod tests {
             logged_senders: Default::default(),
             limit_logged: [false; 5],
             vmc_pending: Vec::new(),
+            trim_due: false,
         }
     }
 
@@ -819,6 +863,28 @@ mod tests {
         assert!(t.streams.contains_key(&addr(4002).to_string()));
         assert!(t.streams.contains_key(&addr(4000).to_string()));
         assert!(!t.streams.contains_key(&addr(4001).to_string()));
+    }
+
+    #[test]
+    fn a_skeleton_changing_every_message_makes_a_few_takes_a_second() {
+        let mut t = task("");
+        t.input.kind = InputKind::KomaOsc;
+        let t0 = Instant::now();
+        let mut buf = Vec::new();
+        for k in 0..200u64 {
+            // A different skeleton each time (its root's offset), 100 a second.
+            let h = format!("HIERARCHY\nROOT r\n{{\nOFFSET {k} 0 0\nCHANNELS 3 Zrotation Xrotation Yrotation\n}}");
+            crate::protocol::koma_osc::encode_skeleton(&mut buf, "s", 0.01, &h);
+            t.datagram(
+                Bytes::from(buf.clone()),
+                addr(6000),
+                t0 + Duration::from_millis(k * 10),
+            );
+        }
+        // Two seconds: the first take, then four new skeletons in each second.
+        assert_eq!(get(&t, "skeleton_changes"), 8);
+        assert_eq!(get(&t, "streams_started"), 9);
+        assert_eq!(get(&t, "skeleton_changes_refused"), 191);
     }
 
     #[test]

@@ -48,14 +48,19 @@ pub struct Counters {
     pub streams_timed_out: AtomicU64,
     pub streams_refused: AtomicU64,
     /// Streams that gave their slot to a newcomer after delivering no whole frame for
-    /// [`EVICT_AFTER`](crate::daemon::session::EVICT_AFTER) (squatters, or stalled senders
+    /// `EVICT_AFTER` (0.5 s; squatters, or stalled senders
     /// when the table is full).
     pub streams_evicted: AtomicU64,
     pub joints_refused: AtomicU64,
     pub messages_over_limit: AtomicU64,
     pub oversize_datagrams: AtomicU64,
     pub skeleton_changes: AtomicU64,
+    /// New skeletons for a koma stream sooner than a second after its last one, ignored.
+    pub skeleton_changes_refused: AtomicU64,
     pub output_dropped: AtomicU64,
+    /// Stream starts and ends an output's queue had no room for even in the slots kept for
+    /// them (counted in `output_dropped` too).
+    pub lifecycle_dropped: AtomicU64,
     /// Output sends that failed (other than for want of buffer space).
     pub output_errors: AtomicU64,
     /// Output datagrams the kernel refused for want of buffer space (`ENOBUFS`, `EAGAIN`).
@@ -66,6 +71,8 @@ pub struct Counters {
     pub control_applied: AtomicU64,
     pub control_rejected: AtomicU64,
     pub recorder_errors: AtomicU64,
+    /// Recordings closed because too many were open (their stream's end never came).
+    pub recordings_closed_early: AtomicU64,
     /// Where the daemon's time goes, ns: handling input datagrams (OSC decode and frame
     /// assembly, the pipeline included), the pipeline alone (stream cores), and the VMC
     /// outputs' encode-and-send.
@@ -109,7 +116,9 @@ impl Counters {
             messages_over_limit,
             oversize_datagrams,
             skeleton_changes,
+            skeleton_changes_refused,
             output_dropped,
+            lifecycle_dropped,
             output_errors,
             output_no_buffer,
             datagrams_sent,
@@ -117,6 +126,7 @@ impl Counters {
             control_applied,
             control_rejected,
             recorder_errors,
+            recordings_closed_early,
             input_ns,
             pipeline_ns,
             vmc_out_ns
