@@ -2,14 +2,16 @@
 //! 1. the pipeline per frame for 23- and 55-joint skeletons (one stream hot, and 100 streams
 //!    in turn), and VMC decode alone;
 //! 2. the daemon on loopback with N VMC senders at 100 Hz (a load generator in a separate
-//!    process — this binary again — so its CPU is not koma's): loss, koma's CPU, added latency,
-//!    send time against the ideal grid, memory; a saturation run with where koma's CPU goes;
-//!    the bare receive loop (recvmmsg and recv) for the same datagrams;
+//!    process — this binary again — so its CPU is not koma's), phases spread and all aligned:
+//!    loss, koma's CPU, added latency, send time against the ideal grid, memory; a saturation
+//!    run with where koma's CPU goes, and again with one input worker; the bare receive loop
+//!    (recvmmsg and recv) for the same datagrams;
 //! 3. the receiver a user would otherwise write (python-osc + numpy), same harness and load;
 //! 4. memory at start (`koma run`) and per stream (the settings);
 //! 5. BVH parsing against bvhio.
 //!
-//! Run: `cargo bench --bench daemon` (or `tools/bench`). `KOMA_BENCH_STREAMS=1,10,100`;
+//! Run: `cargo bench --bench daemon` (or `tools/bench`). `KOMA_BENCH_STREAMS=1,10,100`
+//! (default 1, 100, 300, 1000, 2000); `KOMA_BENCH_WORKERS=N` (the input's `workers`);
 //! `KOMA_BENCH_ONLY=core|rows|saturation` stops after that part.
 
 use std::sync::atomic::Ordering::Relaxed;
