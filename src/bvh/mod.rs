@@ -56,6 +56,10 @@ pub struct Motion {
     pub values: Vec<f64>,
     /// Non-fatal oddities (for example a `Frames:` count that disagrees with the lines).
     pub warnings: Vec<String>,
+    /// The step the file's values are printed to (10^-decimals, the most decimals any value
+    /// has; 1 for whole numbers); `None` when some value is in exponent notation or the
+    /// motion was not read from text.
+    pub precision: Option<f64>,
 }
 
 impl Motion {
@@ -166,10 +170,16 @@ pub fn parse_limited(text: &str, file: &str, max_joints: usize) -> Result<Motion
     let mut values = Vec::with_capacity(header_frames.saturating_mul(n).min(text.len() / 2));
     let mut present = 0usize;
     let mut truncated = None;
+    let (mut decimals, mut exponent) = (0usize, false);
     while let Some(line) = p.lines.next() {
         p.line_no += 1;
         let start = values.len();
         for tok in line.split_ascii_whitespace() {
+            let b = tok.as_bytes();
+            if let Some(dot) = b.iter().position(|&c| c == b'.') {
+                decimals = decimals.max(b.len() - dot - 1);
+            }
+            exponent |= b.iter().any(|&c| c == b'e' || c == b'E');
             match tok.parse::<f64>() {
                 Ok(v) if v.is_finite() => values.push(v),
                 Ok(_) => {
@@ -233,6 +243,7 @@ pub fn parse_limited(text: &str, file: &str, max_joints: usize) -> Result<Motion
         frame_time,
         values,
         warnings,
+        precision: (!exponent).then(|| 10f64.powi(-(decimals as i32))),
     })
 }
 

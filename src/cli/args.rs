@@ -152,6 +152,7 @@ impl DetectArgs {
             rise_frac: self.rise_frac,
             min_gap: self.min_gap,
             settle: !self.no_settle,
+            precision: None,
         })
     }
 }

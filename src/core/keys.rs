@@ -31,6 +31,10 @@ pub struct KeyParams {
     pub min_gap: Span,
     /// Koma rule: also key where a motion settles into a hold.
     pub settle: bool,
+    /// The printed step of the source's rotation values (degrees; a file's
+    /// [`Motion::precision`](crate::bvh::Motion::precision)): a turn from one frame to the
+    /// next no larger than rounding to it can make is no motion (speed 0). `None`: exact values.
+    pub precision: Option<f64>,
 }
 
 impl Default for KeyParams {
@@ -46,6 +50,7 @@ impl Default for KeyParams {
             rise_frac: settings::RISE_FRAC,
             min_gap: settings::MIN_GAP,
             settle: true,
+            precision: None,
         }
     }
 }

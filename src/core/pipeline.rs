@@ -91,7 +91,8 @@ impl JointKeyer {
             .collect();
         JointKeyer {
             lanes,
-            meter: SpeedMeter::new(skeleton, params.speed, frame_time),
+            meter: SpeedMeter::new(skeleton, params.speed, frame_time)
+                .with_precision(params.precision),
             speed_kind: params.speed,
             resolved,
             joints,

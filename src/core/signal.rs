@@ -95,9 +95,31 @@ pub struct SpeedMeter {
     pos: Vec<DVec3>,
     speeds: Vec<f64>,
     seen: usize,
+    /// Turns from one frame to the next up to this (radians) are rounding, not motion.
+    min_step: f64,
+}
+
+/// The angle between two rotations, 0 when it is no more than `min_step`.
+#[inline]
+fn turn(a: DQuat, b: DQuat, min_step: f64) -> f64 {
+    let r = rotation_angle(a, b);
+    if r <= min_step {
+        0.0
+    } else {
+        r
+    }
 }
 
 impl SpeedMeter {
+    /// Values printed to a step of `precision` degrees (see
+    /// [`KeyParams::precision`](crate::core::keys::KeyParams::precision)): a turn no larger
+    /// than rounding each of three Euler angles by up to one step can make (√3 steps) reads
+    /// as speed 0.
+    pub fn with_precision(mut self, precision: Option<f64>) -> SpeedMeter {
+        self.min_step = precision.map_or(0.0, |q| 3f64.sqrt() * q.to_radians() * (1.0 + 1e-9));
+        self
+    }
+
     pub fn new(skeleton: &Skeleton, kind: SpeedKind, frame_time: f64) -> SpeedMeter {
         let n = skeleton.joints.len();
         SpeedMeter {
@@ -109,6 +131,7 @@ impl SpeedMeter {
             pos: Vec::with_capacity(n),
             speeds: vec![0.0; n],
             seen: 0,
+            min_step: 0.0,
         }
     }
 
@@ -126,7 +149,7 @@ impl SpeedMeter {
             match self.kind {
                 SpeedKind::Rotation => {
                     for i in 0..n {
-                        speeds[i] = rotation_angle(prev[i], rot[i]) * inv_dt;
+                        speeds[i] = turn(prev[i], rot[i], self.min_step) * inv_dt;
                     }
                 }
                 SpeedKind::Position => {
@@ -136,7 +159,7 @@ impl SpeedMeter {
                 }
                 SpeedKind::Combined => {
                     for i in 0..n {
-                        let r = rotation_angle(prev[i], rot[i]) * inv_dt;
+                        let r = turn(prev[i], rot[i], self.min_step) * inv_dt;
                         let p = (pos[i] - prev_pos[i]).length() * inv_dt;
                         speeds[i] = 0.5 * (r + p / self.extent);
                     }

@@ -310,6 +310,7 @@ impl Config {
             rise_frac: c.checked(p, path, "rise_frac", d.rise_frac, settings::rise_frac),
             min_gap: c.span(p, path, "min_gap", d.min_gap),
             settle: c.bool(p, path, "settle", true),
+            precision: None,
         };
         let delay = c.span(p, path, "delay", Span::Millis(settings::OUTPUT_DELAY_MS));
         let delay_ms = match delay {

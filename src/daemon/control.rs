@@ -103,14 +103,14 @@ pub(crate) async fn control_task(
                     );
                     if restarts_pipeline && !restarts.take(Instant::now()) {
                         counters.control_rejected.fetch_add(1, Relaxed);
-                        tracing::debug!(?cmd, "control change rejected: more than {RESTARTS_PER_S} pipeline restarts a second");
+                        tracing::debug!(%cmd, "control change rejected: more than {RESTARTS_PER_S} pipeline restarts a second");
                         continue;
                     }
                     if let Some(next) = with_cmd(&pipeline, &cmd) {
                         if let Some((need, why)) = next.min_delay_ms() {
                             if need > pipeline.delay_ms {
                                 counters.control_rejected.fetch_add(1, Relaxed);
-                                tracing::warn!(?cmd, from = %from, delay_ms = pipeline.delay_ms, min_delay_ms = need, "control change rejected: it no longer fits the output delay D ({why})");
+                                tracing::warn!(%cmd, from = %from, delay_ms = pipeline.delay_ms, min_delay_ms = need, "control change rejected: it no longer fits the output delay D ({why})");
                                 continue;
                             }
                         }
@@ -119,7 +119,7 @@ pub(crate) async fn control_task(
                         }
                     }
                     counters.control_applied.fetch_add(1, Relaxed);
-                    tracing::info!(?cmd, from = %from, "control");
+                    tracing::info!(%cmd, from = %from, "control");
                     let _ = tx.send(cmd);
                 }
                 Ok(Request::Status) => {

@@ -88,14 +88,19 @@ fn run(
     mut curves: Option<&mut Curves>,
 ) -> Analysis {
     let sk = &motion.skeleton;
+    // Changes below the file's printed precision are not motion.
+    let params = &KeyParams {
+        precision: params.precision.or(motion.precision),
+        ..params.clone()
+    };
     let selected: Vec<usize> = match joints {
         Some(j) => j.to_vec(),
         None => sk.rotating_joints(),
     };
     let mut keyer = JointKeyer::new(sk, motion.frame_time, params, selected.clone());
-    let mut raw_meter = curves
-        .as_ref()
-        .map(|_| SpeedMeter::new(sk, params.speed, motion.frame_time));
+    let mut raw_meter = curves.as_ref().map(|_| {
+        SpeedMeter::new(sk, params.speed, motion.frame_time).with_precision(params.precision)
+    });
     let mut events = Vec::new();
     let mut pose = Pose::default();
     let frames = motion.frames();

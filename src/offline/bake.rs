@@ -61,7 +61,10 @@ pub struct Baked {
 /// Runs the pipeline over every frame and composes the output motion.
 pub fn bake(m: &Motion, opts: &BakeOptions) -> Result<Baked> {
     let sk = &m.skeleton;
-    let mut pipe = Pipeline::new(sk, m.frame_time, &opts.pipeline)?;
+    // Changes below the file's printed precision are not motion.
+    let mut pcfg = opts.pipeline.clone();
+    pcfg.keys.precision = pcfg.keys.precision.or(m.precision);
+    let mut pipe = Pipeline::new(sk, m.frame_time, &pcfg)?;
     TimingEntry::check_all(
         &opts.pipeline.timing,
         pipe.parts(),
@@ -134,6 +137,7 @@ pub fn compose(
         frame_time,
         values,
         warnings: Vec::new(),
+        precision: None,
     }
 }
 

@@ -153,6 +153,46 @@ pub fn parse_control(m: &Message) -> Result<Option<ControlCmd>, ControlError> {
     }
 }
 
+/// The command as the OSC message that asks for it (`/koma/set/window cam1 "150ms"`), for
+/// logs: the words a user sends, not Rust's.
+impl std::fmt::Display for ControlCmd {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let (addr, stream) = match self {
+            ControlCmd::Exposure { stream, .. } => ("exposure", stream),
+            ControlCmd::Ease { stream, .. } => ("ease", stream),
+            ControlCmd::Window { stream, .. } => ("window", stream),
+            ControlCmd::Lookahead { stream, .. } => ("lookahead", stream),
+            ControlCmd::Rule { stream, .. } => ("rule", stream),
+        };
+        write!(f, "/koma/set/{addr}")?;
+        if let Some(s) = stream {
+            write!(f, " {s:?}")?;
+        }
+        match self {
+            ControlCmd::Exposure { part, on, .. } => {
+                write!(f, " {on}")?;
+                if let Some(p) = part {
+                    write!(f, " {p:?}")?;
+                }
+                Ok(())
+            }
+            ControlCmd::Ease { weight, .. } => write!(f, " {weight}"),
+            ControlCmd::Window { span, .. } | ControlCmd::Lookahead { span, .. } => match span {
+                Span::Frames(n) => write!(f, " {n}"),
+                Span::Millis(_) => write!(f, " \"{span}\""),
+            },
+            ControlCmd::Rule { rule, .. } => write!(
+                f,
+                " \"{}\"",
+                match rule {
+                    crate::core::detect::Rule::Koma => "koma",
+                    crate::core::detect::Rule::Paper => "paper",
+                }
+            ),
+        }
+    }
+}
+
 /// Why a control message was rejected.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum ControlError {
@@ -228,4 +268,56 @@ pub fn encode_status_reply(counters: &[(&'static str, u64)], buf: &mut Vec<u8>) 
         }),
         buf,
     );
+}
+
+#[cfg(test)]
+mod display_tests {
+    use super::*;
+
+    /// A logged command reads as the message that asked for it.
+    #[test]
+    fn commands_display_as_the_messages_that_ask_for_them() {
+        let cases = [
+            (
+                ControlCmd::Window {
+                    stream: Some("cam1".into()),
+                    span: Span::Millis(150.0),
+                },
+                r#"/koma/set/window "cam1" "150ms""#,
+            ),
+            (
+                ControlCmd::Lookahead {
+                    stream: None,
+                    span: Span::Frames(12),
+                },
+                "/koma/set/lookahead 12",
+            ),
+            (
+                ControlCmd::Exposure {
+                    stream: Some("*".into()),
+                    part: Some("arms".into()),
+                    on: 2,
+                },
+                r#"/koma/set/exposure "*" 2 "arms""#,
+            ),
+            (
+                ControlCmd::Ease {
+                    stream: None,
+                    weight: 0.25,
+                },
+                "/koma/set/ease 0.25",
+            ),
+            (
+                ControlCmd::Rule {
+                    stream: None,
+                    rule: crate::core::detect::Rule::Paper,
+                },
+                r#"/koma/set/rule "paper""#,
+            ),
+        ];
+        for (cmd, text) in cases {
+            assert_eq!(cmd.to_string(), text);
+            assert!(!text.contains("Some(") && !text.contains("Millis"));
+        }
+    }
 }

@@ -188,6 +188,7 @@ fn decimate(m: &Motion, step: usize) -> Motion {
         frame_time: m.frame_time * step as f64,
         values,
         warnings: Vec::new(),
+        precision: m.precision,
     }
 }
 

@@ -910,3 +910,60 @@ fn bake_live_equals_the_live_recording() {
         &differ[..differ.len().min(10)]
     );
 }
+
+/// Item 1, second half: a joint whose values change only in the last printed digit (an
+/// exporter's rounding) is not moving: no key or wall under any rule or filter. The same
+/// change a hundred times larger is motion again, so the floor follows the file's precision.
+#[test]
+fn changes_below_the_printed_precision_are_not_motion() {
+    let dir = tempfile::tempdir().unwrap();
+    let moving_root = two_joint_file(dir.path(), 300);
+    let text = std::fs::read_to_string(&moving_root).unwrap();
+    let jitter = |z_alt: &str, x_alt: &str| -> PathBuf {
+        let mut k = 0u32;
+        let out: String = text
+            .lines()
+            .map(|l| {
+                if l.ends_with(" 12.5 -3.25 7") {
+                    // A rounding pattern: the last printed digit (4 decimals) flips now and
+                    // then, on one channel or two.
+                    k = k.wrapping_mul(1103515245).wrapping_add(12345);
+                    let (a, b) = ((k >> 16) % 3, (k >> 20) % 2);
+                    let z = if a == 1 { z_alt } else { "12.5" };
+                    let x = if b == 1 { x_alt } else { "-3.25" };
+                    format!("{} {z} {x} 7\n", &l[..l.len() - " 12.5 -3.25 7".len()])
+                } else {
+                    format!("{l}\n")
+                }
+            })
+            .collect();
+        let p = dir.path().join(format!("jitter{z_alt}.bvh"));
+        std::fs::write(&p, out).unwrap();
+        p
+    };
+    let keys_of_still = |file: &Path, rule: &str, filter: &str| -> usize {
+        let out = koma()
+            .arg("keys")
+            .arg(file)
+            .args(["--rule", rule, "--filter", filter, "--json"])
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", stderr_of(&out));
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let j = v["joints"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|j| j["name"] == "Still")
+            .unwrap()
+            .clone();
+        j["keys"].as_array().unwrap().len() + j["walls"].as_array().unwrap().len()
+    };
+    let rounding = jitter("12.5001", "-3.2501");
+    for rule in ["paper", "koma"] {
+        for filter in ["centered", "causal", "butter", "none"] {
+            assert_eq!(keys_of_still(&rounding, rule, filter), 0, "{rule} {filter}");
+        }
+    }
+    assert!(keys_of_still(&jitter("12.51", "-3.26"), "paper", "none") > 0);
+}
