@@ -924,14 +924,14 @@ fn changes_below_the_printed_precision_are_not_motion() {
         let out: String = text
             .lines()
             .map(|l| {
-                if l.ends_with(" 12.5 -3.25 7") {
+                if let Some(head) = l.strip_suffix(" 12.5 -3.25 7") {
                     // A rounding pattern: the last printed digit (4 decimals) flips now and
                     // then, on one channel or two.
                     k = k.wrapping_mul(1103515245).wrapping_add(12345);
                     let (a, b) = ((k >> 16) % 3, (k >> 20) % 2);
                     let z = if a == 1 { z_alt } else { "12.5" };
                     let x = if b == 1 { x_alt } else { "-3.25" };
-                    format!("{} {z} {x} 7\n", &l[..l.len() - " 12.5 -3.25 7".len()])
+                    format!("{head} {z} {x} 7\n")
                 } else {
                     format!("{l}\n")
                 }
