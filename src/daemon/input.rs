@@ -34,6 +34,8 @@ pub(crate) struct InputTask {
     pub(crate) streams: HashMap<String, Stream>,
     /// Streams held by every worker of this input, for admission.
     pub(crate) admission: Arc<Admission>,
+    /// This task's index among the input's workers.
+    pub(crate) worker: usize,
     /// Senders whose refusal or eviction has been logged (each once; bounded, see
     /// [`MAX_LOGGED_SENDERS`]).
     pub(crate) logged_senders: HashSet<(IpAddr, bool)>,
@@ -100,6 +102,7 @@ impl InputTask {
                 },
                 _ = tick.tick() => {
                     self.expire(Instant::now());
+                    self.share_admission(Instant::now());
                     if self.trim_due && last_trim.elapsed() >= Duration::from_secs(1) {
                         self.trim_due = false;
                         last_trim = Instant::now();
@@ -186,8 +189,18 @@ impl InputTask {
             return true;
         }
         // The table is full: a stream of this worker's that delivers no frames gives its slot
-        // up (one on another worker is left to that worker's newcomers).
+        // up, else one of another worker's (ended there at its next tick).
         let Some(victim) = admission_victim(&self.streams, now).cloned() else {
+            if let Some(remote) = self.admission.take_remote(self.worker) {
+                self.bus.counters.streams_evicted.fetch_add(1, Relaxed);
+                self.log_sender(
+                    from.ip(),
+                    true,
+                    &remote,
+                    "evicted (on another worker): no whole frame for 0.5 s and a new sender needs the slot",
+                );
+                return true;
+            }
             self.bus.counters.streams_refused.fetch_add(1, Relaxed);
             self.log_sender(
                 from.ip(),
@@ -299,11 +312,15 @@ impl InputTask {
         // (a single message as itself, byte for byte), never one datagram each.
         let due = now + Duration::from_secs_f64(self.pcfg.output_delay_s.unwrap_or(0.0));
         let mut through: Vec<Bytes> = Vec::new();
+        let framed = stream.last_frame.is_some();
         for p in pending.drain(..) {
             match p {
                 VmcPending::Frame(n, v, t) => vmc_frame(stream, n, v, now, t, &self.bus),
                 VmcPending::Passthrough(b) => through.push(b),
             }
+        }
+        if !framed && stream.last_frame.is_some() {
+            self.admission.first_frame(&key);
         }
         for bytes in rebundle(&through) {
             if stream.passthrough.take(now, bytes.len()) {
@@ -464,6 +481,9 @@ impl InputTask {
                     s.malformed += 1;
                     return;
                 }
+                if s.last_frame.is_none() {
+                    self.admission.first_frame(stream);
+                }
                 s.last_frame = Some(now);
                 let SenderState::KomaOsc {
                     next_seq, suspect, ..
@@ -573,19 +593,42 @@ impl InputTask {
         }
     }
 
+    /// Ends the streams whose slots another worker took, and tells the others which of this
+    /// worker's streams has gone longest without a frame (past `EVICT_AFTER`).
+    fn share_admission(&mut self, now: Instant) {
+        for key in self.admission.taken_from(self.worker) {
+            self.end_stream(&key, "evicted");
+        }
+        let stalled = self
+            .streams
+            .iter()
+            .filter_map(|(k, s)| s.last_frame.map(|t| (k, t, s.origin.ip())))
+            .filter(|(_, t, _)| now.saturating_duration_since(*t) >= EVICT_AFTER)
+            .min_by_key(|(_, t, _)| *t)
+            .map(|(k, t, ip)| (k.clone(), t, ip));
+        self.admission.publish_stalled(self.worker, stalled);
+    }
+
     /// A new stream takes its slot in this worker's table and the input's shared count.
     fn insert_stream(&mut self, key: String, s: Stream) {
-        self.admission.add(s.origin.ip());
-        if let Some(old) = self.streams.insert(key, s) {
-            self.admission.remove(old.origin.ip());
+        if let Some(old) = self.streams.remove(&key) {
+            self.admission.remove(&key, old.origin.ip());
         }
+        self.admission.add(
+            self.worker,
+            &key,
+            s.origin.ip(),
+            s.created,
+            s.last_frame.is_some(),
+        );
+        self.streams.insert(key, s);
     }
 
     fn end_stream(&mut self, id: &str, reason: &'static str) {
         let Some(mut s) = self.streams.remove(id) else {
             return;
         };
-        self.admission.remove(s.origin.ip());
+        self.admission.remove(id, s.origin.ip());
         self.trim_due = true;
         if let SenderState::Vmc { asm, .. } = &mut s.sender {
             let mut frame = None;
@@ -764,6 +807,7 @@ mod tests {
             },
             streams: HashMap::new(),
             admission: Default::default(),
+            worker: 0,
             logged_senders: Default::default(),
             limit_logged: [false; 5],
             vmc_pending: Vec::new(),

@@ -207,7 +207,7 @@ pub async fn run_with(
         tracing::debug!(input = %input.bind, workers = group.len(), "receive workers");
         let admission = Arc::new(workers::Admission::default());
         let routed = Arc::new(routed);
-        for sock in group {
+        for (worker, sock) in group.into_iter().enumerate() {
             sock.set_nonblocking(true)?;
             let sock = UdpSocket::from_std(sock)?;
             let task = InputTask {
@@ -220,6 +220,7 @@ pub async fn run_with(
                 },
                 streams: HashMap::new(),
                 admission: admission.clone(),
+                worker,
                 logged_senders: Default::default(),
                 limit_logged: [false; 5],
                 vmc_pending: Vec::new(),
