@@ -368,6 +368,7 @@ async fn daemon_run(
         Sockets {
             inputs: vec![input],
             control: None,
+            web: None,
         },
         token.clone(),
         counters.clone(),

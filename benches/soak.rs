@@ -61,7 +61,7 @@ fn main() {
         });
         let counters = Arc::new(Counters::default());
         let token = CancellationToken::new();
-        let daemon = tokio::spawn(daemon::run_with(cfg, Sockets { inputs: vec![input], control: None }, token.clone(), counters.clone()));
+        let daemon = tokio::spawn(daemon::run_with(cfg, Sockets { inputs: vec![input], control: None, web: None }, token.clone(), counters.clone()));
         let hierarchy = koma_osc::hierarchy_text(&m.skeleton);
         let t0 = Instant::now();
         let mut rss_start = None;

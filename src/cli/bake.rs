@@ -18,6 +18,7 @@ pub(super) fn cmd_bake(
     output: &Path,
     out_fps: &str,
     report: Option<&Path>,
+    html: Option<&Path>,
     json: bool,
     cfg: &PipelineConfig,
 ) -> Result<()> {
@@ -40,6 +41,17 @@ pub(super) fn cmd_bake(
         .map(|f| f.to_string_lossy().to_string())
         .unwrap_or_default();
     let r = b.report(&m, &name);
+    if let Some(h) = html {
+        // The stream's name as `koma replay` gives it: the file's stem.
+        let stream = file
+            .file_stem()
+            .map(|f| f.to_string_lossy().to_string())
+            .unwrap_or_default();
+        crate::offline::html::write(h, &m, &stream, cfg)?;
+        if !json {
+            println!("wrote {} (the previs page: open it in a browser)", h.display());
+        }
+    }
     if json {
         if let Some(rp) = report {
             std::fs::write(rp, serde_json::to_string_pretty(&r)?)
@@ -55,6 +67,7 @@ pub(super) fn cmd_bake(
                 "report".into(),
                 report.map(|p| p.display().to_string()).into(),
             );
+            o.insert("html".into(), html.map(|p| p.display().to_string()).into());
         }
         println!("{}", serde_json::to_string(&v)?);
         return Ok(());

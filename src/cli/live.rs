@@ -67,6 +67,11 @@ pub(super) fn cmd_run(config: Option<&Path>) -> Result<()> {
         for o in &cfg.outputs {
             tracing::info!(output = %o, "output");
         }
+        if let Some(w) = &sockets.web {
+            let url = crate::daemon::web::url(w.local_addr()?);
+            tracing::info!(url = %url, "previs page");
+            eprintln!("koma: previs page at {url} (read-only)");
+        }
         let counters = crate::daemon::run(cfg, sockets, token).await?;
         let summary: Vec<String> = counters.snapshot().into_iter().filter(|(_, v)| *v > 0).map(|(k, v)| format!("{k}={v}")).collect();
         if summary.is_empty() {

@@ -173,6 +173,11 @@ pub enum Command {
         /// records.
         #[arg(long, num_args = 0..=1, value_name = "D")]
         live: Option<Option<Span>>,
+        /// Also write a self-contained previs page here (one HTML file, no network): the
+        /// source and the limited animation side by side with the speed, keys, walls and
+        /// timing chart, to scrub through in a browser.
+        #[arg(long, value_name = "PAGE.html")]
+        html: Option<PathBuf>,
         #[command(flatten)]
         timing: TimingArgs,
         #[command(flatten)]
@@ -337,6 +342,7 @@ pub fn run(cli: Cli) -> Result<()> {
             report,
             json,
             live,
+            html,
             batch: b,
             timing,
             detect,
@@ -359,6 +365,9 @@ pub fn run(cli: Cli) -> Result<()> {
                 cfg.stop_lookahead_s = live_section.stop_lookahead_s();
             }
             if batch::is_batch(&inputs, output.as_deref()) {
+                if html.is_some() {
+                    anyhow::bail!("--html: one take at a time (a batch writes no pages)");
+                }
                 return batch::cmd_batch(
                     &inputs,
                     output.as_deref(),
@@ -381,7 +390,18 @@ pub fn run(cli: Cli) -> Result<()> {
             if let Some(r) = &report {
                 refuse_overwriting(r, &inputs)?;
             }
-            bake::cmd_bake(file, &output, &out_fps, report.as_deref(), json, &cfg)
+            if let Some(h) = &html {
+                refuse_overwriting(h, &inputs)?;
+            }
+            bake::cmd_bake(
+                file,
+                &output,
+                &out_fps,
+                report.as_deref(),
+                html.as_deref(),
+                json,
+                &cfg,
+            )
         }
     }
 }

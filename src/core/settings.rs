@@ -57,8 +57,11 @@ pub mod ports {
     pub const CONTROL: &str = "127.0.0.1:39542";
     /// The daemon's input for koma's own OSC messages.
     pub const KOMA_INPUT: &str = "127.0.0.1:39543";
-    /// The events output's target.
+    /// The events output's target (UDP).
     pub const EVENTS: &str = "127.0.0.1:39544";
+    /// The previs page (TCP: HTTP and its WebSocket; the same number as the events port,
+    /// another protocol).
+    pub const WEB: &str = "127.0.0.1:39544";
 }
 
 /// A value outside what koma accepts.

@@ -21,14 +21,18 @@ pub enum OutEvent {
         stream: Arc<str>,
         skeleton: Arc<Skeleton>,
         frame_time: f64,
+        /// The stream's part names (the index of [`OutEvent::Speeds`]' columns).
+        parts: Arc<[Arc<str>]>,
     },
     StreamEnd {
         stream: Arc<str>,
         reason: &'static str,
     },
-    /// One input frame, as received (for raw recordings).
+    /// One input frame, as received (for raw recordings and the previs page), the stream's
+    /// `frame`-th.
     Raw {
         stream: Arc<str>,
+        frame: usize,
         values: Arc<[f64]>,
     },
     /// One frame of the limited animation (held drawings), aligned to source frame `frame`.
@@ -60,6 +64,21 @@ pub enum OutEvent {
         joint: Arc<str>,
         source_time: f64,
     },
+    /// A wall (the end of a stop) of one joint: the previs page marks them; no network
+    /// output sends them.
+    Wall {
+        stream: Arc<str>,
+        part: Arc<str>,
+        joint: Arc<str>,
+        source_time: f64,
+    },
+    /// Each part's speed (the mean of its joints' filtered speeds) for the source frames
+    /// `first_frame..` the keyer filtered in one step: `rows × parts` values.
+    Speeds {
+        stream: Arc<str>,
+        first_frame: usize,
+        speeds: Arc<[f32]>,
+    },
     /// A VMC message that is not a bone transform, passed through unchanged: sent at `due`
     /// (its arrival + D, in step with the bones it came with) by outputs in `sync` mode, at
     /// once by the others.
@@ -77,6 +96,8 @@ pub(crate) struct OutHandle {
     pub(crate) events: bool,
     pub(crate) raw: bool,
     pub(crate) limited: bool,
+    /// Walls and part speeds (the previs page).
+    pub(crate) analysis: bool,
 }
 
 impl OutHandle {
@@ -90,6 +111,7 @@ impl OutHandle {
             events: false,
             raw: false,
             limited: false,
+            analysis: false,
         }
     }
 }
@@ -116,6 +138,11 @@ impl Bus {
     pub(crate) fn wants_raw(&self) -> bool {
         self.outs.iter().any(|o| o.raw)
     }
+
+    /// Whether any output shows walls and part speeds (they are computed only then).
+    pub(crate) fn wants_analysis(&self) -> bool {
+        self.outs.iter().any(|o| o.analysis)
+    }
 }
 
 pub(crate) fn send_out(outs: &[OutHandle], counters: &Counters, ev: OutEvent) {
@@ -126,6 +153,7 @@ pub(crate) fn send_out(outs: &[OutHandle], counters: &Counters, ev: OutEvent) {
             (o.poses && (*changed || !o.changes_only)) || o.limited
         }
         OutEvent::Drawing { .. } | OutEvent::Key { .. } => o.events,
+        OutEvent::Wall { .. } | OutEvent::Speeds { .. } => o.analysis,
         OutEvent::Passthrough { .. } => o.passthrough,
     };
     for o in outs.iter().filter(|o| wants(o)) {

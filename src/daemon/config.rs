@@ -31,6 +31,7 @@ pub struct Config {
     pub pipeline: PipelineSection,
     pub limits: Limits,
     pub control: Control,
+    pub web: Web,
     pub inputs: Vec<Input>,
     pub outputs: Vec<Sink>,
     /// Routing: `outputs[i]` takes the streams of the inputs named in `output_from[i]`
@@ -79,6 +80,15 @@ pub struct Control {
     pub bind: SocketAddr,
     /// Senders besides loopback ones whose `/koma/set/*` is applied (IP addresses).
     pub allow: Vec<IpAddr>,
+}
+
+/// The previs page (`[web]`): a read-only browser view of the streams, served over HTTP and
+/// a WebSocket (see [`web`](crate::daemon::web)).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Web {
+    pub enabled: bool,
+    /// TCP address of the page (loopback by default, like the control port).
+    pub bind: SocketAddr,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -234,7 +244,7 @@ impl Config {
         c.known(
             &root,
             "",
-            &["pipeline", "limits", "control", "inputs", "outputs"],
+            &["pipeline", "limits", "control", "web", "inputs", "outputs"],
         );
 
         let empty = Table::new();
@@ -399,6 +409,13 @@ impl Config {
             enabled: c.bool(ct, "control", "enabled", true),
             bind: c.addr(ct, "control", "bind", ports::CONTROL),
             allow: control_allow,
+        };
+
+        let wt = c.table(&root, "", "web").unwrap_or(&empty);
+        c.known(wt, "web", &["enabled", "bind"]);
+        let web = Web {
+            enabled: c.bool(wt, "web", "enabled", true),
+            bind: c.addr(wt, "web", "bind", ports::WEB),
         };
 
         let inputs_v = match c.array(&root, "", "inputs") {
@@ -587,6 +604,7 @@ impl Config {
                 pipeline,
                 limits,
                 control,
+                web,
                 inputs,
                 outputs,
                 output_from,

@@ -59,6 +59,11 @@ pub struct Counters {
     pub control_applied: AtomicU64,
     pub control_rejected: AtomicU64,
     pub recorder_errors: AtomicU64,
+    /// Previs pages opened, messages sent to them, and messages a page could not take
+    /// (its queue full: dropped).
+    pub web_pages: AtomicU64,
+    pub web_sent: AtomicU64,
+    pub web_dropped: AtomicU64,
     /// Where the daemon's time goes, ns: handling input datagrams (OSC decode and frame
     /// assembly, the pipeline included), the pipeline alone (stream cores), and the VMC
     /// outputs' encode-and-send.
@@ -108,6 +113,9 @@ impl Counters {
             control_applied,
             control_rejected,
             recorder_errors,
+            web_pages,
+            web_sent,
+            web_dropped,
             input_ns,
             pipeline_ns,
             vmc_out_ns

@@ -9,6 +9,9 @@
 //!   the BVH recorder is a thread behind a crossbeam channel (file I/O blocks). A full queue
 //!   drops the event and counts it: a slow or dead output never stalls an input;
 //! - a control task for live parameter changes, broadcast to the input tasks;
+//! - the previs page: a [web output](sinks::web) behind a bounded queue like the others, and
+//!   its [server](web) (HTTP and a WebSocket per page, each page behind its own bounded
+//!   queue);
 //! - [`run`] takes already-bound sockets and a cancellation token, so tests bind port 0 and
 //!   pass them in; on cancel every stream is finished (pipelines flushed, recordings closed)
 //!   and every task drained before `run` returns.
@@ -16,7 +19,7 @@
 //! Rooms: [`config`] (the TOML configuration), [`codec`] (datagrams off the socket),
 //! [`metrics`] (counters), [`bus`] (events from inputs to outputs), [`input`] (one task per
 //! input socket), [`session`] (one stream's lifecycle), [`sinks`] (the outputs), [`control`]
-//! (the control task). This file binds the sockets and runs the whole.
+//! (the control task), [`web`] (the previs page's server). This file binds the sockets and runs the whole.
 
 pub mod bus;
 pub mod codec;
@@ -27,6 +30,7 @@ pub mod metrics;
 pub mod session;
 pub mod sinks;
 mod toml_check;
+pub mod web;
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
@@ -48,11 +52,15 @@ use crate::daemon::sinks::jsonl::jsonl_output;
 use crate::daemon::sinks::local_for;
 use crate::daemon::sinks::recorder::recorder;
 use crate::daemon::sinks::vmc::vmc_sender;
+use crate::daemon::sinks::web::{web_output, WebView};
+use crate::daemon::web::Hub;
 
 /// Sockets bound before the daemon starts (tests bind port 0 and pass them in).
 pub struct Sockets {
     pub inputs: Vec<std::net::UdpSocket>,
     pub control: Option<std::net::UdpSocket>,
+    /// The previs page's TCP listener (`None`: no page).
+    pub web: Option<std::net::TcpListener>,
 }
 
 /// Binds a non-blocking UDP socket with a large receive buffer (8 MiB requested).
@@ -84,7 +92,19 @@ pub fn bind(cfg: &Config) -> Result<Sockets> {
     } else {
         None
     };
-    Ok(Sockets { inputs, control })
+    let web = if cfg.web.enabled {
+        if !cfg.web.bind.ip().is_loopback() {
+            tracing::warn!(bind = %cfg.web.bind, "previs page bound beyond loopback: any host that can reach it can watch the streams");
+        }
+        Some(web::bind_tcp(cfg.web.bind).context("web (the previs page; `[web] enabled = false` turns it off)")?)
+    } else {
+        None
+    };
+    Ok(Sockets {
+        inputs,
+        control,
+        web,
+    })
 }
 
 /// Runs the daemon until `shutdown` is cancelled; returns its counters.
@@ -162,6 +182,25 @@ pub async fn run_with(
             }
         }
     }
+    // The previs page: an output of every input, and its server.
+    let mut web_out = None;
+    if let Some(listener) = sockets.web {
+        let hub = Arc::new(Hub::default());
+        let (tx, rx) = mpsc::channel(cfg.limits.queue.max(1024));
+        let view = WebView {
+            grid_fps: pcfg.grid_fps,
+            delay_ms: pcfg.output_delay_s.unwrap_or(0.0) * 1e3,
+        };
+        tracker.spawn(web_output(rx, hub.clone(), counters.clone(), view));
+        tracker.spawn(web::serve(listener, hub, counters.clone(), shutdown.clone()));
+        web_out = Some(OutHandle {
+            raw: true,
+            limited: true,
+            events: true,
+            analysis: true,
+            ..OutHandle::new(OutTx::Async(tx))
+        });
+    }
     let (ctl_tx, _) = broadcast::channel(64);
     for (i, sock) in sockets.inputs.into_iter().enumerate() {
         // This input's streams go to the outputs that route from it.
@@ -170,6 +209,7 @@ pub async fn run_with(
             .enumerate()
             .filter(|&(o, _)| cfg.routes(o, i))
             .map(|(_, h)| h.clone())
+            .chain(web_out.clone())
             .collect();
         sock.set_nonblocking(true)?;
         let sock = UdpSocket::from_std(sock)?;
@@ -208,6 +248,7 @@ pub async fn run_with(
     }
     drop(ctl_tx);
     drop(outs);
+    drop(web_out);
     tracker.close();
     tracker.wait().await;
     for t in threads {

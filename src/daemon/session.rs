@@ -184,6 +184,7 @@ pub(crate) fn start_core(s: &mut Stream, sk: Skeleton, frame_time: f64, bus: &Bu
                 stream: s.id.clone(),
                 skeleton: s.skeleton.clone(),
                 frame_time,
+                parts: Arc::from(s.part_names.as_slice()),
             });
             tracing::info!(stream = %s.id, joints = s.skeleton.joints.len(), fps = 1.0 / frame_time, "stream started");
         }
@@ -318,6 +319,7 @@ pub(crate) fn push_frame(s: &mut Stream, values: &[f64], arrived: Option<Instant
     if bus.wants_raw() {
         bus.send(OutEvent::Raw {
             stream: s.id.clone(),
+            frame: core.frames_in(),
             values: Arc::from(values),
         });
     }
@@ -337,13 +339,31 @@ pub(crate) fn push_frame(s: &mut Stream, values: &[f64], arrived: Option<Instant
     bus.counters
         .pipeline_ns
         .fetch_add(t.elapsed().as_nanos() as u64, Relaxed);
+    if bus.wants_analysis() {
+        send_speeds(s, bus);
+    }
     emit(s, taken, arrived, bus);
 }
 
 pub(crate) fn finish_core(s: &mut Stream, bus: &Bus) {
     let Some(core) = s.core.as_mut() else { return };
     let taken = take_step(core.finish());
+    if bus.wants_analysis() {
+        send_speeds(s, bus);
+    }
     emit(s, taken, None, bus);
+}
+
+/// Each part's speed for the rows the keyer filtered in the last step (the previs page).
+fn send_speeds(s: &Stream, bus: &Bus) {
+    let Some(core) = s.core.as_ref() else { return };
+    if let Some((first_frame, speeds)) = crate::protocol::previs::part_speeds(core.pipeline()) {
+        bus.send(OutEvent::Speeds {
+            stream: s.id.clone(),
+            first_frame,
+            speeds: Arc::from(speeds),
+        });
+    }
 }
 
 /// What one step of the stream core produced, moved out of it.
@@ -361,7 +381,7 @@ pub(crate) fn take_step(step: &mut crate::core::stream::Step) -> StepEvents {
             .events
             .joint_events
             .iter()
-            .filter(|e| e.kind == EventKind::Key)
+            .filter(|e| matches!(e.kind, EventKind::Key | EventKind::Wall))
             .copied()
             .collect(),
         limited: std::mem::take(&mut step.limited),
@@ -384,15 +404,26 @@ pub(crate) fn emit(s: &mut Stream, t: StepEvents, arrived: Option<Instant>, bus:
     }
     let joints = core.pipeline().keyer().joints();
     for k in &t.keys {
-        bus.counters.keys_out.fetch_add(1, Relaxed);
         let j = joints[k.lane];
-        let part = core.parts().of_joint[j];
-        bus.send(OutEvent::Key {
-            stream: s.id.clone(),
-            part: s.part_names[part].clone(),
-            joint: s.joint_names[j].clone(),
-            source_time: k.frame as f64 * ft,
-        });
+        let part = s.part_names[core.parts().of_joint[j]].clone();
+        let (stream, joint) = (s.id.clone(), s.joint_names[j].clone());
+        let source_time = k.frame as f64 * ft;
+        if k.kind == EventKind::Key {
+            bus.counters.keys_out.fetch_add(1, Relaxed);
+            bus.send(OutEvent::Key {
+                stream,
+                part,
+                joint,
+                source_time,
+            });
+        } else if bus.wants_analysis() {
+            bus.send(OutEvent::Wall {
+                stream,
+                part,
+                joint,
+                source_time,
+            });
+        }
     }
     let delay = s.pcfg.output_delay_s.unwrap_or(0.0);
     let grid = Grid {

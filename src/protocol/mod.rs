@@ -5,8 +5,10 @@
 //! - [`vmc`]: the VMC protocol (bone transforms assembled into frames; the encoder).
 //! - [`control`]: the live control messages.
 //! - [`koma_osc`]: koma's own OSC messages, `/koma/...` (any skeleton, lossless; events).
+//! - [`previs`]: the previs page's JSON messages and the page itself.
 
 pub mod control;
 pub mod koma_osc;
 pub mod osc;
+pub mod previs;
 pub mod vmc;

@@ -59,9 +59,36 @@ pub async fn start(
     let token = CancellationToken::new();
     let t = token.clone();
     let h = tokio::spawn(async move {
-        daemon::run(cfg, Sockets { inputs, control }, t)
+        daemon::run(
+            cfg,
+            Sockets {
+                inputs,
+                control,
+                web: None,
+            },
+            t,
+        )
             .await
             .unwrap()
     });
     (token, h)
+}
+
+/// Whether `check` succeeds; panics when peers are required (CI sets `KOMA_REQUIRE_PEERS`),
+/// else says it skips.
+pub fn have(what: &str, check: &mut std::process::Command) -> bool {
+    use std::process::Stdio;
+    let ok = check
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !ok {
+        assert!(
+            std::env::var_os("KOMA_REQUIRE_PEERS").is_none(),
+            "{what} is required (KOMA_REQUIRE_PEERS is set) but missing"
+        );
+        eprintln!("SKIPPED: {what} not installed");
+    }
+    ok
 }

@@ -20,12 +20,12 @@ use crate::common::{bundled, start};
 
 /// An input socket as the daemon binds its own: port 0, a receive buffer that holds a whole
 /// take, so a test never depends on the scheduler draining it in time.
-fn udp() -> std::net::UdpSocket {
+pub(crate) fn udp() -> std::net::UdpSocket {
     daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap()
 }
 
 /// The drawings the in-process causal pipeline gives for `m` under `cfg`'s pipeline settings.
-fn in_process(m: &Motion, cfg: &Config) -> Vec<(String, u64, String, f64)> {
+pub(crate) fn in_process(m: &Motion, cfg: &Config) -> Vec<(String, u64, String, f64)> {
     let pcfg = cfg.pipeline.pipeline_config();
     let mut s = StreamCore::new(m.skeleton.clone(), m.frame_time, &pcfg).unwrap();
     let mut d: Vec<Drawing> = Vec::new();
@@ -46,7 +46,7 @@ fn in_process(m: &Motion, cfg: &Config) -> Vec<(String, u64, String, f64)> {
 }
 
 /// Receives `/koma/drawing` events until `/koma/stream/end` for `stream`.
-async fn collect_drawings(sock: &UdpSocket, stream: &str) -> Vec<(String, u64, String, f64)> {
+pub(crate) async fn collect_drawings(sock: &UdpSocket, stream: &str) -> Vec<(String, u64, String, f64)> {
     let mut buf = vec![0u8; 65536];
     let mut out = Vec::new();
     loop {
@@ -102,7 +102,7 @@ async fn status(ctl: &UdpSocket, control: SocketAddr) -> std::collections::HashM
         .collect()
 }
 
-fn config(text: &str) -> Config {
+pub(crate) fn config(text: &str) -> Config {
     Config::from_toml(text).unwrap_or_else(|e| panic!("{e}"))
 }
 
@@ -303,7 +303,7 @@ fn sigint_during_a_recording_leaves_a_valid_bvh_with_every_frame() {
     let rec = dir.path().join("rec");
     std::fs::write(
         &cfg_path,
-        format!("[control]\nenabled = false\n[[inputs]]\ntype = \"koma\"\nbind = \"127.0.0.1:0\"\n[[outputs]]\ntype = \"bvh\"\ndir = \"{}\"\n", rec.display()),
+        format!("[control]\nenabled = false\n[web]\nenabled = false\n[[inputs]]\ntype = \"koma\"\nbind = \"127.0.0.1:0\"\n[[outputs]]\ntype = \"bvh\"\ndir = \"{}\"\n", rec.display()),
     )
     .unwrap();
     let mut child = std::process::Command::new(assert_cmd::cargo::cargo_bin("koma"))

@@ -212,6 +212,7 @@ async fn limits_and_the_allowlist_hold() {
             Sockets {
                 inputs: vec![input, denied],
                 control: None,
+                web: None,
             },
             t,
             c2,

@@ -16,29 +16,12 @@ use koma::peers::replay::{replay, Format, ReplayOptions};
 use serde_json::Value;
 use tokio_util::sync::CancellationToken;
 
-use crate::common::{bundled, load, start};
+use crate::common::{bundled, have, load, start};
 
 fn script(name: &str) -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/interop")
         .join(name)
-}
-
-/// Whether `check` succeeds; panics when peers are required (CI), else says it skips.
-fn have(what: &str, check: &mut Command) -> bool {
-    let ok = check
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .is_ok_and(|s| s.success());
-    if !ok {
-        assert!(
-            std::env::var_os("KOMA_REQUIRE_PEERS").is_none(),
-            "{what} is required (KOMA_REQUIRE_PEERS is set) but missing"
-        );
-        eprintln!("SKIPPED: {what} not installed");
-    }
-    ok
 }
 
 fn python_module(m: &str) -> bool {

@@ -16,3 +16,4 @@ mod malformed;
 mod retarget;
 mod robust;
 mod stops;
+mod web;

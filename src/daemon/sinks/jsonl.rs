@@ -64,6 +64,7 @@ pub(crate) async fn jsonl_output(
                 stream,
                 skeleton,
                 frame_time,
+                ..
             } => JsonEvent::StreamStart {
                 stream,
                 joints: skeleton.joints.len(),

@@ -207,6 +207,7 @@ pub(crate) fn recorder(
                 stream,
                 skeleton,
                 frame_time,
+                ..
             } => {
                 if let Some((a, b)) = files.remove(&stream) {
                     close_pair(a, b, &counters);
@@ -230,7 +231,7 @@ pub(crate) fn recorder(
                 };
                 files.insert(stream, (open("raw"), open("limited")));
             }
-            OutEvent::Raw { stream, values } => {
+            OutEvent::Raw { stream, values, .. } => {
                 if let Some((Some(r), _)) = files.get_mut(&stream) {
                     r.push(&values, &counters);
                 }
@@ -326,11 +327,13 @@ mod recording_tests {
                 stream: stream.clone(),
                 skeleton: sk.clone(),
                 frame_time: m.frame_time,
+                parts: Arc::from(vec![]),
             })
             .unwrap();
             for f in 0..10 {
                 tx.send(OutEvent::Raw {
                     stream: stream.clone(),
+                    frame: f,
                     values: Arc::from(m.frame(f)),
                 })
                 .unwrap();
