@@ -49,7 +49,10 @@ pub(super) fn cmd_bake(
             .unwrap_or_default();
         crate::offline::html::write(h, &m, &stream, cfg)?;
         if !json {
-            println!("wrote {} (the previs page: open it in a browser)", h.display());
+            println!(
+                "wrote {} (the previs page: open it in a browser)",
+                h.display()
+            );
         }
     }
     if json {

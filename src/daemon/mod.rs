@@ -96,7 +96,10 @@ pub fn bind(cfg: &Config) -> Result<Sockets> {
         if !cfg.web.bind.ip().is_loopback() {
             tracing::warn!(bind = %cfg.web.bind, "previs page bound beyond loopback: any host that can reach it can watch the streams");
         }
-        Some(web::bind_tcp(cfg.web.bind).context("web (the previs page; `[web] enabled = false` turns it off)")?)
+        Some(
+            web::bind_tcp(cfg.web.bind)
+                .context("web (the previs page; `[web] enabled = false` turns it off)")?,
+        )
     } else {
         None
     };
@@ -192,7 +195,12 @@ pub async fn run_with(
             delay_ms: pcfg.output_delay_s.unwrap_or(0.0) * 1e3,
         };
         tracker.spawn(web_output(rx, hub.clone(), counters.clone(), view));
-        tracker.spawn(web::serve(listener, hub, counters.clone(), shutdown.clone()));
+        tracker.spawn(web::serve(
+            listener,
+            hub,
+            counters.clone(),
+            shutdown.clone(),
+        ));
         web_out = Some(OutHandle {
             raw: true,
             limited: true,

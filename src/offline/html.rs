@@ -38,8 +38,7 @@ pub fn page(m: &Motion, name: &str, cfg: &PipelineConfig) -> Result<String> {
     let mut drawings = Vec::new();
     let take = |pipe: &Pipeline, out: &Output, tick: &mut Tick| {
         if let Some((f, v)) = previs::part_speeds(pipe) {
-            tick.speeds
-                .push(SpeedRows::new(f, pipe.parts().len(), &v));
+            tick.speeds.push(SpeedRows::new(f, pipe.parts().len(), &v));
         }
         for e in &out.joint_events {
             let part = pipe.parts().of_joint[lanes[e.lane]] as u16;
@@ -86,7 +85,10 @@ pub fn page(m: &Motion, name: &str, cfg: &PipelineConfig) -> Result<String> {
         PoseMsg { f, p }
     };
     let last = m.frames().saturating_sub(1);
-    for f in (0..m.frames()).step_by(step).chain((last % step != 0).then_some(last)) {
+    for f in (0..m.frames())
+        .step_by(step)
+        .chain((!last.is_multiple_of(step)).then_some(last))
+    {
         let t = Tick {
             id: 0,
             raw: Some(encode(m.frame(f), f)),
@@ -130,7 +132,10 @@ fn embed(msgs: &[String]) -> String {
             &format!("<script type=\"application/json\" id=\"koma-data\">{data}</script>"),
         )
         .replace("<script src=\"viewer.js\"></script>", &script)
-        .replace("<title>koma previs</title>", "<title>koma previs (take)</title>")
+        .replace(
+            "<title>koma previs</title>",
+            "<title>koma previs (take)</title>",
+        )
 }
 
 /// Writes the page for `m` to `path`.
@@ -162,10 +167,7 @@ mod tests {
         assert_eq!(msgs[0]["name"], "take</script>");
         assert_eq!(msgs[0]["offline"], true);
         // 120 fps decimated to 60: every other frame, and the last.
-        let poses: Vec<u64> = msgs
-            .iter()
-            .filter_map(|m| m["lim"]["f"].as_u64())
-            .collect();
+        let poses: Vec<u64> = msgs.iter().filter_map(|m| m["lim"]["f"].as_u64()).collect();
         assert_eq!(poses.len(), 121);
         assert_eq!(poses[1], 2);
         assert_eq!(*poses.last().unwrap(), 239);

@@ -60,12 +60,10 @@ pub fn run(o: &DemoOptions) -> Result<()> {
     let web_bind = cfg.web.bind;
     cfg.web.enabled = false;
     let mut sockets = daemon::bind(&cfg)?;
-    sockets.web = Some(
-        match daemon::web::bind_tcp(web_bind) {
-            Ok(l) => l,
-            Err(_) => daemon::web::bind_tcp("127.0.0.1:0".parse().expect("valid"))?,
-        },
-    );
+    sockets.web = Some(match daemon::web::bind_tcp(web_bind) {
+        Ok(l) => l,
+        Err(_) => daemon::web::bind_tcp("127.0.0.1:0".parse().expect("valid"))?,
+    });
     let page = daemon::web::url(sockets.web.as_ref().expect("bound").local_addr()?);
     let target = sockets.inputs[koma_in].local_addr()?;
     let vmc_out = cfg.outputs.iter().find_map(|o| match o {
@@ -74,7 +72,9 @@ pub fn run(o: &DemoOptions) -> Result<()> {
     });
     let pcfg = cfg.pipeline.pipeline_config();
     if !o.quiet {
-        eprintln!("koma demo: the previs page is at {page} (open it in a browser while the take plays)");
+        eprintln!(
+            "koma demo: the previs page is at {page} (open it in a browser while the take plays)"
+        );
         eprintln!(
             "koma demo: daemon up (koma input {target}{}); replaying {BUNDLED_NAME} ({} frames, {:.1} s at {:.0} fps)",
             vmc_out.map_or(String::new(), |t| format!(", VMC out to {t}")),

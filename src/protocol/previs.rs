@@ -150,9 +150,7 @@ impl Figure {
         let mut p = Vec::new();
         self.positions(pose, &mut p);
         let root = p.first().copied().unwrap_or(DVec3::ZERO);
-        p.iter()
-            .map(|x| (*x - root).length())
-            .fold(1e-6, f64::max)
+        p.iter().map(|x| (*x - root).length()).fold(1e-6, f64::max)
     }
 }
 

@@ -68,8 +68,8 @@ pub async fn start(
             },
             t,
         )
-            .await
-            .unwrap()
+        .await
+        .unwrap()
     });
     (token, h)
 }

@@ -46,7 +46,10 @@ pub(crate) fn in_process(m: &Motion, cfg: &Config) -> Vec<(String, u64, String, 
 }
 
 /// Receives `/koma/drawing` events until `/koma/stream/end` for `stream`.
-pub(crate) async fn collect_drawings(sock: &UdpSocket, stream: &str) -> Vec<(String, u64, String, f64)> {
+pub(crate) async fn collect_drawings(
+    sock: &UdpSocket,
+    stream: &str,
+) -> Vec<(String, u64, String, f64)> {
     let mut buf = vec![0u8; 65536];
     let mut out = Vec::new();
     loop {

@@ -22,7 +22,10 @@ use crate::daemon::{collect_drawings, config, in_process, udp};
 
 fn browser() -> bool {
     have("chromium", Command::new("chromium").arg("--version"))
-        && have("chromedriver", Command::new("chromedriver").arg("--version"))
+        && have(
+            "chromedriver",
+            Command::new("chromedriver").arg("--version"),
+        )
         && have("python3", Command::new("python3").arg("--version"))
 }
 
@@ -85,7 +88,10 @@ fn assert_screenshot_shows_both_figures(path: &Path) {
         orange += near((0xff, 0x9a, 0x3c)) as usize;
     }
     assert!(colours.len() > 200, "{} colours: blank?", colours.len());
-    assert!(blue > 400 && orange > 400, "blue {blue} px, orange {orange} px");
+    assert!(
+        blue > 400 && orange > 400,
+        "blue {blue} px, orange {orange} px"
+    );
 }
 
 #[test]
@@ -179,7 +185,10 @@ fn a_baked_page_opened_from_disk_shows_the_take() {
     let url = format!("file://{}", page.display());
     let (v, shot) = check_page(&url, "cmu_131_01", 30, dir.path());
     assert_status(&v, "cmu_131_01", 30);
-    assert!(v["status"].as_str().unwrap().contains("994 frames in"), "{v}");
+    assert!(
+        v["status"].as_str().unwrap().contains("994 frames in"),
+        "{v}"
+    );
     assert_screenshot_shows_both_figures(&shot);
 }
 
@@ -256,7 +265,10 @@ async fn a_page_that_never_reads_does_not_stall_the_pipeline_and_its_drops_are_c
     // Every drawing reached the events output, on time: nothing waited for the page.
     assert_eq!(got, want);
     let take = Duration::from_secs_f64(m.frames() as f64 * m.frame_time);
-    assert!(took < take + Duration::from_secs(3), "{took:?} for a {take:?} take");
+    assert!(
+        took < take + Duration::from_secs(3),
+        "{took:?} for a {take:?} take"
+    );
     assert_eq!(counters.frames_in.load(Relaxed), m.frames() as u64);
     assert_eq!(counters.output_dropped.load(Relaxed), 0);
     let dropped = counters.web_dropped.load(Relaxed);
@@ -265,7 +277,10 @@ async fn a_page_that_never_reads_does_not_stall_the_pipeline_and_its_drops_are_c
         "the stalled page's drops are counted: {:?}",
         counters.snapshot()
     );
-    eprintln!("stalled page: {dropped} messages dropped, {} sent", counters.web_sent.load(Relaxed));
+    eprintln!(
+        "stalled page: {dropped} messages dropped, {} sent",
+        counters.web_sent.load(Relaxed)
+    );
     assert_eq!(counters.web_pages.load(Relaxed), 1);
     // The daemon stops with the stalled page still open.
     token.cancel();
@@ -288,4 +303,193 @@ fn the_page_is_on_by_default_on_loopback_and_can_be_turned_off() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("web.port") && e.contains("web.bind"), "{e}");
+}
+
+/// Unity's 55 humanoid bones (HumanBodyBones), each with a local position from its parent
+/// (metres, roughly a person in a T-pose).
+fn humanoid_55() -> Vec<(String, glam::Vec3)> {
+    let v = glam::Vec3::new;
+    let mut b: Vec<(String, glam::Vec3)> = [
+        ("Hips", v(0.0, 1.0, 0.0)),
+        ("Spine", v(0.0, 0.1, 0.0)),
+        ("Chest", v(0.0, 0.12, 0.0)),
+        ("UpperChest", v(0.0, 0.12, 0.0)),
+        ("Neck", v(0.0, 0.12, 0.0)),
+        ("Head", v(0.0, 0.1, 0.0)),
+        ("LeftEye", v(0.03, 0.06, 0.07)),
+        ("RightEye", v(-0.03, 0.06, 0.07)),
+        ("Jaw", v(0.0, 0.0, 0.06)),
+    ]
+    .iter()
+    .map(|(n, p)| (n.to_string(), *p))
+    .collect();
+    for (side, x) in [("Left", 1.0f32), ("Right", -1.0)] {
+        for (n, p) in [
+            ("Shoulder", v(0.05 * x, 0.08, 0.0)),
+            ("UpperArm", v(0.1 * x, 0.0, 0.0)),
+            ("LowerArm", v(0.27 * x, 0.0, 0.0)),
+            ("Hand", v(0.25 * x, 0.0, 0.0)),
+            ("UpperLeg", v(0.09 * x, -0.06, 0.0)),
+            ("LowerLeg", v(0.0, -0.42, 0.0)),
+            ("Foot", v(0.0, -0.42, 0.0)),
+            ("Toes", v(0.0, -0.06, 0.12)),
+        ] {
+            b.push((format!("{side}{n}"), p));
+        }
+        for (k, f) in ["Thumb", "Index", "Middle", "Ring", "Little"]
+            .iter()
+            .enumerate()
+        {
+            for (s, seg) in ["Proximal", "Intermediate", "Distal"].iter().enumerate() {
+                let p = if s == 0 {
+                    v(0.08 * x, 0.0, 0.04 - 0.02 * k as f32)
+                } else {
+                    v(0.03 * x, 0.0, 0.0)
+                };
+                b.push((format!("{side}{f}{seg}"), p));
+            }
+        }
+    }
+    assert_eq!(b.len(), 55);
+    b
+}
+
+/// koma's CPU time so far (user + system), seconds.
+fn cpu_s(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    // Fields after the command's closing parenthesis: utime and stime are the 12th and 13th.
+    let rest = &stat[stat.rfind(')').unwrap() + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = f[11].parse::<f64>().unwrap() + f[12].parse::<f64>().unwrap();
+    ticks / unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64
+}
+
+/// The load: a 100 Hz stream of 55 VMC bones. The page shows it as a body (the
+/// humanoid hierarchy put back) and keeps drawing; the frame rate the page counts and the
+/// CPU koma spends with and without the page are printed (the note reports them; they are
+/// not asserted, a loaded machine would make them luck).
+#[test]
+fn a_100_hz_55_bone_vmc_stream_plays_in_the_page() {
+    if !browser() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("koma.toml");
+    std::fs::write(
+        &cfg,
+        "[control]\nenabled = false\n[web]\nbind = \"127.0.0.1:0\"\n[[inputs]]\ntype = \"vmc\"\nbind = \"127.0.0.1:0\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"127.0.0.1:9\"\n",
+    )
+    .unwrap();
+    let mut run = Command::new(koma_bin())
+        .args(["run", "--config"])
+        .arg(&cfg)
+        .env("KOMA_LOG", "info")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut err = BufReader::new(run.stderr.take().unwrap());
+    let (mut input, mut url) = (None, None);
+    while input.is_none() || url.is_none() {
+        let mut line = String::new();
+        assert!(err.read_line(&mut line).unwrap() > 0);
+        if let Some(b) = line.split("bind=").nth(1) {
+            input = Some(b.trim().parse::<std::net::SocketAddr>().unwrap());
+        }
+        if let Some(u) = line.split("previs page at ").nth(1) {
+            url = Some(u.split_whitespace().next().unwrap().to_string());
+        }
+    }
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let sender = {
+        let (stop, target) = (stop.clone(), input.unwrap());
+        std::thread::spawn(move || {
+            let bones = humanoid_55();
+            let names: Vec<String> = bones.iter().map(|b| b.0.clone()).collect();
+            let pos: Vec<glam::Vec3> = bones.iter().map(|b| b.1).collect();
+            let sock = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+            let mut enc = koma::protocol::vmc::Encoder::default();
+            let t0 = Instant::now();
+            let mut f = 0u32;
+            while !stop.load(Relaxed) {
+                let t = f as f32 / 100.0;
+                // Arms and legs swing and stop (holds give keys), the rest sways.
+                let rot: Vec<glam::Quat> = names
+                    .iter()
+                    .enumerate()
+                    .map(|(i, n)| {
+                        let a = (t * 1.7 + i as f32 * 0.3).sin().powi(3);
+                        if n.contains("Arm") || n.contains("Leg") {
+                            glam::Quat::from_rotation_x(0.8 * a)
+                        } else {
+                            glam::Quat::from_rotation_z(0.05 * a)
+                        }
+                    })
+                    .collect();
+                enc.encode(&names, &pos, &rot, t, 1200, &mut |d| {
+                    let _ = sock.send_to(d, target);
+                });
+                f += 1;
+                let next = t0 + Duration::from_millis(10 * f as u64);
+                if let Some(w) = next.checked_duration_since(Instant::now()) {
+                    std::thread::sleep(w);
+                }
+            }
+        })
+    };
+    let pid = run.id();
+    // How long each measurement lasts (longer for the note's numbers: CPU time is counted in
+    // 10 ms ticks).
+    let secs: f64 = std::env::var("KOMA_PREVIS_MEASURE_S").map_or(3.0, |s| s.parse().unwrap());
+    let shot = dir.path().join("page.png");
+    std::thread::sleep(Duration::from_secs(1));
+    let (c0, t0) = (cpu_s(pid), Instant::now());
+    std::thread::sleep(Duration::from_secs_f64(secs));
+    let without = (cpu_s(pid) - c0) / t0.elapsed().as_secs_f64();
+    let (c1, t1) = (cpu_s(pid), Instant::now());
+    let out = Command::new("python3")
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/previs-check.py"))
+        .arg(url.as_deref().unwrap())
+        .args(["--stream", "127.0.0.1:", "--min-drawn", "30"])
+        .args([
+            "--seconds",
+            &secs.to_string(),
+            "--timeout",
+            "15",
+            "--size",
+            "1200x760",
+        ])
+        .arg("--screenshot")
+        .arg(&shot)
+        .output()
+        .unwrap();
+    let with = (cpu_s(pid) - c1) / t1.elapsed().as_secs_f64();
+    stop.store(true, Relaxed);
+    sender.join().unwrap();
+    unsafe { libc::kill(pid as i32, libc::SIGINT) };
+    let mut log = String::new();
+    err.read_to_string(&mut log).unwrap();
+    run.wait().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: Value = serde_json::from_str(text.trim()).unwrap();
+    let status = v["status"].as_str().unwrap();
+    assert!(status.contains("frames drawn"), "{status}");
+    assert!(v["drawn"].as_u64().unwrap() >= 30, "{v}");
+    assert_screenshot_shows_both_figures(&shot);
+    if let Some(keep) = std::env::var_os("KOMA_PREVIS_SHOT") {
+        std::fs::copy(&shot, keep).unwrap();
+    }
+    let summary = log.lines().find(|l| l.contains("koma: stopped")).unwrap();
+    assert!(summary.contains("web_sent="), "{summary}");
+    eprintln!(
+        "55 VMC bones at 100 Hz: the page drew {:.1} frames/s; koma used {:.1} % of a core without a page, {:.1} % with one ({summary})",
+        v["fps"].as_f64().unwrap_or(0.0),
+        100.0 * without,
+        100.0 * with
+    );
 }

@@ -195,9 +195,7 @@ fn take(
         } => {
             if let Some(s) = streams.get_mut(&stream) {
                 let n = s.parts.len().max(1);
-                s.tick
-                    .speeds
-                    .push(SpeedRows::new(first_frame, n, &speeds));
+                s.tick.speeds.push(SpeedRows::new(first_frame, n, &speeds));
             }
         }
         OutEvent::Key {
@@ -291,7 +289,9 @@ fn tick_of(
     s.lim_new = false;
     s.raw_new = false;
     let now = Instant::now();
-    if s.stats_at.is_none_or(|at| now.duration_since(at) >= STATS_EVERY) {
+    if s.stats_at
+        .is_none_or(|at| now.duration_since(at) >= STATS_EVERY)
+    {
         s.stats_at = Some(now);
         let secs = s.frames_in as f64 * s.frame_time;
         t.stats = Some(Stats {
