@@ -1,7 +1,7 @@
 //! The previs page's output: takes raw and limited frames, speeds, keys, walls and drawings
 //! from the [bus](crate::daemon::bus) like any output (its own bounded queue), keeps the
 //! latest of each stream, and 60 times a second publishes what is new as one
-//! [`previs`](crate::protocol::previs) tick per stream to the [hub](crate::daemon::web::Hub).
+//! `previs` tick per stream to the [hub](crate::daemon::web::Hub).
 //!
 //! Decimation: a page draws at most 60 frames a second, so only the newest limited pose of a
 //! tick (with the raw pose of the same source frame) is encoded, whatever the stream's rate;
