@@ -47,11 +47,20 @@ pub struct Counters {
     pub streams_ended: AtomicU64,
     pub streams_timed_out: AtomicU64,
     pub streams_refused: AtomicU64,
+    /// Streams that gave their slot to a newcomer after delivering no whole frame for
+    /// [`EVICT_AFTER`](crate::daemon::session::EVICT_AFTER) (squatters, or stalled senders
+    /// when the table is full).
+    pub streams_evicted: AtomicU64,
     pub joints_refused: AtomicU64,
     pub messages_over_limit: AtomicU64,
     pub oversize_datagrams: AtomicU64,
     pub skeleton_changes: AtomicU64,
+    /// New skeletons for a koma stream sooner than a second after its last one, ignored.
+    pub skeleton_changes_refused: AtomicU64,
     pub output_dropped: AtomicU64,
+    /// Stream starts and ends an output's queue had no room for even in the slots kept for
+    /// them (counted in `output_dropped` too).
+    pub lifecycle_dropped: AtomicU64,
     pub output_errors: AtomicU64,
     pub datagrams_sent: AtomicU64,
     /// Held poses re-sent by every-frame VMC outputs while a stream sends nothing new.
@@ -64,6 +73,8 @@ pub struct Counters {
     pub web_pages: AtomicU64,
     pub web_sent: AtomicU64,
     pub web_dropped: AtomicU64,
+    /// Recordings closed because too many were open (their stream's end never came).
+    pub recordings_closed_early: AtomicU64,
     /// Where the daemon's time goes, ns: handling input datagrams (OSC decode and frame
     /// assembly, the pipeline included), the pipeline alone (stream cores), and the VMC
     /// outputs' encode-and-send.
@@ -102,11 +113,14 @@ impl Counters {
             streams_ended,
             streams_timed_out,
             streams_refused,
+            streams_evicted,
             joints_refused,
             messages_over_limit,
             oversize_datagrams,
             skeleton_changes,
+            skeleton_changes_refused,
             output_dropped,
+            lifecycle_dropped,
             output_errors,
             datagrams_sent,
             vmc_held_resends,
@@ -116,6 +130,7 @@ impl Counters {
             web_pages,
             web_sent,
             web_dropped,
+            recordings_closed_early,
             input_ns,
             pipeline_ns,
             vmc_out_ns
