@@ -55,6 +55,11 @@ def main():
     ap.add_argument("--timeout", type=float, default=20.0)
     ap.add_argument("--size", default="1280x800")
     a = ap.parse_args()
+    # The browser at the lowest priority: a test suite runs timing tests beside it.
+    try:
+        os.nice(19)
+    except OSError:
+        pass
 
     driver = shutil.which("chromedriver")
     browser = shutil.which("chromium") or shutil.which("chromium-browser")

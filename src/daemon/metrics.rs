@@ -73,6 +73,8 @@ pub struct Counters {
     pub web_pages: AtomicU64,
     pub web_sent: AtomicU64,
     pub web_dropped: AtomicU64,
+    /// WebSocket requests from another site's page, refused.
+    pub web_refused: AtomicU64,
     /// Recordings closed because too many were open (their stream's end never came).
     pub recordings_closed_early: AtomicU64,
     /// Where the daemon's time goes, ns: handling input datagrams (OSC decode and frame
@@ -130,6 +132,7 @@ impl Counters {
             web_pages,
             web_sent,
             web_dropped,
+            web_refused,
             recordings_closed_early,
             input_ns,
             pipeline_ns,

@@ -193,8 +193,35 @@ async fn viewer() -> impl IntoResponse {
     )
 }
 
-async fn ws(up: WebSocketUpgrade, State(app): State<App>) -> impl IntoResponse {
+async fn ws(
+    up: WebSocketUpgrade,
+    headers: axum::http::HeaderMap,
+    State(app): State<App>,
+) -> axum::response::Response {
+    if !same_origin(&headers) {
+        // Another site's script in the operator's browser must not read the capture.
+        app.counters.web_refused.fetch_add(1, Relaxed);
+        return (
+            axum::http::StatusCode::FORBIDDEN,
+            "the previs page's own origin only",
+        )
+            .into_response();
+    }
     up.on_upgrade(move |socket| page(socket, app))
+}
+
+/// Whether a WebSocket request comes from the page koma served (its `Origin` names the
+/// `Host` it asked), or from no browser page at all (no `Origin`).
+pub fn same_origin(headers: &axum::http::HeaderMap) -> bool {
+    let Some(origin) = headers.get(header::ORIGIN) else {
+        return true;
+    };
+    let host = headers.get(header::HOST).and_then(|h| h.to_str().ok());
+    let origin = origin.to_str().ok().and_then(|o| {
+        o.strip_prefix("http://")
+            .or_else(|| o.strip_prefix("https://"))
+    });
+    matches!((origin, host), (Some(o), Some(h)) if o.eq_ignore_ascii_case(h))
 }
 
 /// One open page: its queue to its socket, until either closes or the daemon stops.
@@ -228,5 +255,49 @@ async fn page(mut socket: WebSocket, app: App) {
                 break;
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use axum::http::HeaderMap;
+
+    fn headers(pairs: &[(header::HeaderName, &str)]) -> HeaderMap {
+        let mut h = HeaderMap::new();
+        for (k, v) in pairs {
+            h.insert(k.clone(), v.parse().unwrap());
+        }
+        h
+    }
+
+    #[test]
+    fn only_the_pages_own_origin_may_open_a_websocket() {
+        let host = (header::HOST, "127.0.0.1:39544");
+        assert!(same_origin(&headers(&[host.clone()])), "no browser page");
+        assert!(same_origin(&headers(&[
+            host.clone(),
+            (header::ORIGIN, "http://127.0.0.1:39544")
+        ])));
+        for other in ["http://evil.example", "http://127.0.0.1:8080", "null"] {
+            assert!(
+                !same_origin(&headers(&[host.clone(), (header::ORIGIN, other)])),
+                "{other}"
+            );
+        }
+        assert!(!same_origin(&headers(&[(header::ORIGIN, "http://x")])));
+    }
+
+    #[test]
+    fn urls_name_a_reachable_address() {
+        assert_eq!(
+            url("0.0.0.0:39544".parse().unwrap()),
+            "http://127.0.0.1:39544/"
+        );
+        assert_eq!(url("[::]:80".parse().unwrap()), "http://[::1]:80/");
+        assert_eq!(
+            url("192.168.1.5:39544".parse().unwrap()),
+            "http://192.168.1.5:39544/"
+        );
     }
 }

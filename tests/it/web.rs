@@ -20,6 +20,14 @@ use tokio_util::sync::CancellationToken;
 use crate::common::{bundled, have};
 use crate::daemon::{collect_drawings, config, in_process, udp};
 
+/// One browser at a time (each is heavy for a 2-core machine running timing tests beside it;
+/// tools/previs-check.py also runs it at the lowest priority).
+static BROWSER: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_browser() -> std::sync::MutexGuard<'static, ()> {
+    BROWSER.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn browser() -> bool {
     have("chromium", Command::new("chromium").arg("--version"))
         && have(
@@ -99,6 +107,7 @@ fn the_live_page_in_chromium_shows_the_replayed_stream() {
     if !browser() {
         return;
     }
+    let _one = one_browser();
     let dir = tempfile::tempdir().unwrap();
     let cfg = dir.path().join("koma.toml");
     std::fs::write(
@@ -161,6 +170,7 @@ fn a_baked_page_opened_from_disk_shows_the_take() {
     if !browser() {
         return;
     }
+    let _one = one_browser();
     let dir = tempfile::tempdir().unwrap();
     let page = dir.path().join("take.html");
     let out = Command::new(koma_bin())
@@ -373,6 +383,7 @@ fn a_100_hz_55_bone_vmc_stream_plays_in_the_page() {
     if !browser() {
         return;
     }
+    let _one = one_browser();
     let dir = tempfile::tempdir().unwrap();
     let cfg = dir.path().join("koma.toml");
     std::fs::write(
