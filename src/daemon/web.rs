@@ -274,7 +274,10 @@ mod tests {
     #[test]
     fn only_the_pages_own_origin_may_open_a_websocket() {
         let host = (header::HOST, "127.0.0.1:39544");
-        assert!(same_origin(&headers(std::slice::from_ref(&host))), "no browser page");
+        assert!(
+            same_origin(&headers(std::slice::from_ref(&host))),
+            "no browser page"
+        );
         assert!(same_origin(&headers(&[
             host.clone(),
             (header::ORIGIN, "http://127.0.0.1:39544")
