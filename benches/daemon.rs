@@ -358,7 +358,12 @@ async fn daemon_run(
     send: &str,
     workers: usize,
 ) -> (u64, u64, f64, Arc<Counters>, u64, u64) {
-    let input = daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap();
+    // The input's worker sockets bound together, as `koma run` binds them.
+    let mut group = daemon::workers::group(
+        daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap(),
+        daemon::workers::count(workers),
+    );
+    let input = group.remove(0);
     let target = input.local_addr().unwrap();
     let sink = UdpSocket::bind("127.0.0.1:0").await.unwrap();
     let cfg = Config::from_toml(&format!(
@@ -377,8 +382,10 @@ async fn daemon_run(
     let d = tokio::spawn(daemon::run_with(
         cfg,
         Sockets {
+            siblings: vec![group],
             inputs: vec![input],
             control: None,
+            web: None,
         },
         token.clone(),
         counters.clone(),

@@ -48,7 +48,7 @@ pub struct Counters {
     pub streams_timed_out: AtomicU64,
     pub streams_refused: AtomicU64,
     /// Streams that gave their slot to a newcomer after delivering no whole frame for
-    /// `EVICT_AFTER` (0.5 s; squatters, or stalled senders
+    /// `session::EVICT_AFTER` (squatters, or stalled senders
     /// when the table is full).
     pub streams_evicted: AtomicU64,
     pub joints_refused: AtomicU64,
@@ -71,6 +71,13 @@ pub struct Counters {
     pub control_applied: AtomicU64,
     pub control_rejected: AtomicU64,
     pub recorder_errors: AtomicU64,
+    /// Previs pages opened, messages sent to them, and messages a page could not take
+    /// (its queue full: dropped).
+    pub web_pages: AtomicU64,
+    pub web_sent: AtomicU64,
+    pub web_dropped: AtomicU64,
+    /// WebSocket requests from another site's page, refused.
+    pub web_refused: AtomicU64,
     /// Recordings closed because too many were open (their stream's end never came).
     pub recordings_closed_early: AtomicU64,
     /// Where the daemon's time goes, ns: handling input datagrams (OSC decode and frame
@@ -126,6 +133,10 @@ impl Counters {
             control_applied,
             control_rejected,
             recorder_errors,
+            web_pages,
+            web_sent,
+            web_dropped,
+            web_refused,
             recordings_closed_early,
             input_ns,
             pipeline_ns,

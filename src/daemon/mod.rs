@@ -11,6 +11,9 @@
 //!   the BVH recorder is a thread behind a crossbeam channel (file I/O blocks). A full queue
 //!   drops the event and counts it: a slow or dead output never stalls an input;
 //! - a control task for live parameter changes, broadcast to the input tasks;
+//! - the previs page: a [web output](sinks::web) behind a bounded queue like the others, and
+//!   its [server](web) (HTTP and a WebSocket per page, each page behind its own bounded
+//!   queue);
 //! - [`run`] takes already-bound sockets and a cancellation token, so tests bind port 0 and
 //!   pass them in; on cancel every stream is finished (pipelines flushed, recordings closed)
 //!   and every task drained before `run` returns.
@@ -19,7 +22,7 @@
 //! [`workers`] (an input's socket group and shared admission), [`metrics`] (counters),
 //! [`bus`] (events from inputs to outputs), [`input`] (one task per input socket),
 //! [`session`] (one stream's lifecycle), [`sinks`] (the outputs), [`control`] (the control
-//! task). This file binds the sockets and runs the whole.
+//! task), [`web`] (the previs page's server). This file binds the sockets and runs the whole.
 
 pub mod batch_io;
 pub mod bus;
@@ -30,6 +33,7 @@ pub mod metrics;
 pub mod session;
 pub mod sinks;
 mod toml_check;
+pub mod web;
 pub mod workers;
 
 use std::collections::HashMap;
@@ -52,11 +56,23 @@ use crate::daemon::sinks::jsonl::jsonl_output;
 use crate::daemon::sinks::local_for;
 use crate::daemon::sinks::recorder::recorder;
 use crate::daemon::sinks::vmc::vmc_sender;
+use crate::daemon::sinks::web::{web_output, WebView};
+use crate::daemon::web::Hub;
 
 /// Sockets bound before the daemon starts (tests bind port 0 and pass them in).
 pub struct Sockets {
+    /// One socket per configured input.
     pub inputs: Vec<std::net::UdpSocket>,
+    /// Per input (same order; missing or empty = none yet): the other sockets of its
+    /// `SO_REUSEPORT` group, bound together with it so that no datagram can arrive before the
+    /// group is whole (a sender whose first datagrams reached a smaller group could be hashed
+    /// to another worker afterwards, its stream split in two). [`bind`] fills it (`workers`
+    /// of each input); [`workers::group`] binds them for sockets bound elsewhere. An input
+    /// without siblings runs on one worker.
+    pub siblings: Vec<Vec<std::net::UdpSocket>>,
     pub control: Option<std::net::UdpSocket>,
+    /// The previs page's TCP listener (`None`: no page).
+    pub web: Option<std::net::TcpListener>,
 }
 
 /// Binds an input socket: non-blocking, a large receive buffer (8 MiB requested), and
@@ -79,11 +95,15 @@ fn bind_control(addr: SocketAddr) -> Result<std::net::UdpSocket> {
 /// Binds every socket the configuration names; warns about non-loopback binds.
 pub fn bind(cfg: &Config) -> Result<Sockets> {
     let mut inputs = Vec::new();
+    let mut siblings = Vec::new();
     for (i, inp) in cfg.inputs.iter().enumerate() {
         if !inp.bind.ip().is_loopback() {
             tracing::warn!(input = i, bind = %inp.bind, "input bound beyond loopback: any host that can reach it can drive koma");
         }
-        inputs.push(bind_udp(inp.bind).with_context(|| format!("inputs[{i}]"))?);
+        let first = bind_udp(inp.bind).with_context(|| format!("inputs[{i}]"))?;
+        let mut group = workers::group(first, workers::wanted(inp));
+        inputs.push(group.remove(0));
+        siblings.push(group);
     }
     let control = if cfg.control.enabled {
         if !cfg.control.bind.ip().is_loopback() {
@@ -93,7 +113,23 @@ pub fn bind(cfg: &Config) -> Result<Sockets> {
     } else {
         None
     };
-    Ok(Sockets { inputs, control })
+    let web = if cfg.web.enabled {
+        if !cfg.web.bind.ip().is_loopback() {
+            tracing::warn!(bind = %cfg.web.bind, "previs page bound beyond loopback: any host that can reach it can watch the streams");
+        }
+        Some(
+            web::bind_tcp(cfg.web.bind)
+                .context("web (the previs page; `[web] enabled = false` turns it off)")?,
+        )
+    } else {
+        None
+    };
+    Ok(Sockets {
+        inputs,
+        siblings,
+        control,
+        web,
+    })
 }
 
 /// Runs the daemon until `shutdown` is cancelled; returns its counters.
@@ -185,14 +221,41 @@ pub async fn run_with(
             }
         }
     }
+    // The previs page: an output of every input, and its server.
+    let mut web_out = None;
+    if let Some(listener) = sockets.web {
+        let hub = Arc::new(Hub::default());
+        let (tx, rx) = mpsc::channel(cfg.limits.queue.max(1024) + reserve);
+        let view = WebView {
+            grid_fps: pcfg.grid_fps,
+            delay_ms: pcfg.output_delay_s.unwrap_or(0.0) * 1e3,
+        };
+        tracker.spawn(web_output(rx, hub.clone(), counters.clone(), view));
+        tracker.spawn(web::serve(
+            listener,
+            hub,
+            counters.clone(),
+            shutdown.clone(),
+        ));
+        web_out = Some(OutHandle {
+            raw: true,
+            limited: true,
+            events: true,
+            analysis: true,
+            ..OutHandle::new(OutTx::Async(tx), reserve)
+        });
+    }
     let (ctl_tx, _) = broadcast::channel(64);
+    let mut siblings = sockets.siblings.into_iter();
     for (i, sock) in sockets.inputs.into_iter().enumerate() {
+        let bound_with = siblings.next().unwrap_or_default();
         // This input's streams go to the outputs that route from it.
         let routed: Vec<OutHandle> = outs
             .iter()
             .enumerate()
             .filter(|&(o, _)| cfg.routes(o, i))
             .map(|(_, h)| h.clone())
+            .chain(web_out.clone())
             .collect();
         let input = cfg.inputs.get(i).cloned().unwrap_or(Input {
             name: None,
@@ -203,7 +266,9 @@ pub async fn run_with(
         });
         // One task per socket of the input's SO_REUSEPORT group, each owning the streams of
         // the senders the kernel sends it; they share the admission count.
-        let group = workers::group(sock, workers::wanted(&input));
+        // The group as bound: growing it now could move a sender whose first datagrams are
+        // already queued to another worker (a socket passed in alone runs on one).
+        let group: Vec<std::net::UdpSocket> = std::iter::once(sock).chain(bound_with).collect();
         tracing::debug!(input = %input.bind, workers = group.len(), "receive workers");
         let admission = Arc::new(workers::Admission::default());
         let routed = Arc::new(routed);
@@ -243,6 +308,7 @@ pub async fn run_with(
     }
     drop(ctl_tx);
     drop(outs);
+    drop(web_out);
     tracker.close();
     tracker.wait().await;
     for t in threads {

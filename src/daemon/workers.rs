@@ -151,13 +151,19 @@ impl Admission {
 /// How many workers `input` asks for: koma inputs one (their streams are named by stream id,
 /// which senders on several addresses may share); VMC `workers`, 0 = one per core.
 pub(crate) fn wanted(input: &Input) -> usize {
-    match (input.kind, input.workers) {
-        (InputKind::KomaOsc, _) => 1,
-        (InputKind::Vmc, 0) => std::thread::available_parallelism()
-            .map_or(1, |n| n.get())
-            .min(MAX_WORKERS),
-        (InputKind::Vmc, n) => n.min(MAX_WORKERS),
+    match input.kind {
+        InputKind::KomaOsc => 1,
+        InputKind::Vmc => count(input.workers),
     }
+}
+
+/// A `workers` setting as a number of workers: 0 = one per core (at most [`MAX_WORKERS`]).
+pub fn count(workers: usize) -> usize {
+    match workers {
+        0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+        n => n,
+    }
+    .min(MAX_WORKERS)
 }
 
 /// Binds a non-blocking UDP socket with `SO_REUSEPORT` and a large receive buffer (8 MiB
@@ -185,7 +191,7 @@ fn reuseport_socket(addr: SocketAddr) -> std::io::Result<std::net::UdpSocket> {
 /// `first` and up to `n − 1` more sockets bound to its address in its `SO_REUSEPORT` group.
 /// A socket bound without `SO_REUSEPORT` (or a platform without it) gets no siblings: the
 /// input then runs on one worker, as before, and says so at debug level.
-pub(crate) fn group(first: std::net::UdpSocket, n: usize) -> Vec<std::net::UdpSocket> {
+pub fn group(first: std::net::UdpSocket, n: usize) -> Vec<std::net::UdpSocket> {
     let addr = match first.local_addr() {
         Ok(a) => a,
         Err(_) => return vec![first],

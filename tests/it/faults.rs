@@ -210,8 +210,10 @@ async fn limits_and_the_allowlist_hold() {
         daemon::run_with(
             cfg,
             Sockets {
+                siblings: Vec::new(),
                 inputs: vec![input, denied],
                 control: None,
+                web: None,
             },
             t,
             c2,
@@ -292,8 +294,10 @@ async fn squatters_cannot_keep_a_performer_out() {
         daemon::run_with(
             cfg,
             Sockets {
+                siblings: Vec::new(),
                 inputs: vec![input],
                 control: None,
+                web: None,
             },
             t,
             c2,

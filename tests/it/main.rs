@@ -17,3 +17,4 @@ mod retarget;
 mod robust;
 mod scale;
 mod stops;
+mod web;

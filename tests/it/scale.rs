@@ -17,6 +17,42 @@ fn udp() -> std::net::UdpSocket {
     daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap()
 }
 
+/// An input socket and its `n − 1` worker siblings, bound together (as `koma run` binds them).
+fn udp_group(n: usize) -> (std::net::UdpSocket, Vec<std::net::UdpSocket>) {
+    let mut g = daemon::workers::group(udp(), n);
+    assert_eq!(g.len(), n);
+    let first = g.remove(0);
+    (first, g)
+}
+
+/// The daemon on `input` and its worker `siblings`; cancel the token to stop it.
+async fn start_workers(
+    cfg: Config,
+    input: std::net::UdpSocket,
+    siblings: Vec<std::net::UdpSocket>,
+) -> (
+    tokio_util::sync::CancellationToken,
+    tokio::task::JoinHandle<std::sync::Arc<koma::daemon::metrics::Counters>>,
+) {
+    let token = tokio_util::sync::CancellationToken::new();
+    let t = token.clone();
+    let h = tokio::spawn(async move {
+        daemon::run(
+            cfg,
+            daemon::Sockets {
+                inputs: vec![input],
+                siblings: vec![siblings],
+                control: None,
+                web: None,
+            },
+            t,
+        )
+        .await
+        .unwrap()
+    });
+    (token, h)
+}
+
 fn config(text: &str) -> Config {
     Config::from_toml(text).unwrap_or_else(|e| panic!("{e}"))
 }
@@ -106,17 +142,17 @@ async fn output_send_errors_are_counted_and_answered() {
     assert_eq!(c.output_no_buffer.load(Relaxed), 0);
 }
 
-/// Forty VMC senders on an input with two workers: every frame of every admitted sender
+/// Forty VMC senders on an input with two workers (bound together): every frame of every admitted sender
 /// arrives, none lost or out of order (a sender's frames stay on one worker), and the
 /// stream limit holds for the input as a whole — 30 streams, not 30 per worker.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn workers_share_the_stream_limit_and_keep_each_sender_whole() {
-    let input = udp();
+    let (input, siblings) = udp_group(2);
     let target = input.local_addr().unwrap();
     let cfg = config(&format!(
         "[limits]\nmax_streams = 30\n[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\nworkers = 2\n"
     ));
-    let (token, handle) = start(cfg, vec![input], None).await;
+    let (token, handle) = start_workers(cfg, input, siblings).await;
     let senders: Vec<UdpSocket> = futures_join(40).await;
     let frames = 40;
     // Two frames from the first 30 senders (a frame is whole once the next begins), so
@@ -176,14 +212,15 @@ fn nginx() -> Option<std::path::PathBuf> {
 }
 
 /// The shipped scale-out example, `config/nginx-scale-out.conf`, run as written except for
-/// its ports: two koma instances behind nginx, 24 performers from 24 loopback addresses.
+/// its ports: two koma instances (two receive workers each) behind nginx, 24 performers from
+/// 24 loopback addresses.
 /// Every performer lands on exactly one instance (one stream there with all its frames, none
 /// split across the two), and both instances get performers.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn nginx_keeps_each_sender_on_one_instance() {
     let Some(nginx) = nginx() else { return };
     let dir = tempfile::tempdir().unwrap();
-    let (a, b) = (udp(), udp());
+    let ((a, a_more), (b, b_more)) = (udp_group(2), udp_group(2));
     let (pa, pb) = (a.local_addr().unwrap(), b.local_addr().unwrap());
     let listen = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     let front = listen.local_addr().unwrap();
@@ -221,8 +258,8 @@ async fn nginx_keeps_each_sender_on_one_instance() {
             "[limits]\nidle_timeout = \"30s\"\n[[inputs]]\ntype = \"vmc\"\nbind = \"{bind}\"\n"
         ))
     };
-    let (ta, ha) = start(cfg(pa), vec![a], None).await;
-    let (tb, hb) = start(cfg(pb), vec![b], None).await;
+    let (ta, ha) = start_workers(cfg(pa), a, a_more).await;
+    let (tb, hb) = start_workers(cfg(pb), b, b_more).await;
     // nginx is listening once a datagram to it is not refused: probe until then (bounded).
     let probe = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     probe.connect(front).unwrap();
@@ -296,4 +333,89 @@ impl Drop for KillOnDrop<'_> {
         let _ = self.0.kill();
         let _ = self.0.wait();
     }
+}
+
+/// Squatters (one bone message now and then, never a whole frame) fill the stream table of
+/// an input with two workers, all of them on worker 1; performers the kernel puts on worker 0
+/// (which holds no squatter to evict) take squatters' slots on worker 1 and keep them: every
+/// frame arrives. Which worker a sender lands on is found first by probing the group (the
+/// kernel's choice depends only on the addresses, and the group does not change).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn squatters_on_another_worker_give_way_to_a_performer() {
+    let (input, siblings) = udp_group(2);
+    let target = input.local_addr().unwrap();
+    // Senders sorted by the worker the kernel gives them.
+    let mut on: [Vec<std::net::UdpSocket>; 2] = [Vec::new(), Vec::new()];
+    let group = [&input, &siblings[0]];
+    while on[0].len() < 2 || on[1].len() < 8 {
+        let s = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        s.send_to(b"probe", target).unwrap();
+        let mut buf = [0u8; 8];
+        let deadline = std::time::Instant::now() + Duration::from_secs(5);
+        let w = loop {
+            assert!(std::time::Instant::now() < deadline, "probe lost");
+            if let Some(w) = (0..2).find(|&w| group[w].recv_from(&mut buf).is_ok()) {
+                break w;
+            }
+        };
+        on[w].push(s);
+    }
+    let [performers, squatters] = on;
+    let squatters: Vec<UdpSocket> = squatters
+        .into_iter()
+        .take(8)
+        .map(|s| {
+            s.set_nonblocking(true).unwrap();
+            UdpSocket::from_std(s).unwrap()
+        })
+        .collect();
+    let performers: Vec<UdpSocket> = performers
+        .into_iter()
+        .take(2)
+        .map(|s| {
+            s.set_nonblocking(true).unwrap();
+            UdpSocket::from_std(s).unwrap()
+        })
+        .collect();
+    let cfg = config(&format!(
+        "[limits]\nmax_streams = 8\n[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n"
+    ));
+    let (token, handle) = start_workers(cfg, input, siblings).await;
+    let lone = rosc::encoder::encode(&rosc::OscPacket::Message(rosc::OscMessage {
+        addr: "/VMC/Ext/Bone/Pos".into(),
+        args: std::iter::once(rosc::OscType::String("Hips".into()))
+            .chain([0.0f32, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0].map(rosc::OscType::Float))
+            .collect(),
+    }))
+    .unwrap();
+    for s in &squatters {
+        s.send_to(&lone, target).await.unwrap();
+    }
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let frames = 60;
+    let mut interval = tokio::time::interval(Duration::from_millis(10));
+    for f in 0..frames {
+        interval.tick().await;
+        for p in &performers {
+            for d in vmc_frame(3, f) {
+                p.send_to(&d, target).await.unwrap();
+            }
+        }
+        if f % 5 == 0 {
+            for s in &squatters {
+                s.send_to(&lone, target).await.unwrap();
+            }
+        }
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    token.cancel();
+    let c = handle.await.unwrap();
+    assert_eq!(
+        c.frames_in.load(Relaxed),
+        2 * frames as u64,
+        "{:?}",
+        c.snapshot()
+    );
+    assert_eq!(c.streams_started.load(Relaxed), 2);
+    assert!(c.streams_evicted.load(Relaxed) >= 2);
 }
