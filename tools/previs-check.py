@@ -8,7 +8,8 @@ HTTP and JSON, standard library only) and reports what the page shows.
 Waits until #koma-status names the stream and says at least N frames drawn (or --seconds
 have passed, when given: then it also reads the page's frame rate over that time), saves a
 screenshot, and prints one JSON object: status, drawn, fps, frames (requestAnimationFrame
-frames counted by the page), elapsed_s. Exit status 1 when the page never showed the
+frames counted by the page), streams (the selector's entries), scrub (the offline slider's
+frame, null live), elapsed_s. Exit status 1 when the page never showed the
 stream, 2 when chromedriver or chromium cannot be started. Used by tests/it/web.rs and to
 take the README's screenshot.
 """
@@ -102,8 +103,11 @@ def main():
             return call(base, "POST", s + "/execute/sync", {"script": """
                 const st = document.getElementById('koma-status');
                 const fe = document.getElementById('koma-fps');
+                const tm = document.getElementById('koma-time');
                 return {status: st ? st.textContent : '', drawn: st ? Number(st.dataset.drawn || 0) : 0,
-                        frames: fe ? Number(fe.dataset.frames || 0) : 0};
+                        frames: fe ? Number(fe.dataset.frames || 0) : 0,
+                        streams: Array.from(document.querySelectorAll('#koma-stream option')).map((o) => o.textContent),
+                        scrub: tm && !document.getElementById('koma-scrub').hidden ? Number(tm.value) : null};
             """, "args": []})["value"]
 
         shown = None
@@ -127,6 +131,7 @@ def main():
                 f.write(base64.b64decode(png))
         last = shown or read()
         print(json.dumps({"status": last["status"], "drawn": last["drawn"], "frames": last["frames"],
+                          "streams": last["streams"], "scrub": last["scrub"],
                           "fps": fps, "shown": shown is not None,
                           "elapsed_s": round(time.monotonic() - t0, 3)}))
         return 0 if shown is not None else 1

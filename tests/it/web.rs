@@ -146,9 +146,42 @@ fn the_live_page_in_chromium_shows_the_replayed_stream() {
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
+    // A second performer, once the first has started (the page shows the first stream it
+    // hears of): the selector lists both.
+    while !log.contains("stream started") {
+        let mut line = String::new();
+        assert!(err.read_line(&mut line).unwrap() > 0, "{log}");
+        log.push_str(&line);
+    }
+    let mut rep2 = Command::new(koma_bin())
+        .arg("replay")
+        .arg(bundled())
+        .args([
+            "--loop",
+            "--stream",
+            "second",
+            "--to",
+            input.as_deref().unwrap(),
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
     let (v, shot) = check_page(url.as_deref().unwrap(), "cmu_131_01", 60, dir.path());
-    let _ = rep.kill();
-    rep.wait().unwrap();
+    for r in [&mut rep, &mut rep2] {
+        let _ = r.kill();
+        r.wait().unwrap();
+    }
+    let streams: Vec<&str> = v["streams"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s.as_str().unwrap())
+        .collect();
+    assert!(
+        streams.contains(&"cmu_131_01") && streams.contains(&"second"),
+        "{streams:?}"
+    );
     assert_status(&v, "cmu_131_01", 60);
     assert_screenshot_shows_both_figures(&shot);
     unsafe { libc::kill(run.id() as i32, libc::SIGINT) };
@@ -199,6 +232,8 @@ fn a_baked_page_opened_from_disk_shows_the_take() {
         v["status"].as_str().unwrap().contains("994 frames in"),
         "{v}"
     );
+    // It plays from the start on opening: the slider has moved on.
+    assert!(v["scrub"].as_u64().unwrap() > 0, "{v}");
     assert_screenshot_shows_both_figures(&shot);
 }
 
