@@ -165,6 +165,12 @@ fn demo_runs_from_any_folder_and_leaves_its_results() {
         .get_output()
         .clone();
     let text = String::from_utf8_lossy(&out.stdout);
+    // The previs page's address (issue 17): 39544, or a free port when that is taken.
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("the previs page is at http://127.0.0.1:"),
+        "{err}"
+    );
     // Every file it leaves is in its "wrote:" list, the source copy too (issue 14, item 20).
     let exe = assert_cmd::cargo::cargo_bin("koma");
     assert!(

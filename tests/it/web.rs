@@ -539,3 +539,35 @@ fn a_100_hz_55_bone_vmc_stream_plays_in_the_page() {
         100.0 * with
     );
 }
+
+#[test]
+fn a_page_bound_beyond_loopback_is_warned_about() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("koma.toml");
+    std::fs::write(
+        &cfg,
+        "[control]\nenabled = false\n[web]\nbind = \"0.0.0.0:0\"\n[[inputs]]\ntype = \"koma\"\nbind = \"127.0.0.1:0\"\n[[outputs]]\ntype = \"events\"\ntarget = \"127.0.0.1:9\"\n",
+    )
+    .unwrap();
+    let mut run = Command::new(koma_bin())
+        .args(["run", "--config"])
+        .arg(&cfg)
+        .env("KOMA_LOG", "info")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut err = BufReader::new(run.stderr.take().unwrap());
+    let mut log = String::new();
+    while !log.contains("previs page at") {
+        let mut line = String::new();
+        assert!(err.read_line(&mut line).unwrap() > 0, "{log}");
+        log.push_str(&line);
+    }
+    unsafe { libc::kill(run.id() as i32, libc::SIGINT) };
+    err.read_to_string(&mut log).unwrap();
+    run.wait().unwrap();
+    assert!(log.contains("previs page bound beyond loopback"), "{log}");
+    // An unspecified bind is shown as an address a browser on this machine can open.
+    assert!(log.contains("previs page at http://127.0.0.1:"), "{log}");
+}
