@@ -14,6 +14,7 @@
 
   const streams = new Map();
   let current = null;
+  let chosen = false; // the operator picked a stream
   let offline = false;
   let playing = true;
   let playFrom = null; // offline playback: [performance.now(), frame]
@@ -32,7 +33,9 @@
       streams.set(m.id, newStream(m));
       offline = offline || m.offline;
       const c = streams.get(current);
-      if (current === null || !c || c.ended) current = m.id;
+      // Until someone chooses, the page shows the first stream that started (the lowest
+      // number) that is still playing.
+      if (current === null || !c || c.ended || (!chosen && m.id < current)) current = m.id;
       refreshSelector();
     } else if (m.type === 'end') {
       const s = streams.get(m.id);
@@ -84,7 +87,7 @@
   function refreshSelector() {
     const sel = $('koma-stream');
     sel.innerHTML = '';
-    for (const [id, s] of streams) {
+    for (const [id, s] of [...streams].sort((a, b) => a[0] - b[0])) {
       const o = document.createElement('option');
       o.value = id;
       o.textContent = s.info.name + (s.ended ? ' (ended)' : '');
@@ -96,6 +99,7 @@
   }
   $('koma-stream').addEventListener('change', (e) => {
     current = Number(e.target.value);
+    chosen = true;
     const s = streams.get(current);
     if (offline && s) setupScrub(s);
   });

@@ -3,7 +3,7 @@
 //! it without waiting — a full queue drops the event and counts it, so a slow or dead output
 //! never stalls an input.
 
-use std::sync::atomic::Ordering::Relaxed;
+use std::sync::atomic::{AtomicBool, Ordering::Relaxed};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -98,6 +98,9 @@ pub(crate) struct OutHandle {
     pub(crate) limited: bool,
     /// Walls and part speeds (the previs page).
     pub(crate) analysis: bool,
+    /// Raw frames and analysis only while this is set (the previs page: while a page is
+    /// open), so nothing is copied or computed for nobody; `None`: always.
+    pub(crate) gate: Option<Arc<AtomicBool>>,
     /// Queue slots only stream starts and ends may take: the queue's capacity is what the
     /// other events may fill plus this.
     pub(crate) reserve: usize,
@@ -117,7 +120,21 @@ impl OutHandle {
             raw: false,
             limited: false,
             analysis: false,
+            gate: None,
         }
+    }
+
+    /// Whether its gate (if any) is open.
+    fn open(&self) -> bool {
+        self.gate.as_ref().is_none_or(|g| g.load(Relaxed))
+    }
+
+    fn takes_raw(&self) -> bool {
+        self.raw && self.open()
+    }
+
+    fn takes_analysis(&self) -> bool {
+        self.analysis && self.open()
     }
 }
 
@@ -141,24 +158,24 @@ impl Bus {
 
     /// Whether any output records the raw input frames (they are copied only then).
     pub(crate) fn wants_raw(&self) -> bool {
-        self.outs.iter().any(|o| o.raw)
+        self.outs.iter().any(|o| o.takes_raw())
     }
 
     /// Whether any output shows walls and part speeds (they are computed only then).
     pub(crate) fn wants_analysis(&self) -> bool {
-        self.outs.iter().any(|o| o.analysis)
+        self.outs.iter().any(|o| o.takes_analysis())
     }
 }
 
 pub(crate) fn send_out(outs: &[OutHandle], counters: &Counters, ev: OutEvent) {
     let wants = |o: &OutHandle| match &ev {
         OutEvent::StreamStart { .. } | OutEvent::StreamEnd { .. } => true,
-        OutEvent::Raw { .. } => o.raw,
+        OutEvent::Raw { .. } => o.takes_raw(),
         OutEvent::Limited { changed, .. } => {
             (o.poses && (*changed || !o.changes_only)) || o.limited
         }
         OutEvent::Drawing { .. } | OutEvent::Key { .. } => o.events,
-        OutEvent::Wall { .. } | OutEvent::Speeds { .. } => o.analysis,
+        OutEvent::Wall { .. } | OutEvent::Speeds { .. } => o.takes_analysis(),
         OutEvent::Passthrough { .. } => o.passthrough,
     };
     // Stream starts and ends may use the slots kept for them; nothing else may.
@@ -256,5 +273,33 @@ mod tests {
                 .count();
             assert_eq!((got.len(), ends), (11, 3));
         }
+    }
+
+    /// The previs page's output takes raw frames and analysis only while a page is open.
+    #[test]
+    fn a_closed_gate_keeps_raw_frames_and_analysis_back() {
+        let (tx, mut rx) = mpsc::channel(64);
+        let gate = Arc::new(AtomicBool::new(false));
+        let bus = Bus {
+            outs: Arc::new(vec![OutHandle {
+                raw: true,
+                analysis: true,
+                gate: Some(gate.clone()),
+                ..OutHandle::new(OutTx::Async(tx), 4)
+            }]),
+            counters: Arc::new(Counters::default()),
+        };
+        let raw = || OutEvent::Raw {
+            stream: Arc::from("s"),
+            frame: 0,
+            values: Arc::from(vec![0.0]),
+        };
+        assert!(!bus.wants_raw() && !bus.wants_analysis());
+        bus.send(raw());
+        assert!(rx.try_recv().is_err());
+        gate.store(true, Relaxed);
+        assert!(bus.wants_raw() && bus.wants_analysis());
+        bus.send(raw());
+        assert!(matches!(rx.try_recv(), Ok(OutEvent::Raw { .. })));
     }
 }

@@ -209,6 +209,7 @@ pub async fn run_with(
             delay_ms: pcfg.output_delay_s.unwrap_or(0.0) * 1e3,
         };
         tracker.spawn(web_output(rx, hub.clone(), counters.clone(), view));
+        let gate = hub.gate();
         tracker.spawn(web::serve(
             listener,
             hub,
@@ -220,6 +221,7 @@ pub async fn run_with(
             limited: true,
             events: true,
             analysis: true,
+            gate: Some(gate),
             ..OutHandle::new(OutTx::Async(tx), reserve)
         });
     }

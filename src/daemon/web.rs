@@ -9,7 +9,7 @@
 //! is read only to see it close.
 
 use std::collections::BTreeMap;
-use std::sync::atomic::Ordering::Relaxed;
+use std::sync::atomic::{AtomicBool, Ordering::Relaxed};
 use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result};
@@ -39,6 +39,9 @@ pub const SEND_BUFFER_BYTES: usize = 16 << 10;
 #[derive(Default)]
 pub struct Hub {
     inner: Mutex<HubInner>,
+    /// Whether any page is open: the web output's gate on the bus (raw frames and analysis
+    /// are sent to it only then).
+    open: Arc<AtomicBool>,
 }
 
 #[derive(Default)]
@@ -74,7 +77,14 @@ impl Hub {
 
     /// Whether any page is open (the web output skips building messages otherwise).
     pub fn has_pages(&self) -> bool {
-        !self.inner.lock().expect("hub lock").pages.is_empty()
+        let open = !self.inner.lock().expect("hub lock").pages.is_empty();
+        self.open.store(open, Relaxed);
+        open
+    }
+
+    /// Set while a page is open (as of the web output's last tick, or a page opening).
+    pub fn gate(&self) -> Arc<AtomicBool> {
+        self.open.clone()
     }
 
     /// A new page: its queue, with the playing streams' descriptions already in it.
@@ -86,6 +96,7 @@ impl Hub {
             let _ = tx.try_send(m.clone());
         }
         h.pages.push(tx);
+        self.open.store(true, Relaxed);
         rx
     }
 }

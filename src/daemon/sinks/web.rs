@@ -7,7 +7,8 @@
 //! tick (with the raw pose of the same source frame) is encoded, whatever the stream's rate;
 //! the strip's data (speeds, events) is sent whole, it is small. Forward kinematics and JSON
 //! are done here, at the tick rate, never on the input's path; with no page open nothing is
-//! encoded at all.
+//! encoded at all, and the bus sends this output no raw frames or speeds (its gate, set by
+//! the [hub](crate::daemon::web::Hub)), so the inputs copy and compute nothing for it.
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::Ordering::Relaxed;
@@ -29,9 +30,10 @@ use crate::protocol::previs::{
 pub const TICKS_PER_S: f64 = 60.0;
 /// How often the live figures go out.
 const STATS_EVERY: Duration = Duration::from_millis(500);
-/// Raw frames kept to pair with the limited frame of the same source time, seconds (the
-/// limited side is D plus the pipeline's latency behind).
-const RAW_KEEP_S: f64 = 4.0;
+/// Raw frames kept to pair with the limited frame of the same source time, at most, seconds
+/// (the limited side is D plus the pipeline's latency behind; frames older than the newest
+/// limited one are let go at once, and with no page open only the newest is kept).
+const RAW_KEEP_S: f64 = 2.0;
 
 /// What the page is told of the pipeline (as the daemon started; live changes to D are not
 /// followed).
@@ -78,14 +80,16 @@ pub(crate) async fn web_output(
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut pose = Pose::default();
     let mut pos: Vec<DVec3> = Vec::new();
+    // Whether a page is open, as of the last tick.
+    let mut pages = hub.has_pages();
     loop {
         tokio::select! {
             ev = rx.recv() => match ev {
-                Some(ev) => take(ev, &mut streams, &mut next_id, &hub, &counters, view),
+                Some(ev) => take(ev, &mut streams, &mut next_id, &hub, &counters, view, pages),
                 None => break,
             },
             _ = tick.tick() => {
-                let pages = hub.has_pages();
+                pages = hub.has_pages();
                 for s in streams.values_mut() {
                     if let Some(msg) = tick_of(s, pages, &counters, view, &mut pose, &mut pos) {
                         hub.publish(msg, &counters);
@@ -106,6 +110,7 @@ fn take(
     hub: &Hub,
     counters: &Counters,
     view: WebView,
+    pages: bool,
 ) {
     match ev {
         OutEvent::StreamStart {
@@ -170,7 +175,11 @@ fn take(
                 hub.stream_started(s.id, previs::stream_message(&info), counters);
             }
             s.frames_in = s.frames_in.max(frame as u64 + 1);
-            let keep = ((RAW_KEEP_S / s.frame_time) as usize).max(64);
+            let keep = if pages {
+                ((RAW_KEEP_S / s.frame_time) as usize).max(64)
+            } else {
+                1
+            };
             while s.raw.len() >= keep {
                 s.raw.pop_front();
             }
@@ -184,6 +193,10 @@ fn take(
             ..
         } => {
             if let Some(s) = streams.get_mut(&stream) {
+                // Limited frames come in order: older raw frames are not needed again.
+                while s.raw.len() > 1 && s.raw.front().is_some_and(|r| r.0 < frame) {
+                    s.raw.pop_front();
+                }
                 s.lim = Some((frame, values));
                 s.lim_new = true;
             }
