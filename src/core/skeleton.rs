@@ -322,13 +322,18 @@ pub fn joint_transform(j: &Joint, v: &[f64]) -> (DVec3, DQuat) {
     (t, r)
 }
 
+/// How far a quaternion's squared length may be from 1 and still count as unit, kept as
+/// received: an f32 rounding of a unit quaternion is within 1.2e-7 (4 components, half an
+/// ULP each), a sender's own f32 normalisation within a few times that.
+pub const UNIT_QUAT_TOLERANCE: f64 = 1e-6;
+
 /// A received quaternion as a unit one: kept exactly when it is unit to f32 precision (as
 /// senders send them), normalised otherwise; zero or non-finite is the rest pose.
 #[inline]
 fn unit_quat(x: f64, y: f64, z: f64, w: f64) -> DQuat {
     let q = DQuat::from_xyzw(x, y, z, w);
     let len2 = q.length_squared();
-    if (len2 - 1.0).abs() < 1e-6 {
+    if (len2 - 1.0).abs() < UNIT_QUAT_TOLERANCE {
         q
     } else if len2 > 1e-12 && len2.is_finite() {
         q * (1.0 / len2.sqrt())

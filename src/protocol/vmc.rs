@@ -16,7 +16,7 @@ use std::collections::HashMap;
 
 use glam::{Quat, Vec3};
 
-use crate::core::skeleton::{Joint, Skeleton, POSITION_QUAT};
+use crate::core::skeleton::{Joint, Skeleton, POSITION_QUAT, UNIT_QUAT_TOLERANCE};
 use crate::protocol::osc::{walk_limited, Element, Message, Writer};
 
 pub const ROOT_POS: &str = "/VMC/Ext/Root/Pos";
@@ -145,16 +145,26 @@ impl Assembler {
         }
     }
 
+    /// A bone's position and rotation as received. A quaternion that is unit to f32
+    /// precision (as senders send them) is kept bit for bit, so a key drawing sent on shows
+    /// exactly the received values; only one visibly off unit is normalised. (Dividing every
+    /// quaternion by its f32 length moved about a quarter of the components by one ULP.)
     fn transform(f: [f32; 7]) -> Option<(Vec3, Quat)> {
         if !f.iter().all(|v| v.is_finite()) {
             return None;
         }
         let q = Quat::from_xyzw(f[3], f[4], f[5], f[6]);
-        let len = q.length();
-        if !(len > 1e-6 && len.is_finite()) || f[..3].iter().any(|v| v.abs() > 1e6) {
+        // In f64, so the test itself adds no rounding.
+        let len2: f64 = f[3..].iter().map(|&v| v as f64 * v as f64).sum();
+        if !(len2 > 1e-12 && len2.is_finite()) || f[..3].iter().any(|v| v.abs() > 1e6) {
             return None;
         }
-        Some((Vec3::new(f[0], f[1], f[2]), q / len))
+        let q = if (len2 - 1.0).abs() < UNIT_QUAT_TOLERANCE {
+            q
+        } else {
+            q / (len2.sqrt() as f32)
+        };
+        Some((Vec3::new(f[0], f[1], f[2]), q))
     }
 
     /// Handles one message of this sender; `on_frame` sees the assembled frame whenever one
@@ -447,6 +457,46 @@ mod tests {
         let m = crate::protocol::osc::parse_message(&buf).unwrap();
         assert_eq!(a.message(&m, &mut |_| {}), Handled::Transform);
         assert_eq!(a.names.len(), 2);
+    }
+
+    /// Issue 13, item 7: a sender's unit quaternions (rounded to f32 from f64, as any
+    /// sender's are) are kept bit for bit, positions too; one visibly off unit is normalised.
+    #[test]
+    fn received_transforms_are_kept_bit_for_bit() {
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        };
+        let (mut kept, mut would_move) = (0, 0);
+        for _ in 0..2000 {
+            let q = glam::DQuat::from_xyzw(next(), next(), next(), next()).normalize();
+            let f = [
+                next() as f32,
+                next() as f32 * 2.0,
+                next() as f32,
+                q.x as f32,
+                q.y as f32,
+                q.z as f32,
+                q.w as f32,
+            ];
+            let (p, r) = Assembler::transform(f).unwrap();
+            let got = [p.x, p.y, p.z, r.x, r.y, r.z, r.w];
+            assert_eq!(got.map(f32::to_bits), f.map(f32::to_bits), "{f:?}");
+            kept += 1;
+            // What the division by the f32 length did to the same values.
+            let old = Quat::from_xyzw(f[3], f[4], f[5], f[6]);
+            let old = old / old.length();
+            would_move += (old.to_array() != [f[3], f[4], f[5], f[6]]) as usize;
+        }
+        assert_eq!(kept, 2000);
+        assert!(would_move > 200, "the sample exercises the old loss: {would_move}");
+        // Far from unit (a sloppy sender): normalised.
+        let (_, r) = Assembler::transform([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 2.0]).unwrap();
+        assert_eq!(r, Quat::IDENTITY);
+        assert!(Assembler::transform([0.0; 7]).is_none());
     }
 
     /// Arrivals jittered by up to ±2 ms (and one 6 ms late) at 30, 100 and 120 fps read as
