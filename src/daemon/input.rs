@@ -451,14 +451,18 @@ impl InputTask {
             .map(|(k, _)| k.clone())
             .collect();
         for id in idle {
-            self.bus.counters.streams_timed_out.fetch_add(1, Relaxed);
-            self.end_stream(&id, "idle timeout");
+            // Only a stream that started can time out: a sender of pass-through alone (blend
+            // shapes, no bones) never started one, so it neither ends nor times out.
+            if self.end_stream(&id, "idle timeout") {
+                self.bus.counters.streams_timed_out.fetch_add(1, Relaxed);
+            }
         }
     }
 
-    fn end_stream(&mut self, id: &str, reason: &'static str) {
+    /// Ends a stream; whether it had started (and so counts as ended).
+    fn end_stream(&mut self, id: &str, reason: &'static str) -> bool {
         let Some(mut s) = self.streams.remove(id) else {
-            return;
+            return false;
         };
         if let SenderState::Vmc { asm, .. } = &mut s.sender {
             let mut frame = None;
@@ -479,7 +483,8 @@ impl InputTask {
             }
         }
         finish_core(&mut s, &self.bus);
-        if s.core.is_some() || s.frames_in > 0 {
+        let started = s.core.is_some();
+        if started {
             self.bus.counters.streams_ended.fetch_add(1, Relaxed);
             self.bus.send(OutEvent::StreamEnd {
                 stream: s.id.clone(),
@@ -487,6 +492,7 @@ impl InputTask {
             });
         }
         tracing::info!(stream = %s.id, reason, frames_in = s.frames_in, drawings_out = s.drawings, "stream ended");
+        started
     }
 
     fn control(&mut self, c: ControlCmd) {

@@ -216,6 +216,8 @@ pub(crate) fn vmc_frame(
         // New bones appeared: a new skeleton for this stream.
         bus.counters.skeleton_changes.fetch_add(1, Relaxed);
         finish_core(s, bus);
+        // Ended as it was started, so started = ended + streams running.
+        bus.counters.streams_ended.fetch_add(1, Relaxed);
         bus.send(OutEvent::StreamEnd {
             stream: s.id.clone(),
             reason: "skeleton changed",

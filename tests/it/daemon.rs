@@ -20,7 +20,7 @@ use crate::common::{bundled, start};
 
 /// An input socket as the daemon binds its own: port 0, a receive buffer that holds a whole
 /// take, so a test never depends on the scheduler draining it in time.
-fn udp() -> std::net::UdpSocket {
+pub(crate) fn udp() -> std::net::UdpSocket {
     daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap()
 }
 
@@ -72,7 +72,7 @@ async fn collect_drawings(sock: &UdpSocket, stream: &str) -> Vec<(String, u64, S
 }
 
 /// One OSC message, encoded.
-fn osc(addr: &str, args: Vec<rosc::OscType>) -> Vec<u8> {
+pub(crate) fn osc(addr: &str, args: Vec<rosc::OscType>) -> Vec<u8> {
     rosc::encoder::encode(&rosc::OscPacket::Message(rosc::OscMessage {
         addr: addr.into(),
         args,
@@ -81,7 +81,7 @@ fn osc(addr: &str, args: Vec<rosc::OscType>) -> Vec<u8> {
 }
 
 /// Asks the control port for `/koma/status`: the reply's counters by name.
-async fn status(ctl: &UdpSocket, control: SocketAddr) -> std::collections::HashMap<String, i64> {
+pub(crate) async fn status(ctl: &UdpSocket, control: SocketAddr) -> std::collections::HashMap<String, i64> {
     ctl.send_to(&osc("/koma/status", vec![]), control)
         .await
         .unwrap();
@@ -102,7 +102,7 @@ async fn status(ctl: &UdpSocket, control: SocketAddr) -> std::collections::HashM
         .collect()
 }
 
-fn config(text: &str) -> Config {
+pub(crate) fn config(text: &str) -> Config {
     Config::from_toml(text).unwrap_or_else(|e| panic!("{e}"))
 }
 
