@@ -182,6 +182,10 @@ pub struct Retarget {
     pub family: String,
     scale: f64,
     hips: usize,
+    /// Per mapped bone, its local position in the T-pose (metres, Unity axes): the rest
+    /// offset from its nearest mapped ancestor, turned as that ancestor's rest correction
+    /// turns it (so it lies along the T-pose directions the rotations are relative to).
+    rest_local: Vec<Vec3>,
 }
 
 impl Retarget {
@@ -297,7 +301,21 @@ impl Retarget {
         };
         let leg_len = leg("LeftUpperLeg", "LeftLowerLeg") + leg("LeftLowerLeg", "LeftFoot");
         let scale = if leg_len > 1e-9 { 0.85 / leg_len } else { 0.01 };
+        // A receiver that applies bone positions (EVMC4U's BonePositionSynchronize, on by
+        // default) sets each bone's local position: the T-pose offset from its parent bone,
+        // whose rest rotation is the identity (a normalised humanoid), so in Unity's axes.
+        let rest_local = bones
+            .iter()
+            .map(|b| match b.2 {
+                Some(p) => {
+                    let (pj, c) = (bones[p].0, bones[p].3);
+                    (c * mirror_v(rest[b.0] - rest[pj]) * scale).as_vec3()
+                }
+                None => Vec3::ZERO,
+            })
+            .collect();
         Ok(Retarget {
+            rest_local,
             hips: bones[hips_slot].0,
             bones,
             unmapped,
@@ -311,7 +329,9 @@ impl Retarget {
         self.bones.iter().map(|b| b.1.as_str())
     }
 
-    /// Converts one pose: (hips position in metres, local rotation per mapped bone).
+    /// Converts one pose: per mapped bone its local position (the hips: where they are,
+    /// in metres; the others: their T-pose offset from the parent bone, in metres) and its
+    /// local rotation.
     pub fn convert(
         &self,
         sk: &Skeleton,
@@ -352,7 +372,7 @@ impl Retarget {
             pos_out.push(if b.0 == self.hips {
                 (mirror_v(world_p[b.0]) * self.scale).as_vec3()
             } else {
-                Vec3::ZERO
+                self.rest_local[k]
             });
         }
     }

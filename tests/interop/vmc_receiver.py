@@ -32,7 +32,7 @@ while True:
             max_norm_err = max(max_norm_err, abs(n - 1.0))
             if not all(math.isfinite(v) for v in (px, py, pz, qx, qy, qz, qw)):
                 problems.append("non-finite value")
-            current[-1] = (m.address, name)
+            current[-1] = (m.address, name, (px, py, pz))
         if m.address == "/VMC/Ext/OK":
             frames.append(current)
             current = []
@@ -43,6 +43,8 @@ summary = {
     "root_first": all(isinstance(f[0], tuple) and f[0][0] == "/VMC/Ext/Root/Pos" for f in frames),
     "t_then_ok_last": all(f[-2:] == ["/VMC/Ext/T", "/VMC/Ext/OK"] for f in frames),
     "bone_names": [a[1] for a in first if isinstance(a, tuple) and a[0] == "/VMC/Ext/Bone/Pos"],
+    # The first frame's bone local positions, by name.
+    "bone_positions": {a[1]: a[2] for a in first if isinstance(a, tuple) and a[0] == "/VMC/Ext/Bone/Pos"},
     "max_quat_norm_error": max_norm_err,
     "problems": sorted(set(problems)),
 }

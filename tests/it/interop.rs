@@ -171,6 +171,23 @@ fn koma_replay_as_vmc_reads_back_in_python_osc_with_unity_bones() {
         assert!(names.contains(&n), "{n} not in {names:?}");
     }
     assert_eq!(summary["t_then_ok_last"], true);
+    // Every bone but the hips carries its rest offset from its parent bone in metres (it was
+    // (0,0,0), which collapses an avatar in a receiver that applies bone positions): the
+    // lower leg hangs below the upper leg, the forearm lies along −X from the left upper arm.
+    let at = |n: &str| -> Vec<f64> {
+        summary["bone_positions"][n]
+            .as_array()
+            .unwrap_or_else(|| panic!("{n}: {summary}"))
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect()
+    };
+    let shin = at("LeftLowerLeg");
+    assert!(shin[1] < -0.2 && shin[0].abs() < 0.05, "{shin:?}");
+    let forearm = at("LeftLowerArm");
+    assert!(forearm[0] < -0.1 && forearm[1].abs() < 0.05, "{forearm:?}");
+    let head = at("Head");
+    assert!(head[1] > 0.02, "{head:?}");
 }
 
 #[test]

@@ -120,6 +120,45 @@ fn bones_point_where_the_capture_points_them_in_unity_space() {
                 assert!(deg < 5.0, "{file} frame {f} {a}: {deg:.1}° off");
             }
             assert!(pos[0].is_finite());
+            // Issue 13, item 7: every bone carries its rest offset (it was (0,0,0) for all
+            // but the hips, which collapses an avatar in a receiver that applies bone
+            // positions). A receiver's forward kinematics from the sent local positions and
+            // rotations puts each bone where the capture has it, in metres.
+            let mut at = vec![Vec3::ZERO; names.len()];
+            for i in 0..names.len() {
+                at[i] = match parents[i] {
+                    Some(p) => at[p] + w[p] * pos[i],
+                    None => pos[i],
+                };
+            }
+            // (A joint at its parent's place, as CMU's spine at the hips, is at (0,0,0).)
+            let placed = pos.iter().skip(1).filter(|p| p.length() > 0.01).count();
+            assert!(placed * 10 >= (names.len() - 1) * 8, "{file}: {pos:?}");
+            let at_of = |u: &str| at[names.iter().position(|n| *n == u).unwrap()];
+            for (a, b) in [
+                ("Hips", "Spine"),
+                ("LeftUpperArm", "LeftLowerArm"),
+                ("RightLowerArm", "RightHand"),
+                ("LeftUpperLeg", "LeftLowerLeg"),
+                ("RightLowerLeg", "RightFoot"),
+                ("LeftFoot", "LeftToes"),
+            ] {
+                if !names.contains(&b) {
+                    continue;
+                }
+                let d = world[joint_of(b)] - world[joint_of(a)];
+                if d.length() < 1e-6 {
+                    continue;
+                }
+                let want = Vec3::new(-d.x as f32, d.y as f32, d.z as f32).normalize();
+                let got = (at_of(b) - at_of(a)).normalize();
+                let deg = want.dot(got).clamp(-1.0, 1.0).acos().to_degrees();
+                assert!(deg < 5.0, "{file} frame {f} {a} → {b}: {deg:.1}° off");
+            }
+            // The scale is 0.85 m of leg.
+            let leg = (at_of("LeftLowerLeg") - at_of("LeftUpperLeg")).length()
+                + (at_of("LeftFoot") - at_of("LeftLowerLeg")).length();
+            assert!((leg - 0.85).abs() < 1e-3, "{file}: leg {leg} m");
         }
     }
 }
