@@ -18,7 +18,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::common::{bundled, load, start};
 
-fn script(name: &str) -> std::path::PathBuf {
+pub(crate) fn script(name: &str) -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/interop")
         .join(name)
@@ -41,7 +41,7 @@ fn have(what: &str, check: &mut Command) -> bool {
     ok
 }
 
-fn python_module(m: &str) -> bool {
+pub(crate) fn python_module(m: &str) -> bool {
     have(
         &format!("python module {m}"),
         Command::new("python3").args(["-c", &format!("import {m}")]),

@@ -4,13 +4,161 @@
 //! stream, routing of two named performers, recorded frame rates, pass-through in step, and
 //! live control held to D — plus the stream counters' bookkeeping.
 
+use std::io::{BufRead, BufReader, Write};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
 use std::sync::atomic::Ordering::Relaxed;
 use std::time::Duration;
 
+use koma::bvh::retarget::{BoneMap, Retarget};
+use koma::core::skeleton::Pose;
+use koma::core::timing::Grid;
+use serde_json::Value;
 use tokio::net::UdpSocket;
 
-use crate::common::start;
+use crate::common::{load, start};
 use crate::daemon::{config, osc, udp};
+use crate::interop::{python_module, script};
+
+/// Writes `frames` frames of a corpus capture from `first` on, as the Unity bones koma's own
+/// replay would send (names, then per frame position and quaternion per bone, f32), for the
+/// python-osc performer to play. Returns the frame time of the capture.
+fn write_capture(path: &Path, file: &str, first: usize, frames: usize) -> f64 {
+    let m = load(file);
+    let map = BoneMap::detect(&m.skeleton).unwrap();
+    let rt = Retarget::new(&m.skeleton, &map).unwrap();
+    let names: Vec<&str> = rt.names().collect();
+    let frames = frames.min(m.frames() - first);
+    let mut out = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+    let header = serde_json::json!({"names": names, "frames": frames});
+    writeln!(out, "{header}").unwrap();
+    let (mut pose, mut pos, mut rot) = (Pose::default(), Vec::new(), Vec::new());
+    for f in first..first + frames {
+        m.skeleton.pose_into(m.frame(f), &mut pose);
+        rt.convert(&m.skeleton, &pose, &mut pos, &mut rot);
+        for (p, q) in pos.iter().zip(&rot) {
+            for v in [p.x, p.y, p.z, q.x, q.y, q.z, q.w] {
+                out.write_all(&v.to_le_bytes()).unwrap();
+            }
+        }
+    }
+    m.frame_time
+}
+
+/// The python-osc marionette, listening; its port.
+fn marionette(idle_s: &str) -> (Child, u16) {
+    let mut child = Command::new("python3")
+        .arg(script("vmc_marionette.py"))
+        .arg(idle_s)
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut first = String::new();
+    BufReader::new(child.stdout.as_mut().unwrap())
+        .read_line(&mut first)
+        .unwrap();
+    let port = first.trim().strip_prefix("PORT ").expect(&first).parse().unwrap();
+    (child, port)
+}
+
+/// The JSON line a python peer prints when it is done.
+fn json_of(child: Child) -> Value {
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "python peer failed");
+    let text = String::from_utf8(out.stdout).unwrap();
+    serde_json::from_str(text.lines().last().expect("a JSON line")).unwrap()
+}
+
+/// Starts the python-osc performer playing `data` to `port` at `fps`.
+fn performer(port: u16, data: &Path, fps: f64, extra: &[&str]) -> Child {
+    Command::new("python3")
+        .arg(script("vmc_performer.py"))
+        .args(["--port", &port.to_string(), "--fps", &fps.to_string()])
+        .arg("--data")
+        .arg(data)
+        .args(extra)
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// What the performer sent: per frame (scheduled ns, sent ns, digest), blend shapes (sent ns,
+/// value).
+struct Sent {
+    frames: Vec<(i64, i64, String)>,
+    blends: Vec<(i64, f64)>,
+}
+
+fn sent_of(v: &Value) -> Sent {
+    Sent {
+        frames: v["frames"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|f| {
+                (
+                    f[0].as_i64().unwrap(),
+                    f[1].as_i64().unwrap(),
+                    f[2].as_str().unwrap().to_string(),
+                )
+            })
+            .collect(),
+        blends: v["blends"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|b| (b[0].as_i64().unwrap(), b[1].as_f64().unwrap()))
+            .collect(),
+    }
+}
+
+/// What the marionette received: frames (arrival ns, digest), blend shapes (arrival ns, value).
+fn received_of(v: &Value) -> (Vec<(i64, String)>, Vec<(i64, f64)>) {
+    let frames = v["frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| (f[0].as_i64().unwrap(), f[1].as_str().unwrap().to_string()))
+        .collect();
+    let blends = v["blends"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|b| (b[0].as_i64().unwrap(), b[2].as_f64().unwrap()))
+        .collect();
+    (frames, blends)
+}
+
+/// koma's `/koma/drawing` events (kind, grid frame, source time) on `sock`, until
+/// `/koma/stream/end`.
+fn drawings_until_end(sock: std::net::UdpSocket) -> std::thread::JoinHandle<Vec<(String, u64, f64)>> {
+    std::thread::spawn(move || {
+        sock.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+        let mut buf = vec![0u8; 65536];
+        let mut out = Vec::new();
+        loop {
+            let n = sock.recv(&mut buf).expect("events stopped arriving");
+            let Ok((_, rosc::OscPacket::Message(m))) = rosc::decoder::decode_udp(&buf[..n]) else {
+                continue;
+            };
+            match (m.addr.as_str(), m.args.as_slice()) {
+                (
+                    "/koma/drawing",
+                    [_, _, rosc::OscType::String(kind), rosc::OscType::Int(g), rosc::OscType::Double(t)],
+                ) => out.push((kind.clone(), *g as u64, *t)),
+                ("/koma/stream/end", _) => return out,
+                _ => {}
+            }
+        }
+    })
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+const MS: f64 = 1e6;
 
 /// Issue 13, item 7: the stream counters add up — started = ended (nothing left running),
 /// timed out ≤ ended — for a sender of pass-through alone (no stream starts), a VMC stream
@@ -68,4 +216,198 @@ async fn stream_counters_add_up_with_passthrough_alone() {
         "the second body stream timed out; the face sender never was a stream: {:?}",
         c.snapshot()
     );
+}
+
+/// The shipped configuration (D = 250 ms, every-frame VMC out, pass-through in step) between a
+/// python-osc performer playing a real 100 fps capture (with a 1 s stall and blend shapes)
+/// and a python-osc marionette. One run measures:
+///
+/// - **Exact key poses**: every key drawing arrives bit for bit as the performer sent that
+///   frame (f32 digests of every bone).
+/// - **Latency**: a key drawing is shown from the first output frame of its grid frame, so its
+///   latency is its first arrival less the performer's *scheduled* time for that output
+///   frame's source frame. Against the schedule (not the send: the performer itself is late
+///   now and then, and koma keeps the stream's clock, not each datagram's) koma can only be
+///   late, never early: no key pose arrives before D. Its median is within a few ms of D (the
+///   median, because on a shared 2-core machine one scheduler hiccup can delay a send by
+///   several ms, which is not the delay a user sees). Key poses after the stall are not in
+///   these figures: the stream's clock then catches up with the sender's (measured in the note).
+/// - **Timing of the output**: from the first frame out to the last — start-up, the stall
+///   (the held pose re-sent), the end of the stream and its idle timeout — no gap over 60 ms
+///   at 100 Hz, and no burst: at most one place where three frames arrive within 5 ms (one
+///   scheduler hiccup makes the sender two frames late and it sends what is due at once;
+///   the failure this guards against was 20–28 frames within 5 ms), never four.
+/// - **Start-up**: nothing before D after the performer's first frame.
+/// - **Pass-through**: each blend shape arrives D after it was sent (never before), median
+///   within a few ms.
+/// - **Frame rate**: the recording says 100 fps.
+#[test]
+fn python_osc_performer_and_marionette_at_the_shipped_config() {
+    if !python_module("pythonosc") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("boxing.bin");
+    let ft = write_capture(&data, "assimp_Boxing_Toes.bvh", 300, 700);
+    assert!((ft - 0.01).abs() < 1e-9);
+    let (mar, mport) = marionette("1.0");
+    let input = udp();
+    let iport = input.local_addr().unwrap().port();
+    let events = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let rec = dir.path().join("rec");
+    // The shipped pipeline, limits and VMC output settings: only the addresses are the test's.
+    let cfg = config(&format!(
+        "[[inputs]]\ntype = \"vmc\"\nbind = \"127.0.0.1:{iport}\"\n\
+         [[outputs]]\ntype = \"vmc\"\ntarget = \"127.0.0.1:{mport}\"\n\
+         [[outputs]]\ntype = \"events\"\ntarget = \"{}\"\n\
+         [[outputs]]\ntype = \"bvh\"\ndir = \"{}\"\n",
+        events.local_addr().unwrap(),
+        rec.display()
+    ));
+    let d = cfg.pipeline.pipeline_config().output_delay_s.unwrap();
+    assert_eq!(d, 0.25, "the shipped D");
+    let shipped = koma::daemon::config::Config::from_toml(
+        &std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/koma.toml")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        format!("{:?}", shipped.pipeline.pipeline_config()),
+        format!("{:?}", cfg.pipeline.pipeline_config()),
+        "the defaults are config/koma.toml's"
+    );
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let (token, daemon) = rt.block_on(start(cfg, vec![input], None));
+    let drawings = drawings_until_end(events);
+    let stall_at = 400;
+    let perf = performer(
+        iport,
+        &data,
+        100.0,
+        &["--stall-at", &stall_at.to_string(), "--stall-s", "1.0", "--blend-every", "10"],
+    );
+    let sent = sent_of(&json_of(perf));
+    let (frames, blends) = received_of(&json_of(mar));
+    token.cancel();
+    let c = rt.block_on(daemon).unwrap();
+    let drawings = drawings.join().unwrap();
+    assert_eq!(c.frames_in.load(Relaxed), sent.frames.len() as u64, "{:?}", c.snapshot());
+    let d_ns = d * 1e9;
+
+    // Exact key poses, and their latency against the performer's schedule.
+    let grid = Grid { fps: 24.0, on: 1 };
+    let slot = |g: u64| (0..).find(|&j| grid.floor(j as f64 * ft) >= g).unwrap();
+    let (mut lat, mut lat_sent, mut missing) = (Vec::new(), Vec::new(), Vec::new());
+    let keys: Vec<&(String, u64, f64)> = drawings.iter().filter(|d| d.0 == "key").collect();
+    for &(_, g, src) in &keys {
+        let k = (src / ft).round() as usize;
+        let (_, sent_k, digest) = &sent.frames[k];
+        let Some(&(at, _)) = frames.iter().find(|(at, h)| h == digest && at >= sent_k) else {
+            missing.push(k);
+            continue;
+        };
+        let j = slot(*g);
+        if j < stall_at - 30 {
+            lat.push((at - sent.frames[j].0) as f64);
+            lat_sent.push((at - sent_k) as f64);
+        } else {
+            eprintln!("after the stall: key {k} slot {j}: {:.2} ms", (at - sent.frames[j].0) as f64 / MS);
+        }
+    }
+    assert!(keys.len() >= 20, "{} key drawings", keys.len());
+    assert!(
+        missing.is_empty(),
+        "key poses not received bit for bit (frames {missing:?} of {} keys)",
+        keys.len()
+    );
+    let earliest = lat.iter().copied().fold(f64::MAX, f64::min);
+    let med = median(&mut lat);
+    let med_sent = median(&mut lat_sent);
+    eprintln!(
+        "exact key poses: {} keys, {} before the stall: latency against the schedule median {:.2} ms, min {:.2} ms, max {:.2} ms; against the key frame's own send median {:.2} ms (min {:.2}, max {:.2})",
+        keys.len(),
+        lat.len(),
+        med / MS,
+        earliest / MS,
+        lat.last().unwrap() / MS,
+        med_sent / MS,
+        lat_sent[0] / MS,
+        lat_sent.last().unwrap() / MS
+    );
+    eprintln!("{:?}", lat.iter().map(|x| (x / MS * 100.0).round() / 100.0).collect::<Vec<_>>());
+    assert!(lat.len() >= 8, "{} keys before the stall", lat.len());
+    assert!(earliest >= d_ns - 0.5 * MS, "a key pose {:.2} ms after its slot", earliest / MS);
+    assert!((med - d_ns).abs() <= 4.0 * MS, "median key latency {:.2} ms", med / MS);
+
+    // The output keeps time: start-up, stall, end, idle timeout.
+    let at: Vec<f64> = frames.iter().map(|f| f.0 as f64).collect();
+    let gaps: Vec<f64> = at.windows(2).map(|w| w[1] - w[0]).collect();
+    let worst = gaps.iter().copied().fold(0.0, f64::max);
+    let threes = at.windows(3).filter(|w| w[2] - w[0] < 5.0 * MS).count();
+    let fours = at.windows(4).filter(|w| w[3] - w[0] < 5.0 * MS).count();
+    let close = gaps.iter().filter(|g| **g < 2.0 * MS).count();
+    let first_after = at[0] - sent.frames[0].0 as f64;
+    let stall_t = sent.frames[stall_at].0 as f64;
+    let stall_worst = at
+        .windows(2)
+        .filter(|w| w[1] > stall_t - 1.3e9 && w[0] < stall_t + 1.3e9)
+        .map(|w| w[1] - w[0])
+        .fold(0.0, f64::max);
+    let end_t = sent.frames.last().unwrap().1 as f64;
+    let end_worst = at
+        .windows(2)
+        .filter(|w| w[1] > end_t)
+        .map(|w| w[1] - w[0])
+        .fold(0.0, f64::max);
+    eprintln!(
+        "output: {} frames over {:.2} s; largest gap {:.1} ms (around the stall {:.1} ms, after the last input {:.1} ms); gaps under 2 ms: {close}; 3 frames within 5 ms: {threes}, 4: {fours}; first frame {:.2} ms after the performer's first; held re-sends {}",
+        at.len(),
+        (at[at.len() - 1] - at[0]) / 1e9,
+        worst / MS,
+        stall_worst / MS,
+        end_worst / MS,
+        first_after / MS,
+        c.vmc_held_resends.load(Relaxed)
+    );
+    for (i, w) in at.windows(3).enumerate() {
+        if w[2] - w[0] < 5.0 * MS {
+            eprintln!("burst at output frame {i}: {:.1} s after the first input, {:?}", (w[0] - sent.frames[0].0 as f64) / 1e9, frames[i..i + 3].iter().map(|f| &f.1[..4]).collect::<Vec<_>>());
+        }
+    }
+    assert!(worst < 60.0 * MS, "a {:.1} ms gap in the output", worst / MS);
+    assert!(threes <= 1 && fours == 0, "bursts: {threes} × 3 frames, {fours} × 4 within 5 ms");
+    assert!(first_after >= d_ns - 0.5 * MS, "start-up: first frame {:.2} ms", first_after / MS);
+    // Every frame of the take was shown, and the hold covered the stall and the idle time.
+    assert!(at.len() >= sent.frames.len(), "{} frames out of {}", at.len(), sent.frames.len());
+    assert!(c.vmc_held_resends.load(Relaxed) >= 150);
+
+    // Pass-through in step with the bones.
+    let mut blend_lat = Vec::new();
+    for (t, v) in &sent.blends {
+        let (arr, _) = blends
+            .iter()
+            .find(|b| b.1 == *v)
+            .unwrap_or_else(|| panic!("blend shape {v} not passed through"));
+        blend_lat.push((arr - t) as f64);
+    }
+    let blend_min = blend_lat.iter().copied().fold(f64::MAX, f64::min);
+    let blend_med = median(&mut blend_lat);
+    eprintln!(
+        "pass-through: {} blend shapes, latency median {:.2} ms, min {:.2} ms, max {:.2} ms",
+        blend_lat.len(),
+        blend_med / MS,
+        blend_min / MS,
+        blend_lat.last().unwrap() / MS
+    );
+    assert!(blend_min >= d_ns - 0.5 * MS, "a blend shape {:.2} ms after it was sent", blend_min / MS);
+    assert!((blend_med - d_ns).abs() <= 4.0 * MS, "pass-through median {:.2} ms", blend_med / MS);
+
+    // The recording carries the performer's rate.
+    let raw = std::fs::read_dir(&rec)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.to_string_lossy().ends_with(".raw.bvh"))
+        .expect("a raw recording");
+    let m = koma::bvh::read_file(&raw).unwrap();
+    assert!((m.frame_time - 0.01).abs() < 1e-7, "{}", m.frame_time);
+    assert_eq!(m.frames(), sent.frames.len());
 }
