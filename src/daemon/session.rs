@@ -92,6 +92,8 @@ pub(crate) struct Stream {
     pub(crate) created: Instant,
     pub(crate) last_frame: Option<Instant>,
     pub(crate) last_limited: Option<Arc<[f64]>>,
+    /// When the last limited frame was queued to go out (frames are paced from it).
+    pub(crate) last_due: Option<Instant>,
     /// The last frame received (held through short gaps).
     pub(crate) last_input: Option<Vec<f64>>,
     /// Estimated arrival instant of frame 0: follows the earliest `arrival − k·frame_time`
@@ -163,6 +165,7 @@ pub(crate) fn new_stream(
         created: now,
         last_frame: None,
         last_limited: None,
+        last_due: None,
         last_input: None,
         t0: None,
         frames_in: 0,
@@ -232,6 +235,12 @@ pub(crate) fn start_core(s: &mut Stream, sk: Skeleton, frame_time: f64, bus: &Bu
 /// A VMC frame held while the sender's frame rate is measured: when it arrived, the sender's
 /// `/VMC/Ext/T` for it, its values.
 pub(crate) type WarmupFrame = (Instant, Option<f32>, Vec<f64>);
+
+/// A frame this much later than the stream's clock expects restarts the clock at its arrival
+/// (a sender that paused, frames lost on the way). Less is jitter or drift, followed slowly;
+/// a shorter stall leaves frames decided after they were due, which the pacing in [`emit`]
+/// spreads out.
+pub(crate) const CLOCK_RESTART: Duration = Duration::from_millis(100);
 
 /// Frames measured before a VMC stream starts: about a quarter second at 100 fps, long
 /// enough for the mean interval to be within a fraction of a percent (and snapped), short
@@ -369,6 +378,9 @@ pub(crate) fn push_frame(s: &mut Stream, values: &[f64], arrived: Option<Instant
             s.t0 = Some(match s.t0 {
                 None => cand,
                 Some(t0) if cand < t0 => cand,
+                // The sender stalled (or frames were lost on the way): the clock restarts
+                // here, so what follows is due D after it arrived again rather than at once.
+                Some(t0) if cand > t0 + CLOCK_RESTART => cand,
                 Some(t0) => t0 + (cand - t0) / 100,
             });
         }
@@ -456,12 +468,20 @@ pub(crate) fn emit(s: &mut Stream, t: StepEvents, arrived: Option<Instant>, bus:
             }
         }
     };
+    // Frames of one stream go out in order and at least half a frame apart: one decided
+    // after it was due (the clock behind its sender after a short stall, or a decision that
+    // took longer than D) goes at once, the next ones catch up at twice the rate — never in
+    // a burst.
+    let half = Duration::from_secs_f64(ft / 2.0);
     for (frame, values) in t.limited {
         let values: Arc<[f64]> = Arc::from(values);
         let changed = s.last_limited.as_ref().is_none_or(|p| **p != *values);
         s.last_limited = Some(values.clone());
         let src = frame as f64 * ft;
         let grid_t = grid.time(grid.floor(src)).min(src);
+        let due = at(src).map(|d| s.last_due.map_or(d, |l| d.max(l + half)));
+        // A frame already late goes now: the next is paced from now.
+        s.last_due = due.map(|d| d.max(now)).or(s.last_due);
         bus.send(OutEvent::Limited {
             stream: s.id.clone(),
             frame,
@@ -469,7 +489,7 @@ pub(crate) fn emit(s: &mut Stream, t: StepEvents, arrived: Option<Instant>, bus:
             changed,
             skeleton: s.skeleton.clone(),
             arrived,
-            due: at(src),
+            due,
             due_grid: at(grid_t),
         });
     }

@@ -37,28 +37,36 @@ pub const RATE_SNAP: f64 = 0.015;
 
 /// A sender's frame time from its first frames: from its own `/VMC/Ext/T` times when it sends
 /// them for every frame (its clock, not the network's), otherwise from the arrival times
-/// (seconds on any monotonic clock) — the mean interval over the whole span, unless a stall
-/// makes it disagree with the median interval by more than 20 % — then snapped to a
-/// [`COMMON_RATES`] rate within [`RATE_SNAP`], and kept within 15–240 fps.
+/// (seconds on any monotonic clock) — the median of the slopes between every two frames at
+/// least four apart (Theil–Sen), leaving out pairs more than 20 % off the median interval (a
+/// stall between them) — then snapped to a [`COMMON_RATES`] rate within [`RATE_SNAP`], and
+/// kept within 15–240 fps. One frame sent or received a few ms late (the first one, say,
+/// behind a sender's start-up) moves only the pairs it is in, a minority, so not the
+/// estimate; the mean over the span moved with either end.
 pub fn estimate_frame_time(arrivals_s: &[f64], sender_s: &[Option<f32>]) -> f64 {
-    let mean_of = |t: &[f64]| -> Option<f64> {
-        let n = t.len();
-        (n >= 2 && t[n - 1] > t[0]).then(|| (t[n - 1] - t[0]) / (n - 1) as f64)
-    };
-    let median_of = |t: &[f64]| -> Option<f64> {
-        let mut d: Vec<f64> = t
-            .windows(2)
-            .map(|w| w[1] - w[0])
-            .filter(|d| *d > 0.0)
-            .collect();
+    let median = |mut d: Vec<f64>| -> Option<f64> {
         d.sort_by(f64::total_cmp);
         d.get(d.len() / 2).copied()
     };
     let robust = |t: &[f64]| -> Option<f64> {
-        match (mean_of(t), median_of(t)) {
-            (Some(a), Some(m)) if (a - m).abs() <= 0.2 * m => Some(a),
-            (_, m) => m,
+        let m = median(
+            t.windows(2)
+                .map(|w| w[1] - w[0])
+                .filter(|d| *d > 0.0)
+                .collect(),
+        )?;
+        let n = t.len();
+        let min_apart = 4.min(n - 1);
+        let mut slopes = Vec::new();
+        for i in 0..n {
+            for j in i + min_apart..n {
+                let s = (t[j] - t[i]) / (j - i) as f64;
+                if (s - m).abs() <= 0.2 * m {
+                    slopes.push(s);
+                }
+            }
         }
+        median(slopes).or(Some(m))
     };
     let sender: Option<Vec<f64>> = sender_s.iter().map(|t| t.map(f64::from)).collect();
     let sender_ok = sender
@@ -492,7 +500,10 @@ mod tests {
             would_move += (old.to_array() != [f[3], f[4], f[5], f[6]]) as usize;
         }
         assert_eq!(kept, 2000);
-        assert!(would_move > 200, "the sample exercises the old loss: {would_move}");
+        assert!(
+            would_move > 200,
+            "the sample exercises the old loss: {would_move}"
+        );
         // Far from unit (a sloppy sender): normalised.
         let (_, r) = Assembler::transform([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 2.0]).unwrap();
         assert_eq!(r, Quat::IDENTITY);
@@ -515,6 +526,18 @@ mod tests {
             t[10] += 0.006;
             let ft = estimate_frame_time(&t, &[None; 24]);
             assert_eq!(ft, 1.0 / fps, "{fps}");
+        }
+        // The first frame 3 ms late (behind the sender's start-up) and another 5 ms late, at
+        // 120 fps: the mean over the span read 121.8 fps, outside the snap.
+        for fps in [30.0, 100.0, 120.0] {
+            let mut t: Vec<f64> = (0..24).map(|k| k as f64 / fps + jitter() / 4.0).collect();
+            t[0] += 0.003;
+            t[15] += 0.005;
+            assert_eq!(
+                estimate_frame_time(&t, &[None; 24]),
+                1.0 / fps,
+                "{fps}, first late"
+            );
         }
         // Sender times at 100 fps while the network bunched the arrivals.
         let arrivals: Vec<f64> = (0..24).map(|k| (k / 4) as f64 * 0.04).collect();

@@ -81,7 +81,10 @@ pub(crate) fn osc(addr: &str, args: Vec<rosc::OscType>) -> Vec<u8> {
 }
 
 /// Asks the control port for `/koma/status`: the reply's counters by name.
-pub(crate) async fn status(ctl: &UdpSocket, control: SocketAddr) -> std::collections::HashMap<String, i64> {
+pub(crate) async fn status(
+    ctl: &UdpSocket,
+    control: SocketAddr,
+) -> std::collections::HashMap<String, i64> {
     ctl.send_to(&osc("/koma/status", vec![]), control)
         .await
         .unwrap();

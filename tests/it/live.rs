@@ -57,7 +57,12 @@ fn marionette(idle_s: &str) -> (Child, u16) {
     BufReader::new(child.stdout.as_mut().unwrap())
         .read_line(&mut first)
         .unwrap();
-    let port = first.trim().strip_prefix("PORT ").expect(&first).parse().unwrap();
+    let port = first
+        .trim()
+        .strip_prefix("PORT ")
+        .expect(&first)
+        .parse()
+        .unwrap();
     (child, port)
 }
 
@@ -131,9 +136,12 @@ fn received_of(v: &Value) -> (Vec<(i64, String)>, Vec<(i64, f64)>) {
 
 /// koma's `/koma/drawing` events (kind, grid frame, source time) on `sock`, until
 /// `/koma/stream/end`.
-fn drawings_until_end(sock: std::net::UdpSocket) -> std::thread::JoinHandle<Vec<(String, u64, f64)>> {
+fn drawings_until_end(
+    sock: std::net::UdpSocket,
+) -> std::thread::JoinHandle<Vec<(String, u64, f64)>> {
     std::thread::spawn(move || {
-        sock.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+        sock.set_read_timeout(Some(Duration::from_secs(30)))
+            .unwrap();
         let mut buf = vec![0u8; 65536];
         let mut out = Vec::new();
         loop {
@@ -234,9 +242,8 @@ async fn stream_counters_add_up_with_passthrough_alone() {
 ///   these figures: the stream's clock then catches up with the sender's (measured in the note).
 /// - **Timing of the output**: from the first frame out to the last — start-up, the stall
 ///   (the held pose re-sent), the end of the stream and its idle timeout — no gap over 60 ms
-///   at 100 Hz, and no burst: at most one place where three frames arrive within 5 ms (one
-///   scheduler hiccup makes the sender two frames late and it sends what is due at once;
-///   the failure this guards against was 20–28 frames within 5 ms), never four.
+///   at 100 Hz, and no burst (it was 20–28 frames within 5 ms): never three frames within
+///   5 ms, at most one gap under 4 ms (see below).
 /// - **Start-up**: nothing before D after the performer's first frame.
 /// - **Pass-through**: each blend shape arrives D after it was sent (never before), median
 ///   within a few ms.
@@ -283,20 +290,33 @@ fn python_osc_performer_and_marionette_at_the_shipped_config() {
         iport,
         &data,
         100.0,
-        &["--stall-at", &stall_at.to_string(), "--stall-s", "1.0", "--blend-every", "10"],
+        &[
+            "--stall-at",
+            &stall_at.to_string(),
+            "--stall-s",
+            "1.0",
+            "--blend-every",
+            "10",
+        ],
     );
     let sent = sent_of(&json_of(perf));
     let (frames, blends) = received_of(&json_of(mar));
     token.cancel();
     let c = rt.block_on(daemon).unwrap();
     let drawings = drawings.join().unwrap();
-    assert_eq!(c.frames_in.load(Relaxed), sent.frames.len() as u64, "{:?}", c.snapshot());
+    assert_eq!(
+        c.frames_in.load(Relaxed),
+        sent.frames.len() as u64,
+        "{:?}",
+        c.snapshot()
+    );
     let d_ns = d * 1e9;
 
     // Exact key poses, and their latency against the performer's schedule.
     let grid = Grid { fps: 24.0, on: 1 };
     let slot = |g: u64| (0..).find(|&j| grid.floor(j as f64 * ft) >= g).unwrap();
     let (mut lat, mut lat_sent, mut missing) = (Vec::new(), Vec::new(), Vec::new());
+    let mut after_stall = Vec::new();
     let keys: Vec<&(String, u64, f64)> = drawings.iter().filter(|d| d.0 == "key").collect();
     for &(_, g, src) in &keys {
         let k = (src / ft).round() as usize;
@@ -310,7 +330,7 @@ fn python_osc_performer_and_marionette_at_the_shipped_config() {
             lat.push((at - sent.frames[j].0) as f64);
             lat_sent.push((at - sent_k) as f64);
         } else {
-            eprintln!("after the stall: key {k} slot {j}: {:.2} ms", (at - sent.frames[j].0) as f64 / MS);
+            after_stall.push((at - sent.frames[j].0) as f64);
         }
     }
     assert!(keys.len() >= 20, "{} key drawings", keys.len());
@@ -333,18 +353,35 @@ fn python_osc_performer_and_marionette_at_the_shipped_config() {
         lat_sent[0] / MS,
         lat_sent.last().unwrap() / MS
     );
-    eprintln!("{:?}", lat.iter().map(|x| (x / MS * 100.0).round() / 100.0).collect::<Vec<_>>());
+    let ms = |v: &[f64]| {
+        v.iter()
+            .map(|x| (x / MS * 10.0).round() / 10.0)
+            .collect::<Vec<_>>()
+    };
+    eprintln!(
+        "key latencies (ms) before the stall {:?}, after it {:?}",
+        ms(&lat),
+        ms(&after_stall)
+    );
     assert!(lat.len() >= 8, "{} keys before the stall", lat.len());
-    assert!(earliest >= d_ns - 0.5 * MS, "a key pose {:.2} ms after its slot", earliest / MS);
-    assert!((med - d_ns).abs() <= 4.0 * MS, "median key latency {:.2} ms", med / MS);
+    assert!(
+        earliest >= d_ns - 0.5 * MS,
+        "a key pose {:.2} ms after its slot",
+        earliest / MS
+    );
+    assert!(
+        (med - d_ns).abs() <= 4.0 * MS,
+        "median key latency {:.2} ms",
+        med / MS
+    );
 
     // The output keeps time: start-up, stall, end, idle timeout.
     let at: Vec<f64> = frames.iter().map(|f| f.0 as f64).collect();
     let gaps: Vec<f64> = at.windows(2).map(|w| w[1] - w[0]).collect();
     let worst = gaps.iter().copied().fold(0.0, f64::max);
     let threes = at.windows(3).filter(|w| w[2] - w[0] < 5.0 * MS).count();
-    let fours = at.windows(4).filter(|w| w[3] - w[0] < 5.0 * MS).count();
     let close = gaps.iter().filter(|g| **g < 2.0 * MS).count();
+    let smallest = gaps.iter().copied().fold(f64::MAX, f64::min);
     let first_after = at[0] - sent.frames[0].0 as f64;
     let stall_t = sent.frames[stall_at].0 as f64;
     let stall_worst = at
@@ -359,25 +396,41 @@ fn python_osc_performer_and_marionette_at_the_shipped_config() {
         .map(|w| w[1] - w[0])
         .fold(0.0, f64::max);
     eprintln!(
-        "output: {} frames over {:.2} s; largest gap {:.1} ms (around the stall {:.1} ms, after the last input {:.1} ms); gaps under 2 ms: {close}; 3 frames within 5 ms: {threes}, 4: {fours}; first frame {:.2} ms after the performer's first; held re-sends {}",
+        "output: {} frames over {:.2} s; largest gap {:.1} ms (around the stall {:.1} ms, after the last input {:.1} ms), smallest {:.1} ms; gaps under 2 ms: {close}; 3 frames within 5 ms: {threes}; first frame {:.2} ms after the performer's first; held re-sends {}",
         at.len(),
         (at[at.len() - 1] - at[0]) / 1e9,
         worst / MS,
         stall_worst / MS,
         end_worst / MS,
+        smallest / MS,
         first_after / MS,
         c.vmc_held_resends.load(Relaxed)
     );
-    for (i, w) in at.windows(3).enumerate() {
-        if w[2] - w[0] < 5.0 * MS {
-            eprintln!("burst at output frame {i}: {:.1} s after the first input, {:?}", (w[0] - sent.frames[0].0 as f64) / 1e9, frames[i..i + 3].iter().map(|f| &f.1[..4]).collect::<Vec<_>>());
-        }
-    }
-    assert!(worst < 60.0 * MS, "a {:.1} ms gap in the output", worst / MS);
-    assert!(threes <= 1 && fours == 0, "bursts: {threes} × 3 frames, {fours} × 4 within 5 ms");
-    assert!(first_after >= d_ns - 0.5 * MS, "start-up: first frame {:.2} ms", first_after / MS);
+    assert!(
+        worst < 60.0 * MS,
+        "a {:.1} ms gap in the output",
+        worst / MS
+    );
+    // koma's sender keeps a stream's frames half a period (5 ms) apart; a frame's last
+    // datagram can still arrive closer to the next one's when the sender is preempted
+    // between its datagrams, once in a while on a busy machine: one such gap is allowed.
+    let under4 = gaps.iter().filter(|g| **g < 4.0 * MS).count();
+    assert!(
+        threes == 0 && under4 <= 1,
+        "bursts: {under4} gaps under 4 ms, {threes} × 3 frames within 5 ms"
+    );
+    assert!(
+        first_after >= d_ns - 0.5 * MS,
+        "start-up: first frame {:.2} ms",
+        first_after / MS
+    );
     // Every frame of the take was shown, and the hold covered the stall and the idle time.
-    assert!(at.len() >= sent.frames.len(), "{} frames out of {}", at.len(), sent.frames.len());
+    assert!(
+        at.len() >= sent.frames.len(),
+        "{} frames out of {}",
+        at.len(),
+        sent.frames.len()
+    );
     assert!(c.vmc_held_resends.load(Relaxed) >= 150);
 
     // Pass-through in step with the bones.
@@ -398,8 +451,16 @@ fn python_osc_performer_and_marionette_at_the_shipped_config() {
         blend_min / MS,
         blend_lat.last().unwrap() / MS
     );
-    assert!(blend_min >= d_ns - 0.5 * MS, "a blend shape {:.2} ms after it was sent", blend_min / MS);
-    assert!((blend_med - d_ns).abs() <= 4.0 * MS, "pass-through median {:.2} ms", blend_med / MS);
+    assert!(
+        blend_min >= d_ns - 0.5 * MS,
+        "a blend shape {:.2} ms after it was sent",
+        blend_min / MS
+    );
+    assert!(
+        (blend_med - d_ns).abs() <= 4.0 * MS,
+        "pass-through median {:.2} ms",
+        blend_med / MS
+    );
 
     // The recording carries the performer's rate.
     let raw = std::fs::read_dir(&rec)
@@ -410,4 +471,169 @@ fn python_osc_performer_and_marionette_at_the_shipped_config() {
     let m = koma::bvh::read_file(&raw).unwrap();
     assert!((m.frame_time - 0.01).abs() < 1e-7, "{}", m.frame_time);
     assert_eq!(m.frames(), sent.frames.len());
+}
+
+/// Recordings carry the performer's rate: python-osc performers at 30 and 120 fps (real
+/// captures at their own rates) that send no `/VMC/Ext/T`, so only their arrival times tell.
+#[test]
+fn python_osc_performers_at_30_and_120_fps_are_recorded_at_their_rates() {
+    if !python_module("pythonosc") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let input = udp();
+    let iport = input.local_addr().unwrap().port();
+    let rec = dir.path().join("rec");
+    let cfg = config(&format!(
+        "[limits]\nidle_timeout = \"300ms\"\n[[inputs]]\ntype = \"vmc\"\nbind = \"127.0.0.1:{iport}\"\n\
+         [[outputs]]\ntype = \"bvh\"\ndir = \"{}\"\n",
+        rec.display()
+    ));
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let (token, daemon) = rt.block_on(start(cfg, vec![input], None));
+    let takes = [
+        ("bandai_dataset-1_kick_normal_001.bvh", 30.0, 60),
+        ("cmu_131_01.bvh", 120.0, 240),
+    ];
+    let players: Vec<Child> = takes
+        .iter()
+        .map(|&(file, fps, frames)| {
+            let data = dir.path().join(format!("{fps}.bin"));
+            let ft = write_capture(&data, file, 0, frames);
+            assert!((1.0 / ft - fps).abs() < 0.01, "{file}");
+            performer(iport, &data, fps, &["--no-time"])
+        })
+        .collect();
+    for p in players {
+        json_of(p);
+    }
+    std::thread::sleep(Duration::from_millis(600));
+    token.cancel();
+    rt.block_on(daemon).unwrap();
+    let mut got: Vec<(usize, f64)> = std::fs::read_dir(&rec)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.to_string_lossy().ends_with(".raw.bvh"))
+        .map(|p| {
+            let m = koma::bvh::read_file(&p).unwrap();
+            (m.frames(), m.frame_time)
+        })
+        .collect();
+    got.sort_by_key(|g| g.0);
+    assert_eq!(got.len(), 2, "{got:?}");
+    for ((_, fps, frames), (n, ft)) in takes.iter().zip(&got) {
+        assert_eq!(n, frames);
+        assert!(
+            (1.0 / ft - fps).abs() < 1e-3,
+            "{fps} fps performer recorded at {} fps",
+            1.0 / ft
+        );
+    }
+}
+
+/// Two named inputs, two VMC outputs each `from` one of them, two python-osc performers and
+/// two python-osc marionettes: each marionette shows only its own performer's poses.
+#[test]
+fn two_python_osc_performers_reach_only_their_own_marionettes() {
+    if !python_module("pythonosc") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let (ma, pa) = marionette("0.8");
+    let (mb, pb) = marionette("0.8");
+    let (ia, ib) = (udp(), udp());
+    let (qa, qb) = (
+        ia.local_addr().unwrap().port(),
+        ib.local_addr().unwrap().port(),
+    );
+    let cfg = config(&format!(
+        "[limits]\nidle_timeout = \"300ms\"\n\
+         [[inputs]]\ntype = \"vmc\"\nname = \"alice\"\nbind = \"127.0.0.1:{qa}\"\n\
+         [[inputs]]\ntype = \"vmc\"\nname = \"bob\"\nbind = \"127.0.0.1:{qb}\"\n\
+         [[outputs]]\ntype = \"vmc\"\nfrom = \"alice\"\ntarget = \"127.0.0.1:{pa}\"\n\
+         [[outputs]]\ntype = \"vmc\"\nfrom = [\"bob\"]\ntarget = \"127.0.0.1:{pb}\"\n"
+    ));
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let (token, daemon) = rt.block_on(start(cfg, vec![ia, ib], None));
+    let (da, db) = (dir.path().join("a.bin"), dir.path().join("b.bin"));
+    write_capture(&da, "assimp_Boxing_Toes.bvh", 300, 150);
+    write_capture(&db, "cmu_01_01.bvh", 300, 180);
+    let (sa, sb) = (
+        performer(qa, &da, 100.0, &[]),
+        performer(qb, &db, 120.0, &[]),
+    );
+    let (sa, sb) = (sent_of(&json_of(sa)), sent_of(&json_of(sb)));
+    let (ra, _) = received_of(&json_of(ma));
+    let (rb, _) = received_of(&json_of(mb));
+    token.cancel();
+    rt.block_on(daemon).unwrap();
+    let set = |s: &Sent| -> std::collections::HashSet<String> {
+        s.frames.iter().map(|f| f.2.clone()).collect()
+    };
+    let (own_a, own_b) = (set(&sa), set(&sb));
+    for (name, got, own, other) in [("alice", &ra, &own_a, &own_b), ("bob", &rb, &own_b, &own_a)] {
+        assert!(got.len() >= 100, "{name}: {} frames", got.len());
+        let theirs = got.iter().filter(|f| other.contains(&f.1)).count();
+        assert_eq!(theirs, 0, "{name}'s marionette showed the other performer");
+        // Key drawings and held poses are the performer's frames exactly; inbetweens are not.
+        let exact = got.iter().filter(|f| own.contains(&f.1)).count();
+        assert!(
+            exact * 5 >= got.len(),
+            "{name}: {exact} of {} frames are its own poses",
+            got.len()
+        );
+    }
+}
+
+/// Live control from python-osc is held to D as `check-config` is: with keys from the joints
+/// and D = 750 ms (the shipped stop keys take their reach from D, so no live value can
+/// outgrow it), the issue's `/koma/set/window "2s"`, `/koma/set/lookahead "1s"` and
+/// `/koma/set/exposure 8` are rejected and counted, an exposure out of bounds too, and one that
+/// fits is applied.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn python_osc_live_control_is_rejected_when_it_no_longer_fits_d() {
+    if !python_module("pythonosc") {
+        return;
+    }
+    let input = udp();
+    let control = udp();
+    let control_addr = control.local_addr().unwrap();
+    let cfg = config(&format!(
+        "[pipeline]\npart_keys = \"joints\"\ndelay = \"750ms\"\n[[inputs]]\ntype = \"vmc\"\nbind = \"{}\"\n",
+        input.local_addr().unwrap()
+    ));
+    let (token, handle) = start(cfg, vec![input], Some(control)).await;
+    let st = tokio::task::spawn_blocking(move || {
+        Command::new("python3")
+            .arg(script("osc_control.py"))
+            .arg(control_addr.port().to_string())
+            .args([
+                "/koma/set/window",
+                "2s",
+                "--",
+                "/koma/set/lookahead",
+                "1s",
+                "--",
+            ])
+            .args([
+                "/koma/set/exposure",
+                "8",
+                "--",
+                "/koma/set/exposure",
+                "9",
+                "--",
+            ])
+            .args(["/koma/set/exposure", "2"])
+            .status()
+            .unwrap()
+    })
+    .await
+    .unwrap();
+    assert!(st.success());
+    let ctl = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let st = crate::daemon::status(&ctl, control_addr).await;
+    token.cancel();
+    handle.await.unwrap();
+    assert_eq!(st.get("control_rejected"), Some(&4), "{st:?}");
+    assert_eq!(st.get("control_applied"), Some(&1), "{st:?}");
 }

@@ -62,6 +62,19 @@ struct Hold {
     period: Duration,
     last: Option<OutEvent>,
     next: Instant,
+    /// When a pose of this stream last went out: the next goes at least half a period
+    /// later, so a late wake-up never sends a burst.
+    sent: Option<Instant>,
+}
+
+/// When `d` may go: its due time, or half a period after its stream's last pose if that is
+/// later (`None` for what is not a stream's pose).
+fn paced_at(holds: &[Hold], d: &ScheduledSend) -> Option<Instant> {
+    let OutEvent::Limited { stream, .. } = &d.ev else {
+        return None;
+    };
+    let h = holds.iter().find(|h| h.stream == *stream)?;
+    h.sent.map(|s| d.at.max(s + h.period / 2))
 }
 
 /// A pose is being sent: it is the stream's held pose from now on, re-sent one and a half
@@ -76,6 +89,15 @@ fn hold_after(holds: &mut [Hold], d: &ScheduledSend) {
             }
             h.last = Some(ev);
             h.next = d.at.max(Instant::now()) + h.period.mul_f64(1.5);
+        }
+    }
+}
+
+/// A stream's pose went out at `at`.
+fn mark_sent(holds: &mut [Hold], ev: &OutEvent, at: Instant) {
+    if let OutEvent::Limited { stream, .. } = ev {
+        if let Some(h) = holds.iter_mut().find(|h| h.stream == *stream) {
+            h.sent = Some(at);
         }
     }
 }
@@ -153,10 +175,18 @@ pub(crate) fn vmc_sender(
         }
         let now = Instant::now();
         while heap.peek().is_some_and(|d| d.at <= now || !open) {
-            let d = heap.pop().expect("peeked");
+            let mut d = heap.pop().expect("peeked");
+            // Never two poses of one stream within half a period: after a late wake-up the
+            // poses due meanwhile go out half a period apart, catching up.
+            if let Some(at) = paced_at(&holds, &d).filter(|&at| open && at > now) {
+                d.at = at;
+                heap.push(d);
+                continue;
+            }
             if mode == SendMode::EveryFrame {
                 hold_after(&mut holds, &d);
             }
+            mark_sent(&mut holds, &d.ev, Instant::now());
             w.send(d, &sock, target, bundle_bytes, &counters);
         }
         if !open {
@@ -164,6 +194,7 @@ pub(crate) fn vmc_sender(
         }
         for h in holds.iter_mut().filter(|h| h.next <= now) {
             if let Some(ev) = h.last.clone() {
+                h.sent = Some(now);
                 seq += 1;
                 w.send(
                     ScheduledSend { at: now, seq, ev },
@@ -223,6 +254,7 @@ pub(crate) fn vmc_sender(
                     period: Duration::from_secs_f64(frame_time.clamp(1e-3, 1.0)),
                     last: None,
                     next: Instant::now(),
+                    sent: None,
                 });
                 playing.push(stream.clone());
                 if playing.len() > 1 && !warned {
