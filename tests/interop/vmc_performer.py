@@ -11,8 +11,10 @@ each blend shape's send time.
 DATA: one JSON header line {"names": [...], "frames": N}, then N × len(names) × 7 little-endian
 f32 (position xyz, quaternion xyzw per bone)."""
 import argparse
+import gc
 import hashlib
 import json
+import os
 import socket
 import struct
 import time
@@ -20,6 +22,13 @@ import time
 from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
 from pythonosc.osc_message_builder import OscMessageBuilder
 
+# Run at the priority a user's app has (nice 0) even when the test runner was niced to
+# make room for builds (allowed to root, as CI runs; otherwise as inherited).
+try:
+    if os.getpriority(os.PRIO_PROCESS, 0) > 0:
+        os.setpriority(os.PRIO_PROCESS, 0, 0)
+except OSError:
+    pass
 ap = argparse.ArgumentParser()
 ap.add_argument("--port", type=int, required=True)
 ap.add_argument("--data", required=True)
@@ -58,20 +67,31 @@ def digest(values):
 
 sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 period_ns = round(1e9 / a.fps)
-log, blends = [], []
-start_ns = time.time_ns() + 50_000_000
+# Every datagram is built before the clock starts, so the paced loop is a sleep and a send:
+# the performer keeps its schedule on a busy machine.
+planned = []
 for k, values in enumerate(frames):
     b = OscBundleBuilder(IMMEDIATELY)
     b.add_content(msg("/VMC/Ext/Root/Pos", "root", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0))
     for i, name in enumerate(names):
         b.add_content(msg("/VMC/Ext/Bone/Pos", name, *values[7 * i: 7 * i + 7]))
-    stalled = a.stall_s if 0 <= a.stall_at <= k else 0.0
-    sched = start_ns + k * period_ns + round(stalled * 1e9)
+    offset = k * period_ns + (round(a.stall_s * 1e9) if 0 <= a.stall_at <= k else 0)
     if not a.no_time:
-        b.add_content(msg("/VMC/Ext/T", (sched - start_ns) / 1e9))
+        b.add_content(msg("/VMC/Ext/T", offset / 1e9))
     b.add_content(msg("/VMC/Ext/OK", 1))
-    dgram = b.build().dgram
-    d = digest(values)
+    blend = None
+    if a.blend_every and k % a.blend_every == 0:
+        bb = OscBundleBuilder(IMMEDIATELY)
+        bb.add_content(msg("/VMC/Ext/Blend/Val", "Koma", float(k)))
+        bb.add_content(msg("/VMC/Ext/Blend/Apply"))
+        blend = (float(k), bb.build().dgram)
+    planned.append((offset, b.build().dgram, digest(values), blend))
+gc.disable()
+log, blends = [], []
+start_ns = time.time_ns() + 50_000_000
+target = ("127.0.0.1", a.port)
+for offset, dgram, d, blend in planned:
+    sched = start_ns + offset
     # Paced on the clock: never early, lateness never accumulates.
     while True:
         left = sched - time.time_ns()
@@ -79,12 +99,9 @@ for k, values in enumerate(frames):
             break
         time.sleep(left / 1e9 if left > 2_000_000 else left / 2e9)
     sent = time.time_ns()
-    sock.sendto(dgram, ("127.0.0.1", a.port))
+    sock.sendto(dgram, target)
     log.append([sched, sent, d])
-    if a.blend_every and k % a.blend_every == 0:
-        bb = OscBundleBuilder(IMMEDIATELY)
-        bb.add_content(msg("/VMC/Ext/Blend/Val", "Koma", float(k)))
-        bb.add_content(msg("/VMC/Ext/Blend/Apply"))
-        blends.append([time.time_ns(), float(k)])
-        sock.sendto(bb.build().dgram, ("127.0.0.1", a.port))
+    if blend:
+        blends.append([time.time_ns(), blend[0]])
+        sock.sendto(blend[1], target)
 print(json.dumps({"start_ns": start_ns, "period_ns": period_ns, "frames": log, "blends": blends}), flush=True)
