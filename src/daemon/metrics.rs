@@ -48,7 +48,7 @@ pub struct Counters {
     pub streams_timed_out: AtomicU64,
     pub streams_refused: AtomicU64,
     /// Streams that gave their slot to a newcomer after delivering no whole frame for
-    /// [`EVICT_AFTER`](crate::daemon::session::EVICT_AFTER) (squatters, or stalled senders
+    /// `session::EVICT_AFTER` (squatters, or stalled senders
     /// when the table is full).
     pub streams_evicted: AtomicU64,
     pub joints_refused: AtomicU64,

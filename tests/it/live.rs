@@ -117,8 +117,11 @@ fn sent_of(v: &Value) -> Sent {
     }
 }
 
+/// Frames as (arrival ns, digest) and blend shapes as (arrival ns, value).
+type Arrivals = (Vec<(i64, String)>, Vec<(i64, f64)>);
+
 /// What the marionette received: frames (arrival ns, digest), blend shapes (arrival ns, value).
-fn received_of(v: &Value) -> (Vec<(i64, String)>, Vec<(i64, f64)>) {
+fn received_of(v: &Value) -> Arrivals {
     let frames = v["frames"]
         .as_array()
         .unwrap()
