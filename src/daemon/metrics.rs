@@ -68,6 +68,13 @@ pub struct Counters {
     pub control_applied: AtomicU64,
     pub control_rejected: AtomicU64,
     pub recorder_errors: AtomicU64,
+    /// Previs pages opened, messages sent to them, and messages a page could not take
+    /// (its queue full: dropped).
+    pub web_pages: AtomicU64,
+    pub web_sent: AtomicU64,
+    pub web_dropped: AtomicU64,
+    /// WebSocket requests from another site's page, refused.
+    pub web_refused: AtomicU64,
     /// Recordings closed because too many were open (their stream's end never came).
     pub recordings_closed_early: AtomicU64,
     /// Where the daemon's time goes, ns: handling input datagrams (OSC decode and frame
@@ -122,6 +129,10 @@ impl Counters {
             control_applied,
             control_rejected,
             recorder_errors,
+            web_pages,
+            web_sent,
+            web_dropped,
+            web_refused,
             recordings_closed_early,
             input_ns,
             pipeline_ns,

@@ -212,6 +212,7 @@ async fn limits_and_the_allowlist_hold() {
             Sockets {
                 inputs: vec![input, denied],
                 control: None,
+                web: None,
             },
             t,
             c2,
@@ -294,6 +295,7 @@ async fn squatters_cannot_keep_a_performer_out() {
             Sockets {
                 inputs: vec![input],
                 control: None,
+                web: None,
             },
             t,
             c2,

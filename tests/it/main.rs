@@ -17,3 +17,4 @@ mod malformed;
 mod retarget;
 mod robust;
 mod stops;
+mod web;

@@ -239,6 +239,7 @@ pub(crate) fn recorder(
                 stream,
                 skeleton,
                 frame_time,
+                ..
             } => {
                 if let Some(old) = files.remove(&stream) {
                     old.close(&counters);
@@ -264,7 +265,7 @@ pub(crate) fn recorder(
                     },
                 );
             }
-            OutEvent::Raw { stream, values } => {
+            OutEvent::Raw { stream, values, .. } => {
                 if let Some(s) = files.get_mut(&stream) {
                     s.at = clock;
                     open_files(s, &stream, &dir, &mut takes, &counters);
@@ -407,11 +408,13 @@ mod recording_tests {
                 stream: stream.clone(),
                 skeleton: sk.clone(),
                 frame_time: m.frame_time,
+                parts: Arc::from(vec![]),
             })
             .unwrap();
             for f in 0..10 {
                 tx.send(OutEvent::Raw {
                     stream: stream.clone(),
+                    frame: f,
                     values: Arc::from(m.frame(f)),
                 })
                 .unwrap();
@@ -446,6 +449,7 @@ mod recording_tests {
         let t = std::thread::spawn(move || recorder(rx, d, c2, 2));
         let raw = |id: &str, f: usize| OutEvent::Raw {
             stream: Arc::from(id),
+            frame: f,
             values: Arc::from(m.frame(f)),
         };
         for id in ["a", "b", "c", "d"] {
@@ -453,6 +457,7 @@ mod recording_tests {
                 stream: Arc::from(id),
                 skeleton: sk.clone(),
                 frame_time: m.frame_time,
+                parts: Arc::from(vec![]),
             })
             .unwrap();
             for f in 0..5 {
@@ -480,6 +485,7 @@ mod recording_tests {
             stream: Arc::from("e"),
             skeleton: sk.clone(),
             frame_time: m.frame_time,
+            parts: Arc::from(vec![]),
         })
         .unwrap();
         tx.send(end_of("e")).unwrap();
