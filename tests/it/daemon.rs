@@ -75,7 +75,7 @@ pub(crate) async fn collect_drawings(
 }
 
 /// One OSC message, encoded.
-fn osc(addr: &str, args: Vec<rosc::OscType>) -> Vec<u8> {
+pub(crate) fn osc(addr: &str, args: Vec<rosc::OscType>) -> Vec<u8> {
     rosc::encoder::encode(&rosc::OscPacket::Message(rosc::OscMessage {
         addr: addr.into(),
         args,
@@ -84,7 +84,10 @@ fn osc(addr: &str, args: Vec<rosc::OscType>) -> Vec<u8> {
 }
 
 /// Asks the control port for `/koma/status`: the reply's counters by name.
-async fn status(ctl: &UdpSocket, control: SocketAddr) -> std::collections::HashMap<String, i64> {
+pub(crate) async fn status(
+    ctl: &UdpSocket,
+    control: SocketAddr,
+) -> std::collections::HashMap<String, i64> {
     ctl.send_to(&osc("/koma/status", vec![]), control)
         .await
         .unwrap();
