@@ -37,6 +37,30 @@ fn browser() -> bool {
         && have("python3", Command::new("python3").arg("--version"))
 }
 
+/// A child process that is killed and reaped when dropped, so a failing test leaves no
+/// daemon or replay running.
+struct Reaped(std::process::Child);
+
+impl std::ops::Deref for Reaped {
+    type Target = std::process::Child;
+    fn deref(&self) -> &std::process::Child {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for Reaped {
+    fn deref_mut(&mut self) -> &mut std::process::Child {
+        &mut self.0
+    }
+}
+
+impl Drop for Reaped {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
 fn koma_bin() -> PathBuf {
     assert_cmd::cargo::cargo_bin("koma")
 }
@@ -115,14 +139,16 @@ fn the_live_page_in_chromium_shows_the_replayed_stream() {
         "[control]\nenabled = false\n[web]\nbind = \"127.0.0.1:0\"\n[[inputs]]\ntype = \"koma\"\nbind = \"127.0.0.1:0\"\n[[outputs]]\ntype = \"events\"\ntarget = \"127.0.0.1:9\"\n",
     )
     .unwrap();
-    let mut run = Command::new(koma_bin())
-        .args(["run", "--config"])
-        .arg(&cfg)
-        .env("KOMA_LOG", "info")
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut run = Reaped(
+        Command::new(koma_bin())
+            .args(["run", "--config"])
+            .arg(&cfg)
+            .env("KOMA_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
     let mut err = BufReader::new(run.stderr.take().unwrap());
     let (mut input, mut url) = (None, None);
     let mut log = String::new();
@@ -138,14 +164,16 @@ fn the_live_page_in_chromium_shows_the_replayed_stream() {
         log.push_str(&line);
     }
     // The take loops until the page has been seen (it lasts 8 s; the check takes a few).
-    let mut rep = Command::new(koma_bin())
-        .arg("replay")
-        .arg(bundled())
-        .args(["--loop", "--to", input.as_deref().unwrap()])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut rep = Reaped(
+        Command::new(koma_bin())
+            .arg("replay")
+            .arg(bundled())
+            .args(["--loop", "--to", input.as_deref().unwrap()])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
     // A second performer, once the first has started (the page shows the first stream it
     // hears of): the selector lists both.
     while !log.contains("stream started") {
@@ -153,20 +181,22 @@ fn the_live_page_in_chromium_shows_the_replayed_stream() {
         assert!(err.read_line(&mut line).unwrap() > 0, "{log}");
         log.push_str(&line);
     }
-    let mut rep2 = Command::new(koma_bin())
-        .arg("replay")
-        .arg(bundled())
-        .args([
-            "--loop",
-            "--stream",
-            "second",
-            "--to",
-            input.as_deref().unwrap(),
-        ])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut rep2 = Reaped(
+        Command::new(koma_bin())
+            .arg("replay")
+            .arg(bundled())
+            .args([
+                "--loop",
+                "--stream",
+                "second",
+                "--to",
+                input.as_deref().unwrap(),
+            ])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
     let (v, shot) = check_page(url.as_deref().unwrap(), "cmu_131_01", 60, dir.path());
     for r in [&mut rep, &mut rep2] {
         let _ = r.kill();
@@ -426,14 +456,16 @@ fn a_100_hz_55_bone_vmc_stream_plays_in_the_page() {
         "[control]\nenabled = false\n[web]\nbind = \"127.0.0.1:0\"\n[[inputs]]\ntype = \"vmc\"\nbind = \"127.0.0.1:0\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"127.0.0.1:9\"\n",
     )
     .unwrap();
-    let mut run = Command::new(koma_bin())
-        .args(["run", "--config"])
-        .arg(&cfg)
-        .env("KOMA_LOG", "info")
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut run = Reaped(
+        Command::new(koma_bin())
+            .args(["run", "--config"])
+            .arg(&cfg)
+            .env("KOMA_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
     let mut err = BufReader::new(run.stderr.take().unwrap());
     let (mut input, mut url) = (None, None);
     while input.is_none() || url.is_none() {
@@ -549,14 +581,16 @@ fn a_page_bound_beyond_loopback_is_warned_about() {
         "[control]\nenabled = false\n[web]\nbind = \"0.0.0.0:0\"\n[[inputs]]\ntype = \"koma\"\nbind = \"127.0.0.1:0\"\n[[outputs]]\ntype = \"events\"\ntarget = \"127.0.0.1:9\"\n",
     )
     .unwrap();
-    let mut run = Command::new(koma_bin())
-        .args(["run", "--config"])
-        .arg(&cfg)
-        .env("KOMA_LOG", "info")
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut run = Reaped(
+        Command::new(koma_bin())
+            .args(["run", "--config"])
+            .arg(&cfg)
+            .env("KOMA_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
     let mut err = BufReader::new(run.stderr.take().unwrap());
     let mut log = String::new();
     while !log.contains("previs page at") {
