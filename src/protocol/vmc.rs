@@ -16,7 +16,7 @@ use std::collections::HashMap;
 
 use glam::{Quat, Vec3};
 
-use crate::core::skeleton::{Joint, Skeleton, POSITION_QUAT};
+use crate::core::skeleton::{Joint, Skeleton, POSITION_QUAT, UNIT_QUAT_TOLERANCE};
 use crate::protocol::osc::{walk_limited, Element, Message, Writer};
 
 pub const ROOT_POS: &str = "/VMC/Ext/Root/Pos";
@@ -37,28 +37,36 @@ pub const RATE_SNAP: f64 = 0.015;
 
 /// A sender's frame time from its first frames: from its own `/VMC/Ext/T` times when it sends
 /// them for every frame (its clock, not the network's), otherwise from the arrival times
-/// (seconds on any monotonic clock) — the mean interval over the whole span, unless a stall
-/// makes it disagree with the median interval by more than 20 % — then snapped to a
-/// [`COMMON_RATES`] rate within [`RATE_SNAP`], and kept within 15–240 fps.
+/// (seconds on any monotonic clock) — the median of the slopes between every two frames at
+/// least four apart (Theil–Sen), leaving out pairs more than 20 % off the median interval (a
+/// stall between them) — then snapped to a [`COMMON_RATES`] rate within [`RATE_SNAP`], and
+/// kept within 15–240 fps. One frame sent or received a few ms late (the first one, say,
+/// behind a sender's start-up) moves only the pairs it is in, a minority, so not the
+/// estimate; the mean over the span moved with either end.
 pub fn estimate_frame_time(arrivals_s: &[f64], sender_s: &[Option<f32>]) -> f64 {
-    let mean_of = |t: &[f64]| -> Option<f64> {
-        let n = t.len();
-        (n >= 2 && t[n - 1] > t[0]).then(|| (t[n - 1] - t[0]) / (n - 1) as f64)
-    };
-    let median_of = |t: &[f64]| -> Option<f64> {
-        let mut d: Vec<f64> = t
-            .windows(2)
-            .map(|w| w[1] - w[0])
-            .filter(|d| *d > 0.0)
-            .collect();
+    let median = |mut d: Vec<f64>| -> Option<f64> {
         d.sort_by(f64::total_cmp);
         d.get(d.len() / 2).copied()
     };
     let robust = |t: &[f64]| -> Option<f64> {
-        match (mean_of(t), median_of(t)) {
-            (Some(a), Some(m)) if (a - m).abs() <= 0.2 * m => Some(a),
-            (_, m) => m,
+        let m = median(
+            t.windows(2)
+                .map(|w| w[1] - w[0])
+                .filter(|d| *d > 0.0)
+                .collect(),
+        )?;
+        let n = t.len();
+        let min_apart = 4.min(n - 1);
+        let mut slopes = Vec::new();
+        for i in 0..n {
+            for j in i + min_apart..n {
+                let s = (t[j] - t[i]) / (j - i) as f64;
+                if (s - m).abs() <= 0.2 * m {
+                    slopes.push(s);
+                }
+            }
         }
+        median(slopes).or(Some(m))
     };
     let sender: Option<Vec<f64>> = sender_s.iter().map(|t| t.map(f64::from)).collect();
     let sender_ok = sender
@@ -145,16 +153,26 @@ impl Assembler {
         }
     }
 
+    /// A bone's position and rotation as received. A quaternion that is unit to f32
+    /// precision (as senders send them) is kept bit for bit, so a key drawing sent on shows
+    /// exactly the received values; only one visibly off unit is normalised. (Dividing every
+    /// quaternion by its f32 length moved about a quarter of the components by one ULP.)
     fn transform(f: [f32; 7]) -> Option<(Vec3, Quat)> {
         if !f.iter().all(|v| v.is_finite()) {
             return None;
         }
         let q = Quat::from_xyzw(f[3], f[4], f[5], f[6]);
-        let len = q.length();
-        if !(len > 1e-6 && len.is_finite()) || f[..3].iter().any(|v| v.abs() > 1e6) {
+        // In f64, so the test itself adds no rounding.
+        let len2: f64 = f[3..].iter().map(|&v| v as f64 * v as f64).sum();
+        if !(len2 > 1e-12 && len2.is_finite()) || f[..3].iter().any(|v| v.abs() > 1e6) {
             return None;
         }
-        Some((Vec3::new(f[0], f[1], f[2]), q / len))
+        let q = if (len2 - 1.0).abs() < UNIT_QUAT_TOLERANCE {
+            q
+        } else {
+            q / (len2.sqrt() as f32)
+        };
+        Some((Vec3::new(f[0], f[1], f[2]), q))
     }
 
     /// Handles one message of this sender; `on_frame` sees the assembled frame whenever one
@@ -449,6 +467,49 @@ mod tests {
         assert_eq!(a.names.len(), 2);
     }
 
+    /// Issue 13, item 7: a sender's unit quaternions (rounded to f32 from f64, as any
+    /// sender's are) are kept bit for bit, positions too; one visibly off unit is normalised.
+    #[test]
+    fn received_transforms_are_kept_bit_for_bit() {
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        };
+        let (mut kept, mut would_move) = (0, 0);
+        for _ in 0..2000 {
+            let q = glam::DQuat::from_xyzw(next(), next(), next(), next()).normalize();
+            let f = [
+                next() as f32,
+                next() as f32 * 2.0,
+                next() as f32,
+                q.x as f32,
+                q.y as f32,
+                q.z as f32,
+                q.w as f32,
+            ];
+            let (p, r) = Assembler::transform(f).unwrap();
+            let got = [p.x, p.y, p.z, r.x, r.y, r.z, r.w];
+            assert_eq!(got.map(f32::to_bits), f.map(f32::to_bits), "{f:?}");
+            kept += 1;
+            // What the division by the f32 length did to the same values.
+            let old = Quat::from_xyzw(f[3], f[4], f[5], f[6]);
+            let old = old / old.length();
+            would_move += (old.to_array() != [f[3], f[4], f[5], f[6]]) as usize;
+        }
+        assert_eq!(kept, 2000);
+        assert!(
+            would_move > 200,
+            "the sample exercises the old loss: {would_move}"
+        );
+        // Far from unit (a sloppy sender): normalised.
+        let (_, r) = Assembler::transform([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 2.0]).unwrap();
+        assert_eq!(r, Quat::IDENTITY);
+        assert!(Assembler::transform([0.0; 7]).is_none());
+    }
+
     /// Arrivals jittered by up to ±2 ms (and one 6 ms late) at 30, 100 and 120 fps read as
     /// those rates exactly; the sender's own times win over arrivals; a stall is not a rate.
     #[test]
@@ -465,6 +526,18 @@ mod tests {
             t[10] += 0.006;
             let ft = estimate_frame_time(&t, &[None; 24]);
             assert_eq!(ft, 1.0 / fps, "{fps}");
+        }
+        // The first frame 3 ms late (behind the sender's start-up) and another 5 ms late, at
+        // 120 fps: the mean over the span read 121.8 fps, outside the snap.
+        for fps in [30.0, 100.0, 120.0] {
+            let mut t: Vec<f64> = (0..24).map(|k| k as f64 / fps + jitter() / 4.0).collect();
+            t[0] += 0.003;
+            t[15] += 0.005;
+            assert_eq!(
+                estimate_frame_time(&t, &[None; 24]),
+                1.0 / fps,
+                "{fps}, first late"
+            );
         }
         // Sender times at 100 fps while the network bunched the arrivals.
         let arrivals: Vec<f64> = (0..24).map(|k| (k / 4) as f64 * 0.04).collect();

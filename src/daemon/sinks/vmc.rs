@@ -63,6 +63,19 @@ struct Hold {
     period: Duration,
     last: Option<OutEvent>,
     next: Instant,
+    /// When a pose of this stream last went out: the next goes at least half a period
+    /// later, so a late wake-up never sends a burst.
+    sent: Option<Instant>,
+}
+
+/// When `d` may go: its due time, or half a period after its stream's last pose if that is
+/// later (`None` for what is not a stream's pose).
+fn paced_at(holds: &[Hold], d: &ScheduledSend) -> Option<Instant> {
+    let OutEvent::Limited { stream, .. } = &d.ev else {
+        return None;
+    };
+    let h = holds.iter().find(|h| h.stream == *stream)?;
+    h.sent.map(|s| d.at.max(s + h.period / 2))
 }
 
 /// A pose is being sent: it is the stream's held pose from now on, re-sent one and a half
@@ -77,6 +90,15 @@ fn hold_after(holds: &mut [Hold], d: &ScheduledSend) {
             }
             h.last = Some(ev);
             h.next = d.at.max(Instant::now()) + h.period.mul_f64(1.5);
+        }
+    }
+}
+
+/// A stream's pose went out at `at`.
+fn mark_sent(holds: &mut [Hold], ev: &OutEvent, at: Instant) {
+    if let OutEvent::Limited { stream, .. } = ev {
+        if let Some(h) = holds.iter_mut().find(|h| h.stream == *stream) {
+            h.sent = Some(at);
         }
     }
 }
@@ -148,15 +170,24 @@ pub(crate) fn vmc_sender(
         let now = Instant::now();
         // Everything due now is encoded into one batch and leaves in one `sendmmsg`.
         while heap.peek().is_some_and(|d| d.at <= now || !open) {
-            let d = heap.pop().expect("peeked");
+            let mut d = heap.pop().expect("peeked");
+            // Never two poses of one stream within half a period: after a late wake-up the
+            // poses due meanwhile go out half a period apart, catching up.
+            if let Some(at) = paced_at(&holds, &d).filter(|&at| open && at > now) {
+                d.at = at;
+                heap.push(d);
+                continue;
+            }
             if mode == SendMode::EveryFrame {
                 hold_after(&mut holds, &d);
             }
+            mark_sent(&mut holds, &d.ev, Instant::now());
             w.queue(d, bundle_bytes);
         }
         if open {
             for h in holds.iter_mut().filter(|h| h.next <= now) {
                 if let Some(ev) = h.last.clone() {
+                    h.sent = Some(now);
                     seq += 1;
                     w.queue(ScheduledSend { at: now, seq, ev }, bundle_bytes);
                     counters.vmc_held_resends.fetch_add(1, Relaxed);
@@ -215,6 +246,7 @@ pub(crate) fn vmc_sender(
                     period: Duration::from_secs_f64(frame_time.clamp(1e-3, 1.0)),
                     last: None,
                     next: Instant::now(),
+                    sent: None,
                 });
                 playing.push(stream.clone());
                 if playing.len() > 1 && !warned {
