@@ -250,6 +250,28 @@ pub const SAME_POSE_RAD: f64 = 1e-4;
 /// at several scales or in both views, a frame or two apart at 100–120 fps.
 pub const STOP_MERGE_S: f64 = 0.015;
 
+/// Live, part keys from stops: at most how many source frames after a limited frame is due
+/// (its source time) the pipeline hands it out, at `frame_time`, a stop lookahead of
+/// `lookahead` frames and a `grid_fps` grid — the slowest scale's half window, the lookahead,
+/// the stop horizon's frame, an open stop merge and the frame before it (`StopKeyer::horizon`,
+/// `merge_stops`), and half a grid frame in whole source frames (a grid frame is decided once
+/// keys up to half a frame past it are known).
+pub fn live_stop_lag_frames(frame_time: f64, lookahead: usize, grid_fps: f64) -> usize {
+    let scales = &crate::core::stops::SCALES_S;
+    let half = crate::core::stops::scale_frames(scales[scales.len() - 1], frame_time) / 2;
+    let merge = (STOP_MERGE_S / frame_time).round() as usize;
+    let half_grid = ((0.5 / grid_fps) / frame_time - 1e-9).ceil().max(0.0) as usize;
+    half + lookahead + 2 + merge + half_grid
+}
+
+/// The longest stop lookahead (frames, at least 1) with which every drawing is handed out by
+/// the time it is due at output delay `delay_s` (see [`live_stop_lag_frames`]).
+pub fn live_stop_lookahead_frames(delay_s: f64, frame_time: f64, grid_fps: f64) -> usize {
+    let budget = (delay_s / frame_time + 1e-9).floor();
+    let fixed = live_stop_lag_frames(frame_time, 0, grid_fps) as f64;
+    (budget - fixed).max(1.0) as usize
+}
+
 /// Everything a pipeline needs besides the skeleton.
 #[derive(Debug, Clone)]
 pub struct PipelineConfig {
@@ -411,12 +433,15 @@ impl Pipeline {
         let stop_keyer = match cfg.part_keys {
             PartKeySource::Stops => {
                 let lists: Vec<Vec<usize>> = (0..parts.len()).map(|p| parts.joints(p)).collect();
-                Some(StopKeyer::new(
-                    skeleton,
-                    frame_time,
-                    &lists,
-                    cfg.stop_lookahead_s,
-                ))
+                // Live, the lookahead also fits the delay in whole frames at this stream's
+                // rate (the settings' seconds leave out the frames the bookkeeping takes).
+                let lookahead_s = match cfg.output_delay_s {
+                    Some(d) => cfg.stop_lookahead_s.min(
+                        live_stop_lookahead_frames(d, frame_time, cfg.grid_fps) as f64 * frame_time,
+                    ),
+                    None => cfg.stop_lookahead_s,
+                };
+                Some(StopKeyer::new(skeleton, frame_time, &lists, lookahead_s))
             }
             PartKeySource::Joints => None,
         };

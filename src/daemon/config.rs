@@ -690,13 +690,24 @@ impl PipelineSection {
     pub fn min_delay_ms(&self) -> Option<(f64, String)> {
         let grid_ms = 1000.0 / self.grid_fps;
         if self.part_keys == PartKeySource::Stops {
-            let [half, merge, grid_ms] = self.stop_terms_s().map(|t| t * 1000.0);
-            let look = STOP_MIN_LOOKAHEAD_S * 1000.0;
-            let need = half + look + merge + grid_ms;
+            // In whole frames at every common capture rate: the slowest scale's half window,
+            // the shortest stop lookahead (at least a frame), the stop horizon and an open
+            // merge, and half a grid frame; the rate that needs most sets D.
+            let (need, fps) = crate::protocol::vmc::COMMON_RATES
+                .iter()
+                .map(|&fps| {
+                    let ft = 1.0 / fps;
+                    let look = ((STOP_MIN_LOOKAHEAD_S / ft + 1e-9).floor() as usize).max(1);
+                    let lag = crate::core::pipeline::live_stop_lag_frames(ft, look, self.grid_fps);
+                    // Rounded to the µs: a D of exactly the frames needed passes.
+                    ((lag as f64 * ft * 1e6).round() / 1000.0, fps)
+                })
+                .fold((0.0, 0.0), |a, b| if b.0 > a.0 { b } else { a });
             return Some((
                 need,
                 format!(
-                    "half the slowest stop scale ({half:.0}ms) plus the shortest stop lookahead ({look:.0}ms) plus the stop merge ({merge:.0}ms) plus one grid frame ({grid_ms:.0}ms): at least {need:.0}ms"
+                    "the stop finder's half window of {half:.0}ms, its shortest lookahead (50ms, at least a frame), the stop merge and half a grid frame, in whole frames at {fps:.0} fps, the capture rate that needs most: at least {need:.1}ms",
+                    half = crate::core::stops::SCALES_S[crate::core::stops::SCALES_S.len() - 1] * 500.0
                 ),
             ));
         }
@@ -778,7 +789,7 @@ mod tests {
             "{all}"
         );
         assert!(
-            all.contains("pipeline.delay: 100ms is less than half the slowest stop scale"),
+            all.contains("pipeline.delay: 100ms is less than the stop finder's half window"),
             "{all}"
         );
         assert_eq!(e.0.len(), 4, "{all}");
@@ -786,7 +797,8 @@ mod tests {
         let e = Config::from_toml("[pipeline]\npart_keys = \"joints\"\ndelay = \"250ms\"\n")
             .unwrap_err();
         assert!(e.0[0].contains("less than the filter delay"), "{:?}", e.0);
-        // The shipped delay leaves the stop finder about 93 ms of lookahead.
+        // The shipped delay leaves the stop finder at most about 93 ms of lookahead (the
+        // pipeline fits it to whole frames at the stream's rate).
         let c = Config::default_config();
         let look = c.pipeline.stop_lookahead_s();
         assert!((look - 0.0933).abs() < 1e-3, "{look}");

@@ -175,3 +175,62 @@ fn live_stops_score_as_the_offline_bake() {
     );
     assert!((5.0..=13.0).contains(&sl.drawings_per_second));
 }
+
+/// Issue 13: any D the check accepts keeps time at every common capture rate — each limited
+/// frame is decided (handed out by the live pipeline) no later than it is due, t + D — at the
+/// shipped D and at the smallest D the check accepts.
+#[test]
+fn live_drawings_are_decided_by_their_due_time() {
+    let sections = Config::default_config().pipeline;
+    let (min_ms, _) = sections.min_delay_ms().unwrap();
+    let cmu = bvh::read_file(bundled()).unwrap();
+    let decimate = |m: &Motion, step: usize| {
+        let n = m.skeleton.channel_count();
+        Motion {
+            values: (0..m.frames())
+                .step_by(step)
+                .flat_map(|f| m.values[f * n..(f + 1) * n].to_vec())
+                .collect(),
+            frame_time: m.frame_time * step as f64,
+            ..m.clone()
+        }
+    };
+    // 120 fps and, decimated, 60, 40, 30 and 24 fps; a 100 fps and a 30 fps corpus take.
+    let mut takes: Vec<(String, Motion)> = [1, 2, 3, 4, 5]
+        .iter()
+        .map(|&k| {
+            (
+                format!("cmu at {:.0} fps", 120.0 / k as f64),
+                decimate(&cmu, k),
+            )
+        })
+        .collect();
+    for f in [
+        "assimp_Boxing_Toes.bvh",
+        "bandai_dataset-1_punch_normal_001.bvh",
+    ] {
+        takes.push((f.into(), crate::common::load(f)));
+    }
+    for delay_ms in [sections.delay_ms, min_ms, 350.0] {
+        let mut sec = sections.clone();
+        sec.delay_ms = delay_ms;
+        let cfg = sec.pipeline_config();
+        let d = delay_ms / 1000.0;
+        for (name, m) in &takes {
+            let ft = m.frame_time;
+            let mut s = StreamCore::new(m.skeleton.clone(), ft, &cfg).unwrap();
+            let mut worst = f64::MIN;
+            for f in 0..m.frames() {
+                for (j, _) in &s.push(m.frame(f)).limited {
+                    // Handed out with frame f in: source time f·ft; due at j·ft + D.
+                    worst = worst.max((f as f64 - *j as f64) * ft - d);
+                }
+            }
+            assert!(
+                worst <= 1e-9,
+                "{name}, D = {delay_ms} ms: a frame decided {:.1} ms after it was due",
+                worst * 1000.0
+            );
+        }
+    }
+}
