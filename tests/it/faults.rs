@@ -192,6 +192,36 @@ async fn the_good_stream_survives_a_hostile_network() {
     );
 }
 
+/// The daemon on `inputs`, its counters readable while it runs.
+fn run_counted(
+    cfg: Config,
+    inputs: Vec<std::net::UdpSocket>,
+) -> (
+    CancellationToken,
+    tokio::task::JoinHandle<std::sync::Arc<koma::daemon::metrics::Counters>>,
+    std::sync::Arc<koma::daemon::metrics::Counters>,
+) {
+    let token = CancellationToken::new();
+    let t = token.clone();
+    let counters = std::sync::Arc::new(koma::daemon::metrics::Counters::default());
+    let c2 = counters.clone();
+    let daemon = tokio::spawn(async move {
+        daemon::run_with(
+            cfg,
+            Sockets {
+                inputs,
+                control: None,
+                web: None,
+            },
+            t,
+            c2,
+        )
+        .await
+        .unwrap()
+    });
+    (token, daemon, counters)
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn limits_and_the_allowlist_hold() {
     let input = daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap();
@@ -202,24 +232,7 @@ async fn limits_and_the_allowlist_hold() {
     .unwrap();
     let denied = daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap();
     let denied_addr = denied.local_addr().unwrap();
-    let token = CancellationToken::new();
-    let t = token.clone();
-    let counters = std::sync::Arc::new(koma::daemon::metrics::Counters::default());
-    let c2 = counters.clone();
-    let daemon = tokio::spawn(async move {
-        daemon::run_with(
-            cfg,
-            Sockets {
-                inputs: vec![input, denied],
-                control: None,
-                web: None,
-            },
-            t,
-            c2,
-        )
-        .await
-        .unwrap()
-    });
+    let (token, daemon, counters) = run_counted(cfg, vec![input, denied]);
     let mut enc = koma::protocol::vmc::Encoder::default();
     let names: Vec<String> = (0..12)
         .map(|i| {
@@ -285,24 +298,7 @@ async fn squatters_cannot_keep_a_performer_out() {
         "[limits]\nmax_streams = 8\n[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n"
     ))
     .unwrap();
-    let token = CancellationToken::new();
-    let t = token.clone();
-    let counters = std::sync::Arc::new(koma::daemon::metrics::Counters::default());
-    let c2 = counters.clone();
-    let daemon = tokio::spawn(async move {
-        daemon::run_with(
-            cfg,
-            Sockets {
-                inputs: vec![input],
-                control: None,
-                web: None,
-            },
-            t,
-            c2,
-        )
-        .await
-        .unwrap()
-    });
+    let (token, daemon, counters) = run_counted(cfg, vec![input]);
     let lone = rosc::encoder::encode(&rosc::OscPacket::Message(rosc::OscMessage {
         addr: "/VMC/Ext/Bone/Pos".into(),
         args: std::iter::once(rosc::OscType::String("Hips".into()))
