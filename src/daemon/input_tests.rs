@@ -1,0 +1,158 @@
+//! The input task's unit tests: stream admission, driven with made-up arrival instants (no
+//! sockets, no clocks).
+use super::*;
+use crate::daemon::config::Config;
+
+fn task(limits: &str) -> InputTask {
+    let cfg = Config::from_toml(&format!("[limits]\n{limits}\n")).unwrap();
+    InputTask {
+        input: cfg.inputs[0].clone(),
+        limits: cfg.limits.clone(),
+        pcfg: cfg.pipeline.load().unwrap(),
+        bus: Bus {
+            outs: Arc::new(Vec::new()),
+            counters: Default::default(),
+        },
+        streams: HashMap::new(),
+        admission: Default::default(),
+        worker: 0,
+        logged_senders: Default::default(),
+        limit_logged: [false; 5],
+        vmc_pending: Vec::new(),
+        trim_due: false,
+    }
+}
+
+/// A whole VMC frame (root, one bone, `/VMC/Ext/T`, `/VMC/Ext/OK`) in one bundle.
+fn frame() -> Bytes {
+    let mut enc = crate::protocol::vmc::Encoder::default();
+    let names = ["Root".to_string(), "Hips".to_string()];
+    let mut out = Vec::new();
+    enc.encode(
+        &names,
+        &[glam::Vec3::ZERO; 2],
+        &[glam::Quat::IDENTITY; 2],
+        0.0,
+        65000,
+        &mut |d| out.push(d.to_vec()),
+    );
+    assert_eq!(out.len(), 1);
+    Bytes::from(out.remove(0))
+}
+
+/// One bone message alone, as a squatter sends: never a whole frame.
+fn lone_bone() -> Bytes {
+    let mut buf = Vec::new();
+    let mut w = crate::protocol::osc::Writer::new(&mut buf);
+    w.str("/VMC/Ext/Bone/Pos");
+    w.str(",sfffffff");
+    w.str("Hips");
+    for f in [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0] {
+        w.f32(f);
+    }
+    Bytes::from(buf)
+}
+
+fn addr(port: u16) -> SocketAddr {
+    SocketAddr::from(([127, 0, 0, 1], port))
+}
+
+fn get(t: &InputTask, k: &str) -> u64 {
+    t.bus
+        .counters
+        .snapshot()
+        .into_iter()
+        .find(|(n, _)| *n == k)
+        .unwrap()
+        .1
+}
+
+#[test]
+fn squatters_give_their_slots_to_a_performer() {
+    let mut t = task("max_streams = 4");
+    let t0 = Instant::now();
+    let ms = |m: u64| t0 + Duration::from_millis(m);
+    // Six squatters, each a lone bone message every 1.5 s (well within the idle
+    // timeout): they never deliver a frame, so they take each other's slots.
+    for round in 0..3 {
+        for p in 0..6 {
+            t.datagram(
+                lone_bone(),
+                addr(2000 + p),
+                ms(round * 1500 + p as u64 * 10),
+            );
+        }
+    }
+    assert_eq!(t.streams.len(), 4);
+    assert!(get(&t, "streams_evicted") > 0);
+    assert_eq!(get(&t, "streams_refused"), 0);
+    // A performer at 100 Hz for 2 s, squatters still coming: it keeps its slot.
+    for k in 0..200 {
+        let now = ms(5000 + k * 10);
+        t.datagram(frame(), addr(3000), now);
+        if k % 15 == 0 {
+            t.datagram(lone_bone(), addr(2000 + (k % 6) as u16), now);
+        }
+    }
+    let s = &t.streams[&addr(3000).to_string()];
+    assert_eq!(s.frames_in, 200, "every frame in");
+    assert_eq!(get(&t, "streams_started"), 1);
+    assert_eq!(get(&t, "streams_refused"), 0);
+    // Performers delivering frames are never evicted: a full table of them refuses a
+    // newcomer.
+    let mut t = task("max_streams = 2");
+    for k in 0..30 {
+        t.datagram(frame(), addr(4000), ms(k * 10));
+        t.datagram(frame(), addr(4001), ms(k * 10 + 1));
+    }
+    t.datagram(frame(), addr(4002), ms(300));
+    assert_eq!(get(&t, "streams_refused"), 1);
+    assert_eq!(get(&t, "streams_evicted"), 0);
+    // One that stalls for longer than EVICT_AFTER gives its slot up to the newcomer.
+    t.datagram(frame(), addr(4000), ms(900));
+    t.datagram(frame(), addr(4002), ms(950));
+    assert_eq!(get(&t, "streams_evicted"), 1);
+    assert!(t.streams.contains_key(&addr(4002).to_string()));
+    assert!(t.streams.contains_key(&addr(4000).to_string()));
+    assert!(!t.streams.contains_key(&addr(4001).to_string()));
+}
+
+#[test]
+fn a_skeleton_changing_every_message_makes_a_few_takes_a_second() {
+    let mut t = task("");
+    t.input.kind = InputKind::KomaOsc;
+    let t0 = Instant::now();
+    let mut buf = Vec::new();
+    for k in 0..200u64 {
+        // A different skeleton each time (its root's offset), 100 a second.
+        let h = format!(
+            "HIERARCHY\nROOT r\n{{\nOFFSET {k} 0 0\nCHANNELS 3 Zrotation Xrotation Yrotation\n}}"
+        );
+        crate::protocol::koma_osc::encode_skeleton(&mut buf, "s", 0.01, &h);
+        t.datagram(
+            Bytes::from(buf.clone()),
+            addr(6000),
+            t0 + Duration::from_millis(k * 10),
+        );
+    }
+    // Two seconds: the first take, then four new skeletons in each second.
+    assert_eq!(get(&t, "skeleton_changes"), 8);
+    assert_eq!(get(&t, "streams_started"), 9);
+    assert_eq!(get(&t, "skeleton_changes_refused"), 191);
+}
+
+#[test]
+fn one_address_holds_at_most_its_share() {
+    let mut t = task("max_streams = 8\nmax_streams_per_address = 2");
+    let now = Instant::now();
+    for p in 0..3 {
+        t.datagram(frame(), addr(5000 + p), now);
+    }
+    t.datagram(frame(), SocketAddr::from(([127, 0, 0, 2], 5000)), now);
+    assert_eq!(t.streams.len(), 3);
+    assert_eq!(get(&t, "streams_refused"), 1);
+    assert_eq!(t.logged_senders.len(), 1, "the refusal logged once");
+    t.datagram(frame(), addr(5002), now);
+    assert_eq!(get(&t, "streams_refused"), 2);
+    assert_eq!(t.logged_senders.len(), 1);
+}
