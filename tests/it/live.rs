@@ -449,10 +449,13 @@ fn python_osc_performer_and_marionette_at_the_shipped_config() {
     );
     // koma's sender keeps a stream's frames half a period (5 ms) apart; a frame's last
     // datagram can still arrive closer to the next one's when the sender is preempted
-    // between its datagrams, once in a while on a busy machine: one such gap is allowed.
+    // between its datagrams (one `sendmmsg` of four bundles), now and then on a busy machine
+    // — seen twice in a ~1000-frame run once in CI while the suite's other tests (a browser
+    // among them) ran beside it: up to three such pairs are allowed, never three frames
+    // together (the failure this guards against was 20–28 frames within 5 ms).
     let under4 = gaps.iter().filter(|g| **g < 4.0 * MS).count();
     assert!(
-        threes == 0 && under4 <= 1,
+        threes == 0 && under4 <= 3,
         "bursts: {under4} gaps under 4 ms, {threes} × 3 frames within 5 ms"
     );
     assert!(
