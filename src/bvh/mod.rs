@@ -175,11 +175,14 @@ pub fn parse_limited(text: &str, file: &str, max_joints: usize) -> Result<Motion
         p.line_no += 1;
         let start = values.len();
         for tok in line.split_ascii_whitespace() {
-            let b = tok.as_bytes();
-            if let Some(dot) = b.iter().position(|&c| c == b'.') {
-                decimals = decimals.max(b.len() - dot - 1);
+            // The printed precision, in the same pass: decimals after the dot, or an exponent.
+            for (i, &c) in tok.as_bytes().iter().enumerate() {
+                match c {
+                    b'.' => decimals = decimals.max(tok.len() - i - 1),
+                    b'e' | b'E' => exponent = true,
+                    _ => {}
+                }
             }
-            exponent |= b.iter().any(|&c| c == b'e' || c == b'E');
             match tok.parse::<f64>() {
                 Ok(v) if v.is_finite() => values.push(v),
                 Ok(_) => {

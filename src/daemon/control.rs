@@ -40,27 +40,32 @@ pub(crate) fn may_control(from: IpAddr, allow: &[IpAddr]) -> bool {
 /// finishes a take and starts another, so a flood of them would flood the outputs too.
 pub(crate) const RESTARTS_PER_S: u32 = 4;
 
-/// Counts restarting commands in one-second windows.
-pub(crate) struct RestartBudget {
+/// At most `max` of something in each one-second window (pipeline restarts here, a stream's
+/// new skeletons in the input).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct PerSecond {
     window_start: Instant,
     used: u32,
+    max: u32,
 }
 
-impl RestartBudget {
-    pub(crate) fn new() -> RestartBudget {
-        RestartBudget {
-            window_start: Instant::now(),
+impl PerSecond {
+    /// A first window starting at `now`.
+    pub(crate) fn new(max: u32, now: Instant) -> PerSecond {
+        PerSecond {
+            window_start: now,
             used: 0,
+            max,
         }
     }
 
-    /// Whether a restart may happen at `now` (and takes it).
+    /// Whether one more may happen at `now` (and takes it).
     pub(crate) fn take(&mut self, now: Instant) -> bool {
         if now.duration_since(self.window_start) >= Duration::from_secs(1) {
             self.window_start = now;
             self.used = 0;
         }
-        if self.used < RESTARTS_PER_S {
+        if self.used < self.max {
             self.used += 1;
             true
         } else {
@@ -79,7 +84,7 @@ pub(crate) async fn control_task(
     allow: Vec<IpAddr>,
     shutdown: CancellationToken,
 ) {
-    let mut restarts = RestartBudget::new();
+    let mut restarts = PerSecond::new(RESTARTS_PER_S, Instant::now());
     let mut buf = vec![0u8; osc::MAX_DATAGRAM];
     let mut reply = Vec::new();
     loop {
@@ -156,7 +161,7 @@ mod tests {
 
     #[test]
     fn restarts_are_rationed_per_second() {
-        let mut b = RestartBudget::new();
+        let mut b = PerSecond::new(RESTARTS_PER_S, Instant::now());
         let t = b.window_start;
         let taken = (0..100).filter(|_| b.take(t)).count();
         assert_eq!(taken, RESTARTS_PER_S as usize);

@@ -20,6 +20,7 @@ use crate::core::skeleton::POSITION_QUAT;
 use crate::daemon::batch_io::BatchReceiver;
 use crate::daemon::bus::{Bus, OutEvent};
 use crate::daemon::config::{Input, InputKind};
+use crate::daemon::control::PerSecond;
 use crate::daemon::session::*;
 use crate::daemon::workers::Admission;
 use crate::protocol::control::ControlCmd;
@@ -394,32 +395,26 @@ impl InputTask {
                     self.bus.counters.malformed.fetch_add(1, Relaxed);
                     return;
                 }
-                let mut changes = (now, 0);
-                if let Some(s) = self.streams.get(stream) {
+                let mut changes = PerSecond::new(SKELETON_CHANGES_PER_S, now);
+                if let Some(s) = self.streams.get_mut(stream) {
                     if matches!(&s.sender, SenderState::KomaOsc { hierarchy: h, .. } if h == hierarchy)
                     {
                         return;
                     }
-                    if matches!(&s.sender, SenderState::KomaOsc { origin, .. } if *origin != from) {
+                    if matches!(s.sender, SenderState::KomaOsc { .. }) && s.origin != from {
                         self.bus.counters.foreign_sender.fetch_add(1, Relaxed);
                         return;
                     }
                     // A few new skeletons a second per stream: a sender changing it every
                     // message does not make a take (and files) of each.
-                    let (since, n) = s.skeleton_changes;
-                    let window = if now.saturating_duration_since(since) >= Duration::from_secs(1) {
-                        (now, 0)
-                    } else {
-                        (since, n)
-                    };
-                    if window.1 >= SKELETON_CHANGES_PER_S {
+                    if !s.skeleton_changes.take(now) {
                         self.bus
                             .counters
                             .skeleton_changes_refused
                             .fetch_add(1, Relaxed);
                         return;
                     }
-                    changes = (window.0, window.1 + 1);
+                    changes = s.skeleton_changes;
                     // A new skeleton mid-stream: finish the old one, start again.
                     self.bus.counters.skeleton_changes.fetch_add(1, Relaxed);
                     self.end_stream(stream, "skeleton changed");
@@ -450,7 +445,6 @@ impl InputTask {
                     from,
                     SenderState::KomaOsc {
                         hierarchy: hierarchy.to_string(),
-                        origin: from,
                         next_seq: None,
                         suspect: None,
                     },
@@ -522,7 +516,6 @@ impl InputTask {
                             SenderState::KomaOsc { hierarchy, .. } => hierarchy.clone(),
                             _ => String::new(),
                         },
-                        origin: from,
                         next_seq: None,
                         suspect: None,
                     };
@@ -565,9 +558,9 @@ impl InputTask {
                 push_frame(s, values, Some(now), &self.bus);
             }
             KomaMsg::End { stream } => {
-                let foreign = self.streams.get(stream).is_some_and(
-                    |s| matches!(&s.sender, SenderState::KomaOsc { origin, .. } if *origin != from),
-                );
+                let foreign = self.streams.get(stream).is_some_and(|s| {
+                    matches!(s.sender, SenderState::KomaOsc { .. }) && s.origin != from
+                });
                 if foreign {
                     self.bus.counters.foreign_sender.fetch_add(1, Relaxed);
                     return;
@@ -781,7 +774,7 @@ fn release_freed_memory() {
 }
 
 /// New skeletons a koma stream may have in a second (more are refused).
-pub(crate) const SKELETON_CHANGES_PER_S: u8 = 4;
+pub(crate) const SKELETON_CHANGES_PER_S: u32 = 4;
 
 /// Sender addresses whose refusal or eviction is logged, at most (a flood from many
 /// addresses is counted, not logged line by line).

@@ -29,11 +29,10 @@ pub(crate) enum SenderState {
     },
     /// koma's own messages: the skeleton's hierarchy text and the sequence number expected
     /// next.
+    /// Only the address the stream started from ([`Stream::origin`]) may end the stream or
+    /// change its skeleton.
     KomaOsc {
         hierarchy: String,
-        /// The address the stream started from: only it may end the stream or change its
-        /// skeleton.
-        origin: SocketAddr,
         next_seq: Option<i32>,
         /// A far jump forward not yet believed: the sequence expected after it and how many
         /// frames have followed it in order.
@@ -91,9 +90,8 @@ pub(crate) struct Stream {
     /// [`admission_victim`] judges a squatter by.
     pub(crate) created: Instant,
     pub(crate) last_frame: Option<Instant>,
-    /// New skeletons in the current one-second window: its start and how many (koma streams;
-    /// carried to the stream a change starts).
-    pub(crate) skeleton_changes: (Instant, u8),
+    /// New skeletons this second (koma streams; carried to the stream a change starts).
+    pub(crate) skeleton_changes: crate::daemon::control::PerSecond,
     pub(crate) last_limited: Option<Arc<[f64]>>,
     /// When the last limited frame was queued to go out (frames are paced from it).
     pub(crate) last_due: Option<Instant>,
@@ -167,7 +165,10 @@ pub(crate) fn new_stream(
         last_seen: now,
         created: now,
         last_frame: None,
-        skeleton_changes: (now, 0),
+        skeleton_changes: crate::daemon::control::PerSecond::new(
+            crate::daemon::input::SKELETON_CHANGES_PER_S,
+            now,
+        ),
         last_limited: None,
         last_due: None,
         last_input: None,

@@ -234,6 +234,7 @@ pub(crate) fn recorder(
     let mut clock = 0u64;
     for ev in rx.iter() {
         clock += 1;
+        let raw = matches!(ev, OutEvent::Raw { .. });
         match ev {
             OutEvent::StreamStart {
                 stream,
@@ -265,20 +266,12 @@ pub(crate) fn recorder(
                     },
                 );
             }
-            OutEvent::Raw { stream, values, .. } => {
+            OutEvent::Raw { stream, values, .. } | OutEvent::Limited { stream, values, .. } => {
                 if let Some(s) = files.get_mut(&stream) {
                     s.at = clock;
                     open_files(s, &stream, &dir, &mut takes, &counters);
-                    if let Some(r) = s.raw.as_mut() {
-                        r.push(&values, &counters);
-                    }
-                }
-            }
-            OutEvent::Limited { stream, values, .. } => {
-                if let Some(s) = files.get_mut(&stream) {
-                    s.at = clock;
-                    open_files(s, &stream, &dir, &mut takes, &counters);
-                    if let Some(r) = s.limited.as_mut() {
+                    let r = if raw { &mut s.raw } else { &mut s.limited };
+                    if let Some(r) = r.as_mut() {
                         r.push(&values, &counters);
                     }
                 }
