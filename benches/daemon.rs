@@ -12,7 +12,7 @@
 //!
 //! Run: `cargo bench --bench daemon` (or `tools/bench`). `KOMA_BENCH_STREAMS=1,10,100`
 //! (default 1, 100, 300, 1000, 2000); `KOMA_BENCH_WORKERS=N` (the input's `workers`);
-//! `KOMA_BENCH_ONLY=core|rows|saturation` stops after that part.
+//! `KOMA_BENCH_ONLY=path|core|rows|saturation` stops after that part.
 
 use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
@@ -504,6 +504,51 @@ fn bare_receive(secs: f64, mmsg: bool) -> (f64, f64) {
     (n as f64 / wall, n as f64 / cpu.max(1e-9))
 }
 
+/// The input path in-process (decode, admission, session, pipeline, the VMC output's queue;
+/// no sockets, no threads): `streams` senders at 100 Hz of made-up arrival times, a datagram
+/// each in turn, as one input worker takes them. Returns (frames/s, limited poses queued).
+fn path_bench(streams: usize, send_change: bool) -> (f64, usize) {
+    use koma::daemon::path_bench::InputPath;
+    let cfg = Config::from_toml(&format!(
+        "{ISSUE_PIPELINE}[limits]\nmax_streams = {}\nqueue = 100000\n",
+        streams.max(1)
+    ))
+    .unwrap();
+    let mut path = InputPath::new(&cfg, send_change).unwrap();
+    let frames: Vec<Vec<u8>> = (0..100)
+        .map(|f| vmc_frame(&bench_names(), f).remove(0))
+        .collect();
+    let from: Vec<std::net::SocketAddr> = (0..streams)
+        .map(|i| format!("127.0.0.{}:{}", 1 + i / 50000, 10000 + i % 50000).parse().unwrap())
+        .collect();
+    let base = Instant::now();
+    let period = Duration::from_millis(10);
+    let mut k = 0usize;
+    let mut feed = |path: &mut InputPath, rounds: usize| {
+        let mut poses = 0;
+        for _ in 0..rounds {
+            for (i, a) in from.iter().enumerate() {
+                let at = base + period * k as u32 + period * i as u32 / streams as u32;
+                path.datagram(&frames[k % frames.len()], *a, at);
+                if i % 32 == 31 {
+                    poses += path.drain();
+                }
+            }
+            poses += path.drain();
+            k += 1;
+        }
+        poses
+    };
+    // Warm-up: every stream past its rate estimate, its core built and its rings full.
+    feed(&mut path, 120);
+    assert_eq!(path.streams(), streams);
+    let rounds = (core_frames(300_000) / streams).max(1);
+    let t = Instant::now();
+    let poses = feed(&mut path, rounds);
+    let rate = (rounds * streams) as f64 / t.elapsed().as_secs_f64();
+    (rate, poses)
+}
+
 fn main() {
     if let Ok(spec) = std::env::var("KOMA_BENCH_SENDER") {
         return sender_main(&spec);
@@ -519,14 +564,27 @@ fn main() {
             core_bench(j, 1)
         );
     }
-    println!(
-        "    55 joints, 100 streams in turn: {:>10.0} frames/s   (state out of cache, as in the daemon)",
-        core_bench(55, 100)
-    );
+    for n in [100usize, 1000] {
+        println!(
+            "    55 joints, {n:>4} streams in turn: {:>10.0} frames/s   (state out of cache, as in the daemon)",
+            core_bench(55, n)
+        );
+    }
     println!(
         "   VMC decode (OSC walk + frame assembly, 56 bones): {:>10.0} frames/s",
         decode_bench()
     );
+    for (n, change) in [(1usize, true), (100, true), (1000, true), (100, false)] {
+        let (rate, poses) = path_bench(n, change);
+        println!(
+            "   input path in-process (decode, admission, pipeline, the VMC output's queue; {}), {n:>4} senders in turn: {rate:>9.0} frames/s = {:.2} µs/frame ({poses} poses queued)",
+            if change { "send = change" } else { "every frame" },
+            1e6 / rate
+        );
+    }
+    if std::env::var("KOMA_BENCH_ONLY").is_ok_and(|v| v == "path") {
+        return;
+    }
     if std::env::var("KOMA_BENCH_ONLY").is_ok_and(|v| v == "core") {
         return;
     }

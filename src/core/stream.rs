@@ -233,6 +233,9 @@ pub struct Step {
     pub limited: Vec<(usize, Vec<f64>)>,
 }
 
+/// Limited-frame buffers a stream keeps for reuse (a step hands out one or two).
+const SPARE_BUFFERS: usize = 4;
+
 /// How far before a drawing's grid time its source pose may lie and still be held.
 pub const LOOKBACK_S: f64 = 1.0;
 
@@ -252,6 +255,9 @@ pub struct StreamCore {
     finished: bool,
     /// Every joint in the VMC layout: poses are read without a channel walk.
     vmc_layout: bool,
+    /// Buffers of limited frames handed back by the caller ([`StreamCore::recycle`]), so a
+    /// live stream allocates none per frame.
+    spare: Vec<Vec<f64>>,
 }
 
 impl StreamCore {
@@ -299,6 +305,7 @@ impl StreamCore {
             step: Step::default(),
             finished: false,
             vmc_layout: skeleton_vmc,
+            spare: Vec::new(),
         })
     }
 
@@ -321,6 +328,14 @@ impl StreamCore {
 
     pub fn frames_in(&self) -> usize {
         self.history.end()
+    }
+
+    /// Hands a limited frame's buffer back (one of [`Step::limited`]'s, moved out) for the
+    /// next limited frame to reuse; a few are kept.
+    pub fn recycle(&mut self, v: Vec<f64>) {
+        if self.spare.len() < SPARE_BUFFERS {
+            self.spare.push(v);
+        }
     }
 
     /// Feeds the next frame's channel values.
@@ -373,7 +388,11 @@ impl StreamCore {
                 break;
             }
             self.drawings.advance_to(g);
-            let mut out = Vec::with_capacity(self.skeleton.channel_count());
+            let mut out = self
+                .spare
+                .pop()
+                .unwrap_or_else(|| Vec::with_capacity(self.skeleton.channel_count()));
+            out.clear();
             self.drawings
                 .compose(&self.skeleton, self.pipeline.parts(), &mut out);
             self.step.limited.push((j, out));

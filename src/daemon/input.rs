@@ -45,6 +45,8 @@ pub(crate) struct InputTask {
     pub(crate) limit_logged: [bool; 5],
     /// What a VMC datagram hands on after its walk (kept to reuse its buffer).
     pub(crate) vmc_pending: Vec<VmcPending>,
+    /// Frame-value buffers handed back once a frame went through, reused by the next.
+    pub(crate) spare_values: Vec<Vec<f64>>,
     /// A stream ended since the allocator last gave freed memory back.
     pub(crate) trim_due: bool,
 }
@@ -124,7 +126,7 @@ impl InputTask {
         }
     }
 
-    fn datagram(&mut self, bytes: impl AsRef<[u8]>, from: SocketAddr, now: Instant) {
+    pub(crate) fn datagram(&mut self, bytes: impl AsRef<[u8]>, from: SocketAddr, now: Instant) {
         let bytes = bytes.as_ref();
         self.bus.counters.datagrams.fetch_add(1, Relaxed);
         self.bus
@@ -277,11 +279,14 @@ impl InputTask {
         // Frames and pass-through, in datagram order, go out once the walk is done: the
         // assembler lives in the stream they go to.
         let mut pending = std::mem::take(&mut self.vmc_pending);
+        let spare = &mut self.spare_values;
         let (counters, mut malformed, mut over) = (&*self.bus.counters, 0, false);
         let mut koma_here = false;
         asm.datagram(bytes, self.limits.max_messages, &mut |e| match e {
             Assembled::Frame(a) => {
-                let mut v = Vec::with_capacity(a.names.len() * POSITION_QUAT.len());
+                let mut v = spare
+                    .pop()
+                    .unwrap_or_else(|| Vec::with_capacity(a.names.len() * POSITION_QUAT.len()));
                 a.frame_values(&mut v);
                 pending.push(VmcPending::Frame(a.names.len(), v, a.sender_time));
             }
@@ -316,7 +321,13 @@ impl InputTask {
         let framed = stream.last_frame.is_some();
         for p in pending.drain(..) {
             match p {
-                VmcPending::Frame(n, v, t) => vmc_frame(stream, n, v, now, t, &self.bus),
+                VmcPending::Frame(n, v, t) => {
+                    if let Some(v) = vmc_frame(stream, n, v, now, t, &self.bus) {
+                        if self.spare_values.len() < 4 {
+                            self.spare_values.push(v);
+                        }
+                    }
+                }
                 VmcPending::Passthrough(b) => through.push(b),
             }
         }
@@ -635,7 +646,7 @@ impl InputTask {
                 frame = Some((a.names.len(), v, a.sender_time));
             });
             if let Some((n, v, t)) = frame {
-                vmc_frame(&mut s, n, v, Instant::now(), t, &self.bus);
+                let _ = vmc_frame(&mut s, n, v, Instant::now(), t, &self.bus);
             }
         }
         if let SenderState::Vmc { warmup, asm, .. } = &mut s.sender {

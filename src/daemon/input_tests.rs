@@ -19,6 +19,7 @@ fn task(limits: &str) -> InputTask {
         logged_senders: Default::default(),
         limit_logged: [false; 5],
         vmc_pending: Vec::new(),
+        spare_values: Vec::new(),
         trim_due: false,
     }
 }

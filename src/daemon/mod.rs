@@ -30,6 +30,8 @@ pub mod config;
 pub mod control;
 pub mod input;
 pub mod metrics;
+#[doc(hidden)]
+pub mod path_bench;
 pub mod session;
 pub mod sinks;
 mod toml_check;
@@ -291,6 +293,7 @@ pub async fn run_with(
                 logged_senders: Default::default(),
                 limit_logged: [false; 5],
                 vmc_pending: Vec::new(),
+            spare_values: Vec::new(),
                 trim_due: false,
             };
             tracker.spawn(task.run(sock, ctl_tx.subscribe(), shutdown.clone()));

@@ -254,6 +254,7 @@ pub(crate) const CLOCK_RESTART: Duration = Duration::from_millis(100);
 pub(crate) const WARMUP_FRAMES: usize = 24;
 
 /// A VMC frame: the first few are buffered to measure the sender's frame rate.
+/// Returns the values' buffer when it was not kept (for the caller to reuse).
 pub(crate) fn vmc_frame(
     s: &mut Stream,
     joints: usize,
@@ -261,9 +262,9 @@ pub(crate) fn vmc_frame(
     now: Instant,
     sender_time: Option<f32>,
     bus: &Bus,
-) {
+) -> Option<Vec<f64>> {
     let SenderState::Vmc { joints: built, .. } = &mut s.sender else {
-        return;
+        return Some(values);
     };
     s.last_frame = Some(now);
     if s.core.is_some() && joints != *built {
@@ -279,7 +280,7 @@ pub(crate) fn vmc_frame(
         s.core = None;
     }
     let SenderState::Vmc { warmup, .. } = &mut s.sender else {
-        return;
+        return Some(values);
     };
     if s.core.is_none() {
         warmup.push((now, sender_time, values));
@@ -287,11 +288,12 @@ pub(crate) fn vmc_frame(
             let w = std::mem::take(warmup);
             build_vmc_core(s, w, joints, bus);
         }
-        return;
+        return None;
     }
     let _ = warmup;
     count_vmc_gap(s, sender_time, now, bus);
     push_frame(s, &values, Some(now), bus);
+    Some(values)
 }
 
 /// VMC has no sequence numbers: frames lost on the way show as a step of the sender's
@@ -509,10 +511,17 @@ pub(crate) fn emit(s: &mut Stream, t: StepEvents, arrived: Option<Instant>, bus:
     // took longer than D) goes at once, the next ones catch up at twice the rate — never in
     // a burst.
     let half = Duration::from_secs_f64(ft / 2.0);
-    for (frame, values) in t.limited {
-        let values: Arc<[f64]> = Arc::from(values);
-        let changed = s.last_limited.as_ref().is_none_or(|p| **p != *values);
+    for (frame, buf) in t.limited {
+        // Compared before it is shared: a held pose (most frames) reuses the last one's Arc.
+        let changed = s.last_limited.as_ref().is_none_or(|p| **p != *buf);
+        let values: Arc<[f64]> = match (&s.last_limited, changed) {
+            (Some(last), false) => last.clone(),
+            _ => Arc::from(&buf[..]),
+        };
         s.last_limited = Some(values.clone());
+        if let Some(core) = s.core.as_mut() {
+            core.recycle(buf);
+        }
         let src = frame as f64 * ft;
         let grid_t = grid.time(grid.floor(src)).min(src);
         let due = at(src).map(|d| s.last_due.map_or(d, |l| d.max(l + half)));

@@ -1,0 +1,85 @@
+//! The input path without sockets or threads, for `benches/daemon.rs`: datagrams handed to
+//! one input task as its socket would hand them (decode, admission, session, pipeline), the
+//! events a VMC output would take queued on its channel and taken off by the caller, so the
+//! per-frame cost of everything between `recvmmsg` and `sendmmsg` can be counted
+//! (instructions under callgrind, or time) apart from the kernel and the scheduler.
+//!
+//! Owns nothing the daemon uses; it only assembles the daemon's own parts as `run_with`
+//! does for one VMC input with one VMC output.
+
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Instant;
+
+use crate::daemon::bus::{Bus, OutEvent, OutHandle, OutTx};
+use crate::daemon::config::{Config, Input, InputKind};
+use crate::daemon::input::InputTask;
+use crate::daemon::metrics::Counters;
+
+/// One VMC input's task and one VMC output's queue, driven by hand.
+pub struct InputPath {
+    task: InputTask,
+    rx: crossbeam_channel::Receiver<OutEvent>,
+    pub counters: Arc<Counters>,
+}
+
+impl InputPath {
+    /// The pipeline and limits of `cfg`, a VMC input, and a VMC output sending each new
+    /// drawing (`change`) or every frame.
+    pub fn new(cfg: &Config, send_change: bool) -> anyhow::Result<InputPath> {
+        let pcfg = cfg.pipeline.load()?;
+        let (tx, rx) = crossbeam_channel::bounded(cfg.limits.queue + 2 * cfg.limits.max_streams);
+        let out = OutHandle {
+            poses: true,
+            changes_only: send_change,
+            ..OutHandle::new(OutTx::Thread(tx), 2 * cfg.limits.max_streams)
+        };
+        let counters = Arc::new(Counters::default());
+        let task = InputTask {
+            input: Input {
+                name: None,
+                kind: InputKind::Vmc,
+                bind: "127.0.0.1:39539".parse()?,
+                allow: vec![],
+                workers: 1,
+            },
+            limits: cfg.limits.clone(),
+            pcfg,
+            bus: Bus {
+                outs: Arc::new(vec![out]),
+                counters: counters.clone(),
+            },
+            streams: HashMap::new(),
+            admission: Arc::default(),
+            worker: 0,
+            logged_senders: Default::default(),
+            limit_logged: [false; 5],
+            vmc_pending: Vec::new(),
+            spare_values: Vec::new(),
+            trim_due: false,
+        };
+        Ok(InputPath { task, rx, counters })
+    }
+
+    /// One datagram from `from`, received at `now`.
+    pub fn datagram(&mut self, bytes: &[u8], from: SocketAddr, now: Instant) {
+        self.task.datagram(bytes, from, now);
+    }
+
+    /// Takes what the output's queue holds, as its thread would; returns how many poses.
+    pub fn drain(&mut self) -> usize {
+        let mut poses = 0;
+        while let Ok(ev) = self.rx.try_recv() {
+            if matches!(ev, OutEvent::Limited { .. }) {
+                poses += 1;
+            }
+        }
+        poses
+    }
+
+    /// Streams the task holds.
+    pub fn streams(&self) -> usize {
+        self.task.streams.len()
+    }
+}
