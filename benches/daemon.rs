@@ -12,7 +12,8 @@
 //!
 //! Run: `cargo bench --bench daemon` (or `tools/bench`). `KOMA_BENCH_STREAMS=1,10,100`
 //! (default 1, 100, 300, 1000, 2000); `KOMA_BENCH_WORKERS=N` (the input's `workers`);
-//! `KOMA_BENCH_ONLY=path|core|rows|saturation` stops after that part.
+//! `KOMA_BENCH_ONLY=path|core|rows|saturation` stops after that part; `KOMA_BENCH_PATH=1000`
+//! runs the in-process input path at that many senders only.
 
 use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
@@ -519,7 +520,11 @@ fn path_bench(streams: usize, send_change: bool) -> (f64, usize) {
         .map(|f| vmc_frame(&bench_names(), f).remove(0))
         .collect();
     let from: Vec<std::net::SocketAddr> = (0..streams)
-        .map(|i| format!("127.0.0.{}:{}", 1 + i / 50000, 10000 + i % 50000).parse().unwrap())
+        .map(|i| {
+            format!("127.0.0.{}:{}", 1 + i / 50000, 10000 + i % 50000)
+                .parse()
+                .unwrap()
+        })
         .collect();
     let base = Instant::now();
     let period = Duration::from_millis(10);
@@ -574,7 +579,16 @@ fn main() {
         "   VMC decode (OSC walk + frame assembly, 56 bones): {:>10.0} frames/s",
         decode_bench()
     );
-    for (n, change) in [(1usize, true), (100, true), (1000, true), (100, false)] {
+    // `KOMA_BENCH_PATH=1000` runs that many senders alone (send = change).
+    let paths: Vec<(usize, bool)> = match std::env::var("KOMA_BENCH_PATH") {
+        Ok(n) => n
+            .split(',')
+            .filter_map(|x| x.parse().ok())
+            .map(|n| (n, true))
+            .collect(),
+        Err(_) => vec![(1, true), (100, true), (1000, true), (100, false)],
+    };
+    for (n, change) in paths {
         let (rate, poses) = path_bench(n, change);
         println!(
             "   input path in-process (decode, admission, pipeline, the VMC output's queue; {}), {n:>4} senders in turn: {rate:>9.0} frames/s = {:.2} µs/frame ({poses} poses queued)",

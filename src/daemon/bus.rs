@@ -3,6 +3,7 @@
 //! it without waiting — a full queue drops the event and counts it, so a slow or dead output
 //! never stalls an input.
 
+use std::cell::Cell;
 use std::sync::atomic::{AtomicBool, Ordering::Relaxed};
 use std::sync::Arc;
 use std::time::Instant;
@@ -148,9 +149,61 @@ pub(crate) enum OutTx {
 pub(crate) struct Bus {
     pub(crate) outs: Arc<Vec<OutHandle>>,
     pub(crate) counters: Arc<Counters>,
+    /// The per-datagram and per-frame counts of this task, added to `counters` once per
+    /// receive batch ([`Bus::flush`]): the shared atomics are written by every worker, and a
+    /// cache line moved between cores for each datagram cost more than the counting.
+    pub(crate) local: LocalCounts,
+}
+
+/// Counts a task keeps to itself between flushes (see [`Bus::local`]).
+#[derive(Default)]
+pub(crate) struct LocalCounts {
+    pub(crate) datagrams: Cell<u64>,
+    pub(crate) bytes: Cell<u64>,
+    pub(crate) frames_in: Cell<u64>,
+    pub(crate) drawings_out: Cell<u64>,
+    pub(crate) keys_out: Cell<u64>,
+    pub(crate) input_ns: Cell<u64>,
+    pub(crate) pipeline_ns: Cell<u64>,
+}
+
+impl LocalCounts {
+    pub(crate) fn add(c: &Cell<u64>, n: u64) {
+        c.set(c.get() + n);
+    }
 }
 
 impl Bus {
+    /// A bus for `outs`, counting into `counters`.
+    pub(crate) fn new(outs: Arc<Vec<OutHandle>>, counters: Arc<Counters>) -> Bus {
+        Bus {
+            outs,
+            counters,
+            local: LocalCounts::default(),
+        }
+    }
+
+    /// Adds the task's own counts to the shared counters (after every receive batch, tick
+    /// and control command, so a reader waits at most one batch).
+    pub(crate) fn flush(&self) {
+        let l = &self.local;
+        let c = &self.counters;
+        for (local, shared) in [
+            (&l.datagrams, &c.datagrams),
+            (&l.bytes, &c.bytes),
+            (&l.frames_in, &c.frames_in),
+            (&l.drawings_out, &c.drawings_out),
+            (&l.keys_out, &c.keys_out),
+            (&l.input_ns, &c.input_ns),
+            (&l.pipeline_ns, &c.pipeline_ns),
+        ] {
+            let n = local.take();
+            if n > 0 {
+                shared.fetch_add(n, Relaxed);
+            }
+        }
+    }
+
     /// Offers `ev` to every output that wants it (see [`send_out`]).
     pub(crate) fn send(&self, ev: OutEvent) {
         send_out(&self.outs, &self.counters, ev)
@@ -288,6 +341,7 @@ mod tests {
                 ..OutHandle::new(OutTx::Async(tx), 4)
             }]),
             counters: Arc::new(Counters::default()),
+            local: LocalCounts::default(),
         };
         let raw = || OutEvent::Raw {
             stream: Arc::from("s"),

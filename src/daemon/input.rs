@@ -18,7 +18,7 @@ use tokio_util::sync::CancellationToken;
 use crate::core::pipeline::PipelineConfig;
 use crate::core::skeleton::POSITION_QUAT;
 use crate::daemon::batch_io::BatchReceiver;
-use crate::daemon::bus::{Bus, OutEvent};
+use crate::daemon::bus::{Bus, LocalCounts, OutEvent};
 use crate::daemon::config::{Input, InputKind};
 use crate::daemon::control::PerSecond;
 use crate::daemon::session::*;
@@ -86,6 +86,12 @@ impl InputTask {
                                 for (d, from) in rx.datagrams() {
                                     self.datagram(d, from, now);
                                 }
+                                // The batch's handling, timed once for all its datagrams.
+                                LocalCounts::add(
+                                    &self.bus.local.input_ns,
+                                    now.elapsed().as_nanos() as u64,
+                                );
+                                self.bus.flush();
                             }
                             Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
                             Err(e) => {
@@ -119,20 +125,20 @@ impl InputTask {
                     }
                 }
             }
+            // Ticks and control end streams too: their counts are shared at once as well.
+            self.bus.flush();
         }
         let ids: Vec<String> = self.streams.keys().cloned().collect();
         for id in ids {
             self.end_stream(&id, "shutdown");
         }
+        self.bus.flush();
     }
 
     pub(crate) fn datagram(&mut self, bytes: impl AsRef<[u8]>, from: SocketAddr, now: Instant) {
         let bytes = bytes.as_ref();
-        self.bus.counters.datagrams.fetch_add(1, Relaxed);
-        self.bus
-            .counters
-            .bytes
-            .fetch_add(bytes.len() as u64, Relaxed);
+        LocalCounts::add(&self.bus.local.datagrams, 1);
+        LocalCounts::add(&self.bus.local.bytes, bytes.len() as u64);
         if !self.input.allow.is_empty() && !self.input.allow.contains(&from.ip()) {
             self.bus.counters.denied_senders.fetch_add(1, Relaxed);
             return;
@@ -149,15 +155,10 @@ impl InputTask {
             );
             return;
         }
-        let t = Instant::now();
         match self.input.kind {
             InputKind::Vmc => self.vmc_datagram(bytes, from, now),
             InputKind::KomaOsc => self.koma_datagram(bytes, from, now),
         }
-        self.bus
-            .counters
-            .input_ns
-            .fetch_add(t.elapsed().as_nanos() as u64, Relaxed);
     }
 
     fn log_once(&mut self, which: usize, what: &'static str) {

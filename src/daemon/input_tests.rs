@@ -9,10 +9,7 @@ fn task(limits: &str) -> InputTask {
         input: cfg.inputs[0].clone(),
         limits: cfg.limits.clone(),
         pcfg: cfg.pipeline.load().unwrap(),
-        bus: Bus {
-            outs: Arc::new(Vec::new()),
-            counters: Default::default(),
-        },
+        bus: Bus::new(Arc::new(Vec::new()), Default::default()),
         streams: HashMap::new(),
         admission: Default::default(),
         worker: 0,

@@ -283,17 +283,14 @@ pub async fn run_with(
                 input: input.clone(),
                 limits: cfg.limits.clone(),
                 pcfg: pcfg.clone(),
-                bus: Bus {
-                    outs: routed.clone(),
-                    counters: counters.clone(),
-                },
+                bus: Bus::new(routed.clone(), counters.clone()),
                 streams: HashMap::new(),
                 admission: admission.clone(),
                 worker,
                 logged_senders: Default::default(),
                 limit_logged: [false; 5],
                 vmc_pending: Vec::new(),
-            spare_values: Vec::new(),
+                spare_values: Vec::new(),
                 trim_due: false,
             };
             tracker.spawn(task.run(sock, ctl_tx.subscribe(), shutdown.clone()));

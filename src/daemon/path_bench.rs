@@ -46,10 +46,7 @@ impl InputPath {
             },
             limits: cfg.limits.clone(),
             pcfg,
-            bus: Bus {
-                outs: Arc::new(vec![out]),
-                counters: counters.clone(),
-            },
+            bus: Bus::new(Arc::new(vec![out]), counters.clone()),
             streams: HashMap::new(),
             admission: Arc::default(),
             worker: 0,
@@ -69,6 +66,7 @@ impl InputPath {
 
     /// Takes what the output's queue holds, as its thread would; returns how many poses.
     pub fn drain(&mut self) -> usize {
+        self.task.bus.flush();
         let mut poses = 0;
         while let Ok(ev) = self.rx.try_recv() {
             if matches!(ev, OutEvent::Limited { .. }) {

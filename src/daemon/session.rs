@@ -13,7 +13,7 @@ use crate::core::pipeline::PipelineConfig;
 use crate::core::skeleton::Skeleton;
 use crate::core::stream::{Precision, StreamCore};
 use crate::core::timing::Grid;
-use crate::daemon::bus::{Bus, OutEvent};
+use crate::daemon::bus::{Bus, LocalCounts, OutEvent};
 use crate::protocol::vmc::{self, Assembler};
 
 /// What a stream keeps of its sender's protocol between datagrams.
@@ -359,6 +359,9 @@ pub(crate) fn build_vmc_core(s: &mut Stream, warmup: Vec<WarmupFrame>, joints: u
     }
 }
 
+/// The pipeline's time (`Counters::pipeline_ns`) is measured on one frame in this many.
+const PIPELINE_SAMPLE: u64 = 8;
+
 pub(crate) fn push_frame(s: &mut Stream, values: &[f64], arrived: Option<Instant>, bus: &Bus) {
     let Some(core) = s.core.as_mut() else { return };
     if values.len() != core.skeleton.channel_count() {
@@ -366,7 +369,7 @@ pub(crate) fn push_frame(s: &mut Stream, values: &[f64], arrived: Option<Instant
         return;
     }
     s.frames_in += 1;
-    bus.counters.frames_in.fetch_add(1, Relaxed);
+    LocalCounts::add(&bus.local.frames_in, 1);
     if matches!(s.sender, SenderState::KomaOsc { .. }) {
         match s.last_input.as_mut() {
             Some(v) => v.copy_from_slice(values),
@@ -394,11 +397,19 @@ pub(crate) fn push_frame(s: &mut Stream, values: &[f64], arrived: Option<Instant
             });
         }
     }
-    let t = Instant::now();
+    // Timed on one frame in PIPELINE_SAMPLE (a clock read costs as much as a tenth of
+    // decoding a frame), counted as that many.
+    let timed = s
+        .frames_in
+        .is_multiple_of(PIPELINE_SAMPLE)
+        .then(Instant::now);
     let taken = take_step(core.push(values));
-    bus.counters
-        .pipeline_ns
-        .fetch_add(t.elapsed().as_nanos() as u64, Relaxed);
+    if let Some(t) = timed {
+        LocalCounts::add(
+            &bus.local.pipeline_ns,
+            t.elapsed().as_nanos() as u64 * PIPELINE_SAMPLE,
+        );
+    }
     if bus.wants_analysis() {
         send_speeds(s, bus);
     }
@@ -453,7 +464,7 @@ pub(crate) fn emit(s: &mut Stream, t: StepEvents, arrived: Option<Instant>, bus:
     let ft = core.frame_time;
     for d in &t.drawings {
         s.drawings += 1;
-        bus.counters.drawings_out.fetch_add(1, Relaxed);
+        LocalCounts::add(&bus.local.drawings_out, 1);
         bus.send(OutEvent::Drawing {
             stream: s.id.clone(),
             part: s.part_names[d.part].clone(),
@@ -469,7 +480,7 @@ pub(crate) fn emit(s: &mut Stream, t: StepEvents, arrived: Option<Instant>, bus:
         let (stream, joint) = (s.id.clone(), s.joint_names[j].clone());
         let source_time = k.frame as f64 * ft;
         if k.kind == EventKind::Key {
-            bus.counters.keys_out.fetch_add(1, Relaxed);
+            LocalCounts::add(&bus.local.keys_out, 1);
             bus.send(OutEvent::Key {
                 stream,
                 part,

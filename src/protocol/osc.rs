@@ -60,6 +60,20 @@ impl<'a> Message<'a> {
         str_and_floats(self.args)
     }
 
+    /// When the arguments start with exactly `head` (a string as it is on the wire: its
+    /// bytes, a NUL and the padding, e.g. from [`wire_str`]) followed by `N` floats: those
+    /// floats. The caller has checked the type tags. This is [`Message::str_and_floats`]
+    /// with the string compared, not scanned, for a string expected in advance (a VMC
+    /// sender's next bone); `None` when it is not that string (the caller reads it then).
+    pub fn floats_after<const N: usize>(&self, head: &[u8]) -> Option<[f32; N]> {
+        let raw = self.args.strip_prefix(head)?.get(..4 * N)?;
+        let mut f = [0f32; N];
+        for (x, b) in f.iter_mut().zip(raw.chunks_exact(4)) {
+            *x = f32::from_be_bytes([b[0], b[1], b[2], b[3]]);
+        }
+        Some(f)
+    }
+
     /// Decodes all arguments into `out` (cleared); false if any is malformed.
     pub fn args_into(&self, out: &mut Vec<Arg<'a>>) -> bool {
         out.clear();
@@ -124,6 +138,32 @@ fn str_and_floats<const N: usize>(mut args: &[u8]) -> Option<(&str, [f32; N])> {
     Some((s, f))
 }
 
+/// `s` as an OSC string on the wire: its bytes, a NUL, zeros up to a multiple of 4.
+pub fn wire_str(s: &str, out: &mut Vec<u8>) {
+    out.extend_from_slice(s.as_bytes());
+    out.resize(out.len() + 4 - s.len() % 4, 0);
+}
+
+/// A message's address and type tags known in advance (a protocol's per-frame messages),
+/// as they are on the wire: a message that starts with these bytes is split by one compare
+/// instead of two string scans, with the same result.
+#[derive(Debug, Clone)]
+pub struct KnownHead {
+    wire: Vec<u8>,
+    addr: &'static str,
+    tags: &'static str,
+}
+
+impl KnownHead {
+    /// `tags` without the leading comma.
+    pub fn new(addr: &'static str, tags: &'static str) -> KnownHead {
+        let mut wire = Vec::new();
+        wire_str(addr, &mut wire);
+        wire_str(&format!(",{tags}"), &mut wire);
+        KnownHead { wire, addr, tags }
+    }
+}
+
 /// A NUL-terminated, 4-byte padded OSC string.
 fn read_str<'a>(d: &mut &'a [u8]) -> Option<&'a str> {
     let end = d.iter().position(|&b| b == 0)?;
@@ -182,7 +222,7 @@ pub const MAX_DEPTH: usize = 8;
 
 /// Walks one datagram: a message or a (nested) bundle.
 pub fn walk<'a>(data: &'a [u8], v: &mut impl Visitor<'a>) {
-    walk_at(data, v, 0)
+    walk_at(data, v, 0, &[])
 }
 
 /// What [`walk_limited`] reports, in datagram order.
@@ -201,6 +241,16 @@ pub enum Element<'a> {
 /// [`walk`] through one callback, reading at most `max_messages` messages of the datagram
 /// (the protocols' entry points are built on it).
 pub fn walk_limited<'a>(data: &'a [u8], max_messages: usize, on: &mut dyn FnMut(Element<'a>)) {
+    walk_limited_known(data, max_messages, &[], on)
+}
+
+/// [`walk_limited`], splitting messages that start with one of `known` by one compare each.
+pub fn walk_limited_known<'a>(
+    data: &'a [u8],
+    max_messages: usize,
+    known: &[KnownHead],
+    on: &mut dyn FnMut(Element<'a>),
+) {
     struct Limited<'x, 'a> {
         on: &'x mut dyn FnMut(Element<'a>),
         messages: usize,
@@ -222,17 +272,19 @@ pub fn walk_limited<'a>(data: &'a [u8], max_messages: usize, on: &mut dyn FnMut(
             (self.on)(Element::Malformed(why));
         }
     }
-    walk(
+    walk_at(
         data,
         &mut Limited {
             on,
             messages: 0,
             max_messages,
         },
+        0,
+        known,
     );
 }
 
-fn walk_at<'a>(data: &'a [u8], v: &mut impl Visitor<'a>, depth: usize) {
+fn walk_at<'a>(data: &'a [u8], v: &mut impl Visitor<'a>, depth: usize, known: &[KnownHead]) {
     if data.starts_with(b"#bundle\0") {
         if depth >= MAX_DEPTH {
             v.malformed("bundles nested too deep");
@@ -254,10 +306,19 @@ fn walk_at<'a>(data: &'a [u8], v: &mut impl Visitor<'a>, depth: usize) {
                 break;
             }
             let (elem, rest) = d.split_at(n);
-            walk_at(elem, v, depth + 1);
+            walk_at(elem, v, depth + 1, known);
             d = rest;
         }
         v.bundle_end(depth);
+    } else if let Some(m) = known.iter().find_map(|k| {
+        data.strip_prefix(&k.wire[..]).map(|args| Message {
+            addr: k.addr,
+            tags: k.tags,
+            args,
+            raw: data,
+        })
+    }) {
+        v.message(m)
     } else {
         match parse_message(data) {
             Some(m) => v.message(m),
@@ -398,6 +459,69 @@ mod tests {
             ]
         );
         assert_eq!((c.1, c.2), (2, 0));
+    }
+
+    /// Messages split by a known head are the messages the general parser reads, byte for
+    /// byte, and a near miss (another tag, a different address, odd padding, cut short)
+    /// falls through to it.
+    #[test]
+    fn known_heads_split_messages_as_the_parser_does() {
+        let known = [KnownHead::new("/VMC/Ext/Bone/Pos", "sfffffff")];
+        let msg = |addr: &str, tags: &str, tail: &[u8]| {
+            let mut b = Vec::new();
+            wire_str(addr, &mut b);
+            wire_str(tags, &mut b);
+            b.extend_from_slice(tail);
+            b
+        };
+        let mut floats = Vec::new();
+        wire_str("Hips", &mut floats);
+        for i in 0..7 {
+            floats.extend_from_slice(&(i as f32 * 0.5).to_be_bytes());
+        }
+        let mut odd_pad = msg("/VMC/Ext/Bone/Pos", ",sfffffff", &floats);
+        odd_pad[18] = 7; // a padding byte that is not zero
+        let cases = [
+            msg("/VMC/Ext/Bone/Pos", ",sfffffff", &floats),
+            msg("/VMC/Ext/Bone/Pos", ",sfffffffi", &floats),
+            msg("/VMC/Ext/Bone/Pox", ",sfffffff", &floats),
+            msg("/VMC/Ext/Bone/Pos", ",sfffffff", &floats[..12]),
+            msg("/VMC/Ext/Bone/Pos", ",sfffffff", &[]),
+            odd_pad,
+        ];
+        let mut bundle = Vec::new();
+        let mut w = Writer::new(&mut bundle);
+        w.bundle_start();
+        for c in &cases {
+            let at = w.element_start();
+            w.buf.extend_from_slice(c);
+            w.element_end(at);
+        }
+        let split = |known: &[KnownHead]| {
+            let mut got = Vec::new();
+            walk_limited_known(&bundle, usize::MAX, known, &mut |e| {
+                got.push(match e {
+                    Element::Message(m) => {
+                        let f = m.str_and_floats::<7>();
+                        format!("{} {} {:?} {:?} {:?}", m.addr, m.tags, m.args, m.raw, f)
+                    }
+                    other => format!("{other:?}"),
+                })
+            });
+            got
+        };
+        let (fast, general) = (split(&known), split(&[]));
+        assert_eq!(fast.len(), cases.len() + 1);
+        assert_eq!(fast, general);
+        // The first case is the known head itself; its floats come out of the compare too.
+        let m = parse_message(&cases[0]).unwrap();
+        let mut name = Vec::new();
+        wire_str("Hips", &mut name);
+        assert_eq!(
+            m.floats_after::<7>(&name),
+            m.str_and_floats::<7>().map(|(_, f)| f)
+        );
+        assert_eq!(m.floats_after::<7>(b"Hip\0"), None);
     }
 
     #[test]

@@ -17,7 +17,7 @@ use std::collections::HashMap;
 use glam::{Quat, Vec3};
 
 use crate::core::skeleton::{Joint, Skeleton, POSITION_QUAT, UNIT_QUAT_TOLERANCE};
-use crate::protocol::osc::{walk_limited, Element, Message, Writer};
+use crate::protocol::osc::{walk_limited_known, wire_str, Element, KnownHead, Message, Writer};
 
 pub const ROOT_POS: &str = "/VMC/Ext/Root/Pos";
 pub const BONE_POS: &str = "/VMC/Ext/Bone/Pos";
@@ -124,6 +124,9 @@ pub struct Assembler {
     /// The sender's own time (`/VMC/Ext/T`, seconds) of the frame that ended last, if it
     /// sends one.
     pub sender_time: Option<f32>,
+    /// Every joint's name as an OSC string on the wire (`wire[i]` for `names[i]`), so the
+    /// expected next bone is recognised by one compare of the message's bytes.
+    wire: Vec<Box<[u8]>>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -150,6 +153,7 @@ impl Assembler {
             max_joints: max_joints.max(1),
             next_guess: 1,
             sender_time: None,
+            wire: vec![wire_name("Root")],
         }
     }
 
@@ -178,20 +182,35 @@ impl Assembler {
     /// Handles one message of this sender; `on_frame` sees the assembled frame whenever one
     /// ends (before this message's values are stored, when this message starts the next).
     pub fn message(&mut self, m: &Message, on_frame: &mut dyn FnMut(&Assembler)) -> Handled {
+        let (is_root, is_bone) = match m.addr {
+            ROOT_POS => (true, false),
+            BONE_POS => (false, true),
+            _ => (false, false),
+        };
         match m.addr {
-            ROOT_POS | BONE_POS => {
+            _ if is_root || is_bone => {
                 if !m.tags.starts_with("sfffffff") {
                     return Handled::Malformed;
                 }
-                let Some((name, f)) = m.str_and_floats::<7>() else {
-                    return Handled::Malformed;
+                // The bone expected next (senders keep their order), by one compare of its
+                // wire bytes; else read the name.
+                let guess = is_bone
+                    .then(|| self.wire.get(self.next_guess))
+                    .flatten()
+                    .and_then(|w| m.floats_after::<7>(w));
+                let (name, f) = match guess {
+                    Some(f) => (None, f),
+                    None => match m.str_and_floats::<7>() {
+                        Some((name, f)) => (Some(name), f),
+                        None => return Handled::Malformed,
+                    },
                 };
                 let Some((p, q)) = Self::transform(f) else {
                     return Handled::Malformed;
                 };
                 if self.pending_end {
                     self.pending_end = false;
-                    if m.addr == ROOT_POS {
+                    if is_root {
                         // The previous bundle was a whole frame.
                         self.confirmed_bundle_frames += 1;
                         if self.confirmed_bundle_frames >= 2 {
@@ -200,11 +219,11 @@ impl Assembler {
                         self.end(on_frame);
                     }
                 }
-                let i = if m.addr == ROOT_POS {
+                let i = if is_root {
                     0
-                } else if self.names.get(self.next_guess).is_some_and(|n| n == name) {
-                    self.next_guess
-                } else {
+                } else if let Some(name) =
+                    name.filter(|&n| self.names.get(self.next_guess).is_none_or(|g| g != n))
+                {
                     match self.index.get(name) {
                         Some(&i) => i,
                         None => {
@@ -218,11 +237,14 @@ impl Assembler {
                             let i = self.names.len();
                             self.index.insert(name.to_string(), i);
                             self.names.push(name.to_string());
+                            self.wire.push(wire_name(name));
                             self.pos.push(Vec3::ZERO);
                             self.rot.push(Quat::IDENTITY);
                             i
                         }
                     }
+                } else {
+                    self.next_guess
                 };
                 self.pos[i] = p;
                 self.rot[i] = q;
@@ -272,6 +294,20 @@ impl Assembler {
     }
 }
 
+/// The bone transforms' addresses and type tags, split by one compare.
+static TRANSFORM_HEADS: std::sync::LazyLock<[KnownHead; 2]> = std::sync::LazyLock::new(|| {
+    [
+        KnownHead::new(BONE_POS, "sfffffff"),
+        KnownHead::new(ROOT_POS, "sfffffff"),
+    ]
+});
+
+fn wire_name(name: &str) -> Box<[u8]> {
+    let mut w = Vec::with_capacity(name.len() + 4);
+    wire_str(name, &mut w);
+    w.into_boxed_slice()
+}
+
 /// What [`Assembler::datagram`] saw, in datagram order.
 #[derive(Debug)]
 pub enum Assembled<'a, 's> {
@@ -300,21 +336,26 @@ impl Assembler {
         max_messages: usize,
         on: &mut dyn for<'s> FnMut(Assembled<'a, 's>),
     ) {
-        walk_limited(bytes, max_messages, &mut |e| match e {
-            Element::Message(m) => {
-                let handled = self.message(&m, &mut |a| on(Assembled::Frame(a)));
-                on(Assembled::Message {
-                    handled,
-                    message: m,
-                });
-            }
-            Element::BundleEnd(0) => {
-                self.bundle_end(&mut |a| on(Assembled::Frame(a)));
-            }
-            Element::BundleEnd(_) => {}
-            Element::OverLimit => on(Assembled::OverLimit),
-            Element::Malformed(why) => on(Assembled::Malformed(why)),
-        });
+        walk_limited_known(
+            bytes,
+            max_messages,
+            &TRANSFORM_HEADS[..],
+            &mut |e| match e {
+                Element::Message(m) => {
+                    let handled = self.message(&m, &mut |a| on(Assembled::Frame(a)));
+                    on(Assembled::Message {
+                        handled,
+                        message: m,
+                    });
+                }
+                Element::BundleEnd(0) => {
+                    self.bundle_end(&mut |a| on(Assembled::Frame(a)));
+                }
+                Element::BundleEnd(_) => {}
+                Element::OverLimit => on(Assembled::OverLimit),
+                Element::Malformed(why) => on(Assembled::Malformed(why)),
+            },
+        );
     }
 
     /// The assembled frame as channel values of [`skeleton`]: per bone, position and
