@@ -18,10 +18,16 @@ use std::net::{SocketAddr, UdpSocket};
 /// train the kernel coalesces is at most this long too.
 const RECV_BUF: usize = 1 << 16;
 
+/// Buffers lie this far apart: a buffer and 4 KiB + one cache line more, so the starts
+/// of the batch's datagrams fall in different cache sets. (Back to back at 64 KiB, the
+/// first kilobytes of every buffer compete for the same sets of a cache's ways: what the
+/// kernel copied into one buffer was evicted by the next before it was read.)
+const SLOT: usize = RECV_BUF + 4096 + 64;
+
 /// Receives datagrams in batches (`recvmmsg`) from a non-blocking socket.
 pub struct BatchReceiver {
     state: quinn_udp::UdpSocketState,
-    /// `quinn_udp::BATCH_SIZE` buffers of [`RECV_BUF`] bytes, back to back.
+    /// `quinn_udp::BATCH_SIZE` buffers of [`RECV_BUF`] bytes, [`SLOT`] bytes apart.
     storage: Vec<u8>,
     meta: Vec<quinn_udp::RecvMeta>,
     filled: usize,
@@ -36,7 +42,7 @@ impl BatchReceiver {
         let state = quinn_udp::UdpSocketState::new(sock.into())?;
         Ok(BatchReceiver {
             state,
-            storage: vec![0; quinn_udp::BATCH_SIZE * RECV_BUF],
+            storage: vec![0; quinn_udp::BATCH_SIZE * SLOT],
             meta: vec![quinn_udp::RecvMeta::default(); quinn_udp::BATCH_SIZE],
             filled: 0,
         })
@@ -49,8 +55,10 @@ impl BatchReceiver {
         self.filled = 0;
         let (state, storage, meta) = (&self.state, &mut self.storage, &mut self.meta);
         let n = sock.try_io(tokio::io::Interest::READABLE, || {
-            let mut bufs: Vec<IoSliceMut<'_>> =
-                storage.chunks_mut(RECV_BUF).map(IoSliceMut::new).collect();
+            let mut bufs: Vec<IoSliceMut<'_>> = storage
+                .chunks_mut(SLOT)
+                .map(|b| IoSliceMut::new(&mut b[..RECV_BUF]))
+                .collect();
             state.recv(sock.into(), &mut bufs, meta)
         })?;
         self.filled = n;
@@ -62,8 +70,8 @@ impl BatchReceiver {
         self.filled = 0;
         let mut bufs: Vec<IoSliceMut<'_>> = self
             .storage
-            .chunks_mut(RECV_BUF)
-            .map(IoSliceMut::new)
+            .chunks_mut(SLOT)
+            .map(|b| IoSliceMut::new(&mut b[..RECV_BUF]))
             .collect();
         let n = self.state.recv(sock.into(), &mut bufs, &mut self.meta)?;
         self.filled = n;
@@ -75,7 +83,7 @@ impl BatchReceiver {
     pub fn datagrams(&self) -> impl Iterator<Item = (&[u8], SocketAddr)> + '_ {
         self.meta[..self.filled]
             .iter()
-            .zip(self.storage.chunks(RECV_BUF))
+            .zip(self.storage.chunks(SLOT))
             .flat_map(|(m, buf)| {
                 let stride = m.stride.max(1);
                 buf[..m.len.min(RECV_BUF)]

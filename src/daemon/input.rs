@@ -47,6 +47,8 @@ pub(crate) struct InputTask {
     pub(crate) vmc_pending: Vec<VmcPending>,
     /// Frame-value buffers handed back once a frame went through, reused by the next.
     pub(crate) spare_values: Vec<Vec<f64>>,
+    /// VMC senders' stream ids by address (see [`InputTask::vmc_id`]).
+    pub(crate) vmc_ids: HashMap<SocketAddr, Arc<str>>,
     /// A stream ended since the allocator last gave freed memory back.
     pub(crate) trim_due: bool,
 }
@@ -250,16 +252,32 @@ impl InputTask {
         }
     }
 
-    fn vmc_datagram(&mut self, bytes: &[u8], from: SocketAddr, now: Instant) {
-        let key = from.to_string();
-        if !self.admit(&key, from, now) {
-            return;
+    /// A VMC sender's stream id: its address as text (formatted once per address; the
+    /// cache is bounded and emptied when full, so a flood of addresses only costs their
+    /// formatting again).
+    fn vmc_id(&mut self, from: SocketAddr) -> Arc<str> {
+        if let Some(k) = self.vmc_ids.get(&from) {
+            return k.clone();
         }
+        let k: Arc<str> = Arc::from(from.to_string());
+        if self.vmc_ids.len() >= 2 * self.limits.max_streams.max(64) {
+            self.vmc_ids.clear();
+        }
+        self.vmc_ids.insert(from, k.clone());
+        k
+    }
+
+    fn vmc_datagram(&mut self, bytes: &[u8], from: SocketAddr, now: Instant) {
+        let key = self.vmc_id(from);
+        let key = &*key;
         let max_joints = self.limits.max_joints;
-        let pcfg = &self.pcfg;
-        if !self.streams.contains_key(&key) {
+        if !self.streams.contains_key(key) {
+            if !self.admit(key, from, now) {
+                return;
+            }
+            let pcfg = &self.pcfg;
             let s = new_stream(
-                &key,
+                key,
                 from,
                 SenderState::Vmc {
                     asm: Assembler::new(max_joints),
@@ -270,9 +288,9 @@ impl InputTask {
                 pcfg.clone(),
                 now,
             );
-            self.insert_stream(key.clone(), s);
+            self.insert_stream(key.to_string(), s);
         }
-        let stream = self.streams.get_mut(&key).expect("admitted above");
+        let stream = self.streams.get_mut(key).expect("admitted above");
         stream.last_seen = now;
         let SenderState::Vmc { asm, .. } = &mut stream.sender else {
             return;
@@ -333,7 +351,7 @@ impl InputTask {
             }
         }
         if !framed && stream.last_frame.is_some() {
-            self.admission.first_frame(&key);
+            self.admission.first_frame(key);
         }
         for bytes in rebundle(&through) {
             if stream.passthrough.take(now, bytes.len()) {

@@ -17,6 +17,7 @@ fn task(limits: &str) -> InputTask {
         limit_logged: [false; 5],
         vmc_pending: Vec::new(),
         spare_values: Vec::new(),
+        vmc_ids: HashMap::new(),
         trim_due: false,
     }
 }

@@ -291,6 +291,7 @@ pub async fn run_with(
                 limit_logged: [false; 5],
                 vmc_pending: Vec::new(),
                 spare_values: Vec::new(),
+                vmc_ids: HashMap::new(),
                 trim_due: false,
             };
             tracker.spawn(task.run(sock, ctl_tx.subscribe(), shutdown.clone()));

@@ -54,6 +54,7 @@ impl InputPath {
             limit_logged: [false; 5],
             vmc_pending: Vec::new(),
             spare_values: Vec::new(),
+            vmc_ids: HashMap::new(),
             trim_due: false,
         };
         Ok(InputPath { task, rx, counters })

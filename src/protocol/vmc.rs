@@ -124,9 +124,11 @@ pub struct Assembler {
     /// The sender's own time (`/VMC/Ext/T`, seconds) of the frame that ended last, if it
     /// sends one.
     pub sender_time: Option<f32>,
-    /// Every joint's name as an OSC string on the wire (`wire[i]` for `names[i]`), so the
-    /// expected next bone is recognised by one compare of the message's bytes.
-    wire: Vec<Box<[u8]>>,
+    /// Every joint's name as an OSC string on the wire, back to back (`names[i]` is
+    /// `wire[wire_at[i]..wire_at[i + 1]]`), so the expected next bone is recognised by one
+    /// compare of the message's bytes, in one contiguous run for the whole frame.
+    wire: Vec<u8>,
+    wire_at: Vec<u32>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -153,7 +155,8 @@ impl Assembler {
             max_joints: max_joints.max(1),
             next_guess: 1,
             sender_time: None,
-            wire: vec![wire_name("Root")],
+            wire: b"Root\0\0\0\0".to_vec(),
+            wire_at: vec![0, 8],
         }
     }
 
@@ -195,7 +198,7 @@ impl Assembler {
                 // The bone expected next (senders keep their order), by one compare of its
                 // wire bytes; else read the name.
                 let guess = is_bone
-                    .then(|| self.wire.get(self.next_guess))
+                    .then(|| self.wire_name(self.next_guess))
                     .flatten()
                     .and_then(|w| m.floats_after::<7>(w));
                 let (name, f) = match guess {
@@ -237,7 +240,8 @@ impl Assembler {
                             let i = self.names.len();
                             self.index.insert(name.to_string(), i);
                             self.names.push(name.to_string());
-                            self.wire.push(wire_name(name));
+                            wire_str(name, &mut self.wire);
+                            self.wire_at.push(self.wire.len() as u32);
                             self.pos.push(Vec3::ZERO);
                             self.rot.push(Quat::IDENTITY);
                             i
@@ -266,6 +270,12 @@ impl Assembler {
             a if a.starts_with("/VMC/") => Handled::Other,
             _ => Handled::Unknown,
         }
+    }
+
+    /// Joint `i`'s name as an OSC string on the wire.
+    fn wire_name(&self, i: usize) -> Option<&[u8]> {
+        let (a, b) = (*self.wire_at.get(i)?, *self.wire_at.get(i + 1)?);
+        self.wire.get(a as usize..b as usize)
     }
 
     /// A top-level bundle closed.
@@ -301,12 +311,6 @@ static TRANSFORM_HEADS: std::sync::LazyLock<[KnownHead; 2]> = std::sync::LazyLoc
         KnownHead::new(ROOT_POS, "sfffffff"),
     ]
 });
-
-fn wire_name(name: &str) -> Box<[u8]> {
-    let mut w = Vec::with_capacity(name.len() + 4);
-    wire_str(name, &mut w);
-    w.into_boxed_slice()
-}
 
 /// What [`Assembler::datagram`] saw, in datagram order.
 #[derive(Debug)]
