@@ -37,6 +37,9 @@ pub struct Message<'a> {
     args: &'a [u8],
     /// The whole message as received (for passing it through unchanged).
     pub raw: &'a [u8],
+    /// Which of the walk's [`KnownHead`]s this message starts with (its index), if any: the
+    /// address and tags are then those, and a protocol can branch on the index.
+    pub known: Option<usize>,
 }
 
 impl<'a> Message<'a> {
@@ -225,6 +228,12 @@ pub fn walk<'a>(data: &'a [u8], v: &mut impl Visitor<'a>) {
     walk_at(data, v, 0, &[])
 }
 
+/// [`walk`], splitting messages that start with one of `known` by one compare each (see
+/// [`KnownHead`]).
+pub fn walk_known<'a>(data: &'a [u8], v: &mut impl Visitor<'a>, known: &[KnownHead]) {
+    walk_at(data, v, 0, known)
+}
+
 /// What [`walk_limited`] reports, in datagram order.
 #[derive(Debug, Clone, Copy)]
 pub enum Element<'a> {
@@ -310,12 +319,13 @@ fn walk_at<'a>(data: &'a [u8], v: &mut impl Visitor<'a>, depth: usize, known: &[
             d = rest;
         }
         v.bundle_end(depth);
-    } else if let Some(m) = known.iter().find_map(|k| {
+    } else if let Some(m) = known.iter().enumerate().find_map(|(i, k)| {
         data.strip_prefix(&k.wire[..]).map(|args| Message {
             addr: k.addr,
             tags: k.tags,
             args,
             raw: data,
+            known: Some(i),
         })
     }) {
         v.message(m)
@@ -341,6 +351,7 @@ pub fn parse_message(data: &[u8]) -> Option<Message<'_>> {
             tags: "",
             args: d,
             raw: data,
+            known: None,
         });
     }
     let tags = read_str(&mut d)?;
@@ -350,6 +361,7 @@ pub fn parse_message(data: &[u8]) -> Option<Message<'_>> {
         tags,
         args: d,
         raw: data,
+        known: None,
     })
 }
 

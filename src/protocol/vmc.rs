@@ -17,7 +17,7 @@ use std::collections::HashMap;
 use glam::{Quat, Vec3};
 
 use crate::core::skeleton::{Joint, Skeleton, POSITION_QUAT, UNIT_QUAT_TOLERANCE};
-use crate::protocol::osc::{walk_limited_known, wire_str, Element, KnownHead, Message, Writer};
+use crate::protocol::osc::{walk_known, wire_str, KnownHead, Message, Visitor, Writer};
 
 pub const ROOT_POS: &str = "/VMC/Ext/Root/Pos";
 pub const BONE_POS: &str = "/VMC/Ext/Bone/Pos";
@@ -185,14 +185,19 @@ impl Assembler {
     /// Handles one message of this sender; `on_frame` sees the assembled frame whenever one
     /// ends (before this message's values are stored, when this message starts the next).
     pub fn message(&mut self, m: &Message, on_frame: &mut dyn FnMut(&Assembler)) -> Handled {
-        let (is_root, is_bone) = match m.addr {
-            ROOT_POS => (true, false),
-            BONE_POS => (false, true),
-            _ => (false, false),
+        // Split by one of TRANSFORM_HEADS, the address and tags are known already.
+        let (is_root, is_bone) = match m.known {
+            Some(BONE_HEAD) => (false, true),
+            Some(ROOT_HEAD) => (true, false),
+            _ => match m.addr {
+                ROOT_POS => (true, false),
+                BONE_POS => (false, true),
+                _ => (false, false),
+            },
         };
         match m.addr {
             _ if is_root || is_bone => {
-                if !m.tags.starts_with("sfffffff") {
+                if m.known.is_none() && !m.tags.starts_with("sfffffff") {
                     return Handled::Malformed;
                 }
                 // The bone expected next (senders keep their order), by one compare of its
@@ -304,13 +309,16 @@ impl Assembler {
     }
 }
 
-/// The bone transforms' addresses and type tags, split by one compare.
+/// The bone transforms' addresses and type tags, split by one compare: [`BONE_HEAD`],
+/// [`ROOT_HEAD`] (only from the walk of [`Assembler::datagram`]).
 static TRANSFORM_HEADS: std::sync::LazyLock<[KnownHead; 2]> = std::sync::LazyLock::new(|| {
     [
         KnownHead::new(BONE_POS, "sfffffff"),
         KnownHead::new(ROOT_POS, "sfffffff"),
     ]
 });
+const BONE_HEAD: usize = 0;
+const ROOT_HEAD: usize = 1;
 
 /// What [`Assembler::datagram`] saw, in datagram order.
 #[derive(Debug)]
@@ -318,7 +326,8 @@ pub enum Assembled<'a, 's> {
     /// A frame ended: the assembler holds it (see [`Assembler::frame_values`]). Reported
     /// before the message that ended it.
     Frame(&'s Assembler),
-    /// One message, within the datagram's message limit, and what it meant.
+    /// One message within the datagram's message limit other than a bone transform (those
+    /// only go into the frame), and what it meant.
     Message {
         handled: Handled,
         message: Message<'a>,
@@ -332,7 +341,8 @@ pub enum Assembled<'a, 's> {
 impl Assembler {
     /// The one entry point for a sender's datagram: walks it (allocation-free), feeds every
     /// message and top-level bundle end to the assembler and reports, in order, each frame
-    /// that ends, each message, and what was dropped or malformed. At most `max_messages`
+    /// that ends, each message that is not a bone transform, and what was dropped or
+    /// malformed. At most `max_messages`
     /// messages are read.
     pub fn datagram<'a>(
         &mut self,
@@ -340,25 +350,50 @@ impl Assembler {
         max_messages: usize,
         on: &mut dyn for<'s> FnMut(Assembled<'a, 's>),
     ) {
-        walk_limited_known(
-            bytes,
-            max_messages,
-            &TRANSFORM_HEADS[..],
-            &mut |e| match e {
-                Element::Message(m) => {
-                    let handled = self.message(&m, &mut |a| on(Assembled::Frame(a)));
+        // A visitor of its own (not `walk_limited`'s callback): the walk is generic over
+        // it, so the per-message path is one inlined call, not two dynamic ones.
+        struct Feed<'x, 'a> {
+            asm: &'x mut Assembler,
+            on: &'x mut dyn for<'s> FnMut(Assembled<'a, 's>),
+            messages: usize,
+            max_messages: usize,
+        }
+        impl<'a> Visitor<'a> for Feed<'_, 'a> {
+            #[inline]
+            fn message(&mut self, m: Message<'a>) {
+                self.messages += 1;
+                if self.messages > self.max_messages {
+                    (self.on)(Assembled::OverLimit);
+                    return;
+                }
+                let on = &mut *self.on;
+                let handled = self.asm.message(&m, &mut |a| on(Assembled::Frame(a)));
+                if handled != Handled::Transform {
                     on(Assembled::Message {
                         handled,
                         message: m,
                     });
                 }
-                Element::BundleEnd(0) => {
-                    self.bundle_end(&mut |a| on(Assembled::Frame(a)));
+            }
+            fn bundle_end(&mut self, depth: usize) {
+                if depth == 0 {
+                    let on = &mut *self.on;
+                    self.asm.bundle_end(&mut |a| on(Assembled::Frame(a)));
                 }
-                Element::BundleEnd(_) => {}
-                Element::OverLimit => on(Assembled::OverLimit),
-                Element::Malformed(why) => on(Assembled::Malformed(why)),
+            }
+            fn malformed(&mut self, why: &'static str) {
+                (self.on)(Assembled::Malformed(why));
+            }
+        }
+        walk_known(
+            bytes,
+            &mut Feed {
+                asm: self,
+                on,
+                messages: 0,
+                max_messages,
             },
+            &TRANSFORM_HEADS[..],
         );
     }
 
