@@ -76,22 +76,31 @@ pub fn interpolate_values(sk: &Skeleton, a: &[f64], b: &[f64], frac: f64, out: &
 #[derive(Debug, Clone)]
 pub struct HeldDrawings {
     per_part: Vec<VecDeque<(u64, Vec<f64>)>>,
+    /// Counts every change of what some part shows (its first drawing): while it stands
+    /// still, [`HeldDrawings::compose`] writes the same values as last time.
+    changes: u64,
 }
 
 impl HeldDrawings {
     pub fn new(parts: usize) -> HeldDrawings {
         HeldDrawings {
             per_part: vec![VecDeque::new(); parts],
+            changes: 0,
         }
     }
 
     /// Adds part `part`'s drawing for grid frame `grid_frame`.
     pub fn push(&mut self, part: usize, grid_frame: u64, values: Vec<f64>) {
-        self.per_part[part].push_back((grid_frame, values));
+        let list = &mut self.per_part[part];
+        if list.is_empty() {
+            self.changes += 1;
+        }
+        list.push_back((grid_frame, values));
     }
 
     /// Puts each part's drawings in grid order (stable), for drawings pushed out of order.
     pub fn sort(&mut self) {
+        self.changes += 1;
         for list in self.per_part.iter_mut() {
             list.make_contiguous().sort_by_key(|x| x.0);
         }
@@ -103,8 +112,16 @@ impl HeldDrawings {
         for list in self.per_part.iter_mut() {
             while list.len() > 1 && list[1].0 <= g {
                 list.pop_front();
+                self.changes += 1;
             }
         }
+    }
+
+    /// How many times what some part shows has changed (see [`HeldDrawings::changes`]'s
+    /// field): equal counts around two [`compose`](HeldDrawings::compose) calls mean equal
+    /// output.
+    pub fn changes(&self) -> u64 {
+        self.changes
     }
 
     /// Appends one output frame: each joint's channels from the drawing its part holds, zeros

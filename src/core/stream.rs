@@ -229,8 +229,18 @@ impl FrameSource for History {
 #[derive(Debug, Default)]
 pub struct Step {
     pub events: Output,
-    /// Limited frames now complete: (source frame index, values in the skeleton's layout).
-    pub limited: Vec<(usize, Vec<f64>)>,
+    /// Limited frames now complete, in order: (source frame index, the frame).
+    pub limited: Vec<(usize, Limited)>,
+}
+
+/// One limited frame.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Limited {
+    /// Its channel values, in the skeleton's layout.
+    Values(Vec<f64>),
+    /// Exactly the values of the limited frame before it (no part's drawing changed, as on
+    /// most frames of a drawing held on twos or threes): not composed again.
+    Held,
 }
 
 /// Limited-frame buffers a stream keeps for reuse (a step hands out one or two).
@@ -258,6 +268,8 @@ pub struct StreamCore {
     /// Buffers of limited frames handed back by the caller ([`StreamCore::recycle`]), so a
     /// live stream allocates none per frame.
     spare: Vec<Vec<f64>>,
+    /// `drawings.changes()` when the last limited frame was composed, if one was.
+    composed_at: Option<u64>,
 }
 
 impl StreamCore {
@@ -306,6 +318,7 @@ impl StreamCore {
             finished: false,
             vmc_layout: skeleton_vmc,
             spare: Vec::new(),
+            composed_at: None,
         })
     }
 
@@ -388,14 +401,20 @@ impl StreamCore {
                 break;
             }
             self.drawings.advance_to(g);
-            let mut out = self
-                .spare
-                .pop()
-                .unwrap_or_else(|| Vec::with_capacity(self.skeleton.channel_count()));
-            out.clear();
-            self.drawings
-                .compose(&self.skeleton, self.pipeline.parts(), &mut out);
-            self.step.limited.push((j, out));
+            let changes = self.drawings.changes();
+            if self.composed_at == Some(changes) {
+                self.step.limited.push((j, Limited::Held));
+            } else {
+                let mut out = self
+                    .spare
+                    .pop()
+                    .unwrap_or_else(|| Vec::with_capacity(self.skeleton.channel_count()));
+                out.clear();
+                self.drawings
+                    .compose(&self.skeleton, self.pipeline.parts(), &mut out);
+                self.composed_at = Some(changes);
+                self.step.limited.push((j, Limited::Values(out)));
+            }
             self.limited_next += 1;
         }
     }
@@ -533,20 +552,35 @@ mod tests {
         )
         .unwrap();
         let mut s = StreamCore::new(m.skeleton.clone(), m.frame_time, &cfg).unwrap();
-        let mut live = Vec::new();
+        let mut live: Vec<(usize, Vec<f64>)> = Vec::new();
         let mut drawings = Vec::new();
+        let mut held = 0;
+        let mut take = |limited: &[(usize, Limited)], live: &mut Vec<(usize, Vec<f64>)>| {
+            for (j, l) in limited {
+                let v = match l {
+                    Limited::Values(v) => v.clone(),
+                    Limited::Held => {
+                        held += 1;
+                        live.last().expect("a held frame follows another").1.clone()
+                    }
+                };
+                live.push((*j, v));
+            }
+        };
         for f in 0..m.frames() {
             let step = s.push(m.frame(f));
             drawings.extend_from_slice(&step.events.drawings);
-            live.extend(step.limited.iter().cloned());
+            take(&step.limited, &mut live);
         }
         let step = s.finish();
         drawings.extend_from_slice(&step.events.drawings);
-        live.extend(step.limited.iter().cloned());
+        take(&step.limited, &mut live);
         assert_eq!(drawings, offline.drawings);
         assert_eq!(live.len(), m.frames());
         for (j, vals) in &live {
             assert_eq!(vals.as_slice(), offline.motion.frame(*j), "frame {j}");
         }
+        // Most frames hold the drawing before them (120 fps on a 12 fps grid or slower).
+        assert!(held * 10 > m.frames() * 8, "{held} of {} held", m.frames());
     }
 }

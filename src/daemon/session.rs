@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use crate::core::detect::EventKind;
 use crate::core::pipeline::PipelineConfig;
 use crate::core::skeleton::Skeleton;
-use crate::core::stream::{Precision, StreamCore};
+use crate::core::stream::{Limited, Precision, StreamCore};
 use crate::core::timing::Grid;
 use crate::daemon::bus::{Bus, LocalCounts, OutEvent};
 use crate::protocol::vmc::{self, Assembler};
@@ -441,7 +441,7 @@ fn send_speeds(s: &Stream, bus: &Bus) {
 pub(crate) struct StepEvents {
     drawings: Vec<crate::core::timing::Drawing>,
     keys: Vec<crate::core::pipeline::JointEvent>,
-    limited: Vec<(usize, Vec<f64>)>,
+    limited: Vec<(usize, Limited)>,
 }
 
 /// Moves what a step produced out of the stream core (no copies on the per-frame path).
@@ -522,17 +522,25 @@ pub(crate) fn emit(s: &mut Stream, t: StepEvents, arrived: Option<Instant>, bus:
     // took longer than D) goes at once, the next ones catch up at twice the rate — never in
     // a burst.
     let half = Duration::from_secs_f64(ft / 2.0);
-    for (frame, buf) in t.limited {
-        // Compared before it is shared: a held pose (most frames) reuses the last one's Arc.
-        let changed = s.last_limited.as_ref().is_none_or(|p| **p != *buf);
-        let values: Arc<[f64]> = match (&s.last_limited, changed) {
-            (Some(last), false) => last.clone(),
-            _ => Arc::from(&buf[..]),
+    for (frame, l) in t.limited {
+        // A held frame (most frames) is the last one's values: its Arc is shared again.
+        // New values are compared before they are shared (a new drawing may look the same).
+        let (values, changed) = match (l, &s.last_limited) {
+            (Limited::Held, Some(last)) => (last.clone(), false),
+            (Limited::Held, None) => continue,
+            (Limited::Values(buf), last) => {
+                let changed = last.as_ref().is_none_or(|p| **p != *buf);
+                let values: Arc<[f64]> = match (last, changed) {
+                    (Some(last), false) => last.clone(),
+                    _ => Arc::from(&buf[..]),
+                };
+                if let Some(core) = s.core.as_mut() {
+                    core.recycle(buf);
+                }
+                (values, changed)
+            }
         };
         s.last_limited = Some(values.clone());
-        if let Some(core) = s.core.as_mut() {
-            core.recycle(buf);
-        }
         let src = frame as f64 * ft;
         let grid_t = grid.time(grid.floor(src)).min(src);
         let due = at(src).map(|d| s.last_due.map_or(d, |l| d.max(l + half)));
