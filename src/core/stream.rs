@@ -144,12 +144,19 @@ impl History {
                 .map(|&c| Store::bits(precision, values[c]))
                 .collect();
         }
-        // Held-once channels that changed, compared as stored, bit for bit (usually none).
-        let changed = self
-            .constant
-            .iter()
-            .zip(&self.constant_bits)
-            .any(|(&c, &b)| Store::bits(precision, values[c]) != b);
+        // Held-once channels that changed, compared as stored, bit for bit (usually none);
+        // one loop per precision, so the compare is two instructions a channel.
+        let pairs = self.constant.iter().zip(&self.constant_bits);
+        let changed = match precision {
+            Precision::F32 => pairs.into_iter().any(|(&c, &b)| {
+                values
+                    .get(c)
+                    .is_none_or(|&v| (v as f32).to_bits() as u64 != b)
+            }),
+            Precision::F64 => pairs
+                .into_iter()
+                .any(|(&c, &b)| values.get(c).is_none_or(|&v| v.to_bits() != b)),
+        };
         if changed {
             let newly: Vec<usize> = self
                 .constant
@@ -241,6 +248,20 @@ pub enum Limited {
     /// Exactly the values of the limited frame before it (no part's drawing changed, as on
     /// most frames of a drawing held on twos or threes): not composed again.
     Held,
+}
+
+impl Limited {
+    /// Appends this frame to frames of `channels` values laid out back to back in `out` (a
+    /// held frame repeats the last one there).
+    pub fn append_to(&self, out: &mut Vec<f64>, channels: usize) {
+        match self {
+            Limited::Values(v) => out.extend_from_slice(v),
+            Limited::Held => {
+                let start = out.len().saturating_sub(channels);
+                out.extend_from_within(start..);
+            }
+        }
+    }
 }
 
 /// Limited-frame buffers a stream keeps for reuse (a step hands out one or two).

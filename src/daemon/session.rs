@@ -17,6 +17,8 @@ use crate::daemon::bus::{Bus, LocalCounts, OutEvent};
 use crate::protocol::vmc::{self, Assembler};
 
 /// What a stream keeps of its sender's protocol between datagrams.
+// Most streams are VMC: boxing its assembler would add a pointer chase to every datagram.
+#[allow(clippy::large_enum_variant)]
 pub(crate) enum SenderState {
     /// VMC: the frame assembler, the first frames (buffered to measure the sender's frame
     /// rate), and the joints the stream's skeleton was built with.

@@ -153,13 +153,14 @@ fn live_stops_score_as_the_offline_bake() {
     let offline = bake(&m, &BakeOptions::default()).unwrap();
     let mut s = StreamCore::new(m.skeleton.clone(), m.frame_time, &cfg).unwrap();
     let mut values = Vec::new();
+    let n = m.skeleton.channel_count();
     for f in 0..m.frames() {
         for (_, v) in &s.push(m.frame(f)).limited {
-            values.extend_from_slice(v);
+            v.append_to(&mut values, n);
         }
     }
     for (_, v) in &s.finish().limited {
-        values.extend_from_slice(v);
+        v.append_to(&mut values, n);
     }
     let live = Motion {
         values,
