@@ -519,7 +519,11 @@ fn path_bench(streams: usize, send_change: bool) -> (f64, usize) {
         .map(|f| vmc_frame(&bench_names(), f).remove(0))
         .collect();
     let from: Vec<std::net::SocketAddr> = (0..streams)
-        .map(|i| format!("127.0.0.{}:{}", 1 + i / 50000, 10000 + i % 50000).parse().unwrap())
+        .map(|i| {
+            format!("127.0.0.{}:{}", 1 + i / 50000, 10000 + i % 50000)
+                .parse()
+                .unwrap()
+        })
         .collect();
     let base = Instant::now();
     let period = Duration::from_millis(10);

@@ -4,6 +4,8 @@
 //! - [`skeleton`]: joints, channel layout, poses, Euler ↔ quaternion, forward kinematics.
 //! - [`signal`]: per-joint speed and the low-pass filters behind one small trait.
 //! - [`detect`]: the streaming key/wall detector over a lookahead ring buffer.
+//! - [`lanes`]: the joint keyer's lanes as one bank — every joint's filter and detector
+//!   state struct-of-arrays, so a frame touches a few contiguous rows.
 //! - [`keys`]: key-detection settings and their resolution for one stream's frame time.
 //! - [`parts`]: which joints move together (部分アニメ) and per-key timing overrides.
 //! - [`timing`]: the drawing grid, spacing (tsume) and the streaming slot planner.
@@ -19,6 +21,7 @@
 
 pub mod detect;
 pub mod keys;
+pub mod lanes;
 pub mod parts;
 pub mod pipeline;
 pub mod sampling;

@@ -22,38 +22,25 @@ pub enum PipelineError {
 }
 use serde::Serialize;
 
-use crate::core::detect::{Detector, Event, EventKind};
+use crate::core::detect::EventKind;
 use crate::core::keys::{KeyParams, Resolved};
+use crate::core::lanes::Lanes;
 use crate::core::settings;
-use crate::core::signal::{AnyFilter, Filter, FilterSpec, SpeedKind, SpeedMeter};
+use crate::core::signal::{FilterSpec, SpeedKind, SpeedMeter};
 use crate::core::skeleton::{Pose, Skeleton};
 use crate::core::stops::{Stop, StopKeyer, View, REACH_S};
 use crate::core::timing::{Drawing, Grid, Inbetweens, PlanKey, Planner};
 
+pub use crate::core::lanes::JointEvent;
 pub use crate::core::parts::{name_matches, PartSpec, Parts, PartsFile, TimingEntry};
 
-/// A key or wall of one joint, at its (delay-compensated) source frame.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct JointEvent {
-    /// Index into [`JointKeyer::joints`].
-    pub lane: usize,
-    pub kind: EventKind,
-    pub frame: usize,
-}
-
-struct Lane {
-    filter: AnyFilter,
-    /// `filter.lag()`, constant.
-    lag: usize,
-    detector: Detector,
-    pushed: usize,
-    events: Vec<Event>,
-}
-
-/// Speed → filter → detector for a set of joints, one frame at a time.
+/// Speed → filter → detector for a set of joints, one frame at a time: the joints are the
+/// lanes of one [`Lanes`] bank (all lanes move together).
 pub struct JointKeyer {
     joints: Vec<usize>,
-    lanes: Vec<Lane>,
+    lanes: Lanes,
+    /// The speeds of the lanes' joints, gathered for one push.
+    row: Vec<f64>,
     meter: SpeedMeter,
     speed_kind: SpeedKind,
     resolved: Resolved,
@@ -79,18 +66,9 @@ impl JointKeyer {
             kind: resolved.filter,
             window_frames: resolved.window_frames,
         };
-        let lanes = joints
-            .iter()
-            .map(|_| Lane {
-                lag: spec.build().lag(),
-                filter: spec.build(),
-                detector: Detector::new(resolved.detect),
-                pushed: 0,
-                events: Vec::new(),
-            })
-            .collect();
         JointKeyer {
-            lanes,
+            lanes: Lanes::new(spec, resolved.detect, joints.len()),
+            row: Vec::with_capacity(joints.len()),
             meter: SpeedMeter::new(skeleton, params.speed, frame_time)
                 .with_precision(params.precision),
             speed_kind: params.speed,
@@ -141,8 +119,7 @@ impl JointKeyer {
     /// Source-frame delay from a frame's arrival until its events are final.
     pub fn latency_frames(&self) -> usize {
         let d = &self.resolved.detect;
-        let lag = self.lanes.first().map_or(0, |l| l.filter.lag());
-        lag + d.lookahead + d.min_gap + self.resolved.delay_comp_frames
+        self.lanes.lag() + d.lookahead + d.min_gap + self.resolved.delay_comp_frames
     }
 
     /// Feeds one pose; appends final-or-not events (each exactly once) to `out`.
@@ -152,42 +129,32 @@ impl JointKeyer {
         self.frames_in += 1;
         let ready = self.meter.push(skeleton, pose);
         for _ in 0..ready {
-            self.feed_speeds(None, out);
+            self.feed_speeds(false, out);
         }
     }
 
-    fn feed_speeds(&mut self, zero: Option<()>, out: &mut Vec<JointEvent>) {
-        let mut any = false;
-        for (li, lane) in self.lanes.iter_mut().enumerate() {
-            let x = if zero.is_some() {
-                0.0
-            } else {
-                self.meter.speeds()[self.joints[li]]
-            };
-            let y = lane.filter.push(x);
-            if lane.pushed >= lane.lag {
-                self.filtered.push(y);
-                lane.detector.push(y, &mut lane.events);
-                any = true;
-            }
-            lane.pushed += 1;
+    /// One row of speeds (the meter's, or zeros) through the lanes; its events go to `out`
+    /// lane by lane, in lane order.
+    fn feed_speeds(&mut self, zero: bool, out: &mut Vec<JointEvent>) {
+        self.row.clear();
+        if zero {
+            self.row.resize(self.joints.len(), 0.0);
+        } else {
+            let speeds = self.meter.speeds();
+            self.row.extend(self.joints.iter().map(|&j| speeds[j]));
         }
-        if any {
+        let first = out.len();
+        if self.lanes.push(&self.row, &mut self.filtered, out) {
             self.produced += 1;
         }
-        self.drain(out);
+        self.compensate(&mut out[first..]);
     }
 
-    fn drain(&mut self, out: &mut Vec<JointEvent>) {
+    /// Events at the filtered signal's frame → at the source frame.
+    fn compensate(&self, events: &mut [JointEvent]) {
         let comp = self.resolved.delay_comp_frames;
-        for (li, lane) in self.lanes.iter_mut().enumerate() {
-            for e in lane.events.drain(..) {
-                out.push(JointEvent {
-                    lane: li,
-                    kind: e.kind,
-                    frame: e.frame.saturating_sub(comp),
-                });
-            }
+        for e in events {
+            e.frame = e.frame.saturating_sub(comp);
         }
     }
 
@@ -199,28 +166,11 @@ impl JointKeyer {
         self.filtered.clear();
         self.first_row = self.produced;
         if self.meter.finish() == 1 {
-            self.feed_speeds(Some(()), out);
+            self.feed_speeds(true, out);
         }
-        loop {
-            let mut any = false;
-            let start = self.filtered.len();
-            for lane in self.lanes.iter_mut() {
-                if let Some(y) = lane.filter.flush() {
-                    self.filtered.push(y);
-                    lane.detector.push(y, &mut lane.events);
-                    any = true;
-                }
-            }
-            if !any {
-                self.filtered.truncate(start);
-                break;
-            }
-            self.produced += 1;
-        }
-        for lane in self.lanes.iter_mut() {
-            lane.detector.finish(&mut lane.events);
-        }
-        self.drain(out);
+        let first = out.len();
+        self.produced += self.lanes.finish(&mut self.filtered, out);
+        self.compensate(&mut out[first..]);
         self.finished = true;
     }
 }

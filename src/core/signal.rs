@@ -299,6 +299,11 @@ impl MovingAverage {
         }
     }
 
+    /// The window, in frames.
+    pub fn window(&self) -> usize {
+        self.ring.len()
+    }
+
     fn mean(&self) -> f64 {
         self.sum / self.len as f64
     }

@@ -293,7 +293,7 @@ pub async fn run_with(
                 logged_senders: Default::default(),
                 limit_logged: [false; 5],
                 vmc_pending: Vec::new(),
-            spare_values: Vec::new(),
+                spare_values: Vec::new(),
                 trim_due: false,
             };
             tracker.spawn(task.run(sock, ctl_tx.subscribe(), shutdown.clone()));

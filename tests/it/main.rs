@@ -12,6 +12,7 @@ mod expected;
 mod faults;
 mod firstday;
 mod interop;
+mod lanes;
 mod live;
 mod malformed;
 mod retarget;
