@@ -341,6 +341,15 @@ impl Gap {
         }
     }
 
+    /// The frame from which [`Gap::release`] emits the pending event (`NONE`: none pending).
+    fn due(&self, gap: usize) -> usize {
+        if self.pending == NONE {
+            NONE
+        } else {
+            self.pending + gap
+        }
+    }
+
     fn finish(&mut self, kind: EventKind, lane: usize, out: &mut Vec<JointEvent>) {
         if self.pending != NONE {
             out.push(JointEvent {
@@ -354,20 +363,11 @@ impl Gap {
     }
 }
 
-/// One lane's mutable detector state (the rest is the bank's, shared).
-#[derive(Debug, Clone, Copy)]
-struct LaneState {
-    envelope: f64,
-    last_key_speed: f64,
-    keys: Gap,
-    walls: Gap,
-    /// Settle keys are armed until a key is offered, and re-armed when the speed rises
-    /// `need` above that key's speed.
-    armed: bool,
-}
-
 /// The streaming detectors of `lanes` lanes fed together (see
-/// [`Detector`](crate::core::detect::Detector), the rule and its reference).
+/// [`Detector`](crate::core::detect::Detector), the rule and its reference). Per lane only
+/// the mutable state, split by how often a frame touches it: every frame reads and writes
+/// `envelope`, `rearm` and `due` (three contiguous arrays); the gaps only when an event is
+/// offered or due.
 pub struct DetectorBank {
     p: DetectParams,
     lanes: usize,
@@ -378,7 +378,16 @@ pub struct DetectorBank {
     head: usize,
     /// Index of the next row pushed.
     next: usize,
-    state: Vec<LaneState>,
+    /// Each lane's recent peak speed.
+    envelope: Vec<f64>,
+    /// Settle keys are armed until a key is offered, and re-armed when the speed rises
+    /// `need` above that key's speed: that speed while disarmed, NaN while armed (a key's
+    /// speed is never NaN: every test that makes one fails on NaN).
+    rearm: Vec<f64>,
+    /// The first frame at which either gap releases its pending event (`NONE`: neither holds one).
+    due: Vec<usize>,
+    /// Each lane's key gap and wall gap.
+    gaps: Vec<[Gap; 2]>,
 }
 
 impl DetectorBank {
@@ -395,16 +404,10 @@ impl DetectorBank {
             cap,
             head: 0,
             next: 0,
-            state: vec![
-                LaneState {
-                    envelope: 0.0,
-                    last_key_speed: 0.0,
-                    keys: Gap::EMPTY,
-                    walls: Gap::EMPTY,
-                    armed: true,
-                };
-                lanes
-            ],
+            envelope: vec![0.0; lanes],
+            rearm: vec![f64::NAN; lanes],
+            due: vec![NONE; lanes],
+            gaps: vec![[Gap::EMPTY; 2]; lanes],
         }
     }
 
@@ -427,8 +430,8 @@ impl DetectorBank {
         };
         self.ring[slot * n..(slot + 1) * n].copy_from_slice(y);
         let decay = self.p.envelope_decay;
-        for (s, &v) in self.state.iter_mut().zip(y) {
-            s.envelope = v.max(s.envelope * decay);
+        for (env, &v) in self.envelope.iter_mut().zip(y) {
+            *env = v.max(*env * decay);
         }
         self.next += 1;
         let k = self.p.lookahead;
@@ -442,18 +445,26 @@ impl DetectorBank {
             let r = if j >= cap { j - cap } else { j };
             r * n
         };
-        let (rm, r0, r1) = (row(0), row(1), row(2));
+        let ring = &self.ring[..];
+        let (ym, y0, y1) = (
+            &ring[row(0)..row(0) + n],
+            &ring[row(1)..row(1) + n],
+            &ring[row(2)..row(2) + n],
+        );
         let (e, gap) = (self.p.eps, self.p.min_gap);
-        for (l, s) in self.state.iter_mut().enumerate() {
-            let (ym, y0, y1) = (self.ring[rm + l], self.ring[r0 + l], self.ring[r1 + l]);
+        for l in 0..n {
+            let (ym, y0, y1) = (ym[l], y0[l], y1[l]);
             let (a0, a1) = (y0 - ym, y1 - y0);
             let key_shape = key_shape(a0, a1, e);
             let wall_shape = wall_shape(a0, a1, e);
-            let need = self.p.min_rise.max(self.p.rise_frac * s.envelope);
-            if !s.armed && y0 >= s.last_key_speed + need {
-                s.armed = true;
+            let envelope = self.envelope[l];
+            let need = self.p.min_rise.max(self.p.rise_frac * envelope);
+            // Disarmed (not NaN) and risen enough: armed again.
+            if y0 >= self.rearm[l] + need {
+                self.rearm[l] = f64::NAN;
             }
-            let maybe_settle = self.p.settle && s.armed && a0 < -e;
+            let maybe_settle = self.p.settle && self.rearm[l].is_nan() && a0 < -e;
+            let mut offered = false;
             if key_shape || wall_shape || maybe_settle {
                 // Scan y[t+1..=t+K] (rows 2..K+2) only as far as some test is still open:
                 // `key` needs every value above y0, `settle` every value in [y0, y0 + need),
@@ -461,7 +472,7 @@ impl DetectorBank {
                 // `f64::min`/`max` would skip it.) A test still open after the scan saw
                 // every value, so its `lo`/`hi` are the run's.
                 let mut key_open = key_shape;
-                let mut settle_open = maybe_settle && s.envelope - y0 >= need;
+                let mut settle_open = maybe_settle && envelope - y0 >= need;
                 let mut wall_open = wall_shape;
                 let mut lo = f64::INFINITY;
                 let mut hi = f64::NEG_INFINITY;
@@ -469,7 +480,7 @@ impl DetectorBank {
                     if !(key_open || settle_open || wall_open) {
                         break;
                     }
-                    let v = self.ring[row(i) + l];
+                    let v = ring[row(i) + l];
                     lo = if v < lo { v } else { lo };
                     hi = if v > hi { v } else { hi };
                     key_open &= v > y0 || v.is_nan();
@@ -478,28 +489,34 @@ impl DetectorBank {
                 }
                 let key = key_open && hi - y0 >= need;
                 let settle = !key && settle_open;
+                let [keys, walls] = &mut self.gaps[l];
                 if key || settle {
-                    s.armed = false;
-                    s.last_key_speed = y0;
-                    s.keys
-                        .offer(t, y0, gap, |a, b| a < b, EventKind::Key, l, out);
+                    debug_assert!(!y0.is_nan());
+                    self.rearm[l] = y0;
+                    keys.offer(t, y0, gap, |a, b| a < b, EventKind::Key, l, out);
+                    offered = true;
                 }
                 if wall_open && y0 - lo >= need {
-                    s.walls
-                        .offer(t, y0, gap, |a, b| a > b, EventKind::Wall, l, out);
+                    walls.offer(t, y0, gap, |a, b| a > b, EventKind::Wall, l, out);
+                    offered = true;
                 }
             }
-            s.keys.release(t, gap, EventKind::Key, l, out);
-            s.walls.release(t, gap, EventKind::Wall, l, out);
+            if offered || t >= self.due[l] {
+                let [keys, walls] = &mut self.gaps[l];
+                keys.release(t, gap, EventKind::Key, l, out);
+                walls.release(t, gap, EventKind::Wall, l, out);
+                self.due[l] = keys.due(gap).min(walls.due(gap));
+            }
         }
     }
 
     /// At the end of the stream: emits what the gaps were holding back, lane by lane (each
     /// lane's key, then its wall).
     pub fn finish(&mut self, out: &mut Vec<JointEvent>) {
-        for (l, s) in self.state.iter_mut().enumerate() {
-            s.keys.finish(EventKind::Key, l, out);
-            s.walls.finish(EventKind::Wall, l, out);
+        for (l, [keys, walls]) in self.gaps.iter_mut().enumerate() {
+            keys.finish(EventKind::Key, l, out);
+            walls.finish(EventKind::Wall, l, out);
         }
+        self.due.iter_mut().for_each(|d| *d = NONE);
     }
 }
