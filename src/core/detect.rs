@@ -4,7 +4,8 @@
 //! buffer of `K + 2` filtered speeds; a frame is decided `K` frames after it arrives. The
 //! offline path feeds it a whole file and the live path feeds it frame by frame, so the two
 //! cannot drift apart. [`detect_batch`] restates the same rule over a whole array; the tests
-//! hold the two equal.
+//! hold the two equal. The joint keyer runs all its joints' detectors as one bank
+//! ([`crate::core::lanes::DetectorBank`]), held bit for bit equal to this one.
 //!
 //! The rule, with `a[t] = y[t] − y[t−1]` and zero tolerance `e`:
 //! - candidate key: `(a[t] < −e ∧ a[t+1] > e) ∨ (|a[t]| ≤ e ∧ a[t+1] > e) ∨ (a[t] < −e ∧ |a[t+1]| ≤ e)`;

@@ -258,6 +258,9 @@ impl FilterSpec {
 /// Moving average over a window of `n` frames placed `after` frames ahead of the output
 /// frame (0 = causal, `n-1-(n-1)/2` = centred). Truncated at both ends: the mean of the
 /// frames that exist.
+///
+/// The joint keyer runs all its joints' averages as one bank
+/// ([`crate::core::lanes::AverageBank`]), held bit for bit equal to this one.
 pub struct MovingAverage {
     ring: Box<[f64]>,
     /// Index of the next slot to write.
