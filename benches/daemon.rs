@@ -507,7 +507,7 @@ fn bare_receive(secs: f64, mmsg: bool) -> (f64, f64) {
 
 /// The input path in-process (decode, admission, session, pipeline, the VMC output's queue;
 /// no sockets, no threads): `streams` senders at 100 Hz of made-up arrival times, a datagram
-/// each in turn, as one input worker takes them. Returns (frames/s, limited poses queued).
+/// each in turn in batches of 32, as one loaded input worker takes them. Returns (frames/s, limited poses queued).
 fn path_bench(streams: usize, send_change: bool) -> (f64, usize) {
     use koma::daemon::path_bench::InputPath;
     let cfg = Config::from_toml(&format!(
@@ -529,17 +529,20 @@ fn path_bench(streams: usize, send_change: bool) -> (f64, usize) {
     let base = Instant::now();
     let period = Duration::from_millis(10);
     let mut k = 0usize;
+    // Batches of up to 32 datagrams (quinn-udp's `recvmmsg` batch), as a loaded input
+    // worker takes them.
     let mut feed = |path: &mut InputPath, rounds: usize| {
         let mut poses = 0;
         for _ in 0..rounds {
-            for (i, a) in from.iter().enumerate() {
-                let at = base + period * k as u32 + period * i as u32 / streams as u32;
-                path.datagram(&frames[k % frames.len()], *a, at);
-                if i % 32 == 31 {
-                    poses += path.drain();
-                }
+            for (c, chunk) in from.chunks(32).enumerate() {
+                let at = base + period * k as u32 + period * (c * 32) as u32 / streams as u32;
+                let batch: Vec<(&[u8], std::net::SocketAddr)> = chunk
+                    .iter()
+                    .map(|a| (&frames[k % frames.len()][..], *a))
+                    .collect();
+                path.batch(&batch, at);
+                poses += path.drain();
             }
-            poses += path.drain();
             k += 1;
         }
         poses

@@ -18,6 +18,7 @@
 use serde::Serialize;
 
 use crate::core::detect::{key_shape, wall_shape, DetectParams, EventKind};
+use crate::core::prefetch;
 use crate::core::signal::{AnyFilter, Filter, FilterSpec};
 
 /// A key or wall of one lane (joint). The bank gives the frame of the filtered signal; the
@@ -57,6 +58,25 @@ impl Lanes {
     /// Frames between a row in and the filtered row for the same frame.
     pub fn lag(&self) -> usize {
         self.lag
+    }
+
+    /// Brings what the next push touches into cache (see [`crate::core::prefetch`]).
+    pub fn prefetch(&self) {
+        if let FilterBank::Average(b) = &self.filters {
+            let n = b.lanes;
+            prefetch(b.ring.get(b.head * n..(b.head + 1) * n).unwrap_or(&[]));
+            prefetch(&b.sums);
+        }
+        let d = &self.detectors;
+        let n = d.lanes;
+        // The row written (the oldest, once full) and the two after it, which the rule reads.
+        for r in 0..3 {
+            let row = (d.head + r) % d.cap.max(1);
+            prefetch(d.ring.get(row * n..(row + 1) * n).unwrap_or(&[]));
+        }
+        prefetch(&d.envelope);
+        prefetch(&d.rearm);
+        prefetch(&d.due);
     }
 
     /// Feeds one row of speeds (one per lane). Once past the filters' lag, appends the

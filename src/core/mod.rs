@@ -18,6 +18,9 @@
 //! - [`stops`]: where a part stops — two views, four time scales, the batch rule (the judge
 //!   of `koma score`) and the streaming finder the pipeline keys on.
 //! - [`stream`]: a live stream's core — pose history and the limited output, frame by frame.
+//!
+//! [`prefetch`] is a hint a stream's state gives the CPU before its next frame: with a
+//! thousand streams their state is never in cache when a frame comes.
 
 pub mod detect;
 pub mod keys;
@@ -31,3 +34,40 @@ pub mod skeleton;
 pub mod stops;
 pub mod stream;
 pub mod timing;
+
+/// Asks the CPU to bring `s` into cache (every 64-byte line of it), so a later read or write
+/// does not wait for memory. A hint only: no effect on what any code computes; nothing on
+/// targets without a prefetch instruction.
+#[inline]
+pub fn prefetch<T>(s: &[T]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        let p = s.as_ptr() as *const i8;
+        let bytes = std::mem::size_of_val(s);
+        let mut o = 0;
+        while o < bytes {
+            // SAFETY: a prefetch never faults and changes no memory; the address is within
+            // (or one line short of the end of) a live slice.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(o)) };
+            o += 64;
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = s;
+}
+
+#[cfg(test)]
+mod tests {
+    /// A hint on any slice — empty, shorter than a line, not line-aligned, of any element
+    /// type — neither faults nor changes it.
+    #[test]
+    fn prefetch_is_a_hint_on_any_slice() {
+        let v: Vec<u64> = (0..1000).collect();
+        super::prefetch::<u8>(&[]);
+        super::prefetch(&v[..1]);
+        super::prefetch(&v[3..997]);
+        super::prefetch(&[[0f64; 3]; 7]);
+        assert_eq!(v, (0..1000).collect::<Vec<u64>>());
+    }
+}

@@ -86,6 +86,13 @@ impl JointKeyer {
         &self.joints
     }
 
+    /// Brings what the next push touches into cache (see [`crate::core::prefetch`]).
+    pub fn prefetch(&self) {
+        self.meter.prefetch();
+        self.lanes.prefetch();
+        crate::core::prefetch(&self.row);
+    }
+
     pub fn resolved(&self) -> &Resolved {
         &self.resolved
     }
@@ -467,6 +474,11 @@ impl Pipeline {
     /// Live control: the default spacing weight for keys found from now on.
     pub fn set_ease(&mut self, w: f64) {
         self.ease = w.clamp(0.0, 1.0);
+    }
+
+    /// Brings what the next push touches into cache (see [`crate::core::prefetch`]).
+    pub fn prefetch(&self) {
+        self.keyer.prefetch();
     }
 
     /// Feeds the next frame's pose.

@@ -135,6 +135,12 @@ impl SpeedMeter {
         }
     }
 
+    /// Brings what the next push touches into cache (see [`crate::core::prefetch`]).
+    pub fn prefetch(&self) {
+        crate::core::prefetch(&self.prev_rot);
+        crate::core::prefetch(&self.speeds);
+    }
+
     /// Feeds one pose; returns how many frames of speed are now ready in [`Self::speeds`].
     pub fn push(&mut self, skeleton: &Skeleton, pose: &Pose) -> usize {
         let need_pos = self.kind != SpeedKind::Rotation;

@@ -132,6 +132,19 @@ impl History {
         }
     }
 
+    /// Brings what the next push touches into cache (see [`crate::core::prefetch`]).
+    pub fn prefetch(&self) {
+        use crate::core::prefetch;
+        prefetch(&self.constant);
+        prefetch(&self.constant_bits);
+        let w = self.varying.len();
+        let at = (self.end() % self.cap) * w;
+        match &self.ring {
+            Store::F64(r) => prefetch(r.get(at..at + w).unwrap_or(&[])),
+            Store::F32(r) => prefetch(r.get(at..at + w).unwrap_or(&[])),
+        }
+    }
+
     /// Appends one frame (`channels` values; the stream checks the count).
     pub fn push(&mut self, values: &[f64]) {
         debug_assert_eq!(values.len(), self.channels);
@@ -370,6 +383,17 @@ impl StreamCore {
         if self.spare.len() < SPARE_BUFFERS {
             self.spare.push(v);
         }
+    }
+
+    /// Brings the state the next [`StreamCore::push`] touches into cache — its pose history
+    /// row, the pose, the speed meter and the joint lanes — so a caller with other work to do
+    /// first (decoding the frame) finds it there (see [`crate::core::prefetch`]).
+    pub fn prefetch(&self) {
+        use crate::core::prefetch;
+        self.history.prefetch();
+        prefetch(&self.pose.rotations);
+        prefetch(&self.pose.translations);
+        self.pipeline.prefetch();
     }
 
     /// Feeds the next frame's channel values.

@@ -85,9 +85,7 @@ impl InputTask {
                             Ok(0) => break,
                             Ok(_) => {
                                 let now = Instant::now();
-                                for (d, from) in rx.datagrams() {
-                                    self.datagram(d, from, now);
-                                }
+                                self.batch(rx.datagrams(), now);
                                 // The batch's handling, timed once for all its datagrams.
                                 LocalCounts::add(
                                     &self.bus.local.input_ns,
@@ -135,6 +133,17 @@ impl InputTask {
             self.end_stream(&id, "shutdown");
         }
         self.bus.flush();
+    }
+
+    /// One receive batch, in arrival order.
+    pub(crate) fn batch<'d>(
+        &mut self,
+        datagrams: impl Iterator<Item = (&'d [u8], SocketAddr)>,
+        now: Instant,
+    ) {
+        for (d, from) in datagrams {
+            self.datagram(d, from, now);
+        }
     }
 
     pub(crate) fn datagram(&mut self, bytes: impl AsRef<[u8]>, from: SocketAddr, now: Instant) {
@@ -292,6 +301,10 @@ impl InputTask {
         }
         let stream = self.streams.get_mut(key).expect("admitted above");
         stream.last_seen = now;
+        // While the datagram is decoded, the stream's state comes into cache.
+        if let Some(core) = &stream.core {
+            core.prefetch();
+        }
         let SenderState::Vmc { asm, .. } = &mut stream.sender else {
             return;
         };

@@ -65,6 +65,11 @@ impl InputPath {
         self.task.datagram(bytes, from, now);
     }
 
+    /// A receive batch, as the input task takes one from `recvmmsg`.
+    pub fn batch(&mut self, datagrams: &[(&[u8], SocketAddr)], now: Instant) {
+        self.task.batch(datagrams.iter().copied(), now);
+    }
+
     /// Takes what the output's queue holds, as its thread would; returns how many poses.
     pub fn drain(&mut self) -> usize {
         self.task.bus.flush();
