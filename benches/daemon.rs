@@ -703,11 +703,11 @@ fn main() {
         cpu / 3.0 * 100.0
     );
     println!(
-        "   where koma's CPU went: OSC decode + frame assembly {:.0} %, pipeline {:.0} %, VMC encode + send {:.0} %, the rest (receive syscalls, runtime, receiver) {:.0} %",
-        (input - pipe) / cpu * 100.0,
-        pipe / cpu * 100.0,
-        out / cpu * 100.0,
-        (cpu - input - out).max(0.0) / cpu * 100.0
+        "   per frame taken: {:.1} µs of CPU in all; handled (wall clock, so a preempted worker's wait counts too): decode, admission and session {:.1} µs, pipeline {:.1} µs (timed on one frame in 8), VMC encode + send {:.1} µs",
+        cpu / got.max(1) as f64 * 1e6,
+        (input - pipe) / got.max(1) as f64 * 1e6,
+        pipe / got.max(1) as f64 * 1e6,
+        out / got.max(1) as f64 * 1e6,
     );
     if bench_workers() != 1 {
         let (s1, g1, cpu1, _, _, _) = rt.block_on(daemon_run(100, 3.0, Pace::Blast, "change", 1));

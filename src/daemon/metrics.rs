@@ -80,9 +80,10 @@ pub struct Counters {
     pub web_refused: AtomicU64,
     /// Recordings closed because too many were open (their stream's end never came).
     pub recordings_closed_early: AtomicU64,
-    /// Where the daemon's time goes, ns: handling input datagrams (OSC decode and frame
-    /// assembly, the pipeline included), the pipeline alone (stream cores), and the VMC
-    /// outputs' encode-and-send.
+    /// Where the daemon's time goes, ns of wall clock: handling input datagrams (each
+    /// receive batch timed whole: OSC decode and frame assembly, the pipeline included),
+    /// the pipeline alone (stream cores; timed on one frame in eight and counted eightfold),
+    /// and the VMC outputs' encode-and-send.
     pub input_ns: AtomicU64,
     pub pipeline_ns: AtomicU64,
     pub vmc_out_ns: AtomicU64,
