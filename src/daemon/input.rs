@@ -54,6 +54,33 @@ pub(crate) struct InputTask {
 }
 
 impl InputTask {
+    /// Worker `worker` of `input`, its streams' pipeline `pcfg`, sending on `bus`, sharing
+    /// the input's `admission` count; no streams yet.
+    pub(crate) fn new(
+        input: Input,
+        limits: crate::daemon::config::Limits,
+        pcfg: PipelineConfig,
+        bus: Bus,
+        admission: Arc<Admission>,
+        worker: usize,
+    ) -> InputTask {
+        InputTask {
+            input,
+            limits,
+            pcfg,
+            bus,
+            streams: HashMap::new(),
+            admission,
+            worker,
+            logged_senders: Default::default(),
+            limit_logged: [false; 5],
+            vmc_pending: Vec::new(),
+            spare_values: Vec::new(),
+            vmc_ids: HashMap::new(),
+            trim_due: false,
+        }
+    }
+
     pub(crate) async fn run(
         mut self,
         sock: UdpSocket,

@@ -5,21 +5,14 @@ use crate::daemon::config::Config;
 
 fn task(limits: &str) -> InputTask {
     let cfg = Config::from_toml(&format!("[limits]\n{limits}\n")).unwrap();
-    InputTask {
-        input: cfg.inputs[0].clone(),
-        limits: cfg.limits.clone(),
-        pcfg: cfg.pipeline.load().unwrap(),
-        bus: Bus::new(Arc::new(Vec::new()), Default::default()),
-        streams: HashMap::new(),
-        admission: Default::default(),
-        worker: 0,
-        logged_senders: Default::default(),
-        limit_logged: [false; 5],
-        vmc_pending: Vec::new(),
-        spare_values: Vec::new(),
-        vmc_ids: HashMap::new(),
-        trim_due: false,
-    }
+    InputTask::new(
+        cfg.inputs[0].clone(),
+        cfg.limits.clone(),
+        cfg.pipeline.load().unwrap(),
+        Bus::new(Arc::new(Vec::new()), Default::default()),
+        Default::default(),
+        0,
+    )
 }
 
 /// A whole VMC frame (root, one bone, `/VMC/Ext/T`, `/VMC/Ext/OK`) in one bundle.

@@ -38,7 +38,6 @@ mod toml_check;
 pub mod web;
 pub mod workers;
 
-use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::sync::Arc;
 
@@ -279,21 +278,14 @@ pub async fn run_with(
         for (worker, sock) in group.into_iter().enumerate() {
             sock.set_nonblocking(true)?;
             let sock = UdpSocket::from_std(sock)?;
-            let task = InputTask {
-                input: input.clone(),
-                limits: cfg.limits.clone(),
-                pcfg: pcfg.clone(),
-                bus: Bus::new(routed.clone(), counters.clone()),
-                streams: HashMap::new(),
-                admission: admission.clone(),
+            let task = InputTask::new(
+                input.clone(),
+                cfg.limits.clone(),
+                pcfg.clone(),
+                Bus::new(routed.clone(), counters.clone()),
+                admission.clone(),
                 worker,
-                logged_senders: Default::default(),
-                limit_logged: [false; 5],
-                vmc_pending: Vec::new(),
-                spare_values: Vec::new(),
-                vmc_ids: HashMap::new(),
-                trim_due: false,
-            };
+            );
             tracker.spawn(task.run(sock, ctl_tx.subscribe(), shutdown.clone()));
         }
     }

@@ -7,7 +7,6 @@
 //! Owns nothing the daemon uses; it only assembles the daemon's own parts as `run_with`
 //! does for one VMC input with one VMC output.
 
-use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Instant;
@@ -36,27 +35,20 @@ impl InputPath {
             ..OutHandle::new(OutTx::Thread(tx), 2 * cfg.limits.max_streams)
         };
         let counters = Arc::new(Counters::default());
-        let task = InputTask {
-            input: Input {
+        let task = InputTask::new(
+            Input {
                 name: None,
                 kind: InputKind::Vmc,
                 bind: "127.0.0.1:39539".parse()?,
                 allow: vec![],
                 workers: 1,
             },
-            limits: cfg.limits.clone(),
+            cfg.limits.clone(),
             pcfg,
-            bus: Bus::new(Arc::new(vec![out]), counters.clone()),
-            streams: HashMap::new(),
-            admission: Arc::default(),
-            worker: 0,
-            logged_senders: Default::default(),
-            limit_logged: [false; 5],
-            vmc_pending: Vec::new(),
-            spare_values: Vec::new(),
-            vmc_ids: HashMap::new(),
-            trim_due: false,
-        };
+            Bus::new(Arc::new(vec![out]), counters.clone()),
+            Arc::default(),
+            0,
+        );
         Ok(InputPath { task, rx, counters })
     }
 
