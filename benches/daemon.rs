@@ -13,7 +13,8 @@
 //! Run: `cargo bench --bench daemon` (or `tools/bench`). `KOMA_BENCH_STREAMS=1,10,100`
 //! (default 1, 100, 300, 1000, 2000); `KOMA_BENCH_WORKERS=N` (the input's `workers`);
 //! `KOMA_BENCH_ONLY=path|core|rows|saturation` stops after that part; `KOMA_BENCH_PATH=1000`
-//! runs the in-process input path at that many senders only.
+//! runs the in-process input path at that many senders only; `KOMA_BENCH_SECS=10` makes each
+//! loopback row that long (default 5 s).
 
 use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
@@ -344,6 +345,14 @@ fn sender_main(spec: &str) {
     println!("{sent}");
 }
 
+/// `KOMA_BENCH_SECS`: a loopback row's length (default 5 s).
+fn bench_secs() -> f64 {
+    std::env::var("KOMA_BENCH_SECS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(5.0)
+}
+
 /// `KOMA_BENCH_WORKERS`: the VMC input's `workers` (default 0, one per core).
 fn bench_workers() -> usize {
     std::env::var("KOMA_BENCH_WORKERS")
@@ -607,7 +616,7 @@ fn main() {
     }
     let names = bench_names();
     let one = vmc_frame(&names, 0).remove(0);
-    println!("2. daemon on loopback: N VMC senders at 100 Hz, 55 bones, one {}-byte bundle a frame (a separate process, phases spread over the frame) → koma (input workers = {} (0: one per core), tokio a thread per core, VMC sender thread) → a receiver; window 30, K = 10, D = 750 ms; 5 s each", one.len(), bench_workers());
+    println!("2. daemon on loopback: N VMC senders at 100 Hz, 55 bones, one {}-byte bundle a frame (a separate process, phases spread over the frame) → koma (input workers = {} (0: one per core), tokio a thread per core, VMC sender thread) → a receiver; window 30, K = 10, D = 750 ms; {} s each", one.len(), bench_workers(), bench_secs());
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -634,7 +643,7 @@ fn main() {
     );
     let us = |v: &std::sync::atomic::AtomicU64| v.load(Relaxed) as f64 * 1e-3;
     let row = |label: String, n: usize, pace: Pace, send: &str| {
-        let secs = 5.0;
+        let secs = bench_secs();
         let (sent, got, cpu, c, rss0, rss1) =
             rt.block_on(daemon_run(n, secs, pace, send, bench_workers()));
         // Frames are counted after the 8-frame warm-up that measures each sender's rate.
