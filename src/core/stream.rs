@@ -157,19 +157,12 @@ impl History {
                 .map(|&c| Store::bits(precision, values[c]))
                 .collect();
         }
-        // Held-once channels that changed, compared as stored, bit for bit (usually none);
-        // one loop per precision, so the compare is two instructions a channel.
-        let pairs = self.constant.iter().zip(&self.constant_bits);
-        let changed = match precision {
-            Precision::F32 => pairs.into_iter().any(|(&c, &b)| {
-                values
-                    .get(c)
-                    .is_none_or(|&v| (v as f32).to_bits() as u64 != b)
-            }),
-            Precision::F64 => pairs
-                .into_iter()
-                .any(|(&c, &b)| values.get(c).is_none_or(|&v| v.to_bits() != b)),
-        };
+        // Held-once channels that changed, compared as stored, bit for bit (usually none).
+        let changed = self
+            .constant
+            .iter()
+            .zip(&self.constant_bits)
+            .any(|(&c, &b)| Store::bits(precision, values[c]) != b);
         if changed {
             let newly: Vec<usize> = self
                 .constant
@@ -597,33 +590,29 @@ mod tests {
         )
         .unwrap();
         let mut s = StreamCore::new(m.skeleton.clone(), m.frame_time, &cfg).unwrap();
-        let mut live: Vec<(usize, Vec<f64>)> = Vec::new();
+        let n = m.skeleton.channel_count();
+        let (mut frames, mut values) = (Vec::new(), Vec::new());
         let mut drawings = Vec::new();
         let mut held = 0;
-        let mut take = |limited: &[(usize, Limited)], live: &mut Vec<(usize, Vec<f64>)>| {
+        let mut take = |limited: &[(usize, Limited)], values: &mut Vec<f64>| {
             for (j, l) in limited {
-                let v = match l {
-                    Limited::Values(v) => v.clone(),
-                    Limited::Held => {
-                        held += 1;
-                        live.last().expect("a held frame follows another").1.clone()
-                    }
-                };
-                live.push((*j, v));
+                held += usize::from(*l == Limited::Held);
+                frames.push(*j);
+                l.append_to(values, n);
             }
         };
         for f in 0..m.frames() {
             let step = s.push(m.frame(f));
             drawings.extend_from_slice(&step.events.drawings);
-            take(&step.limited, &mut live);
+            take(&step.limited, &mut values);
         }
         let step = s.finish();
         drawings.extend_from_slice(&step.events.drawings);
-        take(&step.limited, &mut live);
+        take(&step.limited, &mut values);
         assert_eq!(drawings, offline.drawings);
-        assert_eq!(live.len(), m.frames());
-        for (j, vals) in &live {
-            assert_eq!(vals.as_slice(), offline.motion.frame(*j), "frame {j}");
+        assert_eq!(frames.len(), m.frames());
+        for (&j, vals) in frames.iter().zip(values.chunks(n)) {
+            assert_eq!(vals, offline.motion.frame(j), "frame {j}");
         }
         // Most frames hold the drawing before them (120 fps on a 12 fps grid or slower).
         assert!(held * 10 > m.frames() * 8, "{held} of {} held", m.frames());

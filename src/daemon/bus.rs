@@ -150,26 +150,30 @@ pub(crate) struct Bus {
     pub(crate) outs: Arc<Vec<OutHandle>>,
     pub(crate) counters: Arc<Counters>,
     /// The per-datagram and per-frame counts of this task, added to `counters` once per
-    /// receive batch ([`Bus::flush`]): the shared atomics are written by every worker, and a
-    /// cache line moved between cores for each datagram cost more than the counting.
+    /// wake-up ([`Bus::flush`]): the shared atomics are written by every worker, and a cache
+    /// line moved between cores for each datagram cost more than the counting.
     pub(crate) local: LocalCounts,
 }
 
 /// Counts a task keeps to itself between flushes (see [`Bus::local`]).
 #[derive(Default)]
 pub(crate) struct LocalCounts {
-    pub(crate) datagrams: Cell<u64>,
-    pub(crate) bytes: Cell<u64>,
-    pub(crate) frames_in: Cell<u64>,
-    pub(crate) drawings_out: Cell<u64>,
-    pub(crate) keys_out: Cell<u64>,
-    pub(crate) input_ns: Cell<u64>,
-    pub(crate) pipeline_ns: Cell<u64>,
+    pub(crate) datagrams: Count,
+    pub(crate) bytes: Count,
+    pub(crate) frames_in: Count,
+    pub(crate) drawings_out: Count,
+    pub(crate) keys_out: Count,
+    pub(crate) input_ns: Count,
+    pub(crate) pipeline_ns: Count,
 }
 
-impl LocalCounts {
-    pub(crate) fn add(c: &Cell<u64>, n: u64) {
-        c.set(c.get() + n);
+/// One of a task's own counts.
+#[derive(Default)]
+pub(crate) struct Count(Cell<u64>);
+
+impl Count {
+    pub(crate) fn add(&self, n: u64) {
+        self.0.set(self.0.get() + n);
     }
 }
 
@@ -183,8 +187,8 @@ impl Bus {
         }
     }
 
-    /// Adds the task's own counts to the shared counters (after every receive batch, tick
-    /// and control command, so a reader waits at most one batch).
+    /// Adds the task's own counts to the shared counters (after every wake-up of the task —
+    /// its receive batches, a tick, a control command — so a reader waits at most one).
     pub(crate) fn flush(&self) {
         let l = &self.local;
         let c = &self.counters;
@@ -197,7 +201,7 @@ impl Bus {
             (&l.input_ns, &c.input_ns),
             (&l.pipeline_ns, &c.pipeline_ns),
         ] {
-            let n = local.take();
+            let n = local.0.take();
             if n > 0 {
                 shared.fetch_add(n, Relaxed);
             }

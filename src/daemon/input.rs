@@ -18,7 +18,7 @@ use tokio_util::sync::CancellationToken;
 use crate::core::pipeline::PipelineConfig;
 use crate::core::skeleton::POSITION_QUAT;
 use crate::daemon::batch_io::BatchReceiver;
-use crate::daemon::bus::{Bus, LocalCounts, OutEvent};
+use crate::daemon::bus::{Bus, OutEvent};
 use crate::daemon::config::{Input, InputKind};
 use crate::daemon::control::PerSecond;
 use crate::daemon::session::*;
@@ -114,11 +114,7 @@ impl InputTask {
                                 let now = Instant::now();
                                 self.batch(rx.datagrams(), now);
                                 // The batch's handling, timed once for all its datagrams.
-                                LocalCounts::add(
-                                    &self.bus.local.input_ns,
-                                    now.elapsed().as_nanos() as u64,
-                                );
-                                self.bus.flush();
+                                self.bus.local.input_ns.add(now.elapsed().as_nanos() as u64);
                             }
                             Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
                             Err(e) => {
@@ -152,7 +148,8 @@ impl InputTask {
                     }
                 }
             }
-            // Ticks and control end streams too: their counts are shared at once as well.
+            // What this wake-up counted (its receive batches, a tick or a control command),
+            // shared once.
             self.bus.flush();
         }
         let ids: Vec<String> = self.streams.keys().cloned().collect();
@@ -175,8 +172,8 @@ impl InputTask {
 
     pub(crate) fn datagram(&mut self, bytes: impl AsRef<[u8]>, from: SocketAddr, now: Instant) {
         let bytes = bytes.as_ref();
-        LocalCounts::add(&self.bus.local.datagrams, 1);
-        LocalCounts::add(&self.bus.local.bytes, bytes.len() as u64);
+        self.bus.local.datagrams.add(1);
+        self.bus.local.bytes.add(bytes.len() as u64);
         if !self.input.allow.is_empty() && !self.input.allow.contains(&from.ip()) {
             self.bus.counters.denied_senders.fetch_add(1, Relaxed);
             return;
@@ -382,7 +379,7 @@ impl InputTask {
             match p {
                 VmcPending::Frame(n, v, t) => {
                     if let Some(v) = vmc_frame(stream, n, v, now, t, &self.bus) {
-                        if self.spare_values.len() < 4 {
+                        if self.spare_values.len() < SPARE_VALUE_BUFFERS {
                             self.spare_values.push(v);
                         }
                     }
@@ -849,6 +846,9 @@ pub(crate) const SKELETON_CHANGES_PER_S: u32 = 4;
 /// Sender addresses whose refusal or eviction is logged, at most (a flood from many
 /// addresses is counted, not logged line by line).
 pub(crate) const MAX_LOGGED_SENDERS: usize = 1024;
+
+/// Frame-value buffers an input task keeps for reuse (a datagram usually carries one frame).
+const SPARE_VALUE_BUFFERS: usize = 4;
 
 /// What a VMC datagram hands on once its walk is done.
 pub(crate) enum VmcPending {

@@ -20,7 +20,6 @@ use crate::daemon::metrics::Counters;
 pub struct InputPath {
     task: InputTask,
     rx: crossbeam_channel::Receiver<OutEvent>,
-    pub counters: Arc<Counters>,
 }
 
 impl InputPath {
@@ -34,7 +33,6 @@ impl InputPath {
             changes_only: send_change,
             ..OutHandle::new(OutTx::Thread(tx), 2 * cfg.limits.max_streams)
         };
-        let counters = Arc::new(Counters::default());
         let task = InputTask::new(
             Input {
                 name: None,
@@ -45,16 +43,11 @@ impl InputPath {
             },
             cfg.limits.clone(),
             pcfg,
-            Bus::new(Arc::new(vec![out]), counters.clone()),
+            Bus::new(Arc::new(vec![out]), Arc::new(Counters::default())),
             Arc::default(),
             0,
         );
-        Ok(InputPath { task, rx, counters })
-    }
-
-    /// One datagram from `from`, received at `now`.
-    pub fn datagram(&mut self, bytes: &[u8], from: SocketAddr, now: Instant) {
-        self.task.datagram(bytes, from, now);
+        Ok(InputPath { task, rx })
     }
 
     /// A receive batch, as the input task takes one from `recvmmsg`.
@@ -64,7 +57,6 @@ impl InputPath {
 
     /// Takes what the output's queue holds, as its thread would; returns how many poses.
     pub fn drain(&mut self) -> usize {
-        self.task.bus.flush();
         let mut poses = 0;
         while let Ok(ev) = self.rx.try_recv() {
             if matches!(ev, OutEvent::Limited { .. }) {

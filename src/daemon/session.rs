@@ -13,7 +13,7 @@ use crate::core::pipeline::PipelineConfig;
 use crate::core::skeleton::Skeleton;
 use crate::core::stream::{Limited, Precision, StreamCore};
 use crate::core::timing::Grid;
-use crate::daemon::bus::{Bus, LocalCounts, OutEvent};
+use crate::daemon::bus::{Bus, OutEvent};
 use crate::protocol::vmc::{self, Assembler};
 
 /// What a stream keeps of its sender's protocol between datagrams.
@@ -371,7 +371,7 @@ pub(crate) fn push_frame(s: &mut Stream, values: &[f64], arrived: Option<Instant
         return;
     }
     s.frames_in += 1;
-    LocalCounts::add(&bus.local.frames_in, 1);
+    bus.local.frames_in.add(1);
     if matches!(s.sender, SenderState::KomaOsc { .. }) {
         match s.last_input.as_mut() {
             Some(v) => v.copy_from_slice(values),
@@ -407,10 +407,9 @@ pub(crate) fn push_frame(s: &mut Stream, values: &[f64], arrived: Option<Instant
         .then(Instant::now);
     let taken = take_step(core.push(values));
     if let Some(t) = timed {
-        LocalCounts::add(
-            &bus.local.pipeline_ns,
-            t.elapsed().as_nanos() as u64 * PIPELINE_SAMPLE,
-        );
+        bus.local
+            .pipeline_ns
+            .add(t.elapsed().as_nanos() as u64 * PIPELINE_SAMPLE);
     }
     if bus.wants_analysis() {
         send_speeds(s, bus);
@@ -466,7 +465,7 @@ pub(crate) fn emit(s: &mut Stream, t: StepEvents, arrived: Option<Instant>, bus:
     let ft = core.frame_time;
     for d in &t.drawings {
         s.drawings += 1;
-        LocalCounts::add(&bus.local.drawings_out, 1);
+        bus.local.drawings_out.add(1);
         bus.send(OutEvent::Drawing {
             stream: s.id.clone(),
             part: s.part_names[d.part].clone(),
@@ -482,7 +481,7 @@ pub(crate) fn emit(s: &mut Stream, t: StepEvents, arrived: Option<Instant>, bus:
         let (stream, joint) = (s.id.clone(), s.joint_names[j].clone());
         let source_time = k.frame as f64 * ft;
         if k.kind == EventKind::Key {
-            LocalCounts::add(&bus.local.keys_out, 1);
+            bus.local.keys_out.add(1);
             bus.send(OutEvent::Key {
                 stream,
                 part,
@@ -529,6 +528,7 @@ pub(crate) fn emit(s: &mut Stream, t: StepEvents, arrived: Option<Instant>, bus:
         // New values are compared before they are shared (a new drawing may look the same).
         let (values, changed) = match (l, &s.last_limited) {
             (Limited::Held, Some(last)) => (last.clone(), false),
+            // A core's first limited frame always has values, and every one passes here.
             (Limited::Held, None) => continue,
             (Limited::Values(buf), last) => {
                 let changed = last.as_ref().is_none_or(|p| **p != *buf);

@@ -64,7 +64,7 @@ impl<'a> Message<'a> {
     }
 
     /// When the arguments start with exactly `head` (a string as it is on the wire: its
-    /// bytes, a NUL and the padding, e.g. from [`wire_str`]) followed by `N` floats: those
+    /// bytes, a NUL and the padding, as [`Writer::str`] writes it) followed by `N` floats: those
     /// floats. The caller has checked the type tags. This is [`Message::str_and_floats`]
     /// with the string compared, not scanned, for a string expected in advance (a VMC
     /// sender's next bone); `None` when it is not that string (the caller reads it then).
@@ -141,12 +141,6 @@ fn str_and_floats<const N: usize>(mut args: &[u8]) -> Option<(&str, [f32; N])> {
     Some((s, f))
 }
 
-/// `s` as an OSC string on the wire: its bytes, a NUL, zeros up to a multiple of 4.
-pub fn wire_str(s: &str, out: &mut Vec<u8>) {
-    out.extend_from_slice(s.as_bytes());
-    out.resize(out.len() + 4 - s.len() % 4, 0);
-}
-
 /// A message's address and type tags known in advance (a protocol's per-frame messages),
 /// as they are on the wire: a message that starts with these bytes is split by one compare
 /// instead of two string scans, with the same result.
@@ -161,8 +155,9 @@ impl KnownHead {
     /// `tags` without the leading comma.
     pub fn new(addr: &'static str, tags: &'static str) -> KnownHead {
         let mut wire = Vec::new();
-        wire_str(addr, &mut wire);
-        wire_str(&format!(",{tags}"), &mut wire);
+        let mut w = Writer::new(&mut wire);
+        w.str(addr);
+        w.str(&format!(",{tags}"));
         KnownHead { wire, addr, tags }
     }
 }
@@ -250,16 +245,6 @@ pub enum Element<'a> {
 /// [`walk`] through one callback, reading at most `max_messages` messages of the datagram
 /// (the protocols' entry points are built on it).
 pub fn walk_limited<'a>(data: &'a [u8], max_messages: usize, on: &mut dyn FnMut(Element<'a>)) {
-    walk_limited_known(data, max_messages, &[], on)
-}
-
-/// [`walk_limited`], splitting messages that start with one of `known` by one compare each.
-pub fn walk_limited_known<'a>(
-    data: &'a [u8],
-    max_messages: usize,
-    known: &[KnownHead],
-    on: &mut dyn FnMut(Element<'a>),
-) {
     struct Limited<'x, 'a> {
         on: &'x mut dyn FnMut(Element<'a>),
         messages: usize,
@@ -281,15 +266,13 @@ pub fn walk_limited_known<'a>(
             (self.on)(Element::Malformed(why));
         }
     }
-    walk_at(
+    walk(
         data,
         &mut Limited {
             on,
             messages: 0,
             max_messages,
         },
-        0,
-        known,
     );
 }
 
@@ -481,13 +464,14 @@ mod tests {
         let known = [KnownHead::new("/VMC/Ext/Bone/Pos", "sfffffff")];
         let msg = |addr: &str, tags: &str, tail: &[u8]| {
             let mut b = Vec::new();
-            wire_str(addr, &mut b);
-            wire_str(tags, &mut b);
+            let mut w = Writer::new(&mut b);
+            w.str(addr);
+            w.str(tags);
             b.extend_from_slice(tail);
             b
         };
         let mut floats = Vec::new();
-        wire_str("Hips", &mut floats);
+        Writer::new(&mut floats).str("Hips");
         for i in 0..7 {
             floats.extend_from_slice(&(i as f32 * 0.5).to_be_bytes());
         }
@@ -509,18 +493,25 @@ mod tests {
             w.buf.extend_from_slice(c);
             w.element_end(at);
         }
+        struct Split(Vec<String>);
+        impl<'a> Visitor<'a> for Split {
+            fn message(&mut self, m: Message<'a>) {
+                let f = m.str_and_floats::<7>();
+                let (a, t) = (m.addr, m.tags);
+                self.0
+                    .push(format!("{a} {t} {:?} {:?} {f:?}", m.args, m.raw));
+            }
+            fn bundle_end(&mut self, depth: usize) {
+                self.0.push(format!("end {depth}"));
+            }
+            fn malformed(&mut self, why: &'static str) {
+                self.0.push(why.to_string());
+            }
+        }
         let split = |known: &[KnownHead]| {
-            let mut got = Vec::new();
-            walk_limited_known(&bundle, usize::MAX, known, &mut |e| {
-                got.push(match e {
-                    Element::Message(m) => {
-                        let f = m.str_and_floats::<7>();
-                        format!("{} {} {:?} {:?} {:?}", m.addr, m.tags, m.args, m.raw, f)
-                    }
-                    other => format!("{other:?}"),
-                })
-            });
-            got
+            let mut v = Split(Vec::new());
+            walk_known(&bundle, &mut v, known);
+            v.0
         };
         let (fast, general) = (split(&known), split(&[]));
         assert_eq!(fast.len(), cases.len() + 1);
@@ -528,7 +519,7 @@ mod tests {
         // The first case is the known head itself; its floats come out of the compare too.
         let m = parse_message(&cases[0]).unwrap();
         let mut name = Vec::new();
-        wire_str("Hips", &mut name);
+        Writer::new(&mut name).str("Hips");
         assert_eq!(
             m.floats_after::<7>(&name),
             m.str_and_floats::<7>().map(|(_, f)| f)

@@ -17,7 +17,7 @@ use std::collections::HashMap;
 use glam::{Quat, Vec3};
 
 use crate::core::skeleton::{Joint, Skeleton, POSITION_QUAT, UNIT_QUAT_TOLERANCE};
-use crate::protocol::osc::{walk_known, wire_str, KnownHead, Message, Visitor, Writer};
+use crate::protocol::osc::{walk_known, KnownHead, Message, Visitor, Writer};
 
 pub const ROOT_POS: &str = "/VMC/Ext/Root/Pos";
 pub const BONE_POS: &str = "/VMC/Ext/Bone/Pos";
@@ -229,9 +229,9 @@ impl Assembler {
                 }
                 let i = if is_root {
                     0
-                } else if let Some(name) =
-                    name.filter(|&n| self.names.get(self.next_guess).is_none_or(|g| g != n))
-                {
+                } else if let Some(name) = name {
+                    // Not the expected next bone by its bytes: by name (every bone's is in
+                    // `index`), or a new bone.
                     match self.index.get(name) {
                         Some(&i) => i,
                         None => {
@@ -245,7 +245,7 @@ impl Assembler {
                             let i = self.names.len();
                             self.index.insert(name.to_string(), i);
                             self.names.push(name.to_string());
-                            wire_str(name, &mut self.wire);
+                            Writer::new(&mut self.wire).str(name);
                             self.wire_at.push(self.wire.len() as u32);
                             self.pos.push(Vec3::ZERO);
                             self.rot.push(Quat::IDENTITY);

@@ -93,3 +93,15 @@ pub fn have(what: &str, check: &mut std::process::Command) -> bool {
     }
     ok
 }
+
+/// One `/VMC/Ext/Bone/Pos` message alone (a bone at rest, never a whole frame): what a
+/// squatter sends to hold a stream slot without delivering frames.
+pub fn lone_bone() -> Vec<u8> {
+    rosc::encoder::encode(&rosc::OscPacket::Message(rosc::OscMessage {
+        addr: "/VMC/Ext/Bone/Pos".into(),
+        args: std::iter::once(rosc::OscType::String("Hips".into()))
+            .chain([0.0f32, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0].map(rosc::OscType::Float))
+            .collect(),
+    }))
+    .unwrap()
+}

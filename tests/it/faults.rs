@@ -15,7 +15,7 @@ use koma::protocol::osc::{walk, Arg, Message, Visitor};
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
-use crate::common::{bundled, start};
+use crate::common::{bundled, lone_bone, start};
 
 fn take(
     m: &Motion,
@@ -300,13 +300,7 @@ async fn squatters_cannot_keep_a_performer_out() {
     ))
     .unwrap();
     let (token, daemon, counters) = run_counted(cfg, vec![input]);
-    let lone = rosc::encoder::encode(&rosc::OscPacket::Message(rosc::OscMessage {
-        addr: "/VMC/Ext/Bone/Pos".into(),
-        args: std::iter::once(rosc::OscType::String("Hips".into()))
-            .chain([0.0f32, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0].map(rosc::OscType::Float))
-            .collect(),
-    }))
-    .unwrap();
+    let lone = lone_bone();
     let mut squatters = Vec::new();
     for _ in 0..12 {
         squatters.push(UdpSocket::bind("127.0.0.1:0").await.unwrap());

@@ -11,7 +11,7 @@ use koma::daemon::config::Config;
 use koma::protocol::osc::Arg;
 use tokio::net::UdpSocket;
 
-use crate::common::start;
+use crate::common::{lone_bone, start};
 
 fn udp() -> std::net::UdpSocket {
     daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap()
@@ -381,13 +381,7 @@ async fn squatters_on_another_worker_give_way_to_a_performer() {
         "[limits]\nmax_streams = 8\n[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n"
     ));
     let (token, handle) = start_workers(cfg, input, siblings).await;
-    let lone = rosc::encoder::encode(&rosc::OscPacket::Message(rosc::OscMessage {
-        addr: "/VMC/Ext/Bone/Pos".into(),
-        args: std::iter::once(rosc::OscType::String("Hips".into()))
-            .chain([0.0f32, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0].map(rosc::OscType::Float))
-            .collect(),
-    }))
-    .unwrap();
+    let lone = lone_bone();
     for s in &squatters {
         s.send_to(&lone, target).await.unwrap();
     }
