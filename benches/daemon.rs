@@ -14,7 +14,8 @@
 //! (default 1, 100, 300, 1000, 2000); `KOMA_BENCH_WORKERS=N` (the input's `workers`);
 //! `KOMA_BENCH_ONLY=path|core|rows|saturation` stops after that part; `KOMA_BENCH_PATH=1000`
 //! runs the in-process input path at that many senders only; `KOMA_BENCH_SECS=10` makes each
-//! loopback row that long (default 5 s).
+//! loopback row that long (default 5 s); `KOMA_BENCH_TRACE=1` prints, to stderr, every 100 ms
+//! of each row: frames in, the kernel's drops at koma's sockets and their receive queue.
 
 use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
@@ -49,6 +50,25 @@ unsafe impl std::alloc::GlobalAlloc for Counting {
 }
 #[global_allocator]
 static ALLOC: Counting = Counting;
+
+/// The kernel's drop count and receive queue (bytes) summed over the UDP sockets bound to
+/// `port` (the input's worker sockets), from `/proc/net/udp`.
+fn udp_drops(port: u16) -> (u64, u64) {
+    let text = std::fs::read_to_string("/proc/net/udp").unwrap_or_default();
+    let mut out = (0, 0);
+    for line in text.lines().skip(1) {
+        let f: Vec<&str> = line.split_whitespace().collect();
+        let local_port = f.get(1).and_then(|a| a.split(':').nth(1));
+        if local_port.and_then(|p| u16::from_str_radix(p, 16).ok()) == Some(port) {
+            out.0 += f.get(12).and_then(|d| d.parse::<u64>().ok()).unwrap_or(0);
+            let rx = f.get(4).and_then(|q| q.split(':').nth(1));
+            out.1 += rx
+                .and_then(|q| u64::from_str_radix(q, 16).ok())
+                .unwrap_or(0);
+        }
+    }
+    out
+}
 
 /// A `/proc/PID/status` field in KiB (`pid` "self" for this process).
 fn proc_status_kb(pid: &str, key: &str) -> Option<u64> {
@@ -401,10 +421,42 @@ async fn daemon_run(
         counters.clone(),
     ));
     let cpu0 = cpu_s();
+    // `KOMA_BENCH_TRACE=1`: frames in, the kernel's drops and its receive queue, every 100 ms.
+    let rows = Arc::new(std::sync::Mutex::new(Vec::new()));
+    let trace = std::env::var("KOMA_BENCH_TRACE").is_ok().then(|| {
+        let (c, rows) = (counters.clone(), rows.clone());
+        let port = target.port();
+        tokio::spawn(async move {
+            let t = Instant::now();
+            loop {
+                let (drops, queued) = udp_drops(port);
+                rows.lock().unwrap().push((
+                    t.elapsed().as_millis(),
+                    c.frames_in.load(Relaxed),
+                    drops,
+                    queued,
+                ));
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        })
+    });
     let sent = tokio::task::spawn_blocking(move || send_load(streams, secs, target, pace))
         .await
         .unwrap();
     tokio::time::sleep(Duration::from_millis(300)).await;
+    if let Some(t) = trace {
+        t.abort();
+        let mut prev = (0, 0, 0);
+        for &(ms, f, d, q) in rows.lock().unwrap().iter() {
+            eprintln!(
+                "      {ms:>6} ms: +{:>6} frames, +{:>6} dropped, {:>8} KiB queued",
+                f - prev.1,
+                d - prev.2,
+                q / 1024
+            );
+            prev = (ms, f, d);
+        }
+    }
     let rss1 = status_kb("VmRSS:");
     let cpu = cpu_s() - cpu0;
     token.cancel();
@@ -616,6 +668,14 @@ fn main() {
     }
     let names = bench_names();
     let one = vmc_frame(&names, 0).remove(0);
+    let probe = daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap();
+    let granted = daemon::workers::set_receive_buffer(&probe, koma::daemon::config::RECEIVE_BUFFER)
+        .unwrap_or(0);
+    println!(
+        "   receive buffer per worker socket: {} KiB granted of the {} KiB asked (net.core.rmem_max, or forced with CAP_NET_ADMIN)",
+        granted >> 10,
+        koma::daemon::config::RECEIVE_BUFFER >> 10
+    );
     println!("2. daemon on loopback: N VMC senders at 100 Hz, 55 bones, one {}-byte bundle a frame (a separate process, phases spread over the frame) → koma (input workers = {} (0: one per core), tokio a thread per core, VMC sender thread) → a receiver; window 30, K = 10, D = 750 ms; {} s each", one.len(), bench_workers(), bench_secs());
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -627,11 +687,12 @@ fn main() {
         .map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect())
         .unwrap_or(vec![1, 100, 300, 1000, 2000]);
     println!(
-        "   {:>5} {:>9} {:>9} {:>7} {:>10} {:>13} {:>10} {:>10} {:>10} {:>10} {:>10} {:>11}  µs/frame: decode pipeline out",
+        "   {:>5} {:>9} {:>9} {:>7} {:>8} {:>10} {:>13} {:>10} {:>10} {:>10} {:>10} {:>10} {:>11}  µs/frame: decode pipeline out",
         "N",
         "sent",
         "frames in",
         "lost %",
+        "kdropped",
         "koma CPU",
         "CPU/stream",
         "lat p50",
@@ -646,7 +707,6 @@ fn main() {
         let secs = bench_secs();
         let (sent, got, cpu, c, rss0, rss1) =
             rt.block_on(daemon_run(n, secs, pace, send, bench_workers()));
-        // Frames are counted after the 8-frame warm-up that measures each sender's rate.
         let lost = sent.saturating_sub(got) as f64 / sent.max(1) as f64 * 100.0;
         let q = |p: f64| {
             c.latency_quantile_us(p)
@@ -657,7 +717,8 @@ fn main() {
                 .map_or("-".to_string(), |u| format!("<{u}µs"))
         };
         println!(
-            "   {label:>5} {sent:>9} {got:>9} {lost:>6.2}% {:>6.1} % {:>8.3} ms/s {:>10} {:>10} {:>10} {:>10} {:>10} {:>7} KiB {:>6.1} {:>6.1} {:>6.1}",
+            "   {label:>5} {sent:>9} {got:>9} {lost:>6.2}% {:>8} {:>6.1} % {:>8.3} ms/s {:>10} {:>10} {:>10} {:>10} {:>10} {:>7} KiB {:>6.1} {:>6.1} {:>6.1}",
+            c.kernel_dropped.load(Relaxed),
             cpu / secs * 100.0,
             cpu * 1000.0 / secs / n as f64,
             q(0.5),
@@ -694,7 +755,7 @@ fn main() {
     if let Some(h) = held {
         println!("   largest N held with zero loss: {h} (target: 1000)");
     }
-    println!("   (koma CPU = this process — daemon and the receiver — in % of one core; lat = koma's own time from a pose ready (arrived and due) to sent; send± = send time against the ideal grid; VMC out sends each new drawing (`send = \"change\"`) except e = every frame (the shipped default); * = all senders in the same instant, so N poses fall due at once; sent below N × 500 means the one-thread load generator fell behind)");
+    println!("   (kdropped = koma's `kernel_dropped`, the datagrams the kernel dropped at koma's sockets; koma CPU = this process — daemon and the receiver — in % of one core; lat = koma's own time from a pose ready (arrived and due) to sent; send± = send time against the ideal grid; VMC out sends each new drawing (`send = \"change\"`) except e = every frame (the shipped default); * = all senders in the same instant, so N poses fall due at once; sent below N × 500 means the one-thread load generator fell behind)");
     if std::env::var("KOMA_BENCH_ONLY").is_ok_and(|v| v == "rows") {
         return;
     }

@@ -116,7 +116,15 @@ pub struct Input {
     /// keeps each sender on one socket, so a VMC stream (named by its sender's address) stays
     /// whole on one worker. koma inputs take one.
     pub workers: usize,
+    /// The kernel's receive buffer per worker socket, bytes (`receive_buffer_kib`): what
+    /// absorbs a burst (many performers starting together, a worker preempted) while the
+    /// workers catch up. A cap, used only while datagrams wait.
+    pub receive_buffer: usize,
 }
+
+/// The default receive buffer per worker socket: 32 MiB, about 80 ms of 1000 performers'
+/// 4 KiB frames at 100 Hz.
+pub const RECEIVE_BUFFER: usize = 32 << 20;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 pub enum SendMode {
@@ -449,7 +457,18 @@ impl Config {
                 c.err(&path, "expected a table");
                 continue;
             };
-            c.known(t, &path, &["type", "bind", "allow", "name", "workers"]);
+            c.known(
+                t,
+                &path,
+                &[
+                    "type",
+                    "bind",
+                    "allow",
+                    "name",
+                    "workers",
+                    "receive_buffer_kib",
+                ],
+            );
             let name = c.str(t, &path, "name", "").to_string();
             let name = (!name.is_empty()).then_some(name);
             if name
@@ -496,12 +515,22 @@ impl Config {
                     "a koma input takes one worker (its streams are named by stream id, not by sender address)",
                 );
             }
+            let receive_buffer = c.num(
+                t,
+                &path,
+                "receive_buffer_kib",
+                (RECEIVE_BUFFER >> 10) as f64,
+                64.0,
+                (1 << 20) as f64,
+            ) as usize
+                * 1024;
             inputs.push(Input {
                 name,
                 kind,
                 bind,
                 allow,
                 workers,
+                receive_buffer,
             });
         }
 
@@ -778,6 +807,18 @@ mod tests {
         assert_eq!(c.inputs.len(), 2);
         assert_eq!(c.outputs.len(), 1);
         assert_eq!(c.pipeline.delay_ms, 250.0);
+        assert_eq!(c.inputs[0].receive_buffer, RECEIVE_BUFFER);
+        // The receive buffer in KiB, within bounds.
+        let c =
+            Config::from_toml("[[inputs]]\ntype = \"vmc\"\nreceive_buffer_kib = 4096\n").unwrap();
+        assert_eq!(c.inputs[0].receive_buffer, 4 << 20);
+        let e =
+            Config::from_toml("[[inputs]]\ntype = \"vmc\"\nreceive_buffer_kib = 1\n").unwrap_err();
+        assert!(
+            e.0[0].contains("inputs[0].receive_buffer_kib: expected 64 to"),
+            "{:?}",
+            e.0
+        );
     }
 
     #[test]

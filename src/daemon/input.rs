@@ -40,9 +40,9 @@ pub(crate) struct InputTask {
     /// Senders whose refusal or eviction has been logged (each once; bounded, see
     /// [`MAX_LOGGED_SENDERS`]).
     pub(crate) logged_senders: HashSet<(IpAddr, bool)>,
-    /// Which limits have been logged (each is logged once, counted always); the last is the
-    /// wrong protocol's warning.
-    pub(crate) limit_logged: [bool; 5],
+    /// Which limits have been logged (each is logged once, counted always); then the wrong
+    /// protocol's warning (4) and the kernel's drops (5).
+    pub(crate) limit_logged: [bool; 6],
     /// What a VMC datagram hands on after its walk (kept to reuse its buffer).
     pub(crate) vmc_pending: Vec<VmcPending>,
     /// Frame-value buffers handed back once a frame went through, reused by the next.
@@ -51,6 +51,8 @@ pub(crate) struct InputTask {
     pub(crate) vmc_ids: HashMap<SocketAddr, Arc<str>>,
     /// A stream ended since the allocator last gave freed memory back.
     pub(crate) trim_due: bool,
+    /// The socket's kernel drop count when last read (see [`InputTask::count_kernel_drops`]).
+    pub(crate) kernel_drops: Option<u64>,
 }
 
 impl InputTask {
@@ -73,11 +75,36 @@ impl InputTask {
             admission,
             worker,
             logged_senders: Default::default(),
-            limit_logged: [false; 5],
+            limit_logged: [false; 6],
             vmc_pending: Vec::new(),
             spare_values: Vec::new(),
             vmc_ids: HashMap::new(),
             trim_due: false,
+            kernel_drops: None,
+        }
+    }
+
+    /// Adds what the kernel dropped at `sock` since the last call to `kernel_dropped`; says
+    /// so once per worker (the first read only sets the baseline: a socket bound before the
+    /// daemon ran may have dropped what nobody was reading yet).
+    pub(crate) fn count_kernel_drops(&mut self, sock: &impl std::os::fd::AsRawFd) {
+        let Some(now) = crate::daemon::workers::kernel_drops(sock) else {
+            return;
+        };
+        let before = self.kernel_drops.replace(now);
+        let new = before.map_or(0, |b| now.saturating_sub(b));
+        if new == 0 {
+            return;
+        }
+        let total = self.bus.counters.kernel_dropped.fetch_add(new, Relaxed) + new;
+        if !std::mem::replace(&mut self.limit_logged[5], true) {
+            tracing::warn!(
+                input = %self.input.bind,
+                worker = self.worker,
+                dropped = total,
+                receive_buffer_kib = self.input.receive_buffer >> 10,
+                "the kernel dropped datagrams koma had no time to read (counted in kernel_dropped): a burst larger than the receive buffer, or more senders than the machine holds; raise receive_buffer_kib (and net.core.rmem_max) or add workers or machines"
+            );
         }
     }
 
@@ -99,6 +126,8 @@ impl InputTask {
         let mut last_trim = Instant::now();
         let mut control_closed = false;
         loop {
+            // Whether this wake-up took its whole ration of batches (more are queued).
+            let mut rationed = false;
             tokio::select! {
                 _ = shutdown.cancelled() => break,
                 r = sock.readable() => {
@@ -107,19 +136,27 @@ impl InputTask {
                     }
                     // Drain what is queued, a batch (`recvmmsg`) at a time; a bounded number
                     // of batches per wake-up so control and expiry are not starved.
+                    rationed = true;
                     for _ in 0..MAX_BATCHES_PER_WAKE {
                         match rx.recv(&sock) {
-                            Ok(0) => break,
+                            Ok(0) => {
+                                rationed = false;
+                                break;
+                            }
                             Ok(_) => {
                                 let now = Instant::now();
                                 self.batch(rx.datagrams(), now);
                                 // The batch's handling, timed once for all its datagrams.
                                 self.bus.local.input_ns.add(now.elapsed().as_nanos() as u64);
                             }
-                            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
+                            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                                rationed = false;
+                                break;
+                            }
                             Err(e) => {
                                 self.bus.counters.malformed.fetch_add(1, Relaxed);
                                 tracing::trace!(error = %e, "receive error");
+                                rationed = false;
                                 break;
                             }
                         }
@@ -133,6 +170,7 @@ impl InputTask {
                     Err(broadcast::error::RecvError::Closed) => control_closed = true,
                 },
                 _ = tick.tick() => {
+                    self.count_kernel_drops(&sock);
                     self.expire(Instant::now());
                     self.share_admission(Instant::now());
                     if self.trim_due && last_trim.elapsed() >= Duration::from_secs(1) {
@@ -151,6 +189,14 @@ impl InputTask {
             // What this wake-up counted (its receive batches, a tick or a control command),
             // shared once.
             self.bus.flush();
+            if rationed {
+                // The socket is still readable, so the next `select!` would be ready at once
+                // and this task would not give its thread back for tokio's whole cooperative
+                // budget (128 wake-ups, tens of thousands of datagrams): under a flood the
+                // other tasks on this thread (control, the previs page, events outputs)
+                // would wait half a second.
+                tokio::task::yield_now().await;
+            }
         }
         let ids: Vec<String> = self.streams.keys().cloned().collect();
         for id in ids {

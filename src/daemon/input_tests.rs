@@ -148,3 +148,72 @@ fn one_address_holds_at_most_its_share() {
     assert_eq!(get(&t, "streams_refused"), 2);
     assert_eq!(t.logged_senders.len(), 1);
 }
+
+/// The kernel's drops at the task's socket are counted in `kernel_dropped`: from the first
+/// read on (what was dropped before is the baseline), exactly what the socket reports.
+#[test]
+fn kernel_drops_at_the_socket_are_counted() {
+    let mut t = task("");
+    let rx = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let granted = crate::daemon::workers::set_receive_buffer(&rx, 64 << 10).unwrap();
+    assert!(granted >= 64 << 10, "asked 64 KiB, granted {granted}");
+    let tx = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let to = rx.local_addr().unwrap();
+    let flood = |n: usize| {
+        for _ in 0..n {
+            tx.send_to(&[7u8; 1024], to).unwrap();
+        }
+    };
+    // Dropped before the task looked: not counted.
+    flood(1000);
+    let before = crate::daemon::workers::kernel_drops(&rx).unwrap();
+    assert!(
+        before > 0,
+        "a 64 KiB buffer cannot hold 1000 KiB of datagrams"
+    );
+    t.count_kernel_drops(&rx);
+    assert_eq!(get(&t, "kernel_dropped"), 0);
+    // Dropped while the task held the socket: counted, each once.
+    flood(1000);
+    t.count_kernel_drops(&rx);
+    let after = crate::daemon::workers::kernel_drops(&rx).unwrap();
+    assert!(
+        after >= before + 900,
+        "nobody read: the new datagrams were dropped too"
+    );
+    assert_eq!(get(&t, "kernel_dropped"), after - before);
+    t.count_kernel_drops(&rx);
+    assert_eq!(get(&t, "kernel_dropped"), after - before);
+}
+
+/// A receive buffer is granted as asked up to the system's cap, or past it where the
+/// process may force it (root, CAP_NET_ADMIN); never less than the cap.
+#[test]
+fn the_receive_buffer_is_granted_up_to_the_cap_or_forced() {
+    let s = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let cap = std::fs::read_to_string("/proc/sys/net/core/rmem_max")
+        .ok()
+        .and_then(|v| v.trim().parse::<usize>().ok());
+    let ask = 48 << 20;
+    let got = crate::daemon::workers::set_receive_buffer(&s, ask).unwrap();
+    // CAP_NET_ADMIN (bit 12 of the effective set) lets SO_RCVBUFFORCE pass the cap.
+    let net_admin = std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            let hex = s
+                .lines()
+                .find_map(|l| l.strip_prefix("CapEff:"))?
+                .trim()
+                .to_string();
+            u64::from_str_radix(&hex, 16).ok()
+        })
+        .is_some_and(|caps| caps & (1 << 12) != 0);
+    if net_admin {
+        assert_eq!(
+            got, ask,
+            "CAP_NET_ADMIN forces the buffer past net.core.rmem_max"
+        );
+    } else if let Some(cap) = cap {
+        assert_eq!(got, ask.min(cap));
+    }
+}

@@ -27,6 +27,10 @@ impl std::ops::Deref for Histogram {
 pub struct Counters {
     pub datagrams: AtomicU64,
     pub bytes: AtomicU64,
+    /// Datagrams the kernel dropped at the inputs' sockets before koma read them (a
+    /// receive buffer full: the workers fell behind a burst; see `receive_buffer_kib`),
+    /// read from the sockets every 100 ms.
+    pub kernel_dropped: AtomicU64,
     pub malformed: AtomicU64,
     pub unknown_address: AtomicU64,
     pub denied_senders: AtomicU64,
@@ -103,6 +107,7 @@ impl Counters {
         all!(
             datagrams,
             bytes,
+            kernel_dropped,
             malformed,
             unknown_address,
             denied_senders,

@@ -266,6 +266,7 @@ pub async fn run_with(
             bind: sock.local_addr()?,
             allow: vec![],
             workers: 0,
+            receive_buffer: crate::daemon::config::RECEIVE_BUFFER,
         });
         // One task per socket of the input's SO_REUSEPORT group, each owning the streams of
         // the senders the kernel sends it; they share the admission count.
@@ -276,6 +277,17 @@ pub async fn run_with(
         let admission = Arc::new(workers::Admission::default());
         let routed = Arc::new(routed);
         for (worker, sock) in group.into_iter().enumerate() {
+            match workers::set_receive_buffer(&sock, input.receive_buffer) {
+                Ok(got) if got < input.receive_buffer && worker == 0 => tracing::info!(
+                    input = %input.bind,
+                    granted_kib = got >> 10,
+                    asked_kib = input.receive_buffer >> 10,
+                    "receive buffer capped by net.core.rmem_max (many performers at once may overflow it: see kernel_dropped; raise it with `sysctl -w net.core.rmem_max={}`)",
+                    input.receive_buffer
+                ),
+                Ok(_) => {}
+                Err(e) => tracing::warn!(input = %input.bind, error = %e, "receive buffer not set"),
+            }
             sock.set_nonblocking(true)?;
             let sock = UdpSocket::from_std(sock)?;
             let task = InputTask::new(

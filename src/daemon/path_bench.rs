@@ -40,6 +40,7 @@ impl InputPath {
                 bind: "127.0.0.1:39539".parse()?,
                 allow: vec![],
                 workers: 1,
+                receive_buffer: crate::daemon::config::RECEIVE_BUFFER,
             },
             cfg.limits.clone(),
             pcfg,

@@ -188,6 +188,70 @@ fn reuseport_socket(addr: SocketAddr) -> std::io::Result<std::net::UdpSocket> {
     Ok(s.into())
 }
 
+/// Asks for a receive buffer of `bytes` on `sock` and returns what the kernel granted, in
+/// the same bytes (Linux books twice what it grants for its own overhead and reports that; the
+/// half is returned). Past `net.core.rmem_max` the kernel grants only that maximum, unless
+/// the process may override it (root, or `CAP_NET_ADMIN`: `SO_RCVBUFFORCE`), which is tried
+/// next. The buffer is a cap, not an allocation: the kernel uses it only while datagrams wait.
+pub fn set_receive_buffer(sock: &std::net::UdpSocket, bytes: usize) -> std::io::Result<usize> {
+    let s = socket2::SockRef::from(sock);
+    s.set_recv_buffer_size(bytes)?;
+    let granted = |s: &socket2::SockRef<'_>| -> std::io::Result<usize> {
+        let got = s.recv_buffer_size()?;
+        Ok(if cfg!(target_os = "linux") {
+            got / 2
+        } else {
+            got
+        })
+    };
+    #[cfg(target_os = "linux")]
+    if granted(&s)? < bytes {
+        use std::os::fd::AsRawFd;
+        let v = bytes.min(i32::MAX as usize) as libc::c_int;
+        // SAFETY: setsockopt reads one c_int from a live local; the fd is open.
+        let _ = unsafe {
+            libc::setsockopt(
+                sock.as_raw_fd(),
+                libc::SOL_SOCKET,
+                libc::SO_RCVBUFFORCE,
+                (&v as *const libc::c_int).cast(),
+                std::mem::size_of::<libc::c_int>() as libc::socklen_t,
+            )
+        };
+    }
+    granted(&s)
+}
+
+/// How many datagrams the kernel has dropped at `sock` since it was opened (its receive
+/// buffer full; Linux's `SO_MEMINFO`), or `None` where that is not known.
+pub fn kernel_drops(sock: &impl std::os::fd::AsRawFd) -> Option<u64> {
+    #[cfg(target_os = "linux")]
+    {
+        let mut info = [0u32; 16];
+        let mut len = std::mem::size_of_val(&info) as libc::socklen_t;
+        // SAFETY: getsockopt writes at most `len` bytes into `info`, a live local array.
+        let r = unsafe {
+            libc::getsockopt(
+                sock.as_raw_fd(),
+                libc::SOL_SOCKET,
+                libc::SO_MEMINFO,
+                info.as_mut_ptr().cast(),
+                &mut len,
+            )
+        };
+        let at = libc::SK_MEMINFO_DROPS as usize;
+        if r == 0 && len as usize >= (at + 1) * 4 {
+            return Some(info[at] as u64);
+        }
+        None
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        let _ = sock;
+        None
+    }
+}
+
 /// `first` and up to `n − 1` more sockets bound to its address in its `SO_REUSEPORT` group.
 /// A socket bound without `SO_REUSEPORT` (or a platform without it) gets no siblings: the
 /// input then runs on one worker, as before, and says so at debug level.

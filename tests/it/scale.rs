@@ -413,3 +413,72 @@ async fn squatters_on_another_worker_give_way_to_a_performer() {
     assert_eq!(c.streams_started.load(Relaxed), 2);
     assert!(c.streams_evicted.load(Relaxed) >= 2);
 }
+
+/// A flooded input gives its thread back after every wake-up's ration of receive batches
+/// (16 of up to 32 datagrams): on a one-thread runtime another task runs between them. The
+/// socket is filled before the daemon starts, so this does not depend on who is faster:
+/// without the yield the input task drains all 8,000 queued datagrams before anything else
+/// on its thread runs (tokio's cooperative budget is 128 wake-ups, 65,000 datagrams).
+#[test]
+fn a_flooded_input_gives_its_thread_back_between_wake_ups() {
+    let input = udp();
+    let n = 8000u64;
+    let granted = daemon::workers::set_receive_buffer(&input, 32 << 20).unwrap();
+    if granted < 16 << 20 {
+        let msg = format!("a 16 MiB receive buffer is needed to queue the flood, granted {granted} (net.core.rmem_max; root or CAP_NET_ADMIN forces it)");
+        assert!(std::env::var("KOMA_REQUIRE_PEERS").is_err(), "{msg}");
+        eprintln!("skipped: {msg}");
+        return;
+    }
+    let tx = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    for _ in 0..n {
+        tx.send_to(
+            b"not OSC at all, 32 bytes of it..",
+            input.local_addr().unwrap(),
+        )
+        .unwrap();
+    }
+    assert_eq!(
+        daemon::workers::kernel_drops(&input),
+        Some(0),
+        "every datagram queued"
+    );
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let steps = rt.block_on(async {
+        let counters = std::sync::Arc::new(koma::daemon::metrics::Counters::default());
+        let token = tokio_util::sync::CancellationToken::new();
+        let d = tokio::spawn(daemon::run_with(
+            config("[[inputs]]\ntype = \"vmc\"\nbind = \"127.0.0.1:0\"\nworkers = 1\n"),
+            daemon::Sockets {
+                inputs: vec![input],
+                siblings: vec![Vec::new()],
+                control: None,
+                web: None,
+            },
+            token.clone(),
+            counters.clone(),
+        ));
+        // Between two turns of this task, how many datagrams the input handled.
+        let (mut steps, mut last) = (Vec::new(), 0);
+        let deadline = std::time::Instant::now() + Duration::from_secs(60);
+        while last < n && std::time::Instant::now() < deadline {
+            let now = counters.datagrams.load(Relaxed);
+            steps.push(now - last);
+            last = now;
+            tokio::task::yield_now().await;
+        }
+        token.cancel();
+        d.await.unwrap().unwrap();
+        steps
+    });
+    let total: u64 = steps.iter().sum();
+    assert_eq!(total, n, "every datagram handled");
+    let most = steps.iter().copied().max().unwrap();
+    assert!(
+        most <= 16 * 32,
+        "the input handled {most} datagrams without giving its thread back ({steps:?})"
+    );
+}

@@ -144,7 +144,8 @@ pub(crate) fn vmc_sender(
 ) {
     use crossbeam_channel::RecvTimeoutError;
     set_timer_slack_ns(1_000);
-    raise_priority();
+    let class = raise_priority();
+    tracing::debug!(target = %target, priority = class, "VMC sender thread");
     let mut w = VmcWriter::new();
     let mut heap = std::collections::BinaryHeap::<ScheduledSend>::new();
     let mut seq = 0u64;
@@ -276,18 +277,30 @@ pub(crate) fn vmc_sender(
 }
 
 /// Asks for this thread to run first when it wakes: on a busy machine a due send otherwise
-/// waits behind the input workers for a scheduler slice (milliseconds). Linux: nice −10 for
-/// this thread (allowed to root or with CAP_SYS_NICE; otherwise it stays at the default and
-/// says so once at debug level). The thread sleeps between sends and does bounded work.
-pub(crate) fn raise_priority() {
+/// waits behind the input workers for a scheduler slice (milliseconds). Linux: the real-time
+/// class at its lowest priority (`SCHED_FIFO` 1: it preempts ordinary threads at once when
+/// its deadline comes, and yields to every other real-time thread), allowed to root, with
+/// CAP_SYS_NICE or an `RLIMIT_RTPRIO` grant; failing that nice −10 (CAP_SYS_NICE); failing
+/// that the default, said once at debug level. Safe to hold: the thread sleeps between
+/// sends, does bounded work per wake-up and spins at most a tenth of a core
+/// ([`SPIN_SHARE`]), and Linux keeps 5 % of every second for ordinary threads regardless.
+/// Returns the class it got.
+pub(crate) fn raise_priority() -> &'static str {
     #[cfg(target_os = "linux")]
-    // SAFETY: gettid and setpriority take plain integers and affect only this thread.
+    // SAFETY: sched_setscheduler reads one sched_param from a live local; gettid and
+    // setpriority take plain integers. All affect only this thread.
     unsafe {
-        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-        if libc::setpriority(libc::PRIO_PROCESS, tid, -10) != 0 {
-            tracing::debug!("VMC sender thread keeps the default priority (no CAP_SYS_NICE)");
+        let p = libc::sched_param { sched_priority: 1 };
+        if libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) == 0 {
+            return "real-time (SCHED_FIFO 1)";
         }
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        if libc::setpriority(libc::PRIO_PROCESS, tid, -10) == 0 {
+            return "nice -10";
+        }
+        tracing::debug!("VMC sender thread keeps the default priority (no CAP_SYS_NICE)");
     }
+    "default"
 }
 
 /// Asks Linux to wake this thread's timed sleeps within `ns` of their deadline (the default
@@ -429,5 +442,34 @@ mod spin_tests {
         let t2 = t1 + Duration::from_millis(1);
         assert!(b.take(t2, us(99)));
         assert!(!b.take(t2, us(2)));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    /// The sender thread's class is what the scheduler then reports for it: real time
+    /// where allowed (root in CI), else nice −10, else the default.
+    #[test]
+    #[cfg(target_os = "linux")]
+    fn the_sender_thread_gets_the_class_it_reports() {
+        let (class, policy, nice) = std::thread::spawn(|| {
+            let class = super::raise_priority();
+            // SAFETY: plain integer calls about this thread.
+            unsafe {
+                let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+                (
+                    class,
+                    libc::sched_getscheduler(0),
+                    libc::getpriority(libc::PRIO_PROCESS, tid),
+                )
+            }
+        })
+        .join()
+        .unwrap();
+        match class {
+            "real-time (SCHED_FIFO 1)" => assert_eq!(policy, libc::SCHED_FIFO),
+            "nice -10" => assert_eq!((policy, nice), (libc::SCHED_OTHER, -10)),
+            _ => assert_eq!(policy, libc::SCHED_OTHER),
+        }
     }
 }
