@@ -3,6 +3,8 @@
 //!
 //! - [`skeleton`]: joints, channel layout, poses, Euler ↔ quaternion, forward kinematics.
 //! - [`signal`]: per-joint speed and the low-pass filters behind one small trait.
+//! - [`turns`]: every joint's turn from one frame to the next, four at a time where the
+//!   CPU allows, bit for bit the scalar one.
 //! - [`detect`]: the streaming key/wall detector over a lookahead ring buffer.
 //! - [`lanes`]: the joint keyer's lanes as one bank — every joint's filter and detector
 //!   state struct-of-arrays, so a frame touches a few contiguous rows.
@@ -34,6 +36,7 @@ pub mod skeleton;
 pub mod stops;
 pub mod stream;
 pub mod timing;
+pub mod turns;
 
 /// Asks the CPU to bring `s` into cache (every 64-byte line of it), so a later read or write
 /// does not wait for memory. A hint only: no effect on what any code computes; nothing on

@@ -18,7 +18,8 @@ use std::str::FromStr;
 use glam::{DQuat, DVec3};
 use serde::Serialize;
 
-use crate::core::skeleton::{rotation_angle, Pose, Skeleton};
+use crate::core::skeleton::{Pose, Skeleton};
+use crate::core::turns::{turn, turns};
 
 /// A length in frames (`20`) or as a duration (`200ms`, `0.2s`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -99,17 +100,6 @@ pub struct SpeedMeter {
     min_step: f64,
 }
 
-/// The angle between two rotations, 0 when it is no more than `min_step`.
-#[inline]
-fn turn(a: DQuat, b: DQuat, min_step: f64) -> f64 {
-    let r = rotation_angle(a, b);
-    if r <= min_step {
-        0.0
-    } else {
-        r
-    }
-}
-
 impl SpeedMeter {
     /// Values printed to a step of `precision` degrees (see
     /// [`KeyParams::precision`](crate::core::keys::KeyParams::precision)): a turn no larger
@@ -153,11 +143,7 @@ impl SpeedMeter {
             let (prev, rot, speeds) = (&self.prev_rot[..n], &pose.rotations[..n], &mut self.speeds);
             let (pos, prev_pos) = (&self.pos, &self.prev_pos);
             match self.kind {
-                SpeedKind::Rotation => {
-                    for i in 0..n {
-                        speeds[i] = turn(prev[i], rot[i], self.min_step) * inv_dt;
-                    }
-                }
+                SpeedKind::Rotation => turns(prev, rot, self.min_step, inv_dt, speeds),
                 SpeedKind::Position => {
                     for i in 0..n {
                         speeds[i] = (pos[i] - prev_pos[i]).length() * inv_dt;

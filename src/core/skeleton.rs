@@ -537,27 +537,33 @@ pub fn rotation_angle(a: DQuat, b: DQuat) -> f64 {
     2.0 * atan2_nonneg(d.xyz().length(), d.w.abs())
 }
 
+/// [`atan2_nonneg`]'s rational approximation (Cephes' `atan`): numerator, denominator, and
+/// the low bits of π/2 (also used by [`crate::core::turns`], four joints at a time).
+pub(crate) const ATAN_P: [f64; 5] = [
+    -8.750_608_600_031_904e-1,
+    -1.615_753_718_733_365e1,
+    -7.500_855_792_314_705e1,
+    -1.228_866_684_490_136_2e2,
+    -6.485_021_904_942_025e1,
+];
+pub(crate) const ATAN_Q: [f64; 5] = [
+    2.485_846_490_142_306_3e1,
+    1.650_270_098_316_988_6e2,
+    4.328_810_604_912_903e2,
+    4.853_903_996_359_137e2,
+    1.945_506_571_482_614e2,
+];
+pub(crate) const ATAN_MOREBITS: f64 = 6.123_233_995_736_766e-17;
+
 /// `y.atan2(x)` for `y, x ≥ 0`, within 1e-15 (relative) of libm and about four times
 /// fewer instructions (callgrind: 127 per call in libm's): Cephes' `atan` — range reduction
 /// at tan 3π/8 and 0.66, then a 4/5 rational in t² — inlined. Every joint's speed on every
 /// frame goes through here.
 #[inline(always)]
 pub fn atan2_nonneg(y: f64, x: f64) -> f64 {
-    const P: [f64; 5] = [
-        -8.750_608_600_031_904e-1,
-        -1.615_753_718_733_365e1,
-        -7.500_855_792_314_705e1,
-        -1.228_866_684_490_136_2e2,
-        -6.485_021_904_942_025e1,
-    ];
-    const Q: [f64; 5] = [
-        2.485_846_490_142_306_3e1,
-        1.650_270_098_316_988_6e2,
-        4.328_810_604_912_903e2,
-        4.853_903_996_359_137e2,
-        1.945_506_571_482_614e2,
-    ];
-    const MOREBITS: f64 = 6.123_233_995_736_766e-17;
+    const P: [f64; 5] = ATAN_P;
+    const Q: [f64; 5] = ATAN_Q;
+    const MOREBITS: f64 = ATAN_MOREBITS;
     if !(y > 0.0 && y.is_finite() && x.is_finite()) {
         return y.atan2(x);
     }
