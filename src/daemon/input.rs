@@ -84,9 +84,9 @@ impl InputTask {
         }
     }
 
-    /// Adds what the kernel dropped at `sock` since the last call to `kernel_dropped`; says
-    /// so once per worker (the first read only sets the baseline: a socket bound before the
-    /// daemon ran may have dropped what nobody was reading yet).
+    /// Adds to `kernel_dropped` what the kernel dropped at `sock` since the last call, and
+    /// says so once per worker (the first read only sets the baseline: a socket bound before
+    /// the daemon ran may have dropped what nobody was reading yet).
     pub(crate) fn count_kernel_drops(&mut self, sock: &impl std::os::fd::AsRawFd) {
         let Some(now) = crate::daemon::workers::kernel_drops(sock) else {
             return;
