@@ -40,9 +40,9 @@ pub(crate) struct InputTask {
     /// Senders whose refusal or eviction has been logged (each once; bounded, see
     /// [`MAX_LOGGED_SENDERS`]).
     pub(crate) logged_senders: HashSet<(IpAddr, bool)>,
-    /// Which limits have been logged (each is logged once, counted always); then the wrong
-    /// protocol's warning (4) and the kernel's drops (5).
-    pub(crate) limit_logged: [bool; 6],
+    /// Which limits have been logged (each is logged once, counted always); the last is the
+    /// wrong protocol's warning.
+    pub(crate) limit_logged: [bool; 5],
     /// What a VMC datagram hands on after its walk (kept to reuse its buffer).
     pub(crate) vmc_pending: Vec<VmcPending>,
     /// Frame-value buffers handed back once a frame went through, reused by the next.
@@ -51,8 +51,8 @@ pub(crate) struct InputTask {
     pub(crate) vmc_ids: HashMap<SocketAddr, Arc<str>>,
     /// A stream ended since the allocator last gave freed memory back.
     pub(crate) trim_due: bool,
-    /// The socket's kernel drop count when last read (see [`InputTask::count_kernel_drops`]).
-    pub(crate) kernel_drops: Option<u64>,
+    /// What the kernel has dropped at this worker's socket, counted as it grows.
+    pub(crate) kernel_drops: crate::daemon::workers::KernelDrops,
 }
 
 impl InputTask {
@@ -75,36 +75,12 @@ impl InputTask {
             admission,
             worker,
             logged_senders: Default::default(),
-            limit_logged: [false; 6],
+            limit_logged: [false; 5],
             vmc_pending: Vec::new(),
             spare_values: Vec::new(),
             vmc_ids: HashMap::new(),
             trim_due: false,
-            kernel_drops: None,
-        }
-    }
-
-    /// Adds to `kernel_dropped` what the kernel dropped at `sock` since the last call, and
-    /// says so once per worker (the first read only sets the baseline: a socket bound before
-    /// the daemon ran may have dropped what nobody was reading yet).
-    pub(crate) fn count_kernel_drops(&mut self, sock: &impl std::os::fd::AsRawFd) {
-        let Some(now) = crate::daemon::workers::kernel_drops(sock) else {
-            return;
-        };
-        let before = self.kernel_drops.replace(now);
-        let new = before.map_or(0, |b| now.saturating_sub(b));
-        if new == 0 {
-            return;
-        }
-        let total = self.bus.counters.kernel_dropped.fetch_add(new, Relaxed) + new;
-        if !std::mem::replace(&mut self.limit_logged[5], true) {
-            tracing::warn!(
-                input = %self.input.bind,
-                worker = self.worker,
-                dropped = total,
-                receive_buffer_kib = self.input.receive_buffer >> 10,
-                "the kernel dropped datagrams koma had no time to read (counted in kernel_dropped): a burst larger than the receive buffer, or more senders than the machine holds; raise receive_buffer_kib (and net.core.rmem_max) or add workers or machines"
-            );
+            kernel_drops: Default::default(),
         }
     }
 
@@ -170,7 +146,7 @@ impl InputTask {
                     Err(broadcast::error::RecvError::Closed) => control_closed = true,
                 },
                 _ = tick.tick() => {
-                    self.count_kernel_drops(&sock);
+                    self.kernel_drops.count(&sock, &self.bus.counters, &self.input, self.worker);
                     self.expire(Instant::now());
                     self.share_admission(Instant::now());
                     if self.trim_due && last_trim.elapsed() >= Duration::from_secs(1) {

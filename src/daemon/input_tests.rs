@@ -171,18 +171,21 @@ fn kernel_drops_at_the_socket_are_counted() {
         before > 0,
         "a 64 KiB buffer cannot hold 1000 KiB of datagrams"
     );
-    t.count_kernel_drops(&rx);
+    t.kernel_drops
+        .count(&rx, &t.bus.counters, &t.input, t.worker);
     assert_eq!(get(&t, "kernel_dropped"), 0);
     // Dropped while the task held the socket: counted, each once.
     flood(1000);
-    t.count_kernel_drops(&rx);
+    t.kernel_drops
+        .count(&rx, &t.bus.counters, &t.input, t.worker);
     let after = crate::daemon::workers::kernel_drops(&rx).unwrap();
     assert!(
         after >= before + 900,
         "nobody read: the new datagrams were dropped too"
     );
     assert_eq!(get(&t, "kernel_dropped"), after - before);
-    t.count_kernel_drops(&rx);
+    t.kernel_drops
+        .count(&rx, &t.bus.counters, &t.input, t.worker);
     assert_eq!(get(&t, "kernel_dropped"), after - before);
 }
 

@@ -252,6 +252,47 @@ pub fn kernel_drops(sock: &impl std::os::fd::AsRawFd) -> Option<u64> {
     }
 }
 
+/// A worker socket's drops by the kernel, added to `kernel_dropped` as they grow (the first
+/// read only sets the baseline: a socket bound before the daemon ran may have dropped what
+/// nobody was reading yet), with one warning per worker.
+#[derive(Debug, Default)]
+pub(crate) struct KernelDrops {
+    last: Option<u64>,
+    warned: bool,
+}
+
+impl KernelDrops {
+    /// Reads `sock`'s drop count and counts what is new (worker `worker` of `input`).
+    pub(crate) fn count(
+        &mut self,
+        sock: &impl std::os::fd::AsRawFd,
+        counters: &crate::daemon::metrics::Counters,
+        input: &Input,
+        worker: usize,
+    ) {
+        let Some(now) = kernel_drops(sock) else {
+            return;
+        };
+        let new = self.last.replace(now).map_or(0, |b| now.saturating_sub(b));
+        if new == 0 {
+            return;
+        }
+        let total = counters
+            .kernel_dropped
+            .fetch_add(new, std::sync::atomic::Ordering::Relaxed)
+            + new;
+        if !std::mem::replace(&mut self.warned, true) {
+            tracing::warn!(
+                input = %input.bind,
+                worker,
+                dropped = total,
+                receive_buffer_kib = input.receive_buffer >> 10,
+                "the kernel dropped datagrams koma had no time to read (counted in kernel_dropped): a burst larger than the receive buffer, or more senders than the machine holds; raise receive_buffer_kib (and net.core.rmem_max) or add workers or machines"
+            );
+        }
+    }
+}
+
 /// `first` and up to `n − 1` more sockets bound to its address in its `SO_REUSEPORT` group.
 /// A socket bound without `SO_REUSEPORT` (or a platform without it) gets no siblings: the
 /// input then runs on one worker, as before, and says so at debug level.
