@@ -345,6 +345,15 @@ async fn a_page_that_never_reads_does_not_stall_the_pipeline_and_its_drops_are_c
         took < take + Duration::from_secs(3),
         "{took:?} for a {take:?} take"
     );
+    // The daemon stops with the stalled page still open.
+    token.cancel();
+    tokio::time::timeout(Duration::from_secs(10), daemon)
+        .await
+        .expect("the daemon stops despite the stalled page")
+        .unwrap()
+        .unwrap();
+    // Read once it stopped: a task's counts are shared at the end of each of its wake-ups,
+    // which may come after the last drawing reached the events output.
     assert_eq!(counters.frames_in.load(Relaxed), m.frames() as u64);
     assert_eq!(counters.output_dropped.load(Relaxed), 0);
     let dropped = counters.web_dropped.load(Relaxed);
@@ -358,13 +367,6 @@ async fn a_page_that_never_reads_does_not_stall_the_pipeline_and_its_drops_are_c
         counters.web_sent.load(Relaxed)
     );
     assert_eq!(counters.web_pages.load(Relaxed), 1);
-    // The daemon stops with the stalled page still open.
-    token.cancel();
-    tokio::time::timeout(Duration::from_secs(10), daemon)
-        .await
-        .expect("the daemon stops despite the stalled page")
-        .unwrap()
-        .unwrap();
     drop(page);
 }
 
