@@ -105,3 +105,65 @@ pub fn lone_bone() -> Vec<u8> {
     }))
     .unwrap()
 }
+
+/// A receiving socket that has the kernel stamp each datagram with when it was queued
+/// (`SO_TIMESTAMPNS`), for [`recv_stamped`].
+pub fn stamped_socket() -> std::net::UdpSocket {
+    use std::os::fd::AsRawFd;
+    let sock = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let on: libc::c_int = 1;
+    // SAFETY: a valid socket and a c_int option value of the size given.
+    let r = unsafe {
+        libc::setsockopt(
+            sock.as_raw_fd(),
+            libc::SOL_SOCKET,
+            libc::SO_TIMESTAMPNS,
+            (&on as *const libc::c_int).cast(),
+            std::mem::size_of::<libc::c_int>() as libc::socklen_t,
+        )
+    };
+    assert_eq!(r, 0, "SO_TIMESTAMPNS: {}", std::io::Error::last_os_error());
+    sock
+}
+
+/// One datagram from a [`stamped_socket`] and when the kernel queued it (wall clock, so
+/// only differences mean anything): on loopback, when it was sent. Spacing measured with
+/// it is the sender's, not when the test's own thread happened to run (a receiver that ran
+/// 15 ms late saw two frames "at once" that were sent 8 ms apart).
+pub fn recv_stamped(
+    sock: &std::net::UdpSocket,
+    buf: &mut [u8],
+) -> std::io::Result<(usize, std::time::Duration)> {
+    use std::os::fd::AsRawFd;
+    let mut iov = libc::iovec {
+        iov_base: buf.as_mut_ptr().cast(),
+        iov_len: buf.len(),
+    };
+    // Aligned for the control messages (a timespec and its header).
+    let mut control = [0u64; 16];
+    // SAFETY: msghdr is plain data; zeroed is its empty value.
+    let mut msg: libc::msghdr = unsafe { std::mem::zeroed() };
+    msg.msg_iov = &mut iov;
+    msg.msg_iovlen = 1;
+    msg.msg_control = control.as_mut_ptr().cast();
+    msg.msg_controllen = std::mem::size_of_val(&control) as _;
+    // SAFETY: the iovec and control buffer outlive the call and their lengths are theirs.
+    let n = unsafe { libc::recvmsg(sock.as_raw_fd(), &mut msg, 0) };
+    if n < 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    // SAFETY: the kernel filled `msg`'s control buffer; the CMSG macros walk it in bounds.
+    let mut c = unsafe { libc::CMSG_FIRSTHDR(&msg) };
+    while !c.is_null() {
+        let h = unsafe { &*c };
+        if h.cmsg_level == libc::SOL_SOCKET && h.cmsg_type == libc::SCM_TIMESTAMPNS {
+            let ts: libc::timespec = unsafe { std::ptr::read_unaligned(libc::CMSG_DATA(c).cast()) };
+            return Ok((
+                n as usize,
+                std::time::Duration::new(ts.tv_sec as u64, ts.tv_nsec as u32),
+            ));
+        }
+        c = unsafe { libc::CMSG_NXTHDR(&msg, c) };
+    }
+    Err(std::io::Error::other("no kernel timestamp on the datagram"))
+}

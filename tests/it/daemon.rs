@@ -760,7 +760,7 @@ async fn vmc_output_keeps_time_through_the_end_of_a_stream() {
     let m = bvh::read_file(bundled()).unwrap();
     let input = udp();
     let target = input.local_addr().unwrap();
-    let out = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let out = crate::common::stamped_socket();
     let cfg = config(&format!(
         "[limits]\nidle_timeout = \"400ms\"\n[[inputs]]\ntype = \"koma\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"{}\"\nbundle_bytes = 0\nsend = \"every-frame\"\n",
         out.local_addr().unwrap()
@@ -776,31 +776,39 @@ async fn vmc_output_keeps_time_through_the_end_of_a_stream() {
         frames: Some(120),
         end: false,
     };
-    // Frame ends (`/VMC/Ext/OK`) as they arrive, until the output falls silent.
-    let receive = async {
+    // Frame ends (`/VMC/Ext/OK`) as the kernel received them (its timestamps: koma's
+    // spacing, not this thread's), until the output falls silent.
+    let receive = std::thread::spawn(move || {
         let mut buf = vec![0u8; 65536];
         let mut ends = Vec::new();
         loop {
             let wait = if ends.is_empty() { 5000 } else { 800 };
-            match tokio::time::timeout(Duration::from_millis(wait), out.recv(&mut buf)).await {
-                Ok(Ok(n)) => {
+            out.set_read_timeout(Some(Duration::from_millis(wait)))
+                .unwrap();
+            match crate::common::recv_stamped(&out, &mut buf) {
+                Ok((n, at)) => {
                     if koma::protocol::osc::parse_message(&buf[..n])
                         .is_some_and(|m| m.addr == "/VMC/Ext/OK")
                     {
-                        ends.push(std::time::Instant::now());
+                        ends.push(at);
                     }
                 }
-                _ => return ends,
+                Err(_) => return ends,
             }
         }
-    };
-    let (_, ends) = tokio::join!(replay(&m, &opts, CancellationToken::new(), |_| {}), receive);
+    });
+    replay(&m, &opts, CancellationToken::new(), |_| {})
+        .await
+        .unwrap();
+    let ends = tokio::task::spawn_blocking(move || receive.join().unwrap())
+        .await
+        .unwrap();
     token.cancel();
     let c = handle.await.unwrap();
     assert!(ends.len() >= 120, "{} frames out", ends.len());
     let gaps: Vec<f64> = ends
         .windows(2)
-        .map(|w| (w[1] - w[0]).as_secs_f64() * 1000.0)
+        .map(|w| w[1].saturating_sub(w[0]).as_secs_f64() * 1000.0)
         .collect();
     let worst = gaps.iter().copied().fold(0.0, f64::max);
     let bunched = gaps.iter().filter(|g| **g < 1.0).count();
