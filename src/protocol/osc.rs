@@ -209,6 +209,15 @@ fn read_arg<'a>(t: u8, d: &mut &'a [u8]) -> Option<Arg<'a>> {
 /// What the walk reports.
 pub trait Visitor<'a> {
     fn message(&mut self, msg: Message<'a>);
+    /// A bundle element's bytes (a message or a bundle, not yet parsed), offered first: a
+    /// visitor that takes it whole (a protocol's per-frame message in its one common form,
+    /// read in one pass without building a [`Message`]) returns `true`, and the walk goes
+    /// on with the next element; `false` (the default) and the walk parses it as usual.
+    /// Taking an element must mean exactly what [`Visitor::message`] would have done with it.
+    #[inline]
+    fn element(&mut self, _elem: &'a [u8]) -> bool {
+        false
+    }
     /// A bundle closed; `depth` 0 is a top-level bundle (a frame boundary for VMC).
     fn bundle_end(&mut self, _depth: usize) {}
     /// An element could not be parsed; `why` is static text.
@@ -298,7 +307,9 @@ fn walk_at<'a>(data: &'a [u8], v: &mut impl Visitor<'a>, depth: usize, known: &[
                 break;
             }
             let (elem, rest) = d.split_at(n);
-            walk_at(elem, v, depth + 1, known);
+            if !v.element(elem) {
+                walk_at(elem, v, depth + 1, known);
+            }
             d = rest;
         }
         v.bundle_end(depth);

@@ -129,6 +129,10 @@ pub struct Assembler {
     /// compare of the message's bytes, in one contiguous run for the whole frame.
     wire: Vec<u8>,
     wire_at: Vec<u32>,
+    /// Bone transforms taken by [`Assembler::expected_bone`] (the tests check the fast path
+    /// ran, not only that it agrees).
+    #[cfg(test)]
+    fast_taken: usize,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -157,6 +161,8 @@ impl Assembler {
             sender_time: None,
             wire: b"Root\0\0\0\0".to_vec(),
             wire_at: vec![0, 8],
+            #[cfg(test)]
+            fast_taken: 0,
         }
     }
 
@@ -164,16 +170,21 @@ impl Assembler {
     /// precision (as senders send them) is kept bit for bit, so a key drawing sent on shows
     /// exactly the received values; only one visibly off unit is normalised. (Dividing every
     /// quaternion by its f32 length moved about a quarter of the components by one ULP.)
+    ///
+    /// The checks are folded without short cuts, so they compile to a few compares of
+    /// every value at once instead of a branch each (it was ~75 instructions a bone).
+    #[inline]
     fn transform(f: [f32; 7]) -> Option<(Vec3, Quat)> {
-        if !f.iter().all(|v| v.is_finite()) {
+        let finite = f.iter().fold(true, |ok, v| ok & v.is_finite());
+        let near = f[..3].iter().fold(true, |ok, v| ok & (v.abs() <= 1e6));
+        // In f64, so the test itself adds no rounding; summed in order from the first
+        // component (as `Iterator::sum` from -0.0 did: the same bits).
+        let [x, y, z, w] = [f[3], f[4], f[5], f[6]].map(f64::from);
+        let len2 = x * x + y * y + z * z + w * w;
+        if !(finite & near & (len2 > 1e-12) & len2.is_finite()) {
             return None;
         }
         let q = Quat::from_xyzw(f[3], f[4], f[5], f[6]);
-        // In f64, so the test itself adds no rounding.
-        let len2: f64 = f[3..].iter().map(|&v| v as f64 * v as f64).sum();
-        if !(len2 > 1e-12 && len2.is_finite()) || f[..3].iter().any(|v| v.abs() > 1e6) {
-            return None;
-        }
         let q = if (len2 - 1.0).abs() < UNIT_QUAT_TOLERANCE {
             q
         } else {
@@ -277,6 +288,50 @@ impl Assembler {
         }
     }
 
+    /// The bone expected next, in the one form senders send it, read straight from the
+    /// bundle element's bytes: [`BONE_WIRE`], the expected joint's name as it is on the wire,
+    /// then seven floats that make a transform. Stores it as [`Assembler::message`] would
+    /// and returns `true`; anything else returns `false` with nothing changed, and the
+    /// element takes the general path (the walk, [`Message`], the name lookup), which for
+    /// what this takes gives the same result (a test feeds both the same datagrams).
+    /// Without it, building the `Message` and branching on it was most of the ~370
+    /// instructions a bone transform cost.
+    #[inline]
+    fn expected_bone(&mut self, e: &[u8]) -> bool {
+        if e.first_chunk::<32>() != Some(&BONE_WIRE) {
+            return false;
+        }
+        let Some(name) = self.wire_name(self.next_guess) else {
+            return false;
+        };
+        let Some(raw) = e[32..]
+            .strip_prefix(name)
+            .and_then(|r| r.first_chunk::<28>())
+        else {
+            return false;
+        };
+        let mut f = [0f32; 7];
+        for (x, b) in f.iter_mut().zip(raw.chunks_exact(4)) {
+            *x = f32::from_be_bytes([b[0], b[1], b[2], b[3]]);
+        }
+        let Some((p, q)) = Self::transform(f) else {
+            return false;
+        };
+        // A bone (not a root) after a bundle that closed with the mode unknown: that bundle
+        // did not end a frame (as in `message`).
+        self.pending_end = false;
+        let i = self.next_guess;
+        self.pos[i] = p;
+        self.rot[i] = q;
+        self.next_guess = i + 1;
+        self.touched += 1;
+        #[cfg(test)]
+        {
+            self.fast_taken += 1;
+        }
+        true
+    }
+
     /// Joint `i`'s name as an OSC string on the wire.
     fn wire_name(&self, i: usize) -> Option<&[u8]> {
         let (a, b) = (*self.wire_at.get(i)?, *self.wire_at.get(i + 1)?);
@@ -320,6 +375,11 @@ static TRANSFORM_HEADS: std::sync::LazyLock<[KnownHead; 2]> = std::sync::LazyLoc
 const BONE_HEAD: usize = 0;
 const ROOT_HEAD: usize = 1;
 
+/// A bone transform's address and type tags as they are on the wire: `/VMC/Ext/Bone/Pos`
+/// and `,sfffffff`, each NUL-terminated and padded to four bytes (what
+/// `TRANSFORM_HEADS[BONE_HEAD]` holds, as a constant the compiler compares in place).
+const BONE_WIRE: [u8; 32] = *b"/VMC/Ext/Bone/Pos\0\0\0,sfffffff\0\0\0";
+
 /// What [`Assembler::datagram`] saw, in datagram order.
 #[derive(Debug)]
 pub enum Assembled<'a, 's> {
@@ -350,15 +410,37 @@ impl Assembler {
         max_messages: usize,
         on: &mut dyn for<'s> FnMut(Assembled<'a, 's>),
     ) {
+        self.datagram_with::<true>(bytes, max_messages, on)
+    }
+
+    /// [`Assembler::datagram`]; `FAST` takes the expected bone in one pass
+    /// ([`Assembler::expected_bone`]), without it every message takes the general path (the
+    /// tests hold the two equal).
+    fn datagram_with<'a, const FAST: bool>(
+        &mut self,
+        bytes: &'a [u8],
+        max_messages: usize,
+        on: &mut dyn for<'s> FnMut(Assembled<'a, 's>),
+    ) {
         // A visitor of its own (not `walk_limited`'s callback): the walk is generic over
         // it, so the per-message path is one inlined call, not two dynamic ones.
-        struct Feed<'x, 'a> {
+        struct Feed<'x, 'a, const FAST: bool> {
             asm: &'x mut Assembler,
             on: &'x mut dyn for<'s> FnMut(Assembled<'a, 's>),
             messages: usize,
             max_messages: usize,
         }
-        impl<'a> Visitor<'a> for Feed<'_, 'a> {
+        impl<'a, const FAST: bool> Visitor<'a> for Feed<'_, 'a, FAST> {
+            #[inline]
+            fn element(&mut self, e: &'a [u8]) -> bool {
+                // Within the message limit only (a message over it is reported, not read).
+                if FAST && self.messages < self.max_messages && self.asm.expected_bone(e) {
+                    self.messages += 1;
+                    true
+                } else {
+                    false
+                }
+            }
             #[inline]
             fn message(&mut self, m: Message<'a>) {
                 self.messages += 1;
@@ -387,7 +469,7 @@ impl Assembler {
         }
         walk_known(
             bytes,
-            &mut Feed {
+            &mut Feed::<FAST> {
                 asm: self,
                 on,
                 messages: 0,
@@ -631,6 +713,304 @@ mod tests {
         // An odd rate stays as measured.
         let t: Vec<f64> = (0..24).map(|k| k as f64 / 83.0).collect();
         assert!((1.0 / estimate_frame_time(&t, &[None; 24]) - 83.0).abs() < 1e-6);
+    }
+
+    /// Issue 16: [`Assembler::transform`] without short cuts decides and returns what the
+    /// first version did, bit for bit, on random, special and boundary values.
+    #[test]
+    fn the_transform_check_is_unchanged() {
+        fn reference(f: [f32; 7]) -> Option<(Vec3, Quat)> {
+            if !f.iter().all(|v| v.is_finite()) {
+                return None;
+            }
+            let q = Quat::from_xyzw(f[3], f[4], f[5], f[6]);
+            let len2: f64 = f[3..].iter().map(|&v| v as f64 * v as f64).sum();
+            if !(len2 > 1e-12 && len2.is_finite()) || f[..3].iter().any(|v| v.abs() > 1e6) {
+                return None;
+            }
+            let q = if (len2 - 1.0).abs() < UNIT_QUAT_TOLERANCE {
+                q
+            } else {
+                q / (len2.sqrt() as f32)
+            };
+            Some((Vec3::new(f[0], f[1], f[2]), q))
+        }
+        let bits = |r: Option<(Vec3, Quat)>| {
+            r.map(|(p, q)| {
+                (
+                    p.to_array().map(f32::to_bits),
+                    q.to_array().map(f32::to_bits),
+                )
+            })
+        };
+        let special = [
+            0.0,
+            -0.0,
+            1.0,
+            -1.0,
+            0.5,
+            1e-7,
+            1e6,
+            -1e6,
+            1.000_001e6,
+            f32::MAX,
+            f32::MIN_POSITIVE,
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            std::f32::consts::FRAC_1_SQRT_2,
+        ];
+        let mut seed = 0x853c_49e6_748f_ea9bu64;
+        let mut next = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            seed
+        };
+        let (mut some, mut none) = (0, 0);
+        for _ in 0..200_000 {
+            let mut f = [0f32; 7];
+            for v in &mut f {
+                let r = next();
+                *v = match r % 4 {
+                    0 => special[(r >> 8) as usize % special.len()],
+                    1 => f32::from_bits((r >> 16) as u32),
+                    _ => ((r >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0) as f32,
+                };
+            }
+            if next() % 2 == 0 {
+                // A unit quaternion as a sender sends one, or just off unit.
+                let q = Quat::from_xyzw(f[3], f[4], f[5], f[6]).normalize();
+                let off = 1.0 + [0.0, 1e-7, 5e-7, 2e-6][(next() % 4) as usize];
+                f[3..].copy_from_slice(&(q * off).to_array());
+            }
+            let got = bits(Assembler::transform(f));
+            assert_eq!(got, bits(reference(f)), "{f:?}");
+            if got.is_some() {
+                some += 1
+            } else {
+                none += 1
+            }
+        }
+        assert!(some > 50_000 && none > 50_000, "{some} {none}");
+    }
+
+    /// Issue 16: the expected bone read in one pass ([`Assembler::expected_bone`]) takes
+    /// exactly what the general path would. Two assemblers, one with it and one without, are
+    /// fed the same random datagrams — bones in order, reordered, new, over the joint limit,
+    /// with a NaN, an infinity, a zero or an off-unit quaternion, a position out of range,
+    /// truncated, an extra float, a wrong tag; roots, `/VMC/Ext/T` and `OK`, other VMC and
+    /// foreign messages, garbage, nested bundles, single messages, message limits — and
+    /// must report the same frames (bit for bit), the same messages in the same order and
+    /// end in the same state.
+    #[test]
+    fn the_expected_bone_fast_path_is_the_general_path() {
+        use rosc::{OscBundle, OscMessage, OscPacket, OscTime, OscType};
+        let mut seed = 0x2545_f491_4f6c_dd1du64;
+        let mut rnd = move |n: usize| {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed % n.max(1) as u64) as usize
+        };
+        // Names of every padding length (1 to 8 bytes and longer).
+        let names: Vec<String> = (0..14)
+            .map(|i| match i % 7 {
+                0 => format!("B{i}"),
+                1 => format!("Bo{i}"),
+                2 => format!("Bon{i}"),
+                3 => format!("LeftHand{i}"),
+                4 => format!("RightUpperLegTwist{i}"),
+                5 => format!("{i}"),
+                _ => format!("Bone{i:02}"),
+            })
+            .collect();
+        let transform = |addr: &str, name: &str, f: Vec<f32>| {
+            OscPacket::Message(OscMessage {
+                addr: addr.into(),
+                args: std::iter::once(OscType::String(name.into()))
+                    .chain(f.into_iter().map(OscType::Float))
+                    .collect(),
+            })
+        };
+        let unit = |k: usize| {
+            let q = Quat::from_rotation_y(k as f32 * 0.37).normalize();
+            vec![0.1 * k as f32, 1.0, -0.5, q.x, q.y, q.z, q.w]
+        };
+        let events = |asm: &mut Assembler, d: &[u8], max: usize, fast: bool| {
+            let mut out: Vec<String> = Vec::new();
+            let mut on = |e: Assembled| {
+                out.push(match e {
+                    Assembled::Frame(a) => format!(
+                        "frame {:?} {:?} {:?} {:?}",
+                        a.names,
+                        a.pos
+                            .iter()
+                            .map(|p| p.to_array().map(f32::to_bits))
+                            .collect::<Vec<_>>(),
+                        a.rot
+                            .iter()
+                            .map(|q| q.to_array().map(f32::to_bits))
+                            .collect::<Vec<_>>(),
+                        a.sender_time.map(f32::to_bits)
+                    ),
+                    Assembled::Message { handled, message } => {
+                        format!("{handled:?} {:?}", message.raw)
+                    }
+                    Assembled::OverLimit => "over".into(),
+                    Assembled::Malformed(why) => why.into(),
+                })
+            };
+            if fast {
+                asm.datagram_with::<true>(d, max, &mut on);
+            } else {
+                asm.datagram_with::<false>(d, max, &mut on);
+            }
+            out
+        };
+        let state = |a: &Assembler| {
+            format!(
+                "{:?} {:?} {:?} {} {} {:?} {} {} {:?} {:?} {:?}",
+                a.names,
+                a.pos
+                    .iter()
+                    .map(|p| p.to_array().map(f32::to_bits))
+                    .collect::<Vec<_>>(),
+                a.rot
+                    .iter()
+                    .map(|q| q.to_array().map(f32::to_bits))
+                    .collect::<Vec<_>>(),
+                a.touched,
+                a.next_guess,
+                a.mode,
+                a.pending_end,
+                a.confirmed_bundle_frames,
+                a.sender_time.map(f32::to_bits),
+                a.wire,
+                a.wire_at
+            )
+        };
+        let (mut taken, mut frames, mut compared) = (0, 0, 0);
+        for _ in 0..300 {
+            let mut fast = Assembler::new([4, 8, 64][rnd(3)]);
+            let mut general = fast.clone();
+            let sender: Vec<String> = names[..3 + rnd(11)].to_vec();
+            let terminators = rnd(2) == 0;
+            let max = [usize::MAX, usize::MAX, 3, 12, 40][rnd(5)];
+            // The tail of a frame held back to the next frame's first datagram (a sender
+            // whose datagrams straddle frames).
+            let mut carry: Vec<OscPacket> = Vec::new();
+            for frame in 0..1 + rnd(8) {
+                let mut elems = std::mem::take(&mut carry);
+                elems.push(transform(ROOT_POS, "root", unit(frame)));
+                for (k, name) in sender.iter().enumerate() {
+                    let mut f = unit(k + frame);
+                    let mut name = name.clone();
+                    let mut addr = BONE_POS;
+                    match rnd(40) {
+                        0 => f[3 + rnd(4)] = f32::NAN,
+                        1 => f[rnd(7)] = f32::INFINITY,
+                        2 => f[3..].fill(0.0),
+                        3 => f[6] *= 1.5,
+                        4 => f[rnd(3)] = 2e6,
+                        5 => {
+                            f.pop();
+                        }
+                        6 => f.push(0.25),
+                        7 => name = format!("New{}", rnd(5)),
+                        8 => name = sender[rnd(sender.len())].clone(),
+                        9 => addr = "/VMC/Ext/Bone/Pos2",
+                        10 => {
+                            elems.push(OscPacket::Message(OscMessage {
+                                addr: BONE_POS.into(),
+                                args: vec![OscType::String(name.clone()), OscType::Int(3)],
+                            }));
+                            continue;
+                        }
+                        11 => elems.push(OscPacket::Message(OscMessage {
+                            addr: "/VMC/Ext/Blend/Val".into(),
+                            args: vec![OscType::String("A".into()), OscType::Float(0.5)],
+                        })),
+                        12 => elems.push(OscPacket::Message(OscMessage {
+                            addr: "/elsewhere".into(),
+                            args: vec![],
+                        })),
+                        _ => {}
+                    }
+                    elems.push(transform(addr, &name, f));
+                }
+                if terminators {
+                    elems.push(OscPacket::Message(OscMessage {
+                        addr: TIME.into(),
+                        args: vec![OscType::Float(frame as f32 * 0.01)],
+                    }));
+                    elems.push(OscPacket::Message(OscMessage {
+                        addr: OK.into(),
+                        args: vec![OscType::Int(1)],
+                    }));
+                }
+                if rnd(5) == 0 {
+                    carry = elems.split_off(rnd(elems.len()));
+                }
+                // Whole, split in two, nested, or one message a datagram.
+                let bundle = |content: Vec<OscPacket>| {
+                    OscPacket::Bundle(OscBundle {
+                        timetag: OscTime::from((0, 1)),
+                        content,
+                    })
+                };
+                let packets: Vec<OscPacket> = match rnd(4) {
+                    0 => vec![bundle(elems)],
+                    1 => {
+                        let at = rnd(elems.len());
+                        let rest = elems.split_off(at);
+                        vec![bundle(elems), bundle(rest)]
+                    }
+                    2 => {
+                        let at = rnd(elems.len());
+                        let inner = elems.split_off(at);
+                        elems.push(bundle(inner));
+                        vec![bundle(elems)]
+                    }
+                    _ => elems,
+                };
+                for p in &packets {
+                    let mut d = Vec::new();
+                    crate::protocol::osc::encode_rosc(p, &mut d);
+                    if rnd(30) == 0 {
+                        // A cut datagram (the walk reports the broken element).
+                        d.truncate(d.len() - 1 - rnd(d.len() / 2));
+                    }
+                    let a = events(&mut fast, &d, max, true);
+                    let b = events(&mut general, &d, max, false);
+                    assert_eq!(a, b);
+                    assert_eq!(state(&fast), state(&general));
+                    frames += a.iter().filter(|e| e.starts_with("frame")).count();
+                    compared += 1;
+                }
+            }
+            let (mut a, mut b) = (0, 0);
+            fast.flush(&mut |_| a += 1);
+            general.flush(&mut |_| b += 1);
+            assert_eq!((a, state(&fast)), (b, state(&general)));
+            taken += fast.fast_taken;
+            assert_eq!(general.fast_taken, 0);
+        }
+        // The fast path ran, and frames were compared.
+        assert!(
+            taken > 1000 && frames > 500 && compared > 1000,
+            "{taken} {frames} {compared}"
+        );
+        // A sender's frames as koma's encoder (and the reference sender) write them: from the
+        // second frame on, every bone takes the fast path.
+        let (names, pos, rot) = pose(56);
+        let mut asm = Assembler::new(256);
+        for (k, limit) in [65000, 65000, 1200].into_iter().enumerate() {
+            Encoder::default().encode(&names, &pos, &rot, 1.5, limit, &mut |d| {
+                feed(&mut asm, d);
+            });
+            assert_eq!(asm.fast_taken, 55 * k, "frame {k}");
+        }
     }
 
     /// Feeds one datagram; returns (frames ended, malformed elements).
