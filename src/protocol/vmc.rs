@@ -837,23 +837,26 @@ mod tests {
             let q = Quat::from_rotation_y(k as f32 * 0.37).normalize();
             vec![0.1 * k as f32, 1.0, -0.5, q.x, q.y, q.z, q.w]
         };
+        // Names, then every position and rotation bit for bit, then the sender's time.
+        fn frame(a: &Assembler) -> String {
+            let pos: Vec<_> = a
+                .pos
+                .iter()
+                .map(|p| p.to_array().map(f32::to_bits))
+                .collect();
+            let rot: Vec<_> = a
+                .rot
+                .iter()
+                .map(|q| q.to_array().map(f32::to_bits))
+                .collect();
+            let t = a.sender_time.map(f32::to_bits);
+            format!("{:?} {pos:?} {rot:?} {t:?}", a.names)
+        }
         let events = |asm: &mut Assembler, d: &[u8], max: usize, fast: bool| {
             let mut out: Vec<String> = Vec::new();
             let mut on = |e: Assembled| {
                 out.push(match e {
-                    Assembled::Frame(a) => format!(
-                        "frame {:?} {:?} {:?} {:?}",
-                        a.names,
-                        a.pos
-                            .iter()
-                            .map(|p| p.to_array().map(f32::to_bits))
-                            .collect::<Vec<_>>(),
-                        a.rot
-                            .iter()
-                            .map(|q| q.to_array().map(f32::to_bits))
-                            .collect::<Vec<_>>(),
-                        a.sender_time.map(f32::to_bits)
-                    ),
+                    Assembled::Frame(a) => format!("frame {}", frame(a)),
                     Assembled::Message { handled, message } => {
                         format!("{handled:?} {:?}", message.raw)
                     }
@@ -870,22 +873,13 @@ mod tests {
         };
         let state = |a: &Assembler| {
             format!(
-                "{:?} {:?} {:?} {} {} {:?} {} {} {:?} {:?} {:?}",
-                a.names,
-                a.pos
-                    .iter()
-                    .map(|p| p.to_array().map(f32::to_bits))
-                    .collect::<Vec<_>>(),
-                a.rot
-                    .iter()
-                    .map(|q| q.to_array().map(f32::to_bits))
-                    .collect::<Vec<_>>(),
+                "{} {} {} {:?} {} {} {:?} {:?}",
+                frame(a),
                 a.touched,
                 a.next_guess,
                 a.mode,
                 a.pending_end,
                 a.confirmed_bundle_frames,
-                a.sender_time.map(f32::to_bits),
                 a.wire,
                 a.wire_at
             )
