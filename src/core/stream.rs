@@ -300,6 +300,12 @@ pub struct StreamCore {
 }
 
 impl StreamCore {
+    /// Channel values a frame carries ([`Skeleton::channel_count`], kept: counting walks
+    /// every joint's record, which at a thousand streams is out of cache on every frame).
+    pub fn channels(&self) -> usize {
+        self.history.channels
+    }
+
     pub fn new(
         skeleton: Skeleton,
         frame_time: f64,
@@ -591,6 +597,7 @@ mod tests {
         .unwrap();
         let mut s = StreamCore::new(m.skeleton.clone(), m.frame_time, &cfg).unwrap();
         let n = m.skeleton.channel_count();
+        assert_eq!(s.channels(), n);
         let (mut frames, mut values) = (Vec::new(), Vec::new());
         let mut drawings = Vec::new();
         let mut held = 0;

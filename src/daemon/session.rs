@@ -366,7 +366,7 @@ const PIPELINE_SAMPLE: u64 = 8;
 
 pub(crate) fn push_frame(s: &mut Stream, values: &[f64], arrived: Option<Instant>, bus: &Bus) {
     let Some(core) = s.core.as_mut() else { return };
-    if values.len() != core.skeleton.channel_count() {
+    if values.len() != core.channels() {
         bus.counters.malformed.fetch_add(1, Relaxed);
         return;
     }
