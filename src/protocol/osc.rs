@@ -69,12 +69,7 @@ impl<'a> Message<'a> {
     /// with the string compared, not scanned, for a string expected in advance (a VMC
     /// sender's next bone); `None` when it is not that string (the caller reads it then).
     pub fn floats_after<const N: usize>(&self, head: &[u8]) -> Option<[f32; N]> {
-        let raw = self.args.strip_prefix(head)?.get(..4 * N)?;
-        let mut f = [0f32; N];
-        for (x, b) in f.iter_mut().zip(raw.chunks_exact(4)) {
-            *x = f32::from_be_bytes([b[0], b[1], b[2], b[3]]);
-        }
-        Some(f)
+        be_floats(self.args.strip_prefix(head)?)
     }
 
     /// Decodes all arguments into `out` (cleared); false if any is malformed.
@@ -133,12 +128,18 @@ fn read_u64(d: &mut &[u8]) -> Option<u64> {
 /// (the caller has checked the tags).
 fn str_and_floats<const N: usize>(mut args: &[u8]) -> Option<(&str, [f32; N])> {
     let s = read_str(&mut args)?;
-    let raw = args.get(..4 * N)?;
+    Some((s, be_floats(args)?))
+}
+
+/// The first `N` OSC floats (big-endian) of `raw`; `None` when it is shorter than that.
+#[inline]
+pub fn be_floats<const N: usize>(raw: &[u8]) -> Option<[f32; N]> {
+    let raw = raw.get(..4 * N)?;
     let mut f = [0f32; N];
     for (x, b) in f.iter_mut().zip(raw.chunks_exact(4)) {
         *x = f32::from_be_bytes([b[0], b[1], b[2], b[3]]);
     }
-    Some((s, f))
+    Some(f)
 }
 
 /// A message's address and type tags known in advance (a protocol's per-frame messages),

@@ -17,7 +17,7 @@ use std::collections::HashMap;
 use glam::{Quat, Vec3};
 
 use crate::core::skeleton::{Joint, Skeleton, POSITION_QUAT, UNIT_QUAT_TOLERANCE};
-use crate::protocol::osc::{walk_known, KnownHead, Message, Visitor, Writer};
+use crate::protocol::osc::{be_floats, walk_known, KnownHead, Message, Visitor, Writer};
 
 pub const ROOT_POS: &str = "/VMC/Ext/Root/Pos";
 pub const BONE_POS: &str = "/VMC/Ext/Bone/Pos";
@@ -266,10 +266,7 @@ impl Assembler {
                 } else {
                     self.next_guess
                 };
-                self.pos[i] = p;
-                self.rot[i] = q;
-                self.next_guess = i + 1;
-                self.touched += 1;
+                self.store(i, p, q);
                 Handled::Transform
             }
             TIME | OK => {
@@ -304,32 +301,31 @@ impl Assembler {
         let Some(name) = self.wire_name(self.next_guess) else {
             return false;
         };
-        let Some(raw) = e[32..]
-            .strip_prefix(name)
-            .and_then(|r| r.first_chunk::<28>())
-        else {
+        let Some(f) = e[32..].strip_prefix(name).and_then(be_floats::<7>) else {
             return false;
         };
-        let mut f = [0f32; 7];
-        for (x, b) in f.iter_mut().zip(raw.chunks_exact(4)) {
-            *x = f32::from_be_bytes([b[0], b[1], b[2], b[3]]);
-        }
         let Some((p, q)) = Self::transform(f) else {
             return false;
         };
         // A bone (not a root) after a bundle that closed with the mode unknown: that bundle
         // did not end a frame (as in `message`).
         self.pending_end = false;
-        let i = self.next_guess;
-        self.pos[i] = p;
-        self.rot[i] = q;
-        self.next_guess = i + 1;
-        self.touched += 1;
+        self.store(self.next_guess, p, q);
         #[cfg(test)]
         {
             self.fast_taken += 1;
         }
         true
+    }
+
+    /// Joint `i`'s transform received: the bone after it is expected next. (Always inlined:
+    /// as a call it cost ~12 instructions a bone more.)
+    #[inline(always)]
+    fn store(&mut self, i: usize, p: Vec3, q: Quat) {
+        self.pos[i] = p;
+        self.rot[i] = q;
+        self.next_guess = i + 1;
+        self.touched += 1;
     }
 
     /// Joint `i`'s name as an OSC string on the wire.
