@@ -134,6 +134,8 @@ pub struct PartMeter {
     shape: bool,
     solver: ShapeSolver,
     prev: Option<(Vec<DQuat>, BodyShape)>,
+    /// The previous rotations in `prev` were not kept (the last push was given the speeds).
+    stale: bool,
     cur: BodyShape,
     inv_dt: f64,
 }
@@ -156,6 +158,7 @@ impl PartMeter {
             shape: has_shape(sk),
             solver: ShapeSolver::new(sk),
             prev: None,
+            stale: false,
             cur: BodyShape::default(),
             inv_dt: 1.0 / frame_time,
         }
@@ -179,6 +182,12 @@ impl PartMeter {
         }
         let inv_dt = self.inv_dt;
         let shape_on = self.shape;
+        // Speeds given until now and not on this frame (no caller does that): the previous
+        // rotations were not kept, so this frame starts again, as the first one.
+        if self.stale && rotation_speeds.is_none() {
+            self.prev = None;
+            self.stale = false;
+        }
         let had = match &mut self.prev {
             Some((rots, shape)) => {
                 for (p, (all, rot)) in self.parts.iter().enumerate() {
@@ -198,7 +207,13 @@ impl PartMeter {
                     };
                     out[p] = [r, s * inv_dt];
                 }
-                rots.copy_from_slice(&pose.rotations);
+                // Given the speeds, the previous rotations are not read: they are kept only
+                // while the meter computes the speeds itself (saves writing every joint's
+                // rotation a frame; `stale` says they were not kept).
+                if rotation_speeds.is_none() {
+                    rots.copy_from_slice(&pose.rotations);
+                }
+                self.stale = rotation_speeds.is_some();
                 std::mem::swap(shape, &mut self.cur);
                 true
             }
@@ -757,6 +772,58 @@ mod tests {
             decay: 0.9,
             reach_frames: 4,
         }
+    }
+
+    /// Given the joints' rotation speeds the meter measures what it measures computing them
+    /// itself (it then keeps no previous rotations), and a caller that stops giving them
+    /// starts it again rather than reading rotations it did not keep.
+    #[test]
+    fn the_part_meter_given_speeds_measures_the_same() {
+        let m = crate::bvh::read_file(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/data/cmu_131_01.bvh"
+        ))
+        .unwrap();
+        let sk = &m.skeleton;
+        let parts: Vec<Vec<usize>> = vec![
+            (0..sk.joints.len() / 2).collect(),
+            (sk.joints.len() / 2..sk.joints.len()).collect(),
+        ];
+        let mut own = PartMeter::new(sk, m.frame_time, &parts);
+        let mut given = PartMeter::new(sk, m.frame_time, &parts);
+        let (mut a, mut b) = (vec![[0.0; 2]; 2], vec![[0.0; 2]; 2]);
+        let (mut pose, mut prev) = (Pose::default(), Pose::default());
+        for f in 0..60 {
+            sk.pose_into(m.frame(f), &mut pose);
+            let speeds: Vec<f64> = (0..sk.joints.len())
+                .map(|j| match f {
+                    0 => 0.0,
+                    _ => rotation_angle(prev.rotations[j], pose.rotations[j]) / m.frame_time,
+                })
+                .collect();
+            let had = own.push(sk, &pose, None, &mut a);
+            assert_eq!(had, f > 0);
+            match f {
+                // Given for 40 frames, then not: frame 40 starts again, 41 on measure alike.
+                0..40 => {
+                    assert_eq!(given.push(sk, &pose, Some(&speeds), &mut b), had);
+                    assert!(given.stale == (f > 0));
+                }
+                40 => assert!(!given.push(sk, &pose, None, &mut b)),
+                _ => assert!(given.push(sk, &pose, None, &mut b)),
+            }
+            if had && f != 40 {
+                for p in 0..2 {
+                    assert!(
+                        (a[p][0] - b[p][0]).abs() <= 1e-9 * a[p][0].abs().max(1.0),
+                        "frame {f} part {p}: {a:?} {b:?}"
+                    );
+                    assert_eq!(a[p][1].to_bits(), b[p][1].to_bits());
+                }
+            }
+            std::mem::swap(&mut prev, &mut pose);
+        }
+        assert!(a.iter().any(|r| r[0] > 0.0));
     }
 
     #[test]

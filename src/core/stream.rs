@@ -59,18 +59,18 @@ impl Store {
 
     /// Writes `values[c]` for each of `channels` into the row at `base`.
     #[inline]
-    fn write(&mut self, base: usize, values: &[f64], channels: &[usize]) {
+    fn write(&mut self, base: usize, values: &[f64], channels: &[Channel]) {
         match self {
             Store::F64(r) => {
                 let row = &mut r[base..base + channels.len()];
                 for (x, &c) in row.iter_mut().zip(channels) {
-                    *x = values[c];
+                    *x = values[c as usize];
                 }
             }
             Store::F32(r) => {
                 let row = &mut r[base..base + channels.len()];
                 for (x, &c) in row.iter_mut().zip(channels) {
-                    *x = values[c] as f32;
+                    *x = values[c as usize] as f32;
                 }
             }
         }
@@ -78,21 +78,25 @@ impl Store {
 
     /// `out[channels[j]] = row[j]` for the row at `base`.
     #[inline]
-    fn read(&self, base: usize, channels: &[usize], out: &mut [f64]) {
+    fn read(&self, base: usize, channels: &[Channel], out: &mut [f64]) {
         match self {
             Store::F64(r) => {
                 for (&x, &c) in r[base..base + channels.len()].iter().zip(channels) {
-                    out[c] = x;
+                    out[c as usize] = x;
                 }
             }
             Store::F32(r) => {
                 for (&x, &c) in r[base..base + channels.len()].iter().zip(channels) {
-                    out[c] = x as f64;
+                    out[c as usize] = x as f64;
                 }
             }
         }
     }
 }
+
+/// A channel's index in a frame, as the history's index lists keep it (half a `usize`: the
+/// lists are read on every frame of every stream).
+type Channel = u32;
 
 /// Recent frames' channel values. Only channels that have changed since the stream's first
 /// frame are kept per frame; the rest are kept once. (A VMC sender sends every bone's local
@@ -103,9 +107,9 @@ pub struct History {
     ring: Store,
     channels: usize,
     /// Channels stored per frame, ascending.
-    varying: Vec<usize>,
+    varying: Vec<Channel>,
     /// The others, ascending.
-    constant: Vec<usize>,
+    constant: Vec<Channel>,
     /// The bits of each `constant` channel's first value as stored (same order), so a push
     /// tells "unchanged" by comparing integers.
     constant_bits: Vec<u64>,
@@ -123,7 +127,9 @@ impl History {
             ring: Store::new(precision, 0),
             channels,
             varying: Vec::new(),
-            constant: (0..channels).collect(),
+            constant: (0..channels)
+                .map(|c| Channel::try_from(c).expect("a frame of under 2³² channels"))
+                .collect(),
             constant_bits: Vec::new(),
             fixed: Vec::new(),
             first: 0,
@@ -137,6 +143,7 @@ impl History {
         use crate::core::prefetch;
         prefetch(&self.constant);
         prefetch(&self.constant_bits);
+        prefetch(&self.varying);
         let w = self.varying.len();
         let at = (self.end() % self.cap) * w;
         match &self.ring {
@@ -154,7 +161,7 @@ impl History {
             self.constant_bits = self
                 .constant
                 .iter()
-                .map(|&c| Store::bits(precision, values[c]))
+                .map(|&c| Store::bits(precision, values[c as usize]))
                 .collect();
         }
         // Held-once channels that changed, compared as stored, bit for bit (usually none).
@@ -162,13 +169,13 @@ impl History {
             .constant
             .iter()
             .zip(&self.constant_bits)
-            .any(|(&c, &b)| Store::bits(precision, values[c]) != b);
+            .any(|(&c, &b)| Store::bits(precision, values[c as usize]) != b);
         if changed {
-            let newly: Vec<usize> = self
+            let newly: Vec<Channel> = self
                 .constant
                 .iter()
                 .zip(&self.constant_bits)
-                .filter(|&(&c, &b)| Store::bits(precision, values[c]) != b)
+                .filter(|&(&c, &b)| Store::bits(precision, values[c as usize]) != b)
                 .map(|(&c, _)| c)
                 .collect();
             self.widen(&newly);
@@ -184,7 +191,7 @@ impl History {
     }
 
     /// Makes `newly` varying: a wider ring, every held frame copied over.
-    fn widen(&mut self, newly: &[usize]) {
+    fn widen(&mut self, newly: &[Channel]) {
         let mut varying = self.varying.clone();
         varying.extend_from_slice(newly);
         varying.sort_unstable();
