@@ -41,23 +41,37 @@ pub mod turns;
 /// Asks the CPU to bring `s` into cache (every 64-byte line of it), so a later read or write
 /// does not wait for memory. A hint only: no effect on what any code computes; nothing on
 /// targets without a prefetch instruction.
+///
+/// The hint is T1 (the second-level cache and out): the next stream's state is asked for a
+/// whole frame ahead, ~200 lines, and with T0 it pushed the frame being handled out of the
+/// first level (measured: the input path at 1000 senders 10.5–13.9 µs a frame with T0,
+/// 9.5–13.4 with T1, README "Performance").
 #[inline]
 pub fn prefetch<T>(s: &[T]) {
     #[cfg(target_arch = "x86_64")]
     {
-        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T1};
         let p = s.as_ptr() as *const i8;
         let bytes = std::mem::size_of_val(s);
         let mut o = 0;
         while o < bytes {
             // SAFETY: a prefetch never faults and changes no memory; the address is within
             // (or one line short of the end of) a live slice.
-            unsafe { _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(o)) };
+            unsafe { _mm_prefetch::<_MM_HINT_T1>(p.wrapping_add(o)) };
             o += 64;
         }
     }
     #[cfg(not(target_arch = "x86_64"))]
     let _ = s;
+}
+
+/// [`prefetch`] of a ring's two ends (its oldest and newest elements' lines), where a
+/// stream pushes and pops.
+#[inline]
+pub fn prefetch_ends<T>(q: &std::collections::VecDeque<T>) {
+    for x in [q.front(), q.back()].into_iter().flatten() {
+        prefetch(std::slice::from_ref(x));
+    }
 }
 
 #[cfg(test)]
@@ -72,5 +86,18 @@ mod tests {
         super::prefetch(&v[3..997]);
         super::prefetch(&[[0f64; 3]; 7]);
         assert_eq!(v, (0..1000).collect::<Vec<u64>>());
+        // A ring's ends: empty, one element, and wrapped around its buffer.
+        let mut q: std::collections::VecDeque<f64> = std::collections::VecDeque::with_capacity(8);
+        super::prefetch_ends(&q);
+        q.push_back(1.0);
+        super::prefetch_ends(&q);
+        for x in 2..=20 {
+            q.push_back(x as f64);
+            if q.len() > 6 {
+                q.pop_front();
+            }
+        }
+        super::prefetch_ends(&q);
+        assert_eq!(q, [15.0, 16.0, 17.0, 18.0, 19.0, 20.0]);
     }
 }

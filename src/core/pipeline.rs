@@ -478,7 +478,16 @@ impl Pipeline {
 
     /// Brings what the next push touches into cache (see [`crate::core::prefetch`]).
     pub fn prefetch(&self) {
+        use crate::core::{prefetch, prefetch_ends};
         self.keyer.prefetch();
+        if let Some(k) = &self.stop_keyer {
+            k.prefetch();
+        }
+        prefetch(&self.states);
+        for (s, q) in self.states.iter().zip(&self.speeds) {
+            prefetch(&s.lanes);
+            prefetch_ends(q);
+        }
     }
 
     /// Feeds the next frame's pose.

@@ -678,6 +678,24 @@ impl StopKeyer {
         self.max_lag + self.lookahead + 1
     }
 
+    /// Brings what the next push touches into cache (see [`crate::core::prefetch`]): the
+    /// parts' joint lists, each curve and the ends of its rings, each part's travel.
+    pub fn prefetch(&self) {
+        use crate::core::{prefetch, prefetch_ends};
+        for (all, rot) in &self.meter.parts {
+            prefetch(all);
+            prefetch(rot);
+        }
+        prefetch(&self.curves);
+        for c in &self.curves {
+            prefetch_ends(&c.filter.ring);
+            prefetch_ends(&c.finder.recent);
+        }
+        for t in &self.travel {
+            prefetch_ends(t);
+        }
+    }
+
     /// Source frames up to which (inclusive) every stop has been reported; `None` before.
     pub fn horizon(&self) -> Option<usize> {
         if self.finished {

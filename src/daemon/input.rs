@@ -187,8 +187,40 @@ impl InputTask {
         datagrams: impl Iterator<Item = (&'d [u8], SocketAddr)>,
         now: Instant,
     ) {
-        for (d, from) in datagrams {
+        // The next datagram's stream state is asked into cache while this one is handled:
+        // with a thousand streams none is in cache when its frame comes, and a frame's
+        // handling (several µs) is time enough for the memory to answer, where the decode of
+        // the stream's own datagram (~1 µs, and the first thing to touch the assembler) is not.
+        let mut datagrams = datagrams.peekable();
+        if let Some(&(_, from)) = datagrams.peek() {
+            self.prefetch_stream(from);
+        }
+        while let Some((d, from)) = datagrams.next() {
+            if let Some(&(_, next)) = datagrams.peek() {
+                self.prefetch_stream(next);
+            }
             self.datagram(d, from, now);
+        }
+    }
+
+    /// Brings what handling a datagram from `from` touches first into cache: its VMC
+    /// stream's assembler and core (see [`crate::core::prefetch`]). A hint: nothing is
+    /// created, looked up for good or changed.
+    fn prefetch_stream(&self, from: SocketAddr) {
+        if self.input.kind != InputKind::Vmc {
+            return;
+        }
+        let Some(key) = self.vmc_ids.get(&from) else {
+            return;
+        };
+        let Some(stream) = self.streams.get(&**key) else {
+            return;
+        };
+        if let SenderState::Vmc { asm, .. } = &stream.sender {
+            asm.prefetch();
+        }
+        if let Some(core) = &stream.core {
+            core.prefetch();
         }
     }
 
@@ -347,10 +379,6 @@ impl InputTask {
         }
         let stream = self.streams.get_mut(key).expect("admitted above");
         stream.last_seen = now;
-        // While the datagram is decoded, the stream's state comes into cache.
-        if let Some(core) = &stream.core {
-            core.prefetch();
-        }
         let SenderState::Vmc { asm, .. } = &mut stream.sender else {
             return;
         };

@@ -328,6 +328,16 @@ impl Assembler {
         self.touched += 1;
     }
 
+    /// Brings what decoding the next frame touches into cache: the names it compares and
+    /// the transforms it writes (see [`crate::core::prefetch`]).
+    pub fn prefetch(&self) {
+        use crate::core::prefetch;
+        prefetch(&self.wire);
+        prefetch(&self.wire_at);
+        prefetch(&self.pos);
+        prefetch(&self.rot);
+    }
+
     /// Joint `i`'s name as an OSC string on the wire.
     fn wire_name(&self, i: usize) -> Option<&[u8]> {
         let (a, b) = (*self.wire_at.get(i)?, *self.wire_at.get(i + 1)?);
