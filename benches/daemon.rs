@@ -290,8 +290,10 @@ enum Pace {
 
 /// The load generator, in a child process (this binary again, `KOMA_BENCH_SENDER` set) so
 /// its CPU is not koma's: `streams` sockets (one sender address = one stream) sending the
-/// pre-encoded frames in turn for `secs`. Returns datagrams sent.
-fn send_load(streams: usize, secs: f64, target: std::net::SocketAddr, pace: Pace) -> u64 {
+/// pre-encoded frames in turn for `secs`. Returns datagrams sent and the generator's CPU
+/// seconds (on loopback a send also delivers the datagram into koma's socket queue: the
+/// kernel's receive work up to the queue is done on the sender's CPU).
+fn send_load(streams: usize, secs: f64, target: std::net::SocketAddr, pace: Pace) -> (u64, f64) {
     let out = std::process::Command::new(std::env::current_exe().unwrap())
         .env(
             "KOMA_BENCH_SENDER",
@@ -300,10 +302,12 @@ fn send_load(streams: usize, secs: f64, target: std::net::SocketAddr, pace: Pace
         .stderr(std::process::Stdio::inherit())
         .output()
         .expect("the load generator runs");
-    String::from_utf8_lossy(&out.stdout)
-        .trim()
-        .parse()
-        .unwrap_or(0)
+    let text = String::from_utf8_lossy(&out.stdout);
+    let mut f = text.split_whitespace();
+    (
+        f.next().and_then(|x| x.parse().ok()).unwrap_or(0),
+        f.next().and_then(|x| x.parse().ok()).unwrap_or(0.0),
+    )
 }
 
 /// The child side of [`send_load`].
@@ -362,7 +366,7 @@ fn sender_main(spec: &str) {
             }
         }
     }
-    println!("{sent}");
+    println!("{sent} {}", cpu_s());
 }
 
 /// `KOMA_BENCH_SECS`: a loopback row's length (default 5 s).
@@ -387,7 +391,7 @@ async fn daemon_run(
     pace: Pace,
     send: &str,
     workers: usize,
-) -> (u64, u64, f64, Arc<Counters>, u64, u64) {
+) -> (u64, u64, f64, Arc<Counters>, u64, u64, f64) {
     // The input's worker sockets bound together, as `koma run` binds them.
     let mut group = daemon::workers::group(
         daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap(),
@@ -440,9 +444,10 @@ async fn daemon_run(
             }
         })
     });
-    let sent = tokio::task::spawn_blocking(move || send_load(streams, secs, target, pace))
-        .await
-        .unwrap();
+    let (sent, load_cpu) =
+        tokio::task::spawn_blocking(move || send_load(streams, secs, target, pace))
+            .await
+            .unwrap();
     tokio::time::sleep(Duration::from_millis(300)).await;
     if let Some(t) = trace {
         t.abort();
@@ -462,7 +467,7 @@ async fn daemon_run(
     token.cancel();
     let c = d.await.unwrap().unwrap();
     let frames_in = c.frames_in.load(Relaxed);
-    (sent, frames_in, cpu, c, rss0, rss1)
+    (sent, frames_in, cpu, c, rss0, rss1, load_cpu)
 }
 
 /// The same N-sender load against the Python peer (python-osc + numpy); returns (sent,
@@ -487,7 +492,7 @@ async fn python_peer(streams: usize, secs: f64) -> Option<(u64, u64)> {
         .parse()
         .ok()?;
     let target: std::net::SocketAddr = format!("127.0.0.1:{port}").parse().ok()?;
-    let sent =
+    let (sent, _) =
         tokio::task::spawn_blocking(move || send_load(streams, secs, target, Pace::Staggered))
             .await
             .ok()?;
@@ -687,13 +692,14 @@ fn main() {
         .map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect())
         .unwrap_or(vec![1, 100, 300, 1000, 2000]);
     println!(
-        "   {:>5} {:>9} {:>9} {:>7} {:>8} {:>10} {:>13} {:>10} {:>10} {:>10} {:>10} {:>10} {:>11}  µs/frame: decode pipeline out",
+        "   {:>5} {:>9} {:>9} {:>7} {:>8} {:>10} {:>8} {:>13} {:>10} {:>10} {:>10} {:>10} {:>10} {:>11}  µs/frame: decode pipeline out",
         "N",
         "sent",
         "frames in",
         "lost %",
         "kdropped",
         "koma CPU",
+        "load CPU",
         "CPU/stream",
         "lat p50",
         "lat p99",
@@ -705,7 +711,7 @@ fn main() {
     let us = |v: &std::sync::atomic::AtomicU64| v.load(Relaxed) as f64 * 1e-3;
     let row = |label: String, n: usize, pace: Pace, send: &str| {
         let secs = bench_secs();
-        let (sent, got, cpu, c, rss0, rss1) =
+        let (sent, got, cpu, c, rss0, rss1, load_cpu) =
             rt.block_on(daemon_run(n, secs, pace, send, bench_workers()));
         let lost = sent.saturating_sub(got) as f64 / sent.max(1) as f64 * 100.0;
         let q = |p: f64| {
@@ -717,9 +723,10 @@ fn main() {
                 .map_or("-".to_string(), |u| format!("<{u}µs"))
         };
         println!(
-            "   {label:>5} {sent:>9} {got:>9} {lost:>6.2}% {:>8} {:>6.1} % {:>8.3} ms/s {:>10} {:>10} {:>10} {:>10} {:>10} {:>7} KiB {:>6.1} {:>6.1} {:>6.1}",
+            "   {label:>5} {sent:>9} {got:>9} {lost:>6.2}% {:>8} {:>6.1} % {:>6.1} % {:>8.3} ms/s {:>10} {:>10} {:>10} {:>10} {:>10} {:>7} KiB {:>6.1} {:>6.1} {:>6.1}",
             c.kernel_dropped.load(Relaxed),
             cpu / secs * 100.0,
+            load_cpu / secs * 100.0,
             cpu * 1000.0 / secs / n as f64,
             q(0.5),
             q(0.99),
@@ -755,22 +762,23 @@ fn main() {
     if let Some(h) = held {
         println!("   largest N held with zero loss: {h} (target: 1000)");
     }
-    println!("   (kdropped = koma's `kernel_dropped`, the datagrams the kernel dropped at koma's sockets; koma CPU = this process — daemon and the receiver — in % of one core; lat = koma's own time from a pose ready (arrived and due) to sent; send± = send time against the ideal grid; VMC out sends each new drawing (`send = \"change\"`) except e = every frame (the shipped default); * = all senders in the same instant, so N poses fall due at once; sent below N × 500 means the one-thread load generator fell behind)");
+    println!("   (kdropped = koma's `kernel_dropped`, the datagrams the kernel dropped at koma's sockets; koma CPU = this process — daemon and the receiver — in % of one core; load CPU = the load generator's process (on loopback its sends also do the kernel's receive work up to koma's socket queues; koma CPU + load CPU near 200 % = both cores of this machine taken); lat = koma's own time from a pose ready (arrived and due) to sent; send± = send time against the ideal grid; VMC out sends each new drawing (`send = \"change\"`) except e = every frame (the shipped default); * = all senders in the same instant, so N poses fall due at once; sent below N × 500 means the one-thread load generator fell behind)");
     if std::env::var("KOMA_BENCH_ONLY").is_ok_and(|v| v == "rows") {
         return;
     }
     // Saturation: senders as fast as they go.
-    let (sent, got, cpu, c, _, _) =
+    let (sent, got, cpu, c, _, _, load_cpu) =
         rt.block_on(daemon_run(100, 3.0, Pace::Blast, "change", bench_workers()));
     let ns = |v: &std::sync::atomic::AtomicU64| v.load(Relaxed) as f64 * 1e-9;
     let (input, pipe, out) = (ns(&c.input_ns), ns(&c.pipeline_ns), ns(&c.vmc_out_ns));
     let koma_rate = got as f64 / 3.0;
     let per_cpu = got as f64 / cpu.max(1e-9);
     println!(
-        "   saturation (100 senders blasting, 3 s): sent {:.0}/s, koma took {koma_rate:.0} frames/s ({:.1} % of sent) on {:.0} % CPU = {per_cpu:.0} frames per CPU-second",
+        "   saturation (100 senders blasting, 3 s): sent {:.0}/s, koma took {koma_rate:.0} frames/s ({:.1} % of sent) on {:.0} % CPU = {per_cpu:.0} frames per CPU-second (the load generator: {:.0} % CPU)",
         sent as f64 / 3.0,
         got as f64 / sent.max(1) as f64 * 100.0,
-        cpu / 3.0 * 100.0
+        cpu / 3.0 * 100.0,
+        load_cpu / 3.0 * 100.0
     );
     println!(
         "   per frame taken: {:.1} µs of CPU in all; handled (wall clock, so a preempted worker's wait counts too): decode, admission and session {:.1} µs, pipeline {:.1} µs (timed on one frame in 8), VMC encode + send {:.1} µs",
@@ -780,7 +788,8 @@ fn main() {
         out / got.max(1) as f64 * 1e6,
     );
     if bench_workers() != 1 {
-        let (s1, g1, cpu1, _, _, _) = rt.block_on(daemon_run(100, 3.0, Pace::Blast, "change", 1));
+        let (s1, g1, cpu1, _, _, _, _) =
+            rt.block_on(daemon_run(100, 3.0, Pace::Blast, "change", 1));
         println!(
             "   the same with one input worker: sent {:.0}/s, koma took {:.0} frames/s on {:.0} % CPU",
             s1 as f64 / 3.0,
