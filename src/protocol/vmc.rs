@@ -547,18 +547,42 @@ impl Encoder {
         bundle_bytes: usize,
         send: &mut dyn FnMut(&[u8]),
     ) {
+        self.encode_named(
+            names.len(),
+            &|i| &names[i],
+            pos,
+            rot,
+            time_s,
+            bundle_bytes,
+            send,
+        )
+    }
+
+    /// [`Encoder::encode`] with the `names` joints' names read through `name` (a skeleton's
+    /// joints, without copying them out first).
+    #[allow(clippy::too_many_arguments)]
+    pub fn encode_named<'n>(
+        &mut self,
+        names: usize,
+        name: &dyn Fn(usize) -> &'n str,
+        pos: &[Vec3],
+        rot: &[Quat],
+        time_s: f32,
+        bundle_bytes: usize,
+        send: &mut dyn FnMut(&[u8]),
+    ) {
         let (scratch, msg) = (&mut self.scratch, &mut self.msg);
         scratch.clear();
         let mut count = 0usize;
-        let n = names.len().min(pos.len()).min(rot.len());
+        let n = names.min(pos.len()).min(rot.len());
         for i in 0..n + 2 {
             msg.clear();
             {
                 let mut w = Writer::new(msg);
                 if i == 0 {
-                    write_transform(&mut w, ROOT_POS, &names[0], pos[0], rot[0]);
+                    write_transform(&mut w, ROOT_POS, name(0), pos[0], rot[0]);
                 } else if i < n {
-                    write_transform(&mut w, BONE_POS, &names[i], pos[i], rot[i]);
+                    write_transform(&mut w, BONE_POS, name(i), pos[i], rot[i]);
                 } else if i == n {
                     w.str(TIME);
                     w.str(",f");

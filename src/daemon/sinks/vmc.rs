@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use glam::{Quat, Vec3};
 
-use crate::core::skeleton::Skeleton;
+use crate::core::skeleton::Pose;
 use crate::daemon::batch_io::SendBatch;
 use crate::daemon::bus::OutEvent;
 use crate::daemon::config::{Passthrough, SendMode};
@@ -57,9 +57,12 @@ impl SpinBudget {
 }
 
 /// One send waiting for its time.
+/// Each stream's [`Hold`], by stream id (a send looks its stream up twice: with a thousand
+/// streams a list searched by comparing ids was most of this thread's time).
+type Holds = std::collections::HashMap<Arc<str>, Hold>;
+
 /// A stream's last pose and when to re-send it (every-frame mode).
 struct Hold {
-    stream: Arc<str>,
     period: Duration,
     last: Option<OutEvent>,
     next: Instant,
@@ -70,19 +73,19 @@ struct Hold {
 
 /// When `d` may go: its due time, or half a period after its stream's last pose if that is
 /// later (`None` for what is not a stream's pose).
-fn paced_at(holds: &[Hold], d: &ScheduledSend) -> Option<Instant> {
+fn paced_at(holds: &Holds, d: &ScheduledSend) -> Option<Instant> {
     let OutEvent::Limited { stream, .. } = &d.ev else {
         return None;
     };
-    let h = holds.iter().find(|h| h.stream == *stream)?;
+    let h = holds.get(stream)?;
     h.sent.map(|s| d.at.max(s + h.period / 2))
 }
 
 /// A pose is being sent: it is the stream's held pose from now on, re-sent one and a half
 /// periods after its due time unless the next one comes first.
-fn hold_after(holds: &mut [Hold], d: &ScheduledSend) {
+fn hold_after(holds: &mut Holds, d: &ScheduledSend) {
     if let OutEvent::Limited { stream, .. } = &d.ev {
-        if let Some(h) = holds.iter_mut().find(|h| h.stream == *stream) {
+        if let Some(h) = holds.get_mut(stream) {
             let mut ev = d.ev.clone();
             if let OutEvent::Limited { arrived, .. } = &mut ev {
                 // A re-send is not a pose becoming ready: no latency sample.
@@ -95,9 +98,9 @@ fn hold_after(holds: &mut [Hold], d: &ScheduledSend) {
 }
 
 /// A stream's pose went out at `at`.
-fn mark_sent(holds: &mut [Hold], ev: &OutEvent, at: Instant) {
+fn mark_sent(holds: &mut Holds, ev: &OutEvent, at: Instant) {
     if let OutEvent::Limited { stream, .. } = ev {
-        if let Some(h) = holds.iter_mut().find(|h| h.stream == *stream) {
+        if let Some(h) = holds.get_mut(stream) {
             h.sent = Some(at);
         }
     }
@@ -156,7 +159,7 @@ pub(crate) fn vmc_sender(
     let mut warned = false;
     // Every-frame mode: each stream's last pose, re-sent at its rate while nothing new is
     // due (a performer who stops or stalls stays on screen until the stream ends).
-    let mut holds: Vec<Hold> = Vec::new();
+    let mut holds = Holds::new();
     while open || !heap.is_empty() {
         // Sleep to SPIN_AHEAD before the next due send, then spin the rest (while the
         // budget lasts).
@@ -185,8 +188,9 @@ pub(crate) fn vmc_sender(
             mark_sent(&mut holds, &d.ev, Instant::now());
             w.queue(d, bundle_bytes);
         }
-        if open {
-            for h in holds.iter_mut().filter(|h| h.next <= now) {
+        // (Only every-frame mode holds poses to re-send.)
+        if open && mode == SendMode::EveryFrame {
+            for h in holds.values_mut().filter(|h| h.next <= now) {
                 if let Some(ev) = h.last.clone() {
                     h.sent = Some(now);
                     seq += 1;
@@ -200,11 +204,15 @@ pub(crate) fn vmc_sender(
         if !open {
             continue;
         }
-        let hold_at = holds
-            .iter()
-            .filter(|h| h.last.is_some())
-            .map(|h| h.next)
-            .min();
+        let hold_at = (mode == SendMode::EveryFrame)
+            .then(|| {
+                holds
+                    .values()
+                    .filter(|h| h.last.is_some())
+                    .map(|h| h.next)
+                    .min()
+            })
+            .flatten();
         let next_at = match (heap.peek().map(|d| d.at), hold_at) {
             (Some(a), Some(b)) => Some(a.min(b)),
             (a, b) => a.or(b),
@@ -241,14 +249,15 @@ pub(crate) fn vmc_sender(
             OutEvent::StreamStart {
                 stream, frame_time, ..
             } => {
-                holds.retain(|h| h.stream != *stream);
-                holds.push(Hold {
-                    stream: stream.clone(),
-                    period: Duration::from_secs_f64(frame_time.clamp(1e-3, 1.0)),
-                    last: None,
-                    next: Instant::now(),
-                    sent: None,
-                });
+                holds.insert(
+                    stream.clone(),
+                    Hold {
+                        period: Duration::from_secs_f64(frame_time.clamp(1e-3, 1.0)),
+                        last: None,
+                        next: Instant::now(),
+                        sent: None,
+                    },
+                );
                 playing.push(stream.clone());
                 if playing.len() > 1 && !warned {
                     warned = true;
@@ -261,7 +270,7 @@ pub(crate) fn vmc_sender(
                 continue;
             }
             OutEvent::StreamEnd { stream, .. } => {
-                holds.retain(|h| h.stream != *stream);
+                holds.remove(stream);
                 playing.retain(|s| s != stream);
                 continue;
             }
@@ -318,10 +327,8 @@ pub(crate) fn set_timer_slack_ns(ns: u64) {
 pub(crate) struct VmcWriter {
     enc: vmc::Encoder,
     start: Instant,
-    /// The skeleton `names` was filled from (so names are copied once per stream, not per
-    /// frame).
-    skeleton: Option<Arc<Skeleton>>,
-    names: Vec<String>,
+    /// The pose being encoded (reused: nothing is allocated per send).
+    pose: Pose,
     pos: Vec<Vec3>,
     rot: Vec<Quat>,
     /// Datagrams encoded since the last flush.
@@ -337,8 +344,7 @@ impl VmcWriter {
         VmcWriter {
             enc: vmc::Encoder::default(),
             start: Instant::now(),
-            skeleton: None,
-            names: Vec::new(),
+            pose: Pose::default(),
             pos: Vec::new(),
             rot: Vec::new(),
             batch: SendBatch::default(),
@@ -357,17 +363,11 @@ impl VmcWriter {
                 arrived,
                 ..
             } => {
-                let pose = skeleton.pose(&values);
-                if !self
-                    .skeleton
-                    .as_ref()
-                    .is_some_and(|s| Arc::ptr_eq(s, &skeleton))
-                {
-                    self.names.clear();
-                    self.names
-                        .extend(skeleton.joints.iter().map(|j| j.name.clone()));
-                    self.skeleton = Some(skeleton);
-                }
+                // The joints' names are read from the skeleton as they are written: with
+                // many streams each send is another stream's skeleton, and copying its names
+                // out was a string allocation a joint.
+                skeleton.pose_into(&values, &mut self.pose);
+                let pose = &self.pose;
                 self.pos.clear();
                 self.rot.clear();
                 self.pos
@@ -375,8 +375,10 @@ impl VmcWriter {
                 self.rot.extend(pose.rotations.iter().map(|q| q.as_quat()));
                 let ts = self.start.elapsed().as_secs_f32();
                 let batch = &mut self.batch;
-                self.enc.encode(
-                    &self.names,
+                let joints = &skeleton.joints;
+                self.enc.encode_named(
+                    joints.len(),
+                    &|i| &joints[i].name,
                     &self.pos,
                     &self.rot,
                     ts,
