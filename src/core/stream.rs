@@ -402,6 +402,12 @@ impl StreamCore {
         self.pipeline.prefetch();
     }
 
+    /// Whether the skeleton has the live VMC layout (frames are read by
+    /// [`Skeleton::pose_into_vmc`]).
+    pub fn vmc_layout(&self) -> bool {
+        self.vmc_layout
+    }
+
     /// Feeds the next frame's channel values.
     pub fn push(&mut self, values: &[f64]) -> &mut Step {
         self.step.events.clear();

@@ -43,6 +43,9 @@ pub enum OutEvent {
         values: Arc<[f64]>,
         changed: bool,
         skeleton: Arc<Skeleton>,
+        /// The skeleton has the live VMC layout ([`Skeleton::is_vmc_layout`], known to the
+        /// stream once): its values read as poses without looking at the joints' channels.
+        vmc_layout: bool,
         /// Arrival of the datagram that completed this frame (`None` for the end-of-stream
         /// flush, which is not live).
         arrived: Option<Instant>,

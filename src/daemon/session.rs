@@ -554,6 +554,7 @@ pub(crate) fn emit(s: &mut Stream, t: StepEvents, arrived: Option<Instant>, bus:
             values,
             changed,
             skeleton: s.skeleton.clone(),
+            vmc_layout: s.core.as_ref().is_some_and(StreamCore::vmc_layout),
             arrived,
             due,
             due_grid: at(grid_t),

@@ -360,13 +360,18 @@ impl VmcWriter {
             OutEvent::Limited {
                 values,
                 skeleton,
+                vmc_layout,
                 arrived,
                 ..
             } => {
                 // The joints' names are read from the skeleton as they are written: with
                 // many streams each send is another stream's skeleton, and copying its names
                 // out was a string allocation a joint.
-                skeleton.pose_into(&values, &mut self.pose);
+                if vmc_layout {
+                    skeleton.pose_into_vmc(&values, &mut self.pose);
+                } else {
+                    skeleton.pose_into(&values, &mut self.pose);
+                }
                 let pose = &self.pose;
                 self.pos.clear();
                 self.rot.clear();
