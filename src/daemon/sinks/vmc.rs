@@ -56,7 +56,6 @@ impl SpinBudget {
     }
 }
 
-/// One send waiting for its time.
 /// Each stream's [`Hold`], by stream id (a send looks its stream up twice: with a thousand
 /// streams a list searched by comparing ids was most of this thread's time).
 type Holds = std::collections::HashMap<Arc<str>, Hold>;
@@ -106,6 +105,7 @@ fn mark_sent(holds: &mut Holds, ev: &OutEvent, at: Instant) {
     }
 }
 
+/// One send waiting for its time.
 pub(crate) struct ScheduledSend {
     at: Instant,
     seq: u64,
