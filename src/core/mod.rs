@@ -74,6 +74,26 @@ pub fn prefetch_ends<T>(q: &std::collections::VecDeque<T>) {
     }
 }
 
+/// The unit tests' random numbers: xorshift64 (13, 7, 17), the same sequence for a seed on
+/// every run and machine.
+#[cfg(test)]
+pub(crate) struct XorShift(pub u64);
+
+#[cfg(test)]
+impl XorShift {
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        self.0
+    }
+
+    /// Uniform in [0, 1), 53 bits.
+    pub fn unit(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
 #[cfg(test)]
 mod tests {
     /// A hint on any slice — empty, shorter than a line, not line-aligned, of any element

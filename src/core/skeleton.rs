@@ -591,13 +591,8 @@ mod tests {
 
     #[test]
     fn sin_cos_matches_libm() {
-        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
-        let mut rnd = || {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            (seed >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut rng = crate::core::XorShift(0x9e37_79b9_7f4a_7c15);
+        let mut rnd = || rng.unit();
         let ulp = |a: f64, b: f64| (a - b).abs() / f64::EPSILON / b.abs().max(f64::MIN_POSITIVE);
         let mut worst: f64 = 0.0;
         for i in 0..400_000 {
@@ -642,13 +637,8 @@ mod tests {
     #[test]
     fn atan2_nonneg_matches_libm() {
         let mut worst: f64 = 0.0;
-        let mut seed = 0x2545_f491_4f6c_dd1du64;
-        let mut rnd = || {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            (seed >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut rng = crate::core::XorShift(0x2545_f491_4f6c_dd1d);
+        let mut rnd = || rng.unit();
         for i in 0..200_000 {
             // Magnitudes from 1e-12 to 1e3: the tiny per-frame angles included.
             let y = rnd() * 10f64.powf(rnd() * 15.0 - 12.0);

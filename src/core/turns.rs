@@ -222,13 +222,8 @@ mod tests {
     /// infinity, zero quaternions; every length 0–13 (the tail after the groups of four).
     #[test]
     fn four_at_a_time_is_the_scalar_turn_bit_for_bit() {
-        let mut seed = 0x2545_f491_4f6c_dd1du64;
-        let mut rnd = || {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            (seed >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
-        };
+        let mut rng = crate::core::XorShift(0x2545_f491_4f6c_dd1d);
+        let mut rnd = || rng.unit() * 2.0 - 1.0;
         let mut a = Vec::new();
         let mut b = Vec::new();
         for k in 0..4000 {

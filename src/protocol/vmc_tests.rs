@@ -33,13 +33,8 @@ fn a_bone_name_beyond_the_limit_is_malformed() {
 /// sender's are) are kept bit for bit, positions too; one visibly off unit is normalised.
 #[test]
 fn received_transforms_are_kept_bit_for_bit() {
-    let mut seed = 0x9e37_79b9_7f4a_7c15u64;
-    let mut next = || {
-        seed ^= seed << 13;
-        seed ^= seed >> 7;
-        seed ^= seed << 17;
-        (seed >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
-    };
+    let mut rng = crate::core::XorShift(0x9e37_79b9_7f4a_7c15);
+    let mut next = || rng.unit() * 2.0 - 1.0;
     let (mut kept, mut would_move) = (0, 0);
     for _ in 0..2000 {
         let q = glam::DQuat::from_xyzw(next(), next(), next(), next()).normalize();
@@ -76,13 +71,8 @@ fn received_transforms_are_kept_bit_for_bit() {
 /// those rates exactly; the sender's own times win over arrivals; a stall is not a rate.
 #[test]
 fn frame_rate_from_jittered_arrivals_and_sender_times() {
-    let mut seed = 0x1234_5678_9abc_def0u64;
-    let mut jitter = || {
-        seed ^= seed << 13;
-        seed ^= seed >> 7;
-        seed ^= seed << 17;
-        ((seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 0.004
-    };
+    let mut rng = crate::core::XorShift(0x1234_5678_9abc_def0);
+    let mut jitter = || (rng.unit() - 0.5) * 0.004;
     for fps in [30.0, 100.0, 120.0] {
         let mut t: Vec<f64> = (0..24).map(|k| k as f64 / fps + jitter()).collect();
         t[10] += 0.006;
@@ -160,13 +150,8 @@ fn the_transform_check_is_unchanged() {
         f32::NEG_INFINITY,
         std::f32::consts::FRAC_1_SQRT_2,
     ];
-    let mut seed = 0x853c_49e6_748f_ea9bu64;
-    let mut next = || {
-        seed ^= seed << 13;
-        seed ^= seed >> 7;
-        seed ^= seed << 17;
-        seed
-    };
+    let mut rng = crate::core::XorShift(0x853c_49e6_748f_ea9b);
+    let mut next = || rng.next_u64();
     let (mut some, mut none) = (0, 0);
     for _ in 0..200_000 {
         let mut f = [0f32; 7];
@@ -206,13 +191,8 @@ fn the_transform_check_is_unchanged() {
 #[test]
 fn the_expected_bone_fast_path_is_the_general_path() {
     use rosc::{OscBundle, OscMessage, OscPacket, OscTime, OscType};
-    let mut seed = 0x2545_f491_4f6c_dd1du64;
-    let mut rnd = move |n: usize| {
-        seed ^= seed << 13;
-        seed ^= seed >> 7;
-        seed ^= seed << 17;
-        (seed % n.max(1) as u64) as usize
-    };
+    let mut rng = crate::core::XorShift(0x2545_f491_4f6c_dd1d);
+    let mut rnd = move |n: usize| (rng.next_u64() % n.max(1) as u64) as usize;
     // Names of every padding length (1 to 8 bytes and longer).
     let names: Vec<String> = (0..14)
         .map(|i| match i % 7 {
