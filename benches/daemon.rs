@@ -140,6 +140,32 @@ fn cpu_s() -> f64 {
         / tick
 }
 
+/// User + system CPU seconds of this process's threads named `name` (their whole lives),
+/// from `/proc/self/task/*/stat`.
+fn threads_cpu_s(name: &str) -> f64 {
+    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
+        return 0.0;
+    };
+    tasks
+        .flatten()
+        .filter_map(|t| std::fs::read_to_string(t.path().join("stat")).ok())
+        .filter(|s| {
+            s.split_once(" (")
+                .is_some_and(|(_, r)| r.starts_with(&format!("{name})")))
+        })
+        .map(|s| {
+            let f: Vec<f64> = s
+                .rsplit(')')
+                .next()
+                .unwrap_or("")
+                .split_whitespace()
+                .filter_map(|x| x.parse().ok())
+                .collect();
+            (f.get(10).copied().unwrap_or(0.0) + f.get(11).copied().unwrap_or(0.0)) / 100.0
+        })
+        .sum()
+}
+
 /// Frames/s through `streams` stream cores of `joints` joints fed in turn (one frame each,
 /// round robin), as the daemon does with many senders: with many streams their state no
 /// longer fits in cache.
@@ -391,7 +417,7 @@ async fn daemon_run(
     pace: Pace,
     send: &str,
     workers: usize,
-) -> (u64, u64, f64, Arc<Counters>, u64, u64, f64) {
+) -> (u64, u64, f64, Arc<Counters>, u64, u64, f64, f64) {
     // The input's worker sockets bound together, as `koma run` binds them.
     let mut group = daemon::workers::group(
         daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap(),
@@ -464,10 +490,12 @@ async fn daemon_run(
     }
     let rss1 = status_kb("VmRSS:");
     let cpu = cpu_s() - cpu0;
+    // The VMC sender thread's share of `cpu` (it lives for this run only).
+    let out_cpu = threads_cpu_s("koma-vmc-out");
     token.cancel();
     let c = d.await.unwrap().unwrap();
     let frames_in = c.frames_in.load(Relaxed);
-    (sent, frames_in, cpu, c, rss0, rss1, load_cpu)
+    (sent, frames_in, cpu, c, rss0, rss1, load_cpu, out_cpu)
 }
 
 /// The same N-sender load against the Python peer (python-osc + numpy); returns (sent,
@@ -692,13 +720,14 @@ fn main() {
         .map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect())
         .unwrap_or(vec![1, 100, 300, 1000, 2000]);
     println!(
-        "   {:>5} {:>9} {:>9} {:>7} {:>8} {:>10} {:>8} {:>13} {:>10} {:>10} {:>10} {:>10} {:>10} {:>11}  µs/frame: decode pipeline out",
+        "   {:>5} {:>9} {:>9} {:>7} {:>8} {:>10} {:>8} {:>8} {:>13} {:>10} {:>10} {:>10} {:>10} {:>10} {:>11}  µs/frame: decode pipeline out",
         "N",
         "sent",
         "frames in",
         "lost %",
         "kdropped",
         "koma CPU",
+        "out CPU",
         "load CPU",
         "CPU/stream",
         "lat p50",
@@ -711,7 +740,7 @@ fn main() {
     let us = |v: &std::sync::atomic::AtomicU64| v.load(Relaxed) as f64 * 1e-3;
     let row = |label: String, n: usize, pace: Pace, send: &str| {
         let secs = bench_secs();
-        let (sent, got, cpu, c, rss0, rss1, load_cpu) =
+        let (sent, got, cpu, c, rss0, rss1, load_cpu, out_cpu) =
             rt.block_on(daemon_run(n, secs, pace, send, bench_workers()));
         let lost = sent.saturating_sub(got) as f64 / sent.max(1) as f64 * 100.0;
         let q = |p: f64| {
@@ -723,9 +752,10 @@ fn main() {
                 .map_or("-".to_string(), |u| format!("<{u}µs"))
         };
         println!(
-            "   {label:>5} {sent:>9} {got:>9} {lost:>6.2}% {:>8} {:>6.1} % {:>6.1} % {:>8.3} ms/s {:>10} {:>10} {:>10} {:>10} {:>10} {:>7} KiB {:>6.1} {:>6.1} {:>6.1}",
+            "   {label:>5} {sent:>9} {got:>9} {lost:>6.2}% {:>8} {:>6.1} % {:>6.1} % {:>6.1} % {:>8.3} ms/s {:>10} {:>10} {:>10} {:>10} {:>10} {:>7} KiB {:>6.1} {:>6.1} {:>6.1}",
             c.kernel_dropped.load(Relaxed),
             cpu / secs * 100.0,
+            out_cpu / secs * 100.0,
             load_cpu / secs * 100.0,
             cpu * 1000.0 / secs / n as f64,
             q(0.5),
@@ -762,22 +792,23 @@ fn main() {
     if let Some(h) = held {
         println!("   largest N held with zero loss: {h} (target: 1000)");
     }
-    println!("   (kdropped = koma's `kernel_dropped`, the datagrams the kernel dropped at koma's sockets; koma CPU = this process — daemon and the receiver — in % of one core; load CPU = the load generator's process (on loopback its sends also do the kernel's receive work up to koma's socket queues; koma CPU + load CPU near 200 % = both cores of this machine taken); lat = koma's own time from a pose ready (arrived and due) to sent; send± = send time against the ideal grid; VMC out sends each new drawing (`send = \"change\"`) except e = every frame (the shipped default); * = all senders in the same instant, so N poses fall due at once; sent below N × 500 means the one-thread load generator fell behind)");
+    println!("   (kdropped = koma's `kernel_dropped`, the datagrams the kernel dropped at koma's sockets; koma CPU = this process — daemon and the receiver — in % of one core; out CPU = koma's VMC sender thread, part of koma CPU; load CPU = the load generator's process (on loopback its sends also do the kernel's receive work up to koma's socket queues; koma CPU + load CPU near 200 % = both cores of this machine taken); lat = koma's own time from a pose ready (arrived and due) to sent; send± = send time against the ideal grid; VMC out sends each new drawing (`send = \"change\"`) except e = every frame (the shipped default); * = all senders in the same instant, so N poses fall due at once; sent below N × 500 means the one-thread load generator fell behind)");
     if std::env::var("KOMA_BENCH_ONLY").is_ok_and(|v| v == "rows") {
         return;
     }
     // Saturation: senders as fast as they go.
-    let (sent, got, cpu, c, _, _, load_cpu) =
+    let (sent, got, cpu, c, _, _, load_cpu, out_cpu) =
         rt.block_on(daemon_run(100, 3.0, Pace::Blast, "change", bench_workers()));
     let ns = |v: &std::sync::atomic::AtomicU64| v.load(Relaxed) as f64 * 1e-9;
     let (input, pipe, out) = (ns(&c.input_ns), ns(&c.pipeline_ns), ns(&c.vmc_out_ns));
     let koma_rate = got as f64 / 3.0;
     let per_cpu = got as f64 / cpu.max(1e-9);
     println!(
-        "   saturation (100 senders blasting, 3 s): sent {:.0}/s, koma took {koma_rate:.0} frames/s ({:.1} % of sent) on {:.0} % CPU = {per_cpu:.0} frames per CPU-second (the load generator: {:.0} % CPU)",
+        "   saturation (100 senders blasting, 3 s): sent {:.0}/s, koma took {koma_rate:.0} frames/s ({:.1} % of sent) on {:.0} % CPU (its VMC sender thread {:.0} %) = {per_cpu:.0} frames per CPU-second (the load generator: {:.0} % CPU)",
         sent as f64 / 3.0,
         got as f64 / sent.max(1) as f64 * 100.0,
         cpu / 3.0 * 100.0,
+        out_cpu / 3.0 * 100.0,
         load_cpu / 3.0 * 100.0
     );
     println!(
@@ -788,7 +819,7 @@ fn main() {
         out / got.max(1) as f64 * 1e6,
     );
     if bench_workers() != 1 {
-        let (s1, g1, cpu1, _, _, _, _) =
+        let (s1, g1, cpu1, _, _, _, _, _) =
             rt.block_on(daemon_run(100, 3.0, Pace::Blast, "change", 1));
         println!(
             "   the same with one input worker: sent {:.0}/s, koma took {:.0} frames/s on {:.0} % CPU",

@@ -13,6 +13,7 @@ use tokio::sync::mpsc;
 
 use crate::core::skeleton::Skeleton;
 use crate::core::timing::DrawingKind;
+use crate::daemon::doorbell::{Needed, Ringer};
 use crate::daemon::metrics::Counters;
 
 /// What inputs hand to outputs.
@@ -146,6 +147,30 @@ impl OutHandle {
 pub(crate) enum OutTx {
     Async(mpsc::Sender<OutEvent>),
     Thread(crossbeam_channel::Sender<OutEvent>),
+    /// A thread that sleeps to deadlines of its own: woken only for an event it needs
+    /// before it would wake anyway ([`crate::daemon::doorbell`]). `sync_passthrough`: its
+    /// pass-through goes at its due time (else at once).
+    Rung {
+        tx: crossbeam_channel::Sender<OutEvent>,
+        ringer: Ringer,
+        sync_passthrough: bool,
+    },
+}
+
+/// When an output thread needs to see `ev` (a pose at its due time: the grid frame's in
+/// `send = "change"` mode, the source frame's otherwise — the earlier of the two, so either
+/// mode is woken in time).
+fn needed(ev: &OutEvent, sync_passthrough: bool) -> Needed {
+    match ev {
+        OutEvent::Limited { due, due_grid, .. } => match (due, due_grid) {
+            (Some(a), Some(b)) => Needed::At(*a.min(b)),
+            (Some(a), None) | (None, Some(a)) => Needed::At(*a),
+            (None, None) => Needed::Now,
+        },
+        OutEvent::Passthrough { due, .. } if sync_passthrough => Needed::At(*due),
+        OutEvent::Passthrough { .. } => Needed::Now,
+        _ => Needed::Later,
+    }
 }
 
 /// The bus as a session sees it: send an event to whoever wants it, and the counters.
@@ -256,16 +281,17 @@ pub(crate) fn send_out(outs: &[OutHandle], counters: &Counters, ev: OutEvent) {
                     }
                 }
             }
-            OutTx::Thread(tx) => {
-                let cap = tx.capacity().unwrap_or(usize::MAX);
-                if !lifecycle && tx.len() + o.reserve >= cap {
-                    false
-                } else {
-                    !matches!(
-                        tx.try_send(ev.clone()),
-                        Err(crossbeam_channel::TrySendError::Full(_))
-                    )
+            OutTx::Thread(tx) => try_send_thread(tx, o.reserve, lifecycle, &ev),
+            OutTx::Rung {
+                tx,
+                ringer,
+                sync_passthrough,
+            } => {
+                let ok = try_send_thread(tx, o.reserve, lifecycle, &ev);
+                if ok {
+                    ringer.0.queued(needed(&ev, *sync_passthrough));
                 }
+                ok
             }
         };
         if !ok {
@@ -274,6 +300,25 @@ pub(crate) fn send_out(outs: &[OutHandle], counters: &Counters, ev: OutEvent) {
                 counters.lifecycle_dropped.fetch_add(1, Relaxed);
             }
         }
+    }
+}
+
+/// Queues `ev` on a thread's channel, keeping `reserve` slots for stream starts and ends;
+/// false when it is full (a closed channel takes everything: its thread is gone).
+fn try_send_thread(
+    tx: &crossbeam_channel::Sender<OutEvent>,
+    reserve: usize,
+    lifecycle: bool,
+    ev: &OutEvent,
+) -> bool {
+    let cap = tx.capacity().unwrap_or(usize::MAX);
+    if !lifecycle && tx.len() + reserve >= cap {
+        false
+    } else {
+        !matches!(
+            tx.try_send(ev.clone()),
+            Err(crossbeam_channel::TrySendError::Full(_))
+        )
     }
 }
 

@@ -28,6 +28,7 @@ pub mod batch_io;
 pub mod bus;
 pub mod config;
 pub mod control;
+pub(crate) mod doorbell;
 pub mod input;
 pub mod metrics;
 #[doc(hidden)]
@@ -178,18 +179,25 @@ pub async fn run_with(
                 let (tx, rx) = crossbeam_channel::bounded(cap);
                 let sock = std::net::UdpSocket::bind(local_for(target))?;
                 let c = counters.clone();
+                let bell = doorbell::Doorbell::new(sinks::vmc::SPIN_AHEAD);
+                let b = bell.clone();
                 threads.push(
                     std::thread::Builder::new()
                         .name("koma-vmc-out".into())
                         .spawn(move || {
-                            vmc_sender(rx, sock, target, bundle_bytes, send, passthrough, c)
+                            vmc_sender(rx, &b, sock, target, bundle_bytes, send, passthrough, c)
                         })?,
                 );
+                let tx = OutTx::Rung {
+                    tx,
+                    ringer: doorbell::Ringer(bell),
+                    sync_passthrough: passthrough == Passthrough::Sync,
+                };
                 outs.push(OutHandle {
                     poses: true,
                     changes_only: send == SendMode::Change,
                     passthrough: passthrough != Passthrough::Off,
-                    ..OutHandle::new(OutTx::Thread(tx), reserve)
+                    ..OutHandle::new(tx, reserve)
                 });
             }
             Sink::Events { target } => {

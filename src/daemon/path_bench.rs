@@ -31,7 +31,20 @@ impl InputPath {
         let out = OutHandle {
             poses: true,
             changes_only: send_change,
-            ..OutHandle::new(OutTx::Thread(tx), 2 * cfg.limits.max_streams)
+            ..OutHandle::new(
+                // As `koma run` queues for its VMC sender (the bench drains the queue itself:
+                // nothing waits on the bell).
+                OutTx::Rung {
+                    tx,
+                    ringer: crate::daemon::doorbell::Ringer(
+                        crate::daemon::doorbell::Doorbell::new(
+                            crate::daemon::sinks::vmc::SPIN_AHEAD,
+                        ),
+                    ),
+                    sync_passthrough: true,
+                },
+                2 * cfg.limits.max_streams,
+            )
         };
         let task = InputTask::new(
             Input {

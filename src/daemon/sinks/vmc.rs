@@ -13,6 +13,7 @@ use crate::core::skeleton::Pose;
 use crate::daemon::batch_io::SendBatch;
 use crate::daemon::bus::OutEvent;
 use crate::daemon::config::{Passthrough, SendMode};
+use crate::daemon::doorbell::Doorbell;
 use crate::daemon::metrics::Counters;
 use crate::protocol::vmc;
 
@@ -133,11 +134,14 @@ impl Ord for ScheduledSend {
 /// The VMC output's own thread. Poses are released at their due time (decided a little ahead
 /// by the pipeline) from a heap ordered by due time, so streams interleave correctly. It
 /// keeps time itself rather than on tokio's timer, which ticks in whole milliseconds: it
-/// sleeps in the channel's `recv_deadline` (a futex wait to the nanosecond) with the
-/// thread's timer slack cut from the default 50 µs, and sends on a blocking socket: every
-/// datagram due at one wake-up (all streams' poses) in one `sendmmsg`.
+/// sleeps on its [`Doorbell`] (a futex wait to the nanosecond, woken early only for an event
+/// due before it would wake anyway) with the thread's timer slack cut from the default
+/// 50 µs, and sends on a blocking socket: every datagram due at one wake-up (all streams'
+/// poses) in one `sendmmsg`. Each wake-up takes everything queued first, in queue order.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn vmc_sender(
     rx: crossbeam_channel::Receiver<OutEvent>,
+    bell: &Doorbell,
     sock: std::net::UdpSocket,
     target: SocketAddr,
     bundle_bytes: usize,
@@ -145,25 +149,37 @@ pub(crate) fn vmc_sender(
     passthrough: Passthrough,
     counters: Arc<Counters>,
 ) {
-    use crossbeam_channel::RecvTimeoutError;
+    use crossbeam_channel::TryRecvError;
+    bell.attach();
     set_timer_slack_ns(1_000);
     let class = raise_priority();
     tracing::debug!(target = %target, priority = class, "VMC sender thread");
     let mut w = VmcWriter::new();
-    let mut heap = std::collections::BinaryHeap::<ScheduledSend>::new();
-    let mut seq = 0u64;
+    let mut q = Schedule {
+        heap: std::collections::BinaryHeap::new(),
+        seq: 0,
+        holds: Holds::new(),
+        playing: Vec::new(),
+        warned: false,
+        mode,
+        passthrough,
+        target,
+    };
     let mut open = true;
     let mut spin = SpinBudget::new();
-    // A VMC marionette expects one performer: say so once if more than one plays here.
-    let mut playing: Vec<Arc<str>> = Vec::new();
-    let mut warned = false;
-    // Every-frame mode: each stream's last pose, re-sent at its rate while nothing new is
-    // due (a performer who stops or stalls stays on screen until the stream ends).
-    let mut holds = Holds::new();
-    while open || !heap.is_empty() {
-        // Sleep to SPIN_AHEAD before the next due send, then spin the rest (while the
-        // budget lasts).
-        if let Some(at) = heap.peek().map(|d| d.at) {
+    while open || !q.heap.is_empty() {
+        // Everything queued since the last wake-up, in order (a stream's end after its
+        // poses), before anything is sent.
+        while open {
+            match rx.try_recv() {
+                Ok(ev) => q.take(ev),
+                Err(TryRecvError::Empty) => break,
+                Err(TryRecvError::Disconnected) => open = false,
+            }
+        }
+        // Woken up to SPIN_AHEAD before the next due send: spin the rest (while the budget
+        // lasts).
+        if let Some(at) = q.heap.peek().map(|d| d.at) {
             let now = Instant::now();
             if open && at > now && at - now <= SPIN_AHEAD && spin.take(now, at - now) {
                 while Instant::now() < at {
@@ -173,19 +189,20 @@ pub(crate) fn vmc_sender(
         }
         let now = Instant::now();
         // Everything due now is encoded into one batch and leaves in one `sendmmsg`.
-        while heap.peek().is_some_and(|d| d.at <= now || !open) {
-            let mut d = heap.pop().expect("peeked");
+        let holds = &mut q.holds;
+        while q.heap.peek().is_some_and(|d| d.at <= now || !open) {
+            let mut d = q.heap.pop().expect("peeked");
             // Never two poses of one stream within half a period: after a late wake-up the
             // poses due meanwhile go out half a period apart, catching up.
-            if let Some(at) = paced_at(&holds, &d).filter(|&at| open && at > now) {
+            if let Some(at) = paced_at(holds, &d).filter(|&at| open && at > now) {
                 d.at = at;
-                heap.push(d);
+                q.heap.push(d);
                 continue;
             }
             if mode == SendMode::EveryFrame {
-                hold_after(&mut holds, &d);
+                hold_after(holds, &d);
             }
-            mark_sent(&mut holds, &d.ev, Instant::now());
+            mark_sent(holds, &d.ev, Instant::now());
             w.queue(d, bundle_bytes);
         }
         // (Only every-frame mode holds poses to re-send.)
@@ -193,8 +210,15 @@ pub(crate) fn vmc_sender(
             for h in holds.values_mut().filter(|h| h.next <= now) {
                 if let Some(ev) = h.last.clone() {
                     h.sent = Some(now);
-                    seq += 1;
-                    w.queue(ScheduledSend { at: now, seq, ev }, bundle_bytes);
+                    q.seq += 1;
+                    w.queue(
+                        ScheduledSend {
+                            at: now,
+                            seq: q.seq,
+                            ev,
+                        },
+                        bundle_bytes,
+                    );
                     counters.vmc_held_resends.fetch_add(1, Relaxed);
                 }
                 h.next = now + h.period;
@@ -206,30 +230,44 @@ pub(crate) fn vmc_sender(
         }
         let hold_at = (mode == SendMode::EveryFrame)
             .then(|| {
-                holds
+                q.holds
                     .values()
                     .filter(|h| h.last.is_some())
                     .map(|h| h.next)
                     .min()
             })
             .flatten();
-        let next_at = match (heap.peek().map(|d| d.at), hold_at) {
+        let next_at = match (q.heap.peek().map(|d| d.at), hold_at) {
             (Some(a), Some(b)) => Some(a.min(b)),
             (a, b) => a.or(b),
         };
-        let got = match next_at {
-            Some(at) if spin.can() => rx.recv_deadline(at.checked_sub(SPIN_AHEAD).unwrap_or(at)),
-            Some(at) => rx.recv_deadline(at),
-            None => rx.recv().map_err(|_| RecvTimeoutError::Disconnected),
+        let wake = match next_at {
+            Some(at) if spin.can() => Some(at.checked_sub(SPIN_AHEAD).unwrap_or(at)),
+            at => at,
         };
-        let ev = match got {
-            Ok(ev) => ev,
-            Err(RecvTimeoutError::Timeout) => continue,
-            Err(RecvTimeoutError::Disconnected) => {
-                open = false;
-                continue;
-            }
-        };
+        bell.wait(wake, || !rx.is_empty());
+    }
+}
+
+/// The sender's queue of sends and what it knows of the streams.
+struct Schedule {
+    heap: std::collections::BinaryHeap<ScheduledSend>,
+    seq: u64,
+    /// Every-frame mode: each stream's last pose, re-sent at its rate while nothing new is
+    /// due (a performer who stops or stalls stays on screen until the stream ends).
+    holds: Holds,
+    /// A VMC marionette expects one performer: said once if more than one plays here.
+    playing: Vec<Arc<str>>,
+    warned: bool,
+    mode: SendMode,
+    passthrough: Passthrough,
+    target: SocketAddr,
+}
+
+impl Schedule {
+    /// Takes one queued event: a send into the heap at its time, a stream's start or end
+    /// into the bookkeeping.
+    fn take(&mut self, ev: OutEvent) {
         let at = match &ev {
             OutEvent::Limited {
                 changed,
@@ -238,8 +276,8 @@ pub(crate) fn vmc_sender(
                 ..
             } => {
                 // (In change mode `send_out` queues changed poses only.)
-                debug_assert!(mode != SendMode::Change || *changed);
-                let d = if mode == SendMode::Change {
+                debug_assert!(self.mode != SendMode::Change || *changed);
+                let d = if self.mode == SendMode::Change {
                     *due_grid
                 } else {
                     *due
@@ -249,7 +287,7 @@ pub(crate) fn vmc_sender(
             OutEvent::StreamStart {
                 stream, frame_time, ..
             } => {
-                holds.insert(
+                self.holds.insert(
                     stream.clone(),
                     Hold {
                         period: Duration::from_secs_f64(frame_time.clamp(1e-3, 1.0)),
@@ -258,30 +296,34 @@ pub(crate) fn vmc_sender(
                         sent: None,
                     },
                 );
-                playing.push(stream.clone());
-                if playing.len() > 1 && !warned {
-                    warned = true;
+                self.playing.push(stream.clone());
+                if self.playing.len() > 1 && !self.warned {
+                    self.warned = true;
                     tracing::warn!(
-                        %target,
-                        streams = ?playing,
+                        target = %self.target,
+                        streams = ?self.playing,
                         "a VMC output receives more than one performer (their poses interleave); route one input to it with `from`"
                     );
                 }
-                continue;
+                return;
             }
             OutEvent::StreamEnd { stream, .. } => {
-                holds.remove(stream);
-                playing.retain(|s| s != stream);
-                continue;
+                self.holds.remove(stream);
+                self.playing.retain(|s| s != stream);
+                return;
             }
-            OutEvent::Passthrough { due, .. } => match passthrough {
+            OutEvent::Passthrough { due, .. } => match self.passthrough {
                 Passthrough::Sync => *due,
                 _ => Instant::now(),
             },
-            _ => continue,
+            _ => return,
         };
-        seq += 1;
-        heap.push(ScheduledSend { at, seq, ev });
+        self.seq += 1;
+        self.heap.push(ScheduledSend {
+            at,
+            seq: self.seq,
+            ev,
+        });
     }
 }
 
