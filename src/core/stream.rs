@@ -283,6 +283,17 @@ const SPARE_BUFFERS: usize = 4;
 /// How far before a drawing's grid time its source pose may lie and still be held.
 pub const LOOKBACK_S: f64 = 1.0;
 
+/// What one push writes and reads again within the same push, and never after: lent by the
+/// caller ([`StreamCore::push_with`]), so that the streams one worker handles in turn share
+/// it. With a thousand streams in turn a pose each (56 joints: 3 KB, ~50 cache lines) was
+/// written from cold on every frame; shared, it stays in cache.
+#[derive(Debug, Default)]
+pub struct Scratch {
+    pose: Pose,
+    /// Where a drawing's pose is sampled from the history.
+    sample: SampleScratch,
+}
+
 /// One stream.
 pub struct StreamCore {
     pub skeleton: Skeleton,
@@ -293,8 +304,8 @@ pub struct StreamCore {
     drawings: HeldDrawings,
     grid: Grid,
     limited_next: usize,
-    pose: Pose,
-    scratch: SampleScratch,
+    /// The scratch [`StreamCore::push`] lends itself (callers of `push_with` bring theirs).
+    own: Scratch,
     step: Step,
     finished: bool,
     /// Every joint in the VMC layout: poses are read without a channel walk.
@@ -352,8 +363,7 @@ impl StreamCore {
             skeleton,
             frame_time,
             limited_next: 0,
-            pose: Pose::default(),
-            scratch: SampleScratch::default(),
+            own: Scratch::default(),
             step: Step::default(),
             finished: false,
             vmc_layout: skeleton_vmc,
@@ -392,13 +402,10 @@ impl StreamCore {
     }
 
     /// Brings the state the next [`StreamCore::push`] touches into cache — its pose history
-    /// row, the pose, the speed meter and the joint lanes — so a caller with other work to do
-    /// first (decoding the frame) finds it there (see [`crate::core::prefetch`]).
+    /// row, the speed meter and the joint lanes — so a caller with other work to do first
+    /// (decoding the frame) finds it there (see [`crate::core::prefetch`]).
     pub fn prefetch(&self) {
-        use crate::core::prefetch;
         self.history.prefetch();
-        prefetch(&self.pose.rotations);
-        prefetch(&self.pose.translations);
         self.pipeline.prefetch();
     }
 
@@ -410,18 +417,33 @@ impl StreamCore {
 
     /// Feeds the next frame's channel values.
     pub fn push(&mut self, values: &[f64]) -> &mut Step {
+        let mut own = std::mem::take(&mut self.own);
+        self.feed(values, &mut own);
+        self.own = own;
+        &mut self.step
+    }
+
+    /// [`StreamCore::push`] with the caller's scratch (any, shared by any number of
+    /// streams: what it holds before and after a push means nothing). The same frames give
+    /// the same steps either way.
+    pub fn push_with(&mut self, values: &[f64], scratch: &mut Scratch) -> &mut Step {
+        self.feed(values, scratch);
+        &mut self.step
+    }
+
+    fn feed(&mut self, values: &[f64], scratch: &mut Scratch) {
         self.step.events.clear();
         self.step.limited.clear();
         self.history.push(values);
+        let pose = &mut scratch.pose;
         if self.vmc_layout {
-            self.skeleton.pose_into_vmc(values, &mut self.pose);
+            self.skeleton.pose_into_vmc(values, pose);
         } else {
-            self.skeleton.pose_into(values, &mut self.pose);
+            self.skeleton.pose_into(values, pose);
         }
         self.pipeline
-            .push(&self.skeleton, &self.pose, &mut self.step.events);
-        self.after();
-        &mut self.step
+            .push(&self.skeleton, pose, &mut self.step.events);
+        self.after(&mut scratch.sample);
     }
 
     /// The stream ended: everything left is decided and emitted.
@@ -431,12 +453,14 @@ impl StreamCore {
         if !self.finished {
             self.finished = true;
             self.pipeline.finish(&mut self.step.events);
-            self.after();
+            let mut own = std::mem::take(&mut self.own);
+            self.after(&mut own.sample);
+            self.own = own;
         }
         &mut self.step
     }
 
-    fn after(&mut self) {
+    fn after(&mut self, sample: &mut SampleScratch) {
         let mut vals = Vec::new();
         for d in &self.step.events.drawings {
             values_at(
@@ -445,7 +469,7 @@ impl StreamCore {
                 self.frame_time,
                 d.source_time,
                 &mut vals,
-                &mut self.scratch,
+                sample,
             );
             self.drawings
                 .push(d.part, d.grid_frame, std::mem::take(&mut vals));
@@ -636,5 +660,48 @@ mod tests {
         }
         // Most frames hold the drawing before them (120 fps on a 12 fps grid or slower).
         assert!(held * 10 > m.frames() * 8, "{held} of {} held", m.frames());
+    }
+
+    /// Two streams fed in turn through one shared scratch give, frame by frame, the steps
+    /// each gives alone through its own: what a push leaves in the scratch is never read by
+    /// the next (this fails if any state that outlives a push is moved into the scratch).
+    #[test]
+    fn a_shared_scratch_changes_no_step() {
+        let m = crate::bvh::read_file(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/data/cmu_131_01.bvh"
+        ))
+        .unwrap();
+        let cfg = PipelineConfig {
+            output_delay_s: Some(0.6),
+            ..PipelineConfig::default()
+        };
+        let new = || StreamCore::new(m.skeleton.clone(), m.frame_time, &cfg).unwrap();
+        let (mut alone, mut shared) = ([new(), new()], [new(), new()]);
+        let mut scratch = Scratch::default();
+        // The second stream plays the take backwards: the two poses differ on every frame.
+        let frame = |s: usize, f: usize| m.frame(if s == 0 { f } else { m.frames() - 1 - f });
+        let (mut drawings, mut limited) = (0, 0);
+        for f in 0..m.frames() {
+            for s in 0..2 {
+                let a = alone[s].push(frame(s, f));
+                let (ad, al) = (a.events.drawings.clone(), a.limited.clone());
+                let b = shared[s].push_with(frame(s, f), &mut scratch);
+                assert_eq!(ad, b.events.drawings, "stream {s}, frame {f}");
+                assert_eq!(al, b.limited, "stream {s}, frame {f}");
+                drawings += ad.len();
+                limited += al.len();
+            }
+        }
+        for s in 0..2 {
+            let a = alone[s].finish();
+            let (ad, al) = (a.events.drawings.clone(), a.limited.clone());
+            let b = shared[s].finish();
+            assert_eq!((ad, al), (b.events.drawings.clone(), b.limited.clone()));
+        }
+        assert!(
+            drawings > 20 && limited > m.frames(),
+            "{drawings} drawings, {limited} frames"
+        );
     }
 }

@@ -3,7 +3,7 @@
 //! it without waiting — a full queue drops the event and counts it, so a slow or dead output
 //! never stalls an input.
 
-use std::cell::Cell;
+use std::cell::{Cell, RefCell};
 use std::sync::atomic::{AtomicBool, Ordering::Relaxed};
 use std::sync::Arc;
 use std::time::Instant;
@@ -12,6 +12,7 @@ use bytes::Bytes;
 use tokio::sync::mpsc;
 
 use crate::core::skeleton::Skeleton;
+use crate::core::stream::Scratch;
 use crate::core::timing::DrawingKind;
 use crate::daemon::doorbell::{Needed, Ringer};
 use crate::daemon::metrics::Counters;
@@ -181,6 +182,9 @@ pub(crate) struct Bus {
     /// wake-up ([`Bus::flush`]): the shared atomics are written by every worker, and a cache
     /// line moved between cores for each datagram cost more than the counting.
     pub(crate) local: LocalCounts,
+    /// The stream cores' scratch ([`Scratch`]): one per task, shared by the streams it
+    /// handles in turn.
+    pub(crate) scratch: RefCell<Scratch>,
 }
 
 /// Counts a task keeps to itself between flushes (see [`Bus::local`]).
@@ -212,6 +216,7 @@ impl Bus {
             outs,
             counters,
             local: LocalCounts::default(),
+            scratch: RefCell::default(),
         }
     }
 
@@ -394,6 +399,7 @@ mod tests {
             }]),
             counters: Arc::new(Counters::default()),
             local: LocalCounts::default(),
+            scratch: RefCell::default(),
         };
         let raw = || OutEvent::Raw {
             stream: Arc::from("s"),

@@ -405,7 +405,7 @@ pub(crate) fn push_frame(s: &mut Stream, values: &[f64], arrived: Option<Instant
         .frames_in
         .is_multiple_of(PIPELINE_SAMPLE)
         .then(Instant::now);
-    let taken = take_step(core.push(values));
+    let taken = take_step(core.push_with(values, &mut bus.scratch.borrow_mut()));
     if let Some(t) = timed {
         bus.local
             .pipeline_ns
