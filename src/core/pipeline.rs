@@ -39,8 +39,12 @@ pub use crate::core::parts::{name_matches, PartSpec, Parts, PartsFile, TimingEnt
 pub struct JointKeyer {
     joints: Vec<usize>,
     lanes: Lanes,
-    /// The speeds of the lanes' joints, gathered for one push.
+    /// The speeds of the lanes' joints, gathered for one push (unless `run` says they are
+    /// already one slice of the meter's).
     row: Vec<f64>,
+    /// The lanes' joints when they are consecutive (every bone of a VMC skeleton but its
+    /// root): their speeds go to the lanes straight from the meter, not through `row`.
+    run: Option<std::ops::Range<usize>>,
     meter: SpeedMeter,
     speed_kind: SpeedKind,
     resolved: Resolved,
@@ -66,8 +70,14 @@ impl JointKeyer {
             kind: resolved.filter,
             window_frames: resolved.window_frames,
         };
+        let run = joints
+            .windows(2)
+            .all(|w| w[1] == w[0] + 1)
+            .then(|| joints.first().map(|&a| a..a + joints.len()))
+            .flatten();
         JointKeyer {
             lanes: Lanes::new(spec, resolved.detect, joints.len()),
+            run,
             row: Vec::with_capacity(joints.len()),
             meter: SpeedMeter::new(skeleton, params.speed, frame_time)
                 .with_precision(params.precision),
@@ -90,7 +100,9 @@ impl JointKeyer {
     pub fn prefetch(&self) {
         self.meter.prefetch();
         self.lanes.prefetch();
-        crate::core::prefetch(&self.row);
+        if self.run.is_none() {
+            crate::core::prefetch(&self.row);
+        }
     }
 
     pub fn resolved(&self) -> &Resolved {
@@ -143,15 +155,21 @@ impl JointKeyer {
     /// One row of speeds (the meter's, or zeros) through the lanes; its events go to `out`
     /// lane by lane, in lane order.
     fn feed_speeds(&mut self, zero: bool, out: &mut Vec<JointEvent>) {
-        self.row.clear();
-        if zero {
-            self.row.resize(self.joints.len(), 0.0);
-        } else {
-            let speeds = self.meter.speeds();
-            self.row.extend(self.joints.iter().map(|&j| speeds[j]));
-        }
         let first = out.len();
-        if self.lanes.push(&self.row, &mut self.filtered, out) {
+        let row = match (&self.run, zero) {
+            (Some(r), false) => &self.meter.speeds()[r.clone()],
+            _ => {
+                self.row.clear();
+                if zero {
+                    self.row.resize(self.joints.len(), 0.0);
+                } else {
+                    let speeds = self.meter.speeds();
+                    self.row.extend(self.joints.iter().map(|&j| speeds[j]));
+                }
+                &self.row[..]
+            }
+        };
+        if self.lanes.push(row, &mut self.filtered, out) {
             self.produced += 1;
         }
         self.compensate(&mut out[first..]);
@@ -778,5 +796,46 @@ fn speed_at(q: &VecDeque<f64>, base: usize, idx: usize) -> f64 {
         Some(i) if i < q.len() => q[i],
         Some(_) => q.back().copied().unwrap_or(f64::INFINITY),
         None => q.front().copied().unwrap_or(f64::INFINITY),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Consecutive joints go to the lanes straight from the meter's speeds; the same
+    /// joints gathered one by one (as any other list is) give the same events and filtered
+    /// rows, frame by frame and at the end (fails if the slice is off by one or the
+    /// end-of-stream zero row takes the wrong path).
+    #[test]
+    fn consecutive_joints_are_keyed_as_gathered_ones() {
+        let m = crate::bvh::read_file(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/data/cmu_131_01.bvh"
+        ))
+        .unwrap();
+        let sk = &m.skeleton;
+        let joints: Vec<usize> = (1..sk.joints.len()).collect();
+        let params = KeyParams::default();
+        let mut sliced = JointKeyer::new(sk, m.frame_time, &params, joints.clone());
+        assert_eq!(sliced.run, Some(1..sk.joints.len()));
+        let mut gathered = JointKeyer::new(sk, m.frame_time, &params, joints);
+        gathered.run = None;
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        let mut pose = Pose::default();
+        for f in 0..m.frames() {
+            sk.pose_into(m.frame(f), &mut pose);
+            sliced.push(sk, &pose, &mut a);
+            gathered.push(sk, &pose, &mut b);
+            assert_eq!(sliced.filtered(), gathered.filtered(), "frame {f}");
+        }
+        sliced.finish(&mut a);
+        gathered.finish(&mut b);
+        assert_eq!(sliced.filtered(), gathered.filtered());
+        assert_eq!(a, b);
+        assert!(a.len() > 10, "{} events", a.len());
+        // A list with a gap is gathered.
+        let gap = JointKeyer::new(sk, m.frame_time, &params, vec![1, 2, 4]);
+        assert_eq!(gap.run, None);
     }
 }
