@@ -31,7 +31,10 @@ pub(crate) struct InputTask {
     pub(crate) limits: crate::daemon::config::Limits,
     pub(crate) pcfg: PipelineConfig,
     pub(crate) bus: Bus,
-    pub(crate) streams: HashMap<String, Stream>,
+    /// By id. A VMC stream's key is the same allocation as its entry in [`InputTask::vmc_ids`]
+    /// (its address as text), so finding a datagram's stream reads one cold line for the
+    /// key's text, not two.
+    pub(crate) streams: HashMap<Arc<str>, Stream>,
     /// Streams held by every worker of this input, for admission.
     pub(crate) admission: Arc<Admission>,
     /// This task's index among the input's workers.
@@ -173,7 +176,7 @@ impl InputTask {
                 tokio::task::yield_now().await;
             }
         }
-        let ids: Vec<String> = self.streams.keys().cloned().collect();
+        let ids: Vec<Arc<str>> = self.streams.keys().cloned().collect();
         for id in ids {
             self.end_stream(&id, "shutdown");
         }
@@ -354,8 +357,8 @@ impl InputTask {
     }
 
     fn vmc_datagram(&mut self, bytes: &[u8], from: SocketAddr, now: Instant) {
-        let key = self.vmc_id(from);
-        let key = &*key;
+        let id = self.vmc_id(from);
+        let key = &*id;
         let max_joints = self.limits.max_joints;
         if !self.streams.contains_key(key) {
             if !self.admit(key, from, now) {
@@ -374,7 +377,7 @@ impl InputTask {
                 pcfg.clone(),
                 now,
             );
-            self.insert_stream(key.to_string(), s);
+            self.insert_stream(id.clone(), s);
         }
         let stream = self.streams.get_mut(key).expect("admitted above");
         stream.last_seen = now;
@@ -466,7 +469,7 @@ impl InputTask {
 
     fn expire(&mut self, now: Instant) {
         let timeout = Duration::from_secs_f64(self.limits.idle_timeout_ms / 1000.0);
-        let idle: Vec<String> = self
+        let idle: Vec<Arc<str>> = self
             .streams
             .iter()
             .filter(|(_, s)| now.duration_since(s.last_seen) > timeout)
@@ -493,12 +496,12 @@ impl InputTask {
             .filter_map(|(k, s)| s.last_frame.map(|t| (k, t, s.origin.ip())))
             .filter(|(_, t, _)| now.saturating_duration_since(*t) >= EVICT_AFTER)
             .min_by_key(|(_, t, _)| *t)
-            .map(|(k, t, ip)| (k.clone(), t, ip));
+            .map(|(k, t, ip)| (k.to_string(), t, ip));
         self.admission.publish_stalled(self.worker, stalled);
     }
 
     /// A new stream takes its slot in this worker's table and the input's shared count.
-    fn insert_stream(&mut self, key: String, s: Stream) {
+    fn insert_stream(&mut self, key: Arc<str>, s: Stream) {
         if let Some(old) = self.streams.remove(&key) {
             self.admission.remove(&key, old.origin.ip());
         }
@@ -551,7 +554,7 @@ impl InputTask {
     }
 
     fn control(&mut self, c: ControlCmd) {
-        let ids: Vec<String> = self.streams.keys().cloned().collect();
+        let ids: Vec<Arc<str>> = self.streams.keys().cloned().collect();
         for id in ids {
             let Some(s) = self.streams.get_mut(&id) else {
                 continue;

@@ -111,7 +111,7 @@ impl InputTask {
                 );
                 s.skeleton_changes = changes;
                 start_core(&mut s, sk, frame_time, &self.bus);
-                self.insert_stream(stream.to_string(), s);
+                self.insert_stream(Arc::from(stream), s);
             }
             KomaMsg::Frame {
                 stream,
@@ -181,8 +181,8 @@ impl InputTask {
                     let mut s2 = new_stream(&id, from, kind, self.pcfg.clone(), now);
                     s2.last_frame = Some(now);
                     start_core(&mut s2, sk, ft, &self.bus);
-                    self.insert_stream(id.clone(), s2);
-                    let s = self.streams.get_mut(&id).expect("just inserted");
+                    self.insert_stream(Arc::from(id.as_str()), s2);
+                    let s = self.streams.get_mut(id.as_str()).expect("just inserted");
                     if let SenderState::KomaOsc { next_seq, .. } = &mut s.sender {
                         *next_seq = Some(seq.wrapping_add(1));
                     }

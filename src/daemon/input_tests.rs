@@ -86,7 +86,7 @@ fn squatters_give_their_slots_to_a_performer() {
             t.datagram(lone_bone(), addr(2000 + (k % 6) as u16), now);
         }
     }
-    let s = &t.streams[&addr(3000).to_string()];
+    let s = &t.streams[addr(3000).to_string().as_str()];
     assert_eq!(s.frames_in, 200, "every frame in");
     assert_eq!(get(&t, "streams_started"), 1);
     assert_eq!(get(&t, "streams_refused"), 0);
@@ -104,9 +104,9 @@ fn squatters_give_their_slots_to_a_performer() {
     t.datagram(frame(), addr(4000), ms(900));
     t.datagram(frame(), addr(4002), ms(950));
     assert_eq!(get(&t, "streams_evicted"), 1);
-    assert!(t.streams.contains_key(&addr(4002).to_string()));
-    assert!(t.streams.contains_key(&addr(4000).to_string()));
-    assert!(!t.streams.contains_key(&addr(4001).to_string()));
+    assert!(t.streams.contains_key(addr(4002).to_string().as_str()));
+    assert!(t.streams.contains_key(addr(4000).to_string().as_str()));
+    assert!(!t.streams.contains_key(addr(4001).to_string().as_str()));
 }
 
 #[test]
