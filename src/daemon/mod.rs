@@ -21,8 +21,9 @@
 //! Rooms: [`config`] (the TOML configuration), [`batch_io`] (batched receive and send),
 //! [`workers`] (an input's socket group and shared admission), [`metrics`] (counters),
 //! [`bus`] (events from inputs to outputs), [`input`] (one task per input socket),
-//! [`session`] (one stream's lifecycle), [`sinks`] (the outputs), [`control`] (the control
-//! task), [`web`] (the previs page's server). This file binds the sockets and runs the whole.
+//! [`session`] (one stream's lifecycle), [`sinks`] (the outputs), `doorbell` (how the VMC
+//! sender thread is woken), [`control`] (the control task), [`web`] (the previs page's
+//! server). This file binds the sockets and runs the whole.
 
 pub mod batch_io;
 pub mod bus;
