@@ -169,8 +169,12 @@ pub(crate) fn vmc_sender(
     let mut spin = SpinBudget::new();
     while open || !q.heap.is_empty() {
         // Everything queued since the last wake-up, in order (a stream's end after its
-        // poses), before anything is sent.
-        while open {
+        // poses), before anything is sent — at most a queue's worth, so that inputs queuing
+        // as fast as this takes cannot keep it from sending (the rest is taken next time
+        // round: the wait below returns at once while the queue holds anything).
+        let mut budget = rx.capacity().unwrap_or(usize::MAX).max(1);
+        while open && budget > 0 {
+            budget -= 1;
             match rx.try_recv() {
                 Ok(ev) => q.take(ev),
                 Err(TryRecvError::Empty) => break,
