@@ -236,6 +236,18 @@ impl Skeleton {
             .all(|(i, j)| j.channels == POSITION_QUAT && j.first_channel == 7 * i)
     }
 
+    /// [`Skeleton::pose_into`], by [`Skeleton::pose_into_vmc`] when `vmc_layout` — what
+    /// [`is_vmc_layout`](Skeleton::is_vmc_layout) said, asked once by the caller (asking walks
+    /// every joint's channels).
+    #[inline]
+    pub fn pose_into_known(&self, values: &[f64], vmc_layout: bool, pose: &mut Pose) {
+        if vmc_layout {
+            self.pose_into_vmc(values, pose);
+        } else {
+            self.pose_into(values, pose);
+        }
+    }
+
     /// [`Skeleton::pose_into`] for a skeleton whose [`is_vmc_layout`](Skeleton::is_vmc_layout)
     /// holds: the same pose, by a walk over rows of seven values without looking at channels.
     pub fn pose_into_vmc(&self, values: &[f64], pose: &mut Pose) {

@@ -31,11 +31,7 @@ fn test_rule() -> StopRule {
 /// starts it again rather than reading rotations it did not keep.
 #[test]
 fn the_part_meter_given_speeds_measures_the_same() {
-    let m = crate::bvh::read_file(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/data/cmu_131_01.bvh"
-    ))
-    .unwrap();
+    let m = crate::core::cmu_take();
     let sk = &m.skeleton;
     let parts: Vec<Vec<usize>> = vec![
         (0..sk.joints.len() / 2).collect(),

@@ -436,11 +436,7 @@ impl StreamCore {
         self.step.limited.clear();
         self.history.push(values);
         let pose = &mut scratch.pose;
-        if self.vmc_layout {
-            self.skeleton.pose_into_vmc(values, pose);
-        } else {
-            self.skeleton.pose_into(values, pose);
-        }
+        self.skeleton.pose_into_known(values, self.vmc_layout, pose);
         self.pipeline
             .push(&self.skeleton, pose, &mut self.step.events);
         self.after(&mut scratch.sample);
@@ -577,11 +573,7 @@ mod tests {
                 .collect()
         };
         assert_eq!(bits(&a), bits(&b));
-        let m = crate::bvh::read_file(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/tests/data/cmu_131_01.bvh"
-        ))
-        .unwrap();
+        let m = crate::core::cmu_take();
         assert!(!m.skeleton.is_vmc_layout());
     }
 
@@ -590,11 +582,7 @@ mod tests {
     /// a hair of a frame.
     #[test]
     fn history_and_motion_sample_alike() {
-        let m = crate::bvh::read_file(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/tests/data/cmu_131_01.bvh"
-        ))
-        .unwrap();
+        let m = crate::core::cmu_take();
         let n = 40;
         let mut h = History::new(m.skeleton.channel_count(), n, Precision::F64);
         for f in 0..n {
@@ -616,11 +604,7 @@ mod tests {
     /// same (causal, delayed) settings.
     #[test]
     fn live_stream_equals_offline_bake() {
-        let m = crate::bvh::read_file(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/tests/data/cmu_131_01.bvh"
-        ))
-        .unwrap();
+        let m = crate::core::cmu_take();
         let mut cfg = PipelineConfig::default();
         cfg.keys.filter = FilterKind::Causal;
         cfg.output_delay_s = Some(0.6);
@@ -667,11 +651,7 @@ mod tests {
     /// the next (this fails if any state that outlives a push is moved into the scratch).
     #[test]
     fn a_shared_scratch_changes_no_step() {
-        let m = crate::bvh::read_file(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/tests/data/cmu_131_01.bvh"
-        ))
-        .unwrap();
+        let m = crate::core::cmu_take();
         let cfg = PipelineConfig {
             output_delay_s: Some(0.6),
             ..PipelineConfig::default()

@@ -180,20 +180,14 @@ pub async fn run_with(
                 let (tx, rx) = crossbeam_channel::bounded(cap);
                 let sock = std::net::UdpSocket::bind(local_for(target))?;
                 let c = counters.clone();
-                let bell = doorbell::Doorbell::new(sinks::vmc::SPIN_AHEAD);
-                let b = bell.clone();
+                let (tx, bell) = sinks::vmc::sender_queue(tx, passthrough);
                 threads.push(
                     std::thread::Builder::new()
                         .name("koma-vmc-out".into())
                         .spawn(move || {
-                            vmc_sender(rx, &b, sock, target, bundle_bytes, send, passthrough, c)
+                            vmc_sender(rx, &bell, sock, target, bundle_bytes, send, passthrough, c)
                         })?,
                 );
-                let tx = OutTx::Rung {
-                    tx,
-                    ringer: doorbell::Ringer(bell),
-                    sync_passthrough: passthrough == Passthrough::Sync,
-                };
                 outs.push(OutHandle {
                     poses: true,
                     changes_only: send == SendMode::Change,

@@ -11,8 +11,8 @@ use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Instant;
 
-use crate::daemon::bus::{Bus, OutEvent, OutHandle, OutTx};
-use crate::daemon::config::{Config, Input, InputKind};
+use crate::daemon::bus::{Bus, OutEvent, OutHandle};
+use crate::daemon::config::{Config, Input, InputKind, Passthrough};
 use crate::daemon::input::InputTask;
 use crate::daemon::metrics::Counters;
 
@@ -31,18 +31,10 @@ impl InputPath {
         let out = OutHandle {
             poses: true,
             changes_only: send_change,
+            // As `koma run` queues for its VMC sender (the bench drains the queue itself:
+            // nothing waits on the bell).
             ..OutHandle::new(
-                // As `koma run` queues for its VMC sender (the bench drains the queue itself:
-                // nothing waits on the bell).
-                OutTx::Rung {
-                    tx,
-                    ringer: crate::daemon::doorbell::Ringer(
-                        crate::daemon::doorbell::Doorbell::new(
-                            crate::daemon::sinks::vmc::SPIN_AHEAD,
-                        ),
-                    ),
-                    sync_passthrough: true,
-                },
+                crate::daemon::sinks::vmc::sender_queue(tx, Passthrough::Sync).0,
                 2 * cfg.limits.max_streams,
             )
         };

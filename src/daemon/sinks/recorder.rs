@@ -328,18 +328,10 @@ fn open_files(
 mod recording_tests {
     use super::*;
 
-    fn cmu() -> crate::bvh::Motion {
-        crate::bvh::read_file(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/tests/data/cmu_131_01.bvh"
-        ))
-        .unwrap()
-    }
-
     #[test]
     fn a_full_disk_leaves_a_valid_file_of_the_frames_written() {
         let dir = tempfile::tempdir().unwrap();
-        let m = cmu();
+        let m = crate::core::cmu_take();
         let path = dir.path().join("full.bvh");
         let mut r = Recording::create(path.clone(), &m.skeleton, m.frame_time).unwrap();
         r.disk_limit = Some(200_000);
@@ -374,7 +366,7 @@ mod recording_tests {
     #[test]
     fn recordings_never_collide_truncate_or_follow_links() {
         let dir = tempfile::tempdir().unwrap();
-        let m = cmu();
+        let m = crate::core::cmu_take();
         let sk = Arc::new(m.skeleton.clone());
         assert_ne!(sanitize("cam.1"), sanitize("cam_1"));
         assert_ne!(sanitize("127.0.0.1:46994"), sanitize("127_0_0_1_46994"));
@@ -434,7 +426,7 @@ mod recording_tests {
     #[test]
     fn open_recordings_are_bounded_when_ends_are_lost() {
         let dir = tempfile::tempdir().unwrap();
-        let m = cmu();
+        let m = crate::core::cmu_take();
         let sk = Arc::new(m.skeleton.clone());
         let (tx, rx) = crossbeam_channel::unbounded();
         let counters = Arc::new(Counters::default());
@@ -504,7 +496,7 @@ mod recording_tests {
     fn an_unfinished_recording_is_still_valid() {
         // As after a kill: frames flushed so far are on disk and the count matches them.
         let dir = tempfile::tempdir().unwrap();
-        let m = cmu();
+        let m = crate::core::cmu_take();
         let path = dir.path().join("killed.bvh");
         let mut r = Recording::create(path.clone(), &m.skeleton, m.frame_time).unwrap();
         let counters = Counters::default();

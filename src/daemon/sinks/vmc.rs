@@ -11,15 +11,30 @@ use glam::{Quat, Vec3};
 
 use crate::core::skeleton::Pose;
 use crate::daemon::batch_io::SendBatch;
-use crate::daemon::bus::OutEvent;
+use crate::daemon::bus::{OutEvent, OutTx};
 use crate::daemon::config::{Passthrough, SendMode};
-use crate::daemon::doorbell::Doorbell;
+use crate::daemon::doorbell::{Doorbell, Ringer};
 use crate::daemon::metrics::Counters;
 use crate::protocol::vmc;
 
 /// How long before a due send the VMC sender stops sleeping and spins: a sleeping (virtual)
 /// CPU can take longer than that to wake.
 pub(crate) const SPIN_AHEAD: Duration = Duration::from_micros(150);
+
+/// The queue inputs hand a VMC sender its events on, and the doorbell the sender sleeps on
+/// (`koma run` and the input-path bench queue alike).
+pub(crate) fn sender_queue(
+    tx: crossbeam_channel::Sender<OutEvent>,
+    passthrough: Passthrough,
+) -> (OutTx, Arc<Doorbell>) {
+    let bell = Doorbell::new(SPIN_AHEAD);
+    let tx = OutTx::Rung {
+        tx,
+        ringer: Ringer(bell.clone()),
+        sync_passthrough: passthrough == Passthrough::Sync,
+    };
+    (tx, bell)
+}
 
 /// Spinning is rationed to this share of one core (refilled with wall time, at most
 /// `SPIN_BURST` banked); past it the sender sleeps to the deadline itself. Every-frame output
@@ -413,11 +428,7 @@ impl VmcWriter {
                 // The joints' names are read from the skeleton as they are written: with
                 // many streams each send is another stream's skeleton, and copying its names
                 // out was a string allocation a joint.
-                if vmc_layout {
-                    skeleton.pose_into_vmc(&values, &mut self.pose);
-                } else {
-                    skeleton.pose_into(&values, &mut self.pose);
-                }
+                skeleton.pose_into_known(&values, vmc_layout, &mut self.pose);
                 let pose = &self.pose;
                 self.pos.clear();
                 self.rot.clear();
