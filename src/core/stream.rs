@@ -27,7 +27,9 @@ pub enum Precision {
 
 /// The ring's values: one flat buffer of `cap` rows of the varying channels, at the ring's
 /// precision. Row `k % cap` holds frame `k`; a frame is written once, straight from the
-/// pushed values, and read back as one contiguous row.
+/// pushed values, and read back as one contiguous row. Until the ring is full its buffer
+/// holds only the rows written (room for the rest reserved, not filled): a new stream's
+/// memory is touched as its frames come, not all at its start.
 enum Store {
     F64(Vec<f64>),
     F32(Vec<f32>),
@@ -38,6 +40,14 @@ impl Store {
         match precision {
             Precision::F64 => Store::F64(vec![0.0; n]),
             Precision::F32 => Store::F32(vec![0.0; n]),
+        }
+    }
+
+    /// An empty buffer with room for `n` values.
+    fn with_capacity(precision: Precision, n: usize) -> Store {
+        match precision {
+            Precision::F64 => Store::F64(Vec::with_capacity(n)),
+            Precision::F32 => Store::F32(Vec::with_capacity(n)),
         }
     }
 
@@ -57,10 +67,17 @@ impl Store {
         }
     }
 
-    /// Writes `values[c]` for each of `channels` into the row at `base`.
+    /// Writes `values[c]` for each of `channels` into the row at `base`: over a row held, or
+    /// appended when `base` is the buffer's end (the ring still filling).
     #[inline]
     fn write(&mut self, base: usize, values: &[f64], channels: &[Channel]) {
         match self {
+            Store::F64(r) if base == r.len() => {
+                r.extend(channels.iter().map(|&c| values[c as usize]));
+            }
+            Store::F32(r) if base == r.len() => {
+                r.extend(channels.iter().map(|&c| values[c as usize] as f32));
+            }
             Store::F64(r) => {
                 let row = &mut r[base..base + channels.len()];
                 for (x, &c) in row.iter_mut().zip(channels) {
@@ -195,7 +212,14 @@ impl History {
         let mut varying = self.varying.clone();
         varying.extend_from_slice(newly);
         varying.sort_unstable();
-        let mut ring = Store::new(self.ring.precision(), varying.len() * self.cap);
+        // A ring still filling holds frames 0..end in rows 0..end, copied in order (so
+        // appended); a full one, every row.
+        let n = varying.len() * self.cap;
+        let mut ring = if self.len == self.cap {
+            Store::new(self.ring.precision(), n)
+        } else {
+            Store::with_capacity(self.ring.precision(), n)
+        };
         let mut full = Vec::new();
         for k in self.first..self.end() {
             self.frame_into(k, &mut full);
@@ -540,6 +564,45 @@ mod tests {
         assert_eq!(h64.varying.len(), 6);
         assert_eq!(h32.capacity_bytes(), cap * 6 * 4 + ch * 8);
         assert_eq!(h64.capacity_bytes(), cap * 6 * 8 + ch * 8);
+    }
+
+    /// A new stream's history touches its memory as frames come: until the ring is full its
+    /// buffer holds the rows written and only reserves the rest (so a thousand streams
+    /// starting together do not each write a zeroed ring of 1.8 s of frames at their start),
+    /// and it reads back every frame as pushed while it fills, widens and wraps.
+    #[test]
+    fn a_filling_history_holds_only_the_rows_written() {
+        let (ch, cap) = (4, 50);
+        let mut h = History::new(ch, cap, Precision::F32);
+        let held = |h: &History| match &h.ring {
+            Store::F32(r) => (r.len(), r.capacity()),
+            Store::F64(r) => (r.len(), r.capacity()),
+        };
+        // Channels 0 and 1 change from the second frame, channel 2 from the 30th, 3 never.
+        let frame = |k: usize| -> Vec<f64> {
+            vec![
+                k as f64,
+                (k as f32 * 0.3).sin() as f64,
+                if k < 30 { 0.5 } else { k as f64 * 0.25 },
+                2.0,
+            ]
+        };
+        for k in 0..120 {
+            h.push(&frame(k));
+            let w = h.varying.len();
+            let (len, capacity) = held(&h);
+            assert_eq!(len, (k + 1).min(cap) * w, "rows held after frame {k}");
+            assert!(
+                capacity >= cap * w,
+                "room for the whole ring after frame {k}"
+            );
+            for back in 0..cap.min(k + 1) {
+                let mut v = Vec::new();
+                h.frame_into(k - back, &mut v);
+                assert_eq!(v, frame(k - back), "frame {} at {k}", k - back);
+            }
+        }
+        assert_eq!(h.varying.len(), 3);
     }
 
     /// The VMC fast path reads the same pose as the channel walk, for unit, non-unit, zero
