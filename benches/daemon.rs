@@ -15,7 +15,9 @@
 //! `KOMA_BENCH_ONLY=path|core|rows|saturation` stops after that part; `KOMA_BENCH_PATH=1000`
 //! runs the in-process input path at that many senders only; `KOMA_BENCH_SECS=10` makes each
 //! loopback row that long (default 5 s); `KOMA_BENCH_TRACE=1` prints, to stderr, every 100 ms
-//! of each row: frames in, the kernel's drops at koma's sockets and their receive queue.
+//! of each row: frames in, the kernel's drops at koma's sockets and their receive queue;
+//! `KOMA_BENCH_START=1` prints, to stderr, the in-process path's start timed by phase (the
+//! streams' first frame, their warm-up, the 24th frame that builds each core, the rest).
 
 use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
@@ -642,7 +644,20 @@ fn path_bench(streams: usize, send_change: bool) -> (f64, usize) {
         poses
     };
     // Warm-up: every stream past its rate estimate, its core built and its rings full.
-    feed(&mut path, 120);
+    if std::env::var("KOMA_BENCH_START").is_ok() {
+        // The start's phases, timed apart: µs a frame over each range of rounds (the first
+        // frame makes the stream, the 24th ends its warm-up and builds its core).
+        let mut done = 0;
+        for upto in [1, 23, 24, 40, 120] {
+            let t = Instant::now();
+            feed(&mut path, upto - done);
+            let us = t.elapsed().as_secs_f64() * 1e6 / ((upto - done) * streams) as f64;
+            eprintln!("      start, {streams} senders, frames {done}..{upto}: {us:.2} µs/frame");
+            done = upto;
+        }
+    } else {
+        feed(&mut path, 120);
+    }
     assert_eq!(path.streams(), streams);
     let rounds = (core_frames(300_000) / streams).max(1);
     let t = Instant::now();

@@ -122,9 +122,11 @@ pub struct Input {
     pub receive_buffer: usize,
 }
 
-/// The default receive buffer per worker socket: 32 MiB, about 80 ms of 1000 performers'
-/// 4 KiB frames at 100 Hz.
-pub const RECEIVE_BUFFER: usize = 32 << 20;
+/// The default receive buffer per worker socket: 64 MiB, about 160 ms of 1000 performers'
+/// 4 KiB frames at 100 Hz — what a thousand performers starting together (each stream's
+/// warm-up frames through the pipeline at once) need on two cores. A frame that waited is not
+/// late: drawings are due on the sender's clock plus the delay (0.75 s by default).
+pub const RECEIVE_BUFFER: usize = 64 << 20;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 pub enum SendMode {
