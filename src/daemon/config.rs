@@ -122,10 +122,12 @@ pub struct Input {
     pub receive_buffer: usize,
 }
 
-/// The default receive buffer per worker socket: 64 MiB, about 160 ms of 1000 performers'
-/// 4 KiB frames at 100 Hz — what a thousand performers starting together (each stream's
-/// warm-up frames through the pipeline at once) need on two cores. A frame that waited is not
-/// late: drawings are due on the sender's clock plus the delay (0.75 s by default).
+/// The default receive buffer per worker socket: 64 MiB. Linux books twice what is asked and
+/// ~8.4 KiB for each 4 KiB datagram, so a socket holds ~15,000 of them: 0.3 s of a thousand
+/// performers at 100 Hz over two workers, what their start together (each stream's warm-up
+/// frames through the pipeline at once) takes to catch up on two cores. A frame that waited
+/// less than the delay (0.75 s by default) is not late: drawings are due on the sender's
+/// clock plus the delay.
 pub const RECEIVE_BUFFER: usize = 64 << 20;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]

@@ -173,7 +173,7 @@ impl Assembler {
     ///
     /// The checks are folded without short cuts, so they compile to a few compares of
     /// every value at once instead of a branch each (it was ~75 instructions a bone).
-    #[inline]
+    #[inline(always)]
     fn transform(f: [f32; 7]) -> Option<(Vec3, Quat)> {
         let finite = f.iter().fold(true, |ok, v| ok & v.is_finite());
         let near = f[..3].iter().fold(true, |ok, v| ok & (v.abs() <= 1e6));

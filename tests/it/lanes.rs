@@ -145,9 +145,10 @@ fn value() -> impl Strategy<Value = f64> {
     ]
 }
 
-/// Rows of `lanes` speeds; a row may repeat the one before (a hold).
+/// Rows of `lanes` speeds; a row may repeat the one before (a hold). A few lanes, or past 64
+/// (the detector bank takes its lanes 64 at a time).
 fn rows() -> impl Strategy<Value = (usize, Vec<Vec<f64>>)> {
-    (0usize..7, any::<bool>()).prop_flat_map(|(n, nan)| {
+    (prop_oneof![4 => 0usize..7, 1 => 60usize..70], any::<bool>()).prop_flat_map(|(n, nan)| {
         let row = (prop::collection::vec(value(), n), any::<bool>());
         prop::collection::vec(row, 0..220).prop_map(move |rs| {
             let mut out: Vec<Vec<f64>> = Vec::with_capacity(rs.len());
