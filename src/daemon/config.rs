@@ -126,8 +126,8 @@ pub struct Input {
 /// ~8.4 KiB for each 4 KiB datagram, so a socket holds ~15,000 of them: 0.3 s of a thousand
 /// performers at 100 Hz over two workers, what their start together (each stream's warm-up
 /// frames through the pipeline at once) takes to catch up on two cores. A frame that waited
-/// less than the delay (0.75 s by default) is not late: drawings are due on the sender's
-/// clock plus the delay.
+/// less than the delay (0.75 s by default) is not late: drawings are due on the stream's
+/// clock (its frames' earliest arrivals) plus the delay.
 pub const RECEIVE_BUFFER: usize = 64 << 20;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
