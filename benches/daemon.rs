@@ -127,10 +127,10 @@ fn vmc_value_cycle(joints: usize, frames: usize) -> Vec<Vec<f64>> {
         .collect()
 }
 
-/// User + system CPU seconds of this process.
-fn cpu_s() -> f64 {
-    let s = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
-    let f: Vec<&str> = s
+/// User + system CPU seconds in a `/proc/…/stat` line (its utime and stime, in ticks of
+/// 1/100 s; the fields counted after the command's closing parenthesis).
+fn stat_cpu_s(stat: &str) -> f64 {
+    let f: Vec<&str> = stat
         .rsplit(')')
         .next()
         .unwrap_or("")
@@ -140,6 +140,11 @@ fn cpu_s() -> f64 {
     (f.get(11).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0)
         + f.get(12).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0))
         / tick
+}
+
+/// User + system CPU seconds of this process.
+fn cpu_s() -> f64 {
+    stat_cpu_s(&std::fs::read_to_string("/proc/self/stat").unwrap_or_default())
 }
 
 /// User + system CPU seconds of this process's threads named `name` (their whole lives),
@@ -155,16 +160,7 @@ fn threads_cpu_s(name: &str) -> f64 {
             s.split_once(" (")
                 .is_some_and(|(_, r)| r.starts_with(&format!("{name})")))
         })
-        .map(|s| {
-            let f: Vec<f64> = s
-                .rsplit(')')
-                .next()
-                .unwrap_or("")
-                .split_whitespace()
-                .filter_map(|x| x.parse().ok())
-                .collect();
-            (f.get(10).copied().unwrap_or(0.0) + f.get(11).copied().unwrap_or(0.0)) / 100.0
-        })
+        .map(|s| stat_cpu_s(&s))
         .sum()
 }
 
@@ -413,13 +409,29 @@ fn bench_workers() -> usize {
         .unwrap_or(0)
 }
 
+/// What one loopback run measured.
+struct DaemonRun {
+    /// Datagrams the load generator sent, and frames koma took in.
+    sent: u64,
+    frames_in: u64,
+    /// CPU seconds: this process (daemon and receiver), its VMC sender thread (part of
+    /// `cpu`), the load generator's process.
+    cpu: f64,
+    out_cpu: f64,
+    load_cpu: f64,
+    counters: Arc<Counters>,
+    /// This process's RSS (KiB) before and after.
+    rss0: u64,
+    rss1: u64,
+}
+
 async fn daemon_run(
     streams: usize,
     secs: f64,
     pace: Pace,
     send: &str,
     workers: usize,
-) -> (u64, u64, f64, Arc<Counters>, u64, u64, f64, f64) {
+) -> DaemonRun {
     // The input's worker sockets bound together, as `koma run` binds them.
     let mut group = daemon::workers::group(
         daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap(),
@@ -495,9 +507,17 @@ async fn daemon_run(
     // The VMC sender thread's share of `cpu` (it lives for this run only).
     let out_cpu = threads_cpu_s("koma-vmc-out");
     token.cancel();
-    let c = d.await.unwrap().unwrap();
-    let frames_in = c.frames_in.load(Relaxed);
-    (sent, frames_in, cpu, c, rss0, rss1, load_cpu, out_cpu)
+    let counters = d.await.unwrap().unwrap();
+    DaemonRun {
+        sent,
+        frames_in: counters.frames_in.load(Relaxed),
+        cpu,
+        out_cpu,
+        load_cpu,
+        counters,
+        rss0,
+        rss1,
+    }
 }
 
 /// The same N-sender load against the Python peer (python-osc + numpy); returns (sent,
@@ -643,20 +663,19 @@ fn path_bench(streams: usize, send_change: bool) -> (f64, usize) {
         }
         poses
     };
-    // Warm-up: every stream past its rate estimate, its core built and its rings full.
-    if std::env::var("KOMA_BENCH_START").is_ok() {
-        // The start's phases, timed apart: µs a frame over each range of rounds (the first
-        // frame makes the stream, the 24th ends its warm-up and builds its core).
-        let mut done = 0;
-        for upto in [1, 23, 24, 40, 120] {
-            let t = Instant::now();
-            feed(&mut path, upto - done);
+    // Warm-up: every stream past its rate estimate, its core built and its rings full —
+    // in phases, timed apart when asked (`KOMA_BENCH_START`): µs a frame over each range of
+    // rounds (the first frame makes the stream, the 24th ends its warm-up and builds its core).
+    let show_start = std::env::var("KOMA_BENCH_START").is_ok();
+    let mut done = 0;
+    for upto in [1, 23, 24, 40, 120] {
+        let t = Instant::now();
+        feed(&mut path, upto - done);
+        if show_start {
             let us = t.elapsed().as_secs_f64() * 1e6 / ((upto - done) * streams) as f64;
             eprintln!("      start, {streams} senders, frames {done}..{upto}: {us:.2} µs/frame");
-            done = upto;
         }
-    } else {
-        feed(&mut path, 120);
+        done = upto;
     }
     assert_eq!(path.streams(), streams);
     let rounds = (core_frames(300_000) / streams).max(1);
@@ -755,8 +774,16 @@ fn main() {
     let us = |v: &std::sync::atomic::AtomicU64| v.load(Relaxed) as f64 * 1e-3;
     let row = |label: String, n: usize, pace: Pace, send: &str| {
         let secs = bench_secs();
-        let (sent, got, cpu, c, rss0, rss1, load_cpu, out_cpu) =
-            rt.block_on(daemon_run(n, secs, pace, send, bench_workers()));
+        let DaemonRun {
+            sent,
+            frames_in: got,
+            cpu,
+            out_cpu,
+            load_cpu,
+            counters: c,
+            rss0,
+            rss1,
+        } = rt.block_on(daemon_run(n, secs, pace, send, bench_workers()));
         let lost = sent.saturating_sub(got) as f64 / sent.max(1) as f64 * 100.0;
         let q = |p: f64| {
             c.latency_quantile_us(p)
@@ -812,8 +839,15 @@ fn main() {
         return;
     }
     // Saturation: senders as fast as they go.
-    let (sent, got, cpu, c, _, _, load_cpu, out_cpu) =
-        rt.block_on(daemon_run(100, 3.0, Pace::Blast, "change", bench_workers()));
+    let DaemonRun {
+        sent,
+        frames_in: got,
+        cpu,
+        out_cpu,
+        load_cpu,
+        counters: c,
+        ..
+    } = rt.block_on(daemon_run(100, 3.0, Pace::Blast, "change", bench_workers()));
     let ns = |v: &std::sync::atomic::AtomicU64| v.load(Relaxed) as f64 * 1e-9;
     let (input, pipe, out) = (ns(&c.input_ns), ns(&c.pipeline_ns), ns(&c.vmc_out_ns));
     let koma_rate = got as f64 / 3.0;
@@ -834,13 +868,12 @@ fn main() {
         out / got.max(1) as f64 * 1e6,
     );
     if bench_workers() != 1 {
-        let (s1, g1, cpu1, _, _, _, _, _) =
-            rt.block_on(daemon_run(100, 3.0, Pace::Blast, "change", 1));
+        let one = rt.block_on(daemon_run(100, 3.0, Pace::Blast, "change", 1));
         println!(
             "   the same with one input worker: sent {:.0}/s, koma took {:.0} frames/s on {:.0} % CPU",
-            s1 as f64 / 3.0,
-            g1 as f64 / 3.0,
-            cpu1 / 3.0 * 100.0
+            one.sent as f64 / 3.0,
+            one.frames_in as f64 / 3.0,
+            one.cpu / 3.0 * 100.0
         );
     }
     let (mm_wall, mm_cpu) = bare_receive(3.0, true);
