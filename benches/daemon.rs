@@ -623,8 +623,9 @@ fn bare_receive(secs: f64, mmsg: bool) -> (f64, f64) {
 
 /// The input path in-process (decode, admission, session, pipeline, the VMC output's queue;
 /// no sockets, no threads): `streams` senders at 100 Hz of made-up arrival times, a datagram
-/// each in turn in batches of 32, as one loaded input worker takes them. Returns (frames/s, limited poses queued).
-fn path_bench(streams: usize, send_change: bool) -> (f64, usize) {
+/// each in turn in batches of 32, as one loaded input worker takes them. Returns (frames/s,
+/// limited poses queued, cache lines a datagram asks in ahead).
+fn path_bench(streams: usize, send_change: bool) -> (f64, usize, f64) {
     use koma::daemon::path_bench::InputPath;
     let cfg = Config::from_toml(&format!(
         "{ISSUE_PIPELINE}[limits]\nmax_streams = {}\nqueue = 100000\n",
@@ -682,7 +683,7 @@ fn path_bench(streams: usize, send_change: bool) -> (f64, usize) {
     let t = Instant::now();
     let poses = feed(&mut path, rounds);
     let rate = (rounds * streams) as f64 / t.elapsed().as_secs_f64();
-    (rate, poses)
+    (rate, poses, path.noted_lines())
 }
 
 fn main() {
@@ -720,9 +721,9 @@ fn main() {
         Err(_) => vec![(1, true), (100, true), (1000, true), (100, false)],
     };
     for (n, change) in paths {
-        let (rate, poses) = path_bench(n, change);
+        let (rate, poses, lines) = path_bench(n, change);
         println!(
-            "   input path in-process (decode, admission, pipeline, the VMC output's queue; {}), {n:>4} senders in turn: {rate:>9.0} frames/s = {:.2} µs/frame ({poses} poses queued)",
+            "   input path in-process (decode, admission, pipeline, the VMC output's queue; {}), {n:>4} senders in turn: {rate:>9.0} frames/s = {:.2} µs/frame ({poses} poses queued; {lines:.0} lines asked into cache ahead of each datagram)",
             if change { "send = change" } else { "every frame" },
             1e6 / rate
         );

@@ -18,7 +18,6 @@
 use serde::Serialize;
 
 use crate::core::detect::{key_shape, wall_shape, DetectParams, EventKind};
-use crate::core::prefetch;
 use crate::core::signal::{AnyFilter, Filter, FilterSpec};
 
 /// A key or wall of one lane (joint). The bank gives the frame of the filtered signal; the
@@ -60,23 +59,23 @@ impl Lanes {
         self.lag
     }
 
-    /// Brings what the next push touches into cache (see [`crate::core::prefetch`]).
-    pub fn prefetch(&self) {
+    /// Notes what the next push touches (see [`crate::core::Hints`]).
+    pub fn hints(&self, h: &mut crate::core::Hints) {
         if let FilterBank::Average(b) = &self.filters {
             let n = b.lanes;
-            prefetch(b.ring.get(b.head * n..(b.head + 1) * n).unwrap_or(&[]));
-            prefetch(&b.sums);
+            h.note(b.ring.get(b.head * n..(b.head + 1) * n).unwrap_or(&[]));
+            h.note(&b.sums);
         }
         let d = &self.detectors;
         let n = d.lanes;
         // The row written (the oldest, once full) and the two after it, which the rule reads.
         for r in 0..3 {
             let row = (d.head + r) % d.cap.max(1);
-            prefetch(d.ring.get(row * n..(row + 1) * n).unwrap_or(&[]));
+            h.note(d.ring.get(row * n..(row + 1) * n).unwrap_or(&[]));
         }
-        prefetch(&d.envelope);
-        prefetch(&d.rearm);
-        prefetch(&d.due);
+        h.note(&d.envelope);
+        h.note(&d.rearm);
+        h.note(&d.due);
     }
 
     /// Feeds one row of speeds (one per lane). Once past the filters' lag, appends the

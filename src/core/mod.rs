@@ -21,8 +21,9 @@
 //!   of `koma score`) and the streaming finder the pipeline keys on.
 //! - [`stream`]: a live stream's core — pose history and the limited output, frame by frame.
 //!
-//! [`prefetch`] is a hint a stream's state gives the CPU before its next frame: with a
-//! thousand streams their state is never in cache when a frame comes.
+//! [`Hints`] are where a stream's next frame will read and write, noted after its last one
+//! and asked into cache ([`prefetch`]) before the next: with a thousand streams their state
+//! is never in cache when a frame comes.
 
 pub mod detect;
 pub mod keys;
@@ -38,9 +39,9 @@ pub mod stream;
 pub mod timing;
 pub mod turns;
 
-/// Asks the CPU to bring `s` into cache (every 64-byte line of it), so a later read or write
-/// does not wait for memory. A hint only: no effect on what any code computes; nothing on
-/// targets without a prefetch instruction.
+/// Asks the CPU to bring `s` into cache (every 64-byte line it spans), so a later read or
+/// write does not wait for memory. A hint only: no effect on what any code computes; nothing
+/// on targets without a prefetch instruction.
 ///
 /// The hint is T1 (the second-level cache and out): the next stream's state is asked for a
 /// whole frame ahead, ~200 lines, and with T0 it pushed the frame being handled out of the
@@ -48,29 +49,103 @@ pub mod turns;
 /// 9.5–13.4 with T1, README "Performance").
 #[inline]
 pub fn prefetch<T>(s: &[T]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T1};
-        let p = s.as_ptr() as *const i8;
-        let bytes = std::mem::size_of_val(s);
-        let mut o = 0;
-        while o < bytes {
-            // SAFETY: a prefetch never faults and changes no memory; the address is within
-            // (or one line short of the end of) a live slice.
-            unsafe { _mm_prefetch::<_MM_HINT_T1>(p.wrapping_add(o)) };
-            o += 64;
-        }
+    let bytes = std::mem::size_of_val(s);
+    if bytes > 0 {
+        let start = s.as_ptr() as usize & !(LINE - 1);
+        prefetch_lines(start, (s.as_ptr() as usize + bytes - start).div_ceil(LINE));
     }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = s;
 }
 
-/// [`prefetch`] of a ring's two ends (its oldest and newest elements' lines), where a
-/// stream pushes and pops.
+/// A cache line's size on the targets koma runs on.
+const LINE: usize = 64;
+
 #[inline]
-pub fn prefetch_ends<T>(q: &std::collections::VecDeque<T>) {
-    for x in [q.front(), q.back()].into_iter().flatten() {
-        prefetch(std::slice::from_ref(x));
+fn prefetch_lines(start: usize, lines: usize) {
+    #[cfg(target_arch = "x86_64")]
+    for i in 0..lines {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T1};
+        // SAFETY: a prefetch never faults and changes no memory, whatever the address.
+        unsafe { _mm_prefetch::<_MM_HINT_T1>((start + i * LINE) as *const i8) };
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (start, lines);
+}
+
+/// Where a stream's next frame will read and write, noted while its state is at hand (just
+/// after its last frame): [`Hints::prefetch`] asks it all into cache without following a
+/// pointer of the state's own. With a thousand streams, asking a stream's state for the
+/// next datagram by walking it (a map, its struct, the vectors it points to, theirs) waited
+/// on one cold line after another, ~9 % of the machine at 1000 performers (`perf`, README
+/// "Performance"); the notes are one short contiguous list.
+///
+/// A note is an address: stale ones (a vector grown since, a stream gone) only cost a
+/// useless hint, never a fault or a wrong result.
+#[derive(Debug, Default, Clone)]
+pub struct Hints {
+    /// Each a run of lines: its first line's address (low 48 bits) and how many (high 16).
+    runs: Vec<u64>,
+}
+
+impl Hints {
+    /// Forgets every note (before noting a stream's next frame afresh).
+    pub fn clear(&mut self) {
+        self.runs.clear();
+    }
+
+    /// How many runs of lines are noted.
+    pub fn len(&self) -> usize {
+        self.runs.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.runs.is_empty()
+    }
+
+    /// Notes the lines `s` spans (up to 65,535 of them; none for an empty slice or one past
+    /// the 48-bit addresses of user space).
+    pub fn note<T>(&mut self, s: &[T]) {
+        self.note_at(s.as_ptr(), s.len());
+    }
+
+    /// Notes the lines `n` values of `T` from `p` would span: an address only, never read
+    /// (the room a vector reserved but has not filled, say).
+    pub fn note_at<T>(&mut self, p: *const T, n: usize) {
+        let bytes = n.saturating_mul(std::mem::size_of::<T>());
+        let start = p as usize & !(LINE - 1);
+        if bytes == 0 || start as u64 >> 48 != 0 {
+            return;
+        }
+        let lines = (p as usize + bytes - start).div_ceil(LINE);
+        self.runs
+            .push(start as u64 | (lines.min(0xffff) as u64) << 48);
+    }
+
+    /// Notes the lines `x` spans.
+    pub fn note_value<T>(&mut self, x: &T) {
+        self.note(std::slice::from_ref(x));
+    }
+
+    /// Notes a ring's two ends (its oldest and newest elements' lines), where a stream pushes
+    /// and pops.
+    pub fn note_ends<T>(&mut self, q: &std::collections::VecDeque<T>) {
+        for x in [q.front(), q.back()].into_iter().flatten() {
+            self.note_value(x);
+        }
+    }
+
+    /// Every noted line asked into cache ([`prefetch`]'s hint).
+    #[inline]
+    pub fn prefetch(&self) {
+        for &r in &self.runs {
+            prefetch_lines((r & ((1 << 48) - 1)) as usize, (r >> 48) as usize);
+        }
+    }
+
+    /// The noted runs: first line's address and line count.
+    pub fn runs(&self) -> impl Iterator<Item = (usize, usize)> + '_ {
+        self.runs
+            .iter()
+            .map(|&r| ((r & ((1 << 48) - 1)) as usize, (r >> 48) as usize))
     }
 }
 
@@ -116,18 +191,55 @@ mod tests {
         super::prefetch(&v[3..997]);
         super::prefetch(&[[0f64; 3]; 7]);
         assert_eq!(v, (0..1000).collect::<Vec<u64>>());
-        // A ring's ends: empty, one element, and wrapped around its buffer.
+    }
+
+    /// Notes are the lines a slice spans — its first line to its last, whatever its
+    /// alignment — one run a slice; a ring's ends are its oldest and newest elements' lines;
+    /// nothing for empty slices or rings; asking the lines in changes nothing.
+    #[test]
+    fn hints_note_the_lines_a_slice_spans() {
+        let v: Vec<u8> = (0..=255).cycle().take(1000).collect();
+        let line = |p: *const u8| p as usize & !63;
+        let mut h = super::Hints::default();
+        h.note::<u8>(&[]);
+        assert!(h.is_empty());
+        h.note(&v[..1]);
+        h.note(&v[3..997]);
+        // 2 bytes across a line's end: two lines.
+        let cross = 64 - (v.as_ptr() as usize % 64) + 63;
+        h.note(&v[cross..cross + 2]);
+        let runs: Vec<(usize, usize)> = h.runs().collect();
+        let span = |a: usize, b: usize| (line(&v[b - 1]) - line(&v[a])) / 64 + 1;
+        assert_eq!(
+            runs,
+            [
+                (line(&v[0]), 1),
+                (line(&v[3]), span(3, 997)),
+                (line(&v[cross]), 2)
+            ]
+        );
         let mut q: std::collections::VecDeque<f64> = std::collections::VecDeque::with_capacity(8);
-        super::prefetch_ends(&q);
-        q.push_back(1.0);
-        super::prefetch_ends(&q);
-        for x in 2..=20 {
+        h.clear();
+        h.note_ends(&q);
+        assert!(h.is_empty());
+        for x in 1..=20 {
             q.push_back(x as f64);
             if q.len() > 6 {
                 q.pop_front();
             }
         }
-        super::prefetch_ends(&q);
+        h.note_ends(&q);
+        let ends = [q.front().unwrap(), q.back().unwrap()];
+        let want: Vec<(usize, usize)> = ends
+            .iter()
+            .map(|x| {
+                let p = *x as *const f64 as usize;
+                (p & !63, (p + 8 - (p & !63)).div_ceil(64))
+            })
+            .collect();
+        assert_eq!(h.runs().collect::<Vec<_>>(), want);
+        h.prefetch();
         assert_eq!(q, [15.0, 16.0, 17.0, 18.0, 19.0, 20.0]);
+        assert_eq!(v, (0..=255).cycle().take(1000).collect::<Vec<u8>>());
     }
 }

@@ -96,12 +96,12 @@ impl JointKeyer {
         &self.joints
     }
 
-    /// Brings what the next push touches into cache (see [`crate::core::prefetch`]).
-    pub fn prefetch(&self) {
-        self.meter.prefetch();
-        self.lanes.prefetch();
+    /// Notes what the next push touches (see [`crate::core::Hints`]).
+    pub fn hints(&self, h: &mut crate::core::Hints) {
+        self.meter.hints(h);
+        self.lanes.hints(h);
         if self.run.is_none() {
-            crate::core::prefetch(&self.row);
+            h.note(&self.row);
         }
     }
 
@@ -494,17 +494,16 @@ impl Pipeline {
         self.ease = w.clamp(0.0, 1.0);
     }
 
-    /// Brings what the next push touches into cache (see [`crate::core::prefetch`]).
-    pub fn prefetch(&self) {
-        use crate::core::{prefetch, prefetch_ends};
-        self.keyer.prefetch();
+    /// Notes what the next push touches (see [`crate::core::Hints`]).
+    pub fn hints(&self, h: &mut crate::core::Hints) {
+        self.keyer.hints(h);
         if let Some(k) = &self.stop_keyer {
-            k.prefetch();
+            k.hints(h);
         }
-        prefetch(&self.states);
+        h.note(&self.states);
         for (s, q) in self.states.iter().zip(&self.speeds) {
-            prefetch(&s.lanes);
-            prefetch_ends(q);
+            h.note(&s.lanes);
+            h.note_ends(q);
         }
     }
 

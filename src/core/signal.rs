@@ -125,10 +125,10 @@ impl SpeedMeter {
         }
     }
 
-    /// Brings what the next push touches into cache (see [`crate::core::prefetch`]).
-    pub fn prefetch(&self) {
-        crate::core::prefetch(&self.prev_rot);
-        crate::core::prefetch(&self.speeds);
+    /// Notes what the next push touches (see [`crate::core::Hints`]).
+    pub fn hints(&self, h: &mut crate::core::Hints) {
+        h.note(&self.prev_rot);
+        h.note(&self.speeds);
     }
 
     /// Feeds one pose; returns how many frames of speed are now ready in [`Self::speeds`].

@@ -678,21 +678,20 @@ impl StopKeyer {
         self.max_lag + self.lookahead + 1
     }
 
-    /// Brings what the next push touches into cache (see [`crate::core::prefetch`]): the
-    /// parts' joint lists, each curve and the ends of its rings, each part's travel.
-    pub fn prefetch(&self) {
-        use crate::core::{prefetch, prefetch_ends};
+    /// Notes what the next push touches (see [`crate::core::Hints`]): the parts' joint
+    /// lists, each curve and the ends of its rings, each part's travel.
+    pub fn hints(&self, h: &mut crate::core::Hints) {
         for (all, rot) in &self.meter.parts {
-            prefetch(all);
-            prefetch(rot);
+            h.note(all);
+            h.note(rot);
         }
-        prefetch(&self.curves);
+        h.note(&self.curves);
         for c in &self.curves {
-            prefetch_ends(&c.filter.ring);
-            prefetch_ends(&c.finder.recent);
+            h.note_ends(&c.filter.ring);
+            h.note_ends(&c.finder.recent);
         }
         for t in &self.travel {
-            prefetch_ends(t);
+            h.note_ends(t);
         }
     }
 

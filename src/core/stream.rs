@@ -155,17 +155,18 @@ impl History {
         }
     }
 
-    /// Brings what the next push touches into cache (see [`crate::core::prefetch`]).
-    pub fn prefetch(&self) {
-        use crate::core::prefetch;
-        prefetch(&self.constant);
-        prefetch(&self.constant_bits);
-        prefetch(&self.varying);
+    /// Notes what the next push touches (see [`crate::core::Hints`]): the row it writes is
+    /// noted where it will be, in the room a filling ring reserved too.
+    pub fn hints(&self, h: &mut crate::core::Hints) {
+        h.note(&self.constant);
+        h.note(&self.constant_bits);
+        h.note(&self.varying);
         let w = self.varying.len();
         let at = (self.end() % self.cap) * w;
         match &self.ring {
-            Store::F64(r) => prefetch(r.get(at..at + w).unwrap_or(&[])),
-            Store::F32(r) => prefetch(r.get(at..at + w).unwrap_or(&[])),
+            Store::F64(r) if at + w <= r.capacity() => h.note_at(r.as_ptr().wrapping_add(at), w),
+            Store::F32(r) if at + w <= r.capacity() => h.note_at(r.as_ptr().wrapping_add(at), w),
+            _ => {}
         }
     }
 
@@ -425,12 +426,12 @@ impl StreamCore {
         }
     }
 
-    /// Brings the state the next [`StreamCore::push`] touches into cache — its pose history
-    /// row, the speed meter and the joint lanes — so a caller with other work to do first
-    /// (decoding the frame) finds it there (see [`crate::core::prefetch`]).
-    pub fn prefetch(&self) {
-        self.history.prefetch();
-        self.pipeline.prefetch();
+    /// Notes the state the next [`StreamCore::push`] touches — its pose history row, the
+    /// speed meter, the joint lanes, the parts' stop finders — for a caller to ask into
+    /// cache before the next frame (see [`crate::core::Hints`]).
+    pub fn hints(&self, h: &mut crate::core::Hints) {
+        self.history.hints(h);
+        self.pipeline.hints(h);
     }
 
     /// Whether the skeleton has the live VMC layout (frames are read by
@@ -603,6 +604,67 @@ mod tests {
             }
         }
         assert_eq!(h.varying.len(), 3);
+    }
+
+    /// The notes taken after a push cover every line the next push writes in the ring
+    /// (while the ring fills, in the room it reserved; once full, over the oldest row) and
+    /// the lists it reads, at either precision; a push that widens the ring moves it (the
+    /// notes are only hints) and the next notes follow.
+    #[test]
+    fn hints_cover_the_row_the_next_push_writes() {
+        for precision in [Precision::F32, Precision::F64] {
+            let (ch, cap) = (6, 20);
+            let mut h = History::new(ch, cap, precision);
+            let frame = |k: usize| -> Vec<f64> {
+                let c = |x: f64, from: usize| if k < from { 0.5 } else { x };
+                vec![
+                    k as f64,
+                    c(k as f64 * 0.3, 1),
+                    c(-(k as f64), 9),
+                    2.0,
+                    1.0,
+                    0.0,
+                ]
+            };
+            let covered = |notes: &crate::core::Hints, a: usize, bytes: usize| {
+                (a & !63..a + bytes).step_by(64).all(|line| {
+                    notes
+                        .runs()
+                        .any(|(start, n)| (start..start + 64 * n).contains(&line))
+                })
+            };
+            let mut notes = crate::core::Hints::default();
+            for k in 0..70 {
+                let w_before = h.varying.len();
+                h.push(&frame(k));
+                let w = h.varying.len();
+                if k > 0 && w == w_before {
+                    let (at, each) = (
+                        (k % cap) * w,
+                        if precision == Precision::F64 { 8 } else { 4 },
+                    );
+                    let row = match &h.ring {
+                        Store::F64(r) => r[at..at + w].as_ptr() as usize,
+                        Store::F32(r) => r[at..at + w].as_ptr() as usize,
+                    };
+                    assert!(
+                        covered(&notes, row, w * each),
+                        "{precision:?}: row of frame {k}"
+                    );
+                    let lists = [
+                        (h.varying.as_ptr() as usize, 4 * w),
+                        (h.constant.as_ptr() as usize, 4 * h.constant.len()),
+                        (h.constant_bits.as_ptr() as usize, 8 * h.constant_bits.len()),
+                    ];
+                    for (a, bytes) in lists {
+                        assert!(covered(&notes, a, bytes), "{precision:?}: lists at {k}");
+                    }
+                }
+                notes.clear();
+                h.hints(&mut notes);
+            }
+            assert_eq!(h.varying.len(), 3);
+        }
     }
 
     /// The VMC fast path reads the same pose as the channel walk, for unit, non-unit, zero

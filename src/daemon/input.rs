@@ -49,12 +49,41 @@ pub(crate) struct InputTask {
     pub(crate) vmc_pending: Vec<VmcPending>,
     /// Frame-value buffers handed back once a frame went through, reused by the next.
     pub(crate) spare_values: Vec<Vec<f64>>,
-    /// VMC senders' stream ids by address (see [`InputTask::vmc_id`]).
-    pub(crate) vmc_ids: HashMap<SocketAddr, Arc<str>>,
+    /// VMC senders by address: their stream ids (see [`InputTask::vmc_id`]) and where their
+    /// next datagram's handling reads and writes (see [`InputTask::prefetch_stream`]).
+    pub(crate) vmc_ids: HashMap<SocketAddr, VmcSender>,
     /// A stream ended since the allocator last gave freed memory back.
     pub(crate) trim_due: bool,
     /// What the kernel has dropped at this worker's socket, counted as it grows.
     pub(crate) kernel_drops: crate::daemon::workers::KernelDrops,
+}
+
+/// A VMC sender's stream id and the notes of what its next datagram touches.
+pub(crate) struct VmcSender {
+    id: Arc<str>,
+    hints: crate::core::Hints,
+}
+
+impl VmcSender {
+    /// Lines the notes ask into cache.
+    pub(crate) fn noted_lines(&self) -> usize {
+        self.hints.runs().map(|(_, n)| n).sum()
+    }
+}
+
+/// Notes, for [`InputTask::prefetch_stream`], what `stream`'s next datagram will touch (just
+/// after its last, while the stream is in cache): the stream itself, the text of its key `id`
+/// (hashed and compared to find it), its assembler and core.
+fn note_stream(h: &mut crate::core::Hints, stream: &Stream, id: &str) {
+    h.clear();
+    h.note_value(stream);
+    h.note(id.as_bytes());
+    if let SenderState::Vmc { asm, .. } = &stream.sender {
+        asm.hints(h);
+    }
+    if let Some(core) = &stream.core {
+        core.hints(h);
+    }
 }
 
 impl InputTask {
@@ -205,24 +234,15 @@ impl InputTask {
         }
     }
 
-    /// Brings what handling a datagram from `from` touches first into cache: its VMC
-    /// stream's assembler and core (see [`crate::core::prefetch`]). A hint: nothing is
-    /// created, looked up for good or changed.
+    /// Asks into cache what handling a datagram from `from` touches: its VMC stream, its
+    /// id's text, its assembler and core, as noted after the sender's last datagram
+    /// ([`note_stream`]). A hint: nothing is created, looked up for good or changed.
     fn prefetch_stream(&self, from: SocketAddr) {
         if self.input.kind != InputKind::Vmc {
             return;
         }
-        let Some(key) = self.vmc_ids.get(&from) else {
-            return;
-        };
-        let Some(stream) = self.streams.get(&**key) else {
-            return;
-        };
-        if let SenderState::Vmc { asm, .. } = &stream.sender {
-            asm.prefetch();
-        }
-        if let Some(core) = &stream.core {
-            core.prefetch();
+        if let Some(v) = self.vmc_ids.get(&from) {
+            v.hints.prefetch();
         }
     }
 
@@ -345,15 +365,22 @@ impl InputTask {
     /// cache is bounded and emptied when full, so a flood of addresses only costs their
     /// formatting again).
     fn vmc_id(&mut self, from: SocketAddr) -> Arc<str> {
-        if let Some(k) = self.vmc_ids.get(&from) {
-            return k.clone();
+        if let Some(v) = self.vmc_ids.get(&from) {
+            return v.id.clone();
         }
-        let k: Arc<str> = Arc::from(from.to_string());
+        let id: Arc<str> = Arc::from(from.to_string());
         if self.vmc_ids.len() >= 2 * self.limits.max_streams.max(64) {
             self.vmc_ids.clear();
         }
-        self.vmc_ids.insert(from, k.clone());
-        k
+        let hints = Default::default();
+        self.vmc_ids.insert(
+            from,
+            VmcSender {
+                id: id.clone(),
+                hints,
+            },
+        );
+        id
     }
 
     fn vmc_datagram(&mut self, bytes: &[u8], from: SocketAddr, now: Instant) {
@@ -448,6 +475,9 @@ impl InputTask {
             } else {
                 self.bus.counters.passthrough_dropped.fetch_add(1, Relaxed);
             }
+        }
+        if let Some(v) = self.vmc_ids.get_mut(&from) {
+            note_stream(&mut v.hints, stream, &v.id);
         }
         self.vmc_pending = pending;
         if over {

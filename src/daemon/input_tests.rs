@@ -220,3 +220,74 @@ fn the_receive_buffer_is_granted_up_to_the_cap_or_forced() {
         assert_eq!(got, ask.min(cap));
     }
 }
+
+/// After each datagram a VMC sender's notes (what its next datagram will touch, asked into
+/// cache while the datagram before it is handled) cover its stream where the stream now is,
+/// its id's text, and — once its core is built — the core's state too; another sender's
+/// datagrams leave them alone, and a stream moved by the map growing is noted afresh at its
+/// next datagram.
+#[test]
+fn a_senders_notes_follow_its_stream() {
+    let mut t = task("");
+    let t0 = Instant::now();
+    let moving = |k: usize| {
+        let mut enc = crate::protocol::vmc::Encoder::default();
+        let names = ["Root".to_string(), "Hips".to_string(), "Spine".to_string()];
+        let q = glam::Quat::from_rotation_y(k as f32 * 0.05);
+        let mut out = Vec::new();
+        enc.encode(
+            &names,
+            &[glam::Vec3::ZERO; 3],
+            &[q; 3],
+            k as f32 / 100.0,
+            65000,
+            &mut |d| out.push(d.to_vec()),
+        );
+        Bytes::from(out.remove(0))
+    };
+    let covered = |t: &InputTask, from: SocketAddr, a: usize, bytes: usize| {
+        let notes = &t.vmc_ids[&from].hints;
+        (a & !63..a + bytes).step_by(64).all(|line| {
+            notes
+                .runs()
+                .any(|(start, n)| (start..start + 64 * n).contains(&line))
+        })
+    };
+    let lines = |t: &InputTask, from: SocketAddr| t.vmc_ids[&from].noted_lines();
+    let a = addr(4000);
+    let mut before_core = 0;
+    for k in 0..60 {
+        t.datagram(moving(k), a, t0 + Duration::from_millis(10 * k as u64));
+        let key = t.vmc_ids[&a].id.clone();
+        let s = &t.streams[&key];
+        let at = s as *const Stream as usize;
+        assert!(
+            covered(&t, a, at, std::mem::size_of::<Stream>()),
+            "the stream, frame {k}"
+        );
+        assert!(
+            covered(&t, a, key.as_ptr() as usize, key.len()),
+            "its id, frame {k}"
+        );
+        match &s.core {
+            None => before_core = lines(&t, a),
+            Some(_) => assert!(
+                lines(&t, a) > before_core + 20,
+                "the core's state noted too, frame {k}: {} lines against {before_core}",
+                lines(&t, a)
+            ),
+        }
+    }
+    assert!(t.streams[&t.vmc_ids[&a].id].core.is_some());
+    // Others' datagrams (the map growing past its room: streams move) leave a's notes as
+    // they were; a's next datagram notes where its stream is now.
+    let notes: Vec<(usize, usize)> = t.vmc_ids[&a].hints.runs().collect();
+    for p in 0..40 {
+        t.datagram(moving(0), addr(5000 + p), t0 + Duration::from_millis(600));
+    }
+    assert_eq!(t.vmc_ids[&a].hints.runs().collect::<Vec<_>>(), notes);
+    t.datagram(moving(60), a, t0 + Duration::from_millis(610));
+    let s = &t.streams[&t.vmc_ids[&a].id];
+    let at = s as *const Stream as usize;
+    assert!(covered(&t, a, at, std::mem::size_of::<Stream>()));
+}

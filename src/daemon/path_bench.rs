@@ -76,4 +76,12 @@ impl InputPath {
     pub fn streams(&self) -> usize {
         self.task.streams.len()
     }
+
+    /// Cache lines a sender's next datagram asks in ahead (see `InputTask::prefetch_stream`),
+    /// the mean over the senders.
+    pub fn noted_lines(&self) -> f64 {
+        let ids = &self.task.vmc_ids;
+        let lines: usize = ids.values().map(|v| v.noted_lines()).sum();
+        lines as f64 / ids.len().max(1) as f64
+    }
 }

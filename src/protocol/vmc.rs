@@ -328,14 +328,13 @@ impl Assembler {
         self.touched += 1;
     }
 
-    /// Brings what decoding the next frame touches into cache: the names it compares and
-    /// the transforms it writes (see [`crate::core::prefetch`]).
-    pub fn prefetch(&self) {
-        use crate::core::prefetch;
-        prefetch(&self.wire);
-        prefetch(&self.wire_at);
-        prefetch(&self.pos);
-        prefetch(&self.rot);
+    /// Notes what decoding the next frame touches: the names it compares and the transforms
+    /// it writes (see [`crate::core::Hints`]).
+    pub fn hints(&self, h: &mut crate::core::Hints) {
+        h.note(&self.wire);
+        h.note(&self.wire_at);
+        h.note(&self.pos);
+        h.note(&self.rot);
     }
 
     /// Joint `i`'s name as an OSC string on the wire.
