@@ -317,7 +317,9 @@ enum Pace {
 /// pre-encoded frames in turn for `secs`. Returns datagrams sent and the generator's CPU
 /// seconds (on loopback a send also delivers the datagram into koma's socket queue: the
 /// kernel's receive work up to the queue is done on the sender's CPU).
-fn send_load(streams: usize, secs: f64, target: std::net::SocketAddr, pace: Pace) -> (u64, f64) {
+/// Returns what the generator measured itself: datagrams sent, its CPU seconds, its process's
+/// wall-clock seconds and its sending's (first send to last).
+fn send_load(streams: usize, secs: f64, target: std::net::SocketAddr, pace: Pace) -> Load {
     let out = std::process::Command::new(std::env::current_exe().unwrap())
         .env(
             "KOMA_BENCH_SENDER",
@@ -327,15 +329,30 @@ fn send_load(streams: usize, secs: f64, target: std::net::SocketAddr, pace: Pace
         .output()
         .expect("the load generator runs");
     let text = String::from_utf8_lossy(&out.stdout);
-    let mut f = text.split_whitespace();
-    (
-        f.next().and_then(|x| x.parse().ok()).unwrap_or(0),
-        f.next().and_then(|x| x.parse().ok()).unwrap_or(0.0),
-    )
+    let f: Vec<f64> = text
+        .split_whitespace()
+        .filter_map(|x| x.parse().ok())
+        .collect();
+    let at = |i: usize| f.get(i).copied().unwrap_or(0.0);
+    Load {
+        sent: at(0) as u64,
+        cpu: at(1),
+        wall: at(2).max(1e-9),
+        sending: at(3).max(1e-9),
+    }
+}
+
+/// What the load generator measured itself (see [`send_load`]).
+struct Load {
+    sent: u64,
+    cpu: f64,
+    wall: f64,
+    sending: f64,
 }
 
 /// The child side of [`send_load`].
 fn sender_main(spec: &str) {
+    let born = Instant::now();
     let f: Vec<&str> = spec.split_whitespace().collect();
     let target: std::net::SocketAddr = f[0].parse().unwrap();
     let streams: usize = f[1].parse().unwrap();
@@ -390,7 +407,12 @@ fn sender_main(spec: &str) {
             }
         }
     }
-    println!("{sent} {}", cpu_s());
+    println!(
+        "{sent} {} {} {}",
+        cpu_s(),
+        born.elapsed().as_secs_f64(),
+        start.elapsed().as_secs_f64()
+    );
 }
 
 /// `KOMA_BENCH_SECS`: a loopback row's length (default 5 s).
@@ -414,11 +436,16 @@ struct DaemonRun {
     /// Datagrams the load generator sent, and frames koma took in.
     sent: u64,
     frames_in: u64,
+    /// Frames koma had taken in when the load generator stopped sending (the rest of
+    /// `frames_in` was drained from the sockets after).
+    in_while_sent: u64,
     /// CPU seconds: this process (daemon and receiver), its VMC sender thread (part of
-    /// `cpu`), the load generator's process.
+    /// `cpu`), over `wall` seconds (the load's start to the drain's end).
     cpu: f64,
     out_cpu: f64,
-    load_cpu: f64,
+    wall: f64,
+    /// What the load generator measured itself.
+    load: Load,
     counters: Arc<Counters>,
     /// This process's RSS (KiB) before and after.
     rss0: u64,
@@ -464,7 +491,7 @@ async fn daemon_run(
         token.clone(),
         counters.clone(),
     ));
-    let cpu0 = cpu_s();
+    let (cpu0, t0) = (cpu_s(), Instant::now());
     // `KOMA_BENCH_TRACE=1`: frames in, the kernel's drops and its receive queue, every 100 ms.
     let rows = Arc::new(std::sync::Mutex::new(Vec::new()));
     let trace = std::env::var("KOMA_BENCH_TRACE").is_ok().then(|| {
@@ -484,10 +511,10 @@ async fn daemon_run(
             }
         })
     });
-    let (sent, load_cpu) =
-        tokio::task::spawn_blocking(move || send_load(streams, secs, target, pace))
-            .await
-            .unwrap();
+    let load = tokio::task::spawn_blocking(move || send_load(streams, secs, target, pace))
+        .await
+        .unwrap();
+    let in_while_sent = counters.frames_in.load(Relaxed);
     tokio::time::sleep(Duration::from_millis(300)).await;
     if let Some(t) = trace {
         t.abort();
@@ -503,17 +530,19 @@ async fn daemon_run(
         }
     }
     let rss1 = status_kb("VmRSS:");
-    let cpu = cpu_s() - cpu0;
+    let (cpu, wall) = (cpu_s() - cpu0, t0.elapsed().as_secs_f64());
     // The VMC sender thread's share of `cpu` (it lives for this run only).
     let out_cpu = threads_cpu_s("koma-vmc-out");
     token.cancel();
     let counters = d.await.unwrap().unwrap();
     DaemonRun {
-        sent,
+        sent: load.sent,
         frames_in: counters.frames_in.load(Relaxed),
+        in_while_sent,
         cpu,
         out_cpu,
-        load_cpu,
+        wall,
+        load,
         counters,
         rss0,
         rss1,
@@ -542,10 +571,11 @@ async fn python_peer(streams: usize, secs: f64) -> Option<(u64, u64)> {
         .parse()
         .ok()?;
     let target: std::net::SocketAddr = format!("127.0.0.1:{port}").parse().ok()?;
-    let (sent, _) =
+    let sent =
         tokio::task::spawn_blocking(move || send_load(streams, secs, target, Pace::Staggered))
             .await
-            .ok()?;
+            .ok()?
+            .sent;
     let line = lines.next_line().await.ok()??;
     let _ = child.wait().await;
     let v: serde_json::Value = serde_json::from_str(&line).ok()?;
@@ -780,10 +810,12 @@ fn main() {
             frames_in: got,
             cpu,
             out_cpu,
-            load_cpu,
+            wall,
+            load,
             counters: c,
             rss0,
             rss1,
+            ..
         } = rt.block_on(daemon_run(n, secs, pace, send, bench_workers()));
         let lost = sent.saturating_sub(got) as f64 / sent.max(1) as f64 * 100.0;
         let q = |p: f64| {
@@ -797,10 +829,10 @@ fn main() {
         println!(
             "   {label:>5} {sent:>9} {got:>9} {lost:>6.2}% {:>8} {:>6.1} % {:>6.1} % {:>6.1} % {:>8.3} ms/s {:>10} {:>10} {:>10} {:>10} {:>10} {:>7} KiB {:>6.1} {:>6.1} {:>6.1}",
             c.kernel_dropped.load(Relaxed),
-            cpu / secs * 100.0,
-            out_cpu / secs * 100.0,
-            load_cpu / secs * 100.0,
-            cpu * 1000.0 / secs / n as f64,
+            cpu / wall * 100.0,
+            out_cpu / wall * 100.0,
+            load.cpu / load.wall * 100.0,
+            cpu * 1000.0 / wall / n as f64,
             q(0.5),
             q(0.99),
             q(0.999),
@@ -835,7 +867,7 @@ fn main() {
     if let Some(h) = held {
         println!("   largest N held with zero loss: {h} (target: 1000)");
     }
-    println!("   (kdropped = koma's `kernel_dropped`, the datagrams the kernel dropped at koma's sockets; koma CPU = this process — daemon and the receiver — in % of one core; out CPU = koma's VMC sender thread, part of koma CPU; load CPU = the load generator's process (on loopback its sends also do the kernel's receive work up to koma's socket queues; koma CPU + load CPU near 200 % = both cores of this machine taken); lat = koma's own time from a pose ready (arrived and due) to sent; send± = send time against the ideal grid; VMC out sends each new drawing (`send = \"change\"`) except e = every frame (the shipped default); * = all senders in the same instant, so N poses fall due at once; sent below N × 500 means the one-thread load generator fell behind)");
+    println!("   (kdropped = koma's `kernel_dropped`, the datagrams the kernel dropped at koma's sockets; koma CPU = this process — daemon and the receiver — in % of one core over the row's wall clock (the load's start to the end of the 300 ms drain after it); out CPU = koma's VMC sender thread, part of koma CPU; load CPU = the load generator's process over its own life (on loopback its sends also do the kernel's receive work up to koma's socket queues; koma CPU + load CPU near 200 % = both cores of this machine taken); lat = koma's own time from a pose ready (arrived and due) to sent; send± = send time against the ideal grid; VMC out sends each new drawing (`send = \"change\"`) except e = every frame (the shipped default); * = all senders in the same instant, so N poses fall due at once; sent below N × 500 means the one-thread load generator fell behind)");
     if std::env::var("KOMA_BENCH_ONLY").is_ok_and(|v| v == "rows") {
         return;
     }
@@ -843,23 +875,27 @@ fn main() {
     let DaemonRun {
         sent,
         frames_in: got,
+        in_while_sent,
         cpu,
         out_cpu,
-        load_cpu,
+        wall,
+        load,
         counters: c,
         ..
     } = rt.block_on(daemon_run(100, 3.0, Pace::Blast, "change", bench_workers()));
     let ns = |v: &std::sync::atomic::AtomicU64| v.load(Relaxed) as f64 * 1e-9;
     let (input, pipe, out) = (ns(&c.input_ns), ns(&c.pipeline_ns), ns(&c.vmc_out_ns));
-    let koma_rate = got as f64 / 3.0;
+    // While the load was sent: what koma drained from its sockets after is not its rate.
+    let koma_rate = in_while_sent as f64 / load.sending;
     let per_cpu = got as f64 / cpu.max(1e-9);
     println!(
-        "   saturation (100 senders blasting, 3 s): sent {:.0}/s, koma took {koma_rate:.0} frames/s ({:.1} % of sent) on {:.0} % CPU (its VMC sender thread {:.0} %) = {per_cpu:.0} frames per CPU-second (the load generator: {:.0} % CPU)",
-        sent as f64 / 3.0,
-        got as f64 / sent.max(1) as f64 * 100.0,
-        cpu / 3.0 * 100.0,
-        out_cpu / 3.0 * 100.0,
-        load_cpu / 3.0 * 100.0
+        "   saturation (100 senders blasting, 3 s): sent {:.0}/s, koma took {koma_rate:.0} frames/s while they sent ({:.1} % of sent; {} more drained from its sockets after) on {:.0} % CPU (its VMC sender thread {:.0} %) = {per_cpu:.0} frames per CPU-second (the load generator: {:.0} % CPU)",
+        sent as f64 / load.sending,
+        in_while_sent as f64 / sent.max(1) as f64 * 100.0,
+        got - in_while_sent,
+        cpu / wall * 100.0,
+        out_cpu / wall * 100.0,
+        load.cpu / load.wall * 100.0
     );
     println!(
         "   per frame taken: {:.1} µs of CPU in all; handled (wall clock, so a preempted worker's wait counts too): decode, admission and session {:.1} µs, pipeline {:.1} µs (timed on one frame in 8), VMC encode + send {:.1} µs",
@@ -872,9 +908,9 @@ fn main() {
         let one = rt.block_on(daemon_run(100, 3.0, Pace::Blast, "change", 1));
         println!(
             "   the same with one input worker: sent {:.0}/s, koma took {:.0} frames/s on {:.0} % CPU",
-            one.sent as f64 / 3.0,
-            one.frames_in as f64 / 3.0,
-            one.cpu / 3.0 * 100.0
+            one.sent as f64 / one.load.sending,
+            one.in_while_sent as f64 / one.load.sending,
+            one.cpu / one.wall * 100.0
         );
     }
     let (mm_wall, mm_cpu) = bare_receive(3.0, true);
