@@ -504,21 +504,24 @@ impl StopFinder {
     pub fn push(&mut self, y: f64, out: &mut Vec<usize>) {
         let i = self.base + self.recent.len();
         let lookahead = self.lookahead;
-        self.open.retain(|c| {
-            let right = if y < c.value {
-                Side::Lower
-            } else if y >= c.need {
-                Side::Rises
-            } else if i - c.frame == lookahead {
-                Side::Flat
-            } else {
-                return true;
-            };
-            if is_stop(c.left, right) {
-                out.push(c.frame);
-            }
-            false
-        });
+        // (Most frames of most curves have no candidate open: no call then.)
+        if !self.open.is_empty() {
+            self.open.retain(|c| {
+                let right = if y < c.value {
+                    Side::Lower
+                } else if y >= c.need {
+                    Side::Rises
+                } else if i - c.frame == lookahead {
+                    Side::Flat
+                } else {
+                    return true;
+                };
+                if is_stop(c.left, right) {
+                    out.push(c.frame);
+                }
+                false
+            });
+        }
         // The newest value is a bottom now that its right neighbour is known.
         let len = self.recent.len();
         if len >= 2 {

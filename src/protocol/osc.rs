@@ -69,7 +69,7 @@ impl<'a> Message<'a> {
     /// with the string compared, not scanned, for a string expected in advance (a VMC
     /// sender's next bone); `None` when it is not that string (the caller reads it then).
     pub fn floats_after<const N: usize>(&self, head: &[u8]) -> Option<[f32; N]> {
-        be_floats(self.args.strip_prefix(head)?)
+        be_floats(strip_wire(self.args, head)?)
     }
 
     /// Decodes all arguments into `out` (cleared); false if any is malformed.
@@ -140,6 +140,32 @@ pub fn be_floats<const N: usize>(raw: &[u8]) -> Option<[f32; N]> {
         *x = f32::from_be_bytes([b[0], b[1], b[2], b[3]]);
     }
     Some(f)
+}
+
+/// `data.strip_prefix(head)`, compared eight bytes at a time in line: the heads compared are
+/// short (a VMC frame's ~110 compares — each bone message's address and tags, then its bone's
+/// name, and each bundle element's `#bundle` check — are 8–32 bytes), and a call to `memcmp`
+/// for each cost more than the compare (callgrind, the input path at 100 senders: 108 calls
+/// a datagram, 1.5 % of its instructions).
+#[inline(always)]
+pub(crate) fn strip_wire<'a>(data: &'a [u8], head: &[u8]) -> Option<&'a [u8]> {
+    let n = head.len();
+    if data.len() < n {
+        return None;
+    }
+    let (a, rest) = data.split_at(n);
+    let word = |s: &[u8], i: usize| u64::from_le_bytes(s[i..i + 8].try_into().expect("8 bytes"));
+    let same = if n < 8 || n > 64 {
+        a == head
+    } else {
+        // Whole words, then the last eight bytes (overlapping the last word compared).
+        let mut i = 0;
+        while i + 8 < n && word(a, i) == word(head, i) {
+            i += 8;
+        }
+        i + 8 >= n && word(a, n - 8) == word(head, n - 8)
+    };
+    same.then_some(rest)
 }
 
 /// A message's address and type tags known in advance (a protocol's per-frame messages),
@@ -287,7 +313,7 @@ pub fn walk_limited<'a>(data: &'a [u8], max_messages: usize, on: &mut dyn FnMut(
 }
 
 fn walk_at<'a>(data: &'a [u8], v: &mut impl Visitor<'a>, depth: usize, known: &[KnownHead]) {
-    if data.starts_with(b"#bundle\0") {
+    if strip_wire(data, b"#bundle\0").is_some() {
         if depth >= MAX_DEPTH {
             v.malformed("bundles nested too deep");
             return;
@@ -315,7 +341,7 @@ fn walk_at<'a>(data: &'a [u8], v: &mut impl Visitor<'a>, depth: usize, known: &[
         }
         v.bundle_end(depth);
     } else if let Some(m) = known.iter().enumerate().find_map(|(i, k)| {
-        data.strip_prefix(&k.wire[..]).map(|args| Message {
+        strip_wire(data, &k.wire).map(|args| Message {
             addr: k.addr,
             tags: k.tags,
             args,
@@ -417,6 +443,29 @@ pub fn encode_rosc(p: &rosc::OscPacket, buf: &mut Vec<u8>) {
 mod tests {
     use super::*;
     use rosc::{OscBundle, OscMessage, OscPacket, OscTime, OscType};
+
+    proptest::proptest! {
+        /// The word-at-a-time prefix compare is `strip_prefix`: heads of every length from
+        /// empty to past its word path, data equal to the head, shorter, longer, or differing
+        /// in one byte anywhere.
+        #[test]
+        fn strip_wire_is_strip_prefix(
+            head in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..80),
+            tail in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..12),
+            cut in 0usize..90,
+            flip in proptest::option::of((0usize..92, 1u8..=255)),
+        ) {
+            let mut data = head.clone();
+            data.extend_from_slice(&tail);
+            data.truncate(cut.max(head.len().saturating_sub(3)));
+            if let Some((at, x)) = flip {
+                if let Some(b) = data.get_mut(at) {
+                    *b ^= x;
+                }
+            }
+            proptest::prop_assert_eq!(strip_wire(&data, &head), data.strip_prefix(&head[..]));
+        }
+    }
 
     struct Collect(Vec<(String, String, Vec<String>)>, usize, usize);
     impl<'a> Visitor<'a> for Collect {

@@ -17,7 +17,9 @@ use std::collections::HashMap;
 use glam::{Quat, Vec3};
 
 use crate::core::skeleton::{Joint, Skeleton, POSITION_QUAT, UNIT_QUAT_TOLERANCE};
-use crate::protocol::osc::{be_floats, walk_known, KnownHead, Message, Visitor, Writer};
+use crate::protocol::osc::{
+    be_floats, strip_wire, walk_known, KnownHead, Message, Visitor, Writer,
+};
 
 pub const ROOT_POS: &str = "/VMC/Ext/Root/Pos";
 pub const BONE_POS: &str = "/VMC/Ext/Bone/Pos";
@@ -295,13 +297,13 @@ impl Assembler {
     /// instructions a bone transform cost.
     #[inline]
     fn expected_bone(&mut self, e: &[u8]) -> bool {
-        if e.first_chunk::<32>() != Some(&BONE_WIRE) {
+        let Some(e) = strip_wire(e, &BONE_WIRE) else {
             return false;
-        }
+        };
         let Some(name) = self.wire_name(self.next_guess) else {
             return false;
         };
-        let Some(f) = e[32..].strip_prefix(name).and_then(be_floats::<7>) else {
+        let Some(f) = strip_wire(e, name).and_then(be_floats::<7>) else {
             return false;
         };
         let Some((p, q)) = Self::transform(f) else {
