@@ -144,7 +144,7 @@ pub fn be_floats<const N: usize>(raw: &[u8]) -> Option<[f32; N]> {
 
 /// `data.strip_prefix(head)`, compared eight bytes at a time in line: the heads compared are
 /// short (a VMC frame's ~110 compares — each bone message's address and tags, then its bone's
-/// name, and each bundle element's `#bundle` check — are 8–32 bytes), and a call to `memcmp`
+/// name — are 8–32 bytes), and a call to `memcmp`
 /// for each cost more than the compare (callgrind, the input path at 100 senders: 108 calls
 /// a datagram, 1.5 % of its instructions).
 #[inline(always)]
@@ -313,7 +313,7 @@ pub fn walk_limited<'a>(data: &'a [u8], max_messages: usize, on: &mut dyn FnMut(
 }
 
 fn walk_at<'a>(data: &'a [u8], v: &mut impl Visitor<'a>, depth: usize, known: &[KnownHead]) {
-    if strip_wire(data, b"#bundle\0").is_some() {
+    if data.starts_with(b"#bundle\0") {
         if depth >= MAX_DEPTH {
             v.malformed("bundles nested too deep");
             return;
