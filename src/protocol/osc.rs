@@ -155,7 +155,7 @@ pub(crate) fn strip_wire<'a>(data: &'a [u8], head: &[u8]) -> Option<&'a [u8]> {
     }
     let (a, rest) = data.split_at(n);
     let word = |s: &[u8], i: usize| u64::from_le_bytes(s[i..i + 8].try_into().expect("8 bytes"));
-    let same = if n < 8 || n > 64 {
+    let same = if !(8..=64).contains(&n) {
         a == head
     } else {
         // Whole words, then the last eight bytes (overlapping the last word compared).
