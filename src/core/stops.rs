@@ -682,7 +682,7 @@ impl StopKeyer {
     }
 
     /// Notes what the next push touches (see [`crate::core::Hints`]): the parts' joint
-    /// lists, each curve and the ends of its rings, each part's travel.
+    /// lists, each curve, the ends of its rings and its open candidates, each part's travel.
     pub fn hints(&self, h: &mut crate::core::Hints) {
         for (all, rot) in &self.meter.parts {
             h.note(all);
@@ -692,6 +692,8 @@ impl StopKeyer {
         for c in &self.curves {
             h.note_ends(&c.filter.ring);
             h.note_ends(&c.finder.recent);
+            // (Read by the next push when any is open: its sample sat on their first load.)
+            h.note(&c.finder.open);
         }
         for t in &self.travel {
             h.note_ends(t);

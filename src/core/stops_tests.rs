@@ -134,3 +134,51 @@ proptest! {
         prop_assert_eq!(stream(&y, rule), stops_batch(&y, &rule));
     }
 }
+
+/// After every push of a real take, the keyer's notes cover what its next push reads in
+/// each curve: its open candidates (when any is open) and the two ends of its rings.
+#[test]
+fn the_keyers_notes_cover_its_open_candidates() {
+    let m = crate::core::cmu_take();
+    let sk = &m.skeleton;
+    let parts: Vec<Vec<usize>> = vec![
+        (0..sk.joints.len() / 2).collect(),
+        (sk.joints.len() / 2..sk.joints.len()).collect(),
+    ];
+    let mut k = StopKeyer::new(sk, m.frame_time, &parts, 0.3);
+    let mut pose = Pose::default();
+    let (mut out, mut notes) = (Vec::new(), crate::core::Hints::default());
+    let covered = |notes: &crate::core::Hints, a: usize, bytes: usize| {
+        (a & !63..a + bytes).step_by(64).all(|line| {
+            notes
+                .runs()
+                .any(|(start, n)| (start..start + 64 * n).contains(&line))
+        })
+    };
+    let mut seen_open = 0;
+    for f in 0..m.frames().min(600) {
+        sk.pose_into(m.frame(f), &mut pose);
+        k.push(sk, &pose, None, &mut out);
+        notes.clear();
+        k.hints(&mut notes);
+        for c in &k.curves {
+            let open = &c.finder.open;
+            if !open.is_empty() {
+                seen_open += 1;
+                let bytes = std::mem::size_of_val(&open[..]);
+                assert!(covered(&notes, open.as_ptr() as usize, bytes), "frame {f}");
+            }
+            for x in [c.finder.recent.front(), c.finder.recent.back()]
+                .into_iter()
+                .flatten()
+            {
+                assert!(covered(&notes, x as *const f64 as usize, 8), "frame {f}");
+            }
+        }
+    }
+    assert!(
+        seen_open > 100,
+        "candidates were open on {seen_open} curve-frames"
+    );
+    assert!(!out.is_empty());
+}
