@@ -24,11 +24,12 @@ pub trait FrameSource {
     fn frame_into(&self, k: usize, out: &mut Vec<f64>);
 }
 
-/// Reusable buffers for [`values_at`].
+/// Reusable buffers for [`values_at`]: the two frames around a time and their poses.
 #[derive(Debug, Default, Clone)]
 pub struct SampleScratch {
     a: Vec<f64>,
     b: Vec<f64>,
+    poses: [Pose; 3],
 }
 
 /// Channel values of `src` at source time `t` (seconds): the frame itself when `t` is within
@@ -60,15 +61,31 @@ pub fn values_at(
     }
     src.frame_into(i, &mut scratch.a);
     src.frame_into(i + 1, &mut scratch.b);
-    interpolate_values(sk, &scratch.a, &scratch.b, frac, out);
+    interpolate_into(sk, &scratch.a, &scratch.b, frac, out, &mut scratch.poses);
 }
 
 /// Channel values `frac` of the way from frame values `a` to `b`: rotations slerped,
 /// translations lerped, angles unwrapped toward `a`.
 pub fn interpolate_values(sk: &Skeleton, a: &[f64], b: &[f64], frac: f64, out: &mut Vec<f64>) {
-    let mut p = Pose::default();
-    sk.pose(a).lerp(&sk.pose(b), frac, &mut p);
-    sk.values_from_pose(&p, Some(a), out);
+    interpolate_into(sk, a, b, frac, out, &mut Default::default());
+}
+
+/// [`interpolate_values`] in `poses`' storage (a live stream composes a drawing between two
+/// frames several times a second: three poses allocated and grown for each cost more than
+/// their arithmetic's share).
+fn interpolate_into(
+    sk: &Skeleton,
+    a: &[f64],
+    b: &[f64],
+    frac: f64,
+    out: &mut Vec<f64>,
+    poses: &mut [Pose; 3],
+) {
+    let [pa, pb, p] = poses;
+    sk.pose_into(a, pa);
+    sk.pose_into(b, pb);
+    pa.lerp(pb, frac, p);
+    sk.values_from_pose(p, Some(a), out);
 }
 
 /// Per part, the drawings not yet superseded, as (grid frame, channel values of the whole

@@ -482,8 +482,10 @@ impl StreamCore {
     }
 
     fn after(&mut self, sample: &mut SampleScratch) {
-        let mut vals = Vec::new();
+        let channels = self.history.channels;
         for d in &self.step.events.drawings {
+            // Sized once (filled from empty, it grew by doubling for every drawing).
+            let mut vals = Vec::with_capacity(channels);
             values_at(
                 &self.history,
                 &self.skeleton,
@@ -492,8 +494,7 @@ impl StreamCore {
                 &mut vals,
                 sample,
             );
-            self.drawings
-                .push(d.part, d.grid_frame, std::mem::take(&mut vals));
+            self.drawings.push(d.part, d.grid_frame, vals);
         }
         let decided = self.pipeline.undecided_grid();
         while self.limited_next < self.history.end() {
