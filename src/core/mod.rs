@@ -44,7 +44,7 @@ pub mod turns;
 /// on targets without a prefetch instruction.
 ///
 /// The hint is T1 (the second-level cache and out): the next stream's state is asked for a
-/// whole frame ahead, ~200 lines, and with T0 it pushed the frame being handled out of the
+/// whole frame ahead, ~300 lines, and with T0 it pushed the frame being handled out of the
 /// first level (measured: the input path at 1000 senders 10.5–13.9 µs a frame with T0,
 /// 9.5–13.4 with T1, README "Performance").
 #[inline]
@@ -115,7 +115,10 @@ impl Hints {
         if bytes == 0 || start as u64 >> 48 != 0 {
             return;
         }
-        let lines = (p as usize + bytes - start).div_ceil(LINE);
+        let lines = (p as usize)
+            .saturating_add(bytes)
+            .saturating_sub(start)
+            .div_ceil(LINE);
         self.runs
             .push(start as u64 | (lines.min(0xffff) as u64) << 48);
     }
