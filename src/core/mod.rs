@@ -22,7 +22,7 @@
 //! - [`stream`]: a live stream's core — pose history and the limited output, frame by frame.
 //!
 //! [`Hints`] are where a stream's next frame will read and write, noted after its last one
-//! and asked into cache ([`prefetch`]) before the next: with a thousand streams their state
+//! and asked into cache ([`Hints::prefetch`]) before the next: with a thousand streams their state
 //! is never in cache when a frame comes.
 
 pub mod detect;
@@ -38,23 +38,6 @@ pub mod stops;
 pub mod stream;
 pub mod timing;
 pub mod turns;
-
-/// Asks the CPU to bring `s` into cache (every 64-byte line it spans), so a later read or
-/// write does not wait for memory. A hint only: no effect on what any code computes; nothing
-/// on targets without a prefetch instruction.
-///
-/// The hint is T1 (the second-level cache and out): the next stream's state is asked for a
-/// whole frame ahead, ~300 lines, and with T0 it pushed the frame being handled out of the
-/// first level (measured: the input path at 1000 senders 10.5–13.9 µs a frame with T0,
-/// 9.5–13.4 with T1, README "Performance").
-#[inline]
-pub fn prefetch<T>(s: &[T]) {
-    let bytes = std::mem::size_of_val(s);
-    if bytes > 0 {
-        let start = s.as_ptr() as usize & !(LINE - 1);
-        prefetch_lines(start, (s.as_ptr() as usize + bytes - start).div_ceil(LINE));
-    }
-}
 
 /// A cache line's size on the targets koma runs on.
 const LINE: usize = 64;
@@ -90,11 +73,6 @@ impl Hints {
     /// Forgets every note (before noting a stream's next frame afresh).
     pub fn clear(&mut self) {
         self.runs.clear();
-    }
-
-    /// How many runs of lines are noted.
-    pub fn len(&self) -> usize {
-        self.runs.len()
     }
 
     pub fn is_empty(&self) -> bool {
@@ -136,7 +114,14 @@ impl Hints {
         }
     }
 
-    /// Every noted line asked into cache ([`prefetch`]'s hint).
+    /// Asks the CPU to bring every noted line into cache, so a later read or write does not
+    /// wait for memory. A hint only: no effect on what any code computes; nothing on targets
+    /// without a prefetch instruction.
+    ///
+    /// The hint is T1 (the second-level cache and out): the next stream's state is asked for
+    /// a whole frame ahead, ~300 lines, and with T0 it pushed the frame being handled out of
+    /// the first level (measured: the input path at 1000 senders 10.5–13.9 µs a frame with
+    /// T0, 9.5–13.4 with T1, README "Performance").
     #[inline]
     pub fn prefetch(&self) {
         for &r in &self.runs {
@@ -149,6 +134,15 @@ impl Hints {
         self.runs
             .iter()
             .map(|&r| ((r & ((1 << 48) - 1)) as usize, (r >> 48) as usize))
+    }
+
+    /// Whether every line of the `bytes` from address `a` is noted (the tests' question).
+    #[cfg(test)]
+    pub(crate) fn covers(&self, a: usize, bytes: usize) -> bool {
+        (a & !(LINE - 1)..a + bytes).step_by(LINE).all(|line| {
+            self.runs()
+                .any(|(start, n)| (start..start + LINE * n).contains(&line))
+        })
     }
 }
 
@@ -189,10 +183,12 @@ mod tests {
     #[test]
     fn prefetch_is_a_hint_on_any_slice() {
         let v: Vec<u64> = (0..1000).collect();
-        super::prefetch::<u8>(&[]);
-        super::prefetch(&v[..1]);
-        super::prefetch(&v[3..997]);
-        super::prefetch(&[[0f64; 3]; 7]);
+        let mut h = super::Hints::default();
+        h.note::<u8>(&[]);
+        h.note(&v[..1]);
+        h.note(&v[3..997]);
+        h.note(&[[0f64; 3]; 7]);
+        h.prefetch();
         assert_eq!(v, (0..1000).collect::<Vec<u64>>());
     }
 

@@ -26,6 +26,12 @@ fn test_rule() -> StopRule {
     }
 }
 
+/// Two parts: the skeleton's first half of joints and the rest.
+fn halves(sk: &Skeleton) -> Vec<Vec<usize>> {
+    let n = sk.joints.len();
+    vec![(0..n / 2).collect(), (n / 2..n).collect()]
+}
+
 /// Given the joints' rotation speeds the meter measures what it measures computing them
 /// itself (it then keeps no previous rotations), and a caller that stops giving them
 /// starts it again rather than reading rotations it did not keep.
@@ -33,10 +39,7 @@ fn test_rule() -> StopRule {
 fn the_part_meter_given_speeds_measures_the_same() {
     let m = crate::core::cmu_take();
     let sk = &m.skeleton;
-    let parts: Vec<Vec<usize>> = vec![
-        (0..sk.joints.len() / 2).collect(),
-        (sk.joints.len() / 2..sk.joints.len()).collect(),
-    ];
+    let parts = halves(sk);
     let mut own = PartMeter::new(sk, m.frame_time, &parts);
     let mut given = PartMeter::new(sk, m.frame_time, &parts);
     let (mut a, mut b) = (vec![[0.0; 2]; 2], vec![[0.0; 2]; 2]);
@@ -141,20 +144,10 @@ proptest! {
 fn the_keyers_notes_cover_its_open_candidates() {
     let m = crate::core::cmu_take();
     let sk = &m.skeleton;
-    let parts: Vec<Vec<usize>> = vec![
-        (0..sk.joints.len() / 2).collect(),
-        (sk.joints.len() / 2..sk.joints.len()).collect(),
-    ];
+    let parts = halves(sk);
     let mut k = StopKeyer::new(sk, m.frame_time, &parts, 0.3);
     let mut pose = Pose::default();
     let (mut out, mut notes) = (Vec::new(), crate::core::Hints::default());
-    let covered = |notes: &crate::core::Hints, a: usize, bytes: usize| {
-        (a & !63..a + bytes).step_by(64).all(|line| {
-            notes
-                .runs()
-                .any(|(start, n)| (start..start + 64 * n).contains(&line))
-        })
-    };
     let mut seen_open = 0;
     for f in 0..m.frames().min(600) {
         sk.pose_into(m.frame(f), &mut pose);
@@ -166,13 +159,13 @@ fn the_keyers_notes_cover_its_open_candidates() {
             if !open.is_empty() {
                 seen_open += 1;
                 let bytes = std::mem::size_of_val(&open[..]);
-                assert!(covered(&notes, open.as_ptr() as usize, bytes), "frame {f}");
+                assert!(notes.covers(open.as_ptr() as usize, bytes), "frame {f}");
             }
             for x in [c.finder.recent.front(), c.finder.recent.back()]
                 .into_iter()
                 .flatten()
             {
-                assert!(covered(&notes, x as *const f64 as usize, 8), "frame {f}");
+                assert!(notes.covers(x as *const f64 as usize, 8), "frame {f}");
             }
         }
     }

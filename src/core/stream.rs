@@ -627,13 +627,6 @@ mod tests {
                     0.0,
                 ]
             };
-            let covered = |notes: &crate::core::Hints, a: usize, bytes: usize| {
-                (a & !63..a + bytes).step_by(64).all(|line| {
-                    notes
-                        .runs()
-                        .any(|(start, n)| (start..start + 64 * n).contains(&line))
-                })
-            };
             let mut notes = crate::core::Hints::default();
             for k in 0..70 {
                 let w_before = h.varying.len();
@@ -649,7 +642,7 @@ mod tests {
                         Store::F32(r) => r[at..at + w].as_ptr() as usize,
                     };
                     assert!(
-                        covered(&notes, row, w * each),
+                        notes.covers(row, w * each),
                         "{precision:?}: row of frame {k}"
                     );
                     let lists = [
@@ -658,7 +651,7 @@ mod tests {
                         (h.constant_bits.as_ptr() as usize, 8 * h.constant_bits.len()),
                     ];
                     for (a, bytes) in lists {
-                        assert!(covered(&notes, a, bytes), "{precision:?}: lists at {k}");
+                        assert!(notes.covers(a, bytes), "{precision:?}: lists at {k}");
                     }
                 }
                 notes.clear();

@@ -246,12 +246,7 @@ fn a_senders_notes_follow_its_stream() {
         Bytes::from(out.remove(0))
     };
     let covered = |t: &InputTask, from: SocketAddr, a: usize, bytes: usize| {
-        let notes = &t.vmc_ids[&from].hints;
-        (a & !63..a + bytes).step_by(64).all(|line| {
-            notes
-                .runs()
-                .any(|(start, n)| (start..start + 64 * n).contains(&line))
-        })
+        t.vmc_ids[&from].hints.covers(a, bytes)
     };
     let lines = |t: &InputTask, from: SocketAddr| t.vmc_ids[&from].noted_lines();
     let a = addr(4000);
