@@ -433,8 +433,7 @@ fn bench_workers() -> usize {
 
 /// What one loopback run measured.
 struct DaemonRun {
-    /// Datagrams the load generator sent, and frames koma took in.
-    sent: u64,
+    /// Frames koma took in (what the load generator sent is in `load`).
     frames_in: u64,
     /// Frames koma had taken in when the load generator stopped sending (the rest of
     /// `frames_in` was drained from the sockets after).
@@ -536,7 +535,6 @@ async fn daemon_run(
     token.cancel();
     let counters = d.await.unwrap().unwrap();
     DaemonRun {
-        sent: load.sent,
         frames_in: counters.frames_in.load(Relaxed),
         in_while_sent,
         cpu,
@@ -806,7 +804,6 @@ fn main() {
     let row = |label: String, n: usize, pace: Pace, send: &str| {
         let secs = bench_secs();
         let DaemonRun {
-            sent,
             frames_in: got,
             cpu,
             out_cpu,
@@ -817,6 +814,7 @@ fn main() {
             rss1,
             ..
         } = rt.block_on(daemon_run(n, secs, pace, send, bench_workers()));
+        let sent = load.sent;
         let lost = sent.saturating_sub(got) as f64 / sent.max(1) as f64 * 100.0;
         let q = |p: f64| {
             c.latency_quantile_us(p)
@@ -873,7 +871,6 @@ fn main() {
     }
     // Saturation: senders as fast as they go.
     let DaemonRun {
-        sent,
         frames_in: got,
         in_while_sent,
         cpu,
@@ -886,6 +883,7 @@ fn main() {
     let ns = |v: &std::sync::atomic::AtomicU64| v.load(Relaxed) as f64 * 1e-9;
     let (input, pipe, out) = (ns(&c.input_ns), ns(&c.pipeline_ns), ns(&c.vmc_out_ns));
     // While the load was sent: what koma drained from its sockets after is not its rate.
+    let sent = load.sent;
     let koma_rate = in_while_sent as f64 / load.sending;
     let per_cpu = got as f64 / cpu.max(1e-9);
     println!(
@@ -908,7 +906,7 @@ fn main() {
         let one = rt.block_on(daemon_run(100, 3.0, Pace::Blast, "change", 1));
         println!(
             "   the same with one input worker: sent {:.0}/s, koma took {:.0} frames/s on {:.0} % CPU",
-            one.sent as f64 / one.load.sending,
+            one.load.sent as f64 / one.load.sending,
             one.in_while_sent as f64 / one.load.sending,
             one.cpu / one.wall * 100.0
         );
