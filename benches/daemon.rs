@@ -783,7 +783,7 @@ fn main() {
         .map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect())
         .unwrap_or(vec![1, 100, 300, 1000, 2000]);
     println!(
-        "   {:>5} {:>9} {:>9} {:>7} {:>8} {:>10} {:>8} {:>8} {:>13} {:>10} {:>10} {:>10} {:>10} {:>10} {:>11}  µs/frame: decode pipeline out",
+        "   {:>5} {:>9} {:>9} {:>7} {:>8} {:>10} {:>8} {:>8} {:>13} {:>10} {:>10} {:>10} {:>10} {:>10} {:>7} {:>11}  µs/frame: decode pipeline out",
         "N",
         "sent",
         "frames in",
@@ -798,6 +798,7 @@ fn main() {
         "lat p99.9",
         "send±p50",
         "send±p99",
+        "late %",
         "RSS/stream",
     );
     let us = |v: &std::sync::atomic::AtomicU64| v.load(Relaxed) as f64 * 1e-3;
@@ -824,8 +825,11 @@ fn main() {
             c.jitter_quantile_us(p)
                 .map_or("-".to_string(), |u| format!("<{u}µs"))
         };
+        // Of the live poses sent (one latency sample each), those handed over late.
+        let poses: u64 = c.latency_us.iter().map(|b| b.load(Relaxed)).sum();
+        let late = c.vmc_late_poses.load(Relaxed) as f64 / poses.max(1) as f64 * 100.0;
         println!(
-            "   {label:>5} {sent:>9} {got:>9} {lost:>6.2}% {:>8} {:>6.1} % {:>6.1} % {:>6.1} % {:>8.3} ms/s {:>10} {:>10} {:>10} {:>10} {:>10} {:>7} KiB {:>6.1} {:>6.1} {:>6.1}",
+            "   {label:>5} {sent:>9} {got:>9} {lost:>6.2}% {:>8} {:>6.1} % {:>6.1} % {:>6.1} % {:>8.3} ms/s {:>10} {:>10} {:>10} {:>10} {:>10} {late:>6.1}% {:>7} KiB {:>6.1} {:>6.1} {:>6.1}",
             c.kernel_dropped.load(Relaxed),
             cpu / wall * 100.0,
             out_cpu / wall * 100.0,
@@ -865,7 +869,7 @@ fn main() {
     if let Some(h) = held {
         println!("   largest N held with zero loss: {h} (target: 1000)");
     }
-    println!("   (kdropped = koma's `kernel_dropped`, the datagrams the kernel dropped at koma's sockets; koma CPU = this process — daemon and the receiver — in % of one core over the row's wall clock (the load's start to the end of the 300 ms drain after it); out CPU = koma's VMC sender thread, part of koma CPU; load CPU = the load generator's process over its own life (on loopback its sends also do the kernel's receive work up to koma's socket queues; koma CPU + load CPU near 200 % = both cores of this machine taken); lat = koma's own time from a pose ready (arrived and due) to sent; send± = send time against the ideal grid; VMC out sends each new drawing (`send = \"change\"`) except e = every frame (the shipped default); * = all senders in the same instant, so N poses fall due at once; sent below N × 500 means the one-thread load generator fell behind)");
+    println!("   (kdropped = koma's `kernel_dropped`, the datagrams the kernel dropped at koma's sockets; koma CPU = this process — daemon and the receiver — in % of one core over the row's wall clock (the load's start to the end of the 300 ms drain after it); out CPU = koma's VMC sender thread, part of koma CPU; load CPU = the load generator's process over its own life (on loopback its sends also do the kernel's receive work up to koma's socket queues; koma CPU + load CPU near 200 % = both cores of this machine taken); lat = koma's own time from a pose ready (arrived and due) to sent; send± = send time against the ideal grid; late % = the live poses handed to the VMC output after their send time (`vmc_late_poses`: the datagram that decided one arrived more than D after its source time on the stream's clock — at N = 1000 the inputs behind their senders: their socket queues, `KOMA_BENCH_TRACE=1`), of all sent; VMC out sends each new drawing (`send = \"change\"`) except e = every frame (the shipped default); * = all senders in the same instant, so N poses fall due at once; sent below N × 500 means the one-thread load generator fell behind)");
     if std::env::var("KOMA_BENCH_ONLY").is_ok_and(|v| v == "rows") {
         return;
     }

@@ -72,6 +72,12 @@ pub struct Counters {
     pub datagrams_sent: AtomicU64,
     /// Held poses re-sent by every-frame VMC outputs while a stream sends nothing new.
     pub vmc_held_resends: AtomicU64,
+    /// Live poses a VMC output was handed after they were due (the datagram that decided
+    /// one arrived later than D after the pose's source time, on its stream's clock): each
+    /// goes at once, late on the grid. Some now and then: a sender's network jitter. Many:
+    /// D is shorter than the pipeline's lookahead needs, or the inputs are behind their
+    /// senders (their socket queues growing; see `kernel_dropped`).
+    pub vmc_late_poses: AtomicU64,
     pub control_applied: AtomicU64,
     pub control_rejected: AtomicU64,
     pub recorder_errors: AtomicU64,
@@ -136,6 +142,7 @@ impl Counters {
             output_no_buffer,
             datagrams_sent,
             vmc_held_resends,
+            vmc_late_poses,
             control_applied,
             control_rejected,
             recorder_errors,

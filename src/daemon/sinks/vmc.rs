@@ -179,6 +179,7 @@ pub(crate) fn vmc_sender(
         mode,
         passthrough,
         target,
+        late: 0,
     };
     let mut open = true;
     let mut spin = SpinBudget::new();
@@ -195,6 +196,11 @@ pub(crate) fn vmc_sender(
                 Err(TryRecvError::Empty) => break,
                 Err(TryRecvError::Disconnected) => open = false,
             }
+        }
+        if q.late > 0 {
+            counters
+                .vmc_late_poses
+                .fetch_add(std::mem::take(&mut q.late), Relaxed);
         }
         // Woken up to SPIN_AHEAD before the next due send: spin the rest (while the budget
         // lasts).
@@ -281,6 +287,9 @@ struct Schedule {
     mode: SendMode,
     passthrough: Passthrough,
     target: SocketAddr,
+    /// Live poses taken since the last count that were already due (see
+    /// `Counters::vmc_late_poses`).
+    late: u64,
 }
 
 impl Schedule {
@@ -292,6 +301,7 @@ impl Schedule {
                 changed,
                 due,
                 due_grid,
+                arrived,
                 ..
             } => {
                 // (In change mode `send_out` queues changed poses only.)
@@ -301,6 +311,10 @@ impl Schedule {
                 } else {
                     *due
                 };
+                // Decided after it was due: it goes at once (paced), late on the grid.
+                if let (Some(a), Some(d)) = (arrived, d) {
+                    self.late += u64::from(*a > d);
+                }
                 d.unwrap_or_else(Instant::now)
             }
             OutEvent::StreamStart {
@@ -511,6 +525,61 @@ mod spin_tests {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
+    /// A live pose handed over after its send time counts as late, against the grid
+    /// frame's time in change mode and the source frame's otherwise; one on time, one not
+    /// live (no arrival: a stream's end played out) and a stream's start do not.
+    #[test]
+    fn poses_handed_over_after_they_were_due_are_counted_late() {
+        let now = Instant::now();
+        let ms = Duration::from_millis;
+        let pose = |arrived: Option<Instant>, due: Instant, due_grid: Instant| OutEvent::Limited {
+            stream: Arc::from("s"),
+            frame: 0,
+            values: Arc::from(&[][..]),
+            changed: true,
+            skeleton: Arc::new(crate::core::skeleton::Skeleton::default()),
+            vmc_layout: false,
+            arrived,
+            due: Some(due),
+            due_grid: Some(due_grid),
+        };
+        for mode in [SendMode::Change, SendMode::EveryFrame] {
+            let mut q = Schedule {
+                heap: std::collections::BinaryHeap::new(),
+                seq: 0,
+                holds: Holds::new(),
+                playing: Vec::new(),
+                warned: false,
+                mode,
+                passthrough: Passthrough::Off,
+                target: "127.0.0.1:9".parse().unwrap(),
+                late: 0,
+            };
+            q.take(OutEvent::StreamStart {
+                stream: Arc::from("s"),
+                frame_time: 0.01,
+                skeleton: Arc::new(crate::core::skeleton::Skeleton::default()),
+                parts: Arc::from(&[][..]),
+            });
+            // Due later than it arrived: on time.
+            q.take(pose(Some(now), now + ms(200), now + ms(150)));
+            assert_eq!(q.late, 0, "{mode:?}");
+            // Arrived after both times.
+            q.take(pose(Some(now + ms(300)), now + ms(200), now + ms(150)));
+            assert_eq!(q.late, 1, "{mode:?}");
+            // Arrived between the grid frame's time and its own: late only on the grid.
+            q.take(pose(Some(now + ms(180)), now + ms(200), now + ms(150)));
+            let grid_late = u64::from(mode == SendMode::Change);
+            assert_eq!(q.late, 1 + grid_late, "{mode:?}");
+            // Not live.
+            q.take(pose(None, now, now));
+            assert_eq!(q.late, 1 + grid_late, "{mode:?}");
+            assert_eq!(q.heap.len(), 4, "{mode:?}: every pose is queued to send");
+        }
+    }
+
     /// The sender thread's class is what the scheduler then reports for it: real time
     /// where allowed (root in CI), else nice −10, else the default.
     #[test]
