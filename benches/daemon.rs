@@ -29,7 +29,6 @@ use koma::core::stream::{Precision, StreamCore};
 use koma::daemon::config::Config;
 use koma::daemon::metrics::Counters;
 use koma::daemon::{self, Sockets};
-use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
 /// Counts live heap bytes, so per-stream memory can be told apart from allocator slack.
@@ -438,10 +437,12 @@ struct DaemonRun {
     /// Frames koma had taken in when the load generator stopped sending (the rest of
     /// `frames_in` was drained from the sockets after).
     in_while_sent: u64,
-    /// CPU seconds: this process (daemon and receiver), its VMC sender thread (part of
-    /// `cpu`), over `wall` seconds (the load's start to the drain's end).
+    /// CPU seconds: the daemon (this process less the receiver's thread), its VMC sender
+    /// thread (part of `cpu`), the receiver's thread, over `wall` seconds (the load's start
+    /// to the drain's end).
     cpu: f64,
     out_cpu: f64,
+    sink_cpu: f64,
     wall: f64,
     /// What the load generator measured itself.
     load: Load,
@@ -465,17 +466,33 @@ async fn daemon_run(
     );
     let input = group.remove(0);
     let target = input.local_addr().unwrap();
-    let sink = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    // The receiver (a game engine, say) on a thread of its own, taking a batch per
+    // `recvmmsg` as a receiver that keeps up would: its CPU is timed apart from koma's.
+    let sink = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    sink.set_read_timeout(Some(Duration::from_millis(50)))
+        .unwrap();
+    let sink_addr = sink.local_addr().unwrap();
+    let sink_stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let sink_thread = {
+        let stop = sink_stop.clone();
+        std::thread::Builder::new()
+            .name("bench-sink".into())
+            .spawn(move || {
+                let mut rx = daemon::batch_io::BatchReceiver::new(&sink).unwrap();
+                // (quinn-udp makes the socket non-blocking: it waits here, up to the timeout.)
+                sink.set_nonblocking(false).unwrap();
+                while !stop.load(Relaxed) {
+                    let _ = rx.recv_std(&sink);
+                }
+            })
+            .unwrap()
+    };
     let cfg = Config::from_toml(&format!(
         "{ISSUE_PIPELINE}[limits]\nmax_streams = 5000\nqueue = 100000\n[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\nworkers = {workers}\n[[outputs]]\ntype = \"vmc\"\ntarget = \"{}\"\nsend = \"{}\"\n",
-        sink.local_addr().unwrap(),
+        sink_addr,
         send
     ))
     .unwrap();
-    tokio::spawn(async move {
-        let mut buf = vec![0u8; 65536];
-        while sink.recv(&mut buf).await.is_ok() {}
-    });
     let counters = Arc::new(Counters::default());
     let token = CancellationToken::new();
     let rss0 = status_kb("VmRSS:");
@@ -530,15 +547,20 @@ async fn daemon_run(
     }
     let rss1 = status_kb("VmRSS:");
     let (cpu, wall) = (cpu_s() - cpu0, t0.elapsed().as_secs_f64());
-    // The VMC sender thread's share of `cpu` (it lives for this run only).
+    // The VMC sender thread's share of `cpu`, and the receiver's (they live for this run
+    // only).
     let out_cpu = threads_cpu_s("koma-vmc-out");
+    let sink_cpu = threads_cpu_s("bench-sink");
+    sink_stop.store(true, Relaxed);
+    sink_thread.join().unwrap();
     token.cancel();
     let counters = d.await.unwrap().unwrap();
     DaemonRun {
         frames_in: counters.frames_in.load(Relaxed),
         in_while_sent,
-        cpu,
+        cpu: cpu - sink_cpu,
         out_cpu,
+        sink_cpu,
         wall,
         load,
         counters,
@@ -783,7 +805,7 @@ fn main() {
         .map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect())
         .unwrap_or(vec![1, 100, 300, 1000, 2000]);
     println!(
-        "   {:>5} {:>9} {:>9} {:>7} {:>8} {:>10} {:>8} {:>8} {:>13} {:>10} {:>10} {:>10} {:>10} {:>10} {:>7} {:>11}  µs/frame: decode pipeline out",
+        "   {:>5} {:>9} {:>9} {:>7} {:>8} {:>10} {:>8} {:>8} {:>8} {:>13} {:>10} {:>10} {:>10} {:>10} {:>10} {:>7} {:>11}  µs/frame: decode pipeline out",
         "N",
         "sent",
         "frames in",
@@ -792,6 +814,7 @@ fn main() {
         "koma CPU",
         "out CPU",
         "load CPU",
+        "sink CPU",
         "CPU/stream",
         "lat p50",
         "lat p99",
@@ -808,6 +831,7 @@ fn main() {
             frames_in: got,
             cpu,
             out_cpu,
+            sink_cpu,
             wall,
             load,
             counters: c,
@@ -829,11 +853,12 @@ fn main() {
         let poses: u64 = c.latency_us.iter().map(|b| b.load(Relaxed)).sum();
         let late = c.vmc_late_poses.load(Relaxed) as f64 / poses.max(1) as f64 * 100.0;
         println!(
-            "   {label:>5} {sent:>9} {got:>9} {lost:>6.2}% {:>8} {:>6.1} % {:>6.1} % {:>6.1} % {:>8.3} ms/s {:>10} {:>10} {:>10} {:>10} {:>10} {late:>6.1}% {:>7} KiB {:>6.1} {:>6.1} {:>6.1}",
+            "   {label:>5} {sent:>9} {got:>9} {lost:>6.2}% {:>8} {:>6.1} % {:>6.1} % {:>6.1} % {:>6.1} % {:>8.3} ms/s {:>10} {:>10} {:>10} {:>10} {:>10} {late:>6.1}% {:>7} KiB {:>6.1} {:>6.1} {:>6.1}",
             c.kernel_dropped.load(Relaxed),
             cpu / wall * 100.0,
             out_cpu / wall * 100.0,
             load.cpu / load.wall * 100.0,
+            sink_cpu / wall * 100.0,
             cpu * 1000.0 / wall / n as f64,
             q(0.5),
             q(0.99),
@@ -869,7 +894,7 @@ fn main() {
     if let Some(h) = held {
         println!("   largest N held with zero loss: {h} (target: 1000)");
     }
-    println!("   (kdropped = koma's `kernel_dropped`, the datagrams the kernel dropped at koma's sockets; koma CPU = this process — daemon and the receiver — in % of one core over the row's wall clock (the load's start to the end of the 300 ms drain after it); out CPU = koma's VMC sender thread, part of koma CPU; load CPU = the load generator's process over its own life (on loopback its sends also do the kernel's receive work up to koma's socket queues; koma CPU + load CPU near 200 % = both cores of this machine taken); lat = koma's own time from a pose ready (arrived and due) to sent; send± = send time against the ideal grid; late % = the live poses handed to the VMC output after their send time (`vmc_late_poses`: the datagram that decided one arrived more than D after its source time on the stream's clock — at N = 1000 the inputs behind their senders: their socket queues, `KOMA_BENCH_TRACE=1`), of all sent; VMC out sends each new drawing (`send = \"change\"`) except e = every frame (the shipped default); * = all senders in the same instant, so N poses fall due at once; sent below N × 500 means the one-thread load generator fell behind)");
+    println!("   (kdropped = koma's `kernel_dropped`, the datagrams the kernel dropped at koma's sockets; koma CPU = the daemon (this process less the receiver's thread) in % of one core over the row's wall clock (the load's start to the end of the 300 ms drain after it); out CPU = koma's VMC sender thread, part of koma CPU; load CPU = the load generator's process over its own life (on loopback its sends also do the kernel's receive work up to koma's socket queues; sink CPU = the receiver koma sends to, a thread of this process taking a `recvmmsg` batch at a time; koma CPU + load CPU + sink CPU near 200 % = both cores of this machine taken); lat = koma's own time from a pose ready (arrived and due) to sent; send± = send time against the ideal grid; late % = the live poses handed to the VMC output after their send time (`vmc_late_poses`: the datagram that decided one arrived more than D after its source time on the stream's clock — at N = 1000 the inputs behind their senders: their socket queues, `KOMA_BENCH_TRACE=1`), of all sent; VMC out sends each new drawing (`send = \"change\"`) except e = every frame (the shipped default); * = all senders in the same instant, so N poses fall due at once; sent below N × 500 means the one-thread load generator fell behind)");
     if std::env::var("KOMA_BENCH_ONLY").is_ok_and(|v| v == "rows") {
         return;
     }
@@ -879,6 +904,7 @@ fn main() {
         in_while_sent,
         cpu,
         out_cpu,
+        sink_cpu,
         wall,
         load,
         counters: c,
@@ -891,13 +917,14 @@ fn main() {
     let koma_rate = in_while_sent as f64 / load.sending;
     let per_cpu = got as f64 / cpu.max(1e-9);
     println!(
-        "   saturation (100 senders blasting, 3 s): sent {:.0}/s, koma took {koma_rate:.0} frames/s while they sent ({:.1} % of sent; {} more drained from its sockets after) on {:.0} % CPU (its VMC sender thread {:.0} %) = {per_cpu:.0} frames per CPU-second (the load generator: {:.0} % CPU)",
+        "   saturation (100 senders blasting, 3 s): sent {:.0}/s, koma took {koma_rate:.0} frames/s while they sent ({:.1} % of sent; {} more drained from its sockets after) on {:.0} % CPU (its VMC sender thread {:.0} %) = {per_cpu:.0} frames per CPU-second (the load generator: {:.0} % CPU; the receiver: {:.0} %)",
         sent as f64 / load.sending,
         in_while_sent as f64 / sent.max(1) as f64 * 100.0,
         got - in_while_sent,
         cpu / wall * 100.0,
         out_cpu / wall * 100.0,
-        load.cpu / load.wall * 100.0
+        load.cpu / load.wall * 100.0,
+        sink_cpu / wall * 100.0
     );
     println!(
         "   per frame taken: {:.1} µs of CPU in all; handled (wall clock, so a preempted worker's wait counts too): decode, admission and session {:.1} µs, pipeline {:.1} µs (timed on one frame in 8), VMC encode + send {:.1} µs",
