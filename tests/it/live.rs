@@ -438,6 +438,15 @@ fn python_osc_performer_and_marionette_at_the_shipped_config() {
         first_after / MS,
         c.vmc_held_resends.load(Relaxed)
     );
+    // At the shipped D the pipeline's lookahead fits with room to spare: a pose is handed to
+    // the output after its send time only when the performer's datagram was itself late (a
+    // scheduler hiccup). Seen: 1 of ~1000 (after the stall).
+    let late = c.vmc_late_poses.load(Relaxed);
+    assert!(
+        late * 20 <= at.len() as u64,
+        "{late} poses handed to the output after their send time, of {}",
+        at.len()
+    );
     // No gap over 60 ms, allowing one scheduler hiccup: on this shared VM a thread at nice
     // −10 (koma's sender, as root) is now and then not run for 60–70 ms while builds load
     // both cores; such a gap is the machine's, and one is allowed if under 100 ms.
