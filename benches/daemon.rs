@@ -17,7 +17,9 @@
 //! loopback row that long (default 5 s); `KOMA_BENCH_TRACE=1` prints, to stderr, every 100 ms
 //! of each row: frames in, the kernel's drops at koma's sockets and their receive queue;
 //! `KOMA_BENCH_START=1` prints, to stderr, the in-process path's start timed by phase (the
-//! streams' first frame, their warm-up, the 24th frame that builds each core, the rest).
+//! streams' first frame, their warm-up, the 24th frame that builds each core, the rest);
+//! `KOMA_BENCH_LOAD_NICE=-10` runs the load generator at that priority (its `load behind`
+//! column says how far behind its schedule it went).
 
 use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
@@ -317,7 +319,8 @@ enum Pace {
 /// seconds (on loopback a send also delivers the datagram into koma's socket queue: the
 /// kernel's receive work up to the queue is done on the sender's CPU).
 /// Returns what the generator measured itself: datagrams sent, its CPU seconds, its process's
-/// wall-clock seconds and its sending's (first send to last).
+/// wall-clock seconds and its sending's (first send to last), how far behind its schedule
+/// its sends went, and its priority.
 fn send_load(streams: usize, secs: f64, target: std::net::SocketAddr, pace: Pace) -> Load {
     let out = std::process::Command::new(std::env::current_exe().unwrap())
         .env(
@@ -338,6 +341,9 @@ fn send_load(streams: usize, secs: f64, target: std::net::SocketAddr, pace: Pace
         cpu: at(1),
         wall: at(2).max(1e-9),
         sending: at(3).max(1e-9),
+        behind_p50_us: at(4),
+        behind_p99_us: at(5),
+        nice: at(6) as i32,
     }
 }
 
@@ -347,6 +353,11 @@ struct Load {
     cpu: f64,
     wall: f64,
     sending: f64,
+    /// How late its sends went against their schedule (paced loads; 0 when blasting), µs.
+    behind_p50_us: f64,
+    behind_p99_us: f64,
+    /// Its process's nice value (−10 where allowed: see [`sender_main`]).
+    nice: i32,
 }
 
 /// The child side of [`send_load`].
@@ -367,13 +378,28 @@ fn sender_main(spec: &str) {
     let socks: Vec<std::net::UdpSocket> = (0..streams)
         .map(|_| std::net::UdpSocket::bind("127.0.0.1:0").unwrap())
         .collect();
-    // SAFETY: PR_SET_TIMERSLACK takes one integer and affects only this thread.
-    unsafe {
+    // `KOMA_BENCH_LOAD_NICE=-10`: the generator at that priority (root or CAP_SYS_NICE for a
+    // negative one). At the default, beside koma's busy workers at 1000 senders its sends go
+    // tens of milliseconds behind schedule (its `load behind`), bunching the phases it was to
+    // spread, as the performers' own machines would not; at −10 it keeps closer to it but
+    // takes the CPU first (README "Performance").
+    let want_nice: Option<i32> = std::env::var("KOMA_BENCH_LOAD_NICE")
+        .ok()
+        .and_then(|v| v.parse().ok());
+    // SAFETY: PR_SET_TIMERSLACK takes one integer and affects only this thread;
+    // setpriority and getpriority take plain integers and affect only this process.
+    let nice = unsafe {
         libc::prctl(libc::PR_SET_TIMERSLACK, 1000 as libc::c_ulong, 0, 0, 0);
-    }
+        if let Some(n) = want_nice {
+            libc::setpriority(libc::PRIO_PROCESS, 0, n);
+        }
+        libc::getpriority(libc::PRIO_PROCESS, 0)
+    };
     let start = Instant::now() + Duration::from_millis(20);
     let end = start + Duration::from_secs_f64(secs);
     let mut sent = 0u64;
+    // How late each paced send went against its schedule, µs.
+    let mut behind: Vec<u64> = Vec::new();
     if pace == Pace::Blast {
         let mut k = 0;
         while Instant::now() < end {
@@ -387,6 +413,7 @@ fn sender_main(spec: &str) {
     } else {
         let period = Duration::from_millis(10);
         let total = (secs * 100.0) as u32;
+        behind.reserve(total as usize * streams);
         for k in 0..total {
             for (i, s) in socks.iter().enumerate() {
                 let phase = match pace {
@@ -398,6 +425,7 @@ fn sender_main(spec: &str) {
                 if at > now + Duration::from_micros(50) {
                     std::thread::sleep(at - now);
                 }
+                behind.push(Instant::now().saturating_duration_since(at).as_micros() as u64);
                 if s.send_to(&frames[k as usize % frames.len()], target)
                     .is_ok()
                 {
@@ -406,11 +434,20 @@ fn sender_main(spec: &str) {
             }
         }
     }
+    behind.sort_unstable();
+    let q = |p: f64| {
+        behind
+            .get(((behind.len().max(1) - 1) as f64 * p) as usize)
+            .copied()
+            .unwrap_or(0)
+    };
     println!(
-        "{sent} {} {} {}",
+        "{sent} {} {} {} {} {} {nice}",
         cpu_s(),
         born.elapsed().as_secs_f64(),
-        start.elapsed().as_secs_f64()
+        start.elapsed().as_secs_f64(),
+        q(0.5),
+        q(0.99)
     );
 }
 
@@ -805,7 +842,7 @@ fn main() {
         .map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect())
         .unwrap_or(vec![1, 100, 300, 1000, 2000]);
     println!(
-        "   {:>5} {:>9} {:>9} {:>7} {:>8} {:>10} {:>8} {:>8} {:>8} {:>13} {:>10} {:>10} {:>10} {:>10} {:>10} {:>7} {:>11}  µs/frame: decode pipeline out",
+        "   {:>5} {:>9} {:>9} {:>7} {:>8} {:>10} {:>8} {:>8} {:>13} {:>8} {:>13} {:>10} {:>10} {:>10} {:>10} {:>10} {:>7} {:>11}  µs/frame: decode pipeline out",
         "N",
         "sent",
         "frames in",
@@ -814,6 +851,7 @@ fn main() {
         "koma CPU",
         "out CPU",
         "load CPU",
+        "load behind",
         "sink CPU",
         "CPU/stream",
         "lat p50",
@@ -825,6 +863,7 @@ fn main() {
         "RSS/stream",
     );
     let us = |v: &std::sync::atomic::AtomicU64| v.load(Relaxed) as f64 * 1e-3;
+    let load_nice = std::cell::Cell::new(0);
     let row = |label: String, n: usize, pace: Pace, send: &str| {
         let secs = bench_secs();
         let DaemonRun {
@@ -840,6 +879,7 @@ fn main() {
             ..
         } = rt.block_on(daemon_run(n, secs, pace, send, bench_workers()));
         let sent = load.sent;
+        load_nice.set(load.nice);
         let lost = sent.saturating_sub(got) as f64 / sent.max(1) as f64 * 100.0;
         let q = |p: f64| {
             c.latency_quantile_us(p)
@@ -853,11 +893,16 @@ fn main() {
         let poses: u64 = c.latency_us.iter().map(|b| b.load(Relaxed)).sum();
         let late = c.vmc_late_poses.load(Relaxed) as f64 / poses.max(1) as f64 * 100.0;
         println!(
-            "   {label:>5} {sent:>9} {got:>9} {lost:>6.2}% {:>8} {:>6.1} % {:>6.1} % {:>6.1} % {:>6.1} % {:>8.3} ms/s {:>10} {:>10} {:>10} {:>10} {:>10} {late:>6.1}% {:>7} KiB {:>6.1} {:>6.1} {:>6.1}",
+            "   {label:>5} {sent:>9} {got:>9} {lost:>6.2}% {:>8} {:>6.1} % {:>6.1} % {:>6.1} % {:>13} {:>6.1} % {:>8.3} ms/s {:>10} {:>10} {:>10} {:>10} {:>10} {late:>6.1}% {:>7} KiB {:>6.1} {:>6.1} {:>6.1}",
             c.kernel_dropped.load(Relaxed),
             cpu / wall * 100.0,
             out_cpu / wall * 100.0,
             load.cpu / load.wall * 100.0,
+            format!(
+                "{:.1}/{:.1} ms",
+                load.behind_p50_us / 1e3,
+                load.behind_p99_us / 1e3
+            ),
             sink_cpu / wall * 100.0,
             cpu * 1000.0 / wall / n as f64,
             q(0.5),
@@ -894,7 +939,7 @@ fn main() {
     if let Some(h) = held {
         println!("   largest N held with zero loss: {h} (target: 1000)");
     }
-    println!("   (kdropped = koma's `kernel_dropped`, the datagrams the kernel dropped at koma's sockets; koma CPU = the daemon (this process less the receiver's thread) in % of one core over the row's wall clock (the load's start to the end of the 300 ms drain after it); out CPU = koma's VMC sender thread, part of koma CPU; load CPU = the load generator's process over its own life (on loopback its sends also do the kernel's receive work up to koma's socket queues; sink CPU = the receiver koma sends to, a thread of this process taking a `recvmmsg` batch at a time; koma CPU + load CPU + sink CPU near 200 % = both cores of this machine taken); lat = koma's own time from a pose ready (arrived and due) to sent; send± = send time against the ideal grid; late % = the live poses handed to the VMC output after their send time (`vmc_late_poses`: the datagram that decided one arrived more than D after its source time on the stream's clock — at N = 1000 the inputs behind their senders: their socket queues, `KOMA_BENCH_TRACE=1`), of all sent; VMC out sends each new drawing (`send = \"change\"`) except e = every frame (the shipped default); * = all senders in the same instant, so N poses fall due at once; sent below N × 500 means the one-thread load generator fell behind)");
+    println!("   (kdropped = koma's `kernel_dropped`, the datagrams the kernel dropped at koma's sockets; koma CPU = the daemon (this process less the receiver's thread) in % of one core over the row's wall clock (the load's start to the end of the 300 ms drain after it); out CPU = koma's VMC sender thread, part of koma CPU; load CPU = the load generator's process over its own life (on loopback its sends also do the kernel's receive work up to koma's socket queues); load behind = how late the generator's sends went against their schedule, p50/p99 (it ran at nice {}, `KOMA_BENCH_LOAD_NICE`: at the default priority koma's busy workers slow it as they would not slow the performers' own machines); sink CPU = the receiver koma sends to, a thread of this process taking a `recvmmsg` batch at a time (koma CPU + load CPU + sink CPU near 200 % = both cores of this machine taken); lat = koma's own time from a pose ready (arrived and due) to sent; send± = send time against the ideal grid; late % = the live poses handed to the VMC output after their send time (`vmc_late_poses`, of all sent: the datagram that decided one arrived more than D after its source time on the stream's clock, which follows its earliest arrivals; the pipeline's lookahead takes all of D but 8–20 ms, so a datagram that much late decides a late pose — at N = 1000 the inputs behind their senders, their socket queues holding that much, `KOMA_BENCH_TRACE=1`); VMC out sends each new drawing (`send = \"change\"`) except e = every frame (the shipped default); * = all senders in the same instant, so N poses fall due at once; sent below N × 500 means the one-thread load generator fell behind)", load_nice.get());
     if std::env::var("KOMA_BENCH_ONLY").is_ok_and(|v| v == "rows") {
         return;
     }
