@@ -347,6 +347,10 @@ fn send_load(streams: usize, secs: f64, target: std::net::SocketAddr, pace: Pace
     }
 }
 
+/// A paced load is on schedule when its sends' p99 is at most this late (µs): a performer's
+/// network jitter, well inside the 100 ms after which koma restarts a stream's clock.
+const ON_SCHEDULE_US: f64 = 20_000.0;
+
 /// What the load generator measured itself (see [`send_load`]).
 struct Load {
     sent: u64,
@@ -915,13 +919,21 @@ fn main() {
             us(&c.pipeline_ns) / got.max(1) as f64,
             us(&c.vmc_out_ns) / got.max(1) as f64,
         );
-        sent > 0 && got == sent
+        // Held: nothing lost, and the load as offered — its sends within
+        // `ON_SCHEDULE_US` of their times (a generator that fell behind offered less).
+        (
+            sent > 0 && got == sent,
+            load.behind_p99_us <= ON_SCHEDULE_US,
+        )
     };
     let only_sat = std::env::var("KOMA_BENCH_ONLY").is_ok_and(|v| v == "saturation");
-    let mut held = None;
+    // The largest N that lost nothing with the load on schedule, and with it behind.
+    let (mut held, mut held_behind) = (None, None);
     for &n in list.iter().filter(|_| !only_sat) {
-        if row(n.to_string(), n, Pace::Staggered, "change") && held.is_none_or(|h| n > h) {
-            held = Some(n);
+        match row(n.to_string(), n, Pace::Staggered, "change") {
+            (true, true) => held = held.max(Some(n)),
+            (true, false) => held_behind = held_behind.max(Some(n)),
+            _ => {}
         }
     }
     // The same senders all in the same instant: N poses fall due at once.
@@ -936,10 +948,17 @@ fn main() {
     {
         row(format!("{n}e"), n, Pace::Staggered, "every-frame");
     }
-    if let Some(h) = held {
-        println!("   largest N held with zero loss: {h} (target: 1000)");
-    }
-    println!("   (kdropped = koma's `kernel_dropped`, the datagrams the kernel dropped at koma's sockets; koma CPU = the daemon (this process less the receiver's thread) in % of one core over the row's wall clock (the load's start to the end of the 300 ms drain after it); out CPU = koma's VMC sender thread, part of koma CPU; load CPU = the load generator's process over its own life (on loopback its sends also do the kernel's receive work up to koma's socket queues); load behind = how late the generator's sends went against their schedule, p50/p99 (it ran at nice {}, `KOMA_BENCH_LOAD_NICE`: at the default priority koma's busy workers slow it as they would not slow the performers' own machines); sink CPU = the receiver koma sends to, a thread of this process taking a `recvmmsg` batch at a time (koma CPU + load CPU + sink CPU near 200 % = both cores of this machine taken); lat = koma's own time from a pose ready (arrived and due) to sent; send± = send time against the ideal grid; late % = the live poses handed to the VMC output after their send time (`vmc_late_poses`, of all sent: the datagram that decided one arrived more than D after its source time on the stream's clock, which follows its earliest arrivals; the pipeline's lookahead takes all of D but 8–20 ms, so a datagram that much late decides a late pose — at N = 1000 the inputs behind their senders, their socket queues holding that much, `KOMA_BENCH_TRACE=1`); VMC out sends each new drawing (`send = \"change\"`) except e = every frame (the shipped default); * = all senders in the same instant, so N poses fall due at once; sent below N × 500 means the one-thread load generator fell behind)", load_nice.get());
+    let show = |n: Option<usize>| n.map_or("none".to_string(), |n| n.to_string());
+    println!(
+        "   largest N held with zero loss, the load on schedule (its p99 behind ≤ {} ms): {} (target: 1000){}",
+        ON_SCHEDULE_US / 1000.0,
+        show(held),
+        match held_behind.filter(|&b| held.is_none_or(|h| b > h)) {
+            Some(b) => format!("; {b} with the load behind its schedule (it offered less)"),
+            None => String::new(),
+        }
+    );
+    println!("   (kdropped = koma's `kernel_dropped`, the datagrams the kernel dropped at koma's sockets; koma CPU = the daemon (this process less the receiver's thread) in % of one core over the row's wall clock (the load's start to the end of the 300 ms drain after it); out CPU = koma's VMC sender thread, part of koma CPU; load CPU = the load generator's process over its own life (on loopback its sends also do the kernel's receive work up to koma's socket queues); load behind = how late the generator's sends went against their schedule, p50/p99 (it ran at nice {}, `KOMA_BENCH_LOAD_NICE`: at the default priority koma's busy workers slow it as they would not slow the performers' own machines); sink CPU = the receiver koma sends to, a thread of this process taking a `recvmmsg` batch at a time (koma CPU + load CPU + sink CPU near 200 % = both cores of this machine taken); lat = koma's own time from a pose ready (arrived and due) to sent; send± = send time against the ideal grid; late % = the live poses handed to the VMC output after their send time (`vmc_late_poses`, of all sent: the datagram that decided one arrived more than D after its source time on the stream's clock, which follows its earliest arrivals; the pipeline's lookahead takes all of D but 0–20 ms, so a datagram that much late decides a late pose — at N = 1000 the load behind its schedule, and the inputs behind the load, their socket queues holding that much, `KOMA_BENCH_TRACE=1`); VMC out sends each new drawing (`send = \"change\"`) except e = every frame (the shipped default); * = all senders in the same instant, so N poses fall due at once; sent below N × 500 means the one-thread load generator fell behind)", load_nice.get());
     if std::env::var("KOMA_BENCH_ONLY").is_ok_and(|v| v == "rows") {
         return;
     }

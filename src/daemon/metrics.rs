@@ -74,9 +74,10 @@ pub struct Counters {
     pub vmc_held_resends: AtomicU64,
     /// Live poses a VMC output was handed after they were due (the datagram that decided
     /// one arrived later than D after the pose's source time, on its stream's clock): each
-    /// goes at once, late on the grid. Some now and then: a sender's network jitter. Many:
-    /// D is shorter than the pipeline's lookahead needs, or the inputs are behind their
-    /// senders (their socket queues growing; see `kernel_dropped`).
+    /// goes at once, late on the grid. The stop lookahead takes nearly all of D (all but 0–20
+    /// ms, measured), so some now and then are a sender's network jitter. Many: the inputs are
+    /// behind their senders (their socket queues growing; see `kernel_dropped`), or the
+    /// senders behind their own schedule.
     pub vmc_late_poses: AtomicU64,
     pub control_applied: AtomicU64,
     pub control_rejected: AtomicU64,
