@@ -170,17 +170,7 @@ pub(crate) fn vmc_sender(
     let class = raise_priority();
     tracing::debug!(target = %target, priority = class, "VMC sender thread");
     let mut w = VmcWriter::new();
-    let mut q = Schedule {
-        heap: std::collections::BinaryHeap::new(),
-        seq: 0,
-        holds: Holds::new(),
-        playing: Vec::new(),
-        warned: false,
-        mode,
-        passthrough,
-        target,
-        late: 0,
-    };
+    let mut q = Schedule::new(mode, passthrough, target);
     let mut open = true;
     let mut spin = SpinBudget::new();
     while open || !q.heap.is_empty() {
@@ -293,6 +283,21 @@ struct Schedule {
 }
 
 impl Schedule {
+    /// Nothing queued, no stream known yet.
+    fn new(mode: SendMode, passthrough: Passthrough, target: SocketAddr) -> Schedule {
+        Schedule {
+            heap: std::collections::BinaryHeap::new(),
+            seq: 0,
+            holds: Holds::new(),
+            playing: Vec::new(),
+            warned: false,
+            mode,
+            passthrough,
+            target,
+            late: 0,
+        }
+    }
+
     /// Takes one queued event: a send into the heap at its time, a stream's start or end
     /// into the bookkeeping.
     fn take(&mut self, ev: OutEvent) {
@@ -546,17 +551,7 @@ mod tests {
             due_grid: Some(due_grid),
         };
         for mode in [SendMode::Change, SendMode::EveryFrame] {
-            let mut q = Schedule {
-                heap: std::collections::BinaryHeap::new(),
-                seq: 0,
-                holds: Holds::new(),
-                playing: Vec::new(),
-                warned: false,
-                mode,
-                passthrough: Passthrough::Off,
-                target: "127.0.0.1:9".parse().unwrap(),
-                late: 0,
-            };
+            let mut q = Schedule::new(mode, Passthrough::Off, "127.0.0.1:9".parse().unwrap());
             q.take(OutEvent::StreamStart {
                 stream: Arc::from("s"),
                 frame_time: 0.01,
