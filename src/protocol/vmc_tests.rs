@@ -517,3 +517,37 @@ fn decodes_what_rosc_encodes_and_rejects_wrong_types() {
         assert_eq!(asm.message(&m, &mut |_| {}), want);
     }
 }
+
+/// A frame's values are its transforms whatever buffer they are written into: empty, one of
+/// an earlier frame (same length, other values), longer or shorter.
+#[test]
+fn frame_values_overwrite_any_buffer() {
+    let (names, pos, rot) = pose(56);
+    let mut dgrams: Vec<Vec<u8>> = Vec::new();
+    Encoder::default().encode(&names, &pos, &rot, 1.5, 65000, &mut |d| {
+        dgrams.push(d.to_vec())
+    });
+    let mut asm = Assembler::new(256);
+    for _ in 0..3 {
+        feed(&mut asm, &dgrams[0]);
+    }
+    let want: Vec<f64> = asm
+        .pos
+        .iter()
+        .zip(&asm.rot)
+        .flat_map(|(p, q)| [p.x, p.y, p.z, q.x, q.y, q.z, q.w].map(f64::from))
+        .collect();
+    assert_eq!(want.len(), 56 * 7);
+    for mut out in [
+        Vec::new(),
+        vec![f64::NAN; 56 * 7],
+        vec![7.0; 56 * 7 + 5],
+        vec![-1.0; 3],
+    ] {
+        asm.frame_values(&mut out);
+        assert_eq!(
+            out.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            want.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        );
+    }
+}
