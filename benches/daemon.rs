@@ -315,12 +315,11 @@ enum Pace {
 
 /// The load generator, in a child process (this binary again, `KOMA_BENCH_SENDER` set) so
 /// its CPU is not koma's: `streams` sockets (one sender address = one stream) sending the
-/// pre-encoded frames in turn for `secs`. Returns datagrams sent and the generator's CPU
-/// seconds (on loopback a send also delivers the datagram into koma's socket queue: the
-/// kernel's receive work up to the queue is done on the sender's CPU).
-/// Returns what the generator measured itself: datagrams sent, its CPU seconds, its process's
-/// wall-clock seconds and its sending's (first send to last), how far behind its schedule
-/// its sends went, and its priority.
+/// pre-encoded frames in turn for `secs`. Returns what the generator measured itself:
+/// datagrams sent, its CPU seconds (on loopback a send also delivers the datagram into koma's
+/// socket queue: the kernel's receive work up to the queue is done on the sender's CPU), its
+/// process's wall-clock seconds and its sending's (first send to last), how far behind its
+/// schedule its sends went, and its priority.
 fn send_load(streams: usize, secs: f64, target: std::net::SocketAddr, pace: Pace) -> Load {
     let out = std::process::Command::new(std::env::current_exe().unwrap())
         .env(
@@ -360,7 +359,8 @@ struct Load {
     /// How late its sends went against their schedule (paced loads; 0 when blasting), µs.
     behind_p50_us: f64,
     behind_p99_us: f64,
-    /// Its process's nice value (−10 where allowed: see [`sender_main`]).
+    /// Its process's nice value (the default unless `KOMA_BENCH_LOAD_NICE`: see
+    /// [`sender_main`]).
     nice: i32,
 }
 
@@ -384,7 +384,7 @@ fn sender_main(spec: &str) {
         .collect();
     // `KOMA_BENCH_LOAD_NICE=-10`: the generator at that priority (root or CAP_SYS_NICE for a
     // negative one). At the default, beside koma's busy workers at 1000 senders its sends go
-    // tens of milliseconds behind schedule (its `load behind`), bunching the phases it was to
+    // tenths of a second behind schedule (its `load behind`), bunching the phases it was to
     // spread, as the performers' own machines would not; at −10 it keeps closer to it but
     // takes the CPU first (README "Performance").
     let want_nice: Option<i32> = std::env::var("KOMA_BENCH_LOAD_NICE")

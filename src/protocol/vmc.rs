@@ -489,14 +489,13 @@ impl Assembler {
     /// The assembled frame as channel values of [`skeleton`]: per bone, position and
     /// quaternion as received (f32 widened, so nothing is lost and no trigonometry is spent).
     pub fn frame_values(&self, out: &mut Vec<f64>) {
-        // Overwritten in place when `out` already has the frame's length (a buffer of an
-        // earlier frame, as the input reuses them), a bone at a time: an `extend` per bone
+        // Overwritten in place, a bone at a time: a buffer of an earlier frame (as the input
+        // reuses them) already has the length, so `resize` does nothing. An `extend` per bone
         // checked the capacity each time (~5 instructions a value, callgrind).
-        let n = self.pos.len().min(self.rot.len()) * POSITION_QUAT.len();
-        if out.len() != n {
-            out.clear();
-            out.resize(n, 0.0);
-        }
+        out.resize(
+            self.pos.len().min(self.rot.len()) * POSITION_QUAT.len(),
+            0.0,
+        );
         for ((v, p), q) in out
             .chunks_exact_mut(POSITION_QUAT.len())
             .zip(&self.pos)
