@@ -19,7 +19,9 @@
 //! `KOMA_BENCH_START=1` prints, to stderr, the in-process path's start timed by phase (the
 //! streams' first frame, their warm-up, the 24th frame that builds each core, the rest);
 //! `KOMA_BENCH_LOAD_NICE=-10` runs the load generator at that priority (its `load behind`
-//! column says how far behind its schedule it went).
+//! column says how far behind its schedule it went); `KOMA_BENCH_SPLIT=1` gives koma the
+//! first CPU and the load generator and the receiver the second ([`split_cpu`]), so the load
+//! keeps its schedule as remote performers would and the rows say what one core holds.
 
 use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
@@ -53,6 +55,27 @@ unsafe impl std::alloc::GlobalAlloc for Counting {
 }
 #[global_allocator]
 static ALLOC: Counting = Counting;
+
+/// `KOMA_BENCH_SPLIT=1`: the CPU the calling thread (and what it spawns after) is kept on
+/// — 0 for koma, 1 for the load generator and the receiver koma sends to — or None (the
+/// scheduler's choice, the default). On loopback the kernel's receive work for a datagram
+/// (IP, UDP, the socket queue) runs on the sending CPU, so split, koma's core does its own
+/// work and the copy out of its sockets, and not that.
+fn split_cpu(load_side: bool) -> Option<usize> {
+    if !std::env::var("KOMA_BENCH_SPLIT").is_ok_and(|v| v == "1") {
+        return None;
+    }
+    let cpu = usize::from(load_side);
+    // SAFETY: a zeroed cpu_set_t is an empty set; CPU_SET writes a bit inside it, and
+    // sched_setaffinity(0, ..) reads it for the calling thread only.
+    let ok = unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(cpu, &mut set);
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) == 0
+    };
+    assert!(ok, "KOMA_BENCH_SPLIT: cannot keep a thread on CPU {cpu}");
+    Some(cpu)
+}
 
 /// The kernel's drop count and receive queue (bytes) summed over the UDP sockets bound to
 /// `port` (the input's worker sockets), from `/proc/net/udp`.
@@ -392,6 +415,7 @@ fn sender_main(spec: &str) {
         .and_then(|v| v.parse().ok());
     // SAFETY: PR_SET_TIMERSLACK takes one integer and affects only this thread;
     // setpriority and getpriority take plain integers and affect only this process.
+    split_cpu(true);
     let nice = unsafe {
         libc::prctl(libc::PR_SET_TIMERSLACK, 1000 as libc::c_ulong, 0, 0, 0);
         if let Some(n) = want_nice {
@@ -519,6 +543,7 @@ async fn daemon_run(
         std::thread::Builder::new()
             .name("bench-sink".into())
             .spawn(move || {
+                split_cpu(true);
                 let mut rx = daemon::batch_io::BatchReceiver::new(&sink).unwrap();
                 // (quinn-udp makes the socket non-blocking: it waits here, up to the timeout.)
                 sink.set_nonblocking(false).unwrap();
@@ -835,9 +860,15 @@ fn main() {
         granted >> 10,
         koma::daemon::config::RECEIVE_BUFFER >> 10
     );
-    println!("2. daemon on loopback: N VMC senders at 100 Hz, 55 bones, one {}-byte bundle a frame (a separate process, phases spread over the frame) → koma (input workers = {} (0: one per core), tokio a thread per core, VMC sender thread) → a receiver; window 30, K = 10, D = 750 ms; {} s each", one.len(), bench_workers(), bench_secs());
+    // Before the runtime: its threads, and the VMC sender's, keep to koma's CPU.
+    let split = split_cpu(false).map_or(String::new(), |_| {
+        "; SPLIT (`KOMA_BENCH_SPLIT=1`): koma and all its threads on CPU 0, the load generator and the receiver on CPU 1".to_string()
+    });
+    println!("2. daemon on loopback: N VMC senders at 100 Hz, 55 bones, one {}-byte bundle a frame (a separate process, phases spread over the frame) → koma (input workers = {} (0: one per core), tokio a thread per core, VMC sender thread) → a receiver; window 30, K = 10, D = 750 ms; {} s each{split}", one.len(), bench_workers(), bench_secs());
     let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
+        .worker_threads(koma::runtime::worker_threads(
+            std::thread::available_parallelism().map_or(1, |n| n.get()),
+        ))
         .enable_all()
         .build()
         .unwrap();

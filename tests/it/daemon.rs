@@ -301,6 +301,136 @@ async fn vmc_frames_of_55_bones_arrive_whole_bundled_or_split() {
     }
 }
 
+/// `koma run` kept to one CPU (the first this test may use) when `one_cpu`, as `taskset`
+/// or a container's CPU set would keep it, or else free: its runtime's worker threads
+/// after a 300-frame replay (once `want` have started, or 10 s) and its `frames_in` after
+/// SIGINT.
+fn run_on_cpus(one_cpu: bool, want: usize) -> (usize, usize) {
+    use std::io::{BufRead, BufReader};
+    use std::os::unix::process::CommandExt;
+    let dir = tempfile::tempdir().unwrap();
+    let cfg_path = dir.path().join("koma.toml");
+    std::fs::write(
+        &cfg_path,
+        "[control]\nenabled = false\n[web]\nenabled = false\n[[inputs]]\ntype = \"koma\"\nbind = \"127.0.0.1:0\"\n",
+    )
+    .unwrap();
+    let mut cmd = std::process::Command::new(assert_cmd::cargo::cargo_bin("koma"));
+    cmd.args(["run", "--config"])
+        .arg(&cfg_path)
+        .env("KOMA_LOG", "info")
+        .env("NO_COLOR", "1")
+        .stderr(std::process::Stdio::piped());
+    if one_cpu {
+        // The first CPU this test may run on, alone in a set.
+        // SAFETY: zeroed cpu_set_t values are empty sets; sched_getaffinity fills `now` and
+        // CPU_ISSET/CPU_SET read and write bits inside them.
+        let set = unsafe {
+            let mut now: libc::cpu_set_t = std::mem::zeroed();
+            assert_eq!(
+                libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut now),
+                0
+            );
+            let first = (0..libc::CPU_SETSIZE as usize)
+                .find(|&c| libc::CPU_ISSET(c, &now))
+                .unwrap();
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            libc::CPU_SET(first, &mut set);
+            set
+        };
+        // SAFETY: between fork and exec only sched_setaffinity, on a set built before the
+        // fork (no allocation, no lock).
+        unsafe {
+            cmd.pre_exec(move || {
+                if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                Ok(())
+            });
+        }
+    }
+    let mut child = cmd.spawn().unwrap();
+    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    let addr: SocketAddr = loop {
+        let l = lines.next().expect("daemon exited").unwrap();
+        if let (Some(i), true) = (l.find("bind="), l.contains("listening")) {
+            break l[i + 5..]
+                .split_whitespace()
+                .next()
+                .unwrap()
+                .trim_matches('"')
+                .parse()
+                .unwrap();
+        }
+    };
+    let m = bvh::read_file(bundled()).unwrap();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let opts = ReplayOptions {
+        format: koma::peers::replay::Format::KomaOsc,
+        target: addr,
+        stream: "take".into(),
+        speed: 10.0,
+        looped: false,
+        start: 0,
+        frames: Some(300),
+        end: false,
+    };
+    let sent = rt
+        .block_on(replay(&m, &opts, CancellationToken::new(), |_| {}))
+        .unwrap();
+    assert_eq!(sent, 300);
+    // The runtime's threads ("tokio-rt-worker"), each named as it starts: counted until
+    // `want` have started (a loaded machine may start them after the daemon listens) or
+    // 10 s pass, then once more so one too many is seen.
+    let count = || {
+        std::fs::read_dir(format!("/proc/{}/task", child.id()))
+            .unwrap()
+            .filter_map(|t| std::fs::read_to_string(t.unwrap().path().join("comm")).ok())
+            .filter(|comm| comm.starts_with("tokio-rt-worker"))
+            .count()
+    };
+    let t = std::time::Instant::now();
+    while count() < want && t.elapsed() < Duration::from_secs(10) {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    std::thread::sleep(Duration::from_millis(100));
+    let workers = count();
+    assert!(std::process::Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap()
+        .success());
+    let stopped = lines
+        .map(|l| l.unwrap())
+        .filter(|l| l.contains("koma: stopped"))
+        .last()
+        .expect("no stop line");
+    assert!(child.wait().unwrap().success());
+    let frames_in = stopped
+        .split_whitespace()
+        .find_map(|w| w.strip_prefix("frames_in="))
+        .expect(&stopped)
+        .parse()
+        .unwrap();
+    (workers, frames_in)
+}
+
+/// On one core the runtime is one thread (a second only takes turns with it, at the cost
+/// of the hand-overs: README "Performance", `KOMA_BENCH_SPLIT=1`), and that one thread runs
+/// the whole daemon; with more cores, one thread per core.
+#[test]
+fn the_runtime_has_a_thread_per_core_and_one_on_one_core() {
+    let (workers, frames_in) = run_on_cpus(true, 1);
+    assert_eq!(workers, 1, "runtime threads on one CPU");
+    assert!(frames_in > 50, "frames_in {frames_in} on one CPU");
+    let cores = std::thread::available_parallelism().unwrap().get();
+    if cores > 1 {
+        let (workers, frames_in) = run_on_cpus(false, cores.min(64));
+        assert_eq!(workers, cores.min(64), "runtime threads on {cores} CPUs");
+        assert!(frames_in > 50, "frames_in {frames_in} on {cores} CPUs");
+    }
+}
+
 #[test]
 fn sigint_during_a_recording_leaves_a_valid_bvh_with_every_frame() {
     use std::io::{BufRead, BufReader};
