@@ -152,7 +152,7 @@ pub(crate) enum OutTx {
     /// before it would wake anyway ([`crate::daemon::doorbell`]). `sync_passthrough`: its
     /// pass-through goes at its due time (else at once).
     Rung {
-        tx: crossbeam_channel::Sender<OutEvent>,
+        tx: crate::daemon::handoff::Sender<OutEvent>,
         ringer: Ringer,
         sync_passthrough: bool,
     },
@@ -308,22 +308,47 @@ pub(crate) fn send_out(outs: &[OutHandle], counters: &Counters, ev: OutEvent) {
     }
 }
 
-/// Queues `ev` on a thread's channel, keeping `reserve` slots for stream starts and ends;
-/// false when it is full (a closed channel takes everything: its thread is gone).
-fn try_send_thread(
-    tx: &crossbeam_channel::Sender<OutEvent>,
-    reserve: usize,
-    lifecycle: bool,
-    ev: &OutEvent,
-) -> bool {
-    let cap = tx.capacity().unwrap_or(usize::MAX);
-    if !lifecycle && tx.len() + reserve >= cap {
-        false
-    } else {
+/// A thread's queue as [`try_send_thread`] fills it: a crossbeam channel, or the VMC
+/// sender's [`crate::daemon::handoff`].
+trait ThreadQueue {
+    fn room(&self) -> (usize, usize);
+    /// Queues `ev`; false when the queue is full (a closed one takes everything: its thread
+    /// is gone).
+    fn push(&self, ev: OutEvent) -> bool;
+}
+
+impl ThreadQueue for crossbeam_channel::Sender<OutEvent> {
+    fn room(&self) -> (usize, usize) {
+        (self.len(), self.capacity().unwrap_or(usize::MAX))
+    }
+    fn push(&self, ev: OutEvent) -> bool {
         !matches!(
-            tx.try_send(ev.clone()),
+            self.try_send(ev),
             Err(crossbeam_channel::TrySendError::Full(_))
         )
+    }
+}
+
+impl ThreadQueue for crate::daemon::handoff::Sender<OutEvent> {
+    fn room(&self) -> (usize, usize) {
+        (self.len(), self.capacity())
+    }
+    fn push(&self, ev: OutEvent) -> bool {
+        !matches!(
+            self.try_send(ev),
+            Err(crate::daemon::handoff::TrySendError::Full(_))
+        )
+    }
+}
+
+/// Queues `ev` on a thread's queue, keeping `reserve` slots for stream starts and ends;
+/// false when it is full (a closed queue takes everything: its thread is gone).
+fn try_send_thread(tx: &impl ThreadQueue, reserve: usize, lifecycle: bool, ev: &OutEvent) -> bool {
+    let (len, cap) = tx.room();
+    if !lifecycle && len + reserve >= cap {
+        false
+    } else {
+        tx.push(ev.clone())
     }
 }
 

@@ -30,6 +30,7 @@ pub mod bus;
 pub mod config;
 pub mod control;
 pub(crate) mod doorbell;
+pub(crate) mod handoff;
 pub mod input;
 pub mod metrics;
 #[doc(hidden)]
@@ -177,7 +178,7 @@ pub async fn run_with(
                 send,
                 passthrough,
             } => {
-                let (tx, rx) = crossbeam_channel::bounded(cap);
+                let (tx, rx) = handoff::bounded(cap);
                 let sock = std::net::UdpSocket::bind(local_for(target))?;
                 let c = counters.clone();
                 let (tx, bell) = sinks::vmc::sender_queue(tx, passthrough);

@@ -24,7 +24,7 @@ pub(crate) const SPIN_AHEAD: Duration = Duration::from_micros(150);
 /// The queue inputs hand a VMC sender its events on, and the doorbell the sender sleeps on
 /// (`koma run` and the input-path bench queue alike).
 pub(crate) fn sender_queue(
-    tx: crossbeam_channel::Sender<OutEvent>,
+    tx: crate::daemon::handoff::Sender<OutEvent>,
     passthrough: Passthrough,
 ) -> (OutTx, Arc<Doorbell>) {
     let bell = Doorbell::new(SPIN_AHEAD);
@@ -155,7 +155,7 @@ impl Ord for ScheduledSend {
 /// poses) in one `sendmmsg`. Each wake-up takes everything queued first, in queue order.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn vmc_sender(
-    rx: crossbeam_channel::Receiver<OutEvent>,
+    rx: crate::daemon::handoff::Receiver<OutEvent>,
     bell: &Doorbell,
     sock: std::net::UdpSocket,
     target: SocketAddr,
@@ -164,7 +164,7 @@ pub(crate) fn vmc_sender(
     passthrough: Passthrough,
     counters: Arc<Counters>,
 ) {
-    use crossbeam_channel::TryRecvError;
+    use crate::daemon::handoff::TryRecvError;
     bell.attach();
     set_timer_slack_ns(1_000);
     let class = raise_priority();
@@ -178,7 +178,7 @@ pub(crate) fn vmc_sender(
         // poses), before anything is sent — at most a queue's worth, so that inputs queuing
         // as fast as this takes cannot keep it from sending (the rest is taken next time
         // round: the wait below returns at once while the queue holds anything).
-        let mut budget = rx.capacity().unwrap_or(usize::MAX).max(1);
+        let mut budget = rx.capacity();
         while open && budget > 0 {
             budget -= 1;
             match rx.try_recv() {
