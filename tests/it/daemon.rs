@@ -301,89 +301,134 @@ async fn vmc_frames_of_55_bones_arrive_whole_bundled_or_split() {
     }
 }
 
-/// `koma run` kept to one CPU (the first this test may use) when `one_cpu`, as `taskset`
-/// or a container's CPU set would keep it, or else free: its runtime's worker threads
-/// after a 300-frame replay (once `want` have started, or 10 s) and its `frames_in` after
-/// SIGINT.
-fn run_on_cpus(one_cpu: bool, want: usize) -> (usize, usize) {
-    use std::io::{BufRead, BufReader};
-    use std::os::unix::process::CommandExt;
-    let dir = tempfile::tempdir().unwrap();
-    let cfg_path = dir.path().join("koma.toml");
-    std::fs::write(
-        &cfg_path,
-        "[control]\nenabled = false\n[web]\nenabled = false\n[[inputs]]\ntype = \"koma\"\nbind = \"127.0.0.1:0\"\n",
-    )
-    .unwrap();
-    let mut cmd = std::process::Command::new(assert_cmd::cargo::cargo_bin("koma"));
-    cmd.args(["run", "--config"])
-        .arg(&cfg_path)
-        .env("KOMA_LOG", "info")
-        .env("NO_COLOR", "1")
-        .stderr(std::process::Stdio::piped());
-    if one_cpu {
-        // The first CPU this test may run on, alone in a set.
-        // SAFETY: zeroed cpu_set_t values are empty sets; sched_getaffinity fills `now` and
-        // CPU_ISSET/CPU_SET read and write bits inside them.
-        let set = unsafe {
-            let mut now: libc::cpu_set_t = std::mem::zeroed();
-            assert_eq!(
-                libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut now),
-                0
-            );
-            let first = (0..libc::CPU_SETSIZE as usize)
-                .find(|&c| libc::CPU_ISSET(c, &now))
-                .unwrap();
-            let mut set: libc::cpu_set_t = std::mem::zeroed();
-            libc::CPU_SET(first, &mut set);
-            set
-        };
-        // SAFETY: between fork and exec only sched_setaffinity, on a set built before the
-        // fork (no allocation, no lock).
-        unsafe {
-            cmd.pre_exec(move || {
-                if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
-                    return Err(std::io::Error::last_os_error());
-                }
-                Ok(())
-            });
-        }
-    }
-    let mut child = cmd.spawn().unwrap();
-    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
-    let addr: SocketAddr = loop {
-        let l = lines.next().expect("daemon exited").unwrap();
-        if let (Some(i), true) = (l.find("bind="), l.contains("listening")) {
-            break l[i + 5..]
-                .split_whitespace()
-                .next()
-                .unwrap()
-                .trim_matches('"')
-                .parse()
-                .unwrap();
-        }
-    };
-    let m = bvh::read_file(bundled()).unwrap();
-    let rt = tokio::runtime::Runtime::new().unwrap();
-    let opts = ReplayOptions {
-        format: koma::peers::replay::Format::KomaOsc,
-        target: addr,
-        stream: "take".into(),
-        speed: 10.0,
-        looped: false,
-        start: 0,
-        frames: Some(300),
-        end: false,
-    };
-    let sent = rt
-        .block_on(replay(&m, &opts, CancellationToken::new(), |_| {}))
+/// A `koma run` child with `config`, kept to one CPU (the first this test may use) when
+/// `one_cpu`, as `taskset` or a container's CPU set would keep it; started when it says where
+/// its input listens (no sleeping).
+struct Daemon {
+    child: std::process::Child,
+    lines: std::io::Lines<std::io::BufReader<std::process::ChildStderr>>,
+    addr: SocketAddr,
+}
+
+impl Daemon {
+    fn start(config: &str, one_cpu: bool) -> (Daemon, tempfile::TempDir) {
+        use std::io::{BufRead, BufReader};
+        use std::os::unix::process::CommandExt;
+        let dir = tempfile::tempdir().unwrap();
+        let cfg_path = dir.path().join("koma.toml");
+        std::fs::write(
+            &cfg_path,
+            config.replace("{dir}", &dir.path().display().to_string()),
+        )
         .unwrap();
-    assert_eq!(sent, 300);
+        let mut cmd = std::process::Command::new(assert_cmd::cargo::cargo_bin("koma"));
+        cmd.args(["run", "--config"])
+            .arg(&cfg_path)
+            .env("KOMA_LOG", "info")
+            .env("NO_COLOR", "1")
+            .stderr(std::process::Stdio::piped());
+        if one_cpu {
+            // The first CPU this test may run on, alone in a set.
+            // SAFETY: zeroed cpu_set_t values are empty sets; sched_getaffinity fills `now`
+            // and CPU_ISSET/CPU_SET read and write bits inside them.
+            let set = unsafe {
+                let mut now: libc::cpu_set_t = std::mem::zeroed();
+                assert_eq!(
+                    libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut now),
+                    0
+                );
+                let first = (0..libc::CPU_SETSIZE as usize)
+                    .find(|&c| libc::CPU_ISSET(c, &now))
+                    .unwrap();
+                let mut set: libc::cpu_set_t = std::mem::zeroed();
+                libc::CPU_SET(first, &mut set);
+                set
+            };
+            // SAFETY: between fork and exec only sched_setaffinity, on a set built before
+            // the fork (no allocation, no lock).
+            unsafe {
+                cmd.pre_exec(move || {
+                    if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0
+                    {
+                        return Err(std::io::Error::last_os_error());
+                    }
+                    Ok(())
+                });
+            }
+        }
+        let mut child = cmd.spawn().unwrap();
+        let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+        let addr: SocketAddr = loop {
+            let l = lines.next().expect("daemon exited").unwrap();
+            if let (Some(i), true) = (l.find("bind="), l.contains("listening")) {
+                break l[i + 5..]
+                    .split_whitespace()
+                    .next()
+                    .unwrap()
+                    .trim_matches('"')
+                    .parse()
+                    .unwrap();
+            }
+        };
+        (Daemon { child, lines, addr }, dir)
+    }
+
+    /// Sends the first 300 frames of `m` as one koma stream, without ending it.
+    fn replay_300(&self, m: &Motion) {
+        let opts = ReplayOptions {
+            format: koma::peers::replay::Format::KomaOsc,
+            target: self.addr,
+            stream: "take".into(),
+            speed: 10.0,
+            looped: false,
+            start: 0,
+            frames: Some(300),
+            end: false,
+        };
+        let sent = tokio::runtime::Runtime::new()
+            .unwrap()
+            .block_on(replay(m, &opts, CancellationToken::new(), |_| {}))
+            .unwrap();
+        assert_eq!(sent, 300);
+    }
+
+    /// SIGINT; once it has exited, and successfully, its `frames_in` when it stopped.
+    fn interrupt(mut self) -> usize {
+        assert!(std::process::Command::new("kill")
+            .args(["-INT", &self.child.id().to_string()])
+            .status()
+            .unwrap()
+            .success());
+        let stopped = self
+            .lines
+            .map(|l| l.unwrap())
+            .filter(|l| l.contains("koma: stopped"))
+            .last()
+            .expect("no stop line");
+        let status = self.child.wait().unwrap();
+        assert!(status.success(), "daemon exit: {status}");
+        stopped
+            .split_whitespace()
+            .find_map(|w| w.strip_prefix("frames_in="))
+            .expect(&stopped)
+            .parse()
+            .unwrap()
+    }
+}
+
+/// `koma run` on one CPU or free: its runtime's worker threads after a 300-frame replay
+/// (once `want` have started, or 10 s) and its `frames_in` after SIGINT.
+fn run_on_cpus(one_cpu: bool, want: usize) -> (usize, usize) {
+    let (d, _dir) = Daemon::start(
+        "[control]\nenabled = false\n[web]\nenabled = false\n[[inputs]]\ntype = \"koma\"\nbind = \"127.0.0.1:0\"\n",
+        one_cpu,
+    );
+    d.replay_300(&bvh::read_file(bundled()).unwrap());
     // The runtime's threads ("tokio-rt-worker"), each named as it starts: counted until
     // `want` have started (a loaded machine may start them after the daemon listens) or
     // 10 s pass, then once more so one too many is seen.
     let count = || {
-        std::fs::read_dir(format!("/proc/{}/task", child.id()))
+        std::fs::read_dir(format!("/proc/{}/task", d.child.id()))
             .unwrap()
             .filter_map(|t| std::fs::read_to_string(t.unwrap().path().join("comm")).ok())
             .filter(|comm| comm.starts_with("tokio-rt-worker"))
@@ -395,24 +440,7 @@ fn run_on_cpus(one_cpu: bool, want: usize) -> (usize, usize) {
     }
     std::thread::sleep(Duration::from_millis(100));
     let workers = count();
-    assert!(std::process::Command::new("kill")
-        .args(["-INT", &child.id().to_string()])
-        .status()
-        .unwrap()
-        .success());
-    let stopped = lines
-        .map(|l| l.unwrap())
-        .filter(|l| l.contains("koma: stopped"))
-        .last()
-        .expect("no stop line");
-    assert!(child.wait().unwrap().success());
-    let frames_in = stopped
-        .split_whitespace()
-        .find_map(|w| w.strip_prefix("frames_in="))
-        .expect(&stopped)
-        .parse()
-        .unwrap();
-    (workers, frames_in)
+    (workers, d.interrupt())
 }
 
 /// On one core the runtime is one thread (a second only takes turns with it, at the cost
@@ -433,78 +461,16 @@ fn the_runtime_has_a_thread_per_core_and_one_on_one_core() {
 
 #[test]
 fn sigint_during_a_recording_leaves_a_valid_bvh_with_every_frame() {
-    use std::io::{BufRead, BufReader};
-    let dir = tempfile::tempdir().unwrap();
-    let cfg_path = dir.path().join("koma.toml");
+    let (d, dir) = Daemon::start(
+        "[control]\nenabled = false\n[web]\nenabled = false\n[[inputs]]\ntype = \"koma\"\nbind = \"127.0.0.1:0\"\n[[outputs]]\ntype = \"bvh\"\ndir = \"{dir}/rec\"\n",
+        false,
+    );
     let rec = dir.path().join("rec");
-    std::fs::write(
-        &cfg_path,
-        format!("[control]\nenabled = false\n[web]\nenabled = false\n[[inputs]]\ntype = \"koma\"\nbind = \"127.0.0.1:0\"\n[[outputs]]\ntype = \"bvh\"\ndir = \"{}\"\n", rec.display()),
-    )
-    .unwrap();
-    let mut child = std::process::Command::new(assert_cmd::cargo::cargo_bin("koma"))
-        .args(["run", "--config"])
-        .arg(&cfg_path)
-        .env("KOMA_LOG", "info")
-        .env("NO_COLOR", "1")
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
-    // Wait for the daemon to say where it listens (no sleeping).
-    let addr: SocketAddr = loop {
-        let l = lines.next().expect("daemon exited").unwrap();
-        if let Some(i) = l.find("bind=") {
-            if l.contains("listening") {
-                break l[i + 5..]
-                    .split_whitespace()
-                    .next()
-                    .unwrap()
-                    .trim_matches('"')
-                    .parse()
-                    .unwrap();
-            }
-        }
-    };
     let m = bvh::read_file(bundled()).unwrap();
-    let rt = tokio::runtime::Runtime::new().unwrap();
     // Send part of the take without ending the stream, then interrupt the daemon.
-    let opts = ReplayOptions {
-        format: koma::peers::replay::Format::KomaOsc,
-        target: addr,
-        stream: "take".into(),
-        speed: 10.0,
-        looped: false,
-        start: 0,
-        frames: Some(300),
-        end: false,
-    };
-    let sent = rt
-        .block_on(replay(&m, &opts, CancellationToken::new(), |_| {}))
-        .unwrap();
-    assert_eq!(sent, 300);
-    let pid = child.id().to_string();
-    assert!(std::process::Command::new("kill")
-        .args(["-INT", &pid])
-        .status()
-        .unwrap()
-        .success());
-    let mut stopped = String::new();
-    for l in lines {
-        let l = l.unwrap();
-        if l.contains("koma: stopped") {
-            stopped = l;
-        }
-    }
-    let status = child.wait().unwrap();
-    assert!(status.success(), "daemon exit: {status}");
-    let frames_in: usize = stopped
-        .split_whitespace()
-        .find_map(|w| w.strip_prefix("frames_in="))
-        .expect(&stopped)
-        .parse()
-        .unwrap();
-    assert!(frames_in > 50, "{stopped}");
+    d.replay_300(&m);
+    let frames_in = d.interrupt();
+    assert!(frames_in > 50, "frames_in {frames_in}");
     let raw = std::fs::read_dir(&rec)
         .unwrap()
         .map(|e| e.unwrap().path())
