@@ -155,30 +155,43 @@ pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
     };
     let rt = runtime()?;
     let mut refused = 0usize;
+    let performers = a.performers as usize;
     let avail = m.frames().saturating_sub(opts.start);
-    let total = (!opts.looped).then(|| opts.frames.map_or(avail, |n| n.min(avail)) as u64);
+    let total =
+        (!opts.looped).then(|| (opts.frames.map_or(avail, |n| n.min(avail)) * performers) as u64);
     let mut shown = ProgressOut::new(total);
+    let frame_time = m.frame_time;
+    let mut elapsed = std::time::Duration::ZERO;
+    let m = std::sync::Arc::new(m);
     let sent = rt.block_on(async {
         let token = tokio_util::sync::CancellationToken::new();
         cancel_on_signals(token.clone());
-        crate::peers::replay::replay_with(&m, &opts, bonemap.as_ref(), token, |p| {
-            refused = p.refused;
-            shown.update(p.sent as u64, || {
-                let total = if p.total == usize::MAX {
-                    "∞".to_string()
-                } else {
-                    p.total.to_string()
-                };
-                format!(
-                    "{} → {}: {}/{} frames, {:.1} s",
-                    opts.stream,
-                    opts.target,
-                    p.sent,
-                    total,
-                    p.elapsed.as_secs_f64()
-                )
-            });
-        })
+        crate::peers::replay::replay_performers(
+            m,
+            &opts,
+            bonemap.map(std::sync::Arc::new),
+            performers,
+            token,
+            |p| {
+                refused = p.refused;
+                elapsed = p.elapsed;
+                shown.update(p.sent as u64, || {
+                    let total = if p.total == usize::MAX {
+                        "∞".to_string()
+                    } else {
+                        p.total.to_string()
+                    };
+                    format!(
+                        "{} → {}: {}/{} frames, {:.1} s",
+                        opts.stream,
+                        opts.target,
+                        p.sent,
+                        total,
+                        p.elapsed.as_secs_f64()
+                    )
+                });
+            },
+        )
         .await
     })?;
     shown.finish();
@@ -195,15 +208,38 @@ pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
             "stream": opts.stream,
             "target": opts.target.to_string(),
             "format": a.format,
+            "performers": performers,
             "frames_sent": sent,
+            "seconds": elapsed.as_secs_f64(),
             "refused_datagrams": refused,
         });
         println!("{v}");
         return Ok(());
     }
+    // Several performers: the rate they kept, against the rate planned (a sender machine
+    // that cannot keep up sends less than the load asked for).
+    let (name, rate) = if performers > 1 {
+        let secs = elapsed.as_secs_f64().max(1e-9);
+        let planned = if opts.speed > 0.0 {
+            format!(
+                "; planned {:.0}",
+                performers as f64 * opts.speed / frame_time
+            )
+        } else {
+            String::new()
+        };
+        (
+            format!("{0}-1 … {0}-{performers}", opts.stream),
+            format!(
+                " as {performers} performers in {secs:.1} s ({:.0} frames/s{planned})",
+                sent as f64 / secs
+            ),
+        )
+    } else {
+        (opts.stream.clone(), String::new())
+    };
     println!(
-        "{}: sent {sent} frames to {} (UDP: delivery is not confirmed{})",
-        opts.stream,
+        "{name}: sent {sent} frames to {}{rate} (UDP: delivery is not confirmed{})",
         opts.target,
         if refused > 0 {
             "; refused, see above"

@@ -208,6 +208,100 @@ pub async fn replay_with(
     Ok(sent)
 }
 
+/// [`replay_with`] as `n` performers at once (`koma replay --performers N`): `n` sockets,
+/// each its own sender address (VMC tells performers apart by address), the same take from
+/// each, their starts spread over one frame (`k/n` of a frame for performer `k`) as
+/// independent performers' phases would be; koma streams are named `<stream>-1` …
+/// `<stream>-n`. Each performer is a task of the runtime, so a sender machine's cores all
+/// send. `progress` gets the sums over every performer about ten times a second and once
+/// at the end. Returns frames sent in all. `n = 1` is [`replay_with`] itself.
+pub async fn replay_performers(
+    m: std::sync::Arc<Motion>,
+    o: &ReplayOptions,
+    bonemap: Option<std::sync::Arc<BoneMap>>,
+    n: usize,
+    cancel: CancellationToken,
+    mut progress: impl FnMut(Progress),
+) -> Result<usize> {
+    use std::sync::atomic::{AtomicUsize, Ordering::Relaxed};
+    use std::sync::Arc;
+    if n <= 1 {
+        return replay_with(&m, o, bonemap.as_deref(), cancel, progress).await;
+    }
+    // Each performer's latest progress, summed for `progress`.
+    let each: Arc<Vec<[AtomicUsize; 2]>> = Arc::new((0..n).map(|_| Default::default()).collect());
+    let frame = if o.speed > 0.0 {
+        m.frame_time / o.speed
+    } else {
+        0.0
+    };
+    let mut set = tokio::task::JoinSet::new();
+    for k in 0..n {
+        let (m, bonemap, cancel, each) = (m.clone(), bonemap.clone(), cancel.clone(), each.clone());
+        let o = ReplayOptions {
+            stream: format!("{}-{}", o.stream, k + 1),
+            ..o.clone()
+        };
+        let phase = Duration::from_secs_f64(frame * k as f64 / n as f64);
+        set.spawn(async move {
+            tokio::select! {
+                _ = tokio::time::sleep(phase) => {}
+                _ = cancel.cancelled() => return Ok(0),
+            }
+            replay_with(&m, &o, bonemap.as_deref(), cancel, |p| {
+                each[k][0].store(p.sent, Relaxed);
+                each[k][1].store(p.refused, Relaxed);
+            })
+            .await
+        });
+    }
+    let t0 = Instant::now();
+    let total = if o.looped {
+        usize::MAX
+    } else {
+        let end = o
+            .frames
+            .map_or(m.frames(), |f| (o.start + f).min(m.frames()));
+        end.saturating_sub(o.start).saturating_mul(n)
+    };
+    let report = |progress: &mut dyn FnMut(Progress)| {
+        let sum = |i: usize| each.iter().map(|e| e[i].load(Relaxed)).sum::<usize>();
+        progress(Progress {
+            sent: sum(0),
+            total,
+            elapsed: t0.elapsed(),
+            refused: sum(1),
+        });
+    };
+    let mut tick = tokio::time::interval(Duration::from_millis(100));
+    let mut sent = 0usize;
+    let mut first_error = None;
+    loop {
+        tokio::select! {
+            r = set.join_next() => match r {
+                None => break,
+                Some(Ok(Ok(s))) => sent += s,
+                Some(Ok(Err(e))) => {
+                    // One performer's error ends them all (the same socket error would
+                    // come to each).
+                    cancel.cancel();
+                    first_error.get_or_insert(e);
+                }
+                Some(Err(e)) => {
+                    cancel.cancel();
+                    first_error.get_or_insert(anyhow::anyhow!("a performer's task failed: {e}"));
+                }
+            },
+            _ = tick.tick() => report(&mut progress),
+        }
+    }
+    report(&mut progress);
+    match first_error {
+        Some(e) => Err(e),
+        None => Ok(sent),
+    }
+}
+
 /// One datagram to the connected target; a refusal is counted, not an error (the receiver
 /// may start later).
 async fn send(sock: &UdpSocket, bytes: &[u8], refused: &mut usize) -> Result<()> {

@@ -392,6 +392,18 @@ impl Daemon {
         assert_eq!(sent, 300);
     }
 
+    /// Reads its log until `n` lines contain `what`; returns them (panics if it exits first).
+    fn wait_for(&mut self, what: &str, n: usize) -> Vec<String> {
+        let mut got = Vec::new();
+        while got.len() < n {
+            let l = self.lines.next().expect("daemon exited").unwrap();
+            if l.contains(what) {
+                got.push(l);
+            }
+        }
+        got
+    }
+
     /// SIGINT; once it has exited, and successfully, its `frames_in` when it stopped.
     fn interrupt(mut self) -> usize {
         assert!(std::process::Command::new("kill")
@@ -456,6 +468,68 @@ fn the_runtime_has_a_thread_per_core_and_one_on_one_core() {
         let (workers, frames_in) = run_on_cpus(false, cores.min(64));
         assert_eq!(workers, cores.min(64), "runtime threads on {cores} CPUs");
         assert!(frames_in > 50, "frames_in {frames_in} on {cores} CPUs");
+    }
+}
+
+/// `koma replay --performers N`: N streams, one per sender socket (VMC tells performers
+/// apart by address), and koma streams named `<stream>-1` … `<stream>-N`; the summary says
+/// how many frames went, as how many performers.
+#[test]
+fn replay_as_several_performers_makes_that_many_streams() {
+    for (format, n, input) in [("vmc", 4, "vmc"), ("koma", 3, "koma")] {
+        let (mut d, _dir) = Daemon::start(
+            &format!("[control]\nenabled = false\n[web]\nenabled = false\n[[inputs]]\ntype = \"{input}\"\nbind = \"127.0.0.1:0\"\n"),
+            false,
+        );
+        let out = std::process::Command::new(assert_cmd::cargo::cargo_bin("koma"))
+            .arg("replay")
+            .arg(bundled())
+            .args(["--format", format, "--to", &d.addr.to_string()])
+            .args([
+                "--performers",
+                &n.to_string(),
+                "--frames",
+                "60",
+                "--speed",
+                "0",
+            ])
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "{text}");
+        assert!(
+            text.starts_with(&format!(
+                "cmu_131_01-1 … cmu_131_01-{n}: sent {} frames",
+                60 * n
+            )) && text.contains(&format!("as {n} performers in")),
+            "{text}"
+        );
+        // Every performer's stream starts (a VMC one once its 24 warm-up frames are in).
+        let started = d.wait_for("stream started", n);
+        let mut ids: Vec<String> = started
+            .iter()
+            .map(|l| {
+                l.split("stream=")
+                    .nth(1)
+                    .unwrap()
+                    .split_whitespace()
+                    .next()
+                    .unwrap()
+                    .to_string()
+            })
+            .collect();
+        ids.sort();
+        ids.dedup();
+        assert_eq!(ids.len(), n, "{format}: {started:?}");
+        if format == "koma" {
+            let want: Vec<String> = (1..=n).map(|k| format!("cmu_131_01-{k}")).collect();
+            assert_eq!(ids, want);
+        } else {
+            // Named by sender address: n sockets, n ports.
+            assert!(ids.iter().all(|id| id.starts_with("127.0.0.1:")), "{ids:?}");
+        }
+        let frames_in = d.interrupt();
+        assert!(frames_in <= 60 * n, "{frames_in}");
     }
 }
 
