@@ -220,7 +220,7 @@ pub struct ReplayArgs {
     pub stream: Option<String>,
     /// Send as this many performers at once, each from its own socket (its own sender
     /// address), their phases spread over a frame: a load test of a stage or a koma box.
-    /// koma streams are named <stream>-1 … <stream>-N.
+    /// koma streams are named `<stream>-1` … `<stream>-N`.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=100_000))]
     pub performers: u32,
     /// Print a JSON summary on stdout at the end instead of the text line.
