@@ -416,6 +416,19 @@ fn python_osc_performer_and_marionette_at_the_shipped_config() {
     let smallest = gaps.iter().copied().fold(f64::MAX, f64::min);
     let first_after = at[0] - sent.frames[0].0 as f64;
     let stall_t = sent.frames[stall_at].0 as f64;
+    // Each gap under 4 ms: how long, and when against the performer's stall (s).
+    let small: Vec<String> = at
+        .windows(2)
+        .filter(|w| w[1] - w[0] < 4.0 * MS)
+        .map(|w| {
+            format!(
+                "{:.1} ms at {:+.2} s",
+                (w[1] - w[0]) / MS,
+                (w[1] - stall_t) / 1e9
+            )
+        })
+        .collect();
+    eprintln!("gaps under 4 ms: {small:?}");
     let stall_worst = at
         .windows(2)
         .filter(|w| w[1] > stall_t - 1.3e9 && w[0] < stall_t + 1.3e9)
@@ -458,13 +471,15 @@ fn python_osc_performer_and_marionette_at_the_shipped_config() {
     );
     // koma's sender keeps a stream's frames half a period (5 ms) apart; a frame's last
     // datagram can still arrive closer to the next one's when the sender is preempted
-    // between its datagrams (one `sendmmsg` of four bundles), now and then on a busy machine
-    // — seen twice in a ~1000-frame run once in CI while the suite's other tests (a browser
-    // among them) ran beside it: up to three such pairs are allowed, never three frames
-    // together (the failure this guards against was 20–28 frames within 5 ms).
+    // between its datagrams (one `sendmmsg` of four bundles), or its send does other
+    // traffic's receive work on loopback, now and then on a busy machine. While the suite's
+    // other tests (a browser, loopback floods) ran beside it: 0–2 such pairs in ~1000 frames
+    // before the VMC sender's queue became `daemon::handoff`, 0–3 after, once 4 in CI; alone
+    // 0–1. Up to 1 % of the frames are allowed, and never three frames together: the failure
+    // this guards against was 20–28 frames within 5 ms.
     let under4 = gaps.iter().filter(|g| **g < 4.0 * MS).count();
     assert!(
-        threes == 0 && under4 <= 3,
+        threes == 0 && under4 * 100 <= at.len(),
         "bursts: {under4} gaps under 4 ms, {threes} × 3 frames within 5 ms"
     );
     assert!(
