@@ -866,9 +866,7 @@ fn main() {
     });
     println!("2. daemon on loopback: N VMC senders at 100 Hz, 55 bones, one {}-byte bundle a frame (a separate process, phases spread over the frame) → koma (input workers = {} (0: one per core), tokio a thread per core, VMC sender thread) → a receiver; window 30, K = 10, D = 750 ms; {} s each{split}", one.len(), bench_workers(), bench_secs());
     let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(koma::runtime::worker_threads(
-            std::thread::available_parallelism().map_or(1, |n| n.get()),
-        ))
+        .worker_threads(koma::runtime::worker_threads())
         .enable_all()
         .build()
         .unwrap();

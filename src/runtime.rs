@@ -21,20 +21,20 @@ pub fn init_tracing() {
 /// The runtime every command runs on: [`worker_threads`] threads.
 pub fn runtime() -> Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(worker_threads(
-            std::thread::available_parallelism().map_or(1, |n| n.get()),
-        ))
+        .worker_threads(worker_threads())
         .enable_all()
         .build()?)
 }
 
-/// The runtime's worker threads on a machine (or a `taskset`, or a container's CPU quota)
-/// of `cores` cores: one per core (up to 64), so the daemon's input workers run side by
-/// side. On one core that is one thread: a second could only take turns with the first,
+/// The runtime's worker threads on the cores this process may use (a machine's, a
+/// `taskset`'s, a container's CPU quota): one per core (up to 64), so the daemon's input
+/// workers run side by side. On one core that is one thread: a second could only take turns with the first,
 /// and the hand-overs cost it (`KOMA_BENCH_SPLIT=1` in README "Performance": 500
 /// performers held on one core with one thread, a quarter lost with two).
-pub fn worker_threads(cores: usize) -> usize {
-    cores.clamp(1, 64)
+pub fn worker_threads() -> usize {
+    std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .min(64)
 }
 
 /// Cancels `token` on SIGINT or SIGTERM. The handlers are in place when this returns (it must

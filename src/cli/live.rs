@@ -156,9 +156,7 @@ pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
     let rt = runtime()?;
     let mut refused = 0usize;
     let performers = a.performers as usize;
-    let avail = m.frames().saturating_sub(opts.start);
-    let total =
-        (!opts.looped).then(|| (opts.frames.map_or(avail, |n| n.min(avail)) * performers) as u64);
+    let total = (!opts.looped).then(|| (opts.frames_per_pass(&m) * performers) as u64);
     let mut shown = ProgressOut::new(total);
     let frame_time = m.frame_time;
     let mut elapsed = std::time::Duration::ZERO;

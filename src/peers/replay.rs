@@ -42,6 +42,14 @@ pub struct ReplayOptions {
     pub end: bool,
 }
 
+impl ReplayOptions {
+    /// The frames of `m` one pass sends: from `start`, `frames` of them or to the end.
+    pub fn frames_per_pass(&self, m: &Motion) -> usize {
+        let avail = m.frames().saturating_sub(self.start);
+        self.frames.map_or(avail, |n| n.min(avail))
+    }
+}
+
 /// Progress, reported about ten times a second.
 #[derive(Debug, Clone, Copy)]
 pub struct Progress {
@@ -83,9 +91,7 @@ pub async fn replay_with(
     if !(o.speed >= 0.0 && o.speed.is_finite()) {
         bail!("--speed must be ≥ 0, got {}", o.speed);
     }
-    let end = o
-        .frames
-        .map_or(m.frames(), |n| (o.start + n).min(m.frames()));
+    let end = o.start + o.frames_per_pass(m);
     let local: SocketAddr = if o.target.is_ipv4() {
         "0.0.0.0:0".parse()?
     } else {
@@ -259,10 +265,7 @@ pub async fn replay_performers(
     let total = if o.looped {
         usize::MAX
     } else {
-        let end = o
-            .frames
-            .map_or(m.frames(), |f| (o.start + f).min(m.frames()));
-        end.saturating_sub(o.start).saturating_mul(n)
+        o.frames_per_pass(&m).saturating_mul(n)
     };
     let report = |progress: &mut dyn FnMut(Progress)| {
         let sum = |i: usize| each.iter().map(|e| e[i].load(Relaxed)).sum::<usize>();

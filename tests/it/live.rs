@@ -477,7 +477,7 @@ fn python_osc_performer_and_marionette_at_the_shipped_config() {
     // before the VMC sender's queue became `daemon::handoff`, 0–3 after, once 4 in CI; alone
     // 0–1. Up to 1 % of the frames are allowed, and never three frames together: the failure
     // this guards against was 20–28 frames within 5 ms.
-    let under4 = gaps.iter().filter(|g| **g < 4.0 * MS).count();
+    let under4 = small.len();
     assert!(
         threes == 0 && under4 * 100 <= at.len(),
         "bursts: {under4} gaps under 4 ms, {threes} × 3 frames within 5 ms"
