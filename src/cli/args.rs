@@ -47,6 +47,14 @@ pub struct TimingArgs {
     /// every scale from 50 to 200 ms) or `joints` (its joints' keys merged per exposure).
     #[arg(long, value_enum, default_value_t = PartKeySource::Stops)]
     pub part_keys: PartKeySource,
+    /// Key the stops only, not the extremes (where the body's path turns: the far end of a
+    /// punch, a foot at contact); for comparison.
+    #[arg(long)]
+    pub no_extremes: bool,
+    /// The spacing weight of an extreme's key, as a fraction of --ease (0 = even spacing
+    /// around extremes, 1 = eased toward them as toward stops).
+    #[arg(long, default_value_t = crate::core::pipeline::EXTREME_EASE, value_parser = parse_ease)]
+    pub extreme_ease: f64,
 }
 
 impl TimingArgs {
@@ -65,6 +73,8 @@ impl TimingArgs {
             on: self.on,
             inbetweens,
             ease: self.ease,
+            extremes: !self.no_extremes,
+            extreme_ease: self.extreme_ease,
             parts: self.parts.as_deref().map(PartsFile::load).transpose()?,
             timing: self
                 .timing

@@ -117,8 +117,9 @@ pub(super) fn cmd_bake(
     );
     if let Some(s) = &r.score {
         println!(
-            "  stops: ratio {:.3} against naive stepping (1 = naive, 0 = every stop exact; koma score for the table)",
-            s.ratio
+            "  stops: ratio {} and extremes: ratio {} against naive stepping (1 = naive, 0 = every one exact; koma score for the table)",
+            s.ratio.map_or("n/a".into(), |r| format!("{r:.3}")),
+            s.extremes.ratio.map_or("n/a".into(), |r| format!("{r:.3}"))
         );
     }
     if let Some(rp) = report {

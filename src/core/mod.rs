@@ -5,6 +5,8 @@
 //! - [`signal`]: per-joint speed and the low-pass filters behind one small trait.
 //! - [`turns`]: every joint's turn from one frame to the next, four at a time where the
 //!   CPU allows, bit for bit the scalar one.
+//! - [`extremes`]: where a part's path turns (the far end of a punch, a foot at contact):
+//!   the limb points' path in the heading frame, the finder's corner and the judge's turn.
 //! - [`detect`]: the streaming key/wall detector over a lookahead ring buffer.
 //! - [`lanes`]: the joint keyer's lanes as one bank — every joint's filter and detector
 //!   state struct-of-arrays, so a frame touches a few contiguous rows.
@@ -26,6 +28,7 @@
 //! is never in cache when a frame comes.
 
 pub mod detect;
+pub mod extremes;
 pub mod keys;
 pub mod lanes;
 pub mod parts;

@@ -23,6 +23,7 @@ pub enum PipelineError {
 use serde::Serialize;
 
 use crate::core::detect::EventKind;
+use crate::core::extremes::{Extreme, ExtremeKeyer};
 use crate::core::keys::{KeyParams, Resolved};
 use crate::core::lanes::Lanes;
 use crate::core::settings;
@@ -221,6 +222,10 @@ pub enum PartKeySource {
 /// file's printed precision).
 pub const SAME_POSE_RAD: f64 = 1e-4;
 
+/// An extreme's key's spacing weight as a fraction of the ease (see
+/// [`PipelineConfig::extreme_ease`]).
+pub const EXTREME_EASE: f64 = 1.0;
+
 /// Stops of one part within this (seconds) of each other are one key: the same stop seen
 /// at several scales or in both views, a frame or two apart at 100–120 fps.
 pub const STOP_MERGE_S: f64 = 0.015;
@@ -261,6 +266,11 @@ pub struct PipelineConfig {
     pub inbetweens: Inbetweens,
     /// Default spacing weight of every key.
     pub ease: f64,
+    /// Key the parts' extremes too (where their path turns), beside their stops.
+    pub extremes: bool,
+    /// The spacing weight of an extreme's key, as a fraction of `ease` (an extreme is often
+    /// passed at speed: the drawings around it are not bunched as around a stop).
+    pub extreme_ease: f64,
     pub parts: Option<PartsFile>,
     pub timing: Vec<TimingEntry>,
     /// Live: drawings for source time `t` are decided once the source reaches `t + delay`
@@ -279,6 +289,8 @@ impl Default for PipelineConfig {
             on: settings::EXPOSURE,
             inbetweens: Inbetweens::Auto,
             ease: settings::EASE,
+            extremes: true,
+            extreme_ease: EXTREME_EASE,
             parts: None,
             timing: Vec::new(),
             output_delay_s: None,
@@ -317,8 +329,8 @@ struct PartState {
     lanes: Vec<usize>,
     exposure_frames: usize,
     pending: Vec<usize>,
-    /// Stops not yet keyed, by frame.
-    stops: Vec<(usize, View, usize)>,
+    /// Stops and extremes not yet keyed, by frame: (frame, cause, scale).
+    stops: Vec<(usize, Cause, usize)>,
     /// How far the part had travelled at its last key (see [`StopKeyer::travelled`]).
     last_key_travel: Option<f64>,
     walls: Vec<(usize, f64)>,
@@ -334,11 +346,18 @@ pub struct Pipeline {
     /// Part keys from stops (`None`: from the joints' keys).
     stop_keyer: Option<StopKeyer>,
     stop_buf: Vec<Stop>,
+    /// Part keys at extremes too (with the stops).
+    extreme_keyer: Option<ExtremeKeyer>,
+    extreme_buf: Vec<Extreme>,
+    /// An extreme within this many frames of a stop is shown by the stop's drawing.
+    extreme_merge_frames: usize,
     merge_frames: usize,
     parts: Parts,
     states: Vec<PartState>,
     frame_time: f64,
     ease: f64,
+    /// Fraction of `ease` an extreme's key gets.
+    extreme_ease_frac: f64,
     output_delay_s: Option<f64>,
     /// Part speed (sum of the part's joints' filtered speed) by filtered index, per part;
     /// `speed_base` is the filtered index of the front.
@@ -420,16 +439,32 @@ impl Pipeline {
             }
             PartKeySource::Joints => None,
         };
+        let extreme_merge_frames = ((0.5 / cfg.grid_fps) / frame_time).round() as usize;
+        // Live, extremes fit in the stops' latency, less the wider merge they may wait for.
+        let extreme_keyer = stop_keyer.as_ref().filter(|_| cfg.extremes).map(|k| {
+            let room = match cfg.output_delay_s {
+                Some(_) => k
+                    .latency_frames()
+                    .saturating_sub(extreme_merge_frames.saturating_sub(merge_frames(frame_time))),
+                None => usize::MAX,
+            };
+            let lists: Vec<Vec<usize>> = (0..parts.len()).map(|p| parts.joints(p)).collect();
+            ExtremeKeyer::new(skeleton, frame_time, &lists, room)
+        });
         Ok(Pipeline {
             stop_keyer,
             stop_buf: Vec::new(),
-            merge_frames: (STOP_MERGE_S / frame_time).round() as usize,
+            extreme_keyer,
+            extreme_buf: Vec::new(),
+            extreme_merge_frames,
+            merge_frames: merge_frames(frame_time),
             speeds: vec![VecDeque::with_capacity(speed_cap); parts.len()],
             keyer,
             parts,
             states,
             frame_time,
             ease: cfg.ease,
+            extreme_ease_frac: cfg.extreme_ease,
             output_delay_s: cfg.output_delay_s,
             speed_base: 0,
             events: Vec::new(),
@@ -500,6 +535,9 @@ impl Pipeline {
         if let Some(k) = &self.stop_keyer {
             k.hints(h);
         }
+        if let Some(k) = &self.extreme_keyer {
+            k.hints(h);
+        }
         h.note(&self.states);
         for (s, q) in self.states.iter().zip(&self.speeds) {
             h.note(&s.lanes);
@@ -520,6 +558,10 @@ impl Pipeline {
                 &mut self.stop_buf,
             );
         }
+        self.extreme_buf.clear();
+        if let Some(k) = &mut self.extreme_keyer {
+            k.push(skeleton, pose, &mut self.extreme_buf);
+        }
         self.after_keyer(out, false);
     }
 
@@ -530,6 +572,10 @@ impl Pipeline {
         self.stop_buf.clear();
         if let Some(k) = &mut self.stop_keyer {
             k.finish(&mut self.stop_buf);
+        }
+        self.extreme_buf.clear();
+        if let Some(k) = &mut self.extreme_keyer {
+            k.finish(&mut self.extreme_buf);
         }
         self.after_keyer(out, true);
         let frames = self.keyer.frames_in();
@@ -574,15 +620,28 @@ impl Pipeline {
             }
         }
         out.joint_events.extend_from_slice(&self.events);
-        for st in &self.stop_buf {
-            let list = &mut self.states[st.part].stops;
-            let at = list.partition_point(|x| x.0 <= st.frame);
-            list.insert(at, (st.frame, st.view, st.scale));
+        let found = self
+            .stop_buf
+            .iter()
+            .map(|st| (st.part, st.frame, Cause::Stop(st.view), st.scale))
+            .chain(
+                self.extreme_buf
+                    .iter()
+                    .map(|e| (e.part, e.frame, Cause::Extreme, e.scale)),
+            );
+        for (part, frame, cause, scale) in found {
+            let list = &mut self.states[part].stops;
+            let at = list.partition_point(|x| x.0 <= frame);
+            list.insert(at, (frame, cause, scale));
         }
         // Keys from stops wait for nothing else: the walls (from the joints) known by then
         // split the spacing, later ones are not waited for.
         let horizon = match &self.stop_keyer {
-            Some(k) => k.horizon(),
+            Some(k) => match (k.horizon(), self.extreme_keyer.as_ref().map(|e| e.horizon())) {
+                (h, None) => h,
+                (Some(a), Some(Some(b))) => Some(a.min(b)),
+                _ => None,
+            },
             None => self.keyer.horizon(),
         };
         for p in 0..self.states.len() {
@@ -700,9 +759,14 @@ impl Pipeline {
     fn merge_stops(&mut self, p: usize, horizon: Option<usize>, finishing: bool, out: &mut Output) {
         let Some(h) = horizon else { return };
         let tol = self.merge_frames;
+        let ext_tol = self.extreme_merge_frames;
         loop {
             let s = &mut self.states[p];
-            let group_end = s.stops.first().map(|&(f0, _, _)| f0 + tol);
+            // A group that opens with an extreme waits for a stop within half a film frame.
+            let group_end = s.stops.first().map(|&(f0, c, _)| match c {
+                Cause::Extreme => f0 + tol.max(ext_tol),
+                Cause::Stop(_) => f0 + tol,
+            });
             let forced = s
                 .forced
                 .first()
@@ -725,12 +789,16 @@ impl Pipeline {
                 return;
             }
             let n = s.stops.partition_point(|x| x.0 <= end);
-            let frame = s.stops[..n]
+            let (frame, cause) = s.stops[..n]
                 .iter()
-                .min_by_key(|x| (x.2, x.1 as usize, x.0))
-                .map(|x| x.0)
+                .min_by_key(|x| (x.1 == Cause::Extreme, x.2, x.1.rank(), x.0))
+                .map(|x| (x.0, x.1))
                 .expect("a group holds its first stop");
             s.stops.drain(..n);
+            // An extreme just after a key is shown by that key's drawing.
+            if cause == Cause::Extreme && s.last_key.is_some_and(|l| frame <= l + ext_tol) {
+                continue;
+            }
 
             // A stop crowded onto the drawings of the one before (both within a grid frame)
             // is shown by that one's drawing, and so is one the part has not moved from
@@ -742,15 +810,36 @@ impl Pipeline {
             };
             let end = finishing
                 .then(|| self.keyer.frames_in().saturating_sub(1) as f64 * self.frame_time);
-            if moved && s.planner.fits(frame as f64 * self.frame_time, end) {
+            // An extreme that would share an exposure slot with the key before it is left
+            // to the inbetweens: the drawing rate stays the exposure's.
+            let t = frame as f64 * self.frame_time;
+            let room = cause != Cause::Extreme || s.planner.slot_free(t);
+            if moved && room && s.planner.fits(t, end) {
                 s.last_key_travel = travel;
-                self.emit_key(p, frame, 0, false, out);
+                let weight = match cause {
+                    Cause::Stop(_) => None,
+                    Cause::Extreme => Some(self.ease * self.extreme_ease_frac),
+                };
+                self.emit_key_weighted(p, frame, 0, false, weight, out);
             }
         }
     }
 
     /// Tells part `p`'s planner a key at `frame` (skipped unless after its last key).
     fn emit_key(&mut self, p: usize, frame: usize, hold: u64, forced: bool, out: &mut Output) {
+        self.emit_key_weighted(p, frame, hold, forced, None, out)
+    }
+
+    /// [`Pipeline::emit_key`] with the key's default spacing weight (`None`: the ease).
+    fn emit_key_weighted(
+        &mut self,
+        p: usize,
+        frame: usize,
+        hold: u64,
+        forced: bool,
+        default_weight: Option<f64>,
+        out: &mut Output,
+    ) {
         let x = self.states[p].exposure_frames;
         {
             let s = &mut self.states[p];
@@ -762,7 +851,7 @@ impl Pipeline {
                 .iter()
                 .filter(|(f, _)| f.abs_diff(frame) <= x)
                 .min_by_key(|(f, _)| f.abs_diff(frame))
-                .map_or(self.ease, |&(_, w)| w);
+                .map_or(default_weight.unwrap_or(self.ease), |&(_, w)| w);
             let prev = s.last_key.unwrap_or(0);
             let wall = s
                 .walls
@@ -786,6 +875,28 @@ impl Pipeline {
                 weight,
                 forced,
             });
+        }
+    }
+}
+
+/// Frames within which stops are one key ([`STOP_MERGE_S`]).
+fn merge_frames(frame_time: f64) -> usize {
+    (STOP_MERGE_S / frame_time).round() as usize
+}
+
+/// Why a part is keyed at a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Cause {
+    Stop(View),
+    Extreme,
+}
+
+impl Cause {
+    /// Stops before extremes where both are one key (a stop is where the part is slowest).
+    fn rank(self) -> usize {
+        match self {
+            Cause::Stop(v) => v as usize,
+            Cause::Extreme => 2,
         }
     }
 }

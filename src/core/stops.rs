@@ -60,10 +60,32 @@ pub fn scale_frames(scale_s: f64, frame_time: f64) -> usize {
     w | 1
 }
 
-/// The reference joint of the shape view: the first joint with position channels (the one
-/// that travels: Hips, root), else the first joint.
+/// The reference joint of the shape view: the body's pelvis. From the first joint with
+/// position channels (the one that travels: Hips, root; else the first joint), down any
+/// chain of only children to the first joint the body branches at — so a static
+/// `joint_Root` or scene node above the Hips (Bandai's takes, Unity and Mixamo exports) is
+/// not the reference, and walking is not shape change there. A body that never branches
+/// (a single chain) keeps the first joint.
 pub fn reference_joint(sk: &Skeleton) -> usize {
-    sk.joints.iter().position(|j| j.has_position()).unwrap_or(0)
+    let mut r = sk.joints.iter().position(|j| j.has_position()).unwrap_or(0);
+    let children = |p: usize| {
+        sk.joints
+            .iter()
+            .enumerate()
+            .filter(move |(_, j)| j.parent == Some(p))
+            .map(|(i, _)| i)
+    };
+    let start = r;
+    for _ in 0..sk.joints.len() {
+        let mut c = children(r);
+        match (c.next(), c.next()) {
+            (Some(only), None) => r = only,
+            (Some(_), Some(_)) => return r,
+            // A chain that never branches: its first joint stays the reference.
+            _ => return start,
+        }
+    }
+    start
 }
 
 /// Joint positions relative to the reference joint, in its frame, in body extents; and the

@@ -226,6 +226,18 @@ impl Planner {
             && end_time.is_none_or(|t| g <= self.grid.floor(t))
     }
 
+    /// Whether a key at `time` would replace an exposure slot no earlier key replaced: a
+    /// key that shares its slot with the key before it is a drawing more than the
+    /// exposure's rate (mixed exposure).
+    pub fn slot_free(&self, time: f64) -> bool {
+        let mut g = self.grid.nearest(time).max(1).max(self.next_g);
+        if let Some(l) = self.last_key_g {
+            g = g.max(l + 1);
+        }
+        let last = self.last_key_g.or(self.anchor.map(|a| a.g)).unwrap_or(0);
+        self.grid.replaced_slot(g) != self.grid.replaced_slot(last)
+    }
+
     /// Tells the planner a key (times must not decrease). Keys at or before the first
     /// drawing's time still get their own grid frame (the one after).
     pub fn push_key(&mut self, key: PlanKey) {

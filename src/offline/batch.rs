@@ -253,6 +253,8 @@ pub struct TakeRow {
     /// The ratio of each view alone (mean over its scales).
     pub rotation_ratio: Option<f64>,
     pub shape_ratio: Option<f64>,
+    /// The extremes view's ratio (where the body's path turns; see `koma score`).
+    pub extremes_ratio: Option<f64>,
     pub stops_per_second: Option<f64>,
     /// Mean error over every frame: joint angles (degrees) and positions (% of the body).
     pub mean_error_deg: Option<f64>,
@@ -294,6 +296,7 @@ impl TakeRow {
             naive_stop_ratio: 1.0,
             rotation_ratio: None,
             shape_ratio: None,
+            extremes_ratio: None,
             stops_per_second: None,
             mean_error_deg: None,
             naive_mean_error_deg: None,
@@ -309,7 +312,8 @@ impl TakeRow {
     fn scored(&mut self, s: Score) {
         self.drawings_per_second = Some(s.drawings_per_second);
         self.naive_drawings_per_second = Some(s.naive_drawings_per_second);
-        self.stop_ratio = Some(s.ratio);
+        self.stop_ratio = s.ratio;
+        self.extremes_ratio = s.extremes.ratio;
         self.rotation_ratio = view_ratio(&s, View::Rotation);
         self.shape_ratio = view_ratio(&s, View::Shape);
         self.stops_per_second = Some(s.stops_per_second);
@@ -538,7 +542,7 @@ fn csv_field(s: &str) -> String {
 }
 
 /// The CSV columns, in order.
-pub const CSV_HEADER: &str = "input,output,status,bytes,frames,seconds,keys,drawings_per_second,naive_drawings_per_second,stop_ratio,naive_stop_ratio,rotation_ratio,shape_ratio,stops_per_second,mean_error_deg,naive_mean_error_deg,mean_error_pct,naive_mean_error_pct,take_seconds,error,warnings";
+pub const CSV_HEADER: &str = "input,output,status,bytes,frames,seconds,keys,drawings_per_second,naive_drawings_per_second,stop_ratio,naive_stop_ratio,rotation_ratio,shape_ratio,extremes_ratio,stops_per_second,mean_error_deg,naive_mean_error_deg,mean_error_pct,naive_mean_error_pct,take_seconds,error,warnings";
 
 impl Summary {
     /// One line: counts, frames and throughput.
@@ -572,7 +576,7 @@ impl Summary {
             .unwrap_or(4)
             .clamp(4, 60);
         let mut s = format!(
-            "{:<width$} {:>7} {:>7} {:>5} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6}\n",
+            "{:<width$} {:>7} {:>7} {:>5} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6}\n",
             "take",
             "frames",
             "seconds",
@@ -581,6 +585,7 @@ impl Summary {
             "ratio",
             "rot",
             "shape",
+            "extr",
             "err°",
             "naive°",
             "err%",
@@ -601,7 +606,7 @@ impl Summary {
                     s.push_str(&format!("{name:<width$} not started (batch stopped)\n"))
                 }
                 Status::Baked | Status::Skipped => s.push_str(&format!(
-                    "{name:<width$} {:>7} {:>7} {:>5} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6}\n",
+                    "{name:<width$} {:>7} {:>7} {:>5} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6}\n",
                     r.frames.map_or("-".into(), |f| f.to_string()),
                     opt(r.seconds, 2),
                     r.keys.map_or("-".into(), |k| k.to_string()),
@@ -609,6 +614,7 @@ impl Summary {
                     opt(r.stop_ratio, 3),
                     opt(r.rotation_ratio, 3),
                     opt(r.shape_ratio, 3),
+                    opt(r.extremes_ratio, 3),
                     opt(r.mean_error_deg, 2),
                     opt(r.naive_mean_error_deg, 2),
                     opt(r.mean_error_pct, 2),
@@ -629,7 +635,8 @@ impl Summary {
         }
         s.push_str(
             "ratio: error at the source's stops against naive stepping's (naive = 1, exact = 0), \
-             mean of both views (rot, shape) over 50–200 ms; err: mean error over every frame \
+             mean of both views (rot, shape) over 50–200 ms; extr: the same at the extremes, \
+             where the body's path turns (100–400 ms); err: mean error over every frame \
              (joint angles °, joint positions % of the body)\n",
         );
         s
@@ -655,6 +662,7 @@ impl Summary {
                 r.naive_stop_ratio.to_string(),
                 f(r.rotation_ratio),
                 f(r.shape_ratio),
+                f(r.extremes_ratio),
                 f(r.stops_per_second),
                 f(r.mean_error_deg),
                 f(r.naive_mean_error_deg),

@@ -11,12 +11,21 @@
 //! every stop is shown exactly. Also: drawings per second and the mean error over every
 //! frame, for both.
 //!
+//! **Extremes** (a third view, whole body): the limb points' path (head, hands, elbows,
+//! knees, feet relative to the pelvis in the body's heading frame, in body heights; see
+//! [`crate::core::extremes`]) turns at its extremes — found by the judge's reading
+//! ([`turns_batch`]: where the direction of the pose path changes by at least 45° over
+//! ±50, ±100 and ±200 ms, the 100/200/400 ms scales, while the body moves); at each the error
+//! is the mean distance of the limb points of the best limited pose shown within one film
+//! frame, in % of body height, and its ratio against naive stepping's as for the stops.
+//!
 //! Works on any limited animation of the same hierarchy and frame count — made by koma, by
 //! Blender's Stepped modifier or by hand. Pure: no I/O.
 
 use serde::{Deserialize, Serialize};
 
 use crate::bvh::Motion;
+use crate::core::extremes::{half_frames, turns_batch, PathSolver, EXTREME_SCALES_S};
 use crate::core::pipeline::{Parts, PartsFile};
 use crate::core::skeleton::{rotation_angle, Pose, Skeleton};
 use crate::core::stops::{
@@ -79,6 +88,31 @@ pub struct ScaleScore {
     pub ratio: f64,
 }
 
+/// The extremes at one scale.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ExtremeScale {
+    pub scale_ms: f64,
+    /// Extremes found in the source.
+    pub extremes: usize,
+    /// Mean error at the extremes (% of body height), the limited animation's and naive
+    /// stepping's.
+    pub error: f64,
+    pub naive_error: f64,
+    /// `error / naive_error` (1 = naive, 0 = every extreme shown exactly).
+    pub ratio: f64,
+}
+
+/// The extremes view: where the body's path turns.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Extremes {
+    /// The limb points the path is made of.
+    pub points: Vec<String>,
+    pub scales: Vec<ExtremeScale>,
+    /// Mean of the scales' ratios (those with extremes); `None` when the source has none.
+    pub ratio: Option<f64>,
+    pub extremes_per_second: f64,
+}
+
 /// The score of one limited animation.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Score {
@@ -88,8 +122,11 @@ pub struct Score {
     pub grid_fps: f64,
     pub on: u32,
     pub scales: Vec<ScaleScore>,
-    /// Mean of the ratios over views and scales (those with stops).
-    pub ratio: f64,
+    /// Mean of the ratios over views and scales (those with stops); `None` when the source
+    /// has no stop to judge (not "every stop exact").
+    pub ratio: Option<f64>,
+    /// The extremes view.
+    pub extremes: Extremes,
     pub stops_per_second: f64,
     pub drawings_per_second: f64,
     pub naive_drawings_per_second: f64,
@@ -102,6 +139,8 @@ pub struct Score {
 struct Frames {
     rot: Vec<Vec<glam::DQuat>>,
     shape: Vec<BodyShape>,
+    /// The channel values (naive stepping's, for the extremes view; empty otherwise).
+    values: Vec<Vec<f64>>,
 }
 
 fn frames_of(sk: &Skeleton, values: impl Iterator<Item = Vec<f64>>) -> Frames {
@@ -115,7 +154,11 @@ fn frames_of(sk: &Skeleton, values: impl Iterator<Item = Vec<f64>>) -> Frames {
         rot.push(pose.rotations.clone());
         shape.push(s);
     }
-    Frames { rot, shape }
+    Frames {
+        rot,
+        shape,
+        values: Vec::new(),
+    }
 }
 
 /// One part's joints: all (shape view) and those with rotation channels (rotation view).
@@ -207,13 +250,14 @@ pub fn score(source: &Motion, limited: &Motion, opts: &ScoreOptions) -> Result<S
             on,
         };
         let count = (seconds / grid.exposure_s() + 1e-9).floor() as usize + 1;
-        let f = frames_of(
-            sk,
-            (0..count).map(|s| {
+        let values: Vec<Vec<f64>> = (0..count)
+            .map(|s| {
                 source.values_at(s as f64 * grid.exposure_s(), &mut buf);
                 buf.clone()
-            }),
-        );
+            })
+            .collect();
+        let mut f = frames_of(sk, values.iter().cloned());
+        f.values = values;
         naive.push((on, f));
     }
     let naive_of = |p: usize| -> &Frames {
@@ -303,11 +347,8 @@ pub fn score(source: &Motion, limited: &Motion, opts: &ScoreOptions) -> Result<S
         .filter(|s| s.stops > 0 && s.naive_error > 0.0)
         .map(|s| s.ratio)
         .collect();
-    let ratio = if rated.is_empty() {
-        0.0
-    } else {
-        rated.iter().sum::<f64>() / rated.len() as f64
-    };
+    let ratio = (!rated.is_empty()).then(|| rated.iter().sum::<f64>() / rated.len() as f64);
+    let extremes = extremes_view(sk, source, limited, &naive[0].1, |j| naive_index(0, j), reach);
 
     // Mean error over every frame, and drawings per second (pose changes per part).
     let (mut me, mut ne) = ([0.0; 2], [0.0; 2]);
@@ -338,6 +379,7 @@ pub fn score(source: &Motion, limited: &Motion, opts: &ScoreOptions) -> Result<S
         on: opts.on,
         scales,
         ratio,
+        extremes,
         stops_per_second: total_stops as f64 / parts.len().max(1) as f64 / seconds.max(ft),
         drawings_per_second: per_s(changes),
         naive_drawings_per_second: per_s(naive_changes),
@@ -352,6 +394,82 @@ pub fn score(source: &Motion, limited: &Motion, opts: &ScoreOptions) -> Result<S
     })
 }
 
+/// The extremes view of `limited` and of naive stepping (`naive`, with `naive_index` the
+/// naive frame shown at a source frame) against `source`'s extremes.
+fn extremes_view(
+    sk: &Skeleton,
+    source: &Motion,
+    limited: &Motion,
+    naive: &Frames,
+    naive_index: impl Fn(usize) -> usize,
+    reach: usize,
+) -> Extremes {
+    let n = source.frames();
+    let ft = source.frame_time;
+    let mut solver = PathSolver::new(sk);
+    let mut pose = Pose::default();
+    let mut path_of = |values: &mut dyn Iterator<Item = Vec<f64>>| -> Vec<Vec<glam::DVec3>> {
+        values
+            .map(|v| {
+                sk.pose_into(&v, &mut pose);
+                let mut out = Vec::new();
+                solver.path(sk, &pose, &mut out);
+                out
+            })
+            .collect()
+    };
+    let src = path_of(&mut (0..n).map(|i| source.frame(i).to_vec()));
+    let out = path_of(&mut (0..n).map(|i| limited.frame(i).to_vec()));
+    let nv = path_of(&mut naive.values.iter().cloned());
+    let dist = |a: &[glam::DVec3], b: &[glam::DVec3]| {
+        a.iter().zip(b).map(|(x, y)| (*x - *y).length()).sum::<f64>() / a.len().max(1) as f64
+            * 100.0
+    };
+    let mut scales = Vec::new();
+    let mut first = 0;
+    for &scale in &EXTREME_SCALES_S {
+        let found = turns_batch(&src, half_frames(scale, ft));
+        if scales.is_empty() {
+            first = found.len();
+        }
+        let (mut err, mut nerr) = (0.0, 0.0);
+        for &i in &found {
+            let window = i.saturating_sub(reach)..(i + reach + 1).min(n);
+            err += window
+                .clone()
+                .map(|j| dist(&src[i], &out[j]))
+                .fold(f64::INFINITY, f64::min);
+            nerr += window
+                .map(|j| dist(&src[i], &nv[naive_index(j)]))
+                .fold(f64::INFINITY, f64::min);
+        }
+        let c = found.len().max(1) as f64;
+        scales.push(ExtremeScale {
+            scale_ms: (scale * 1000.0).round(),
+            extremes: found.len(),
+            error: err / c,
+            naive_error: nerr / c,
+            ratio: if nerr > 0.0 { err / nerr } else { 0.0 },
+        });
+    }
+    let rated: Vec<f64> = scales
+        .iter()
+        .filter(|s| s.extremes > 0 && s.naive_error > 0.0)
+        .map(|s| s.ratio)
+        .collect();
+    let seconds = n.saturating_sub(1) as f64 * ft;
+    Extremes {
+        points: solver
+            .points()
+            .iter()
+            .map(|&j| sk.joints[j].name.clone())
+            .collect(),
+        ratio: (!rated.is_empty()).then(|| rated.iter().sum::<f64>() / rated.len() as f64),
+        scales,
+        extremes_per_second: first as f64 / seconds.max(ft),
+    }
+}
+
 fn part_changed(sk: &Skeleton, joints: &[usize], a: &[f64], b: &[f64]) -> bool {
     joints.iter().any(|&j| {
         let jt = &sk.joints[j];
@@ -364,9 +482,16 @@ impl Score {
     /// The table `koma score` prints.
     pub fn table(&self) -> String {
         let mut s = String::new();
+        let r = self
+            .ratio
+            .map_or("n/a (no stops)".to_string(), |r| format!("{r:.3}"));
+        let e = self
+            .extremes
+            .ratio
+            .map_or("n/a (no extremes)".to_string(), |r| format!("{r:.3}"));
         s.push_str(&format!(
-            "{:.2} s, {} frames; stop ratio {:.3} (1 = naive stepping, 0 = every stop exact)\n",
-            self.seconds, self.frames, self.ratio
+            "{:.2} s, {} frames; stop ratio {r}, extremes ratio {e} (1 = naive stepping, 0 = every one exact)\n",
+            self.seconds, self.frames
         ));
         s.push_str("  view      scale  stops   error   naive   ratio\n");
         for x in &self.scales {
@@ -382,6 +507,12 @@ impl Score {
                 x.error,
                 x.naive_error,
                 x.ratio
+            ));
+        }
+        for x in &self.extremes.scales {
+            s.push_str(&format!(
+                "  {:<8} {:>4.0}ms {:>6} {:>6.2}% {:>6.2}% {:>7.3}\n",
+                "extremes", x.scale_ms, x.extremes, x.error, x.naive_error, x.ratio
             ));
         }
         s.push_str(&format!(

@@ -1,0 +1,816 @@
+//! Where a part's path turns: its extremes — the far end of a punch, the top of a swing, a
+//! foot at its most forward — the other poses an animator keys besides the stops, often at
+//! full speed where speed has no minimum at all.
+//!
+//! Owns: the body's *limb points* ([`limb_points`]: head, hands, elbows, knees and feet,
+//! found by name, else every joint), their path ([`PathSolver`]: positions relative to the
+//! pelvis in the body's heading frame — rotated only by the pelvis's turn about the up axis
+//! — in body heights), the time scales extremes are found at ([`EXTREME_SCALES_S`], the
+//! width of the window a turn is judged over, 100–400 ms), and two readings of "the path
+//! turns":
+//! - the **finder's** ([`corner`], what the pipeline keys on): how far the path at `t`
+//!   strays from the straight chord between `t − h` and `t + h` — per point the distance to
+//!   the chord segment plus, per axis of the heading frame, how far the point pokes past both
+//!   chord ends (a reversal of that coordinate) — summed over the points; an extreme is a
+//!   prominent peak of that ([`PeakRule`], [`PeakFinder`], streaming like the stop finder);
+//! - the **judge's** ([`turns_batch`], what `koma score` rates against): where the direction
+//!   of the whole pose path changes most — the angle between the displacement into `t` and
+//!   out of it over `h` — at least [`JUDGE_MIN_TURN_RAD`] while the body moves.
+//!
+//! The two readings are deliberately not one formula, so keying the finder's extremes is
+//! checked against another reasonable definition of the same idea.
+//!
+//! Pure: no I/O, no clocks; source time is frame index × frame time.
+
+use std::collections::VecDeque;
+
+use glam::{DQuat, DVec3};
+
+use crate::core::skeleton::{Pose, Skeleton};
+use crate::core::stops::reference_joint;
+
+/// Widths (seconds) of the windows over which a turn is judged: the chord spans half of it
+/// on each side of the frame.
+pub const EXTREME_SCALES_S: [f64; 3] = [0.1, 0.2, 0.4];
+
+/// A peak must stand out of the valleys on both sides: fall by this fraction of itself…
+pub const PEAK_DROP: f64 = 0.3;
+
+/// …and reach this fraction of the curve's recent peak (decaying over [`ENVELOPE_S`]).
+pub const PEAK_FRAC: f64 = 0.2;
+
+/// The time constant (seconds) of that recent peak's decay.
+pub const ENVELOPE_S: f64 = 1.5;
+
+/// The smallest corner (body heights, per limb point) that counts: a still hold's jitter is
+/// far below it.
+pub const MIN_CORNER_BH: f64 = 0.002;
+
+/// The judge's smallest direction change of the pose path that makes an extreme.
+pub const JUDGE_MIN_TURN_RAD: f64 = std::f64::consts::FRAC_PI_4;
+
+/// The judge's smallest displacement (body heights, RMS over the limb points, on the larger
+/// side of the turn) for the body to count as moving there.
+pub const JUDGE_MIN_MOVE_BH: f64 = 0.01;
+
+/// Half a scale's window in frames (at least one).
+pub fn half_frames(scale_s: f64, frame_time: f64) -> usize {
+    ((scale_s * 0.5 / frame_time).round() as usize).max(1)
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+enum Side {
+    Left,
+    Right,
+}
+
+fn side_of(name: &str) -> Option<Side> {
+    let lower = name.to_ascii_lowercase();
+    if lower.contains("left") {
+        return Some(Side::Left);
+    }
+    if lower.contains("right") {
+        return Some(Side::Right);
+    }
+    let b = name.as_bytes();
+    let tagged = |c: u8| {
+        let up = c.to_ascii_uppercase();
+        // `Hand_L`, `hand.l`, `L_Hand`, `LHand` (an upper-case letter after the L).
+        lower.ends_with(&format!("_{}", (up as char).to_ascii_lowercase()))
+            || lower.ends_with(&format!(".{}", (up as char).to_ascii_lowercase()))
+            || lower.starts_with(&format!("{}_", (up as char).to_ascii_lowercase()))
+            || (b.len() > 1 && b[0] == up && b[1].is_ascii_uppercase())
+    };
+    if tagged(b'L') {
+        Some(Side::Left)
+    } else if tagged(b'R') {
+        Some(Side::Right)
+    } else {
+        None
+    }
+}
+
+/// What a joint's name says it is: 0 head, 1 hand, 2 elbow, 3 knee, 4 foot.
+fn kind_of(name: &str) -> Option<usize> {
+    let n = name.to_ascii_lowercase();
+    let has = |w: &str| n.contains(w);
+    if has("end") || has("site") || has("toe") || has("finger") || has("thumb") || has("index") {
+        return None;
+    }
+    if has("head") {
+        Some(0)
+    } else if has("hand") || has("wrist") {
+        Some(1)
+    } else if has("forearm") || has("lowerarm") || has("lowarm") || has("elbow") {
+        Some(2)
+    } else if has("knee")
+        || has("lowerleg")
+        || has("lowleg")
+        || has("shin")
+        || has("calf")
+        || (has("leg") && !has("up") && !has("thigh"))
+    {
+        Some(3)
+    } else if has("foot") || has("ankle") {
+        Some(4)
+    } else {
+        None
+    }
+}
+
+fn depth(sk: &Skeleton, mut j: usize) -> usize {
+    let mut d = 0;
+    while let Some(p) = sk.joints[j].parent {
+        d += 1;
+        j = p;
+        if d > sk.joints.len() {
+            break;
+        }
+    }
+    d
+}
+
+/// The limb points of a skeleton: its head, hands, elbows, knees and feet (up to nine), by
+/// their names (`Head`; `LeftHand`, `Hand_L`, `LWrist`; `LeftForeArm`, `LowerArm_L`;
+/// `LeftLeg`, `LowerLeg_L`, `LKnee`; `LeftFoot`, `Foot_L`; the joint nearest the root where
+/// several match). A skeleton where fewer than five are found uses every joint but the
+/// reference.
+pub fn limb_points(sk: &Skeleton) -> Vec<usize> {
+    let mut best: [Option<usize>; 9] = [None; 9];
+    for (i, j) in sk.joints.iter().enumerate() {
+        let Some(kind) = kind_of(&j.name) else {
+            continue;
+        };
+        let slot = match (kind, side_of(&j.name)) {
+            (0, _) => 0,
+            (k, Some(Side::Left)) => 2 * k - 1,
+            (k, Some(Side::Right)) => 2 * k,
+            _ => continue,
+        };
+        if best[slot].is_none_or(|b| depth(sk, i) < depth(sk, b)) {
+            best[slot] = Some(i);
+        }
+    }
+    let mut found: Vec<usize> = best.iter().flatten().copied().collect();
+    if found.len() < 5 {
+        let r = reference_joint(sk);
+        found = (0..sk.joints.len()).filter(|&j| j != r).collect();
+    }
+    found.sort_unstable();
+    found
+}
+
+/// Length of the bone chain between joint `a` and its ancestor-or-relative `b` at rest.
+fn chain_length(sk: &Skeleton, a: usize, b: usize) -> f64 {
+    let up = |mut j: usize| {
+        let mut v = vec![(j, 0.0)];
+        let mut len = 0.0;
+        while let Some(p) = sk.joints[j].parent {
+            len += sk.joints[j].offset.length();
+            j = p;
+            v.push((j, len));
+            if v.len() > sk.joints.len() + 1 {
+                break;
+            }
+        }
+        v
+    };
+    let (ua, ub) = (up(a), up(b));
+    for &(ja, la) in &ua {
+        if let Some(&(_, lb)) = ub.iter().find(|x| x.0 == ja) {
+            return la + lb;
+        }
+    }
+    0.0
+}
+
+/// The body's height for the extremes' unit: head to pelvis plus pelvis to foot along the
+/// bones at rest (whatever the rest pose's orientation); without both, twice the longest
+/// chain from the pelvis to a limb point.
+pub fn body_height(sk: &Skeleton, points: &[usize]) -> f64 {
+    let r = reference_joint(sk);
+    let named = |kind: usize| {
+        points
+            .iter()
+            .copied()
+            .find(|&j| kind_of(&sk.joints[j].name) == Some(kind))
+    };
+    let h = match (named(0), named(4)) {
+        (Some(head), Some(foot)) => chain_length(sk, head, r) + chain_length(sk, foot, r),
+        _ => {
+            2.0 * points
+                .iter()
+                .map(|&p| chain_length(sk, p, r))
+                .fold(0.0, f64::max)
+        }
+    };
+    if h > 1e-9 {
+        h
+    } else {
+        sk.rest_extent().max(1e-9)
+    }
+}
+
+/// Limb points' positions relative to the pelvis, in the body's heading frame, in body
+/// heights. The up axis is the world's Y, unless the first pose has the head (or the limb
+/// points' mean) further from the pelvis along Z (a Z-up file).
+#[derive(Debug, Clone)]
+pub struct PathSolver {
+    reference: usize,
+    points: Vec<usize>,
+    inv_height: f64,
+    up: Option<DVec3>,
+    world: Vec<DVec3>,
+    world_rot: Vec<DQuat>,
+}
+
+impl PathSolver {
+    pub fn new(sk: &Skeleton) -> PathSolver {
+        let points = limb_points(sk);
+        PathSolver {
+            reference: reference_joint(sk),
+            inv_height: 1.0 / body_height(sk, &points),
+            points,
+            up: None,
+            world: Vec::with_capacity(sk.joints.len()),
+            world_rot: Vec::with_capacity(sk.joints.len()),
+        }
+    }
+
+    pub fn points(&self) -> &[usize] {
+        &self.points
+    }
+
+    /// Fills `out` (one position per limb point) from `pose`.
+    pub fn path(&mut self, sk: &Skeleton, pose: &Pose, out: &mut Vec<DVec3>) {
+        self.world.clear();
+        self.world_rot.clear();
+        for (i, j) in sk.joints.iter().enumerate() {
+            let (t, r) = (pose.translations[i], pose.rotations[i]);
+            let (p, q) = match j.parent {
+                Some(pa) => (
+                    self.world[pa] + self.world_rot[pa] * t,
+                    self.world_rot[pa] * r,
+                ),
+                None => (t, r),
+            };
+            self.world.push(p);
+            self.world_rot.push(q);
+        }
+        let (p0, q0) = (self.world[self.reference], self.world_rot[self.reference]);
+        let up = *self.up.get_or_insert_with(|| {
+            let head = self
+                .points
+                .iter()
+                .find(|&&j| kind_of(&sk.joints[j].name) == Some(0));
+            let d = match head {
+                Some(&h) => self.world[h] - p0,
+                None => self.points.iter().map(|&j| self.world[j] - p0).sum(),
+            };
+            if d.z.abs() > d.y.abs() && d.z.abs() > d.x.abs() {
+                DVec3::new(0.0, 0.0, d.z.signum())
+            } else {
+                DVec3::Y
+            }
+        });
+        // The heading: the pelvis's forward (its local axis most across `up`) turned about up.
+        let across = if up.z != 0.0 { DVec3::X } else { DVec3::Z };
+        let f = q0 * across;
+        let flat = f - up * f.dot(up);
+        let heading = if flat.length_squared() > 1e-12 {
+            let a = across.cross(flat).dot(up).atan2(across.dot(flat));
+            DQuat::from_axis_angle(up, a)
+        } else {
+            DQuat::IDENTITY
+        };
+        let inv = heading.conjugate();
+        out.clear();
+        out.extend(
+            self.points
+                .iter()
+                .map(|&j| inv * (self.world[j] - p0) * self.inv_height),
+        );
+    }
+}
+
+/// Distance from `x` to the segment `a`–`b`.
+fn segment_distance(x: DVec3, a: DVec3, b: DVec3) -> f64 {
+    let ab = b - a;
+    let l2 = ab.length_squared();
+    let t = if l2 > 0.0 {
+        ((x - a).dot(ab) / l2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    (x - (a + ab * t)).length()
+}
+
+/// The finder's corner of the path at a frame, from the points before (`a`), at (`x`) and
+/// after (`b`): per point, its distance to the chord plus how far each coordinate pokes
+/// past both chord ends; the mean over the points (body heights).
+pub fn corner(a: &[DVec3], x: &[DVec3], b: &[DVec3]) -> f64 {
+    let mut s = 0.0;
+    for ((&pa, &px), &pb) in a.iter().zip(x).zip(b) {
+        s += segment_distance(px, pa, pb);
+        for k in 0..3 {
+            let (u, v, w) = (pa[k], px[k], pb[k]);
+            s += (v - u).min(v - w).max(0.0) + (u - v).min(w - v).max(0.0);
+        }
+    }
+    s / x.len().max(1) as f64
+}
+
+/// What makes a peak of a corner curve an extreme.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PeakRule {
+    /// Each side must fall to `value · (1 − drop)` before anything higher…
+    pub drop: f64,
+    /// …the peak must be at least this…
+    pub floor: f64,
+    /// …and this fraction of the curve's recent peak (an envelope decaying by `decay` a frame).
+    pub frac: f64,
+    pub decay: f64,
+    /// How far each side is searched, in frames.
+    pub reach_frames: usize,
+}
+
+impl PeakRule {
+    /// The rule for a scale whose chord spans `half` frames each side.
+    pub fn new(half: usize, frame_time: f64) -> PeakRule {
+        PeakRule {
+            drop: PEAK_DROP,
+            floor: MIN_CORNER_BH,
+            frac: PEAK_FRAC,
+            decay: (-frame_time / ENVELOPE_S).exp(),
+            reach_frames: 2 * half + 1,
+        }
+    }
+
+    fn qualifies(&self, v: f64, env: f64) -> bool {
+        v >= self.floor && v >= self.frac * env
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Fall {
+    Falls,
+    Flat,
+    Higher,
+}
+
+fn fall(values: impl Iterator<Item = f64>, v: f64, need: f64) -> Fall {
+    for x in values {
+        if x > v {
+            return Fall::Higher;
+        }
+        if x <= need {
+            return Fall::Falls;
+        }
+    }
+    Fall::Flat
+}
+
+fn is_peak(left: Fall, right: Fall) -> bool {
+    matches!(
+        (left, right),
+        (Fall::Falls, Fall::Falls) | (Fall::Falls, Fall::Flat) | (Fall::Flat, Fall::Falls)
+    )
+}
+
+/// Peaks of a whole curve by `rule` (the finder's rule, batch form: what [`PeakFinder`]
+/// reports when its lookahead covers the reach).
+pub fn peaks_batch(y: &[f64], rule: &PeakRule) -> Vec<usize> {
+    let mut f = PeakFinder::new(*rule, rule.reach_frames);
+    let mut out = Vec::new();
+    for &v in y {
+        f.push(v, &mut out);
+    }
+    f.finish(&mut out);
+    out.sort_unstable();
+    out
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Open {
+    frame: usize,
+    value: f64,
+    need: f64,
+    left: Fall,
+}
+
+/// Prominent peaks of a curve as a stream: a peak is reported once its right side has
+/// fallen enough, or stayed below it for the finder's lookahead.
+#[derive(Debug, Clone)]
+pub struct PeakFinder {
+    rule: PeakRule,
+    lookahead: usize,
+    recent: VecDeque<f64>,
+    base: usize,
+    open: Vec<Open>,
+    env: f64,
+}
+
+impl PeakFinder {
+    pub fn new(rule: PeakRule, lookahead: usize) -> PeakFinder {
+        PeakFinder {
+            lookahead: lookahead.clamp(1, rule.reach_frames.max(1)),
+            rule,
+            recent: VecDeque::with_capacity(rule.reach_frames + 2),
+            base: 0,
+            open: Vec::new(),
+            env: 0.0,
+        }
+    }
+
+    pub fn latency_frames(&self) -> usize {
+        self.lookahead
+    }
+
+    /// Feeds the next value; appends the frames of peaks now confirmed.
+    pub fn push(&mut self, y: f64, out: &mut Vec<usize>) {
+        let i = self.base + self.recent.len();
+        let lookahead = self.lookahead;
+        self.open.retain(|c| {
+            let right = if y > c.value {
+                Fall::Higher
+            } else if y <= c.need {
+                Fall::Falls
+            } else if i - c.frame >= lookahead {
+                Fall::Flat
+            } else {
+                return true;
+            };
+            if is_peak(c.left, right) {
+                out.push(c.frame);
+            }
+            false
+        });
+        let len = self.recent.len();
+        if len >= 2 {
+            let (a, v) = (self.recent[len - 2], self.recent[len - 1]);
+            // A top: strictly above its left neighbour, not below its right one.
+            if v > a && v >= y && self.rule.qualifies(v, self.env) {
+                let need = v * (1.0 - self.rule.drop);
+                let lo = (len - 1).saturating_sub(self.rule.reach_frames);
+                let left = fall(self.recent.range(lo..len - 1).rev().copied(), v, need);
+                if left != Fall::Higher {
+                    let frame = i - 1;
+                    if y <= need {
+                        if is_peak(left, Fall::Falls) {
+                            out.push(frame);
+                        }
+                    } else {
+                        self.open.push(Open {
+                            frame,
+                            value: v,
+                            need,
+                            left,
+                        });
+                    }
+                }
+            }
+        }
+        self.env = y.max(self.env * self.rule.decay);
+        self.recent.push_back(y);
+        if self.recent.len() > self.rule.reach_frames + 1 {
+            self.recent.pop_front();
+            self.base += 1;
+        }
+    }
+
+    /// The curve ended: open peaks have a flat right side.
+    pub fn finish(&mut self, out: &mut Vec<usize>) {
+        for c in self.open.drain(..) {
+            if is_peak(c.left, Fall::Flat) {
+                out.push(c.frame);
+            }
+        }
+    }
+}
+
+/// An extreme found by the [`ExtremeKeyer`]: which part, at which source frame, at which
+/// scale (index into [`EXTREME_SCALES_S`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Extreme {
+    pub part: usize,
+    pub frame: usize,
+    pub scale: usize,
+}
+
+struct Curve {
+    part: usize,
+    scale: usize,
+    half: usize,
+    finder: PeakFinder,
+}
+
+/// Every part's extremes at every scale that fits its latency, frame by frame: the limb
+/// points' path → the corner at each frame once `half` frames after it are known → a
+/// [`PeakFinder`].
+pub struct ExtremeKeyer {
+    solver: PathSolver,
+    /// Per part: indices into the solver's points.
+    parts: Vec<Vec<usize>>,
+    /// The last frames' paths (all points), newest last; `base` is the frame of the front.
+    ring: VecDeque<Vec<DVec3>>,
+    base: usize,
+    max_half: usize,
+    curves: Vec<Curve>,
+    frames_in: usize,
+    lookahead_lag: usize,
+    found: Vec<usize>,
+    a: Vec<DVec3>,
+    x: Vec<DVec3>,
+    b: Vec<DVec3>,
+    spare: Vec<DVec3>,
+    finished: bool,
+}
+
+impl ExtremeKeyer {
+    /// `parts[p]` = the joints of part `p`. `max_latency` (frames): a scale is kept only if
+    /// its chord's half plus at least one frame of lookahead fits in it, and its lookahead is
+    /// what is left (live: what the delay allows; offline `usize::MAX`).
+    pub fn new(
+        sk: &Skeleton,
+        frame_time: f64,
+        parts: &[Vec<usize>],
+        max_latency: usize,
+    ) -> ExtremeKeyer {
+        let solver = PathSolver::new(sk);
+        let part_points: Vec<Vec<usize>> = parts
+            .iter()
+            .map(|js| {
+                (0..solver.points().len())
+                    .filter(|&k| js.contains(&solver.points()[k]))
+                    .collect()
+            })
+            .collect();
+        let mut curves = Vec::new();
+        for (p, pts) in part_points.iter().enumerate() {
+            if pts.is_empty() {
+                continue;
+            }
+            for (si, &scale) in EXTREME_SCALES_S.iter().enumerate() {
+                let half = half_frames(scale, frame_time);
+                let rule = PeakRule::new(half, frame_time);
+                let Some(room) = max_latency.checked_sub(half + 1) else {
+                    continue;
+                };
+                if room < 1 {
+                    continue;
+                }
+                curves.push(Curve {
+                    part: p,
+                    scale: si,
+                    half,
+                    finder: PeakFinder::new(rule, room.min(rule.reach_frames)),
+                });
+            }
+        }
+        let max_half = curves.iter().map(|c| c.half).max().unwrap_or(0);
+        let lookahead_lag = curves
+            .iter()
+            .map(|c| c.half + c.finder.latency_frames())
+            .max()
+            .unwrap_or(0);
+        ExtremeKeyer {
+            solver,
+            parts: part_points,
+            ring: VecDeque::with_capacity(2 * max_half + 2),
+            base: 0,
+            max_half,
+            curves,
+            frames_in: 0,
+            lookahead_lag,
+            found: Vec::new(),
+            a: Vec::new(),
+            x: Vec::new(),
+            b: Vec::new(),
+            spare: Vec::new(),
+            finished: false,
+        }
+    }
+
+    /// Frames from an extreme until it is surely reported.
+    pub fn latency_frames(&self) -> usize {
+        self.lookahead_lag + 1
+    }
+
+    /// Source frames up to which (inclusive) every extreme has been reported; `None` before.
+    pub fn horizon(&self) -> Option<usize> {
+        if self.finished {
+            return Some(usize::MAX);
+        }
+        self.frames_in.checked_sub(self.latency_frames() + 1)
+    }
+
+    /// Notes what the next push touches (see [`crate::core::Hints`]).
+    pub fn hints(&self, h: &mut crate::core::Hints) {
+        h.note(&self.curves);
+        for c in &self.curves {
+            h.note_ends(&c.finder.recent);
+        }
+        if let Some(last) = self.ring.back() {
+            h.note(last);
+        }
+    }
+
+    /// The corner of part `p` at frame `t` with chord ends `t − half` and `t + half`
+    /// clamped into the frames held up to `last`.
+    fn corner_at(&mut self, p: usize, t: usize, half: usize, last: usize) -> f64 {
+        let first = self.base;
+        let at = |f: usize| f.clamp(first, last) - first;
+        let (ia, ix, ib) = (at(t.saturating_sub(half)), at(t), at(t + half));
+        let pts = &self.parts[p];
+        self.a.clear();
+        self.x.clear();
+        self.b.clear();
+        for &k in pts {
+            self.a.push(self.ring[ia][k]);
+            self.x.push(self.ring[ix][k]);
+            self.b.push(self.ring[ib][k]);
+        }
+        corner(&self.a, &self.x, &self.b)
+    }
+
+    fn feed(&mut self, ci: usize, t: usize, last: usize, out: &mut Vec<Extreme>) {
+        let (p, half) = (self.curves[ci].part, self.curves[ci].half);
+        let y = self.corner_at(p, t, half, last);
+        self.found.clear();
+        self.curves[ci].finder.push(y, &mut self.found);
+        let scale = self.curves[ci].scale;
+        out.extend(self.found.iter().map(|&frame| Extreme {
+            part: p,
+            frame,
+            scale,
+        }));
+    }
+
+    /// Feeds one pose; appends the extremes now confirmed (any order).
+    pub fn push(&mut self, sk: &Skeleton, pose: &Pose, out: &mut Vec<Extreme>) {
+        if self.curves.is_empty() {
+            self.frames_in += 1;
+            return;
+        }
+        let mut v = std::mem::take(&mut self.spare);
+        self.solver.path(sk, pose, &mut v);
+        self.ring.push_back(v);
+        let i = self.frames_in;
+        self.frames_in += 1;
+        for ci in 0..self.curves.len() {
+            let half = self.curves[ci].half;
+            if let Some(t) = i.checked_sub(half) {
+                self.feed(ci, t, i, out);
+            }
+        }
+        while self.ring.len() > 2 * self.max_half + 1 {
+            if let Some(old) = self.ring.pop_front() {
+                self.spare = old;
+            }
+            self.base += 1;
+        }
+    }
+
+    /// The stream ended: the last frames' corners (chords clamped to the last frame), then
+    /// the finders close.
+    pub fn finish(&mut self, out: &mut Vec<Extreme>) {
+        if self.finished {
+            return;
+        }
+        self.finished = true;
+        let Some(last) = self.frames_in.checked_sub(1) else {
+            return;
+        };
+        for ci in 0..self.curves.len() {
+            let half = self.curves[ci].half;
+            let start = self.frames_in.saturating_sub(half);
+            for t in start..self.frames_in {
+                self.feed(ci, t, last, out);
+            }
+            self.found.clear();
+            self.curves[ci].finder.finish(&mut self.found);
+            let (p, scale) = (self.curves[ci].part, self.curves[ci].scale);
+            out.extend(self.found.iter().map(|&frame| Extreme {
+                part: p,
+                frame,
+                scale,
+            }));
+        }
+    }
+}
+
+/// The judge's extremes of a whole path (`path[t]` = the limb points at frame `t`) at a
+/// scale of `half` frames each side: local maxima of the direction change of the pose path
+/// — the angle between `X(t) − X(t−h)` and `X(t+h) − X(t)` — of at least
+/// [`JUDGE_MIN_TURN_RAD`], where the larger of the two displacements is at least
+/// [`JUDGE_MIN_MOVE_BH`] (RMS over the points), at least `half` frames apart (the larger
+/// turn kept).
+pub fn turns_batch(path: &[Vec<DVec3>], half: usize) -> Vec<usize> {
+    let n = path.len();
+    if n < 3 {
+        return Vec::new();
+    }
+    let pts = path[0].len().max(1) as f64;
+    let mut turn = vec![0.0; n];
+    for t in 1..n - 1 {
+        let (a, b) = (t.saturating_sub(half), (t + half).min(n - 1));
+        let (mut d1, mut d2, mut dot) = (0.0, 0.0, 0.0);
+        for ((pa, px), pb) in path[a].iter().zip(&path[t]).zip(&path[b]) {
+            let (u, v) = (*px - *pa, *pb - *px);
+            d1 += u.length_squared();
+            d2 += v.length_squared();
+            dot += u.dot(v);
+        }
+        let moved = (d1.max(d2) / pts).sqrt();
+        if moved < JUDGE_MIN_MOVE_BH || d1 <= 0.0 || d2 <= 0.0 {
+            continue;
+        }
+        turn[t] = (dot / (d1 * d2).sqrt()).clamp(-1.0, 1.0).acos();
+    }
+    let mut cand: Vec<usize> = (1..n - 1)
+        .filter(|&t| {
+            turn[t] >= JUDGE_MIN_TURN_RAD && turn[t] > turn[t - 1] && turn[t] >= turn[t + 1]
+        })
+        .collect();
+    // Non-maximum suppression: the larger turn wins within `half` frames.
+    cand.sort_by(|&a, &b| turn[b].total_cmp(&turn[a]).then(a.cmp(&b)));
+    let mut kept: Vec<usize> = Vec::new();
+    for t in cand {
+        if kept.iter().all(|&k| k.abs_diff(t) >= half) {
+            kept.push(t);
+        }
+    }
+    kept.sort_unstable();
+    kept
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn limb_points_by_name_on_three_conventions() {
+        let m = crate::core::cmu_take();
+        let sk = &m.skeleton;
+        let names: Vec<&str> = limb_points(sk)
+            .iter()
+            .map(|&j| sk.joints[j].name.as_str())
+            .collect();
+        for want in [
+            "Head",
+            "LeftHand",
+            "RightHand",
+            "LeftForeArm",
+            "RightForeArm",
+            "LeftLeg",
+            "RightLeg",
+            "LeftFoot",
+            "RightFoot",
+        ] {
+            assert!(names.contains(&want), "{want} not in {names:?}");
+        }
+        assert_eq!(names.len(), 9, "{names:?}");
+        for (n, s, k) in [
+            ("Hand_L", Some(Side::Left), Some(1)),
+            ("LowerLeg_R", Some(Side::Right), Some(3)),
+            ("LWrist", Some(Side::Left), Some(1)),
+            ("RKnee", Some(Side::Right), Some(3)),
+            ("LeftUpLeg", Some(Side::Left), None),
+            ("LeftHandIndex1", Some(Side::Left), None),
+            ("Head", None, Some(0)),
+        ] {
+            assert_eq!((side_of(n), kind_of(n)), (s, k), "{n}");
+        }
+    }
+
+    #[test]
+    fn a_straight_path_has_no_corner_a_reversal_has() {
+        let p = |x: f64| vec![DVec3::new(x, 0.0, 0.0)];
+        assert_eq!(corner(&p(0.0), &p(0.2), &p(1.0)), 0.0);
+        // Out to 1 and back to 0.4: the chord ends both behind the turn.
+        let c = corner(&p(0.4), &p(1.0), &p(0.4));
+        assert!((c - 1.2).abs() < 1e-12, "{c}");
+        // A right angle: distance to the chord plus no reversal.
+        let c = corner(
+            &[DVec3::ZERO],
+            &[DVec3::new(1.0, 0.0, 0.0)],
+            &[DVec3::new(1.0, 1.0, 0.0)],
+        );
+        assert!((c - 0.5f64.sqrt()).abs() < 1e-12, "{c}");
+    }
+
+    #[test]
+    fn the_streaming_finder_is_the_batch_rule() {
+        let mut r = crate::core::XorShift(7);
+        let y: Vec<f64> = (0..600)
+            .map(|i| ((i as f64) * 0.21).sin().abs() * 0.05 + r.unit() * 0.004)
+            .collect();
+        let rule = PeakRule::new(5, 0.01);
+        let batch = peaks_batch(&y, &rule);
+        assert!(batch.len() > 20, "{}", batch.len());
+        for &b in &batch {
+            let lo = b.saturating_sub(rule.reach_frames);
+            assert!(y[lo..b].iter().all(|&x| x <= y[b]), "{b}");
+        }
+    }
+}
