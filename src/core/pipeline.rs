@@ -440,12 +440,10 @@ impl Pipeline {
             PartKeySource::Joints => None,
         };
         let extreme_merge_frames = ((0.5 / cfg.grid_fps) / frame_time).round() as usize;
-        // Live, extremes fit in the stops' latency, less the wider merge they may wait for.
+        // Live, extremes are found within the stops' latency.
         let extreme_keyer = stop_keyer.as_ref().filter(|_| cfg.extremes).map(|k| {
             let room = match cfg.output_delay_s {
-                Some(_) => k
-                    .latency_frames()
-                    .saturating_sub(extreme_merge_frames.saturating_sub(merge_frames(frame_time))),
+                Some(_) => k.latency_frames(),
                 None => usize::MAX,
             };
             let lists: Vec<Vec<usize>> = (0..parts.len()).map(|p| parts.joints(p)).collect();
@@ -637,7 +635,10 @@ impl Pipeline {
         // Keys from stops wait for nothing else: the walls (from the joints) known by then
         // split the spacing, later ones are not waited for.
         let horizon = match &self.stop_keyer {
-            Some(k) => match (k.horizon(), self.extreme_keyer.as_ref().map(|e| e.horizon())) {
+            Some(k) => match (
+                k.horizon(),
+                self.extreme_keyer.as_ref().map(|e| e.horizon()),
+            ) {
                 (h, None) => h,
                 (Some(a), Some(Some(b))) => Some(a.min(b)),
                 _ => None,
@@ -785,7 +786,11 @@ impl Pipeline {
                 continue;
             }
             let Some(end) = group_end else { return };
-            if !finishing && end >= h {
+            // Decided once its first member's own merge is known: a group that opens with an
+            // extreme takes the stops already found within its wider reach, and does not
+            // wait for more (live, that wait would come after the drawings' due time).
+            let wait_end = s.stops.first().map_or(end, |&(f0, _, _)| f0 + tol);
+            if !finishing && wait_end >= h {
                 return;
             }
             let n = s.stops.partition_point(|x| x.0 <= end);
@@ -795,9 +800,19 @@ impl Pipeline {
                 .map(|x| (x.0, x.1))
                 .expect("a group holds its first stop");
             s.stops.drain(..n);
-            // An extreme just after a key is shown by that key's drawing.
-            if cause == Cause::Extreme && s.last_key.is_some_and(|l| frame <= l + ext_tol) {
-                continue;
+            // An extreme just after a key is shown by that key's drawing; one whose slot a
+            // stop already found just after it will take is left to that stop.
+            if cause == Cause::Extreme {
+                let grid = s.planner.grid();
+                let slot = |f: usize| grid.replaced_slot(grid.nearest(f as f64 * self.frame_time));
+                let stop_after = s.stops.iter().any(|x| {
+                    matches!(x.1, Cause::Stop(_))
+                        && x.0 <= frame + s.exposure_frames
+                        && slot(x.0) == slot(frame)
+                });
+                if stop_after || s.last_key.is_some_and(|l| frame <= l + ext_tol) {
+                    continue;
+                }
             }
 
             // A stop crowded onto the drawings of the one before (both within a grid frame)

@@ -348,7 +348,14 @@ pub fn score(source: &Motion, limited: &Motion, opts: &ScoreOptions) -> Result<S
         .map(|s| s.ratio)
         .collect();
     let ratio = (!rated.is_empty()).then(|| rated.iter().sum::<f64>() / rated.len() as f64);
-    let extremes = extremes_view(sk, source, limited, &naive[0].1, |j| naive_index(0, j), reach);
+    let extremes = extremes_view(
+        sk,
+        source,
+        limited,
+        &naive[0].1,
+        |j| naive_index(0, j),
+        reach,
+    );
 
     // Mean error over every frame, and drawings per second (pose changes per part).
     let (mut me, mut ne) = ([0.0; 2], [0.0; 2]);
@@ -422,7 +429,11 @@ fn extremes_view(
     let out = path_of(&mut (0..n).map(|i| limited.frame(i).to_vec()));
     let nv = path_of(&mut naive.values.iter().cloned());
     let dist = |a: &[glam::DVec3], b: &[glam::DVec3]| {
-        a.iter().zip(b).map(|(x, y)| (*x - *y).length()).sum::<f64>() / a.len().max(1) as f64
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (*x - *y).length())
+            .sum::<f64>()
+            / a.len().max(1) as f64
             * 100.0
     };
     let mut scales = Vec::new();

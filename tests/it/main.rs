@@ -9,6 +9,7 @@ mod corpus;
 mod daemon;
 mod detect_props;
 mod expected;
+mod extremes;
 mod faults;
 mod firstday;
 mod interop;

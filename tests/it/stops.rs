@@ -21,7 +21,8 @@ fn default_bake_draws_the_stops_on_every_corpus_file() {
         let s = score(&m, &b.motion, &ScoreOptions::default()).unwrap();
         let name = path.display();
         assert!(s.scales.iter().any(|x| x.stops > 0), "{name}: no stops");
-        assert!(s.ratio <= 1.0, "{name}: stop ratio {:.3}", s.ratio);
+        let ratio = s.ratio.unwrap_or_else(|| panic!("{name}: no stop rated"));
+        assert!(ratio <= 1.0, "{name}: stop ratio {ratio:.3}");
         assert!(
             (5.0..=13.0).contains(&s.drawings_per_second),
             "{name}: {:.2} drawings/s",
@@ -35,7 +36,7 @@ fn default_bake_draws_the_stops_on_every_corpus_file() {
         // The report carries the same score.
         let r = b.report(&m, "x");
         assert_eq!(r.score.as_ref().map(|x| x.ratio), Some(s.ratio), "{name}");
-        ratios.push(s.ratio);
+        ratios.push(ratio);
     }
     let mean = ratios.iter().sum::<f64>() / ratios.len() as f64;
     assert!(mean <= 0.25, "mean stop ratio {mean:.3} ({ratios:?})");
@@ -56,10 +57,14 @@ fn the_judge_reads_naive_as_one_and_the_source_as_zero() {
         OutRate::Source,
     );
     let s = score(&m, &naive, &ScoreOptions::default()).unwrap();
-    assert!((s.ratio - 1.0).abs() < 1e-9, "naive: {}", s.ratio);
+    assert!(
+        (s.ratio.unwrap() - 1.0).abs() < 1e-9,
+        "naive: {:?}",
+        s.ratio
+    );
     assert!((s.drawings_per_second - s.naive_drawings_per_second).abs() < 0.2);
     let s = score(&m, &m, &ScoreOptions::default()).unwrap();
-    assert!(s.ratio < 1e-9, "{}", s.ratio);
+    assert!(s.ratio.unwrap() < 1e-9, "{:?}", s.ratio);
     assert!(s.mean_error.rotation_deg < 1e-9);
     let mut short = m.clone();
     short.values.truncate(short.values.len() / 2);
@@ -169,8 +174,8 @@ fn live_stops_score_as_the_offline_bake() {
     let so = score(&m, &offline.motion, &ScoreOptions::default()).unwrap();
     let sl = score(&m, &live, &ScoreOptions::default()).unwrap();
     assert!(
-        sl.ratio <= 1.2 * so.ratio + 0.02,
-        "live {:.3} against offline {:.3}",
+        sl.ratio.unwrap() <= 1.2 * so.ratio.unwrap() + 0.02,
+        "live {:?} against offline {:?}",
         sl.ratio,
         so.ratio
     );
