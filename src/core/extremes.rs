@@ -756,16 +756,17 @@ mod tests {
             .iter()
             .map(|&j| sk.joints[j].name.as_str())
             .collect();
+        // CMU's 131 naming: wrists, elbows, knees and ankles (not `lhand`, a hand's child).
         for want in [
             "Head",
-            "LeftHand",
-            "RightHand",
-            "LeftForeArm",
-            "RightForeArm",
-            "LeftLeg",
-            "RightLeg",
-            "LeftFoot",
-            "RightFoot",
+            "LeftWrist",
+            "RightWrist",
+            "LeftElbow",
+            "RightElbow",
+            "LeftKnee",
+            "RightKnee",
+            "LeftAnkle",
+            "RightAnkle",
         ] {
             assert!(names.contains(&want), "{want} not in {names:?}");
         }
