@@ -51,10 +51,6 @@ pub struct TimingArgs {
     /// punch, a foot at contact); for comparison.
     #[arg(long)]
     pub no_extremes: bool,
-    /// The spacing weight of an extreme's key, as a fraction of --ease (0 = even spacing
-    /// around extremes, 1 = eased toward them as toward stops).
-    #[arg(long, default_value_t = crate::core::pipeline::EXTREME_EASE, value_parser = parse_ease)]
-    pub extreme_ease: f64,
 }
 
 impl TimingArgs {
@@ -74,7 +70,6 @@ impl TimingArgs {
             inbetweens,
             ease: self.ease,
             extremes: !self.no_extremes,
-            extreme_ease: self.extreme_ease,
             parts: self.parts.as_deref().map(PartsFile::load).transpose()?,
             timing: self
                 .timing

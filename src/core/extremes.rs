@@ -27,7 +27,7 @@ use std::collections::VecDeque;
 use glam::{DQuat, DVec3};
 
 use crate::core::skeleton::{Pose, Skeleton};
-use crate::core::stops::reference_joint;
+use crate::core::stops::{is_stop, reference_joint, side, Side};
 
 /// Widths (seconds) of the windows over which a turn is judged: the chord spans half of it
 /// on each side of the frame.
@@ -59,18 +59,18 @@ pub fn half_frames(scale_s: f64, frame_time: f64) -> usize {
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, Debug)]
-enum Side {
+enum BodySide {
     Left,
     Right,
 }
 
-fn side_of(name: &str) -> Option<Side> {
+fn side_of(name: &str) -> Option<BodySide> {
     let lower = name.to_ascii_lowercase();
     if lower.contains("left") {
-        return Some(Side::Left);
+        return Some(BodySide::Left);
     }
     if lower.contains("right") {
-        return Some(Side::Right);
+        return Some(BodySide::Right);
     }
     let b = name.as_bytes();
     let tagged = |c: u8| {
@@ -82,9 +82,9 @@ fn side_of(name: &str) -> Option<Side> {
             || (b.len() > 1 && b[0] == up && b[1].is_ascii_uppercase())
     };
     if tagged(b'L') {
-        Some(Side::Left)
+        Some(BodySide::Left)
     } else if tagged(b'R') {
-        Some(Side::Right)
+        Some(BodySide::Right)
     } else {
         None
     }
@@ -143,8 +143,8 @@ pub fn limb_points(sk: &Skeleton) -> Vec<usize> {
         };
         let slot = match (kind, side_of(&j.name)) {
             (0, _) => 0,
-            (k, Some(Side::Left)) => 2 * k - 1,
-            (k, Some(Side::Right)) => 2 * k,
+            (k, Some(BodySide::Left)) => 2 * k - 1,
+            (k, Some(BodySide::Right)) => 2 * k,
             _ => continue,
         };
         if best[slot].is_none_or(|b| depth(sk, i) < depth(sk, b)) {
@@ -243,29 +243,33 @@ impl PathSolver {
 
     /// Fills `out` (one position per limb point) from `pose`.
     pub fn path(&mut self, sk: &Skeleton, pose: &Pose, out: &mut Vec<DVec3>) {
-        self.world.clear();
-        self.world_rot.clear();
-        for (i, j) in sk.joints.iter().enumerate() {
-            let (t, r) = (pose.translations[i], pose.rotations[i]);
-            let (p, q) = match j.parent {
-                Some(pa) => (
-                    self.world[pa] + self.world_rot[pa] * t,
-                    self.world_rot[pa] * r,
-                ),
-                None => (t, r),
-            };
-            self.world.push(p);
-            self.world_rot.push(q);
-        }
-        let (p0, q0) = (self.world[self.reference], self.world_rot[self.reference]);
+        let (mut world, mut rot) = (
+            std::mem::take(&mut self.world),
+            std::mem::take(&mut self.world_rot),
+        );
+        sk.world_transforms(pose, &mut world, &mut rot);
+        self.path_from(sk, &world, &rot, out);
+        (self.world, self.world_rot) = (world, rot);
+    }
+
+    /// [`PathSolver::path`] from the pose's world transforms, already computed
+    /// ([`Skeleton::world_transforms`]).
+    pub fn path_from(
+        &mut self,
+        sk: &Skeleton,
+        world: &[DVec3],
+        world_rot: &[DQuat],
+        out: &mut Vec<DVec3>,
+    ) {
+        let (p0, q0) = (world[self.reference], world_rot[self.reference]);
         let up = *self.up.get_or_insert_with(|| {
             let head = self
                 .points
                 .iter()
                 .find(|&&j| kind_of(&sk.joints[j].name) == Some(0));
             let d = match head {
-                Some(&h) => self.world[h] - p0,
-                None => self.points.iter().map(|&j| self.world[j] - p0).sum(),
+                Some(&h) => world[h] - p0,
+                None => self.points.iter().map(|&j| world[j] - p0).sum(),
             };
             if d.z.abs() > d.y.abs() && d.z.abs() > d.x.abs() {
                 DVec3::new(0.0, 0.0, d.z.signum())
@@ -288,7 +292,7 @@ impl PathSolver {
         out.extend(
             self.points
                 .iter()
-                .map(|&j| inv * (self.world[j] - p0) * self.inv_height),
+                .map(|&j| inv * (world[j] - p0) * self.inv_height),
         );
     }
 }
@@ -305,19 +309,20 @@ fn segment_distance(x: DVec3, a: DVec3, b: DVec3) -> f64 {
     (x - (a + ab * t)).length()
 }
 
-/// The finder's corner of the path at a frame, from the points before (`a`), at (`x`) and
+/// The finder's corner of the path at a frame, from each point before (`a`), at (`x`) and
 /// after (`b`): per point, its distance to the chord plus how far each coordinate pokes
 /// past both chord ends; the mean over the points (body heights).
-pub fn corner(a: &[DVec3], x: &[DVec3], b: &[DVec3]) -> f64 {
+pub fn corner(points: impl ExactSizeIterator<Item = (DVec3, DVec3, DVec3)>) -> f64 {
+    let n = points.len().max(1) as f64;
     let mut s = 0.0;
-    for ((&pa, &px), &pb) in a.iter().zip(x).zip(b) {
+    for (pa, px, pb) in points {
         s += segment_distance(px, pa, pb);
         for k in 0..3 {
             let (u, v, w) = (pa[k], px[k], pb[k]);
             s += (v - u).min(v - w).max(0.0) + (u - v).min(w - v).max(0.0);
         }
     }
-    s / x.len().max(1) as f64
+    s / n
 }
 
 /// What makes a peak of a corner curve an extreme.
@@ -351,30 +356,11 @@ impl PeakRule {
     }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Fall {
-    Falls,
-    Flat,
-    Higher,
-}
-
-fn fall(values: impl Iterator<Item = f64>, v: f64, need: f64) -> Fall {
-    for x in values {
-        if x > v {
-            return Fall::Higher;
-        }
-        if x <= need {
-            return Fall::Falls;
-        }
-    }
-    Fall::Flat
-}
-
-fn is_peak(left: Fall, right: Fall) -> bool {
-    matches!(
-        (left, right),
-        (Fall::Falls, Fall::Falls) | (Fall::Falls, Fall::Flat) | (Fall::Flat, Fall::Falls)
-    )
+/// One side of a top `v`, read as the stop finder reads a bottom's on the negated curve
+/// (negation is exact): `Rises` = falls to `need` before anything higher, `Lower` = something
+/// higher comes first, `Flat` = neither within the values.
+fn fall(values: impl Iterator<Item = f64>, v: f64, need: f64) -> Side {
+    side(values.map(|x| -x), -v, -need)
 }
 
 /// Peaks of a whole curve by `rule` (the finder's rule, batch form: what [`PeakFinder`]
@@ -395,7 +381,7 @@ struct Open {
     frame: usize,
     value: f64,
     need: f64,
-    left: Fall,
+    left: Side,
 }
 
 /// Prominent peaks of a curve as a stream: a peak is reported once its right side has
@@ -432,15 +418,15 @@ impl PeakFinder {
         let lookahead = self.lookahead;
         self.open.retain(|c| {
             let right = if y > c.value {
-                Fall::Higher
+                Side::Lower
             } else if y <= c.need {
-                Fall::Falls
+                Side::Rises
             } else if i - c.frame >= lookahead {
-                Fall::Flat
+                Side::Flat
             } else {
                 return true;
             };
-            if is_peak(c.left, right) {
+            if is_stop(c.left, right) {
                 out.push(c.frame);
             }
             false
@@ -453,10 +439,10 @@ impl PeakFinder {
                 let need = v * (1.0 - self.rule.drop);
                 let lo = (len - 1).saturating_sub(self.rule.reach_frames);
                 let left = fall(self.recent.range(lo..len - 1).rev().copied(), v, need);
-                if left != Fall::Higher {
+                if left != Side::Lower {
                     let frame = i - 1;
                     if y <= need {
-                        if is_peak(left, Fall::Falls) {
+                        if is_stop(left, Side::Rises) {
                             out.push(frame);
                         }
                     } else {
@@ -481,7 +467,7 @@ impl PeakFinder {
     /// The curve ended: open peaks have a flat right side.
     pub fn finish(&mut self, out: &mut Vec<usize>) {
         for c in self.open.drain(..) {
-            if is_peak(c.left, Fall::Flat) {
+            if is_stop(c.left, Side::Flat) {
                 out.push(c.frame);
             }
         }
@@ -519,9 +505,6 @@ pub struct ExtremeKeyer {
     frames_in: usize,
     lookahead_lag: usize,
     found: Vec<usize>,
-    a: Vec<DVec3>,
-    x: Vec<DVec3>,
-    b: Vec<DVec3>,
     spare: Vec<DVec3>,
     finished: bool,
 }
@@ -583,9 +566,6 @@ impl ExtremeKeyer {
             frames_in: 0,
             lookahead_lag,
             found: Vec::new(),
-            a: Vec::new(),
-            x: Vec::new(),
-            b: Vec::new(),
             spare: Vec::new(),
             finished: false,
         }
@@ -617,20 +597,10 @@ impl ExtremeKeyer {
 
     /// The corner of part `p` at frame `t` with chord ends `t − half` and `t + half`
     /// clamped into the frames held up to `last`.
-    fn corner_at(&mut self, p: usize, t: usize, half: usize, last: usize) -> f64 {
-        let first = self.base;
-        let at = |f: usize| f.clamp(first, last) - first;
-        let (ia, ix, ib) = (at(t.saturating_sub(half)), at(t), at(t + half));
-        let pts = &self.parts[p];
-        self.a.clear();
-        self.x.clear();
-        self.b.clear();
-        for &k in pts {
-            self.a.push(self.ring[ia][k]);
-            self.x.push(self.ring[ix][k]);
-            self.b.push(self.ring[ib][k]);
-        }
-        corner(&self.a, &self.x, &self.b)
+    fn corner_at(&self, p: usize, t: usize, half: usize, last: usize) -> f64 {
+        let at = |f: usize| &self.ring[f.clamp(self.base, last) - self.base];
+        let (a, x, b) = (at(t.saturating_sub(half)), at(t), at(t + half));
+        corner(self.parts[p].iter().map(|&k| (a[k], x[k], b[k])))
     }
 
     fn feed(&mut self, ci: usize, t: usize, last: usize, out: &mut Vec<Extreme>) {
@@ -646,14 +616,25 @@ impl ExtremeKeyer {
         }));
     }
 
-    /// Feeds one pose; appends the extremes now confirmed (any order).
-    pub fn push(&mut self, sk: &Skeleton, pose: &Pose, out: &mut Vec<Extreme>) {
+    /// Feeds one pose — with its world transforms when the caller has them (the stop keyer's
+    /// shape view computes them for the same pose), else computed here — and appends the
+    /// extremes now confirmed (any order).
+    pub fn push(
+        &mut self,
+        sk: &Skeleton,
+        pose: &Pose,
+        world: Option<(&[DVec3], &[DQuat])>,
+        out: &mut Vec<Extreme>,
+    ) {
         if self.curves.is_empty() {
             self.frames_in += 1;
             return;
         }
         let mut v = std::mem::take(&mut self.spare);
-        self.solver.path(sk, pose, &mut v);
+        match world {
+            Some((w, r)) => self.solver.path_from(sk, w, r, &mut v),
+            None => self.solver.path(sk, pose, &mut v),
+        }
         self.ring.push_back(v);
         let i = self.frames_in;
         self.frames_in += 1;
@@ -772,12 +753,12 @@ mod tests {
         }
         assert_eq!(names.len(), 9, "{names:?}");
         for (n, s, k) in [
-            ("Hand_L", Some(Side::Left), Some(1)),
-            ("LowerLeg_R", Some(Side::Right), Some(3)),
-            ("LWrist", Some(Side::Left), Some(1)),
-            ("RKnee", Some(Side::Right), Some(3)),
-            ("LeftUpLeg", Some(Side::Left), None),
-            ("LeftHandIndex1", Some(Side::Left), None),
+            ("Hand_L", Some(BodySide::Left), Some(1)),
+            ("LowerLeg_R", Some(BodySide::Right), Some(3)),
+            ("LWrist", Some(BodySide::Left), Some(1)),
+            ("RKnee", Some(BodySide::Right), Some(3)),
+            ("LeftUpLeg", Some(BodySide::Left), None),
+            ("LeftHandIndex1", Some(BodySide::Left), None),
             ("Head", None, Some(0)),
         ] {
             assert_eq!((side_of(n), kind_of(n)), (s, k), "{n}");
@@ -786,17 +767,14 @@ mod tests {
 
     #[test]
     fn a_straight_path_has_no_corner_a_reversal_has() {
-        let p = |x: f64| vec![DVec3::new(x, 0.0, 0.0)];
-        assert_eq!(corner(&p(0.0), &p(0.2), &p(1.0)), 0.0);
+        let p = |x: f64| DVec3::new(x, 0.0, 0.0);
+        let one = |a, x, b| corner(std::iter::once((a, x, b)));
+        assert_eq!(one(p(0.0), p(0.2), p(1.0)), 0.0);
         // Out to 1 and back to 0.4: the chord ends both behind the turn.
-        let c = corner(&p(0.4), &p(1.0), &p(0.4));
+        let c = one(p(0.4), p(1.0), p(0.4));
         assert!((c - 1.2).abs() < 1e-12, "{c}");
         // A right angle: distance to the chord plus no reversal.
-        let c = corner(
-            &[DVec3::ZERO],
-            &[DVec3::new(1.0, 0.0, 0.0)],
-            &[DVec3::new(1.0, 1.0, 0.0)],
-        );
+        let c = one(DVec3::ZERO, p(1.0), DVec3::new(1.0, 1.0, 0.0));
         assert!((c - 0.5f64.sqrt()).abs() < 1e-12, "{c}");
     }
 

@@ -3,7 +3,7 @@
 //! struct per joint (the per-stream cost with a thousand performers, issue 16).
 //!
 //! Owns: [`Lanes`] (the two banks driven together, as the
-//! [`JointKeyer`](crate::core::pipeline::JointKeyer) feeds them), [`FilterBank`] (moving averages sharing their window bookkeeping, one running sum
+//! [`JointKeyer`](crate::core::joint_keyer::JointKeyer) feeds them), [`FilterBank`] (moving averages sharing their window bookkeeping, one running sum
 //! per lane and one ring `[slot][lane]`; other filters lane by lane) and [`DetectorBank`]
 //! (one ring `[slot][lane]` of `K + 2` filtered rows, the parameters once, per lane only the
 //! envelope, the settle arming and the two gaps).
@@ -21,11 +21,11 @@ use crate::core::detect::{key_shape, wall_shape, DetectParams, EventKind};
 use crate::core::signal::{AnyFilter, Filter, FilterSpec};
 
 /// A key or wall of one lane (joint). The bank gives the frame of the filtered signal; the
-/// [`JointKeyer`](crate::core::pipeline::JointKeyer) reports it at its (delay-compensated)
+/// [`JointKeyer`](crate::core::joint_keyer::JointKeyer) reports it at its (delay-compensated)
 /// source frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 pub struct JointEvent {
-    /// Index into [`JointKeyer::joints`](crate::core::pipeline::JointKeyer::joints).
+    /// Index into [`JointKeyer::joints`](crate::core::joint_keyer::JointKeyer::joints).
     pub lane: usize,
     pub kind: EventKind,
     pub frame: usize,

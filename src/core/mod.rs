@@ -10,6 +10,7 @@
 //! - [`detect`]: the streaming key/wall detector over a lookahead ring buffer.
 //! - [`lanes`]: the joint keyer's lanes as one bank — every joint's filter and detector
 //!   state struct-of-arrays, so a frame touches a few contiguous rows.
+//! - [`joint_keyer`]: the paper's per-joint keyer (speed → filter → detector) for a set of joints.
 //! - [`keys`]: key-detection settings and their resolution for one stream's frame time.
 //! - [`parts`]: which joints move together (部分アニメ) and per-key timing overrides.
 //! - [`timing`]: the drawing grid, spacing (tsume) and the streaming slot planner.
@@ -29,6 +30,7 @@
 
 pub mod detect;
 pub mod extremes;
+pub mod joint_keyer;
 pub mod keys;
 pub mod lanes;
 pub mod parts;

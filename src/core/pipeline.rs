@@ -2,10 +2,11 @@
 //! drawings — with no sockets and no clocks. The offline commands and the live daemon are
 //! two drivers of this one type.
 //!
-//! Owns: [`JointKeyer`] (speed → filter → detector for every joint, frame by frame),
-//! [`Parts`] (per-part animation, 部分アニメ: which joints move together and at which exposure),
-//! the part-key merge (joints' keys within one exposure become one part key, at the frame
-//! where the part as a whole moves slowest), timing overrides, and [`Pipeline`].
+//! Owns: the part-key merge — from the parts' stops and extremes (each a key at its own
+//! frame; an extreme within half a film frame of a stop is that stop's key), or from the
+//! joints' keys ([`JointKeyer`], its own module; those within one exposure become one part key,
+//! at the frame where the part as a whole moves slowest) — per-part animation ([`Parts`],
+//! 部分アニメ), timing overrides, and [`Pipeline`].
 //!
 //! Invariants: every buffer is bounded by the settings (window, lookahead, gap, exposure),
 //! never by the stream's length; source time is `frame index × frame_time`.
@@ -24,182 +25,15 @@ use serde::Serialize;
 
 use crate::core::detect::EventKind;
 use crate::core::extremes::{Extreme, ExtremeKeyer};
-use crate::core::keys::{KeyParams, Resolved};
-use crate::core::lanes::Lanes;
+use crate::core::keys::KeyParams;
 use crate::core::settings;
-use crate::core::signal::{FilterSpec, SpeedKind, SpeedMeter};
 use crate::core::skeleton::{Pose, Skeleton};
 use crate::core::stops::{Stop, StopKeyer, View, REACH_S};
 use crate::core::timing::{Drawing, Grid, Inbetweens, PlanKey, Planner};
 
+pub use crate::core::joint_keyer::JointKeyer;
 pub use crate::core::lanes::JointEvent;
 pub use crate::core::parts::{name_matches, PartSpec, Parts, PartsFile, TimingEntry};
-
-/// Speed → filter → detector for a set of joints, one frame at a time: the joints are the
-/// lanes of one [`Lanes`] bank (all lanes move together).
-pub struct JointKeyer {
-    joints: Vec<usize>,
-    lanes: Lanes,
-    /// The speeds of the lanes' joints, gathered for one push (unless `run` says they are
-    /// already one slice of the meter's).
-    row: Vec<f64>,
-    /// The lanes' joints when they are consecutive (every bone of a VMC skeleton but its
-    /// root): their speeds go to the lanes straight from the meter, not through `row`.
-    run: Option<std::ops::Range<usize>>,
-    meter: SpeedMeter,
-    speed_kind: SpeedKind,
-    resolved: Resolved,
-    /// Filtered speeds produced by the last push: `rows × joints`, the first row for
-    /// filtered index `first_row`.
-    filtered: Vec<f64>,
-    first_row: usize,
-    /// Filtered values produced so far (per lane; all lanes move together).
-    produced: usize,
-    frames_in: usize,
-    finished: bool,
-}
-
-impl JointKeyer {
-    pub fn new(
-        skeleton: &Skeleton,
-        frame_time: f64,
-        params: &KeyParams,
-        joints: Vec<usize>,
-    ) -> JointKeyer {
-        let resolved = params.resolve(frame_time);
-        let spec = FilterSpec {
-            kind: resolved.filter,
-            window_frames: resolved.window_frames,
-        };
-        let run = joints
-            .windows(2)
-            .all(|w| w[1] == w[0] + 1)
-            .then(|| joints.first().map(|&a| a..a + joints.len()))
-            .flatten();
-        JointKeyer {
-            lanes: Lanes::new(spec, resolved.detect, joints.len()),
-            run,
-            row: Vec::with_capacity(joints.len()),
-            meter: SpeedMeter::new(skeleton, params.speed, frame_time)
-                .with_precision(params.precision),
-            speed_kind: params.speed,
-            resolved,
-            joints,
-            filtered: Vec::new(),
-            first_row: 0,
-            produced: 0,
-            frames_in: 0,
-            finished: false,
-        }
-    }
-
-    pub fn joints(&self) -> &[usize] {
-        &self.joints
-    }
-
-    /// Notes what the next push touches (see [`crate::core::Hints`]).
-    pub fn hints(&self, h: &mut crate::core::Hints) {
-        self.meter.hints(h);
-        self.lanes.hints(h);
-        if self.run.is_none() {
-            h.note(&self.row);
-        }
-    }
-
-    pub fn resolved(&self) -> &Resolved {
-        &self.resolved
-    }
-
-    /// Every joint's rotation speed on the last frame pushed (skeleton order), when this
-    /// keyer measures rotation speed.
-    pub fn rotation_speeds(&self) -> Option<&[f64]> {
-        (self.speed_kind == SpeedKind::Rotation).then(|| self.meter.speeds())
-    }
-
-    /// Frames pushed so far.
-    pub fn frames_in(&self) -> usize {
-        self.frames_in
-    }
-
-    /// Filtered rows from the last push or finish: (first filtered index, rows × joints).
-    pub fn filtered(&self) -> (usize, &[f64]) {
-        (self.first_row, &self.filtered)
-    }
-
-    /// Source frames up to which (inclusive) every event is final; `None` before any.
-    pub fn horizon(&self) -> Option<usize> {
-        if self.finished {
-            return Some(usize::MAX);
-        }
-        let d = &self.resolved.detect;
-        let behind = d.lookahead + d.min_gap + self.resolved.delay_comp_frames + 1;
-        self.produced.checked_sub(behind)
-    }
-
-    /// Source-frame delay from a frame's arrival until its events are final.
-    pub fn latency_frames(&self) -> usize {
-        let d = &self.resolved.detect;
-        self.lanes.lag() + d.lookahead + d.min_gap + self.resolved.delay_comp_frames
-    }
-
-    /// Feeds one pose; appends final-or-not events (each exactly once) to `out`.
-    pub fn push(&mut self, skeleton: &Skeleton, pose: &Pose, out: &mut Vec<JointEvent>) {
-        self.filtered.clear();
-        self.first_row = self.produced;
-        self.frames_in += 1;
-        let ready = self.meter.push(skeleton, pose);
-        for _ in 0..ready {
-            self.feed_speeds(false, out);
-        }
-    }
-
-    /// One row of speeds (the meter's, or zeros) through the lanes; its events go to `out`
-    /// lane by lane, in lane order.
-    fn feed_speeds(&mut self, zero: bool, out: &mut Vec<JointEvent>) {
-        let first = out.len();
-        let row = match (&self.run, zero) {
-            (Some(r), false) => &self.meter.speeds()[r.clone()],
-            _ => {
-                self.row.clear();
-                if zero {
-                    self.row.resize(self.joints.len(), 0.0);
-                } else {
-                    let speeds = self.meter.speeds();
-                    self.row.extend(self.joints.iter().map(|&j| speeds[j]));
-                }
-                &self.row[..]
-            }
-        };
-        if self.lanes.push(row, &mut self.filtered, out) {
-            self.produced += 1;
-        }
-        self.compensate(&mut out[first..]);
-    }
-
-    /// Events at the filtered signal's frame → at the source frame.
-    fn compensate(&self, events: &mut [JointEvent]) {
-        let comp = self.resolved.delay_comp_frames;
-        for e in events {
-            e.frame = e.frame.saturating_sub(comp);
-        }
-    }
-
-    /// The stream ended: flushes filters and detectors.
-    pub fn finish(&mut self, out: &mut Vec<JointEvent>) {
-        if self.finished {
-            return;
-        }
-        self.filtered.clear();
-        self.first_row = self.produced;
-        if self.meter.finish() == 1 {
-            self.feed_speeds(true, out);
-        }
-        let first = out.len();
-        self.produced += self.lanes.finish(&mut self.filtered, out);
-        self.compensate(&mut out[first..]);
-        self.finished = true;
-    }
-}
 
 /// Live: drawings are decided this many source frames before they are due (`t + delay`).
 pub const DECISION_LEAD_FRAMES: f64 = 2.0;
@@ -221,10 +55,6 @@ pub enum PartKeySource {
 /// shows the same drawing: a stop there is not a new key (0.006°: a hold, give or take the
 /// file's printed precision).
 pub const SAME_POSE_RAD: f64 = 1e-4;
-
-/// An extreme's key's spacing weight as a fraction of the ease (see
-/// [`PipelineConfig::extreme_ease`]).
-pub const EXTREME_EASE: f64 = 1.0;
 
 /// Stops of one part within this (seconds) of each other are one key: the same stop seen
 /// at several scales or in both views, a frame or two apart at 100–120 fps.
@@ -268,9 +98,6 @@ pub struct PipelineConfig {
     pub ease: f64,
     /// Key the parts' extremes too (where their path turns), beside their stops.
     pub extremes: bool,
-    /// The spacing weight of an extreme's key, as a fraction of `ease` (an extreme is often
-    /// passed at speed: the drawings around it are not bunched as around a stop).
-    pub extreme_ease: f64,
     pub parts: Option<PartsFile>,
     pub timing: Vec<TimingEntry>,
     /// Live: drawings for source time `t` are decided once the source reaches `t + delay`
@@ -290,7 +117,6 @@ impl Default for PipelineConfig {
             inbetweens: Inbetweens::Auto,
             ease: settings::EASE,
             extremes: true,
-            extreme_ease: EXTREME_EASE,
             parts: None,
             timing: Vec::new(),
             output_delay_s: None,
@@ -356,8 +182,6 @@ pub struct Pipeline {
     states: Vec<PartState>,
     frame_time: f64,
     ease: f64,
-    /// Fraction of `ease` an extreme's key gets.
-    extreme_ease_frac: f64,
     output_delay_s: Option<f64>,
     /// Part speed (sum of the part's joints' filtered speed) by filtered index, per part;
     /// `speed_base` is the filtered index of the front.
@@ -462,7 +286,6 @@ impl Pipeline {
             states,
             frame_time,
             ease: cfg.ease,
-            extreme_ease_frac: cfg.extreme_ease,
             output_delay_s: cfg.output_delay_s,
             speed_base: 0,
             events: Vec::new(),
@@ -558,7 +381,9 @@ impl Pipeline {
         }
         self.extreme_buf.clear();
         if let Some(k) = &mut self.extreme_keyer {
-            k.push(skeleton, pose, &mut self.extreme_buf);
+            // The stop keyer's forward kinematics of this pose, not computed twice.
+            let world = self.stop_keyer.as_ref().and_then(|s| s.world());
+            k.push(skeleton, pose, world, &mut self.extreme_buf);
         }
         self.after_keyer(out, false);
     }
@@ -831,30 +656,13 @@ impl Pipeline {
             let room = cause != Cause::Extreme || s.planner.slot_free(t);
             if moved && room && s.planner.fits(t, end) {
                 s.last_key_travel = travel;
-                let weight = match cause {
-                    Cause::Stop(_) => None,
-                    Cause::Extreme => Some(self.ease * self.extreme_ease_frac),
-                };
-                self.emit_key_weighted(p, frame, 0, false, weight, out);
+                self.emit_key(p, frame, 0, false, out);
             }
         }
     }
 
     /// Tells part `p`'s planner a key at `frame` (skipped unless after its last key).
     fn emit_key(&mut self, p: usize, frame: usize, hold: u64, forced: bool, out: &mut Output) {
-        self.emit_key_weighted(p, frame, hold, forced, None, out)
-    }
-
-    /// [`Pipeline::emit_key`] with the key's default spacing weight (`None`: the ease).
-    fn emit_key_weighted(
-        &mut self,
-        p: usize,
-        frame: usize,
-        hold: u64,
-        forced: bool,
-        default_weight: Option<f64>,
-        out: &mut Output,
-    ) {
         let x = self.states[p].exposure_frames;
         {
             let s = &mut self.states[p];
@@ -866,7 +674,7 @@ impl Pipeline {
                 .iter()
                 .filter(|(f, _)| f.abs_diff(frame) <= x)
                 .min_by_key(|(f, _)| f.abs_diff(frame))
-                .map_or(default_weight.unwrap_or(self.ease), |&(_, w)| w);
+                .map_or(self.ease, |&(_, w)| w);
             let prev = s.last_key.unwrap_or(0);
             let wall = s
                 .walls
@@ -921,42 +729,5 @@ fn speed_at(q: &VecDeque<f64>, base: usize, idx: usize) -> f64 {
         Some(i) if i < q.len() => q[i],
         Some(_) => q.back().copied().unwrap_or(f64::INFINITY),
         None => q.front().copied().unwrap_or(f64::INFINITY),
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// Consecutive joints go to the lanes straight from the meter's speeds; the same
-    /// joints gathered one by one (as any other list is) give the same events and filtered
-    /// rows, frame by frame and at the end (fails if the slice is off by one or the
-    /// end-of-stream zero row takes the wrong path).
-    #[test]
-    fn consecutive_joints_are_keyed_as_gathered_ones() {
-        let m = crate::core::cmu_take();
-        let sk = &m.skeleton;
-        let joints: Vec<usize> = (1..sk.joints.len()).collect();
-        let params = KeyParams::default();
-        let mut sliced = JointKeyer::new(sk, m.frame_time, &params, joints.clone());
-        assert_eq!(sliced.run, Some(1..sk.joints.len()));
-        let mut gathered = JointKeyer::new(sk, m.frame_time, &params, joints);
-        gathered.run = None;
-        let (mut a, mut b) = (Vec::new(), Vec::new());
-        let mut pose = Pose::default();
-        for f in 0..m.frames() {
-            sk.pose_into(m.frame(f), &mut pose);
-            sliced.push(sk, &pose, &mut a);
-            gathered.push(sk, &pose, &mut b);
-            assert_eq!(sliced.filtered(), gathered.filtered(), "frame {f}");
-        }
-        sliced.finish(&mut a);
-        gathered.finish(&mut b);
-        assert_eq!(sliced.filtered(), gathered.filtered());
-        assert_eq!(a, b);
-        assert!(a.len() > 10, "{} events", a.len());
-        // A list with a gap is gathered.
-        let gap = JointKeyer::new(sk, m.frame_time, &params, vec![1, 2, 4]);
-        assert_eq!(gap.run, None);
     }
 }

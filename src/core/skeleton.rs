@@ -304,6 +304,27 @@ impl Skeleton {
 
     /// World positions of every joint (forward kinematics):
     /// `world = parent_world · T(translation) · R(rotation)`.
+    /// Every joint's world position and rotation under `pose` (forward kinematics by
+    /// quaternions, parents before children), into `world` and `world_rot` (cleared first).
+    pub fn world_transforms(
+        &self,
+        pose: &Pose,
+        world: &mut Vec<DVec3>,
+        world_rot: &mut Vec<DQuat>,
+    ) {
+        world.clear();
+        world_rot.clear();
+        for (i, j) in self.joints.iter().enumerate() {
+            let (t, r) = (pose.translations[i], pose.rotations[i]);
+            let (p, q) = match j.parent {
+                Some(pa) => (world[pa] + world_rot[pa] * t, world_rot[pa] * r),
+                None => (t, r),
+            };
+            world.push(p);
+            world_rot.push(q);
+        }
+    }
+
     pub fn world_positions(&self, pose: &Pose, out: &mut Vec<DVec3>) {
         let mut mats: Vec<DMat4> = Vec::with_capacity(self.joints.len());
         out.clear();

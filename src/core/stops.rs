@@ -114,22 +114,14 @@ impl ShapeSolver {
         }
     }
 
+    /// The world positions and rotations of the pose last shaped.
+    pub fn world(&self) -> (&[DVec3], &[DQuat]) {
+        (&self.world, &self.world_rot)
+    }
+
     /// Fills `out` with the shape of `pose`.
     pub fn shape(&mut self, sk: &Skeleton, pose: &Pose, out: &mut BodyShape) {
-        self.world.clear();
-        self.world_rot.clear();
-        for (i, j) in sk.joints.iter().enumerate() {
-            let (t, r) = (pose.translations[i], pose.rotations[i]);
-            let (p, q) = match j.parent {
-                Some(pa) => (
-                    self.world[pa] + self.world_rot[pa] * t,
-                    self.world_rot[pa] * r,
-                ),
-                None => (t, r),
-            };
-            self.world.push(p);
-            self.world_rot.push(q);
-        }
+        sk.world_transforms(pose, &mut self.world, &mut self.world_rot);
         let (p0, q0) = (self.world[self.reference], self.world_rot[self.reference]);
         // One matrix for the inverse rotation and the scale: 15 flops a joint, not ~30.
         let m = DMat3::from_quat(q0.conjugate()) * self.inv_extent;
@@ -415,13 +407,13 @@ fn is_bottom(before: f64, v: f64, after: f64) -> bool {
 /// `Flat`: nothing lower and not risen enough within the reach (or to the end of the
 /// take); `Lower`: something lower comes first.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Side {
+pub(crate) enum Side {
     Rises,
     Flat,
     Lower,
 }
 
-fn side(values: impl Iterator<Item = f64>, v: f64, need: f64) -> Side {
+pub(crate) fn side(values: impl Iterator<Item = f64>, v: f64, need: f64) -> Side {
     for x in values {
         if x < v {
             return Side::Lower;
@@ -435,7 +427,7 @@ fn side(values: impl Iterator<Item = f64>, v: f64, need: f64) -> Side {
 
 /// Both sides make a stop when one rises and the other rises or is flat: a dip between two
 /// moves, a move that comes to rest (flat after), a move that starts from rest (flat before).
-fn is_stop(left: Side, right: Side) -> bool {
+pub(crate) fn is_stop(left: Side, right: Side) -> bool {
     matches!(
         (left, right),
         (Side::Rises, Side::Rises) | (Side::Rises, Side::Flat) | (Side::Flat, Side::Rises)
@@ -701,6 +693,11 @@ impl StopKeyer {
     /// Frames from a stop until it is surely reported.
     pub fn latency_frames(&self) -> usize {
         self.max_lag + self.lookahead + 1
+    }
+
+    /// The last pushed pose's world transforms, when the shape view computed them.
+    pub fn world(&self) -> Option<(&[DVec3], &[DQuat])> {
+        (self.meter.shape && self.frames_in > 0).then(|| self.meter.solver.world())
     }
 
     /// Notes what the next push touches (see [`crate::core::Hints`]): the parts' joint

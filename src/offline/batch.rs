@@ -271,13 +271,12 @@ pub struct TakeRow {
 }
 
 fn view_ratio(s: &Score, view: View) -> Option<f64> {
-    let r: Vec<f64> = s
-        .scales
-        .iter()
-        .filter(|x| x.view == view && x.stops > 0 && x.naive_error > 0.0)
-        .map(|x| x.ratio)
-        .collect();
-    (!r.is_empty()).then(|| r.iter().sum::<f64>() / r.len() as f64)
+    crate::offline::score::mean_ratio(
+        s.scales
+            .iter()
+            .filter(|x| x.view == view && x.stops > 0 && x.naive_error > 0.0)
+            .map(|x| x.ratio),
+    )
 }
 
 impl TakeRow {

@@ -342,12 +342,12 @@ pub fn score(source: &Motion, limited: &Motion, opts: &ScoreOptions) -> Result<S
             });
         }
     }
-    let rated: Vec<f64> = scales
-        .iter()
-        .filter(|s| s.stops > 0 && s.naive_error > 0.0)
-        .map(|s| s.ratio)
-        .collect();
-    let ratio = (!rated.is_empty()).then(|| rated.iter().sum::<f64>() / rated.len() as f64);
+    let ratio = mean_ratio(
+        scales
+            .iter()
+            .filter(|s| s.stops > 0 && s.naive_error > 0.0)
+            .map(|s| s.ratio),
+    );
     let extremes = extremes_view(
         sk,
         source,
@@ -463,11 +463,6 @@ fn extremes_view(
             ratio: if nerr > 0.0 { err / nerr } else { 0.0 },
         });
     }
-    let rated: Vec<f64> = scales
-        .iter()
-        .filter(|s| s.extremes > 0 && s.naive_error > 0.0)
-        .map(|s| s.ratio)
-        .collect();
     let seconds = n.saturating_sub(1) as f64 * ft;
     Extremes {
         points: solver
@@ -475,10 +470,21 @@ fn extremes_view(
             .iter()
             .map(|&j| sk.joints[j].name.clone())
             .collect(),
-        ratio: (!rated.is_empty()).then(|| rated.iter().sum::<f64>() / rated.len() as f64),
+        ratio: mean_ratio(
+            scales
+                .iter()
+                .filter(|s| s.extremes > 0 && s.naive_error > 0.0)
+                .map(|s| s.ratio),
+        ),
         scales,
         extremes_per_second: first as f64 / seconds.max(ft),
     }
+}
+
+/// The mean of the rated scales' ratios; `None` when no scale was rated.
+pub fn mean_ratio(ratios: impl Iterator<Item = f64>) -> Option<f64> {
+    let (sum, n) = ratios.fold((0.0, 0usize), |(s, n), r| (s + r, n + 1));
+    (n > 0).then(|| sum / n as f64)
 }
 
 fn part_changed(sk: &Skeleton, joints: &[usize], a: &[f64], b: &[f64]) -> bool {

@@ -32,6 +32,26 @@ pub fn corpus() -> Vec<PathBuf> {
     v
 }
 
+/// The limited animation the live core makes of `m` with `cfg`, frame by frame in process
+/// (what `koma run` sends, as a motion of the same frame count).
+pub fn live_limited(m: &Motion, cfg: &koma::core::pipeline::PipelineConfig) -> Motion {
+    let mut s = koma::core::stream::StreamCore::new(m.skeleton.clone(), m.frame_time, cfg).unwrap();
+    let mut values = Vec::new();
+    let n = m.skeleton.channel_count();
+    for f in 0..m.frames() {
+        for (_, v) in &s.push(m.frame(f)).limited {
+            v.append_to(&mut values, n);
+        }
+    }
+    for (_, v) in &s.finish().limited {
+        v.append_to(&mut values, n);
+    }
+    Motion {
+        values,
+        ..m.clone()
+    }
+}
+
 pub fn load(name: &str) -> Motion {
     let p = shared_data().join("bvh").join(name);
     bvh::read_file(&p).unwrap_or_else(|e| panic!("{e}"))

@@ -5,7 +5,6 @@
 
 use koma::bvh::{self, Motion};
 use koma::core::pipeline::{Parts, PipelineConfig};
-use koma::core::stream::StreamCore;
 use koma::core::timing::DrawingKind;
 use koma::daemon::config::Config;
 use koma::offline::bake::{bake, compose, naive_drawings, BakeOptions, OutRate};
@@ -217,21 +216,7 @@ fn live_extremes_score_near_the_offline_bake() {
     let m = crate::common::load("cmu_01_01.bvh");
     let cfg: PipelineConfig = Config::default_config().pipeline.pipeline_config();
     let offline = bake(&m, &BakeOptions::default()).unwrap();
-    let mut s = StreamCore::new(m.skeleton.clone(), m.frame_time, &cfg).unwrap();
-    let mut values = Vec::new();
-    let n = m.skeleton.channel_count();
-    for f in 0..m.frames() {
-        for (_, v) in &s.push(m.frame(f)).limited {
-            v.append_to(&mut values, n);
-        }
-    }
-    for (_, v) in &s.finish().limited {
-        v.append_to(&mut values, n);
-    }
-    let live = Motion {
-        values,
-        ..m.clone()
-    };
+    let live = crate::common::live_limited(&m, &cfg);
     let so = score(&m, &offline.motion, &ScoreOptions::default()).unwrap();
     let sl = score(&m, &live, &ScoreOptions::default()).unwrap();
     let (eo, el) = (so.extremes.ratio.unwrap(), sl.extremes.ratio.unwrap());
@@ -243,22 +228,9 @@ fn live_extremes_score_near_the_offline_bake() {
     // Without the extremes keyed, the same live pipeline does worse there.
     let mut no = cfg.clone();
     no.extremes = false;
-    let mut s = StreamCore::new(m.skeleton.clone(), m.frame_time, &no).unwrap();
-    let mut values = Vec::new();
-    for f in 0..m.frames() {
-        for (_, v) in &s.push(m.frame(f)).limited {
-            v.append_to(&mut values, n);
-        }
-    }
-    for (_, v) in &s.finish().limited {
-        v.append_to(&mut values, n);
-    }
     let without = score(
         &m,
-        &Motion {
-            values,
-            ..m.clone()
-        },
+        &crate::common::live_limited(&m, &no),
         &ScoreOptions::default(),
     )
     .unwrap();

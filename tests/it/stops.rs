@@ -156,21 +156,7 @@ fn live_stops_score_as_the_offline_bake() {
     let m = bvh::read_file(bundled()).unwrap();
     let cfg: PipelineConfig = Config::default_config().pipeline.pipeline_config();
     let offline = bake(&m, &BakeOptions::default()).unwrap();
-    let mut s = StreamCore::new(m.skeleton.clone(), m.frame_time, &cfg).unwrap();
-    let mut values = Vec::new();
-    let n = m.skeleton.channel_count();
-    for f in 0..m.frames() {
-        for (_, v) in &s.push(m.frame(f)).limited {
-            v.append_to(&mut values, n);
-        }
-    }
-    for (_, v) in &s.finish().limited {
-        v.append_to(&mut values, n);
-    }
-    let live = Motion {
-        values,
-        ..m.clone()
-    };
+    let live = crate::common::live_limited(&m, &cfg);
     let so = score(&m, &offline.motion, &ScoreOptions::default()).unwrap();
     let sl = score(&m, &live, &ScoreOptions::default()).unwrap();
     assert!(
