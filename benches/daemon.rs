@@ -409,7 +409,7 @@ fn sender_main(spec: &str) {
     // negative one). At the default, beside koma's busy workers at 1000 senders its sends go
     // tenths of a second behind schedule (its `load behind`), bunching the phases it was to
     // spread, as the performers' own machines would not; at −10 it keeps closer to it but
-    // takes the CPU first (README "Performance").
+    // takes the CPU first (docs/performance.md).
     let want_nice: Option<i32> = std::env::var("KOMA_BENCH_LOAD_NICE")
         .ok()
         .and_then(|v| v.parse().ok());

@@ -29,7 +29,7 @@ pub fn runtime() -> Result<tokio::runtime::Runtime> {
 /// The runtime's worker threads on the cores this process may use (a machine's, a
 /// `taskset`'s, a container's CPU quota): one per core (up to 64), so the daemon's input
 /// workers run side by side. On one core that is one thread: a second could only take turns with the first,
-/// and the hand-overs cost it (`KOMA_BENCH_SPLIT=1` in README "Performance": 500
+/// and the hand-overs cost it (`KOMA_BENCH_SPLIT=1` in docs/perf/2026-12-22.md: 500
 /// performers held on one core with one thread, a quarter lost with two).
 pub fn worker_threads() -> usize {
     std::thread::available_parallelism()

@@ -145,7 +145,7 @@ pub enum Command {
     },
     /// Bakes a capture into limited animation: held drawings on a twos/threes grid, every
     /// key pose exact, inbetweens eased toward the keys. Several inputs, a folder, a pattern
-    /// or an output folder (existing, or ending in `/`) make a batch (README: "a whole library").
+    /// or an output folder (existing, or ending in `/`) make a batch (docs/offline.md: "A whole library").
     Bake {
         /// A BVH file; for a batch, files, folders (every `*.bvh` under them) or patterns.
         #[arg(required = true)]

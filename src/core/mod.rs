@@ -63,8 +63,8 @@ fn prefetch_lines(start: usize, lines: usize) {
 /// after its last frame): [`Hints::prefetch`] asks it all into cache without following a
 /// pointer of the state's own. With a thousand streams, asking a stream's state for the
 /// next datagram by walking it (a map, its struct, the vectors it points to, theirs) waited
-/// on one cold line after another, ~9 % of the machine at 1000 performers (`perf`, README
-/// "Performance"); the notes are one short contiguous list.
+/// on one cold line after another, ~9 % of the machine at 1000 performers (`perf`,
+/// docs/perf/2026-12-21.md); the notes are one short contiguous list.
 ///
 /// A note is an address: stale ones (a vector grown since, a stream gone) only cost a
 /// useless hint, never a fault or a wrong result.
@@ -126,7 +126,7 @@ impl Hints {
     /// The hint is T1 (the second-level cache and out): the next stream's state is asked for
     /// a whole frame ahead, ~300 lines, and with T0 it pushed the frame being handled out of
     /// the first level (measured: the input path at 1000 senders 10.5–13.9 µs a frame with
-    /// T0, 9.5–13.4 with T1, README "Performance").
+    /// T0, 9.5–13.4 with T1, docs/perf/2026-12-21.md).
     #[inline]
     pub fn prefetch(&self) {
         for &r in &self.runs {

@@ -8,7 +8,7 @@
 //! between its claim and its fill, it spun there, and the worker, which could not run
 //! beside a real-time thread, never finished. It ended only when the kernel's real-time
 //! throttle gave the CPU back (50 ms a second is left to other threads). On one core that
-//! was most of every second: `KOMA_BENCH_SPLIT=1` in README "Performance", every-frame
+//! was most of every second: `KOMA_BENCH_SPLIT=1` in docs/perf/2026-12-22.md, every-frame
 //! output at 100 performers, 36 % of the core in the channel's receive, poses a second
 //! late. On two cores it lasted until the scheduler moved the worker.
 //!

@@ -456,7 +456,7 @@ fn run_on_cpus(one_cpu: bool, want: usize) -> (usize, usize) {
 }
 
 /// On one core the runtime is one thread (a second only takes turns with it, at the cost
-/// of the hand-overs: README "Performance", `KOMA_BENCH_SPLIT=1`), and that one thread runs
+/// of the hand-overs: docs/perf/2026-12-22.md, `KOMA_BENCH_SPLIT=1`), and that one thread runs
 /// the whole daemon; with more cores, one thread per core.
 #[test]
 fn the_runtime_has_a_thread_per_core_and_one_on_one_core() {
