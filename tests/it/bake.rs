@@ -73,6 +73,7 @@ fn assert_keys_exact(m: &Motion, b: &Baked, label: &str) {
 
 #[test]
 fn every_key_pose_appears_exactly_on_every_corpus_file() {
+    crate::need_corpus!();
     for path in corpus() {
         let m = bvh::read_file(&path).unwrap();
         for (on, parts) in [(3, false), (2, false), (3, true)] {
@@ -92,6 +93,7 @@ fn every_key_pose_appears_exactly_on_every_corpus_file() {
 
 #[test]
 fn drawing_rate_is_about_grid_over_exposure() {
+    crate::need_corpus!();
     for path in corpus() {
         let m = bvh::read_file(&path).unwrap();
         for on in [2u32, 3] {
@@ -112,6 +114,7 @@ fn drawing_rate_is_about_grid_over_exposure() {
 
 #[test]
 fn drawings_change_only_on_grid_frames() {
+    crate::need_corpus!();
     let m = load("assimp_Boxing_Toes.bvh");
     let b = bake(&m, &opts(3, true)).unwrap();
     let out = &b.motion;
@@ -129,6 +132,7 @@ fn drawings_change_only_on_grid_frames() {
 
 #[test]
 fn parts_get_their_own_exposure() {
+    crate::need_corpus!();
     let m = load("assimp_Boxing_Toes.bvh");
     let b = bake(&m, &opts(3, true)).unwrap();
     let r = b.report(&m, "x");
@@ -183,6 +187,7 @@ fn parts_get_their_own_exposure() {
 
 #[test]
 fn output_reads_back_at_source_and_grid_rate() {
+    crate::need_corpus!();
     let dir = tempfile::tempdir().unwrap();
     for name in ["cmu_131_01.bvh", "bandai_dataset-1_kick_normal_001.bvh"] {
         let m = load(name);
@@ -223,6 +228,7 @@ fn output_reads_back_at_source_and_grid_rate() {
 
 #[test]
 fn koma_is_exact_at_key_poses_where_naive_stepping_is_not() {
+    crate::need_corpus!();
     for name in [
         "assimp_Boxing_Toes.bvh",
         "bandai_dataset-1_kick_normal_001.bvh",
@@ -275,6 +281,7 @@ fn counted_inbetweens_sit_between_keys() {
 
 #[test]
 fn weight_zero_is_even_and_weight_one_bunches_toward_keys() {
+    crate::need_corpus!();
     let m = load("bandai_dataset-1_kick_normal_001.bvh");
     let mean_offset = |ease: f64| {
         let mut o = opts(3, false);

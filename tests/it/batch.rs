@@ -44,6 +44,7 @@ const MALFORMED: &str = "HIERARCHY\nROOT Hips\n{\n\tOFFSET 0 0\n";
 
 #[test]
 fn a_malformed_take_is_reported_and_skipped_and_the_others_are_baked() {
+    crate::need_corpus!();
     let tmp = tempfile::tempdir().unwrap();
     let bad = tmp.path().join("broken.bvh");
     std::fs::write(&bad, MALFORMED).unwrap();
@@ -113,6 +114,7 @@ fn a_malformed_take_is_reported_and_skipped_and_the_others_are_baked() {
 
 #[test]
 fn batch_outputs_are_the_bytes_of_one_file_bakes_and_rate_as_koma_score_does() {
+    crate::need_corpus!();
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("out");
     koma()
@@ -214,6 +216,7 @@ fn small_library(root: &Path) -> Vec<PathBuf> {
 
 #[test]
 fn resume_skips_complete_takes_and_redoes_one_left_half_written() {
+    crate::need_corpus!();
     let tmp = tempfile::tempdir().unwrap();
     let lib = small_library(tmp.path());
     let out = tmp.path().join("out");
@@ -275,6 +278,7 @@ fn resume_skips_complete_takes_and_redoes_one_left_half_written() {
 
 #[test]
 fn a_pattern_mirrors_the_tree_under_its_fixed_folders() {
+    crate::need_corpus!();
     let tmp = tempfile::tempdir().unwrap();
     small_library(tmp.path());
     let out = tmp.path().join("out");
@@ -298,6 +302,7 @@ fn a_pattern_mirrors_the_tree_under_its_fixed_folders() {
 
 #[test]
 fn one_file_into_a_folder_is_a_batch_and_one_file_to_a_file_is_not() {
+    crate::need_corpus!();
     let tmp = tempfile::tempdir().unwrap();
     let f = shared_data()
         .join("bvh")
@@ -328,6 +333,7 @@ fn one_file_into_a_folder_is_a_batch_and_one_file_to_a_file_is_not() {
 
 #[test]
 fn missing_inputs_are_all_reported_before_anything_is_baked() {
+    crate::need_corpus!();
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("out");
     let run = koma()
@@ -350,6 +356,7 @@ fn missing_inputs_are_all_reported_before_anything_is_baked() {
 
 #[test]
 fn a_stopped_batch_finishes_the_take_in_progress_and_lists_the_rest_as_not_started() {
+    crate::need_corpus!();
     use koma::offline::bake::BakeOptions;
     use koma::offline::batch::{self, BatchOptions, Status};
     use std::sync::atomic::{AtomicBool, Ordering};

@@ -21,7 +21,7 @@ fn blender() -> Option<&'static str> {
         std::env::var_os("KOMA_REQUIRE_BLENDER").is_none(),
         "blender is required (KOMA_REQUIRE_BLENDER is set) but not found"
     );
-    eprintln!("SKIPPED: blender not installed (apt-get install blender)");
+    crate::common::skip("blender not installed (apt-get install blender)");
     None
 }
 

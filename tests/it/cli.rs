@@ -39,6 +39,7 @@ fn keys_json_has_the_documented_shape() {
 
 #[test]
 fn keys_paper_rule_matches_reference_totals() {
+    crate::need_corpus!();
     let f = shared_data().join("bvh/bandai_dataset-1_kick_normal_001.bvh");
     let out = koma()
         .args([

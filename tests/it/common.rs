@@ -9,17 +9,99 @@ use koma::daemon::metrics::Counters;
 use koma::daemon::{self, Sockets};
 use tokio_util::sync::CancellationToken;
 
-/// `../shared/data` beside the repository.
+/// The shared data (`KOMA_SHARED_DATA`, default `../shared/data` beside the repository):
+/// the corpus, `expected/`, and `../judges` beside it.
 pub fn shared_data() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data")
+    std::env::var_os("KOMA_SHARED_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"))
 }
 
-/// Every BVH file of the shared corpus, sorted. Panics with a clear message when the corpus
-/// is not beside the repository, since then the tests cannot say anything.
+/// The real-capture corpus (`KOMA_CORPUS`, default `bvh/` of [`shared_data`]).
+pub fn corpus_dir() -> PathBuf {
+    std::env::var_os("KOMA_CORPUS")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| shared_data().join("bvh"))
+}
+
+/// Tests skipped in this run, for the summary printed when the test binary exits.
+static SKIPPED: std::sync::Mutex<Vec<String>> = std::sync::Mutex::new(Vec::new());
+
+/// Writes straight to the process's stderr: libtest captures `eprintln!` of a passing test,
+/// so a skip said that way is never seen.
+fn say(line: &str) {
+    // SAFETY: a valid buffer of that length; fd 2 is the process's stderr.
+    unsafe { libc::write(2, line.as_ptr().cast(), line.len()) };
+}
+
+extern "C" fn skipped_summary() {
+    let v = SKIPPED.lock().map(|v| v.clone()).unwrap_or_default();
+    if !v.is_empty() {
+        let mut s = format!(
+            "\nSKIPPED: {} test{} (CI sets KOMA_REQUIRE_CORPUS and KOMA_REQUIRE_PEERS, which make these failures):\n",
+            v.len(),
+            if v.len() == 1 { "" } else { "s" }
+        );
+        for t in &v {
+            s.push_str(&format!("  {t}\n"));
+        }
+        say(&s);
+    }
+}
+
+/// Records that the running test skips (`what`: why), says so at once on stderr, and lists
+/// every skip again when the test binary exits (after libtest's result line).
+pub fn skip(what: &str) {
+    let name = std::thread::current()
+        .name()
+        .unwrap_or("a test")
+        .to_string();
+    say(&format!("SKIPPED: {name}: {what}\n"));
+    let mut v = SKIPPED.lock().unwrap_or_else(|e| e.into_inner());
+    if v.is_empty() {
+        // SAFETY: registers a plain extern "C" function with no arguments.
+        unsafe { libc::atexit(skipped_summary) };
+    }
+    v.push(format!("{name}: {what}"));
+}
+
+/// Whether the corpus is there; when it is not, the test skips (see [`skip`]) — or fails,
+/// when `KOMA_REQUIRE_CORPUS` is set (CI).
+pub fn have_corpus() -> bool {
+    let dir = corpus_dir();
+    let ok = std::fs::read_dir(&dir).is_ok_and(|mut d| {
+        d.any(|e| e.is_ok_and(|e| e.path().extension().is_some_and(|x| x == "bvh")))
+    });
+    if !ok {
+        assert!(
+            std::env::var_os("KOMA_REQUIRE_CORPUS").is_none(),
+            "the real-capture corpus is required (KOMA_REQUIRE_CORPUS is set) but not found at {} (set KOMA_CORPUS)",
+            dir.display()
+        );
+        skip(&format!(
+            "needs the real-capture corpus, not found at {} (set KOMA_CORPUS)",
+            dir.display()
+        ));
+    }
+    ok
+}
+
+/// Returns from the test (a visible skip) when the corpus is absent; see [`have_corpus`].
+#[macro_export]
+macro_rules! need_corpus {
+    () => {
+        if !$crate::common::have_corpus() {
+            return;
+        }
+    };
+}
+
+/// Every BVH file of the shared corpus, sorted. A test that calls this starts with
+/// [`need_corpus!`]; without the corpus it panics with a clear message.
 pub fn corpus() -> Vec<PathBuf> {
-    let dir = shared_data().join("bvh");
+    let dir = corpus_dir();
     let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
-        .unwrap_or_else(|e| panic!("the corpus must be at {}: {e}", dir.display()))
+        .unwrap_or_else(|e| panic!("the corpus must be at {} (KOMA_CORPUS): {e}", dir.display()))
         .map(|e| e.unwrap().path())
         .filter(|p| p.extension().is_some_and(|x| x == "bvh"))
         .collect();
@@ -30,6 +112,19 @@ pub fn corpus() -> Vec<PathBuf> {
         dir.display()
     );
     v
+}
+
+/// A take by file name: from the corpus, or from `tests/data/` when bundled there.
+pub fn load(name: &str) -> Motion {
+    let bundled = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data")
+        .join(name);
+    let p = if bundled.exists() {
+        bundled
+    } else {
+        corpus_dir().join(name)
+    };
+    bvh::read_file(&p).unwrap_or_else(|e| panic!("{e}"))
 }
 
 /// The limited animation the live core makes of `m` with `cfg`, frame by frame in process
@@ -50,11 +145,6 @@ pub fn live_limited(m: &Motion, cfg: &koma::core::pipeline::PipelineConfig) -> M
         values,
         ..m.clone()
     }
-}
-
-pub fn load(name: &str) -> Motion {
-    let p = shared_data().join("bvh").join(name);
-    bvh::read_file(&p).unwrap_or_else(|e| panic!("{e}"))
 }
 
 pub fn bundled() -> PathBuf {
@@ -109,7 +199,7 @@ pub fn have(what: &str, check: &mut std::process::Command) -> bool {
             std::env::var_os("KOMA_REQUIRE_PEERS").is_none(),
             "{what} is required (KOMA_REQUIRE_PEERS is set) but missing"
         );
-        eprintln!("SKIPPED: {what} not installed");
+        skip(&format!("{what} not installed"));
     }
     ok
 }

@@ -11,6 +11,7 @@ use crate::common::{bundled, corpus, load};
 
 #[test]
 fn every_file_parses_with_the_frames_present() {
+    crate::need_corpus!();
     let want = [
         ("assimp_Boxing_Toes.bvh", 3070, 21),
         ("bandai_dataset-1_dance-short_normal_001.bvh", 1901, 22),
@@ -64,6 +65,7 @@ fn round_trip(m: &Motion, opts: WriteOptions) -> Motion {
 
 #[test]
 fn every_file_round_trips() {
+    crate::need_corpus!();
     for path in corpus() {
         let m = bvh::read_file(&path).unwrap();
         let back = round_trip(&m, WriteOptions::default());
@@ -90,6 +92,7 @@ fn every_file_round_trips() {
 
 #[test]
 fn every_file_gets_keys_and_koma_extras_only_filter() {
+    crate::need_corpus!();
     for path in corpus() {
         let m = bvh::read_file(&path).unwrap();
         assert!(
@@ -149,6 +152,7 @@ fn rate_per_moving_joint(m: &Motion, p: &KeyParams) -> f64 {
 
 #[test]
 fn koma_rule_gives_animator_rates_and_paper_rule_over_detects() {
+    crate::need_corpus!();
     // Files with ordinary, sustained motion (not the mostly-still crouch or the slow slash).
     for name in [
         "assimp_Boxing_Toes.bvh",
@@ -211,6 +215,7 @@ fn durations_behave_alike_across_capture_rates() {
 
 #[test]
 fn sweep_counts_fall_as_window_and_lookahead_grow() {
+    crate::need_corpus!();
     let (mut ok, mut all) = (0, 0);
     for path in corpus() {
         let m = bvh::read_file(&path).unwrap();
@@ -246,6 +251,7 @@ fn sweep_counts_fall_as_window_and_lookahead_grow() {
 
 #[test]
 fn causal_filter_keys_are_reported_where_the_motion_is() {
+    crate::need_corpus!();
     let m = load("assimp_Boxing_Toes.bvh");
     let centred = analyze(&m, &KeyParams::default(), None);
     for filter in [FilterKind::Causal, FilterKind::Butter] {

@@ -62,26 +62,31 @@ fn check_keys(bvh: &str, window: usize, lookahead: usize) {
 
 #[test]
 fn paper_keys_boxing_w10_k5() {
+    crate::need_corpus!();
     check_keys("assimp_Boxing_Toes.bvh", 10, 5);
 }
 
 #[test]
 fn paper_keys_boxing_w20_k10() {
+    crate::need_corpus!();
     check_keys("assimp_Boxing_Toes.bvh", 20, 10);
 }
 
 #[test]
 fn paper_keys_kick_w10_k5() {
+    crate::need_corpus!();
     check_keys("bandai_dataset-1_kick_normal_001.bvh", 10, 5);
 }
 
 #[test]
 fn paper_keys_kick_w20_k10() {
+    crate::need_corpus!();
     check_keys("bandai_dataset-1_kick_normal_001.bvh", 20, 10);
 }
 
 #[test]
 fn forward_kinematics_matches_reference() {
+    crate::need_corpus!();
     let mut checked = 0;
     for entry in std::fs::read_dir(shared_data().join("expected")).unwrap() {
         let path = entry.unwrap().path();

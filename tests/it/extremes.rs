@@ -64,6 +64,7 @@ fn judge(source: &std::path::Path, limited: &std::path::Path) -> Option<f64> {
 /// take, ≤ 10 on average); and on average the extremes are well below naive.
 #[test]
 fn every_corpus_take_is_keyed_at_its_extremes_and_its_stops() {
+    crate::need_corpus!();
     let dir = std::env::temp_dir().join(format!("koma-extremes-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let (mut ext, mut rates) = (Vec::new(), Vec::new());
@@ -210,9 +211,6 @@ fn synthetic_arcs_get_a_key_at_every_extreme() {
 /// them, on a corpus walk (cmu_01_01, 120 fps).
 #[test]
 fn live_extremes_score_near_the_offline_bake() {
-    if corpus().is_empty() {
-        return;
-    }
     let m = crate::common::load("cmu_01_01.bvh");
     let cfg: PipelineConfig = Config::default_config().pipeline.pipeline_config();
     let offline = bake(&m, &BakeOptions::default()).unwrap();

@@ -347,6 +347,7 @@ fn tiny_files_report_sane_rates() {
 /// detected and retargeted like the HumanIK-like names behind the prefix.
 #[test]
 fn shipped_bone_maps_by_name_and_mixamo() {
+    crate::need_corpus!();
     use koma::bvh::retarget::{BoneMap, Retarget};
     let dir = tempfile::tempdir().unwrap();
     let plain = crate::common::shared_data().join("bvh/pymo_AV_8Walk_Meredith_HVHA_Rep1.bvh");

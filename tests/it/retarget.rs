@@ -8,6 +8,7 @@ use crate::common::load;
 
 #[test]
 fn families_are_detected_across_the_corpus() {
+    crate::need_corpus!();
     for (file, family) in [
         ("cmu_01_01.bvh", "cmu"),
         ("cmu_131_01.bvh", "cmu-3dsmax"),
@@ -59,6 +60,7 @@ fn unity_world(names: &[&str], parents: &[Option<usize>], rot: &[Quat]) -> Vec<Q
 
 #[test]
 fn bones_point_where_the_capture_points_them_in_unity_space() {
+    crate::need_corpus!();
     for file in [
         "cmu_131_01.bvh",
         "assimp_Boxing_Toes.bvh",

@@ -206,7 +206,7 @@ fn nginx() -> Option<std::path::PathBuf> {
             std::env::var_os("KOMA_REQUIRE_PEERS").is_none(),
             "nginx with its stream module is required (KOMA_REQUIRE_PEERS is set) but missing: apt-get install nginx libnginx-mod-stream"
         );
-        eprintln!("skipped: nginx or libnginx-mod-stream not installed");
+        crate::common::skip("nginx or libnginx-mod-stream not installed");
     }
     found
 }
@@ -427,7 +427,7 @@ fn a_flooded_input_gives_its_thread_back_between_wake_ups() {
     if granted < 16 << 20 {
         let msg = format!("a 16 MiB receive buffer is needed to queue the flood, granted {granted} (net.core.rmem_max; root or CAP_NET_ADMIN forces it)");
         assert!(std::env::var("KOMA_REQUIRE_PEERS").is_err(), "{msg}");
-        eprintln!("skipped: {msg}");
+        crate::common::skip(&msg);
         return;
     }
     let tx = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();

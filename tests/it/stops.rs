@@ -14,6 +14,7 @@ use crate::common::{bundled, corpus};
 
 #[test]
 fn default_bake_draws_the_stops_on_every_corpus_file() {
+    crate::need_corpus!();
     let mut ratios = Vec::new();
     for path in corpus() {
         let m = bvh::read_file(&path).unwrap();
@@ -173,6 +174,7 @@ fn live_stops_score_as_the_offline_bake() {
 /// shipped D and at the smallest D the check accepts.
 #[test]
 fn live_drawings_are_decided_by_their_due_time() {
+    crate::need_corpus!();
     let sections = Config::default_config().pipeline;
     let (min_ms, _) = sections.min_delay_ms().unwrap();
     let cmu = bvh::read_file(bundled()).unwrap();
