@@ -525,9 +525,9 @@ async fn daemon_run(
     workers: usize,
 ) -> DaemonRun {
     // The input's worker sockets bound together, as `koma run` binds them.
-    let mut group = daemon::workers::group(
+    let mut group = daemon::input::workers::group(
         daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap(),
-        daemon::workers::count(workers),
+        daemon::input::workers::count(workers),
     );
     let input = group.remove(0);
     let target = input.local_addr().unwrap();
@@ -544,7 +544,7 @@ async fn daemon_run(
             .name("bench-sink".into())
             .spawn(move || {
                 split_cpu(true);
-                let mut rx = daemon::batch_io::BatchReceiver::new(&sink).unwrap();
+                let mut rx = daemon::net::BatchReceiver::new(&sink).unwrap();
                 // (quinn-udp makes the socket non-blocking: it waits here, up to the timeout.)
                 sink.set_nonblocking(false).unwrap();
                 while !stop.load(Relaxed) {
@@ -853,8 +853,9 @@ fn main() {
     let names = bench_names();
     let one = vmc_frame(&names, 0).remove(0);
     let probe = daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap();
-    let granted = daemon::workers::set_receive_buffer(&probe, koma::daemon::config::RECEIVE_BUFFER)
-        .unwrap_or(0);
+    let granted =
+        daemon::input::workers::set_receive_buffer(&probe, koma::daemon::config::RECEIVE_BUFFER)
+            .unwrap_or(0);
     println!(
         "   receive buffer per worker socket: {} KiB granted of the {} KiB asked (net.core.rmem_max, or forced with CAP_NET_ADMIN)",
         granted >> 10,

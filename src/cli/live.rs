@@ -68,7 +68,7 @@ pub(super) fn cmd_run(config: Option<&Path>) -> Result<()> {
             tracing::info!(output = %o, "output");
         }
         if let Some(w) = &sockets.web {
-            let url = crate::daemon::web::url(w.local_addr()?);
+            let url = crate::daemon::previs::server::url(w.local_addr()?);
             tracing::info!(url = %url, "previs page");
             eprintln!("koma: previs page at {url} (read-only)");
         }

@@ -14,8 +14,8 @@ use tokio::sync::mpsc;
 use crate::core::skeleton::Skeleton;
 use crate::core::stream::Scratch;
 use crate::core::timing::DrawingKind;
-use crate::daemon::doorbell::{Needed, Ringer};
 use crate::daemon::metrics::Counters;
+use crate::daemon::sinks::vmc::doorbell::{Needed, Ringer};
 
 /// What inputs hand to outputs.
 #[derive(Debug, Clone)]
@@ -149,10 +149,10 @@ pub(crate) enum OutTx {
     Async(mpsc::Sender<OutEvent>),
     Thread(crossbeam_channel::Sender<OutEvent>),
     /// A thread that sleeps to deadlines of its own: woken only for an event it needs
-    /// before it would wake anyway ([`crate::daemon::doorbell`]). `sync_passthrough`: its
+    /// before it would wake anyway ([`crate::daemon::sinks::vmc::doorbell`]). `sync_passthrough`: its
     /// pass-through goes at its due time (else at once).
     Rung {
-        tx: crate::daemon::handoff::Sender<OutEvent>,
+        tx: crate::daemon::sinks::vmc::queue::Sender<OutEvent>,
         ringer: Ringer,
         sync_passthrough: bool,
     },
@@ -309,7 +309,7 @@ pub(crate) fn send_out(outs: &[OutHandle], counters: &Counters, ev: OutEvent) {
 }
 
 /// A thread's queue as [`try_send_thread`] fills it: a crossbeam channel, or the VMC
-/// sender's [`crate::daemon::handoff`].
+/// sender's [`crate::daemon::sinks::vmc::queue`].
 trait ThreadQueue {
     fn room(&self) -> (usize, usize);
     /// Queues `ev`; false when the queue is full (a closed one takes everything: its thread
@@ -329,14 +329,14 @@ impl ThreadQueue for crossbeam_channel::Sender<OutEvent> {
     }
 }
 
-impl ThreadQueue for crate::daemon::handoff::Sender<OutEvent> {
+impl ThreadQueue for crate::daemon::sinks::vmc::queue::Sender<OutEvent> {
     fn room(&self) -> (usize, usize) {
         (self.len(), self.capacity())
     }
     fn push(&self, ev: OutEvent) -> bool {
         !matches!(
             self.try_send(ev),
-            Err(crate::daemon::handoff::TrySendError::Full(_))
+            Err(crate::daemon::sinks::vmc::queue::TrySendError::Full(_))
         )
     }
 }

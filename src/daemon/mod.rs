@@ -4,42 +4,43 @@
 //! Owns: sockets, tasks, queues, counters and shutdown. Layout:
 //! - per input, one task per socket of its `SO_REUSEPORT` group ([`workers`]; one per core
 //!   by default, one for koma inputs): datagrams come in batches (`recvmmsg`,
-//!   [`batch_io`]) and are walked without allocating. The kernel keeps each sender on one
+//!   [`net`]) and are walked without allocating. The kernel keeps each sender on one
 //!   socket, so a task owns its streams outright — no locks on the hot path — and runs
 //!   their pipelines inline; only stream admission is shared;
 //! - one task per network output (VMC poses, koma events, JSON lines) behind a bounded queue;
 //!   the BVH recorder is a thread behind a crossbeam channel (file I/O blocks). A full queue
 //!   drops the event and counts it: a slow or dead output never stalls an input;
 //! - a control task for live parameter changes, broadcast to the input tasks;
-//! - the previs page: a [web output](sinks::web) behind a bounded queue like the others, and
-//!   its [server](web) (HTTP and a WebSocket per page, each page behind its own bounded
+//! - the previs page: a [web output](previs::output) behind a bounded queue like the others, and
+//!   its [server](previs::server) (HTTP and a WebSocket per page, each page behind its own bounded
 //!   queue);
 //! - [`run`] takes already-bound sockets and a cancellation token, so tests bind port 0 and
 //!   pass them in; on cancel every stream is finished (pipelines flushed, recordings closed)
 //!   and every task drained before `run` returns.
 //!
-//! Rooms: [`config`] (the TOML configuration), [`batch_io`] (batched receive and send),
-//! [`workers`] (an input's socket group and shared admission), [`metrics`] (counters),
-//! [`bus`] (events from inputs to outputs), [`input`] (one task per input socket),
-//! [`session`] (one stream's lifecycle), [`sinks`] (the outputs), `doorbell` (how the VMC
-//! sender thread is woken), [`control`] (the control task), [`web`] (the previs page's
-//! server). This file binds the sockets and runs the whole.
+//! Rooms:
+//! - [`config`]: the TOML configuration (`config::reader`: the strict TOML reading);
+//! - [`net`]: batched socket I/O (`recvmmsg`, `sendmmsg`);
+//! - [`input`]: one task per input socket (`input::workers`: the socket group and shared
+//!   admission; `input::session`: one stream's lifecycle; `input::koma`: koma's own
+//!   addresses);
+//! - [`bus`]: events from inputs to outputs; [`sinks`]: the outputs (`sinks::vmc`: the VMC
+//!   sender, its queue and doorbell);
+//! - [`previs`]: the previs page (its server and its output);
+//! - [`control`]: the control task; [`metrics`]: counters.
+//!
+//! This file binds the sockets and runs the whole.
 
-pub mod batch_io;
 pub mod bus;
 pub mod config;
 pub mod control;
-pub(crate) mod doorbell;
-pub(crate) mod handoff;
 pub mod input;
 pub mod metrics;
+pub mod net;
 #[doc(hidden)]
 pub mod path_bench;
-pub mod session;
+pub mod previs;
 pub mod sinks;
-mod toml_check;
-pub mod web;
-pub mod workers;
 
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -53,15 +54,16 @@ use tokio_util::task::TaskTracker;
 use crate::daemon::bus::{Bus, OutHandle, OutTx};
 use crate::daemon::config::{Config, Input, InputKind, Passthrough, SendMode, Sink};
 use crate::daemon::control::control_task;
+use crate::daemon::input::workers;
 use crate::daemon::input::InputTask;
 use crate::daemon::metrics::Counters;
+use crate::daemon::previs::output::{web_output, WebView};
+use crate::daemon::previs::server::Hub;
 use crate::daemon::sinks::events::events_output;
 use crate::daemon::sinks::jsonl::jsonl_output;
 use crate::daemon::sinks::local_for;
 use crate::daemon::sinks::recorder::recorder;
 use crate::daemon::sinks::vmc::vmc_sender;
-use crate::daemon::sinks::web::{web_output, WebView};
-use crate::daemon::web::Hub;
 
 /// Sockets bound before the daemon starts (tests bind port 0 and pass them in).
 pub struct Sockets {
@@ -122,7 +124,7 @@ pub fn bind(cfg: &Config) -> Result<Sockets> {
             tracing::warn!(bind = %cfg.web.bind, "previs page bound beyond loopback: any host that can reach it can watch the streams");
         }
         Some(
-            web::bind_tcp(cfg.web.bind)
+            previs::server::bind_tcp(cfg.web.bind)
                 .context("web (the previs page; `[web] enabled = false` turns it off)")?,
         )
     } else {
@@ -178,7 +180,7 @@ pub async fn run_with(
                 send,
                 passthrough,
             } => {
-                let (tx, rx) = handoff::bounded(cap);
+                let (tx, rx) = sinks::vmc::queue::bounded(cap);
                 let sock = std::net::UdpSocket::bind(local_for(target))?;
                 let c = counters.clone();
                 let (tx, bell) = sinks::vmc::sender_queue(tx, passthrough);
@@ -237,7 +239,7 @@ pub async fn run_with(
         };
         tracker.spawn(web_output(rx, hub.clone(), counters.clone(), view));
         let gate = hub.gate();
-        tracker.spawn(web::serve(
+        tracker.spawn(previs::server::serve(
             listener,
             hub,
             counters.clone(),

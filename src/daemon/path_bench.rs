@@ -19,7 +19,7 @@ use crate::daemon::metrics::Counters;
 /// One VMC input's task and one VMC output's queue, driven by hand.
 pub struct InputPath {
     task: InputTask,
-    rx: crate::daemon::handoff::Receiver<OutEvent>,
+    rx: crate::daemon::sinks::vmc::queue::Receiver<OutEvent>,
 }
 
 impl InputPath {
@@ -27,8 +27,9 @@ impl InputPath {
     /// drawing (`change`) or every frame.
     pub fn new(cfg: &Config, send_change: bool) -> anyhow::Result<InputPath> {
         let pcfg = cfg.pipeline.load()?;
-        let (tx, rx) =
-            crate::daemon::handoff::bounded(cfg.limits.queue + 2 * cfg.limits.max_streams);
+        let (tx, rx) = crate::daemon::sinks::vmc::queue::bounded(
+            cfg.limits.queue + 2 * cfg.limits.max_streams,
+        );
         let out = OutHandle {
             poses: true,
             changes_only: send_change,

@@ -60,11 +60,11 @@ pub fn run(o: &DemoOptions) -> Result<()> {
     let web_bind = cfg.web.bind;
     cfg.web.enabled = false;
     let mut sockets = daemon::bind(&cfg)?;
-    sockets.web = Some(match daemon::web::bind_tcp(web_bind) {
+    sockets.web = Some(match daemon::previs::server::bind_tcp(web_bind) {
         Ok(l) => l,
-        Err(_) => daemon::web::bind_tcp("127.0.0.1:0".parse().expect("valid"))?,
+        Err(_) => daemon::previs::server::bind_tcp("127.0.0.1:0".parse().expect("valid"))?,
     });
-    let page = daemon::web::url(sockets.web.as_ref().expect("bound").local_addr()?);
+    let page = daemon::previs::server::url(sockets.web.as_ref().expect("bound").local_addr()?);
     let target = sockets.inputs[koma_in].local_addr()?;
     let vmc_out = cfg.outputs.iter().find_map(|o| match o {
         Sink::Vmc { target, .. } => Some(*target),

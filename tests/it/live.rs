@@ -474,7 +474,7 @@ fn python_osc_performer_and_marionette_at_the_shipped_config() {
     // between its datagrams (one `sendmmsg` of four bundles), or its send does other
     // traffic's receive work on loopback, now and then on a busy machine. While the suite's
     // other tests (a browser, loopback floods) ran beside it: 0–2 such pairs in ~1000 frames
-    // before the VMC sender's queue became `daemon::handoff`, 0–3 after, once 4 in CI; alone
+    // before the VMC sender's queue became `daemon::sinks::vmc::queue`, 0–3 after, once 4 in CI; alone
     // 0–1. Up to 1 % of the frames are allowed, and never three frames together: the failure
     // this guards against was 20–28 frames within 5 ms.
     let under4 = small.len();

@@ -19,7 +19,7 @@ fn udp() -> std::net::UdpSocket {
 
 /// An input socket and its `n − 1` worker siblings, bound together (as `koma run` binds them).
 fn udp_group(n: usize) -> (std::net::UdpSocket, Vec<std::net::UdpSocket>) {
-    let mut g = daemon::workers::group(udp(), n);
+    let mut g = daemon::input::workers::group(udp(), n);
     assert_eq!(g.len(), n);
     let first = g.remove(0);
     (first, g)
@@ -423,7 +423,7 @@ async fn squatters_on_another_worker_give_way_to_a_performer() {
 fn a_flooded_input_gives_its_thread_back_between_wake_ups() {
     let input = udp();
     let n = 8000u64;
-    let granted = daemon::workers::set_receive_buffer(&input, 32 << 20).unwrap();
+    let granted = daemon::input::workers::set_receive_buffer(&input, 32 << 20).unwrap();
     if granted < 16 << 20 {
         let msg = format!("a 16 MiB receive buffer is needed to queue the flood, granted {granted} (net.core.rmem_max; root or CAP_NET_ADMIN forces it)");
         assert!(std::env::var("KOMA_REQUIRE_PEERS").is_err(), "{msg}");
@@ -439,7 +439,7 @@ fn a_flooded_input_gives_its_thread_back_between_wake_ups() {
         .unwrap();
     }
     assert_eq!(
-        daemon::workers::kernel_drops(&input),
+        daemon::input::workers::kernel_drops(&input),
         Some(0),
         "every datagram queued"
     );

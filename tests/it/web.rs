@@ -301,7 +301,7 @@ async fn a_page_that_never_reads_does_not_stall_the_pipeline_and_its_drops_are_c
         events.local_addr().unwrap()
     ));
     let want = in_process(&m, &cfg);
-    let web = daemon::web::bind_tcp("127.0.0.1:0".parse().unwrap()).unwrap();
+    let web = daemon::previs::server::bind_tcp("127.0.0.1:0".parse().unwrap()).unwrap();
     let page_addr = web.local_addr().unwrap();
     let token = CancellationToken::new();
     let counters = std::sync::Arc::new(koma::daemon::metrics::Counters::default());

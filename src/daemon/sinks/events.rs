@@ -65,7 +65,7 @@ pub(crate) async fn events_output(
         osc::encode_rosc(&OscPacket::Message(p), &mut buf);
         match sock.send_to(&buf, target).await {
             Ok(_) => counters.datagrams_sent.fetch_add(1, Relaxed),
-            Err(e) if crate::daemon::batch_io::is_no_buffer(&e) => {
+            Err(e) if crate::daemon::net::is_no_buffer(&e) => {
                 counters.output_no_buffer.fetch_add(1, Relaxed)
             }
             Err(_) => counters.output_errors.fetch_add(1, Relaxed),

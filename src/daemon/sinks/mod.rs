@@ -4,7 +4,7 @@
 //! - [`events`]: drawing and key events as koma's OSC messages;
 //! - [`jsonl`]: the same events as JSON lines (a file or stdout);
 //! - [`recorder`]: raw and limited BVH recordings, on a thread (file I/O blocks);
-//! - [`web`]: the previs page's ticks (see [`daemon::web`](crate::daemon::web)).
+//! - the previs page's ticks: [`previs::output`](crate::daemon::previs::output).
 
 use std::net::{IpAddr, SocketAddr};
 
@@ -12,7 +12,6 @@ pub mod events;
 pub mod jsonl;
 pub mod recorder;
 pub mod vmc;
-pub mod web;
 
 /// The local address to send to `target` from: loopback for loopback, any otherwise.
 pub(crate) fn local_for(target: SocketAddr) -> SocketAddr {

@@ -1,14 +1,14 @@
 //! The previs page's output: takes raw and limited frames, speeds, keys, walls and drawings
 //! from the [bus](crate::daemon::bus) like any output (its own bounded queue), keeps the
 //! latest of each stream, and 60 times a second publishes what is new as one
-//! `previs` tick per stream to the [hub](crate::daemon::web::Hub).
+//! `previs` tick per stream to the [hub](crate::daemon::previs::server::Hub).
 //!
 //! Decimation: a page draws at most 60 frames a second, so only the newest limited pose of a
 //! tick (with the raw pose of the same source frame) is encoded, whatever the stream's rate;
 //! the strip's data (speeds, events) is sent whole, it is small. Forward kinematics and JSON
 //! are done here, at the tick rate, never on the input's path; with no page open nothing is
 //! encoded at all, and the bus sends this output no raw frames or speeds (its gate, set by
-//! the [hub](crate::daemon::web::Hub)), so the inputs copy and compute nothing for it.
+//! the [hub](crate::daemon::previs::server::Hub)), so the inputs copy and compute nothing for it.
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::Ordering::Relaxed;
@@ -21,7 +21,7 @@ use tokio::sync::mpsc;
 use crate::core::skeleton::{Pose, Skeleton};
 use crate::daemon::bus::OutEvent;
 use crate::daemon::metrics::Counters;
-use crate::daemon::web::Hub;
+use crate::daemon::previs::server::Hub;
 use crate::protocol::previs::{
     self, kind_letter, Figure, PoseMsg, SpeedRows, Stats, StreamInfo, Tick, STEPS_PER_EXTENT,
 };

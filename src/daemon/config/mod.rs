@@ -5,13 +5,15 @@
 //! types, bad addresses, out-of-range values, and an output delay too small for the filter
 //! and lookahead are all collected, then reported together.
 
+mod reader;
+
 use std::net::{IpAddr, SocketAddr};
 use std::path::PathBuf;
 
 use serde::Serialize;
 use toml::Value;
 
-use crate::daemon::toml_check::{join, line_column, Ctx, Table};
+use crate::daemon::config::reader::{join, line_column, Ctx, Table};
 
 use crate::core::detect::Rule;
 use crate::core::keys::KeyParams;
@@ -27,7 +29,7 @@ pub const STOP_MIN_LOOKAHEAD_S: f64 = 0.05;
 pub const MAX_WORKERS: usize = 64;
 
 /// The default configuration, as shipped in `config/koma.toml`.
-pub const DEFAULT_TOML: &str = include_str!("../../config/koma.toml");
+pub const DEFAULT_TOML: &str = include_str!("../../../config/koma.toml");
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Config {
@@ -88,7 +90,7 @@ pub struct Control {
 }
 
 /// The previs page (`[web]`): a read-only browser view of the streams, served over HTTP and
-/// a WebSocket (see [`web`](crate::daemon::web)).
+/// a WebSocket (see [`web`](crate::daemon::previs::server)).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Web {
     pub enabled: bool,
@@ -797,7 +799,7 @@ mod tests {
 
     #[test]
     fn the_two_performer_example_routes_each_input_to_its_own_avatar() {
-        let c = Config::from_toml(include_str!("../../config/two-performers.toml")).unwrap();
+        let c = Config::from_toml(include_str!("../../../config/two-performers.toml")).unwrap();
         assert_eq!(c.inputs.len(), 2);
         // outputs 0 and 1 are the avatars, 2 the events of both.
         assert!(c.routes(0, 0) && !c.routes(0, 1));

@@ -155,7 +155,7 @@ fn one_address_holds_at_most_its_share() {
 fn kernel_drops_at_the_socket_are_counted() {
     let mut t = task("");
     let rx = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
-    let granted = crate::daemon::workers::set_receive_buffer(&rx, 64 << 10).unwrap();
+    let granted = crate::daemon::input::workers::set_receive_buffer(&rx, 64 << 10).unwrap();
     assert!(granted >= 64 << 10, "asked 64 KiB, granted {granted}");
     let tx = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     let to = rx.local_addr().unwrap();
@@ -166,7 +166,7 @@ fn kernel_drops_at_the_socket_are_counted() {
     };
     // Dropped before the task looked: not counted.
     flood(1000);
-    let before = crate::daemon::workers::kernel_drops(&rx).unwrap();
+    let before = crate::daemon::input::workers::kernel_drops(&rx).unwrap();
     assert!(
         before > 0,
         "a 64 KiB buffer cannot hold 1000 KiB of datagrams"
@@ -178,7 +178,7 @@ fn kernel_drops_at_the_socket_are_counted() {
     flood(1000);
     t.kernel_drops
         .count(&rx, &t.bus.counters, &t.input, t.worker);
-    let after = crate::daemon::workers::kernel_drops(&rx).unwrap();
+    let after = crate::daemon::input::workers::kernel_drops(&rx).unwrap();
     assert!(
         after >= before + 900,
         "nobody read: the new datagrams were dropped too"
@@ -198,7 +198,7 @@ fn the_receive_buffer_is_granted_up_to_the_cap_or_forced() {
         .ok()
         .and_then(|v| v.trim().parse::<usize>().ok());
     let ask = 48 << 20;
-    let got = crate::daemon::workers::set_receive_buffer(&s, ask).unwrap();
+    let got = crate::daemon::input::workers::set_receive_buffer(&s, ask).unwrap();
     // CAP_NET_ADMIN (bit 12 of the effective set) lets SO_RCVBUFFORCE pass the cap.
     let net_admin = std::fs::read_to_string("/proc/self/status")
         .ok()

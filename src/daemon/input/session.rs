@@ -8,6 +8,9 @@ use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+/// New skeletons a koma stream may have in a second (more are refused).
+pub(crate) const SKELETON_CHANGES_PER_S: u32 = 4;
+
 use crate::core::detect::EventKind;
 use crate::core::pipeline::PipelineConfig;
 use crate::core::skeleton::Skeleton;
@@ -167,10 +170,7 @@ pub(crate) fn new_stream(
         last_seen: now,
         created: now,
         last_frame: None,
-        skeleton_changes: crate::daemon::control::PerSecond::new(
-            crate::daemon::input::SKELETON_CHANGES_PER_S,
-            now,
-        ),
+        skeleton_changes: crate::daemon::control::PerSecond::new(SKELETON_CHANGES_PER_S, now),
         last_limited: None,
         last_due: None,
         last_input: None,

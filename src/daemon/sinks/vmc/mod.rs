@@ -2,6 +2,9 @@
 //! that keeps it punctual without burning a core, and the encoder filling one batch of
 //! datagrams per wake-up, sent with one `sendmmsg` on a blocking socket.
 
+pub(crate) mod doorbell;
+pub(crate) mod queue;
+
 use std::net::SocketAddr;
 use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
@@ -10,11 +13,11 @@ use std::time::{Duration, Instant};
 use glam::{Quat, Vec3};
 
 use crate::core::skeleton::Pose;
-use crate::daemon::batch_io::SendBatch;
 use crate::daemon::bus::{OutEvent, OutTx};
 use crate::daemon::config::{Passthrough, SendMode};
-use crate::daemon::doorbell::{Doorbell, Ringer};
 use crate::daemon::metrics::Counters;
+use crate::daemon::net::SendBatch;
+use crate::daemon::sinks::vmc::doorbell::{Doorbell, Ringer};
 use crate::protocol::vmc;
 
 /// How long before a due send the VMC sender stops sleeping and spins: a sleeping (virtual)
@@ -24,7 +27,7 @@ pub(crate) const SPIN_AHEAD: Duration = Duration::from_micros(150);
 /// The queue inputs hand a VMC sender its events on, and the doorbell the sender sleeps on
 /// (`koma run` and the input-path bench queue alike).
 pub(crate) fn sender_queue(
-    tx: crate::daemon::handoff::Sender<OutEvent>,
+    tx: crate::daemon::sinks::vmc::queue::Sender<OutEvent>,
     passthrough: Passthrough,
 ) -> (OutTx, Arc<Doorbell>) {
     let bell = Doorbell::new(SPIN_AHEAD);
@@ -155,7 +158,7 @@ impl Ord for ScheduledSend {
 /// poses) in one `sendmmsg`. Each wake-up takes everything queued first, in queue order.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn vmc_sender(
-    rx: crate::daemon::handoff::Receiver<OutEvent>,
+    rx: crate::daemon::sinks::vmc::queue::Receiver<OutEvent>,
     bell: &Doorbell,
     sock: std::net::UdpSocket,
     target: SocketAddr,
@@ -164,7 +167,7 @@ pub(crate) fn vmc_sender(
     passthrough: Passthrough,
     counters: Arc<Counters>,
 ) {
-    use crate::daemon::handoff::TryRecvError;
+    use crate::daemon::sinks::vmc::queue::TryRecvError;
     bell.attach();
     set_timer_slack_ns(1_000);
     let class = raise_priority();

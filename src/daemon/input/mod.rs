@@ -5,6 +5,9 @@
 //! and live control applied to its streams. koma's own messages are handled in
 //! `input_koma.rs`.
 
+pub mod session;
+pub mod workers;
+
 use std::collections::{HashMap, HashSet};
 use std::net::{IpAddr, SocketAddr};
 use std::sync::atomic::Ordering::Relaxed;
@@ -18,11 +21,11 @@ use tokio_util::sync::CancellationToken;
 
 use crate::core::pipeline::PipelineConfig;
 use crate::core::skeleton::POSITION_QUAT;
-use crate::daemon::batch_io::BatchReceiver;
 use crate::daemon::bus::{Bus, OutEvent};
 use crate::daemon::config::{Input, InputKind};
-use crate::daemon::session::*;
-use crate::daemon::workers::Admission;
+use crate::daemon::input::session::*;
+use crate::daemon::input::workers::Admission;
+use crate::daemon::net::BatchReceiver;
 use crate::protocol::control::ControlCmd;
 use crate::protocol::vmc::{Assembled, Assembler, Handled};
 
@@ -55,7 +58,7 @@ pub(crate) struct InputTask {
     /// A stream ended since the allocator last gave freed memory back.
     pub(crate) trim_due: bool,
     /// What the kernel has dropped at this worker's socket, counted as it grows.
-    pub(crate) kernel_drops: crate::daemon::workers::KernelDrops,
+    pub(crate) kernel_drops: crate::daemon::input::workers::KernelDrops,
 }
 
 /// A VMC sender's stream id and the notes of what its next datagram touches.
@@ -698,9 +701,6 @@ fn release_freed_memory() {
     }
 }
 
-/// New skeletons a koma stream may have in a second (more are refused).
-pub(crate) const SKELETON_CHANGES_PER_S: u32 = 4;
-
 /// Sender addresses whose refusal or eviction is logged, at most (a flood from many
 /// addresses is counted, not logged line by line).
 pub(crate) const MAX_LOGGED_SENDERS: usize = 1024;
@@ -716,9 +716,7 @@ pub(crate) enum VmcPending {
     Passthrough(Bytes),
 }
 
-#[path = "input_koma.rs"]
 mod koma;
 
 #[cfg(test)]
-#[path = "input_tests.rs"]
 mod tests;
