@@ -157,6 +157,29 @@ fn lifecycle_reserve(cfg: &Config) -> usize {
 /// The most queue slots kept for stream starts and ends per output.
 pub(crate) const MAX_LIFECYCLE_RESERVE: usize = 65536;
 
+/// An output queue's capacity and the part of it kept for stream starts and ends: every
+/// queue holds `queue` events plus that reserve, never dropped for frames (a recording or a
+/// VMC hold must see its stream end).
+pub(crate) fn queue_sizes(cfg: &Config) -> (usize, usize) {
+    let reserve = lifecycle_reserve(cfg);
+    (cfg.limits.queue + reserve, reserve)
+}
+
+/// A VMC output's handle on the bus, its events going to `tx` (the sender's queue).
+pub(crate) fn vmc_handle(
+    tx: OutTx,
+    reserve: usize,
+    send: SendMode,
+    passthrough: Passthrough,
+) -> OutHandle {
+    OutHandle {
+        poses: true,
+        changes_only: send == SendMode::Change,
+        passthrough: passthrough != Passthrough::Off,
+        ..OutHandle::new(tx, reserve)
+    }
+}
+
 pub async fn run_with(
     cfg: Config,
     sockets: Sockets,
@@ -168,10 +191,7 @@ pub async fn run_with(
     let mut outs = Vec::new();
     // Threads of the outputs that block (recorders) or keep time (VMC senders).
     let mut threads = Vec::new();
-    // Every queue holds `queue` events plus room kept for stream starts and ends, which are
-    // never dropped for frames (a recording or a VMC hold must see its stream end).
-    let reserve = lifecycle_reserve(&cfg);
-    let cap = cfg.limits.queue + reserve;
+    let (cap, reserve) = queue_sizes(&cfg);
     for o in &cfg.outputs {
         match o.clone() {
             Sink::Vmc {
@@ -191,12 +211,7 @@ pub async fn run_with(
                             vmc_sender(rx, &bell, sock, target, bundle_bytes, send, passthrough, c)
                         })?,
                 );
-                outs.push(OutHandle {
-                    poses: true,
-                    changes_only: send == SendMode::Change,
-                    passthrough: passthrough != Passthrough::Off,
-                    ..OutHandle::new(tx, reserve)
-                });
+                outs.push(vmc_handle(tx, reserve, send, passthrough));
             }
             Sink::Events { target } => {
                 let (tx, rx) = mpsc::channel(cap);

@@ -11,8 +11,8 @@ use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Instant;
 
-use crate::daemon::bus::{Bus, OutEvent, OutHandle};
-use crate::daemon::config::{Config, Input, InputKind, Passthrough};
+use crate::daemon::bus::{Bus, OutEvent};
+use crate::daemon::config::{Config, Input, InputKind, Passthrough, SendMode};
 use crate::daemon::input::InputTask;
 use crate::daemon::metrics::Counters;
 
@@ -27,19 +27,21 @@ impl InputPath {
     /// drawing (`change`) or every frame.
     pub fn new(cfg: &Config, send_change: bool) -> anyhow::Result<InputPath> {
         let pcfg = cfg.pipeline.load()?;
-        let (tx, rx) = crate::daemon::sinks::vmc::queue::bounded(
-            cfg.limits.queue + 2 * cfg.limits.max_streams,
-        );
-        let out = OutHandle {
-            poses: true,
-            changes_only: send_change,
-            // As `koma run` queues for its VMC sender (the bench drains the queue itself:
-            // nothing waits on the bell).
-            ..OutHandle::new(
-                crate::daemon::sinks::vmc::sender_queue(tx, Passthrough::Sync).0,
-                2 * cfg.limits.max_streams,
-            )
+        // The queue and the handle `run_with` makes for a VMC output (the bench drains the
+        // queue itself: nothing waits on the bell).
+        let (cap, reserve) = crate::daemon::queue_sizes(cfg);
+        let (tx, rx) = crate::daemon::sinks::vmc::queue::bounded(cap);
+        let send = if send_change {
+            SendMode::Change
+        } else {
+            SendMode::EveryFrame
         };
+        let out = crate::daemon::vmc_handle(
+            crate::daemon::sinks::vmc::sender_queue(tx, Passthrough::Sync).0,
+            reserve,
+            send,
+            Passthrough::Sync,
+        );
         let task = InputTask::new(
             Input {
                 name: None,
