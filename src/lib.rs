@@ -9,6 +9,8 @@
 //!   (time is data carried by frames): skeleton, signal, detection, key parameters,
 //!   settings (defaults and checks), timing, the per-performer pipeline, sampling, and a live
 //!   stream's core.
+//! - [`files`]: the files the commands name — one bounded reader (regular files only, at most
+//!   2 GiB) and one writer (a temporary renamed into place; a device or FIFO written in place).
 //! - [`bvh`]: the BVH file format (reader with errors that name the line, writer) and the
 //!   retargeting of a BVH skeleton to the Unity humanoid.
 //! - [`protocol`]: sans-io wire formats — bytes in, values out: OSC, VMC (the frame
@@ -29,6 +31,7 @@ pub mod bvh;
 pub mod cli;
 pub mod core;
 pub mod daemon;
+pub mod files;
 pub mod offline;
 pub mod peers;
 pub mod protocol;

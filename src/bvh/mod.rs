@@ -22,6 +22,7 @@ use thiserror::Error;
 
 use crate::core::sampling::{values_at, FrameSource, SampleScratch};
 use crate::core::skeleton::{Channel, Joint, Skeleton};
+use crate::files;
 
 pub mod retarget;
 
@@ -98,24 +99,49 @@ impl FrameSource for Motion {
     }
 }
 
-/// Reads and parses a BVH file.
+/// Reads and parses a BVH file: a regular file of at most [`files::MAX_INPUT_BYTES`], with at
+/// least one frame (every command needs one; a skeleton alone is [`parse`]d).
 pub fn read_file(path: impl AsRef<Path>) -> Result<Motion, BvhError> {
     let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|error| BvhError::Io {
-        path: path.display().to_string(),
-        error,
-    })?;
     let name = path.display().to_string();
-    parse_bytes(&bytes, &name)
+    let bytes =
+        files::read_bounded(path, files::MAX_INPUT_BYTES).map_err(|error| BvhError::Io {
+            path: name.clone(),
+            error,
+        })?;
+    let (m, header) = parse_counted(&bytes, &name, MAX_JOINTS)?;
+    if m.frames() == 0 {
+        return Err(syntax(
+            &name,
+            header.line,
+            format!("no frames (Frames: {} and no frame lines)", header.frames),
+        ));
+    }
+    Ok(m)
 }
 
 /// Parses BVH bytes; `file` names the source in errors.
 pub fn parse_bytes(bytes: &[u8], file: &str) -> Result<Motion, BvhError> {
+    parse_counted(bytes, file, MAX_JOINTS).map(|(m, _)| m)
+}
+
+/// The `Frames:` line of a file: where it is, and the count it says.
+struct FramesLine {
+    line: usize,
+    frames: usize,
+}
+
+/// [`parse_bytes`], and its `Frames:` line.
+fn parse_counted(
+    bytes: &[u8],
+    file: &str,
+    max_joints: usize,
+) -> Result<(Motion, FramesLine), BvhError> {
     // Strict validation is much faster than the lossy walk; garbage takes the slow path and
     // then fails with a syntax error naming its line.
     match std::str::from_utf8(bytes) {
-        Ok(text) => parse(text, file),
-        Err(_) => parse(&String::from_utf8_lossy(bytes), file),
+        Ok(text) => parse_text(text, file, max_joints),
+        Err(_) => parse_text(&String::from_utf8_lossy(bytes), file, max_joints),
     }
 }
 
@@ -127,6 +153,11 @@ pub fn parse(text: &str, file: &str) -> Result<Motion, BvhError> {
 /// [`parse`] refusing a skeleton of more than `max_joints` joints as soon as it gets there
 /// (a network peer's skeleton is parsed against the daemon's limit, not the file format's).
 pub fn parse_limited(text: &str, file: &str, max_joints: usize) -> Result<Motion, BvhError> {
+    parse_text(text, file, max_joints).map(|(m, _)| m)
+}
+
+/// The parse, and its `Frames:` line (where a file without frames is said to be).
+fn parse_text(text: &str, file: &str, max_joints: usize) -> Result<(Motion, FramesLine), BvhError> {
     let mut p = Parser {
         file,
         max_joints: max_joints.min(MAX_JOINTS),
@@ -155,6 +186,7 @@ pub fn parse_limited(text: &str, file: &str, max_joints: usize) -> Result<Motion
         return Err(p.err_at(line, format!("expected 'MOTION' or '}}', found '{}'", tok)));
     }
     let header_frames = p.labelled_number("Frames:")?;
+    let frames_line = p.line_no;
     if header_frames < 0.0 || header_frames.fract() != 0.0 || header_frames > 1e12 {
         return Err(p.err(format!(
             "expected a whole number of frames after 'Frames:', found {header_frames}"
@@ -182,6 +214,15 @@ pub fn parse_limited(text: &str, file: &str, max_joints: usize) -> Result<Motion
                     b'e' | b'E' => exponent = true,
                     _ => {}
                 }
+            }
+            if values.len() - start == n {
+                // One value past the channel count is enough to tell: a hostile 400 MB line
+                // is not read on into gigabytes of values.
+                return Err(syntax(
+                    file,
+                    p.line_no,
+                    format!("frame {present} has more than {n} values (one per channel)"),
+                ));
             }
             match tok.parse::<f64>() {
                 Ok(v) if v.is_finite() => values.push(v),
@@ -241,13 +282,20 @@ pub fn parse_limited(text: &str, file: &str, max_joints: usize) -> Result<Motion
             "{file}: header says Frames: {header_frames} but {present} complete frame lines are present; using {present}"
         ));
     }
-    Ok(Motion {
+    let m = Motion {
         skeleton,
         frame_time,
         values,
         warnings,
         precision: (!exponent).then(|| 10f64.powi(-(decimals as i32))),
-    })
+    };
+    Ok((
+        m,
+        FramesLine {
+            line: frames_line,
+            frames: header_frames,
+        },
+    ))
 }
 
 fn syntax(file: &str, line: usize, message: impl Into<String>) -> BvhError {
@@ -361,16 +409,25 @@ impl<'a, I: Iterator<Item = &'a str>> Parser<'a, I> {
 
     /// `Frames: N` — the label may be glued to the number (`Frames:12`).
     fn labelled_number(&mut self, label: &str) -> Result<f64, BvhError> {
+        let (line, t) = self.labelled_token(label)?;
+        parse_number(t).ok_or_else(|| {
+            self.err_at(
+                line,
+                format!("expected a number after '{label}', found '{}'", clip(t)),
+            )
+        })
+    }
+
+    /// The text after `label`, glued to it or the next token, and its line.
+    fn labelled_token(&mut self, label: &str) -> Result<(usize, &'a str), BvhError> {
         let (line, t) = self.token(&format!("'{label}'"))?;
         let lower = t.to_ascii_lowercase();
         let want = label.to_ascii_lowercase();
         if let Some(rest) = lower.strip_prefix(&want) {
             if !rest.is_empty() {
-                return parse_number(&t[label.len()..]).ok_or_else(|| {
-                    self.err_at(line, format!("expected a number after '{label}'"))
-                });
+                return Ok((line, &t[label.len()..]));
             }
-            return self.number(&format!("a number after '{label}'"));
+            return self.token(&format!("a number after '{label}'"));
         }
         Err(self.err_at(line, format!("expected '{label}', found '{}'", clip(t))))
     }
@@ -380,11 +437,25 @@ impl<'a, I: Iterator<Item = &'a str>> Parser<'a, I> {
         if !t.eq_ignore_ascii_case("Frame") {
             return Err(self.err_at(line, format!("expected 'Frame Time:', found '{}'", clip(t))));
         }
-        let v = self.labelled_number("Time:")?;
-        if !(v > 0.0 && v.is_finite()) {
-            return Err(self.err(format!("the frame time must be positive, found {v}")));
+        let (line, text) = self.labelled_token("Time:")?;
+        let range = crate::core::settings::FRAME_TIME_RANGE_S;
+        match text.parse::<f64>() {
+            // Grids and histories are sized from it: 1e6 s or 1e-300 s would be memory bombs.
+            Ok(v) if range.contains(&v) => Ok(v),
+            Ok(_) => Err(self.err_at(
+                line,
+                format!(
+                    "Frame Time {} s is outside {}–{} s",
+                    clip(text),
+                    range.start(),
+                    range.end()
+                ),
+            )),
+            Err(_) => Err(self.err_at(
+                line,
+                format!("expected a number after 'Time:', found '{}'", clip(text)),
+            )),
         }
-        Ok(v)
     }
 
     /// Parses a joint after its ROOT/JOINT keyword, with its children: iteratively, so the
@@ -645,26 +716,20 @@ pub fn write(out: &mut impl Write, motion: &Motion, opts: WriteOptions) -> io::R
     Ok(())
 }
 
-/// Writes a motion to a file through a temporary file renamed into place, so a reader
-/// never sees half a file.
+/// Writes a motion to a file as [`files::write_with`] does: through a temporary renamed into
+/// place, so a reader never sees half a file (a device or FIFO is written in place).
 pub fn write_file(
     path: impl AsRef<Path>,
     motion: &Motion,
     opts: WriteOptions,
 ) -> Result<(), BvhError> {
     let path = path.as_ref();
-    let io_err = |error| BvhError::Io {
-        path: path.display().to_string(),
-        error,
-    };
-    let tmp = path.with_extension("bvh.tmp");
-    {
-        let f = std::fs::File::create(&tmp).map_err(io_err)?;
-        let mut w = io::BufWriter::new(f);
-        write(&mut w, motion, opts).map_err(io_err)?;
-        w.flush().map_err(io_err)?;
-    }
-    std::fs::rename(&tmp, path).map_err(io_err)
+    files::write_with(path, false, |mut w| write(&mut w, motion, opts)).map_err(|error| {
+        BvhError::Io {
+            path: path.display().to_string(),
+            error,
+        }
+    })
 }
 
 #[cfg(test)]

@@ -57,7 +57,7 @@ pub(super) fn cmd_bake(
     }
     if json {
         if let Some(rp) = report {
-            std::fs::write(rp, serde_json::to_string_pretty(&r)?)
+            crate::files::write(rp, serde_json::to_string_pretty(&r)?.as_bytes())
                 .with_context(|| format!("writing {}", rp.display()))?;
         }
         let mut v = serde_json::to_value(&r)?;
@@ -123,7 +123,7 @@ pub(super) fn cmd_bake(
         );
     }
     if let Some(rp) = report {
-        std::fs::write(rp, serde_json::to_string_pretty(&r)?)
+        crate::files::write(rp, serde_json::to_string_pretty(&r)?.as_bytes())
             .with_context(|| format!("writing {}", rp.display()))?;
         println!("wrote {}", rp.display());
     }

@@ -37,6 +37,10 @@ pub const RISE_FRAC: f64 = 0.1;
 /// Rise fractions koma accepts.
 pub const RISE_FRAC_RANGE: RangeInclusive<f64> = 0.0..=1.0;
 
+/// Seconds per frame koma accepts from a file or a live skeleton (10 000 fps to 1 fps): grids
+/// and histories are sized in frames, so this bounds them.
+pub const FRAME_TIME_RANGE_S: RangeInclusive<f64> = 1e-4..=1.0;
+
 /// The live output delay D.
 pub const OUTPUT_DELAY_MS: f64 = 250.0;
 

@@ -49,7 +49,7 @@ impl InputTask {
                 frame_time,
                 hierarchy,
             } => {
-                if !(1e-4..=1.0).contains(&frame_time) {
+                if !crate::core::settings::FRAME_TIME_RANGE_S.contains(&frame_time) {
                     self.bus.counters.malformed.fetch_add(1, Relaxed);
                     return;
                 }

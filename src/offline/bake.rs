@@ -60,6 +60,11 @@ pub struct Baked {
 
 /// Runs the pipeline over every frame and composes the output motion.
 pub fn bake(m: &Motion, opts: &BakeOptions) -> Result<Baked> {
+    if m.frames() == 0 {
+        // `bvh::read_file` refuses such a file, naming its line; a motion built otherwise
+        // is refused here rather than panicking below.
+        anyhow::bail!("the motion has no frames: nothing to bake");
+    }
     let sk = &m.skeleton;
     // Changes below the file's printed precision are not motion.
     let mut pcfg = opts.pipeline.clone();

@@ -22,7 +22,6 @@
 //! the caller sets.
 
 use std::collections::HashMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Mutex;
@@ -325,21 +324,13 @@ impl TakeRow {
 }
 
 /// Writes `bytes` to `path` through `path.tmp` in the same folder, synced, then renamed: the
-/// name appears only when the whole file is there.
+/// name appears only when the whole file is there ([`crate::files::write_with`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    let write = || -> std::io::Result<()> {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    };
-    write().with_context(|| format!("writing {}", path.display()))
+    crate::files::write_with(path, true, |w| w.write_all(bytes))
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 fn bake_take(take: &Take, out_dir: &Path, opts: &BatchOptions, row: &mut TakeRow) -> Result<()> {

@@ -141,7 +141,8 @@ fn embed(msgs: &[String]) -> String {
 /// Writes the page for `m` to `path`.
 pub fn write(path: &Path, m: &Motion, name: &str, cfg: &PipelineConfig) -> Result<()> {
     let text = page(m, name, cfg)?;
-    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+    crate::files::write(path, text.as_bytes())
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 #[cfg(test)]

@@ -31,7 +31,8 @@ pub fn speed_svg(path: &Path, fig: &SpeedFigure) -> anyhow::Result<()> {
 /// The figure is drawn into memory and written in one step, so a file error reads as one
 /// (`writing out.svg: No such file or directory`), without plotters' stacked prefixes.
 fn write_svg(path: &Path, svg: &str) -> anyhow::Result<()> {
-    std::fs::write(path, svg).map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))
+    crate::files::write(path, svg.as_bytes())
+        .map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))
 }
 
 fn draw_speed(svg: &mut String, fig: &SpeedFigure) -> anyhow::Result<()> {

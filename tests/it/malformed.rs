@@ -113,7 +113,7 @@ fn bad_channel_and_frame_time() {
     let text = "HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS 1 Zrotation\n}\nMOTION\nFrames: 1\nFrame Time: 0\n1\n";
     assert_eq!(
         err(text.as_bytes()),
-        "take.bvh:9: the frame time must be positive, found 0"
+        "take.bvh:9: Frame Time 0 s is outside 0.0001–1 s"
     );
 }
 
