@@ -123,8 +123,13 @@ pub fn page(m: &Motion, name: &str, cfg: &PipelineConfig) -> Result<String> {
 
 /// The page with `msgs` (JSON texts) embedded and the viewer inlined.
 fn embed(msgs: &[String]) -> String {
-    // `</` cannot end the script element when written `<\/` (the same string to JSON).
-    let data = format!("[{}]", msgs.join(",\n")).replace("</", "<\\/");
+    // No `<`, `>` or `&` at all inside the script element (`</script>` would end it, `<!--`
+    // would swallow the viewer after it): JSON has them only inside strings, where `\u003c`
+    // … read back the same.
+    let data = format!("[{}]", msgs.join(",\n"))
+        .replace('<', "\\u003c")
+        .replace('>', "\\u003e")
+        .replace('&', "\\u0026");
     let script = format!("<script>\n{VIEWER_JS}</script>");
     INDEX_HTML
         .replace(
