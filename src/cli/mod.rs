@@ -20,6 +20,7 @@ use clap::{Args, Parser, Subcommand};
 use crate::bvh::{self, Motion};
 use crate::core::settings;
 use crate::core::signal::Span;
+use crate::files;
 
 mod analyze;
 pub mod args;
@@ -392,6 +393,11 @@ pub fn run(cli: Cli) -> Result<()> {
                 timing.parts.as_deref(),
             ];
             refuse_overwriting(&output, &inputs)?;
+            refuse_colliding(&[
+                ("-o", Some(output.as_path())),
+                ("--report", report.as_deref()),
+                ("--html", html.as_deref()),
+            ])?;
             if let Some(r) = &report {
                 refuse_overwriting(r, &inputs)?;
             }
@@ -430,6 +436,29 @@ pub(crate) fn refuse_overwriting(output: &Path, inputs: &[Option<&Path>]) -> Res
                 output.display(),
                 input.display()
             );
+        }
+    }
+    Ok(())
+}
+
+/// Refuses two of one command's outputs on one file (by any spelling, existing or not): the
+/// second would overwrite the first. A character device (`/dev/null`) may take several.
+fn refuse_colliding(outputs: &[(&str, Option<&Path>)]) -> Result<()> {
+    let named: Vec<(&str, &Path)> = outputs
+        .iter()
+        .filter_map(|&(flag, p)| Some((flag, p?)))
+        .collect();
+    for (i, &(fa, a)) in named.iter().enumerate() {
+        for &(fb, b) in &named[i + 1..] {
+            let same = same_file(a, b)
+                || matches!((files::resolved(a), files::resolved(b)), (Some(x), Some(y)) if x == y);
+            if same && !files::is_char_device(a) {
+                anyhow::bail!(
+                    "{fa} {} and {fb} {} are the same file: give each output its own path",
+                    a.display(),
+                    b.display()
+                );
+            }
         }
     }
     Ok(())
