@@ -65,6 +65,34 @@ fn fuzz_regressions_stay_fixed() {
     )
     .unwrap_err();
     assert!(e.to_string().contains("channel count from 0 to 6"), "{e}");
+    // Extreme headers (issue 33): each a clear error naming the file and line, as the file
+    // commands read them; whatever reads, bakes without a panic.
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let p = e.unwrap().path();
+        let name = p.file_name().unwrap().to_string_lossy().to_string();
+        if !name.starts_with("bvh-") {
+            continue;
+        }
+        match koma::bvh::read_file(&p) {
+            Ok(m) => {
+                let _ = koma::offline::bake::bake(&m, &Default::default());
+            }
+            Err(e) => {
+                let e = e.to_string();
+                assert!(e.starts_with(&format!("{}:", p.display())), "{e}");
+                let want = if name.starts_with("bvh-frame-time-") {
+                    "s is outside 0.0001–1 s"
+                } else if name == "bvh-zero-frames.bvh" {
+                    ":12: no frames (Frames: 0 and no frame lines)"
+                } else if name == "bvh-overlong-frame-line.bvh" {
+                    ":14: frame 0 has more than 6 values"
+                } else {
+                    ":"
+                };
+                assert!(e.contains(want), "{name}: {e}");
+            }
+        }
+    }
 }
 
 fn osc_arg() -> impl Strategy<Value = rosc::OscType> {
