@@ -123,8 +123,13 @@ pub fn page(m: &Motion, name: &str, cfg: &PipelineConfig) -> Result<String> {
 
 /// The page with `msgs` (JSON texts) embedded and the viewer inlined.
 fn embed(msgs: &[String]) -> String {
-    // `</` cannot end the script element when written `<\/` (the same string to JSON).
-    let data = format!("[{}]", msgs.join(",\n")).replace("</", "<\\/");
+    // No `<`, `>` or `&` at all inside the script element (`</script>` would end it, `<!--`
+    // would swallow the viewer after it): JSON has them only inside strings, where `\u003c`
+    // … read back the same.
+    let data = format!("[{}]", msgs.join(",\n"))
+        .replace('<', "\\u003c")
+        .replace('>', "\\u003e")
+        .replace('&', "\\u0026");
     let script = format!("<script>\n{VIEWER_JS}</script>");
     INDEX_HTML
         .replace(
@@ -141,7 +146,8 @@ fn embed(msgs: &[String]) -> String {
 /// Writes the page for `m` to `path`.
 pub fn write(path: &Path, m: &Motion, name: &str, cfg: &PipelineConfig) -> Result<()> {
     let text = page(m, name, cfg)?;
-    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+    crate::files::write(path, text.as_bytes())
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 #[cfg(test)]
