@@ -265,14 +265,19 @@ impl Pipeline {
         };
         let extreme_merge_frames = ((0.5 / cfg.grid_fps) / frame_time).round() as usize;
         // Live, extremes are found within the stops' latency.
-        let extreme_keyer = stop_keyer.as_ref().filter(|_| cfg.extremes).map(|k| {
-            let room = match cfg.output_delay_s {
-                Some(_) => k.latency_frames(),
-                None => usize::MAX,
-            };
-            let lists: Vec<Vec<usize>> = (0..parts.len()).map(|p| parts.joints(p)).collect();
-            ExtremeKeyer::new(skeleton, frame_time, &lists, room)
-        });
+        // (Not on a flat skeleton, a VMC stream of unknown names: its limb points have no
+        // places relative to one another, as for the shape view.)
+        let extreme_keyer = stop_keyer
+            .as_ref()
+            .filter(|_| cfg.extremes && crate::core::stops::has_shape(skeleton))
+            .map(|k| {
+                let room = match cfg.output_delay_s {
+                    Some(_) => k.latency_frames(),
+                    None => usize::MAX,
+                };
+                let lists: Vec<Vec<usize>> = (0..parts.len()).map(|p| parts.joints(p)).collect();
+                ExtremeKeyer::new(skeleton, frame_time, &lists, room)
+            });
         Ok(Pipeline {
             stop_keyer,
             stop_buf: Vec::new(),

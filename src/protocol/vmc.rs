@@ -508,7 +508,8 @@ impl Assembler {
     }
 }
 
-/// A VMC stream's joints: "Root" with every bone as its child, each carrying its position
+/// A VMC stream's joints when its names are not humanoid (see [`humanoid`]): "Root" with
+/// every bone as its child, each carrying its position
 /// and its quaternion as received ([`POSITION_QUAT`]); recordings write the quaternions as
 /// ZXY Euler angles.
 pub fn skeleton(names: &[String]) -> Skeleton {
@@ -525,6 +526,128 @@ pub fn skeleton(names: &[String]) -> Skeleton {
                 end_site: None,
             })
             .collect(),
+    }
+}
+
+/// Unity's HumanBodyBones (all 55) with their parents when every bone is present, parents
+/// before children. An avatar without a bone (UpperChest, Shoulders, Toes and fingers are
+/// optional in Unity) has its children under the nearest ancestor it does have, which is
+/// also the transform senders send their local positions against.
+pub const HUMANOID: [(&str, Option<&str>); 55] = [
+    ("Hips", None),
+    ("Spine", Some("Hips")),
+    ("Chest", Some("Spine")),
+    ("UpperChest", Some("Chest")),
+    ("Neck", Some("UpperChest")),
+    ("Head", Some("Neck")),
+    ("LeftEye", Some("Head")),
+    ("RightEye", Some("Head")),
+    ("Jaw", Some("Head")),
+    ("LeftUpperLeg", Some("Hips")),
+    ("LeftLowerLeg", Some("LeftUpperLeg")),
+    ("LeftFoot", Some("LeftLowerLeg")),
+    ("LeftToes", Some("LeftFoot")),
+    ("RightUpperLeg", Some("Hips")),
+    ("RightLowerLeg", Some("RightUpperLeg")),
+    ("RightFoot", Some("RightLowerLeg")),
+    ("RightToes", Some("RightFoot")),
+    ("LeftShoulder", Some("UpperChest")),
+    ("LeftUpperArm", Some("LeftShoulder")),
+    ("LeftLowerArm", Some("LeftUpperArm")),
+    ("LeftHand", Some("LeftLowerArm")),
+    ("RightShoulder", Some("UpperChest")),
+    ("RightUpperArm", Some("RightShoulder")),
+    ("RightLowerArm", Some("RightUpperArm")),
+    ("RightHand", Some("RightLowerArm")),
+    ("LeftThumbProximal", Some("LeftHand")),
+    ("LeftThumbIntermediate", Some("LeftThumbProximal")),
+    ("LeftThumbDistal", Some("LeftThumbIntermediate")),
+    ("LeftIndexProximal", Some("LeftHand")),
+    ("LeftIndexIntermediate", Some("LeftIndexProximal")),
+    ("LeftIndexDistal", Some("LeftIndexIntermediate")),
+    ("LeftMiddleProximal", Some("LeftHand")),
+    ("LeftMiddleIntermediate", Some("LeftMiddleProximal")),
+    ("LeftMiddleDistal", Some("LeftMiddleIntermediate")),
+    ("LeftRingProximal", Some("LeftHand")),
+    ("LeftRingIntermediate", Some("LeftRingProximal")),
+    ("LeftRingDistal", Some("LeftRingIntermediate")),
+    ("LeftLittleProximal", Some("LeftHand")),
+    ("LeftLittleIntermediate", Some("LeftLittleProximal")),
+    ("LeftLittleDistal", Some("LeftLittleIntermediate")),
+    ("RightThumbProximal", Some("RightHand")),
+    ("RightThumbIntermediate", Some("RightThumbProximal")),
+    ("RightThumbDistal", Some("RightThumbIntermediate")),
+    ("RightIndexProximal", Some("RightHand")),
+    ("RightIndexIntermediate", Some("RightIndexProximal")),
+    ("RightIndexDistal", Some("RightIndexIntermediate")),
+    ("RightMiddleProximal", Some("RightHand")),
+    ("RightMiddleIntermediate", Some("RightMiddleProximal")),
+    ("RightMiddleDistal", Some("RightMiddleIntermediate")),
+    ("RightRingProximal", Some("RightHand")),
+    ("RightRingIntermediate", Some("RightRingProximal")),
+    ("RightRingDistal", Some("RightRingIntermediate")),
+    ("RightLittleProximal", Some("RightHand")),
+    ("RightLittleIntermediate", Some("RightLittleProximal")),
+    ("RightLittleDistal", Some("RightLittleIntermediate")),
+];
+
+/// A humanoid VMC stream's skeleton: `names` (joint 0 the root object, then the bones in
+/// the order they arrive) as a hierarchy — the root, then the HumanBodyBones present in
+/// [`HUMANOID`] order, each under its nearest present ancestor (Hips under the root), then
+/// any other name under the root — with the first frame's local positions (`first`, in
+/// `names` order, [`POSITION_QUAT`] per joint) as offsets. Returns it with the order: joint
+/// `j` of the skeleton is joint `order[j]` of `names`. `None` when the stream is not
+/// humanoid (no `Hips`): it keeps the flat [`skeleton`].
+pub fn humanoid(names: &[String], first: Option<&[f64]>) -> Option<(Skeleton, Vec<usize>)> {
+    let at = |n: &str| names.iter().skip(1).position(|x| x == n).map(|i| i + 1);
+    at("Hips")?;
+    let mut order = vec![0];
+    for (bone, _) in HUMANOID {
+        if let Some(i) = at(bone) {
+            order.push(i);
+        }
+    }
+    let others: Vec<usize> = (1..names.len()).filter(|i| !order.contains(i)).collect();
+    order.extend(others);
+    let new_index = |old: usize| order.iter().position(|&o| o == old);
+    let parent_of = |name: &str| -> usize {
+        let up = |n: &str| HUMANOID.iter().find(|b| b.0 == n).and_then(|b| b.1);
+        let mut p = up(name);
+        while let Some(pn) = p {
+            if let Some(j) = at(pn).and_then(new_index) {
+                return j;
+            }
+            p = up(pn);
+        }
+        0
+    };
+    let w = POSITION_QUAT.len();
+    let joints = order
+        .iter()
+        .enumerate()
+        .map(|(j, &old)| {
+            let offset = first
+                .and_then(|v| v.get(old * w..old * w + 3))
+                .map_or(glam::DVec3::ZERO, |p| glam::DVec3::new(p[0], p[1], p[2]));
+            Joint {
+                name: names[old].clone(),
+                parent: (j > 0).then(|| parent_of(&names[old])),
+                offset,
+                channels: POSITION_QUAT.to_vec(),
+                first_channel: j * w,
+                end_site: None,
+            }
+        })
+        .collect();
+    Some((Skeleton { joints }, order))
+}
+
+/// A frame's values in `names` order put into a [`humanoid`] skeleton's order.
+pub fn reorder(values: &[f64], order: &[usize], out: &mut Vec<f64>) {
+    let w = POSITION_QUAT.len();
+    out.clear();
+    for &old in order {
+        out.extend_from_slice(&values[old * w..old * w + w]);
     }
 }
 

@@ -403,6 +403,8 @@ impl InputTask {
                     warmup: Vec::new(),
                     joints: 0,
                     last: None,
+                    order: None,
+                    reordered: Vec::new(),
                 },
                 pcfg.clone(),
                 now,

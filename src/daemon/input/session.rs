@@ -31,6 +31,11 @@ pub(crate) enum SenderState {
         joints: usize,
         /// The last frame's `/VMC/Ext/T` and arrival, to see frames lost on the way.
         last: Option<(Option<f32>, Instant)>,
+        /// A humanoid stream's joint order (see [`vmc::humanoid`]): frames arrive in the
+        /// sender's order and are put in the skeleton's; `None` for a flat skeleton.
+        order: Option<Vec<usize>>,
+        /// The reordered frame.
+        reordered: Vec<f64>,
     },
     /// koma's own messages: the skeleton's hierarchy text and the sequence number expected
     /// next.
@@ -294,7 +299,7 @@ pub(crate) fn vmc_frame(
     }
     let _ = warmup;
     count_vmc_gap(s, sender_time, now, bus);
-    push_frame(s, &values, Some(now), bus);
+    push_vmc(s, &values, Some(now), bus);
     Some(values)
 }
 
@@ -333,7 +338,10 @@ fn count_vmc_gap(s: &mut Stream, sender_time: Option<f32>, now: Instant, bus: &B
 
 pub(crate) fn build_vmc_core(s: &mut Stream, warmup: Vec<WarmupFrame>, joints: usize, bus: &Bus) {
     let SenderState::Vmc {
-        asm, joints: built, ..
+        asm,
+        joints: built,
+        order,
+        ..
     } = &mut s.sender
     else {
         return;
@@ -347,7 +355,14 @@ pub(crate) fn build_vmc_core(s: &mut Stream, warmup: Vec<WarmupFrame>, joints: u
     let ft = vmc::estimate_frame_time(&arrivals, &sender);
     // The bones the assembler knew when the last warm-up frame ended (names only grow).
     *built = joints;
-    let sk = vmc::skeleton(&asm.names[..joints]);
+    // Humanoid names get Unity's hierarchy, with the first frame's local positions as
+    // offsets; other names the flat skeleton.
+    let names = &asm.names[..joints];
+    let (sk, humanoid_order) = match vmc::humanoid(names, warmup.first().map(|w| &w.2[..])) {
+        Some((sk, o)) => (sk, Some(o)),
+        None => (vmc::skeleton(names), None),
+    };
+    *order = humanoid_order;
     let n = sk.channel_count();
     start_core(s, sk, ft, bus);
     for (arrived, _, mut v) in warmup {
@@ -357,7 +372,29 @@ pub(crate) fn build_vmc_core(s: &mut Stream, warmup: Vec<WarmupFrame>, joints: u
         }
         v.truncate(n);
         // With their arrival times they go out on the stream's clock, not in a burst.
-        push_frame(s, &v, Some(arrived), bus);
+        push_vmc(s, &v, Some(arrived), bus);
+    }
+}
+
+/// A VMC frame (in the sender's joint order) into the stream, in its skeleton's order.
+fn push_vmc(s: &mut Stream, values: &[f64], arrived: Option<Instant>, bus: &Bus) {
+    let SenderState::Vmc {
+        order: Some(order),
+        reordered,
+        ..
+    } = &mut s.sender
+    else {
+        return push_frame(s, values, arrived, bus);
+    };
+    if values.len() != order.len() * crate::core::skeleton::POSITION_QUAT.len() {
+        bus.counters.malformed.fetch_add(1, Relaxed);
+        return;
+    }
+    let mut v = std::mem::take(reordered);
+    vmc::reorder(values, order, &mut v);
+    push_frame(s, &v, arrived, bus);
+    if let SenderState::Vmc { reordered, .. } = &mut s.sender {
+        *reordered = v;
     }
 }
 

@@ -286,3 +286,77 @@ fn a_senders_notes_follow_its_stream() {
     let at = s as *const Stream as usize;
     assert!(covered(&t, a, at, std::mem::size_of::<Stream>()));
 }
+
+/// A VMC stream of HumanBodyBones names gets Unity's hierarchy whatever order its bones
+/// arrive in: parents before children, each bone under its nearest present ancestor, the
+/// first frame's local positions as offsets — so the shape view runs on it (a stream of
+/// other names keeps the flat skeleton).
+#[test]
+fn a_humanoid_vmc_stream_gets_the_humanoid_hierarchy() {
+    use crate::bvh::retarget::{BoneMap, Retarget};
+    let m = crate::core::cmu_take();
+    let rt = Retarget::new(&m.skeleton, &BoneMap::detect(&m.skeleton).unwrap()).unwrap();
+    // Sent children first: the bones in reverse of the hierarchy's order.
+    let bones: Vec<String> = rt.names().map(str::to_string).collect();
+    let sent: Vec<usize> = (0..bones.len()).rev().collect();
+    let names: Vec<String> = std::iter::once("root".to_string())
+        .chain(sent.iter().map(|&i| bones[i].clone()))
+        .collect();
+    let mut t = task("");
+    let t0 = Instant::now();
+    let a = addr(4100);
+    let mut pose = crate::core::skeleton::Pose::default();
+    let mut first_pos = Vec::new();
+    for f in 0..60 {
+        m.skeleton.pose_into(m.frame(f), &mut pose);
+        let (mut pos, mut rot) = (Vec::new(), Vec::new());
+        rt.convert(&m.skeleton, &pose, &mut pos, &mut rot);
+        let pos: Vec<glam::Vec3> = std::iter::once(glam::Vec3::ZERO)
+            .chain(sent.iter().map(|&i| pos[i]))
+            .collect();
+        let rot: Vec<glam::Quat> = std::iter::once(glam::Quat::IDENTITY)
+            .chain(sent.iter().map(|&i| rot[i]))
+            .collect();
+        if f == 0 {
+            first_pos = pos.clone();
+        }
+        let mut enc = crate::protocol::vmc::Encoder::default();
+        let mut out = Vec::new();
+        enc.encode(&names, &pos, &rot, f as f32 / 120.0, 65000, &mut |d| {
+            out.push(Bytes::from(d.to_vec()))
+        });
+        for d in out {
+            t.datagram(d, a, t0 + Duration::from_micros(8333 * f as u64));
+        }
+    }
+    let s = &t.streams[&t.vmc_ids[&a].id];
+    assert!(s.core.is_some());
+    let sk = &s.skeleton;
+    let idx = |n: &str| sk.find(n).unwrap_or_else(|| panic!("{n} missing"));
+    let parent = |n: &str| sk.joints[idx(n)].parent.map(|p| sk.joints[p].name.as_str());
+    assert_eq!(sk.joints[0].parent, None);
+    assert_eq!(parent("Hips"), Some(sk.joints[0].name.as_str()));
+    assert_eq!(parent("Spine"), Some("Hips"));
+    assert_eq!(parent("LeftLowerArm"), Some("LeftUpperArm"));
+    assert_eq!(parent("LeftHand"), Some("LeftLowerArm"));
+    assert_eq!(parent("RightFoot"), Some("RightLowerLeg"));
+    assert_eq!(parent("Head"), Some("Neck"));
+    for (i, j) in sk.joints.iter().enumerate().skip(1) {
+        assert!(
+            j.parent.is_some_and(|p| p < i),
+            "{} before its parent",
+            j.name
+        );
+        // Offsets: the first frame's local position of that bone, whatever order it came in.
+        let sent_at = names.iter().position(|n| *n == j.name).unwrap();
+        let p = first_pos[sent_at];
+        assert!(
+            (j.offset - glam::DVec3::new(p.x as f64, p.y as f64, p.z as f64)).length() < 1e-6,
+            "{}",
+            j.name
+        );
+    }
+    assert!(crate::core::stops::has_shape(sk));
+    // Other names: the flat skeleton, as before.
+    assert!(crate::protocol::vmc::humanoid(&["root".into(), "Bone1".into()], None).is_none());
+}
