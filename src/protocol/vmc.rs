@@ -592,34 +592,55 @@ pub const HUMANOID: [(&str, Option<&str>); 55] = [
 ];
 
 /// A humanoid VMC stream's skeleton: `names` (joint 0 the root object, then the bones in
-/// the order they arrive) as a hierarchy — the root, then the HumanBodyBones present in
-/// [`HUMANOID`] order, each under its nearest present ancestor (Hips under the root), then
-/// any other name under the root — with the first frame's local positions (`first`, in
+/// the order they arrive) as a hierarchy — the root, then the HumanBodyBones present, each
+/// under its nearest present ancestor (Hips under the root), depth first as BVH writes a
+/// hierarchy, then any other name under the root — with the first frame's local positions (`first`, in
 /// `names` order, [`POSITION_QUAT`] per joint) as offsets. Returns it with the order: joint
 /// `j` of the skeleton is joint `order[j]` of `names`. `None` when the stream is not
 /// humanoid (no `Hips`): it keeps the flat [`skeleton`].
 pub fn humanoid(names: &[String], first: Option<&[f64]>) -> Option<(Skeleton, Vec<usize>)> {
     let at = |n: &str| names.iter().skip(1).position(|x| x == n).map(|i| i + 1);
     at("Hips")?;
-    let mut order = vec![0];
-    for (bone, _) in HUMANOID {
-        if let Some(i) = at(bone) {
-            order.push(i);
+    // Each present bone's nearest present ancestor (`None`: the root).
+    let up = |n: &str| HUMANOID.iter().find(|b| b.0 == n).and_then(|b| b.1);
+    let parent_name = |name: &str| -> Option<&str> {
+        let mut p = up(name);
+        while let Some(pn) = p {
+            if at(pn).is_some() {
+                return Some(pn);
+            }
+            p = up(pn);
+        }
+        None
+    };
+    // Depth first from the root, children in HUMANOID order: the order a BVH hierarchy is
+    // written and read in, so a recording's joints are the stream's joints.
+    fn visit<'a>(
+        parent: Option<&'a str>,
+        present: &[(&'a str, Option<&'a str>, usize)],
+        order: &mut Vec<usize>,
+    ) {
+        for &(bone, p, old) in present {
+            if p == parent {
+                order.push(old);
+                visit(Some(bone), present, order);
+            }
         }
     }
+    let present: Vec<(&str, Option<&str>, usize)> = HUMANOID
+        .iter()
+        .filter_map(|&(bone, _)| at(bone).map(|i| (bone, parent_name(bone), i)))
+        .collect();
+    let mut order = vec![0];
+    visit(None, &present, &mut order);
     let others: Vec<usize> = (1..names.len()).filter(|i| !order.contains(i)).collect();
     order.extend(others);
     let new_index = |old: usize| order.iter().position(|&o| o == old);
     let parent_of = |name: &str| -> usize {
-        let up = |n: &str| HUMANOID.iter().find(|b| b.0 == n).and_then(|b| b.1);
-        let mut p = up(name);
-        while let Some(pn) = p {
-            if let Some(j) = at(pn).and_then(new_index) {
-                return j;
-            }
-            p = up(pn);
-        }
-        0
+        parent_name(name)
+            .and_then(at)
+            .and_then(new_index)
+            .unwrap_or(0)
     };
     let w = POSITION_QUAT.len();
     let joints = order

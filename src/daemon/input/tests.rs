@@ -357,6 +357,24 @@ fn a_humanoid_vmc_stream_gets_the_humanoid_hierarchy() {
         );
     }
     assert!(crate::core::stops::has_shape(sk));
+    // The joints in the order a BVH hierarchy is written and read in: a recording's joints
+    // (and the values written for them) are the stream's.
+    let motion = crate::bvh::Motion {
+        skeleton: sk.bvh_layout(),
+        values: vec![0.0; sk.bvh_layout().channel_count()],
+        frame_time: 1.0 / 120.0,
+        ..crate::core::cmu_take()
+    };
+    let mut text = Vec::new();
+    crate::bvh::write(&mut text, &motion, Default::default()).unwrap();
+    let back = crate::bvh::parse(std::str::from_utf8(&text).unwrap(), "rec.bvh").unwrap();
+    let shape = |k: &crate::core::skeleton::Skeleton| -> Vec<(String, Option<usize>)> {
+        k.joints
+            .iter()
+            .map(|j| (j.name.clone(), j.parent))
+            .collect()
+    };
+    assert_eq!(shape(&back.skeleton), shape(sk));
     // Other names: the flat skeleton, as before.
     assert!(crate::protocol::vmc::humanoid(&["root".into(), "Bone1".into()], None).is_none());
 }
