@@ -797,6 +797,25 @@ impl PipelineSection {
 mod tests {
     use super::*;
 
+    /// A bind or target may name a host as `koma replay --to` does: `localhost:39541` is
+    /// 127.0.0.1:39541; a name that resolves to nothing is an error naming the key.
+    #[test]
+    fn localhost_binds_and_targets_resolve() {
+        let c = Config::from_toml(
+            "[[inputs]]\ntype = \"vmc\"\nbind = \"localhost:39641\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"LOCALHOST:39639\"\n",
+        )
+        .unwrap();
+        assert_eq!(c.inputs[0].bind, "127.0.0.1:39641".parse().unwrap());
+        let e =
+            Config::from_toml("[[inputs]]\ntype = \"vmc\"\nbind = \"no-such-host.invalid:1\"\n")
+                .unwrap_err()
+                .to_string();
+        assert!(
+            e.contains("bind") && e.contains("no-such-host.invalid"),
+            "{e}"
+        );
+    }
+
     #[test]
     fn the_two_performer_example_routes_each_input_to_its_own_avatar() {
         let c = Config::from_toml(include_str!("../../../config/two-performers.toml")).unwrap();

@@ -159,8 +159,11 @@ impl Ctx {
 
     pub(crate) fn addr(&mut self, t: &Table, path: &str, key: &str, default: &str) -> SocketAddr {
         let s = self.str(t, path, key, default).to_string();
-        s.parse().unwrap_or_else(|_| {
-            self.err(&join(path, key), format!("not a socket address: {s:?}"));
+        resolve(&s).unwrap_or_else(|| {
+            self.err(
+                &join(path, key),
+                format!("not a socket address (IP:port, or host:port that resolves): {s:?}"),
+            );
             default.parse().expect("defaults are valid")
         })
     }
@@ -220,4 +223,20 @@ pub(crate) fn join(path: &str, key: &str) -> String {
     } else {
         format!("{path}.{key}")
     }
+}
+
+/// `IP:port`, or `host:port` (`localhost:39541`, as `koma replay --to` takes): the host's
+/// first IPv4 address (`localhost` is 127.0.0.1 without asking a resolver), else its first.
+pub(crate) fn resolve(s: &str) -> Option<SocketAddr> {
+    if let Ok(a) = s.parse() {
+        return Some(a);
+    }
+    let (host, port) = s.rsplit_once(':')?;
+    let port: u16 = port.parse().ok()?;
+    if host.eq_ignore_ascii_case("localhost") {
+        return Some(SocketAddr::from(([127, 0, 0, 1], port)));
+    }
+    use std::net::ToSocketAddrs;
+    let all: Vec<SocketAddr> = (host, port).to_socket_addrs().ok()?.collect();
+    all.iter().find(|a| a.is_ipv4()).or(all.first()).copied()
 }
