@@ -68,6 +68,14 @@ fn is_bvh(p: &Path) -> bool {
     p.extension().is_some_and(|e| e.eq_ignore_ascii_case("bvh"))
 }
 
+/// Whether `p` is koma's own earlier output beside its take (`take.limited.bvh` next to
+/// `take.bvh`): a folder or a pattern does not bake it again (a file named alone still is).
+fn is_earlier_output(p: &Path) -> bool {
+    let name = p.file_name().unwrap_or_default().to_string_lossy();
+    name.strip_suffix(OUTPUT_SUFFIX)
+        .is_some_and(|stem| p.with_file_name(format!("{stem}.bvh")).is_file())
+}
+
 fn has_glob(s: &str) -> bool {
     s.contains(['*', '?', '['])
 }
@@ -88,7 +96,7 @@ fn walk(dir: &Path, skip: Option<&Path>, out: &mut Vec<PathBuf>) -> std::io::Res
         // Real folders only: a symlinked folder could loop.
         if e.file_type()?.is_dir() {
             walk(&p, skip, out)?;
-        } else if is_bvh(&p) && p.is_file() {
+        } else if is_bvh(&p) && p.is_file() && !is_earlier_output(&p) {
             out.push(p);
         }
     }
@@ -112,6 +120,8 @@ fn output_of(rel: &Path) -> PathBuf {
 /// The takes named by `inputs`: a file is one take (output at the top of the output folder); a
 /// folder, every `*.bvh` under it (outputs mirror the tree under the folder); a pattern with
 /// `*`, `?` or `[`, its matching files (mirrored under the pattern's fixed leading folders).
+/// A folder or a pattern leaves out koma's earlier outputs beside their takes
+/// (`take.limited.bvh` next to `take.bvh`).
 /// Every problem is reported at once: inputs that do not exist, patterns that match nothing,
 /// two takes that would write the same output.
 pub fn collect(inputs: &[PathBuf], out_dir: &Path) -> Result<Vec<Take>, Vec<String>> {
@@ -142,6 +152,7 @@ pub fn collect(inputs: &[PathBuf], out_dir: &Path) -> Result<Vec<Take>, Vec<Stri
                 Ok(paths) => {
                     for p in paths {
                         match p {
+                            Ok(p) if is_earlier_output(&p) => {}
                             Ok(p) if p.is_file() => {
                                 let rel = p.strip_prefix(&base).unwrap_or(&p).to_path_buf();
                                 found.push((p, rel));
@@ -694,6 +705,32 @@ mod tests {
             bytes: 0,
         };
         assert_eq!(t.report(), PathBuf::from("boxing/take.report.json"));
+    }
+
+    /// A folder or a pattern leaves out koma's earlier outputs beside their takes
+    /// (`take.limited.bvh` next to `take.bvh`: no `take.limited.limited.bvh`); a
+    /// `*.limited.bvh` with no take beside it, or one named alone, is baked.
+    #[test]
+    fn earlier_outputs_beside_their_takes_are_not_baked_again() {
+        let d = std::env::temp_dir().join(format!("koma-earlier-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        for f in ["take.bvh", "take.limited.bvh", "other.limited.bvh"] {
+            std::fs::write(d.join(f), "x").unwrap();
+        }
+        let out = d.join("out");
+        let names = |takes: Vec<Take>| -> Vec<String> {
+            takes
+                .iter()
+                .map(|t| t.input.file_name().unwrap().to_string_lossy().to_string())
+                .collect()
+        };
+        let by_folder = names(collect(std::slice::from_ref(&d), &out).unwrap());
+        assert_eq!(by_folder, ["other.limited.bvh", "take.bvh"]);
+        let pattern = PathBuf::from(format!("{}/*.bvh", d.display()));
+        assert_eq!(names(collect(&[pattern], &out).unwrap()), by_folder);
+        let alone = names(collect(&[d.join("take.limited.bvh")], &out).unwrap());
+        assert_eq!(alone, ["take.limited.bvh"]);
+        std::fs::remove_dir_all(&d).ok();
     }
 
     #[test]
