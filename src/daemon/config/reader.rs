@@ -162,7 +162,7 @@ impl Ctx {
         resolve(&s).unwrap_or_else(|| {
             self.err(
                 &join(path, key),
-                format!("not a socket address (IP:port, or host:port that resolves): {s:?}"),
+                format!("not a socket address: {s:?} (IP:port, or host:port that resolves)"),
             );
             default.parse().expect("defaults are valid")
         })
