@@ -103,8 +103,22 @@ fn python_osc_sends_vmc_into_koma_and_reads_koma_vmc_back() {
     );
     assert_eq!(summary["root_first"], true);
     assert_eq!(summary["t_then_ok_last"], true);
+    // A humanoid stream goes out in its hierarchy's order (depth first from Hips, as it is
+    // recorded), every one of the sender's 55 bones.
     assert_eq!(summary["bone_names"][0], "Hips");
-    assert_eq!(summary["bone_names"][54], "RightLittleDistal");
+    let mut got: Vec<String> = summary["bone_names"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap().to_string())
+        .collect();
+    let mut want: Vec<String> = koma::protocol::vmc::HUMANOID
+        .iter()
+        .map(|b| b.0.to_string())
+        .collect();
+    got.sort();
+    want.sort();
+    assert_eq!(got, want, "{summary}");
     assert!(summary["max_quat_norm_error"].as_f64().unwrap() < 1e-4);
     assert_eq!(summary["problems"], serde_json::json!([]));
 }
