@@ -89,21 +89,13 @@ pub(super) fn cmd_run(config: Option<&Path>) -> Result<()> {
     })
 }
 
-/// `host:port` to one address: a host name is looked up, IPv4 preferred (the daemon binds
-/// 127.0.0.1, and `localhost` often resolves to ::1 first).
+/// `host:port` to one address, as the configuration reads its binds and targets
+/// ([`resolve`](crate::daemon::config::resolve): `localhost` is 127.0.0.1, other names are
+/// looked up, IPv4 preferred — the daemon binds 127.0.0.1).
 pub(super) fn resolve_target(to: &str) -> Result<SocketAddr> {
-    use std::net::ToSocketAddrs;
-    let all: Vec<SocketAddr> = to
-        .to_socket_addrs()
-        .with_context(|| {
-            format!("--to {to}: expected host:port (127.0.0.1:39541, localhost:39541)")
-        })?
-        .collect();
-    all.iter()
-        .find(|a| a.is_ipv4())
-        .or(all.first())
-        .copied()
-        .with_context(|| format!("--to {to}: the name has no address"))
+    crate::daemon::config::resolve(to).with_context(|| {
+        format!("--to {to}: expected host:port (127.0.0.1:39541, localhost:39541) whose name has an address")
+    })
 }
 
 /// `koma replay`: the format and bone map from the options, then the paced send.

@@ -7,6 +7,8 @@
 
 mod reader;
 
+pub(crate) use reader::resolve;
+
 use std::net::{IpAddr, SocketAddr};
 use std::path::PathBuf;
 
