@@ -45,6 +45,11 @@ pub(super) fn cmd_check_config(file: &Path) -> Result<()> {
         c.outputs.len(),
         c.pipeline.delay_ms
     );
+    // What each common capture rate gets: D, or the longer delay its rate needs.
+    println!("  live, by capture rate:");
+    for r in c.pipeline.per_rate() {
+        println!("    {}", r.describe());
+    }
     Ok(())
 }
 

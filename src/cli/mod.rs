@@ -363,12 +363,9 @@ pub fn run(cli: Cli) -> Result<()> {
                     cfg.keys.filter = crate::core::signal::FilterKind::Causal;
                 }
                 cfg.output_delay_s = Some(ms / 1000.0);
-                // The live stop finder's reach, as the daemon derives it from D.
-                let mut live_section = crate::daemon::config::Config::default_config().pipeline;
-                live_section.delay_ms = ms;
-                live_section.on = cfg.on;
-                live_section.grid_fps = cfg.grid_fps;
-                cfg.stop_lookahead_s = live_section.stop_lookahead_s();
+                // The live stop finder's scales and lookahead are what fits D at the take's
+                // rate (the core derives them, as for the daemon's streams).
+                cfg.stop_lookahead_s = crate::core::stops::REACH_S;
             }
             if batch::is_batch(&inputs, output.as_deref()) {
                 if html.is_some() {

@@ -483,6 +483,7 @@ pub struct Extreme {
     pub scale: usize,
 }
 
+#[derive(Clone)]
 struct Curve {
     part: usize,
     scale: usize,
@@ -493,6 +494,7 @@ struct Curve {
 /// Every part's extremes at every scale that fits its latency, frame by frame: the limb
 /// points' path → the corner at each frame once `half` frames after it are known → a
 /// [`PeakFinder`].
+#[derive(Clone)]
 pub struct ExtremeKeyer {
     solver: PathSolver,
     /// Per part: indices into the solver's points.

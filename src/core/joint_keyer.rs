@@ -11,6 +11,7 @@ use crate::core::skeleton::{Pose, Skeleton};
 
 /// Speed → filter → detector for a set of joints, one frame at a time: the joints are the
 /// lanes of one [`Lanes`] bank (all lanes move together).
+#[derive(Clone)]
 pub struct JointKeyer {
     joints: Vec<usize>,
     lanes: Lanes,

@@ -32,6 +32,7 @@ pub struct JointEvent {
 }
 
 /// A bank of lanes: speed rows in, filtered rows and events out.
+#[derive(Clone)]
 pub struct Lanes {
     lanes: usize,
     filters: FilterBank,
@@ -120,6 +121,7 @@ impl Lanes {
 }
 
 /// The lanes' filters.
+#[derive(Clone)]
 pub enum FilterBank {
     /// Moving averages (centred, causal, none), as one bank.
     Average(AverageBank),
@@ -172,6 +174,7 @@ impl FilterBank {
 /// Moving averages over a window of `cap` frames placed `after` frames ahead of the output
 /// frame, for `lanes` lanes fed together (see [`MovingAverage`](crate::core::signal::MovingAverage),
 /// whose bookkeeping this keeps once).
+#[derive(Clone)]
 pub struct AverageBank {
     lanes: usize,
     cap: usize,
@@ -387,6 +390,7 @@ impl Gap {
 /// the mutable state, split by how often a frame touches it: every frame reads and writes
 /// `envelope`, `rearm` and `due` (three contiguous arrays); the gaps only when an event is
 /// offered or due.
+#[derive(Clone)]
 pub struct DetectorBank {
     p: DetectParams,
     lanes: usize,

@@ -77,9 +77,48 @@ pub fn live_stop_lag_frames(frame_time: f64, lookahead: usize, grid_fps: f64) ->
 /// The longest stop lookahead (frames, at least 1) with which every drawing is handed out by
 /// the time it is due at output delay `delay_s` (see [`live_stop_lag_frames`]).
 pub fn live_stop_lookahead_frames(delay_s: f64, frame_time: f64, grid_fps: f64) -> usize {
-    let budget = (delay_s / frame_time + 1e-9).floor();
-    let fixed = live_stop_lag_frames(frame_time, 0, grid_fps) as f64;
-    (budget - fixed).max(1.0) as usize
+    live_stops(delay_s, frame_time, grid_fps).lookahead
+}
+
+/// How the live stop finder runs within an output delay at one capture rate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LiveStops {
+    /// Its lookahead, frames.
+    pub lookahead: usize,
+    /// Whether every drawing is decided by the time it is due (the delay is at least the
+    /// rate's [`live_floor_s`]).
+    pub on_time: bool,
+}
+
+/// The live stop finder at output delay `delay_s` and `frame_time`: every scale, and what is
+/// left of the delay as lookahead (at least a frame).
+pub fn live_stops(delay_s: f64, frame_time: f64, grid_fps: f64) -> LiveStops {
+    let budget = (delay_s / frame_time + 1e-9).floor() as usize;
+    let fixed = live_stop_lag_frames(frame_time, 0, grid_fps);
+    LiveStops {
+        lookahead: budget.saturating_sub(fixed).max(1),
+        on_time: fixed + live_min_lookahead_frames(frame_time) <= budget,
+    }
+}
+
+/// The shortest stop lookahead a live stream runs with: a minimum flat for this long counts
+/// as a stop. Shorter, the finder takes far more shallow minima for stops (measured at
+/// 100–120 fps with one frame: 25 % more drawings, worse at the stops); the slower scales
+/// (150, 200 ms) are kept too, since without them the stops are much worse (see the
+/// README's live section).
+pub const LIVE_MIN_LOOKAHEAD_S: f64 = 0.05;
+
+/// [`LIVE_MIN_LOOKAHEAD_S`] in whole frames at `frame_time`, at least one.
+pub fn live_min_lookahead_frames(frame_time: f64) -> usize {
+    ((LIVE_MIN_LOOKAHEAD_S / frame_time + 1e-9).floor() as usize).max(1)
+}
+
+/// The smallest output delay (seconds) at which a stream at `frame_time` has every drawing
+/// decided by the time it is due, with every stop scale and [`LIVE_MIN_LOOKAHEAD_S`] of
+/// lookahead: live, a stream runs at D or at this, whichever is longer.
+pub fn live_floor_s(frame_time: f64, grid_fps: f64) -> f64 {
+    live_stop_lag_frames(frame_time, live_min_lookahead_frames(frame_time), grid_fps) as f64
+        * frame_time
 }
 
 /// Everything a pipeline needs besides the skeleton.
@@ -150,6 +189,7 @@ impl Output {
     }
 }
 
+#[derive(Clone)]
 struct PartState {
     /// Lanes (indices into the keyer's joints) of this part.
     lanes: Vec<usize>,
@@ -167,6 +207,7 @@ struct PartState {
 }
 
 /// One performer: frames in, drawings out.
+#[derive(Clone)]
 pub struct Pipeline {
     keyer: JointKeyer,
     /// Part keys from stops (`None`: from the joints' keys).
@@ -201,6 +242,14 @@ impl Pipeline {
         }
         settings::exposure(cfg.on as f64).map_err(|e| PipelineError::Setting("exposure", e))?;
         settings::ease(cfg.ease).map_err(|e| PipelineError::Setting("ease", e))?;
+        // Live, keys from stops: never below what this rate needs for every drawing to be
+        // decided in time (keys from joints: the configuration checks D covers them).
+        let output_delay_s = match cfg.part_keys {
+            PartKeySource::Stops => cfg
+                .output_delay_s
+                .map(|d| d.max(live_floor_s(frame_time, cfg.grid_fps))),
+            PartKeySource::Joints => cfg.output_delay_s,
+        };
         let joints = skeleton.rotating_joints();
         let keyer = JointKeyer::new(skeleton, frame_time, &cfg.keys, joints.clone());
         let parts = match &cfg.parts {
@@ -253,10 +302,10 @@ impl Pipeline {
                 let lists: Vec<Vec<usize>> = (0..parts.len()).map(|p| parts.joints(p)).collect();
                 // Live, the lookahead also fits the delay in whole frames at this stream's
                 // rate (the settings' seconds leave out the frames the bookkeeping takes).
-                let lookahead_s = match cfg.output_delay_s {
-                    Some(d) => cfg.stop_lookahead_s.min(
-                        live_stop_lookahead_frames(d, frame_time, cfg.grid_fps) as f64 * frame_time,
-                    ),
+                let lookahead_s = match output_delay_s {
+                    Some(d) => cfg
+                        .stop_lookahead_s
+                        .min(live_stops(d, frame_time, cfg.grid_fps).lookahead as f64 * frame_time),
                     None => cfg.stop_lookahead_s,
                 };
                 Some(StopKeyer::new(skeleton, frame_time, &lists, lookahead_s))
@@ -271,7 +320,7 @@ impl Pipeline {
             .as_ref()
             .filter(|_| cfg.extremes && crate::core::stops::has_shape(skeleton))
             .map(|k| {
-                let room = match cfg.output_delay_s {
+                let room = match output_delay_s {
                     Some(_) => k.latency_frames(),
                     None => usize::MAX,
                 };
@@ -291,7 +340,7 @@ impl Pipeline {
             states,
             frame_time,
             ease: cfg.ease,
-            output_delay_s: cfg.output_delay_s,
+            output_delay_s,
             speed_base: 0,
             events: Vec::new(),
         })
@@ -307,6 +356,12 @@ impl Pipeline {
 
     pub fn frame_time(&self) -> f64 {
         self.frame_time
+    }
+
+    /// Live, the output delay this stream runs at: the configured one, or this rate's
+    /// [`live_floor_s`] if that is longer; `None` offline.
+    pub fn output_delay_s(&self) -> Option<f64> {
+        self.output_delay_s
     }
 
     /// The first grid frame (on the finest grid of the parts) for which some part's drawing

@@ -87,6 +87,7 @@ pub enum SpeedKind {
 /// `speed[t] = angle(q[t-1]⁻¹ q[t]) / frame_time` for t ≥ 1 and `speed[0] = speed[1]`, so
 /// [`SpeedMeter::push`] returns how many frames of speed it produced: 0 for the first frame,
 /// 2 for the second (frame 0 and 1), 1 after that.
+#[derive(Clone)]
 pub struct SpeedMeter {
     kind: SpeedKind,
     frame_time: f64,
@@ -253,6 +254,7 @@ impl FilterSpec {
 ///
 /// The joint keyer runs all its joints' averages as one bank
 /// ([`crate::core::lanes::AverageBank`]), held bit for bit equal to this one.
+#[derive(Clone)]
 pub struct MovingAverage {
     ring: Box<[f64]>,
     /// Index of the next slot to write.
@@ -375,6 +377,7 @@ impl Filter for MovingAverage {
 }
 
 /// A biquad (Direct Form II transposed) with coefficients validated up front.
+#[derive(Clone)]
 pub struct Biquad {
     b: [f64; 3],
     a: [f64; 2],
@@ -438,6 +441,7 @@ pub fn ring_runs<'r, T>(a: &'r [T], b: &'r [T], range: Range<usize>) -> (&'r [T]
 
 /// Any of koma's filters, dispatched statically (one per joint lane, stored inline; the
 /// per-frame push is the inner loop of the pipeline).
+#[derive(Clone)]
 pub enum AnyFilter {
     Average(MovingAverage),
     Biquad(Biquad),

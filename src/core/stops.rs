@@ -97,6 +97,7 @@ pub struct BodyShape {
 }
 
 /// Computes [`BodyShape`]s from poses.
+#[derive(Clone)]
 pub struct ShapeSolver {
     reference: usize,
     inv_extent: f64,
@@ -141,6 +142,7 @@ pub fn has_shape(sk: &Skeleton) -> bool {
 }
 
 /// Per-frame raw speed of one part in both views, frame by frame.
+#[derive(Clone)]
 pub struct PartMeter {
     /// Per part: its joints (all of them, for the shape view) and its rotating joints.
     parts: Vec<(Vec<usize>, Vec<usize>)>,
@@ -596,6 +598,7 @@ pub struct Stop {
 }
 
 /// One smoothed curve of one part: view × scale.
+#[derive(Clone)]
 struct Curve {
     part: usize,
     view: View,
@@ -624,6 +627,7 @@ impl Curve {
 /// Every part's stops, in both views at every scale, frame by frame: [`PartMeter`] → a
 /// centred moving average per scale (exact: it waits half its window) → a [`StopFinder`].
 /// Offline and live drive it the same way; only the finder's lookahead differs.
+#[derive(Clone)]
 pub struct StopKeyer {
     meter: PartMeter,
     /// Per part: the mean rotation its joints have travelled since the first frame (radians),

@@ -30,6 +30,7 @@ pub enum Precision {
 /// pushed values, and read back as one contiguous row. Until the ring is full its buffer
 /// holds only the rows written (room for the rest reserved, not filled): a new stream's
 /// memory is touched as its frames come, not all at its start.
+#[derive(Clone)]
 enum Store {
     F64(Vec<f64>),
     F32(Vec<f32>),
@@ -120,6 +121,7 @@ type Channel = u32;
 /// position each frame, but they are its fixed bone offsets: 3 of a bone's 7 values.)
 /// When a channel first changes, the ring is rebuilt one channel wider, the frames before
 /// holding its first value — so every frame held reads back exactly as pushed.
+#[derive(Clone)]
 pub struct History {
     ring: Store,
     channels: usize,
@@ -271,7 +273,7 @@ impl FrameSource for History {
 }
 
 /// What one frame produced.
-#[derive(Debug, Default)]
+#[derive(Clone, Debug, Default)]
 pub struct Step {
     pub events: Output,
     /// Limited frames now complete, in order: (source frame index, the frame).
@@ -312,7 +314,7 @@ pub const LOOKBACK_S: f64 = 1.0;
 /// caller ([`StreamCore::push_with`]), so that the streams one worker handles in turn share
 /// it. With a thousand streams in turn a pose each (56 joints: 3 KB, ~50 cache lines) was
 /// written from cold on every frame; shared, it stays in cache.
-#[derive(Debug, Default)]
+#[derive(Clone, Debug, Default)]
 pub struct Scratch {
     pose: Pose,
     /// Where a drawing's pose is sampled from the history.
@@ -320,6 +322,7 @@ pub struct Scratch {
 }
 
 /// One stream.
+#[derive(Clone)]
 pub struct StreamCore {
     pub skeleton: Skeleton,
     pub frame_time: f64,
@@ -340,6 +343,10 @@ pub struct StreamCore {
     spare: Vec<Vec<f64>>,
     /// `drawings.changes()` when the last limited frame was composed, if one was.
     composed_at: Option<u64>,
+    /// Limited frames before this were handed out ahead of their lookahead
+    /// ([`StreamCore::decide_early`]); the stream's own decisions for them are not handed
+    /// out again.
+    shown: usize,
 }
 
 impl StreamCore {
@@ -371,7 +378,7 @@ impl StreamCore {
         // interval before that grid time (an eased inbetween, ease 1; 0.25 at the default
         // 0.5). `LOOKBACK_S` of look-back so holds key intervals up to 2.6 s (4 s at the
         // default ease) exactly; longer ones show the oldest frame held.
-        let delay_frames = (cfg.output_delay_s.unwrap_or(0.0) / frame_time).ceil() as usize;
+        let delay_frames = (pipeline.output_delay_s().unwrap_or(0.0) / frame_time).ceil() as usize;
         let cap = delay_frames.max(pipeline.latency_frames())
             + (LOOKBACK_S / frame_time).ceil() as usize
             + 2;
@@ -394,6 +401,7 @@ impl StreamCore {
             vmc_layout: skeleton_vmc,
             spare: Vec::new(),
             composed_at: None,
+            shown: 0,
         })
     }
 
@@ -482,6 +490,76 @@ impl StreamCore {
     }
 
     fn after(&mut self, sample: &mut SampleScratch) {
+        self.compose_limited(sample);
+        // Drawings first shown by an early decision are not reported twice (they were
+        // composed above all the same: later frames hold them).
+        if self.shown > 0 {
+            let last = self.grid.floor((self.shown - 1) as f64 * self.frame_time);
+            self.step.events.drawings.retain(|d| d.grid_frame > last);
+        }
+    }
+
+    /// The first source frame whose limited frame has not been handed out.
+    pub fn next_out(&self) -> usize {
+        self.limited_next.max(self.shown)
+    }
+
+    /// Decides now, with the frames that have arrived, the limited frames before `end` (a
+    /// source frame index, at most [`StreamCore::frames_in`]) that are not out yet: as if
+    /// the stream had ended after its last frame. For a drawing that falls due while its
+    /// lookahead is still missing (the sender stalled or stopped): the output shows the
+    /// last poses on time instead of freezing until the stream times out. The stream
+    /// itself is untouched and carries on if frames come again; its own later decisions
+    /// for the frames handed out here are not handed out again (the first frame after them
+    /// is composed whole, never [`Limited::Held`] against a frame it did not hand out).
+    /// The step holds these frames and the drawings first shown in them (no joint events).
+    pub fn decide_early(&mut self, end: usize) -> &mut Step {
+        self.step.events.clear();
+        self.step.limited.clear();
+        let start = self.next_out();
+        let end = end.min(self.history.end());
+        if self.finished || start >= end {
+            return &mut self.step;
+        }
+        // What the stream would hand out if it ended now (no buffers of the stream's own
+        // are lent to the probe).
+        let mut probe = self.clone();
+        probe.step = Step::default();
+        probe.spare = Vec::new();
+        // Its first frame composed whole, so every frame of it has values to repeat.
+        probe.composed_at = None;
+        probe.finish();
+        let shown_grid =
+            |n: usize| (n > 0).then(|| self.grid.floor((n - 1) as f64 * self.frame_time));
+        let (before, through) = (shown_grid(start), shown_grid(end));
+        self.step.events.drawings = std::mem::take(&mut probe.step.events.drawings)
+            .into_iter()
+            .filter(|d| {
+                before.is_none_or(|b| d.grid_frame > b)
+                    && through.is_some_and(|t| d.grid_frame <= t)
+            })
+            .collect();
+        // The probe's frames from the stream's own next frame on: the first handed out here
+        // whole (a held frame repeats the probe's last composed frame, which may be one the
+        // stream does not hand out).
+        let mut last = None;
+        for (j, l) in &probe.step.limited {
+            if let Limited::Values(v) = l {
+                last = Some(v);
+            }
+            if (start..end).contains(j) {
+                let l = match (l, self.step.limited.is_empty(), last) {
+                    (Limited::Held, true, Some(v)) => Limited::Values(v.clone()),
+                    _ => l.clone(),
+                };
+                self.step.limited.push((*j, l));
+            }
+        }
+        self.shown = end;
+        &mut self.step
+    }
+
+    fn compose_limited(&mut self, sample: &mut SampleScratch) {
         let channels = self.history.channels;
         for d in &self.step.events.drawings {
             // Sized once (filled from empty, it grew by doubling for every drawing).
@@ -504,6 +582,12 @@ impl StreamCore {
                 break;
             }
             self.drawings.advance_to(g);
+            if j < self.shown {
+                // Handed out early: not again; the next frame handed out is composed.
+                self.composed_at = None;
+                self.limited_next += 1;
+                continue;
+            }
             let changes = self.drawings.changes();
             if self.composed_at == Some(changes) {
                 self.step.limited.push((j, Limited::Held));
@@ -763,6 +847,99 @@ mod tests {
         }
         // Most frames hold the drawing before them (120 fps on a 12 fps grid or slower).
         assert!(held * 10 > m.frames() * 8, "{held} of {} held", m.frames());
+    }
+
+    /// Materializes limited frames: (frame indices, values back to back).
+    fn collect(into: &mut (Vec<usize>, Vec<f64>), limited: &[(usize, Limited)], n: usize) {
+        for (j, l) in limited {
+            into.0.push(*j);
+            l.append_to(&mut into.1, n);
+        }
+    }
+
+    /// A stream that stalls gets the frames that fall due decided with what arrived, as if
+    /// it had ended there: exactly what a take cut at the stall bakes to. When frames come
+    /// again it carries on from them as if nothing had been decided early: every later
+    /// frame as the uninterrupted stream gives it, none handed out twice, none missing, and
+    /// every drawing reported once.
+    #[test]
+    fn an_early_decision_shows_the_cut_take_and_the_stream_carries_on() {
+        let m = crate::core::cmu_take();
+        let cfg = PipelineConfig {
+            output_delay_s: Some(0.25),
+            ..PipelineConfig::default()
+        };
+        let n = m.skeleton.channel_count();
+        let new = || StreamCore::new(m.skeleton.clone(), m.frame_time, &cfg).unwrap();
+        // Uninterrupted.
+        let mut whole = (Vec::new(), Vec::new());
+        let mut whole_drawings = Vec::new();
+        let mut s = new();
+        for f in 0..m.frames() {
+            let st = s.push(m.frame(f));
+            whole_drawings.extend_from_slice(&st.events.drawings);
+            collect(&mut whole, &st.limited, n);
+        }
+        let st = s.finish();
+        whole_drawings.extend_from_slice(&st.events.drawings);
+        collect(&mut whole, &st.limited, n);
+        for cut in [m.frames() / 3, m.frames() / 2 + 7] {
+            // The take cut at the stall, ended there.
+            let mut cut_out = (Vec::new(), Vec::new());
+            let mut c = new();
+            for f in 0..cut {
+                let st = c.push(m.frame(f));
+                collect(&mut cut_out, &st.limited, n);
+            }
+            collect(&mut cut_out, &c.finish().limited, n);
+            // The stalled stream: frames up to the cut, then decided early in two steps (as
+            // the deadline passes them), then the rest of the take.
+            let mut got = (Vec::new(), Vec::new());
+            let mut drawings = Vec::new();
+            let mut s = new();
+            for f in 0..cut {
+                let st = s.push(m.frame(f));
+                drawings.extend_from_slice(&st.events.drawings);
+                collect(&mut got, &st.limited, n);
+            }
+            let pending = s.next_out();
+            assert!(pending + 5 < cut, "frames wait for lookahead at the cut");
+            let half = pending + (cut - pending) / 2;
+            for end in [half, cut + 10] {
+                let st = s.decide_early(end);
+                assert!(st.events.joint_events.is_empty());
+                drawings.extend_from_slice(&st.events.drawings);
+                collect(&mut got, &st.limited, n);
+            }
+            assert_eq!(
+                s.next_out(),
+                cut,
+                "decided up to the last frame that arrived"
+            );
+            assert!(s.decide_early(cut + 10).limited.is_empty(), "nothing twice");
+            // Up to the cut: the cut take, frame for frame.
+            assert_eq!(got.0, (0..cut).collect::<Vec<_>>());
+            assert_eq!(got, cut_out, "cut at {cut}");
+            // Frames resume: from the cut on, the uninterrupted stream's frames.
+            for f in cut..m.frames() {
+                let st = s.push(m.frame(f));
+                drawings.extend_from_slice(&st.events.drawings);
+                collect(&mut got, &st.limited, n);
+            }
+            let st = s.finish();
+            drawings.extend_from_slice(&st.events.drawings);
+            collect(&mut got, &st.limited, n);
+            assert_eq!(got.0, (0..m.frames()).collect::<Vec<_>>(), "cut at {cut}");
+            assert_eq!(got.1[cut * n..], whole.1[cut * n..], "cut at {cut}");
+            // Every drawing reported once, in order.
+            let mut g: Vec<(usize, u64)> =
+                drawings.iter().map(|d| (d.part, d.grid_frame)).collect();
+            let before = g.len();
+            g.dedup();
+            assert_eq!(g.len(), before, "no drawing reported twice");
+            assert!(g.windows(2).all(|w| w[0].1 < w[1].1), "in order");
+            assert!(!g.is_empty());
+        }
     }
 
     /// Two streams fed in turn through one shared scratch give, frame by frame, the steps

@@ -197,6 +197,7 @@ pub(crate) struct LocalCounts {
     pub(crate) keys_out: Count,
     pub(crate) input_ns: Count,
     pub(crate) pipeline_ns: Count,
+    pub(crate) decided_early: Count,
 }
 
 /// One of a task's own counts.
@@ -233,6 +234,7 @@ impl Bus {
             (&l.keys_out, &c.keys_out),
             (&l.input_ns, &c.input_ns),
             (&l.pipeline_ns, &c.pipeline_ns),
+            (&l.decided_early, &c.frames_decided_early),
         ] {
             let n = local.0.take();
             if n > 0 {

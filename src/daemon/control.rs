@@ -134,7 +134,9 @@ pub(crate) async fn control_task(
                         counters.control_rejected.fetch_add(1, Relaxed);
                         continue;
                     }
-                    encode_status_reply(&counters.snapshot(), &mut reply);
+                    let mut status = counters.snapshot();
+                    status.extend(delay_status(&pipeline));
+                    encode_status_reply(&status, &mut reply);
                     let _ = sock.send_to(&reply, from).await;
                 }
                 Err(Rejected { address, error }) => {
@@ -146,8 +148,52 @@ pub(crate) async fn control_task(
     }
 }
 
+/// The status reply's delay entries: D, and the delay each common capture rate runs at
+/// (D, or the rate's floor where that is longer), µs.
+fn delay_status(pipeline: &PipelineSection) -> Vec<(&'static str, u64)> {
+    const KEYS: [&str; 13] = [
+        "delay_us_at_24fps",
+        "delay_us_at_25fps",
+        "delay_us_at_30fps",
+        "delay_us_at_48fps",
+        "delay_us_at_50fps",
+        "delay_us_at_60fps",
+        "delay_us_at_72fps",
+        "delay_us_at_90fps",
+        "delay_us_at_100fps",
+        "delay_us_at_120fps",
+        "delay_us_at_144fps",
+        "delay_us_at_200fps",
+        "delay_us_at_240fps",
+    ];
+    let us = |ms: f64| (ms * 1000.0).round() as u64;
+    std::iter::once(("delay_us", us(pipeline.delay_ms)))
+        .chain(KEYS.iter().zip(pipeline.per_rate()).map(|(k, r)| {
+            debug_assert!(k.ends_with(&format!("_{:.0}fps", r.fps)));
+            (*k, us(r.delay_ms))
+        }))
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
+    /// `/koma/status` says what each common capture rate runs at: D where the rate keeps
+    /// time at it, the rate's own floor where it needs more.
+    #[test]
+    fn status_says_the_delay_each_rate_runs_at() {
+        let mut p = crate::daemon::config::Config::default_config().pipeline;
+        p.delay_ms = 125.0;
+        let st = super::delay_status(&p);
+        let get = |k: &str| st.iter().find(|e| e.0 == k).unwrap().1;
+        assert_eq!(get("delay_us"), 125_000);
+        assert_eq!(get("delay_us_at_24fps"), 250_000);
+        assert_eq!(get("delay_us_at_100fps"), 220_000);
+        assert_eq!(st.len(), 14);
+        p.delay_ms = 300.0;
+        let st = super::delay_status(&p);
+        assert!(st.iter().all(|e| e.1 == 300_000), "{st:?}");
+    }
+
     use super::*;
 
     #[test]

@@ -79,6 +79,12 @@ pub struct Counters {
     /// behind their senders (their socket queues growing; see `kernel_dropped`), or the
     /// senders behind their own schedule.
     pub vmc_late_poses: AtomicU64,
+    /// Limited frames decided on deadline: their lookahead had not come when they fell due
+    /// (the sender stalled or stopped), so they were decided with what had arrived.
+    pub frames_decided_early: AtomicU64,
+    /// Streams whose rate needs a longer delay than the configured D (24–30 fps at
+    /// D = 125 ms): each runs at its own smallest delay (logged once per stream).
+    pub streams_delay_raised: AtomicU64,
     pub control_applied: AtomicU64,
     pub control_rejected: AtomicU64,
     pub recorder_errors: AtomicU64,
@@ -144,6 +150,8 @@ impl Counters {
             datagrams_sent,
             vmc_held_resends,
             vmc_late_poses,
+            frames_decided_early,
+            streams_delay_raised,
             control_applied,
             control_rejected,
             recorder_errors,

@@ -583,7 +583,7 @@ fn sigint_during_a_recording_leaves_a_valid_bvh_with_every_frame() {
 fn config_errors_are_reported_together() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("bad.toml");
-    std::fs::write(&p, "[pipeline]\ndelay = \"100ms\"\nwobble = 2\n[[outputs]]\ntype = \"vmc\"\ntarget = \"localhost:abc\"\n").unwrap();
+    std::fs::write(&p, "[pipeline]\ndelay = 4\nwobble = 2\n[[outputs]]\ntype = \"vmc\"\ntarget = \"localhost:abc\"\n").unwrap();
     let out = assert_cmd::Command::cargo_bin("koma")
         .unwrap()
         .arg("check-config")
@@ -598,7 +598,10 @@ fn config_errors_are_reported_together() {
         err.contains("outputs[0].target: not a socket address: \"localhost:abc\""),
         "{err}"
     );
-    assert!(err.contains("pipeline.delay: 100ms is less than"), "{err}");
+    assert!(
+        err.contains("pipeline.delay: give the output delay as a duration"),
+        "{err}"
+    );
     let ok = assert_cmd::Command::cargo_bin("koma")
         .unwrap()
         .arg("check-config")
@@ -609,6 +612,24 @@ fn config_errors_are_reported_together() {
         ok.status.success(),
         "{}",
         String::from_utf8_lossy(&ok.stderr)
+    );
+    // It says what each common capture rate runs at (issue 32): D, or the rate's own floor.
+    let said = String::from_utf8_lossy(&ok.stdout);
+    assert!(said.contains("24 fps: 250.0 ms"), "{said}");
+    assert!(said.contains("100 fps: 250.0 ms, stop lookahead 8 frames"), "{said}");
+    // Below a rate's floor: that rate runs at its floor, and says so.
+    std::fs::write(&p, "[pipeline]\ndelay = \"125ms\"\n").unwrap();
+    let low = assert_cmd::Command::cargo_bin("koma")
+        .unwrap()
+        .arg("check-config")
+        .arg(&p)
+        .output()
+        .unwrap();
+    assert!(low.status.success());
+    let said = String::from_utf8_lossy(&low.stdout);
+    assert!(
+        said.contains("120 fps: 208.3 ms (raised: this rate needs it)"),
+        "{said}"
     );
 }
 

@@ -169,14 +169,14 @@ fn live_stops_score_as_the_offline_bake() {
     assert!((5.0..=13.0).contains(&sl.drawings_per_second));
 }
 
-/// Issue 13: any D the check accepts keeps time at every common capture rate — each limited
-/// frame is decided (handed out by the live pipeline) no later than it is due, t + D — at the
-/// shipped D and at the smallest D the check accepts.
+/// Issue 13: every D keeps time at every common capture rate — each limited frame is decided
+/// (handed out by the live pipeline) no later than it is due, t + the stream's delay — at the
+/// shipped D, at one below every rate's floor (each stream then runs at its rate's floor,
+/// issue 32) and at a longer one.
 #[test]
 fn live_drawings_are_decided_by_their_due_time() {
     crate::need_corpus!();
     let sections = Config::default_config().pipeline;
-    let (min_ms, _) = sections.min_delay_ms().unwrap();
     let cmu = bvh::read_file(bundled()).unwrap();
     let decimate = |m: &Motion, step: usize| {
         let n = m.skeleton.channel_count();
@@ -205,14 +205,21 @@ fn live_drawings_are_decided_by_their_due_time() {
     ] {
         takes.push((f.into(), crate::common::load(f)));
     }
-    for delay_ms in [sections.delay_ms, min_ms, 350.0] {
+    for delay_ms in [sections.delay_ms, 100.0, 350.0] {
         let mut sec = sections.clone();
         sec.delay_ms = delay_ms;
         let cfg = sec.pipeline_config();
-        let d = delay_ms / 1000.0;
         for (name, m) in &takes {
             let ft = m.frame_time;
             let mut s = StreamCore::new(m.skeleton.clone(), ft, &cfg).unwrap();
+            // The stream's delay: D, or its rate's floor where that is longer.
+            let d = s.pipeline().output_delay_s().unwrap();
+            let floor = koma::core::pipeline::live_floor_s(ft, cfg.grid_fps);
+            assert_eq!(d, (delay_ms / 1000.0).max(floor), "{name}");
+            assert!(
+                floor > 0.19 && floor <= 0.25 + 1e-9,
+                "{name}: floor {floor}"
+            );
             let mut worst = f64::MIN;
             for f in 0..m.frames() {
                 for (j, _) in &s.push(m.frame(f)).limited {

@@ -23,10 +23,6 @@ use crate::core::pipeline::{PartKeySource, PartsFile, PipelineConfig};
 use crate::core::settings::{self, ports};
 use crate::core::signal::{FilterKind, FilterSpec, Span, SpeedKind};
 
-/// The shortest time the live stop finder waits for the speed to rise after a stop (a
-/// minimum flat for this long counts as a stop), which sets the smallest delay.
-pub const STOP_MIN_LOOKAHEAD_S: f64 = 0.05;
-
 /// The most receive workers an input may ask for.
 pub const MAX_WORKERS: usize = 64;
 
@@ -680,6 +676,35 @@ impl Config {
     }
 }
 
+/// What a stream at one capture rate runs at, live ([`PipelineSection::per_rate`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RatePlan {
+    pub fps: f64,
+    /// Its delay, ms: D, or the rate's floor where that is longer (`raised`).
+    pub delay_ms: f64,
+    pub raised: bool,
+    pub stops: crate::core::pipeline::LiveStops,
+}
+
+impl RatePlan {
+    /// "30 fps: 233.3 ms (raised: this rate needs it), stop lookahead 1 frame (33 ms)".
+    pub fn describe(&self) -> String {
+        format!(
+            "{:.0} fps: {:.1} ms{}, stop lookahead {} frame{} ({:.0} ms)",
+            self.fps,
+            self.delay_ms,
+            if self.raised {
+                " (raised: this rate needs it)"
+            } else {
+                ""
+            },
+            self.stops.lookahead,
+            if self.stops.lookahead == 1 { "" } else { "s" },
+            self.stops.lookahead as f64 * 1000.0 / self.fps,
+        )
+    }
+}
+
 impl PipelineSection {
     /// The live pipeline these settings describe (parts, if any, are loaded by the caller).
     pub fn pipeline_config(&self) -> PipelineConfig {
@@ -690,35 +715,31 @@ impl PipelineSection {
             ease: self.ease,
             output_delay_s: Some(self.delay_ms / 1000.0),
             part_keys: self.part_keys,
-            stop_lookahead_s: self.stop_lookahead_s(),
+            // The core fits the stop finder's scales and lookahead to D at each stream's
+            // rate.
+            stop_lookahead_s: crate::core::stops::REACH_S,
             ..PipelineConfig::default()
         }
     }
 
-    /// How long the live stop finder may wait for the speed to rise after a stop: what the
-    /// delay leaves after the slowest scale's half window, the stop merge and one grid frame
-    /// (see [`PipelineSection::min_delay_ms`]), between [`STOP_MIN_LOOKAHEAD_S`] and
-    /// [`crate::core::stops::REACH_S`].
-    pub fn stop_lookahead_s(&self) -> f64 {
-        (self.delay_ms / 1000.0 - self.stop_overhead_s())
-            .clamp(STOP_MIN_LOOKAHEAD_S, crate::core::stops::REACH_S)
-    }
-
-    /// What the stop path takes besides its lookahead: half the slowest scale's window, the
-    /// merge of one stop seen at several scales, and one grid frame to decide a drawing.
-    fn stop_overhead_s(&self) -> f64 {
-        self.stop_terms_s().iter().sum()
-    }
-
-    /// The stop path's fixed terms, seconds: half the slowest scale's window, the stop merge,
-    /// one grid frame.
-    fn stop_terms_s(&self) -> [f64; 3] {
-        let stops = &crate::core::stops::SCALES_S;
-        [
-            stops[stops.len() - 1] / 2.0,
-            crate::core::pipeline::STOP_MERGE_S,
-            1.0 / self.grid_fps,
-        ]
+    /// What a stream at each common capture rate runs at with these settings, live: its
+    /// delay (D, or the rate's floor where that is longer) and its stop finder (the scales
+    /// and lookahead that fit that delay). See [`crate::core::pipeline::live_stops`].
+    pub fn per_rate(&self) -> Vec<RatePlan> {
+        crate::protocol::vmc::COMMON_RATES
+            .iter()
+            .map(|&fps| {
+                let ft = 1.0 / fps;
+                let d = (self.delay_ms / 1000.0)
+                    .max(crate::core::pipeline::live_floor_s(ft, self.grid_fps));
+                RatePlan {
+                    fps,
+                    delay_ms: d * 1000.0,
+                    raised: d * 1000.0 > self.delay_ms + 1e-6,
+                    stops: crate::core::pipeline::live_stops(d, ft, self.grid_fps),
+                }
+            })
+            .collect()
     }
 
     /// [`pipeline_config`](PipelineSection::pipeline_config) with the parts file, if one is
@@ -732,36 +753,17 @@ impl PipelineSection {
     }
 
     /// The smallest output delay D that works, in ms, with the sentence saying why.
-    /// Part keys from stops: half the slowest scale's smoothing window, the shortest stop
-    /// lookahead, the stop merge and one grid frame (a drawing is decided once the keys that
-    /// could sit on its grid frame are known; a key found later replaces the drawing on
-    /// screen at the next grid frame — mixed exposure — rather than waiting). From joints'
+    /// Part keys from stops: none (`None`): a stream whose rate needs more than D runs at its
+    /// rate's floor ([`crate::core::pipeline::live_floor_s`]; see
+    /// [`PipelineSection::per_rate`]). From joints'
     /// keys: the filter delay, the lookahead, (koma rule) the key gap, one exposure (joints'
     /// keys within it merge) and one grid frame. Frame-valued settings are converted at
     /// 30 fps, the slowest common capture rate, where frames last longest.
     pub fn min_delay_ms(&self) -> Option<(f64, String)> {
         let grid_ms = 1000.0 / self.grid_fps;
         if self.part_keys == PartKeySource::Stops {
-            // In whole frames at every common capture rate: the slowest scale's half window,
-            // the shortest stop lookahead (at least a frame), the stop horizon and an open
-            // merge, and half a grid frame; the rate that needs most sets D.
-            let (need, fps) = crate::protocol::vmc::COMMON_RATES
-                .iter()
-                .map(|&fps| {
-                    let ft = 1.0 / fps;
-                    let look = ((STOP_MIN_LOOKAHEAD_S / ft + 1e-9).floor() as usize).max(1);
-                    let lag = crate::core::pipeline::live_stop_lag_frames(ft, look, self.grid_fps);
-                    // Rounded to the µs: a D of exactly the frames needed passes.
-                    ((lag as f64 * ft * 1e6).round() / 1000.0, fps)
-                })
-                .fold((0.0, 0.0), |a, b| if b.0 > a.0 { b } else { a });
-            return Some((
-                need,
-                format!(
-                    "the stop finder's half window of {half:.0}ms, its shortest lookahead (50ms, at least a frame), the stop merge and half a grid frame, in whole frames at {fps:.0} fps, the capture rate that needs most: at least {need:.1}ms",
-                    half = crate::core::stops::SCALES_S[crate::core::stops::SCALES_S.len() - 1] * 500.0
-                ),
-            ));
+            // Any D: a stream whose rate needs more runs at its own floor (`per_rate`).
+            return None;
         }
         let ms = |s: Span| match s {
             Span::Millis(m) => m,
@@ -854,7 +856,7 @@ mod tests {
             r#"
             bogus = 1
             [pipeline]
-            delay = "100ms"
+            delay = 4
             colour = "red"
             [[outputs]]
             type = "vmc"
@@ -872,7 +874,7 @@ mod tests {
             "{all}"
         );
         assert!(
-            all.contains("pipeline.delay: 100ms is less than the stop finder's half window"),
+            all.contains("pipeline.delay: give the output delay as a duration"),
             "{all}"
         );
         assert_eq!(e.0.len(), 4, "{all}");
@@ -880,11 +882,22 @@ mod tests {
         let e = Config::from_toml("[pipeline]\npart_keys = \"joints\"\ndelay = \"250ms\"\n")
             .unwrap_err();
         assert!(e.0[0].contains("less than the filter delay"), "{:?}", e.0);
-        // The shipped delay leaves the stop finder at most about 93 ms of lookahead (the
-        // pipeline fits it to whole frames at the stream's rate).
+        // Every stream keeps time at its own delay: D, or its rate's floor.
         let c = Config::default_config();
-        let look = c.pipeline.stop_lookahead_s();
-        assert!((look - 0.0933).abs() < 1e-3, "{look}");
-        assert_eq!(c.pipeline.pipeline_config().stop_lookahead_s, look);
+        assert_eq!(c.pipeline.delay_ms, settings::OUTPUT_DELAY_MS);
+        for r in c.pipeline.per_rate() {
+            assert!(r.stops.on_time, "{}", r.describe());
+            assert!(
+                r.delay_ms >= c.pipeline.delay_ms && r.delay_ms <= 250.0 + 1e-6,
+                "{}",
+                r.describe()
+            );
+            assert_eq!(
+                r.raised,
+                r.delay_ms > c.pipeline.delay_ms,
+                "{}",
+                r.describe()
+            );
+        }
     }
 }

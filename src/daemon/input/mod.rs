@@ -132,6 +132,8 @@ impl InputTask {
             }
         };
         let mut tick = tokio::time::interval(Duration::from_millis(100));
+        let mut deadlines = tokio::time::interval(session::DEADLINE_TICK);
+        deadlines.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         let mut last_report = Instant::now();
         let mut last_trim = Instant::now();
         let mut control_closed = false;
@@ -179,6 +181,7 @@ impl InputTask {
                     Err(broadcast::error::RecvError::Lagged(_)) => {}
                     Err(broadcast::error::RecvError::Closed) => control_closed = true,
                 },
+                _ = deadlines.tick() => self.decide_due(Instant::now()),
                 _ = tick.tick() => {
                     self.kernel_drops.count(&sock, &self.bus.counters, &self.input, self.worker);
                     self.expire(Instant::now());
@@ -456,7 +459,11 @@ impl InputTask {
         stream.malformed += malformed;
         // Pass-through keeps its bundling: the messages of one datagram leave as one bundle
         // (a single message as itself, byte for byte), never one datagram each.
-        let due = now + Duration::from_secs_f64(self.pcfg.output_delay_s.unwrap_or(0.0));
+        let delay = stream
+            .core
+            .as_ref()
+            .map_or(self.pcfg.output_delay_s, |c| c.pipeline().output_delay_s());
+        let due = now + Duration::from_secs_f64(delay.unwrap_or(0.0));
         let mut through: Vec<Bytes> = Vec::new();
         let framed = stream.last_frame.is_some();
         for p in pending.drain(..) {
@@ -499,6 +506,14 @@ impl InputTask {
                 4,
                 "koma's own messages (/koma/...) arrive on this VMC input and are dropped: send them to a koma input (type = \"koma\", default 127.0.0.1:39543), or replay with --format vmc (logged once)",
             );
+        }
+    }
+
+    /// Decides on deadline what fell due before its lookahead came, stream by stream
+    /// ([`session::decide_due`]).
+    pub(crate) fn decide_due(&mut self, now: Instant) {
+        for s in self.streams.values_mut() {
+            session::decide_due(s, now, &self.bus);
         }
     }
 

@@ -240,6 +240,17 @@ pub(crate) fn start_core(s: &mut Stream, sk: Skeleton, frame_time: f64, bus: &Bu
                 parts: Arc::from(s.part_names.as_slice()),
             });
             tracing::info!(stream = %s.id, joints = s.skeleton.joints.len(), fps = 1.0 / frame_time, "stream started");
+            let (asked, runs) = (
+                s.pcfg.output_delay_s.unwrap_or(0.0),
+                s.core
+                    .as_ref()
+                    .and_then(|c| c.pipeline().output_delay_s())
+                    .unwrap_or(0.0),
+            );
+            if runs > asked + 1e-9 {
+                bus.counters.streams_delay_raised.fetch_add(1, Relaxed);
+                tracing::info!(stream = %s.id, fps = 1.0 / frame_time, delay_ms = asked * 1e3, runs_at_ms = runs * 1e3, "the stream's rate needs a longer delay than D: it runs at its own smallest delay");
+            }
         }
         Err(e) => tracing::warn!(stream = %s.id, error = %e, "cannot start the stream's pipeline"),
     }
@@ -463,6 +474,45 @@ pub(crate) fn finish_core(s: &mut Stream, bus: &Bus) {
     emit(s, taken, None, bus);
 }
 
+/// How often an input worker looks for limited frames that fell due before their lookahead
+/// came (see [`decide_due`]): a stalled or stopped stream's next frame goes out at most this
+/// late, the ones after it on time.
+pub(crate) const DEADLINE_TICK: Duration = Duration::from_millis(20);
+
+/// Decide on deadline: when the next limited frame of the stream is due (its source time
+/// plus D on the stream's clock) and has not been decided — the sender stalled or stopped,
+/// so its lookahead has not come — the frames due before the next look are decided with
+/// what has arrived, as if the take ended there ([`StreamCore::decide_early`]), and go out
+/// on time. The output shows the performer's last pose about D after their last frame
+/// instead of holding until the idle timeout; frames that come again carry on from there.
+pub(crate) fn decide_due(s: &mut Stream, now: Instant, bus: &Bus) -> bool {
+    let (Some(core), Some(t0)) = (s.core.as_mut(), s.t0) else {
+        return false;
+    };
+    let next = core.next_out();
+    if next >= core.frames_in() {
+        return false;
+    }
+    let (ft, delay) = (
+        core.frame_time,
+        core.pipeline().output_delay_s().unwrap_or(0.0),
+    );
+    let due = t0 + Duration::from_secs_f64(next as f64 * ft + delay);
+    if now < due {
+        return false;
+    }
+    // Every frame due before the next look.
+    let until = (now + DEADLINE_TICK)
+        .saturating_duration_since(t0)
+        .as_secs_f64()
+        - delay;
+    let end = ((until / ft).floor().max(0.0) as usize + 1).max(next + 1);
+    let taken = take_step(core.decide_early(end));
+    bus.local.decided_early.add(taken.limited.len() as u64);
+    emit(s, taken, None, bus);
+    true
+}
+
 /// Each part's speed for the rows the keyer filtered in the last step (the previs page).
 fn send_speeds(s: &Stream, bus: &Bus) {
     let Some(core) = s.core.as_ref() else { return };
@@ -500,6 +550,8 @@ pub(crate) fn take_step(step: &mut crate::core::stream::Step) -> StepEvents {
 pub(crate) fn emit(s: &mut Stream, t: StepEvents, arrived: Option<Instant>, bus: &Bus) {
     let Some(core) = s.core.as_ref() else { return };
     let ft = core.frame_time;
+    // The stream's own delay (D, or longer where its rate needs it).
+    let delay = core.pipeline().output_delay_s().unwrap_or(0.0);
     for d in &t.drawings {
         s.drawings += 1;
         bus.local.drawings_out.add(1);
@@ -534,7 +586,6 @@ pub(crate) fn emit(s: &mut Stream, t: StepEvents, arrived: Option<Instant>, bus:
             });
         }
     }
-    let delay = s.pcfg.output_delay_s.unwrap_or(0.0);
     let grid = Grid {
         fps: s.pcfg.grid_fps,
         on: 1,

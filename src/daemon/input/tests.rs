@@ -1,6 +1,7 @@
 //! The input task's unit tests: stream admission, driven with made-up arrival instants (no
 //! sockets, no clocks).
 use super::*;
+use crate::daemon::bus::OutHandle;
 use crate::daemon::config::Config;
 
 fn task(limits: &str) -> InputTask {
@@ -377,4 +378,220 @@ fn a_humanoid_vmc_stream_gets_the_humanoid_hierarchy() {
     assert_eq!(shape(&back.skeleton), shape(sk));
     // Other names: the flat skeleton, as before.
     assert!(crate::protocol::vmc::humanoid(&["root".into(), "Bone1".into()], None).is_none());
+}
+
+/// The VMC datagrams of the bundled take's frame `f` as a humanoid sender sends them
+/// (HumanBodyBones names, local positions, the root at the origin).
+fn humanoid_datagrams(
+    m: &crate::bvh::Motion,
+    rt: &crate::bvh::retarget::Retarget,
+    f: usize,
+) -> Vec<Bytes> {
+    let names: Vec<String> = std::iter::once("root".to_string())
+        .chain(rt.names().map(str::to_string))
+        .collect();
+    let mut pose = crate::core::skeleton::Pose::default();
+    m.skeleton.pose_into(m.frame(f), &mut pose);
+    let (mut pos, mut rot) = (vec![glam::Vec3::ZERO], vec![glam::Quat::IDENTITY]);
+    rt.convert(&m.skeleton, &pose, &mut pos, &mut rot);
+    let mut out = Vec::new();
+    crate::protocol::vmc::Encoder::default().encode(
+        &names,
+        &pos,
+        &rot,
+        f as f32 * m.frame_time as f32,
+        65000,
+        &mut |d| out.push(Bytes::from(d.to_vec())),
+    );
+    out
+}
+
+/// Decide on deadline: a performer who stops sending sees their last pose about D after
+/// their last frame (not after the idle timeout), every frame on its due time to within one
+/// deadline tick, none twice; after a 1 s stall the frames that come again carry on, each
+/// due D after it arrived (no burst).
+#[test]
+fn a_stopped_stream_shows_its_last_pose_d_after_its_last_frame() {
+    use crate::bvh::retarget::{BoneMap, Retarget};
+    let m = crate::core::cmu_take();
+    let rt = Retarget::new(&m.skeleton, &BoneMap::detect(&m.skeleton).unwrap()).unwrap();
+    let (tx, rx) = crossbeam_channel::bounded(1 << 16);
+    let cfg = Config::from_toml("").unwrap();
+    let out = OutHandle {
+        limited: true,
+        ..OutHandle::new(crate::daemon::bus::OutTx::Thread(tx), 16)
+    };
+    let mut t = InputTask::new(
+        cfg.inputs[0].clone(),
+        cfg.limits.clone(),
+        cfg.pipeline.load().unwrap(),
+        Bus::new(Arc::new(vec![out]), Default::default()),
+        Default::default(),
+        0,
+    );
+    let d = Duration::from_secs_f64(cfg.pipeline.delay_ms / 1000.0);
+    let ft = m.frame_time;
+    let start = Instant::now();
+    let at = |f: usize| start + Duration::from_secs_f64(f as f64 * ft);
+    let a = addr(4200);
+    // What came out: (frame, due, when it was handed over).
+    let mut got: Vec<(usize, Instant, Instant)> = Vec::new();
+    let drain = |got: &mut Vec<(usize, Instant, Instant)>, now: Instant| {
+        while let Ok(ev) = rx.try_recv() {
+            if let OutEvent::Limited { frame, due, .. } = ev {
+                got.push((frame, due.expect("live frames are due"), now));
+            }
+        }
+    };
+    let n = 240;
+    for f in 0..n {
+        for dg in humanoid_datagrams(&m, &rt, f) {
+            t.datagram(dg, a, at(f));
+        }
+        drain(&mut got, at(f));
+        t.decide_due(at(f));
+        drain(&mut got, at(f));
+    }
+    t.bus.flush();
+    assert_eq!(
+        get(&t, "frames_decided_early"),
+        0,
+        "a steady sender is never early"
+    );
+    let waiting = n - got.len();
+    assert!(
+        waiting > 5,
+        "frames wait for lookahead at the stop ({waiting})"
+    );
+    // The sender stops: the worker looks every DEADLINE_TICK.
+    let last = at(n - 1);
+    let mut now = last;
+    while now < last + d + Duration::from_millis(200) {
+        now += session::DEADLINE_TICK;
+        t.decide_due(now);
+        drain(&mut got, now);
+    }
+    let frames: Vec<usize> = got.iter().map(|g| g.0).collect();
+    assert_eq!(
+        frames,
+        (0..n).collect::<Vec<_>>(),
+        "every frame once, in order"
+    );
+    t.bus.flush();
+    assert_eq!(get(&t, "frames_decided_early") as usize, waiting);
+    // The last pose is due D after the last frame arrived, and every frame was handed
+    // over by its due time plus one tick.
+    let (_, due_last, _) = got[n - 1];
+    let lag = due_last.duration_since(last);
+    assert!(
+        lag.abs_diff(d) < Duration::from_millis(3),
+        "last pose {lag:?} after the last frame (D = {d:?})"
+    );
+    for &(f, due, handed) in &got {
+        assert!(
+            handed <= due + session::DEADLINE_TICK + Duration::from_millis(1),
+            "frame {f} handed over {:?} after it was due",
+            handed - due
+        );
+    }
+    // No gap in the output: consecutive frames are due a frame apart.
+    for w in got.windows(2) {
+        let gap = w[1].1.duration_since(w[0].1);
+        assert!(
+            gap <= Duration::from_secs_f64(ft * 1.01),
+            "gap of {gap:?} at frame {}",
+            w[1].0
+        );
+    }
+    // A 1 s stall, then the take goes on: from the frame after the last one shown, due D
+    // after each arrives, half a frame apart at least.
+    got.clear();
+    let resume = last + Duration::from_secs(1);
+    let at2 = |k: usize| resume + Duration::from_secs_f64(k as f64 * ft);
+    for k in 0..120 {
+        for dg in humanoid_datagrams(&m, &rt, n + k) {
+            t.datagram(dg, a, at2(k));
+        }
+        t.decide_due(at2(k));
+        drain(&mut got, at2(k));
+    }
+    assert!(!got.is_empty());
+    assert_eq!(
+        got[0].0, n,
+        "carries on from the frame after the last shown"
+    );
+    for w in got.windows(2) {
+        assert_eq!(w[1].0, w[0].0 + 1);
+        assert!(w[1].1.duration_since(w[0].1) >= Duration::from_secs_f64(ft / 2.0));
+    }
+    for &(f, due, _) in &got {
+        let arrived = at2(f - n);
+        assert!(
+            due >= arrived + d - Duration::from_millis(2),
+            "frame {f} due before arrival + D"
+        );
+    }
+}
+
+/// A stream whose rate needs a longer delay than D runs at its own (logged, counted), the
+/// others at D: at D = 100 ms, below every common rate's floor, a 30 fps stream runs at
+/// 233 ms and its frames are due that long after they arrive.
+#[test]
+fn a_stream_whose_rate_needs_more_than_d_runs_at_its_own_floor() {
+    use crate::bvh::retarget::{BoneMap, Retarget};
+    let m = crate::core::cmu_take();
+    let rt = Retarget::new(&m.skeleton, &BoneMap::detect(&m.skeleton).unwrap()).unwrap();
+    let cfg = Config::from_toml("[pipeline]\ndelay = \"100ms\"\n").unwrap();
+    let (tx, rx) = crossbeam_channel::bounded(1 << 16);
+    let out = OutHandle {
+        limited: true,
+        ..OutHandle::new(crate::daemon::bus::OutTx::Thread(tx), 16)
+    };
+    let mut t = InputTask::new(
+        cfg.inputs[0].clone(),
+        cfg.limits.clone(),
+        cfg.pipeline.load().unwrap(),
+        Bus::new(Arc::new(vec![out]), Default::default()),
+        Default::default(),
+        0,
+    );
+    let start = Instant::now();
+    let a = addr(4300);
+    // Every fourth frame of the 120 fps take, 1/30 s apart.
+    for k in 0..90 {
+        let at = start + Duration::from_secs_f64(k as f64 / 30.0);
+        for dg in humanoid_datagrams(&m, &rt, 4 * k) {
+            t.datagram(dg, a, at);
+        }
+    }
+    t.bus.flush();
+    assert_eq!(get(&t, "streams_delay_raised"), 1);
+    let s = &t.streams[&t.vmc_ids[&a].id];
+    let d = s
+        .core
+        .as_ref()
+        .unwrap()
+        .pipeline()
+        .output_delay_s()
+        .unwrap();
+    let floor = crate::core::pipeline::live_floor_s(1.0 / 30.0, 24.0);
+    assert!(
+        (d - floor).abs() < 1e-9 && (floor - 0.2333).abs() < 1e-3,
+        "{d} {floor}"
+    );
+    // Frames are due the stream's delay after they arrived (the first ones wait for the
+    // rate measurement), never D.
+    let mut n = 0;
+    while let Ok(ev) = rx.try_recv() {
+        if let OutEvent::Limited { frame, due, .. } = ev {
+            let arrived = start + Duration::from_secs_f64(frame as f64 / 30.0);
+            let lag = due.unwrap().saturating_duration_since(arrived);
+            assert!(
+                lag.abs_diff(Duration::from_secs_f64(floor)) < Duration::from_millis(2),
+                "frame {frame}: {lag:?}"
+            );
+            n += 1;
+        }
+    }
+    assert!(n > 50, "{n} frames out");
 }
