@@ -616,7 +616,10 @@ fn config_errors_are_reported_together() {
     // It says what each common capture rate runs at (issue 32): D, or the rate's own floor.
     let said = String::from_utf8_lossy(&ok.stdout);
     assert!(said.contains("24 fps: 250.0 ms"), "{said}");
-    assert!(said.contains("100 fps: 250.0 ms, stop lookahead 8 frames"), "{said}");
+    assert!(
+        said.contains("100 fps: 250.0 ms, stop lookahead 8 frames"),
+        "{said}"
+    );
     // Below a rate's floor: that rate runs at its floor, and says so.
     std::fs::write(&p, "[pipeline]\ndelay = \"125ms\"\n").unwrap();
     let low = assert_cmd::Command::cargo_bin("koma")

@@ -495,6 +495,31 @@ fn python_osc_performer_and_marionette_at_the_shipped_config() {
         sent.frames.len()
     );
     assert!(c.vmc_held_resends.load(Relaxed) >= 150);
+    // Decide on deadline (issue 32): the performer's last pose is shown about D after their
+    // last frame, not after the idle timeout (it was 2.19 s): the last change of pose
+    // arrives within D + 150 ms of the last input, and it is the last frame sent.
+    let last_change = frames
+        .windows(2)
+        .rev()
+        .find(|w| w[1].1 != w[0].1)
+        .map(|w| w[1].clone())
+        .unwrap();
+    let after_last = last_change.0 as f64 - end_t;
+    eprintln!(
+        "end of the take: the last change of pose arrived {:.1} ms after the last input (D = {:.0} ms)",
+        after_last / MS,
+        d * 1e3
+    );
+    assert!(
+        after_last <= d_ns + 150.0 * MS && after_last >= d_ns - 20.0 * MS,
+        "the last pose change {:.1} ms after the last input",
+        after_last / MS
+    );
+    assert_eq!(
+        &last_change.1,
+        &sent.frames.last().unwrap().2,
+        "the last pose is the last frame sent"
+    );
 
     // Pass-through in step with the bones.
     let mut blend_lat = Vec::new();
@@ -592,6 +617,92 @@ fn python_osc_performers_at_30_and_120_fps_are_recorded_at_their_rates() {
             1.0 / ft
         );
     }
+}
+
+/// Issue 32: live equals offline. Python-osc performers sending HumanBodyBones names with
+/// local positions (a 100 fps and a 30 fps real take, at once) into the shipped
+/// configuration: each stream gets the humanoid hierarchy (the shape view on), and its
+/// limited recording scores, at the stops and the extremes, within 1.15× of `koma bake
+/// --live` of its raw recording at the same D (the same core, offline).
+#[test]
+fn live_scores_equal_bake_live_for_humanoid_performers() {
+    crate::need_corpus!();
+    if !python_module("pythonosc") {
+        return;
+    }
+    use koma::offline::score::{score, ScoreOptions};
+    let dir = tempfile::tempdir().unwrap();
+    let input = udp();
+    let iport = input.local_addr().unwrap().port();
+    let rec = dir.path().join("rec");
+    let cfg = config(&format!(
+        "[limits]\nidle_timeout = \"500ms\"\n[[inputs]]\ntype = \"vmc\"\nbind = \"127.0.0.1:{iport}\"\n\
+         [[outputs]]\ntype = \"bvh\"\ndir = \"{}\"\n",
+        rec.display()
+    ));
+    let pcfg = cfg.pipeline.load().unwrap();
+    let rt = daemon_runtime();
+    let (token, daemon) = rt.block_on(start(cfg, vec![input], None));
+    let takes = [
+        ("assimp_Boxing_Toes.bvh", 100.0, 1000),
+        ("bandai_dataset-1_kick_normal_001.bvh", 30.0, 358),
+    ];
+    let players: Vec<Child> = takes
+        .iter()
+        .map(|&(file, fps, frames)| {
+            let data = dir.path().join(format!("{fps}.bin"));
+            write_capture(&data, file, 0, frames);
+            performer(iport, &data, fps, &[])
+        })
+        .collect();
+    for p in players {
+        json_of(p);
+    }
+    std::thread::sleep(Duration::from_millis(1200));
+    token.cancel();
+    rt.block_on(daemon).unwrap();
+    let files: Vec<std::path::PathBuf> = std::fs::read_dir(&rec)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    let mut checked = 0;
+    for raw_path in files
+        .iter()
+        .filter(|p| p.to_string_lossy().ends_with(".raw.bvh"))
+    {
+        let lim_path = std::path::PathBuf::from(
+            raw_path
+                .to_string_lossy()
+                .replace(".raw.bvh", ".limited.bvh"),
+        );
+        let raw = koma::bvh::read_file(raw_path).unwrap();
+        let live = koma::bvh::read_file(&lim_path).unwrap();
+        assert_eq!(live.frames(), raw.frames(), "{}", lim_path.display());
+        assert!(
+            koma::core::stops::has_shape(&raw.skeleton),
+            "a humanoid stream has the shape view"
+        );
+        let offline = crate::common::live_limited(&raw, &pcfg);
+        let sl = score(&raw, &live, &ScoreOptions::default()).unwrap();
+        let so = score(&raw, &offline, &ScoreOptions::default()).unwrap();
+        let fps = (1.0 / raw.frame_time).round();
+        eprintln!(
+            "{fps} fps: live stops {:?} extremes {:?} ({:.2} drawings/s); bake --live stops {:?} extremes {:?} ({:.2}/s)",
+            sl.ratio, sl.extremes.ratio, sl.drawings_per_second, so.ratio, so.extremes.ratio, so.drawings_per_second
+        );
+        let (l, o) = (sl.ratio.unwrap(), so.ratio.unwrap());
+        assert!(
+            l <= 1.15 * o + 0.01,
+            "{fps} fps: live stops {l:.3}, bake --live {o:.3}"
+        );
+        let (l, o) = (sl.extremes.ratio.unwrap(), so.extremes.ratio.unwrap());
+        assert!(
+            l <= 1.15 * o + 0.01,
+            "{fps} fps: live extremes {l:.3}, bake --live {o:.3}"
+        );
+        checked += 1;
+    }
+    assert_eq!(checked, 2, "{files:?}");
 }
 
 /// Two named inputs, two VMC outputs each `from` one of them, two python-osc performers and
