@@ -161,3 +161,34 @@ impl DetectArgs {
         })
     }
 }
+
+/// glTF output options (`koma bake --gltf`, `-o OUT.glb`, a batch's `--format gltf`).
+#[derive(Args, Debug, Clone)]
+pub struct GltfArgs {
+    /// Also write the limited animation as glTF 2.0 for game engines: `.glb` (binary) or
+    /// `.gltf` (JSON, the buffer embedded). `-o OUT.glb` writes the glTF alone.
+    #[arg(long, value_name = "OUT.glb")]
+    pub gltf: Option<PathBuf>,
+    /// glTF: metres per file unit (default: guessed from the figure's size — m, cm, mm,
+    /// inches or CMU units, whichever makes it closest to 1.7 m tall).
+    #[arg(long, value_name = "M", allow_negative_numbers = true)]
+    pub gltf_scale: Option<f64>,
+    /// glTF: add the source take as a second animation, "source", on LINEAR samplers (to
+    /// compare in a viewer).
+    #[arg(long)]
+    pub gltf_source: bool,
+}
+
+impl GltfArgs {
+    pub fn options(&self) -> crate::offline::gltf::GltfOptions {
+        crate::offline::gltf::GltfOptions {
+            metres_per_unit: self.gltf_scale,
+            source: self.gltf_source,
+        }
+    }
+
+    /// Whether a glTF option was given (they need a glTF output).
+    pub fn any_option(&self) -> bool {
+        self.gltf_scale.is_some() || self.gltf_source
+    }
+}

@@ -11,11 +11,19 @@ use crate::bvh;
 use crate::core::pipeline::{PartKeySource, PartsFile, PipelineConfig};
 use crate::offline::analysis::analyze_with_curves;
 use crate::offline::bake::{bake, BakeOptions, OutRate, WRITE_OPTIONS};
+use crate::offline::gltf::{self, GltfOptions};
 use crate::offline::plot::{timing_svg, TimingFigure};
+
+/// Where `koma bake` writes one take: the limited BVH, the glTF, or both.
+pub(super) struct BakeOutputs<'a> {
+    pub bvh: Option<&'a Path>,
+    pub gltf: Option<&'a Path>,
+    pub gltf_options: GltfOptions,
+}
 
 pub(super) fn cmd_bake(
     file: &Path,
-    output: &Path,
+    outputs: &BakeOutputs,
     out_fps: &str,
     report: Option<&Path>,
     html: Option<&Path>,
@@ -35,11 +43,17 @@ pub(super) fn cmd_bake(
             out,
         },
     )?;
-    bvh::write_file(output, &b.motion, WRITE_OPTIONS)?;
+    if let Some(output) = outputs.bvh {
+        bvh::write_file(output, &b.motion, WRITE_OPTIONS)?;
+    }
     let name = file
         .file_name()
         .map(|f| f.to_string_lossy().to_string())
         .unwrap_or_default();
+    let gltf = outputs
+        .gltf
+        .map(|g| gltf::write_file(g, &m, &b, &name, &outputs.gltf_options).map(|s| (g, s)))
+        .transpose()?;
     let r = b.report(&m, &name);
     if let Some(h) = html {
         // The stream's name as `koma replay` gives it: the file's stem.
@@ -63,9 +77,19 @@ pub(super) fn cmd_bake(
         let mut v = serde_json::to_value(&r)?;
         if let Some(o) = v.as_object_mut() {
             o.remove("drawings");
-            o.insert("output".into(), output.display().to_string().into());
+            o.insert(
+                "output".into(),
+                outputs.bvh.map(|p| p.display().to_string()).into(),
+            );
             o.insert("output_frames".into(), b.motion.frames().into());
             o.insert("output_frame_time".into(), b.motion.frame_time.into());
+            if let Some((g, s)) = &gltf {
+                let mut v = serde_json::to_value(s)?;
+                if let Some(o) = v.as_object_mut() {
+                    o.insert("path".into(), g.display().to_string().into());
+                }
+                o.insert("gltf".into(), v);
+            }
             o.insert(
                 "report".into(),
                 report.map(|p| p.display().to_string()).into(),
@@ -127,13 +151,39 @@ pub(super) fn cmd_bake(
             .with_context(|| format!("writing {}", rp.display()))?;
         println!("wrote {}", rp.display());
     }
-    println!(
-        "wrote {} ({} frames at {:.3} s)",
-        output.display(),
-        b.motion.frames(),
-        b.motion.frame_time
-    );
+    if let Some(output) = outputs.bvh {
+        println!(
+            "wrote {} ({} frames at {:.3} s)",
+            output.display(),
+            b.motion.frames(),
+            b.motion.frame_time
+        );
+    }
+    if let Some((g, s)) = gltf {
+        println!("wrote {} ({})", g.display(), gltf_line(&s));
+    }
     Ok(())
+}
+
+/// What a written glTF holds, in one line.
+pub(super) fn gltf_line(s: &gltf::GltfSummary) -> String {
+    format!(
+        "glTF 2.0, {} bytes: {} joints, {} drawings as {} STEP key times over {} channels{}; \
+         scaled as {} ({} m per file unit: the figure is {:.2} m tall; --gltf-scale to change)",
+        s.bytes,
+        s.joints,
+        s.drawings,
+        s.key_times,
+        s.channels,
+        if s.source_animation {
+            ", and the source as a LINEAR animation"
+        } else {
+            ""
+        },
+        s.units.unit,
+        s.units.metres_per_unit,
+        s.units.figure_m()
+    )
 }
 
 /// `--out-fps`: `source`, `grid` or a positive number.

@@ -17,7 +17,8 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use super::bake::out_rate;
 use crate::core::pipeline::PipelineConfig;
 use crate::offline::bake::BakeOptions;
-use crate::offline::batch::{self, BatchOptions, Status, Summary, TakeRow};
+use crate::offline::batch::{self, BatchOptions, Format, Status, Summary, TakeRow};
+use crate::offline::gltf::GltfOptions;
 
 /// `koma bake`'s batch options.
 #[derive(Args, Debug, Clone)]
@@ -29,6 +30,10 @@ pub struct BatchArgs {
     /// to resume an interrupted batch.
     #[arg(long)]
     pub skip_existing: bool,
+    /// Batch: what each take is written as — `bvh` (`take.limited.bvh`), `gltf`
+    /// (`take.limited.glb`, glTF 2.0 for game engines) or `both`.
+    #[arg(long, value_enum, default_value_t = Format::Bvh)]
+    pub format: Format,
 }
 
 /// Whether `koma bake` was asked for a batch: several inputs, a folder or a pattern as the
@@ -51,8 +56,11 @@ pub(super) fn single_report(
     report: Option<Option<PathBuf>>,
     args: &BatchArgs,
 ) -> Result<Option<PathBuf>> {
-    if args.jobs.is_some() || args.skip_existing {
-        bail!("--jobs and --skip-existing are for a batch (several inputs, a folder, or -o DIR/)");
+    if args.jobs.is_some() || args.skip_existing || args.format != Format::Bvh {
+        bail!(
+            "--jobs, --skip-existing and --format are for a batch (several inputs, a folder, or -o DIR/); \
+             one take is written as glTF with -o OUT.glb or --gltf OUT.glb"
+        );
     }
     report
         .map(|r| r.context("--report: expected a path (a batch writes one per take)"))
@@ -196,6 +204,7 @@ pub(super) fn cmd_batch(
     json: bool,
     cfg: &PipelineConfig,
     args: &BatchArgs,
+    gltf: &GltfOptions,
 ) -> Result<()> {
     let Some(out_dir) = out_dir else {
         bail!("a batch (several inputs, a folder or a pattern) needs -o OUTDIR");
@@ -212,7 +221,12 @@ pub(super) fn cmd_batch(
         Some(j) => j,
         None => std::thread::available_parallelism().map_or(1, |n| n.get()),
     };
+    if args.format == Format::Bvh && *gltf != GltfOptions::default() {
+        bail!("--gltf-scale and --gltf-source shape glTF outputs: add --format gltf or both");
+    }
     let opts = BatchOptions {
+        format: args.format,
+        gltf: gltf.clone(),
         bake: BakeOptions {
             pipeline: cfg.clone(),
             out: out_rate(out_fps, cfg)?,
@@ -223,7 +237,10 @@ pub(super) fn cmd_batch(
     };
     std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
     let takes = match batch::collect(inputs, out_dir) {
-        Ok(t) => t,
+        Ok(t) => t
+            .into_iter()
+            .map(|t| t.for_format(opts.format))
+            .collect::<Vec<_>>(),
         Err(errors) => {
             for e in &errors {
                 eprintln!("koma: {e}");

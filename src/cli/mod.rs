@@ -28,8 +28,9 @@ mod bake;
 mod batch;
 mod live;
 
+use crate::offline::gltf::Container;
 pub use analyze::keys_json;
-use args::{DetectArgs, TimingArgs, View};
+use args::{DetectArgs, GltfArgs, TimingArgs, View};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -151,8 +152,8 @@ pub enum Command {
         /// A BVH file; for a batch, files, folders (every `*.bvh` under them) or patterns.
         #[arg(required = true)]
         inputs: Vec<PathBuf>,
-        /// Output BVH path; default beside the input: `take.limited.bvh` (a batch: the output
-        /// folder, required).
+        /// Output path; default beside the input: `take.limited.bvh`. A `.glb` or `.gltf`
+        /// path writes glTF 2.0 instead of BVH (a batch: the output folder, required).
         #[arg(short, long)]
         output: Option<PathBuf>,
         /// Output frame rate: `source` (same rate and frame count, held poses repeated) or a
@@ -179,6 +180,8 @@ pub enum Command {
         /// timing chart, to scrub through in a browser.
         #[arg(long, value_name = "PAGE.html")]
         html: Option<PathBuf>,
+        #[command(flatten)]
+        gltf: GltfArgs,
         #[command(flatten)]
         timing: TimingArgs,
         #[command(flatten)]
@@ -350,6 +353,7 @@ pub fn run(cli: Cli) -> Result<()> {
             live,
             html,
             batch: b,
+            gltf,
             timing,
             detect,
         } => {
@@ -374,6 +378,12 @@ pub fn run(cli: Cli) -> Result<()> {
                 if html.is_some() {
                     anyhow::bail!("--html: one take at a time (a batch writes no pages)");
                 }
+                if let Some(g) = &gltf.gltf {
+                    anyhow::bail!(
+                        "--gltf {}: one take at a time (a batch writes glTF with --format gltf or both)",
+                        g.display()
+                    );
+                }
                 return batch::cmd_batch(
                     &inputs,
                     output.as_deref(),
@@ -382,19 +392,44 @@ pub fn run(cli: Cli) -> Result<()> {
                     json,
                     &cfg,
                     &b,
+                    &gltf.options(),
                 );
             }
             let report = batch::single_report(report, &b)?;
             let file = &inputs[0];
             let output = output.unwrap_or_else(|| beside(file, "limited.bvh"));
+            // `-o OUT.glb` (or `.gltf`) is the glTF alone; `--gltf` is one beside the BVH.
+            let (bvh_out, gltf_out) = if Container::of_path(&output).is_some() {
+                if let Some(g) = &gltf.gltf {
+                    anyhow::bail!(
+                        "-o {} is a glTF already; --gltf {} is for a glTF beside a BVH output",
+                        output.display(),
+                        g.display()
+                    );
+                }
+                (None, Some(output))
+            } else {
+                (Some(output), gltf.gltf.clone())
+            };
+            if gltf_out.is_none() && gltf.any_option() {
+                anyhow::bail!(
+                    "--gltf-scale and --gltf-source shape a glTF output: add --gltf OUT.glb or -o OUT.glb"
+                );
+            }
             let inputs = [
                 Some(file.as_path()),
                 timing.timing.as_deref(),
                 timing.parts.as_deref(),
             ];
-            refuse_overwriting(&output, &inputs)?;
+            for o in bvh_out.iter().chain(&gltf_out) {
+                refuse_overwriting(o, &inputs)?;
+            }
             refuse_colliding(&[
-                ("-o", Some(output.as_path())),
+                ("-o", bvh_out.as_deref()),
+                (
+                    if bvh_out.is_some() { "--gltf" } else { "-o" },
+                    gltf_out.as_deref(),
+                ),
                 ("--report", report.as_deref()),
                 ("--html", html.as_deref()),
             ])?;
@@ -406,7 +441,11 @@ pub fn run(cli: Cli) -> Result<()> {
             }
             bake::cmd_bake(
                 file,
-                &output,
+                &bake::BakeOutputs {
+                    bvh: bvh_out.as_deref(),
+                    gltf: gltf_out.as_deref(),
+                    gltf_options: gltf.options(),
+                },
                 &out_fps,
                 report.as_deref(),
                 html.as_deref(),

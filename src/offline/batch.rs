@@ -38,8 +38,31 @@ use crate::offline::score::{score, Score};
 
 /// What a take's output is named: `take.bvh` → `take.limited.bvh`.
 pub const OUTPUT_SUFFIX: &str = ".limited.bvh";
+/// What a take's glTF output is named: `take.bvh` → `take.limited.glb`.
+pub const GLTF_SUFFIX: &str = ".limited.glb";
 /// What a take's report is named: `take.bvh` → `take.report.json`.
 pub const REPORT_SUFFIX: &str = ".report.json";
+
+/// What each take is written as.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Format {
+    /// `take.limited.bvh`.
+    Bvh,
+    /// `take.limited.glb` (glTF 2.0, see [`crate::offline::gltf`]).
+    Gltf,
+    /// Both, the glTF written first (the BVH, last, marks the take done).
+    Both,
+}
+
+impl Format {
+    fn bvh(self) -> bool {
+        self != Format::Gltf
+    }
+    fn gltf(self) -> bool {
+        self != Format::Bvh
+    }
+}
 
 /// One take of the batch: where it is read and where it goes.
 #[derive(Debug, Clone, PartialEq)]
@@ -52,15 +75,49 @@ pub struct Take {
 }
 
 impl Take {
-    /// The report's path relative to the output folder.
-    pub fn report(&self) -> PathBuf {
+    /// The output's name without koma's suffix (`take.limited.bvh`, `take.limited.glb` → `take`).
+    fn stem(&self) -> String {
         let name = self
             .output
             .file_name()
             .unwrap_or_default()
-            .to_string_lossy();
-        let stem = name.strip_suffix(OUTPUT_SUFFIX).unwrap_or(&name);
-        self.output.with_file_name(format!("{stem}{REPORT_SUFFIX}"))
+            .to_string_lossy()
+            .to_string();
+        [OUTPUT_SUFFIX, GLTF_SUFFIX]
+            .iter()
+            .find_map(|s| name.strip_suffix(s))
+            .unwrap_or(&name)
+            .to_string()
+    }
+
+    /// The report's path relative to the output folder.
+    pub fn report(&self) -> PathBuf {
+        self.output
+            .with_file_name(format!("{}{REPORT_SUFFIX}", self.stem()))
+    }
+
+    /// The BVH output's path relative to the output folder.
+    pub fn bvh_output(&self) -> PathBuf {
+        self.output
+            .with_file_name(format!("{}{OUTPUT_SUFFIX}", self.stem()))
+    }
+
+    /// The glTF output's path relative to the output folder.
+    pub fn gltf_output(&self) -> PathBuf {
+        self.output
+            .with_file_name(format!("{}{GLTF_SUFFIX}", self.stem()))
+    }
+
+    /// This take with its output named for `format` (the glTF when that is all it writes).
+    pub fn for_format(self, format: Format) -> Take {
+        if format == Format::Gltf {
+            Take {
+                output: self.gltf_output(),
+                ..self
+            }
+        } else {
+            self
+        }
     }
 }
 
@@ -213,6 +270,10 @@ pub struct BatchOptions {
     pub skip_existing: bool,
     /// Write each take's report beside its output.
     pub reports: bool,
+    /// BVH, glTF or both.
+    pub format: Format,
+    /// How the glTF outputs are made.
+    pub gltf: crate::offline::gltf::GltfOptions,
 }
 
 /// What happened to a take.
@@ -358,9 +419,10 @@ fn bake_take(take: &Take, out_dir: &Path, opts: &BatchOptions, row: &mut TakeRow
     );
     let mut bytes = Vec::new();
     bvh::write(&mut bytes, &b.motion, WRITE_OPTIONS)?;
-    // Rated as `koma score` rates the file: the written bytes, read back.
+    // Rated as `koma score` rates the file: the written bytes, read back (the glTF holds
+    // the same drawings).
     let scored = if b.motion.frames() == m.frames() {
-        let written = bvh::parse_bytes(&bytes, &take.output.display().to_string())?;
+        let written = bvh::parse_bytes(&bytes, &take.bvh_output().display().to_string())?;
         Some(score(&m, &written, &b.score_options())?)
     } else {
         None
@@ -377,9 +439,17 @@ fn bake_take(take: &Take, out_dir: &Path, opts: &BatchOptions, row: &mut TakeRow
             serde_json::to_string_pretty(&r)?.as_bytes(),
         )?;
     }
+    if opts.format.gltf() {
+        let name = take.input.display().to_string();
+        let (root, bin, _) = crate::offline::gltf::build(&m, &b, &name, &opts.gltf)?;
+        let glb = crate::offline::gltf::encode(&root, &bin, crate::offline::gltf::Container::Glb)?;
+        write_atomic(&out_dir.join(take.gltf_output()), &glb)?;
+    }
     drop(b);
     drop(m);
-    write_atomic(&out_dir.join(&take.output), &bytes)?;
+    if opts.format.bvh() {
+        write_atomic(&out_dir.join(take.bvh_output()), &bytes)?;
+    }
     if let Some(s) = scored {
         row.scored(s);
     }
@@ -387,7 +457,9 @@ fn bake_take(take: &Take, out_dir: &Path, opts: &BatchOptions, row: &mut TakeRow
 }
 
 fn is_done(take: &Take, out_dir: &Path, opts: &BatchOptions) -> bool {
-    out_dir.join(&take.output).is_file() && (!opts.reports || out_dir.join(take.report()).is_file())
+    (!opts.format.bvh() || out_dir.join(take.bvh_output()).is_file())
+        && (!opts.format.gltf() || out_dir.join(take.gltf_output()).is_file())
+        && (!opts.reports || out_dir.join(take.report()).is_file())
 }
 
 /// Does one take: skipped, baked, or failed with its error (a panic included).

@@ -372,6 +372,8 @@ fn a_stopped_batch_finishes_the_take_in_progress_and_lists_the_rest_as_not_start
         jobs: 1,
         skip_existing: false,
         reports: false,
+        format: batch::Format::Bvh,
+        gltf: Default::default(),
     };
     // Stopped (as by Ctrl-C) while the first take is in progress.
     let stop = AtomicBool::new(false);
