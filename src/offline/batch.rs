@@ -440,8 +440,14 @@ fn bake_take(take: &Take, out_dir: &Path, opts: &BatchOptions, row: &mut TakeRow
         )?;
     }
     if opts.format.gltf() {
-        let name = take.input.display().to_string();
-        let (root, bin, _) = crate::offline::gltf::build(&m, &b, &name, &opts.gltf)?;
+        // Named as `koma bake FILE -o OUT.glb` names it, so the bytes are the same.
+        let name = take
+            .input
+            .file_name()
+            .map(|f| f.to_string_lossy().to_string())
+            .unwrap_or_default();
+        let (root, bin, _) = crate::offline::gltf::build(&m, &b, &name, &opts.gltf)
+            .with_context(|| format!("{}: the glTF", take.input.display()))?;
         let glb = crate::offline::gltf::encode(&root, &bin, crate::offline::gltf::Container::Glb)?;
         write_atomic(&out_dir.join(take.gltf_output()), &glb)?;
     }

@@ -12,6 +12,7 @@ mod expected;
 mod extremes;
 mod faults;
 mod firstday;
+mod gltf;
 mod hostile;
 mod interop;
 mod lanes;
