@@ -195,18 +195,24 @@ async fn stop_signal() {
     let _ = tokio::signal::ctrl_c().await;
 }
 
+/// Where and how a batch writes: `-o OUTDIR`, `--out-fps` (the BVH's) and the glTF options.
+pub(super) struct BatchOutputs<'a> {
+    pub out_dir: Option<&'a Path>,
+    pub out_fps: &'a str,
+    pub gltf: GltfOptions,
+}
+
 /// `koma bake INPUT… -o OUTDIR`; `--json` prints the summary as JSON instead of the table.
 pub(super) fn cmd_batch(
     inputs: &[PathBuf],
-    out_dir: Option<&Path>,
-    out_fps: &str,
+    outputs: &BatchOutputs,
     report: Option<Option<PathBuf>>,
     json: bool,
     cfg: &PipelineConfig,
     args: &BatchArgs,
-    gltf: &GltfOptions,
 ) -> Result<()> {
-    let Some(out_dir) = out_dir else {
+    let (out_fps, gltf) = (outputs.out_fps, &outputs.gltf);
+    let Some(out_dir) = outputs.out_dir else {
         bail!("a batch (several inputs, a folder or a pattern) needs -o OUTDIR");
     };
     if let Some(Some(p)) = &report {

@@ -386,13 +386,15 @@ pub fn run(cli: Cli) -> Result<()> {
                 }
                 return batch::cmd_batch(
                     &inputs,
-                    output.as_deref(),
-                    &out_fps,
+                    &batch::BatchOutputs {
+                        out_dir: output.as_deref(),
+                        out_fps: &out_fps,
+                        gltf: gltf.options(),
+                    },
                     report,
                     json,
                     &cfg,
                     &b,
-                    &gltf.options(),
                 );
             }
             let report = batch::single_report(report, &b)?;

@@ -13,6 +13,7 @@ mod extremes;
 mod faults;
 mod firstday;
 mod gltf;
+mod gltf_tools;
 mod hostile;
 mod interop;
 mod lanes;
