@@ -473,6 +473,33 @@ fn units_become_metres_and_the_axes_stay_right_handed_y_up() {
     assert_eq!(read(&bytes).translation[1], [0.0, 0.05, 0.0]);
 }
 
+/// Bandai's layout: a static root node, hips that walk 3 m away from it.
+#[test]
+fn a_static_root_above_travelling_hips_is_not_part_of_the_figure_nor_a_bone() {
+    let text = FIGURE_CM
+        .replace(
+            "ROOT Hips\n{\n  OFFSET 0 0 0\n  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n",
+            "ROOT Base\n{\n  OFFSET 0 0 0\n  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n  JOINT Hips\n  {\n  OFFSET 0 0 0\n  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n",
+        )
+        .replace("MOTION", "}\nMOTION")
+        .replace("\n0 90 0 ", "\n0 0 0 0 0 0 300 90 0 ")
+        .replace("\n100 90 0 ", "\n0 0 0 0 0 0 0 90 0 ");
+    let m = bvh::parse(&text, "based.bvh").unwrap();
+    assert_eq!(m.skeleton.joints.len(), 4);
+    assert!((gltf::figure_units(&m) - 170.0).abs() < 1e-9);
+    let (_, bytes, s) = bake_gltf(
+        &m,
+        &PipelineConfig::default(),
+        &GltfOptions::default(),
+        Container::Glb,
+    );
+    assert_eq!(s.units.unit, "cm");
+    let g = ::gltf::Gltf::from_slice(&bytes).unwrap();
+    let mesh = g.meshes().next().unwrap().primitives().next().unwrap();
+    // The spine, the leg and the two End Sites; none from the base to the hips.
+    assert_eq!(mesh.indices().unwrap().count(), 4 * 24);
+}
+
 #[test]
 fn the_source_animation_is_linear_with_a_key_per_frame_and_gltf_embeds_its_buffer() {
     let m = load("cmu_131_01.bvh");

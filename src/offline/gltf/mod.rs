@@ -14,6 +14,8 @@
 //!   only scales. The scale is `--gltf-scale` (metres per file unit) when given, else
 //!   [`Units::guess`]: of metres, centimetres, millimetres, inches and the CMU unit
 //!   (1/0.45 inch), the one that makes the figure closest to 1.7 m tall.
+//!   The figure is the first joint whose position channels carry it away (and what hangs
+//!   from it): a static root node above the hips is not part of it.
 //! - The bind pose is the BVH rest pose (offsets, no rotation), except that a joint whose
 //!   position channels replace its offset rests where its first frame puts it (its offset
 //!   is never shown; Bandai's are metres away from the motion).
@@ -419,10 +421,60 @@ pub fn figure_size(points: impl Iterator<Item = DVec3>) -> f64 {
     }
 }
 
-/// The figure's size in file units, as [`Units`] measures it.
+/// How far each joint's local translation strays from its bind translation over the take
+/// (file units; 0 for a joint without position channels).
+fn travel(m: &Motion, local: &[DVec3]) -> Vec<f64> {
+    let sk = &m.skeleton;
+    let mut far = vec![0.0f64; local.len()];
+    let moving: Vec<usize> = (0..local.len())
+        .filter(|&j| sk.joints[j].has_position())
+        .collect();
+    if moving.is_empty() {
+        return far;
+    }
+    let mut pose = crate::core::skeleton::Pose::default();
+    for f in 0..m.frames() {
+        sk.pose_into(m.frame(f), &mut pose);
+        for &j in &moving {
+            far[j] = far[j].max((pose.translations[j] - local[j]).length());
+        }
+    }
+    far
+}
+
+/// Whether joint `j`'s position channels move it more than a tenth of its bind offset: no
+/// rigid bone from its parent can follow it (Bandai's hips travel away from a static
+/// `joint_Root`; a CMU root travels with no parent at all).
+fn travels(j: usize, local: &[DVec3], far: &[f64]) -> bool {
+    far[j] > 0.1 * local[j].length()
+}
+
+/// The points the figure's size is measured on: the first travelling joint and what hangs
+/// from it (the whole skeleton when none travels), joints and End Sites.
+fn figure_points(m: &Motion, local: &[DVec3], far: &[f64]) -> Vec<usize> {
+    let sk = &m.skeleton;
+    let Some(body) = (0..local.len()).find(|&j| travels(j, local, far)) else {
+        return (0..local.len()).collect();
+    };
+    let mut inside = vec![false; local.len()];
+    for (j, joint) in sk.joints.iter().enumerate() {
+        inside[j] = j == body || joint.parent.is_some_and(|p| inside[p]);
+    }
+    (0..local.len()).filter(|&j| inside[j]).collect()
+}
+
+/// The figure's size in file units, as [`Units`] measures it: the largest side of the bind
+/// pose's box around [`figure_points`].
 pub fn figure_units(m: &Motion) -> f64 {
-    let (world, ends) = bind_world(m, &bind_translations(m));
-    figure_size(world.iter().copied().chain(ends.iter().map(|e| e.1)))
+    let local = bind_translations(m);
+    let far = travel(m, &local);
+    let (world, ends) = bind_world(m, &local);
+    let body = figure_points(m, &local, &far);
+    figure_size(
+        body.iter()
+            .map(|&j| world[j])
+            .chain(ends.iter().filter(|e| body.contains(&e.0)).map(|e| e.1)),
+    )
 }
 
 /// The binary buffer as it is filled, and the views and accessors into it.
@@ -589,11 +641,9 @@ pub fn build(
         bail!("the motion has no joints or no frames: nothing to write");
     }
     let local = bind_translations(m);
+    let far = travel(m, &local);
     let (world, ends) = bind_world(m, &local);
-    let units = Units::choose(
-        figure_size(world.iter().copied().chain(ends.iter().map(|e| e.1))),
-        opts.metres_per_unit,
-    )?;
+    let units = Units::choose(figure_units(m), opts.metres_per_unit)?;
     let s = units.metres_per_unit;
     let mut root = json::Root::default();
     let n = sk.joints.len();
@@ -616,7 +666,13 @@ pub fn build(
     for p in world_m.iter().chain(ends_m.iter().map(|e| &e.1)) {
         metres(*p, 1.0, "(bind pose)")?;
     }
-    let parents: Vec<Option<usize>> = sk.joints.iter().map(|j| j.parent).collect();
+    // A joint that travels gets no bone from its parent (it could not follow).
+    let parents: Vec<Option<usize>> = sk
+        .joints
+        .iter()
+        .enumerate()
+        .map(|(j, joint)| joint.parent.filter(|_| !travels(j, &local, &far)))
+        .collect();
     let bones = mesh::bone_mesh(&world_m, &parents, &ends_m);
 
     let limited = limited_tracks(m, b, &units)?;
