@@ -464,7 +464,7 @@ fn figure_points(m: &Motion, local: &[DVec3], far: &[f64]) -> Vec<usize> {
 }
 
 /// The figure's size in file units, as [`Units`] measures it: the largest side of the bind
-/// pose's box around [`figure_points`].
+/// pose's box around the first travelling joint and what hangs from it (joints and End Sites).
 pub fn figure_units(m: &Motion) -> f64 {
     let local = bind_translations(m);
     let far = travel(m, &local);
