@@ -12,6 +12,8 @@ mod expected;
 mod extremes;
 mod faults;
 mod firstday;
+mod gltf;
+mod gltf_tools;
 mod hostile;
 mod interop;
 mod lanes;
