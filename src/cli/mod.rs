@@ -46,6 +46,7 @@ pub struct Cli {
 #[derive(Subcommand, Debug)]
 pub enum Command {
     /// Key frames (genga) and wall frames of every joint of a BVH file.
+    #[command(display_order = 8)]
     Keys {
         file: PathBuf,
         #[command(flatten)]
@@ -58,6 +59,7 @@ pub enum Command {
         json: bool,
     },
     /// The paper's Table 1 for any file: key counts over filter windows and lookaheads.
+    #[command(display_order = 10)]
     Sweep {
         file: PathBuf,
         /// Filter windows to try (frames or durations).
@@ -73,6 +75,7 @@ pub enum Command {
     },
     /// An SVG figure of one joint: raw and filtered speed, key and wall frames; with
     /// `--view timing`, the baked drawings and a timing-chart strip.
+    #[command(display_order = 9)]
     Plot {
         file: PathBuf,
         /// The joint to plot.
@@ -97,6 +100,7 @@ pub enum Command {
         detect: DetectArgs,
     },
     /// The whole live path on a bundled capture: daemon in-process, replay, results in ./koma-demo/.
+    #[command(display_order = 3)]
     Demo {
         /// Where to leave the results.
         #[arg(long, default_value = "koma-demo")]
@@ -106,6 +110,7 @@ pub enum Command {
         speed: f64,
     },
     /// Runs the live daemon: OSC/UDP in (VMC, koma), limited animation out.
+    #[command(display_order = 4)]
     Run {
         /// Configuration file; default: the shipped config/koma.toml.
         #[arg(long)]
@@ -113,6 +118,7 @@ pub enum Command {
     },
     /// Prints what arrives on a UDP port: VMC frames per second, bones per frame and bytes per
     /// second for each sender (a VMC monitor).
+    #[command(display_order = 7)]
     Monitor {
         /// Where to listen (a VMC receiver's usual port).
         #[arg(long, default_value = settings::ports::VMC_RECEIVER)]
@@ -122,11 +128,14 @@ pub enum Command {
         seconds: Option<f64>,
     },
     /// Checks a daemon configuration and reports every error at once.
+    #[command(display_order = 5)]
     CheckConfig { file: PathBuf },
     /// Sends a BVH file as a paced live stream (koma's own messages or VMC).
+    #[command(display_order = 6)]
     Replay(ReplayArgs),
     /// Rates a limited animation against its source and against naive stepping: the error
     /// at the body's stops (both views, 50–200 ms scales), drawings/s and mean error.
+    #[command(display_order = 2)]
     Score {
         /// The source capture.
         source: PathBuf,
@@ -148,6 +157,7 @@ pub enum Command {
     /// Bakes a capture into limited animation: held drawings on a twos/threes grid, every
     /// key pose exact, inbetweens eased toward the keys. Several inputs, a folder, a pattern
     /// or an output folder (existing, or ending in `/`) make a batch (docs/offline.md: "A whole library").
+    #[command(display_order = 1)]
     Bake {
         /// A BVH file; for a batch, files, folders (every `*.bvh` under them) or patterns.
         #[arg(required = true)]

@@ -42,7 +42,7 @@ pub const DECISION_LEAD_FRAMES: f64 = 2.0;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum PartKeySource {
-    /// The part's stops (see [`crate::core::stops`]): prominent minima of how fast the part moves,
+    /// The part's stops (the stop finder, `core::stops`): prominent minima of how fast the part moves,
     /// in both views, at every scale from 50 to 200 ms, each keyed at its own frame.
     #[default]
     Stops,

@@ -49,7 +49,7 @@ pub const REPORT_SUFFIX: &str = ".report.json";
 pub enum Format {
     /// `take.limited.bvh`.
     Bvh,
-    /// `take.limited.glb` (glTF 2.0, see [`crate::offline::gltf`]).
+    /// `take.limited.glb` (glTF 2.0: a skinned skeleton, one `STEP` keyframe per drawing).
     Gltf,
     /// Both, the glTF written first (the BVH, last, marks the take done).
     Both,

@@ -207,3 +207,35 @@ fn demo_runs_from_any_folder_and_leaves_its_results() {
     let rate = report["drawings_per_second"].as_f64().unwrap();
     assert!((5.0..13.0).contains(&rate), "{rate}");
 }
+
+/// Issue 34 (first-day frictions): the help reads as help — no rustdoc link markup
+/// (`` [`crate::…`] ``) in any command's help, and the main job, `bake`, listed first.
+#[test]
+fn help_has_no_rustdoc_markup_and_lists_bake_first() {
+    let help = |args: &[&str]| {
+        let out = assert_cmd::Command::cargo_bin("koma")
+            .unwrap()
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{args:?}");
+        String::from_utf8(out.stdout).unwrap()
+    };
+    let top = help(&["--help"]);
+    let commands: Vec<&str> = top
+        .lines()
+        .skip_while(|l| !l.starts_with("Commands:"))
+        .skip(1)
+        .take_while(|l| l.starts_with("  "))
+        .filter_map(|l| l.split_whitespace().next())
+        .collect();
+    assert_eq!(commands.first(), Some(&"bake"), "{top}");
+    assert!(commands.len() >= 10, "{commands:?}");
+    for c in commands.iter().filter(|c| **c != "help") {
+        let h = help(&["help", c]);
+        assert!(
+            !h.contains("[`") && !h.contains("`]") && !h.contains("crate::"),
+            "koma help {c} has rustdoc markup:\n{h}"
+        );
+    }
+}
