@@ -850,6 +850,22 @@ mod tests {
         );
     }
 
+    /// A misspelt key is named with the key it was probably meant to be.
+    #[test]
+    fn an_unknown_key_near_a_known_one_says_did_you_mean() {
+        let e = Config::from_toml("[pipeline]\ndelya = \"300ms\"\n[limits]\nmax_stream = 4\n")
+            .unwrap_err();
+        let all = e.0.join("\n");
+        assert!(
+            all.contains("pipeline.delya: unknown key (did you mean `delay`?"),
+            "{all}"
+        );
+        assert!(
+            all.contains("limits.max_stream: unknown key (did you mean `max_streams`?"),
+            "{all}"
+        );
+    }
+
     #[test]
     fn errors_are_collected_and_named() {
         let e = Config::from_toml(
@@ -868,7 +884,10 @@ mod tests {
         .unwrap_err();
         let all = e.0.join("\n");
         assert!(all.contains("bogus: unknown key"), "{all}");
-        assert!(all.contains("pipeline.colour: unknown key"), "{all}");
+        assert!(
+            all.contains("pipeline.colour: unknown key (expected"),
+            "{all}"
+        );
         assert!(
             all.contains("outputs[1].target: not a socket address: \"localhost:abc\""),
             "{all}"

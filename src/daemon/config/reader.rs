@@ -30,9 +30,16 @@ impl Ctx {
     pub(crate) fn known(&mut self, t: &Table, path: &str, keys: &[&str]) {
         for k in t.keys() {
             if !keys.contains(&k.as_str()) {
+                // The nearest known key, if it is near (a typo or a neighbouring spelling).
+                let near = keys
+                    .iter()
+                    .map(|&c| (strsim::jaro_winkler(k, c), c))
+                    .filter(|(sim, _)| *sim >= 0.8)
+                    .max_by(|a, b| a.0.total_cmp(&b.0))
+                    .map_or(String::new(), |(_, c)| format!("did you mean `{c}`? "));
                 self.err(
                     &join(path, k),
-                    format!("unknown key (expected one of: {})", keys.join(", ")),
+                    format!("unknown key ({near}expected one of: {})", keys.join(", ")),
                 );
             }
         }
