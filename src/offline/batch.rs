@@ -706,11 +706,31 @@ impl Summary {
                 )),
             }
         }
-        let warned = self.rows.iter().filter(|r| !r.warnings.is_empty()).count();
-        if warned > 0 {
+        // Each take read with warnings, named with its first warning (all of them are in
+        // summary.json and summary.csv).
+        let warned: Vec<_> = self
+            .rows
+            .iter()
+            .filter(|r| !r.warnings.is_empty())
+            .collect();
+        if !warned.is_empty() {
             s.push_str(&format!(
-                "{warned} take(s) read with warnings (summary.json, summary.csv)\n"
+                "{} take(s) read with warnings (all in summary.json, summary.csv):\n",
+                warned.len()
             ));
+            for r in warned {
+                let more = r.warnings.len() - 1;
+                s.push_str(&format!(
+                    "  {}: {}{}\n",
+                    r.input,
+                    r.warnings[0],
+                    if more > 0 {
+                        format!(" (and {more} more)")
+                    } else {
+                        String::new()
+                    }
+                ));
+            }
         }
         s.push_str(
             "ratio: error at the source's stops against naive stepping's (naive = 1, exact = 0), \

@@ -106,6 +106,13 @@ fn a_malformed_take_is_reported_and_skipped_and_the_others_are_baked() {
             .contains("header says Frames"),
         "the reader's warnings are kept: {boxing}"
     );
+    // And the take is named where they are counted (it was "1 take(s) read with warnings").
+    let said = format!("{}{stderr}", String::from_utf8_lossy(&run.stdout));
+    let line = said
+        .lines()
+        .find(|l| l.contains("assimp_Boxing_Toes.bvh: "))
+        .unwrap_or_else(|| panic!("the take with warnings is not named: {said}"));
+    assert!(line.contains("header says Frames"), "{line}");
     assert!(files_ending(&out, ".tmp").is_empty(), "no temporary left");
     let csv = std::fs::read_to_string(out.join("summary.csv")).unwrap();
     assert_eq!(csv.lines().count(), n + 2, "a header and a line per take");
