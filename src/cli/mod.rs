@@ -181,8 +181,8 @@ pub enum Command {
         #[arg(long)]
         json: bool,
         /// Bake as the live daemon does: the causal filter (unless --filter butter) and the
-        /// output delay D (default the daemon's, 250ms), so the result is what `koma run`
-        /// records.
+        /// output delay D (default the daemon's, 250ms; a take whose rate needs more runs at
+        /// its rate's floor, as a live stream does), so the result is what `koma run` records.
         #[arg(long, num_args = 0..=1, value_name = "D")]
         live: Option<Option<Span>>,
         /// Also write a self-contained previs page here (one HTML file, no network): the

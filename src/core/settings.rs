@@ -41,7 +41,8 @@ pub const RISE_FRAC_RANGE: RangeInclusive<f64> = 0.0..=1.0;
 /// and histories are sized in frames, so this bounds them.
 pub const FRAME_TIME_RANGE_S: RangeInclusive<f64> = 1e-4..=1.0;
 
-/// The live output delay D.
+/// The live output delay D (a stream whose capture rate needs more runs at its own floor,
+/// [`crate::core::pipeline::live_floor_s`]: 194–250 ms at the common rates).
 pub const OUTPUT_DELAY_MS: f64 = 250.0;
 
 /// The longest filter window or lookahead live control accepts: as a duration…

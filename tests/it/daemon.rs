@@ -615,7 +615,10 @@ fn config_errors_are_reported_together() {
     );
     // It says what each common capture rate runs at (issue 32): D, or the rate's own floor.
     let said = String::from_utf8_lossy(&ok.stdout);
-    assert!(said.contains("24 fps: 250.0 ms"), "{said}");
+    assert!(
+        said.contains("24 fps: 250.0 ms, stop lookahead 1 frame"),
+        "{said}"
+    );
     assert!(
         said.contains("100 fps: 250.0 ms, stop lookahead 8 frames"),
         "{said}"
@@ -760,8 +763,9 @@ async fn other_vmc_traffic_passes_through_unchanged() {
         .expect("passthrough")
         .unwrap();
     assert_eq!(&buf[..n], blend.as_slice(), "the message, byte for byte");
-    // In step with the bones: not before D (250 ms) after it arrived.
-    let d = Duration::from_millis(250);
+    // In step with the bones: not before D after it arrived (a sender of pass-through alone
+    // has no stream, so no rate: the longest delay a common rate runs at, at least D).
+    let d = Duration::from_millis(koma::core::settings::OUTPUT_DELAY_MS as u64);
     assert!(
         sent.elapsed() >= d - Duration::from_millis(2),
         "{:?}",

@@ -295,8 +295,11 @@ fn python_osc_performer_and_marionette_at_the_shipped_config() {
         events.local_addr().unwrap(),
         rec.display()
     ));
-    let d = cfg.pipeline.pipeline_config().output_delay_s.unwrap();
-    assert_eq!(d, 0.25, "the shipped D");
+    let shipped_d = cfg.pipeline.pipeline_config().output_delay_s.unwrap();
+    assert_eq!(shipped_d, 0.25, "the shipped D");
+    // A 100 fps stream keeps time at it (its floor is 220 ms).
+    let d = koma::core::pipeline::live_floor_s(0.01, 24.0).max(shipped_d);
+    assert_eq!(d, 0.25);
     let shipped = koma::daemon::config::Config::from_toml(
         &std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/koma.toml")).unwrap(),
     )

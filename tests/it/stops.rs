@@ -166,7 +166,12 @@ fn live_stops_score_as_the_offline_bake() {
         sl.ratio,
         so.ratio
     );
-    assert!((5.0..=13.0).contains(&sl.drawings_per_second));
+    assert!(
+        (5.0..=13.0).contains(&sl.drawings_per_second),
+        "{} drawings/s live, {} offline",
+        sl.drawings_per_second,
+        so.drawings_per_second
+    );
 }
 
 /// Issue 13: every D keeps time at every common capture rate — each limited frame is decided

@@ -459,10 +459,17 @@ impl InputTask {
         stream.malformed += malformed;
         // Pass-through keeps its bundling: the messages of one datagram leave as one bundle
         // (a single message as itself, byte for byte), never one datagram each.
-        let delay = stream
-            .core
-            .as_ref()
-            .map_or(self.pcfg.output_delay_s, |c| c.pipeline().output_delay_s());
+        // The stream's delay; before its rate is known (no core yet), the longest any common
+        // rate runs at, so pass-through is never ahead of the bones it goes with.
+        let delay = match stream.core.as_ref() {
+            Some(c) => c.pipeline().output_delay_s(),
+            None => self.pcfg.output_delay_s.map(|d| {
+                crate::protocol::vmc::COMMON_RATES
+                    .iter()
+                    .map(|&fps| crate::core::pipeline::live_floor_s(1.0 / fps, self.pcfg.grid_fps))
+                    .fold(d, f64::max)
+            }),
+        };
         let due = now + Duration::from_secs_f64(delay.unwrap_or(0.0));
         let mut through: Vec<Bytes> = Vec::new();
         let framed = stream.last_frame.is_some();

@@ -429,8 +429,11 @@ fn a_stopped_stream_shows_its_last_pose_d_after_its_last_frame() {
         Default::default(),
         0,
     );
-    let d = Duration::from_secs_f64(cfg.pipeline.delay_ms / 1000.0);
     let ft = m.frame_time;
+    // The stream's delay: D, or its rate's floor (208 ms at 120 fps) where that is longer.
+    let d = Duration::from_secs_f64(
+        (cfg.pipeline.delay_ms / 1000.0).max(crate::core::pipeline::live_floor_s(ft, 24.0)),
+    );
     let start = Instant::now();
     let at = |f: usize| start + Duration::from_secs_f64(f as f64 * ft);
     let a = addr(4200);
