@@ -87,8 +87,15 @@ pub struct Counters {
     pub web_pages: AtomicU64,
     pub web_sent: AtomicU64,
     pub web_dropped: AtomicU64,
-    /// WebSocket requests from another site's page, refused.
+    /// Requests to the page refused: another host or site (DNS rebinding, another origin),
+    /// more pages or connections than `[web] max_pages` / `max_connections`.
     pub web_refused: AtomicU64,
+    /// Page connections closed: a request head slower than `[web] header_timeout`, nothing
+    /// moving for `idle_timeout`, a page sending more than it may (it is read-only).
+    pub web_closed: AtomicU64,
+    /// Datagrams from one of this daemon's own output sockets (an output aimed at one of
+    /// its inputs), dropped.
+    pub own_output_dropped: AtomicU64,
     /// Recordings closed because too many were open (their stream's end never came).
     pub recordings_closed_early: AtomicU64,
     /// Where the daemon's time goes, ns of wall clock: handling input datagrams (each
@@ -151,6 +158,8 @@ impl Counters {
             web_sent,
             web_dropped,
             web_refused,
+            web_closed,
+            own_output_dropped,
             recordings_closed_early,
             input_ns,
             pipeline_ns,

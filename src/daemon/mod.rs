@@ -165,6 +165,43 @@ pub(crate) fn queue_sizes(cfg: &Config) -> (usize, usize) {
     (cfg.limits.queue + reserve, reserve)
 }
 
+/// Descriptors the daemon may need besides the page's connections: two recordings per
+/// stream slot of every input for each BVH output, and a socket per input worker and output.
+pub(crate) fn reserved_descriptors(cfg: &Config) -> usize {
+    let slots = cfg.limits.max_streams * cfg.inputs.len().max(1);
+    let recorders = cfg
+        .outputs
+        .iter()
+        .filter(|o| matches!(o, Sink::Bvh { .. }))
+        .count();
+    let workers: usize = cfg.inputs.iter().map(workers::wanted).sum();
+    2 * slots * recorders + workers + cfg.outputs.len() + 1
+}
+
+/// The previs page's limits from `[web]`, its connection cap lowered (and said so) so that
+/// the recordings keep their descriptors under the process's `RLIMIT_NOFILE`.
+fn web_limits(cfg: &Config) -> previs::server::WebLimits {
+    let (nofile, reserved) = (previs::guard::nofile_limit(), reserved_descriptors(cfg));
+    let max_connections =
+        previs::guard::connection_budget(cfg.web.max_connections, nofile, reserved);
+    if max_connections < cfg.web.max_connections {
+        tracing::warn!(
+            max_connections,
+            asked = cfg.web.max_connections,
+            nofile,
+            reserved,
+            "previs page: fewer connections than web.max_connections, so that recordings and sockets keep their descriptors (raise `ulimit -n`)"
+        );
+    }
+    previs::server::WebLimits {
+        max_pages: cfg.web.max_pages.min(max_connections),
+        max_connections,
+        header_timeout: std::time::Duration::from_secs_f64(cfg.web.header_timeout_ms / 1e3),
+        idle_timeout: std::time::Duration::from_secs_f64(cfg.web.idle_timeout_ms / 1e3),
+        allowed_hosts: cfg.web.allowed_hosts.clone(),
+    }
+}
+
 /// A VMC output's handle on the bus, its events going to `tx` (the sender's queue).
 pub(crate) fn vmc_handle(
     tx: OutTx,
@@ -259,6 +296,7 @@ pub async fn run_with(
             hub,
             counters.clone(),
             shutdown.clone(),
+            web_limits(&cfg),
         ));
         web_out = Some(OutHandle {
             raw: true,

@@ -13,6 +13,7 @@ mod extremes;
 mod faults;
 mod firstday;
 mod hostile;
+mod hostile_daemon;
 mod interop;
 mod lanes;
 mod live;

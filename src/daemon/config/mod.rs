@@ -98,6 +98,18 @@ pub struct Web {
     pub enabled: bool,
     /// TCP address of the page (loopback by default, like the control port).
     pub bind: SocketAddr,
+    /// Pages (WebSockets) open at once.
+    pub max_pages: usize,
+    /// Connections open at once, pages included (lowered at start so that the recordings
+    /// keep their descriptors under `RLIMIT_NOFILE`).
+    pub max_connections: usize,
+    /// A request's head must arrive within this, ms.
+    pub header_timeout_ms: f64,
+    /// A connection with nothing moving either way this long is closed, ms.
+    pub idle_timeout_ms: f64,
+    /// Host names (`name` or `name:port`) a request's `Host` may give besides loopback and
+    /// the bound address: for a page bound beyond loopback and opened by name.
+    pub allowed_hosts: Vec<String>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -448,10 +460,54 @@ impl Config {
         };
 
         let wt = c.table(&root, "", "web").unwrap_or(&empty);
-        c.known(wt, "web", &["enabled", "bind"]);
+        c.known(
+            wt,
+            "web",
+            &[
+                "enabled",
+                "bind",
+                "max_pages",
+                "max_connections",
+                "header_timeout",
+                "idle_timeout",
+                "allowed_hosts",
+            ],
+        );
+        let mut allowed_hosts = Vec::new();
+        if let Some(a) = c.array(wt, "web", "allowed_hosts") {
+            for (k, x) in a.iter().enumerate() {
+                match x.as_str().filter(|h| host_name_ok(h)) {
+                    Some(h) => allowed_hosts.push(h.to_string()),
+                    None => c.err(
+                        &format!("web.allowed_hosts[{k}]"),
+                        format!(
+                            "expected a host name or name:port (\"stage-pc.local\"), found {x}"
+                        ),
+                    ),
+                }
+            }
+        }
+        let mut timeout =
+            |key: &str, default_ms: f64| match c.span(wt, "web", key, Span::Millis(default_ms)) {
+                Span::Millis(ms) if ms >= 100.0 && ms <= 3_600_000.0 => ms,
+                _ => {
+                    c.err(
+                        &join("web", key),
+                        "expected a duration from 100ms to 1h (\"5s\")",
+                    );
+                    default_ms
+                }
+            };
+        let header_timeout_ms = timeout("header_timeout", 5000.0);
+        let idle_timeout_ms = timeout("idle_timeout", 30_000.0);
         let web = Web {
             enabled: c.bool(wt, "web", "enabled", true),
             bind: c.addr(wt, "web", "bind", ports::WEB),
+            max_pages: c.num(wt, "web", "max_pages", 8.0, 1.0, 1024.0) as usize,
+            max_connections: c.num(wt, "web", "max_connections", 32.0, 2.0, 4096.0) as usize,
+            header_timeout_ms,
+            idle_timeout_ms,
+            allowed_hosts,
         };
 
         let inputs_v = match c.array(&root, "", "inputs") {
@@ -678,6 +734,21 @@ impl Config {
             Err(ConfigErrors(c.errors))
         }
     }
+}
+
+/// A `[web] allowed_hosts` entry: a DNS name (letters, digits, `-`, `.`), optionally with
+/// `:port`; no scheme, path or blank.
+fn host_name_ok(h: &str) -> bool {
+    let (name, port) = match h.rsplit_once(':') {
+        Some((n, p)) => (n, Some(p)),
+        None => (h, None),
+    };
+    !name.is_empty()
+        && name.len() <= 253
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'.')
+        && port.is_none_or(|p| p.parse::<u16>().is_ok_and(|p| p > 0) && !p.starts_with('+'))
 }
 
 impl PipelineSection {

@@ -1,0 +1,336 @@
+//! Hostile peers of the daemon, round three (issue 33, the daemon side): the previs page's
+//! WebSocket uploads, DNS rebinding, idle and slowloris connections; outputs aimed at the
+//! daemon's own inputs; a JSON-lines output nobody reads at shutdown; configurations that
+//! cannot run or leak; skeleton churn. Each test fails on the code before the fix; bounds
+//! are generous and waits poll with deadlines.
+
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpStream};
+use std::sync::atomic::Ordering::Relaxed;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use koma::daemon::metrics::Counters;
+use koma::daemon::{self, Sockets};
+use tokio_util::sync::CancellationToken;
+
+use crate::daemon::{config, udp};
+
+/// A daemon with one koma input, no outputs and the previs page on 127.0.0.1:0, `[web]`
+/// holding `web` besides.
+struct Page {
+    addr: SocketAddr,
+    token: CancellationToken,
+    counters: Arc<Counters>,
+    rt: tokio::runtime::Runtime,
+    done: Option<tokio::task::JoinHandle<anyhow::Result<Arc<Counters>>>>,
+}
+
+impl Page {
+    fn start(web: &str) -> Page {
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()
+            .unwrap();
+        let cfg = config(&format!(
+            "outputs = []\n[control]\nenabled = false\n[web]\n{web}\n[[inputs]]\ntype = \"koma\"\nbind = \"127.0.0.1:0\"\n"
+        ));
+        let web = daemon::previs::server::bind_tcp("127.0.0.1:0".parse().unwrap()).unwrap();
+        let addr = web.local_addr().unwrap();
+        let token = CancellationToken::new();
+        let counters = Arc::new(Counters::default());
+        let done = rt.spawn(daemon::run_with(
+            cfg,
+            Sockets {
+                siblings: Vec::new(),
+                inputs: vec![udp()],
+                control: None,
+                web: Some(web),
+            },
+            token.clone(),
+            counters.clone(),
+        ));
+        Page {
+            addr,
+            token,
+            counters,
+            rt,
+            done: Some(done),
+        }
+    }
+
+    fn connect(&self) -> TcpStream {
+        let s = TcpStream::connect(self.addr).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+        s
+    }
+
+    /// `GET path` with these extra header lines; the status code and the connection.
+    fn get(&self, path: &str, headers: &str) -> (u16, TcpStream) {
+        let mut s = self.connect();
+        write!(s, "GET {path} HTTP/1.1\r\n{headers}\r\n").unwrap();
+        (status(&mut s), s)
+    }
+
+    /// A WebSocket request as koma's own page makes it (Host and Origin its address).
+    fn ws(&self) -> (u16, TcpStream) {
+        let a = self.addr;
+        self.get(
+            "/ws",
+            &format!("Host: {a}\r\nOrigin: http://{a}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n"),
+        )
+    }
+}
+
+impl Drop for Page {
+    fn drop(&mut self) {
+        self.token.cancel();
+        if let Some(done) = self.done.take() {
+            let _ = self
+                .rt
+                .block_on(async { tokio::time::timeout(Duration::from_secs(10), done).await });
+        }
+    }
+}
+
+/// The status code of the response head on `s` (the head is read whole; 0 if the
+/// connection closed first).
+fn status(s: &mut TcpStream) -> u16 {
+    let mut head = Vec::new();
+    let mut b = [0u8; 1];
+    while !head.ends_with(b"\r\n\r\n") {
+        match s.read(&mut b) {
+            Ok(1) => head.push(b[0]),
+            _ => return 0,
+        }
+    }
+    let text = String::from_utf8_lossy(&head);
+    text.split(' ')
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0)
+}
+
+/// A client frame (masked with a zero key, so the payload goes as is).
+fn ws_frame(opcode: u8, fin: bool, payload: &[u8]) -> Vec<u8> {
+    let mut f = vec![if fin { 0x80 } else { 0 } | opcode];
+    match payload.len() {
+        n if n < 126 => f.push(0x80 | n as u8),
+        n if n < 65536 => {
+            f.push(0x80 | 126);
+            f.extend_from_slice(&(n as u16).to_be_bytes());
+        }
+        n => {
+            f.push(0x80 | 127);
+            f.extend_from_slice(&(n as u64).to_be_bytes());
+        }
+    }
+    f.extend_from_slice(&[0; 4]);
+    f.extend_from_slice(payload);
+    f
+}
+
+/// Reads server frames until the connection closes (true) or `within` passes (false);
+/// `opcodes` collects what came.
+fn closed_within(s: &mut TcpStream, within: Duration, opcodes: &mut Vec<u8>) -> bool {
+    let end = Instant::now() + within;
+    s.set_read_timeout(Some(Duration::from_millis(200)))
+        .unwrap();
+    let mut buf = Vec::new();
+    let mut b = [0u8; 4096];
+    loop {
+        if Instant::now() > end {
+            return false;
+        }
+        match s.read(&mut b) {
+            Ok(0) => return true,
+            Ok(n) => {
+                buf.extend_from_slice(&b[..n]);
+                // Server frames are unmasked: opcode, a 7-bit length (pings and ticks here
+                // are short; longer lengths are skipped over as they come).
+                while buf.len() >= 2 {
+                    let (op, len) = (buf[0] & 0x0f, (buf[1] & 0x7f) as usize);
+                    let (head, len) = match len {
+                        126 if buf.len() >= 4 => (4, u16::from_be_bytes([buf[2], buf[3]]) as usize),
+                        127 if buf.len() >= 10 => (
+                            10,
+                            u64::from_be_bytes(buf[2..10].try_into().unwrap()) as usize,
+                        ),
+                        126 | 127 => break,
+                        n => (2, n),
+                    };
+                    if buf.len() < head + len {
+                        break;
+                    }
+                    opcodes.push(op);
+                    buf.drain(..head + len);
+                }
+            }
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) => {}
+            Err(_) => return true,
+        }
+    }
+}
+
+/// Polls `f` until it is true or `within` passes.
+fn eventually(within: Duration, mut f: impl FnMut() -> bool) -> bool {
+    let end = Instant::now() + within;
+    while Instant::now() < end {
+        if f() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    f()
+}
+
+/// Item 2: a page that uploads a never-finished fragmented message is closed once it passes
+/// the cap (4 KiB), and counted; a page that says nothing but listens stays open (pinged
+/// well within the idle timeout).
+#[test]
+fn a_page_uploading_a_fragmented_message_is_closed_at_the_cap() {
+    let p = Page::start("idle_timeout = \"1s\"");
+    let (code, mut up) = p.ws();
+    assert_eq!(code, 101);
+    let (code, mut quiet) = p.ws();
+    assert_eq!(code, 101);
+    up.write_all(&ws_frame(2, false, &[7; 3000])).unwrap();
+    // Continuation frames, never a final one: 3000 bytes each, up to 1 MiB in all. The
+    // server stops reading and closes after the second; the writes then fail or vanish.
+    for _ in 0..350 {
+        if up.write_all(&ws_frame(0, false, &[7; 3000])).is_err() {
+            break;
+        }
+    }
+    let mut ops = Vec::new();
+    assert!(
+        closed_within(&mut up, Duration::from_secs(10), &mut ops),
+        "the uploading page was not closed"
+    );
+    assert!(p.counters.web_closed.load(Relaxed) >= 1);
+    // Three idle timeouts without a word from it: still open, and pinged (opcode 9).
+    let mut ops = Vec::new();
+    assert!(!closed_within(&mut quiet, Duration::from_secs(3), &mut ops));
+    assert!(ops.contains(&9), "pings expected, got opcodes {ops:?}");
+}
+
+/// Item 2: at most `max_pages` pages; a slot freed is taken again.
+#[test]
+fn pages_beyond_max_pages_are_refused() {
+    let p = Page::start("max_pages = 2");
+    let (a, first) = p.ws();
+    let (b, _second) = p.ws();
+    assert_eq!((a, b), (101, 101));
+    let (c, _) = p.ws();
+    assert_eq!(c, 503, "a third page");
+    assert!(p.counters.web_refused.load(Relaxed) >= 1);
+    drop(first);
+    assert!(
+        eventually(Duration::from_secs(10), || p.ws().0 == 101),
+        "the freed slot is not taken again"
+    );
+}
+
+/// Item 3: DNS rebinding. A request naming another host is refused (403), for the page
+/// itself and its WebSocket, even with an `Origin` that matches it; loopback names, the
+/// bound address and `allowed_hosts` are answered.
+#[test]
+fn requests_for_another_host_are_refused() {
+    let p = Page::start("allowed_hosts = [\"stage-pc.local\"]");
+    let port = p.addr.port();
+    let evil = format!("Host: evil.example:{port}\r\nOrigin: http://evil.example:{port}\r\n");
+    assert_eq!(p.get("/", &evil).0, 403);
+    assert_eq!(p.get("/viewer.js", &evil).0, 403);
+    let up = "Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n";
+    assert_eq!(p.get("/ws", &format!("{evil}{up}")).0, 403);
+    // The page's own host, but another site's script.
+    let a = p.addr;
+    assert_eq!(
+        p.get(
+            "/ws",
+            &format!("Host: {a}\r\nOrigin: http://evil.example:{port}\r\n{up}")
+        )
+        .0,
+        403
+    );
+    assert_eq!(p.get("/", "").0, 403, "no Host at all");
+    for host in [
+        a.to_string(),
+        format!("localhost:{port}"),
+        format!("[::1]:{port}"),
+        format!("Stage-PC.local:{port}"),
+    ] {
+        assert_eq!(p.get("/", &format!("Host: {host}\r\n")).0, 200, "{host}");
+        assert_eq!(
+            p.get("/", &format!("Host: {host}\r\nOrigin: http://{host}\r\n"))
+                .0,
+            200,
+            "{host}"
+        );
+    }
+    assert_eq!(p.counters.web_refused.load(Relaxed), 5);
+}
+
+/// Item 5: a request head dribbled a byte at a time (slowloris) is cut off at the header
+/// timeout, and a connection that says nothing at all too.
+#[test]
+fn slow_and_silent_connections_are_timed_out() {
+    let p = Page::start("header_timeout = \"1s\"\nidle_timeout = \"2s\"");
+    let t = Instant::now();
+    let mut slow = p.connect();
+    let a = p.addr;
+    write!(slow, "GET / HTTP/1.1\r\nHost: {a}\r\nX-Slow: ").unwrap();
+    let mut cut = None;
+    while t.elapsed() < Duration::from_secs(15) {
+        std::thread::sleep(Duration::from_millis(250));
+        if slow.write_all(b"a").is_err() {
+            cut = Some(t.elapsed());
+            break;
+        }
+        // A closed connection shows as EOF on a read that does not wait.
+        slow.set_nonblocking(true).unwrap();
+        let mut b = [0u8; 256];
+        let eof = matches!(slow.read(&mut b), Ok(_));
+        slow.set_nonblocking(false).unwrap();
+        if eof {
+            cut = Some(t.elapsed());
+            break;
+        }
+    }
+    let cut = cut.expect("a dribbled request head was never cut off");
+    assert!(cut < Duration::from_secs(8), "{cut:?}");
+    let mut silent = p.connect();
+    let t = Instant::now();
+    let mut ops = Vec::new();
+    assert!(closed_within(
+        &mut silent,
+        Duration::from_secs(10),
+        &mut ops
+    ));
+    assert!(t.elapsed() < Duration::from_secs(8), "{:?}", t.elapsed());
+    assert!(p.counters.web_closed.load(Relaxed) >= 2);
+}
+
+/// Item 5: connections beyond `max_connections` are closed as they come, so idle ones cannot
+/// take every descriptor; once they go the page is answered again.
+#[test]
+fn connections_beyond_the_cap_are_closed_at_once() {
+    let p = Page::start("max_connections = 4\nheader_timeout = \"30s\"\nidle_timeout = \"60s\"");
+    let held: Vec<TcpStream> = (0..4).map(|_| p.connect()).collect();
+    // The accept loop takes them in order: wait until all four are counted as open.
+    std::thread::sleep(Duration::from_millis(300));
+    let mut extra = p.connect();
+    let t = Instant::now();
+    let mut ops = Vec::new();
+    assert!(closed_within(&mut extra, Duration::from_secs(10), &mut ops));
+    assert!(t.elapsed() < Duration::from_secs(5), "{:?}", t.elapsed());
+    assert!(p.counters.web_refused.load(Relaxed) >= 1);
+    drop(held);
+    let host = format!("Host: {}\r\n", p.addr);
+    assert!(eventually(Duration::from_secs(10), || p.get("/", &host).0 == 200));
+}
