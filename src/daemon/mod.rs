@@ -228,6 +228,8 @@ pub async fn run_with(
     let mut outs = Vec::new();
     // Threads of the outputs that block (recorders) or keep time (VMC senders).
     let mut threads = Vec::new();
+    // JSON-lines writers: threads too, but never waited on past their grace at shutdown.
+    let mut jsonl = Vec::new();
     let (cap, reserve) = queue_sizes(&cfg);
     for o in &cfg.outputs {
         match o.clone() {
@@ -260,11 +262,11 @@ pub async fn run_with(
                 });
             }
             Sink::Jsonl { path } => {
-                let (tx, rx) = mpsc::channel(cap);
-                tracker.spawn(jsonl_output(rx, path, counters.clone()));
+                let (tx, rx) = crossbeam_channel::bounded(cap);
+                jsonl.push(jsonl_output(rx, path, counters.clone())?);
                 outs.push(OutHandle {
                     events: true,
-                    ..OutHandle::new(OutTx::Async(tx), reserve)
+                    ..OutHandle::new(OutTx::Thread(tx), reserve)
                 });
             }
             Sink::Bvh { dir, raw, limited } => {
@@ -377,6 +379,12 @@ pub async fn run_with(
     drop(web_out);
     tracker.close();
     tracker.wait().await;
+    // Every input has stopped: the JSON-lines writers have their grace to write what is
+    // queued (one blocked on a FIFO or pipe nobody reads is left behind, said and counted).
+    let deadline = std::time::Instant::now() + sinks::jsonl::SHUTDOWN_GRACE;
+    for j in jsonl {
+        j.finish(deadline, &counters).await;
+    }
     for t in threads {
         let _ = t.join();
     }

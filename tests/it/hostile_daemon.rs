@@ -334,3 +334,107 @@ fn connections_beyond_the_cap_are_closed_at_once() {
     let host = format!("Host: {}\r\n", p.addr);
     assert!(eventually(Duration::from_secs(10), || p.get("/", &host).0 == 200));
 }
+
+/// `koma run --config cfg` with its stderr read on a thread (lines on the channel), killed
+/// if the test leaves it running.
+struct Run {
+    child: std::process::Child,
+    lines: std::sync::mpsc::Receiver<String>,
+}
+
+impl Run {
+    fn start(cfg: &std::path::Path) -> Run {
+        use std::io::BufRead;
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_koma"))
+            .args(["run", "--config"])
+            .arg(cfg)
+            .env("KOMA_LOG", "info")
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let err = child.stderr.take().unwrap();
+        let (tx, lines) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for l in std::io::BufReader::new(err).lines().map_while(Result::ok) {
+                let _ = tx.send(l);
+            }
+        });
+        Run { child, lines }
+    }
+
+    /// Lines until one contains `what` (all of them, that one last); panics after 30 s.
+    fn until(&self, what: &str) -> Vec<String> {
+        let mut seen = Vec::new();
+        let end = Instant::now() + Duration::from_secs(30);
+        while let Ok(l) = self
+            .lines
+            .recv_timeout(end.saturating_duration_since(Instant::now()))
+        {
+            let hit = l.contains(what);
+            seen.push(l);
+            if hit {
+                return seen;
+            }
+        }
+        panic!("no line with {what:?} in {seen:#?}");
+    }
+
+    /// Sends `sig` and waits up to `within` for the exit; how long it took, if it did.
+    fn signal_and_wait(&mut self, sig: i32, within: Duration) -> Option<Duration> {
+        // SAFETY: signalling our own child by its pid.
+        unsafe { libc::kill(self.child.id() as i32, sig) };
+        let t = Instant::now();
+        while t.elapsed() < within {
+            if self.child.try_wait().unwrap().is_some() {
+                return Some(t.elapsed());
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        None
+    }
+}
+
+impl Drop for Run {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Item 8: a JSON-lines output to a FIFO nobody opens for reading blocks its writer in
+/// `open`; SIGTERM still stops koma within the grace (2 s; 10 allowed here), saying so.
+#[test]
+fn sigterm_stops_koma_behind_a_json_lines_output_nobody_reads() {
+    let dir = tempfile::tempdir().unwrap();
+    let fifo = dir.path().join("events.fifo");
+    let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+    // SAFETY: a valid NUL-terminated path.
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+    let cfg = dir.path().join("koma.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[control]\nenabled = false\n[web]\nenabled = false\n[[inputs]]\ntype = \"koma\"\nbind = \"127.0.0.1:0\"\n[[outputs]]\ntype = \"jsonl\"\npath = \"{}\"\n",
+            fifo.display()
+        ),
+    )
+    .unwrap();
+    let mut run = Run::start(&cfg);
+    run.until("listening");
+    let took = run
+        .signal_and_wait(libc::SIGTERM, Duration::from_secs(20))
+        .expect("koma did not stop on SIGTERM behind a blocked JSON-lines output");
+    assert!(took < Duration::from_secs(10), "{took:?}");
+    // The child is gone: its stderr ends, and so does the reading thread.
+    let said: Vec<String> = run.lines.iter().collect();
+    assert!(
+        said.iter()
+            .any(|l| l.contains("JSON-lines output is blocked")),
+        "{said:#?}"
+    );
+    assert!(
+        said.iter().any(|l| l.contains("output_dropped=")),
+        "{said:#?}"
+    );
+}
