@@ -165,6 +165,29 @@ pub(crate) fn queue_sizes(cfg: &Config) -> (usize, usize) {
     (cfg.limits.queue + reserve, reserve)
 }
 
+/// Where datagrams from the output sockets bound at `own` come from: each address, and for
+/// one bound to every address, its port at each of this host's addresses.
+fn own_addresses(own: &[SocketAddr]) -> Arc<[SocketAddr]> {
+    let local = if own.iter().any(|a| a.ip().is_unspecified()) {
+        config::checks::local_addresses()
+    } else {
+        Vec::new()
+    };
+    own.iter()
+        .flat_map(|a| {
+            let each: Vec<SocketAddr> = if a.ip().is_unspecified() {
+                local
+                    .iter()
+                    .map(|ip| SocketAddr::new(*ip, a.port()))
+                    .collect()
+            } else {
+                vec![*a]
+            };
+            each
+        })
+        .collect()
+}
+
 /// Descriptors the daemon may need besides the page's connections: two recordings per
 /// stream slot of every input for each BVH output, and a socket per input worker and output.
 pub(crate) fn reserved_descriptors(cfg: &Config) -> usize {
@@ -231,6 +254,9 @@ pub async fn run_with(
     // JSON-lines writers: threads too, but never waited on past their grace at shutdown.
     let mut jsonl = Vec::new();
     let (cap, reserve) = queue_sizes(&cfg);
+    // The output sockets' addresses: a datagram from one of them at an input is this
+    // daemon's own output come back (an output aimed at an input), dropped.
+    let mut own = Vec::new();
     for o in &cfg.outputs {
         match o.clone() {
             Sink::Vmc {
@@ -241,6 +267,7 @@ pub async fn run_with(
             } => {
                 let (tx, rx) = sinks::vmc::queue::bounded(cap);
                 let sock = std::net::UdpSocket::bind(local_for(target))?;
+                own.push(sock.local_addr()?);
                 let c = counters.clone();
                 let (tx, bell) = sinks::vmc::sender_queue(tx, passthrough);
                 threads.push(
@@ -255,6 +282,7 @@ pub async fn run_with(
             Sink::Events { target } => {
                 let (tx, rx) = mpsc::channel(cap);
                 let sock = UdpSocket::bind(local_for(target)).await?;
+                own.push(sock.local_addr()?);
                 tracker.spawn(events_output(rx, sock, target, counters.clone()));
                 outs.push(OutHandle {
                     events: true,
@@ -309,6 +337,7 @@ pub async fn run_with(
             ..OutHandle::new(OutTx::Async(tx), reserve)
         });
     }
+    let own_outputs = own_addresses(&own);
     let (ctl_tx, _) = broadcast::channel(64);
     let mut siblings = sockets.siblings.into_iter();
     for (i, sock) in sockets.inputs.into_iter().enumerate() {
@@ -351,7 +380,7 @@ pub async fn run_with(
             }
             sock.set_nonblocking(true)?;
             let sock = UdpSocket::from_std(sock)?;
-            let task = InputTask::new(
+            let mut task = InputTask::new(
                 input.clone(),
                 cfg.limits.clone(),
                 pcfg.clone(),
@@ -359,6 +388,7 @@ pub async fn run_with(
                 admission.clone(),
                 worker,
             );
+            task.own_outputs = own_outputs.clone();
             tracker.spawn(task.run(sock, ctl_tx.subscribe(), shutdown.clone()));
         }
     }

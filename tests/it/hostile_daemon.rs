@@ -438,3 +438,202 @@ fn sigterm_stops_koma_behind_a_json_lines_output_nobody_reads() {
         "{said:#?}"
     );
 }
+
+/// Item 7, at run time: a VMC output aimed at the daemon's own VMC input (here through a
+/// port-0 bind, which the configuration check cannot see) is not a second stream: what
+/// comes from the output's socket is dropped and counted.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_vmc_output_aimed_at_its_own_input_makes_no_phantom_stream() {
+    use koma::peers::replay::{replay, Format, ReplayOptions};
+    let m = koma::bvh::read_file(crate::common::bundled()).unwrap();
+    let input = udp();
+    let target = input.local_addr().unwrap();
+    let cfg = config(&format!(
+        "[control]\nenabled = false\n[web]\nenabled = false\n[[inputs]]\ntype = \"vmc\"\nbind = \"127.0.0.1:0\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"{target}\"\n"
+    ));
+    let token = CancellationToken::new();
+    let counters = Arc::new(Counters::default());
+    let run = tokio::spawn(daemon::run_with(
+        cfg,
+        Sockets {
+            siblings: Vec::new(),
+            inputs: vec![input],
+            control: None,
+            web: None,
+        },
+        token.clone(),
+        counters.clone(),
+    ));
+    let opts = ReplayOptions {
+        format: Format::Vmc { bundle_bytes: 1200 },
+        target,
+        stream: "performer".into(),
+        speed: 1.0,
+        looped: false,
+        start: 0,
+        frames: Some(360),
+        end: true,
+    };
+    assert_eq!(
+        replay(&m, &opts, CancellationToken::new(), |_| {})
+            .await
+            .unwrap(),
+        360
+    );
+    // The output keeps re-sending its held pose (every-frame): time for a phantom to start.
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    token.cancel();
+    tokio::time::timeout(Duration::from_secs(10), run)
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
+    let c = counters.snapshot();
+    assert!(counters.datagrams_sent.load(Relaxed) > 0, "{c:?}");
+    assert!(counters.own_output_dropped.load(Relaxed) > 0, "{c:?}");
+    assert_eq!(counters.streams_started.load(Relaxed), 1, "{c:?}");
+}
+
+/// Items 7 and 12: what cannot run or would leak is refused before anything starts, each
+/// error naming its key.
+#[test]
+fn configurations_that_cannot_run_or_leak_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("not-a-dir");
+    std::fs::write(&file, "x").unwrap();
+    let err = |toml: &str| {
+        koma::daemon::config::Config::from_toml(toml)
+            .map(|_| ())
+            .unwrap_err()
+            .to_string()
+    };
+    let vmc = |target: &str, extra: &str| {
+        format!("[[outputs]]\ntype = \"vmc\"\ntarget = \"{target}\"\n{extra}")
+    };
+    // Two inputs on one port; the control port on an input's.
+    let e = err("[[inputs]]\ntype = \"vmc\"\nbind = \"127.0.0.1:47000\"\n[[inputs]]\ntype = \"koma\"\nbind = \"0.0.0.0:47000\"\n");
+    assert!(
+        e.contains("inputs[1].bind: 0.0.0.0:47000 is inputs[0].bind's port too"),
+        "{e}"
+    );
+    let e = err("[control]\nbind = \"127.0.0.1:47000\"\n[[inputs]]\ntype = \"vmc\"\nbind = \"127.0.0.1:47000\"\n");
+    assert!(e.contains("control.bind"), "{e}");
+    // A recorder dir that is a file.
+    let e = err(&format!(
+        "[[outputs]]\ntype = \"bvh\"\ndir = \"{}\"\n",
+        file.display()
+    ));
+    assert!(
+        e.contains("outputs[0].dir") && e.contains("not a directory"),
+        "{e}"
+    );
+    // Port 0, broadcast, multicast (unless allowed).
+    let e = err(&vmc("127.0.0.1:0", ""));
+    assert!(e.contains("outputs[0].target: 127.0.0.1:0: port 0"), "{e}");
+    let e = err(&vmc("255.255.255.255:39539", ""));
+    assert!(e.contains("broadcast"), "{e}");
+    for m in ["224.0.0.1:39539", "[ff02::1]:39539"] {
+        let e = err(&vmc(m, ""));
+        assert!(
+            e.contains("multicast") && e.contains("allow_multicast"),
+            "{e}"
+        );
+        koma::daemon::config::Config::from_toml(&vmc(m, "allow_multicast = true\n")).unwrap();
+    }
+    let e = err("[[outputs]]\ntype = \"events\"\ntarget = \"239.1.1.1:39544\"\n");
+    assert!(
+        e.contains("outputs[0].target") && e.contains("multicast"),
+        "{e}"
+    );
+    // Aimed at one of its own inputs: the input's address, or loopback for a bind to every
+    // address.
+    for (bind, target) in [
+        ("127.0.0.1:47010", "127.0.0.1:47010"),
+        ("0.0.0.0:47010", "127.0.0.1:47010"),
+        ("0.0.0.0:47010", "localhost:47010"),
+    ] {
+        let e = err(&format!(
+            "[[inputs]]\ntype = \"vmc\"\nbind = \"{bind}\"\n{}",
+            vmc(target, "")
+        ));
+        assert!(
+            e.contains("outputs[0].target") && e.contains("is inputs[0]"),
+            "{bind} {target}: {e}"
+        );
+    }
+    let ok = format!(
+        "[[inputs]]\ntype = \"vmc\"\nbind = \"127.0.0.1:47010\"\n{}",
+        vmc("127.0.0.1:47011", "")
+    );
+    koma::daemon::config::Config::from_toml(&ok).unwrap();
+    // `koma check-config` says so and fails.
+    let cfg = dir.path().join("loop.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[[inputs]]\ntype = \"vmc\"\nbind = \"0.0.0.0:47012\"\n{}",
+            vmc("127.0.0.1:47012", "")
+        ),
+    )
+    .unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_koma"))
+        .arg("check-config")
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{said}");
+    assert!(
+        said.contains("outputs[0].target") && said.contains("is inputs[0]"),
+        "{said}"
+    );
+}
+
+/// Item 12: an output that cannot write is said once, with the error (a JSON-lines output
+/// to /dev/full: "No space left on device"), not only counted.
+#[test]
+fn a_failing_output_is_logged_once_with_its_error() {
+    use std::net::UdpSocket;
+    let dir = tempfile::tempdir().unwrap();
+    let probe = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let port = probe.local_addr().unwrap().port();
+    drop(probe);
+    let cfg = dir.path().join("koma.toml");
+    std::fs::write(
+        &cfg,
+        format!("[control]\nenabled = false\n[web]\nenabled = false\n[[inputs]]\ntype = \"koma\"\nbind = \"127.0.0.1:{port}\"\n[[outputs]]\ntype = \"jsonl\"\npath = \"/dev/full\"\n"),
+    )
+    .unwrap();
+    let mut run = Run::start(&cfg);
+    run.until("listening");
+    let tx = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let to = ("127.0.0.1", port);
+    let mut buf = Vec::new();
+    let h = "HIERARCHY\nROOT r\n{\nOFFSET 0 0 0\nCHANNELS 3 Zrotation Xrotation Yrotation\n}";
+    for k in 0..3 {
+        // A stream starts (a JSON line to write), ends, and starts again.
+        koma::protocol::koma_osc::encode_skeleton(&mut buf, &format!("s{k}"), 0.01, h);
+        tx.send_to(&buf, to).unwrap();
+        koma::protocol::koma_osc::encode_frame(&mut buf, &format!("s{k}"), 0, 0.0, &[0.0; 3]);
+        tx.send_to(&buf, to).unwrap();
+        koma::protocol::koma_osc::encode_end(&mut buf, &format!("s{k}"));
+        tx.send_to(&buf, to).unwrap();
+    }
+    let seen = run.until("write failed");
+    assert!(
+        seen.last().unwrap().contains("No space left on device"),
+        "{seen:#?}"
+    );
+    assert!(run
+        .signal_and_wait(libc::SIGTERM, Duration::from_secs(20))
+        .is_some());
+    let rest: Vec<String> = run.lines.iter().collect();
+    assert!(
+        !rest.iter().any(|l| l.contains("write failed")),
+        "logged once: {rest:#?}"
+    );
+    assert!(
+        rest.iter().any(|l| l.contains("output_errors=")),
+        "{rest:#?}"
+    );
+}

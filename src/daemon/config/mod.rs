@@ -5,6 +5,7 @@
 //! types, bad addresses, out-of-range values, and an output delay too small for the filter
 //! and lookahead are all collected, then reported together.
 
+pub(crate) mod checks;
 mod reader;
 
 pub(crate) use reader::resolve;
@@ -604,6 +605,8 @@ impl Config {
         };
         let mut outputs = Vec::new();
         let mut output_from = Vec::new();
+        // The UDP outputs' targets, for the checks across sections below.
+        let mut targets = Vec::new();
         for (i, v) in outputs_v.iter().enumerate() {
             let path = format!("outputs[{i}]");
             let Value::Table(t) = v else {
@@ -646,10 +649,17 @@ impl Config {
                             "send",
                             "passthrough",
                             "from",
+                            "allow_multicast",
                         ],
                     );
+                    let target = c.addr(t, &path, "target", ports::VMC_RECEIVER);
+                    targets.push(checks::Target {
+                        path: join(&path, "target"),
+                        addr: target,
+                        allow_multicast: c.bool(t, &path, "allow_multicast", false),
+                    });
                     outputs.push(Sink::Vmc {
-                        target: c.addr(t, &path, "target", ports::VMC_RECEIVER),
+                        target,
                         bundle_bytes: c.num(
                             t,
                             &path,
@@ -686,14 +696,21 @@ impl Config {
                     });
                 }
                 "events" => {
-                    c.known(t, &path, &["type", "target", "from"]);
-                    outputs.push(Sink::Events {
-                        target: c.addr(t, &path, "target", ports::EVENTS),
+                    c.known(t, &path, &["type", "target", "from", "allow_multicast"]);
+                    let target = c.addr(t, &path, "target", ports::EVENTS);
+                    targets.push(checks::Target {
+                        path: join(&path, "target"),
+                        addr: target,
+                        allow_multicast: c.bool(t, &path, "allow_multicast", false),
                     });
+                    outputs.push(Sink::Events { target });
                 }
                 "bvh" => {
                     c.known(t, &path, &["type", "dir", "raw", "limited", "from"]);
                     let dir = PathBuf::from(c.str(t, &path, "dir", "koma-recordings"));
+                    if let Some(why) = checks::refused_dir(&dir) {
+                        c.err(&join(&path, "dir"), why);
+                    }
                     let raw = c.bool(t, &path, "raw", true);
                     let limited = c.bool(t, &path, "limited", true);
                     if !raw && !limited {
@@ -720,6 +737,7 @@ impl Config {
                 ),
             }
         }
+        check_sockets(&mut c, &inputs, &control, &targets);
         if c.errors.is_empty() {
             Ok(Config {
                 pipeline,
@@ -732,6 +750,49 @@ impl Config {
             })
         } else {
             Err(ConfigErrors(c.errors))
+        }
+    }
+}
+
+/// Two sockets on one port, outputs aimed at the daemon's own inputs, and targets that cannot
+/// or should not be sent to (see [`checks`]).
+fn check_sockets(c: &mut Ctx, inputs: &[Input], control: &Control, targets: &[checks::Target]) {
+    let mut binds: Vec<(String, SocketAddr)> = inputs
+        .iter()
+        .enumerate()
+        .map(|(i, x)| (format!("inputs[{i}].bind"), x.bind))
+        .collect();
+    if control.enabled {
+        binds.push(("control.bind".into(), control.bind));
+    }
+    for (k, (key, bind)) in binds.iter().enumerate() {
+        if let Some((other, _)) = binds[..k]
+            .iter()
+            .find(|(_, b)| checks::binds_overlap(*b, *bind))
+        {
+            c.err(
+                key,
+                format!("{bind} is {other}'s port too (two sockets cannot share a port)"),
+            );
+        }
+    }
+    let local = checks::local_addresses();
+    for t in targets {
+        if let Some(why) = checks::refused_target(t) {
+            c.err(&t.path, why);
+        }
+        if let Some((i, x)) = inputs
+            .iter()
+            .enumerate()
+            .find(|(_, x)| checks::reaches(t.addr, x.bind, &local))
+        {
+            c.err(
+                &t.path,
+                format!(
+                    "{} is inputs[{i}] ({}) of this daemon: its output would come back in as a stream of its own, forever",
+                    t.addr, x.bind
+                ),
+            );
         }
     }
 }

@@ -45,9 +45,12 @@ pub(crate) struct InputTask {
     /// Senders whose refusal or eviction has been logged (each once; bounded, see
     /// [`MAX_LOGGED_SENDERS`]).
     pub(crate) logged_senders: HashSet<(IpAddr, bool)>,
-    /// Which limits have been logged (each is logged once, counted always); the last is the
-    /// wrong protocol's warning.
-    pub(crate) limit_logged: [bool; 5],
+    /// Which limits have been logged (each is logged once, counted always): 4 is the wrong
+    /// protocol's warning, 5 this daemon's own output come back.
+    pub(crate) limit_logged: [bool; 6],
+    /// The addresses this daemon's outputs send from: what arrives from one of them is its
+    /// own output aimed back at it (a self-loop), dropped and counted.
+    pub(crate) own_outputs: Arc<[SocketAddr]>,
     /// What a VMC datagram hands on after its walk (kept to reuse its buffer).
     pub(crate) vmc_pending: Vec<VmcPending>,
     /// Frame-value buffers handed back once a frame went through, reused by the next.
@@ -109,7 +112,8 @@ impl InputTask {
             admission,
             worker,
             logged_senders: Default::default(),
-            limit_logged: [false; 5],
+            limit_logged: [false; 6],
+            own_outputs: Arc::new([]),
             vmc_pending: Vec::new(),
             spare_values: Vec::new(),
             vmc_ids: HashMap::new(),
@@ -255,6 +259,14 @@ impl InputTask {
         self.bus.local.bytes.add(bytes.len() as u64);
         if !self.input.allow.is_empty() && !self.input.allow.contains(&from.ip()) {
             self.bus.counters.denied_senders.fetch_add(1, Relaxed);
+            return;
+        }
+        if self.own_outputs.contains(&from) {
+            self.bus.counters.own_output_dropped.fetch_add(1, Relaxed);
+            self.log_once(
+                5,
+                "datagrams from this daemon's own output arrive on this input (an output aimed at it) and are dropped (logged once; counted in own_output_dropped)",
+            );
             return;
         }
         if bytes.is_empty() {

@@ -101,6 +101,8 @@ pub struct SendOutcome {
     pub no_buffer: u64,
     /// Any other send error (unreachable, invalid target, …).
     pub errors: u64,
+    /// The first of those errors (its `errno`), for the log.
+    pub first_error: Option<i32>,
 }
 
 impl SendOutcome {
@@ -109,7 +111,17 @@ impl SendOutcome {
             self.no_buffer += 1;
         } else {
             self.errors += 1;
+            self.first_error = self.first_error.or(e.raw_os_error());
         }
+    }
+}
+
+/// Logs an output's first failed send, with its error, once (`logged` remembers); every
+/// failure is counted in `output_errors` whether logged or not.
+pub(crate) fn log_send_error(logged: &mut bool, target: SocketAddr, e: &io::Error) {
+    if !*logged {
+        *logged = true;
+        tracing::warn!(%target, error = %e, "output: sending failed (logged once per output; counted in output_errors)");
     }
 }
 
@@ -275,6 +287,8 @@ mod tests {
         }
         let out = b.flush(&tx, "127.0.0.1:0".parse().unwrap());
         assert_eq!((out.sent, out.errors, out.no_buffer), (0, 3, 0), "{out:?}");
+        // The error itself is kept for the log (port 0: EINVAL on Linux).
+        assert!(out.first_error.is_some(), "{out:?}");
         assert!(b.is_empty());
         for (errno, no_room) in [
             (libc::ENOBUFS, true),

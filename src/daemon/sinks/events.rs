@@ -21,6 +21,7 @@ pub(crate) async fn events_output(
 ) {
     use rosc::{OscMessage, OscPacket, OscType};
     let mut buf = Vec::new();
+    let mut error_logged = false;
     while let Some(ev) = rx.recv().await {
         let p = match ev {
             OutEvent::Drawing {
@@ -68,7 +69,10 @@ pub(crate) async fn events_output(
             Err(e) if crate::daemon::net::is_no_buffer(&e) => {
                 counters.output_no_buffer.fetch_add(1, Relaxed)
             }
-            Err(_) => counters.output_errors.fetch_add(1, Relaxed),
+            Err(e) => {
+                crate::daemon::net::log_send_error(&mut error_logged, target, &e);
+                counters.output_errors.fetch_add(1, Relaxed)
+            }
         };
     }
 }

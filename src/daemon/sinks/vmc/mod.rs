@@ -420,6 +420,8 @@ pub(crate) struct VmcWriter {
     samples: Vec<(Instant, Instant)>,
     /// Encode time since the last flush.
     encode: Duration,
+    /// Whether a failed send has been logged (once per output).
+    error_logged: bool,
 }
 
 impl VmcWriter {
@@ -433,6 +435,7 @@ impl VmcWriter {
             batch: SendBatch::default(),
             samples: Vec::new(),
             encode: Duration::ZERO,
+            error_logged: false,
         }
     }
 
@@ -490,6 +493,13 @@ impl VmcWriter {
         counters.datagrams_sent.fetch_add(out.sent, Relaxed);
         counters.output_errors.fetch_add(out.errors, Relaxed);
         counters.output_no_buffer.fetch_add(out.no_buffer, Relaxed);
+        if let Some(errno) = out.first_error {
+            crate::daemon::net::log_send_error(
+                &mut self.error_logged,
+                target,
+                &std::io::Error::from_raw_os_error(errno),
+            );
+        }
         let done = Instant::now();
         for (arrived, due) in self.samples.drain(..) {
             counters.record_latency(done.saturating_duration_since(arrived.max(due)));
