@@ -1,9 +1,76 @@
 //! An input task's koma-OSC side: a datagram of koma's own messages (`/koma/...`) decoded,
-//! checked against the limits and applied to the streams it names (skeleton, frames, end).
+//! checked against the limits and applied to the streams it names (skeleton, frames, end),
+//! and how often a stream may change its skeleton ([`SkeletonChanges`]).
 
 use super::*;
 use crate::daemon::control::PerSecond;
 use crate::protocol::koma_osc::{self, Decoded, KomaMsg, KomaMsgError};
+
+/// A sender that went over [`SKELETON_CHANGES_PER_S`] has its changes refused until it has
+/// asked for one skeleton this long.
+pub(crate) const CHURN_QUIET: Duration = Duration::from_secs(1);
+
+/// A koma stream's new skeletons (each a new take, and a pair of recordings): at most
+/// [`SKELETON_CHANGES_PER_S`] in a second. A sender over that is churning: every change is
+/// refused until it has asked for the same skeleton for [`CHURN_QUIET`] (a sender that
+/// flips skeletons every frame makes the first few takes and no more, however long it
+/// goes on; a per-second budget alone let it make four takes a second forever). Carried from
+/// a stream to the one its change starts, and kept a while for a stream id that ended (an
+/// end and a new skeleton is a change too).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct SkeletonChanges {
+    window: PerSecond,
+    churning: bool,
+    /// The skeleton last asked for (a hash of its text) and since when.
+    wanted: u64,
+    wanted_since: Instant,
+}
+
+impl SkeletonChanges {
+    pub(crate) fn new(now: Instant) -> SkeletonChanges {
+        SkeletonChanges {
+            window: PerSecond::new(SKELETON_CHANGES_PER_S, now),
+            churning: false,
+            wanted: 0,
+            wanted_since: now,
+        }
+    }
+
+    /// The sender asked for `hierarchy` at `now` (its stream's own, or another): a sender
+    /// flipping between two skeletons keeps changing what it asks for even though every
+    /// other message names the skeleton it has.
+    pub(crate) fn asked(&mut self, hierarchy: &str, now: Instant) {
+        use std::hash::{Hash, Hasher};
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        hierarchy.hash(&mut h);
+        let wanted = h.finish();
+        if wanted != self.wanted {
+            self.wanted = wanted;
+            self.wanted_since = now;
+        }
+    }
+
+    /// Whether the stream may change to `hierarchy` at `now` (and takes the change).
+    pub(crate) fn take(&mut self, hierarchy: &str, now: Instant) -> bool {
+        self.asked(hierarchy, now);
+        if self.churning {
+            if now.saturating_duration_since(self.wanted_since) < CHURN_QUIET {
+                return false;
+            }
+            self.churning = false;
+        }
+        if self.window.take(now) {
+            true
+        } else {
+            self.churning = true;
+            false
+        }
+    }
+}
+
+/// Ended koma streams whose change budgets are remembered, at most (a flood of ids only
+/// forgets them sooner).
+const ENDED_BUDGETS: usize = 1024;
 
 impl InputTask {
     pub(super) fn koma_datagram(&mut self, bytes: &[u8], from: SocketAddr, now: Instant) {
@@ -53,10 +120,23 @@ impl InputTask {
                     self.bus.counters.malformed.fetch_add(1, Relaxed);
                     return;
                 }
-                let mut changes = PerSecond::new(SKELETON_CHANGES_PER_S, now);
+                let mut changes = SkeletonChanges::new(now);
+                if let Some(mut ended) = self.ended_budgets.remove(stream) {
+                    // A stream of this id ended a moment ago: starting it again is a change.
+                    if !ended.take(hierarchy, now) {
+                        self.bus
+                            .counters
+                            .skeleton_changes_refused
+                            .fetch_add(1, Relaxed);
+                        self.ended_budgets.insert(Arc::from(stream), ended);
+                        return;
+                    }
+                    changes = ended;
+                }
                 if let Some(s) = self.streams.get_mut(stream) {
                     if matches!(&s.sender, SenderState::KomaOsc { hierarchy: h, .. } if h == hierarchy)
                     {
+                        s.skeleton_changes.asked(hierarchy, now);
                         return;
                     }
                     if matches!(s.sender, SenderState::KomaOsc { .. }) && s.origin != from {
@@ -65,7 +145,7 @@ impl InputTask {
                     }
                     // A few new skeletons a second per stream: a sender changing it every
                     // message does not make a take (and files) of each.
-                    if !s.skeleton_changes.take(now) {
+                    if !s.skeleton_changes.take(hierarchy, now) {
                         self.bus
                             .counters
                             .skeleton_changes_refused
@@ -223,8 +303,13 @@ impl InputTask {
                     self.bus.counters.foreign_sender.fetch_add(1, Relaxed);
                     return;
                 }
-                if self.streams.contains_key(stream) {
+                if let Some(s) = self.streams.get(stream) {
+                    let budget = s.skeleton_changes;
                     self.end_stream(stream, "end of stream");
+                    if self.ended_budgets.len() >= ENDED_BUDGETS {
+                        self.ended_budgets.clear();
+                    }
+                    self.ended_budgets.insert(Arc::from(stream), budget);
                 }
             }
         }

@@ -51,6 +51,9 @@ pub(crate) struct InputTask {
     /// The addresses this daemon's outputs send from: what arrives from one of them is its
     /// own output aimed back at it (a self-loop), dropped and counted.
     pub(crate) own_outputs: Arc<[SocketAddr]>,
+    /// koma streams ended lately, by id: their skeleton-change budgets, so that an end and a
+    /// new skeleton counts as a change (bounded; see `koma::ENDED_BUDGETS`).
+    pub(crate) ended_budgets: HashMap<Arc<str>, koma::SkeletonChanges>,
     /// What a VMC datagram hands on after its walk (kept to reuse its buffer).
     pub(crate) vmc_pending: Vec<VmcPending>,
     /// Frame-value buffers handed back once a frame went through, reused by the next.
@@ -114,6 +117,7 @@ impl InputTask {
             logged_senders: Default::default(),
             limit_logged: [false; 6],
             own_outputs: Arc::new([]),
+            ended_budgets: HashMap::new(),
             vmc_pending: Vec::new(),
             spare_values: Vec::new(),
             vmc_ids: HashMap::new(),

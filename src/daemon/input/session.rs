@@ -101,7 +101,7 @@ pub(crate) struct Stream {
     pub(crate) created: Instant,
     pub(crate) last_frame: Option<Instant>,
     /// New skeletons this second (koma streams; carried to the stream a change starts).
-    pub(crate) skeleton_changes: crate::daemon::control::PerSecond,
+    pub(crate) skeleton_changes: crate::daemon::input::koma::SkeletonChanges,
     pub(crate) last_limited: Option<Arc<[f64]>>,
     /// When the last limited frame was queued to go out (frames are paced from it).
     pub(crate) last_due: Option<Instant>,
@@ -175,7 +175,7 @@ pub(crate) fn new_stream(
         last_seen: now,
         created: now,
         last_frame: None,
-        skeleton_changes: crate::daemon::control::PerSecond::new(SKELETON_CHANGES_PER_S, now),
+        skeleton_changes: crate::daemon::input::koma::SkeletonChanges::new(now),
         last_limited: None,
         last_due: None,
         last_input: None,

@@ -109,28 +109,61 @@ fn squatters_give_their_slots_to_a_performer() {
     assert!(!t.streams.contains_key(addr(4001).to_string().as_str()));
 }
 
+/// A skeleton message with the root at `x` (a different skeleton for each `x`).
+fn skeleton_msg(stream: &str, x: u64) -> Bytes {
+    let h = format!(
+        "HIERARCHY\nROOT r\n{{\nOFFSET {x} 0 0\nCHANNELS 3 Zrotation Xrotation Yrotation\n}}"
+    );
+    let mut buf = Vec::new();
+    crate::protocol::koma_osc::encode_skeleton(&mut buf, stream, 0.01, &h);
+    Bytes::from(buf)
+}
+
+/// Issue 33 item 13: a sender flipping skeletons every message (100 a second for 6 s) makes
+/// its first few takes and no more (a per-second budget alone made four a second, 29 takes
+/// in 6 s); once it keeps to one skeleton for a second, that one is taken.
 #[test]
-fn a_skeleton_changing_every_message_makes_a_few_takes_a_second() {
+fn a_skeleton_changing_every_message_makes_a_few_takes_and_no_more() {
     let mut t = task("");
     t.input.kind = InputKind::KomaOsc;
     let t0 = Instant::now();
-    let mut buf = Vec::new();
-    for k in 0..200u64 {
-        // A different skeleton each time (its root's offset), 100 a second.
-        let h = format!(
-            "HIERARCHY\nROOT r\n{{\nOFFSET {k} 0 0\nCHANNELS 3 Zrotation Xrotation Yrotation\n}}"
-        );
-        crate::protocol::koma_osc::encode_skeleton(&mut buf, "s", 0.01, &h);
-        t.datagram(
-            Bytes::from(buf.clone()),
-            addr(6000),
-            t0 + Duration::from_millis(k * 10),
-        );
+    let ms = |m: u64| t0 + Duration::from_millis(m);
+    for k in 0..600u64 {
+        t.datagram(skeleton_msg("s", k % 2), addr(6000), ms(k * 10));
     }
-    // Two seconds: the first take, then four new skeletons in each second.
-    assert_eq!(get(&t, "skeleton_changes"), 8);
-    assert_eq!(get(&t, "streams_started"), 9);
-    assert_eq!(get(&t, "skeleton_changes_refused"), 191);
+    // The first take, then four new skeletons in the first second (messages 1 to 4), then
+    // none: from message 5 on the stream keeps skeleton 0, and each odd message (skeleton 1)
+    // is refused.
+    assert_eq!(get(&t, "skeleton_changes"), 4);
+    assert_eq!(get(&t, "streams_started"), 5);
+    let odd_after_4 = (5..600).filter(|k| k % 2 == 1).count() as u64;
+    assert_eq!(get(&t, "skeleton_changes_refused"), odd_after_4);
+    // It settles on one skeleton (sent with every frame): refused for a second, then taken.
+    for k in 0..150u64 {
+        t.datagram(skeleton_msg("s", 7), addr(6000), ms(6000 + k * 10));
+    }
+    assert_eq!(get(&t, "streams_started"), 6);
+    assert_eq!(get(&t, "skeleton_changes"), 5);
+    // Its first second of asking (100 messages) refused.
+    assert_eq!(get(&t, "skeleton_changes_refused"), odd_after_4 + 100);
+}
+
+/// An end and a new skeleton is a change too: a sender ending and restarting its stream with
+/// every message does not make a take of each.
+#[test]
+fn ending_and_restarting_a_stream_every_message_is_churn_too() {
+    let mut t = task("");
+    t.input.kind = InputKind::KomaOsc;
+    let t0 = Instant::now();
+    let mut end = Vec::new();
+    crate::protocol::koma_osc::encode_end(&mut end, "s");
+    for k in 0..300u64 {
+        let at = t0 + Duration::from_millis(k * 10);
+        t.datagram(skeleton_msg("s", k), addr(6000), at);
+        t.datagram(Bytes::from(end.clone()), addr(6000), at);
+    }
+    assert_eq!(get(&t, "streams_started"), 5);
+    assert_eq!(get(&t, "skeleton_changes_refused"), 295);
 }
 
 #[test]
