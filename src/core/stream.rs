@@ -308,6 +308,13 @@ const SPARE_BUFFERS: usize = 4;
 /// How far before a drawing's grid time its source pose may lie and still be held.
 pub const LOOKBACK_S: f64 = 1.0;
 
+/// The most bytes a stream's pose history may hold (its rows of channel values when full):
+/// sized in frames alone, a stream declaring 1e-4 s frames with 1,536 channels took 150 MB.
+/// 1 MiB holds the delay and [`LOOKBACK_S`] whole for 55 joints of 6 channels at 400 Hz
+/// in f64 (f32 VMC senders: twice that), and 256 joints at 100 Hz; beyond, the oldest frames
+/// go first (a long hold shows the oldest pose kept, see [`StreamCore::history_kept_s`]).
+pub const MAX_HISTORY_BYTES: usize = 1 << 20;
+
 /// What one push writes and reads again within the same push, and never after: lent by the
 /// caller ([`StreamCore::push_with`]), so that the streams one worker handles in turn share
 /// it. With a thousand streams in turn a pose each (56 joints: 3 KB, ~50 cache lines) was
@@ -325,6 +332,8 @@ pub struct StreamCore {
     pub frame_time: f64,
     pipeline: Pipeline,
     history: History,
+    /// Frames the history would keep without [`MAX_HISTORY_BYTES`].
+    history_wanted: usize,
     /// Per part: drawings not yet superseded for the limited output.
     drawings: HeldDrawings,
     grid: Grid,
@@ -372,10 +381,16 @@ impl StreamCore {
         // 0.5). `LOOKBACK_S` of look-back so holds key intervals up to 2.6 s (4 s at the
         // default ease) exactly; longer ones show the oldest frame held.
         let delay_frames = (cfg.output_delay_s.unwrap_or(0.0) / frame_time).ceil() as usize;
-        let cap = delay_frames.max(pipeline.latency_frames())
+        let wanted = delay_frames.max(pipeline.latency_frames())
             + (LOOKBACK_S / frame_time).ceil() as usize
             + 2;
         let n = skeleton.channel_count();
+        let each = match precision {
+            Precision::F64 => 8,
+            Precision::F32 => 4,
+        };
+        // In bytes, with a cap: the frames the rate wants, as many as MAX_HISTORY_BYTES holds.
+        let cap = wanted.min((MAX_HISTORY_BYTES / (n.max(1) * each)).max(2));
         let skeleton_vmc = skeleton.is_vmc_layout();
         Ok(StreamCore {
             drawings: HeldDrawings::new(pipeline.parts().len()),
@@ -384,6 +399,7 @@ impl StreamCore {
                 on: 1,
             },
             history: History::new(n, cap, precision),
+            history_wanted: wanted,
             pipeline,
             skeleton,
             frame_time,
@@ -412,6 +428,12 @@ impl StreamCore {
     /// Bytes the pose history holds when full (the bulk of a stream's memory).
     pub fn history_bytes(&self) -> usize {
         self.history.capacity_bytes()
+    }
+
+    /// Seconds of frames the history keeps, when [`MAX_HISTORY_BYTES`] made it shorter than
+    /// the delay and [`LOOKBACK_S`] want (`None`: all of it is kept).
+    pub fn history_kept_s(&self) -> Option<f64> {
+        (self.history.cap < self.history_wanted).then(|| self.history.cap as f64 * self.frame_time)
     }
 
     pub fn frames_in(&self) -> usize {

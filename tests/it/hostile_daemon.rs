@@ -637,3 +637,40 @@ fn a_failing_output_is_logged_once_with_its_error() {
         "{rest:#?}"
     );
 }
+
+/// A chain of `joints` joints of 6 channels each, as a koma sender declares it.
+fn chain(joints: usize) -> koma::core::skeleton::Skeleton {
+    let mut h = String::from("HIERARCHY\nROOT J0\n{\nOFFSET 0 0 0\nCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n");
+    for j in 1..joints {
+        h.push_str(&format!("JOINT J{j}\n{{\nOFFSET 0 1 0\nCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n"));
+    }
+    h.push_str("End Site\n{\nOFFSET 0 1 0\n}\n");
+    h.push_str(&"}\n".repeat(joints));
+    koma::protocol::koma_osc::parse_hierarchy(&h, "chain", joints + 1).unwrap()
+}
+
+/// Item 6: a koma stream declaring 1e-4 s frames with 1,536 channels wanted 12,502 frames of
+/// history (150 MB); the history is sized in bytes now, at most 1 MiB, and says how much it
+/// keeps. A common stream keeps all it wants.
+#[test]
+fn a_fast_wide_stream_has_a_history_of_at_most_a_mebibyte() {
+    use koma::core::stream::{StreamCore, MAX_HISTORY_BYTES};
+    let pcfg = koma::daemon::config::Config::default_config()
+        .pipeline
+        .pipeline_config();
+    let sk = chain(256);
+    let n = sk.channel_count();
+    assert_eq!(n, 1536);
+    let mut core = StreamCore::new(sk, 1e-4, &pcfg).unwrap();
+    // Every channel varies, so every one is stored.
+    for k in 0..400 {
+        let v: Vec<f64> = (0..n).map(|c| ((k * 7 + c) % 90) as f64).collect();
+        core.push(&v);
+    }
+    let bytes = core.history_bytes();
+    assert!(bytes <= MAX_HISTORY_BYTES + n * 8, "{bytes} bytes");
+    let kept = core.history_kept_s().expect("capped");
+    assert!(kept > 0.005 && kept < 0.01, "{kept} s kept");
+    let common = StreamCore::new(chain(55), 0.01, &pcfg).unwrap();
+    assert_eq!(common.history_kept_s(), None);
+}

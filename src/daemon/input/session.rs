@@ -218,6 +218,9 @@ pub(crate) fn start_core(s: &mut Stream, sk: Skeleton, frame_time: f64, bus: &Bu
     };
     match StreamCore::with_precision(sk.clone(), frame_time, &s.pcfg, precision) {
         Ok(core) => {
+            if let Some(kept_s) = core.history_kept_s() {
+                tracing::warn!(stream = %s.id, kept_ms = kept_s * 1e3, channels = sk.channel_count(), fps = 1.0 / frame_time, "pose history capped at 1 MiB: holds longer than what it keeps show the oldest pose kept");
+            }
             s.part_names = core
                 .parts()
                 .names
