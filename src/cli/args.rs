@@ -23,8 +23,8 @@ pub enum View {
 /// Drawing-grid and spacing options.
 #[derive(Args, Debug, Clone)]
 pub struct TimingArgs {
-    /// Output time base, grid frames per second.
-    #[arg(long, default_value_t = settings::GRID_FPS, allow_negative_numbers = true)]
+    /// Output time base, grid frames per second (1 to 240).
+    #[arg(long, default_value_t = settings::GRID_FPS, value_parser = parse_grid_fps, allow_negative_numbers = true)]
     pub grid_fps: f64,
     /// Exposure, grid frames per drawing, 1 to 8: 3 = on threes (8 drawings/s at 24 fps),
     /// 2 = on twos (12), 1 = on ones.
@@ -88,6 +88,12 @@ pub(crate) fn parse_exposure(s: &str) -> Result<u32, String> {
         .parse()
         .map_err(|_| format!("expected a whole number, found '{s}'"))?;
     settings::exposure(on).map_err(|e| e.to_string())
+}
+
+/// `--grid-fps`: a rate, checked by [`settings::grid_fps`].
+pub(crate) fn parse_grid_fps(s: &str) -> Result<f64, String> {
+    let fps: f64 = s.parse().map_err(|e| format!("{e}"))?;
+    settings::grid_fps(fps).map_err(|e| e.to_string())
 }
 
 /// `--ease`: a weight, checked by [`settings::ease`].

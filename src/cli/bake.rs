@@ -136,14 +136,16 @@ pub(super) fn cmd_bake(
     Ok(())
 }
 
-/// `--out-fps`: `source`, `grid` or a positive number.
+/// `--out-fps`: `source`, `grid` or a number within [`settings::out_fps`]'s range.
 pub(super) fn out_rate(out_fps: &str, cfg: &PipelineConfig) -> Result<OutRate> {
     Ok(match out_fps {
         "source" => OutRate::Source,
         "grid" => OutRate::Fps(cfg.grid_fps),
         v => match v.parse::<f64>() {
-            Ok(f) if f > 0.0 && f.is_finite() => OutRate::Fps(f),
-            _ => bail!("--out-fps: expected 'source', 'grid' or a positive number, found '{v}'"),
+            Ok(f) => OutRate::Fps(
+                crate::core::settings::out_fps(f).map_err(|e| anyhow::anyhow!("--out-fps: {e}"))?,
+            ),
+            _ => bail!("--out-fps: expected 'source', 'grid' or a number, found '{v}'"),
         },
     })
 }

@@ -135,7 +135,7 @@ pub enum Command {
         #[arg(long, default_value_t = settings::EXPOSURE, value_parser = args::parse_exposure, allow_negative_numbers = true)]
         on: u32,
         /// Grid frames per second (one film frame is the window a stop may be shown in).
-        #[arg(long, default_value_t = settings::GRID_FPS, allow_negative_numbers = true)]
+        #[arg(long, default_value_t = settings::GRID_FPS, value_parser = args::parse_grid_fps, allow_negative_numbers = true)]
         grid_fps: f64,
         /// Score each part of this parts file (as `bake --parts`); default the whole body.
         #[arg(long)]

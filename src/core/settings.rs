@@ -13,6 +13,8 @@ use crate::core::signal::Span;
 
 /// Grid frames per second of the output time base.
 pub const GRID_FPS: f64 = 24.0;
+/// Grid rates accepted (`--grid-fps`, `pipeline.grid_fps`): from 1 fps to 10× film.
+pub const GRID_FPS_RANGE: RangeInclusive<f64> = 1.0..=240.0;
 /// Exposure, grid frames per drawing: on threes.
 pub const EXPOSURE: u32 = 3;
 /// Exposures koma accepts (on ones to on eights).
@@ -75,6 +77,10 @@ pub enum SettingError {
     Exposure { found: f64 },
     #[error("expected {} to {}, found {found}", EASE_RANGE.start(), EASE_RANGE.end())]
     Ease { found: f64 },
+    #[error("expected {} to {} grid frames a second, found {found}", GRID_FPS_RANGE.start(), GRID_FPS_RANGE.end())]
+    GridFps { found: f64 },
+    #[error("expected 'source', 'grid' or {} to {} frames a second (a Frame Time koma reads back), found {found}", 1.0 / FRAME_TIME_RANGE_S.end(), 1.0 / FRAME_TIME_RANGE_S.start())]
+    OutFps { found: f64 },
     #[error("expected {} to {}, found {found}", RISE_FRAC_RANGE.start(), RISE_FRAC_RANGE.end())]
     RiseFrac { found: f64 },
     #[error("expected at least 1 frame or a duration above 0, found {found}")]
@@ -107,6 +113,25 @@ pub fn ease(weight: f64) -> Result<f64, SettingError> {
         Ok(weight)
     } else {
         Err(SettingError::Ease { found: weight })
+    }
+}
+
+/// A grid rate in [`GRID_FPS_RANGE`].
+pub fn grid_fps(fps: f64) -> Result<f64, SettingError> {
+    if GRID_FPS_RANGE.contains(&fps) {
+        Ok(fps)
+    } else {
+        Err(SettingError::GridFps { found: fps })
+    }
+}
+
+/// An output frame rate whose frame time is within [`FRAME_TIME_RANGE_S`] (1 to 10 000 fps):
+/// what koma writes it can read again.
+pub fn out_fps(fps: f64) -> Result<f64, SettingError> {
+    if fps.is_finite() && fps > 0.0 && FRAME_TIME_RANGE_S.contains(&(1.0 / fps)) {
+        Ok(fps)
+    } else {
+        Err(SettingError::OutFps { found: fps })
     }
 }
 

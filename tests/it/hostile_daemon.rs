@@ -674,3 +674,55 @@ fn a_fast_wide_stream_has_a_history_of_at_most_a_mebibyte() {
     let common = StreamCore::new(chain(55), 0.01, &pcfg).unwrap();
     assert_eq!(common.history_kept_s(), None);
 }
+
+/// `--grid-fps` and `--out-fps` outside what koma can make (1 to 240 grid frames a second;
+/// an output Frame Time koma reads back, 1 to 10 000 fps) are a clear error naming the
+/// option, before anything is read or written.
+#[test]
+fn out_of_range_frame_rates_are_refused_by_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out.bvh");
+    let src = crate::common::bundled();
+    let run = |args: &[&str]| {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_koma"))
+            .args(args)
+            .output()
+            .unwrap();
+        (
+            o.status.code(),
+            String::from_utf8_lossy(&o.stderr).to_string(),
+        )
+    };
+    let (s, o) = (src.to_str().unwrap(), out.to_str().unwrap());
+    for bad in ["0", "1e9", "-24", "NaN", "inf", "0.5", "241"] {
+        let (code, err) = run(&["bake", s, "-o", o, "--grid-fps", bad]);
+        assert_ne!(code, Some(0), "--grid-fps {bad}");
+        assert!(
+            err.contains("--grid-fps") && err.contains("1 to 240"),
+            "{bad}: {err}"
+        );
+        let (code, err) = run(&["score", s, s, "--grid-fps", bad]);
+        assert_ne!(code, Some(0), "score --grid-fps {bad}");
+        assert!(err.contains("--grid-fps"), "{bad}: {err}");
+    }
+    for bad in ["0", "1e9", "-1", "NaN", "inf", "0.5", "20000"] {
+        let (code, err) = run(&["bake", s, "-o", o, &format!("--out-fps={bad}")]);
+        assert_eq!(code, Some(1), "--out-fps {bad}: {err}");
+        assert!(
+            err.contains("--out-fps") && err.contains("1 to 10000"),
+            "{bad}: {err}"
+        );
+    }
+    assert!(!out.exists(), "nothing written");
+    let (code, err) = run(&[
+        "bake",
+        s,
+        "-o",
+        o,
+        "--out-fps",
+        "10000",
+        "--grid-fps",
+        "240",
+    ]);
+    assert_eq!(code, Some(0), "{err}");
+}

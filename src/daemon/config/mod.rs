@@ -382,7 +382,14 @@ impl Config {
         );
         let pipeline = PipelineSection {
             part_keys,
-            grid_fps: c.num(p, path, "grid_fps", settings::GRID_FPS, 1.0, 240.0),
+            grid_fps: c.num(
+                p,
+                path,
+                "grid_fps",
+                settings::GRID_FPS,
+                *settings::GRID_FPS_RANGE.start(),
+                *settings::GRID_FPS_RANGE.end(),
+            ),
             on: c.checked(p, path, "on", settings::EXPOSURE, settings::exposure),
             ease: c.checked(p, path, "ease", settings::EASE, settings::ease),
             delay_ms,
