@@ -336,6 +336,56 @@ mod tests {
         );
     }
 
+    /// The fuzz target's property (fuzz/fuzz_targets/web_request.rs) on every test run, and
+    /// its seeds: never a panic; what passes names the port, and its origin is its host's.
+    #[test]
+    fn the_guard_takes_any_bytes_and_lets_through_only_its_own() {
+        use proptest::prelude::*;
+        let check = |data: &[u8]| {
+            let a = allowed("0.0.0.0:39544", &["stage-pc.local"]);
+            let (host, origin) = match data.iter().position(|&b| b == 0) {
+                Some(i) => (&data[..i], Some(&data[i + 1..])),
+                None => (data, None),
+            };
+            let ok = a.check(Some(host), origin).is_ok();
+            if ok {
+                let h = std::str::from_utf8(host).unwrap();
+                assert!(h.ends_with(":39544"), "{h:?}");
+                if let Some(o) = origin {
+                    assert!(std::str::from_utf8(o).unwrap()[7..].eq_ignore_ascii_case(h));
+                }
+            }
+            ok
+        };
+        let seeds = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/seeds/web_request");
+        let mut n = 0;
+        for e in std::fs::read_dir(&seeds).unwrap() {
+            let p = e.unwrap().path();
+            let ok = check(&std::fs::read(&p).unwrap());
+            let name = p.file_name().unwrap().to_string_lossy().to_string();
+            match name.as_str() {
+                "own" | "own-origin" | "localhost-case" => assert!(ok, "{name}"),
+                "rebound" | "null-origin" | "https-origin" | "plus-port" | "not-utf8" => {
+                    assert!(!ok, "{name}")
+                }
+                _ => {}
+            }
+            n += 1;
+        }
+        assert!(n >= 8, "seeds in {}", seeds.display());
+        proptest!(|(host in "[a-zA-Z0-9.:\\[\\]-]{0,40}", origin in proptest::option::of("(https?://)?[a-zA-Z0-9.:\\[\\]-]{0,40}"))| {
+            let mut d = host.into_bytes();
+            if let Some(o) = origin {
+                d.push(0);
+                d.extend_from_slice(o.as_bytes());
+            }
+            check(&d);
+        });
+        proptest!(|(d in proptest::collection::vec(any::<u8>(), 0..64))| {
+            check(&d);
+        });
+    }
+
     #[test]
     fn connections_leave_the_recordings_their_descriptors() {
         assert_eq!(connection_budget(32, 65536, 1000), 32);
