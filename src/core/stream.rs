@@ -433,7 +433,8 @@ impl StreamCore {
     /// Seconds of frames the history keeps, when [`MAX_HISTORY_BYTES`] made it shorter than
     /// the delay and [`LOOKBACK_S`] want (`None`: all of it is kept).
     pub fn history_kept_s(&self) -> Option<f64> {
-        (self.history.cap < self.history_wanted).then(|| self.history.cap as f64 * self.frame_time)
+        (self.history.cap < self.history_wanted)
+            .then_some(self.history.cap as f64 * self.frame_time)
     }
 
     pub fn frames_in(&self) -> usize {

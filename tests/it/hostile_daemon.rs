@@ -295,7 +295,7 @@ fn slow_and_silent_connections_are_timed_out() {
         // A closed connection shows as EOF on a read that does not wait.
         slow.set_nonblocking(true).unwrap();
         let mut b = [0u8; 256];
-        let eof = matches!(slow.read(&mut b), Ok(_));
+        let eof = slow.read(&mut b).is_ok();
         slow.set_nonblocking(false).unwrap();
         if eof {
             cut = Some(t.elapsed());

@@ -497,7 +497,7 @@ impl Config {
         }
         let mut timeout =
             |key: &str, default_ms: f64| match c.span(wt, "web", key, Span::Millis(default_ms)) {
-                Span::Millis(ms) if ms >= 100.0 && ms <= 3_600_000.0 => ms,
+                Span::Millis(ms) if (100.0..=3_600_000.0).contains(&ms) => ms,
                 _ => {
                     c.err(
                         &join("web", key),

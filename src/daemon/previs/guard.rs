@@ -142,7 +142,10 @@ pub fn nofile_limit() -> u64 {
     };
     // SAFETY: a valid out-pointer to an rlimit.
     if unsafe { libc::getrlimit(libc::RLIMIT_NOFILE, &mut r) } == 0 {
-        r.rlim_cur as u64
+        #[allow(clippy::unnecessary_cast)] // rlim_t is not u64 everywhere
+        {
+            r.rlim_cur as u64
+        }
     } else {
         1024
     }
