@@ -7,9 +7,10 @@
 //!   [`net`]) and are walked without allocating. The kernel keeps each sender on one
 //!   socket, so a task owns its streams outright — no locks on the hot path — and runs
 //!   their pipelines inline; only stream admission is shared;
-//! - one task per network output (VMC poses, koma events, JSON lines) behind a bounded queue;
-//!   the BVH recorder is a thread behind a crossbeam channel (file I/O blocks). A full queue
-//!   drops the event and counts it: a slow or dead output never stalls an input;
+//! - one task per network output (VMC poses, koma events) behind a bounded queue; the BVH
+//!   recorder and the JSON-lines writer are threads behind crossbeam channels (file I/O
+//!   blocks; a JSON-lines writer still blocked at shutdown is left behind after a grace). A
+//!   full queue drops the event and counts it: a slow or dead output never stalls an input;
 //! - a control task for live parameter changes, broadcast to the input tasks;
 //! - the previs page: a [web output](previs::output) behind a bounded queue like the others, and
 //!   its [server](previs::server) (HTTP and a WebSocket per page, each page behind its own bounded

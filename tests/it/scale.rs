@@ -112,9 +112,14 @@ async fn output_send_errors_are_counted_and_answered() {
     let target = input.local_addr().unwrap();
     let control = udp();
     let control_addr = control.local_addr().unwrap();
-    let cfg = config(&format!(
-        "[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"127.0.0.1:0\"\nsend = \"every-frame\"\n[control]\nbind = \"{control_addr}\"\n"
+    let mut cfg = config(&format!(
+        "[[inputs]]\ntype = \"vmc\"\nbind = \"{target}\"\n[[outputs]]\ntype = \"vmc\"\ntarget = \"127.0.0.1:9\"\nsend = \"every-frame\"\n[control]\nbind = \"{control_addr}\"\n"
     ));
+    // The configuration refuses port 0 (issue 33); what is tested here is the counting of
+    // sends that fail at run time, so the target is set past the check.
+    if let koma::daemon::config::Sink::Vmc { target, .. } = &mut cfg.outputs[0] {
+        *target = "127.0.0.1:0".parse().unwrap();
+    }
     let (token, handle) = start(cfg, vec![input], Some(control)).await;
     let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
     let mut interval = tokio::time::interval(Duration::from_millis(10));
