@@ -7,9 +7,10 @@
 //!   [`net`]) and are walked without allocating. The kernel keeps each sender on one
 //!   socket, so a task owns its streams outright — no locks on the hot path — and runs
 //!   their pipelines inline; only stream admission is shared;
-//! - one task per network output (VMC poses, koma events, JSON lines) behind a bounded queue;
-//!   the BVH recorder is a thread behind a crossbeam channel (file I/O blocks). A full queue
-//!   drops the event and counts it: a slow or dead output never stalls an input;
+//! - one task per network output (VMC poses, koma events) behind a bounded queue; the BVH
+//!   recorder and the JSON-lines writer are threads behind crossbeam channels (file I/O
+//!   blocks; a JSON-lines writer still blocked at shutdown is left behind after a grace). A
+//!   full queue drops the event and counts it: a slow or dead output never stalls an input;
 //! - a control task for live parameter changes, broadcast to the input tasks;
 //! - the previs page: a [web output](previs::output) behind a bounded queue like the others, and
 //!   its [server](previs::server) (HTTP and a WebSocket per page, each page behind its own bounded
@@ -165,6 +166,66 @@ pub(crate) fn queue_sizes(cfg: &Config) -> (usize, usize) {
     (cfg.limits.queue + reserve, reserve)
 }
 
+/// Where datagrams from the output sockets bound at `own` come from: each address, and for
+/// one bound to every address, its port at each of this host's addresses.
+fn own_addresses(own: &[SocketAddr]) -> Arc<[SocketAddr]> {
+    let local = if own.iter().any(|a| a.ip().is_unspecified()) {
+        config::checks::local_addresses()
+    } else {
+        Vec::new()
+    };
+    own.iter()
+        .flat_map(|a| {
+            let each: Vec<SocketAddr> = if a.ip().is_unspecified() {
+                local
+                    .iter()
+                    .map(|ip| SocketAddr::new(*ip, a.port()))
+                    .collect()
+            } else {
+                vec![*a]
+            };
+            each
+        })
+        .collect()
+}
+
+/// Descriptors the daemon may need besides the page's connections: two recordings per
+/// stream slot of every input for each BVH output, and a socket per input worker and output.
+pub(crate) fn reserved_descriptors(cfg: &Config) -> usize {
+    let slots = cfg.limits.max_streams * cfg.inputs.len().max(1);
+    let recorders = cfg
+        .outputs
+        .iter()
+        .filter(|o| matches!(o, Sink::Bvh { .. }))
+        .count();
+    let workers: usize = cfg.inputs.iter().map(workers::wanted).sum();
+    2 * slots * recorders + workers + cfg.outputs.len() + 1
+}
+
+/// The previs page's limits from `[web]`, its connection cap lowered (and said so) so that
+/// the recordings keep their descriptors under the process's `RLIMIT_NOFILE`.
+fn web_limits(cfg: &Config) -> previs::server::WebLimits {
+    let (nofile, reserved) = (previs::guard::nofile_limit(), reserved_descriptors(cfg));
+    let max_connections =
+        previs::guard::connection_budget(cfg.web.max_connections, nofile, reserved);
+    if max_connections < cfg.web.max_connections {
+        tracing::warn!(
+            max_connections,
+            asked = cfg.web.max_connections,
+            nofile,
+            reserved,
+            "previs page: fewer connections than web.max_connections, so that recordings and sockets keep their descriptors (raise `ulimit -n`)"
+        );
+    }
+    previs::server::WebLimits {
+        max_pages: cfg.web.max_pages.min(max_connections),
+        max_connections,
+        header_timeout: std::time::Duration::from_secs_f64(cfg.web.header_timeout_ms / 1e3),
+        idle_timeout: std::time::Duration::from_secs_f64(cfg.web.idle_timeout_ms / 1e3),
+        allowed_hosts: cfg.web.allowed_hosts.clone(),
+    }
+}
+
 /// A VMC output's handle on the bus, its events going to `tx` (the sender's queue).
 pub(crate) fn vmc_handle(
     tx: OutTx,
@@ -191,7 +252,12 @@ pub async fn run_with(
     let mut outs = Vec::new();
     // Threads of the outputs that block (recorders) or keep time (VMC senders).
     let mut threads = Vec::new();
+    // JSON-lines writers: threads too, but never waited on past their grace at shutdown.
+    let mut jsonl = Vec::new();
     let (cap, reserve) = queue_sizes(&cfg);
+    // The output sockets' addresses: a datagram from one of them at an input is this
+    // daemon's own output come back (an output aimed at an input), dropped.
+    let mut own = Vec::new();
     for o in &cfg.outputs {
         match o.clone() {
             Sink::Vmc {
@@ -202,6 +268,7 @@ pub async fn run_with(
             } => {
                 let (tx, rx) = sinks::vmc::queue::bounded(cap);
                 let sock = std::net::UdpSocket::bind(local_for(target))?;
+                own.push(sock.local_addr()?);
                 let c = counters.clone();
                 let (tx, bell) = sinks::vmc::sender_queue(tx, passthrough);
                 threads.push(
@@ -216,6 +283,7 @@ pub async fn run_with(
             Sink::Events { target } => {
                 let (tx, rx) = mpsc::channel(cap);
                 let sock = UdpSocket::bind(local_for(target)).await?;
+                own.push(sock.local_addr()?);
                 tracker.spawn(events_output(rx, sock, target, counters.clone()));
                 outs.push(OutHandle {
                     events: true,
@@ -223,11 +291,11 @@ pub async fn run_with(
                 });
             }
             Sink::Jsonl { path } => {
-                let (tx, rx) = mpsc::channel(cap);
-                tracker.spawn(jsonl_output(rx, path, counters.clone()));
+                let (tx, rx) = crossbeam_channel::bounded(cap);
+                jsonl.push(jsonl_output(rx, path, counters.clone())?);
                 outs.push(OutHandle {
                     events: true,
-                    ..OutHandle::new(OutTx::Async(tx), reserve)
+                    ..OutHandle::new(OutTx::Thread(tx), reserve)
                 });
             }
             Sink::Bvh { dir, raw, limited } => {
@@ -259,6 +327,7 @@ pub async fn run_with(
             hub,
             counters.clone(),
             shutdown.clone(),
+            web_limits(&cfg),
         ));
         web_out = Some(OutHandle {
             raw: true,
@@ -269,6 +338,7 @@ pub async fn run_with(
             ..OutHandle::new(OutTx::Async(tx), reserve)
         });
     }
+    let own_outputs = own_addresses(&own);
     let (ctl_tx, _) = broadcast::channel(64);
     let mut siblings = sockets.siblings.into_iter();
     for (i, sock) in sockets.inputs.into_iter().enumerate() {
@@ -311,7 +381,7 @@ pub async fn run_with(
             }
             sock.set_nonblocking(true)?;
             let sock = UdpSocket::from_std(sock)?;
-            let task = InputTask::new(
+            let mut task = InputTask::new(
                 input.clone(),
                 cfg.limits.clone(),
                 pcfg.clone(),
@@ -319,6 +389,7 @@ pub async fn run_with(
                 admission.clone(),
                 worker,
             );
+            task.own_outputs = own_outputs.clone();
             tracker.spawn(task.run(sock, ctl_tx.subscribe(), shutdown.clone()));
         }
     }
@@ -339,6 +410,12 @@ pub async fn run_with(
     drop(web_out);
     tracker.close();
     tracker.wait().await;
+    // Every input has stopped: the JSON-lines writers have their grace to write what is
+    // queued (one blocked on a FIFO or pipe nobody reads is left behind, said and counted).
+    let deadline = std::time::Instant::now() + sinks::jsonl::SHUTDOWN_GRACE;
+    for j in jsonl {
+        j.finish(deadline, &counters).await;
+    }
     for t in threads {
         let _ = t.join();
     }

@@ -15,6 +15,7 @@ mod firstday;
 mod gltf;
 mod gltf_tools;
 mod hostile;
+mod hostile_daemon;
 mod interop;
 mod lanes;
 mod live;

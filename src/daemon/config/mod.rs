@@ -5,6 +5,7 @@
 //! types, bad addresses, out-of-range values, and an output delay too small for the filter
 //! and lookahead are all collected, then reported together.
 
+pub(crate) mod checks;
 mod reader;
 
 pub(crate) use reader::resolve;
@@ -94,6 +95,18 @@ pub struct Web {
     pub enabled: bool,
     /// TCP address of the page (loopback by default, like the control port).
     pub bind: SocketAddr,
+    /// Pages (WebSockets) open at once.
+    pub max_pages: usize,
+    /// Connections open at once, pages included (lowered at start so that the recordings
+    /// keep their descriptors under `RLIMIT_NOFILE`).
+    pub max_connections: usize,
+    /// A request's head must arrive within this, ms.
+    pub header_timeout_ms: f64,
+    /// A connection with nothing moving either way this long is closed, ms.
+    pub idle_timeout_ms: f64,
+    /// Host names (`name` or `name:port`) a request's `Host` may give besides loopback and
+    /// the bound address: for a page bound beyond loopback and opened by name.
+    pub allowed_hosts: Vec<String>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -365,7 +378,14 @@ impl Config {
         );
         let pipeline = PipelineSection {
             part_keys,
-            grid_fps: c.num(p, path, "grid_fps", settings::GRID_FPS, 1.0, 240.0),
+            grid_fps: c.num(
+                p,
+                path,
+                "grid_fps",
+                settings::GRID_FPS,
+                *settings::GRID_FPS_RANGE.start(),
+                *settings::GRID_FPS_RANGE.end(),
+            ),
             on: c.checked(p, path, "on", settings::EXPOSURE, settings::exposure),
             ease: c.checked(p, path, "ease", settings::EASE, settings::ease),
             delay_ms,
@@ -444,10 +464,54 @@ impl Config {
         };
 
         let wt = c.table(&root, "", "web").unwrap_or(&empty);
-        c.known(wt, "web", &["enabled", "bind"]);
+        c.known(
+            wt,
+            "web",
+            &[
+                "enabled",
+                "bind",
+                "max_pages",
+                "max_connections",
+                "header_timeout",
+                "idle_timeout",
+                "allowed_hosts",
+            ],
+        );
+        let mut allowed_hosts = Vec::new();
+        if let Some(a) = c.array(wt, "web", "allowed_hosts") {
+            for (k, x) in a.iter().enumerate() {
+                match x.as_str().filter(|h| host_name_ok(h)) {
+                    Some(h) => allowed_hosts.push(h.to_string()),
+                    None => c.err(
+                        &format!("web.allowed_hosts[{k}]"),
+                        format!(
+                            "expected a host name or name:port (\"stage-pc.local\"), found {x}"
+                        ),
+                    ),
+                }
+            }
+        }
+        let mut timeout =
+            |key: &str, default_ms: f64| match c.span(wt, "web", key, Span::Millis(default_ms)) {
+                Span::Millis(ms) if (100.0..=3_600_000.0).contains(&ms) => ms,
+                _ => {
+                    c.err(
+                        &join("web", key),
+                        "expected a duration from 100ms to 1h (\"5s\")",
+                    );
+                    default_ms
+                }
+            };
+        let header_timeout_ms = timeout("header_timeout", 5000.0);
+        let idle_timeout_ms = timeout("idle_timeout", 30_000.0);
         let web = Web {
             enabled: c.bool(wt, "web", "enabled", true),
             bind: c.addr(wt, "web", "bind", ports::WEB),
+            max_pages: c.num(wt, "web", "max_pages", 8.0, 1.0, 1024.0) as usize,
+            max_connections: c.num(wt, "web", "max_connections", 32.0, 2.0, 4096.0) as usize,
+            header_timeout_ms,
+            idle_timeout_ms,
+            allowed_hosts,
         };
 
         let inputs_v = match c.array(&root, "", "inputs") {
@@ -544,6 +608,8 @@ impl Config {
         };
         let mut outputs = Vec::new();
         let mut output_from = Vec::new();
+        // The UDP outputs' targets, for the checks across sections below.
+        let mut targets = Vec::new();
         for (i, v) in outputs_v.iter().enumerate() {
             let path = format!("outputs[{i}]");
             let Value::Table(t) = v else {
@@ -586,10 +652,17 @@ impl Config {
                             "send",
                             "passthrough",
                             "from",
+                            "allow_multicast",
                         ],
                     );
+                    let target = c.addr(t, &path, "target", ports::VMC_RECEIVER);
+                    targets.push(checks::Target {
+                        path: join(&path, "target"),
+                        addr: target,
+                        allow_multicast: c.bool(t, &path, "allow_multicast", false),
+                    });
                     outputs.push(Sink::Vmc {
-                        target: c.addr(t, &path, "target", ports::VMC_RECEIVER),
+                        target,
                         bundle_bytes: c.num(
                             t,
                             &path,
@@ -626,14 +699,21 @@ impl Config {
                     });
                 }
                 "events" => {
-                    c.known(t, &path, &["type", "target", "from"]);
-                    outputs.push(Sink::Events {
-                        target: c.addr(t, &path, "target", ports::EVENTS),
+                    c.known(t, &path, &["type", "target", "from", "allow_multicast"]);
+                    let target = c.addr(t, &path, "target", ports::EVENTS);
+                    targets.push(checks::Target {
+                        path: join(&path, "target"),
+                        addr: target,
+                        allow_multicast: c.bool(t, &path, "allow_multicast", false),
                     });
+                    outputs.push(Sink::Events { target });
                 }
                 "bvh" => {
                     c.known(t, &path, &["type", "dir", "raw", "limited", "from"]);
                     let dir = PathBuf::from(c.str(t, &path, "dir", "koma-recordings"));
+                    if let Some(why) = checks::refused_dir(&dir) {
+                        c.err(&join(&path, "dir"), why);
+                    }
                     let raw = c.bool(t, &path, "raw", true);
                     let limited = c.bool(t, &path, "limited", true);
                     if !raw && !limited {
@@ -660,6 +740,7 @@ impl Config {
                 ),
             }
         }
+        check_sockets(&mut c, &inputs, &control, &targets);
         if c.errors.is_empty() {
             Ok(Config {
                 pipeline,
@@ -703,6 +784,64 @@ impl RatePlan {
             self.stops.lookahead as f64 * 1000.0 / self.fps,
         )
     }
+}
+
+/// Two sockets on one port, outputs aimed at the daemon's own inputs, and targets that cannot
+/// or should not be sent to (see [`checks`]).
+fn check_sockets(c: &mut Ctx, inputs: &[Input], control: &Control, targets: &[checks::Target]) {
+    let mut binds: Vec<(String, SocketAddr)> = inputs
+        .iter()
+        .enumerate()
+        .map(|(i, x)| (format!("inputs[{i}].bind"), x.bind))
+        .collect();
+    if control.enabled {
+        binds.push(("control.bind".into(), control.bind));
+    }
+    for (k, (key, bind)) in binds.iter().enumerate() {
+        if let Some((other, _)) = binds[..k]
+            .iter()
+            .find(|(_, b)| checks::binds_overlap(*b, *bind))
+        {
+            c.err(
+                key,
+                format!("{bind} is {other}'s port too (two sockets cannot share a port)"),
+            );
+        }
+    }
+    let local = checks::local_addresses();
+    for t in targets {
+        if let Some(why) = checks::refused_target(t) {
+            c.err(&t.path, why);
+        }
+        if let Some((i, x)) = inputs
+            .iter()
+            .enumerate()
+            .find(|(_, x)| checks::reaches(t.addr, x.bind, &local))
+        {
+            c.err(
+                &t.path,
+                format!(
+                    "{} is inputs[{i}] ({}) of this daemon: its output would come back in as a stream of its own, forever",
+                    t.addr, x.bind
+                ),
+            );
+        }
+    }
+}
+
+/// A `[web] allowed_hosts` entry: a DNS name (letters, digits, `-`, `.`), optionally with
+/// `:port`; no scheme, path or blank.
+fn host_name_ok(h: &str) -> bool {
+    let (name, port) = match h.rsplit_once(':') {
+        Some((n, p)) => (n, Some(p)),
+        None => (h, None),
+    };
+    !name.is_empty()
+        && name.len() <= 253
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'.')
+        && port.is_none_or(|p| p.parse::<u16>().is_ok_and(|p| p > 0) && !p.starts_with('+'))
 }
 
 impl PipelineSection {
