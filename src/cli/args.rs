@@ -26,8 +26,9 @@ pub struct TimingArgs {
     /// Output time base, grid frames per second (1 to 240).
     #[arg(long, default_value_t = settings::GRID_FPS, value_parser = parse_grid_fps, allow_negative_numbers = true)]
     pub grid_fps: f64,
-    /// Exposure, grid frames per drawing, 1 to 8: 3 = on threes (8 drawings/s at 24 fps),
-    /// 2 = on twos (12), 1 = on ones.
+    /// Exposure, grid frames per drawing, 1 to 8: 3 = on threes (inbetweens held 3 grid
+    /// frames, 8 a second at 24 fps; key poses get drawings of their own, so a take measures
+    /// 9–12 drawings/s), 2 = on twos, 1 = on ones.
     #[arg(long, default_value_t = settings::EXPOSURE, value_parser = parse_exposure, allow_negative_numbers = true)]
     pub on: u32,
     /// `auto` fills the exposure grid; a number places that many inbetweens between keys.

@@ -4,7 +4,7 @@
 //! Owns a thread of its own (file I/O blocks: a FIFO with no reader blocks in `open`, a pipe
 //! nobody reads in `write`), behind a bounded queue like every output. The daemon never waits
 //! on it for longer than [`SHUTDOWN_GRACE`] at shutdown: a writer still blocked then is left
-//! behind, and what it had not written is said and counted ([`Jsonl::finish`]).
+//! behind, and what it had not written is said and counted (`Jsonl::finish`).
 
 use std::io::Write;
 use std::sync::atomic::{AtomicBool, Ordering::Relaxed};
