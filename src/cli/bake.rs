@@ -31,6 +31,11 @@ pub(super) fn cmd_bake(
     cfg: &PipelineConfig,
 ) -> Result<()> {
     let m = load(file)?;
+    if let Some(parts) = &cfg.parts {
+        for p in crate::core::pipeline::Parts::problems(parts, &m.skeleton) {
+            eprintln!("koma: {}: parts: {p}", file.display());
+        }
+    }
     if cfg.part_keys == PartKeySource::Joints {
         // Stops are found at their own scales (50–200 ms), whatever --window says.
         super::warn_long_window(&m, &cfg.keys);

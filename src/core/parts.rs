@@ -167,6 +167,47 @@ impl Parts {
         }
     }
 
+    /// What a parts file does with a skeleton that its author may not expect, one sentence
+    /// each: a part that gets no joint at all (its patterns match nothing here), and joints
+    /// that match no part and go to the last part when no part is marked `rest = true`.
+    pub fn problems(file: &PartsFile, skeleton: &Skeleton) -> Vec<String> {
+        let parts = Parts::resolve(file, skeleton, 1);
+        let mut out = Vec::new();
+        let matched = |j: &crate::core::skeleton::Joint| {
+            file.part
+                .iter()
+                .any(|p| p.joints.iter().any(|pat| name_matches(pat, &j.name)))
+        };
+        for (i, spec) in file.part.iter().enumerate() {
+            if parts.of_joint.iter().all(|&p| p != i) {
+                out.push(format!(
+                    "part `{}` gets no joint: its patterns {:?} match no joint of this skeleton",
+                    spec.name, spec.joints
+                ));
+            }
+        }
+        if !file.part.iter().any(|p| p.rest) {
+            let fell: Vec<&str> = skeleton
+                .joints
+                .iter()
+                .filter(|j| !matched(j))
+                .map(|j| j.name.as_str())
+                .collect();
+            if !fell.is_empty() {
+                let last = &file.part[file.part.len() - 1].name;
+                const SHOWN: usize = 12;
+                let more = fell.len().saturating_sub(SHOWN);
+                out.push(format!(
+                    "{} joint(s) match no part and go to the last part, `{last}` (mark a part `rest = true` to choose): {}{}",
+                    fell.len(),
+                    fell[..fell.len().min(SHOWN)].join(", "),
+                    if more > 0 { format!(" and {more} more") } else { String::new() }
+                ));
+            }
+        }
+        out
+    }
+
     pub fn len(&self) -> usize {
         self.names.len()
     }
@@ -270,6 +311,35 @@ impl TimingEntry {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A part whose patterns match nothing, and joints that fall to the last part unasked,
+    /// are said (they were silently accepted); the shipped file on a CMU take says nothing.
+    #[test]
+    fn a_part_matching_nothing_and_joints_falling_through_are_said() {
+        let m = crate::core::cmu_take();
+        let standard = PartsFile::load(std::path::Path::new("standard")).unwrap();
+        assert_eq!(
+            Parts::problems(&standard, &m.skeleton),
+            Vec::<String>::new()
+        );
+        let file: PartsFile = toml::from_str(
+            "[[part]]\nname = \"tail\"\njoints = [\"*tail*\"]\n\
+             [[part]]\nname = \"arms\"\njoints = [\"*arm*\", \"*hand*\"]\n",
+        )
+        .unwrap();
+        let said = Parts::problems(&file, &m.skeleton);
+        assert_eq!(said.len(), 2, "{said:?}");
+        assert!(said[0].starts_with("part `tail` gets no joint"), "{said:?}");
+        assert!(said[1].contains("go to the last part, `arms`"), "{said:?}");
+        assert!(said[1].contains("LeftKnee"), "{said:?}");
+        // Marking a part `rest` is choosing: only the empty part is said.
+        let file: PartsFile = toml::from_str(
+            "[[part]]\nname = \"tail\"\njoints = [\"*tail*\"]\n\
+             [[part]]\nname = \"body\"\njoints = [\"*arm*\"]\nrest = true\n",
+        )
+        .unwrap();
+        assert_eq!(Parts::problems(&file, &m.skeleton).len(), 1);
+    }
 
     #[test]
     fn patterns() {

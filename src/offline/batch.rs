@@ -408,6 +408,13 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 fn bake_take(take: &Take, out_dir: &Path, opts: &BatchOptions, row: &mut TakeRow) -> Result<()> {
     let m = bvh::read_file(&take.input)?;
     row.warnings = m.warnings.clone();
+    if let Some(parts) = &opts.bake.pipeline.parts {
+        row.warnings.extend(
+            crate::core::pipeline::Parts::problems(parts, &m.skeleton)
+                .into_iter()
+                .map(|p| format!("parts: {p}")),
+        );
+    }
     row.frames = Some(m.frames());
     row.seconds = Some(m.frames().saturating_sub(1) as f64 * m.frame_time);
     let b = bake(&m, &opts.bake)?;

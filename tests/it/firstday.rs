@@ -722,6 +722,33 @@ fn config_documents_outputs_and_resolves_parts() {
     assert!(String::from_utf8_lossy(&out.stdout).contains("part arms"));
 }
 
+/// Issue 34 (first-day frictions): a parts file whose part matches no joint of the take, and
+/// joints that fall to the last part unasked, are said on stderr (they were silently
+/// accepted); the bake still runs.
+#[test]
+fn a_parts_file_that_matches_nothing_is_said() {
+    let dir = tempfile::tempdir().unwrap();
+    let parts = dir.path().join("parts.toml");
+    std::fs::write(
+        &parts,
+        "[[part]]\nname = \"tail\"\njoints = [\"*tail*\"]\n[[part]]\nname = \"arms\"\njoints = [\"*arm*\"]\n",
+    )
+    .unwrap();
+    let out = koma()
+        .arg("bake")
+        .arg(bundled())
+        .arg("-o")
+        .arg(dir.path().join("o.bvh"))
+        .arg("--parts")
+        .arg(&parts)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", stderr_of(&out));
+    let err = stderr_of(&out);
+    assert!(err.contains("parts: part `tail` gets no joint"), "{err}");
+    assert!(err.contains("go to the last part, `arms`"), "{err}");
+}
+
 /// Item 19: the timing plot's legend names every kind shown (`last` too), the strip is sized
 /// to the range, and `--from`/`--to` choose the range.
 #[test]

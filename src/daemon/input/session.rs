@@ -243,6 +243,11 @@ pub(crate) fn start_core(s: &mut Stream, sk: Skeleton, frame_time: f64, bus: &Bu
                 parts: Arc::from(s.part_names.as_slice()),
             });
             tracing::info!(stream = %s.id, joints = s.skeleton.joints.len(), fps = 1.0 / frame_time, "stream started");
+            if let Some(parts) = &s.pcfg.parts {
+                for p in crate::core::pipeline::Parts::problems(parts, &s.skeleton) {
+                    tracing::warn!(stream = %s.id, "parts: {p}");
+                }
+            }
             let (asked, runs) = (
                 s.pcfg.output_delay_s.unwrap_or(0.0),
                 s.core
