@@ -20,7 +20,14 @@ pub(super) fn load_config(path: Option<&Path>) -> Result<crate::daemon::config::
                 std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
             let mut c = crate::daemon::config::Config::from_toml(&text)
                 .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
-            // A relative parts path is the config file's neighbour, wherever koma runs from.
+            // A relative parts or skeleton path is the config file's neighbour, wherever koma
+            // runs from.
+            let dir = p.parent().unwrap_or(Path::new(""));
+            for (i, input) in c.inputs.iter_mut().enumerate() {
+                input
+                    .load_skeleton(dir, &format!("inputs[{i}]"))
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+            }
             if let Some(parts) = &c.pipeline.parts {
                 if parts.is_relative() && !crate::core::parts::PartsFile::is_shipped(parts) {
                     let dir = p.parent().unwrap_or(Path::new(""));

@@ -358,6 +358,8 @@ pub async fn run_with(
             allow: vec![],
             workers: 0,
             receive_buffer: crate::daemon::config::RECEIVE_BUFFER,
+            skeleton: None,
+            hierarchy: None,
         });
         // One task per socket of the input's SO_REUSEPORT group, each owning the streams of
         // the senders the kernel sends it; they share the admission count.

@@ -50,6 +50,8 @@ impl InputPath {
                 allow: vec![],
                 workers: 1,
                 receive_buffer: crate::daemon::config::RECEIVE_BUFFER,
+                skeleton: None,
+                hierarchy: None,
             },
             cfg.limits.clone(),
             pcfg,

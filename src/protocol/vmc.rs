@@ -599,13 +599,50 @@ pub const HUMANOID: [(&str, Option<&str>); 55] = [
 /// `j` of the skeleton is joint `order[j]` of `names`. `None` when the stream is not
 /// humanoid (no `Hips`): it keeps the flat [`skeleton`].
 pub fn humanoid(names: &[String], first: Option<&[f64]>) -> Option<(Skeleton, Vec<usize>)> {
+    names
+        .iter()
+        .skip(1)
+        .any(|n| n == "Hips")
+        .then(|| hierarchy(names, first, &HUMANOID))
+}
+
+/// A hierarchy by name: (bone, parent bone) for each bone, parents first (a BVH file's
+/// joints: an input's `skeleton`).
+pub type NamedHierarchy = Vec<(String, Option<String>)>;
+
+/// [`humanoid`] with another hierarchy: `table` lists bones as (name, parent name), parents
+/// first (a BVH file's joints, an input's `skeleton`). The bones of `names` found in it go
+/// under their nearest present ancestor, depth first; the others under the root. `None`
+/// when no bone of `names` is in it.
+pub fn named_hierarchy(
+    names: &[String],
+    first: Option<&[f64]>,
+    table: &[(String, Option<String>)],
+) -> Option<(Skeleton, Vec<usize>)> {
+    let table: Vec<(&str, Option<&str>)> = table
+        .iter()
+        .map(|(n, p)| (n.as_str(), p.as_deref()))
+        .collect();
+    names
+        .iter()
+        .skip(1)
+        .any(|n| table.iter().any(|t| t.0 == n))
+        .then(|| hierarchy(names, first, &table))
+}
+
+fn hierarchy(
+    names: &[String],
+    first: Option<&[f64]>,
+    table: &[(&str, Option<&str>)],
+) -> (Skeleton, Vec<usize>) {
     let at = |n: &str| names.iter().skip(1).position(|x| x == n).map(|i| i + 1);
-    at("Hips")?;
     // Each present bone's nearest present ancestor (`None`: the root).
-    let up = |n: &str| HUMANOID.iter().find(|b| b.0 == n).and_then(|b| b.1);
+    let up = |n: &str| table.iter().find(|b| b.0 == n).and_then(|b| b.1);
     let parent_name = |name: &str| -> Option<&str> {
         let mut p = up(name);
-        while let Some(pn) = p {
+        // (At most the table's length: a table with a cycle ends.)
+        for _ in 0..=table.len() {
+            let Some(pn) = p else { break };
             if at(pn).is_some() {
                 return Some(pn);
             }
@@ -613,21 +650,21 @@ pub fn humanoid(names: &[String], first: Option<&[f64]>) -> Option<(Skeleton, Ve
         }
         None
     };
-    // Depth first from the root, children in HUMANOID order: the order a BVH hierarchy is
-    // written and read in, so a recording's joints are the stream's joints.
+    // Depth first from the root, children in the table's order: the order a BVH hierarchy
+    // is written and read in, so a recording's joints are the stream's joints.
     fn visit<'a>(
         parent: Option<&'a str>,
         present: &[(&'a str, Option<&'a str>, usize)],
         order: &mut Vec<usize>,
     ) {
         for &(bone, p, old) in present {
-            if p == parent {
+            if p == parent && !order.contains(&old) {
                 order.push(old);
                 visit(Some(bone), present, order);
             }
         }
     }
-    let present: Vec<(&str, Option<&str>, usize)> = HUMANOID
+    let present: Vec<(&str, Option<&str>, usize)> = table
         .iter()
         .filter_map(|&(bone, _)| at(bone).map(|i| (bone, parent_name(bone), i)))
         .collect();
@@ -660,7 +697,7 @@ pub fn humanoid(names: &[String], first: Option<&[f64]>) -> Option<(Skeleton, Ve
             }
         })
         .collect();
-    Some((Skeleton { joints }, order))
+    (Skeleton { joints }, order)
 }
 
 /// A frame's values in `names` order put into a [`humanoid`] skeleton's order.

@@ -133,6 +133,39 @@ pub struct Input {
     /// absorbs a burst (many performers starting together, a worker preempted) while the
     /// workers catch up. A cap, used only while datagrams wait.
     pub receive_buffer: usize,
+    /// VMC inputs: a BVH file whose hierarchy the streams' bones are put in, by name, when
+    /// they are not Unity's HumanBodyBones (`skeleton = "file.bvh"`, relative to the
+    /// configuration's folder); read by [`Input::load_skeleton`].
+    pub skeleton: Option<std::path::PathBuf>,
+    /// That file's joints as (name, parent name), once read.
+    #[serde(skip)]
+    pub hierarchy: Option<std::sync::Arc<crate::protocol::vmc::NamedHierarchy>>,
+}
+
+impl Input {
+    /// Reads the input's `skeleton` file (a relative path from `base`), if it names one: its
+    /// joints' names and parents become the hierarchy of the input's VMC streams. An error
+    /// names the key and the file.
+    pub fn load_skeleton(&mut self, base: &std::path::Path, key: &str) -> anyhow::Result<()> {
+        let Some(p) = &self.skeleton else {
+            return Ok(());
+        };
+        let p = if p.is_relative() {
+            base.join(p)
+        } else {
+            p.clone()
+        };
+        let m = crate::bvh::read_file(&p).map_err(|e| anyhow::anyhow!("{key}.skeleton: {e}"))?;
+        let sk = &m.skeleton;
+        let table = sk
+            .joints
+            .iter()
+            .map(|j| (j.name.clone(), j.parent.map(|q| sk.joints[q].name.clone())))
+            .collect();
+        self.skeleton = Some(p);
+        self.hierarchy = Some(std::sync::Arc::new(table));
+        Ok(())
+    }
 }
 
 /// The default receive buffer per worker socket: 64 MiB. Linux books twice what is asked and
@@ -535,6 +568,7 @@ impl Config {
                     "name",
                     "workers",
                     "receive_buffer_kib",
+                    "skeleton",
                 ],
             );
             let name = c.str(t, &path, "name", "").to_string();
@@ -592,6 +626,13 @@ impl Config {
                 (1 << 20) as f64,
             ) as usize
                 * 1024;
+            let skeleton = c.str(t, &path, "skeleton", "").to_string();
+            if !skeleton.is_empty() && kind == InputKind::KomaOsc {
+                c.err(
+                    &join(&path, "skeleton"),
+                    "a koma input's streams carry their own hierarchy (/koma/skeleton): for VMC inputs only",
+                );
+            }
             inputs.push(Input {
                 name,
                 kind,
@@ -599,6 +640,8 @@ impl Config {
                 allow,
                 workers,
                 receive_buffer,
+                skeleton: (!skeleton.is_empty()).then(|| skeleton.into()),
+                hierarchy: None,
             });
         }
 

@@ -424,6 +424,7 @@ impl InputTask {
                     last: None,
                     order: None,
                     reordered: Vec::new(),
+                    hierarchy: self.input.hierarchy.clone(),
                 },
                 pcfg.clone(),
                 now,

@@ -36,6 +36,8 @@ pub(crate) enum SenderState {
         order: Option<Vec<usize>>,
         /// The reordered frame.
         reordered: Vec<f64>,
+        /// The input's `skeleton` (names and parents), tried before the humanoid one.
+        hierarchy: Option<Arc<vmc::NamedHierarchy>>,
     },
     /// koma's own messages: the skeleton's hierarchy text and the sequence number expected
     /// next.
@@ -360,6 +362,7 @@ pub(crate) fn build_vmc_core(s: &mut Stream, warmup: Vec<WarmupFrame>, joints: u
         asm,
         joints: built,
         order,
+        hierarchy,
         ..
     } = &mut s.sender
     else {
@@ -374,10 +377,15 @@ pub(crate) fn build_vmc_core(s: &mut Stream, warmup: Vec<WarmupFrame>, joints: u
     let ft = vmc::estimate_frame_time(&arrivals, &sender);
     // The bones the assembler knew when the last warm-up frame ended (names only grow).
     *built = joints;
-    // Humanoid names get Unity's hierarchy, with the first frame's local positions as
-    // offsets; other names the flat skeleton.
+    // The input's own hierarchy (`skeleton = "file.bvh"`) if the stream's names are in it,
+    // else Unity's for humanoid names, with the first frame's local positions as offsets;
+    // other names the flat skeleton.
     let names = &asm.names[..joints];
-    let (sk, humanoid_order) = match vmc::humanoid(names, warmup.first().map(|w| &w.2[..])) {
+    let first = warmup.first().map(|w| &w.2[..]);
+    let named = hierarchy
+        .as_deref()
+        .and_then(|t| vmc::named_hierarchy(names, first, t));
+    let (sk, humanoid_order) = match named.or_else(|| vmc::humanoid(names, first)) {
         Some((sk, o)) => (sk, Some(o)),
         None => (vmc::skeleton(names), None),
     };

@@ -631,3 +631,115 @@ fn a_stream_whose_rate_needs_more_than_d_runs_at_its_own_floor() {
     }
     assert!(n > 50, "{n} frames out");
 }
+
+/// Issue 32: a VMC stream whose bone names are not HumanBodyBones gets the hierarchy its
+/// input names (`skeleton = "file.bvh"`): a CMU take's bones, sent flat with their local
+/// positions, come out with the file's parents (the shape view on), in the file's order;
+/// without the setting only the few Unity names among them find their place.
+#[test]
+fn an_input_naming_a_skeleton_gives_its_streams_that_hierarchy() {
+    let m = crate::core::cmu_take();
+    let names: Vec<String> = std::iter::once("root".to_string())
+        .chain(m.skeleton.joints.iter().map(|j| j.name.clone()))
+        .collect();
+    let datagrams = |f: usize| -> Vec<Bytes> {
+        let mut pose = crate::core::skeleton::Pose::default();
+        m.skeleton.pose_into(m.frame(f), &mut pose);
+        let v3 = |d: glam::DVec3| glam::Vec3::new(d.x as f32, d.y as f32, d.z as f32);
+        let q4 =
+            |q: glam::DQuat| glam::Quat::from_xyzw(q.x as f32, q.y as f32, q.z as f32, q.w as f32);
+        let pos: Vec<glam::Vec3> = std::iter::once(glam::Vec3::ZERO)
+            .chain(pose.translations.iter().map(|&t| v3(t)))
+            .collect();
+        let rot: Vec<glam::Quat> = std::iter::once(glam::Quat::IDENTITY)
+            .chain(pose.rotations.iter().map(|&q| q4(q)))
+            .collect();
+        let mut out = Vec::new();
+        crate::protocol::vmc::Encoder::default().encode(&names, &pos, &rot, 0.0, 65000, &mut |d| {
+            out.push(Bytes::from(d.to_vec()))
+        });
+        out
+    };
+    for named in [true, false] {
+        let mut cfg = Config::from_toml(if named {
+            "[[inputs]]\ntype = \"vmc\"\nskeleton = \"tests/data/cmu_131_01.bvh\"\n"
+        } else {
+            "[[inputs]]\ntype = \"vmc\"\n"
+        })
+        .unwrap();
+        cfg.inputs[0]
+            .load_skeleton(
+                std::path::Path::new(env!("CARGO_MANIFEST_DIR")),
+                "inputs[0]",
+            )
+            .unwrap();
+        let mut t = InputTask::new(
+            cfg.inputs[0].clone(),
+            cfg.limits.clone(),
+            cfg.pipeline.load().unwrap(),
+            Bus::new(Arc::new(Vec::new()), Default::default()),
+            Default::default(),
+            0,
+        );
+        let t0 = Instant::now();
+        let a = addr(4400);
+        for f in 0..60 {
+            for d in datagrams(f) {
+                t.datagram(d, a, t0 + Duration::from_micros(8333 * f as u64));
+            }
+        }
+        let s = &t.streams[&t.vmc_ids[&a].id];
+        let sk = &s.skeleton;
+        assert_eq!(sk.joints.len(), m.skeleton.joints.len() + 1);
+        let as_file = m
+            .skeleton
+            .joints
+            .iter()
+            .filter(|j| {
+                let got = sk.find(&j.name).unwrap();
+                // (The file's root goes under the stream's root object.)
+                let want = j.parent.map_or(sk.joints[0].name.as_str(), |p| {
+                    m.skeleton.joints[p].name.as_str()
+                });
+                sk.joints[got].parent.map(|q| sk.joints[q].name.as_str()) == Some(want)
+            })
+            .count();
+        if !named {
+            // (Its `Hips` makes it humanoid: the CMU bones Unity does not name, `LeftKnee`
+            // and the rest, go under the root.)
+            assert!(
+                as_file < m.skeleton.joints.len() / 2,
+                "{as_file} joints as the file has them"
+            );
+            continue;
+        }
+        assert_eq!(as_file, m.skeleton.joints.len());
+        assert!(crate::core::stops::has_shape(sk));
+        // Every joint under the file's parent (the file's root under the stream's root), in
+        // the file's order, with the first frame's local position as its offset.
+        for (i, j) in m.skeleton.joints.iter().enumerate() {
+            let got = &sk.joints[i + 1];
+            assert_eq!(got.name, j.name);
+            let want = j.parent.map_or(0, |p| p + 1);
+            assert_eq!(got.parent, Some(want), "{}", j.name);
+        }
+        assert!(s.core.is_some());
+    }
+    // A koma input takes none (its streams carry their hierarchy), and a missing file is an
+    // error naming the key.
+    let e = Config::from_toml("[[inputs]]\ntype = \"koma\"\nskeleton = \"x.bvh\"\n").unwrap_err();
+    assert!(
+        e.0[0].contains("inputs[0].skeleton: a koma input's streams carry"),
+        "{:?}",
+        e.0
+    );
+    let mut c = Config::from_toml("[[inputs]]\ntype = \"vmc\"\nskeleton = \"nope.bvh\"\n").unwrap();
+    let err = c.inputs[0]
+        .load_skeleton(std::path::Path::new("/nonexistent"), "inputs[0]")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.starts_with("inputs[0].skeleton: ") && err.contains("nope.bvh"),
+        "{err}"
+    );
+}
