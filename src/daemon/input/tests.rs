@@ -413,6 +413,25 @@ fn a_humanoid_vmc_stream_gets_the_humanoid_hierarchy() {
     assert!(crate::protocol::vmc::humanoid(&["root".into(), "Bone1".into()], None).is_none());
 }
 
+/// An input task of `cfg`'s first input with one output that takes the limited frames; its
+/// queue.
+fn task_with_limited_out(cfg: &Config) -> (InputTask, crossbeam_channel::Receiver<OutEvent>) {
+    let (tx, rx) = crossbeam_channel::bounded(1 << 16);
+    let out = OutHandle {
+        limited: true,
+        ..OutHandle::new(crate::daemon::bus::OutTx::Thread(tx), 16)
+    };
+    let t = InputTask::new(
+        cfg.inputs[0].clone(),
+        cfg.limits.clone(),
+        cfg.pipeline.load().unwrap(),
+        Bus::new(Arc::new(vec![out]), Default::default()),
+        Default::default(),
+        0,
+    );
+    (t, rx)
+}
+
 /// The VMC datagrams of the bundled take's frame `f` as a humanoid sender sends them
 /// (HumanBodyBones names, local positions, the root at the origin).
 fn humanoid_datagrams(
@@ -448,20 +467,8 @@ fn a_stopped_stream_shows_its_last_pose_d_after_its_last_frame() {
     use crate::bvh::retarget::{BoneMap, Retarget};
     let m = crate::core::cmu_take();
     let rt = Retarget::new(&m.skeleton, &BoneMap::detect(&m.skeleton).unwrap()).unwrap();
-    let (tx, rx) = crossbeam_channel::bounded(1 << 16);
     let cfg = Config::from_toml("").unwrap();
-    let out = OutHandle {
-        limited: true,
-        ..OutHandle::new(crate::daemon::bus::OutTx::Thread(tx), 16)
-    };
-    let mut t = InputTask::new(
-        cfg.inputs[0].clone(),
-        cfg.limits.clone(),
-        cfg.pipeline.load().unwrap(),
-        Bus::new(Arc::new(vec![out]), Default::default()),
-        Default::default(),
-        0,
-    );
+    let (mut t, rx) = task_with_limited_out(&cfg);
     let ft = m.frame_time;
     // The stream's delay: D, or its rate's floor (208 ms at 120 fps) where that is longer.
     let d = Duration::from_secs_f64(
@@ -578,19 +585,7 @@ fn a_stream_whose_rate_needs_more_than_d_runs_at_its_own_floor() {
     let m = crate::core::cmu_take();
     let rt = Retarget::new(&m.skeleton, &BoneMap::detect(&m.skeleton).unwrap()).unwrap();
     let cfg = Config::from_toml("[pipeline]\ndelay = \"100ms\"\n").unwrap();
-    let (tx, rx) = crossbeam_channel::bounded(1 << 16);
-    let out = OutHandle {
-        limited: true,
-        ..OutHandle::new(crate::daemon::bus::OutTx::Thread(tx), 16)
-    };
-    let mut t = InputTask::new(
-        cfg.inputs[0].clone(),
-        cfg.limits.clone(),
-        cfg.pipeline.load().unwrap(),
-        Bus::new(Arc::new(vec![out]), Default::default()),
-        Default::default(),
-        0,
-    );
+    let (mut t, rx) = task_with_limited_out(&cfg);
     let start = Instant::now();
     let a = addr(4300);
     // Every fourth frame of the 120 fps take, 1/30 s apart.
