@@ -716,33 +716,30 @@ pub fn build(
     );
     let weights: Vec<f32> = (0..vertices).flat_map(|_| [1.0, 0.0, 0.0, 0.0]).collect();
     let weights_acc = buf.floats(&weights, 4, false, Some(BT::ArrayBuffer));
-    let indices = if vertices < u16::MAX as usize {
-        let bytes: Vec<u8> = bones
-            .indices
-            .iter()
-            .flat_map(|&i| (i as u16).to_le_bytes())
-            .collect();
-        let c = json::accessor::ComponentType::U16;
-        buf.accessor(
-            &bytes,
-            bones.indices.len(),
-            c,
-            json::accessor::Type::Scalar,
-            None,
-            Some(BT::ElementArrayBuffer),
+    // 16-bit indices where they fit, else 32-bit.
+    let (bytes, c): (Vec<u8>, _) = if vertices < u16::MAX as usize {
+        (
+            bones
+                .indices
+                .iter()
+                .flat_map(|&i| (i as u16).to_le_bytes())
+                .collect(),
+            json::accessor::ComponentType::U16,
         )
     } else {
-        let bytes: Vec<u8> = bones.indices.iter().flat_map(|i| i.to_le_bytes()).collect();
-        let c = json::accessor::ComponentType::U32;
-        buf.accessor(
-            &bytes,
-            bones.indices.len(),
-            c,
-            json::accessor::Type::Scalar,
-            None,
-            Some(BT::ElementArrayBuffer),
+        (
+            bones.indices.iter().flat_map(|i| i.to_le_bytes()).collect(),
+            json::accessor::ComponentType::U32,
         )
     };
+    let indices = buf.accessor(
+        &bytes,
+        bones.indices.len(),
+        c,
+        json::accessor::Type::Scalar,
+        None,
+        Some(BT::ElementArrayBuffer),
+    );
     // Inverse bind matrices: the bind pose has no rotation, so each is a translation by
     // minus the joint's world position (column-major).
     let ibm: Vec<f32> = world_m
