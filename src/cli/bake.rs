@@ -265,6 +265,7 @@ pub fn cmd_score(
     on: u32,
     grid_fps: f64,
     parts: Option<&Path>,
+    reading: crate::offline::score::ExtremeReading,
     json: bool,
 ) -> Result<()> {
     let src = load(source)?;
@@ -273,6 +274,7 @@ pub fn cmd_score(
         grid_fps,
         on,
         parts: parts.map(PartsFile::load).transpose()?,
+        extremes_reading: reading,
     };
     let s = crate::offline::score::score(&src, &lim, &opts)
         .with_context(|| format!("{} against {}", limited.display(), source.display()))?;

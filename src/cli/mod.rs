@@ -29,6 +29,7 @@ mod batch;
 mod live;
 
 use crate::offline::gltf::Container;
+use crate::offline::score::ExtremeReading;
 pub use analyze::keys_json;
 use args::{DetectArgs, GltfArgs, TimingArgs, View};
 
@@ -150,6 +151,10 @@ pub enum Command {
         /// Score each part of this parts file (as `bake --parts`); default the whole body.
         #[arg(long)]
         parts: Option<PathBuf>,
+        /// How the extremes view finds the source's extremes: `pose-turns` (its definition)
+        /// or another reading, to check keys are not tuned to one.
+        #[arg(long, value_enum, default_value_t = ExtremeReading::PoseTurns)]
+        extremes_reading: ExtremeReading,
         /// Print one JSON document instead of a table.
         #[arg(long)]
         json: bool,
@@ -352,8 +357,17 @@ pub fn run(cli: Cli) -> Result<()> {
             on,
             grid_fps,
             parts,
+            extremes_reading,
             json,
-        } => bake::cmd_score(&source, &limited, on, grid_fps, parts.as_deref(), json),
+        } => bake::cmd_score(
+            &source,
+            &limited,
+            on,
+            grid_fps,
+            parts.as_deref(),
+            extremes_reading,
+            json,
+        ),
         Command::Bake {
             inputs,
             output,

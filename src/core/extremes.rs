@@ -6,19 +6,25 @@
 //! found by name, else every joint), their path ([`PathSolver`]: positions relative to the
 //! pelvis in the body's heading frame — rotated only by the pelvis's turn about the up axis
 //! — in body heights), the time scales extremes are found at ([`EXTREME_SCALES_S`], the
-//! width of the window a turn is judged over, 100–400 ms), and two readings of "the path
-//! turns":
-//! - the **finder's** ([`corner`], what the pipeline keys on): how far the path at `t`
-//!   strays from the straight chord between `t − h` and `t + h` — per point the distance to
-//!   the chord segment plus, per axis of the heading frame, how far the point pokes past both
-//!   chord ends (a reversal of that coordinate) — summed over the points; an extreme is a
-//!   prominent peak of that ([`PeakRule`], [`PeakFinder`], streaming like the stop finder);
-//! - the **judge's** ([`turns_batch`], what `koma score` rates against): where the direction
-//!   of the whole pose path changes most — the angle between the displacement into `t` and
-//!   out of it over `h` — at least [`JUDGE_MIN_TURN_RAD`] while the body moves.
+//! width of the window a turn is judged over, 100–400 ms), and three readings of "the path
+//! turns" over a chord from `t − h` to `t + h`:
+//! - **corner** ([`corner`]): how far the path at `t` strays from the chord — per point the
+//!   distance to the chord segment plus, per axis of the heading frame, how far the point
+//!   pokes past both chord ends (a reversal of that coordinate) — the mean over the points;
+//! - **turn** ([`turn`]): the angle between the whole pose vector's move into `t` and out of
+//!   it, while the body moves at least [`JUDGE_MIN_MOVE_BH`];
+//! - two more for checking only, each with its own thresholds: per-point turns
+//!   ([`point_turns_batch`]: any one limb point's own path turns by 60°) and reversals
+//!   ([`reversals_batch`]: a coordinate of a limb point stands out of both chord ends by 3 %
+//!   of body height).
 //!
-//! The two readings are deliberately not one formula, so keying the finder's extremes is
-//! checked against another reasonable definition of the same idea.
+//! The pipeline keys prominent peaks of both the corner and the turn curves ([`PeakRule`],
+//! [`PeakFinder`], streaming like the stop finder; [`ExtremeKeyer`]): the corner weighs a
+//! turn by how far the limbs go, the turn by how sharply the whole pose changes direction,
+//! and neither alone holds up under the other readings. `koma score` judges with the turn
+//! reading in batch form ([`turns_batch`]: local maxima of at least [`JUDGE_MIN_TURN_RAD`],
+//! non-maximum suppression instead of prominence); the other two readings check that the
+//! keying is not tuned to that one definition (`koma score --extremes-reading`).
 //!
 //! Pure: no I/O, no clocks; source time is frame index × frame time.
 
@@ -33,8 +39,14 @@ use crate::core::stops::{is_stop, reference_joint, side, Side};
 /// on each side of the frame.
 pub const EXTREME_SCALES_S: [f64; 3] = [0.1, 0.2, 0.4];
 
-/// A peak must stand out of the valleys on both sides: fall by this fraction of itself…
+/// A corner peak must stand out of the valleys on both sides: fall by this fraction of
+/// itself…
 pub const PEAK_DROP: f64 = 0.3;
+
+/// A turn peak must fall by this fraction of itself on both sides (and be at least
+/// [`JUDGE_MIN_TURN_RAD`]): angles are already normalised, so a shallow dip between two
+/// sharp turns separates them.
+pub const TURN_DROP: f64 = 0.1;
 
 /// …and reach this fraction of the curve's recent peak (decaying over [`ENVELOPE_S`]).
 pub const PEAK_FRAC: f64 = 0.2;
@@ -46,11 +58,18 @@ pub const ENVELOPE_S: f64 = 1.5;
 /// far below it.
 pub const MIN_CORNER_BH: f64 = 0.002;
 
-/// The judge's smallest direction change of the pose path that makes an extreme.
+/// The fewest limb points a part needs for its extremes to be keyed.
+pub const MIN_PART_POINTS: usize = 2;
+
+/// How long (seconds) the path is kept after its chords need it, so the pipeline can ask how
+/// far a part moved since its last key ([`ExtremeKeyer::moved`]).
+pub const MOVED_HISTORY_S: f64 = 0.5;
+
+/// The smallest direction change of the pose path that makes an extreme (the turn reading).
 pub const JUDGE_MIN_TURN_RAD: f64 = std::f64::consts::FRAC_PI_4;
 
-/// The judge's smallest displacement (body heights, RMS over the limb points, on the larger
-/// side of the turn) for the body to count as moving there.
+/// The smallest displacement (body heights, RMS over the limb points, on the larger side of
+/// the turn) for the body to count as moving there (the turn reading).
 pub const JUDGE_MIN_MOVE_BH: f64 = 0.01;
 
 /// Half a scale's window in frames (at least one).
@@ -325,7 +344,44 @@ pub fn corner(points: impl ExactSizeIterator<Item = (DVec3, DVec3, DVec3)>) -> f
     s / n
 }
 
-/// What makes a peak of a corner curve an extreme.
+/// The turn of the whole pose path at a frame, from each point before (`a`), at (`x`) and
+/// after (`b`): the angle (radians) between the pose vector's move into `x` and out of it;
+/// 0 where the larger move is under [`JUDGE_MIN_MOVE_BH`] (RMS over the points).
+pub fn turn(points: impl ExactSizeIterator<Item = (DVec3, DVec3, DVec3)>) -> f64 {
+    let n = points.len().max(1) as f64;
+    let (mut d1, mut d2, mut dot) = (0.0, 0.0, 0.0);
+    for (pa, px, pb) in points {
+        let (u, v) = (px - pa, pb - px);
+        d1 += u.length_squared();
+        d2 += v.length_squared();
+        dot += u.dot(v);
+    }
+    let moved = (d1.max(d2) / n).sqrt();
+    if moved < JUDGE_MIN_MOVE_BH || d1 <= 0.0 || d2 <= 0.0 {
+        return 0.0;
+    }
+    (dot / (d1 * d2).sqrt()).clamp(-1.0, 1.0).acos()
+}
+
+/// Which curve a finder reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Reading {
+    /// [`corner`], body heights.
+    Corner,
+    /// [`turn`], radians.
+    Turn,
+}
+
+impl Reading {
+    fn value(self, points: impl ExactSizeIterator<Item = (DVec3, DVec3, DVec3)>) -> f64 {
+        match self {
+            Reading::Corner => corner(points),
+            Reading::Turn => turn(points),
+        }
+    }
+}
+
+/// What makes a peak of a corner or turn curve an extreme.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PeakRule {
     /// Each side must fall to `value · (1 − drop)` before anything higher…
@@ -340,12 +396,23 @@ pub struct PeakRule {
 }
 
 impl PeakRule {
-    /// The rule for a scale whose chord spans `half` frames each side.
+    /// The corner rule for a scale whose chord spans `half` frames each side.
     pub fn new(half: usize, frame_time: f64) -> PeakRule {
+        PeakRule::of(Reading::Corner, half, frame_time)
+    }
+
+    /// The rule for `reading` at a scale whose chord spans `half` frames each side: corners
+    /// against their recent peak (how far limbs go varies with the move), turns against
+    /// [`JUDGE_MIN_TURN_RAD`] alone (an angle means the same in any move).
+    pub fn of(reading: Reading, half: usize, frame_time: f64) -> PeakRule {
+        let (drop, floor, frac) = match reading {
+            Reading::Corner => (PEAK_DROP, MIN_CORNER_BH, PEAK_FRAC),
+            Reading::Turn => (TURN_DROP, JUDGE_MIN_TURN_RAD, 0.0),
+        };
         PeakRule {
-            drop: PEAK_DROP,
-            floor: MIN_CORNER_BH,
-            frac: PEAK_FRAC,
+            drop,
+            floor,
+            frac,
             decay: (-frame_time / ENVELOPE_S).exp(),
             reach_frames: 2 * half + 1,
         }
@@ -485,6 +552,7 @@ pub struct Extreme {
 
 #[derive(Clone)]
 struct Curve {
+    reading: Reading,
     part: usize,
     scale: usize,
     half: usize,
@@ -492,8 +560,8 @@ struct Curve {
 }
 
 /// Every part's extremes at every scale that fits its latency, frame by frame: the limb
-/// points' path → the corner at each frame once `half` frames after it are known → a
-/// [`PeakFinder`].
+/// points' path → the corner and the turn at each frame once `half` frames after it are
+/// known → a [`PeakFinder`] each.
 #[derive(Clone)]
 pub struct ExtremeKeyer {
     solver: PathSolver,
@@ -502,13 +570,14 @@ pub struct ExtremeKeyer {
     /// The last frames' paths (all points), newest last; `base` is the frame of the front.
     ring: VecDeque<Vec<DVec3>>,
     base: usize,
-    max_half: usize,
     curves: Vec<Curve>,
     frames_in: usize,
     lookahead_lag: usize,
     found: Vec<usize>,
     spare: Vec<DVec3>,
     finished: bool,
+    /// Frames of path held: the chords' and [`MOVED_HISTORY_S`] more.
+    keep: usize,
 }
 
 impl ExtremeKeyer {
@@ -532,27 +601,33 @@ impl ExtremeKeyer {
             .collect();
         let mut curves = Vec::new();
         for (p, pts) in part_points.iter().enumerate() {
-            if pts.is_empty() {
+            // A pose path needs a pose: a part with one limb point (a head alone) turns at
+            // every nod, and is keyed at its stops only.
+            if pts.len() < MIN_PART_POINTS {
                 continue;
             }
             for (si, &scale) in EXTREME_SCALES_S.iter().enumerate() {
                 let half = half_frames(scale, frame_time);
-                let rule = PeakRule::new(half, frame_time);
                 let Some(room) = max_latency.checked_sub(half + 1) else {
                     continue;
                 };
                 if room < 1 {
                     continue;
                 }
-                curves.push(Curve {
-                    part: p,
-                    scale: si,
-                    half,
-                    finder: PeakFinder::new(rule, room.min(rule.reach_frames)),
-                });
+                for reading in [Reading::Corner, Reading::Turn] {
+                    let rule = PeakRule::of(reading, half, frame_time);
+                    curves.push(Curve {
+                        reading,
+                        part: p,
+                        scale: si,
+                        half,
+                        finder: PeakFinder::new(rule, room.min(rule.reach_frames)),
+                    });
+                }
             }
         }
         let max_half = curves.iter().map(|c| c.half).max().unwrap_or(0);
+        let keep = 2 * max_half + 1 + (MOVED_HISTORY_S / frame_time).ceil() as usize;
         let lookahead_lag = curves
             .iter()
             .map(|c| c.half + c.finder.latency_frames())
@@ -561,16 +636,26 @@ impl ExtremeKeyer {
         ExtremeKeyer {
             solver,
             parts: part_points,
-            ring: VecDeque::with_capacity(2 * max_half + 2),
+            ring: VecDeque::with_capacity(keep + 1),
             base: 0,
-            max_half,
             curves,
             frames_in: 0,
             lookahead_lag,
             found: Vec::new(),
             spare: Vec::new(),
             finished: false,
+            keep,
         }
+    }
+
+    /// How far part `p`'s limb points are at frame `b` from their places at frame `a` (body
+    /// heights, mean over the points); `None` when either frame is not held (older than
+    /// [`MOVED_HISTORY_S`] behind the chords, or not yet seen).
+    pub fn moved(&self, p: usize, a: usize, b: usize) -> Option<f64> {
+        let at = |f: usize| f.checked_sub(self.base).and_then(|i| self.ring.get(i));
+        let (x, y) = (at(a)?, at(b)?);
+        let pts = self.parts.get(p).filter(|v| !v.is_empty())?;
+        Some(pts.iter().map(|&k| (x[k] - y[k]).length()).sum::<f64>() / pts.len() as f64)
     }
 
     /// Frames from an extreme until it is surely reported.
@@ -597,17 +682,19 @@ impl ExtremeKeyer {
         }
     }
 
-    /// The corner of part `p` at frame `t` with chord ends `t − half` and `t + half`
-    /// clamped into the frames held up to `last`.
-    fn corner_at(&self, p: usize, t: usize, half: usize, last: usize) -> f64 {
+    /// Curve `ci`'s value at frame `t` with chord ends `t − half` and `t + half` clamped
+    /// into the frames held up to `last`.
+    fn value_at(&self, ci: usize, t: usize, last: usize) -> f64 {
+        let c = &self.curves[ci];
         let at = |f: usize| &self.ring[f.clamp(self.base, last) - self.base];
-        let (a, x, b) = (at(t.saturating_sub(half)), at(t), at(t + half));
-        corner(self.parts[p].iter().map(|&k| (a[k], x[k], b[k])))
+        let (a, x, b) = (at(t.saturating_sub(c.half)), at(t), at(t + c.half));
+        c.reading
+            .value(self.parts[c.part].iter().map(|&k| (a[k], x[k], b[k])))
     }
 
     fn feed(&mut self, ci: usize, t: usize, last: usize, out: &mut Vec<Extreme>) {
-        let (p, half) = (self.curves[ci].part, self.curves[ci].half);
-        let y = self.corner_at(p, t, half, last);
+        let p = self.curves[ci].part;
+        let y = self.value_at(ci, t, last);
         self.found.clear();
         self.curves[ci].finder.push(y, &mut self.found);
         let scale = self.curves[ci].scale;
@@ -646,7 +733,7 @@ impl ExtremeKeyer {
                 self.feed(ci, t, i, out);
             }
         }
-        while self.ring.len() > 2 * self.max_half + 1 {
+        while self.ring.len() > self.keep {
             if let Some(old) = self.ring.pop_front() {
                 self.spare = old;
             }
@@ -693,30 +780,104 @@ pub fn turns_batch(path: &[Vec<DVec3>], half: usize) -> Vec<usize> {
     if n < 3 {
         return Vec::new();
     }
-    let pts = path[0].len().max(1) as f64;
-    let mut turn = vec![0.0; n];
-    for t in 1..n - 1 {
+    let mut value = vec![0.0; n];
+    for (t, v) in value.iter_mut().enumerate().take(n - 1).skip(1) {
         let (a, b) = (t.saturating_sub(half), (t + half).min(n - 1));
-        let (mut d1, mut d2, mut dot) = (0.0, 0.0, 0.0);
-        for ((pa, px), pb) in path[a].iter().zip(&path[t]).zip(&path[b]) {
-            let (u, v) = (*px - *pa, *pb - *px);
-            d1 += u.length_squared();
-            d2 += v.length_squared();
-            dot += u.dot(v);
-        }
-        let moved = (d1.max(d2) / pts).sqrt();
-        if moved < JUDGE_MIN_MOVE_BH || d1 <= 0.0 || d2 <= 0.0 {
-            continue;
-        }
-        turn[t] = (dot / (d1 * d2).sqrt()).clamp(-1.0, 1.0).acos();
+        *v = turn(
+            path[a]
+                .iter()
+                .zip(&path[t])
+                .zip(&path[b])
+                .map(|((pa, px), pb)| (*pa, *px, *pb)),
+        );
     }
-    let mut cand: Vec<usize> = (1..n - 1)
-        .filter(|&t| {
-            turn[t] >= JUDGE_MIN_TURN_RAD && turn[t] > turn[t - 1] && turn[t] >= turn[t + 1]
-        })
-        .collect();
-    // Non-maximum suppression: the larger turn wins within `half` frames.
-    cand.sort_by(|&a, &b| turn[b].total_cmp(&turn[a]).then(a.cmp(&b)));
+    let mut peaks = vec![0.0; n];
+    for t in 1..n - 1 {
+        let v = value[t];
+        if v >= JUDGE_MIN_TURN_RAD && v > value[t - 1] && v >= value[t + 1] {
+            peaks[t] = v;
+        }
+    }
+    suppress(&peaks, half)
+}
+
+/// The per-point reading of a whole path at `half` frames each side: frames where any one
+/// limb point's own path turns — the angle between its move into `t` and out of it — by at
+/// least 60° at a local maximum, while that point moves at least 0.02 body heights; at least
+/// `half` frames apart (the larger turn kept). For checking the keying only.
+#[allow(clippy::needless_range_loop)] // frames and points index the same path
+pub fn point_turns_batch(path: &[Vec<DVec3>], half: usize) -> Vec<usize> {
+    let n = path.len();
+    if n < 3 {
+        return Vec::new();
+    }
+    let mut best = vec![0.0f64; n];
+    let mut turn = vec![0.0; n];
+    for k in 0..path[0].len() {
+        for t in 1..n - 1 {
+            let (a, b) = (t.saturating_sub(half), (t + half).min(n - 1));
+            let (u, v) = (path[t][k] - path[a][k], path[b][k] - path[t][k]);
+            let (lu, lv) = (u.length(), v.length());
+            turn[t] = if lu.max(lv) < 0.02 || lu == 0.0 || lv == 0.0 {
+                0.0
+            } else {
+                (u.dot(v) / (lu * lv)).clamp(-1.0, 1.0).acos()
+            };
+        }
+        for t in 1..n - 1 {
+            if turn[t] >= std::f64::consts::FRAC_PI_3
+                && turn[t] > turn[t - 1]
+                && turn[t] >= turn[t + 1]
+            {
+                best[t] = best[t].max(turn[t]);
+            }
+        }
+    }
+    suppress(&best, half)
+}
+
+/// The reversals reading of a whole path at `half` frames each side: frames where a
+/// coordinate (heading frame) of a limb point is the highest or lowest within `±half` and
+/// stands at least 0.03 body heights out of both window ends — the far end of a punch, the
+/// top of a swing, a foot at its most forward; at least `half` frames apart (the larger kept).
+/// For checking the keying only.
+pub fn reversals_batch(path: &[Vec<DVec3>], half: usize) -> Vec<usize> {
+    let n = path.len();
+    if n < 3 {
+        return Vec::new();
+    }
+    let mut best = vec![0.0f64; n];
+    for k in 0..path[0].len() {
+        for ax in 0..3 {
+            for t in 1..n - 1 {
+                let (a, b) = (t.saturating_sub(half), (t + half).min(n - 1));
+                let x = path[t][k][ax];
+                let window = path[a..=b].iter().map(|p| p[k][ax]);
+                let (lo, hi) = window.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| {
+                    (l.min(v), h.max(v))
+                });
+                let (ea, eb) = (path[a][k][ax], path[b][k][ax]);
+                let stand = if x >= hi {
+                    (x - ea).min(x - eb)
+                } else if x <= lo {
+                    (ea - x).min(eb - x)
+                } else {
+                    0.0
+                };
+                if stand >= 0.03 {
+                    best[t] = best[t].max(stand);
+                }
+            }
+        }
+    }
+    suppress(&best, half)
+}
+
+/// Non-maximum suppression: the frames with a positive score, the largest first, each at
+/// least `half` frames from every one kept; in time order.
+fn suppress(score: &[f64], half: usize) -> Vec<usize> {
+    let mut cand: Vec<usize> = (0..score.len()).filter(|&t| score[t] > 0.0).collect();
+    cand.sort_by(|&a, &b| score[b].total_cmp(&score[a]).then(a.cmp(&b)));
     let mut kept: Vec<usize> = Vec::new();
     for t in cand {
         if kept.iter().all(|&k| k.abs_diff(t) >= half) {

@@ -56,6 +56,12 @@ pub enum PartKeySource {
 /// file's printed precision).
 pub const SAME_POSE_RAD: f64 = 1e-4;
 
+/// An extreme crowded into the exposure slot of the key before it still gets a drawing when
+/// the part's limb points have moved this far from that key's pose (body heights, mean over
+/// the points: 4 %): showing the key's drawing there would miss the extreme by more than
+/// naive stepping typically does (0.3–6 % at the corpus takes' extremes, mostly 1–2 %).
+pub const CROWDED_EXTREME_BH: f64 = 0.04;
+
 /// Stops of one part within this (seconds) of each other are one key: the same stop seen
 /// at several scales or in both views, a frame or two apart at 100–120 fps.
 pub const STOP_MERGE_S: f64 = 0.015;
@@ -689,7 +695,8 @@ impl Pipeline {
             // stop already found just after it will take is left to that stop.
             if cause == Cause::Extreme {
                 let grid = s.planner.grid();
-                let slot = |f: usize| grid.replaced_slot(grid.nearest(f as f64 * self.frame_time));
+                let slot =
+                    |f: usize| grid.replaced_slot(grid.key_frame(f as f64 * self.frame_time));
                 let stop_after = s.stops.iter().any(|x| {
                     matches!(x.1, Cause::Stop(_))
                         && x.0 <= frame + s.exposure_frames
@@ -711,9 +718,16 @@ impl Pipeline {
             let end = finishing
                 .then(|| self.keyer.frames_in().saturating_sub(1) as f64 * self.frame_time);
             // An extreme that would share an exposure slot with the key before it is left
-            // to the inbetweens: the drawing rate stays the exposure's.
+            // to that key's drawing, unless the part has moved far from it since
+            // ([`CROWDED_EXTREME_BH`]) and a later inbetween can make room for it (the
+            // planner owes no drawing yet): the rate stays the exposure's.
             let t = frame as f64 * self.frame_time;
-            let room = cause != Cause::Extreme || s.planner.slot_free(t);
+            let room = cause != Cause::Extreme
+                || s.planner.slot_free(t)
+                || s.planner.can_owe()
+                    && s.last_key
+                        .and_then(|l| self.extreme_keyer.as_ref()?.moved(p, l, frame))
+                        .is_some_and(|m| m >= CROWDED_EXTREME_BH);
             if moved && room && s.planner.fits(t, end) {
                 s.last_key_travel = travel;
                 self.emit_key(p, frame, 0, false, out);

@@ -7,15 +7,24 @@
 //! Offline is the same planner told everything before `finish`.
 //!
 //! Rules (see DESIGN.md): drawings change only on grid frames. The first source frame is a
-//! drawing at grid frame 0. A key is shown at the grid frame nearest its time (the next free
-//! one if an earlier key took it) and replaces the exposure slot nearest to it (on a tie the
-//! later slot, so the key is not flashed on ones), keeping the drawing rate about
-//! `grid_fps / on`. The other slots are inbetweens whose source time is warped between the
-//! surrounding keys. The last source frame is a drawing at the grid frame its time falls in.
+//! drawing at grid frame 0. A key is shown from the grid frame on screen at its time
+//! ([`Grid::key_frame`]; the next free one if an earlier key took it, or if live found it
+//! after that frame was decided), so the key pose is on screen at the very time it happens, and replaces the exposure slot nearest to it (on a
+//! tie the later slot, so the key is not flashed on ones), keeping the drawing rate about
+//! `grid_fps / on`. A key crowded into the slot of the key before it (or found after its
+//! slot was drawn) owes a drawing: the next inbetween that can go without a hold over two
+//! exposures is left out ([`MAX_OWED`]). The other slots are inbetweens whose source time
+//! is warped between the surrounding keys. The last source frame is a drawing at the grid
+//! frame its time falls in.
 //!
 //! Pure: no clocks, no I/O; times are source seconds carried by the frames.
 
 use serde::Serialize;
+
+/// How many drawings crowded keys may owe at once: each leaves out one later inbetween,
+/// so a burst of keys does not raise the drawing rate for long, nor empty a whole move of
+/// its inbetweens.
+pub const MAX_OWED: usize = 1;
 
 /// The output time base.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -38,6 +47,11 @@ impl Grid {
     pub fn floor(&self, t: f64) -> u64 {
         // A hair of tolerance so a time computed as g / fps lands on g.
         (t * self.fps + 1e-9).floor().max(0.0) as u64
+    }
+    /// The grid frame a key at `t` is shown from: the one on screen at `t`, so the key
+    /// pose is shown at its own time (up to a grid frame early, never late).
+    pub fn key_frame(&self, t: f64) -> u64 {
+        self.floor(t)
     }
     /// One exposure, in seconds.
     pub fn exposure_s(&self) -> f64 {
@@ -174,6 +188,11 @@ pub struct Planner {
     /// Slots chosen for `Inbetweens::Count` between the anchor and the next key.
     counted: Vec<u64>,
     finished: bool,
+    /// The grid frames of crowded keys that owe a drawing (at most [`MAX_OWED`]), oldest
+    /// first: paid by an inbetween after them.
+    owed: std::collections::VecDeque<u64>,
+    /// The grid frame of the last inbetween drawn.
+    last_inbetween: u64,
 }
 
 impl Planner {
@@ -189,6 +208,8 @@ impl Planner {
             next_g: 0,
             counted: Vec::new(),
             finished: false,
+            owed: Default::default(),
+            last_inbetween: 0,
         }
     }
 
@@ -216,21 +237,23 @@ impl Planner {
 
     /// Whether a key at `time` would be drawn within one grid frame of it (keys crowding
     /// closer than that push each other further).
-    /// A take ending at `end_time` (when known) has no grid frame after its last.
+    /// A take ending at `end_time` (when known) has no grid frame after its last, and its
+    /// last grid frame shows the take's last pose: a key there (before the last frame) is
+    /// left to it.
     pub fn fits(&self, time: f64, end_time: Option<f64>) -> bool {
-        let mut g = self.grid.nearest(time).max(1).max(self.next_g);
+        let mut g = self.grid.key_frame(time).max(1).max(self.next_g);
         if let Some(l) = self.last_key_g {
             g = g.max(l + 1);
         }
         (self.grid.time(g) - time).abs() <= 1.0 / self.grid.fps + 1e-9
-            && end_time.is_none_or(|t| g <= self.grid.floor(t))
+            && end_time.is_none_or(|t| g < self.grid.floor(t) || time >= t)
     }
 
     /// Whether a key at `time` would replace an exposure slot no earlier key replaced: a
     /// key that shares its slot with the key before it is a drawing more than the
     /// exposure's rate (mixed exposure).
     pub fn slot_free(&self, time: f64) -> bool {
-        let mut g = self.grid.nearest(time).max(1).max(self.next_g);
+        let mut g = self.grid.key_frame(time).max(1).max(self.next_g);
         if let Some(l) = self.last_key_g {
             g = g.max(l + 1);
         }
@@ -238,11 +261,17 @@ impl Planner {
         self.grid.replaced_slot(g) != self.grid.replaced_slot(last)
     }
 
+    /// Whether a key crowded into a taken slot could still owe its drawing (no drawing is
+    /// owed already): otherwise it would raise the drawing rate.
+    pub fn can_owe(&self) -> bool {
+        self.owed.len() < MAX_OWED
+    }
+
     /// Tells the planner a key (times must not decrease). Keys at or before the first
     /// drawing's time still get their own grid frame (the one after).
     pub fn push_key(&mut self, key: PlanKey) {
         // A key can never land on a grid frame already decided.
-        let mut g = self.grid.nearest(key.time).max(1).max(self.next_g);
+        let mut g = self.grid.key_frame(key.time).max(1).max(self.next_g);
         if let Some(last) = self.last_key_g {
             if g <= last {
                 // Crowded: this key goes after the last one, or the last one (if still
@@ -265,6 +294,15 @@ impl Planner {
                     }
                 }
             }
+        }
+        // A drawing more than the exposure's rate: the key shares its slot with the key
+        // before, or its slot was drawn as an inbetween before the key was known (live).
+        let slot = self.grid.replaced_slot(g);
+        let before = self.last_key_g.or(self.anchor.map(|a| a.g)).unwrap_or(0);
+        let crowded = before > 0 && self.grid.replaced_slot(before) == slot;
+        let late = slot > before && slot < self.next_g && self.last_inbetween == slot;
+        if (crowded || late) && self.owed.len() < MAX_OWED {
+            self.owed.push_back(g);
         }
         self.last_key_g = Some(g);
         self.queue.push_back((g, key));
@@ -315,9 +353,11 @@ impl Planner {
                     break;
                 }
             } else {
-                // A grid frame is decided once no key still unknown could land on it: keys
-                // up to half a grid frame past it must be final. A key found later than the
-                // slot it would have replaced gets a drawing of its own (mixed exposure).
+                // A grid frame is decided once keys up to half a grid frame past it are
+                // final: a key in the second half of its frame found later (live, at the
+                // edge of the delay) is shown from the next one, as the nearest frame would
+                // be, rather than waiting for it. A key found later than the slot it would
+                // have replaced gets a drawing of its own (mixed exposure).
                 let need = self.grid.time(g) + 0.5 / self.grid.fps;
                 if need > known_until || self.grid.time(g) > source_now {
                     break;
@@ -363,6 +403,19 @@ impl Planner {
                 continue;
             }
             if g >= anchor.hold_until && self.is_inbetween_slot(g, &anchor, next_key) {
+                // An owed drawing is this inbetween, when leaving it out holds the drawing
+                // before for at most two exposures and no key follows on the next frame.
+                let on = self.grid.on.max(1) as u64;
+                let shown = self.last_inbetween.max(anchor.g);
+                if self.owed.front().is_some_and(|&k| k < g)
+                    && g + on <= shown + 2 * on
+                    && next_key.is_none_or(|(gk, _)| gk > g + 1)
+                {
+                    self.owed.pop_front();
+                    self.next_g += 1;
+                    continue;
+                }
+                self.last_inbetween = g;
                 let t = self.inbetween_time(g, &anchor, next_key, source_now, last);
                 out.push(Drawing {
                     part: self.part,
@@ -470,15 +523,48 @@ mod tests {
 
     #[test]
     fn a_key_replaces_its_nearest_slot() {
-        // 0.29 s → grid 7 (6.96); nearest slot 6 is replaced.
-        let d = plan(&[0.29], 1.0, 3, Inbetweens::Auto);
+        // 0.30 s → grid 7 (7.2, on screen from 7); nearest slot 6 is replaced.
+        let d = plan(&[0.30], 1.0, 3, Inbetweens::Auto);
         let frames: Vec<(u64, DrawingKind)> = d.iter().map(|d| (d.grid_frame, d.kind)).collect();
         assert!(frames.contains(&(7, DrawingKind::Key)));
         assert!(!frames.iter().any(|f| f.0 == 6));
         assert!(frames.contains(&(3, DrawingKind::Inbetween)));
         assert!(frames.contains(&(9, DrawingKind::Inbetween)));
         let key = d.iter().find(|d| d.kind == DrawingKind::Key).unwrap();
-        assert_eq!(key.source_time, 0.29);
+        assert_eq!(key.source_time, 0.30);
+    }
+
+    #[test]
+    fn a_key_is_on_screen_at_its_own_time() {
+        // 0.29 s is grid 6.96: the key is shown from grid frame 6, so at 0.29 s the screen
+        // shows it (the nearest frame, 7, would show it 12 ms late).
+        for (t, g) in [(0.29, 6), (0.25, 6), (0.2917, 7), (1.0 / 24.0 * 10.0, 10)] {
+            let d = plan(&[t], 1.0, 3, Inbetweens::Auto);
+            let key = d.iter().find(|d| d.kind == DrawingKind::Key).unwrap();
+            assert_eq!(key.grid_frame, g, "{t}");
+            assert!(key.grid_frame as f64 / 24.0 <= t + 1e-9, "{t}");
+        }
+    }
+
+    #[test]
+    fn a_key_crowded_into_a_slot_owes_a_drawing() {
+        // Keys at grid 6 and 7 both replace slot 6: the second owes a drawing, so the next
+        // inbetween (9) is left out, once.
+        let d = plan(&[6.2 / 24.0, 7.2 / 24.0], 2.0, 3, Inbetweens::Auto);
+        let frames: Vec<u64> = d.iter().map(|d| d.grid_frame).collect();
+        assert!(frames.contains(&6) && frames.contains(&7), "{frames:?}");
+        let inb: Vec<u64> = d
+            .iter()
+            .filter(|d| d.kind == DrawingKind::Inbetween)
+            .map(|d| d.grid_frame)
+            .collect();
+        // Without the debt: 3, 9, 12, … 45; with it 9 is left out: the key at 7 holds 5
+        // frames (within two exposures), and every later slot is drawn.
+        assert_eq!(inb[..2], [3, 12], "{frames:?}");
+        assert!(inb.contains(&15) && inb.contains(&45), "{inb:?}");
+        // The drawing rate over the take is that of threes, not one more.
+        let plain = plan(&[], 2.0, 3, Inbetweens::Auto).len();
+        assert_eq!(d.len(), plain, "{frames:?}");
     }
 
     #[test]

@@ -207,6 +207,7 @@ impl Baked {
             grid_fps: self.grid_fps,
             on: self.parts.on.first().copied().unwrap_or(3),
             parts: self.parts_file.clone(),
+            ..Default::default()
         }
     }
 
@@ -341,7 +342,7 @@ pub fn key_pose_error(
         }
         let key_pose = sk.pose(m.frame(k.frame));
         sk.world_positions(&key_pose, &mut world_key);
-        let gk = grid.nearest(k.time) as i64;
+        let gk = grid.key_frame(k.time) as i64;
         let mut best: Option<(f64, f64)> = None;
         for d in drawings
             .iter()

@@ -54,6 +54,8 @@ pub struct ScoreOptions {
     /// Naive stepping's exposure (parts with their own exposure use theirs).
     pub on: u32,
     pub parts: Option<PartsFile>,
+    /// Which reading of "the path turns" finds the extremes the third view rates.
+    pub extremes_reading: ExtremeReading,
 }
 
 impl Default for ScoreOptions {
@@ -62,6 +64,33 @@ impl Default for ScoreOptions {
             grid_fps: 24.0,
             on: 3,
             parts: None,
+            extremes_reading: ExtremeReading::default(),
+        }
+    }
+}
+
+/// How the extremes view finds the source's extremes (`koma score --extremes-reading`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum ExtremeReading {
+    /// Where the whole pose vector's direction turns by 45° or more (the view's definition).
+    #[default]
+    PoseTurns,
+    /// Where any one limb point's own path turns by 60° or more (a check: keys tuned to the
+    /// whole pose miss a lone hand's turn).
+    PointTurns,
+    /// Where a limb point's coordinate stands 3 % of body height out of both window ends
+    /// (a check: the far end of a punch, a foot at its most forward).
+    Reversals,
+}
+
+impl ExtremeReading {
+    fn find(self, path: &[Vec<glam::DVec3>], half: usize) -> Vec<usize> {
+        use crate::core::extremes::{point_turns_batch, reversals_batch};
+        match self {
+            ExtremeReading::PoseTurns => turns_batch(path, half),
+            ExtremeReading::PointTurns => point_turns_batch(path, half),
+            ExtremeReading::Reversals => reversals_batch(path, half),
         }
     }
 }
@@ -105,6 +134,9 @@ pub struct ExtremeScale {
 /// The extremes view: where the body's path turns.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Extremes {
+    /// Which reading found the extremes.
+    #[serde(default)]
+    pub reading: ExtremeReading,
     /// The limb points the path is made of.
     pub points: Vec<String>,
     pub scales: Vec<ExtremeScale>,
@@ -355,6 +387,7 @@ pub fn score(source: &Motion, limited: &Motion, opts: &ScoreOptions) -> Result<S
         &naive[0].1,
         |j| naive_index(0, j),
         reach,
+        opts.extremes_reading,
     );
 
     // Mean error over every frame, and drawings per second (pose changes per part).
@@ -410,6 +443,7 @@ fn extremes_view(
     naive: &Frames,
     naive_index: impl Fn(usize) -> usize,
     reach: usize,
+    reading: ExtremeReading,
 ) -> Extremes {
     let n = source.frames();
     let ft = source.frame_time;
@@ -439,7 +473,7 @@ fn extremes_view(
     let mut scales = Vec::new();
     let mut first = 0;
     for &scale in &EXTREME_SCALES_S {
-        let found = turns_batch(&src, half_frames(scale, ft));
+        let found = reading.find(&src, half_frames(scale, ft));
         if scales.is_empty() {
             first = found.len();
         }
@@ -465,6 +499,7 @@ fn extremes_view(
     }
     let seconds = n.saturating_sub(1) as f64 * ft;
     Extremes {
+        reading,
         points: solver
             .points()
             .iter()

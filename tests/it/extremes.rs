@@ -8,7 +8,7 @@ use koma::core::pipeline::{Parts, PipelineConfig};
 use koma::core::timing::DrawingKind;
 use koma::daemon::config::Config;
 use koma::offline::bake::{bake, compose, naive_drawings, BakeOptions, OutRate};
-use koma::offline::score::{score, ScoreOptions};
+use koma::offline::score::{score, ExtremeReading, ScoreOptions};
 use proptest::prelude::*;
 
 use crate::common::{bundled, corpus, have};
@@ -61,13 +61,16 @@ fn judge(source: &std::path::Path, limited: &std::path::Path) -> Option<f64> {
 /// Every corpus take's default bake is below naive stepping at the extremes and at the stops,
 /// by `koma score` and by the independent judge; the judge's stop ratio does not regress by
 /// more than 0.05 on any take; the drawing rate stays that of threes (5–13 a second on any
-/// take, ≤ 10 on average); and on average the extremes are well below naive.
+/// take, ≤ 10 on average); on average the extremes are at most half naive's error; and the
+/// keying holds up under the two other readings of an extreme (per-point turns, reversals),
+/// which it does not key on: below naive on average under both, on every take under
+/// reversals.
 #[test]
 fn every_corpus_take_is_keyed_at_its_extremes_and_its_stops() {
     crate::need_corpus!();
     let dir = std::env::temp_dir().join(format!("koma-extremes-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let (mut ext, mut rates) = (Vec::new(), Vec::new());
+    let (mut ext, mut rates, mut points, mut reversals) = (vec![], vec![], vec![], vec![]);
     for path in corpus() {
         let name = path.file_stem().unwrap().to_string_lossy().to_string();
         let m = bvh::read_file(&path).unwrap();
@@ -77,9 +80,22 @@ fn every_corpus_take_is_keyed_at_its_extremes_and_its_stops() {
             .extremes
             .ratio
             .unwrap_or_else(|| panic!("{name}: no extremes"));
-        // Below naive on 11 of the 12 takes; cmu_131_01 (walk and stop, 120 fps) is at 1.09,
-        // its 100 ms turns mid-move missed (issue 31 left open for it).
-        assert!(e < 1.1, "{name}: extremes ratio {e:.3}");
+        assert!(e < 1.0, "{name}: extremes ratio {e:.3}");
+        let other = |reading| {
+            let opts = ScoreOptions {
+                extremes_reading: reading,
+                ..Default::default()
+            };
+            let s = score(&m, &b.motion, &opts).unwrap();
+            assert_eq!(s.extremes.reading, reading);
+            s.extremes
+                .ratio
+                .unwrap_or_else(|| panic!("{name}: none by {reading:?}"))
+        };
+        let rv = other(ExtremeReading::Reversals);
+        assert!(rv < 1.0, "{name}: extremes ratio {rv:.3} by reversals");
+        points.push(other(ExtremeReading::PointTurns));
+        reversals.push(rv);
         let r = s.ratio.unwrap_or_else(|| panic!("{name}: no stops"));
         assert!(r <= 1.0, "{name}: stop ratio {r:.3}");
         assert!(
@@ -104,9 +120,15 @@ fn every_corpus_take_is_keyed_at_its_extremes_and_its_stops() {
     std::fs::remove_dir_all(&dir).ok();
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     assert!(
-        mean(&ext) <= 0.85,
+        mean(&ext) <= 0.5,
         "mean extremes ratio {:.3} ({ext:?})",
         mean(&ext)
+    );
+    assert!(
+        mean(&points) < 0.9 && mean(&reversals) < 0.7,
+        "mean extremes ratio by per-point turns {:.3} ({points:?}), by reversals {:.3}",
+        mean(&points),
+        mean(&reversals)
     );
     assert!(
         mean(&rates) <= 10.0,
@@ -116,14 +138,15 @@ fn every_corpus_take_is_keyed_at_its_extremes_and_its_stops() {
 }
 
 /// A one-arm body (shoulder, elbow, hand) whose hand traces `path(t)` (shoulder angles in
-/// degrees about Z and X), `seconds` long: the motion.
+/// degrees about Z and Y: the arm lies along X, so these swing it up and forward — a turn
+/// about X would only twist it in place), `seconds` long: the motion.
 fn traced(fps: f64, seconds: f64, path: impl Fn(f64) -> (f64, f64)) -> Motion {
     let head = "HIERARCHY\nROOT Hips\n{\n OFFSET 0 0 0\n CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n JOINT LeftShoulder\n {\n  OFFSET 0 10 0\n  CHANNELS 3 Zrotation Xrotation Yrotation\n  JOINT LeftForeArm\n  {\n   OFFSET 5 0 0\n   CHANNELS 3 Zrotation Xrotation Yrotation\n   JOINT LeftHand\n   {\n    OFFSET 5 0 0\n    CHANNELS 3 Zrotation Xrotation Yrotation\n    End Site\n    {\n     OFFSET 2 0 0\n    }\n   }\n  }\n }\n}\n";
     let n = (seconds * fps).round() as usize;
     let mut text = format!("{head}MOTION\nFrames: {n}\nFrame Time: {}\n", 1.0 / fps);
     for i in 0..n {
         let (z, x) = path(i as f64 / fps);
-        text.push_str(&format!("0 90 0 0 0 0 {z} {x} 0 0 0 0 0 0 0\n"));
+        text.push_str(&format!("0 90 0 0 0 0 {z} 0 {x} 0 0 0 0 0 0\n"));
     }
     bvh::parse(&text, "arc.bvh").unwrap()
 }
@@ -172,17 +195,6 @@ fn synthetic_arcs_get_a_key_at_every_extreme() {
     ];
     for fps in [30.0, 100.0, 120.0] {
         for (name, path, extremes) in &shapes {
-            // At 30 fps the figure-eight's upper loop tops are still missed (issue 31 left
-            // open for them): its lobe ends and lower tops are checked there.
-            let extremes: Vec<f64> = if *name == "figure-eight" && fps == 30.0 {
-                extremes
-                    .iter()
-                    .copied()
-                    .filter(|&t| ((t / period - 0.125) * 2.0).fract().abs() > 1e-6)
-                    .collect()
-            } else {
-                extremes.clone()
-            };
             let seconds = 3.0 * period;
             let m = traced(fps, seconds, path);
             let b = bake(&m, &BakeOptions::default()).unwrap();
@@ -258,7 +270,11 @@ proptest! {
             grid_fps,
             OutRate::Source,
         );
-        let opts = ScoreOptions { grid_fps, on, parts: None };
+        let opts = ScoreOptions {
+            grid_fps,
+            on,
+            ..Default::default()
+        };
         let s = score(&m, &naive, &opts).unwrap();
         let stop = s.ratio.unwrap();
         prop_assert!((stop - 1.0).abs() < 1e-9, "naive stops {stop}");
@@ -274,5 +290,14 @@ proptest! {
         prop_assert!(s.extremes.ratio.unwrap() < 1e-9);
         prop_assert!(s.scales.iter().all(|x| x.error < 1e-9));
         prop_assert!(s.extremes.scales.iter().all(|x| x.error < 1e-9));
+        // The other readings of an extreme are on the same scale.
+        for reading in [ExtremeReading::PointTurns, ExtremeReading::Reversals] {
+            let opts = ScoreOptions { extremes_reading: reading, ..opts.clone() };
+            let n = score(&m, &naive, &opts).unwrap().extremes;
+            prop_assert!(n.scales.iter().any(|x| x.extremes > 0), "{reading:?}");
+            prop_assert!((n.ratio.unwrap() - 1.0).abs() < 1e-9, "naive {reading:?}");
+            let z = score(&m, &m, &opts).unwrap().extremes;
+            prop_assert!(z.ratio.unwrap() < 1e-9, "source {reading:?}");
+        }
     }
 }
