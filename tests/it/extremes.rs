@@ -31,6 +31,24 @@ const JUDGE_BEFORE: [(&str, f64); 12] = [
     ("pymo_AV_8Walk_Meredith_HVHA_Rep1", 0.286),
 ];
 
+/// `koma score`'s stop ratio of each corpus take's default bake before key drawings at the
+/// extremes (the bakes of 56256df, scored by today's `koma score`): it may not regress by more
+/// than 0.05 on any take either.
+const SCORE_BEFORE: [(&str, f64); 12] = [
+    ("assimp_Boxing_Toes", 0.182),
+    ("bandai_dataset-1_dance-short_normal_001", 0.220),
+    ("bandai_dataset-1_dash_chimpira_001", 0.939),
+    ("bandai_dataset-1_kick_normal_001", 0.143),
+    ("bandai_dataset-1_punch_normal_001", 0.241),
+    ("bandai_dataset-1_run_happy_001", 0.167),
+    ("bandai_dataset-1_slash_normal_001", 0.274),
+    ("bandai_dataset-1_walk_feminine_001", 0.718),
+    ("bvhtoolbox_test_mocapbank", 0.000),
+    ("cmu_01_01", 0.186),
+    ("cmu_131_01", 0.122),
+    ("pymo_AV_8Walk_Meredith_HVHA_Rep1", 0.102),
+];
+
 /// The judge's `stop_ratio` of `limited` against `source` (None when the judge or numpy and
 /// scipy are missing and not required).
 fn judge(source: &std::path::Path, limited: &std::path::Path) -> Option<f64> {
@@ -59,18 +77,21 @@ fn judge(source: &std::path::Path, limited: &std::path::Path) -> Option<f64> {
 }
 
 /// Every corpus take's default bake is below naive stepping at the extremes and at the stops,
-/// by `koma score` and by the independent judge; the judge's stop ratio does not regress by
-/// more than 0.05 on any take; the drawing rate stays that of threes (5–13 a second on any
+/// by `koma score` and by the independent judge; neither's stop ratio regresses by more than
+/// 0.05 on any take; the drawing rate stays that of threes (5–13 a second on any
 /// take, ≤ 10 on average); on average the extremes are at most half naive's error; and the
 /// keying holds up under the two other readings of an extreme (per-point turns, reversals),
 /// which it does not key on: below naive on average under both, on every take under
-/// reversals.
+/// reversals. Live at the shipped delay: below naive at both on every take, the extremes at
+/// most 0.55 of naive's error on average.
 #[test]
 fn every_corpus_take_is_keyed_at_its_extremes_and_its_stops() {
     crate::need_corpus!();
     let dir = std::env::temp_dir().join(format!("koma-extremes-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let (mut ext, mut rates, mut points, mut reversals) = (vec![], vec![], vec![], vec![]);
+    let mut live_ext = vec![];
+    let live_cfg: PipelineConfig = Config::default_config().pipeline.pipeline_config();
     for path in corpus() {
         let name = path.file_stem().unwrap().to_string_lossy().to_string();
         let m = bvh::read_file(&path).unwrap();
@@ -98,6 +119,9 @@ fn every_corpus_take_is_keyed_at_its_extremes_and_its_stops() {
         reversals.push(rv);
         let r = s.ratio.unwrap_or_else(|| panic!("{name}: no stops"));
         assert!(r <= 1.0, "{name}: stop ratio {r:.3}");
+        if let Some(&(_, before)) = SCORE_BEFORE.iter().find(|(n, _)| *n == name) {
+            assert!(r <= before + 0.05, "{name}: stop ratio {r:.3}, {before:.3} before");
+        }
         assert!(
             (5.0..=13.0).contains(&s.drawings_per_second),
             "{name}: {:.2} drawings/s",
@@ -105,6 +129,15 @@ fn every_corpus_take_is_keyed_at_its_extremes_and_its_stops() {
         );
         ext.push(e);
         rates.push(s.drawings_per_second);
+        // Live at the shipped delay (the daemon's core, fed frame by frame): below naive at
+        // the extremes and the stops on every take too.
+        let live = crate::common::live_limited(&m, &live_cfg);
+        let sl = score(&m, &live, &ScoreOptions::default()).unwrap();
+        let le = sl.extremes.ratio.unwrap();
+        assert!(le < 1.0, "{name}: live extremes ratio {le:.3}");
+        let lr = sl.ratio.unwrap();
+        assert!(lr <= 1.0, "{name}: live stop ratio {lr:.3}");
+        live_ext.push(le);
         let out = dir.join(format!("{name}.bvh"));
         bvh::write_file(&out, &b.motion, Default::default()).unwrap();
         if let Some(j) = judge(&path, &out) {
@@ -123,6 +156,11 @@ fn every_corpus_take_is_keyed_at_its_extremes_and_its_stops() {
         mean(&ext) <= 0.5,
         "mean extremes ratio {:.3} ({ext:?})",
         mean(&ext)
+    );
+    assert!(
+        mean(&live_ext) <= 0.55,
+        "mean live extremes ratio {:.3} ({live_ext:?})",
+        mean(&live_ext)
     );
     assert!(
         mean(&points) < 0.9 && mean(&reversals) < 0.7,
