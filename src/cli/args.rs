@@ -97,6 +97,36 @@ pub(crate) fn parse_grid_fps(s: &str) -> Result<f64, String> {
     settings::grid_fps(fps).map_err(|e| e.to_string())
 }
 
+/// Whether an option's value looks like the input it swallowed: a `.bvh` name or a file
+/// that exists.
+fn looks_like_input(s: &str) -> bool {
+    s.to_ascii_lowercase().ends_with(".bvh") || std::path::Path::new(s).is_file()
+}
+
+/// `--live [D]`: a delay; a BVH file there is the input the option swallowed, said so.
+pub(crate) fn parse_live(s: &str) -> Result<Span, String> {
+    if looks_like_input(s) && s.parse::<Span>().is_err() {
+        return Err(format!(
+            "'{s}' is a file, not a delay: --live takes an optional delay, so give the input \
+             before it (koma bake take.bvh --live) or the delay with = (--live=250ms)"
+        ));
+    }
+    s.parse::<Span>().map_err(|e| e.to_string())
+}
+
+/// `--report [PATH]`: where the JSON report goes; a BVH file there is the input the option
+/// swallowed (a report is JSON), said so.
+pub(crate) fn parse_report(s: &str) -> Result<PathBuf, String> {
+    if s.to_ascii_lowercase().ends_with(".bvh") {
+        return Err(format!(
+            "'{s}' is a BVH file, not a report (JSON): --report takes an optional path, so give \
+             the input before it (koma bake take.bvh --report) or name the report \
+             (--report take.json)"
+        ));
+    }
+    Ok(PathBuf::from(s))
+}
+
 /// `--ease`: a weight, checked by [`settings::ease`].
 fn parse_ease(s: &str) -> Result<f64, String> {
     let w: f64 = s.parse().map_err(|e| format!("{e}"))?;

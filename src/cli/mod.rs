@@ -177,7 +177,7 @@ pub enum Command {
         out_fps: String,
         /// Write the drawing report (JSON) here; in a batch, with no path: each take's
         /// beside its output.
-        #[arg(long)]
+        #[arg(long, value_parser = args::parse_report)]
         report: Option<Option<PathBuf>>,
         #[command(flatten)]
         batch: batch::BatchArgs,
@@ -188,7 +188,7 @@ pub enum Command {
         /// Bake as the live daemon does: the causal filter (unless --filter butter) and the
         /// output delay D (default the daemon's, 250ms; a take whose rate needs more runs at
         /// its rate's floor, as a live stream does), so the result is what `koma run` records.
-        #[arg(long, num_args = 0..=1, value_name = "D")]
+        #[arg(long, num_args = 0..=1, value_name = "D", value_parser = args::parse_live)]
         live: Option<Option<Span>>,
         /// Also write a self-contained previs page here (one HTML file, no network): the
         /// source and the limited animation side by side with the speed, keys, walls and

@@ -120,7 +120,10 @@ fn every_corpus_take_is_keyed_at_its_extremes_and_its_stops() {
         let r = s.ratio.unwrap_or_else(|| panic!("{name}: no stops"));
         assert!(r <= 1.0, "{name}: stop ratio {r:.3}");
         if let Some(&(_, before)) = SCORE_BEFORE.iter().find(|(n, _)| *n == name) {
-            assert!(r <= before + 0.05, "{name}: stop ratio {r:.3}, {before:.3} before");
+            assert!(
+                r <= before + 0.05,
+                "{name}: stop ratio {r:.3}, {before:.3} before"
+            );
         }
         assert!(
             (5.0..=13.0).contains(&s.drawings_per_second),

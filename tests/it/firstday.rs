@@ -995,3 +995,44 @@ fn changes_below_the_printed_precision_are_not_motion() {
     }
     assert!(keys_of_still(&jitter("12.51", "-3.26"), "paper", "none") > 0);
 }
+
+/// `--live` and `--report` take an optional value: an input written after them is not
+/// swallowed silently as the delay or the report's path, it is said, with the fix.
+#[test]
+fn optional_values_do_not_swallow_the_input() {
+    let take = bundled();
+    let out = koma().args(["bake", "--live"]).arg(&take).output().unwrap();
+    assert!(!out.status.success());
+    let e = stderr_of(&out);
+    assert!(
+        e.contains("is a file, not a delay") && e.contains("koma bake take.bvh --live"),
+        "{e}"
+    );
+    let out = koma()
+        .args(["bake", "--report"])
+        .arg(&take)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let e = stderr_of(&out);
+    assert!(
+        e.contains("not a report (JSON)") && e.contains("--report take.json"),
+        "{e}"
+    );
+    // The forms that say what they mean still work.
+    let dir = tempfile::tempdir().unwrap();
+    let o = dir.path().join("x.bvh");
+    let r = dir.path().join("x.json");
+    let out = koma()
+        .arg("bake")
+        .arg(&take)
+        .arg("--live=200ms")
+        .arg("-o")
+        .arg(&o)
+        .arg("--report")
+        .arg(&r)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", stderr_of(&out));
+    assert!(o.is_file() && r.is_file());
+}
