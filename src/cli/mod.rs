@@ -447,6 +447,20 @@ pub fn run(cli: Cli) -> Result<()> {
             for o in bvh_out.iter().chain(&gltf_out) {
                 refuse_overwriting(o, &inputs)?;
             }
+            let flags = [
+                ("-o", bvh_out.as_deref()),
+                (
+                    if bvh_out.is_some() { "--gltf" } else { "-o" },
+                    gltf_out.as_deref(),
+                ),
+                ("--report", report.as_deref()),
+                ("--html", html.as_deref()),
+            ];
+            for (flag, path) in flags {
+                if let Some(p) = path {
+                    check_writable_place(flag, p)?;
+                }
+            }
             refuse_colliding(&[
                 ("-o", bvh_out.as_deref()),
                 (
@@ -486,6 +500,30 @@ fn beside(input: &Path, suffix: &str) -> PathBuf {
         .map(|s| s.to_string_lossy().to_string())
         .unwrap_or_else(|| "koma".into());
     input.with_file_name(format!("{stem}.{suffix}"))
+}
+
+/// Says, before anything is baked, what is wrong with an output path a person would read
+/// otherwise as a missing input: a folder that does not exist (`-o nodir/x.bvh` was "No such
+/// file or directory"), and `-o NAME` with no extension for a file that is not there yet (it
+/// wrote a BVH named `NAME`: a folder is written `NAME/`).
+fn check_writable_place(flag: &str, path: &Path) -> Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        if !dir.is_dir() {
+            anyhow::bail!(
+                "{flag} {}: cannot write there, the folder {} does not exist",
+                path.display(),
+                dir.display()
+            );
+        }
+    }
+    if flag == "-o" && path.extension().is_none() && std::fs::symlink_metadata(path).is_err() {
+        anyhow::bail!(
+            "-o {0}: name the file with its extension (-o {0}.bvh, or .glb / .gltf), or write \
+             a folder as {0}/ (a batch into it)",
+            path.display()
+        );
+    }
+    Ok(())
 }
 
 /// Refuses to write `output` when it is one of `inputs` (the same file by any path), so

@@ -61,13 +61,20 @@ fn bake_refuses_to_write_over_its_input() {
     std::fs::copy(bundled(), &src).unwrap();
     let before = std::fs::read(&src).unwrap();
     let alias = dir.path().join(".").join("take.bvh");
+    // A report path that is the input by another name (`--report take.bvh` itself is refused
+    // earlier: a report is JSON, see `optional_values_do_not_swallow_the_input`).
+    let link = dir.path().join("report.json");
+    #[cfg(unix)]
+    std::os::unix::fs::symlink(&src, &link).unwrap();
+    #[cfg(not(unix))]
+    let link = src.clone();
     for args in [
         vec!["-o".as_ref(), alias.as_os_str()],
         vec![
             "-o".as_ref(),
             dir.path().join("x.bvh").as_os_str(),
             "--report".as_ref(),
-            src.as_os_str(),
+            link.as_os_str(),
         ],
     ] {
         let out = koma().arg("bake").arg(&src).args(&args).output().unwrap();
@@ -1035,4 +1042,65 @@ fn optional_values_do_not_swallow_the_input() {
         .unwrap();
     assert!(out.status.success(), "{}", stderr_of(&out));
     assert!(o.is_file() && r.is_file());
+}
+
+/// An output whose folder does not exist says so (it read "No such file or directory", as if
+/// the input were missing), and `-o NAME` without an extension is refused with the two things
+/// it could mean (it wrote a BVH named `NAME`); nothing is baked or written first.
+#[test]
+fn output_paths_say_what_is_wrong_with_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let take = bundled();
+    let nodir = dir.path().join("nodir/x.bvh");
+    let out = koma()
+        .arg("bake")
+        .arg(&take)
+        .arg("-o")
+        .arg(&nodir)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let e = stderr_of(&out);
+    assert!(
+        e.contains("the folder") && e.contains("does not exist"),
+        "{e}"
+    );
+    let report = dir.path().join("nodir/r.json");
+    let out = koma()
+        .arg("bake")
+        .arg(&take)
+        .arg("-o")
+        .arg(dir.path().join("ok.bvh"))
+        .arg("--report")
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(stderr_of(&out).contains("--report"), "{}", stderr_of(&out));
+    assert!(
+        !dir.path().join("ok.bvh").exists(),
+        "nothing is written first"
+    );
+    let bare = dir.path().join("baked");
+    let out = koma()
+        .arg("bake")
+        .arg(&take)
+        .arg("-o")
+        .arg(&bare)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let e = stderr_of(&out);
+    assert!(e.contains("baked.bvh") && e.contains("baked/"), "{e}");
+    assert!(!bare.exists());
+    // An existing extensionless target (a device, a file the user made) is still written.
+    std::fs::write(&bare, b"").unwrap();
+    let out = koma()
+        .arg("bake")
+        .arg(&take)
+        .arg("-o")
+        .arg(&bare)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", stderr_of(&out));
+    assert!(std::fs::metadata(&bare).unwrap().len() > 1000);
 }
