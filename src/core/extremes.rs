@@ -61,6 +61,14 @@ pub const MIN_CORNER_BH: f64 = 0.002;
 /// The fewest limb points a part needs for its extremes to be keyed.
 pub const MIN_PART_POINTS: usize = 2;
 
+/// The most a keyer's path ring may hold (bytes): a stream at a hostile rate keeps its
+/// slowest scales only as far as they fit (a 400 ms chord at 10 kHz is 8,001 frames).
+pub const MAX_PATH_BYTES: usize = 1 << 20;
+
+/// The most limb points a keyer follows: a skeleton with no named limbs uses every joint,
+/// and one of hundreds (a 512-joint stream) is keyed at its stops only.
+pub const MAX_KEYER_POINTS: usize = 64;
+
 /// How long (seconds) the path is kept after its chords need it, so the pipeline can ask how
 /// far a part moved since its last key ([`ExtremeKeyer::moved`]).
 pub const MOVED_HISTORY_S: f64 = 0.5;
@@ -600,10 +608,14 @@ impl ExtremeKeyer {
             })
             .collect();
         let mut curves = Vec::new();
+        // What one frame of path costs, and how many frames the ring may hold.
+        let frame_bytes = solver.points().len().max(1) * std::mem::size_of::<DVec3>();
+        let max_frames = MAX_PATH_BYTES / frame_bytes;
+        let too_many = solver.points().len() > MAX_KEYER_POINTS;
         for (p, pts) in part_points.iter().enumerate() {
             // A pose path needs a pose: a part with one limb point (a head alone) turns at
             // every nod, and is keyed at its stops only.
-            if pts.len() < MIN_PART_POINTS {
+            if pts.len() < MIN_PART_POINTS || too_many {
                 continue;
             }
             for (si, &scale) in EXTREME_SCALES_S.iter().enumerate() {
@@ -611,7 +623,7 @@ impl ExtremeKeyer {
                 let Some(room) = max_latency.checked_sub(half + 1) else {
                     continue;
                 };
-                if room < 1 {
+                if room < 1 || 2 * half + 1 > max_frames {
                     continue;
                 }
                 for reading in [Reading::Corner, Reading::Turn] {
@@ -627,7 +639,8 @@ impl ExtremeKeyer {
             }
         }
         let max_half = curves.iter().map(|c| c.half).max().unwrap_or(0);
-        let keep = 2 * max_half + 1 + (MOVED_HISTORY_S / frame_time).ceil() as usize;
+        let history = (MOVED_HISTORY_S / frame_time).ceil() as usize;
+        let keep = (2 * max_half + 1 + history).min(max_frames.max(2 * max_half + 1));
         let lookahead_lag = curves
             .iter()
             .map(|c| c.half + c.finder.latency_frames())
@@ -656,6 +669,18 @@ impl ExtremeKeyer {
         let (x, y) = (at(a)?, at(b)?);
         let pts = self.parts.get(p).filter(|v| !v.is_empty())?;
         Some(pts.iter().map(|&k| (x[k] - y[k]).length()).sum::<f64>() / pts.len() as f64)
+    }
+
+    /// The frames of path the ring may hold, and the bytes that is (at most
+    /// [`MAX_PATH_BYTES`]).
+    pub fn ring_capacity(&self) -> (usize, usize) {
+        let points = self.solver.points().len();
+        (self.keep, self.keep * points * std::mem::size_of::<DVec3>())
+    }
+
+    /// How many (part, scale, reading) curves are followed.
+    pub fn curves(&self) -> usize {
+        self.curves.len()
     }
 
     /// Frames from an extreme until it is surely reported.
@@ -926,6 +951,47 @@ mod tests {
         ] {
             assert_eq!((side_of(n), kind_of(n)), (s, k), "{n}");
         }
+    }
+
+    #[test]
+    fn the_ring_is_bounded_at_any_rate_and_size() {
+        // The bundled walk at 120 fps holds every scale and half a second more.
+        let m = crate::core::cmu_take();
+        let sk = &m.skeleton;
+        let all: Vec<usize> = (0..sk.joints.len()).collect();
+        let k = ExtremeKeyer::new(sk, m.frame_time, std::slice::from_ref(&all), usize::MAX);
+        assert_eq!(k.curves(), 2 * EXTREME_SCALES_S.len());
+        let (frames, bytes) = k.ring_capacity();
+        assert!(
+            frames >= 2 * half_frames(0.4, m.frame_time) + 1 + 60,
+            "{frames}"
+        );
+        assert!(bytes < 64 << 10, "{bytes}");
+        // At 10 kHz the ring stays within its cap, keeping the scales that fit.
+        let k = ExtremeKeyer::new(sk, 1e-4, std::slice::from_ref(&all), usize::MAX);
+        let (_, bytes) = k.ring_capacity();
+        assert!(bytes <= MAX_PATH_BYTES, "{bytes}");
+        assert!(k.curves() >= 2, "{}", k.curves());
+        // A skeleton of 512 unnamed joints in a chain: too many points to follow.
+        let mut text = String::from("HIERARCHY\nROOT j0\n{\n OFFSET 0 0 0\n CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n");
+        for i in 1..512 {
+            text.push_str(&format!(
+                "JOINT j{i}\n{{\n OFFSET 0 1 0\n CHANNELS 3 Zrotation Xrotation Yrotation\n"
+            ));
+        }
+        text.push_str("End Site\n{\n OFFSET 0 1 0\n}\n");
+        for _ in 0..512 {
+            text.push_str("}\n");
+        }
+        let values = vec!["0"; 6 + 3 * 511].join(" ");
+        text.push_str(&format!(
+            "MOTION\nFrames: 1\nFrame Time: 0.0001\n{values}\n"
+        ));
+        let big = crate::bvh::parse(&text, "chain.bvh").unwrap();
+        let all: Vec<usize> = (0..big.skeleton.joints.len()).collect();
+        let k = ExtremeKeyer::new(&big.skeleton, 1e-4, &[all], usize::MAX);
+        assert_eq!(k.curves(), 0);
+        assert!(k.ring_capacity().1 <= MAX_PATH_BYTES);
     }
 
     #[test]
