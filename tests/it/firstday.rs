@@ -1051,56 +1051,34 @@ fn optional_values_do_not_swallow_the_input() {
 fn output_paths_say_what_is_wrong_with_them() {
     let dir = tempfile::tempdir().unwrap();
     let take = bundled();
-    let nodir = dir.path().join("nodir/x.bvh");
-    let out = koma()
-        .arg("bake")
-        .arg(&take)
-        .arg("-o")
-        .arg(&nodir)
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let e = stderr_of(&out);
+    let bake_to = |args: &[&std::ffi::OsStr]| {
+        let out = koma().arg("bake").arg(&take).args(args).output().unwrap();
+        (out.status.success(), stderr_of(&out))
+    };
+    let (ok, e) = bake_to(&["-o".as_ref(), dir.path().join("nodir/x.bvh").as_os_str()]);
     assert!(
-        e.contains("the folder") && e.contains("does not exist"),
+        !ok && e.contains("the folder") && e.contains("does not exist"),
         "{e}"
     );
-    let report = dir.path().join("nodir/r.json");
-    let out = koma()
-        .arg("bake")
-        .arg(&take)
-        .arg("-o")
-        .arg(dir.path().join("ok.bvh"))
-        .arg("--report")
-        .arg(&report)
-        .output()
-        .unwrap();
-    assert!(stderr_of(&out).contains("--report"), "{}", stderr_of(&out));
-    assert!(
-        !dir.path().join("ok.bvh").exists(),
-        "nothing is written first"
-    );
+    let first = dir.path().join("ok.bvh");
+    let (ok, e) = bake_to(&[
+        "-o".as_ref(),
+        first.as_os_str(),
+        "--report".as_ref(),
+        dir.path().join("nodir/r.json").as_os_str(),
+    ]);
+    assert!(!ok && e.contains("--report"), "{e}");
+    assert!(!first.exists(), "nothing is written first");
     let bare = dir.path().join("baked");
-    let out = koma()
-        .arg("bake")
-        .arg(&take)
-        .arg("-o")
-        .arg(&bare)
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let e = stderr_of(&out);
-    assert!(e.contains("baked.bvh") && e.contains("baked/"), "{e}");
+    let (ok, e) = bake_to(&["-o".as_ref(), bare.as_os_str()]);
+    assert!(
+        !ok && e.contains("baked.bvh") && e.contains("baked/"),
+        "{e}"
+    );
     assert!(!bare.exists());
     // An existing extensionless target (a device, a file the user made) is still written.
     std::fs::write(&bare, b"").unwrap();
-    let out = koma()
-        .arg("bake")
-        .arg(&take)
-        .arg("-o")
-        .arg(&bare)
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", stderr_of(&out));
+    let (ok, e) = bake_to(&["-o".as_ref(), bare.as_os_str()]);
+    assert!(ok, "{e}");
     assert!(std::fs::metadata(&bare).unwrap().len() > 1000);
 }
