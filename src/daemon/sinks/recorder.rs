@@ -174,19 +174,34 @@ fn create_new(path: &std::path::Path) -> std::io::Result<std::fs::File> {
     o.open(path)
 }
 
-/// A stream id as a file name, injectively: ASCII letters, digits and `-` stay, every other
-/// byte is `_` and two hex digits (so `cam.1` is `cam_2E1` and `cam_1` is `cam_5F1`).
+/// A stream id as a readable file name: ASCII letters, digits, `.`, `_` and `-` stay, every
+/// other byte is `_` (`127.0.0.1:40592` is `127.0.0.1_40592`, `cmu_01_01` stays), a leading
+/// `.` too (no hidden files, no `..`), at most [`MAX_STEM`] bytes. Two ids that read alike
+/// share a stem and get different take numbers ([`free_take`] counts past files on disk).
 pub(crate) fn sanitize(s: &str) -> String {
-    let mut out = String::with_capacity(s.len());
-    for b in s.bytes() {
-        if b.is_ascii_alphanumeric() || b == b'-' {
-            out.push(b as char);
-        } else {
-            out.push_str(&format!("_{b:02X}"));
-        }
+    let mut out: String = s
+        .bytes()
+        .take(MAX_STEM)
+        .map(|b| {
+            if b.is_ascii_alphanumeric() || matches!(b, b'.' | b'_' | b'-') {
+                b as char
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    if out.starts_with('.') {
+        out.replace_range(..1, "_");
+    }
+    if out.is_empty() {
+        out.push_str("stream");
     }
     out
 }
+
+/// The longest stem of a recording's name (bytes), leaving room for the take number and the
+/// suffix under a file system's 255.
+const MAX_STEM: usize = 120;
 
 /// The first take number from `from` on whose raw and limited files both do not exist yet.
 fn free_take(dir: &std::path::Path, stem: &str, from: usize) -> usize {
@@ -368,10 +383,17 @@ mod recording_tests {
         let dir = tempfile::tempdir().unwrap();
         let m = crate::core::cmu_take();
         let sk = Arc::new(m.skeleton.clone());
-        assert_ne!(sanitize("cam.1"), sanitize("cam_1"));
-        assert_ne!(sanitize("127.0.0.1:46994"), sanitize("127_0_0_1_46994"));
-        // An earlier run's take 1 of "cam.1", a planted link at take 2 and a FIFO at take 3.
-        let stem = sanitize("cam.1");
+        // Names read as the ids do (they were `cam_2E1`, `127_2E0_2E0_2E1_3A46994`).
+        assert_eq!(sanitize("cam.1"), "cam.1");
+        assert_eq!(sanitize("cmu_01_01"), "cmu_01_01");
+        assert_eq!(sanitize("127.0.0.1:46994"), "127.0.0.1_46994");
+        assert_eq!(sanitize("../etc/x"), "_._etc_x");
+        assert_eq!(sanitize(""), "stream");
+        assert_eq!(sanitize(&"é".repeat(200)).len(), MAX_STEM);
+        // Two ids that read alike ("cam:1", "cam/1") share the stem `cam_1`: an earlier
+        // run's take 1, a planted link at take 2 and a FIFO at take 3.
+        let stem = sanitize("cam:1");
+        assert_eq!(stem, sanitize("cam/1"));
         let earlier = dir.path().join(format!("{stem}-1.raw.bvh"));
         std::fs::write(&earlier, "keep me").unwrap();
         let victim = dir.path().join("victim.txt");
@@ -387,7 +409,7 @@ mod recording_tests {
         let d = dir.path().to_path_buf();
         let c2 = counters.clone();
         let t = std::thread::spawn(move || recorder(rx, d, c2, 64));
-        for id in ["cam.1", "cam_1"] {
+        for id in ["cam:1", "cam/1"] {
             let stream: Arc<str> = Arc::from(id);
             tx.send(OutEvent::StreamStart {
                 stream: stream.clone(),
@@ -415,8 +437,7 @@ mod recording_tests {
         assert_eq!(std::fs::read_to_string(&earlier).unwrap(), "keep me");
         assert_eq!(std::fs::read_to_string(&victim).unwrap(), "untouched");
         let a = crate::bvh::read_file(dir.path().join(format!("{stem}-4.raw.bvh"))).unwrap();
-        let b = crate::bvh::read_file(dir.path().join(format!("{}-1.raw.bvh", sanitize("cam_1"))))
-            .unwrap();
+        let b = crate::bvh::read_file(dir.path().join(format!("{stem}-5.raw.bvh"))).unwrap();
         assert_eq!((a.frames(), b.frames()), (10, 10));
         assert_eq!(counters.recorder_errors.load(Relaxed), 0);
     }
