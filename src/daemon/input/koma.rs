@@ -1,6 +1,6 @@
 //! An input task's koma-OSC side: a datagram of koma's own messages (`/koma/...`) decoded,
 //! checked against the limits and applied to the streams it names (skeleton, frames, end),
-//! and how often a stream may change its skeleton ([`SkeletonChanges`]).
+//! and how often a stream may change its skeleton or start again ([`SkeletonChanges`]).
 
 use super::*;
 use crate::daemon::control::PerSecond;
@@ -47,6 +47,24 @@ impl SkeletonChanges {
         if wanted != self.wanted {
             self.wanted = wanted;
             self.wanted_since = now;
+        }
+    }
+
+    /// Whether the stream may start again on its skeleton at `now` (its sequence numbers
+    /// went back: a new take, as a change is). A refused restart keeps the sender churning:
+    /// it must stop restarting for [`CHURN_QUIET`] before the next is taken.
+    pub(crate) fn restart(&mut self, now: Instant) -> bool {
+        if self.churning && now.saturating_duration_since(self.wanted_since) < CHURN_QUIET {
+            self.wanted_since = now;
+            return false;
+        }
+        self.churning = false;
+        self.wanted_since = now;
+        if self.window.take(now) {
+            true
+        } else {
+            self.churning = true;
+            false
         }
     }
 
@@ -245,7 +263,23 @@ impl InputTask {
                     _ => false,
                 };
                 if believed_jump || verdict == Some(SeqVerdict::Restart) {
-                    // The sender restarted: a new take on the same skeleton.
+                    // The sender restarted: a new take on the same skeleton, within the same
+                    // budget as new skeletons (a sender sending its numbers back and forth
+                    // made a take, and two files, of every jump).
+                    if !s.skeleton_changes.restart(now) {
+                        // Refused: the frames carry on in the current take from the new
+                        // numbers (a sender that did restart is not locked out).
+                        self.bus
+                            .counters
+                            .skeleton_changes_refused
+                            .fetch_add(1, Relaxed);
+                        if let SenderState::KomaOsc { next_seq, .. } = &mut s.sender {
+                            *next_seq = Some(seq.wrapping_add(1));
+                        }
+                        push_frame(s, values, Some(now), &self.bus);
+                        return;
+                    }
+                    let changes = s.skeleton_changes;
                     let id = s.id.to_string();
                     let sk = (*s.skeleton).clone();
                     let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
@@ -259,6 +293,7 @@ impl InputTask {
                     };
                     self.end_stream(&id, "sender restarted");
                     let mut s2 = new_stream(&id, from, kind, self.pcfg.clone(), now);
+                    s2.skeleton_changes = changes;
                     s2.last_frame = Some(now);
                     start_core(&mut s2, sk, ft, &self.bus);
                     self.insert_stream(Arc::from(id.as_str()), s2);

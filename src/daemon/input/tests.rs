@@ -167,6 +167,40 @@ fn ending_and_restarting_a_stream_every_message_is_churn_too() {
     assert_eq!(get(&t, "skeleton_changes_refused"), 295);
 }
 
+/// A sender whose sequence numbers jump back with every frame (a restart each time) makes
+/// its first few takes and no more, as a skeleton flipper does (a refused restart's frames
+/// carry on in the current take); once it counts on in order for a second, its next restart
+/// is a take again.
+#[test]
+fn sequence_numbers_jumping_back_every_frame_are_churn_too() {
+    let mut t = task("");
+    t.input.kind = InputKind::KomaOsc;
+    let t0 = Instant::now();
+    let ms = |m: u64| t0 + Duration::from_millis(m);
+    let frame = |seq: i32| {
+        let mut buf = Vec::new();
+        crate::protocol::koma_osc::encode_frame(&mut buf, "s", seq, 0.0, &[0.0, 0.0, 0.0]);
+        Bytes::from(buf)
+    };
+    t.datagram(skeleton_msg("s", 0), addr(6000), ms(0));
+    // 500, 0, 500, 0, …: every 0 is 500 back from the 501 wanted, a restart.
+    for k in 0..600u64 {
+        let seq = if k % 2 == 0 { 500 } else { 0 };
+        t.datagram(frame(seq), addr(6000), ms(k * 10));
+    }
+    let started = get(&t, "streams_started");
+    assert!(started <= 6, "{started} takes");
+    assert!(get(&t, "skeleton_changes_refused") >= 200);
+    // Counting on in order for over a second, then one restart: a take again.
+    for k in 0..150u64 {
+        t.datagram(frame(1 + k as i32), addr(6000), ms(6100 + k * 10));
+    }
+    let before = get(&t, "streams_started");
+    t.datagram(frame(5000), addr(6000), ms(7700));
+    t.datagram(frame(0), addr(6000), ms(7710));
+    assert_eq!(get(&t, "streams_started"), before + 1);
+}
+
 #[test]
 fn one_address_holds_at_most_its_share() {
     let mut t = task("max_streams = 8\nmax_streams_per_address = 2");
