@@ -1,5 +1,6 @@
-//! `koma run`, `koma check-config`, `koma replay` and `koma monitor`: the live commands, each
-//! on the shared [runtime](crate::runtime).
+//! `koma run`, `koma check-config`, `koma replay`, `koma monitor`, `koma status` and
+//! `koma control`: the live commands, each on the shared [runtime](crate::runtime) (status and
+//! control are one datagram each way, on a plain socket).
 
 use std::net::SocketAddr;
 use std::path::Path;
@@ -254,4 +255,143 @@ pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
 
 pub(super) fn cmd_monitor(bind: SocketAddr, seconds: Option<f64>) -> Result<()> {
     crate::peers::monitor::run(bind, seconds, &mut std::io::stdout())
+}
+
+/// A socket connected to the daemon's control port at `control` (`host:port`).
+fn control_socket(control: &str) -> Result<(std::net::UdpSocket, SocketAddr)> {
+    let to = crate::daemon::config::resolve(control).with_context(|| {
+        format!(
+            "--control {control}: expected host:port (127.0.0.1:39542) whose name has an address"
+        )
+    })?;
+    let local = if to.is_ipv4() {
+        "127.0.0.1:0"
+    } else {
+        "[::1]:0"
+    };
+    let sock = std::net::UdpSocket::bind(local).context("binding a local UDP socket")?;
+    sock.connect(to)
+        .with_context(|| format!("--control {control}"))?;
+    sock.set_read_timeout(Some(std::time::Duration::from_secs(2)))?;
+    Ok((sock, to))
+}
+
+/// One `/koma/status` round trip: the counters by name, in the daemon's order.
+fn ask_status(sock: &std::net::UdpSocket, to: SocketAddr) -> Result<Vec<(String, i64)>> {
+    let mut buf = Vec::new();
+    crate::protocol::osc::encode_rosc(
+        &rosc::OscPacket::Message(rosc::OscMessage {
+            addr: crate::protocol::control::STATUS.into(),
+            args: vec![],
+        }),
+        &mut buf,
+    );
+    sock.send(&buf)
+        .with_context(|| format!("sending /koma/status to {to}"))?;
+    let mut reply = vec![0u8; 65536];
+    let n = match sock.recv(&mut reply) {
+        Ok(n) => n,
+        Err(e)
+            if matches!(
+                e.kind(),
+                std::io::ErrorKind::WouldBlock
+                    | std::io::ErrorKind::TimedOut
+                    | std::io::ErrorKind::ConnectionRefused
+            ) =>
+        {
+            bail!(
+                "no status reply from {to} within 2 s: is `koma run` running with [control] enabled on that port (replies go to loopback senders only)?"
+            )
+        }
+        Err(e) => return Err(e).with_context(|| format!("waiting for the reply from {to}")),
+    };
+    let (_, packet) = rosc::decoder::decode_udp(&reply[..n])
+        .map_err(|e| anyhow::anyhow!("{to}: a reply that is not OSC: {e}"))?;
+    let rosc::OscPacket::Message(m) = packet else {
+        bail!("{to}: a bundle where the status reply was expected");
+    };
+    if m.addr != crate::protocol::control::STATUS_REPLY {
+        bail!(
+            "{to}: {} where {} was expected",
+            m.addr,
+            crate::protocol::control::STATUS_REPLY
+        );
+    }
+    Ok(m.args
+        .chunks(2)
+        .filter_map(|kv| match kv {
+            [rosc::OscType::String(k), rosc::OscType::Long(v)] => Some((k.clone(), *v)),
+            _ => None,
+        })
+        .collect())
+}
+
+/// `koma status`: the daemon's counters.
+pub(super) fn cmd_status(control: &str, json: bool) -> Result<()> {
+    let (sock, to) = control_socket(control)?;
+    let counters = ask_status(&sock, to)?;
+    if json {
+        let map: serde_json::Map<String, serde_json::Value> = counters
+            .into_iter()
+            .map(|(k, v)| (k, serde_json::Value::from(v)))
+            .collect();
+        println!("{}", serde_json::to_string_pretty(&map)?);
+    } else {
+        let width = counters.iter().map(|(k, _)| k.len()).max().unwrap_or(0);
+        for (k, v) in counters {
+            println!("{k:<width$}  {v}");
+        }
+    }
+    Ok(())
+}
+
+/// One argument of `koma control`: a whole number as an int, another number as a float,
+/// anything else as a string.
+fn control_arg(s: &str) -> rosc::OscType {
+    if let Ok(i) = s.parse::<i32>() {
+        rosc::OscType::Int(i)
+    } else if let Ok(f) = s.parse::<f32>() {
+        rosc::OscType::Float(f)
+    } else {
+        rosc::OscType::String(s.to_string())
+    }
+}
+
+/// `koma control ADDRESS ARGS…`: sends the message, then reads the daemon's
+/// `control_applied` / `control_rejected` counters to say which it was.
+pub(super) fn cmd_control(control: &str, address: &str, args: &[String]) -> Result<()> {
+    if !address.starts_with("/koma/set/") {
+        bail!("{address}: live control messages are /koma/set/exposure, /koma/set/ease, /koma/set/window, /koma/set/lookahead or /koma/set/rule (`koma status` for the counters)");
+    }
+    let (sock, to) = control_socket(control)?;
+    let count = |c: &[(String, i64)], k: &str| c.iter().find(|(n, _)| n == k).map_or(0, |x| x.1);
+    let before = ask_status(&sock, to)?;
+    let mut buf = Vec::new();
+    crate::protocol::osc::encode_rosc(
+        &rosc::OscPacket::Message(rosc::OscMessage {
+            addr: address.to_string(),
+            args: args.iter().map(|a| control_arg(a)).collect(),
+        }),
+        &mut buf,
+    );
+    sock.send(&buf)
+        .with_context(|| format!("sending {address} to {to}"))?;
+    // The control task handles datagrams in order: the status asked after the message is
+    // answered after it was applied or rejected.
+    let after = ask_status(&sock, to)?;
+    let applied = count(&after, "control_applied") - count(&before, "control_applied");
+    let rejected = count(&after, "control_rejected") - count(&before, "control_rejected");
+    let shown = std::iter::once(address.to_string())
+        .chain(args.iter().cloned())
+        .collect::<Vec<_>>()
+        .join(" ");
+    if rejected > 0 {
+        bail!("{shown}: rejected by {to} (out of range, unknown, not allowed from this address, or more than D allows; the daemon's log says which)");
+    }
+    if applied > 0 {
+        println!("{shown}: applied");
+    } else {
+        println!("{shown}: sent to {to} (neither applied nor rejected yet)");
+    }
+    Ok(())
 }

@@ -6,7 +6,7 @@
 //! - `analyze`: `keys`, `sweep`, `plot` (speed view);
 //! - `bake`: `bake`, `plot --view timing`;
 //! - `batch`: `bake INPUT… -o OUTDIR` (a library of takes);
-//! - `live`: `run`, `check-config`, `replay`, `monitor`.
+//! - `live`: `run`, `check-config`, `replay`, `monitor`, `status`, `control`.
 //!
 //! Errors surface as `anyhow` here only; `main` prints them with their causes and exits 1.
 
@@ -116,6 +116,31 @@ pub enum Command {
         /// Configuration file; default: the shipped config/koma.toml.
         #[arg(long)]
         config: Option<PathBuf>,
+    },
+    /// Asks a running daemon for its counters (`/koma/status` on its control port) and
+    /// prints them, one per line (or as one JSON object).
+    #[command(display_order = 8)]
+    Status {
+        /// The daemon's control port (`[control] bind`).
+        #[arg(long, default_value = settings::ports::CONTROL)]
+        control: String,
+        /// Print one JSON object instead of lines.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Sends one live-control message to a running daemon and says whether it was applied:
+    /// `koma control /koma/set/exposure 2`, `koma control /koma/set/ease cam1 0.25`
+    /// (numbers go as numbers, anything else as text; docs/live.md lists the messages).
+    #[command(display_order = 9)]
+    Control {
+        /// The message's address, `/koma/set/...`.
+        address: String,
+        /// Its arguments, in order (a stream name first where it takes one).
+        #[arg(allow_negative_numbers = true)]
+        args: Vec<String>,
+        /// The daemon's control port (`[control] bind`).
+        #[arg(long, default_value = settings::ports::CONTROL)]
+        control: String,
     },
     /// Prints what arrives on a UDP port: VMC frames per second, bones per frame and bytes per
     /// second for each sender (a VMC monitor).
@@ -350,6 +375,12 @@ pub fn run(cli: Cli) -> Result<()> {
         }),
         Command::CheckConfig { file } => live::cmd_check_config(&file),
         Command::Monitor { bind, seconds } => live::cmd_monitor(bind, seconds),
+        Command::Status { control, json } => live::cmd_status(&control, json),
+        Command::Control {
+            address,
+            args,
+            control,
+        } => live::cmd_control(&control, &address, &args),
         Command::Replay(args) => live::cmd_replay(&args),
         Command::Score {
             source,

@@ -109,7 +109,13 @@ pub fn parse_control(m: &Message) -> Result<Option<ControlCmd>, ControlError> {
             let weight = match rest.first() {
                 Some(Arg::Float(f)) => settings::ease(*f as f64),
                 Some(Arg::Double(f)) => settings::ease(*f),
-                _ => return Err(ControlError::Expected("ease: expected a float from 0 to 1")),
+                // `0` and `1` are weights too, however a tool types them.
+                Some(Arg::Int(i)) => settings::ease(*i as f64),
+                _ => {
+                    return Err(ControlError::Expected(
+                        "ease: expected a number from 0 to 1",
+                    ))
+                }
             }
             .map_err(|e| ControlError::OutOfRange("ease", e))?;
             Ok(Some(ControlCmd::Ease { stream, weight }))

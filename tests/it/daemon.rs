@@ -1209,3 +1209,84 @@ async fn vmc_frames_lost_on_the_way_are_counted() {
     assert_eq!(c.frames_lost.load(Relaxed), 9, "frames 30, 40, …, 110");
     assert_eq!(c.frames_out_of_order.load(Relaxed), 1, "frame 61 twice");
 }
+
+/// `koma status` prints a running daemon's counters and `koma control` sends a live-control
+/// message and says whether it was applied (exit 0) or rejected (exit 1); with no daemon on
+/// the port, status says so within its 2 s.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn status_and_control_from_the_command_line() {
+    let input = udp();
+    let target = input.local_addr().unwrap();
+    let control = udp();
+    let control_addr = control.local_addr().unwrap().to_string();
+    let cfg = config(&format!(
+        "[[inputs]]\ntype = \"koma\"\nbind = \"{target}\"\n"
+    ));
+    let (token, handle) = start(cfg, vec![input], Some(control)).await;
+    let koma = |args: Vec<String>| {
+        tokio::task::spawn_blocking(move || {
+            std::process::Command::new(assert_cmd::cargo::cargo_bin("koma"))
+                .args(args)
+                .output()
+                .unwrap()
+        })
+    };
+    let s = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
+    let out = koma(s(&["status", "--json", "--control", &control_addr]))
+        .await
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let st: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(st["control_applied"], 0);
+    assert!(st["delay_us"].as_i64().unwrap() > 0, "{st}");
+    let out = koma(s(&[
+        "control",
+        "/koma/set/exposure",
+        "2",
+        "--control",
+        &control_addr,
+    ]))
+    .await
+    .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("applied"));
+    let out = koma(s(&[
+        "control",
+        "/koma/set/exposure",
+        "9",
+        "--control",
+        &control_addr,
+    ]))
+    .await
+    .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("rejected"));
+    let out = koma(s(&["status", "--control", &control_addr]))
+        .await
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    let line = |k: &str| {
+        text.lines()
+            .find(|l| l.split_whitespace().next() == Some(k))
+            .and_then(|l| l.split_whitespace().nth(1))
+            .map(str::to_string)
+    };
+    assert_eq!(line("control_applied").as_deref(), Some("1"), "{text}");
+    assert_eq!(line("control_rejected").as_deref(), Some("1"), "{text}");
+    token.cancel();
+    handle.await.unwrap();
+    // Nobody there now.
+    let out = koma(s(&["status", "--control", &control_addr]))
+        .await
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no status reply"));
+}
