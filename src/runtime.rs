@@ -40,27 +40,58 @@ pub fn worker_threads() -> usize {
 /// Cancels `token` on SIGINT or SIGTERM. The handlers are in place when this returns (it must
 /// be called inside the runtime), so a signal that comes right after is not missed.
 pub fn cancel_on_signals(token: CancellationToken) {
-    #[cfg(unix)]
-    {
-        use tokio::signal::unix::{signal, SignalKind};
-        if let (Ok(mut int), Ok(mut term)) = (
-            signal(SignalKind::interrupt()),
-            signal(SignalKind::terminate()),
-        ) {
-            tokio::spawn(async move {
-                tokio::select! {
-                    _ = int.recv() => {}
-                    _ = term.recv() => {}
-                }
-                token.cancel();
-            });
-            return;
-        }
-    }
+    let mut signals = StopSignals::new();
     tokio::spawn(async move {
-        let _ = tokio::signal::ctrl_c().await;
+        signals.recv().await;
         token.cancel();
     });
+}
+
+/// SIGINT and SIGTERM, listened for from the moment this is made (inside a runtime) until it
+/// is dropped, so none that comes between two [`recv`](StopSignals::recv)s is missed. Where
+/// those cannot be listened for, Ctrl-C.
+pub struct StopSignals {
+    #[cfg(unix)]
+    unix: Option<(tokio::signal::unix::Signal, tokio::signal::unix::Signal)>,
+}
+
+impl Default for StopSignals {
+    fn default() -> StopSignals {
+        StopSignals::new()
+    }
+}
+
+impl StopSignals {
+    /// Must be called inside a runtime.
+    pub fn new() -> StopSignals {
+        #[cfg(unix)]
+        {
+            use tokio::signal::unix::{signal, SignalKind};
+            let unix = match (
+                signal(SignalKind::interrupt()),
+                signal(SignalKind::terminate()),
+            ) {
+                (Ok(int), Ok(term)) => Some((int, term)),
+                _ => None,
+            };
+            StopSignals { unix }
+        }
+        #[cfg(not(unix))]
+        StopSignals {}
+    }
+
+    /// The next SIGINT or SIGTERM.
+    pub async fn recv(&mut self) {
+        #[cfg(unix)]
+        if let Some((int, term)) = &mut self.unix {
+            tokio::select! {
+                _ = int.recv() => {}
+                _ = term.recv() => {}
+            }
+            return;
+        }
+        let _ = tokio::signal::ctrl_c().await;
+    }
 }
 
 /// Progress of a long command on stderr: an indicatif bar redrawn in place when stderr is a
@@ -77,8 +108,7 @@ pub const PLAIN_EVERY: std::time::Duration = std::time::Duration::from_secs(5);
 impl ProgressOut {
     /// `total`: the length of the bar (`None`: unbounded, a spinner).
     pub fn new(total: Option<u64>) -> ProgressOut {
-        use std::io::IsTerminal;
-        let bar = std::io::stderr().is_terminal().then(|| {
+        ProgressOut::with_bar(|| {
             let (bar, template) = match total {
                 Some(n) => (indicatif::ProgressBar::new(n), "{bar:30} {msg}"),
                 None => (indicatif::ProgressBar::new_spinner(), "{spinner} {msg}"),
@@ -87,25 +117,50 @@ impl ProgressOut {
                 bar.set_style(style);
             }
             bar
-        });
+        })
+    }
+
+    /// With a bar of the caller's own look, made by `make` only when stderr is a terminal.
+    pub fn with_bar(make: impl FnOnce() -> indicatif::ProgressBar) -> ProgressOut {
+        use std::io::IsTerminal;
         ProgressOut {
-            bar,
+            bar: std::io::stderr().is_terminal().then(make),
             last_plain: std::time::Instant::now(),
         }
     }
 
     /// The position and the line describing it.
     pub fn update(&mut self, position: u64, message: impl FnOnce() -> String) {
+        self.update_lined(position, false, message, |m| m);
+    }
+
+    /// [`update`](ProgressOut::update), with the plain line (no terminal) written as
+    /// `line(message)`, and written now if `last` whatever the time since the one before.
+    pub fn update_lined(
+        &mut self,
+        position: u64,
+        last: bool,
+        message: impl FnOnce() -> String,
+        line: impl FnOnce(String) -> String,
+    ) {
         match &self.bar {
             Some(bar) => {
                 bar.set_position(position);
                 bar.set_message(message());
             }
-            None if self.last_plain.elapsed() >= PLAIN_EVERY => {
+            None if last || self.last_plain.elapsed() >= PLAIN_EVERY => {
                 self.last_plain = std::time::Instant::now();
-                eprintln!("{}", message());
+                eprintln!("{}", line(message()));
             }
             None => {}
+        }
+    }
+
+    /// A line of its own on stderr (above the bar, which stays).
+    pub fn println(&self, line: &str) {
+        match &self.bar {
+            Some(bar) => bar.println(line),
+            None => eprintln!("{line}"),
         }
     }
 

@@ -1,10 +1,10 @@
 //! `koma bake INPUT… -o OUTDIR`: the batch form of `koma bake` — the rule that tells it from
 //! the single-file form, its options, the progress bar and the summary.
 //!
-//! The driver is [`crate::offline::batch`]; this file only draws (indicatif on a terminal,
-//! an occasional plain line otherwise) and prints.
+//! The driver is [`crate::offline::batch`]; this file only draws (a
+//! [`ProgressOut`](crate::runtime::ProgressOut): indicatif on a terminal, an occasional plain
+//! line otherwise) and prints.
 
-use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Mutex;
@@ -19,6 +19,7 @@ use crate::core::pipeline::PipelineConfig;
 use crate::offline::bake::BakeOptions;
 use crate::offline::batch::{self, BatchOptions, Format, Status, Summary, TakeRow};
 use crate::offline::gltf::GltfOptions;
+use crate::runtime::{ProgressOut, StopSignals};
 
 /// `koma bake`'s batch options.
 #[derive(Args, Debug, Clone)]
@@ -67,26 +68,24 @@ pub(super) fn single_report(
         .transpose()
 }
 
-/// The batch's progress: a bar over the input bytes on a terminal, else a line every few
-/// seconds; a failed take is told at once either way.
+/// The batch's progress ([`ProgressOut`]): a bar over the input bytes on a terminal, else a
+/// line every few seconds and one at the end; a failed take is told at once either way.
 struct Progress {
-    bar: Option<ProgressBar>,
     start: Instant,
     total: usize,
     state: Mutex<Seen>,
 }
 
 struct Seen {
+    shown: ProgressOut,
     done: usize,
     frames: usize,
-    last_line: Instant,
+    bytes: u64,
 }
-
-const LINE_EVERY: Duration = Duration::from_secs(5);
 
 impl Progress {
     fn new(total: usize, total_bytes: u64) -> Progress {
-        let bar = std::io::stderr().is_terminal().then(|| {
+        let shown = ProgressOut::with_bar(|| {
             let b = ProgressBar::with_draw_target(Some(total_bytes), ProgressDrawTarget::stderr());
             b.set_style(
                 ProgressStyle::with_template(
@@ -100,13 +99,13 @@ impl Progress {
             b
         });
         Progress {
-            bar,
             start: Instant::now(),
             total,
             state: Mutex::new(Seen {
+                shown,
                 done: 0,
                 frames: 0,
-                last_line: Instant::now(),
+                bytes: 0,
             }),
         }
     }
@@ -114,47 +113,38 @@ impl Progress {
     fn done(&self, row: &TakeRow) {
         let mut s = self.state.lock().unwrap_or_else(|e| e.into_inner());
         s.done += 1;
+        s.bytes += row.bytes;
         if row.status == Status::Baked {
             s.frames += row.frames.unwrap_or(0);
         }
-        let fps = s.frames as f64 / self.start.elapsed().as_secs_f64().max(1e-9);
-        let msg = format!("{}/{} takes, {:.0} frames/s", s.done, self.total, fps);
-        let failed = (row.status == Status::Failed).then(|| {
+        if row.status == Status::Failed {
             let e = row.error.as_deref().unwrap_or("");
             // BVH errors name their file already.
             if e.starts_with(&row.input) {
-                e.to_string()
+                s.shown.println(&format!("failed: {e}"));
             } else {
-                format!("{}: {e}", row.input)
-            }
-        });
-        match &self.bar {
-            Some(b) => {
-                if let Some(f) = failed {
-                    b.println(format!("failed: {f}"));
-                }
-                b.inc(row.bytes);
-                b.set_message(msg);
-            }
-            None => {
-                if let Some(f) = failed {
-                    eprintln!("failed: {f}");
-                }
-                if s.done == self.total || s.last_line.elapsed() >= LINE_EVERY {
-                    s.last_line = Instant::now();
-                    eprintln!(
-                        "batch: {msg}, {:.1} s elapsed",
-                        self.start.elapsed().as_secs_f64()
-                    );
-                }
+                s.shown.println(&format!("failed: {}: {e}", row.input));
             }
         }
+        let fps = s.frames as f64 / self.start.elapsed().as_secs_f64().max(1e-9);
+        let msg = format!("{}/{} takes, {:.0} frames/s", s.done, self.total, fps);
+        let (bytes, last) = (s.bytes, s.done == self.total);
+        s.shown.update_lined(
+            bytes,
+            last,
+            || msg,
+            |msg| {
+                format!(
+                    "batch: {msg}, {:.1} s elapsed",
+                    self.start.elapsed().as_secs_f64()
+                )
+            },
+        );
     }
 
     fn finish(&self) {
-        if let Some(b) = &self.bar {
-            b.finish_and_clear();
-        }
+        let s = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        s.shown.finish();
     }
 }
 
@@ -172,27 +162,14 @@ fn stop_on_ctrl_c() {
             return;
         };
         rt.block_on(async {
-            stop_signal().await;
+            let mut signals = StopSignals::new();
+            signals.recv().await;
             STOP.store(true, Ordering::Relaxed);
             eprintln!("koma: stopping after the takes in progress (again to quit now)");
-            stop_signal().await;
+            signals.recv().await;
             std::process::exit(130);
         });
     });
-}
-
-/// Ctrl-C or SIGTERM.
-async fn stop_signal() {
-    #[cfg(unix)]
-    if let Ok(mut term) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-    {
-        tokio::select! {
-            _ = tokio::signal::ctrl_c() => {}
-            _ = term.recv() => {}
-        }
-        return;
-    }
-    let _ = tokio::signal::ctrl_c().await;
 }
 
 /// Where and how a batch writes: `-o OUTDIR`, `--out-fps` (the BVH's) and the glTF options.
