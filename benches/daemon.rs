@@ -866,11 +866,7 @@ fn main() {
         "; SPLIT (`KOMA_BENCH_SPLIT=1`): koma and all its threads on CPU 0, the load generator and the receiver on CPU 1".to_string()
     });
     println!("2. daemon on loopback: N VMC senders at 100 Hz, 55 bones, one {}-byte bundle a frame (a separate process, phases spread over the frame) → koma (input workers = {} (0: one per core), tokio a thread per core, VMC sender thread) → a receiver; window 30, K = 10, D = 750 ms; {} s each{split}", one.len(), bench_workers(), bench_secs());
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(koma::runtime::worker_threads())
-        .enable_all()
-        .build()
-        .unwrap();
+    let rt = koma::runtime::runtime().unwrap();
     let list: Vec<usize> = std::env::var("KOMA_BENCH_STREAMS")
         .ok()
         .map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect())

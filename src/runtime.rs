@@ -18,23 +18,17 @@ pub fn init_tracing() {
         .try_init();
 }
 
-/// The runtime every command runs on: [`worker_threads`] threads.
+/// The runtime every command runs on: one worker thread per core this process may use, up
+/// to 64 — as many as a VMC input's default receive workers
+/// ([`count`](crate::daemon::input::workers::count)`(0)`), so they run side by side. On one
+/// core that is one thread: a second could only take turns with the first, and the
+/// hand-overs cost it (`KOMA_BENCH_SPLIT=1` in docs/perf/2026-12-22.md: 500 performers held
+/// on one core with one thread, a quarter lost with two).
 pub fn runtime() -> Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(worker_threads())
+        .worker_threads(crate::daemon::input::workers::count(0))
         .enable_all()
         .build()?)
-}
-
-/// The runtime's worker threads on the cores this process may use (a machine's, a
-/// `taskset`'s, a container's CPU quota): one per core (up to 64), so the daemon's input
-/// workers run side by side. On one core that is one thread: a second could only take turns with the first,
-/// and the hand-overs cost it (`KOMA_BENCH_SPLIT=1` in docs/perf/2026-12-22.md: 500
-/// performers held on one core with one thread, a quarter lost with two).
-pub fn worker_threads() -> usize {
-    std::thread::available_parallelism()
-        .map_or(1, |n| n.get())
-        .min(64)
 }
 
 /// Cancels `token` on SIGINT or SIGTERM. The handlers are in place when this returns (it must

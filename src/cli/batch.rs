@@ -202,7 +202,7 @@ pub(super) fn cmd_batch(
     let jobs = match args.jobs {
         Some(0) => bail!("--jobs: expected at least 1"),
         Some(j) => j,
-        None => std::thread::available_parallelism().map_or(1, |n| n.get()),
+        None => crate::daemon::input::workers::cores(),
     };
     if args.format == Format::Bvh && *gltf != GltfOptions::default() {
         bail!("--gltf-scale and --gltf-source shape glTF outputs: add --format gltf or both");

@@ -157,10 +157,17 @@ pub(crate) fn wanted(input: &Input) -> usize {
     }
 }
 
+/// The cores this process may use (a machine's, a `taskset`'s, a container's CPU quota); 1
+/// where that cannot be told. The one count of cores: input workers, the runtime's threads
+/// ([`crate::runtime::runtime`]) and a batch's default `--jobs` follow it.
+pub fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
 /// A `workers` setting as a number of workers: 0 = one per core (at most [`MAX_WORKERS`]).
 pub fn count(workers: usize) -> usize {
     match workers {
-        0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+        0 => cores(),
         n => n,
     }
     .min(MAX_WORKERS)
