@@ -4,7 +4,7 @@
 use std::net::IpAddr;
 use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use tokio::net::UdpSocket;
 use tokio::sync::broadcast;
@@ -12,6 +12,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::daemon::config::PipelineSection;
 use crate::daemon::metrics::Counters;
+use crate::daemon::rate::PerSecond;
 use crate::protocol::control::{
     encode_status_reply, parse_datagram, ControlCmd, Rejected, Request,
 };
@@ -38,41 +39,7 @@ pub(crate) fn may_control(from: IpAddr, allow: &[IpAddr]) -> bool {
 
 /// At most this many pipeline restarts (window, lookahead, rule) a second: each restart
 /// finishes a take and starts another, so a flood of them would flood the outputs too.
-pub(crate) const RESTARTS_PER_S: u32 = 4;
-
-/// At most `max` of something in each one-second window (pipeline restarts here, a stream's
-/// new skeletons in the input).
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct PerSecond {
-    window_start: Instant,
-    used: u32,
-    max: u32,
-}
-
-impl PerSecond {
-    /// A first window starting at `now`.
-    pub(crate) fn new(max: u32, now: Instant) -> PerSecond {
-        PerSecond {
-            window_start: now,
-            used: 0,
-            max,
-        }
-    }
-
-    /// Whether one more may happen at `now` (and takes it).
-    pub(crate) fn take(&mut self, now: Instant) -> bool {
-        if now.duration_since(self.window_start) >= Duration::from_secs(1) {
-            self.window_start = now;
-            self.used = 0;
-        }
-        if self.used < self.max {
-            self.used += 1;
-            true
-        } else {
-            false
-        }
-    }
-}
+pub(crate) const RESTARTS_PER_S: usize = 4;
 
 /// `pipeline`: the configured settings, which live control changes must keep fitting the
 /// output delay D (the same check as `check-config`); `allow`: senders besides loopback.
@@ -84,7 +51,7 @@ pub(crate) async fn control_task(
     allow: Vec<IpAddr>,
     shutdown: CancellationToken,
 ) {
-    let mut restarts = PerSecond::new(RESTARTS_PER_S, Instant::now());
+    let mut restarts = PerSecond::new([RESTARTS_PER_S], Instant::now());
     let mut buf = vec![0u8; osc::MAX_DATAGRAM];
     let mut reply = Vec::new();
     loop {
@@ -207,10 +174,10 @@ mod tests {
 
     #[test]
     fn restarts_are_rationed_per_second() {
-        let mut b = PerSecond::new(RESTARTS_PER_S, Instant::now());
-        let t = b.window_start;
+        let t = Instant::now();
+        let mut b = PerSecond::new([RESTARTS_PER_S], t);
         let taken = (0..100).filter(|_| b.take(t)).count();
-        assert_eq!(taken, RESTARTS_PER_S as usize);
-        assert!(b.take(t + Duration::from_secs(1)));
+        assert_eq!(taken, RESTARTS_PER_S);
+        assert!(b.take(t + std::time::Duration::from_secs(1)));
     }
 }

@@ -28,7 +28,7 @@
 //! - [`bus`]: events from inputs to outputs; [`sinks`]: the outputs (`sinks::vmc`: the VMC
 //!   sender, its queue and doorbell);
 //! - [`previs`]: the previs page (its server and its output);
-//! - [`control`]: the control task; [`metrics`]: counters.
+//! - [`control`]: the control task; [`metrics`]: counters; [`rate`]: the one rate limiter.
 //!
 //! This file binds the sockets and runs the whole.
 
@@ -41,6 +41,7 @@ pub mod net;
 #[doc(hidden)]
 pub mod path_bench;
 pub mod previs;
+pub mod rate;
 pub mod sinks;
 
 use std::net::SocketAddr;

@@ -3,7 +3,7 @@
 //! and how often a stream may change its skeleton ([`SkeletonChanges`]).
 
 use super::*;
-use crate::daemon::control::PerSecond;
+use crate::daemon::rate::PerSecond;
 use crate::protocol::koma_osc::{self, Decoded, KomaMsg, KomaMsgError};
 
 /// A sender that went over [`SKELETON_CHANGES_PER_S`] has its changes refused until it has
@@ -29,7 +29,7 @@ pub(crate) struct SkeletonChanges {
 impl SkeletonChanges {
     pub(crate) fn new(now: Instant) -> SkeletonChanges {
         SkeletonChanges {
-            window: PerSecond::new(SKELETON_CHANGES_PER_S, now),
+            window: PerSecond::new([SKELETON_CHANGES_PER_S], now),
             churning: false,
             wanted: 0,
             wanted_since: now,

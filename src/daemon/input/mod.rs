@@ -506,7 +506,7 @@ impl InputTask {
             self.admission.first_frame(key);
         }
         for bytes in rebundle(&through) {
-            if stream.passthrough.take(now, bytes.len()) {
+            if stream.passthrough.take_all(now, [1, bytes.len()]) {
                 self.bus.send(OutEvent::Passthrough { bytes, due });
             } else {
                 self.bus.counters.passthrough_dropped.fetch_add(1, Relaxed);

@@ -9,7 +9,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// New skeletons a koma stream may have in a second (more are refused).
-pub(crate) const SKELETON_CHANGES_PER_S: u32 = 4;
+pub(crate) const SKELETON_CHANGES_PER_S: usize = 4;
 
 use crate::core::detect::EventKind;
 use crate::core::pipeline::PipelineConfig;
@@ -17,6 +17,7 @@ use crate::core::skeleton::Skeleton;
 use crate::core::stream::{Limited, Precision, StreamCore};
 use crate::core::timing::Grid;
 use crate::daemon::bus::{Bus, OutEvent};
+use crate::daemon::rate::PerSecond;
 use crate::protocol::vmc::{self, Assembler};
 
 /// What a stream keeps of its sender's protocol between datagrams.
@@ -116,47 +117,15 @@ pub(crate) struct Stream {
     pub(crate) frames_in: u64,
     pub(crate) drawings: u64,
     pub(crate) malformed: u64,
-    /// What this sender may pass through (bytes and datagrams a second).
-    pub(crate) passthrough: PassthroughBudget,
+    /// What this sender may pass through: [`PASSTHROUGH_DATAGRAMS_PER_S`] datagrams and
+    /// [`PASSTHROUGH_BYTES_PER_S`] bytes a second.
+    pub(crate) passthrough: PerSecond<2>,
 }
 
 /// Pass-through a sender may send a second: what a face tracker's blend shapes need at
 /// 100 fps many times over, far below a flood.
 pub(crate) const PASSTHROUGH_BYTES_PER_S: usize = 1 << 20;
 pub(crate) const PASSTHROUGH_DATAGRAMS_PER_S: usize = 1000;
-
-/// A one-second window of pass-through bytes and datagrams.
-pub(crate) struct PassthroughBudget {
-    window: Instant,
-    bytes: usize,
-    datagrams: usize,
-}
-
-impl PassthroughBudget {
-    pub(crate) fn new(now: Instant) -> PassthroughBudget {
-        PassthroughBudget {
-            window: now,
-            bytes: 0,
-            datagrams: 0,
-        }
-    }
-
-    /// Whether a datagram of `len` bytes may go out at `now` (and counts it).
-    pub(crate) fn take(&mut self, now: Instant, len: usize) -> bool {
-        if now.duration_since(self.window) >= Duration::from_secs(1) {
-            *self = PassthroughBudget::new(now);
-        }
-        if self.datagrams < PASSTHROUGH_DATAGRAMS_PER_S
-            && self.bytes + len <= PASSTHROUGH_BYTES_PER_S
-        {
-            self.datagrams += 1;
-            self.bytes += len;
-            true
-        } else {
-            false
-        }
-    }
-}
 
 pub(crate) fn new_stream(
     id: &str,
@@ -185,7 +154,7 @@ pub(crate) fn new_stream(
         frames_in: 0,
         drawings: 0,
         malformed: 0,
-        passthrough: PassthroughBudget::new(now),
+        passthrough: PerSecond::new([PASSTHROUGH_DATAGRAMS_PER_S, PASSTHROUGH_BYTES_PER_S], now),
     }
 }
 
