@@ -8,11 +8,13 @@
 //! - `/koma/frame s:stream i:seq d:source_time b:values` — one frame's channel values in the
 //!   skeleton's layout, as little-endian f64 (lossless);
 //! - `/koma/end s:stream` — the stream is over (recordings are closed, pipelines flushed);
-//! - `/koma/drawing s:stream s:part s:kind i:grid_frame d:source_time` and
-//!   `/koma/key s:stream s:part s:joint d:source_time` — events koma sends.
+//! - `/koma/drawing s:stream s:part s:kind i:grid_frame d:source_time`,
+//!   `/koma/key s:stream s:part s:joint d:source_time` and
+//!   `/koma/stream/end s:stream s:reason` — events koma sends (encoded only).
 
 use crate::bvh;
 use crate::core::skeleton::Skeleton;
+use crate::core::timing::DrawingKind;
 use crate::protocol::osc::{walk_limited, Arg, Element, Message, Writer};
 
 pub const SKELETON: &str = "/koma/skeleton";
@@ -20,6 +22,7 @@ pub const FRAME: &str = "/koma/frame";
 pub const END: &str = "/koma/end";
 pub const DRAWING: &str = "/koma/drawing";
 pub const KEY: &str = "/koma/key";
+pub const STREAM_END: &str = "/koma/stream/end";
 
 /// A decoded koma message.
 #[derive(Debug, Clone, PartialEq)]
@@ -196,10 +199,96 @@ pub fn encode_end(buf: &mut Vec<u8>, stream: &str) {
     w.str(stream);
 }
 
+/// A drawing's kind as `/koma/drawing` names it: `first`, `key`, `inbetween`, `last`.
+pub fn drawing_kind(k: DrawingKind) -> &'static str {
+    match k {
+        DrawingKind::First => "first",
+        DrawingKind::Key => "key",
+        DrawingKind::Inbetween => "inbetween",
+        DrawingKind::Last => "last",
+    }
+}
+
+pub fn encode_drawing(
+    buf: &mut Vec<u8>,
+    stream: &str,
+    part: &str,
+    kind: DrawingKind,
+    grid_frame: i32,
+    source_time: f64,
+) {
+    buf.clear();
+    let mut w = Writer::new(buf);
+    w.str(DRAWING);
+    w.str(",sssid");
+    w.str(stream);
+    w.str(part);
+    w.str(drawing_kind(kind));
+    w.i32(grid_frame);
+    w.f64(source_time);
+}
+
+pub fn encode_key(buf: &mut Vec<u8>, stream: &str, part: &str, joint: &str, source_time: f64) {
+    buf.clear();
+    let mut w = Writer::new(buf);
+    w.str(KEY);
+    w.str(",sssd");
+    w.str(stream);
+    w.str(part);
+    w.str(joint);
+    w.f64(source_time);
+}
+
+pub fn encode_stream_end(buf: &mut Vec<u8>, stream: &str, reason: &str) {
+    buf.clear();
+    let mut w = Writer::new(buf);
+    w.str(STREAM_END);
+    w.str(",ss");
+    w.str(stream);
+    w.str(reason);
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::protocol::osc::parse_message;
+
+    /// The events koma sends, byte for byte what rosc encodes for the same messages (the
+    /// events output encoded them with rosc before).
+    #[test]
+    fn events_match_rosc() {
+        use rosc::{encoder::encode, OscMessage, OscPacket, OscType};
+        let s = |x: &str| OscType::String(x.into());
+        let rosc = |addr: &str, args| {
+            encode(&OscPacket::Message(OscMessage {
+                addr: addr.into(),
+                args,
+            }))
+            .unwrap()
+        };
+        let mut buf = Vec::new();
+        for (kind, name) in [
+            (DrawingKind::First, "first"),
+            (DrawingKind::Key, "key"),
+            (DrawingKind::Inbetween, "inbetween"),
+            (DrawingKind::Last, "last"),
+        ] {
+            encode_drawing(&mut buf, "take-1", "arms", kind, 42, 1.75);
+            let want = vec![
+                s("take-1"),
+                s("arms"),
+                s(name),
+                OscType::Int(42),
+                OscType::Double(1.75),
+            ];
+            assert_eq!(buf, rosc(DRAWING, want));
+        }
+        encode_key(&mut buf, "abc", "legs", "LeftFoot", 0.5);
+        let want = vec![s("abc"), s("legs"), s("LeftFoot"), OscType::Double(0.5)];
+        assert_eq!(buf, rosc(KEY, want));
+        encode_stream_end(&mut buf, "abcd", "timeout");
+        assert_eq!(buf, rosc(STREAM_END, vec![s("abcd"), s("timeout")]));
+    }
 
     #[test]
     fn frame_round_trips_and_matches_rosc() {
