@@ -478,22 +478,10 @@ impl Config {
 
         let ct = c.table(&root, "", "control").unwrap_or(&empty);
         c.known(ct, "control", &["enabled", "bind", "allow"]);
-        let mut control_allow = Vec::new();
-        if let Some(a) = c.array(ct, "control", "allow") {
-            for (k, x) in a.iter().enumerate() {
-                match x.as_str().and_then(|s| s.parse::<IpAddr>().ok()) {
-                    Some(ip) => control_allow.push(ip),
-                    None => c.err(
-                        &format!("control.allow[{k}]"),
-                        format!("not an IP address: {x}"),
-                    ),
-                }
-            }
-        }
         let control = Control {
             enabled: c.bool(ct, "control", "enabled", true),
             bind: c.addr(ct, "control", "bind", ports::CONTROL),
-            allow: control_allow,
+            allow: c.ips(ct, "control", "allow"),
         };
 
         let wt = c.table(&root, "", "web").unwrap_or(&empty);
@@ -598,18 +586,7 @@ impl Config {
                 ports::KOMA_INPUT
             };
             let bind = c.addr(t, &path, "bind", default_bind);
-            let mut allow = Vec::new();
-            if let Some(a) = c.array(t, &path, "allow") {
-                for (k, x) in a.iter().enumerate() {
-                    match x.as_str().and_then(|s| s.parse::<IpAddr>().ok()) {
-                        Some(ip) => allow.push(ip),
-                        None => c.err(
-                            &format!("{path}.allow[{k}]"),
-                            format!("not an IP address: {x}"),
-                        ),
-                    }
-                }
-            }
+            let allow = c.ips(t, &path, "allow");
             let workers = c.num(t, &path, "workers", 0.0, 0.0, MAX_WORKERS as f64) as usize;
             if kind == InputKind::KomaOsc && workers > 1 {
                 c.err(
@@ -1029,6 +1006,30 @@ mod tests {
             e.0[0].contains("inputs[0].receive_buffer_kib: expected 64 to"),
             "{:?}",
             e.0
+        );
+    }
+
+    /// `control.allow` and an input's `allow` are read alike: IP addresses, each entry that
+    /// is not one named.
+    #[test]
+    fn allow_lists_take_ip_addresses_and_name_what_is_not_one() {
+        let c = Config::from_toml(
+            "[control]\nallow = [\"192.0.2.1\", \"::1\"]\n[[inputs]]\ntype = \"vmc\"\nallow = [\"10.0.0.2\"]\n",
+        )
+        .unwrap();
+        let ip = |s: &str| s.parse::<IpAddr>().unwrap();
+        assert_eq!(c.control.allow, vec![ip("192.0.2.1"), ip("::1")]);
+        assert_eq!(c.inputs[0].allow, vec![ip("10.0.0.2")]);
+        let e = Config::from_toml(
+            "[control]\nallow = [\"192.0.2.1\", \"nobody\"]\n[[inputs]]\ntype = \"koma\"\nallow = [3]\n",
+        )
+        .unwrap_err();
+        assert_eq!(
+            e.0,
+            vec![
+                "control.allow[1]: not an IP address: \"nobody\"",
+                "inputs[0].allow[0]: not an IP address: 3"
+            ]
         );
     }
 

@@ -2,7 +2,7 @@
 //! problem collected as `key: message` instead of stopping at the first ([`Ctx`]).
 
 use crate::core::settings::SettingError;
-use std::net::SocketAddr;
+use std::net::{IpAddr, SocketAddr};
 
 use toml::Value;
 
@@ -221,6 +221,24 @@ impl Ctx {
                 None
             }
         }
+    }
+
+    /// An array of IP addresses (an `allow` list); each entry that is not one is an error
+    /// naming it (`inputs[0].allow[2]`). Missing: empty.
+    pub(crate) fn ips(&mut self, t: &Table, path: &str, key: &str) -> Vec<IpAddr> {
+        let mut ips = Vec::new();
+        if let Some(a) = self.array(t, path, key) {
+            for (k, x) in a.iter().enumerate() {
+                match x.as_str().and_then(|s| s.parse::<IpAddr>().ok()) {
+                    Some(ip) => ips.push(ip),
+                    None => self.err(
+                        &format!("{}[{k}]", join(path, key)),
+                        format!("not an IP address: {x}"),
+                    ),
+                }
+            }
+        }
+        ips
     }
 }
 
