@@ -1,5 +1,5 @@
 //! The events output: drawings, keys and stream ends as koma's OSC messages to a UDP target
-//! (encoded by [`koma_osc`](crate::protocol::koma_osc)).
+//! (encoded by [`koma_osc`]).
 
 use std::net::SocketAddr;
 use std::sync::atomic::Ordering::Relaxed;
