@@ -853,13 +853,15 @@ fn main() {
     let names = bench_names();
     let one = vmc_frame(&names, 0).remove(0);
     let probe = daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap();
-    let granted =
-        daemon::input::workers::set_receive_buffer(&probe, koma::daemon::config::RECEIVE_BUFFER)
-            .unwrap_or(0);
+    let granted = daemon::input::workers::set_receive_buffer(
+        &probe,
+        koma::core::settings::inputs::RECEIVE_BUFFER,
+    )
+    .unwrap_or(0);
     println!(
         "   receive buffer per worker socket: {} KiB granted of the {} KiB asked (net.core.rmem_max, or forced with CAP_NET_ADMIN)",
         granted >> 10,
-        koma::daemon::config::RECEIVE_BUFFER >> 10
+        koma::core::settings::inputs::RECEIVE_BUFFER >> 10
     );
     // Before the runtime: its threads, and the VMC sender's, keep to koma's CPU.
     let split = split_cpu(false).map_or(String::new(), |_| {

@@ -1,6 +1,7 @@
 //! The one source of settings: every default as a named constant, and the one check of each
 //! bounded value, used alike by the command line (clap), the daemon's TOML configuration and
-//! live control.
+//! live control. The daemon's own sections (`limits`, `web`, `inputs`, `outputs`, the
+//! addresses in `ports`) have a module each; its configuration's defaults are built from them.
 //!
 //! Pure: no I/O. Error messages name no key; each caller prefixes its own (`--on`,
 //! `pipeline.on`, `/koma/set/exposure`).
@@ -9,7 +10,7 @@ use std::ops::RangeInclusive;
 
 use thiserror::Error;
 
-use crate::core::signal::Span;
+use crate::core::signal::{FilterKind, Span};
 
 /// Grid frames per second of the output time base.
 pub const GRID_FPS: f64 = 24.0;
@@ -53,6 +54,59 @@ pub const MAX_SPAN_MS: f64 = 2000.0;
 pub const MAX_SPAN_FRAMES: usize = 480;
 /// VMC bundle size limit, bytes.
 pub const BUNDLE_BYTES: usize = 1200;
+
+/// The speed filter a live stream runs unless told otherwise (`pipeline.filter`): live
+/// filters must be causal, and the offline default ([`FilterKind::default`]) looks ahead.
+pub const LIVE_FILTER: FilterKind = FilterKind::Causal;
+
+/// The daemon's `[limits]`.
+pub mod limits {
+    /// Streams (performers) at once, per input.
+    pub const MAX_STREAMS: usize = 64;
+    /// A stream that sends nothing this long is finished, ms.
+    pub const IDLE_TIMEOUT_MS: f64 = 2000.0;
+    /// Joints per skeleton; a larger one is refused.
+    pub const MAX_JOINTS: usize = 256;
+    /// Largest datagram read, bytes.
+    pub const MAX_DATAGRAM: usize = 65536;
+    /// Messages walked per datagram.
+    pub const MAX_MESSAGES: usize = 4096;
+    /// Per-output queue length, events.
+    pub const QUEUE: usize = 4096;
+}
+
+/// The previs page's `[web]`.
+pub mod web {
+    /// Pages (WebSockets) open at once.
+    pub const MAX_PAGES: usize = 8;
+    /// Connections open at once, pages included.
+    pub const MAX_CONNECTIONS: usize = 32;
+    /// A request's head must arrive within this, ms.
+    pub const HEADER_TIMEOUT_MS: f64 = 5000.0;
+    /// A connection with nothing moving either way this long is closed, ms.
+    pub const IDLE_TIMEOUT_MS: f64 = 30_000.0;
+}
+
+/// The daemon's `[[inputs]]`.
+pub mod inputs {
+    /// Receive workers of an input; 0 = one per core.
+    pub const WORKERS: usize = 0;
+    /// The receive buffer per worker socket: 64 MiB. Linux books twice what is asked and
+    /// ~8.4 KiB for each 4 KiB datagram, so a socket holds ~15,000 of them: 0.3 s of a
+    /// thousand performers at 100 Hz over two workers, what their start together (each
+    /// stream's warm-up frames through the pipeline at once) takes to catch up on two cores.
+    /// A frame that waited less than the delay D is not late: drawings are due on the
+    /// stream's clock (its frames' earliest arrivals) plus D.
+    pub const RECEIVE_BUFFER: usize = 64 << 20;
+}
+
+/// The daemon's `[[outputs]]` (their addresses are in [`ports`]).
+pub mod outputs {
+    /// Where a `bvh` output writes its recordings.
+    pub const RECORDINGS_DIR: &str = "koma-recordings";
+    /// Where a `jsonl` output writes: `-`, stdout.
+    pub const JSONL_PATH: &str = "-";
+}
 
 /// Default addresses (all loopback).
 pub mod ports {

@@ -352,16 +352,13 @@ pub async fn run_with(
             .map(|(_, h)| h.clone())
             .chain(web_out.clone())
             .collect();
-        let input = cfg.inputs.get(i).cloned().unwrap_or(Input {
-            name: None,
-            kind: InputKind::Vmc,
-            bind: sock.local_addr()?,
-            allow: vec![],
-            workers: 0,
-            receive_buffer: crate::daemon::config::RECEIVE_BUFFER,
-            skeleton: None,
-            hierarchy: None,
-        });
+        let input = match cfg.inputs.get(i) {
+            Some(input) => input.clone(),
+            None => Input {
+                bind: sock.local_addr()?,
+                ..Input::new(InputKind::Vmc)
+            },
+        };
         // One task per socket of the input's SO_REUSEPORT group, each owning the streams of
         // the senders the kernel sends it; they share the admission count.
         // The group as bound: growing it now could move a sender whose first datagrams are

@@ -44,14 +44,9 @@ impl InputPath {
         );
         let task = InputTask::new(
             Input {
-                name: None,
-                kind: InputKind::Vmc,
                 bind: "127.0.0.1:39539".parse()?,
-                allow: vec![],
                 workers: 1,
-                receive_buffer: crate::daemon::config::RECEIVE_BUFFER,
-                skeleton: None,
-                hierarchy: None,
+                ..Input::new(InputKind::Vmc)
             },
             cfg.limits.clone(),
             pcfg,

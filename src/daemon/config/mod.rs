@@ -1,14 +1,22 @@
-//! The daemon's configuration: typed sections, the documented default (`config/koma.toml`,
-//! embedded), and validation that reports every error at once, each naming its key.
+//! The daemon's configuration: typed sections, their defaults, and validation that reports
+//! every error at once, each naming its key.
 //!
 //! Owns: TOML → [`Config`]. Checked as a whole before anything starts: unknown keys, wrong
 //! types, bad addresses, out-of-range values, and an output delay too small for the filter
 //! and lookahead are all collected, then reported together.
+//!
+//! Defaults have one home: [`Config::default`] is built from each section's own default
+//! (`Default`, [`Input::new`], [`Sink::new`]), whose values are the constants of
+//! [`settings`] and the enums' `#[default]` variants; a key the TOML
+//! leaves out takes the same value. `config/koma.toml` ([`DEFAULT_TOML`]) states them for the
+//! reader, and the tests hold it, an empty file and [`Config::default`] to one another. A
+//! choice is spelt as its enum names it ([`word`]: the TOML, its errors and the log alike).
 
 pub(crate) mod checks;
 mod reader;
 
 pub(crate) use reader::resolve;
+pub use reader::word;
 
 use std::net::{IpAddr, SocketAddr};
 use std::path::PathBuf;
@@ -22,12 +30,12 @@ use crate::core::detect::Rule;
 use crate::core::keys::KeyParams;
 use crate::core::pipeline::{PartKeySource, PartsFile, PipelineConfig};
 use crate::core::settings::{self, ports};
-use crate::core::signal::{FilterKind, FilterSpec, Span, SpeedKind};
+use crate::core::signal::{FilterKind, FilterSpec, Span};
 
 /// The most receive workers an input may ask for.
 pub const MAX_WORKERS: usize = 64;
 
-/// The default configuration, as shipped in `config/koma.toml`.
+/// The shipped configuration file, `config/koma.toml`: every default stated and explained.
 pub const DEFAULT_TOML: &str = include_str!("../../../config/koma.toml");
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -56,6 +64,22 @@ impl Config {
     }
 }
 
+/// The default: a VMC input and a koma input on their usual ports, one VMC output to a
+/// receiver on its usual port, every section at its default.
+impl Default for Config {
+    fn default() -> Config {
+        Config {
+            pipeline: PipelineSection::default(),
+            limits: Limits::default(),
+            control: Control::default(),
+            web: Web::default(),
+            inputs: vec![Input::new(InputKind::Vmc), Input::new(InputKind::KomaOsc)],
+            outputs: vec![Sink::new(SinkKind::Vmc)],
+            output_from: vec![Vec::new()],
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct PipelineSection {
     pub keys: KeyParams,
@@ -66,6 +90,28 @@ pub struct PipelineSection {
     pub ease: f64,
     pub delay_ms: f64,
     pub parts: Option<PathBuf>,
+}
+
+/// The detection settings' own defaults ([`KeyParams::default`]) with the window and
+/// lookahead stated and a causal filter ([`settings::LIVE_FILTER`]); the grid, exposure,
+/// spacing and delay of [`settings`]; stops for the parts' keys; one part.
+impl Default for PipelineSection {
+    fn default() -> PipelineSection {
+        PipelineSection {
+            keys: KeyParams {
+                window: Some(settings::WINDOW),
+                lookahead: Some(settings::LOOKAHEAD),
+                filter: settings::LIVE_FILTER,
+                ..KeyParams::default()
+            },
+            part_keys: PartKeySource::default(),
+            grid_fps: settings::GRID_FPS,
+            on: settings::EXPOSURE,
+            ease: settings::EASE,
+            delay_ms: settings::OUTPUT_DELAY_MS,
+            parts: None,
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -80,12 +126,39 @@ pub struct Limits {
     pub queue: usize,
 }
 
+/// [`settings::limits`]; no limit per address beyond `max_streams`.
+impl Default for Limits {
+    fn default() -> Limits {
+        use settings::limits::*;
+        Limits {
+            max_streams: MAX_STREAMS,
+            max_streams_per_address: MAX_STREAMS,
+            idle_timeout_ms: IDLE_TIMEOUT_MS,
+            max_joints: MAX_JOINTS,
+            max_datagram: MAX_DATAGRAM,
+            max_messages: MAX_MESSAGES,
+            queue: QUEUE,
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Control {
     pub enabled: bool,
     pub bind: SocketAddr,
     /// Senders besides loopback ones whose `/koma/set/*` is applied (IP addresses).
     pub allow: Vec<IpAddr>,
+}
+
+/// On, at [`ports::CONTROL`], loopback senders only.
+impl Default for Control {
+    fn default() -> Control {
+        Control {
+            enabled: true,
+            bind: default_addr(ports::CONTROL),
+            allow: Vec::new(),
+        }
+    }
 }
 
 /// The previs page (`[web]`): a read-only browser view of the streams, served over HTTP and
@@ -109,12 +182,30 @@ pub struct Web {
     pub allowed_hosts: Vec<String>,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+/// On, at [`ports::WEB`], with [`settings::web`]'s bounds; no host names.
+impl Default for Web {
+    fn default() -> Web {
+        use settings::web::*;
+        Web {
+            enabled: true,
+            bind: default_addr(ports::WEB),
+            max_pages: MAX_PAGES,
+            max_connections: MAX_CONNECTIONS,
+            header_timeout_ms: HEADER_TIMEOUT_MS,
+            idle_timeout_ms: IDLE_TIMEOUT_MS,
+            allowed_hosts: Vec::new(),
+        }
+    }
+}
+
+/// What an input takes (`type`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum InputKind {
     Vmc,
     /// koma's own OSC messages ([`koma_osc`](crate::protocol::koma_osc)); `"koma"` in TOML.
     #[serde(rename = "koma")]
+    #[value(name = "koma")]
     KomaOsc,
 }
 
@@ -143,6 +234,25 @@ pub struct Input {
 }
 
 impl Input {
+    /// An input of `kind` with every default: unnamed, on that kind's usual port
+    /// ([`ports::VMC_INPUT`], [`ports::KOMA_INPUT`]), open to any sender, with
+    /// [`settings::inputs`]' workers and receive buffer, no skeleton file.
+    pub fn new(kind: InputKind) -> Input {
+        Input {
+            name: None,
+            kind,
+            bind: default_addr(match kind {
+                InputKind::Vmc => ports::VMC_INPUT,
+                InputKind::KomaOsc => ports::KOMA_INPUT,
+            }),
+            allow: Vec::new(),
+            workers: settings::inputs::WORKERS,
+            receive_buffer: settings::inputs::RECEIVE_BUFFER,
+            skeleton: None,
+            hierarchy: None,
+        }
+    }
+
     /// Reads the input's `skeleton` file (a relative path from `base`), if it names one: its
     /// joints' names and parents become the hierarchy of the input's VMC streams. An error
     /// names the key and the file.
@@ -168,27 +278,30 @@ impl Input {
     }
 }
 
-/// The default receive buffer per worker socket: 64 MiB. Linux books twice what is asked and
-/// ~8.4 KiB for each 4 KiB datagram, so a socket holds ~15,000 of them: 0.3 s of a thousand
-/// performers at 100 Hz over two workers, what their start together (each stream's warm-up
-/// frames through the pipeline at once) takes to catch up on two cores. A frame that waited
-/// less than the delay (0.75 s by default) is not late: drawings are due on the stream's
-/// clock (its frames' earliest arrivals) plus the delay.
-pub const RECEIVE_BUFFER: usize = 64 << 20;
+/// A default address of [`ports`].
+fn default_addr(addr: &str) -> SocketAddr {
+    addr.parse().expect("the default addresses are IP:port")
+}
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+/// When a VMC output sends.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
 pub enum SendMode {
+    /// When a drawing changes.
     Change,
+    /// The held pose again at the input rate, for receivers that time out.
+    #[default]
     EveryFrame,
 }
 
 /// What a VMC output does with the sender's other traffic (blend shapes, cameras, …).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Passthrough {
     /// Not forwarded.
     Off,
     /// Forwarded D after it arrived, in step with the bones (the face stays with the body).
+    #[default]
     Sync,
     /// Forwarded at once (ahead of the bones by D).
     Immediate,
@@ -215,40 +328,77 @@ pub enum Sink {
     Jsonl { path: String },
 }
 
-/// As the TOML says it: `vmc`, `koma`.
-impl std::fmt::Display for InputKind {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            InputKind::Vmc => "vmc",
-            InputKind::KomaOsc => "koma",
-        })
+/// An output's `type`: which [`Sink`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum SinkKind {
+    Vmc,
+    Events,
+    Bvh,
+    Jsonl,
+}
+
+impl Sink {
+    /// An output of `kind` with every default: VMC to [`ports::VMC_RECEIVER`] in bundles of
+    /// [`settings::BUNDLE_BYTES`], every frame, pass-through in sync; events to
+    /// [`ports::EVENTS`]; raw and limited recordings in [`settings::outputs::RECORDINGS_DIR`];
+    /// JSON lines to [`settings::outputs::JSONL_PATH`].
+    pub fn new(kind: SinkKind) -> Sink {
+        match kind {
+            SinkKind::Vmc => Sink::Vmc {
+                target: default_addr(ports::VMC_RECEIVER),
+                bundle_bytes: settings::BUNDLE_BYTES,
+                send: SendMode::default(),
+                passthrough: Passthrough::default(),
+            },
+            SinkKind::Events => Sink::Events {
+                target: default_addr(ports::EVENTS),
+            },
+            SinkKind::Bvh => Sink::Bvh {
+                dir: settings::outputs::RECORDINGS_DIR.into(),
+                raw: true,
+                limited: true,
+            },
+            SinkKind::Jsonl => Sink::Jsonl {
+                path: settings::outputs::JSONL_PATH.into(),
+            },
+        }
+    }
+
+    pub fn kind(&self) -> SinkKind {
+        match self {
+            Sink::Vmc { .. } => SinkKind::Vmc,
+            Sink::Events { .. } => SinkKind::Events,
+            Sink::Bvh { .. } => SinkKind::Bvh,
+            Sink::Jsonl { .. } => SinkKind::Jsonl,
+        }
+    }
+
+    /// The UDP address it sends to (VMC and events outputs).
+    pub fn target(&self) -> Option<SocketAddr> {
+        match self {
+            Sink::Vmc { target, .. } | Sink::Events { target } => Some(*target),
+            Sink::Bvh { .. } | Sink::Jsonl { .. } => None,
+        }
     }
 }
 
-/// As the TOML says it: `change`, `every-frame`.
-impl std::fmt::Display for SendMode {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            SendMode::Change => "change",
-            SendMode::EveryFrame => "every-frame",
-        })
-    }
+/// Each as the TOML spells it ([`word`]): `vmc`, `koma`, `every-frame`, `sync`, `events`, ….
+macro_rules! display_as_word {
+    ($($t:ty),*) => {$(
+        impl std::fmt::Display for $t {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(&word(self))
+            }
+        }
+    )*};
 }
-
-/// As the TOML says it: `off`, `sync`, `immediate`.
-impl std::fmt::Display for Passthrough {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Passthrough::Off => "off",
-            Passthrough::Sync => "sync",
-            Passthrough::Immediate => "immediate",
-        })
-    }
-}
+display_as_word!(InputKind, SendMode, Passthrough, SinkKind);
 
 /// One line for the log, in the TOML's words: `vmc to 127.0.0.1:39539 (send = every-frame, …)`.
 impl std::fmt::Display for Sink {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let kind = self.kind();
         match self {
             Sink::Vmc {
                 target,
@@ -257,15 +407,15 @@ impl std::fmt::Display for Sink {
                 passthrough,
             } => write!(
                 f,
-                "vmc to {target} (send = {send}, bundle_bytes = {bundle_bytes}, passthrough = {passthrough})"
+                "{kind} to {target} (send = {send}, bundle_bytes = {bundle_bytes}, passthrough = {passthrough})"
             ),
-            Sink::Events { target } => write!(f, "events to {target}"),
+            Sink::Events { target } => write!(f, "{kind} to {target}"),
             Sink::Bvh { dir, raw, limited } => write!(
                 f,
-                "bvh in {} (raw = {raw}, limited = {limited})",
+                "{kind} in {} (raw = {raw}, limited = {limited})",
                 dir.display()
             ),
-            Sink::Jsonl { path } => write!(f, "jsonl to {path}"),
+            Sink::Jsonl { path } => write!(f, "{kind} to {path}"),
         }
     }
 }
@@ -292,12 +442,13 @@ impl std::fmt::Display for ConfigErrors {
 impl std::error::Error for ConfigErrors {}
 
 impl Config {
-    /// The shipped default.
+    /// The default configuration ([`Config::default`]), what `config/koma.toml` states.
     pub fn default_config() -> Config {
-        Config::from_toml(DEFAULT_TOML).expect("the shipped default configuration is valid")
+        Config::default()
     }
 
-    /// Parses and validates; every error is reported.
+    /// Parses and validates; every error is reported. A key left out takes its default; so
+    /// do `inputs` and `outputs` left out (an empty list is none).
     pub fn from_toml(text: &str) -> Result<Config, ConfigErrors> {
         let root: Table = toml::from_str(text).map_err(|e| {
             let at = e.span().map(|s| line_column(text, s.start));
@@ -306,460 +457,71 @@ impl Config {
                 None => format!("syntax: {}", e.message()),
             }])
         })?;
-        let defaults: Table = toml::from_str(DEFAULT_TOML).expect("valid default");
         let mut c = Ctx { errors: Vec::new() };
         c.known(
             &root,
             "",
             &["pipeline", "limits", "control", "web", "inputs", "outputs"],
         );
-
         let empty = Table::new();
-        let p = c.table(&root, "", "pipeline").unwrap_or(&empty);
-        c.known(
-            p,
-            "pipeline",
-            &[
-                "rule",
-                "window",
-                "lookahead",
-                "filter",
-                "speed",
-                "min_rise",
-                "rise_frac",
-                "min_gap",
-                "settle",
-                "grid_fps",
-                "on",
-                "ease",
-                "delay",
-                "parts",
-                "part_keys",
-            ],
-        );
-        let path = "pipeline";
-        let d = KeyParams::default();
-        let rule = c.choice(
-            p,
-            path,
-            "rule",
-            Rule::Koma,
-            &[("koma", Rule::Koma), ("paper", Rule::Paper)],
-        );
-        let filter = c.choice(
-            p,
-            path,
-            "filter",
-            FilterKind::Causal,
-            &[
-                ("causal", FilterKind::Causal),
-                ("butter", FilterKind::Butter),
-                ("none", FilterKind::None),
-                ("centered", FilterKind::Centered),
-            ],
-        );
-        if filter == FilterKind::Centered {
-            c.err(
-                "pipeline.filter",
-                "\"centered\" looks ahead; live filters must be causal (\"causal\" or \"butter\")",
-            );
-        }
-        let keys = KeyParams {
-            rule,
-            window: Some(c.span(p, path, "window", settings::WINDOW)),
-            lookahead: Some(c.span(p, path, "lookahead", settings::LOOKAHEAD)),
-            filter,
-            speed: c.choice(
-                p,
-                path,
-                "speed",
-                SpeedKind::Rotation,
-                &[
-                    ("rotation", SpeedKind::Rotation),
-                    ("position", SpeedKind::Position),
-                    ("combined", SpeedKind::Combined),
-                ],
-            ),
-            eps: 0.0,
-            min_rise: c.num(p, path, "min_rise", d.min_rise, 0.0, 1e6),
-            rise_frac: c.checked(p, path, "rise_frac", d.rise_frac, settings::rise_frac),
-            min_gap: c.span(p, path, "min_gap", d.min_gap),
-            settle: c.bool(p, path, "settle", true),
-            precision: None,
-        };
-        let delay = c.span(p, path, "delay", Span::Millis(settings::OUTPUT_DELAY_MS));
-        let delay_ms = match delay {
-            Span::Millis(ms) => ms,
-            Span::Frames(_) => {
-                c.err(
-                    "pipeline.delay",
-                    "give the output delay as a duration (\"250ms\")",
-                );
-                settings::OUTPUT_DELAY_MS
-            }
-        };
-        let parts = c.str(p, path, "parts", "");
-        let part_keys = c.choice(
-            p,
-            path,
-            "part_keys",
-            PartKeySource::Stops,
-            &[
-                ("stops", PartKeySource::Stops),
-                ("joints", PartKeySource::Joints),
-            ],
-        );
-        let pipeline = PipelineSection {
-            part_keys,
-            grid_fps: c.num(
-                p,
-                path,
-                "grid_fps",
-                settings::GRID_FPS,
-                *settings::GRID_FPS_RANGE.start(),
-                *settings::GRID_FPS_RANGE.end(),
-            ),
-            on: c.checked(p, path, "on", settings::EXPOSURE, settings::exposure),
-            ease: c.checked(p, path, "ease", settings::EASE, settings::ease),
-            delay_ms,
-            parts: (!parts.is_empty()).then(|| PathBuf::from(parts)),
-            keys,
-        };
-        if let Some(need) = pipeline.min_delay_ms() {
-            if pipeline.delay_ms < need.0 {
-                c.err(
-                    "pipeline.delay",
-                    format!("{}ms is less than {}", pipeline.delay_ms, need.1),
-                );
-            }
-        }
+        let [p, l, ct, w] = ["pipeline", "limits", "control", "web"]
+            .map(|key| c.table(&root, "", key).unwrap_or(&empty));
+        let pipeline = read_pipeline(&mut c, p);
+        let limits = read_limits(&mut c, l);
+        let control = read_control(&mut c, ct);
+        let web = read_web(&mut c, w);
+        let defaults = Config::default();
 
-        let l = c.table(&root, "", "limits").unwrap_or(&empty);
-        c.known(
-            l,
-            "limits",
-            &[
-                "max_streams",
-                "max_streams_per_address",
-                "idle_timeout",
-                "max_joints",
-                "max_datagram",
-                "max_messages",
-                "queue",
-            ],
-        );
-        let idle = c.span(l, "limits", "idle_timeout", Span::Millis(2000.0));
-        let max_streams = c.num(l, "limits", "max_streams", 64.0, 1.0, 100_000.0) as usize;
-        let limits = Limits {
-            max_streams,
-            max_streams_per_address: c.num(
-                l,
-                "limits",
-                "max_streams_per_address",
-                max_streams as f64,
-                1.0,
-                100_000.0,
-            ) as usize,
-            idle_timeout_ms: match idle {
-                Span::Millis(ms) if ms > 0.0 => ms,
-                _ => {
-                    c.err(
-                        "limits.idle_timeout",
-                        "expected a positive duration (\"2s\")",
-                    );
-                    2000.0
+        let inputs = match c.array(&root, "", "inputs") {
+            None => defaults.inputs,
+            Some(list) => {
+                let mut inputs = Vec::new();
+                for (i, v) in list.iter().enumerate() {
+                    let path = format!("inputs[{i}]");
+                    match v {
+                        Value::Table(t) => {
+                            let input = read_input(&mut c, t, &path, &inputs);
+                            inputs.push(input);
+                        }
+                        _ => c.err(&path, "expected a table"),
+                    }
                 }
-            },
-            max_joints: c.num(l, "limits", "max_joints", 256.0, 1.0, 4096.0) as usize,
-            max_datagram: c.num(l, "limits", "max_datagram", 65536.0, 512.0, 65536.0) as usize,
-            max_messages: c.num(l, "limits", "max_messages", 4096.0, 1.0, 1e6) as usize,
-            queue: c.num(l, "limits", "queue", 4096.0, 1.0, 1e7) as usize,
+                inputs
+            }
         };
 
-        let ct = c.table(&root, "", "control").unwrap_or(&empty);
-        c.known(ct, "control", &["enabled", "bind", "allow"]);
-        let control = Control {
-            enabled: c.bool(ct, "control", "enabled", true),
-            bind: c.addr(ct, "control", "bind", ports::CONTROL),
-            allow: c.ips(ct, "control", "allow"),
-        };
-
-        let wt = c.table(&root, "", "web").unwrap_or(&empty);
-        c.known(
-            wt,
-            "web",
-            &[
-                "enabled",
-                "bind",
-                "max_pages",
-                "max_connections",
-                "header_timeout",
-                "idle_timeout",
-                "allowed_hosts",
-            ],
-        );
-        let mut allowed_hosts = Vec::new();
-        if let Some(a) = c.array(wt, "web", "allowed_hosts") {
-            for (k, x) in a.iter().enumerate() {
-                match x.as_str().filter(|h| host_name_ok(h)) {
-                    Some(h) => allowed_hosts.push(h.to_string()),
-                    None => c.err(
-                        &format!("web.allowed_hosts[{k}]"),
-                        format!(
-                            "expected a host name or name:port (\"stage-pc.local\"), found {x}"
-                        ),
-                    ),
-                }
-            }
-        }
-        let mut timeout =
-            |key: &str, default_ms: f64| match c.span(wt, "web", key, Span::Millis(default_ms)) {
-                Span::Millis(ms) if (100.0..=3_600_000.0).contains(&ms) => ms,
-                _ => {
-                    c.err(
-                        &join("web", key),
-                        "expected a duration from 100ms to 1h (\"5s\")",
-                    );
-                    default_ms
-                }
-            };
-        let header_timeout_ms = timeout("header_timeout", 5000.0);
-        let idle_timeout_ms = timeout("idle_timeout", 30_000.0);
-        let web = Web {
-            enabled: c.bool(wt, "web", "enabled", true),
-            bind: c.addr(wt, "web", "bind", ports::WEB),
-            max_pages: c.num(wt, "web", "max_pages", 8.0, 1.0, 1024.0) as usize,
-            max_connections: c.num(wt, "web", "max_connections", 32.0, 2.0, 4096.0) as usize,
-            header_timeout_ms,
-            idle_timeout_ms,
-            allowed_hosts,
-        };
-
-        let inputs_v = match c.array(&root, "", "inputs") {
-            Some(a) => a.clone(),
-            None => defaults["inputs"].as_array().cloned().unwrap_or_default(),
-        };
-        let mut inputs = Vec::new();
-        for (i, v) in inputs_v.iter().enumerate() {
-            let path = format!("inputs[{i}]");
-            let Value::Table(t) = v else {
-                c.err(&path, "expected a table");
-                continue;
-            };
-            c.known(
-                t,
-                &path,
-                &[
-                    "type",
-                    "bind",
-                    "allow",
-                    "name",
-                    "workers",
-                    "receive_buffer_kib",
-                    "skeleton",
-                ],
-            );
-            let name = c.str(t, &path, "name", "").to_string();
-            let name = (!name.is_empty()).then_some(name);
-            if name
-                .as_ref()
-                .is_some_and(|n| inputs.iter().any(|x: &Input| x.name.as_ref() == Some(n)))
-            {
-                c.err(
-                    &join(&path, "name"),
-                    format!("{name:?} names another input too"),
-                );
-            }
-            let kind = c.choice(
-                t,
-                &path,
-                "type",
-                InputKind::Vmc,
-                &[("vmc", InputKind::Vmc), ("koma", InputKind::KomaOsc)],
-            );
-            if !t.contains_key("type") {
-                c.err(&join(&path, "type"), "missing (\"vmc\" or \"koma\")");
-            }
-            let default_bind = if kind == InputKind::Vmc {
-                ports::VMC_INPUT
-            } else {
-                ports::KOMA_INPUT
-            };
-            let bind = c.addr(t, &path, "bind", default_bind);
-            let allow = c.ips(t, &path, "allow");
-            let workers = c.num(t, &path, "workers", 0.0, 0.0, MAX_WORKERS as f64) as usize;
-            if kind == InputKind::KomaOsc && workers > 1 {
-                c.err(
-                    &join(&path, "workers"),
-                    "a koma input takes one worker (its streams are named by stream id, not by sender address)",
-                );
-            }
-            let receive_buffer = c.num(
-                t,
-                &path,
-                "receive_buffer_kib",
-                (RECEIVE_BUFFER >> 10) as f64,
-                64.0,
-                (1 << 20) as f64,
-            ) as usize
-                * 1024;
-            let skeleton = c.str(t, &path, "skeleton", "").to_string();
-            if !skeleton.is_empty() && kind == InputKind::KomaOsc {
-                c.err(
-                    &join(&path, "skeleton"),
-                    "a koma input's streams carry their own hierarchy (/koma/skeleton): for VMC inputs only",
-                );
-            }
-            inputs.push(Input {
-                name,
-                kind,
-                bind,
-                allow,
-                workers,
-                receive_buffer,
-                skeleton: (!skeleton.is_empty()).then(|| skeleton.into()),
-                hierarchy: None,
-            });
-        }
-
-        let outputs_v = match c.array(&root, "", "outputs") {
-            Some(a) => a.clone(),
-            None => defaults["outputs"].as_array().cloned().unwrap_or_default(),
-        };
-        let mut outputs = Vec::new();
-        let mut output_from = Vec::new();
         // The UDP outputs' targets, for the checks across sections below.
         let mut targets = Vec::new();
-        for (i, v) in outputs_v.iter().enumerate() {
-            let path = format!("outputs[{i}]");
-            let Value::Table(t) = v else {
-                c.err(&path, "expected a table");
-                continue;
-            };
-            let kind = c.str(t, &path, "type", "").to_string();
-            let mut from = Vec::new();
-            match t.get("from") {
-                None => {}
-                Some(Value::String(n)) => from.push(n.clone()),
-                Some(Value::Array(a)) => {
-                    for (k, x) in a.iter().enumerate() {
-                        match x.as_str() {
-                            Some(n) => from.push(n.to_string()),
-                            None => c.err(&format!("{path}.from[{k}]"), "expected an input's name"),
-                        }
+        let (outputs, output_from) = match c.array(&root, "", "outputs") {
+            None => {
+                for (i, o) in defaults.outputs.iter().enumerate() {
+                    if let Some(addr) = o.target() {
+                        targets.push(checks::Target {
+                            path: format!("outputs[{i}].target"),
+                            addr,
+                            allow_multicast: false,
+                        });
                     }
                 }
-                Some(_) => c.err(
-                    &join(&path, "from"),
-                    "expected an input's name or a list of them",
-                ),
+                (defaults.outputs, defaults.output_from)
             }
-            for n in &from {
-                if !inputs.iter().any(|x| x.name.as_ref() == Some(n)) {
-                    c.err(&join(&path, "from"), format!("no input is named {n:?}"));
-                }
-            }
-            output_from.push(from);
-            match kind.as_str() {
-                "vmc" => {
-                    c.known(
-                        t,
-                        &path,
-                        &[
-                            "type",
-                            "target",
-                            "bundle_bytes",
-                            "send",
-                            "passthrough",
-                            "from",
-                            "allow_multicast",
-                        ],
-                    );
-                    let target = c.addr(t, &path, "target", ports::VMC_RECEIVER);
-                    targets.push(checks::Target {
-                        path: join(&path, "target"),
-                        addr: target,
-                        allow_multicast: c.bool(t, &path, "allow_multicast", false),
-                    });
-                    outputs.push(Sink::Vmc {
-                        target,
-                        bundle_bytes: c.num(
-                            t,
-                            &path,
-                            "bundle_bytes",
-                            settings::BUNDLE_BYTES as f64,
-                            0.0,
-                            65000.0,
-                        ) as usize,
-                        send: c.choice(
-                            t,
-                            &path,
-                            "send",
-                            SendMode::EveryFrame,
-                            &[
-                                ("change", SendMode::Change),
-                                ("every-frame", SendMode::EveryFrame),
-                            ],
-                        ),
-                        passthrough: match t.get("passthrough") {
-                            None | Some(Value::Boolean(true)) => Passthrough::Sync,
-                            Some(Value::Boolean(false)) => Passthrough::Off,
-                            Some(_) => c.choice(
-                                t,
-                                &path,
-                                "passthrough",
-                                Passthrough::Sync,
-                                &[
-                                    ("sync", Passthrough::Sync),
-                                    ("immediate", Passthrough::Immediate),
-                                    ("off", Passthrough::Off),
-                                ],
-                            ),
-                        },
-                    });
-                }
-                "events" => {
-                    c.known(t, &path, &["type", "target", "from", "allow_multicast"]);
-                    let target = c.addr(t, &path, "target", ports::EVENTS);
-                    targets.push(checks::Target {
-                        path: join(&path, "target"),
-                        addr: target,
-                        allow_multicast: c.bool(t, &path, "allow_multicast", false),
-                    });
-                    outputs.push(Sink::Events { target });
-                }
-                "bvh" => {
-                    c.known(t, &path, &["type", "dir", "raw", "limited", "from"]);
-                    let dir = PathBuf::from(c.str(t, &path, "dir", "koma-recordings"));
-                    if let Some(why) = checks::refused_dir(&dir) {
-                        c.err(&join(&path, "dir"), why);
+            Some(list) => {
+                let (mut outputs, mut output_from) = (Vec::new(), Vec::new());
+                for (i, v) in list.iter().enumerate() {
+                    let path = format!("outputs[{i}]");
+                    let Value::Table(t) = v else {
+                        c.err(&path, "expected a table");
+                        continue;
+                    };
+                    let kind = c.required(t, &path, "type");
+                    output_from.push(read_from(&mut c, t, &path, &inputs));
+                    if let Some(kind) = kind {
+                        outputs.push(read_output(&mut c, t, &path, kind, &mut targets));
                     }
-                    let raw = c.bool(t, &path, "raw", true);
-                    let limited = c.bool(t, &path, "limited", true);
-                    if !raw && !limited {
-                        c.err(
-                            &join(&path, "raw"),
-                            "a bvh output records raw input, limited output or both",
-                        );
-                    }
-                    outputs.push(Sink::Bvh { dir, raw, limited });
                 }
-                "jsonl" => {
-                    c.known(t, &path, &["type", "path", "from"]);
-                    outputs.push(Sink::Jsonl {
-                        path: c.str(t, &path, "path", "-").to_string(),
-                    });
-                }
-                "" => c.err(
-                    &join(&path, "type"),
-                    "missing (\"vmc\", \"events\", \"bvh\" or \"jsonl\")",
-                ),
-                other => c.err(
-                    &join(&path, "type"),
-                    format!("expected vmc, events, bvh or jsonl, found {other:?}"),
-                ),
+                (outputs, output_from)
             }
-        }
+        };
         check_sockets(&mut c, &inputs, &control, &targets);
         if c.errors.is_empty() {
             Ok(Config {
@@ -775,6 +537,393 @@ impl Config {
             Err(ConfigErrors(c.errors))
         }
     }
+}
+
+/// `[pipeline]`.
+fn read_pipeline(c: &mut Ctx, p: &Table) -> PipelineSection {
+    let path = "pipeline";
+    c.known(
+        p,
+        path,
+        &[
+            "rule",
+            "window",
+            "lookahead",
+            "filter",
+            "speed",
+            "min_rise",
+            "rise_frac",
+            "min_gap",
+            "settle",
+            "grid_fps",
+            "on",
+            "ease",
+            "delay",
+            "parts",
+            "part_keys",
+        ],
+    );
+    let d = PipelineSection::default();
+    let rule = c.choice(p, path, "rule", d.keys.rule);
+    let filter = c.choice(p, path, "filter", d.keys.filter);
+    if filter == FilterKind::Centered {
+        c.err(
+            "pipeline.filter",
+            format!(
+                "{:?} looks ahead; live filters must be causal ({:?} or {:?})",
+                word(&filter),
+                word(&FilterKind::Causal),
+                word(&FilterKind::Butter)
+            ),
+        );
+    }
+    let keys = KeyParams {
+        rule,
+        window: Some(c.span(p, path, "window", d.keys.window_or_default())),
+        lookahead: Some(c.span(p, path, "lookahead", d.keys.lookahead_or_default())),
+        filter,
+        speed: c.choice(p, path, "speed", d.keys.speed),
+        min_rise: c.num(p, path, "min_rise", d.keys.min_rise, 0.0, 1e6),
+        rise_frac: c.checked(p, path, "rise_frac", d.keys.rise_frac, settings::rise_frac),
+        min_gap: c.span(p, path, "min_gap", d.keys.min_gap),
+        settle: c.bool(p, path, "settle", d.keys.settle),
+        ..d.keys
+    };
+    let delay_ms = match c.span(p, path, "delay", Span::Millis(d.delay_ms)) {
+        Span::Millis(ms) => ms,
+        Span::Frames(_) => {
+            c.err(
+                "pipeline.delay",
+                "give the output delay as a duration (\"250ms\")",
+            );
+            d.delay_ms
+        }
+    };
+    // "" (the default) is one part, the whole body.
+    let parts = c.str(p, path, "parts", "");
+    let pipeline = PipelineSection {
+        part_keys: c.choice(p, path, "part_keys", d.part_keys),
+        grid_fps: c.num(
+            p,
+            path,
+            "grid_fps",
+            d.grid_fps,
+            *settings::GRID_FPS_RANGE.start(),
+            *settings::GRID_FPS_RANGE.end(),
+        ),
+        on: c.checked(p, path, "on", d.on, settings::exposure),
+        ease: c.checked(p, path, "ease", d.ease, settings::ease),
+        delay_ms,
+        parts: (!parts.is_empty()).then(|| PathBuf::from(parts)),
+        keys,
+    };
+    if let Some(need) = pipeline.min_delay_ms() {
+        if pipeline.delay_ms < need.0 {
+            c.err(
+                "pipeline.delay",
+                format!("{}ms is less than {}", pipeline.delay_ms, need.1),
+            );
+        }
+    }
+    pipeline
+}
+
+/// `[limits]`.
+fn read_limits(c: &mut Ctx, l: &Table) -> Limits {
+    let path = "limits";
+    c.known(
+        l,
+        path,
+        &[
+            "max_streams",
+            "max_streams_per_address",
+            "idle_timeout",
+            "max_joints",
+            "max_datagram",
+            "max_messages",
+            "queue",
+        ],
+    );
+    let d = Limits::default();
+    let count = |c: &mut Ctx, key: &str, default: usize, lo: f64, hi: f64| {
+        c.num(l, path, key, default as f64, lo, hi) as usize
+    };
+    let idle = c.span(l, path, "idle_timeout", Span::Millis(d.idle_timeout_ms));
+    let max_streams = count(c, "max_streams", d.max_streams, 1.0, 100_000.0);
+    Limits {
+        max_streams,
+        // Unless told, no limit per address but the table's own.
+        max_streams_per_address: count(c, "max_streams_per_address", max_streams, 1.0, 100_000.0),
+        idle_timeout_ms: match idle {
+            Span::Millis(ms) if ms > 0.0 => ms,
+            _ => {
+                c.err(
+                    "limits.idle_timeout",
+                    "expected a positive duration (\"2s\")",
+                );
+                d.idle_timeout_ms
+            }
+        },
+        max_joints: count(c, "max_joints", d.max_joints, 1.0, 4096.0),
+        max_datagram: count(c, "max_datagram", d.max_datagram, 512.0, 65536.0),
+        max_messages: count(c, "max_messages", d.max_messages, 1.0, 1e6),
+        queue: count(c, "queue", d.queue, 1.0, 1e7),
+    }
+}
+
+/// `[control]`.
+fn read_control(c: &mut Ctx, t: &Table) -> Control {
+    let path = "control";
+    c.known(t, path, &["enabled", "bind", "allow"]);
+    let d = Control::default();
+    Control {
+        enabled: c.bool(t, path, "enabled", d.enabled),
+        bind: c.addr(t, path, "bind", d.bind),
+        allow: c.ips(t, path, "allow"),
+    }
+}
+
+/// `[web]`.
+fn read_web(c: &mut Ctx, t: &Table) -> Web {
+    let path = "web";
+    c.known(
+        t,
+        path,
+        &[
+            "enabled",
+            "bind",
+            "max_pages",
+            "max_connections",
+            "header_timeout",
+            "idle_timeout",
+            "allowed_hosts",
+        ],
+    );
+    let d = Web::default();
+    let mut allowed_hosts = Vec::new();
+    if let Some(a) = c.array(t, path, "allowed_hosts") {
+        for (k, x) in a.iter().enumerate() {
+            match x.as_str().filter(|h| host_name_ok(h)) {
+                Some(h) => allowed_hosts.push(h.to_string()),
+                None => c.err(
+                    &format!("web.allowed_hosts[{k}]"),
+                    format!("expected a host name or name:port (\"stage-pc.local\"), found {x}"),
+                ),
+            }
+        }
+    }
+    let timeout = |c: &mut Ctx, key: &str, default_ms: f64| match c.span(
+        t,
+        path,
+        key,
+        Span::Millis(default_ms),
+    ) {
+        Span::Millis(ms) if (100.0..=3_600_000.0).contains(&ms) => ms,
+        _ => {
+            c.err(
+                &join(path, key),
+                "expected a duration from 100ms to 1h (\"5s\")",
+            );
+            default_ms
+        }
+    };
+    Web {
+        enabled: c.bool(t, path, "enabled", d.enabled),
+        bind: c.addr(t, path, "bind", d.bind),
+        max_pages: c.num(t, path, "max_pages", d.max_pages as f64, 1.0, 1024.0) as usize,
+        max_connections: c.num(
+            t,
+            path,
+            "max_connections",
+            d.max_connections as f64,
+            2.0,
+            4096.0,
+        ) as usize,
+        header_timeout_ms: timeout(c, "header_timeout", d.header_timeout_ms),
+        idle_timeout_ms: timeout(c, "idle_timeout", d.idle_timeout_ms),
+        allowed_hosts,
+    }
+}
+
+/// One `[[inputs]]` table (`path`: `inputs[i]`), after the `earlier` ones.
+fn read_input(c: &mut Ctx, t: &Table, path: &str, earlier: &[Input]) -> Input {
+    c.known(
+        t,
+        path,
+        &[
+            "type",
+            "bind",
+            "allow",
+            "name",
+            "workers",
+            "receive_buffer_kib",
+            "skeleton",
+        ],
+    );
+    // "" (the default) is unnamed.
+    let name = c.str(t, path, "name", "").to_string();
+    let name = (!name.is_empty()).then_some(name);
+    if name
+        .as_ref()
+        .is_some_and(|n| earlier.iter().any(|x| x.name.as_ref() == Some(n)))
+    {
+        c.err(
+            &join(path, "name"),
+            format!("{name:?} names another input too"),
+        );
+    }
+    // A missing or unknown type is an error; the rest is read as VMC's, for its errors.
+    let kind = c.required(t, path, "type").unwrap_or(InputKind::Vmc);
+    let d = Input::new(kind);
+    let bind = c.addr(t, path, "bind", d.bind);
+    let allow = c.ips(t, path, "allow");
+    let workers = c.num(
+        t,
+        path,
+        "workers",
+        d.workers as f64,
+        0.0,
+        MAX_WORKERS as f64,
+    ) as usize;
+    if kind == InputKind::KomaOsc && workers > 1 {
+        c.err(
+            &join(path, "workers"),
+            "a koma input takes one worker (its streams are named by stream id, not by sender address)",
+        );
+    }
+    let receive_buffer = c.num(
+        t,
+        path,
+        "receive_buffer_kib",
+        (d.receive_buffer >> 10) as f64,
+        64.0,
+        (1 << 20) as f64,
+    ) as usize
+        * 1024;
+    // "" (the default) is none.
+    let skeleton = c.str(t, path, "skeleton", "").to_string();
+    if !skeleton.is_empty() && kind == InputKind::KomaOsc {
+        c.err(
+            &join(path, "skeleton"),
+            "a koma input's streams carry their own hierarchy (/koma/skeleton): for VMC inputs only",
+        );
+    }
+    Input {
+        name,
+        bind,
+        allow,
+        workers,
+        receive_buffer,
+        skeleton: (!skeleton.is_empty()).then(|| skeleton.into()),
+        ..d
+    }
+}
+
+/// An output's `from`: the names of the inputs whose streams it takes (none: every input).
+fn read_from(c: &mut Ctx, t: &Table, path: &str, inputs: &[Input]) -> Vec<String> {
+    let mut from = Vec::new();
+    match t.get("from") {
+        None => {}
+        Some(Value::String(n)) => from.push(n.clone()),
+        Some(Value::Array(a)) => {
+            for (k, x) in a.iter().enumerate() {
+                match x.as_str() {
+                    Some(n) => from.push(n.to_string()),
+                    None => c.err(&format!("{path}.from[{k}]"), "expected an input's name"),
+                }
+            }
+        }
+        Some(_) => c.err(
+            &join(path, "from"),
+            "expected an input's name or a list of them",
+        ),
+    }
+    for n in &from {
+        if !inputs.iter().any(|x| x.name.as_ref() == Some(n)) {
+            c.err(&join(path, "from"), format!("no input is named {n:?}"));
+        }
+    }
+    from
+}
+
+/// One `[[outputs]]` table of `kind` (`path`: `outputs[i]`); a UDP output's target joins
+/// `targets`.
+fn read_output(
+    c: &mut Ctx,
+    t: &Table,
+    path: &str,
+    kind: SinkKind,
+    targets: &mut Vec<checks::Target>,
+) -> Sink {
+    let sink = match Sink::new(kind) {
+        Sink::Vmc {
+            target,
+            bundle_bytes,
+            send,
+            passthrough,
+        } => {
+            c.known(
+                t,
+                path,
+                &[
+                    "type",
+                    "target",
+                    "bundle_bytes",
+                    "send",
+                    "passthrough",
+                    "from",
+                    "allow_multicast",
+                ],
+            );
+            Sink::Vmc {
+                target: c.addr(t, path, "target", target),
+                bundle_bytes: c.num(t, path, "bundle_bytes", bundle_bytes as f64, 0.0, 65000.0)
+                    as usize,
+                send: c.choice(t, path, "send", send),
+                passthrough: match t.get("passthrough") {
+                    Some(Value::Boolean(true)) => Passthrough::Sync,
+                    Some(Value::Boolean(false)) => Passthrough::Off,
+                    _ => c.choice(t, path, "passthrough", passthrough),
+                },
+            }
+        }
+        Sink::Events { target } => {
+            c.known(t, path, &["type", "target", "from", "allow_multicast"]);
+            Sink::Events {
+                target: c.addr(t, path, "target", target),
+            }
+        }
+        Sink::Bvh { dir, raw, limited } => {
+            c.known(t, path, &["type", "dir", "raw", "limited", "from"]);
+            let dir = PathBuf::from(c.str(t, path, "dir", &dir.to_string_lossy()));
+            if let Some(why) = checks::refused_dir(&dir) {
+                c.err(&join(path, "dir"), why);
+            }
+            let raw = c.bool(t, path, "raw", raw);
+            let limited = c.bool(t, path, "limited", limited);
+            if !raw && !limited {
+                c.err(
+                    &join(path, "raw"),
+                    "a bvh output records raw input, limited output or both",
+                );
+            }
+            Sink::Bvh { dir, raw, limited }
+        }
+        Sink::Jsonl { path: file } => {
+            c.known(t, path, &["type", "path", "from"]);
+            Sink::Jsonl {
+                path: c.str(t, path, "path", &file).to_string(),
+            }
+        }
+    };
+    if let Some(addr) = sink.target() {
+        targets.push(checks::Target {
+            path: join(path, "target"),
+            addr,
+            allow_multicast: c.bool(t, path, "allow_multicast", false),
+        });
+    }
+    sink
 }
 
 /// What a stream at one capture rate runs at, live ([`PipelineSection::per_rate`]).
@@ -989,13 +1138,87 @@ mod tests {
         assert!(c.routes(2, 0) && c.routes(2, 1));
     }
 
+    /// Every default has one home: an empty file (or one with only comments) is exactly
+    /// the default configuration.
+    #[test]
+    fn an_empty_file_is_the_default_configuration() {
+        assert_eq!(Config::from_toml("").unwrap(), Config::default_config());
+        assert_eq!(
+            Config::from_toml("# nothing said\n\n").unwrap(),
+            Config::default()
+        );
+        // Each section left empty is its default too.
+        let c = Config::from_toml("[pipeline]\n[limits]\n[control]\n[web]\n").unwrap();
+        assert_eq!(c, Config::default());
+    }
+
+    /// `config/koma.toml` states the defaults: read, it is the default configuration; the
+    /// further outputs it shows commented out ("the values shown are their defaults") are,
+    /// uncommented, each its kind's default.
+    #[test]
+    fn the_shipped_file_agrees_with_the_defaults() {
+        assert_eq!(Config::from_toml(DEFAULT_TOML).unwrap(), Config::default());
+        let tail = &DEFAULT_TOML[DEFAULT_TOML.find("# Further outputs").unwrap()..];
+        let shown: String = tail
+            .lines()
+            .filter_map(|l| l.strip_prefix("# "))
+            .filter(|l| {
+                *l == "[[outputs]]"
+                    || l.split_once(" = ").is_some_and(|(k, _)| {
+                        k.bytes().all(|b| b.is_ascii_lowercase() || b == b'_')
+                    })
+            })
+            .map(|l| format!("{l}\n"))
+            .collect();
+        let c = Config::from_toml(&shown).unwrap_or_else(|e| panic!("{e}\n{shown}"));
+        let kinds: Vec<SinkKind> = c.outputs.iter().map(Sink::kind).collect();
+        assert_eq!(kinds, [SinkKind::Events, SinkKind::Bvh, SinkKind::Jsonl]);
+        for o in &c.outputs {
+            assert_eq!(*o, Sink::new(o.kind()), "{shown}");
+        }
+    }
+
+    /// A choice has one spelling, its enum's: the TOML reads it, errors list it, the log
+    /// and the serialized configuration write it.
+    #[test]
+    fn choices_are_spelt_as_their_enums_name_them() {
+        fn same<T: clap::ValueEnum + Serialize>() {
+            for v in T::value_variants() {
+                let serde = serde_json::to_value(v).unwrap();
+                assert_eq!(serde.as_str(), Some(word(v).as_str()));
+            }
+        }
+        same::<Rule>();
+        same::<FilterKind>();
+        same::<crate::core::signal::SpeedKind>();
+        same::<PartKeySource>();
+        same::<InputKind>();
+        same::<SendMode>();
+        same::<Passthrough>();
+        same::<SinkKind>();
+        assert_eq!(InputKind::KomaOsc.to_string(), "koma");
+        assert_eq!(SendMode::EveryFrame.to_string(), "every-frame");
+        let e = Config::from_toml(
+            "[pipeline]\nrule = \"strict\"\n[[inputs]]\nbind = \"127.0.0.1:1\"\n[[outputs]]\ntype = \"osc\"\n",
+        )
+        .unwrap_err();
+        assert_eq!(
+            e.0,
+            [
+                "pipeline.rule: expected one of paper, koma, found \"strict\"",
+                "inputs[0].type: missing (one of vmc, koma)",
+                "outputs[0].type: expected one of vmc, events, bvh, jsonl, found \"osc\"",
+            ]
+        );
+    }
+
     #[test]
     fn default_is_valid() {
         let c = Config::default_config();
         assert_eq!(c.inputs.len(), 2);
         assert_eq!(c.outputs.len(), 1);
         assert_eq!(c.pipeline.delay_ms, 250.0);
-        assert_eq!(c.inputs[0].receive_buffer, RECEIVE_BUFFER);
+        assert_eq!(c.inputs[0].receive_buffer, settings::inputs::RECEIVE_BUFFER);
         // The receive buffer in KiB, within bounds.
         let c =
             Config::from_toml("[[inputs]]\ntype = \"vmc\"\nreceive_buffer_kib = 4096\n").unwrap();

@@ -1,11 +1,13 @@
 //! Reading a TOML table as the configuration wants it: typed values with defaults, every
-//! problem collected as `key: message` instead of stopping at the first ([`Ctx`]).
+//! problem collected as `key: message` instead of stopping at the first ([`Ctx`]); a choice
+//! read by the names its enum gives it ([`word`]).
 
-use crate::core::settings::SettingError;
 use std::net::{IpAddr, SocketAddr};
 
+use clap::ValueEnum;
 use toml::Value;
 
+use crate::core::settings::SettingError;
 use crate::core::signal::Span;
 
 /// 1-based line and column (in characters) of a byte offset.
@@ -164,44 +166,78 @@ impl Ctx {
         }
     }
 
-    pub(crate) fn addr(&mut self, t: &Table, path: &str, key: &str, default: &str) -> SocketAddr {
-        let s = self.str(t, path, key, default).to_string();
-        resolve(&s).unwrap_or_else(|| {
+    pub(crate) fn addr(
+        &mut self,
+        t: &Table,
+        path: &str,
+        key: &str,
+        default: SocketAddr,
+    ) -> SocketAddr {
+        let s = match t.get(key) {
+            None => return default,
+            Some(Value::String(s)) => s,
+            Some(v) => {
+                self.err(
+                    &join(path, key),
+                    format!("expected a string, found {}", v.type_str()),
+                );
+                return default;
+            }
+        };
+        resolve(s).unwrap_or_else(|| {
             self.err(
                 &join(path, key),
                 format!("not a socket address: {s:?} (IP:port, or host:port that resolves)"),
             );
-            default.parse().expect("defaults are valid")
+            default
         })
     }
 
-    pub(crate) fn choice<T: Copy>(
+    /// One of `T`'s values, by the name its enum gives it ([`word`]).
+    pub(crate) fn choice<T: ValueEnum>(
         &mut self,
         t: &Table,
         path: &str,
         key: &str,
         default: T,
-        options: &[(&str, T)],
     ) -> T {
-        let Some(v) = t.get(key) else { return default };
+        self.one_of(t, path, key).unwrap_or(default)
+    }
+
+    /// A [`choice`](Ctx::choice) that must be made: missing is an error too. `None` where
+    /// there is an error.
+    pub(crate) fn required<T: ValueEnum>(&mut self, t: &Table, path: &str, key: &str) -> Option<T> {
+        if !t.contains_key(key) {
+            self.err(
+                &join(path, key),
+                format!("missing (one of {})", words::<T>()),
+            );
+            return None;
+        }
+        self.one_of(t, path, key)
+    }
+
+    /// `key` as one of `T`'s values; `None` where it is missing or names none (an error).
+    fn one_of<T: ValueEnum>(&mut self, t: &Table, path: &str, key: &str) -> Option<T> {
+        let v = t.get(key)?;
         let Value::String(s) = v else {
             self.err(
                 &join(path, key),
                 format!("expected a string, found {}", v.type_str()),
             );
-            return default;
+            return None;
         };
-        match options.iter().find(|(n, _)| n == s) {
-            Some(&(_, x)) => x,
-            None => {
-                let names: Vec<&str> = options.iter().map(|(n, _)| *n).collect();
-                self.err(
-                    &join(path, key),
-                    format!("expected one of {}, found {s:?}", names.join(", ")),
-                );
-                default
-            }
+        let found = T::value_variants()
+            .iter()
+            .find(|x| x.to_possible_value().is_some_and(|p| p.matches(s, false)))
+            .cloned();
+        if found.is_none() {
+            self.err(
+                &join(path, key),
+                format!("expected one of {}, found {s:?}", words::<T>()),
+            );
         }
+        found
     }
 
     pub(crate) fn array<'a>(
@@ -240,6 +276,20 @@ impl Ctx {
         }
         ips
     }
+}
+
+/// A value as the configuration spells it: the name its enum gives it ([`ValueEnum`]:
+/// `every-frame`, `koma`, `causal`) — the same in the TOML, in its errors and in the log.
+pub fn word<T: ValueEnum>(v: &T) -> String {
+    v.to_possible_value()
+        .map(|p| p.get_name().to_string())
+        .unwrap_or_default()
+}
+
+/// Every name of `T`: `a, b, c`.
+fn words<T: ValueEnum>() -> String {
+    let all: Vec<String> = T::value_variants().iter().map(word).collect();
+    all.join(", ")
 }
 
 pub(crate) fn join(path: &str, key: &str) -> String {
