@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use assert_cmd::Command;
 use serde_json::Value;
 
-use crate::common::{corpus, shared_data};
+use crate::common::{corpus, corpus_dir};
 
 fn koma() -> Command {
     Command::cargo_bin("koma").unwrap()
@@ -51,7 +51,7 @@ fn a_malformed_take_is_reported_and_skipped_and_the_others_are_baked() {
     let out = tmp.path().join("out");
     let run = koma()
         .args(["bake"])
-        .arg(shared_data().join("bvh"))
+        .arg(corpus_dir())
         .arg(&bad)
         .arg("-o")
         .arg(&out)
@@ -126,7 +126,7 @@ fn batch_outputs_are_the_bytes_of_one_file_bakes_and_rate_as_koma_score_does() {
     let out = tmp.path().join("out");
     koma()
         .args(["bake"])
-        .arg(shared_data().join("bvh"))
+        .arg(corpus_dir())
         .arg("-o")
         .arg(&out)
         .args(["--jobs", "2", "--report"])
@@ -215,7 +215,7 @@ fn small_library(root: &Path) -> Vec<PathBuf> {
             let d = root.join("lib").join(dir);
             std::fs::create_dir_all(&d).unwrap();
             let p = d.join(name);
-            std::fs::copy(shared_data().join("bvh").join(name), &p).unwrap();
+            std::fs::copy(corpus_dir().join(name), &p).unwrap();
             p
         })
         .collect()
@@ -311,9 +311,7 @@ fn a_pattern_mirrors_the_tree_under_its_fixed_folders() {
 fn one_file_into_a_folder_is_a_batch_and_one_file_to_a_file_is_not() {
     crate::need_corpus!();
     let tmp = tempfile::tempdir().unwrap();
-    let f = shared_data()
-        .join("bvh")
-        .join("bandai_dataset-1_dash_chimpira_001.bvh");
+    let f = corpus_dir().join("bandai_dataset-1_dash_chimpira_001.bvh");
     let out = tmp.path().join("out");
     koma()
         .arg("bake")
@@ -345,7 +343,7 @@ fn missing_inputs_are_all_reported_before_anything_is_baked() {
     let out = tmp.path().join("out");
     let run = koma()
         .arg("bake")
-        .arg(shared_data().join("bvh"))
+        .arg(corpus_dir())
         .arg(tmp.path().join("no-such-take.bvh"))
         .arg(tmp.path().join("*.nothing"))
         .arg("-o")
@@ -429,9 +427,7 @@ fn a_stopped_batch_finishes_the_take_in_progress_and_lists_the_rest_as_not_start
 #[test]
 fn batch_options_are_refused_where_they_mean_nothing() {
     let tmp = tempfile::tempdir().unwrap();
-    let f = shared_data()
-        .join("bvh")
-        .join("bandai_dataset-1_dash_chimpira_001.bvh");
+    let f = corpus_dir().join("bandai_dataset-1_dash_chimpira_001.bvh");
     let run = koma()
         .arg("bake")
         .arg(&f)
