@@ -853,24 +853,22 @@ fn main() {
     let names = bench_names();
     let one = vmc_frame(&names, 0).remove(0);
     let probe = daemon::bind_udp("127.0.0.1:0".parse().unwrap()).unwrap();
-    let granted =
-        daemon::input::workers::set_receive_buffer(&probe, koma::daemon::config::RECEIVE_BUFFER)
-            .unwrap_or(0);
+    let granted = daemon::input::workers::set_receive_buffer(
+        &probe,
+        koma::core::settings::inputs::RECEIVE_BUFFER,
+    )
+    .unwrap_or(0);
     println!(
         "   receive buffer per worker socket: {} KiB granted of the {} KiB asked (net.core.rmem_max, or forced with CAP_NET_ADMIN)",
         granted >> 10,
-        koma::daemon::config::RECEIVE_BUFFER >> 10
+        koma::core::settings::inputs::RECEIVE_BUFFER >> 10
     );
     // Before the runtime: its threads, and the VMC sender's, keep to koma's CPU.
     let split = split_cpu(false).map_or(String::new(), |_| {
         "; SPLIT (`KOMA_BENCH_SPLIT=1`): koma and all its threads on CPU 0, the load generator and the receiver on CPU 1".to_string()
     });
     println!("2. daemon on loopback: N VMC senders at 100 Hz, 55 bones, one {}-byte bundle a frame (a separate process, phases spread over the frame) → koma (input workers = {} (0: one per core), tokio a thread per core, VMC sender thread) → a receiver; window 30, K = 10, D = 750 ms; {} s each{split}", one.len(), bench_workers(), bench_secs());
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(koma::runtime::worker_threads())
-        .enable_all()
-        .build()
-        .unwrap();
+    let rt = koma::runtime::runtime().unwrap();
     let list: Vec<usize> = std::env::var("KOMA_BENCH_STREAMS")
         .ok()
         .map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect())
