@@ -105,13 +105,16 @@ fn looks_like_input(s: &str) -> bool {
 
 /// `--live [D]`: a delay; a BVH file there is the input the option swallowed, said so.
 pub(crate) fn parse_live(s: &str) -> Result<Span, String> {
-    if looks_like_input(s) && s.parse::<Span>().is_err() {
-        return Err(format!(
-            "'{s}' is a file, not a delay: --live takes an optional delay, so give the input \
-             before it (koma bake take.bvh --live) or the delay with = (--live=250ms)"
-        ));
-    }
-    s.parse::<Span>().map_err(|e| e.to_string())
+    s.parse::<Span>().map_err(|e| {
+        if looks_like_input(s) {
+            format!(
+                "'{s}' is a file, not a delay: --live takes an optional delay, so give the \
+                 input before it (koma bake take.bvh --live) or the delay with = (--live=250ms)"
+            )
+        } else {
+            e
+        }
+    })
 }
 
 /// `--report [PATH]`: where the JSON report goes; a BVH file there is the input the option

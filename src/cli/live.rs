@@ -278,14 +278,9 @@ fn control_socket(control: &str) -> Result<(std::net::UdpSocket, SocketAddr)> {
 
 /// One `/koma/status` round trip: the counters by name, in the daemon's order.
 fn ask_status(sock: &std::net::UdpSocket, to: SocketAddr) -> Result<Vec<(String, i64)>> {
+    use crate::protocol::control::{encode_status_request, parse_status_reply, STATUS_REPLY};
     let mut buf = Vec::new();
-    crate::protocol::osc::encode_rosc(
-        &rosc::OscPacket::Message(rosc::OscMessage {
-            addr: crate::protocol::control::STATUS.into(),
-            args: vec![],
-        }),
-        &mut buf,
-    );
+    encode_status_request(&mut buf);
     sock.send(&buf)
         .with_context(|| format!("sending /koma/status to {to}"))?;
     let mut reply = vec![0u8; 65536];
@@ -305,25 +300,8 @@ fn ask_status(sock: &std::net::UdpSocket, to: SocketAddr) -> Result<Vec<(String,
         }
         Err(e) => return Err(e).with_context(|| format!("waiting for the reply from {to}")),
     };
-    let (_, packet) = rosc::decoder::decode_udp(&reply[..n])
-        .map_err(|e| anyhow::anyhow!("{to}: a reply that is not OSC: {e}"))?;
-    let rosc::OscPacket::Message(m) = packet else {
-        bail!("{to}: a bundle where the status reply was expected");
-    };
-    if m.addr != crate::protocol::control::STATUS_REPLY {
-        bail!(
-            "{to}: {} where {} was expected",
-            m.addr,
-            crate::protocol::control::STATUS_REPLY
-        );
-    }
-    Ok(m.args
-        .chunks(2)
-        .filter_map(|kv| match kv {
-            [rosc::OscType::String(k), rosc::OscType::Long(v)] => Some((k.clone(), *v)),
-            _ => None,
-        })
-        .collect())
+    parse_status_reply(&reply[..n])
+        .with_context(|| format!("{to}: answered with something other than {STATUS_REPLY}"))
 }
 
 /// `koma status`: the daemon's counters.

@@ -1,6 +1,6 @@
 //! The live control messages, sans-io: `/koma/set/{exposure,ease,window,lookahead,rule}`
-//! parsed into a [`ControlCmd`], `/koma/status` recognised, and its reply
-//! (`/koma/status/reply`, the counters as name/value pairs) encoded.
+//! parsed into a [`ControlCmd`], `/koma/status` recognised (and encoded, for `koma status`),
+//! and its reply (`/koma/status/reply`, the counters as name/value pairs) encoded and read.
 
 use thiserror::Error;
 
@@ -274,6 +274,52 @@ pub fn encode_status_reply(counters: &[(&'static str, u64)], buf: &mut Vec<u8>) 
         }),
         buf,
     );
+}
+
+/// A [`STATUS`] request, into `buf`.
+pub fn encode_status_request(buf: &mut Vec<u8>) {
+    osc::encode_rosc(
+        &rosc::OscPacket::Message(rosc::OscMessage {
+            addr: STATUS.into(),
+            args: vec![],
+        }),
+        buf,
+    );
+}
+
+/// The counters of a [`STATUS_REPLY`] datagram, in its order; `None` when it is not one.
+pub fn parse_status_reply(bytes: &[u8]) -> Option<Vec<(String, i64)>> {
+    let m = osc::parse_message(bytes).filter(|m| m.addr == STATUS_REPLY)?;
+    let mut args = Vec::new();
+    if !m.args_into(&mut args) {
+        return None;
+    }
+    Some(
+        args.chunks(2)
+            .filter_map(|kv| match kv {
+                [osc::Arg::Str(k), osc::Arg::Long(v)] => Some((k.to_string(), *v)),
+                _ => None,
+            })
+            .collect(),
+    )
+}
+
+#[cfg(test)]
+mod status_tests {
+    /// A reply reads back as the counters it was encoded from; other datagrams are not one.
+    #[test]
+    fn a_status_reply_reads_back() {
+        let mut buf = Vec::new();
+        super::encode_status_reply(&[("datagrams", 3), ("bytes", 1 << 40)], &mut buf);
+        let got = super::parse_status_reply(&buf).unwrap();
+        assert_eq!(
+            got,
+            [("datagrams".to_string(), 3), ("bytes".to_string(), 1 << 40)]
+        );
+        let mut req = Vec::new();
+        super::encode_status_request(&mut req);
+        assert_eq!(super::parse_status_reply(&req), None);
+    }
 }
 
 #[cfg(test)]

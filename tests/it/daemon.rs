@@ -96,15 +96,9 @@ pub(crate) async fn status(
         .await
         .unwrap()
         .unwrap();
-    let reply = koma::protocol::osc::parse_message(&buf[..n]).unwrap();
-    assert_eq!(reply.addr, "/koma/status/reply");
-    let mut args = Vec::new();
-    assert!(reply.args_into(&mut args));
-    args.chunks(2)
-        .filter_map(|kv| match kv {
-            [Arg::Str(k), Arg::Long(v)] => Some((k.to_string(), *v)),
-            _ => None,
-        })
+    koma::protocol::control::parse_status_reply(&buf[..n])
+        .expect("a /koma/status/reply")
+        .into_iter()
         .collect()
 }
 
