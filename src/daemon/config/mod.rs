@@ -231,6 +231,11 @@ pub struct Input {
     /// That file's joints as (name, parent name), once read.
     #[serde(skip)]
     pub hierarchy: Option<std::sync::Arc<crate::protocol::vmc::NamedHierarchy>>,
+    /// VMC inputs: the sender's bone names renamed (`[inputs.bones]`, sender name → name),
+    /// before the stream's hierarchy is chosen: a sender with its own names (a Mixamo rig's
+    /// `mixamorig:LeftForeArm`) gets the humanoid hierarchy under HumanBodyBones names, or
+    /// the `skeleton` file's. The stream, its outputs and its recordings carry the new names.
+    pub bones: std::collections::BTreeMap<String, String>,
 }
 
 impl Input {
@@ -250,6 +255,7 @@ impl Input {
             receive_buffer: settings::inputs::RECEIVE_BUFFER,
             skeleton: None,
             hierarchy: None,
+            bones: Default::default(),
         }
     }
 
@@ -758,6 +764,7 @@ fn read_input(c: &mut Ctx, t: &Table, path: &str, earlier: &[Input]) -> Input {
             "workers",
             "receive_buffer_kib",
             "skeleton",
+            "bones",
         ],
     );
     // "" (the default) is unnamed.
@@ -808,6 +815,7 @@ fn read_input(c: &mut Ctx, t: &Table, path: &str, earlier: &[Input]) -> Input {
             "a koma input's streams carry their own hierarchy (/koma/skeleton): for VMC inputs only",
         );
     }
+    let bones = read_bones(c, t, path, kind, !skeleton.is_empty());
     Input {
         name,
         bind,
@@ -815,8 +823,72 @@ fn read_input(c: &mut Ctx, t: &Table, path: &str, earlier: &[Input]) -> Input {
         workers,
         receive_buffer,
         skeleton: (!skeleton.is_empty()).then(|| skeleton.into()),
+        bones,
         ..d
     }
+}
+
+/// An input's `bones` table (sender's bone name → name), checked: VMC inputs only, names
+/// of at most [`crate::protocol::vmc::MAX_NAME_BYTES`], no two bones renamed alike, and —
+/// unless a `skeleton` file names the hierarchy — every new name a HumanBodyBones name
+/// (a near miss says which one was meant).
+fn read_bones(
+    c: &mut Ctx,
+    t: &Table,
+    path: &str,
+    kind: InputKind,
+    has_skeleton: bool,
+) -> std::collections::BTreeMap<String, String> {
+    use crate::protocol::vmc::{HUMANOID, MAX_NAME_BYTES};
+    let mut bones = std::collections::BTreeMap::new();
+    let Some(table) = c.table(t, path, "bones") else {
+        return bones;
+    };
+    let key = join(path, "bones");
+    if kind == InputKind::KomaOsc {
+        c.err(
+            &key,
+            "a koma input's streams name their own joints (/koma/skeleton): for VMC inputs only",
+        );
+        return bones;
+    }
+    let mut taken: std::collections::BTreeMap<&str, &str> = Default::default();
+    for (from, to) in table {
+        let k = format!("{key}.{from:?}");
+        let Some(to) = to.as_str() else {
+            c.err(&k, format!("expected a bone name (a string), found {}", to.type_str()));
+            continue;
+        };
+        if from.is_empty() || to.is_empty() {
+            c.err(&k, "a bone name cannot be empty");
+            continue;
+        }
+        if from.len() > MAX_NAME_BYTES || to.len() > MAX_NAME_BYTES {
+            c.err(&k, format!("a bone name is at most {MAX_NAME_BYTES} bytes"));
+            continue;
+        }
+        if let Some(other) = taken.insert(to, from) {
+            c.err(&k, format!("{other:?} is renamed {to:?} too"));
+            continue;
+        }
+        if !has_skeleton && !HUMANOID.iter().any(|(n, _)| *n == to) {
+            let near = HUMANOID
+                .iter()
+                .map(|&(n, _)| (strsim::jaro_winkler(&to.to_lowercase(), &n.to_lowercase()), n))
+                .filter(|(sim, _)| *sim >= 0.8)
+                .max_by(|a, b| a.0.total_cmp(&b.0))
+                .map_or(String::new(), |(_, n)| format!(" (did you mean {n:?}?)"));
+            c.err(
+                &k,
+                format!(
+                    "{to:?} is not a HumanBodyBones name{near}; to rename into another hierarchy, name it with `skeleton = \"file.bvh\"`"
+                ),
+            );
+            continue;
+        }
+        bones.insert(from.clone(), to.to_string());
+    }
+    bones
 }
 
 /// An output's `from`: the names of the inputs whose streams it takes (none: every input).

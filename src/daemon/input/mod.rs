@@ -65,6 +65,8 @@ pub(crate) struct InputTask {
     pub(crate) trim_due: bool,
     /// What the kernel has dropped at this worker's socket, counted as it grows.
     pub(crate) kernel_drops: crate::daemon::input::workers::KernelDrops,
+    /// The input's `bones`, shared by its VMC streams.
+    pub(crate) bones: Arc<std::collections::BTreeMap<String, String>>,
 }
 
 /// A VMC sender's stream id and the notes of what its next datagram touches.
@@ -107,6 +109,7 @@ impl InputTask {
         worker: usize,
     ) -> InputTask {
         InputTask {
+            bones: Arc::new(input.bones.clone()),
             input,
             limits,
             pcfg,
@@ -425,6 +428,7 @@ impl InputTask {
                     order: None,
                     reordered: Vec::new(),
                     hierarchy: self.input.hierarchy.clone(),
+                    bones: self.bones.clone(),
                 },
                 pcfg.clone(),
                 now,

@@ -39,6 +39,8 @@ pub(crate) enum SenderState {
         reordered: Vec<f64>,
         /// The input's `skeleton` (names and parents), tried before the humanoid one.
         hierarchy: Option<Arc<vmc::NamedHierarchy>>,
+        /// The input's `bones`: the sender's names renamed before the hierarchy is chosen.
+        bones: Arc<std::collections::BTreeMap<String, String>>,
     },
     /// koma's own messages: the skeleton's hierarchy text and the sequence number expected
     /// next.
@@ -332,6 +334,7 @@ pub(crate) fn build_vmc_core(s: &mut Stream, warmup: Vec<WarmupFrame>, joints: u
         joints: built,
         order,
         hierarchy,
+        bones,
         ..
     } = &mut s.sender
     else {
@@ -349,7 +352,21 @@ pub(crate) fn build_vmc_core(s: &mut Stream, warmup: Vec<WarmupFrame>, joints: u
     // The input's own hierarchy (`skeleton = "file.bvh"`) if the stream's names are in it,
     // else Unity's for humanoid names, with the first frame's local positions as offsets;
     // other names the flat skeleton.
-    let names = &asm.names[..joints];
+    let renamed: Vec<String>;
+    let names = if bones.is_empty() {
+        &asm.names[..joints]
+    } else {
+        renamed = asm.names[..joints]
+            .iter()
+            .enumerate()
+            // (Joint 0 is the root object, never renamed.)
+            .map(|(i, n)| match bones.get(n) {
+                Some(to) if i > 0 => to.clone(),
+                _ => n.clone(),
+            })
+            .collect();
+        &renamed[..]
+    };
     let first = warmup.first().map(|w| &w.2[..]);
     let named = hierarchy
         .as_deref()

@@ -772,3 +772,94 @@ fn an_input_naming_a_skeleton_gives_its_streams_that_hierarchy() {
         "{err}"
     );
 }
+
+/// Issue 32: a sender with names of its own (here every HumanBodyBones name with a rig's
+/// prefix, as a Mixamo rig sends `mixamorig:Hips`) is flat; with the input's `bones`
+/// table renaming them to HumanBodyBones it gets the humanoid hierarchy under those names,
+/// the shape view on. A bad table is an error naming the key: a name that is not a
+/// HumanBodyBones one (with the near one), two bones renamed alike, a koma input.
+#[test]
+fn an_inputs_bone_map_renames_a_senders_bones_into_the_humanoid_hierarchy() {
+    use crate::bvh::retarget::{BoneMap, Retarget};
+    let m = crate::core::cmu_take();
+    let rt = Retarget::new(&m.skeleton, &BoneMap::detect(&m.skeleton).unwrap()).unwrap();
+    let unity: Vec<String> = rt.names().map(str::to_string).collect();
+    let names: Vec<String> = std::iter::once("root".to_string())
+        .chain(unity.iter().map(|n| format!("rig:{n}")))
+        .collect();
+    let table: String = unity
+        .iter()
+        .map(|n| format!("\"rig:{n}\" = \"{n}\"\n"))
+        .collect();
+    for mapped in [false, true] {
+        let toml = if mapped {
+            format!("[[inputs]]\ntype = \"vmc\"\n[inputs.bones]\n{table}")
+        } else {
+            "[[inputs]]\ntype = \"vmc\"\n".to_string()
+        };
+        let cfg = Config::from_toml(&toml).unwrap();
+        let mut t = InputTask::new(
+            cfg.inputs[0].clone(),
+            cfg.limits.clone(),
+            cfg.pipeline.load().unwrap(),
+            Bus::new(Arc::new(Vec::new()), Default::default()),
+            Default::default(),
+            0,
+        );
+        let t0 = Instant::now();
+        let a = addr(4500);
+        let mut pose = crate::core::skeleton::Pose::default();
+        for f in 0..60 {
+            m.skeleton.pose_into(m.frame(f), &mut pose);
+            let (mut pos, mut rot) = (Vec::new(), Vec::new());
+            rt.convert(&m.skeleton, &pose, &mut pos, &mut rot);
+            pos.insert(0, glam::Vec3::ZERO);
+            rot.insert(0, glam::Quat::IDENTITY);
+            let mut out = Vec::new();
+            crate::protocol::vmc::Encoder::default().encode(
+                &names,
+                &pos,
+                &rot,
+                f as f32 / 120.0,
+                65000,
+                &mut |d| out.push(Bytes::from(d.to_vec())),
+            );
+            for d in out {
+                t.datagram(d, a, t0 + Duration::from_micros(8333 * f as u64));
+            }
+        }
+        let s = &t.streams[&t.vmc_ids[&a].id];
+        assert!(s.core.is_some());
+        let sk = &s.skeleton;
+        assert_eq!(sk.joints.len(), names.len());
+        if !mapped {
+            assert!(sk.find("rig:Hips").is_some());
+            assert!(!crate::core::stops::has_shape(sk), "flat without the map");
+            continue;
+        }
+        assert!(sk.find("rig:Hips").is_none(), "renamed");
+        let idx = |n: &str| sk.find(n).unwrap_or_else(|| panic!("{n} missing"));
+        let parent = |n: &str| sk.joints[idx(n)].parent.map(|p| sk.joints[p].name.as_str());
+        assert_eq!(parent("Hips"), Some(sk.joints[0].name.as_str()));
+        assert_eq!(parent("Spine"), Some("Hips"));
+        assert_eq!(parent("LeftHand"), Some("LeftLowerArm"));
+        assert_eq!(parent("RightFoot"), Some("RightLowerLeg"));
+        assert!(crate::core::stops::has_shape(sk));
+    }
+    let errors = |toml: &str| Config::from_toml(toml).unwrap_err().0;
+    let e = errors("[[inputs]]\ntype = \"vmc\"\n[inputs.bones]\n\"mixamorig:Hips\" = \"hip\"\n");
+    assert!(
+        e[0].contains("inputs[0].bones.\"mixamorig:Hips\": \"hip\" is not a HumanBodyBones name (did you mean \"Hips\"?)"),
+        "{e:?}"
+    );
+    let e = errors("[[inputs]]\ntype = \"vmc\"\n[inputs.bones]\na = \"Hips\"\nb = \"Hips\"\n");
+    assert!(e[0].contains("\"a\" is renamed \"Hips\" too"), "{e:?}");
+    let e = errors("[[inputs]]\ntype = \"koma\"\n[inputs.bones]\na = \"Hips\"\n");
+    assert!(e[0].contains("inputs[0].bones: a koma input's streams name"), "{e:?}");
+    // With a skeleton file, the new names are that file's: not checked against Unity's.
+    let c = Config::from_toml(
+        "[[inputs]]\ntype = \"vmc\"\nskeleton = \"x.bvh\"\n[inputs.bones]\nJ1 = \"LeftKnee\"\n",
+    )
+    .unwrap();
+    assert_eq!(c.inputs[0].bones["J1"], "LeftKnee");
+}
