@@ -73,6 +73,11 @@ pub mod limits {
     pub const MAX_MESSAGES: usize = 4096;
     /// Per-output queue length, events.
     pub const QUEUE: usize = 4096;
+    /// Values a second one stream may bring (channels × frame rate); a faster stream is
+    /// refused. The pipeline's windows and queues are so many frames of fixed durations, so
+    /// this bounds a stream's memory whatever rate it declares: a 256-joint koma stream up
+    /// to 650 Hz, a 55-bone VMC performer up to 2.6 kHz.
+    pub const MAX_VALUES_PER_S: f64 = 1e6;
 }
 
 /// The previs page's `[web]`.

@@ -108,6 +108,9 @@ counters! {
     /// Streams whose rate needs a longer delay than the configured D (24–30 fps at
     /// D = 125 ms): each runs at its own smallest delay (logged once per stream).
     streams_delay_raised,
+    /// Streams refused because they bring more values a second (channels × frame rate)
+    /// than `[limits] max_values_per_s` (logged once per stream); their frames are dropped.
+    streams_too_fast,
     control_applied,
     control_rejected,
     recorder_errors,

@@ -124,6 +124,9 @@ pub struct Limits {
     pub max_datagram: usize,
     pub max_messages: usize,
     pub queue: usize,
+    /// Values a second one stream may bring (channels × frame rate): a faster stream is
+    /// refused (`streams_too_fast`), which bounds each stream's memory.
+    pub max_values_per_s: f64,
 }
 
 /// [`settings::limits`]; no limit per address beyond `max_streams`.
@@ -138,6 +141,7 @@ impl Default for Limits {
             max_datagram: MAX_DATAGRAM,
             max_messages: MAX_MESSAGES,
             queue: QUEUE,
+            max_values_per_s: MAX_VALUES_PER_S,
         }
     }
 }
@@ -648,6 +652,7 @@ fn read_limits(c: &mut Ctx, l: &Table) -> Limits {
             "max_datagram",
             "max_messages",
             "queue",
+            "max_values_per_s",
         ],
     );
     let d = Limits::default();
@@ -674,6 +679,7 @@ fn read_limits(c: &mut Ctx, l: &Table) -> Limits {
         max_datagram: count(c, "max_datagram", d.max_datagram, 512.0, 65536.0),
         max_messages: count(c, "max_messages", d.max_messages, 1.0, 1e6),
         queue: count(c, "queue", d.queue, 1.0, 1e7),
+        max_values_per_s: c.num(l, path, "max_values_per_s", d.max_values_per_s, 1e3, 1e9),
     }
 }
 
@@ -856,7 +862,10 @@ fn read_bones(
     for (from, to) in table {
         let k = format!("{key}.{from:?}");
         let Some(to) = to.as_str() else {
-            c.err(&k, format!("expected a bone name (a string), found {}", to.type_str()));
+            c.err(
+                &k,
+                format!("expected a bone name (a string), found {}", to.type_str()),
+            );
             continue;
         };
         if from.is_empty() || to.is_empty() {
@@ -874,7 +883,12 @@ fn read_bones(
         if !has_skeleton && !HUMANOID.iter().any(|(n, _)| *n == to) {
             let near = HUMANOID
                 .iter()
-                .map(|&(n, _)| (strsim::jaro_winkler(&to.to_lowercase(), &n.to_lowercase()), n))
+                .map(|&(n, _)| {
+                    (
+                        strsim::jaro_winkler(&to.to_lowercase(), &n.to_lowercase()),
+                        n,
+                    )
+                })
                 .filter(|(sim, _)| *sim >= 0.8)
                 .max_by(|a, b| a.0.total_cmp(&b.0))
                 .map_or(String::new(), |(_, n)| format!(" (did you mean {n:?}?)"));

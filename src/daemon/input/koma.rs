@@ -208,7 +208,13 @@ impl InputTask {
                     now,
                 );
                 s.skeleton_changes = changes;
-                start_core(&mut s, sk, frame_time, &self.bus);
+                start_core(
+                    &mut s,
+                    sk,
+                    frame_time,
+                    self.limits.max_values_per_s,
+                    &self.bus,
+                );
                 self.insert_stream(Arc::from(stream), s);
             }
             KomaMsg::Frame {
@@ -225,6 +231,10 @@ impl InputTask {
                     return;
                 };
                 s.last_seen = now;
+                if s.too_fast {
+                    // Refused (logged, counted): dropped, and not a whole frame for admission.
+                    return;
+                }
                 let n = s.skeleton.channel_count();
                 if !koma_osc::read_values(blob, n, values) {
                     self.bus.counters.malformed.fetch_add(1, Relaxed);
@@ -295,7 +305,7 @@ impl InputTask {
                     let mut s2 = new_stream(&id, from, kind, self.pcfg.clone(), now);
                     s2.skeleton_changes = changes;
                     s2.last_frame = Some(now);
-                    start_core(&mut s2, sk, ft, &self.bus);
+                    start_core(&mut s2, sk, ft, self.limits.max_values_per_s, &self.bus);
                     self.insert_stream(Arc::from(id.as_str()), s2);
                     let s = self.streams.get_mut(id.as_str()).expect("just inserted");
                     if let SenderState::KomaOsc { next_seq, .. } = &mut s.sender {

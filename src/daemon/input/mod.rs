@@ -497,7 +497,15 @@ impl InputTask {
         for p in pending.drain(..) {
             match p {
                 VmcPending::Frame(n, v, t) => {
-                    if let Some(v) = vmc_frame(stream, n, v, now, t, &self.bus) {
+                    if let Some(v) = vmc_frame(
+                        stream,
+                        n,
+                        v,
+                        now,
+                        t,
+                        self.limits.max_values_per_s,
+                        &self.bus,
+                    ) {
                         if self.spare_values.len() < SPARE_VALUE_BUFFERS {
                             self.spare_values.push(v);
                         }
@@ -608,14 +616,22 @@ impl InputTask {
                 frame = Some((a.names.len(), v, a.sender_time));
             });
             if let Some((n, v, t)) = frame {
-                let _ = vmc_frame(&mut s, n, v, Instant::now(), t, &self.bus);
+                let _ = vmc_frame(
+                    &mut s,
+                    n,
+                    v,
+                    Instant::now(),
+                    t,
+                    self.limits.max_values_per_s,
+                    &self.bus,
+                );
             }
         }
         if let SenderState::Vmc { warmup, asm, .. } = &mut s.sender {
             if s.core.is_none() && !warmup.is_empty() {
                 let w = std::mem::take(warmup);
                 let joints = asm.names.len();
-                build_vmc_core(&mut s, w, joints, &self.bus);
+                build_vmc_core(&mut s, w, joints, self.limits.max_values_per_s, &self.bus);
             }
         }
         finish_core(&mut s, &self.bus);
@@ -681,7 +697,7 @@ impl InputTask {
                 let sk = (*s.skeleton).clone();
                 let ft = s.core.as_ref().map_or(0.01, |c| c.frame_time);
                 s.core = None;
-                start_core(s, sk, ft, &self.bus);
+                start_core(s, sk, ft, self.limits.max_values_per_s, &self.bus);
             }
         }
         // New streams take the new defaults too.

@@ -122,6 +122,9 @@ pub(crate) struct Stream {
     /// What this sender may pass through: [`PASSTHROUGH_DATAGRAMS_PER_S`] datagrams and
     /// [`PASSTHROUGH_BYTES_PER_S`] bytes a second.
     pub(crate) passthrough: PerSecond<2>,
+    /// Refused for bringing more values a second than `[limits] max_values_per_s`: its
+    /// frames are dropped until it ends.
+    pub(crate) too_fast: bool,
 }
 
 /// Pass-through a sender may send a second: what a face tracker's blend shapes need at
@@ -157,6 +160,7 @@ pub(crate) fn new_stream(
         drawings: 0,
         malformed: 0,
         passthrough: PerSecond::new([PASSTHROUGH_DATAGRAMS_PER_S, PASSTHROUGH_BYTES_PER_S], now),
+        too_fast: false,
     }
 }
 
@@ -183,7 +187,25 @@ pub(crate) fn admission_victim<'a, K: 'a>(
         .map(|(_, k)| k)
 }
 
-pub(crate) fn start_core(s: &mut Stream, sk: Skeleton, frame_time: f64, bus: &Bus) {
+/// Starts `s`'s pipeline on `sk` at `frame_time`, unless the stream brings more than
+/// `max_values_per_s` values a second (channels × frame rate): then it is refused, counted
+/// and logged, and its frames are dropped (every window of the pipeline is so many frames,
+/// so this bounds the stream's memory at any declared rate).
+pub(crate) fn start_core(
+    s: &mut Stream,
+    sk: Skeleton,
+    frame_time: f64,
+    max_values_per_s: f64,
+    bus: &Bus,
+) {
+    let values_per_s = sk.channel_count() as f64 / frame_time;
+    if values_per_s > max_values_per_s {
+        bus.counters.streams_too_fast.fetch_add(1, Relaxed);
+        tracing::warn!(stream = %s.id, sender = %s.origin, channels = sk.channel_count(), fps = 1.0 / frame_time, values_per_s, limit = max_values_per_s, "stream refused: more values a second (channels x frame rate) than [limits] max_values_per_s; its frames are dropped");
+        s.skeleton = Arc::new(sk);
+        s.too_fast = true;
+        return;
+    }
     // VMC values are f32 on the wire: the history keeps them so, exactly.
     let precision = match s.sender {
         SenderState::Vmc { .. } => Precision::F32,
@@ -237,6 +259,11 @@ pub(crate) fn start_core(s: &mut Stream, sk: Skeleton, frame_time: f64, bus: &Bu
     }
 }
 
+/// How far past a stream's clock the pacing of its frames (half a frame apart at least)
+/// may put one: more than a catch-up after a short stall ([`CLOCK_RESTART`] restarts the
+/// clock for longer ones), so only a sender much faster than its declared rate reaches it.
+pub(crate) const PACED_AHEAD_MAX: Duration = Duration::from_millis(250);
+
 /// A VMC frame held while the sender's frame rate is measured: when it arrived, the sender's
 /// `/VMC/Ext/T` for it, its values.
 pub(crate) type WarmupFrame = (Instant, Option<f32>, Vec<f64>);
@@ -260,11 +287,16 @@ pub(crate) fn vmc_frame(
     values: Vec<f64>,
     now: Instant,
     sender_time: Option<f32>,
+    max_values_per_s: f64,
     bus: &Bus,
 ) -> Option<Vec<f64>> {
     let SenderState::Vmc { joints: built, .. } = &mut s.sender else {
         return Some(values);
     };
+    if s.too_fast {
+        // (Not a whole frame for admission: a refused stream's slot can be taken.)
+        return Some(values);
+    }
     s.last_frame = Some(now);
     if s.core.is_some() && joints != *built {
         // New bones appeared: a new skeleton for this stream.
@@ -285,7 +317,7 @@ pub(crate) fn vmc_frame(
         warmup.push((now, sender_time, values));
         if warmup.len() >= WARMUP_FRAMES {
             let w = std::mem::take(warmup);
-            build_vmc_core(s, w, joints, bus);
+            build_vmc_core(s, w, joints, max_values_per_s, bus);
         }
         return None;
     }
@@ -328,7 +360,13 @@ fn count_vmc_gap(s: &mut Stream, sender_time: Option<f32>, now: Instant, bus: &B
     *last = Some((sender_time, now));
 }
 
-pub(crate) fn build_vmc_core(s: &mut Stream, warmup: Vec<WarmupFrame>, joints: usize, bus: &Bus) {
+pub(crate) fn build_vmc_core(
+    s: &mut Stream,
+    warmup: Vec<WarmupFrame>,
+    joints: usize,
+    max_values_per_s: f64,
+    bus: &Bus,
+) {
     let SenderState::Vmc {
         asm,
         joints: built,
@@ -377,7 +415,7 @@ pub(crate) fn build_vmc_core(s: &mut Stream, warmup: Vec<WarmupFrame>, joints: u
     };
     *order = humanoid_order;
     let n = sk.channel_count();
-    start_core(s, sk, ft, bus);
+    start_core(s, sk, ft, max_values_per_s, bus);
     for (arrived, _, mut v) in warmup {
         // Frames from before a bone appeared lack its channels: hold them at rest.
         while v.len() < n {
@@ -635,7 +673,13 @@ pub(crate) fn emit(s: &mut Stream, t: StepEvents, arrived: Option<Instant>, bus:
         s.last_limited = Some(values.clone());
         let src = frame as f64 * ft;
         let grid_t = grid.time(grid.floor(src)).min(src);
-        let due = at(src).map(|d| s.last_due.map_or(d, |l| d.max(l + half)));
+        // …but never more than PACED_AHEAD_MAX past the stream's clock: a sender faster
+        // than twice the rate it declared would push its frames ever further ahead, and the
+        // outputs' schedules would hold them all (its frames go at its own pace instead).
+        let due = at(src).map(|d| {
+            s.last_due
+                .map_or(d, |l| d.max(l + half).min(d.max(now) + PACED_AHEAD_MAX))
+        });
         // A frame already late goes now: the next is paced from now.
         s.last_due = due.map(|d| d.max(now)).or(s.last_due);
         bus.send(OutEvent::Limited {

@@ -855,11 +855,111 @@ fn an_inputs_bone_map_renames_a_senders_bones_into_the_humanoid_hierarchy() {
     let e = errors("[[inputs]]\ntype = \"vmc\"\n[inputs.bones]\na = \"Hips\"\nb = \"Hips\"\n");
     assert!(e[0].contains("\"a\" is renamed \"Hips\" too"), "{e:?}");
     let e = errors("[[inputs]]\ntype = \"koma\"\n[inputs.bones]\na = \"Hips\"\n");
-    assert!(e[0].contains("inputs[0].bones: a koma input's streams name"), "{e:?}");
+    assert!(
+        e[0].contains("inputs[0].bones: a koma input's streams name"),
+        "{e:?}"
+    );
     // With a skeleton file, the new names are that file's: not checked against Unity's.
     let c = Config::from_toml(
         "[[inputs]]\ntype = \"vmc\"\nskeleton = \"x.bvh\"\n[inputs.bones]\nJ1 = \"LeftKnee\"\n",
     )
     .unwrap();
     assert_eq!(c.inputs[0].bones["J1"], "LeftKnee");
+}
+
+/// Issue 33 item 6: a stream bringing more values a second than `[limits] max_values_per_s`
+/// (channels × frame rate) is refused, counted and its frames dropped — a koma stream
+/// declaring a 256-joint skeleton at `frame_time` 1e-4 (15 M values a second), and, at a
+/// lowered limit, a VMC sender at 100 fps — while the same skeleton at 100 Hz starts; a
+/// refused stream delivers no whole frames, so its slot can be taken.
+#[test]
+fn a_stream_faster_than_max_values_per_s_is_refused() {
+    let mut t = task("");
+    t.input.kind = InputKind::KomaOsc;
+    let t0 = Instant::now();
+    let ms = |m: u64| t0 + Duration::from_millis(m);
+    let body: String = (0..255)
+        .map(|i| format!("JOINT j{i}\n{{\nOFFSET 0 1 0\nCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n"))
+        .collect::<String>();
+    let h = format!(
+        "HIERARCHY\nROOT r\n{{\nOFFSET 0 0 0\nCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n{body}End Site\n{{\nOFFSET 0 1 0\n}}\n{}}}\n",
+        "}\n".repeat(255)
+    );
+    let skeleton = |stream: &str, ft: f64| {
+        let mut buf = Vec::new();
+        crate::protocol::koma_osc::encode_skeleton(&mut buf, stream, ft, &h);
+        Bytes::from(buf)
+    };
+    let koma_frame = |stream: &str, seq: i32| {
+        let mut buf = Vec::new();
+        crate::protocol::koma_osc::encode_frame(&mut buf, stream, seq, 0.0, &[0.0; 1536]);
+        Bytes::from(buf)
+    };
+    t.datagram(skeleton("fast", 1e-4), addr(6100), ms(0));
+    t.datagram(skeleton("slow", 1e-2), addr(6101), ms(0));
+    for k in 0..50 {
+        t.datagram(koma_frame("fast", k), addr(6100), ms(k as u64));
+        t.datagram(koma_frame("slow", k), addr(6101), ms(k as u64));
+    }
+    assert_eq!(get(&t, "streams_too_fast"), 1);
+    assert_eq!(get(&t, "streams_started"), 1);
+    let (fast, slow) = (&t.streams["fast"], &t.streams["slow"]);
+    assert!(fast.core.is_none() && fast.too_fast && fast.frames_in == 0);
+    assert!(
+        fast.last_frame.is_none(),
+        "no whole frame: its slot can be taken"
+    );
+    assert!(slow.core.is_some() && slow.frames_in == 50);
+
+    // VMC: 2 joints (14 channels) at 100 fps is 1,400 values a second.
+    for (limit, refused) in [(1000.0, true), (1e6, false)] {
+        let mut t = task(&format!("max_values_per_s = {limit}"));
+        for f in 0..60u64 {
+            t.datagram(frame(), addr(6200), t0 + Duration::from_millis(10 * f));
+        }
+        let s = &t.streams[&t.vmc_ids[&addr(6200)].id];
+        assert_eq!(s.core.is_none(), refused, "limit {limit}");
+        assert_eq!(get(&t, "streams_too_fast"), u64::from(refused));
+    }
+    // Out of range: an error naming the key.
+    let e = Config::from_toml("[limits]\nmax_values_per_s = 10\n").unwrap_err();
+    assert!(e.0[0].starts_with("limits.max_values_per_s"), "{:?}", e.0);
+}
+
+/// Issue 33: a koma sender whose frames come 20 times faster than the rate it declared has
+/// them paced half a frame apart, but never more than `PACED_AHEAD_MAX` past the stream's
+/// clock: without that, each frame went out 4.5 ms further behind the last (2,000 frames:
+/// 9 s behind, all of them waiting in the outputs' schedules).
+#[test]
+fn a_sender_faster_than_its_rate_is_not_paced_ever_further_behind() {
+    let cfg = Config::from_toml("[[inputs]]\ntype = \"koma\"\n").unwrap();
+    let (mut t, rx) = task_with_limited_out(&cfg);
+    let t0 = Instant::now();
+    let at = |k: u64| t0 + Duration::from_micros(500 * k);
+    t.datagram(skeleton_msg("s", 0), addr(6300), at(0));
+    for k in 0..2000u64 {
+        let mut buf = Vec::new();
+        let x = (k as f64 * 0.05).sin();
+        crate::protocol::koma_osc::encode_frame(&mut buf, "s", k as i32, 0.0, &[x, 0.0, 0.0]);
+        t.datagram(Bytes::from(buf), addr(6300), at(k));
+    }
+    let mut ahead = Duration::ZERO;
+    let mut n = 0;
+    while let Ok(ev) = rx.try_recv() {
+        if let OutEvent::Limited {
+            arrived: Some(a),
+            due: Some(d),
+            ..
+        } = ev
+        {
+            n += 1;
+            ahead = ahead.max(d.saturating_duration_since(a));
+        }
+    }
+    assert!(n > 1000, "{n} poses");
+    let d = Duration::from_secs_f64(cfg.pipeline.delay_ms / 1e3);
+    assert!(
+        ahead <= d + crate::daemon::input::session::PACED_AHEAD_MAX + Duration::from_millis(20),
+        "a pose due {ahead:?} after it arrived"
+    );
 }

@@ -151,6 +151,11 @@ impl SendBatch {
         self.ends.len()
     }
 
+    /// The bytes queued.
+    pub fn bytes(&self) -> usize {
+        self.buf.len()
+    }
+
     pub fn is_empty(&self) -> bool {
         self.ends.is_empty()
     }

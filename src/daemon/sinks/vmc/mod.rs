@@ -87,7 +87,19 @@ struct Hold {
     /// When a pose of this stream last went out: the next goes at least half a period
     /// later, so a late wake-up never sends a burst.
     sent: Option<Instant>,
+    /// The sequence number of the stream's latest pose taken: an older one that the pacing
+    /// would hold past [`SUPERSEDED_AFTER`] is dropped, the newer one going instead.
+    latest: u64,
 }
+
+/// A pose the pacing would send this long after its due time, with a newer pose of its
+/// stream waiting, is dropped (counted in `output_dropped`): only a sender much faster than
+/// its declared rate gets here, and its older poses would otherwise pile up without end.
+const SUPERSEDED_AFTER: Duration = Duration::from_millis(250);
+
+/// Encoded datagrams are sent once a wake-up's batch holds this many bytes, not all at
+/// once at its end (a wake-up after a stall, or the end of the run, may have many due).
+const BATCH_BYTES: usize = 1 << 20;
 
 /// When `d` may go: its due time, or half a period after its stream's last pose if that is
 /// later (`None` for what is not a stream's pose).
@@ -97,6 +109,14 @@ fn paced_at(holds: &Holds, d: &ScheduledSend) -> Option<Instant> {
     };
     let h = holds.get(stream)?;
     h.sent.map(|s| d.at.max(s + h.period / 2))
+}
+
+/// Whether a newer pose of `d`'s stream has been taken since `d`.
+fn superseded(holds: &Holds, d: &ScheduledSend) -> bool {
+    let OutEvent::Limited { stream, .. } = &d.ev else {
+        return false;
+    };
+    holds.get(stream).is_some_and(|h| h.latest > d.seq)
 }
 
 /// A pose is being sent: it is the stream's held pose from now on, re-sent one and a half
@@ -127,6 +147,8 @@ fn mark_sent(holds: &mut Holds, ev: &OutEvent, at: Instant) {
 /// One send waiting for its time.
 pub(crate) struct ScheduledSend {
     at: Instant,
+    /// When it was due before any pacing moved it (`at` then).
+    due: Instant,
     seq: u64,
     ev: OutEvent,
 }
@@ -173,7 +195,7 @@ pub(crate) fn vmc_sender(
     let class = raise_priority();
     tracing::debug!(target = %target, priority = class, "VMC sender thread");
     let mut w = VmcWriter::new();
-    let mut q = Schedule::new(mode, passthrough, target);
+    let mut q = Schedule::new(mode, passthrough, target, rx.capacity());
     let mut open = true;
     let mut spin = SpinBudget::new();
     while open || !q.heap.is_empty() {
@@ -189,6 +211,11 @@ pub(crate) fn vmc_sender(
                 Err(TryRecvError::Empty) => break,
                 Err(TryRecvError::Disconnected) => open = false,
             }
+        }
+        if q.dropped > 0 {
+            counters
+                .output_dropped
+                .fetch_add(std::mem::take(&mut q.dropped), Relaxed);
         }
         if q.late > 0 {
             counters
@@ -207,22 +234,13 @@ pub(crate) fn vmc_sender(
         }
         let now = Instant::now();
         // Everything due now is encoded into one batch and leaves in one `sendmmsg`.
-        let holds = &mut q.holds;
-        while q.heap.peek().is_some_and(|d| d.at <= now || !open) {
-            let mut d = q.heap.pop().expect("peeked");
-            // Never two poses of one stream within half a period: after a late wake-up the
-            // poses due meanwhile go out half a period apart, catching up.
-            if let Some(at) = paced_at(holds, &d).filter(|&at| open && at > now) {
-                d.at = at;
-                q.heap.push(d);
-                continue;
-            }
-            if mode == SendMode::EveryFrame {
-                hold_after(holds, &d);
-            }
-            mark_sent(holds, &d.ev, Instant::now());
+        q.release(now, open, |d| {
             w.queue(d, bundle_bytes);
-        }
+            if w.batch.bytes() >= BATCH_BYTES {
+                w.flush(&sock, target, &counters);
+            }
+        });
+        let holds = &mut q.holds;
         // (Only every-frame mode holds poses to re-send.)
         if open && mode == SendMode::EveryFrame {
             for h in holds.values_mut().filter(|h| h.next <= now) {
@@ -232,6 +250,7 @@ pub(crate) fn vmc_sender(
                     w.queue(
                         ScheduledSend {
                             at: now,
+                            due: now,
                             seq: q.seq,
                             ev,
                         },
@@ -283,12 +302,20 @@ struct Schedule {
     /// Live poses taken since the last count that were already due (see
     /// `Counters::vmc_late_poses`).
     late: u64,
+    /// At most this many sends wait in `heap` (the output's queue length): what is taken
+    /// beyond it is dropped, counted in `dropped` (then `output_dropped`) and said once.
+    cap: usize,
+    dropped: u64,
+    said_full: bool,
 }
 
 impl Schedule {
     /// Nothing queued, no stream known yet.
-    fn new(mode: SendMode, passthrough: Passthrough, target: SocketAddr) -> Schedule {
+    fn new(mode: SendMode, passthrough: Passthrough, target: SocketAddr, cap: usize) -> Schedule {
         Schedule {
+            cap: cap.max(1),
+            dropped: 0,
+            said_full: false,
             heap: std::collections::BinaryHeap::new(),
             seq: 0,
             holds: Holds::new(),
@@ -298,6 +325,32 @@ impl Schedule {
             passthrough,
             target,
             late: 0,
+        }
+    }
+
+    /// Hands `send` every send due at `now` (everything, once the queue has closed), in due
+    /// order. Never two poses of one stream within half a period: after a late wake-up the
+    /// poses due meanwhile go out half a period apart, catching up — and one that would so
+    /// go more than [`SUPERSEDED_AFTER`] late while a newer pose of its stream waits is
+    /// dropped (counted) instead.
+    fn release(&mut self, now: Instant, open: bool, mut send: impl FnMut(ScheduledSend)) {
+        let holds = &mut self.holds;
+        while self.heap.peek().is_some_and(|d| d.at <= now || !open) {
+            let mut d = self.heap.pop().expect("peeked");
+            if let Some(at) = paced_at(holds, &d).filter(|&at| open && at > now) {
+                if at > d.due + SUPERSEDED_AFTER && superseded(holds, &d) {
+                    self.dropped += 1;
+                    continue;
+                }
+                d.at = at;
+                self.heap.push(d);
+                continue;
+            }
+            if self.mode == SendMode::EveryFrame {
+                hold_after(holds, &d);
+            }
+            mark_sent(holds, &d.ev, Instant::now());
+            send(d);
         }
     }
 
@@ -335,6 +388,7 @@ impl Schedule {
                         last: None,
                         next: Instant::now(),
                         sent: None,
+                        latest: 0,
                     },
                 );
                 self.playing.push(stream.clone());
@@ -359,9 +413,25 @@ impl Schedule {
             },
             _ => return,
         };
+        if self.heap.len() >= self.cap {
+            // Sends due later than the queue's worth ahead: a sender far faster than its
+            // declared rate (the input's pacing keeps others within 250 ms of their clock).
+            self.dropped += 1;
+            if !self.said_full {
+                self.said_full = true;
+                tracing::warn!(target = %self.target, waiting = self.heap.len(), "a VMC output's schedule is full (a sender much faster than its declared rate?): poses dropped, counted in output_dropped");
+            }
+            return;
+        }
         self.seq += 1;
+        if let OutEvent::Limited { stream, .. } = &ev {
+            if let Some(h) = self.holds.get_mut(stream) {
+                h.latest = self.seq;
+            }
+        }
         self.heap.push(ScheduledSend {
             at,
+            due: at,
             seq: self.seq,
             ev,
         });
@@ -564,7 +634,7 @@ mod tests {
             due_grid: Some(due_grid),
         };
         for mode in [SendMode::Change, SendMode::EveryFrame] {
-            let mut q = Schedule::new(mode, Passthrough::Off, "127.0.0.1:9".parse().unwrap());
+            let mut q = Schedule::new(mode, Passthrough::Off, "127.0.0.1:9".parse().unwrap(), 64);
             q.take(OutEvent::StreamStart {
                 stream: Arc::from("s"),
                 frame_time: 0.01,
@@ -612,5 +682,64 @@ mod tests {
             "nice -10" => assert_eq!((policy, nice), (libc::SCHED_OTHER, -10)),
             _ => assert_eq!(policy, libc::SCHED_OTHER),
         }
+    }
+
+    /// Issue 33: a stream whose poses come far faster than its declared rate (a flood, or a
+    /// sender 20 times faster than it says) cannot pile them up in the schedule: the pacing
+    /// keeps half a period between its sends, and a pose that would go more than
+    /// `SUPERSEDED_AFTER` late while a newer one waits is dropped (counted), the newest kept;
+    /// and the schedule never holds more than its cap (the rest dropped and counted).
+    #[test]
+    fn a_flood_of_poses_is_superseded_not_queued() {
+        let now = Instant::now();
+        let past = now - Duration::from_secs(2);
+        let pose = |due: Instant| OutEvent::Limited {
+            stream: Arc::from("s"),
+            frame: 0,
+            values: Arc::from(&[][..]),
+            changed: true,
+            skeleton: Arc::new(crate::core::skeleton::Skeleton::default()),
+            vmc_layout: false,
+            arrived: None,
+            due: Some(due),
+            due_grid: Some(due),
+        };
+        let start = OutEvent::StreamStart {
+            stream: Arc::from("s"),
+            frame_time: 0.01,
+            skeleton: Arc::new(crate::core::skeleton::Skeleton::default()),
+            parts: Arc::from(&[][..]),
+        };
+        let mut q = Schedule::new(
+            SendMode::EveryFrame,
+            Passthrough::Off,
+            "127.0.0.1:9".parse().unwrap(),
+            1000,
+        );
+        q.take(start.clone());
+        // 100 poses due half a millisecond apart, two seconds ago (a 10 ms stream).
+        for i in 0..100u32 {
+            q.take(pose(past + Duration::from_micros(500) * i));
+        }
+        let mut sent = Vec::new();
+        q.release(Instant::now(), true, |d| sent.push(d.seq));
+        assert_eq!(sent.len(), 1, "one pose now, the next half a period later");
+        assert_eq!(q.dropped, 98, "the ones between, superseded");
+        assert_eq!(q.heap.len(), 1, "the newest waits for its turn");
+        let newest = q.heap.peek().unwrap().seq;
+        assert_eq!(newest, q.seq);
+
+        // The cap: what is taken beyond it is dropped and counted.
+        let mut q = Schedule::new(
+            SendMode::EveryFrame,
+            Passthrough::Off,
+            "127.0.0.1:9".parse().unwrap(),
+            10,
+        );
+        q.take(start);
+        for _ in 0..15 {
+            q.take(pose(now + Duration::from_secs(1)));
+        }
+        assert_eq!((q.heap.len(), q.dropped), (10, 5));
     }
 }
