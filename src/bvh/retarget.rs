@@ -178,7 +178,12 @@ pub struct Retarget {
     /// Mapped joints in skeleton order: (joint, Unity name, nearest mapped ancestor index
     /// into this list, rest correction C).
     bones: Vec<(usize, String, Option<usize>, DQuat)>,
+    /// Joints the map does not name (unknown to it).
     pub unmapped: Vec<String>,
+    /// Every joint not sent, in skeleton order: those the map does not name, those it maps
+    /// to "" (known, not sent: fingers, zero-length links) and a second joint for a bone
+    /// already taken.
+    pub not_sent: Vec<String>,
     pub family: String,
     scale: f64,
     hips: usize,
@@ -204,16 +209,19 @@ impl Retarget {
         };
         let mut bones: Vec<(usize, String, Option<usize>, DQuat)> = Vec::new();
         let mut unmapped = Vec::new();
+        let mut not_sent = Vec::new();
         let mut slot = vec![None; sk.joints.len()];
         for (i, j) in sk.joints.iter().enumerate() {
             let Some(unity) = name_of(i) else {
                 if !map.bones.contains_key(&j.name) {
                     unmapped.push(j.name.clone());
                 }
+                not_sent.push(j.name.clone());
                 continue;
             };
             if bones.iter().any(|b| b.1 == unity) {
                 // Two joints for one bone: keep the first (nearer the root).
+                not_sent.push(j.name.clone());
                 continue;
             }
             let mut a = j.parent;
@@ -319,6 +327,7 @@ impl Retarget {
             hips: bones[hips_slot].0,
             bones,
             unmapped,
+            not_sent,
             family: map.family.clone(),
             scale,
         })

@@ -8,7 +8,7 @@ use std::path::Path;
 use anyhow::{bail, Context, Result};
 
 use super::{load, ReplayArgs};
-use crate::bvh::retarget::BoneMap;
+use crate::bvh::retarget::{BoneMap, Retarget};
 use crate::core::settings;
 use crate::peers::replay::Format;
 use crate::runtime::{cancel_on_signals, init_tracing, runtime, ProgressOut};
@@ -111,6 +111,25 @@ pub(super) fn resolve_target(to: &str) -> Result<SocketAddr> {
     })
 }
 
+/// The line `koma replay --format vmc` says before sending when joints of the take have no
+/// VMC bone of their own (`None`: every joint is sent): how many, and the first few by name.
+fn vmc_not_sent_line(rt: &Retarget, joints: usize) -> Option<String> {
+    const NAMED: usize = 5;
+    let n = rt.not_sent.len();
+    if n == 0 {
+        return None;
+    }
+    let mut names = rt.not_sent[..n.min(NAMED)].join(", ");
+    if n > NAMED {
+        names.push_str(", …");
+    }
+    Some(format!(
+        "koma replay: {n} of {joints} joints {} not sent (no VMC HumanBodyBones bone of their own in bone map '{}'): {names} (use --format koma to send every joint)",
+        if n == 1 { "is" } else { "are" },
+        rt.family
+    ))
+}
+
 /// `koma replay`: the format and bone map from the options, then the paced send.
 pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
     let format = match a.format.as_str() {
@@ -143,6 +162,18 @@ pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
     }))?;
     let file = &a.file;
     let m = load(file)?;
+    // VMC: the bone map detected once for every performer, and the joints it leaves out
+    // said once, before anything is sent.
+    let bonemap = match (format, bonemap) {
+        (Format::Vmc { .. }, None) => Some(BoneMap::detect(&m.skeleton)?),
+        (_, b) => b,
+    };
+    if let (Format::Vmc { .. }, Some(map)) = (format, &bonemap) {
+        let rt = Retarget::new(&m.skeleton, map)?;
+        if let Some(line) = vmc_not_sent_line(&rt, m.skeleton.joints.len()) {
+            eprintln!("{line}");
+        }
+    }
     let stream = a.stream.clone().unwrap_or_else(|| {
         file.file_stem()
             .map(|s| s.to_string_lossy().to_string())

@@ -115,15 +115,9 @@ pub async fn replay_with(
                 Some(b) => b.clone(),
                 None => BoneMap::detect(&m.skeleton)?,
             };
+            // The joints it leaves out are the caller's to say, once (`Retarget::not_sent`,
+            // as `koma replay` does before sending), not each performer's.
             let rt = Retarget::new(&m.skeleton, &map)?;
-            if !rt.unmapped.is_empty() {
-                tracing::warn!(family = %rt.family, joints = ?rt.unmapped, "joints with no Unity bone are not sent");
-                eprintln!(
-                    "koma replay: bone map '{}'; not sent (no Unity bone): {}",
-                    rt.family,
-                    rt.unmapped.join(", ")
-                );
-            }
             let names: Vec<String> = std::iter::once("root".to_string())
                 .chain(rt.names().map(str::to_string))
                 .collect();

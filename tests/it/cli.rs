@@ -239,3 +239,33 @@ fn help_has_no_rustdoc_markup_and_lists_bake_first() {
         );
     }
 }
+
+/// `koma replay --format vmc` says, in one line before it sends, how many joints have no VMC
+/// bone of their own and names the first few (it left out the bundled take's finger and
+/// zero-length link joints without a word, as they are in its bone map as "not sent"); as
+/// several performers, still one line. `--format koma` sends every joint: nothing to say.
+#[test]
+fn replay_vmc_names_the_joints_it_does_not_send() {
+    let rx = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let to = rx.local_addr().unwrap().to_string();
+    let replay = |format: &str, performers: &str| {
+        let out = koma()
+            .arg("replay")
+            .arg(bundled())
+            .args(["--format", format, "--to", &to, "--speed", "0"])
+            .args(["--frames", "3", "--performers", performers])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr).to_string();
+        assert!(out.status.success(), "{err}");
+        err
+    };
+    let want = "koma replay: 9 of 31 joints are not sent (no VMC HumanBodyBones bone of their own in bone map 'cmu-3dsmax'): LHipJoint, RHipJoint, lowerneck, lhand, LFingers, … (use --format koma to send every joint)\n";
+    for performers in ["1", "3"] {
+        let err = replay("vmc", performers);
+        assert!(err.starts_with(want), "{performers} performers: {err}");
+        assert_eq!(err.matches("not sent").count(), 1, "{err}");
+    }
+    let err = replay("koma", "1");
+    assert!(!err.contains("not sent"), "{err}");
+}
