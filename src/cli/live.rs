@@ -191,6 +191,7 @@ pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
     };
     let rt = runtime()?;
     let mut refused = 0usize;
+    let mut told_refused = false;
     let performers = a.performers as usize;
     let total = (!opts.looped).then(|| (opts.frames_per_pass(&m) * performers) as u64);
     let mut shown = ProgressOut::new(total);
@@ -209,6 +210,15 @@ pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
             |p| {
                 refused = p.refused;
                 elapsed = p.elapsed;
+                // Said when it happens, not only in the summary at the end of the take (a
+                // receiver that starts later still gets the rest).
+                if p.refused > 0 && !told_refused && p.sent < p.total {
+                    told_refused = true;
+                    shown.println(&format!(
+                        "koma replay: nothing is listening at {} (connection refused); still sending",
+                        opts.target
+                    ));
+                }
                 shown.update(p.sent as u64, || {
                     let total = if p.total == usize::MAX {
                         "∞".to_string()

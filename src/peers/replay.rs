@@ -4,7 +4,8 @@
 //! Owns: pacing (the file's own frame time × speed, measured against a monotonic clock so
 //! sleeps never accumulate drift; speed 0 = as fast as possible), koma's own OSC messages
 //! (skeleton message first and about once a second, then one frame message per frame, then
-//! `/koma/end`), looping and ranges.
+//! `/koma/end`), looping and ranges, and counting the datagrams a target refuses (a
+//! connected socket hears the ICMP "port unreachable" of a port where nothing listens).
 
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
@@ -56,7 +57,8 @@ pub struct Progress {
     pub sent: usize,
     pub total: usize,
     pub elapsed: Duration,
-    /// Datagrams the receiver refused (ICMP port unreachable: nothing listens there).
+    /// Datagrams the receiver refused (ICMP port unreachable: nothing listens there). The
+    /// first refusal is reported at once.
     pub refused: usize,
 }
 
@@ -102,6 +104,8 @@ pub async fn replay_with(
     // and the user hears that nothing listens there.
     sock.connect(o.target).await?;
     let mut refused = 0usize;
+    // Refusals `progress` has heard of: the first is reported at once, not at the next tick.
+    let mut refused_reported = 0usize;
     let hierarchy = koma_osc::hierarchy_text(&m.skeleton);
     let mut buf = Vec::new();
     let mut vmc = match o.format {
@@ -181,8 +185,11 @@ pub async fn replay_with(
             }
             seq = seq.wrapping_add(1);
             sent += 1;
-            if last_progress.elapsed() >= Duration::from_millis(100) {
+            if last_progress.elapsed() >= Duration::from_millis(100)
+                || (refused > 0 && refused_reported == 0)
+            {
                 last_progress = Instant::now();
+                refused_reported = refused;
                 progress(Progress {
                     sent,
                     total,
@@ -198,6 +205,12 @@ pub async fn replay_with(
     if o.end && vmc.is_none() {
         koma_osc::encode_end(&mut buf, &o.stream);
         send(&sock, &buf, &mut refused).await?;
+    }
+    // The last datagram's refusal has no later send to come back on: it waits on the socket.
+    if let Ok(Some(e)) = sock.take_error() {
+        if e.kind() == std::io::ErrorKind::ConnectionRefused {
+            refused += 1;
+        }
     }
     progress(Progress {
         sent,

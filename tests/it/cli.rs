@@ -269,3 +269,41 @@ fn replay_vmc_names_the_joints_it_does_not_send() {
     let err = replay("koma", "1");
     assert!(!err.contains("not sent"), "{err}");
 }
+
+/// `koma replay` to a port where nothing listens says so once, as soon as a datagram is
+/// refused, and carries on with the take (a receiver started later gets the rest), then sums
+/// up; exit 0. Not timing luck: on loopback the ICMP "port unreachable" is back on the
+/// connected socket within the send that caused it, and paced at the take's rate the next
+/// send (where it is heard) comes a frame (8 ms) later, with most of the take still to go.
+#[test]
+fn replay_to_nothing_says_so_while_it_sends() {
+    // A port bound, then closed: nothing listens there.
+    let port = std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let to = format!("127.0.0.1:{port}");
+    for (performers, frames) in [("1", 60), ("2", 120)] {
+        let out = koma()
+            .arg("replay")
+            .arg(bundled())
+            .args(["--to", &to, "--speed", "1", "--frames", "60"])
+            .args(["--performers", performers])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr).to_string();
+        assert!(out.status.success(), "{err}");
+        let said = format!(
+            "koma replay: nothing is listening at {to} (connection refused); still sending"
+        );
+        assert_eq!(err.matches(&said).count(), 1, "{performers}: {err}");
+        let summary = err.find("(ICMP port unreachable)").expect(&err);
+        assert!(err.find(&said).unwrap() < summary, "{err}");
+        let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+        assert!(
+            stdout.contains(&format!("sent {frames} frames to {to}")),
+            "{stdout}"
+        );
+    }
+}
