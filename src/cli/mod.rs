@@ -109,6 +109,10 @@ pub enum Command {
         /// Replay speed (1 = real time).
         #[arg(long, default_value_t = 1.0)]
         speed: f64,
+        /// Play the take in a loop, the previs page up, until Ctrl-C; then leave the results
+        /// (the recordings hold every loop).
+        #[arg(long)]
+        keep: bool,
     },
     /// Runs the live daemon: OSC/UDP in (VMC, koma), limited animation out.
     #[command(display_order = 4)]
@@ -368,11 +372,14 @@ pub fn run(cli: Cli) -> Result<()> {
             }
         }
         Command::Run { config } => live::cmd_run(config.as_deref()),
-        Command::Demo { dir, speed } => crate::peers::demo::run(&crate::peers::demo::DemoOptions {
-            dir,
-            speed,
-            quiet: false,
-        }),
+        Command::Demo { dir, speed, keep } => {
+            crate::peers::demo::run(&crate::peers::demo::DemoOptions {
+                dir,
+                speed,
+                keep,
+                quiet: false,
+            })
+        }
         Command::CheckConfig { file } => live::cmd_check_config(&file),
         Command::Monitor { bind, seconds } => live::cmd_monitor(bind, seconds),
         Command::Status { control, json } => live::cmd_status(&control, json),

@@ -29,6 +29,8 @@ pub struct DemoOptions {
     pub dir: PathBuf,
     /// Replay speed (1 = real time).
     pub speed: f64,
+    /// Loop the take (the page up) until Ctrl-C or SIGTERM.
+    pub keep: bool,
     pub quiet: bool,
 }
 
@@ -73,7 +75,12 @@ pub fn run(o: &DemoOptions) -> Result<()> {
     let pcfg = cfg.pipeline.pipeline_config();
     if !o.quiet {
         eprintln!(
-            "koma demo: the previs page is at {page} (open it in a browser while the take plays)"
+            "koma demo: the previs page is at {page} (open it in a browser while the take plays{})",
+            if o.keep {
+                "; it loops until Ctrl-C"
+            } else {
+                "; --keep loops it until Ctrl-C"
+            }
         );
         eprintln!(
             "koma demo: daemon up (koma input {target}{}); replaying {BUNDLED_NAME} ({} frames, {:.1} s at {:.0} fps)",
@@ -86,8 +93,11 @@ pub fn run(o: &DemoOptions) -> Result<()> {
     let rt = crate::runtime::runtime()?;
     let counters = Arc::new(Counters::default());
     rt.block_on(async {
+        // Ctrl-C or SIGTERM stops the replay, which ends its stream (the recordings close
+        // whole); then the daemon stops.
         let token = CancellationToken::new();
-        crate::runtime::cancel_on_signals(token.clone());
+        let stop = CancellationToken::new();
+        crate::runtime::cancel_on_signals(stop.clone());
         let daemon = tokio::spawn(daemon::run_with(
             cfg,
             sockets,
@@ -102,13 +112,15 @@ pub fn run(o: &DemoOptions) -> Result<()> {
             target,
             stream: "demo".into(),
             speed: o.speed,
-            looped: false,
+            looped: o.keep,
             start: 0,
             frames: None,
             end: true,
         };
-        let mut shown = (!quiet).then(|| crate::runtime::ProgressOut::new(Some(m.frames() as u64)));
-        let sent = replay(&m, &opts, token.clone(), |p| {
+        let keep = o.keep;
+        let mut shown = (!quiet)
+            .then(|| crate::runtime::ProgressOut::new((!keep).then_some(m.frames() as u64)));
+        let sent = replay(&m, &opts, stop.clone(), |p| {
             if let Some(shown) = shown.as_mut() {
                 shown.update(p.sent as u64, || {
                     // Drawings per second of the take (not of the wall clock, at --speed ≠ 1).
@@ -116,7 +128,11 @@ pub fn run(o: &DemoOptions) -> Result<()> {
                     format!(
                         "  {:>4}/{} frames   {:>4} keys   {:>4} drawings ({:.1}/s)",
                         p.sent,
-                        p.total,
+                        if keep {
+                            "∞ (looping; Ctrl-C stops)".to_string()
+                        } else {
+                            p.total.to_string()
+                        },
                         c.keys_out.load(Relaxed),
                         c.drawings_out.load(Relaxed),
                         c.drawings_out.load(Relaxed) as f64 / secs

@@ -155,6 +155,70 @@ fn plot_writes_an_svg() {
     assert!(s.contains("time (s)"));
 }
 
+/// Issue 34: `koma demo --keep` loops the take with the previs page up until Ctrl-C (it was
+/// gone before a browser could open it), then leaves the results, the recordings holding
+/// every loop.
+#[test]
+fn demo_keep_serves_the_page_until_ctrl_c() {
+    use std::io::{BufRead, Read, Write};
+    let dir = tempfile::tempdir().unwrap();
+    let mut child = std::process::Command::new(assert_cmd::cargo::cargo_bin("koma"))
+        .current_dir(dir.path())
+        .args(["demo", "--keep", "--speed", "8"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let err = std::io::BufReader::new(child.stderr.take().unwrap());
+    let (tx, rx) = std::sync::mpsc::channel();
+    let reader = std::thread::spawn(move || {
+        let mut all = String::new();
+        for line in err.lines().map_while(Result::ok) {
+            if let Some(rest) = line.split("the previs page is at http://").nth(1) {
+                let addr: String = rest.chars().take_while(|c| !c.is_whitespace()).collect();
+                let _ = tx.send(addr.trim_end_matches('/').to_string());
+            }
+            all.push_str(&line);
+            all.push('\n');
+        }
+        all
+    });
+    let addr = rx
+        .recv_timeout(std::time::Duration::from_secs(30))
+        .expect("the page's address");
+    // The take lasts 8.3 s, about 1 s at --speed 8: three seconds on, it plays still.
+    std::thread::sleep(std::time::Duration::from_secs(3));
+    let mut c = std::net::TcpStream::connect(&addr).expect("the page still up");
+    write!(
+        c,
+        "GET / HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut page = String::new();
+    c.read_to_string(&mut page).unwrap();
+    assert!(
+        page.starts_with("HTTP/1.1 200"),
+        "{}",
+        &page[..page.len().min(200)]
+    );
+    // SAFETY: kill(2) on our own child's pid.
+    assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGINT) }, 0);
+    let status = child.wait().unwrap();
+    let err = reader.join().unwrap();
+    assert!(status.success(), "{status:?}\n{err}");
+    assert!(err.contains("it loops until Ctrl-C"), "{err}");
+    let out = dir.path().join("koma-demo");
+    for f in [
+        "cmu_131_01.limited.bvh",
+        "cmu_131_01.live-raw.bvh",
+        "report.json",
+    ] {
+        assert!(out.join(f).exists(), "{f} missing\n{err}");
+    }
+    let rec = koma::bvh::read_file(&out.join("cmu_131_01.live-raw.bvh")).unwrap();
+    assert!(rec.frames() > 994, "{} frames: not looped", rec.frames());
+}
+
 #[test]
 fn demo_runs_from_any_folder_and_leaves_its_results() {
     let dir = tempfile::tempdir().unwrap();
