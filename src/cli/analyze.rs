@@ -34,11 +34,7 @@ pub(super) fn joint_indices(m: &Motion, names: &[String]) -> Result<Option<Vec<u
 }
 
 /// A value as the command line spells it (`koma`, `rotation`, `centered`), not its Rust name.
-pub(super) fn word<T: clap::ValueEnum>(v: &T) -> String {
-    v.to_possible_value()
-        .map(|p| p.get_name().to_string())
-        .unwrap_or_default()
-}
+pub(super) use crate::core::settings::word;
 
 pub(super) fn params_json(p: &KeyParams, a: &Analysis) -> serde_json::Value {
     let r = &a.resolved;

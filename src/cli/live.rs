@@ -132,12 +132,11 @@ fn vmc_not_sent_line(rt: &Retarget, joints: usize) -> Option<String> {
 
 /// `koma replay`: the format and bone map from the options, then the paced send.
 pub(super) fn cmd_replay(a: &ReplayArgs) -> Result<()> {
-    let format = match a.format.as_str() {
-        "koma" => Format::KomaOsc,
-        "vmc" => Format::Vmc {
+    let format = match a.format {
+        super::ReplayFormat::Koma => Format::KomaOsc,
+        super::ReplayFormat::Vmc => Format::Vmc {
             bundle_bytes: a.bundle_bytes,
         },
-        f => bail!("--format: expected 'koma' or 'vmc', found '{f}'"),
     };
     let bonemap = match &a.bonemap {
         // A file of that name first; otherwise a shipped map by name (`--bonemap mixamo`).

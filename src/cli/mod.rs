@@ -233,6 +233,16 @@ pub enum Command {
     },
 }
 
+/// `koma replay --format`.
+#[derive(clap::ValueEnum, serde::Serialize, Debug, Clone, Copy, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum ReplayFormat {
+    /// koma's own messages: lossless, any skeleton.
+    Koma,
+    /// VMC: Unity's HumanBodyBones and coordinates.
+    Vmc,
+}
+
 /// `koma replay`'s options.
 #[derive(Args, Debug, Clone)]
 pub struct ReplayArgs {
@@ -241,9 +251,9 @@ pub struct ReplayArgs {
     /// the format — koma 127.0.0.1:39543, vmc 127.0.0.1:39541.
     #[arg(long)]
     pub to: Option<String>,
-    /// `koma` (lossless, any skeleton) or `vmc` (Unity bones and coordinates).
-    #[arg(long, default_value = "koma")]
-    pub format: String,
+    /// What to send.
+    #[arg(long, value_enum, default_value_t = ReplayFormat::Koma)]
+    pub format: ReplayFormat,
     /// VMC: a bone map, a shipped one by name (cmu, cmu-3dsmax, biovision, humanik, bandai,
     /// mixamo) or a file like config/bonemaps/*.toml (default: detected from the joint names).
     #[arg(long)]

@@ -8,6 +8,14 @@
 
 use std::ops::RangeInclusive;
 
+/// A choice's name as the command line, the configuration and live control spell it: its
+/// `clap::ValueEnum` name (`causal`, `every-frame`).
+pub fn word<T: clap::ValueEnum>(v: &T) -> String {
+    v.to_possible_value()
+        .map(|p| p.get_name().to_string())
+        .unwrap_or_default()
+}
+
 use thiserror::Error;
 
 use crate::core::signal::{FilterKind, Span};

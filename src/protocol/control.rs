@@ -144,14 +144,17 @@ pub fn parse_control(m: &Message) -> Result<Option<ControlCmd>, ControlError> {
         }
         "/koma/set/rule" => {
             let (stream, rest) = stream_and(&args);
+            // By the enum's own names (the config's and the command line's).
             let rule = match rest.first() {
-                Some(Arg::Str("koma")) => crate::core::detect::Rule::Koma,
-                Some(Arg::Str("paper")) => crate::core::detect::Rule::Paper,
-                _ => {
-                    return Err(ControlError::Expected(
-                        "rule: expected \"koma\" or \"paper\"",
-                    ))
+                Some(Arg::Str(s)) => {
+                    <crate::core::detect::Rule as clap::ValueEnum>::from_str(s, false).ok()
                 }
+                _ => None,
+            };
+            let Some(rule) = rule else {
+                return Err(ControlError::Expected(
+                    "rule: expected \"koma\" or \"paper\"",
+                ));
             };
             Ok(Some(ControlCmd::Rule { stream, rule }))
         }
@@ -187,14 +190,9 @@ impl std::fmt::Display for ControlCmd {
                 Span::Frames(n) => write!(f, " {n}"),
                 Span::Millis(_) => write!(f, " \"{span}\""),
             },
-            ControlCmd::Rule { rule, .. } => write!(
-                f,
-                " \"{}\"",
-                match rule {
-                    crate::core::detect::Rule::Koma => "koma",
-                    crate::core::detect::Rule::Paper => "paper",
-                }
-            ),
+            ControlCmd::Rule { rule, .. } => {
+                write!(f, " \"{}\"", crate::core::settings::word(rule))
+            }
         }
     }
 }

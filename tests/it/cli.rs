@@ -215,7 +215,7 @@ fn demo_keep_serves_the_page_until_ctrl_c() {
     ] {
         assert!(out.join(f).exists(), "{f} missing\n{err}");
     }
-    let rec = koma::bvh::read_file(&out.join("cmu_131_01.live-raw.bvh")).unwrap();
+    let rec = koma::bvh::read_file(out.join("cmu_131_01.live-raw.bvh")).unwrap();
     assert!(rec.frames() > 994, "{} frames: not looped", rec.frames());
 }
 

@@ -280,11 +280,7 @@ impl Ctx {
 
 /// A value as the configuration spells it: the name its enum gives it ([`ValueEnum`]:
 /// `every-frame`, `koma`, `causal`) — the same in the TOML, in its errors and in the log.
-pub fn word<T: ValueEnum>(v: &T) -> String {
-    v.to_possible_value()
-        .map(|p| p.get_name().to_string())
-        .unwrap_or_default()
-}
+pub use crate::core::settings::word;
 
 /// Every name of `T`: `a, b, c`.
 fn words<T: ValueEnum>() -> String {
