@@ -75,7 +75,7 @@ counters! {
     streams_timed_out,
     streams_refused,
     /// Streams that gave their slot to a newcomer after delivering no whole frame for
-    /// `session::EVICT_AFTER` (squatters, or stalled senders
+    /// `input::admission::EVICT_AFTER` (squatters, or stalled senders
     /// when the table is full).
     streams_evicted,
     joints_refused,

@@ -22,9 +22,9 @@
 //! Rooms:
 //! - [`config`]: the TOML configuration (`config::reader`: the strict TOML reading);
 //! - [`net`]: batched socket I/O (`recvmmsg`, `sendmmsg`);
-//! - [`input`]: one task per input socket (`input::workers`: the socket group and shared
-//!   admission; `input::session`: one stream's lifecycle; `input::koma`: koma's own
-//!   addresses);
+//! - [`input`]: one task per input socket (`input::workers`: the socket group;
+//!   `input::admission`: which sender may hold a stream slot, and the count the workers
+//!   share; `input::session`: one stream's lifecycle; `input::koma`: koma's own addresses);
 //! - [`bus`]: events from inputs to outputs; [`sinks`]: the outputs (`sinks::vmc`: the VMC
 //!   sender, its queue and doorbell);
 //! - [`previs`]: the previs page (its server and its output);
@@ -365,7 +365,7 @@ pub async fn run_with(
         // already queued to another worker (a socket passed in alone runs on one).
         let group: Vec<std::net::UdpSocket> = std::iter::once(sock).chain(bound_with).collect();
         tracing::debug!(input = %input.bind, workers = group.len(), "receive workers");
-        let admission = Arc::new(workers::Admission::default());
+        let admission = Arc::new(crate::daemon::input::admission::Admission::default());
         let routed = Arc::new(routed);
         for (worker, sock) in group.into_iter().enumerate() {
             match workers::set_receive_buffer(&sock, input.receive_buffer) {

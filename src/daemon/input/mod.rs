@@ -1,15 +1,17 @@
 //! One task per input socket (an input's workers each have one): datagrams in, a
-//! `recvmmsg` batch at a time (admission by sender and size, decoding of VMC or koma's own
+//! `recvmmsg` batch at a time (checks by sender and size, decoding of VMC or koma's own
 //! messages, per-datagram limits), the streams it owns outright (no locks on the hot path;
 //! only a new or ending stream touches the input's shared admission count), idle expiry,
-//! and live control applied to its streams. koma's own messages are handled in
-//! `input_koma.rs`.
+//! and live control applied to its streams. Beside it: `admission` (which sender may hold
+//! a stream slot), `session` (one stream's lifecycle), `koma` (koma's own messages) and
+//! [`workers`] (the socket group).
 
+pub(super) mod admission;
 pub mod session;
 pub mod workers;
 
-use std::collections::{HashMap, HashSet};
-use std::net::{IpAddr, SocketAddr};
+use std::collections::HashMap;
+use std::net::SocketAddr;
 use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -23,8 +25,8 @@ use crate::core::pipeline::PipelineConfig;
 use crate::core::skeleton::POSITION_QUAT;
 use crate::daemon::bus::{Bus, OutEvent};
 use crate::daemon::config::{Input, InputKind};
+use crate::daemon::input::admission::{Admission, Admit, Gate};
 use crate::daemon::input::session::*;
-use crate::daemon::input::workers::Admission;
 use crate::daemon::net::BatchReceiver;
 use crate::protocol::control::ControlCmd;
 use crate::protocol::vmc::{Assembled, Assembler, Handled};
@@ -38,13 +40,10 @@ pub(crate) struct InputTask {
     /// (its address as text), so finding a datagram's stream reads one cold line for the
     /// key's text, not two.
     pub(crate) streams: HashMap<Arc<str>, Stream>,
-    /// Streams held by every worker of this input, for admission.
-    pub(crate) admission: Arc<Admission>,
+    /// This worker's side of the input's stream admission (the count its workers share).
+    pub(crate) admission: Gate,
     /// This task's index among the input's workers.
     pub(crate) worker: usize,
-    /// Senders whose refusal or eviction has been logged (each once; bounded, see
-    /// [`MAX_LOGGED_SENDERS`]).
-    pub(crate) logged_senders: HashSet<(IpAddr, bool)>,
     /// Which limits have been logged (each is logged once, counted always): 4 is the wrong
     /// protocol's warning, 5 this daemon's own output come back.
     pub(crate) limit_logged: [bool; 6],
@@ -108,6 +107,7 @@ impl InputTask {
         admission: Arc<Admission>,
         worker: usize,
     ) -> InputTask {
+        let admission = Gate::new(admission, worker, input.bind, &limits);
         InputTask {
             bones: Arc::new(input.bones.clone()),
             input,
@@ -117,7 +117,6 @@ impl InputTask {
             streams: HashMap::new(),
             admission,
             worker,
-            logged_senders: Default::default(),
             limit_logged: [false; 6],
             own_outputs: Arc::new([]),
             ended_budgets: HashMap::new(),
@@ -304,85 +303,19 @@ impl InputTask {
         }
     }
 
-    /// Whether a datagram for stream `key` from `from` may have a slot: its own if it has
-    /// one; otherwise one within the per-address limit, and a free one or that of a stream
-    /// delivering no frames ([`admission_victim`], evicted); refused and counted if not.
+    /// Whether a datagram for stream `key` from `from` may have a slot ([`Gate::admit`]);
+    /// a stream of this worker's evicted for it is ended here.
     fn admit(&mut self, key: &str, from: SocketAddr, now: Instant) -> bool {
-        if self.streams.contains_key(key) {
-            return true;
-        }
-        let per_address = self.limits.max_streams_per_address;
-        // Counted over every worker of the input (they share `admission`).
-        if per_address < self.limits.max_streams
-            && self.admission.held_from(from.ip()) >= per_address
+        match self
+            .admission
+            .admit(&self.streams, key, from, now, &self.bus.counters)
         {
-            self.bus.counters.streams_refused.fetch_add(1, Relaxed);
-            self.log_sender(
-                from.ip(),
-                false,
-                key,
-                "limits.max_streams_per_address reached",
-            );
-            return false;
-        }
-        if self.admission.total() < self.limits.max_streams {
-            return true;
-        }
-        // The table is full: a stream of this worker's that delivers no frames gives its slot
-        // up, else one of another worker's (ended there at its next tick).
-        let Some(victim) = admission_victim(&self.streams, now).cloned() else {
-            if let Some(remote) = self.admission.take_remote(self.worker) {
-                self.bus.counters.streams_evicted.fetch_add(1, Relaxed);
-                self.log_sender(
-                    from.ip(),
-                    true,
-                    &remote,
-                    "evicted (on another worker): no whole frame for 0.5 s and a new sender needs the slot",
-                );
-                return true;
+            Admit::Yes => true,
+            Admit::No => false,
+            Admit::Evict(victim) => {
+                self.end_stream(&victim, "evicted");
+                true
             }
-            self.bus.counters.streams_refused.fetch_add(1, Relaxed);
-            self.log_sender(
-                from.ip(),
-                false,
-                key,
-                "limits.max_streams reached and every stream is delivering frames",
-            );
-            return false;
-        };
-        self.bus.counters.streams_evicted.fetch_add(1, Relaxed);
-        if let Some(v) = self.streams.get(&victim) {
-            let ip = v.origin.ip();
-            self.log_sender(
-                ip,
-                true,
-                &victim,
-                "evicted: no whole frame for 0.5 s and a new sender needs the slot",
-            );
-        }
-        self.end_stream(&victim, "evicted");
-        true
-    }
-
-    /// Logs a refusal (`evicted` false) or an eviction once per sender address; past
-    /// [`MAX_LOGGED_SENDERS`] addresses, once more and then no longer (still counted).
-    fn log_sender(&mut self, ip: IpAddr, evicted: bool, stream: &str, what: &str) {
-        if self.logged_senders.len() > MAX_LOGGED_SENDERS {
-            return;
-        }
-        if self.logged_senders.len() == MAX_LOGGED_SENDERS {
-            self.logged_senders
-                .insert((IpAddr::from([0, 0, 0, 0]), false));
-            tracing::warn!(input = %self.input.bind, "more senders refused or evicted than are logged; see streams_refused and streams_evicted");
-            return;
-        }
-        if self.logged_senders.insert((ip, evicted)) {
-            let action = if evicted {
-                "stream evicted"
-            } else {
-                "stream refused"
-            };
-            tracing::warn!(input = %self.input.bind, sender = %ip, stream, limit = self.limits.max_streams, "{action}: {what} (logged once per sender)");
         }
     }
 
@@ -571,34 +504,17 @@ impl InputTask {
     }
 
     /// Ends the streams whose slots another worker took, and tells the others which of this
-    /// worker's streams has gone longest without a frame (past `EVICT_AFTER`).
+    /// worker's streams has gone longest without a frame ([`Gate::publish_stalled`]).
     fn share_admission(&mut self, now: Instant) {
-        for key in self.admission.taken_from(self.worker) {
+        for key in self.admission.taken() {
             self.end_stream(&key, "evicted");
         }
-        let stalled = self
-            .streams
-            .iter()
-            .filter_map(|(k, s)| s.last_frame.map(|t| (k, t, s.origin.ip())))
-            .filter(|(_, t, _)| now.saturating_duration_since(*t) >= EVICT_AFTER)
-            .min_by_key(|(_, t, _)| *t)
-            .map(|(k, t, ip)| (k.to_string(), t, ip));
-        self.admission.publish_stalled(self.worker, stalled);
+        self.admission.publish_stalled(&self.streams, now);
     }
 
     /// A new stream takes its slot in this worker's table and the input's shared count.
     fn insert_stream(&mut self, key: Arc<str>, s: Stream) {
-        if let Some(old) = self.streams.remove(&key) {
-            self.admission.remove(&key, old.origin.ip());
-        }
-        self.admission.add(
-            self.worker,
-            &key,
-            s.origin.ip(),
-            s.created,
-            s.last_frame.is_some(),
-        );
-        self.streams.insert(key, s);
+        self.admission.insert(&mut self.streams, key, s);
     }
 
     /// Ends a stream; whether it had started (and so counts as ended).
@@ -761,10 +677,6 @@ fn release_freed_memory() {
         libc::malloc_trim(0);
     }
 }
-
-/// Sender addresses whose refusal or eviction is logged, at most (a flood from many
-/// addresses is counted, not logged line by line).
-pub(crate) const MAX_LOGGED_SENDERS: usize = 1024;
 
 /// Frame-value buffers an input task keeps for reuse (a datagram usually carries one frame).
 const SPARE_VALUE_BUFFERS: usize = 4;

@@ -102,7 +102,7 @@ pub(crate) struct Stream {
     pub(crate) pcfg: PipelineConfig,
     pub(crate) last_seen: Instant,
     /// When the stream took its slot, and when it last delivered a whole frame: what
-    /// [`admission_victim`] judges a squatter by.
+    /// admission (`admission::admission_victim`) judges a squatter by.
     pub(crate) created: Instant,
     pub(crate) last_frame: Option<Instant>,
     /// New skeletons this second (koma streams; carried to the stream a change starts).
@@ -162,29 +162,6 @@ pub(crate) fn new_stream(
         passthrough: PerSecond::new([PASSTHROUGH_DATAGRAMS_PER_S, PASSTHROUGH_BYTES_PER_S], now),
         too_fast: false,
     }
-}
-
-/// A stream that has delivered no whole frame for this long (or never has) gives its slot up
-/// when the table is full and a new sender needs one: any performer at a plausible rate
-/// (2 frames a second and far more) keeps its slot, a squatter does not.
-pub(crate) const EVICT_AFTER: Duration = Duration::from_millis(500);
-
-/// Which stream a newcomer takes the slot of when the table is full: of the streams without
-/// a whole frame for [`EVICT_AFTER`] (or ever), the one that has gone longest without one
-/// (counted from its start if it never delivered one); `None` when every stream is
-/// delivering frames (the newcomer is refused).
-pub(crate) fn admission_victim<'a, K: 'a>(
-    streams: impl IntoIterator<Item = (&'a K, &'a Stream)>,
-    now: Instant,
-) -> Option<&'a K> {
-    streams
-        .into_iter()
-        .filter_map(|(k, s)| {
-            let since = now.saturating_duration_since(s.last_frame.unwrap_or(s.created));
-            (s.last_frame.is_none() || since >= EVICT_AFTER).then_some((since, k))
-        })
-        .max_by_key(|(since, _)| *since)
-        .map(|(_, k)| k)
 }
 
 /// Starts `s`'s pipeline on `sk` at `frame_time`, unless the stream brings more than

@@ -211,10 +211,14 @@ fn one_address_holds_at_most_its_share() {
     t.datagram(frame(), SocketAddr::from(([127, 0, 0, 2], 5000)), now);
     assert_eq!(t.streams.len(), 3);
     assert_eq!(get(&t, "streams_refused"), 1);
-    assert_eq!(t.logged_senders.len(), 1, "the refusal logged once");
+    assert_eq!(
+        t.admission.logged_senders.len(),
+        1,
+        "the refusal logged once"
+    );
     t.datagram(frame(), addr(5002), now);
     assert_eq!(get(&t, "streams_refused"), 2);
-    assert_eq!(t.logged_senders.len(), 1);
+    assert_eq!(t.admission.logged_senders.len(), 1);
 }
 
 /// The kernel's drops at the task's socket are counted in `kernel_dropped`: from the first

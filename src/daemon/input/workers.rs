@@ -1,152 +1,14 @@
-//! An input's receive workers: the `SO_REUSEPORT` socket group that spreads its senders over
-//! the cores (the kernel hashes each sender's address and port to one socket, so a VMC
-//! stream — named by that address — stays whole, in order, on one worker), and the
-//! admission count the workers share so `limits.max_streams` and
-//! `limits.max_streams_per_address` hold for the input as a whole.
-//!
-//! Only stream creation and end touch the shared count (a lock held for a few
-//! instructions); a datagram of a known stream never does.
+//! An input's receive workers: how many it runs, and the `SO_REUSEPORT` socket group that
+//! spreads its senders over the cores (the kernel hashes each sender's address and port to
+//! one socket, so a VMC stream — named by that address — stays whole, in order, on one
+//! worker), with each socket's receive buffer and the datagrams the kernel dropped there.
+//! The admission count the workers share is `input::admission`'s.
 
-use std::collections::HashMap;
-use std::net::{IpAddr, SocketAddr};
-use std::sync::Mutex;
-use std::time::Instant;
+use std::net::SocketAddr;
 
 use anyhow::{Context, Result};
 
 use crate::daemon::config::{Input, InputKind, MAX_WORKERS};
-
-/// Streams an input's workers hold, in all and per sender IP, and what a worker whose own
-/// streams are all delivering frames needs to evict a squatter held by another: the streams
-/// that have not yet delivered a whole frame (exact: added at start, dropped at the first
-/// frame), each worker's stalled stream as of its last tick, and the slots taken that way.
-#[derive(Debug, Default)]
-pub(crate) struct Admission {
-    inner: Mutex<Held>,
-}
-
-#[derive(Debug, Default)]
-struct Held {
-    total: usize,
-    per_ip: HashMap<IpAddr, usize>,
-    /// Stream key → (worker, started, sender IP), for streams without a whole frame yet.
-    frameless: HashMap<String, (usize, Instant, IpAddr)>,
-    /// Per worker: its stream longest without a frame (past `EVICT_AFTER`), at its last tick.
-    stalled: Vec<Option<(String, Instant, IpAddr)>>,
-    /// Streams whose slot another worker took: key → owning worker, which ends them at its
-    /// next tick (they are counted out already).
-    taken: HashMap<String, usize>,
-}
-
-impl Held {
-    fn count_out(&mut self, ip: IpAddr) {
-        self.total = self.total.saturating_sub(1);
-        if let Some(n) = self.per_ip.get_mut(&ip) {
-            *n -= 1;
-            if *n == 0 {
-                self.per_ip.remove(&ip);
-            }
-        }
-    }
-}
-
-impl Admission {
-    fn held(&self) -> std::sync::MutexGuard<'_, Held> {
-        // A worker that panicked mid-update leaves counts, not broken invariants.
-        self.inner.lock().unwrap_or_else(|e| e.into_inner())
-    }
-
-    /// Streams held by every worker of the input.
-    pub(crate) fn total(&self) -> usize {
-        self.held().total
-    }
-
-    /// Streams held from `ip`.
-    pub(crate) fn held_from(&self, ip: IpAddr) -> usize {
-        self.held().per_ip.get(&ip).copied().unwrap_or(0)
-    }
-
-    /// Worker `worker` starts stream `key` from `ip`; `framed` when it has a whole frame.
-    pub(crate) fn add(&self, worker: usize, key: &str, ip: IpAddr, now: Instant, framed: bool) {
-        let mut h = self.held();
-        h.total += 1;
-        *h.per_ip.entry(ip).or_insert(0) += 1;
-        if !framed {
-            h.frameless.insert(key.to_string(), (worker, now, ip));
-        }
-    }
-
-    /// Stream `key` delivered its first whole frame.
-    pub(crate) fn first_frame(&self, key: &str) {
-        self.held().frameless.remove(key);
-    }
-
-    /// Stream `key` from `ip` ended (unless another worker took its slot, it is counted out).
-    pub(crate) fn remove(&self, key: &str, ip: IpAddr) {
-        let mut h = self.held();
-        h.frameless.remove(key);
-        if h.taken.remove(key).is_none() {
-            h.count_out(ip);
-        }
-    }
-
-    /// Worker `worker`'s stalled stream as of now (or none).
-    pub(crate) fn publish_stalled(
-        &self,
-        worker: usize,
-        stalled: Option<(String, Instant, IpAddr)>,
-    ) {
-        let mut h = self.held();
-        if h.stalled.len() <= worker {
-            h.stalled.resize(worker + 1, None);
-        }
-        h.stalled[worker] = stalled;
-    }
-
-    /// For a newcomer on `worker`, whose own streams are all delivering frames: the slot of
-    /// another worker's stream that has never delivered a frame (the longest started), else
-    /// of another worker's stalled one. Counted out at once; its owner ends it at its next
-    /// tick ([`Admission::taken_from`]). Returns the key, or `None` (the newcomer is refused).
-    pub(crate) fn take_remote(&self, worker: usize) -> Option<String> {
-        let mut h = self.held();
-        let frameless = h
-            .frameless
-            .iter()
-            .filter(|(k, v)| v.0 != worker && !h.taken.contains_key(*k))
-            .min_by_key(|(_, v)| v.1)
-            .map(|(k, v)| (k.clone(), v.0, v.2));
-        let pick = frameless.or_else(|| {
-            h.stalled
-                .iter()
-                .enumerate()
-                .filter(|(w, _)| *w != worker)
-                .filter_map(|(w, s)| s.as_ref().map(|s| (w, s)))
-                .filter(|(_, s)| !h.taken.contains_key(&s.0))
-                .min_by_key(|(_, s)| s.1)
-                .map(|(w, s)| (s.0.clone(), w, s.2))
-        });
-        let (key, owner, ip) = pick?;
-        h.frameless.remove(&key);
-        if let Some(s) = h.stalled.get_mut(owner) {
-            if s.as_ref().is_some_and(|s| s.0 == key) {
-                *s = None;
-            }
-        }
-        h.count_out(ip);
-        h.taken.insert(key.clone(), owner);
-        Some(key)
-    }
-
-    /// The streams of `worker` whose slots another worker took (to end now).
-    pub(crate) fn taken_from(&self, worker: usize) -> Vec<String> {
-        let h = self.held();
-        h.taken
-            .iter()
-            .filter(|(_, w)| **w == worker)
-            .map(|(k, _)| k.clone())
-            .collect()
-    }
-}
 
 /// How many workers `input` asks for: koma inputs one (their streams are named by stream id,
 /// which senders on several addresses may share); VMC `workers`, 0 = one per core.
@@ -323,64 +185,9 @@ pub fn group(first: std::net::UdpSocket, n: usize) -> Vec<std::net::UdpSocket> {
 
 #[cfg(test)]
 mod tests {
+    use std::collections::HashMap;
+
     use super::*;
-
-    #[test]
-    fn admission_counts_in_all_and_per_address() {
-        let a = Admission::default();
-        let (x, y): (IpAddr, IpAddr) = ("127.0.0.2".parse().unwrap(), "10.0.0.1".parse().unwrap());
-        let now = Instant::now();
-        a.add(0, "x1", x, now, true);
-        a.add(0, "x2", x, now, true);
-        a.add(1, "y1", y, now, true);
-        assert_eq!((a.total(), a.held_from(x), a.held_from(y)), (3, 2, 1));
-        a.remove("x1", x);
-        a.remove("y1", y);
-        assert_eq!((a.total(), a.held_from(x), a.held_from(y)), (1, 1, 0));
-        assert!(
-            !a.held().per_ip.contains_key(&y),
-            "no entry kept for a gone address"
-        );
-    }
-
-    /// A worker with no squatter of its own takes the slot of another worker's: first one that
-    /// never delivered a frame (the oldest), then a published stalled one; never its own, and
-    /// never one twice. The slot is counted out at once and only once.
-    #[test]
-    fn a_worker_takes_another_workers_squatter() {
-        let a = Admission::default();
-        let ip: IpAddr = "127.0.0.1".parse().unwrap();
-        let t0 = Instant::now();
-        let ms = |m: u64| t0 + std::time::Duration::from_millis(m);
-        a.add(1, "late", ip, ms(20), false);
-        a.add(1, "early", ip, ms(10), false);
-        a.add(0, "mine", ip, ms(0), false);
-        a.add(1, "performer", ip, ms(0), false);
-        a.first_frame("performer");
-        assert_eq!(a.total(), 4);
-        assert_eq!(a.take_remote(0).as_deref(), Some("early"));
-        assert_eq!(a.total(), 3);
-        assert_eq!(a.take_remote(0).as_deref(), Some("late"));
-        assert_eq!(
-            a.take_remote(0),
-            None,
-            "its own and the delivering one are not taken"
-        );
-        assert_eq!(a.take_remote(1).as_deref(), Some("mine"));
-        let mut taken = a.taken_from(1);
-        taken.sort();
-        assert_eq!(taken, ["early", "late"]);
-        // The owner ends them: not counted out a second time.
-        a.remove("early", ip);
-        a.remove("late", ip);
-        a.remove("mine", ip);
-        assert_eq!(a.total(), 1);
-        // A stalled stream, once published, can be taken too.
-        a.publish_stalled(1, Some(("performer".into(), ms(0), ip)));
-        assert_eq!(a.take_remote(0).as_deref(), Some("performer"));
-        assert_eq!(a.total(), 0);
-        assert_eq!(a.take_remote(0), None);
-    }
 
     /// A group shares one port; a port held without the group is refused as in use; a
     /// socket bound without `SO_REUSEPORT` gets no siblings.
