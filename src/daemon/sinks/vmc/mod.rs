@@ -1,9 +1,11 @@
-//! The VMC output's thread: poses released at their due time from a heap, the spin budget
-//! that keeps it punctual without burning a core, and the encoder filling one batch of
-//! datagrams per wake-up, sent with one `sendmmsg` on a blocking socket.
+//! The VMC output's thread: poses released at their due time from its schedule
+//! (`schedule`: the heap of sends, each stream's pacing and held pose), the spin budget that
+//! keeps it punctual without burning a core, and the encoder filling one batch of datagrams
+//! per wake-up, sent with one `sendmmsg` on a blocking socket.
 
 pub(crate) mod doorbell;
 pub(crate) mod queue;
+mod schedule;
 
 use std::net::SocketAddr;
 use std::sync::atomic::Ordering::Relaxed;
@@ -18,6 +20,7 @@ use crate::daemon::config::{Passthrough, SendMode};
 use crate::daemon::metrics::Counters;
 use crate::daemon::net::SendBatch;
 use crate::daemon::sinks::vmc::doorbell::{Doorbell, Ringer};
+use crate::daemon::sinks::vmc::schedule::{Schedule, ScheduledSend};
 use crate::protocol::vmc;
 
 /// How long before a due send the VMC sender stops sleeping and spins: a sleeping (virtual)
@@ -75,101 +78,9 @@ impl SpinBudget {
     }
 }
 
-/// Each stream's [`Hold`], by stream id (a send looks its stream up twice: with a thousand
-/// streams a list searched by comparing ids was most of this thread's time).
-type Holds = std::collections::HashMap<Arc<str>, Hold>;
-
-/// A stream's last pose and when to re-send it (every-frame mode).
-struct Hold {
-    period: Duration,
-    last: Option<OutEvent>,
-    next: Instant,
-    /// When a pose of this stream last went out: the next goes at least half a period
-    /// later, so a late wake-up never sends a burst.
-    sent: Option<Instant>,
-    /// The sequence number of the stream's latest pose taken: an older one that the pacing
-    /// would hold past [`SUPERSEDED_AFTER`] is dropped, the newer one going instead.
-    latest: u64,
-}
-
-/// A pose the pacing would send this long after its due time, with a newer pose of its
-/// stream waiting, is dropped (counted in `output_dropped`): only a sender much faster than
-/// its declared rate gets here, and its older poses would otherwise pile up without end.
-const SUPERSEDED_AFTER: Duration = Duration::from_millis(250);
-
 /// Encoded datagrams are sent once a wake-up's batch holds this many bytes, not all at
 /// once at its end (a wake-up after a stall, or the end of the run, may have many due).
 const BATCH_BYTES: usize = 1 << 20;
-
-/// When `d` may go: its due time, or half a period after its stream's last pose if that is
-/// later (`None` for what is not a stream's pose).
-fn paced_at(holds: &Holds, d: &ScheduledSend) -> Option<Instant> {
-    let OutEvent::Limited { stream, .. } = &d.ev else {
-        return None;
-    };
-    let h = holds.get(stream)?;
-    h.sent.map(|s| d.at.max(s + h.period / 2))
-}
-
-/// Whether a newer pose of `d`'s stream has been taken since `d`.
-fn superseded(holds: &Holds, d: &ScheduledSend) -> bool {
-    let OutEvent::Limited { stream, .. } = &d.ev else {
-        return false;
-    };
-    holds.get(stream).is_some_and(|h| h.latest > d.seq)
-}
-
-/// A pose is being sent: it is the stream's held pose from now on, re-sent one and a half
-/// periods after its due time unless the next one comes first.
-fn hold_after(holds: &mut Holds, d: &ScheduledSend) {
-    if let OutEvent::Limited { stream, .. } = &d.ev {
-        if let Some(h) = holds.get_mut(stream) {
-            let mut ev = d.ev.clone();
-            if let OutEvent::Limited { arrived, .. } = &mut ev {
-                // A re-send is not a pose becoming ready: no latency sample.
-                *arrived = None;
-            }
-            h.last = Some(ev);
-            h.next = d.at.max(Instant::now()) + h.period.mul_f64(1.5);
-        }
-    }
-}
-
-/// A stream's pose went out at `at`.
-fn mark_sent(holds: &mut Holds, ev: &OutEvent, at: Instant) {
-    if let OutEvent::Limited { stream, .. } = ev {
-        if let Some(h) = holds.get_mut(stream) {
-            h.sent = Some(at);
-        }
-    }
-}
-
-/// One send waiting for its time.
-pub(crate) struct ScheduledSend {
-    at: Instant,
-    /// When it was due before any pacing moved it (`at` then).
-    due: Instant,
-    seq: u64,
-    ev: OutEvent,
-}
-
-impl PartialEq for ScheduledSend {
-    fn eq(&self, o: &Self) -> bool {
-        (self.at, self.seq) == (o.at, o.seq)
-    }
-}
-impl Eq for ScheduledSend {}
-impl PartialOrd for ScheduledSend {
-    fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
-        Some(self.cmp(o))
-    }
-}
-impl Ord for ScheduledSend {
-    fn cmp(&self, o: &Self) -> std::cmp::Ordering {
-        // Earliest first out of a max-heap.
-        (o.at, o.seq).cmp(&(self.at, self.seq))
-    }
-}
 
 /// The VMC output's own thread. Poses are released at their due time (decided a little ahead
 /// by the pipeline) from a heap ordered by due time, so streams interleave correctly. It
@@ -198,7 +109,7 @@ pub(crate) fn vmc_sender(
     let mut q = Schedule::new(mode, passthrough, target, rx.capacity());
     let mut open = true;
     let mut spin = SpinBudget::new();
-    while open || !q.heap.is_empty() {
+    while open || !q.is_empty() {
         // Everything queued since the last wake-up, in order (a stream's end after its
         // poses), before anything is sent — at most a queue's worth, so that inputs queuing
         // as fast as this takes cannot keep it from sending (the rest is taken next time
@@ -212,19 +123,17 @@ pub(crate) fn vmc_sender(
                 Err(TryRecvError::Disconnected) => open = false,
             }
         }
-        if q.dropped > 0 {
-            counters
-                .output_dropped
-                .fetch_add(std::mem::take(&mut q.dropped), Relaxed);
+        let dropped = q.take_dropped();
+        if dropped > 0 {
+            counters.output_dropped.fetch_add(dropped, Relaxed);
         }
-        if q.late > 0 {
-            counters
-                .vmc_late_poses
-                .fetch_add(std::mem::take(&mut q.late), Relaxed);
+        let late = q.take_late();
+        if late > 0 {
+            counters.vmc_late_poses.fetch_add(late, Relaxed);
         }
         // Woken up to SPIN_AHEAD before the next due send: spin the rest (while the budget
         // lasts).
-        if let Some(at) = q.heap.peek().map(|d| d.at) {
+        if let Some(at) = q.next_due() {
             let now = Instant::now();
             if open && at > now && at - now <= SPIN_AHEAD && spin.take(now, at - now) {
                 while Instant::now() < at {
@@ -240,41 +149,19 @@ pub(crate) fn vmc_sender(
                 w.flush(&sock, target, &counters);
             }
         });
-        let holds = &mut q.holds;
         // (Only every-frame mode holds poses to re-send.)
-        if open && mode == SendMode::EveryFrame {
-            for h in holds.values_mut().filter(|h| h.next <= now) {
-                if let Some(ev) = h.last.clone() {
-                    h.sent = Some(now);
-                    q.seq += 1;
-                    w.queue(
-                        ScheduledSend {
-                            at: now,
-                            due: now,
-                            seq: q.seq,
-                            ev,
-                        },
-                        bundle_bytes,
-                    );
-                    counters.vmc_held_resends.fetch_add(1, Relaxed);
-                }
-                h.next = now + h.period;
-            }
+        if open {
+            q.resend_held(now, |d| {
+                w.queue(d, bundle_bytes);
+                counters.vmc_held_resends.fetch_add(1, Relaxed);
+            });
         }
         w.flush(&sock, target, &counters);
         if !open {
             continue;
         }
-        let hold_at = (mode == SendMode::EveryFrame)
-            .then(|| {
-                q.holds
-                    .values()
-                    .filter(|h| h.last.is_some())
-                    .map(|h| h.next)
-                    .min()
-            })
-            .flatten();
-        let next_at = match (q.heap.peek().map(|d| d.at), hold_at) {
+        let hold_at = q.next_resend();
+        let next_at = match (q.next_due(), hold_at) {
             (Some(a), Some(b)) => Some(a.min(b)),
             (a, b) => a.or(b),
         };
@@ -283,158 +170,6 @@ pub(crate) fn vmc_sender(
             at => at,
         };
         bell.wait(wake, || !rx.is_empty());
-    }
-}
-
-/// The sender's queue of sends and what it knows of the streams.
-struct Schedule {
-    heap: std::collections::BinaryHeap<ScheduledSend>,
-    seq: u64,
-    /// Every-frame mode: each stream's last pose, re-sent at its rate while nothing new is
-    /// due (a performer who stops or stalls stays on screen until the stream ends).
-    holds: Holds,
-    /// A VMC marionette expects one performer: said once if more than one plays here.
-    playing: Vec<Arc<str>>,
-    warned: bool,
-    mode: SendMode,
-    passthrough: Passthrough,
-    target: SocketAddr,
-    /// Live poses taken since the last count that were already due (see
-    /// `Counters::vmc_late_poses`).
-    late: u64,
-    /// At most this many sends wait in `heap` (the output's queue length): what is taken
-    /// beyond it is dropped, counted in `dropped` (then `output_dropped`) and said once.
-    cap: usize,
-    dropped: u64,
-    said_full: bool,
-}
-
-impl Schedule {
-    /// Nothing queued, no stream known yet.
-    fn new(mode: SendMode, passthrough: Passthrough, target: SocketAddr, cap: usize) -> Schedule {
-        Schedule {
-            cap: cap.max(1),
-            dropped: 0,
-            said_full: false,
-            heap: std::collections::BinaryHeap::new(),
-            seq: 0,
-            holds: Holds::new(),
-            playing: Vec::new(),
-            warned: false,
-            mode,
-            passthrough,
-            target,
-            late: 0,
-        }
-    }
-
-    /// Hands `send` every send due at `now` (everything, once the queue has closed), in due
-    /// order. Never two poses of one stream within half a period: after a late wake-up the
-    /// poses due meanwhile go out half a period apart, catching up — and one that would so
-    /// go more than [`SUPERSEDED_AFTER`] late while a newer pose of its stream waits is
-    /// dropped (counted) instead.
-    fn release(&mut self, now: Instant, open: bool, mut send: impl FnMut(ScheduledSend)) {
-        let holds = &mut self.holds;
-        while self.heap.peek().is_some_and(|d| d.at <= now || !open) {
-            let mut d = self.heap.pop().expect("peeked");
-            if let Some(at) = paced_at(holds, &d).filter(|&at| open && at > now) {
-                if at > d.due + SUPERSEDED_AFTER && superseded(holds, &d) {
-                    self.dropped += 1;
-                    continue;
-                }
-                d.at = at;
-                self.heap.push(d);
-                continue;
-            }
-            if self.mode == SendMode::EveryFrame {
-                hold_after(holds, &d);
-            }
-            mark_sent(holds, &d.ev, Instant::now());
-            send(d);
-        }
-    }
-
-    /// Takes one queued event: a send into the heap at its time, a stream's start or end
-    /// into the bookkeeping.
-    fn take(&mut self, ev: OutEvent) {
-        let at = match &ev {
-            OutEvent::Limited {
-                changed,
-                due,
-                due_grid,
-                arrived,
-                ..
-            } => {
-                // (In change mode `send_out` queues changed poses only.)
-                debug_assert!(self.mode != SendMode::Change || *changed);
-                let d = if self.mode == SendMode::Change {
-                    *due_grid
-                } else {
-                    *due
-                };
-                // Decided after it was due: it goes at once (paced), late on the grid.
-                if let (Some(a), Some(d)) = (arrived, d) {
-                    self.late += u64::from(*a > d);
-                }
-                d.unwrap_or_else(Instant::now)
-            }
-            OutEvent::StreamStart {
-                stream, frame_time, ..
-            } => {
-                self.holds.insert(
-                    stream.clone(),
-                    Hold {
-                        period: Duration::from_secs_f64(frame_time.clamp(1e-3, 1.0)),
-                        last: None,
-                        next: Instant::now(),
-                        sent: None,
-                        latest: 0,
-                    },
-                );
-                self.playing.push(stream.clone());
-                if self.playing.len() > 1 && !self.warned {
-                    self.warned = true;
-                    tracing::warn!(
-                        target = %self.target,
-                        streams = ?self.playing,
-                        "a VMC output receives more than one performer (their poses interleave); route one input to it with `from`"
-                    );
-                }
-                return;
-            }
-            OutEvent::StreamEnd { stream, .. } => {
-                self.holds.remove(stream);
-                self.playing.retain(|s| s != stream);
-                return;
-            }
-            OutEvent::Passthrough { due, .. } => match self.passthrough {
-                Passthrough::Sync => *due,
-                _ => Instant::now(),
-            },
-            _ => return,
-        };
-        if self.heap.len() >= self.cap {
-            // Sends due later than the queue's worth ahead: a sender far faster than its
-            // declared rate (the input's pacing keeps others within 250 ms of their clock).
-            self.dropped += 1;
-            if !self.said_full {
-                self.said_full = true;
-                tracing::warn!(target = %self.target, waiting = self.heap.len(), "a VMC output's schedule is full (a sender much faster than its declared rate?): poses dropped, counted in output_dropped");
-            }
-            return;
-        }
-        self.seq += 1;
-        if let OutEvent::Limited { stream, .. } = &ev {
-            if let Some(h) = self.holds.get_mut(stream) {
-                h.latest = self.seq;
-            }
-        }
-        self.heap.push(ScheduledSend {
-            at,
-            due: at,
-            seq: self.seq,
-            ev,
-        });
     }
 }
 
@@ -611,57 +346,11 @@ mod spin_tests {
     }
 }
 
-#[cfg(test)]
+#[cfg(all(test, target_os = "linux"))]
 mod tests {
-    use super::*;
-
-    /// A live pose handed over after its send time counts as late, against the grid
-    /// frame's time in change mode and the source frame's otherwise; one on time, one not
-    /// live (no arrival: a stream's end played out) and a stream's start do not.
-    #[test]
-    fn poses_handed_over_after_they_were_due_are_counted_late() {
-        let now = Instant::now();
-        let ms = Duration::from_millis;
-        let pose = |arrived: Option<Instant>, due: Instant, due_grid: Instant| OutEvent::Limited {
-            stream: Arc::from("s"),
-            frame: 0,
-            values: Arc::from(&[][..]),
-            changed: true,
-            skeleton: Arc::new(crate::core::skeleton::Skeleton::default()),
-            vmc_layout: false,
-            arrived,
-            due: Some(due),
-            due_grid: Some(due_grid),
-        };
-        for mode in [SendMode::Change, SendMode::EveryFrame] {
-            let mut q = Schedule::new(mode, Passthrough::Off, "127.0.0.1:9".parse().unwrap(), 64);
-            q.take(OutEvent::StreamStart {
-                stream: Arc::from("s"),
-                frame_time: 0.01,
-                skeleton: Arc::new(crate::core::skeleton::Skeleton::default()),
-                parts: Arc::from(&[][..]),
-            });
-            // Due later than it arrived: on time.
-            q.take(pose(Some(now), now + ms(200), now + ms(150)));
-            assert_eq!(q.late, 0, "{mode:?}");
-            // Arrived after both times.
-            q.take(pose(Some(now + ms(300)), now + ms(200), now + ms(150)));
-            assert_eq!(q.late, 1, "{mode:?}");
-            // Arrived between the grid frame's time and its own: late only on the grid.
-            q.take(pose(Some(now + ms(180)), now + ms(200), now + ms(150)));
-            let grid_late = u64::from(mode == SendMode::Change);
-            assert_eq!(q.late, 1 + grid_late, "{mode:?}");
-            // Not live.
-            q.take(pose(None, now, now));
-            assert_eq!(q.late, 1 + grid_late, "{mode:?}");
-            assert_eq!(q.heap.len(), 4, "{mode:?}: every pose is queued to send");
-        }
-    }
-
     /// The sender thread's class is what the scheduler then reports for it: real time
     /// where allowed (root in CI), else nice −10, else the default.
     #[test]
-    #[cfg(target_os = "linux")]
     fn the_sender_thread_gets_the_class_it_reports() {
         let (class, policy, nice) = std::thread::spawn(|| {
             let class = super::raise_priority();
@@ -682,64 +371,5 @@ mod tests {
             "nice -10" => assert_eq!((policy, nice), (libc::SCHED_OTHER, -10)),
             _ => assert_eq!(policy, libc::SCHED_OTHER),
         }
-    }
-
-    /// Issue 33: a stream whose poses come far faster than its declared rate (a flood, or a
-    /// sender 20 times faster than it says) cannot pile them up in the schedule: the pacing
-    /// keeps half a period between its sends, and a pose that would go more than
-    /// `SUPERSEDED_AFTER` late while a newer one waits is dropped (counted), the newest kept;
-    /// and the schedule never holds more than its cap (the rest dropped and counted).
-    #[test]
-    fn a_flood_of_poses_is_superseded_not_queued() {
-        let now = Instant::now();
-        let past = now - Duration::from_secs(2);
-        let pose = |due: Instant| OutEvent::Limited {
-            stream: Arc::from("s"),
-            frame: 0,
-            values: Arc::from(&[][..]),
-            changed: true,
-            skeleton: Arc::new(crate::core::skeleton::Skeleton::default()),
-            vmc_layout: false,
-            arrived: None,
-            due: Some(due),
-            due_grid: Some(due),
-        };
-        let start = OutEvent::StreamStart {
-            stream: Arc::from("s"),
-            frame_time: 0.01,
-            skeleton: Arc::new(crate::core::skeleton::Skeleton::default()),
-            parts: Arc::from(&[][..]),
-        };
-        let mut q = Schedule::new(
-            SendMode::EveryFrame,
-            Passthrough::Off,
-            "127.0.0.1:9".parse().unwrap(),
-            1000,
-        );
-        q.take(start.clone());
-        // 100 poses due half a millisecond apart, two seconds ago (a 10 ms stream).
-        for i in 0..100u32 {
-            q.take(pose(past + Duration::from_micros(500) * i));
-        }
-        let mut sent = Vec::new();
-        q.release(Instant::now(), true, |d| sent.push(d.seq));
-        assert_eq!(sent.len(), 1, "one pose now, the next half a period later");
-        assert_eq!(q.dropped, 98, "the ones between, superseded");
-        assert_eq!(q.heap.len(), 1, "the newest waits for its turn");
-        let newest = q.heap.peek().unwrap().seq;
-        assert_eq!(newest, q.seq);
-
-        // The cap: what is taken beyond it is dropped and counted.
-        let mut q = Schedule::new(
-            SendMode::EveryFrame,
-            Passthrough::Off,
-            "127.0.0.1:9".parse().unwrap(),
-            10,
-        );
-        q.take(start);
-        for _ in 0..15 {
-            q.take(pose(now + Duration::from_secs(1)));
-        }
-        assert_eq!((q.heap.len(), q.dropped), (10, 5));
     }
 }
