@@ -20,7 +20,8 @@
 //!   and every task drained before `run` returns.
 //!
 //! Rooms:
-//! - [`config`]: the TOML configuration (`config::reader`: the strict TOML reading);
+//! - [`config`]: the TOML configuration (`config::read`: section by section;
+//!   `config::reader`: the strict reading of a value; `config::pipeline`: the delay plan);
 //! - [`net`]: batched socket I/O (`recvmmsg`, `sendmmsg`);
 //! - [`input`]: one task per input socket (`input::workers`: the socket group;
 //!   `input::admission`: which sender may hold a stream slot, and the count the workers
