@@ -822,5 +822,4 @@ pub fn bundle_raw(messages: &[&[u8]], out: &mut Vec<u8>) {
 }
 
 #[cfg(test)]
-#[path = "vmc_tests.rs"]
 mod tests;

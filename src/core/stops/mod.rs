@@ -793,5 +793,4 @@ impl StopKeyer {
 }
 
 #[cfg(test)]
-#[path = "stops_tests.rs"]
 mod tests;
