@@ -1,6 +1,6 @@
 //! The daemon's one rate limiter, `PerSecond`: at most so much of each of a few kinds of
 //! thing in each one-second window. Control rations pipeline restarts with it, a koma stream
-//! its new skeletons (`input::koma::SkeletonChanges`), a VMC sender its pass-through
+//! its new skeletons (`input::churn::SkeletonChanges`), a VMC sender its pass-through
 //! datagrams and bytes.
 
 use std::time::{Duration, Instant};

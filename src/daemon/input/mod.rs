@@ -3,10 +3,12 @@
 //! messages, per-datagram limits), the streams it owns outright (no locks on the hot path;
 //! only a new or ending stream touches the input's shared admission count), idle expiry,
 //! and live control applied to its streams. Beside it: `admission` (which sender may hold
-//! a stream slot), `session` (one stream's lifecycle), `koma` (koma's own messages) and
-//! [`workers`] (the socket group).
+//! a stream slot), `session` (one stream's lifecycle), `koma` (koma's own messages),
+//! `churn` (how often a koma stream may change its skeleton) and [`workers`] (the socket
+//! group).
 
 pub(super) mod admission;
+mod churn;
 pub mod session;
 pub mod workers;
 
@@ -26,6 +28,7 @@ use crate::core::skeleton::POSITION_QUAT;
 use crate::daemon::bus::{Bus, OutEvent};
 use crate::daemon::config::{Input, InputKind};
 use crate::daemon::input::admission::{Admission, Admit, Gate};
+use crate::daemon::input::churn::SkeletonChanges;
 use crate::daemon::input::session::*;
 use crate::daemon::net::BatchReceiver;
 use crate::protocol::control::ControlCmd;
@@ -52,7 +55,7 @@ pub(crate) struct InputTask {
     pub(crate) own_outputs: Arc<[SocketAddr]>,
     /// koma streams ended lately, by id: their skeleton-change budgets, so that an end and a
     /// new skeleton counts as a change (bounded; see `koma::ENDED_BUDGETS`).
-    pub(crate) ended_budgets: HashMap<Arc<str>, koma::SkeletonChanges>,
+    pub(crate) ended_budgets: HashMap<Arc<str>, SkeletonChanges>,
     /// What a VMC datagram hands on after its walk (kept to reuse its buffer).
     pub(crate) vmc_pending: Vec<VmcPending>,
     /// Frame-value buffers handed back once a frame went through, reused by the next.

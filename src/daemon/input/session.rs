@@ -8,15 +8,13 @@ use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-/// New skeletons a koma stream may have in a second (more are refused).
-pub(crate) const SKELETON_CHANGES_PER_S: usize = 4;
-
 use crate::core::detect::EventKind;
 use crate::core::pipeline::PipelineConfig;
 use crate::core::skeleton::Skeleton;
 use crate::core::stream::{Limited, Precision, StreamCore};
 use crate::core::timing::Grid;
 use crate::daemon::bus::{Bus, OutEvent};
+use crate::daemon::input::churn::SkeletonChanges;
 use crate::daemon::rate::PerSecond;
 use crate::protocol::vmc::{self, Assembler};
 
@@ -106,7 +104,7 @@ pub(crate) struct Stream {
     pub(crate) created: Instant,
     pub(crate) last_frame: Option<Instant>,
     /// New skeletons this second (koma streams; carried to the stream a change starts).
-    pub(crate) skeleton_changes: crate::daemon::input::koma::SkeletonChanges,
+    pub(crate) skeleton_changes: SkeletonChanges,
     pub(crate) last_limited: Option<Arc<[f64]>>,
     /// When the last limited frame was queued to go out (frames are paced from it).
     pub(crate) last_due: Option<Instant>,
@@ -151,7 +149,7 @@ pub(crate) fn new_stream(
         last_seen: now,
         created: now,
         last_frame: None,
-        skeleton_changes: crate::daemon::input::koma::SkeletonChanges::new(now),
+        skeleton_changes: SkeletonChanges::new(now),
         last_limited: None,
         last_due: None,
         last_input: None,
