@@ -36,3 +36,5 @@ pub mod offline;
 pub mod peers;
 pub mod protocol;
 pub mod runtime;
+#[cfg(test)]
+mod testing;

@@ -186,7 +186,7 @@ mod tests {
     /// end-of-stream zero row takes the wrong path).
     #[test]
     fn consecutive_joints_are_keyed_as_gathered_ones() {
-        let m = crate::core::cmu_take();
+        let m = crate::testing::cmu_take();
         let sk = &m.skeleton;
         let joints: Vec<usize> = (1..sk.joints.len()).collect();
         let params = KeyParams::default();

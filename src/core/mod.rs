@@ -151,16 +151,6 @@ impl Hints {
     }
 }
 
-/// The unit tests' real capture: the bundled CMU take (tests/data/cmu_131_01.bvh).
-#[cfg(test)]
-pub(crate) fn cmu_take() -> crate::bvh::Motion {
-    crate::bvh::read_file(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/data/cmu_131_01.bvh"
-    ))
-    .unwrap()
-}
-
 /// The unit tests' random numbers: xorshift64 (13, 7, 17), the same sequence for a seed on
 /// every run and machine.
 #[cfg(test)]

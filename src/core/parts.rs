@@ -316,7 +316,7 @@ mod tests {
     /// are said (they were silently accepted); the shipped file on a CMU take says nothing.
     #[test]
     fn a_part_matching_nothing_and_joints_falling_through_are_said() {
-        let m = crate::core::cmu_take();
+        let m = crate::testing::cmu_take();
         let standard = PartsFile::load(std::path::Path::new("standard")).unwrap();
         assert_eq!(
             Parts::problems(&standard, &m.skeleton),

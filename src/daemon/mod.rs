@@ -268,7 +268,7 @@ pub async fn run_with(
                 send,
                 passthrough,
             } => {
-                let (tx, rx) = sinks::vmc::queue::bounded(cap);
+                let (tx, rx) = bus::queue::bounded(cap);
                 let sock = std::net::UdpSocket::bind(local_for(target))?;
                 own.push(sock.local_addr()?);
                 let c = counters.clone();

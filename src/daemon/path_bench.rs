@@ -19,7 +19,7 @@ use crate::daemon::metrics::Counters;
 /// One VMC input's task and one VMC output's queue, driven by hand.
 pub struct InputPath {
     task: InputTask,
-    rx: crate::daemon::sinks::vmc::queue::Receiver<OutEvent>,
+    rx: crate::daemon::bus::queue::Receiver<OutEvent>,
 }
 
 impl InputPath {
@@ -30,7 +30,7 @@ impl InputPath {
         // The queue and the handle `run_with` makes for a VMC output (the bench drains the
         // queue itself: nothing waits on the bell).
         let (cap, reserve) = crate::daemon::queue_sizes(cfg);
-        let (tx, rx) = crate::daemon::sinks::vmc::queue::bounded(cap);
+        let (tx, rx) = crate::daemon::bus::queue::bounded(cap);
         let send = if send_change {
             SendMode::Change
         } else {

@@ -18,6 +18,7 @@ mod hostile;
 mod hostile_daemon;
 mod interop;
 mod lanes;
+mod layout;
 mod live;
 mod malformed;
 mod retarget;

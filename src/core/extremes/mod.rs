@@ -411,7 +411,7 @@ mod tests {
     #[test]
     fn the_ring_is_bounded_at_any_rate_and_size() {
         // The bundled walk at 120 fps holds every scale and half a second more.
-        let m = crate::core::cmu_take();
+        let m = crate::testing::cmu_take();
         let sk = &m.skeleton;
         let all: Vec<usize> = (0..sk.joints.len()).collect();
         let k = ExtremeKeyer::new(sk, m.frame_time, std::slice::from_ref(&all), usize::MAX);

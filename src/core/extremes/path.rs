@@ -253,7 +253,7 @@ mod tests {
 
     #[test]
     fn limb_points_by_name_on_three_conventions() {
-        let m = crate::core::cmu_take();
+        let m = crate::testing::cmu_take();
         let sk = &m.skeleton;
         let names: Vec<&str> = limb_points(sk)
             .iter()

@@ -37,7 +37,7 @@ fn halves(sk: &Skeleton) -> Vec<Vec<usize>> {
 /// starts it again rather than reading rotations it did not keep.
 #[test]
 fn the_part_meter_given_speeds_measures_the_same() {
-    let m = crate::core::cmu_take();
+    let m = crate::testing::cmu_take();
     let sk = &m.skeleton;
     let parts = halves(sk);
     let mut own = PartMeter::new(sk, m.frame_time, &parts);
@@ -142,7 +142,7 @@ proptest! {
 /// each curve: its open candidates (when any is open) and the two ends of its rings.
 #[test]
 fn the_keyers_notes_cover_its_open_candidates() {
-    let m = crate::core::cmu_take();
+    let m = crate::testing::cmu_take();
     let sk = &m.skeleton;
     let parts = halves(sk);
     let mut k = StopKeyer::new(sk, m.frame_time, &parts, 0.3);

@@ -404,7 +404,7 @@ mod tests {
     /// a hair of a frame.
     #[test]
     fn history_and_motion_sample_alike() {
-        let m = crate::core::cmu_take();
+        let m = crate::testing::cmu_take();
         let n = 40;
         let mut h = History::new(m.skeleton.channel_count(), n, Precision::F64);
         for f in 0..n {

@@ -36,7 +36,7 @@ fn vmc_pose_path_equals_channel_walk() {
             .collect()
     };
     assert_eq!(bits(&a), bits(&b));
-    let m = crate::core::cmu_take();
+    let m = crate::testing::cmu_take();
     assert!(!m.skeleton.is_vmc_layout());
 }
 
@@ -44,7 +44,7 @@ fn vmc_pose_path_equals_channel_walk() {
 /// same (causal, delayed) settings.
 #[test]
 fn live_stream_equals_offline_bake() {
-    let m = crate::core::cmu_take();
+    let m = crate::testing::cmu_take();
     let mut cfg = PipelineConfig::default();
     cfg.keys.filter = FilterKind::Causal;
     cfg.output_delay_s = Some(0.6);
@@ -101,7 +101,7 @@ fn collect(into: &mut (Vec<usize>, Vec<f64>), limited: &[(usize, Limited)], n: u
 /// every drawing reported once.
 #[test]
 fn an_early_decision_shows_the_cut_take_and_the_stream_carries_on() {
-    let m = crate::core::cmu_take();
+    let m = crate::testing::cmu_take();
     let cfg = PipelineConfig {
         output_delay_s: Some(0.25),
         ..PipelineConfig::default()
@@ -183,7 +183,7 @@ fn an_early_decision_shows_the_cut_take_and_the_stream_carries_on() {
 /// the next (this fails if any state that outlives a push is moved into the scratch).
 #[test]
 fn a_shared_scratch_changes_no_step() {
-    let m = crate::core::cmu_take();
+    let m = crate::testing::cmu_take();
     let cfg = PipelineConfig {
         output_delay_s: Some(0.6),
         ..PipelineConfig::default()

@@ -366,7 +366,7 @@ fn a_senders_notes_follow_its_stream() {
 #[test]
 fn a_humanoid_vmc_stream_gets_the_humanoid_hierarchy() {
     use crate::bvh::retarget::{BoneMap, Retarget};
-    let m = crate::core::cmu_take();
+    let m = crate::testing::cmu_take();
     let rt = Retarget::new(&m.skeleton, &BoneMap::detect(&m.skeleton).unwrap()).unwrap();
     // Sent children first: the bones in reverse of the hierarchy's order.
     let bones: Vec<String> = rt.names().map(str::to_string).collect();
@@ -435,7 +435,7 @@ fn a_humanoid_vmc_stream_gets_the_humanoid_hierarchy() {
         skeleton: sk.bvh_layout(),
         values: vec![0.0; sk.bvh_layout().channel_count()],
         frame_time: 1.0 / 120.0,
-        ..crate::core::cmu_take()
+        ..crate::testing::cmu_take()
     };
     let mut text = Vec::new();
     crate::bvh::write(&mut text, &motion, Default::default()).unwrap();
@@ -503,7 +503,7 @@ fn humanoid_datagrams(
 #[test]
 fn a_stopped_stream_shows_its_last_pose_d_after_its_last_frame() {
     use crate::bvh::retarget::{BoneMap, Retarget};
-    let m = crate::core::cmu_take();
+    let m = crate::testing::cmu_take();
     let rt = Retarget::new(&m.skeleton, &BoneMap::detect(&m.skeleton).unwrap()).unwrap();
     let cfg = Config::from_toml("").unwrap();
     let (mut t, rx) = task_with_limited_out(&cfg);
@@ -620,7 +620,7 @@ fn a_stopped_stream_shows_its_last_pose_d_after_its_last_frame() {
 #[test]
 fn a_stream_whose_rate_needs_more_than_d_runs_at_its_own_floor() {
     use crate::bvh::retarget::{BoneMap, Retarget};
-    let m = crate::core::cmu_take();
+    let m = crate::testing::cmu_take();
     let rt = Retarget::new(&m.skeleton, &BoneMap::detect(&m.skeleton).unwrap()).unwrap();
     let cfg = Config::from_toml("[pipeline]\ndelay = \"100ms\"\n").unwrap();
     let (mut t, rx) = task_with_limited_out(&cfg);
@@ -671,7 +671,7 @@ fn a_stream_whose_rate_needs_more_than_d_runs_at_its_own_floor() {
 /// without the setting only the few Unity names among them find their place.
 #[test]
 fn an_input_naming_a_skeleton_gives_its_streams_that_hierarchy() {
-    let m = crate::core::cmu_take();
+    let m = crate::testing::cmu_take();
     let names: Vec<String> = std::iter::once("root".to_string())
         .chain(m.skeleton.joints.iter().map(|j| j.name.clone()))
         .collect();
@@ -785,7 +785,7 @@ fn an_input_naming_a_skeleton_gives_its_streams_that_hierarchy() {
 #[test]
 fn an_inputs_bone_map_renames_a_senders_bones_into_the_humanoid_hierarchy() {
     use crate::bvh::retarget::{BoneMap, Retarget};
-    let m = crate::core::cmu_take();
+    let m = crate::testing::cmu_take();
     let rt = Retarget::new(&m.skeleton, &BoneMap::detect(&m.skeleton).unwrap()).unwrap();
     let unity: Vec<String> = rt.names().map(str::to_string).collect();
     let names: Vec<String> = std::iter::once("root".to_string())

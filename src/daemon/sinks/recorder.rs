@@ -346,7 +346,7 @@ mod recording_tests {
     #[test]
     fn a_full_disk_leaves_a_valid_file_of_the_frames_written() {
         let dir = tempfile::tempdir().unwrap();
-        let m = crate::core::cmu_take();
+        let m = crate::testing::cmu_take();
         let path = dir.path().join("full.bvh");
         let mut r = Recording::create(path.clone(), &m.skeleton, m.frame_time).unwrap();
         r.disk_limit = Some(200_000);
@@ -381,7 +381,7 @@ mod recording_tests {
     #[test]
     fn recordings_never_collide_truncate_or_follow_links() {
         let dir = tempfile::tempdir().unwrap();
-        let m = crate::core::cmu_take();
+        let m = crate::testing::cmu_take();
         let sk = Arc::new(m.skeleton.clone());
         // Names read as the ids do (they were `cam_2E1`, `127_2E0_2E0_2E1_3A46994`).
         assert_eq!(sanitize("cam.1"), "cam.1");
@@ -447,7 +447,7 @@ mod recording_tests {
     #[test]
     fn open_recordings_are_bounded_when_ends_are_lost() {
         let dir = tempfile::tempdir().unwrap();
-        let m = crate::core::cmu_take();
+        let m = crate::testing::cmu_take();
         let sk = Arc::new(m.skeleton.clone());
         let (tx, rx) = crossbeam_channel::unbounded();
         let counters = Arc::new(Counters::default());
@@ -517,7 +517,7 @@ mod recording_tests {
     fn an_unfinished_recording_is_still_valid() {
         // As after a kill: frames flushed so far are on disk and the count matches them.
         let dir = tempfile::tempdir().unwrap();
-        let m = crate::core::cmu_take();
+        let m = crate::testing::cmu_take();
         let path = dir.path().join("killed.bvh");
         let mut r = Recording::create(path.clone(), &m.skeleton, m.frame_time).unwrap();
         let counters = Counters::default();

@@ -3,8 +3,6 @@
 //! keeps it punctual without burning a core, and the encoder filling one batch of datagrams
 //! per wake-up, sent with one `sendmmsg` on a blocking socket.
 
-pub(crate) mod doorbell;
-pub(crate) mod queue;
 mod schedule;
 
 use std::net::SocketAddr;
@@ -15,11 +13,11 @@ use std::time::{Duration, Instant};
 use glam::{Quat, Vec3};
 
 use crate::core::skeleton::Pose;
+use crate::daemon::bus::doorbell::{Doorbell, Ringer};
 use crate::daemon::bus::{OutEvent, OutTx};
 use crate::daemon::config::{Passthrough, SendMode};
 use crate::daemon::metrics::Counters;
 use crate::daemon::net::SendBatch;
-use crate::daemon::sinks::vmc::doorbell::{Doorbell, Ringer};
 use crate::daemon::sinks::vmc::schedule::{Schedule, ScheduledSend};
 use crate::protocol::vmc;
 
@@ -30,7 +28,7 @@ pub(crate) const SPIN_AHEAD: Duration = Duration::from_micros(150);
 /// The queue inputs hand a VMC sender its events on, and the doorbell the sender sleeps on
 /// (`koma run` and the input-path bench queue alike).
 pub(crate) fn sender_queue(
-    tx: crate::daemon::sinks::vmc::queue::Sender<OutEvent>,
+    tx: crate::daemon::bus::queue::Sender<OutEvent>,
     passthrough: Passthrough,
 ) -> (OutTx, Arc<Doorbell>) {
     let bell = Doorbell::new(SPIN_AHEAD);
@@ -91,7 +89,7 @@ const BATCH_BYTES: usize = 1 << 20;
 /// poses) in one `sendmmsg`. Each wake-up takes everything queued first, in queue order.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn vmc_sender(
-    rx: crate::daemon::sinks::vmc::queue::Receiver<OutEvent>,
+    rx: crate::daemon::bus::queue::Receiver<OutEvent>,
     bell: &Doorbell,
     sock: std::net::UdpSocket,
     target: SocketAddr,
@@ -100,7 +98,7 @@ pub(crate) fn vmc_sender(
     passthrough: Passthrough,
     counters: Arc<Counters>,
 ) {
-    use crate::daemon::sinks::vmc::queue::TryRecvError;
+    use crate::daemon::bus::queue::TryRecvError;
     bell.attach();
     set_timer_slack_ns(1_000);
     let class = raise_priority();

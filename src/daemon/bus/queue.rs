@@ -26,7 +26,7 @@ struct Shared<T> {
     queue: Mutex<VecDeque<T>>,
     cap: usize,
     /// The queue's length, written under the lock: read without it by [`Receiver::is_empty`]
-    /// (after the waiting thread's fence, see [`crate::daemon::sinks::vmc::doorbell`]) and by senders
+    /// (after the waiting thread's fence, see [`crate::daemon::bus::doorbell`]) and by senders
     /// keeping room in reserve.
     len: AtomicUsize,
     senders: AtomicUsize,

@@ -1,7 +1,11 @@
 //! The output bus: what inputs hand to outputs ([`OutEvent`]), each output's queue and what it
 //! takes (`OutHandle`), and `send_out`, which offers an event to every output that wants
 //! it without waiting — a full queue drops the event and counts it, so a slow or dead output
-//! never stalls an input.
+//! never stalls an input. It owns the transports too: `queue` (the VMC sender thread's) and
+//! `doorbell` (its wake-up), which the VMC output receives on.
+
+pub(crate) mod doorbell;
+pub(crate) mod queue;
 
 use std::cell::{Cell, RefCell};
 use std::sync::atomic::{AtomicBool, Ordering::Relaxed};
@@ -14,8 +18,8 @@ use tokio::sync::mpsc;
 use crate::core::skeleton::Skeleton;
 use crate::core::stream::Scratch;
 use crate::core::timing::DrawingKind;
+use crate::daemon::bus::doorbell::{Needed, Ringer};
 use crate::daemon::metrics::Counters;
-use crate::daemon::sinks::vmc::doorbell::{Needed, Ringer};
 
 /// What inputs hand to outputs.
 #[derive(Debug, Clone)]
@@ -149,10 +153,10 @@ pub(crate) enum OutTx {
     Async(mpsc::Sender<OutEvent>),
     Thread(crossbeam_channel::Sender<OutEvent>),
     /// A thread that sleeps to deadlines of its own: woken only for an event it needs
-    /// before it would wake anyway ([`crate::daemon::sinks::vmc::doorbell`]). `sync_passthrough`: its
+    /// before it would wake anyway ([`crate::daemon::bus::doorbell`]). `sync_passthrough`: its
     /// pass-through goes at its due time (else at once).
     Rung {
-        tx: crate::daemon::sinks::vmc::queue::Sender<OutEvent>,
+        tx: crate::daemon::bus::queue::Sender<OutEvent>,
         ringer: Ringer,
         sync_passthrough: bool,
     },
@@ -311,7 +315,7 @@ pub(crate) fn send_out(outs: &[OutHandle], counters: &Counters, ev: OutEvent) {
 }
 
 /// A thread's queue as [`try_send_thread`] fills it: a crossbeam channel, or the VMC
-/// sender's [`crate::daemon::sinks::vmc::queue`].
+/// sender's [`crate::daemon::bus::queue`].
 trait ThreadQueue {
     fn room(&self) -> (usize, usize);
     /// Queues `ev`; false when the queue is full (a closed one takes everything: its thread
@@ -331,14 +335,14 @@ impl ThreadQueue for crossbeam_channel::Sender<OutEvent> {
     }
 }
 
-impl ThreadQueue for crate::daemon::sinks::vmc::queue::Sender<OutEvent> {
+impl ThreadQueue for crate::daemon::bus::queue::Sender<OutEvent> {
     fn room(&self) -> (usize, usize) {
         (self.len(), self.capacity())
     }
     fn push(&self, ev: OutEvent) -> bool {
         !matches!(
             self.try_send(ev),
-            Err(crate::daemon::sinks::vmc::queue::TrySendError::Full(_))
+            Err(crate::daemon::bus::queue::TrySendError::Full(_))
         )
     }
 }
