@@ -49,6 +49,7 @@ pub enum Command {
     /// Key frames (genga) and wall frames of every joint of a BVH file.
     #[command(display_order = 8)]
     Keys {
+        /// The BVH file.
         file: PathBuf,
         #[command(flatten)]
         detect: DetectArgs,
@@ -62,6 +63,7 @@ pub enum Command {
     /// The paper's Table 1 for any file: key counts over filter windows and lookaheads.
     #[command(display_order = 10)]
     Sweep {
+        /// The BVH file.
         file: PathBuf,
         /// Filter windows to try (frames or durations).
         #[arg(long, value_delimiter = ',', default_value = "10,20,30")]
@@ -78,6 +80,7 @@ pub enum Command {
     /// `--view timing`, the baked drawings and a timing-chart strip.
     #[command(display_order = 9)]
     Plot {
+        /// The BVH file.
         file: PathBuf,
         /// The joint to plot.
         #[arg(long)]
@@ -159,7 +162,10 @@ pub enum Command {
     },
     /// Checks a daemon configuration and reports every error at once.
     #[command(display_order = 5)]
-    CheckConfig { file: PathBuf },
+    CheckConfig {
+        /// The configuration (TOML), like the shipped config/koma.toml.
+        file: PathBuf,
+    },
     /// Sends a BVH file as a paced live stream (koma's own messages or VMC).
     #[command(display_order = 6)]
     Replay(ReplayArgs),
@@ -246,6 +252,7 @@ pub enum ReplayFormat {
 /// `koma replay`'s options.
 #[derive(Args, Debug, Clone)]
 pub struct ReplayArgs {
+    /// The BVH file to send.
     pub file: PathBuf,
     /// Where to send, `host:port` (`localhost:39541` works): default the daemon's input for
     /// the format — koma 127.0.0.1:39543, vmc 127.0.0.1:39541.

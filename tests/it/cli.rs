@@ -273,7 +273,8 @@ fn demo_runs_from_any_folder_and_leaves_its_results() {
 }
 
 /// Issue 34 (first-day frictions): the help reads as help — no rustdoc link markup
-/// (`` [`crate::…`] ``) in any command's help, and the main job, `bake`, listed first.
+/// (`` [`crate::…`] ``) in any command's help, every argument described, and the main job,
+/// `bake`, listed first.
 #[test]
 fn help_has_no_rustdoc_markup_and_lists_bake_first() {
     let help = |args: &[&str]| {
@@ -300,6 +301,20 @@ fn help_has_no_rustdoc_markup_and_lists_bake_first() {
         assert!(
             !h.contains("[`") && !h.contains("`]") && !h.contains("crate::"),
             "koma help {c} has rustdoc markup:\n{h}"
+        );
+        // Every argument says what it is (`<FILE>` alone said nothing); the short help puts
+        // the description on the argument's line.
+        let short = help(&[c, "-h"]);
+        let bare: Vec<&str> = short
+            .lines()
+            .skip_while(|l| !l.starts_with("Arguments:"))
+            .skip(1)
+            .take_while(|l| l.starts_with("  "))
+            .filter(|l| l.split_whitespace().count() == 1)
+            .collect();
+        assert!(
+            bare.is_empty(),
+            "koma {c} -h: {bare:?} undescribed\n{short}"
         );
     }
 }

@@ -327,14 +327,10 @@ impl Schedule {
 mod tests {
     use super::*;
 
-    /// A live pose handed over after its send time counts as late, against the grid
-    /// frame's time in change mode and the source frame's otherwise; one on time, one not
-    /// live (no arrival: a stream's end played out) and a stream's start do not.
-    #[test]
-    fn poses_handed_over_after_they_were_due_are_counted_late() {
-        let now = Instant::now();
-        let ms = Duration::from_millis;
-        let pose = |arrived: Option<Instant>, due: Instant, due_grid: Instant| OutEvent::Limited {
+    /// Stream "s"'s pose that arrived at `arrived`, due at `due` (its grid frame at
+    /// `due_grid`).
+    fn pose(arrived: Option<Instant>, due: Instant, due_grid: Instant) -> OutEvent {
+        OutEvent::Limited {
             stream: Arc::from("s"),
             frame: 0,
             values: Arc::from(&[][..]),
@@ -344,15 +340,29 @@ mod tests {
             arrived,
             due: Some(due),
             due_grid: Some(due_grid),
-        };
+        }
+    }
+
+    /// Stream "s" starts, at 100 fps.
+    fn start() -> OutEvent {
+        OutEvent::StreamStart {
+            stream: Arc::from("s"),
+            frame_time: 0.01,
+            skeleton: Arc::new(crate::core::skeleton::Skeleton::default()),
+            parts: Arc::from(&[][..]),
+        }
+    }
+
+    /// A live pose handed over after its send time counts as late, against the grid
+    /// frame's time in change mode and the source frame's otherwise; one on time, one not
+    /// live (no arrival: a stream's end played out) and a stream's start do not.
+    #[test]
+    fn poses_handed_over_after_they_were_due_are_counted_late() {
+        let now = Instant::now();
+        let ms = Duration::from_millis;
         for mode in [SendMode::Change, SendMode::EveryFrame] {
             let mut q = Schedule::new(mode, Passthrough::Off, "127.0.0.1:9".parse().unwrap(), 64);
-            q.take(OutEvent::StreamStart {
-                stream: Arc::from("s"),
-                frame_time: 0.01,
-                skeleton: Arc::new(crate::core::skeleton::Skeleton::default()),
-                parts: Arc::from(&[][..]),
-            });
+            q.take(start());
             // Due later than it arrived: on time.
             q.take(pose(Some(now), now + ms(200), now + ms(150)));
             assert_eq!(q.late, 0, "{mode:?}");
@@ -379,30 +389,14 @@ mod tests {
     fn a_flood_of_poses_is_superseded_not_queued() {
         let now = Instant::now();
         let past = now - Duration::from_secs(2);
-        let pose = |due: Instant| OutEvent::Limited {
-            stream: Arc::from("s"),
-            frame: 0,
-            values: Arc::from(&[][..]),
-            changed: true,
-            skeleton: Arc::new(crate::core::skeleton::Skeleton::default()),
-            vmc_layout: false,
-            arrived: None,
-            due: Some(due),
-            due_grid: Some(due),
-        };
-        let start = OutEvent::StreamStart {
-            stream: Arc::from("s"),
-            frame_time: 0.01,
-            skeleton: Arc::new(crate::core::skeleton::Skeleton::default()),
-            parts: Arc::from(&[][..]),
-        };
+        let pose = |due: Instant| pose(None, due, due);
         let mut q = Schedule::new(
             SendMode::EveryFrame,
             Passthrough::Off,
             "127.0.0.1:9".parse().unwrap(),
             1000,
         );
-        q.take(start.clone());
+        q.take(start());
         // 100 poses due half a millisecond apart, two seconds ago (a 10 ms stream).
         for i in 0..100u32 {
             q.take(pose(past + Duration::from_micros(500) * i));
@@ -422,7 +416,7 @@ mod tests {
             "127.0.0.1:9".parse().unwrap(),
             10,
         );
-        q.take(start);
+        q.take(start());
         for _ in 0..15 {
             q.take(pose(now + Duration::from_secs(1)));
         }
