@@ -221,7 +221,7 @@ pub enum Command {
         #[arg(long)]
         json: bool,
         /// Bake as the live daemon does: the causal filter (unless --filter butter) and the
-        /// output delay D (default the daemon's, 250ms; a take whose rate needs more runs at
+        /// output delay D (default the daemon's, 125ms; a take whose rate needs more runs at
         /// its rate's floor, as a live stream does), so the result is what `koma run` records.
         #[arg(long, num_args = 0..=1, value_name = "D", value_parser = args::parse_live)]
         live: Option<Option<Span>>,

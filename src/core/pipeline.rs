@@ -35,8 +35,17 @@ pub use crate::core::joint_keyer::JointKeyer;
 pub use crate::core::lanes::JointEvent;
 pub use crate::core::parts::{name_matches, PartSpec, Parts, PartsFile, TimingEntry};
 
-/// Live: drawings are decided this many source frames before they are due (`t + delay`).
-pub const DECISION_LEAD_FRAMES: f64 = 2.0;
+/// Live: drawings are decided at least this long (seconds, and at least a source frame)
+/// before they are due (`t + delay`), so a sender can release them at their exact time even
+/// when the input frame that decides them comes a little late (a scheduler hiccup, the
+/// network's jitter). Without it a drawing is decided by the frame due with it, and one
+/// late frame leaves it to the deadline ([`crate::core::stream::StreamCore::decide_early`]).
+pub const DECISION_LEAD_S: f64 = 0.015;
+
+/// [`DECISION_LEAD_S`] in whole source frames at `frame_time`, at least one.
+pub fn decision_lead_frames(frame_time: f64) -> usize {
+    ((DECISION_LEAD_S / frame_time - 1e-9).ceil() as usize).max(1)
+}
 
 /// Where a part's keys come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, clap::ValueEnum)]
@@ -67,17 +76,17 @@ pub const CROWDED_EXTREME_BH: f64 = 0.04;
 pub const STOP_MERGE_S: f64 = 0.015;
 
 /// Live, part keys from stops: at most how many source frames after a limited frame is due
-/// (its source time) the pipeline hands it out, at `frame_time`, a stop lookahead of
-/// `lookahead` frames and a `grid_fps` grid — the slowest scale's half window, the lookahead,
-/// the stop horizon's frame, an open stop merge and the frame before it (`StopKeyer::horizon`,
-/// `merge_stops`), and half a grid frame in whole source frames (a grid frame is decided once
-/// keys up to half a frame past it are known).
-pub fn live_stop_lag_frames(frame_time: f64, lookahead: usize, grid_fps: f64) -> usize {
+/// (its source time) the pipeline hands it out, at `frame_time` and a stop lookahead of
+/// `lookahead` frames — the slowest scale's half window and the lookahead (after frame `n`
+/// every stop up to `n − half − lookahead` is known: `StopKeyer::horizon`), and the lead
+/// drawings are decided by before they are due ([`decision_lead_frames`]). Nothing else
+/// waits: a group of stops is keyed once its first member is known (`merge_stops`), and a
+/// grid frame is decided once the keys up to its own time are (`Planner::advance`).
+/// `grid_fps` is not read (kept for the callers: the grid no longer adds to the lag).
+pub fn live_stop_lag_frames(frame_time: f64, lookahead: usize, _grid_fps: f64) -> usize {
     let scales = &crate::core::stops::SCALES_S;
     let half = crate::core::stops::scale_frames(scales[scales.len() - 1], frame_time) / 2;
-    let merge = (STOP_MERGE_S / frame_time).round() as usize;
-    let half_grid = ((0.5 / grid_fps) / frame_time - 1e-9).ceil().max(0.0) as usize;
-    half + lookahead + 2 + merge + half_grid
+    half + lookahead + decision_lead_frames(frame_time)
 }
 
 /// The longest stop lookahead (frames, at least 1) with which every drawing is handed out by
@@ -125,6 +134,18 @@ pub fn live_min_lookahead_frames(frame_time: f64) -> usize {
 pub fn live_floor_s(frame_time: f64, grid_fps: f64) -> f64 {
     live_stop_lag_frames(frame_time, live_min_lookahead_frames(frame_time), grid_fps) as f64
         * frame_time
+}
+
+/// The delay a live stream at `frame_time` runs at with `cfg`: its output delay, or with the
+/// parts' keys from stops the rate's [`live_floor_s`] where that is longer (with the joints'
+/// keys the configuration checks D covers them); `None` offline.
+pub fn stream_delay_s(cfg: &PipelineConfig, frame_time: f64) -> Option<f64> {
+    match cfg.part_keys {
+        PartKeySource::Stops => cfg
+            .output_delay_s
+            .map(|d| d.max(live_floor_s(frame_time, cfg.grid_fps))),
+        PartKeySource::Joints => cfg.output_delay_s,
+    }
 }
 
 /// Everything a pipeline needs besides the skeleton.
@@ -210,6 +231,9 @@ struct PartState {
     forced: Vec<(usize, u64)>,
     weights: Vec<(usize, f64)>,
     planner: Planner,
+    /// Stops up to this frame belong to the last group decided: one found after it was
+    /// decided (a coarser scale, reported later) is part of it, not a key of its own.
+    grouped_until: Option<usize>,
 }
 
 /// One performer: frames in, drawings out.
@@ -249,13 +273,8 @@ impl Pipeline {
         settings::exposure(cfg.on as f64).map_err(|e| PipelineError::Setting("exposure", e))?;
         settings::ease(cfg.ease).map_err(|e| PipelineError::Setting("ease", e))?;
         // Live, keys from stops: never below what this rate needs for every drawing to be
-        // decided in time (keys from joints: the configuration checks D covers them).
-        let output_delay_s = match cfg.part_keys {
-            PartKeySource::Stops => cfg
-                .output_delay_s
-                .map(|d| d.max(live_floor_s(frame_time, cfg.grid_fps))),
-            PartKeySource::Joints => cfg.output_delay_s,
-        };
+        // decided in time.
+        let output_delay_s = stream_delay_s(cfg, frame_time);
         let joints = skeleton.rotating_joints();
         let keyer = JointKeyer::new(skeleton, frame_time, &cfg.keys, joints.clone());
         let parts = match &cfg.parts {
@@ -297,6 +316,7 @@ impl Pipeline {
                 forced,
                 weights,
                 planner: Planner::new(p, grid, cfg.inbetweens, cfg.ease),
+                grouped_until: None,
             });
         }
         let r = keyer.resolved();
@@ -546,10 +566,10 @@ impl Pipeline {
         // Planners: keys are final up to the horizon.
         let frames = self.keyer.frames_in();
         if let (false, true, Some(delay)) = (finishing, frames > 0, self.output_delay_s) {
-            // Decide DECISION_LEAD_FRAMES before the drawings are due, so a sender can
-            // release them at their exact time rather than on the next input frame.
+            // Decide the drawings a lead before they are due, so a sender can release them
+            // at their exact time rather than on the next input frame.
             let now = (frames - 1) as f64 * self.frame_time - delay
-                + DECISION_LEAD_FRAMES * self.frame_time;
+                + decision_lead_frames(self.frame_time) as f64 * self.frame_time;
             for s in self.states.iter_mut() {
                 // Part keys are final up to the horizon, except where a cluster is still
                 // open: its key can land anywhere from its first joint key on.
@@ -565,7 +585,7 @@ impl Pipeline {
                 let known = match (horizon, open) {
                     (None, _) => -1.0,
                     (Some(h), None) => h as f64 * self.frame_time,
-                    (Some(h), Some(f0)) => (h.min(f0) as f64 - 1.0) * self.frame_time,
+                    (Some(h), Some(f0)) => (h as f64).min(f0 as f64 - 1.0) * self.frame_time,
                 };
                 s.planner.advance(known, now, &mut out.drawings);
             }
@@ -654,6 +674,9 @@ impl Pipeline {
         let ext_tol = self.extreme_merge_frames;
         loop {
             let s = &mut self.states[p];
+            if let Some(g) = s.grouped_until {
+                s.stops.retain(|x| x.0 > g);
+            }
             // A group that opens with an extreme waits for a stop within half a film frame.
             let group_end = s.stops.first().map(|&(f0, c, _)| match c {
                 Cause::Extreme => f0 + tol.max(ext_tol),
@@ -677,13 +700,18 @@ impl Pipeline {
                 continue;
             }
             let Some(end) = group_end else { return };
-            // Decided once its first member's own merge is known: a group that opens with an
-            // extreme takes the stops already found within its wider reach, and does not
-            // wait for more (live, that wait would come after the drawings' due time).
-            let wait_end = s.stops.first().map_or(end, |&(f0, _, _)| f0 + tol);
-            if !finishing && wait_end >= h {
+            // Decided once every stop up to its first member is known, with the members
+            // found by then; one found later within the merge is absorbed (`grouped_until`).
+            // The finest scales, which a group's key prefers, are reported first (their
+            // windows are shortest), so waiting for the merge would change the key's frame
+            // only between stops of one scale a frame apart, and would delay every drawing
+            // by the merge (live: 15 ms and a frame). A group that opens with an extreme
+            // takes the stops already found within its wider reach.
+            let f0 = s.stops[0].0;
+            if !finishing && f0 > h {
                 return;
             }
+            s.grouped_until = Some(f0 + tol);
             let n = s.stops.partition_point(|x| x.0 <= end);
             let (frame, cause) = s.stops[..n]
                 .iter()

@@ -53,8 +53,9 @@ pub const RISE_FRAC_RANGE: RangeInclusive<f64> = 0.0..=1.0;
 pub const FRAME_TIME_RANGE_S: RangeInclusive<f64> = 1e-4..=1.0;
 
 /// The live output delay D (a stream whose capture rate needs more runs at its own floor,
-/// [`crate::core::pipeline::live_floor_s`]: 194–250 ms at the common rates).
-pub const OUTPUT_DELAY_MS: f64 = 250.0;
+/// [`crate::core::pipeline::live_floor_s`]: 160–170 ms at the common rates: 167 at 24, 30,
+/// 60 and 120 fps, 170 at 100).
+pub const OUTPUT_DELAY_MS: f64 = 125.0;
 
 /// The longest filter window or lookahead live control accepts: as a duration…
 pub const MAX_SPAN_MS: f64 = 2000.0;

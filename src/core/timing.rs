@@ -353,12 +353,13 @@ impl Planner {
                     break;
                 }
             } else {
-                // A grid frame is decided once keys up to half a grid frame past it are
-                // final: a key in the second half of its frame found later (live, at the
-                // edge of the delay) is shown from the next one, as the nearest frame would
-                // be, rather than waiting for it. A key found later than the slot it would
-                // have replaced gets a drawing of its own (mixed exposure).
-                let need = self.grid.time(g) + 0.5 / self.grid.fps;
+                // A grid frame is decided once keys up to its own time are final: a key
+                // within its span found later (live, at the edge of the delay) is shown from
+                // the next one, within a grid frame of its time, rather than waiting for it
+                // (which would add half a grid frame to the live delay). A key found later
+                // than the slot it would have replaced gets a drawing of its own (mixed
+                // exposure).
+                let need = self.grid.time(g);
                 if need > known_until || self.grid.time(g) > source_now {
                     break;
                 }

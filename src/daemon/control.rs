@@ -149,12 +149,13 @@ mod tests {
     #[test]
     fn status_says_the_delay_each_rate_runs_at() {
         let mut p = crate::daemon::config::Config::default_config().pipeline;
-        p.delay_ms = 125.0;
+        p.delay_ms = 100.0;
         let st = super::delay_status(&p);
         let get = |k: &str| st.iter().find(|e| e.0 == k).unwrap().1;
-        assert_eq!(get("delay_us"), 125_000);
-        assert_eq!(get("delay_us_at_24fps"), 250_000);
-        assert_eq!(get("delay_us_at_100fps"), 220_000);
+        assert_eq!(get("delay_us"), 100_000);
+        assert_eq!(get("delay_us_at_24fps"), 166_667);
+        assert_eq!(get("delay_us_at_30fps"), 166_667);
+        assert_eq!(get("delay_us_at_100fps"), 170_000);
         assert_eq!(st.len(), 14);
         p.delay_ms = 300.0;
         let st = super::delay_status(&p);

@@ -268,8 +268,11 @@ fn demo_runs_from_any_folder_and_leaves_its_results() {
         &std::fs::read_to_string(dir.path().join("koma-demo/report.json")).unwrap(),
     )
     .unwrap();
+    // On threes (8 a second) plus the keys: live at the shipped D, where this 120 fps take
+    // runs at its 167 ms floor with 50 ms of stop lookahead, 13.2 (11.7 at D = 250 ms, whose
+    // 92 ms of lookahead takes fewer shallow minima for stops).
     let rate = report["drawings_per_second"].as_f64().unwrap();
-    assert!((5.0..13.0).contains(&rate), "{rate}");
+    assert!((5.0..14.0).contains(&rate), "{rate}");
 }
 
 /// Issue 34 (first-day frictions): the help reads as help — no rustdoc link markup

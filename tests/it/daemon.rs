@@ -610,15 +610,15 @@ fn config_errors_are_reported_together() {
     // It says what each common capture rate runs at (issue 32): D, or the rate's own floor.
     let said = String::from_utf8_lossy(&ok.stdout);
     assert!(
-        said.contains("24 fps: 250.0 ms, stop lookahead 1 frame"),
+        said.contains("24 fps: 166.7 ms (raised: this rate needs it), stop lookahead 1 frame"),
         "{said}"
     );
     assert!(
-        said.contains("100 fps: 250.0 ms, stop lookahead 8 frames"),
+        said.contains("100 fps: 170.0 ms (raised: this rate needs it), stop lookahead 5 frames"),
         "{said}"
     );
-    // Below a rate's floor: that rate runs at its floor, and says so.
-    std::fs::write(&p, "[pipeline]\ndelay = \"125ms\"\n").unwrap();
+    // Above every rate's floor: every rate runs at D, and what is left is stop lookahead.
+    std::fs::write(&p, "[pipeline]\ndelay = \"300ms\"\n").unwrap();
     let low = assert_cmd::Command::cargo_bin("koma")
         .unwrap()
         .arg("check-config")
@@ -628,7 +628,7 @@ fn config_errors_are_reported_together() {
     assert!(low.status.success());
     let said = String::from_utf8_lossy(&low.stdout);
     assert!(
-        said.contains("120 fps: 208.3 ms (raised: this rate needs it)"),
+        said.contains("120 fps: 300.0 ms, stop lookahead 22 frames (183 ms)"),
         "{said}"
     );
 }

@@ -250,7 +250,7 @@ async fn stream_counters_add_up_with_passthrough_alone() {
     );
 }
 
-/// The shipped configuration (D = 250 ms, every-frame VMC out, pass-through in step) between a
+/// The shipped configuration (D = 125 ms: a 100 fps stream runs at its floor, 170 ms; every-frame VMC out, pass-through in step) between a
 /// python-osc performer playing a real 100 fps capture (with a 1 s stall and blend shapes)
 /// and a python-osc marionette. One run measures:
 ///
@@ -296,10 +296,11 @@ fn python_osc_performer_and_marionette_at_the_shipped_config() {
         rec.display()
     ));
     let shipped_d = cfg.pipeline.pipeline_config().output_delay_s.unwrap();
-    assert_eq!(shipped_d, 0.25, "the shipped D");
-    // A 100 fps stream keeps time at it (its floor is 220 ms).
+    assert_eq!(shipped_d, 0.125, "the shipped D");
+    // A 100 fps stream runs at its floor, 170 ms: half the 200 ms stop scale, 50 ms of stop
+    // lookahead and the 20 ms the drawings are decided before they are due.
     let d = koma::core::pipeline::live_floor_s(0.01, 24.0).max(shipped_d);
-    assert_eq!(d, 0.25);
+    assert!((d - 0.17).abs() < 1e-9, "{d}");
     let shipped = koma::daemon::config::Config::from_toml(
         &std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/koma.toml")).unwrap(),
     )

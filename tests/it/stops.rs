@@ -166,8 +166,9 @@ fn live_stops_score_as_the_offline_bake() {
         sl.ratio,
         so.ratio
     );
+    // (On threes plus the keys: 13.2 live at the shipped D, see `cli::demo_runs_…`.)
     assert!(
-        (5.0..=13.0).contains(&sl.drawings_per_second),
+        (5.0..=14.0).contains(&sl.drawings_per_second),
         "{} drawings/s live, {} offline",
         sl.drawings_per_second,
         so.drawings_per_second
@@ -221,10 +222,7 @@ fn live_drawings_are_decided_by_their_due_time() {
             let d = s.pipeline().output_delay_s().unwrap();
             let floor = koma::core::pipeline::live_floor_s(ft, cfg.grid_fps);
             assert_eq!(d, (delay_ms / 1000.0).max(floor), "{name}");
-            assert!(
-                floor > 0.19 && floor <= 0.25 + 1e-9,
-                "{name}: floor {floor}"
-            );
+            assert!(floor > 0.12 && floor <= 0.18, "{name}: floor {floor}");
             let mut worst = f64::MIN;
             for f in 0..m.frames() {
                 for (j, _) in &s.push(m.frame(f)).limited {

@@ -303,7 +303,9 @@ impl ExtremeKeyer {
         if self.finished {
             return Some(usize::MAX);
         }
-        self.frames_in.checked_sub(self.latency_frames() + 1)
+        // As the stops' (`StopKeyer::horizon`): an extreme at `t` is reported by the push
+        // of frame `t + latency − 1`.
+        self.frames_in.checked_sub(self.latency_frames())
     }
 
     /// Notes what the next push touches (see [`crate::core::Hints`]).

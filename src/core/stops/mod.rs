@@ -724,11 +724,14 @@ impl StopKeyer {
     }
 
     /// Source frames up to which (inclusive) every stop has been reported; `None` before.
+    /// A stop at frame `s` is reported by the push of frame `s + latency − 1` (its curve's
+    /// value for `s + lookahead` needs half a window past it), so after `n` frames every
+    /// stop up to `n − latency` is known.
     pub fn horizon(&self) -> Option<usize> {
         if self.finished {
             return Some(usize::MAX);
         }
-        self.frames_in.checked_sub(self.latency_frames() + 1)
+        self.frames_in.checked_sub(self.latency_frames())
     }
 
     /// The mean rotation (radians per joint) part `p` has travelled from the first frame to

@@ -113,7 +113,7 @@ fn default_is_valid() {
     let c = Config::default_config();
     assert_eq!(c.inputs.len(), 2);
     assert_eq!(c.outputs.len(), 1);
-    assert_eq!(c.pipeline.delay_ms, 250.0);
+    assert_eq!(c.pipeline.delay_ms, 125.0);
     assert_eq!(c.inputs[0].receive_buffer, settings::inputs::RECEIVE_BUFFER);
     // The receive buffer in KiB, within bounds.
     let c = Config::from_toml("[[inputs]]\ntype = \"vmc\"\nreceive_buffer_kib = 4096\n").unwrap();

@@ -249,10 +249,44 @@ pub(crate) type WarmupFrame = (Instant, Option<f32>, Vec<f64>);
 /// spreads out.
 pub(crate) const CLOCK_RESTART: Duration = Duration::from_millis(100);
 
-/// Frames measured before a VMC stream starts: about a quarter second at 100 fps, long
-/// enough for the mean interval to be within a fraction of a percent (and snapped), short
-/// enough that they are still due when the stream starts (they keep their arrival times).
+/// Frames measured before a VMC stream starts, at most: a quarter second at 100 fps, long
+/// enough for the interval to be within a fraction of a percent (and snapped). The
+/// measurement ends sooner when the next frame would come after the first one is due (they
+/// keep their arrival times, and a stream's delay at the shipped D is 160–170 ms): see
+/// [`warmup_done`].
 pub(crate) const WARMUP_FRAMES: usize = 24;
+
+/// Frames measured before a VMC stream starts, at least (a pair of frames four apart, as
+/// [`vmc::estimate_frame_time`] takes them).
+pub(crate) const WARMUP_MIN_FRAMES: usize = 5;
+
+/// Whether the frames held so far measure the sender's rate well enough: [`WARMUP_FRAMES`]
+/// of them, or (with at least [`WARMUP_MIN_FRAMES`]) the next frame would arrive after the
+/// first one is due — its arrival plus the delay a stream at the rate measured so far runs
+/// at — so the first frames go out on time (the sender's `/VMC/Ext/T`, when sent, measures
+/// the rate exactly from a few frames; arrivals alone, to within the network's jitter).
+pub(crate) fn warmup_done(warmup: &[WarmupFrame], pcfg: &PipelineConfig) -> bool {
+    if warmup.len() >= WARMUP_FRAMES {
+        return true;
+    }
+    if warmup.len() < WARMUP_MIN_FRAMES {
+        return false;
+    }
+    let (arrivals, sender) = warmup_times(warmup);
+    let ft = vmc::estimate_frame_time(&arrivals, &sender);
+    let due = crate::core::pipeline::stream_delay_s(pcfg, ft).unwrap_or(0.0);
+    arrivals.last().copied().unwrap_or(0.0) + ft >= due
+}
+
+/// The warm-up frames' arrivals (seconds after the first) and sender times.
+fn warmup_times(warmup: &[WarmupFrame]) -> (Vec<f64>, Vec<Option<f32>>) {
+    let first = warmup.first().map(|w| w.0);
+    let arrivals = warmup
+        .iter()
+        .map(|w| first.map_or(0.0, |f| w.0.duration_since(f).as_secs_f64()))
+        .collect();
+    (arrivals, warmup.iter().map(|w| w.1).collect())
+}
 
 /// A VMC frame: the first few are buffered to measure the sender's frame rate.
 /// Returns the values' buffer when it was not kept (for the caller to reuse).
@@ -290,7 +324,7 @@ pub(crate) fn vmc_frame(
     };
     if s.core.is_none() {
         warmup.push((now, sender_time, values));
-        if warmup.len() >= WARMUP_FRAMES {
+        if warmup_done(warmup, &s.pcfg) {
             let w = std::mem::take(warmup);
             build_vmc_core(s, w, joints, max_values_per_s, bus);
         }
@@ -353,12 +387,7 @@ pub(crate) fn build_vmc_core(
     else {
         return;
     };
-    let first = warmup.first().map(|w| w.0);
-    let arrivals: Vec<f64> = warmup
-        .iter()
-        .map(|w| first.map_or(0.0, |f| w.0.duration_since(f).as_secs_f64()))
-        .collect();
-    let sender: Vec<Option<f32>> = warmup.iter().map(|w| w.1).collect();
+    let (arrivals, sender) = warmup_times(&warmup);
     let ft = vmc::estimate_frame_time(&arrivals, &sender);
     // The bones the assembler knew when the last warm-up frame ended (names only grow).
     *built = joints;

@@ -422,7 +422,7 @@ fn a_stopped_stream_shows_its_last_pose_d_after_its_last_frame() {
     let cfg = Config::from_toml("").unwrap();
     let (mut t, rx) = task_with_limited_out(&cfg);
     let ft = m.frame_time;
-    // The stream's delay: D, or its rate's floor (208 ms at 120 fps) where that is longer.
+    // The stream's delay: D, or its rate's floor (167 ms at 120 fps) where that is longer.
     let d = Duration::from_secs_f64(
         (cfg.pipeline.delay_ms / 1000.0).max(crate::core::pipeline::live_floor_s(ft, 24.0)),
     );
@@ -530,7 +530,7 @@ fn a_stopped_stream_shows_its_last_pose_d_after_its_last_frame() {
 
 /// A stream whose rate needs a longer delay than D runs at its own (logged, counted), the
 /// others at D: at D = 100 ms, below every common rate's floor, a 30 fps stream runs at
-/// 233 ms and its frames are due that long after they arrive.
+/// 167 ms and its frames are due that long after they arrive.
 #[test]
 fn a_stream_whose_rate_needs_more_than_d_runs_at_its_own_floor() {
     use crate::bvh::retarget::{BoneMap, Retarget};
@@ -559,7 +559,7 @@ fn a_stream_whose_rate_needs_more_than_d_runs_at_its_own_floor() {
         .unwrap();
     let floor = crate::core::pipeline::live_floor_s(1.0 / 30.0, 24.0);
     assert!(
-        (d - floor).abs() < 1e-9 && (floor - 0.2333).abs() < 1e-3,
+        (d - floor).abs() < 1e-9 && (floor - 0.1667).abs() < 1e-3,
         "{d} {floor}"
     );
     // Frames are due the stream's delay after they arrived (the first ones wait for the
@@ -674,4 +674,34 @@ fn a_sender_faster_than_its_rate_is_not_paced_ever_further_behind() {
         ahead <= d + crate::daemon::input::session::PACED_AHEAD_MAX + Duration::from_millis(20),
         "a pose due {ahead:?} after it arrived"
     );
+}
+
+/// The rate measurement ends before the first frame is due: at the shipped D a 100 fps
+/// sender starts after 17–18 frames (its delay is 170 ms), a 30 fps one after 5–6 (167 ms), and
+/// at D = 500 ms the 100 fps one measures all of [`session::WARMUP_FRAMES`] (and the 30 fps
+/// one 15, half a second's worth).
+#[test]
+fn the_rate_is_measured_within_the_first_frames_delay() {
+    let start = Instant::now();
+    let frames_needed = |fps: f64, delay: &str| {
+        let cfg = Config::from_toml(&format!("[pipeline]\ndelay = \"{delay}\"\n")).unwrap();
+        let pcfg = cfg.pipeline.pipeline_config();
+        let mut w: Vec<session::WarmupFrame> = Vec::new();
+        loop {
+            // Arrivals with 0.3 ms of jitter, no sender times.
+            let k = w.len();
+            let jitter = if k.is_multiple_of(2) { 0.0003 } else { -0.0003 };
+            let at = start + Duration::from_secs_f64(k as f64 / fps + 0.001 + jitter);
+            w.push((at, None, Vec::new()));
+            if session::warmup_done(&w, &pcfg) {
+                return w.len();
+            }
+        }
+    };
+    // (A frame either way of the due time, with the jitter.)
+    assert!((17..=18).contains(&frames_needed(100.0, "125ms")));
+    assert!((20..=21).contains(&frames_needed(120.0, "125ms")));
+    assert!((5..=6).contains(&frames_needed(30.0, "125ms")));
+    assert_eq!(frames_needed(100.0, "500ms"), session::WARMUP_FRAMES);
+    assert!((15..=16).contains(&frames_needed(30.0, "500ms")));
 }
