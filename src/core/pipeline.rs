@@ -833,3 +833,42 @@ fn speed_at(q: &VecDeque<f64>, base: usize, idx: usize) -> f64 {
         None => q.front().copied().unwrap_or(f64::INFINITY),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A group of stops is keyed once its first member is known, without waiting out the
+    /// merge (live, that wait was part of every stream's delay); a member reported later
+    /// within the merge (a coarser scale) is part of the group, not a key of its own; a stop
+    /// past the merge is a key.
+    #[test]
+    fn a_stop_group_is_keyed_at_once_and_absorbs_its_late_members() {
+        let m = crate::testing::cmu_take();
+        let cfg = PipelineConfig {
+            output_delay_s: Some(0.125),
+            ..PipelineConfig::default()
+        };
+        let mut p = Pipeline::new(&m.skeleton, 0.01, &cfg).unwrap();
+        // (At 100 fps the merge is 2 frames.)
+        assert_eq!(p.merge_frames, 2);
+        let mut out = Output::default();
+        let stop = |f: usize, scale: usize| (f, Cause::Stop(View::Rotation), scale);
+        let keys = |out: &Output| out.part_keys.iter().map(|k| k.frame).collect::<Vec<_>>();
+        // The finest scale's stop at frame 10, known up to frame 10: keyed now.
+        p.states[0].stops.push(stop(10, 0));
+        p.merge_stops(0, Some(10), false, &mut out);
+        assert_eq!(keys(&out), [10], "keyed once its first member is known");
+        // The same stop at the slowest scale, a frame later, reported later: absorbed.
+        p.states[0].stops.push(stop(11, 3));
+        p.merge_stops(0, Some(20), false, &mut out);
+        assert_eq!(keys(&out), [10], "a late member of the group is not a key");
+        assert!(p.states[0].stops.is_empty());
+        // A stop past the merge is a key of its own; not before the horizon reaches it.
+        p.states[0].stops.push(stop(14, 0));
+        p.merge_stops(0, Some(13), false, &mut out);
+        assert_eq!(keys(&out), [10]);
+        p.merge_stops(0, Some(14), false, &mut out);
+        assert_eq!(keys(&out), [10, 14]);
+    }
+}

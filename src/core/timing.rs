@@ -547,6 +547,35 @@ mod tests {
         }
     }
 
+    /// Live, a grid frame is decided once the keys up to its own time are final (not half a
+    /// grid frame past it, which added to every stream's delay); a key in its span found
+    /// after it was decided is shown from the next grid frame, within a grid frame of its
+    /// time.
+    #[test]
+    fn a_grid_frame_is_decided_once_keys_up_to_its_time_are_known() {
+        let mut p = Planner::new(0, Grid { fps: 24.0, on: 3 }, Inbetweens::Auto, 0.5);
+        let mut out = Vec::new();
+        let g6 = 6.0 / 24.0;
+        p.advance(g6 - 1e-6, 1.0, &mut out);
+        assert_eq!(p.undecided(), 6, "grid 6 waits for the keys up to its time");
+        p.advance(g6, 1.0, &mut out);
+        assert_eq!(p.undecided(), 7, "keys known to grid 6's time decide it");
+        assert_eq!(out.last().unwrap().grid_frame, 6);
+        // A key at 6.4 grid frames, found now: grid 7, 25 ms after its time.
+        let t = 6.4 / 24.0;
+        assert!(p.fits(t, None));
+        p.push_key(PlanKey {
+            time: t,
+            weight: 0.5,
+            hold: 0,
+            wall_before: None,
+        });
+        p.advance(8.0 / 24.0, 1.0, &mut out);
+        let key = out.iter().find(|d| d.kind == DrawingKind::Key).unwrap();
+        assert_eq!(key.grid_frame, 7);
+        assert_eq!(key.source_time, t);
+    }
+
     #[test]
     fn a_key_crowded_into_a_slot_owes_a_drawing() {
         // Keys at grid 6 and 7 both replace slot 6: the second owes a drawing, so the next

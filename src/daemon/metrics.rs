@@ -105,8 +105,9 @@ counters! {
     /// Limited frames decided on deadline: their lookahead had not come when they fell due
     /// (the sender stalled or stopped), so they were decided with what had arrived.
     frames_decided_early,
-    /// Streams whose rate needs a longer delay than the configured D (24–30 fps at
-    /// D = 125 ms): each runs at its own smallest delay (logged once per stream).
+    /// Streams whose rate needs a longer delay than the configured D (every common rate at
+    /// the shipped 125 ms: their floors are 160–170 ms): each runs at its own smallest delay
+    /// (logged once per stream).
     streams_delay_raised,
     /// Streams refused because they bring more values a second (channels × frame rate)
     /// than `[limits] max_values_per_s` (logged once per stream); their frames are dropped.

@@ -59,7 +59,7 @@ pub struct RatePlan {
 }
 
 impl RatePlan {
-    /// "30 fps: 233.3 ms (raised: this rate needs it), stop lookahead 1 frame (33 ms)".
+    /// "30 fps: 166.7 ms (raised: this rate needs it), stop lookahead 1 frame (33 ms)".
     pub fn describe(&self) -> String {
         format!(
             "{:.0} fps: {:.1} ms{}, stop lookahead {} frame{} ({:.0} ms)",

@@ -227,7 +227,7 @@ pub(crate) fn start_core(
             );
             if runs > asked + 1e-9 {
                 bus.counters.streams_delay_raised.fetch_add(1, Relaxed);
-                tracing::info!(stream = %s.id, fps = 1.0 / frame_time, delay_ms = asked * 1e3, runs_at_ms = runs * 1e3, "the stream's rate needs a longer delay than D: it runs at its own smallest delay");
+                tracing::info!(stream = %s.id, fps = 1.0 / frame_time, delay_ms = asked * 1e3, runs_at_ms = runs * 1e3, "the stream runs at its rate's floor, longer than D: the stop finder needs that long at this rate");
             }
         }
         Err(e) => tracing::warn!(stream = %s.id, error = %e, "cannot start the stream's pipeline"),
