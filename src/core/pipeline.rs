@@ -81,9 +81,9 @@ pub const STOP_MERGE_S: f64 = 0.015;
 /// every stop up to `n − half − lookahead` is known: `StopKeyer::horizon`), and the lead
 /// drawings are decided by before they are due ([`decision_lead_frames`]). Nothing else
 /// waits: a group of stops is keyed once its first member is known (`merge_stops`), and a
-/// grid frame is decided once the keys up to its own time are (`Planner::advance`).
-/// `grid_fps` is not read (kept for the callers: the grid no longer adds to the lag).
-pub fn live_stop_lag_frames(frame_time: f64, lookahead: usize, _grid_fps: f64) -> usize {
+/// grid frame is decided once the keys up to its own time are (`Planner::advance`), so the
+/// grid adds nothing.
+pub fn live_stop_lag_frames(frame_time: f64, lookahead: usize) -> usize {
     let scales = &crate::core::stops::SCALES_S;
     let half = crate::core::stops::scale_frames(scales[scales.len() - 1], frame_time) / 2;
     half + lookahead + decision_lead_frames(frame_time)
@@ -91,8 +91,8 @@ pub fn live_stop_lag_frames(frame_time: f64, lookahead: usize, _grid_fps: f64) -
 
 /// The longest stop lookahead (frames, at least 1) with which every drawing is handed out by
 /// the time it is due at output delay `delay_s` (see [`live_stop_lag_frames`]).
-pub fn live_stop_lookahead_frames(delay_s: f64, frame_time: f64, grid_fps: f64) -> usize {
-    live_stops(delay_s, frame_time, grid_fps).lookahead
+pub fn live_stop_lookahead_frames(delay_s: f64, frame_time: f64) -> usize {
+    live_stops(delay_s, frame_time).lookahead
 }
 
 /// How the live stop finder runs within an output delay at one capture rate.
@@ -107,9 +107,9 @@ pub struct LiveStops {
 
 /// The live stop finder at output delay `delay_s` and `frame_time`: every scale, and what is
 /// left of the delay as lookahead (at least a frame).
-pub fn live_stops(delay_s: f64, frame_time: f64, grid_fps: f64) -> LiveStops {
+pub fn live_stops(delay_s: f64, frame_time: f64) -> LiveStops {
     let budget = (delay_s / frame_time + 1e-9).floor() as usize;
-    let fixed = live_stop_lag_frames(frame_time, 0, grid_fps);
+    let fixed = live_stop_lag_frames(frame_time, 0);
     LiveStops {
         lookahead: budget.saturating_sub(fixed).max(1),
         on_time: fixed + live_min_lookahead_frames(frame_time) <= budget,
@@ -131,9 +131,8 @@ pub fn live_min_lookahead_frames(frame_time: f64) -> usize {
 /// The smallest output delay (seconds) at which a stream at `frame_time` has every drawing
 /// decided by the time it is due, with every stop scale and [`LIVE_MIN_LOOKAHEAD_S`] of
 /// lookahead: live, a stream runs at D or at this, whichever is longer.
-pub fn live_floor_s(frame_time: f64, grid_fps: f64) -> f64 {
-    live_stop_lag_frames(frame_time, live_min_lookahead_frames(frame_time), grid_fps) as f64
-        * frame_time
+pub fn live_floor_s(frame_time: f64) -> f64 {
+    live_stop_lag_frames(frame_time, live_min_lookahead_frames(frame_time)) as f64 * frame_time
 }
 
 /// The delay a live stream at `frame_time` runs at with `cfg`: its output delay, or with the
@@ -141,9 +140,7 @@ pub fn live_floor_s(frame_time: f64, grid_fps: f64) -> f64 {
 /// keys the configuration checks D covers them); `None` offline.
 pub fn stream_delay_s(cfg: &PipelineConfig, frame_time: f64) -> Option<f64> {
     match cfg.part_keys {
-        PartKeySource::Stops => cfg
-            .output_delay_s
-            .map(|d| d.max(live_floor_s(frame_time, cfg.grid_fps))),
+        PartKeySource::Stops => cfg.output_delay_s.map(|d| d.max(live_floor_s(frame_time))),
         PartKeySource::Joints => cfg.output_delay_s,
     }
 }
@@ -331,7 +328,7 @@ impl Pipeline {
                 let lookahead_s = match output_delay_s {
                     Some(d) => cfg
                         .stop_lookahead_s
-                        .min(live_stops(d, frame_time, cfg.grid_fps).lookahead as f64 * frame_time),
+                        .min(live_stops(d, frame_time).lookahead as f64 * frame_time),
                     None => cfg.stop_lookahead_s,
                 };
                 Some(StopKeyer::new(skeleton, frame_time, &lists, lookahead_s))

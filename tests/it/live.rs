@@ -299,7 +299,7 @@ fn python_osc_performer_and_marionette_at_the_shipped_config() {
     assert_eq!(shipped_d, 0.125, "the shipped D");
     // A 100 fps stream runs at its floor, 170 ms: half the 200 ms stop scale, 50 ms of stop
     // lookahead and the 20 ms the drawings are decided before they are due.
-    let d = koma::core::pipeline::live_floor_s(0.01, 24.0).max(shipped_d);
+    let d = koma::core::pipeline::live_floor_s(0.01).max(shipped_d);
     assert!((d - 0.17).abs() < 1e-9, "{d}");
     let shipped = koma::daemon::config::Config::from_toml(
         &std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/koma.toml")).unwrap(),

@@ -220,7 +220,7 @@ fn live_drawings_are_decided_by_their_due_time() {
             let mut s = StreamCore::new(m.skeleton.clone(), ft, &cfg).unwrap();
             // The stream's delay: D, or its rate's floor where that is longer.
             let d = s.pipeline().output_delay_s().unwrap();
-            let floor = koma::core::pipeline::live_floor_s(ft, cfg.grid_fps);
+            let floor = koma::core::pipeline::live_floor_s(ft);
             assert_eq!(d, (delay_ms / 1000.0).max(floor), "{name}");
             assert!(floor > 0.12 && floor <= 0.18, "{name}: floor {floor}");
             let mut worst = f64::MIN;

@@ -102,13 +102,12 @@ impl PipelineSection {
             .iter()
             .map(|&fps| {
                 let ft = 1.0 / fps;
-                let d = (self.delay_ms / 1000.0)
-                    .max(crate::core::pipeline::live_floor_s(ft, self.grid_fps));
+                let d = (self.delay_ms / 1000.0).max(crate::core::pipeline::live_floor_s(ft));
                 RatePlan {
                     fps,
                     delay_ms: d * 1000.0,
                     raised: d * 1000.0 > self.delay_ms + 1e-6,
-                    stops: crate::core::pipeline::live_stops(d, ft, self.grid_fps),
+                    stops: crate::core::pipeline::live_stops(d, ft),
                 }
             })
             .collect()

@@ -423,7 +423,7 @@ impl InputTask {
             None => self.pcfg.output_delay_s.map(|d| {
                 crate::protocol::vmc::COMMON_RATES
                     .iter()
-                    .map(|&fps| crate::core::pipeline::live_floor_s(1.0 / fps, self.pcfg.grid_fps))
+                    .map(|&fps| crate::core::pipeline::live_floor_s(1.0 / fps))
                     .fold(d, f64::max)
             }),
         };

@@ -424,7 +424,7 @@ fn a_stopped_stream_shows_its_last_pose_d_after_its_last_frame() {
     let ft = m.frame_time;
     // The stream's delay: D, or its rate's floor (167 ms at 120 fps) where that is longer.
     let d = Duration::from_secs_f64(
-        (cfg.pipeline.delay_ms / 1000.0).max(crate::core::pipeline::live_floor_s(ft, 24.0)),
+        (cfg.pipeline.delay_ms / 1000.0).max(crate::core::pipeline::live_floor_s(ft)),
     );
     let start = Instant::now();
     let at = |f: usize| start + Duration::from_secs_f64(f as f64 * ft);
@@ -557,7 +557,7 @@ fn a_stream_whose_rate_needs_more_than_d_runs_at_its_own_floor() {
         .pipeline()
         .output_delay_s()
         .unwrap();
-    let floor = crate::core::pipeline::live_floor_s(1.0 / 30.0, 24.0);
+    let floor = crate::core::pipeline::live_floor_s(1.0 / 30.0);
     assert!(
         (d - floor).abs() < 1e-9 && (floor - 0.1667).abs() < 1e-3,
         "{d} {floor}"
