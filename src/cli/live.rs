@@ -80,6 +80,15 @@ pub(super) fn cmd_run(config: Option<&Path>) -> Result<()> {
         for o in &cfg.outputs {
             tracing::info!(output = %o, "output");
         }
+        // What an operator waits: D, and what the common rates run at where they need more.
+        let plans = cfg.pipeline.per_rate();
+        let (lo, hi) = plans.iter().fold((f64::MAX, 0.0f64), |(lo, hi), r| {
+            (lo.min(r.delay_ms), hi.max(r.delay_ms))
+        });
+        tracing::info!(
+            delay_ms = cfg.pipeline.delay_ms,
+            "output delay D; a stream runs at D or its rate's floor, {lo:.0}-{hi:.0} ms at the common rates (koma check-config lists each)"
+        );
         if let Some(w) = &sockets.web {
             let url = crate::daemon::previs::server::url(w.local_addr()?);
             tracing::info!(url = %url, "previs page");

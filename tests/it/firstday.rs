@@ -178,6 +178,12 @@ fn run_logs_plain_words_and_an_empty_summary() {
         "{log}"
     );
     assert!(!log.contains("Vmc") && !log.contains("EveryFrame"), "{log}");
+    // The delay an operator sees (issue 32): D, and what the common rates run at.
+    assert!(
+        log.contains("output delay D; a stream runs at D or its rate's floor, 160-170 ms")
+            && log.contains("delay_ms=125"),
+        "{log}"
+    );
     assert!(log.contains("koma: stopped; nothing arrived"), "{log}");
 }
 
