@@ -501,7 +501,10 @@ fn python_osc_performer_and_marionette_at_the_shipped_config() {
     assert!(c.vmc_held_resends.load(Relaxed) >= 150);
     // Decide on deadline (issue 32): the performer's last pose is shown about D after their
     // last frame, not after the idle timeout (it was 2.19 s): the last change of pose
-    // arrives within D + 150 ms of the last input, and it is the last frame sent.
+    // arrives within D + 150 ms of the last input, and it is the last frame sent. It can
+    // come up to a grid frame before D: the last pose is drawn on the grid frame the last
+    // frame's time falls in, and shown from that grid frame's first output frame (seen:
+    // 149.5 and 157.5 ms at D = 170 ms; the stream's clock adds a few ms either way).
     let last_change = frames
         .windows(2)
         .rev()
@@ -515,7 +518,7 @@ fn python_osc_performer_and_marionette_at_the_shipped_config() {
         d * 1e3
     );
     assert!(
-        after_last <= d_ns + 150.0 * MS && after_last >= d_ns - 20.0 * MS,
+        after_last <= d_ns + 150.0 * MS && after_last >= d_ns - (1000.0 / 24.0 + 5.0) * MS,
         "the last pose change {:.1} ms after the last input",
         after_last / MS
     );
