@@ -233,6 +233,18 @@ struct PartState {
     grouped_until: Option<usize>,
 }
 
+impl PartState {
+    /// A stop or extreme found, in frame order; one within the last group decided is part
+    /// of it (`grouped_until`) and dropped.
+    fn add_stop(&mut self, frame: usize, cause: Cause, scale: usize) {
+        if self.grouped_until.is_some_and(|g| frame <= g) {
+            return;
+        }
+        let at = self.stops.partition_point(|x| x.0 <= frame);
+        self.stops.insert(at, (frame, cause, scale));
+    }
+}
+
 /// One performer: frames in, drawings out.
 #[derive(Clone)]
 pub struct Pipeline {
@@ -255,6 +267,8 @@ pub struct Pipeline {
     /// `speed_base` is the filtered index of the front.
     speeds: Vec<VecDeque<f64>>,
     speed_base: usize,
+    /// [`decision_lead_frames`] at this stream's rate.
+    lead_frames: usize,
     events: Vec<JointEvent>,
 }
 
@@ -365,6 +379,7 @@ impl Pipeline {
             ease: cfg.ease,
             output_delay_s,
             speed_base: 0,
+            lead_frames: decision_lead_frames(frame_time),
             events: Vec::new(),
         })
     }
@@ -536,9 +551,7 @@ impl Pipeline {
                     .map(|e| (e.part, e.frame, Cause::Extreme, e.scale)),
             );
         for (part, frame, cause, scale) in found {
-            let list = &mut self.states[part].stops;
-            let at = list.partition_point(|x| x.0 <= frame);
-            list.insert(at, (frame, cause, scale));
+            self.states[part].add_stop(frame, cause, scale);
         }
         // Keys from stops wait for nothing else: the walls (from the joints) known by then
         // split the spacing, later ones are not waited for.
@@ -566,7 +579,7 @@ impl Pipeline {
             // Decide the drawings a lead before they are due, so a sender can release them
             // at their exact time rather than on the next input frame.
             let now = (frames - 1) as f64 * self.frame_time - delay
-                + decision_lead_frames(self.frame_time) as f64 * self.frame_time;
+                + self.lead_frames as f64 * self.frame_time;
             for s in self.states.iter_mut() {
                 // Part keys are final up to the horizon, except where a cluster is still
                 // open: its key can land anywhere from its first joint key on.
@@ -671,9 +684,6 @@ impl Pipeline {
         let ext_tol = self.extreme_merge_frames;
         loop {
             let s = &mut self.states[p];
-            if let Some(g) = s.grouped_until {
-                s.stops.retain(|x| x.0 > g);
-            }
             // A group that opens with an extreme waits for a stop within half a film frame.
             let group_end = s.stops.first().map(|&(f0, c, _)| match c {
                 Cause::Extreme => f0 + tol.max(ext_tol),
@@ -853,16 +863,19 @@ mod tests {
         let stop = |f: usize, scale: usize| (f, Cause::Stop(View::Rotation), scale);
         let keys = |out: &Output| out.part_keys.iter().map(|k| k.frame).collect::<Vec<_>>();
         // The finest scale's stop at frame 10, known up to frame 10: keyed now.
-        p.states[0].stops.push(stop(10, 0));
+        let (f, c, sc) = stop(10, 0);
+        p.states[0].add_stop(f, c, sc);
         p.merge_stops(0, Some(10), false, &mut out);
         assert_eq!(keys(&out), [10], "keyed once its first member is known");
         // The same stop at the slowest scale, a frame later, reported later: absorbed.
-        p.states[0].stops.push(stop(11, 3));
+        let (f, c, sc) = stop(11, 3);
+        p.states[0].add_stop(f, c, sc);
         p.merge_stops(0, Some(20), false, &mut out);
         assert_eq!(keys(&out), [10], "a late member of the group is not a key");
         assert!(p.states[0].stops.is_empty());
         // A stop past the merge is a key of its own; not before the horizon reaches it.
-        p.states[0].stops.push(stop(14, 0));
+        let (f, c, sc) = stop(14, 0);
+        p.states[0].add_stop(f, c, sc);
         p.merge_stops(0, Some(13), false, &mut out);
         assert_eq!(keys(&out), [10]);
         p.merge_stops(0, Some(14), false, &mut out);
